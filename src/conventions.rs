@@ -1,0 +1,150 @@
+//! The one place that defines frames, rotations, error angles, units and time.
+//!
+//! * **G** — local North-East-Down frame, non-rotating and non-accelerating (paper Sec. III).
+//!   Gravity is `+g` along G's z (down).
+//! * **I** — IMU (body) frame: x forward, y right, z down.
+//! * **L** — LIDAR frame: the scan lies in L's x-y plane, beam angle θ measured from x towards y,
+//!   `^L p = R [cos θ, sin θ, 0]ᵀ` (paper Sec. V-B).
+//! * Rotations are named `q_a_b` / `r_a_b`: they map vectors in frame b to frame a
+//!   (`v_a = q_a_b * v_b`). `q_g_i` is the paper's `^G_I R`.
+//! * Attitude error (eqn 12): `^G_I R̂ = (I − ⌊δθ×⌋) ^G_I R`, so the truth is
+//!   `R = exp(⌊δθ×⌋) R̂` — δθ is a small rotation resolved in G, applied on the left.
+//! * Error state (eqn 11) is ordered `[δp, δv, δθ, δb_a, δb_g]`, with `x̃ = x − x̂`.
+//! * Units: SI (m, s, rad, m/s², rad/s); time is integer nanoseconds ([`TimeNs`]).
+
+use nalgebra::{Matrix3, UnitQuaternion, Vector3};
+
+pub type Vec3 = Vector3<f64>;
+pub type Mat3 = Matrix3<f64>;
+pub type Quat = UnitQuaternion<f64>;
+
+/// Time stamps and durations, in integer nanoseconds. All time comes from messages.
+pub type TimeNs = i64;
+pub const NS_PER_S: i64 = 1_000_000_000;
+
+/// Seconds between two stamps (`b − a`).
+pub fn dt_s(a: TimeNs, b: TimeNs) -> f64 {
+    (b - a) as f64 * 1e-9
+}
+
+pub fn s_to_ns(s: f64) -> TimeNs {
+    (s * 1e9).round() as TimeNs
+}
+
+pub fn ns_to_s(t: TimeNs) -> f64 {
+    t as f64 * 1e-9
+}
+
+/// Standard gravity magnitude (m/s²); the default of every configuration.
+pub const STANDARD_GRAVITY: f64 = 9.80665;
+
+/// Gravity vector in G (NED: down is +z).
+pub fn gravity_g(magnitude: f64) -> Vec3 {
+    Vec3::new(0.0, 0.0, magnitude)
+}
+
+/// Error-state layout (eqn 11): offsets of each 3-block and the total size.
+pub mod idx {
+    pub const P: usize = 0;
+    pub const V: usize = 3;
+    pub const TH: usize = 6;
+    pub const BA: usize = 9;
+    pub const BG: usize = 12;
+    pub const N: usize = 15;
+}
+
+/// `⌊ω×⌋` of paper eqn 4: `skew(a) * b == a × b`.
+pub fn skew(w: &Vec3) -> Mat3 {
+    Mat3::new(0.0, -w.z, w.y, w.z, 0.0, -w.x, -w.y, w.x, 0.0)
+}
+
+/// Rotation by the exponential map of a rotation vector.
+pub fn exp_so3(rotvec: &Vec3) -> Quat {
+    Quat::from_scaled_axis(*rotvec)
+}
+
+/// Apply an attitude correction δθ (eqn 14): `R = (I + ⌊δθ×⌋) R̂`, done exactly by the exponential map.
+pub fn correct_attitude(q_g_i_hat: &Quat, dtheta_g: &Vec3) -> Quat {
+    exp_so3(dtheta_g) * q_g_i_hat
+}
+
+/// The attitude error δθ of eqn 12 between a true and an estimated `q_g_i`.
+pub fn attitude_error(q_g_i_true: &Quat, q_g_i_hat: &Quat) -> Vec3 {
+    (q_g_i_true * q_g_i_hat.inverse()).scaled_axis()
+}
+
+/// Wrap an angle to `[−π, π]` (used for the φ residual, eqn 40).
+pub fn wrap_angle(a: f64) -> f64 {
+    let two_pi = std::f64::consts::TAU;
+    let mut r = a.rem_euclid(two_pi);
+    if r > std::f64::consts::PI {
+        r -= two_pi;
+    }
+    r
+}
+
+/// Yaw, pitch, roll (rad) of `q_g_i`, aerospace ZYX order: `R = Rz(yaw) Ry(pitch) Rx(roll)`.
+pub fn yaw_pitch_roll(q_g_i: &Quat) -> (f64, f64, f64) {
+    let (roll, pitch, yaw) = q_g_i.euler_angles();
+    (yaw, pitch, roll)
+}
+
+/// `q_g_i` from yaw, pitch, roll (rad), ZYX order.
+pub fn from_yaw_pitch_roll(yaw: f64, pitch: f64, roll: f64) -> Quat {
+    Quat::from_euler_angles(roll, pitch, yaw)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn skew_is_cross_product() {
+        let a = Vec3::new(0.3, -1.2, 2.0);
+        let b = Vec3::new(-0.7, 0.4, 1.1);
+        assert!((skew(&a) * b - a.cross(&b)).norm() < 1e-15);
+        assert!((skew(&a) + skew(&a).transpose()).norm() < 1e-15);
+    }
+
+    #[test]
+    fn attitude_error_follows_eqn_12() {
+        // R̂ = (I − ⌊δθ×⌋) R to first order: build R̂ from R and a small δθ and recover δθ.
+        let r = from_yaw_pitch_roll(0.7, -0.1, 0.2);
+        let dth = Vec3::new(1e-4, -2e-4, 3e-4);
+        let r_hat_mat = (Mat3::identity() - skew(&dth)) * r.to_rotation_matrix().matrix();
+        let r_hat = Quat::from_matrix(&r_hat_mat);
+        let got = attitude_error(&r, &r_hat);
+        assert!((got - dth).norm() < 1e-7, "{got:?}");
+        // and the correction undoes the error
+        let back = correct_attitude(&r_hat, &dth);
+        assert!(back.angle_to(&r) < 1e-7);
+        // a sign error would show: the opposite correction doubles the error
+        assert!(correct_attitude(&r_hat, &(-dth)).angle_to(&r) > 1.9 * dth.norm());
+    }
+
+    #[test]
+    fn ned_yaw_convention() {
+        // Yaw 90° points body x (forward) east; body z stays down; gravity is down.
+        let q = from_yaw_pitch_roll(std::f64::consts::FRAC_PI_2, 0.0, 0.0);
+        let fwd = q * Vec3::x();
+        assert!((fwd - Vec3::new(0.0, 1.0, 0.0)).norm() < 1e-12);
+        let right = q * Vec3::y();
+        assert!((right - Vec3::new(-1.0, 0.0, 0.0)).norm() < 1e-12, "right of east is south");
+        assert!((q * Vec3::z() - Vec3::z()).norm() < 1e-12);
+        assert!(gravity_g(STANDARD_GRAVITY).z > 0.0);
+        // positive pitch raises the nose: forward gets a negative down component
+        let qp = from_yaw_pitch_roll(0.0, 0.1, 0.0);
+        assert!((qp * Vec3::x()).z < 0.0);
+        let (y, p, r) = yaw_pitch_roll(&from_yaw_pitch_roll(0.3, -0.2, 0.1));
+        assert!((y - 0.3).abs() < 1e-12 && (p + 0.2).abs() < 1e-12 && (r - 0.1).abs() < 1e-12);
+    }
+
+    #[test]
+    fn wrap_and_time() {
+        assert!((wrap_angle(3.0 * std::f64::consts::PI) - std::f64::consts::PI).abs() < 1e-12);
+        assert!((wrap_angle(-0.5) + 0.5).abs() < 1e-15);
+        assert!((wrap_angle(7.0) - (7.0 - std::f64::consts::TAU)).abs() < 1e-12);
+        assert_eq!(s_to_ns(1.5), 1_500_000_000);
+        assert!((dt_s(0, 5_000_000) - 0.005).abs() < 1e-15);
+    }
+}

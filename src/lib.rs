@@ -1,0 +1,10 @@
+//! lidar-ins: a 2D-LIDAR-aided INS after Zhao & Farrell (2013), "2D LIDAR Aided INS for Vehicle
+//! Positioning in Urban Environments".
+//!
+//! The core is pure, synchronous and deterministic: no clock, no I/O beyond files it is handed.
+//! [`conventions`] defines every frame, rotation and unit the rest uses.
+
+pub mod conventions;
+pub mod ins;
+pub mod lidar;
+pub mod stats;

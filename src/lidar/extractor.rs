@@ -1,0 +1,371 @@
+//! The scan-to-lines pipeline of Sec. V-B, owning every buffer it needs.
+
+use super::fit::{fit_line, BeamNoise, FitConfig, FitError, LineFit};
+use super::merge::{along_gap, gap_allows_merge, gap_view, mahalanobis2, Candidate, MAX_PIECES};
+use super::scan::{to_points, InvalidCounts, Points, Scan, TrigTable};
+use super::segment::{breakpoints, split};
+use crate::conventions::TimeNs;
+use crate::stats::chi2_quantile;
+use nalgebra::Matrix2;
+use serde::{Deserialize, Serialize};
+
+/// Extractor parameters. Units: metres, radians unless a name says otherwise.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ExtractorConfig {
+    /// σ_R of eqn 22 (m).
+    pub sigma_range_m: f64,
+    /// σ_θ of eqn 22 (rad).
+    pub sigma_angle_rad: f64,
+    /// Borges–Aldon auxiliary angle λ (deg): smaller λ breaks more eagerly at grazing incidence.
+    pub breakpoint_lambda_deg: f64,
+    /// Noise allowance of the breakpoint threshold, in σ_R.
+    pub breakpoint_sigma: f64,
+    /// A range is one segment while every point is within this many σ (eqn 25) of its line.
+    pub split_sigma: f64,
+    /// Smallest piece fitted (it may still merge into a longer line).
+    pub min_piece_points: usize,
+    /// A line is reported with at least this many points ...
+    pub min_points: usize,
+    /// ... and at least this length between its end points (m).
+    pub min_length_m: f64,
+    /// δ_c of Step 3: stop when ‖χᵏ − χᵏ⁻¹‖ ≤ δ_c.
+    pub fit_tolerance: f64,
+    pub max_iterations: u32,
+    /// Lines closer than this to the origin are rejected: α, β of eqn 28 blow up.
+    pub min_rho_m: f64,
+    /// A fit is a line if its residual χ² (n − 2 dof) is below this quantile.
+    pub line_quality_prob: f64,
+    /// δ_d of eqn 37, as a χ²(2) probability.
+    pub merge_prob: f64,
+    /// Pieces farther apart than this along the line merge only across an occluder (m).
+    pub merge_max_gap_m: f64,
+}
+
+impl Default for ExtractorConfig {
+    fn default() -> Self {
+        Self {
+            sigma_range_m: 0.02,
+            sigma_angle_rad: 2e-4,
+            breakpoint_lambda_deg: 10.0,
+            breakpoint_sigma: 3.0,
+            split_sigma: 5.0,
+            min_piece_points: 5,
+            min_points: 10,
+            min_length_m: 0.6,
+            fit_tolerance: 1e-5,
+            max_iterations: 20,
+            min_rho_m: 0.05,
+            line_quality_prob: 0.999,
+            merge_prob: 0.999,
+            merge_max_gap_m: 1.5,
+        }
+    }
+}
+
+impl ExtractorConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        let pos = [
+            ("sigma_range_m", self.sigma_range_m),
+            ("sigma_angle_rad", self.sigma_angle_rad),
+            ("breakpoint_lambda_deg", self.breakpoint_lambda_deg),
+            ("split_sigma", self.split_sigma),
+            ("fit_tolerance", self.fit_tolerance),
+            ("min_rho_m", self.min_rho_m),
+        ];
+        for (n, v) in pos {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(format!("extractor {n} must be finite and > 0, got {v}"));
+            }
+        }
+        for (n, p) in [("line_quality_prob", self.line_quality_prob), ("merge_prob", self.merge_prob)] {
+            if !(p > 0.0 && p < 1.0) {
+                return Err(format!("extractor {n} must be in (0, 1), got {p}"));
+            }
+        }
+        if self.min_piece_points < 3 || self.min_points < self.min_piece_points {
+            return Err("extractor needs 3 <= min_piece_points <= min_points".into());
+        }
+        if !(self.merge_max_gap_m >= 0.0 && self.min_length_m >= 0.0 && self.breakpoint_lambda_deg < 90.0) {
+            return Err("extractor merge_max_gap_m, min_length_m >= 0 and breakpoint_lambda_deg < 90".into());
+        }
+        Ok(())
+    }
+}
+
+/// One line measurement χ = [φ ρ]ᵀ in L with P_χ (eqn 32).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ExtractedLine {
+    /// Time of the scan it came from.
+    pub t_ns: TimeNs,
+    /// φ (rad): direction of the foot of the perpendicular from L's origin.
+    pub phi: f64,
+    /// ρ (m): distance of the line from L's origin.
+    pub rho: f64,
+    /// P_χ, order [φ, ρ].
+    pub cov: Matrix2<f64>,
+    pub n_points: u32,
+    /// End points in L (m), in beam order, projected on the line.
+    pub endpoints: [[f64; 2]; 2],
+    /// RMS of the point-to-line distances (m).
+    pub rms_m: f64,
+    /// Residual χ² per degree of freedom (≈ 1 when the noise model fits).
+    pub chi2_per_dof: f64,
+    /// Weighted iterations of the fit.
+    pub iterations: u32,
+}
+
+/// Why no line (or fewer lines) came out of a scan.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum NoLinesReason {
+    BadLayout,
+    TooFewValidReturns,
+}
+
+/// What happened to one scan, for counting and logging.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ScanOutcome {
+    pub valid: u32,
+    pub invalid: InvalidCounts,
+    pub reason: Option<NoLinesReason>,
+    pub lines: u32,
+    pub merges: u32,
+    /// Pieces dropped because the fit was not a line (χ² test), too near the origin, or did not converge.
+    pub rejected_fit: u32,
+    /// Lines dropped for too few points or too short.
+    pub rejected_small: u32,
+    /// Valid points that ended in a reported line.
+    pub assigned_points: u32,
+}
+
+/// The scan-to-lines extractor. Reuse one per sensor: it keeps its buffers between scans.
+pub struct Extractor {
+    cfg: ExtractorConfig,
+    noise: BeamNoise,
+    fit_cfg: FitConfig,
+    merge_gate: f64,
+    /// χ²(k) quantiles of the line-quality test, k = index (0 unused).
+    quality_gate: Vec<f64>,
+    trig: TrigTable,
+    pts: Points,
+    runs: Vec<(u32, u32)>,
+    pieces: Vec<(u32, u32)>,
+    stack: Vec<(u32, u32)>,
+    weights: Vec<f64>,
+    cands: Vec<Candidate>,
+    rejected_pairs: Vec<(usize, usize)>,
+    out_cands: Vec<Candidate>,
+}
+
+impl Extractor {
+    pub fn new(cfg: ExtractorConfig) -> Result<Self, String> {
+        cfg.validate()?;
+        let noise = BeamNoise { sigma_range: cfg.sigma_range_m, sigma_angle: cfg.sigma_angle_rad };
+        let fit_cfg = FitConfig { tolerance: cfg.fit_tolerance, max_iterations: cfg.max_iterations, min_rho: cfg.min_rho_m };
+        let merge_gate = chi2_quantile(2.0, cfg.merge_prob);
+        let mut ext = Self {
+            cfg,
+            noise,
+            fit_cfg,
+            merge_gate,
+            quality_gate: vec![0.0],
+            trig: TrigTable::default(),
+            pts: Points::default(),
+            runs: Vec::new(),
+            pieces: Vec::new(),
+            stack: Vec::new(),
+            weights: Vec::new(),
+            cands: Vec::new(),
+            rejected_pairs: Vec::new(),
+            out_cands: Vec::new(),
+        };
+        ext.ensure_quality_gate(64);
+        Ok(ext)
+    }
+
+    pub fn config(&self) -> &ExtractorConfig {
+        &self.cfg
+    }
+
+    fn ensure_quality_gate(&mut self, dof: usize) {
+        let p = self.cfg.line_quality_prob;
+        while self.quality_gate.len() <= dof {
+            let k = self.quality_gate.len() as f64;
+            self.quality_gate.push(chi2_quantile(k, p));
+        }
+    }
+
+    fn is_line(&self, f: &LineFit) -> bool {
+        let dof = f.n.saturating_sub(2);
+        dof > 0 && f.chi2 <= self.quality_gate[dof]
+    }
+
+    /// The valid points of the last scan.
+    pub fn points(&self) -> &Points {
+        &self.pts
+    }
+
+    /// Indices (into [`Self::points`]) of the points of output line `i` of the last scan.
+    pub fn line_point_ranges(&self, i: usize) -> &[(u32, u32)] {
+        self.out_cands[i].ranges()
+    }
+
+    fn fit(&mut self, ranges: &[(u32, u32)]) -> Result<LineFit, FitError> {
+        fit_line(&self.pts, ranges, &self.noise, &self.fit_cfg, &mut self.weights)
+    }
+
+    fn endpoints(&self, c: &Candidate) -> [[f64; 2]; 2] {
+        let r = c.ranges();
+        let first = r.iter().map(|p| p.0).min().unwrap_or(0) as usize;
+        let last = r.iter().map(|p| p.1).max().unwrap_or(1) as usize - 1;
+        let (sp, cp) = c.fit.phi.sin_cos();
+        let proj = |i: usize| {
+            let d = cp * self.pts.x[i] + sp * self.pts.y[i] - c.fit.rho;
+            [self.pts.x[i] - d * cp, self.pts.y[i] - d * sp]
+        };
+        [proj(first), proj(last)]
+    }
+
+    /// Extract the lines of `scan` into `out` (cleared first).
+    pub fn extract(&mut self, scan: &Scan, out: &mut Vec<ExtractedLine>) -> ScanOutcome {
+        out.clear();
+        self.out_cands.clear();
+        let mut oc = ScanOutcome::default();
+        if scan.layout_error().is_some() {
+            self.pts.clear();
+            oc.reason = Some(NoLinesReason::BadLayout);
+            return oc;
+        }
+        oc.invalid = to_points(scan, &mut self.trig, &mut self.pts);
+        oc.valid = self.pts.len() as u32;
+        if self.pts.len() < self.cfg.min_points {
+            oc.reason = Some(NoLinesReason::TooFewValidReturns);
+            return oc;
+        }
+        self.ensure_quality_gate(self.pts.len());
+        // 2. segmentation
+        let lambda = self.cfg.breakpoint_lambda_deg.to_radians();
+        breakpoints(&self.pts, scan.angle_increment, lambda, self.cfg.breakpoint_sigma, &self.noise, &mut self.runs);
+        self.pieces.clear();
+        for ri in 0..self.runs.len() {
+            let run = self.runs[ri];
+            split(&self.pts, run, &self.noise, self.cfg.split_sigma, self.cfg.min_piece_points, &mut self.stack, &mut self.pieces);
+        }
+        // 3. fit every piece (eqns 28–33); keep those that are lines
+        self.cands.clear();
+        for pi in 0..self.pieces.len() {
+            let piece = self.pieces[pi];
+            match self.fit(&[piece]) {
+                Ok(f) if self.is_line(&f) => {
+                    let mut pieces = [(0, 0); MAX_PIECES];
+                    pieces[0] = piece;
+                    let beam_lo = self.pts.beam[piece.0 as usize];
+                    let beam_hi = self.pts.beam[piece.1 as usize - 1];
+                    self.cands.push(Candidate { fit: f, pieces, n_pieces: 1, beam_lo, beam_hi });
+                }
+                _ => oc.rejected_fit += 1,
+            }
+        }
+        // 4. merge (eqn 37) until no pair passes
+        oc.merges = self.merge_all(scan);
+        // 5. report
+        for ci in 0..self.cands.len() {
+            let c = self.cands[ci];
+            let ends = self.endpoints(&c);
+            let len = ((ends[1][0] - ends[0][0]).powi(2) + (ends[1][1] - ends[0][1]).powi(2)).sqrt();
+            if c.fit.n < self.cfg.min_points || len < self.cfg.min_length_m {
+                oc.rejected_small += 1;
+                continue;
+            }
+            oc.assigned_points += c.fit.n as u32;
+            out.push(ExtractedLine {
+                t_ns: scan.t_ns,
+                phi: c.fit.phi,
+                rho: c.fit.rho,
+                cov: c.fit.cov,
+                n_points: c.fit.n as u32,
+                endpoints: ends,
+                rms_m: c.fit.rms_m,
+                chi2_per_dof: c.fit.chi2 / (c.fit.n as f64 - 2.0),
+                iterations: c.fit.iterations,
+            });
+            self.out_cands.push(c);
+        }
+        oc.lines = out.len() as u32;
+        oc
+    }
+
+    fn merge_all(&mut self, scan: &Scan) -> u32 {
+        self.rejected_pairs.clear();
+        let mut merges = 0;
+        let margin = (4.0 * self.cfg.sigma_range_m).max(0.1);
+        loop {
+            // best eligible pair by eqn 37
+            let mut best: Option<(usize, usize, f64)> = None;
+            for i in 0..self.cands.len() {
+                for j in i + 1..self.cands.len() {
+                    let d2 = mahalanobis2(&self.cands[i].fit, &self.cands[j].fit);
+                    if d2 >= self.merge_gate || best.is_some_and(|b| b.2 <= d2) || self.rejected_pairs.contains(&(i, j)) {
+                        continue;
+                    }
+                    let (a, b) = (&self.cands[i], &self.cands[j]);
+                    if a.n_pieces + b.n_pieces > MAX_PIECES {
+                        continue;
+                    }
+                    if self.gaps_allow_merge(scan, a, b, margin) {
+                        best = Some((i, j, d2));
+                    }
+                }
+            }
+            let Some((i, j, _)) = best else { break };
+            let (a, b) = (self.cands[i], self.cands[j]);
+            let mut pieces = [(0, 0); MAX_PIECES];
+            let n = a.n_pieces + b.n_pieces;
+            pieces[..a.n_pieces].copy_from_slice(a.ranges());
+            pieces[a.n_pieces..n].copy_from_slice(b.ranges());
+            pieces[..n].sort_unstable();
+            match self.fit(&pieces[..n]) {
+                Ok(f) if self.is_line(&f) => {
+                    self.cands[i] = Candidate { fit: f, pieces, n_pieces: n, beam_lo: a.beam_lo.min(b.beam_lo), beam_hi: a.beam_hi.max(b.beam_hi) };
+                    self.cands.remove(j);
+                    // indices shifted: forget earlier rejections
+                    self.rejected_pairs.clear();
+                    merges += 1;
+                }
+                _ => self.rejected_pairs.push((i, j)),
+            }
+        }
+        merges
+    }
+
+    /// Every gap between neighbouring pieces of `a` and `b` (in beam order) must be short, or
+    /// explained by an occluder in front of the line.
+    fn gaps_allow_merge(&self, scan: &Scan, a: &Candidate, b: &Candidate, margin: f64) -> bool {
+        let mut all = [((0u32, 0u32), false); 2 * MAX_PIECES];
+        let n = a.n_pieces + b.n_pieces;
+        for (k, r) in a.ranges().iter().enumerate() {
+            all[k] = (*r, false);
+        }
+        for (k, r) in b.ranges().iter().enumerate() {
+            all[a.n_pieces + k] = (*r, true);
+        }
+        all[..n].sort_unstable_by_key(|e| e.0);
+        let (phi, rho) = (a.fit.phi, a.fit.rho);
+        for w in all[..n].windows(2) {
+            let ((_, e0), owner0) = w[0];
+            let ((s1, _), owner1) = w[1];
+            if owner0 == owner1 {
+                continue;
+            }
+            let (i, j) = (e0 as usize - 1, s1 as usize);
+            let p = [self.pts.x[i], self.pts.y[i]];
+            let q = [self.pts.x[j], self.pts.y[j]];
+            let gap = along_gap([p, p], [q, q], phi);
+            let view = gap_view(scan, self.trig.cos(), self.trig.sin(), self.pts.beam[i], self.pts.beam[j], phi, rho, margin);
+            if !gap_allows_merge(gap, &view, self.cfg.merge_max_gap_m) {
+                return false;
+            }
+        }
+        true
+    }
+}

@@ -1,0 +1,181 @@
+//! The raw scan and its conversion to points in L (`^L p_i = R_i [cos θ_i, sin θ_i]ᵀ`, Sec. V-B).
+
+use crate::conventions::TimeNs;
+use serde::{Deserialize, Serialize};
+
+/// One 2D scan as a scanner driver delivers it. Beam `k` is at `angle_min + k·angle_increment`
+/// (rad, from L's x axis towards y).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Scan {
+    pub t_ns: TimeNs,
+    pub sensor: String,
+    pub angle_min: f64,
+    pub angle_increment: f64,
+    /// Returns at or beyond `range_max` are no-returns.
+    pub range_min: f64,
+    pub range_max: f64,
+    /// Ranges (m); NaN, ±inf, ≤ 0 and out-of-limit values are invalid returns.
+    pub ranges: Vec<f32>,
+    #[serde(default)]
+    pub intensities: Option<Vec<f32>>,
+}
+
+impl Scan {
+    /// Beam angle of index `k`.
+    pub fn angle(&self, k: usize) -> f64 {
+        self.angle_min + k as f64 * self.angle_increment
+    }
+
+    /// Problems with the scan's layout (not its ranges), as a reason string.
+    pub fn layout_error(&self) -> Option<&'static str> {
+        if !(self.angle_min.is_finite() && self.angle_increment.is_finite()) {
+            return Some("non-finite angle layout");
+        }
+        if self.angle_increment <= 0.0 || self.angle_increment > 0.2 {
+            return Some("angle_increment must be in (0, 0.2] rad");
+        }
+        if !(self.range_min.is_finite() && self.range_max.is_finite() && self.range_min >= 0.0 && self.range_max > self.range_min) {
+            return Some("range limits must be finite with 0 <= range_min < range_max");
+        }
+        if (self.ranges.len() as f64 - 1.0) * self.angle_increment > std::f64::consts::TAU + 1e-6 {
+            return Some("scan spans more than 360 degrees");
+        }
+        if let Some(i) = &self.intensities {
+            if i.len() != self.ranges.len() {
+                return Some("intensities and ranges differ in length");
+            }
+        }
+        None
+    }
+}
+
+/// Why returns were dropped, counted per scan.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct InvalidCounts {
+    pub nan: u32,
+    pub infinite: u32,
+    pub non_positive: u32,
+    pub below_min: u32,
+    /// At or beyond `range_max` (no-return).
+    pub beyond_max: u32,
+}
+
+impl InvalidCounts {
+    pub fn total(&self) -> u32 {
+        self.nan + self.infinite + self.non_positive + self.below_min + self.beyond_max
+    }
+
+    pub fn add(&mut self, o: &InvalidCounts) {
+        self.nan += o.nan;
+        self.infinite += o.infinite;
+        self.non_positive += o.non_positive;
+        self.below_min += o.below_min;
+        self.beyond_max += o.beyond_max;
+    }
+
+    /// Classify one range: `true` if valid, otherwise count its reason and return `false`.
+    pub fn classify(&mut self, r: f32, range_min: f64, range_max: f64) -> bool {
+        let counter = if r.is_nan() {
+            &mut self.nan
+        } else if r.is_infinite() {
+            &mut self.infinite
+        } else if r <= 0.0 {
+            &mut self.non_positive
+        } else if (r as f64) < range_min {
+            &mut self.below_min
+        } else if (r as f64) >= range_max {
+            &mut self.beyond_max
+        } else {
+            return true;
+        };
+        *counter += 1;
+        false
+    }
+}
+
+/// Valid points of one scan, as parallel arrays (reused across scans).
+#[derive(Debug, Default, Clone)]
+pub struct Points {
+    pub x: Vec<f64>,
+    pub y: Vec<f64>,
+    pub r: Vec<f64>,
+    pub cos: Vec<f64>,
+    pub sin: Vec<f64>,
+    /// Beam index of each valid point in the scan.
+    pub beam: Vec<u32>,
+}
+
+impl Points {
+    pub fn len(&self) -> usize {
+        self.x.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.x.is_empty()
+    }
+
+    pub fn clear(&mut self) {
+        self.x.clear();
+        self.y.clear();
+        self.r.clear();
+        self.cos.clear();
+        self.sin.clear();
+        self.beam.clear();
+    }
+
+    fn push(&mut self, r: f64, c: f64, s: f64, beam: u32) {
+        self.x.push(r * c);
+        self.y.push(r * s);
+        self.r.push(r);
+        self.cos.push(c);
+        self.sin.push(s);
+        self.beam.push(beam);
+    }
+}
+
+/// Cos/sin of every beam angle, recomputed only when the scan layout changes.
+#[derive(Debug, Default, Clone)]
+pub struct TrigTable {
+    key: (usize, u64, u64),
+    cos: Vec<f64>,
+    sin: Vec<f64>,
+}
+
+impl TrigTable {
+    pub fn prepare(&mut self, scan: &Scan) {
+        let key = (scan.ranges.len(), scan.angle_min.to_bits(), scan.angle_increment.to_bits());
+        if key != self.key || self.cos.len() != scan.ranges.len() {
+            self.cos.clear();
+            self.sin.clear();
+            for k in 0..scan.ranges.len() {
+                let (s, c) = scan.angle(k).sin_cos();
+                self.cos.push(c);
+                self.sin.push(s);
+            }
+            self.key = key;
+        }
+    }
+}
+
+/// Polar to Cartesian for the valid returns of `scan`, counting the invalid ones by reason.
+pub fn to_points(scan: &Scan, trig: &mut TrigTable, out: &mut Points) -> InvalidCounts {
+    trig.prepare(scan);
+    out.clear();
+    let mut bad = InvalidCounts::default();
+    for (k, &r) in scan.ranges.iter().enumerate() {
+        if bad.classify(r, scan.range_min, scan.range_max) {
+            out.push(r as f64, trig.cos[k], trig.sin[k], k as u32);
+        }
+    }
+    bad
+}
+
+impl TrigTable {
+    pub fn cos(&self) -> &[f64] {
+        &self.cos
+    }
+
+    pub fn sin(&self) -> &[f64] {
+        &self.sin
+    }
+}

@@ -1,0 +1,102 @@
+//! Segmentation of a scan into candidate line segments (the set of points of Sec. V-B that is
+//! "assumed to be associated with a line"): adaptive breakpoints, then split-and-merge [8].
+
+use super::fit::BeamNoise;
+use super::scan::Points;
+
+/// Breakpoints by the adaptive detector of Borges & Aldon (2004): consecutive returns `p_{i−1}`,
+/// `p_i` at angular separation Δφ are split when
+/// `‖p_i − p_{i−1}‖ > r_{i−1} sin Δφ / sin(λ − Δφ) + k σ_R`, a threshold that grows with range and
+/// with the angular step (missing beams widen Δφ). Runs of valid points go to `runs` as
+/// half-open index ranges into `pts`.
+pub fn breakpoints(pts: &Points, angle_increment: f64, lambda: f64, k_sigma: f64, noise: &BeamNoise, runs: &mut Vec<(u32, u32)>) {
+    runs.clear();
+    let n = pts.len();
+    if n == 0 {
+        return;
+    }
+    let mut start = 0usize;
+    for i in 1..n {
+        let dphi = (pts.beam[i] - pts.beam[i - 1]) as f64 * angle_increment;
+        let brk = if dphi >= lambda {
+            true
+        } else {
+            let dmax = pts.r[i - 1] * dphi.sin() / (lambda - dphi).sin() + k_sigma * noise.sigma_range;
+            let (dx, dy) = (pts.x[i] - pts.x[i - 1], pts.y[i] - pts.y[i - 1]);
+            dx * dx + dy * dy > dmax * dmax
+        };
+        if brk {
+            runs.push((start as u32, i as u32));
+            start = i;
+        }
+    }
+    runs.push((start as u32, n as u32));
+}
+
+/// Largest noise-normalized distance of the points of `[s, e)` to their total-least-squares line.
+fn max_normalized_tls_residual(pts: &Points, s: usize, e: usize, noise: &BeamNoise) -> f64 {
+    let m = (e - s) as f64;
+    let (mut mx, mut my) = (0.0, 0.0);
+    for i in s..e {
+        mx += pts.x[i];
+        my += pts.y[i];
+    }
+    mx /= m;
+    my /= m;
+    let (mut sxx, mut syy, mut sxy) = (0.0, 0.0, 0.0);
+    for i in s..e {
+        let (dx, dy) = (pts.x[i] - mx, pts.y[i] - my);
+        sxx += dx * dx;
+        syy += dy * dy;
+        sxy += dx * dy;
+    }
+    let dir = 0.5 * (2.0 * sxy).atan2(sxx - syy);
+    let (sd, cd) = dir.sin_cos();
+    let (nx, ny) = (-sd, cd); // unit normal
+    let c = nx * mx + ny * my;
+    let mut worst: f64 = 0.0;
+    for i in s..e {
+        let d = nx * pts.x[i] + ny * pts.y[i] - c;
+        let var = noise.distance_variance(nx, ny, pts.cos[i], pts.sin[i], pts.r[i]);
+        worst = worst.max(d * d / var);
+    }
+    worst.sqrt()
+}
+
+/// Index of the point of `(s, e)` farthest from the chord joining the end points.
+fn farthest_from_chord(pts: &Points, s: usize, e: usize) -> usize {
+    let (x0, y0, x1, y1) = (pts.x[s], pts.y[s], pts.x[e - 1], pts.y[e - 1]);
+    let (dx, dy) = (x1 - x0, y1 - y0);
+    let mut best = (s + e) / 2;
+    let mut best_d = -1.0;
+    for i in s + 1..e - 1 {
+        let d = (dx * (pts.y[i] - y0) - dy * (pts.x[i] - x0)).abs();
+        if d > best_d {
+            best_d = d;
+            best = i;
+        }
+    }
+    best
+}
+
+/// Iterative end-point fit inside one run: a range whose points all lie within `split_sigma`
+/// noise σ (eqn 25) of their best line is a segment; otherwise it is split at the point farthest
+/// from its chord. Ranges with fewer than `min_points` are dropped.
+pub fn split(pts: &Points, run: (u32, u32), noise: &BeamNoise, split_sigma: f64, min_points: usize, stack: &mut Vec<(u32, u32)>, out: &mut Vec<(u32, u32)>) {
+    stack.clear();
+    stack.push(run);
+    while let Some((s, e)) = stack.pop() {
+        let (s, e) = (s as usize, e as usize);
+        if e - s < min_points.max(3) {
+            continue;
+        }
+        if max_normalized_tls_residual(pts, s, e, noise) <= split_sigma {
+            out.push((s as u32, e as u32));
+            continue;
+        }
+        let k = farthest_from_chord(pts, s, e);
+        // right part first on the stack so segments come out in beam order
+        stack.push(((k + 1) as u32, e as u32));
+        stack.push((s as u32, (k + 1) as u32));
+    }
+}
