@@ -4,6 +4,7 @@
 //! The core is pure, synchronous and deterministic: no clock, no I/O beyond files it is handed.
 //! [`conventions`] defines every frame, rotation and unit the rest uses.
 
+pub mod bench;
 pub mod conventions;
 pub mod ins;
 pub mod lidar;

@@ -151,7 +151,6 @@ pub struct Extractor {
     runs: Vec<(u32, u32)>,
     pieces: Vec<(u32, u32)>,
     stack: Vec<(u32, u32)>,
-    weights: Vec<f64>,
     cands: Vec<Candidate>,
     rejected_pairs: Vec<(usize, usize)>,
     out_cands: Vec<Candidate>,
@@ -174,7 +173,6 @@ impl Extractor {
             runs: Vec::new(),
             pieces: Vec::new(),
             stack: Vec::new(),
-            weights: Vec::new(),
             cands: Vec::new(),
             rejected_pairs: Vec::new(),
             out_cands: Vec::new(),
@@ -210,8 +208,8 @@ impl Extractor {
         self.out_cands[i].ranges()
     }
 
-    fn fit(&mut self, ranges: &[(u32, u32)]) -> Result<LineFit, FitError> {
-        fit_line(&self.pts, ranges, &self.noise, &self.fit_cfg, &mut self.weights)
+    fn fit(&mut self, ranges: &[(u32, u32)], init: Option<(f64, f64)>) -> Result<LineFit, FitError> {
+        fit_line(&self.pts, ranges, &self.noise, &self.fit_cfg, init)
     }
 
     fn endpoints(&self, c: &Candidate) -> [[f64; 2]; 2] {
@@ -255,7 +253,7 @@ impl Extractor {
         self.cands.clear();
         for pi in 0..self.pieces.len() {
             let piece = self.pieces[pi];
-            match self.fit(&[piece]) {
+            match self.fit(&[piece], None) {
                 Ok(f) if self.is_line(&f) => {
                     let mut pieces = [(0, 0); MAX_PIECES];
                     pieces[0] = piece;
@@ -324,7 +322,8 @@ impl Extractor {
             pieces[..a.n_pieces].copy_from_slice(a.ranges());
             pieces[a.n_pieces..n].copy_from_slice(b.ranges());
             pieces[..n].sort_unstable();
-            match self.fit(&pieces[..n]) {
+            let init = if a.fit.n >= b.fit.n { (a.fit.phi, a.fit.rho) } else { (b.fit.phi, b.fit.rho) };
+            match self.fit(&pieces[..n], Some(init)) {
                 Ok(f) if self.is_line(&f) => {
                     self.cands[i] = Candidate { fit: f, pieces, n_pieces: n, beam_lo: a.beam_lo.min(b.beam_lo), beam_hi: a.beam_hi.max(b.beam_hi) };
                     self.cands.remove(j);

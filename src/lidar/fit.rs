@@ -58,60 +58,141 @@ pub struct FitConfig {
     pub min_rho: f64,
 }
 
-/// One weighted solve of eqn 29; returns η, P_η and the weighted residual sum of squares.
-fn weighted_solve(pts: &Points, ranges: &[(u32, u32)], weights: &[f64]) -> Option<(Vector2<f64>, Matrix2<f64>)> {
-    // pass 1: the first-column products for either pivot order
-    let (mut sxx, mut syy, mut sxy, mut sx, mut sy) = (0.0, 0.0, 0.0, 0.0, 0.0);
-    let mut k = 0;
-    for &(s, e) in ranges {
-        for i in s as usize..e as usize {
-            let w = weights[k];
-            let (x, y) = (pts.x[i], pts.y[i]);
-            sxx += w * x * x;
-            syy += w * y * y;
-            sxy += w * x * y;
-            sx += w * x;
-            sy += w * y;
-            k += 1;
+/// Weighted sums over the points of `ranges`: the Gram matrix of the whitened design matrix
+/// `W^{1/2} A` and its products with `W^{1/2} b` (b = 1, eqn 29).
+#[derive(Debug, Default, Clone, Copy)]
+struct Sums {
+    sw: f64,
+    sx: f64,
+    sy: f64,
+    sxx: f64,
+    sxy: f64,
+    syy: f64,
+}
+
+/// Weights of eqn 29: `w_i = 1/P_nL,i = ρ² / P_rl,i` from the line `(φ, ρ)` (eqns 24–25), or unit
+/// weights (`None`) for the initialization.
+#[derive(Debug, Clone, Copy)]
+struct Weighting {
+    line: Option<(f64, f64, f64)>,
+}
+
+impl Weighting {
+    fn new(line: Option<(f64, f64)>) -> Self {
+        Self {
+            line: line.map(|(phi, rho)| {
+                let (sp, cp) = phi.sin_cos();
+                (sp, cp, rho * rho)
+            }),
         }
     }
+
+    #[inline]
+    fn weight(&self, noise: &BeamNoise, c: f64, s: f64, r: f64) -> f64 {
+        match self.line {
+            Some((sp, cp, rho2)) => rho2 / noise.distance_variance(cp, sp, c, s, r),
+            None => 1.0,
+        }
+    }
+}
+
+/// One pass over the points: the weighted sums. Four interleaved accumulators per sum keep the
+/// pass throughput-bound rather than bound by the latency of one chain of additions.
+fn weighted_sums(pts: &Points, ranges: &[(u32, u32)], wt: &Weighting, noise: &BeamNoise) -> Sums {
+    const L: usize = 4;
+    let mut acc = [[0.0f64; L]; 6];
+    let mut tail = Sums::default();
+    for &(a, b) in ranges {
+        let (a, b) = (a as usize, b as usize);
+        let (x, y, c, s, r) = (&pts.x[a..b], &pts.y[a..b], &pts.cos[a..b], &pts.sin[a..b], &pts.r[a..b]);
+        let chunks = x.len() / L;
+        for k in 0..chunks {
+            for l in 0..L {
+                let i = k * L + l;
+                let w = wt.weight(noise, c[i], s[i], r[i]);
+                let (xi, yi) = (x[i], y[i]);
+                acc[0][l] += w;
+                acc[1][l] += w * xi;
+                acc[2][l] += w * yi;
+                acc[3][l] += w * xi * xi;
+                acc[4][l] += w * xi * yi;
+                acc[5][l] += w * yi * yi;
+            }
+        }
+        for i in chunks * L..x.len() {
+            let w = wt.weight(noise, c[i], s[i], r[i]);
+            let (xi, yi) = (x[i], y[i]);
+            tail.sw += w;
+            tail.sx += w * xi;
+            tail.sy += w * yi;
+            tail.sxx += w * xi * xi;
+            tail.sxy += w * xi * yi;
+            tail.syy += w * yi * yi;
+        }
+    }
+    let sum = |k: usize| acc[k].iter().sum::<f64>();
+    Sums {
+        sw: sum(0) + tail.sw,
+        sx: sum(1) + tail.sx,
+        sy: sum(2) + tail.sy,
+        sxx: sum(3) + tail.sxx,
+        sxy: sum(4) + tail.sxy,
+        syy: sum(5) + tail.syy,
+    }
+}
+
+/// The triangular factor R of the QR factorization of `W^{1/2} A` (column-pivoted), and η.
+struct Solve {
+    eta: Vector2<f64>,
+    p_eta: Matrix2<f64>,
+}
+
+/// Solve eqn 29 for η. R comes from the Gram sums when that loses at most six of sixteen digits
+/// (`r22² ≥ 10⁻⁶ s22`, true for every wall not seen nearly end-on); otherwise the second column is
+/// orthogonalized against the first point by point (two-pass Gram–Schmidt), so the factor is the
+/// one an explicit QR would give.
+fn solve(pts: &Points, ranges: &[(u32, u32)], s: &Sums, wt: &Weighting, noise: &BeamNoise) -> Option<Solve> {
     // column pivoting: the larger column goes first
-    let swap = syy > sxx;
-    let (c1, c2): (&[f64], &[f64]) = if swap { (&pts.y, &pts.x) } else { (&pts.x, &pts.y) };
-    let (s11, s12, s1b) = if swap { (syy, sxy, sy) } else { (sxx, sxy, sx) };
-    if s11 <= 0.0 || !s11.is_finite() {
-        return None;
-    }
-    // pass 2: second column orthogonalized point by point (Gram–Schmidt), R = [[r11 r12][0 r22]]
-    let kx = s12 / s11;
-    let cb = s1b / s11;
-    let (mut r22sq, mut z2n) = (0.0, 0.0);
-    k = 0;
-    for &(s, e) in ranges {
-        for i in s as usize..e as usize {
-            let w = weights[k];
-            let u = c2[i] - kx * c1[i];
-            r22sq += w * u * u;
-            z2n += w * u * (1.0 - cb * c1[i]);
-            k += 1;
-        }
-    }
-    if r22sq <= 1e-14 * s11 {
+    let swap = s.syy > s.sxx;
+    let (s11, s12, s22, s1b, s2b) = if swap { (s.syy, s.sxy, s.sxx, s.sy, s.sx) } else { (s.sxx, s.sxy, s.syy, s.sx, s.sy) };
+    if !(s11 > 0.0 && s11.is_finite()) {
         return None;
     }
     let r11 = s11.sqrt();
     let r12 = s12 / r11;
+    let z1 = s1b / r11;
+    let mut r22sq = s22 - r12 * r12;
+    let mut z2r = s2b - r12 * z1; // r22 · z2
+    if r22sq < 1e-6 * s22 {
+        let (c1, c2): (&[f64], &[f64]) = if swap { (&pts.y, &pts.x) } else { (&pts.x, &pts.y) };
+        let kx = s12 / s11;
+        let cb = s1b / s11;
+        let (mut q, mut z) = (0.0, 0.0);
+        for &(a, b) in ranges {
+            for i in a as usize..b as usize {
+                let w = wt.weight(noise, pts.cos[i], pts.sin[i], pts.r[i]);
+                let u = c2[i] - kx * c1[i];
+                q += w * u * u;
+                z += w * u * (1.0 - cb * c1[i]);
+            }
+        }
+        r22sq = q;
+        z2r = z;
+    }
+    if !(r22sq > 1e-14 * s11) {
+        return None;
+    }
     let r22 = r22sq.sqrt();
-    let e2 = z2n / r22sq;
-    let e1 = (s1b - s12 * e2) / s11;
-    // P_η = R⁻¹ R⁻ᵀ (eqns 33–36)
+    let e2 = z2r / r22sq;
+    let e1 = (z1 - r12 * e2) / r11;
+    // P_η = (RᵀR)⁻¹ = R⁻¹ R⁻ᵀ (eqns 33–36)
     let ri = Matrix2::new(1.0 / r11, -r12 / (r11 * r22), 0.0, 1.0 / r22);
     let p = ri * ri.transpose();
-    if swap {
-        Some((Vector2::new(e2, e1), Matrix2::new(p[(1, 1)], p[(0, 1)], p[(1, 0)], p[(0, 0)])))
+    Some(if swap {
+        Solve { eta: Vector2::new(e2, e1), p_eta: Matrix2::new(p[(1, 1)], p[(0, 1)], p[(1, 0)], p[(0, 0)]) }
     } else {
-        Some((Vector2::new(e1, e2), p))
-    }
+        Solve { eta: Vector2::new(e1, e2), p_eta: p }
+    })
 }
 
 /// χ = h(η) of eqn 30, as the direction of the foot of the perpendicular.
@@ -119,67 +200,66 @@ fn h(eta: &Vector2<f64>) -> (f64, f64) {
     (eta.y.atan2(eta.x), 1.0 / eta.norm())
 }
 
-/// Fit a line to the points in `ranges` (eqns 28–33). `scratch` holds the per-point weights.
-pub fn fit_line(pts: &Points, ranges: &[(u32, u32)], noise: &BeamNoise, cfg: &FitConfig, scratch: &mut Vec<f64>) -> Result<LineFit, FitError> {
+/// Fit a line to the points in `ranges` (eqns 28–33), starting from OLS (the paper's
+/// initialization) or, when refitting merged pieces, from a known nearby line `init`.
+pub fn fit_line(pts: &Points, ranges: &[(u32, u32)], noise: &BeamNoise, cfg: &FitConfig, init: Option<(f64, f64)>) -> Result<LineFit, FitError> {
     let n: usize = ranges.iter().map(|&(s, e)| (e - s) as usize).sum();
     if n < 3 {
         return Err(FitError::TooFewPoints);
     }
-    scratch.clear();
-    scratch.resize(n, 1.0);
-    // Initialization: P_nL = I, ordinary least squares (AᵀA) η⁰ = Aᵀ b
-    let (mut eta, mut p_eta) = weighted_solve(pts, ranges, scratch).ok_or(FitError::NearOrigin)?;
-    let (mut phi, mut rho) = h(&eta);
+    // Initialization: P_nL = I, ordinary least squares (AᵀA) η⁰ = Aᵀ b. Its unweighted sums also
+    // give the RMS distance at the end.
+    let unit = Weighting::new(None);
+    let plain = weighted_sums(pts, ranges, &unit, noise);
+    let (mut phi, mut rho) = match init {
+        Some(c) => c,
+        None => h(&solve(pts, ranges, &plain, &unit, noise).ok_or(FitError::NearOrigin)?.eta),
+    };
     let mut iterations = 0;
     let mut converged = false;
+    let mut last: Option<(Solve, Sums, f64)> = None;
     while iterations < cfg.max_iterations {
-        // Step 1: P_nL from χ^{k−1} (eqns 24–25, divided by ρ²), then re-solve eqn 29
-        let (sp, cp) = phi.sin_cos();
-        let rho2 = rho * rho;
-        let mut k = 0;
-        for &(s, e) in ranges {
-            for i in s as usize..e as usize {
-                scratch[k] = rho2 / noise.distance_variance(cp, sp, pts.cos[i], pts.sin[i], pts.r[i]);
-                k += 1;
-            }
-        }
-        let (eta_k, p_k) = weighted_solve(pts, ranges, scratch).ok_or(FitError::NearOrigin)?;
+        // Step 1: P_nL from χ^{k−1}, then re-solve eqn 29
+        let wt = Weighting::new(Some((phi, rho)));
+        let s = weighted_sums(pts, ranges, &wt, noise);
+        let sol = solve(pts, ranges, &s, &wt, noise).ok_or(FitError::NearOrigin)?;
         // Step 2
-        let (phi_k, rho_k) = h(&eta_k);
+        let (phi_k, rho_k) = h(&sol.eta);
         iterations += 1;
         let step = (wrap_angle(phi_k - phi).powi(2) + (rho_k - rho).powi(2)).sqrt();
-        eta = eta_k;
-        p_eta = p_k;
+        let rho_prev = rho;
         phi = phi_k;
         rho = rho_k;
+        last = Some((sol, s, rho_prev));
         // Step 3
         if step <= cfg.tolerance {
             converged = true;
             break;
         }
+        if !(rho.is_finite() && rho < 1e7) {
+            return Err(FitError::NearOrigin);
+        }
     }
-    if !converged {
-        return Err(FitError::NotConverged);
-    }
+    let Some((sol, s, rho_prev)) = last.filter(|_| converged) else { return Err(FitError::NotConverged) };
     if !(rho.is_finite() && rho >= cfg.min_rho) {
         return Err(FitError::NearOrigin);
     }
     // eqn 31: Jacobian of h at η; eqn 32: P_χ = H P_η Hᵀ
-    let (a, b) = (eta.x, eta.y);
+    let (a, b) = (sol.eta.x, sol.eta.y);
     let q = a * a + b * b;
     let nrm3 = q * q.sqrt();
     let hj = Matrix2::new(-b / q, a / q, -a / nrm3, -b / nrm3);
-    let mut cov = hj * p_eta * hj.transpose();
+    let mut cov = hj * sol.p_eta * hj.transpose();
     cov = (cov + cov.transpose()) * 0.5;
-    // residuals at the solution
+    // residuals at the solution, from the sums: Σ w (ηᵀp − 1)² with the last weights, rescaled
+    // from ρ^{k−1} to ρ^k, is Σ r_l² / P_rl (eqns 24, 27)
+    let e = &sol.eta;
+    let wss = e.x * e.x * s.sxx + 2.0 * e.x * e.y * s.sxy + e.y * e.y * s.syy - 2.0 * (e.x * s.sx + e.y * s.sy) + s.sw;
+    let chi2 = (wss * (rho / rho_prev).powi(2)).max(0.0);
     let (sp, cp) = phi.sin_cos();
-    let (mut chi2, mut ss) = (0.0, 0.0);
-    for &(s, e) in ranges {
-        for i in s as usize..e as usize {
-            let r = cp * pts.x[i] + sp * pts.y[i] - rho; // eqn 24
-            chi2 += r * r / noise.distance_variance(cp, sp, pts.cos[i], pts.sin[i], pts.r[i]);
-            ss += r * r;
-        }
+    let ss = cp * cp * plain.sxx + 2.0 * cp * sp * plain.sxy + sp * sp * plain.syy - 2.0 * rho * (cp * plain.sx + sp * plain.sy) + n as f64 * rho * rho;
+    if !(chi2.is_finite() && cov.iter().all(|v| v.is_finite())) {
+        return Err(FitError::NearOrigin);
     }
-    Ok(LineFit { phi, rho, cov, n, chi2, rms_m: (ss / n as f64).sqrt(), iterations })
+    Ok(LineFit { phi, rho, cov, n, chi2, rms_m: (ss.max(0.0) / n as f64).sqrt(), iterations })
 }

@@ -122,15 +122,6 @@ impl Points {
         self.sin.clear();
         self.beam.clear();
     }
-
-    fn push(&mut self, r: f64, c: f64, s: f64, beam: u32) {
-        self.x.push(r * c);
-        self.y.push(r * s);
-        self.r.push(r);
-        self.cos.push(c);
-        self.sin.push(s);
-        self.beam.push(beam);
-    }
 }
 
 /// Cos/sin of every beam angle, recomputed only when the scan layout changes.
@@ -160,13 +151,29 @@ impl TrigTable {
 /// Polar to Cartesian for the valid returns of `scan`, counting the invalid ones by reason.
 pub fn to_points(scan: &Scan, trig: &mut TrigTable, out: &mut Points) -> InvalidCounts {
     trig.prepare(scan);
-    out.clear();
+    let n = scan.ranges.len();
+    for v in [&mut out.x, &mut out.y, &mut out.r, &mut out.cos, &mut out.sin] {
+        v.resize(n, 0.0);
+    }
+    out.beam.resize(n, 0);
     let mut bad = InvalidCounts::default();
+    let mut m = 0;
     for (k, &r) in scan.ranges.iter().enumerate() {
         if bad.classify(r, scan.range_min, scan.range_max) {
-            out.push(r as f64, trig.cos[k], trig.sin[k], k as u32);
+            let (r, c, s) = (r as f64, trig.cos[k], trig.sin[k]);
+            out.x[m] = r * c;
+            out.y[m] = r * s;
+            out.r[m] = r;
+            out.cos[m] = c;
+            out.sin[m] = s;
+            out.beam[m] = k as u32;
+            m += 1;
         }
     }
+    for v in [&mut out.x, &mut out.y, &mut out.r, &mut out.cos, &mut out.sin] {
+        v.truncate(m);
+    }
+    out.beam.truncate(m);
     bad
 }
 

@@ -15,13 +15,21 @@ pub fn breakpoints(pts: &Points, angle_increment: f64, lambda: f64, k_sigma: f64
     if n == 0 {
         return;
     }
+    // sin Δφ / sin(λ − Δφ) for the common small beam gaps
+    let mut factor = [0.0f64; 8];
+    for (g, f) in factor.iter_mut().enumerate() {
+        let dphi = g as f64 * angle_increment;
+        *f = if dphi < lambda { dphi.sin() / (lambda - dphi).sin() } else { f64::INFINITY };
+    }
     let mut start = 0usize;
     for i in 1..n {
-        let dphi = (pts.beam[i] - pts.beam[i - 1]) as f64 * angle_increment;
+        let gap = (pts.beam[i] - pts.beam[i - 1]) as usize;
+        let dphi = gap as f64 * angle_increment;
         let brk = if dphi >= lambda {
             true
         } else {
-            let dmax = pts.r[i - 1] * dphi.sin() / (lambda - dphi).sin() + k_sigma * noise.sigma_range;
+            let f = if gap < factor.len() { factor[gap] } else { dphi.sin() / (lambda - dphi).sin() };
+            let dmax = pts.r[i - 1] * f + k_sigma * noise.sigma_range;
             let (dx, dy) = (pts.x[i] - pts.x[i - 1], pts.y[i] - pts.y[i - 1]);
             dx * dx + dy * dy > dmax * dmax
         };
@@ -33,34 +41,38 @@ pub fn breakpoints(pts: &Points, angle_increment: f64, lambda: f64, k_sigma: f64
     runs.push((start as u32, n as u32));
 }
 
-/// Largest noise-normalized distance of the points of `[s, e)` to their total-least-squares line.
-fn max_normalized_tls_residual(pts: &Points, s: usize, e: usize, noise: &BeamNoise) -> f64 {
+/// Whether every point of `[s, e)` lies within `k` noise σ (eqn 25) of the range's
+/// total-least-squares line.
+fn all_within_tls(pts: &Points, s: usize, e: usize, noise: &BeamNoise, k: f64) -> bool {
     let m = (e - s) as f64;
-    let (mut mx, mut my) = (0.0, 0.0);
-    for i in s..e {
-        mx += pts.x[i];
-        my += pts.y[i];
-    }
-    mx /= m;
-    my /= m;
-    let (mut sxx, mut syy, mut sxy) = (0.0, 0.0, 0.0);
-    for i in s..e {
-        let (dx, dy) = (pts.x[i] - mx, pts.y[i] - my);
+    // one pass of raw moments about the first point (keeps the centred moments accurate)
+    let (ox, oy) = (pts.x[s], pts.y[s]);
+    let (mut sx, mut sy, mut sxx, mut syy, mut sxy) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    for (&x, &y) in pts.x[s..e].iter().zip(&pts.y[s..e]) {
+        let (dx, dy) = (x - ox, y - oy);
+        sx += dx;
+        sy += dy;
         sxx += dx * dx;
         syy += dy * dy;
         sxy += dx * dy;
     }
+    let (mx, my) = (sx / m, sy / m);
+    let sxx = sxx - m * mx * mx;
+    let syy = syy - m * my * my;
+    let sxy = sxy - m * mx * my;
+    let (mx, my) = (mx + ox, my + oy);
     let dir = 0.5 * (2.0 * sxy).atan2(sxx - syy);
     let (sd, cd) = dir.sin_cos();
     let (nx, ny) = (-sd, cd); // unit normal
     let c = nx * mx + ny * my;
-    let mut worst: f64 = 0.0;
+    let k2 = k * k;
     for i in s..e {
         let d = nx * pts.x[i] + ny * pts.y[i] - c;
-        let var = noise.distance_variance(nx, ny, pts.cos[i], pts.sin[i], pts.r[i]);
-        worst = worst.max(d * d / var);
+        if d * d > k2 * noise.distance_variance(nx, ny, pts.cos[i], pts.sin[i], pts.r[i]) {
+            return false;
+        }
     }
-    worst.sqrt()
+    true
 }
 
 /// Index of the point of `(s, e)` farthest from the chord joining the end points.
@@ -90,7 +102,7 @@ pub fn split(pts: &Points, run: (u32, u32), noise: &BeamNoise, split_sigma: f64,
         if e - s < min_points.max(3) {
             continue;
         }
-        if max_normalized_tls_residual(pts, s, e, noise) <= split_sigma {
+        if all_within_tls(pts, s, e, noise, split_sigma) {
             out.push((s as u32, e as u32));
             continue;
         }

@@ -1,0 +1,62 @@
+//! Benchmarks printed as JSON by `lidar-ins bench …` (medians and tails; no timed tests).
+
+use crate::lidar::synth::{render, urban_scene, Scanner};
+use crate::lidar::{Extractor, ExtractorConfig};
+use rand::SeedableRng;
+use serde::Serialize;
+use std::time::Instant;
+
+#[derive(Debug, Serialize)]
+pub struct ExtractBench {
+    pub scanner: String,
+    pub beams: usize,
+    pub scans: usize,
+    pub median_us: f64,
+    pub p99_us: f64,
+    pub lines_per_scan: f64,
+}
+
+/// The two fixed scanner models of the urban scene: 721 beams over 180°, 1081 over 270°.
+pub fn bench_scans(beams: usize, fov_deg: f64, n: usize) -> Vec<crate::lidar::Scan> {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(42);
+    let mut sc = Scanner::new(beams, fov_deg, 40.0, 0.02);
+    sc.sigma_angle = 2e-4;
+    (0..n).map(|_| render(&urban_scene(), &sc, &mut rng).0).collect()
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    let i = ((sorted.len() - 1) as f64 * q).round() as usize;
+    sorted[i]
+}
+
+/// Time `reps` passes over 50 distinct noisy scans, one extraction at a time, on this thread.
+pub fn extract(reps: usize) -> Vec<ExtractBench> {
+    let mut res = Vec::new();
+    for (beams, fov) in [(721usize, 180.0), (1081, 270.0)] {
+        let scans = bench_scans(beams, fov, 50);
+        let mut ex = Extractor::new(ExtractorConfig::default()).expect("default config");
+        let mut out = Vec::with_capacity(64);
+        let mut times = Vec::with_capacity(reps * scans.len());
+        let mut lines = 0u64;
+        for s in &scans {
+            ex.extract(s, &mut out); // warm the buffers
+        }
+        for _ in 0..reps {
+            for s in &scans {
+                let t0 = Instant::now();
+                lines += ex.extract(std::hint::black_box(s), &mut out).lines as u64;
+                times.push(t0.elapsed().as_secs_f64() * 1e6);
+            }
+        }
+        times.sort_by(|a, b| a.total_cmp(b));
+        res.push(ExtractBench {
+            scanner: format!("{beams} beams / {fov}°"),
+            beams,
+            scans: times.len(),
+            median_us: percentile(&times, 0.5),
+            p99_us: percentile(&times, 0.99),
+            lines_per_scan: lines as f64 / times.len() as f64,
+        });
+    }
+    res
+}
