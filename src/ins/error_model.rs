@@ -151,12 +151,17 @@ mod tests {
         let mut est = x0;
         let mut tru = inject(&x0, &dx0);
         let mut phi = Mat15::identity();
+        let mut phi_flipped = Mat15::identity();
         for k in 0..200 {
             let (s0, s1) = (maneuver(k), maneuver(k + 1));
             let r = est.q_g_i.to_rotation_matrix().into_inner();
             let f_g = r * (s0.accel - est.b_a);
             let (f, qc) = error_dynamics(&r, &f_g, &noise);
             phi = discretize(&f, &qc, 0.005).phi * phi;
+            let mut f_bad = f;
+            let blk = -f.fixed_view::<3, 3>(idx::V, idx::TH).clone_owned();
+            f_bad.fixed_view_mut::<3, 3>(idx::V, idx::TH).copy_from(&blk);
+            phi_flipped = discretize(&f_bad, &qc, 0.005).phi * phi_flipped;
             est = propagate(&est, &s0, &s1, STANDARD_GRAVITY);
             tru = propagate(&tru, &s0, &s1, STANDARD_GRAVITY);
         }
@@ -166,7 +171,8 @@ mod tests {
             let tol = 0.02 * actual[i].abs().max(predicted[i].abs()) + 2e-4 * dx0.norm() * if i < 6 { 1.0 } else { 1e-2 };
             assert!((actual[i] - predicted[i]).abs() < tol, "component {i}: actual {} predicted {}", actual[i], predicted[i]);
         }
-        // and a flipped δθ sign in F_c would be far off: the position/velocity errors from δθ are large
-        assert!(actual.fixed_rows::<3>(idx::V).norm() > 0.05);
+        // a flipped sign of ⌊f×⌋ in F_c would be far off
+        let bad = phi_flipped * dx0;
+        assert!((bad.fixed_rows::<3>(idx::V) - actual.fixed_rows::<3>(idx::V)).norm() > 10.0 * (predicted - actual).fixed_rows::<3>(idx::V).norm());
     }
 }
