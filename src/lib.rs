@@ -6,6 +6,8 @@
 
 pub mod bench;
 pub mod conventions;
+pub mod fusion;
 pub mod ins;
 pub mod lidar;
+pub mod map;
 pub mod stats;

@@ -1,0 +1,6 @@
+//! The fusion EKF (Sec. V-B3, V-C, V-D): eqn 21 prediction, association, residuals, the Joseph
+//! update of eqn 61, GNSS aiding, and the time-ordered measurement engine.
+
+pub mod plane_line;
+
+pub use plane_line::{Extrinsics, LinePrediction};

@@ -1,0 +1,5 @@
+//! The prior map of planes (Sec. V-A): `^G Π = {^G π_i, ^G d_i}` with bounded extents and 1σ.
+
+pub mod plane;
+
+pub use plane::{Plane, PlaneError, Rect};
