@@ -1,0 +1,346 @@
+//! The error-state EKF: covariance propagation (eqn 16), the Joseph-form update of eqn 61 with
+//! Schmidt consider states for map error, error-state injection and reset, GNSS and LIDAR aiding.
+
+use super::consider::{Consider, Mat15x3};
+use super::plane_line::{jacobians, predict, Extrinsics, LinePrediction};
+use crate::conventions::{correct_attitude, dt_s, idx, skew, wrap_angle, Mat3, TimeNs, Vec3, STANDARD_GRAVITY};
+use crate::ins::error_model::{discretize, error_dynamics, Mat15};
+use crate::ins::{propagate, ImuNoise, ImuSample, NavState};
+use crate::lidar::ExtractedLine;
+use crate::map::Plane;
+use crate::stats::chi2_quantile;
+use nalgebra::{Matrix3, SMatrix, Vector2};
+use serde::{Deserialize, Serialize};
+
+pub type Vec15 = SMatrix<f64, 15, 1>;
+
+/// Filter parameters (units in the names or docs).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FilterConfig {
+    pub imu_noise: ImuNoise,
+    /// Gravity magnitude (m/s²), down in G.
+    pub gravity: f64,
+    /// GNSS antenna position in I (m).
+    pub gnss_lever_arm: Vec3,
+    /// GNSS fixes whose NIS exceeds this χ²(3) quantile are rejected as outliers.
+    pub gnss_gate_prob: f64,
+    /// Association gate δ_a of Sec. V-B3 as a χ²(2) probability.
+    pub lidar_gate_prob: f64,
+    /// Treat map error as Schmidt consider states (see `consider`).
+    pub consider_map: bool,
+    pub max_consider_planes: usize,
+    /// A line associates with a plane only if its end points fall on the plane's extent, within
+    /// this margin plus 3σ of horizontal position (m).
+    pub extent_margin_m: f64,
+    /// IMU gaps longer than this (s) are refused (the state would be meaningless).
+    pub max_imu_gap_s: f64,
+}
+
+impl Default for FilterConfig {
+    fn default() -> Self {
+        Self {
+            imu_noise: ImuNoise::default(),
+            gravity: STANDARD_GRAVITY,
+            gnss_lever_arm: Vec3::zeros(),
+            gnss_gate_prob: 0.9999,
+            lidar_gate_prob: 0.999,
+            consider_map: true,
+            max_consider_planes: 64,
+            extent_margin_m: 1.0,
+            max_imu_gap_s: 1.0,
+        }
+    }
+}
+
+/// A loosely coupled GNSS position fix of the antenna, in G.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct GnssFix {
+    pub t_ns: TimeNs,
+    pub p_g_ant: Vec3,
+    /// 1σ horizontal and vertical (m).
+    pub sigma_h: f64,
+    pub sigma_v: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FilterError {
+    #[error("IMU sample at {t} ns is not after the filter time {now} ns")]
+    NotIncreasing { t: TimeNs, now: TimeNs },
+    #[error("IMU gap of {0} s exceeds the limit")]
+    Gap(f64),
+    #[error("non-finite input")]
+    NonFinite,
+    #[error("measurement at {t} ns does not match the filter time {now} ns")]
+    TimeMismatch { t: TimeNs, now: TimeNs },
+    #[error("innovation covariance is not positive definite")]
+    Singular,
+    #[error("GNSS fix rejected as an outlier (NIS {0:.1})")]
+    Outlier(f64),
+}
+
+/// One line's fate in a LIDAR update, for counting, plots (Fig. 4) and the GUI (Fig. 2).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct LineReport {
+    pub line: usize,
+    pub plane_id: Option<u32>,
+    /// Predicted χ̂ of the associated plane, before the update.
+    pub predicted: Option<[f64; 2]>,
+    /// Residual r = χ − χ̂ (eqns 40–41), φ wrapped.
+    pub residual: Option<[f64; 2]>,
+    /// Innovation covariance S = H P Hᵀ + P_χ.
+    pub s: Option<[f64; 4]>,
+    pub nis: Option<f64>,
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct LidarReport {
+    pub lines: Vec<LineReport>,
+    pub associated: usize,
+    pub gated_out: usize,
+    /// Predictions of every plane in view, for the GUI: (plane id, φ̂, ρ̂).
+    pub predictions: Vec<(u32, f64, f64)>,
+}
+
+/// The 15-state error-state EKF of Sec. IV-D and V.
+#[derive(Debug, Clone)]
+pub struct Filter {
+    pub cfg: FilterConfig,
+    pub x: NavState,
+    pub p: Mat15,
+    last_imu: Option<ImuSample>,
+    pub consider: Consider,
+    lidar_gate: f64,
+    gnss_gate: f64,
+}
+
+impl Filter {
+    pub fn new(x0: NavState, p0: Mat15, cfg: FilterConfig) -> Self {
+        let lidar_gate = chi2_quantile(2.0, cfg.lidar_gate_prob);
+        let gnss_gate = chi2_quantile(3.0, cfg.gnss_gate_prob);
+        let max = if cfg.consider_map { cfg.max_consider_planes } else { 0 };
+        Self { cfg, x: x0, p: p0, last_imu: None, consider: Consider::new(max), lidar_gate, gnss_gate }
+    }
+
+    pub fn time(&self) -> TimeNs {
+        self.x.t_ns
+    }
+
+    pub fn last_imu(&self) -> Option<&ImuSample> {
+        self.last_imu.as_ref()
+    }
+
+    /// Propagate state (eqns 5–9) and covariance (eqn 16) to the sample `s`.
+    pub fn propagate(&mut self, s: &ImuSample) -> Result<(), FilterError> {
+        if !s.is_finite() {
+            return Err(FilterError::NonFinite);
+        }
+        let Some(prev) = self.last_imu else {
+            self.x.t_ns = s.t_ns;
+            self.last_imu = Some(*s);
+            return Ok(());
+        };
+        if s.t_ns <= prev.t_ns {
+            return Err(FilterError::NotIncreasing { t: s.t_ns, now: prev.t_ns });
+        }
+        let dt = dt_s(prev.t_ns, s.t_ns);
+        if dt > self.cfg.max_imu_gap_s {
+            return Err(FilterError::Gap(dt));
+        }
+        let r = self.x.q_g_i.to_rotation_matrix().into_inner();
+        let f_g = r * (prev.accel - self.x.b_a);
+        let (f, qc) = error_dynamics(&r, &f_g, &self.cfg.imu_noise);
+        let d = discretize(&f, &qc, dt);
+        self.p = d.phi * self.p * d.phi.transpose() + d.qd;
+        self.p = (self.p + self.p.transpose()) * 0.5;
+        self.consider.on_propagate(&d.phi);
+        self.x = propagate(&self.x, &prev, s, self.cfg.gravity);
+        self.last_imu = Some(*s);
+        Ok(())
+    }
+
+    /// Inject an error-state correction into the nominal state (eqn 14 for attitude) and reset it.
+    fn inject(&mut self, dx: &Vec15) {
+        self.x.p_g_i += dx.fixed_rows::<3>(idx::P);
+        self.x.v_g_i += dx.fixed_rows::<3>(idx::V);
+        self.x.q_g_i = correct_attitude(&self.x.q_g_i, &dx.fixed_rows::<3>(idx::TH).into());
+        self.x.b_a += dx.fixed_rows::<3>(idx::BA);
+        self.x.b_g += dx.fixed_rows::<3>(idx::BG);
+    }
+
+    /// Innovation covariance `S = H P Hᵀ + H P_xc H_cᵀ + H_c P_cx Hᵀ + H_c P_cc H_cᵀ + R` and the
+    /// cross term `P Hᵀ + P_xc H_cᵀ` (consider states of one plane, if any).
+    fn innovation<const M: usize>(&self, h: &SMatrix<f64, M, 15>, hc: Option<(usize, &SMatrix<f64, M, 3>)>, r: &SMatrix<f64, M, M>) -> (SMatrix<f64, M, M>, SMatrix<f64, 15, M>) {
+        let mut pht = self.p * h.transpose();
+        let mut s = h * pht + r;
+        if let Some((slot, hc)) = hc {
+            let sl = &self.consider.slots[slot];
+            let pxc_hct = sl.pxc * hc.transpose();
+            s += h * pxc_hct + pxc_hct.transpose() * h.transpose() + hc * Matrix3::from_diagonal(&sl.pcc) * hc.transpose();
+            pht += pxc_hct;
+        }
+        ((s + s.transpose()) * 0.5, pht)
+    }
+
+    /// Eqn 61 in Joseph form on the consider-augmented covariance, then injection and reset.
+    fn update<const M: usize>(&mut self, h: &SMatrix<f64, M, 15>, hc: Option<(usize, &SMatrix<f64, M, 3>)>, resid: &SMatrix<f64, M, 1>, r: &SMatrix<f64, M, M>) -> Result<(), FilterError> {
+        let (s, pht) = self.innovation(h, hc, r);
+        let chol = nalgebra::Cholesky::new(s).ok_or(FilterError::Singular)?;
+        let k: SMatrix<f64, 15, M> = pht * chol.inverse();
+        let a = Mat15::identity() - k * h;
+        let mut p_new = a * self.p * a.transpose() + k * r * k.transpose();
+        match hc {
+            Some((slot, hc)) => {
+                let b: Mat15x3 = -(k * hc);
+                let pcc = Matrix3::from_diagonal(&self.consider.slots[slot].pcc);
+                let apxc_bt = a * self.consider.slots[slot].pxc * b.transpose();
+                p_new += apxc_bt + apxc_bt.transpose() + b * pcc * b.transpose();
+                for (t, sl) in self.consider.slots.iter_mut().enumerate() {
+                    sl.pxc = a * sl.pxc + if t == slot { b * pcc } else { Mat15x3::zeros() };
+                }
+            }
+            None => {
+                for sl in self.consider.slots.iter_mut() {
+                    sl.pxc = a * sl.pxc;
+                }
+            }
+        }
+        self.p = (p_new + p_new.transpose()) * 0.5;
+        let dx = k * resid;
+        self.inject(&dx);
+        Ok(())
+    }
+
+    /// Loosely coupled GNSS position update; the fix must be at the filter time.
+    pub fn update_gnss(&mut self, fix: &GnssFix) -> Result<f64, FilterError> {
+        if fix.t_ns != self.x.t_ns {
+            return Err(FilterError::TimeMismatch { t: fix.t_ns, now: self.x.t_ns });
+        }
+        if !(fix.p_g_ant.iter().all(|v| v.is_finite()) && fix.sigma_h > 0.0 && fix.sigma_v > 0.0 && fix.sigma_h.is_finite() && fix.sigma_v.is_finite()) {
+            return Err(FilterError::NonFinite);
+        }
+        self.consider.sync();
+        let lever_g = self.x.q_g_i * self.cfg.gnss_lever_arm;
+        let resid = fix.p_g_ant - (self.x.p_g_i + lever_g);
+        let mut h = SMatrix::<f64, 3, 15>::zeros();
+        h.fixed_view_mut::<3, 3>(0, idx::P).copy_from(&Mat3::identity());
+        h.fixed_view_mut::<3, 3>(0, idx::TH).copy_from(&(-skew(&lever_g)));
+        let r = Matrix3::from_diagonal(&Vec3::new(fix.sigma_h.powi(2), fix.sigma_h.powi(2), fix.sigma_v.powi(2)));
+        let (s, _) = self.innovation(&h, None, &r);
+        let nis = (resid.transpose() * s.try_inverse().ok_or(FilterError::Singular)? * resid)[0];
+        if nis > self.gnss_gate {
+            return Err(FilterError::Outlier(nis));
+        }
+        self.update(&h, None, &resid, &r)?;
+        Ok(nis)
+    }
+
+    /// 1σ of horizontal position (m), the larger axis.
+    pub fn sigma_horizontal(&self) -> f64 {
+        let ph = self.p.fixed_view::<2, 2>(0, 0).clone_owned();
+        ph.symmetric_eigen().eigenvalues.max().max(0.0).sqrt()
+    }
+
+    /// Whether a line's end points, placed in G with the current estimate, fall on the plane's
+    /// extent (with the configured margin plus 3σ of horizontal position).
+    fn on_extent(&self, line: &ExtractedLine, ext: &Extrinsics, plane: &Plane) -> bool {
+        let q_g_l = self.x.q_g_i * ext.q_i_l;
+        let o = self.x.p_g_i + self.x.q_g_i * ext.p_i_l;
+        let margin = self.cfg.extent_margin_m + 3.0 * self.sigma_horizontal();
+        let (lu, lv) = (plane.extent.u.norm(), plane.extent.v.norm());
+        let (mu, mv) = (margin / lu, margin / lv);
+        let mut s_range = (f64::INFINITY, f64::NEG_INFINITY);
+        for e in &line.endpoints {
+            let p = o + q_g_l * Vec3::new(e[0], e[1], 0.0);
+            let (s, t) = plane.extent.coords(&p);
+            if t < -mv || t > 1.0 + mv {
+                return false;
+            }
+            s_range = (s_range.0.min(s), s_range.1.max(s));
+        }
+        s_range.1 >= -mu && s_range.0 <= 1.0 + mu
+    }
+
+    /// LIDAR aiding with one scan's lines (Sec. V-B3, V-C, V-D); the lines must be at the filter time.
+    ///
+    /// Association gates on the innovation covariance `S = H P Hᵀ + P_χ` rather than on `P_χ`
+    /// alone as the paper writes: the predicted line is uncertain through the state too, and after
+    /// a GNSS outage `H P Hᵀ` dominates `P_χ` by orders of magnitude, so a `P_χ`-only gate would
+    /// reject every correct association exactly when LIDAR aiding is needed.
+    pub fn update_lidar(&mut self, lines: &[ExtractedLine], ext: &Extrinsics, planes: &[Plane], range_max: f64) -> Result<LidarReport, FilterError> {
+        let mut rep = LidarReport::default();
+        if let Some(l) = lines.iter().find(|l| l.t_ns != self.x.t_ns) {
+            return Err(FilterError::TimeMismatch { t: l.t_ns, now: self.x.t_ns });
+        }
+        self.consider.sync();
+        let o = self.x.p_g_i + self.x.q_g_i * ext.p_i_l;
+        // predictions of the planes in view
+        let mut preds: Vec<(usize, LinePrediction)> = Vec::new();
+        for (k, pl) in planes.iter().enumerate() {
+            if (pl.extent.center() - o).norm() > range_max + pl.extent.radius() {
+                continue;
+            }
+            if let Some(pr) = predict(&pl.normal, pl.d, &self.x.p_g_i, &self.x.q_g_i, ext) {
+                if pr.rho < range_max {
+                    rep.predictions.push((pl.id, pr.phi, pr.rho));
+                    preds.push((k, pr));
+                }
+            }
+        }
+        // gated candidates (line, plane index, d²)
+        let mut cands: Vec<(usize, usize, f64)> = Vec::new();
+        for (pk, (k, pr)) in preds.iter().enumerate() {
+            let pl = &planes[*k];
+            let (h, hc) = jacobians(pl, pr, &self.x.p_g_i, &self.x.q_g_i, ext);
+            let slot = self.consider.find(pl.id);
+            let prior_pcc = Matrix3::from_diagonal(&Vec3::new(pl.sigma_d.powi(2), pl.sigma_normal.powi(2), pl.sigma_normal.powi(2)));
+            for (li, l) in lines.iter().enumerate() {
+                let resid = Vector2::new(wrap_angle(l.phi - pr.phi), l.rho - pr.rho);
+                let (mut s, _) = self.innovation(&h, slot.map(|s| (s, &hc)), &l.cov);
+                if slot.is_none() && self.cfg.consider_map {
+                    s += hc * prior_pcc * hc.transpose();
+                }
+                let Some(si) = s.try_inverse() else { continue };
+                let d2 = (resid.transpose() * si * resid)[0];
+                if d2 < self.lidar_gate && self.on_extent(l, ext, pl) {
+                    cands.push((li, pk, d2));
+                }
+            }
+        }
+        // each line to at most one plane and each plane to at most one line: greedy by distance
+        cands.sort_by(|a, b| a.2.total_cmp(&b.2));
+        let mut line_taken = vec![false; lines.len()];
+        let mut plane_taken = vec![false; preds.len()];
+        let mut pairs = Vec::new();
+        for &(li, pk, _) in &cands {
+            if !line_taken[li] && !plane_taken[pk] {
+                line_taken[li] = true;
+                plane_taken[pk] = true;
+                pairs.push((li, pk));
+            }
+        }
+        rep.lines = (0..lines.len()).map(|line| LineReport { line, plane_id: None, predicted: None, residual: None, s: None, nis: None }).collect();
+        // sequential updates, each re-linearized at the current estimate
+        pairs.sort_unstable();
+        for (li, pk) in pairs {
+            let pl = &planes[preds[pk].0];
+            let l = &lines[li];
+            let Some(pr) = predict(&pl.normal, pl.d, &self.x.p_g_i, &self.x.q_g_i, ext) else { continue };
+            let (h, hc) = jacobians(pl, &pr, &self.x.p_g_i, &self.x.q_g_i, ext);
+            let slot = if self.cfg.consider_map { self.consider.slot_for(pl, self.x.t_ns) } else { None };
+            let resid = Vector2::new(wrap_angle(l.phi - pr.phi), l.rho - pr.rho);
+            let (s, _) = self.innovation(&h, slot.map(|s| (s, &hc)), &l.cov);
+            let nis = (resid.transpose() * s.try_inverse().ok_or(FilterError::Singular)? * resid)[0];
+            self.update(&h, slot.map(|s| (s, &hc)), &resid, &l.cov)?;
+            rep.lines[li] = LineReport { line: li, plane_id: Some(pl.id), predicted: Some([pr.phi, pr.rho]), residual: Some([resid.x, resid.y]), s: Some([s[(0, 0)], s[(0, 1)], s[(1, 0)], s[(1, 1)]]), nis: Some(nis) };
+            rep.associated += 1;
+        }
+        rep.gated_out = lines.len() - rep.associated;
+        Ok(rep)
+    }
+}
+
+/// Innovation 1σ bounds of a report line, for ±3σ plots (Fig. 4).
+pub fn sigma_of(s: &[f64; 4]) -> [f64; 2] {
+    [s[0].sqrt(), s[3].sqrt()]
+}
