@@ -60,3 +60,14 @@ pub fn extract(reps: usize) -> Vec<ExtractBench> {
     }
     res
 }
+
+/// The real-scan report on the CARMEN logs (see `lidar::carmen`).
+pub fn carmen(dir: &std::path::Path) -> Result<Vec<crate::lidar::carmen::LogReport>, String> {
+    let mut out = Vec::new();
+    for name in ["intel-corrected.log.gz", "aces-corrected.log.gz", "freiburg-079-corrected.log.gz"] {
+        let p = dir.join(name);
+        let scans = crate::lidar::carmen::read_log(&p).map_err(|e| format!("{}: {e}", p.display()))?;
+        out.push(crate::lidar::carmen::report(name, &scans, &crate::lidar::carmen::default_config()));
+    }
+    Ok(out)
+}

@@ -6,8 +6,12 @@
 
 pub mod bench;
 pub mod conventions;
+pub mod eval;
 pub mod fusion;
 pub mod ins;
 pub mod lidar;
+pub mod log;
 pub mod map;
+pub mod replay;
+pub mod sim;
 pub mod stats;

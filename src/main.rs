@@ -1,4 +1,154 @@
+//! `lidar-ins`: simulate, replay, evaluate, extract and benchmark (the service stages come next).
+
+use clap::{Parser, Subcommand};
+use lidar_ins::replay::Aiding;
+use std::path::PathBuf;
+
+#[derive(Parser)]
+#[command(name = "lidar-ins", version, about = "2D-LIDAR-aided INS (Zhao & Farrell 2013): estimation core, simulator and tools")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Simulate a scenario and write its data log (IMU, scans, GNSS, truth, map, sensor config).
+    Sim {
+        /// Built-in scenario name (paper-parking-lot, urban-canyon) or a TOML file.
+        #[arg(long)]
+        scenario: String,
+        /// Noise seed (default: the scenario's).
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Output log (JSON Lines; `.gz` compresses).
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Run the filter over a log and write the estimated trajectory as CSV.
+    Replay {
+        log: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, value_enum, default_value = "gnss+lidar")]
+        aiding: Aiding,
+        /// Row spacing of the CSV (s).
+        #[arg(long, default_value_t = 0.1)]
+        every_s: f64,
+    },
+    /// Simulate and score: errors, NEES, LIDAR residuals, σ at GNSS loss (JSON with --json).
+    Eval {
+        #[arg(long, conflicts_with = "log")]
+        scenario: Option<String>,
+        /// Score a log that carries truth instead of simulating.
+        #[arg(long)]
+        log: Option<PathBuf>,
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Monte Carlo runs (seeds seed, seed+1, …).
+        #[arg(long, default_value_t = 1)]
+        runs: usize,
+        #[arg(long, value_enum, default_value = "gnss+lidar")]
+        aiding: Aiding,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Run the extractor alone over the scans of a log and print the lines of every scan (JSON).
+    Extract {
+        log: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Benchmarks (JSON): `extract` (per-scan extractor time), `carmen` (real-scan report).
+    Bench {
+        #[arg(value_enum)]
+        what: BenchWhat,
+        #[arg(long)]
+        json: bool,
+        /// Folder of the CARMEN logs (for `carmen`).
+        #[arg(long, default_value = "../shared/data/carmen")]
+        carmen_dir: PathBuf,
+    },
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum BenchWhat {
+    Extract,
+    Carmen,
+}
+
 fn main() {
-    let r = lidar_ins::bench::extract(40);
-    println!("{}", serde_json::to_string_pretty(&r).unwrap());
+    tracing_subscriber::fmt().with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into())).with_writer(std::io::stderr).init();
+    if let Err(e) = real_main(Cli::parse()) {
+        eprintln!("error: {e}");
+        std::process::exit(1);
+    }
+}
+
+fn real_main(cli: Cli) -> Result<(), String> {
+    use lidar_ins::sim::scenario::Scenario;
+    match cli.cmd {
+        Cmd::Sim { scenario, seed, out } => {
+            let sc = Scenario::load(&scenario)?;
+            let (h, recs) = lidar_ins::sim::sensors::simulate(&sc, seed.unwrap_or(sc.seed), lidar_ins::sim::sensors::ScanPolicy::All, 10.0)?;
+            let mut all = vec![lidar_ins::log::Record::Header(Box::new(h))];
+            all.extend(recs);
+            lidar_ins::log::write_log(&out, &all).map_err(|e| format!("{}: {e}", out.display()))?;
+            eprintln!("wrote {} records to {}", all.len(), out.display());
+        }
+        Cmd::Replay { log, out, aiding, every_s } => {
+            let (h, recs) = lidar_ins::log::read_log(&log).map_err(|e| format!("{}: {e}", log.display()))?;
+            let every = lidar_ins::conventions::s_to_ns(every_s).max(1);
+            let res = lidar_ins::replay::run(&h, &recs, aiding, every)?;
+            lidar_ins::replay::write_csv(&out, &res.rows).map_err(|e| format!("{}: {e}", out.display()))?;
+            eprintln!("wrote {} rows to {} ({} GNSS, {} LIDAR updates; {} late, {} refused IMU)", res.rows.len(), out.display(), res.counts.gnss_applied, res.counts.lidar_applied, res.counts.late_dropped, res.counts.imu_rejected + res.counts.imu_not_increasing);
+        }
+        Cmd::Eval { scenario, log, seed, runs, aiding, json } => {
+            let rep = match (scenario, log) {
+                (Some(s), _) => {
+                    let sc = Scenario::load(&s)?;
+                    lidar_ins::eval::evaluate(&sc, seed.unwrap_or(sc.seed), runs.max(1), aiding)?
+                }
+                (None, Some(l)) => {
+                    let (h, recs) = lidar_ins::log::read_log(&l).map_err(|e| format!("{}: {e}", l.display()))?;
+                    lidar_ins::eval::evaluate_log(&h, &recs, aiding)?
+                }
+                (None, None) => return Err("eval needs --scenario or --log".into()),
+            };
+            if json {
+                println!("{}", serde_json::to_string_pretty(&rep).expect("serializable"));
+            } else {
+                print!("{}", lidar_ins::eval::table(&rep));
+            }
+        }
+        Cmd::Extract { log, json } => {
+            let (h, recs) = lidar_ins::log::read_log(&log).map_err(|e| format!("{}: {e}", log.display()))?;
+            let mut ex = h.lidars.iter().map(|l| lidar_ins::lidar::Extractor::new(l.extractor.clone())).collect::<Result<Vec<_>, _>>()?;
+            let mut lines = Vec::new();
+            for r in &recs {
+                if let lidar_ins::log::Record::Scan { sensor, scan } = r {
+                    let Some(e) = ex.get_mut(*sensor as usize) else { continue };
+                    let oc = e.extract(scan, &mut lines);
+                    let v = serde_json::json!({"t_ns": scan.t_ns, "sensor": scan.sensor, "outcome": oc, "lines": lines});
+                    if json {
+                        println!("{v}");
+                    } else {
+                        println!("{} {} lines {} valid {} invalid {}", scan.t_ns, scan.sensor, oc.lines, oc.valid, oc.invalid.total());
+                    }
+                }
+            }
+        }
+        Cmd::Bench { what, json, carmen_dir } => {
+            let v = match what {
+                BenchWhat::Extract => serde_json::to_value(lidar_ins::bench::extract(40)).expect("serializable"),
+                BenchWhat::Carmen => serde_json::to_value(lidar_ins::bench::carmen(&carmen_dir)?).expect("serializable"),
+            };
+            if json {
+                println!("{}", serde_json::to_string_pretty(&v).expect("serializable"));
+            } else {
+                println!("{v:#}");
+            }
+        }
+    }
+    Ok(())
 }

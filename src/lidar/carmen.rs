@@ -81,3 +81,96 @@ pub fn read_log(path: &std::path::Path) -> Result<Vec<CarmenScan>, CarmenError> 
     }
     Ok(out)
 }
+
+use super::{ExtractedLine, Extractor, ExtractorConfig};
+use crate::conventions::wrap_angle;
+use nalgebra::{Matrix2, Vector2};
+use serde::Serialize;
+
+/// Extractor settings for these SICK-class logs (1° beams, centimetre ranges).
+pub fn default_config() -> ExtractorConfig {
+    ExtractorConfig { sigma_range_m: 0.02, sigma_angle_rad: 1e-3, ..ExtractorConfig::default() }
+}
+
+/// What the extractor makes of a real log.
+#[derive(Debug, Clone, Serialize)]
+pub struct LogReport {
+    pub log: String,
+    pub scans: usize,
+    pub lines_per_scan: f64,
+    /// Valid returns that ended in a line.
+    pub assigned_fraction: f64,
+    /// Σ r²/σ² per degree of freedom over all lines (≈ 1 when the noise model fits).
+    pub normalized_residual: f64,
+    /// Lines of scan k+1 matched to a line of scan k in the world frame (corrected poses).
+    pub matched_pairs: usize,
+    /// Median Mahalanobis distance (√d², on P_χ,k + P_χ,k+1) of matched pairs, and its square.
+    pub median_mahalanobis: f64,
+    pub median_mahalanobis_sq: f64,
+    pub non_finite_or_non_spd: usize,
+}
+
+/// A line moved from the sensor at `pose` into the world frame, with its covariance.
+pub fn to_world(l: &ExtractedLine, pose: [f64; 3]) -> (Vector2<f64>, Matrix2<f64>) {
+    let phi = l.phi + pose[2];
+    let (s, c) = phi.sin_cos();
+    let mut rho = l.rho + pose[0] * c + pose[1] * s;
+    let mut j = Matrix2::new(1.0, 0.0, -pose[0] * s + pose[1] * c, 1.0);
+    let mut phi_w = phi;
+    if rho < 0.0 {
+        rho = -rho;
+        phi_w += std::f64::consts::PI;
+        j[(1, 0)] = -j[(1, 0)];
+        j[(1, 1)] = -1.0;
+    }
+    (Vector2::new(wrap_angle(phi_w), rho), j * l.cov * j.transpose())
+}
+
+pub fn report(name: &str, scans: &[CarmenScan], cfg: &ExtractorConfig) -> LogReport {
+    let mut ex = Extractor::new(cfg.clone()).expect("valid config");
+    let mut lines = Vec::new();
+    let mut prev: Vec<(Vector2<f64>, Matrix2<f64>)> = Vec::new();
+    let (mut n_lines, mut valid, mut assigned, mut chi2, mut dof, mut bad) = (0usize, 0u64, 0u64, 0.0, 0.0, 0usize);
+    let mut d2s = Vec::new();
+    for s in scans {
+        let oc = ex.extract(&s.scan, &mut lines);
+        n_lines += lines.len();
+        valid += oc.valid as u64;
+        assigned += oc.assigned_points as u64;
+        let mut cur = Vec::with_capacity(lines.len());
+        for l in &lines {
+            let ok = l.phi.is_finite() && l.rho.is_finite() && l.cov.iter().all(|v| v.is_finite()) && l.cov[(0, 0)] > 0.0 && l.cov.determinant() > 0.0;
+            if !ok {
+                bad += 1;
+                continue;
+            }
+            chi2 += l.chi2_per_dof * (l.n_points as f64 - 2.0);
+            dof += l.n_points as f64 - 2.0;
+            cur.push(to_world(l, s.pose));
+        }
+        // the same wall in consecutive scans: nearest line within 5° and 0.3 m
+        for (c, pc) in &cur {
+            let best = prev.iter().filter(|(p, _)| wrap_angle(c.x - p.x).abs() < 5f64.to_radians() && (c.y - p.y).abs() < 0.3).map(|(p, pp)| {
+                let d = Vector2::new(wrap_angle(c.x - p.x), c.y - p.y);
+                (pc + pp).try_inverse().map_or(f64::INFINITY, |si| (d.transpose() * si * d)[0])
+            });
+            if let Some(m) = best.fold(None, |a: Option<f64>, v| Some(a.map_or(v, |a| a.min(v)))) {
+                d2s.push(m);
+            }
+        }
+        prev = cur;
+    }
+    d2s.sort_by(|a, b| a.total_cmp(b));
+    let med = d2s.get(d2s.len() / 2).copied().unwrap_or(f64::NAN);
+    LogReport {
+        log: name.into(),
+        scans: scans.len(),
+        lines_per_scan: n_lines as f64 / scans.len().max(1) as f64,
+        assigned_fraction: assigned as f64 / valid.max(1) as f64,
+        normalized_residual: chi2 / dof.max(1.0),
+        matched_pairs: d2s.len(),
+        median_mahalanobis: med.sqrt(),
+        median_mahalanobis_sq: med,
+        non_finite_or_non_spd: bad,
+    }
+}

@@ -1,0 +1,273 @@
+//! Accuracy against truth: errors along and across the direction of travel, NEES of position and
+//! attitude against χ² bands, LIDAR residual statistics, and the filter's σ at the GNSS loss and
+//! at the end of the outage. Produces the JSON of `lidar-ins eval`.
+
+use crate::conventions::{attitude_error, ns_to_s, wrap_angle, yaw_pitch_roll, TimeNs, Vec3};
+use crate::log::{Header, Record, Truth};
+use crate::replay::{run, Aiding, RunOutput};
+use crate::sim::scenario::Scenario;
+use crate::sim::sensors::{simulate, ScanPolicy};
+use crate::stats::chi2_mean_band;
+use serde::Serialize;
+use std::collections::HashMap;
+
+/// Scoring epoch spacing (10 Hz).
+pub const EPOCH_NS: TimeNs = 100_000_000;
+
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct ErrorStats {
+    pub epochs: usize,
+    pub rms_lateral_m: f64,
+    pub max_lateral_m: f64,
+    pub rms_along_m: f64,
+    pub rms_down_m: f64,
+    pub rms_yaw_deg: f64,
+}
+
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Sigma {
+    pub t_s: f64,
+    pub n_m: f64,
+    pub e_m: f64,
+    pub d_m: f64,
+    pub yaw_deg: f64,
+}
+
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct LidarStats {
+    pub scans: u64,
+    pub lines_extracted: u64,
+    pub lines_associated: u64,
+    pub residuals_within_3sigma: f64,
+    pub nis_mean: f64,
+}
+
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct SigmaPair {
+    pub at_gnss_off: Option<Sigma>,
+    pub at_outage_end: Option<Sigma>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    pub source: String,
+    pub aiding: String,
+    pub runs: usize,
+    pub outage: ErrorStats,
+    pub overall: ErrorStats,
+    pub nees_pos_mean: f64,
+    pub nees_att_mean: f64,
+    pub nees_pos_in_95: f64,
+    pub nees_att_in_95: f64,
+    pub lidar: LidarStats,
+    pub sigma: SigmaPair,
+    pub late_or_refused_inputs: u64,
+    pub wall_s: f64,
+}
+
+/// Per-epoch scores of one run.
+#[derive(Debug, Clone)]
+pub struct Scored {
+    pub t_ns: TimeNs,
+    pub in_outage: bool,
+    pub lateral: f64,
+    pub along: f64,
+    pub down: f64,
+    pub yaw_err: f64,
+    pub nees_pos: f64,
+    pub nees_att: f64,
+    pub sigma: Sigma,
+}
+
+fn in_outage(h: &Header, t: f64) -> bool {
+    h.gnss_outages_s.iter().any(|w| t >= w[0] && t < w[1])
+}
+
+/// Score a run against the truth records of its log.
+pub fn score(h: &Header, records: &[Record], out: &RunOutput) -> Vec<Scored> {
+    let truth: HashMap<TimeNs, Truth> = records.iter().filter_map(|r| if let Record::Truth(t) = r { Some((t.t_ns, *t)) } else { None }).collect();
+    let mut dir = Vec3::new(1.0, 0.0, 0.0);
+    let mut res = Vec::new();
+    for row in &out.rows {
+        let Some(tr) = truth.get(&row.t_ns) else { continue };
+        let vh = Vec3::new(tr.v_g_i.x, tr.v_g_i.y, 0.0);
+        if vh.norm() > 0.5 {
+            dir = vh.normalize();
+        }
+        let e = tr.p_g_i - row.p_g_i;
+        let perp = Vec3::new(-dir.y, dir.x, 0.0);
+        let dth = attitude_error(&tr.q_g_i, &row.q_g_i);
+        let (yt, _, _) = yaw_pitch_roll(&tr.q_g_i);
+        let (ye, _, _) = yaw_pitch_roll(&row.q_g_i);
+        let nees = |m: &crate::conventions::Mat3, v: &Vec3| m.try_inverse().map_or(f64::NAN, |mi| (v.transpose() * mi * v)[0]);
+        res.push(Scored {
+            t_ns: row.t_ns,
+            in_outage: in_outage(h, ns_to_s(row.t_ns)),
+            lateral: e.dot(&perp),
+            along: e.dot(&dir),
+            down: e.z,
+            yaw_err: wrap_angle(yt - ye),
+            nees_pos: nees(&row.p_pos, &e),
+            nees_att: nees(&row.p_att, &dth),
+            sigma: Sigma { t_s: ns_to_s(row.t_ns), n_m: row.p_pos[(0, 0)].sqrt(), e_m: row.p_pos[(1, 1)].sqrt(), d_m: row.p_pos[(2, 2)].sqrt(), yaw_deg: row.p_att[(2, 2)].sqrt().to_degrees() },
+        });
+    }
+    res
+}
+
+fn error_stats<'a>(it: impl Iterator<Item = &'a Scored>) -> ErrorStats {
+    let mut s = ErrorStats::default();
+    let (mut l2, mut a2, mut d2, mut y2) = (0.0, 0.0, 0.0, 0.0);
+    for e in it {
+        s.epochs += 1;
+        l2 += e.lateral * e.lateral;
+        a2 += e.along * e.along;
+        d2 += e.down * e.down;
+        y2 += e.yaw_err * e.yaw_err;
+        s.max_lateral_m = s.max_lateral_m.max(e.lateral.abs());
+    }
+    if s.epochs > 0 {
+        let n = s.epochs as f64;
+        s.rms_lateral_m = (l2 / n).sqrt();
+        s.rms_along_m = (a2 / n).sqrt();
+        s.rms_down_m = (d2 / n).sqrt();
+        s.rms_yaw_deg = (y2 / n).sqrt().to_degrees();
+    }
+    s
+}
+
+/// One simulated run: the log, its filter output and the scores.
+pub fn simulate_and_run(sc: &Scenario, seed: u64, aiding: Aiding) -> Result<(Header, Vec<Record>, RunOutput), String> {
+    let (h, recs) = simulate(sc, seed, ScanPolicy::AidingOnly, 10.0)?;
+    let out = run(&h, &recs, aiding, EPOCH_NS)?;
+    Ok((h, recs, out))
+}
+
+/// Summarize K scored runs of the same scenario into the report.
+pub fn summarize(h: &Header, runs: &[(Vec<Scored>, RunOutput)], aiding: Aiding, wall_s: f64) -> Report {
+    let all: Vec<&Scored> = runs.iter().flat_map(|r| r.0.iter()).collect();
+    let k = runs.len();
+    // run-averaged NEES per epoch (epochs line up across runs: same scenario, same grid)
+    let n_ep = runs.iter().map(|r| r.0.len()).min().unwrap_or(0);
+    let (lo, hi) = chi2_mean_band(3.0, k.max(1), 0.95);
+    let (mut inp, mut ina) = (0usize, 0usize);
+    for i in 0..n_ep {
+        let mp = runs.iter().map(|r| r.0[i].nees_pos).sum::<f64>() / k as f64;
+        let ma = runs.iter().map(|r| r.0[i].nees_att).sum::<f64>() / k as f64;
+        inp += (mp >= lo && mp <= hi) as usize;
+        ina += (ma >= lo && ma <= hi) as usize;
+    }
+    let mean = |f: &dyn Fn(&Scored) -> f64| all.iter().map(|s| f(s)).sum::<f64>() / all.len().max(1) as f64;
+    // σ at the first GNSS loss and at the end of that outage, averaged over runs
+    let outage = h.gnss_outages_s.first().copied();
+    let sigma_at = |t_s: f64| -> Option<Sigma> {
+        let picks: Vec<&Scored> = runs.iter().filter_map(|r| r.0.iter().rev().find(|s| s.sigma.t_s <= t_s + 1e-9)).collect();
+        if picks.is_empty() {
+            return None;
+        }
+        let n = picks.len() as f64;
+        Some(Sigma {
+            t_s: picks[0].sigma.t_s,
+            n_m: picks.iter().map(|s| s.sigma.n_m).sum::<f64>() / n,
+            e_m: picks.iter().map(|s| s.sigma.e_m).sum::<f64>() / n,
+            d_m: picks.iter().map(|s| s.sigma.d_m).sum::<f64>() / n,
+            yaw_deg: picks.iter().map(|s| s.sigma.yaw_deg).sum::<f64>() / n,
+        })
+    };
+    let sigma = match outage {
+        Some([a, b]) => SigmaPair { at_gnss_off: sigma_at(a), at_outage_end: sigma_at(b) },
+        None => SigmaPair::default(),
+    };
+    let mut lidar = LidarStats::default();
+    let (mut inside, mut assoc, mut nis) = (0u64, 0u64, 0.0);
+    for (_, o) in runs {
+        lidar.scans += o.lidar.len() as u64;
+        for st in &o.lidar {
+            lidar.lines_extracted += st.lines.len() as u64;
+            for l in &st.report.lines {
+                if let (Some(r), Some(s)) = (l.residual, l.s) {
+                    assoc += 1;
+                    inside += (r[0].abs() <= 3.0 * s[0].sqrt() && r[1].abs() <= 3.0 * s[3].sqrt()) as u64;
+                    nis += l.nis.unwrap_or(0.0);
+                }
+            }
+        }
+    }
+    lidar.lines_associated = assoc;
+    lidar.residuals_within_3sigma = if assoc > 0 { inside as f64 / assoc as f64 } else { 0.0 };
+    lidar.nis_mean = if assoc > 0 { nis / assoc as f64 } else { 0.0 };
+    let c = runs.iter().map(|r| r.1.counts.late_dropped + r.1.counts.imu_rejected + r.1.counts.imu_not_increasing + r.1.counts.duplicate).sum();
+    Report {
+        source: h.source.clone(),
+        aiding: aiding.name().into(),
+        runs: k,
+        outage: error_stats(all.iter().copied().filter(|s| s.in_outage)),
+        overall: error_stats(all.iter().copied()),
+        nees_pos_mean: mean(&|s| s.nees_pos),
+        nees_att_mean: mean(&|s| s.nees_att),
+        nees_pos_in_95: inp as f64 / n_ep.max(1) as f64,
+        nees_att_in_95: ina as f64 / n_ep.max(1) as f64,
+        lidar,
+        sigma,
+        late_or_refused_inputs: c,
+        wall_s,
+    }
+}
+
+/// `lidar-ins eval --scenario …`: K Monte Carlo runs (seeds `seed..seed+K`) on all cores.
+pub fn evaluate(sc: &Scenario, seed: u64, runs: usize, aiding: Aiding) -> Result<Report, String> {
+    let t0 = std::time::Instant::now();
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(runs.max(1));
+    let seeds: Vec<u64> = (0..runs as u64).map(|k| seed + k).collect();
+    let mut results: Vec<Option<Result<(Header, Vec<Scored>, RunOutput), String>>> = (0..runs).map(|_| None).collect();
+    std::thread::scope(|s| {
+        let chunks: Vec<_> = results.chunks_mut(runs.div_ceil(threads)).zip(seeds.chunks(runs.div_ceil(threads))).collect();
+        for (slot, sd) in chunks {
+            s.spawn(move || {
+                for (o, &seed) in slot.iter_mut().zip(sd) {
+                    *o = Some(simulate_and_run(sc, seed, aiding).map(|(h, recs, out)| {
+                        let sc = score(&h, &recs, &out);
+                        (h, sc, out)
+                    }));
+                }
+            });
+        }
+    });
+    let mut header = None;
+    let mut scored = Vec::new();
+    for r in results {
+        let (h, s, o) = r.expect("every run ran")?;
+        header.get_or_insert(h);
+        scored.push((s, o));
+    }
+    let h = header.ok_or("no runs")?;
+    Ok(summarize(&h, &scored, aiding, t0.elapsed().as_secs_f64()))
+}
+
+/// Score a log that carries truth (`lidar-ins eval --log`).
+pub fn evaluate_log(h: &Header, records: &[Record], aiding: Aiding) -> Result<Report, String> {
+    let t0 = std::time::Instant::now();
+    let out = run(h, records, aiding, EPOCH_NS)?;
+    let s = score(h, records, &out);
+    if s.is_empty() {
+        return Err("the log carries no truth records on the 10 Hz grid".into());
+    }
+    Ok(summarize(h, &[(s, out)], aiding, t0.elapsed().as_secs_f64()))
+}
+
+/// A readable table of a report.
+pub fn table(r: &Report) -> String {
+    let mut s = format!("{} — aiding {} — {} run(s), {:.1} s\n", r.source, r.aiding, r.runs, r.wall_s);
+    s += "                  lateral RMS  lateral max  along RMS  down RMS  yaw RMS\n";
+    for (name, e) in [("GNSS outage", &r.outage), ("whole run", &r.overall)] {
+        s += &format!("{name:<17} {:>9.3} m  {:>9.3} m  {:>7.3} m  {:>6.3} m  {:>5.3}°  ({} epochs)\n", e.rms_lateral_m, e.max_lateral_m, e.rms_along_m, e.rms_down_m, e.rms_yaw_deg, e.epochs);
+    }
+    s += &format!("NEES position {:.2} (in 95% band {:.0}%), attitude {:.2} ({:.0}%) — 3 is consistent\n", r.nees_pos_mean, 100.0 * r.nees_pos_in_95, r.nees_att_mean, 100.0 * r.nees_att_in_95);
+    s += &format!("LIDAR: {} scans, {} lines, {} associated, {:.1}% of residuals within 3σ, mean NIS {:.2}\n", r.lidar.scans, r.lidar.lines_extracted, r.lidar.lines_associated, 100.0 * r.lidar.residuals_within_3sigma, r.lidar.nis_mean);
+    for (name, sg) in [("σ at GNSS off", &r.sigma.at_gnss_off), ("σ at outage end", &r.sigma.at_outage_end)] {
+        if let Some(x) = sg {
+            s += &format!("{name:<16} t {:>6.1} s: N {:.3} m  E {:.3} m  D {:.3} m  yaw {:.3}°\n", x.t_s, x.n_m, x.e_m, x.d_m, x.yaw_deg);
+        }
+    }
+    s
+}

@@ -1,0 +1,209 @@
+//! The time-ordered measurement engine: a filter that runs on a delayed horizon.
+//!
+//! IMU samples and measurements are buffered by sensor time and processed strictly in time order
+//! up to a watermark (`newest IMU time − window`), so a measurement that arrives late but inside
+//! the window lands exactly where it belongs — the result is the same as if everything had
+//! arrived on time, with no rollback. A measurement between two IMU samples is applied at its
+//! own time by propagating to an interpolated sample. Ties are broken by sensor identity, never
+//! by arrival order, so the output does not depend on how inputs were scheduled.
+//!
+//! Scans are decimated to each sensor's aiding rate here, in time order, for the same reason.
+
+use super::filter::{Filter, GnssFix, LidarReport};
+use super::plane_line::Extrinsics;
+use crate::conventions::{s_to_ns, TimeNs};
+use crate::ins::ImuSample;
+use crate::lidar::ExtractedLine;
+use crate::map::Plane;
+use serde::{Deserialize, Serialize};
+use std::collections::{BTreeMap, VecDeque};
+
+/// A LIDAR as the engine uses it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LidarUse {
+    pub extrinsics: Extrinsics,
+    pub range_max_m: f64,
+    /// Aiding period (ns); 0 uses every scan.
+    pub aiding_period_ns: TimeNs,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+enum Pending {
+    Gnss(GnssFix),
+    Lines { sensor: u8, lines: Vec<ExtractedLine> },
+}
+
+/// What processing produced, in time order.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Output {
+    Gnss { t_ns: TimeNs, nis: f64 },
+    GnssRejected { t_ns: TimeNs, why: String },
+    Lidar { t_ns: TimeNs, sensor: u8, report: LidarReport, lines: Vec<ExtractedLine> },
+    LidarFailed { t_ns: TimeNs, sensor: u8, why: String },
+    /// The filter state after an IMU step.
+    Step { t_ns: TimeNs },
+}
+
+/// Counters of refused inputs, by reason.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct EngineCounts {
+    pub imu_in: u64,
+    pub imu_not_increasing: u64,
+    pub imu_rejected: u64,
+    pub late_dropped: u64,
+    pub duplicate: u64,
+    pub unknown_sensor: u64,
+    pub scans_skipped_rate: u64,
+    pub gnss_applied: u64,
+    pub gnss_rejected: u64,
+    pub lidar_applied: u64,
+}
+
+pub struct Engine {
+    pub filter: Filter,
+    pub lidars: Vec<LidarUse>,
+    pub map: Vec<Plane>,
+    window_ns: TimeNs,
+    imu: VecDeque<ImuSample>,
+    newest_imu: TimeNs,
+    pending: BTreeMap<(TimeNs, u8), Pending>,
+    next_aid: Vec<TimeNs>,
+    pub counts: EngineCounts,
+}
+
+impl Engine {
+    /// `window_ns` is how long inputs may lag the newest IMU sample (0 for offline replay).
+    pub fn new(filter: Filter, lidars: Vec<LidarUse>, map: Vec<Plane>, window_ns: TimeNs) -> Self {
+        let n = lidars.len();
+        Self { filter, lidars, map, window_ns, imu: VecDeque::new(), newest_imu: TimeNs::MIN, pending: BTreeMap::new(), next_aid: vec![TimeNs::MIN; n], counts: EngineCounts::default() }
+    }
+
+    /// Time up to which everything has been processed.
+    pub fn processed_until(&self) -> TimeNs {
+        self.filter.time()
+    }
+
+    fn is_late(&self, t: TimeNs) -> bool {
+        self.filter.last_imu().is_some() && t <= self.filter.time()
+    }
+
+    pub fn push_gnss(&mut self, fix: GnssFix) {
+        if self.is_late(fix.t_ns) {
+            self.counts.late_dropped += 1;
+        } else if self.pending.insert((fix.t_ns, 0), Pending::Gnss(fix)).is_some() {
+            self.counts.duplicate += 1;
+        }
+    }
+
+    pub fn push_lines(&mut self, sensor: u8, t_ns: TimeNs, lines: Vec<ExtractedLine>) {
+        if sensor as usize >= self.lidars.len() {
+            self.counts.unknown_sensor += 1;
+        } else if self.is_late(t_ns) {
+            self.counts.late_dropped += 1;
+        } else if self.pending.insert((t_ns, 1 + sensor), Pending::Lines { sensor, lines }).is_some() {
+            self.counts.duplicate += 1;
+        }
+    }
+
+    /// Buffer an IMU sample and process everything up to the watermark.
+    pub fn push_imu(&mut self, s: ImuSample, out: &mut Vec<Output>) {
+        if s.t_ns <= self.newest_imu {
+            self.counts.imu_not_increasing += 1;
+            return;
+        }
+        if !s.is_finite() {
+            self.counts.imu_rejected += 1;
+            return;
+        }
+        self.counts.imu_in += 1;
+        self.newest_imu = s.t_ns;
+        self.imu.push_back(s);
+        self.advance(self.newest_imu.saturating_sub(self.window_ns), out);
+    }
+
+    /// Process everything buffered (end of a log).
+    pub fn flush(&mut self, out: &mut Vec<Output>) {
+        self.advance(TimeNs::MAX, out);
+    }
+
+    fn advance(&mut self, horizon: TimeNs, out: &mut Vec<Output>) {
+        while let Some(&s) = self.imu.front() {
+            if s.t_ns > horizon {
+                break;
+            }
+            self.imu.pop_front();
+            // measurements up to and including this sample's time
+            while let Some((&(t, key), _)) = self.pending.first_key_value() {
+                if t > s.t_ns {
+                    break;
+                }
+                let m = self.pending.remove(&(t, key)).expect("present");
+                if self.filter.last_imu().is_none() || t < self.filter.time() {
+                    self.counts.late_dropped += 1;
+                    continue;
+                }
+                if t > self.filter.time() {
+                    let prev = *self.filter.last_imu().expect("checked");
+                    if let Err(e) = self.filter.propagate(&prev.interpolate(&s, t)) {
+                        tracing::warn!("propagation to a measurement failed: {e}");
+                        self.counts.imu_rejected += 1;
+                        continue;
+                    }
+                }
+                self.apply(m, out);
+            }
+            if s.t_ns > self.filter.time() || self.filter.last_imu().is_none() {
+                match self.filter.propagate(&s) {
+                    Ok(()) => out.push(Output::Step { t_ns: s.t_ns }),
+                    Err(e) => {
+                        tracing::warn!("IMU sample refused: {e}");
+                        self.counts.imu_rejected += 1;
+                    }
+                }
+            }
+        }
+    }
+
+    fn apply(&mut self, m: Pending, out: &mut Vec<Output>) {
+        match m {
+            Pending::Gnss(fix) => match self.filter.update_gnss(&fix) {
+                Ok(nis) => {
+                    self.counts.gnss_applied += 1;
+                    out.push(Output::Gnss { t_ns: fix.t_ns, nis });
+                }
+                Err(e) => {
+                    self.counts.gnss_rejected += 1;
+                    out.push(Output::GnssRejected { t_ns: fix.t_ns, why: e.to_string() });
+                }
+            },
+            Pending::Lines { sensor, lines } => {
+                let t = self.filter.time();
+                let k = sensor as usize;
+                if t < self.next_aid[k] {
+                    self.counts.scans_skipped_rate += 1;
+                    return;
+                }
+                let l = &self.lidars[k];
+                // tolerate 1 ms of jitter in the scan clock
+                self.next_aid[k] = t + (l.aiding_period_ns - 1_000_000).max(0);
+                let lines: Vec<ExtractedLine> = lines.into_iter().map(|x| ExtractedLine { t_ns: t, ..x }).collect();
+                match self.filter.update_lidar(&lines, &l.extrinsics, &self.map, l.range_max_m) {
+                    Ok(report) => {
+                        self.counts.lidar_applied += 1;
+                        out.push(Output::Lidar { t_ns: t, sensor, report, lines });
+                    }
+                    Err(e) => out.push(Output::LidarFailed { t_ns: t, sensor, why: e.to_string() }),
+                }
+            }
+        }
+    }
+}
+
+/// Aiding period from a rate (Hz); 0 Hz means every scan.
+pub fn period_ns(rate_hz: f64) -> TimeNs {
+    if rate_hz > 0.0 {
+        s_to_ns(1.0 / rate_hz)
+    } else {
+        0
+    }
+}

@@ -1,0 +1,156 @@
+//! Offline runs: a log through the extractors and the engine, in one thread, deterministically.
+//! The service stages wire the same calls to messages.
+
+use crate::conventions::{Mat3, Quat, TimeNs, Vec3};
+use crate::fusion::engine::{period_ns, Engine, EngineCounts, LidarUse, Output};
+use crate::fusion::{Filter, LidarReport};
+use crate::ins::error_model::Mat15;
+use crate::lidar::{ExtractedLine, Extractor, InvalidCounts};
+use crate::log::{Header, Record};
+use serde::{Deserialize, Serialize};
+
+/// Which aiding the filter gets.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Aiding {
+    /// Free inertial navigation.
+    None,
+    Gnss,
+    #[value(name = "gnss+lidar")]
+    #[serde(rename = "gnss+lidar")]
+    GnssLidar,
+}
+
+impl Aiding {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Aiding::None => "none",
+            Aiding::Gnss => "gnss",
+            Aiding::GnssLidar => "gnss+lidar",
+        }
+    }
+}
+
+/// The estimate at one epoch.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Row {
+    pub t_ns: TimeNs,
+    pub p_g_i: Vec3,
+    pub v_g_i: Vec3,
+    pub q_g_i: Quat,
+    pub p_pos: Mat3,
+    pub p_vel: Mat3,
+    pub p_att: Mat3,
+}
+
+impl Row {
+    fn of(t_ns: TimeNs, f: &Filter) -> Row {
+        let b = |i: usize, p: &Mat15| p.fixed_view::<3, 3>(i, i).clone_owned();
+        Row { t_ns, p_g_i: f.x.p_g_i, v_g_i: f.x.v_g_i, q_g_i: f.x.q_g_i, p_pos: b(0, &f.p), p_vel: b(3, &f.p), p_att: b(6, &f.p) }
+    }
+}
+
+/// One LIDAR aiding step, for Fig. 2 and Fig. 4.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LidarStep {
+    pub t_ns: TimeNs,
+    pub sensor: u8,
+    pub report: LidarReport,
+    pub lines: Vec<ExtractedLine>,
+}
+
+#[derive(Debug, Default)]
+pub struct RunOutput {
+    pub rows: Vec<Row>,
+    pub lidar: Vec<LidarStep>,
+    pub gnss_nis: Vec<(TimeNs, f64)>,
+    pub counts: EngineCounts,
+    pub scans: u64,
+    pub invalid_returns: InvalidCounts,
+}
+
+/// The engine a log's header describes.
+pub fn engine_for(h: &Header, window_ns: TimeNs) -> Engine {
+    let mut p0 = Mat15::zeros();
+    for (i, s) in h.init_sigma.iter().enumerate() {
+        p0[(i, i)] = s * s;
+    }
+    let filter = Filter::new(h.init_state, p0, h.filter.clone());
+    let lidars = h.lidars.iter().map(|l| LidarUse { extrinsics: l.extrinsics, range_max_m: l.range_max_m, aiding_period_ns: period_ns(l.aiding_rate_hz) }).collect();
+    Engine::new(filter, lidars, h.map.clone(), window_ns)
+}
+
+/// Run the filter over `records`, keeping a row every `row_every_ns` (on the IMU grid).
+pub fn run(h: &Header, records: &[Record], aiding: Aiding, row_every_ns: TimeNs) -> Result<RunOutput, String> {
+    let mut engine = engine_for(h, 0);
+    let mut extractors = h.lidars.iter().map(|l| Extractor::new(l.extractor.clone())).collect::<Result<Vec<_>, _>>()?;
+    let mut res = RunOutput::default();
+    let mut outs = Vec::new();
+    let mut lines = Vec::new();
+    for r in records {
+        match r {
+            Record::Imu(s) => engine.push_imu(*s, &mut outs),
+            Record::Gnss(g) if aiding != Aiding::None => engine.push_gnss(*g),
+            Record::Scan { sensor, scan } if aiding == Aiding::GnssLidar => {
+                let Some(ex) = extractors.get_mut(*sensor as usize) else { continue };
+                let oc = ex.extract(scan, &mut lines);
+                res.scans += 1;
+                res.invalid_returns.add(&oc.invalid);
+                engine.push_lines(*sensor, scan.t_ns, lines.clone());
+            }
+            _ => {}
+        }
+        collect(&mut outs, &engine, row_every_ns, &mut res);
+    }
+    engine.flush(&mut outs);
+    collect(&mut outs, &engine, row_every_ns, &mut res);
+    res.counts = engine.counts.clone();
+    Ok(res)
+}
+
+fn collect(outs: &mut Vec<Output>, engine: &Engine, every: TimeNs, res: &mut RunOutput) {
+    for o in outs.drain(..) {
+        match o {
+            Output::Step { t_ns } if every > 0 && t_ns % every == 0 => res.rows.push(Row::of(t_ns, &engine.filter)),
+            Output::Gnss { t_ns, nis } => res.gnss_nis.push((t_ns, nis)),
+            Output::Lidar { t_ns, sensor, report, lines } => res.lidar.push(LidarStep { t_ns, sensor, report, lines }),
+            _ => {}
+        }
+    }
+}
+
+/// The trajectory CSV (documented in `schemas/trajectory.md`).
+pub fn write_csv(path: &std::path::Path, rows: &[Row]) -> std::io::Result<()> {
+    use std::io::Write;
+    let mut w = std::io::BufWriter::new(std::fs::File::create(path)?);
+    writeln!(w, "t_s,p_n_m,p_e_m,p_d_m,v_n_mps,v_e_mps,v_d_mps,q_w,q_x,q_y,q_z,sigma_p_n_m,sigma_p_e_m,sigma_p_d_m,sigma_v_n_mps,sigma_v_e_mps,sigma_v_d_mps,sigma_roll_rad,sigma_pitch_rad,sigma_yaw_rad")?;
+    for r in rows {
+        let q = r.q_g_i.quaternion();
+        let s = |m: &Mat3, i: usize| m[(i, i)].max(0.0).sqrt();
+        writeln!(
+            w,
+            "{:.9},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.9},{:.9},{:.9},{:.9},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.8},{:.8},{:.8}",
+            crate::conventions::ns_to_s(r.t_ns),
+            r.p_g_i.x,
+            r.p_g_i.y,
+            r.p_g_i.z,
+            r.v_g_i.x,
+            r.v_g_i.y,
+            r.v_g_i.z,
+            q.w,
+            q.i,
+            q.j,
+            q.k,
+            s(&r.p_pos, 0),
+            s(&r.p_pos, 1),
+            s(&r.p_pos, 2),
+            s(&r.p_vel, 0),
+            s(&r.p_vel, 1),
+            s(&r.p_vel, 2),
+            s(&r.p_att, 0),
+            s(&r.p_att, 1),
+            s(&r.p_att, 2)
+        )?;
+    }
+    w.flush()
+}
