@@ -84,7 +84,7 @@ impl Engine {
     }
 
     fn is_late(&self, t: TimeNs) -> bool {
-        self.filter.last_imu().is_some() && t <= self.filter.time()
+        self.filter.last_imu().is_some() && t < self.filter.time()
     }
 
     pub fn push_gnss(&mut self, fix: GnssFix) {
@@ -153,14 +153,13 @@ impl Engine {
                 self.apply(m, out);
             }
             if s.t_ns > self.filter.time() || self.filter.last_imu().is_none() {
-                match self.filter.propagate(&s) {
-                    Ok(()) => out.push(Output::Step { t_ns: s.t_ns }),
-                    Err(e) => {
-                        tracing::warn!("IMU sample refused: {e}");
-                        self.counts.imu_rejected += 1;
-                    }
+                if let Err(e) = self.filter.propagate(&s) {
+                    tracing::warn!("IMU sample refused: {e}");
+                    self.counts.imu_rejected += 1;
+                    continue;
                 }
             }
+            out.push(Output::Step { t_ns: s.t_ns });
         }
     }
 

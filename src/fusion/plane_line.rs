@@ -81,14 +81,14 @@ pub fn jacobians(plane: &Plane, pred: &LinePrediction, p_g_i: &Vec3, q_g_i: &Qua
     h.fixed_view_mut::<1, 3>(0, idx::TH).copy_from(&(dphi_da * da_dth));
     h.fixed_view_mut::<1, 3>(1, idx::P).copy_from(&(-pi.transpose() * drho_dd)); // eqn 52
     h.fixed_view_mut::<1, 3>(1, idx::TH).copy_from(&(dd_dth * drho_dd + drho_da * da_dth)); // eqn 58
-    // map error: ∂a/∂e = R_lg [t1 t2], ∂d/∂e = −[t1 t2]ᵀ p_G_L, ∂d/∂δd = 1
+    // map error (see Plane::perturbed): ∂a/∂e = R_lg [t1 t2], ∂d/∂e = [t1 t2]ᵀ (c − p_G_L), ∂d/∂δd = 1
     let (t1, t2) = plane.tangents();
-    let p_g_l = p_g_i + lever_g;
+    let rel = plane.pivot() - (p_g_i + lever_g);
     let mut hc = SMatrix::<f64, 2, 3>::zeros();
     hc[(1, 0)] = drho_dd;
     for (k, t) in [t1, t2].iter().enumerate() {
         let da = r_l_g * t;
-        let dd = -t.dot(&p_g_l);
+        let dd = t.dot(&rel);
         hc[(0, 1 + k)] = (dphi_da * da)[0];
         hc[(1, 1 + k)] = (drho_da * da)[0] + drho_dd * dd;
     }

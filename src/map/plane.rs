@@ -124,12 +124,22 @@ impl Plane {
         (t1, t2)
     }
 
-    /// The plane with its parameters perturbed by `(δd, e1, e2)`: `π = normalize(π + e1 t1 + e2 t2)`,
-    /// `d = d + δd` — the map-error model the filter's consider states describe.
+    /// The point of the plane the normal's error pivots about: the extent's centre, projected.
+    /// Pivoting about G's origin instead would turn a 0.2° normal error into metres of offset
+    /// for a façade a kilometre from the origin.
+    pub fn pivot(&self) -> Vec3 {
+        let c = self.extent.center();
+        c - self.normal * (self.normal.dot(&c) - self.d)
+    }
+
+    /// The plane with its parameters perturbed by `(δd, e1, e2)`: the normal tilts to
+    /// `π' = normalize(π + e1 t1 + e2 t2)` about [`Self::pivot`], then the plane moves by `δd`
+    /// along it (`d' = π'·c + δd`) — the map-error model the filter's consider states describe.
     pub fn perturbed(&self, dd: f64, e1: f64, e2: f64) -> Plane {
         let (t1, t2) = self.tangents();
+        let c = self.pivot();
         let n = (self.normal + t1 * e1 + t2 * e2).normalize();
-        Plane { normal: n, d: self.d + dd, ..*self }
+        Plane { normal: n, d: n.dot(&c) + dd, ..*self }
     }
 }
 

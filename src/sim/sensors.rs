@@ -116,9 +116,9 @@ pub fn simulate(sc: &Scenario, seed: u64, policy: ScanPolicy, truth_rate_hz: f64
         let t_ns = t_of(k, imu_dt);
         let gyro = kin.omega_i + b_g + gauss3(&mut rng) * (n.gyro_noise * sq);
         let accel = kin.f_i + b_a + gauss3(&mut rng) * (n.accel_noise * sq);
-        recs.push((t_ns, 0, Record::Imu(ImuSample { t_ns, gyro, accel })));
+        recs.push((t_ns, 20, Record::Imu(ImuSample { t_ns, gyro, accel })));
         if k % truth_every == 0 {
-            recs.push((t_ns, 1, Record::Truth(Truth { t_ns, p_g_i: kin.p_g_i, v_g_i: kin.v_g_i, q_g_i: kin.q_g_i })));
+            recs.push((t_ns, 21, Record::Truth(Truth { t_ns, p_g_i: kin.p_g_i, v_g_i: kin.v_g_i, q_g_i: kin.q_g_i })));
         }
         b_a += gauss3(&mut rng) * (n.accel_bias_walk * walk);
         b_g += gauss3(&mut rng) * (n.gyro_bias_walk * walk);
@@ -135,7 +135,7 @@ pub fn simulate(sc: &Scenario, seed: u64, policy: ScanPolicy, truth_rate_hz: f64
         let mut rng = stream(seed, 2, k);
         let e = gauss3(&mut rng).component_mul(&Vec3::new(sc.gnss.sigma_h_m, sc.gnss.sigma_h_m, sc.gnss.sigma_v_m));
         let t_ns = t_of(k, 1.0 / sc.gnss.rate_hz);
-        recs.push((t_ns, 2, Record::Gnss(GnssFix { t_ns, p_g_ant: kin.p_g_i + kin.q_g_i * lever + e, sigma_h: sc.gnss.sigma_h_m, sigma_v: sc.gnss.sigma_v_m })));
+        recs.push((t_ns, 0, Record::Gnss(GnssFix { t_ns, p_g_ant: kin.p_g_i + kin.q_g_i * lever + e, sigma_h: sc.gnss.sigma_h_m, sigma_v: sc.gnss.sigma_v_m })));
     }
     // LIDAR
     let mut near = Nearby::default();
@@ -147,9 +147,10 @@ pub fn simulate(sc: &Scenario, seed: u64, policy: ScanPolicy, truth_rate_hz: f64
             let t_ns = t_of(k, 1.0 / l.scan_rate_hz);
             let mut rng = stream(seed, 10 + si as u64, k);
             let scan = scan_at(&world, &mut near, l, &tr.at(t), sc.imu_height_m, t_ns, &mut rng);
-            recs.push((t_ns, 3 + si as u8, Record::Scan { sensor: si as u8, scan }));
+            recs.push((t_ns, 1 + si as u8, Record::Scan { sensor: si as u8, scan }));
         }
     }
+    // measurements before the IMU sample of the same time: they apply at that sample
     recs.sort_by_key(|r| (r.0, r.1));
     Ok((header, recs.into_iter().map(|r| r.2).collect()))
 }
