@@ -1,7 +1,7 @@
 //! The error-state EKF: covariance propagation (eqn 16), the Joseph-form update of eqn 61 with
 //! Schmidt consider states for map error, error-state injection and reset, GNSS and LIDAR aiding.
 
-use super::consider::{Consider, Mat15x3};
+use super::map_error::MapErrors;
 use super::plane_line::{jacobians, predict, Extrinsics, LinePrediction};
 use crate::conventions::{correct_attitude, dt_s, idx, skew, wrap_angle, Mat3, TimeNs, Vec3, STANDARD_GRAVITY};
 use crate::ins::error_model::{discretize, error_dynamics, Mat15};
@@ -9,7 +9,7 @@ use crate::ins::{propagate, ImuNoise, ImuSample, NavState};
 use crate::lidar::ExtractedLine;
 use crate::map::Plane;
 use crate::stats::chi2_quantile;
-use nalgebra::{Matrix3, SMatrix, Vector2};
+use nalgebra::{DMatrix, DVector, Matrix3, SMatrix, Vector2};
 use serde::{Deserialize, Serialize};
 
 pub type Vec15 = SMatrix<f64, 15, 1>;
@@ -27,9 +27,10 @@ pub struct FilterConfig {
     pub gnss_gate_prob: f64,
     /// Association gate δ_a of Sec. V-B3 as a χ²(2) probability.
     pub lidar_gate_prob: f64,
-    /// Treat map error as Schmidt consider states (see `consider`).
-    pub consider_map: bool,
-    pub max_consider_planes: usize,
+    /// Estimate map error as augmented states (see `map_error`); off: the map is taken as exact.
+    pub map_error_states: bool,
+    /// Planes with map states at once; the least recently used is marginalized beyond this.
+    pub max_map_planes: usize,
     /// A line associates with a plane only if its end points fall on the plane's extent, within
     /// this margin plus 3σ of horizontal position (m).
     pub extent_margin_m: f64,
@@ -45,8 +46,8 @@ impl Default for FilterConfig {
             gnss_lever_arm: Vec3::zeros(),
             gnss_gate_prob: 0.9999,
             lidar_gate_prob: 0.999,
-            consider_map: true,
-            max_consider_planes: 64,
+            map_error_states: true,
+            max_map_planes: 24,
             extent_margin_m: 1.0,
             max_imu_gap_s: 1.0,
         }
@@ -109,7 +110,7 @@ pub struct Filter {
     pub x: NavState,
     pub p: Mat15,
     last_imu: Option<ImuSample>,
-    pub consider: Consider,
+    pub map_err: MapErrors,
     lidar_gate: f64,
     gnss_gate: f64,
 }
@@ -118,8 +119,8 @@ impl Filter {
     pub fn new(x0: NavState, p0: Mat15, cfg: FilterConfig) -> Self {
         let lidar_gate = chi2_quantile(2.0, cfg.lidar_gate_prob);
         let gnss_gate = chi2_quantile(3.0, cfg.gnss_gate_prob);
-        let max = if cfg.consider_map { cfg.max_consider_planes } else { 0 };
-        Self { cfg, x: x0, p: p0, last_imu: None, consider: Consider::new(max), lidar_gate, gnss_gate }
+        let max = if cfg.map_error_states { cfg.max_map_planes } else { 0 };
+        Self { cfg, x: x0, p: p0, last_imu: None, map_err: MapErrors::new(max), lidar_gate, gnss_gate }
     }
 
     pub fn time(&self) -> TimeNs {
@@ -153,7 +154,7 @@ impl Filter {
         let d = discretize(&f, &qc, dt);
         self.p = d.phi * self.p * d.phi.transpose() + d.qd;
         self.p = (self.p + self.p.transpose()) * 0.5;
-        self.consider.on_propagate(&d.phi);
+        self.map_err.on_propagate(&d.phi);
         self.x = propagate(&self.x, &prev, s, self.cfg.gravity);
         self.last_imu = Some(*s);
         Ok(())
@@ -168,46 +169,64 @@ impl Filter {
         self.x.b_g += dx.fixed_rows::<3>(idx::BG);
     }
 
-    /// Innovation covariance `S = H P Hᵀ + H P_xc H_cᵀ + H_c P_cx Hᵀ + H_c P_cc H_cᵀ + R` and the
-    /// cross term `P Hᵀ + P_xc H_cᵀ` (consider states of one plane, if any).
-    fn innovation<const M: usize>(&self, h: &SMatrix<f64, M, 15>, hc: Option<(usize, &SMatrix<f64, M, 3>)>, r: &SMatrix<f64, M, M>) -> (SMatrix<f64, M, M>, SMatrix<f64, 15, M>) {
-        let mut pht = self.p * h.transpose();
-        let mut s = h * pht + r;
-        if let Some((slot, hc)) = hc {
-            let sl = &self.consider.slots[slot];
-            let pxc_hct = sl.pxc * hc.transpose();
-            s += h * pxc_hct + pxc_hct.transpose() * h.transpose() + hc * Matrix3::from_diagonal(&sl.pcc) * hc.transpose();
-            pht += pxc_hct;
+    /// Innovation covariance `S = H P Hᵀ + H P_xc H_cᵀ + H_c P_cx Hᵀ + H_c P_cc H_cᵀ + R`, with
+    /// the map states of one plane (its slot), if it has any.
+    fn innovation<const M: usize>(&self, h: &SMatrix<f64, M, 15>, hc: Option<(Option<usize>, &SMatrix<f64, M, 3>)>, r: &SMatrix<f64, M, M>) -> SMatrix<f64, M, M> {
+        let mut s = h * self.p * h.transpose() + r;
+        match hc {
+            Some((Some(slot), hc)) => {
+                let pxc: SMatrix<f64, 15, 3> = self.map_err.pxc.fixed_view::<15, 3>(0, 3 * slot).into_owned();
+                let pcc: Matrix3<f64> = self.map_err.pcc.fixed_view::<3, 3>(3 * slot, 3 * slot).into_owned();
+                let cross = h * pxc * hc.transpose();
+                s += cross + cross.transpose() + hc * pcc * hc.transpose();
+            }
+            _ => {}
         }
-        ((s + s.transpose()) * 0.5, pht)
+        (s + s.transpose()) * 0.5
     }
 
-    /// Eqn 61 in Joseph form on the consider-augmented covariance, then injection and reset.
+    /// Eqn 61 on the covariance augmented with the map states, in Joseph form
+    /// `P⁺ = (I − KH) P (I − KH)ᵀ + K R Kᵀ` (evaluated as `P₁ = P − K (P Hᵀ)ᵀ`,
+    /// `P⁺ = P₁ − (P₁ Hᵀ) Kᵀ + K R Kᵀ`, the same products ordered to use the low rank of KH),
+    /// then injection of the correction into the nominal state and the map estimates, and reset.
     fn update<const M: usize>(&mut self, h: &SMatrix<f64, M, 15>, hc: Option<(usize, &SMatrix<f64, M, 3>)>, resid: &SMatrix<f64, M, 1>, r: &SMatrix<f64, M, M>) -> Result<(), FilterError> {
-        let (s, pht) = self.innovation(h, hc, r);
-        let chol = nalgebra::Cholesky::new(s).ok_or(FilterError::Singular)?;
-        let k: SMatrix<f64, 15, M> = pht * chol.inverse();
-        let a = Mat15::identity() - k * h;
-        let mut p_new = a * self.p * a.transpose() + k * r * k.transpose();
-        match hc {
-            Some((slot, hc)) => {
-                let b: Mat15x3 = -(k * hc);
-                let pcc = Matrix3::from_diagonal(&self.consider.slots[slot].pcc);
-                let apxc_bt = a * self.consider.slots[slot].pxc * b.transpose();
-                p_new += apxc_bt + apxc_bt.transpose() + b * pcc * b.transpose();
-                for (t, sl) in self.consider.slots.iter_mut().enumerate() {
-                    sl.pxc = a * sl.pxc + if t == slot { b * pcc } else { Mat15x3::zeros() };
-                }
-            }
-            None => {
-                for sl in self.consider.slots.iter_mut() {
-                    sl.pxc = a * sl.pxc;
-                }
+        let m3 = 3 * self.map_err.len();
+        let n = 15 + m3;
+        let mut p = DMatrix::<f64>::zeros(n, n);
+        p.view_mut((0, 0), (15, 15)).copy_from(&self.p);
+        if m3 > 0 {
+            p.view_mut((0, 15), (15, m3)).copy_from(&self.map_err.pxc);
+            p.view_mut((15, 0), (m3, 15)).copy_from(&self.map_err.pxc.transpose());
+            p.view_mut((15, 15), (m3, m3)).copy_from(&self.map_err.pcc);
+        }
+        let mut hd = DMatrix::<f64>::zeros(M, n);
+        hd.view_mut((0, 0), (M, 15)).copy_from(h);
+        if let Some((slot, hc)) = hc {
+            hd.view_mut((0, 15 + 3 * slot), (M, 3)).copy_from(hc);
+        }
+        let rd = DMatrix::from_column_slice(M, M, r.as_slice());
+        let pht = &p * hd.transpose();
+        let s = &hd * &pht + &rd;
+        let s = (&s + s.transpose()) * 0.5;
+        let s_inv = s.cholesky().ok_or(FilterError::Singular)?.inverse();
+        let k = &pht * s_inv;
+        let p1 = &p - &k * pht.transpose();
+        let p_new = &p1 - (&p1 * hd.transpose()) * k.transpose() + &k * &rd * k.transpose();
+        let p_new = (&p_new + p_new.transpose()) * 0.5;
+        let dx: DVector<f64> = &k * DVector::from_column_slice(resid.as_slice());
+        if !(dx.iter().all(|v| v.is_finite()) && p_new.iter().all(|v| v.is_finite())) {
+            return Err(FilterError::NonFinite);
+        }
+        self.p.copy_from(&p_new.view((0, 0), (15, 15)));
+        if m3 > 0 {
+            self.map_err.pxc.copy_from(&p_new.view((0, 15), (15, m3)));
+            self.map_err.pcc.copy_from(&p_new.view((15, 15), (m3, m3)));
+            for (i, sl) in self.map_err.slots.iter_mut().enumerate() {
+                sl.e_hat += dx.fixed_rows::<3>(15 + 3 * i);
             }
         }
-        self.p = (p_new + p_new.transpose()) * 0.5;
-        let dx = k * resid;
-        self.inject(&dx);
+        let dx15 = Vec15::from_column_slice(&dx.as_slice()[..15]);
+        self.inject(&dx15);
         Ok(())
     }
 
@@ -219,14 +238,14 @@ impl Filter {
         if !(fix.p_g_ant.iter().all(|v| v.is_finite()) && fix.sigma_h > 0.0 && fix.sigma_v > 0.0 && fix.sigma_h.is_finite() && fix.sigma_v.is_finite()) {
             return Err(FilterError::NonFinite);
         }
-        self.consider.sync();
+        self.map_err.sync();
         let lever_g = self.x.q_g_i * self.cfg.gnss_lever_arm;
         let resid = fix.p_g_ant - (self.x.p_g_i + lever_g);
         let mut h = SMatrix::<f64, 3, 15>::zeros();
         h.fixed_view_mut::<3, 3>(0, idx::P).copy_from(&Mat3::identity());
         h.fixed_view_mut::<3, 3>(0, idx::TH).copy_from(&(-skew(&lever_g)));
         let r = Matrix3::from_diagonal(&Vec3::new(fix.sigma_h.powi(2), fix.sigma_h.powi(2), fix.sigma_v.powi(2)));
-        let (s, _) = self.innovation(&h, None, &r);
+        let s = self.innovation(&h, None, &r);
         let nis = (resid.transpose() * s.try_inverse().ok_or(FilterError::Singular)? * resid)[0];
         if nis > self.gnss_gate {
             return Err(FilterError::Outlier(nis));
@@ -272,7 +291,7 @@ impl Filter {
         if let Some(l) = lines.iter().find(|l| l.t_ns != self.x.t_ns) {
             return Err(FilterError::TimeMismatch { t: l.t_ns, now: self.x.t_ns });
         }
-        self.consider.sync();
+        self.map_err.sync();
         let o = self.x.p_g_i + self.x.q_g_i * ext.p_i_l;
         // predictions of the planes in view
         let mut preds: Vec<(usize, LinePrediction)> = Vec::new();
@@ -280,7 +299,8 @@ impl Filter {
             if (pl.extent.center() - o).norm() > range_max + pl.extent.radius() {
                 continue;
             }
-            if let Some(pr) = predict(&pl.normal, pl.d, &self.x.p_g_i, &self.x.q_g_i, ext) {
+            let pe = self.map_err.effective(pl);
+            if let Some(pr) = predict(&pe.normal, pe.d, &self.x.p_g_i, &self.x.q_g_i, ext) {
                 if pr.rho < range_max {
                     rep.predictions.push((pl.id, pr.phi, pr.rho));
                     preds.push((k, pr));
@@ -291,14 +311,14 @@ impl Filter {
         let mut cands: Vec<(usize, usize, f64)> = Vec::new();
         for (pk, (k, pr)) in preds.iter().enumerate() {
             let pl = &planes[*k];
-            let (h, hc) = jacobians(pl, pr, &self.x.p_g_i, &self.x.q_g_i, ext);
-            let slot = self.consider.find(pl.id);
-            let prior_pcc = Matrix3::from_diagonal(&Vec3::new(pl.sigma_d.powi(2), pl.sigma_normal.powi(2), pl.sigma_normal.powi(2)));
+            let (h, hc) = jacobians(&self.map_err.effective(pl), &pl.error_frame(), pr, &self.x.p_g_i, &self.x.q_g_i, ext);
+            let slot = self.map_err.find(pl.id);
+            let prior = Matrix3::from_diagonal(&MapErrors::prior(pl));
             for (li, l) in lines.iter().enumerate() {
                 let resid = Vector2::new(wrap_angle(l.phi - pr.phi), l.rho - pr.rho);
-                let (mut s, _) = self.innovation(&h, slot.map(|s| (s, &hc)), &l.cov);
-                if slot.is_none() && self.cfg.consider_map {
-                    s += hc * prior_pcc * hc.transpose();
+                let mut s = self.innovation(&h, slot.map(|s| (Some(s), &hc)), &l.cov);
+                if slot.is_none() && self.cfg.map_error_states {
+                    s += hc * prior * hc.transpose();
                 }
                 let Some(si) = s.try_inverse() else { continue };
                 let d2 = (resid.transpose() * si * resid)[0];
@@ -325,11 +345,12 @@ impl Filter {
         for (li, pk) in pairs {
             let pl = &planes[preds[pk].0];
             let l = &lines[li];
-            let Some(pr) = predict(&pl.normal, pl.d, &self.x.p_g_i, &self.x.q_g_i, ext) else { continue };
-            let (h, hc) = jacobians(pl, &pr, &self.x.p_g_i, &self.x.q_g_i, ext);
-            let slot = if self.cfg.consider_map { self.consider.slot_for(pl, self.x.t_ns) } else { None };
+            let slot = if self.cfg.map_error_states { self.map_err.slot_for(pl, self.x.t_ns) } else { None };
+            let pe = self.map_err.effective(pl);
+            let Some(pr) = predict(&pe.normal, pe.d, &self.x.p_g_i, &self.x.q_g_i, ext) else { continue };
+            let (h, hc) = jacobians(&pe, &pl.error_frame(), &pr, &self.x.p_g_i, &self.x.q_g_i, ext);
             let resid = Vector2::new(wrap_angle(l.phi - pr.phi), l.rho - pr.rho);
-            let (s, _) = self.innovation(&h, slot.map(|s| (s, &hc)), &l.cov);
+            let s = self.innovation(&h, slot.map(|s| (Some(s), &hc)), &l.cov);
             let nis = (resid.transpose() * s.try_inverse().ok_or(FilterError::Singular)? * resid)[0];
             self.update(&h, slot.map(|s| (s, &hc)), &resid, &l.cov)?;
             rep.lines[li] = LineReport { line: li, plane_id: Some(pl.id), predicted: Some([pr.phi, pr.rho]), residual: Some([resid.x, resid.y]), s: Some([s[(0, 0)], s[(0, 1)], s[(1, 0)], s[(1, 1)]]), nis: Some(nis) };

@@ -1,9 +1,9 @@
 //! The fusion EKF (Sec. V-B3, V-C, V-D): eqn 21 prediction, association, residuals, the Joseph
 //! update of eqn 61, GNSS aiding, and the time-ordered measurement engine.
 
-pub mod consider;
 pub mod engine;
 pub mod filter;
+pub mod map_error;
 pub mod plane_line;
 
 pub use filter::{Filter, FilterConfig, FilterError, GnssFix, LidarReport, LineReport};

@@ -10,7 +10,7 @@
 //! term of eqn 53/58 multiplies `|^L d|`, not `^L d`.
 
 use crate::conventions::{idx, skew, Quat, Vec3};
-use crate::map::Plane;
+use crate::map::{ErrorFrame, Plane};
 use nalgebra::{SMatrix, Vector2};
 use serde::{Deserialize, Serialize};
 
@@ -60,8 +60,9 @@ pub fn predict(normal: &Vec3, d: f64, p_g_i: &Vec3, q_g_i: &Quat, ext: &Extrinsi
 }
 
 /// Residual Jacobians at a prediction: `H` (2×15) of eqn 60 with respect to the error state of
-/// eqn 11, and `H_c` (2×3) with respect to the plane's error `(δd, e1, e2)` (see [`Plane::perturbed`]).
-pub fn jacobians(plane: &Plane, pred: &LinePrediction, p_g_i: &Vec3, q_g_i: &Quat, ext: &Extrinsics) -> (SMatrix<f64, 2, 15>, SMatrix<f64, 2, 3>) {
+/// eqn 11, and `H_c` (2×3) with respect to the plane's error `(δd, e1, e2)` in the error frame of
+/// the mapped plane (see [`Plane::perturbed`]); `plane` is the plane as currently estimated.
+pub fn jacobians(plane: &Plane, frame: &ErrorFrame, pred: &LinePrediction, p_g_i: &Vec3, q_g_i: &Quat, ext: &Extrinsics) -> (SMatrix<f64, 2, 15>, SMatrix<f64, 2, 3>) {
     let pi = plane.normal;
     let a = pred.a_l;
     let mu = a.x * a.x + a.y * a.y;
@@ -82,8 +83,8 @@ pub fn jacobians(plane: &Plane, pred: &LinePrediction, p_g_i: &Vec3, q_g_i: &Qua
     h.fixed_view_mut::<1, 3>(1, idx::P).copy_from(&(-pi.transpose() * drho_dd)); // eqn 52
     h.fixed_view_mut::<1, 3>(1, idx::TH).copy_from(&(dd_dth * drho_dd + drho_da * da_dth)); // eqn 58
     // map error (see Plane::perturbed): ∂a/∂e = R_lg [t1 t2], ∂d/∂e = [t1 t2]ᵀ (c − p_G_L), ∂d/∂δd = 1
-    let (t1, t2) = plane.tangents();
-    let rel = plane.pivot() - (p_g_i + lever_g);
+    let (t1, t2) = (frame.t1, frame.t2);
+    let rel = frame.pivot - (p_g_i + lever_g);
     let mut hc = SMatrix::<f64, 2, 3>::zeros();
     hc[(1, 0)] = drho_dd;
     for (k, t) in [t1, t2].iter().enumerate() {
@@ -185,7 +186,7 @@ mod tests {
             if pred.a_l.xy().norm() < 0.2 {
                 continue; // FD is ill-conditioned near grazing; the analytic form is still exact
             }
-            let (h, hc) = jacobians(&plane, &pred, &p, &q, &ext);
+            let (h, hc) = jacobians(&plane, &plane.error_frame(), &pred, &p, &q, &ext);
             let eval = |dp: Vec3, dth: Vec3, pl: &Plane| {
                 let r = predict(&pl.normal, pl.d, &(p + dp), &correct_attitude(&q, &dth), &ext).unwrap();
                 Vector2::new(wrap_angle(r.phi - pred.phi), r.rho - pred.rho)

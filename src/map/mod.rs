@@ -2,4 +2,4 @@
 
 pub mod plane;
 
-pub use plane::{Plane, PlaneError, Rect};
+pub use plane::{ErrorFrame, Plane, PlaneError, Rect};

@@ -29,6 +29,14 @@ impl Rect {
     }
 }
 
+/// Tangents and pivot of a mapped plane's error parameters (see [`Plane::perturbed`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ErrorFrame {
+    pub t1: Vec3,
+    pub t2: Vec3,
+    pub pivot: Vec3,
+}
+
 /// A mapped plane: unit normal `π` and offset `d ≥ 0` in G, its extent, and its 1σ errors.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Plane {
@@ -41,9 +49,12 @@ pub struct Plane {
     /// 1σ of d (m).
     #[serde(default)]
     pub sigma_d: f64,
-    /// 1σ of the normal's direction, per tangent axis (rad).
+    /// 1σ of the normal's direction, per tangent axis (rad); for a vertical plane, of its azimuth only.
     #[serde(default)]
     pub sigma_normal: f64,
+    /// A façade mapped as vertical stays vertical: its normal can err in azimuth, not in tilt.
+    #[serde(default)]
+    pub vertical: bool,
 }
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -76,7 +87,7 @@ impl Plane {
             n = -n;
             d = -d;
         }
-        Plane { id, normal: n, d, extent: Rect { origin, u, v: Vec3::new(0.0, 0.0, down_top - down_bottom) }, sigma_d: 0.0, sigma_normal: 0.0 }
+        Plane { id, normal: n, d, extent: Rect { origin, u, v: Vec3::new(0.0, 0.0, down_top - down_bottom) }, sigma_d: 0.0, sigma_normal: 0.0, vertical: true }
     }
 
     /// Check everything a map update must satisfy.
@@ -95,6 +106,9 @@ impl Plane {
         }
         if !(self.sigma_d.is_finite() && self.sigma_d >= 0.0 && self.sigma_normal.is_finite() && self.sigma_normal >= 0.0) {
             return Err(PlaneError::BadSigma(self.id));
+        }
+        if self.vertical && self.normal.z.abs() > 1e-6 {
+            return Err(PlaneError::BadExtent(self.id, "a vertical plane needs a horizontal normal"));
         }
         let (lu, lv) = (e.u.norm(), e.v.norm());
         if !(lu > 0.01 && lv > 0.01) {
@@ -115,13 +129,26 @@ impl Plane {
         Ok(())
     }
 
-    /// Two unit tangents `t1, t2` with `(t1, t2, π)` right-handed: the axes of the normal's error.
+    /// Prior variances of the error parameters `(δd, e1, e2)`.
+    pub fn error_variances(&self) -> [f64; 3] {
+        let tilt = if self.vertical { 0.0 } else { self.sigma_normal.powi(2) };
+        [self.sigma_d.powi(2), self.sigma_normal.powi(2), tilt]
+    }
+
+    /// Two unit tangents `t1, t2` with `(t1, t2, π)` right-handed: the axes of the normal's error
+    /// (for a vertical plane, `t1` is horizontal: e1 is the azimuth error, e2 the tilt).
     pub fn tangents(&self) -> (Vec3, Vec3) {
         let n = self.normal;
         let helper = if n.z.abs() < 0.9 { Vec3::z() } else { Vec3::x() };
         let t1 = helper.cross(&n).normalize();
         let t2 = n.cross(&t1);
         (t1, t2)
+    }
+
+    /// The frame of the map-error parameters `(δd, e1, e2)`: tangents and pivot.
+    pub fn error_frame(&self) -> ErrorFrame {
+        let (t1, t2) = self.tangents();
+        ErrorFrame { t1, t2, pivot: self.pivot() }
     }
 
     /// The point of the plane the normal's error pivots about: the extent's centre, projected.

@@ -227,7 +227,8 @@ impl Scenario {
             .iter()
             .map(|w| {
                 let (a, b, c): (f64, f64, f64) = (StandardNormal.sample(&mut rng), StandardNormal.sample(&mut rng), StandardNormal.sample(&mut rng));
-                Plane { sigma_d: sd, sigma_normal: sn, ..w.perturbed(a * sd, b * sn, c * sn) }
+                let tilt = if w.vertical { 0.0 } else { c * sn };
+                Plane { sigma_d: sd, sigma_normal: sn, ..w.perturbed(a * sd, b * sn, tilt) }
             })
             .collect()
     }
