@@ -36,6 +36,9 @@ pub struct FilterConfig {
     pub extent_margin_m: f64,
     /// IMU gaps longer than this (s) are refused (the state would be meaningless).
     pub max_imu_gap_s: f64,
+    /// Walls within this angle of the travel direction give no along-track information
+    /// (see `constrain_along_track`) (deg).
+    pub along_track_constraint_deg: f64,
 }
 
 impl Default for FilterConfig {
@@ -50,6 +53,7 @@ impl Default for FilterConfig {
             max_map_planes: 24,
             extent_margin_m: 1.0,
             max_imu_gap_s: 1.0,
+            along_track_constraint_deg: 2.0,
         }
     }
 }
@@ -260,9 +264,41 @@ impl Filter {
         ph.symmetric_eigen().eigenvalues.max().max(0.0).sqrt()
     }
 
-    /// Whether a line's end points, placed in G with the current estimate, fall on the plane's
-    /// extent (with the configured margin plus 3σ of horizontal position).
-    fn on_extent(&self, line: &ExtractedLine, ext: &Extrinsics, plane: &Plane) -> bool {
+    /// Observability constraint for walls (nearly) parallel to the direction of travel.
+    ///
+    /// The position row of `H` is `−sgn(d) π̂ᵀ/√μ`. For a wall within a few degrees of the travel
+    /// direction `v̂` (the heading), `π̂ · v̂` is dominated by map error and by the estimate of it, not by
+    /// geometry: the façades of a street are parallel to it, and translation along the street is
+    /// unobservable from them. The linearized model would still take `(π̂ · v̂)²/S` of
+    /// along-track information from every line — with millimetre lines, enough to make a
+    /// drifting along-track estimate look certain. Those walls get the along-travel component
+    /// removed from their position row (the observability-constrained EKF idea, Huang et al.
+    /// 2010); the real information given up is at most `sin(angle)` per metre. Walls at a real
+    /// angle to the street (cross streets) keep theirs.
+    fn constrain_along_track(&self, h: &mut SMatrix<f64, 2, 15>, pl: &Plane) {
+        // the travel direction: the vehicle's heading (cars do not slip sideways; defined at rest)
+        let fwd = self.x.q_g_i * Vec3::x();
+        let v = Vec3::new(fwd.x, fwd.y, 0.0);
+        if v.norm() < 0.5 || pl.sigma_normal == 0.0 || self.cfg.along_track_constraint_deg <= 0.0 {
+            return;
+        }
+        let vh = v.normalize();
+        let row: Vec3 = h.fixed_view::<1, 3>(1, idx::P).transpose().into_owned();
+        let n = row.norm();
+        if n == 0.0 {
+            return;
+        }
+        let along = row.dot(&vh) / n;
+        if along.abs() < self.cfg.along_track_constraint_deg.to_radians().sin() {
+            let fixed = row - vh * row.dot(&vh);
+            h.fixed_view_mut::<1, 3>(1, idx::P).copy_from(&fixed.transpose());
+        }
+    }
+
+    /// How a line's end points, placed in G with the current estimate, fall on a plane's extent:
+    /// `None` when off it (beyond the configured margin plus 3σ of horizontal position), else
+    /// the fraction of the segment on the extent itself (no margin).
+    fn extent_overlap(&self, line: &ExtractedLine, ext: &Extrinsics, plane: &Plane) -> Option<f64> {
         let q_g_l = self.x.q_g_i * ext.q_i_l;
         let o = self.x.p_g_i + self.x.q_g_i * ext.p_i_l;
         let margin = self.cfg.extent_margin_m + 3.0 * self.sigma_horizontal();
@@ -273,11 +309,15 @@ impl Filter {
             let p = o + q_g_l * Vec3::new(e[0], e[1], 0.0);
             let (s, t) = plane.extent.coords(&p);
             if t < -mv || t > 1.0 + mv {
-                return false;
+                return None;
             }
             s_range = (s_range.0.min(s), s_range.1.max(s));
         }
-        s_range.1 >= -mu && s_range.0 <= 1.0 + mu
+        if s_range.1 < -mu || s_range.0 > 1.0 + mu {
+            return None;
+        }
+        let inside = (s_range.1.min(1.0) - s_range.0.max(0.0)).max(0.0);
+        Some(if s_range.1 > s_range.0 { inside / (s_range.1 - s_range.0) } else { 1.0 })
     }
 
     /// LIDAR aiding with one scan's lines (Sec. V-B3, V-C, V-D); the lines must be at the filter time.
@@ -311,7 +351,8 @@ impl Filter {
         let mut cands: Vec<(usize, usize, f64)> = Vec::new();
         for (pk, (k, pr)) in preds.iter().enumerate() {
             let pl = &planes[*k];
-            let (h, hc) = jacobians(&self.map_err.effective(pl), &pl.error_frame(), pr, &self.x.p_g_i, &self.x.q_g_i, ext);
+            let (mut h, hc) = jacobians(&self.map_err.effective(pl), &pl.error_frame(), pr, &self.x.p_g_i, &self.x.q_g_i, ext);
+            self.constrain_along_track(&mut h, pl);
             let slot = self.map_err.find(pl.id);
             let prior = Matrix3::from_diagonal(&MapErrors::prior(pl));
             for (li, l) in lines.iter().enumerate() {
@@ -322,8 +363,11 @@ impl Filter {
                 }
                 let Some(si) = s.try_inverse() else { continue };
                 let d2 = (resid.transpose() * si * resid)[0];
-                if d2 < self.lidar_gate && self.on_extent(l, ext, pl) {
-                    cands.push((li, pk, d2));
+                if d2 < self.lidar_gate {
+                    if let Some(overlap) = self.extent_overlap(l, ext, pl) {
+                        // collinear façades share (φ, ρ): prefer the one the segment lies on
+                        cands.push((li, pk, d2 + if overlap >= 0.5 { 0.0 } else { 1e6 }));
+                    }
                 }
             }
         }
@@ -348,11 +392,14 @@ impl Filter {
             let slot = if self.cfg.map_error_states { self.map_err.slot_for(pl, self.x.t_ns) } else { None };
             let pe = self.map_err.effective(pl);
             let Some(pr) = predict(&pe.normal, pe.d, &self.x.p_g_i, &self.x.q_g_i, ext) else { continue };
-            let (h, hc) = jacobians(&pe, &pl.error_frame(), &pr, &self.x.p_g_i, &self.x.q_g_i, ext);
+            let (mut h, hc) = jacobians(&pe, &pl.error_frame(), &pr, &self.x.p_g_i, &self.x.q_g_i, ext);
+            self.constrain_along_track(&mut h, pl);
             let resid = Vector2::new(wrap_angle(l.phi - pr.phi), l.rho - pr.rho);
             let s = self.innovation(&h, slot.map(|s| (Some(s), &hc)), &l.cov);
             let nis = (resid.transpose() * s.try_inverse().ok_or(FilterError::Singular)? * resid)[0];
+            let before = self.p[(0, 0)].sqrt();
             self.update(&h, slot.map(|s| (s, &hc)), &resid, &l.cov)?;
+            tracing::trace!(t = self.x.t_ns, plane = pl.id, slot = ?slot, h = ?h, hc = ?hc, "σn {before:.3} -> {:.3}", self.p[(0, 0)].sqrt());
             rep.lines[li] = LineReport { line: li, plane_id: Some(pl.id), predicted: Some([pr.phi, pr.rho]), residual: Some([resid.x, resid.y]), s: Some([s[(0, 0)], s[(0, 1)], s[(1, 0)], s[(1, 1)]]), nis: Some(nis) };
             rep.associated += 1;
         }

@@ -138,7 +138,7 @@ impl Trajectory {
     pub fn new(spec: &DriveSpec, gravity: f64) -> Result<Self, String> {
         let mut geo = Vec::new();
         let mut speed = Vec::new();
-        let mut straights = Vec::new();
+        let mut straights: Vec<(f64, f64)> = Vec::new();
         let (mut sigma, mut t, mut v, mut psi) = (0.0, 0.0, 0.0, spec.start_heading_deg.to_radians());
         let amax = spec.max_accel_mps2;
         if !(amax > 0.0) {
@@ -164,7 +164,11 @@ impl Trajectory {
                         return Err(format!("segment {k}: {length_m} m is too short to reach {speed_mps} m/s and slow to {v_out} m/s at {amax} m/s²"));
                     }
                     geo.push(GeoPiece { sigma0: sigma, len: length_m, psi0: psi, dpsi: 0.0 });
-                    straights.push((sigma, sigma + length_m));
+                    // straights with only stops between them are one street
+                    match straights.last_mut() {
+                        Some(last) if last.1 == sigma => last.1 = sigma + length_m,
+                        _ => straights.push((sigma, sigma + length_m)),
+                    }
                     let mut s = sigma;
                     for (dur, v0, v1, dist) in [(tu, v, speed_mps, du), (cruise / speed_mps, speed_mps, speed_mps, cruise), (td, speed_mps, v_out, dd)] {
                         if dur > 0.0 {

@@ -165,6 +165,11 @@ pub struct CitySpec {
     pub parked_car_prob: f64,
     /// Height of the IMU above the road (m), to place objects on the ground.
     pub imu_height_m: f64,
+    /// Streets continue through intersections: façades also stand along each driven street's
+    /// line beyond both ends, from `cross_street_clearance_m` (past the cross street) for
+    /// `cross_street_extension_m` (m).
+    pub cross_street_clearance_m: f64,
+    pub cross_street_extension_m: f64,
 }
 
 impl Default for CitySpec {
@@ -183,6 +188,8 @@ impl Default for CitySpec {
             parked_car_offset_m: 3.8,
             parked_car_prob: 0.3,
             imu_height_m: 1.5,
+            cross_street_clearance_m: 26.0,
+            cross_street_extension_m: 60.0,
         }
     }
 }
@@ -202,18 +209,27 @@ pub fn generate_city<R: Rng>(tr: &Trajectory, spec: &CitySpec, first_id: u32, rn
             continue;
         }
         let base = |along: f64, lateral: f64| [p0.x + fwd[0] * along + right[0] * lateral, p0.y + fwd[1] * along + right[1] * lateral];
+        // façade stretches along the street line (arc length from the straight's start)
+        let total = s1 - s0;
+        let (cc, ext) = (spec.cross_street_clearance_m, spec.cross_street_extension_m);
+        let stretches = [(-cc - ext, -cc), (spec.corner_clearance_m, total - spec.corner_clearance_m), (total + cc, total + cc + ext)];
         for side in [-1.0f64, 1.0] {
             let offset = if side > 0.0 { spec.facade_offset_right_m } else { spec.facade_offset_left_m };
-            let mut s = spec.corner_clearance_m + uni(rng, [0.0, spec.gap_length_m[1]]);
-            while s < spec.corner_clearance_m + len {
-                let l = uni(rng, spec.facade_length_m).min(spec.corner_clearance_m + len - s);
-                if l >= 3.0 {
-                    let lat = side * (offset + rng.random_range(-spec.setback_jitter_m..=spec.setback_jitter_m));
-                    let h = uni(rng, spec.facade_height_m);
-                    world.walls.push(Plane::vertical_wall(id, base(s, lat), base(s + l, lat), ground - h, ground + 0.5));
-                    id += 1;
+            for &(from, to) in &stretches {
+                if to - from < 3.0 {
+                    continue;
                 }
-                s += l + uni(rng, spec.gap_length_m);
+                let mut s = from + uni(rng, [0.0, spec.gap_length_m[1]]);
+                while s < to {
+                    let l = uni(rng, spec.facade_length_m).min(to - s);
+                    if l >= 3.0 {
+                        let lat = side * (offset + rng.random_range(-spec.setback_jitter_m..=spec.setback_jitter_m));
+                        let h = uni(rng, spec.facade_height_m);
+                        world.walls.push(Plane::vertical_wall(id, base(s, lat), base(s + l, lat), ground - h, ground + 0.5));
+                        id += 1;
+                    }
+                    s += l + uni(rng, spec.gap_length_m);
+                }
             }
             // trees in front of the façades
             let mut s = spec.corner_clearance_m + uni(rng, spec.tree_spacing_m) * 0.5;
