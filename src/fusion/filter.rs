@@ -27,10 +27,15 @@ pub struct FilterConfig {
     pub gnss_gate_prob: f64,
     /// Association gate δ_a of Sec. V-B3 as a χ²(2) probability.
     pub lidar_gate_prob: f64,
-    /// Estimate map error as augmented states (see `map_error`); off: the map is taken as exact.
+    /// Carry map error as augmented states (see `map_error`); off: the map is taken as exact.
     pub map_error_states: bool,
     /// Planes with map states at once; the least recently used is marginalized beyond this.
     pub max_map_planes: usize,
+    /// Consider the map states (Schmidt–Kalman: zero gain rows, the default) rather than
+    /// estimate them. Both keep the covariance honest; estimating them lets the filter refine
+    /// the map but makes it sensitive to second-order coupling between normal error and
+    /// along-track error (see `map_error`), and was less robust over Monte Carlo seeds.
+    pub map_error_consider_only: bool,
     /// A line associates with a plane only if its end points fall on the plane's extent, within
     /// this margin plus 3σ of horizontal position (m).
     pub extent_margin_m: f64,
@@ -51,6 +56,7 @@ impl Default for FilterConfig {
             lidar_gate_prob: 0.999,
             map_error_states: true,
             max_map_planes: 24,
+            map_error_consider_only: true,
             extent_margin_m: 1.0,
             max_imu_gap_s: 1.0,
             along_track_constraint_deg: 2.0,
@@ -213,7 +219,11 @@ impl Filter {
         let s = &hd * &pht + &rd;
         let s = (&s + s.transpose()) * 0.5;
         let s_inv = s.cholesky().ok_or(FilterError::Singular)?.inverse();
-        let k = &pht * s_inv;
+        let mut k = &pht * s_inv;
+        if self.cfg.map_error_consider_only && m3 > 0 {
+            // Schmidt: the map states are considered, never estimated (zero gain rows)
+            k.rows_mut(15, m3).fill(0.0);
+        }
         let p1 = &p - &k * pht.transpose();
         let p_new = &p1 - (&p1 * hd.transpose()) * k.transpose() + &k * &rd * k.transpose();
         let p_new = (&p_new + p_new.transpose()) * 0.5;
@@ -296,14 +306,17 @@ impl Filter {
     }
 
     /// How a line's end points, placed in G with the current estimate, fall on a plane's extent:
-    /// `None` when off it (beyond the configured margin plus 3σ of horizontal position), else
-    /// the fraction of the segment on the extent itself (no margin).
+    /// `None` when off it (beyond the configured margin plus 3σ of position: horizontal σ along
+    /// the extent's first edge, the σ along its second edge — vertical for a wall — across it),
+    /// else the fraction of the segment on the extent itself (no margin).
     fn extent_overlap(&self, line: &ExtractedLine, ext: &Extrinsics, plane: &Plane) -> Option<f64> {
         let q_g_l = self.x.q_g_i * ext.q_i_l;
         let o = self.x.p_g_i + self.x.q_g_i * ext.p_i_l;
-        let margin = self.cfg.extent_margin_m + 3.0 * self.sigma_horizontal();
         let (lu, lv) = (plane.extent.u.norm(), plane.extent.v.norm());
-        let (mu, mv) = (margin / lu, margin / lv);
+        let pp = self.p.fixed_view::<3, 3>(idx::P, idx::P).clone_owned();
+        let sigma_along = |e: &Vec3| (e.transpose() * pp * e)[0].max(0.0).sqrt() / e.norm();
+        let mu = (self.cfg.extent_margin_m + 3.0 * self.sigma_horizontal()) / lu;
+        let mv = (self.cfg.extent_margin_m + 3.0 * sigma_along(&plane.extent.v)) / lv;
         let mut s_range = (f64::INFINITY, f64::NEG_INFINITY);
         for e in &line.endpoints {
             let p = o + q_g_l * Vec3::new(e[0], e[1], 0.0);
@@ -399,7 +412,13 @@ impl Filter {
             let nis = (resid.transpose() * s.try_inverse().ok_or(FilterError::Singular)? * resid)[0];
             let before = self.p[(0, 0)].sqrt();
             self.update(&h, slot.map(|s| (s, &hc)), &resid, &l.cov)?;
-            tracing::trace!(t = self.x.t_ns, plane = pl.id, slot = ?slot, h = ?h, hc = ?hc, "σn {before:.3} -> {:.3}", self.p[(0, 0)].sqrt());
+            if tracing::enabled!(tracing::Level::TRACE) {
+                let (e, se) = match slot.and_then(|_| self.map_err.find(pl.id)) {
+                    Some(i) => (self.map_err.slots[i].e_hat, Vec3::new(self.map_err.pcc[(3 * i, 3 * i)].sqrt(), self.map_err.pcc[(3 * i + 1, 3 * i + 1)].sqrt(), self.map_err.pcc[(3 * i + 2, 3 * i + 2)].sqrt())),
+                    None => (Vec3::zeros(), Vec3::zeros()),
+                };
+                tracing::trace!(t = self.x.t_ns, plane = pl.id, resid = ?resid, e = ?e, sigma_e = ?se, "σn {before:.3} -> {:.3}", self.p[(0, 0)].sqrt());
+            }
             rep.lines[li] = LineReport { line: li, plane_id: Some(pl.id), predicted: Some([pr.phi, pr.rho]), residual: Some([resid.x, resid.y]), s: Some([s[(0, 0)], s[(0, 1)], s[(1, 0)], s[(1, 1)]]), nis: Some(nis) };
             rep.associated += 1;
         }

@@ -1,17 +1,18 @@
-//! Map error as augmented states.
+//! Map error as augmented states, considered (Schmidt–Kalman) by default.
 //!
 //! Each mapped plane in use gets the error states `c = (δd, e1, e2)` of
-//! [`crate::map::Plane::perturbed`]: a random constant with the map's 1σ as prior, estimated
-//! jointly with the navigation error state and correlated with it. Repeated sightings of one wall
-//! therefore cannot average its map error away: the state–map cross-covariance remembers that
-//! the wall was already used.
+//! [`crate::map::Plane::perturbed`]: a random constant with the map's 1σ as prior, correlated
+//! with the navigation error state through every update that used the plane. Repeated sightings
+//! of one wall therefore cannot average its map error away: the state–map cross-covariance
+//! remembers that the wall was already used.
 //!
-//! Why estimate rather than only *consider* (Schmidt) them: the position Jacobian of ρ uses the
-//! mapped normal. A normal error of a few tenths of a degree then looks like along-wall
-//! observability (`∂ρ/∂p · t = −π̂ · t ≠ 0`), while the true wall is parallel to the street; with
-//! metres of along-track uncertainty in a GNSS outage, a Schmidt filter that keeps the mapped
-//! normal is dragged along the street. Estimating `e` moves the normal used in the Jacobians
-//! towards the truth as the wall is seen from different places, and the false coupling fades.
+//! By default the states are *considered*: the update's gain rows for `c` are zero, so `ĉ`
+//! stays 0 and `P_cc` the prior, while `P_xx` and `P_xc` follow the Joseph form exactly for that
+//! gain (a Schmidt–Kalman filter). Optionally they are *estimated* (full gain), which refines the
+//! map but is exposed to a second-order effect: the position Jacobian of ρ uses the mapped
+//! normal, and a normal error times metres of along-track error is of the order of a line's σ.
+//! The filter's along-track observability constraint (see `Filter`) removes the first-order
+//! part of that effect.
 //!
 //! The states have no process noise, so between updates `P_xc(t) = Φ(t, t₀) P_xc(t₀)`: the
 //! product of Φs is accumulated and applied lazily. Planes no longer in use are marginalized
