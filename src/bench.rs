@@ -21,7 +21,9 @@ pub fn bench_scans(beams: usize, fov_deg: f64, n: usize) -> Vec<crate::lidar::Sc
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(42);
     let mut sc = Scanner::new(beams, fov_deg, 40.0, 0.02);
     sc.sigma_angle = 2e-4;
-    (0..n).map(|_| render(&urban_scene(), &sc, &mut rng).0).collect()
+    (0..n)
+        .map(|_| render(&urban_scene(), &sc, &mut rng).0)
+        .collect()
 }
 
 fn percentile(sorted: &[f64], q: f64) -> f64 {
@@ -64,10 +66,19 @@ pub fn extract(reps: usize) -> Vec<ExtractBench> {
 /// The real-scan report on the CARMEN logs (see `lidar::carmen`).
 pub fn carmen(dir: &std::path::Path) -> Result<Vec<crate::lidar::carmen::LogReport>, String> {
     let mut out = Vec::new();
-    for name in ["intel-corrected.log.gz", "aces-corrected.log.gz", "freiburg-079-corrected.log.gz"] {
+    for name in [
+        "intel-corrected.log.gz",
+        "aces-corrected.log.gz",
+        "freiburg-079-corrected.log.gz",
+    ] {
         let p = dir.join(name);
-        let scans = crate::lidar::carmen::read_log(&p).map_err(|e| format!("{}: {e}", p.display()))?;
-        out.push(crate::lidar::carmen::report(name, &scans, &crate::lidar::carmen::default_config()));
+        let scans =
+            crate::lidar::carmen::read_log(&p).map_err(|e| format!("{}: {e}", p.display()))?;
+        out.push(crate::lidar::carmen::report(
+            name,
+            &scans,
+            &crate::lidar::carmen::default_config(),
+        ));
     }
     Ok(out)
 }

@@ -129,7 +129,10 @@ mod tests {
         let fwd = q * Vec3::x();
         assert!((fwd - Vec3::new(0.0, 1.0, 0.0)).norm() < 1e-12);
         let right = q * Vec3::y();
-        assert!((right - Vec3::new(-1.0, 0.0, 0.0)).norm() < 1e-12, "right of east is south");
+        assert!(
+            (right - Vec3::new(-1.0, 0.0, 0.0)).norm() < 1e-12,
+            "right of east is south"
+        );
         assert!((q * Vec3::z() - Vec3::z()).norm() < 1e-12);
         assert!(gravity_g(STANDARD_GRAVITY).z > 0.0);
         // positive pitch raises the nose: forward gets a negative down component

@@ -4,6 +4,9 @@
 //! The core is pure, synchronous and deterministic: no clock, no I/O beyond files it is handed.
 //! [`conventions`] defines every frame, rotation and unit the rest uses.
 
+// `!(x > 0.0)` is how this crate rejects NaN along with out-of-range values; keep it.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 pub mod bench;
 pub mod conventions;
 pub mod eval;
@@ -13,5 +16,6 @@ pub mod lidar;
 pub mod log;
 pub mod map;
 pub mod replay;
+pub mod report;
 pub mod sim;
 pub mod stats;

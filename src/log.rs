@@ -59,7 +59,10 @@ pub enum Record {
     Header(Box<Header>),
     Imu(ImuSample),
     /// A scan from LIDAR number `sensor` of the header.
-    Scan { sensor: u8, scan: Scan },
+    Scan {
+        sensor: u8,
+        scan: Scan,
+    },
     Gnss(GnssFix),
     Truth(Truth),
 }
@@ -79,7 +82,10 @@ impl Record {
 pub fn write_log(path: &std::path::Path, records: &[Record]) -> std::io::Result<()> {
     let f = std::fs::File::create(path)?;
     let mut w: Box<dyn Write> = if path.extension().is_some_and(|e| e == "gz") {
-        Box::new(std::io::BufWriter::new(flate2::write::GzEncoder::new(f, flate2::Compression::fast())))
+        Box::new(std::io::BufWriter::new(flate2::write::GzEncoder::new(
+            f,
+            flate2::Compression::fast(),
+        )))
     } else {
         Box::new(std::io::BufWriter::new(f))
     };
@@ -113,22 +119,34 @@ pub fn read_log(path: &std::path::Path) -> Result<(Header, Vec<Record>), LogErro
         if line.trim().is_empty() {
             continue;
         }
-        let rec: Record = serde_json::from_str(&line).map_err(|e| LogError::Bad { line: i + 1, why: e.to_string() })?;
+        let rec: Record = serde_json::from_str(&line).map_err(|e| LogError::Bad {
+            line: i + 1,
+            why: e.to_string(),
+        })?;
         match rec {
             Record::Header(h) => {
                 if h.format != FORMAT || h.version != VERSION {
-                    return Err(LogError::Bad { line: i + 1, why: format!("unsupported format {} v{}", h.format, h.version) });
+                    return Err(LogError::Bad {
+                        line: i + 1,
+                        why: format!("unsupported format {} v{}", h.format, h.version),
+                    });
                 }
                 header = Some(*h);
             }
             other => {
                 if header.is_none() {
-                    return Err(LogError::Bad { line: i + 1, why: "the first record must be the header".into() });
+                    return Err(LogError::Bad {
+                        line: i + 1,
+                        why: "the first record must be the header".into(),
+                    });
                 }
                 out.push(other);
             }
         }
     }
-    let header = header.ok_or(LogError::Bad { line: 0, why: "empty log".into() })?;
+    let header = header.ok_or(LogError::Bad {
+        line: 0,
+        why: "empty log".into(),
+    })?;
     Ok((header, out))
 }

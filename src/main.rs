@@ -5,7 +5,11 @@ use lidar_ins::replay::Aiding;
 use std::path::PathBuf;
 
 #[derive(Parser)]
-#[command(name = "lidar-ins", version, about = "2D-LIDAR-aided INS (Zhao & Farrell 2013): estimation core, simulator and tools")]
+#[command(
+    name = "lidar-ins",
+    version,
+    about = "2D-LIDAR-aided INS (Zhao & Farrell 2013): estimation core, simulator and tools"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
@@ -53,6 +57,18 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Simulate, run and draw Fig. 4 (residuals, ±3σ, points per line), Fig. 5 (1σ) and the
+    /// errors against truth as SVG files in DIR.
+    Report {
+        #[arg(long)]
+        scenario: String,
+        #[arg(long)]
+        seed: Option<u64>,
+        #[arg(long, value_enum, default_value = "gnss+lidar")]
+        aiding: Aiding,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Run the extractor alone over the scans of a log and print the lines of every scan (JSON).
     Extract {
         log: PathBuf,
@@ -78,7 +94,12 @@ enum BenchWhat {
 }
 
 fn main() {
-    tracing_subscriber::fmt().with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into())).with_writer(std::io::stderr).init();
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
     if let Err(e) = real_main(Cli::parse()) {
         eprintln!("error: {e}");
         std::process::exit(1);
@@ -88,63 +109,138 @@ fn main() {
 fn real_main(cli: Cli) -> Result<(), String> {
     use lidar_ins::sim::scenario::Scenario;
     match cli.cmd {
-        Cmd::Sim { scenario, seed, out } => {
+        Cmd::Sim {
+            scenario,
+            seed,
+            out,
+        } => {
             let sc = Scenario::load(&scenario)?;
-            let (h, recs) = lidar_ins::sim::sensors::simulate(&sc, seed.unwrap_or(sc.seed), lidar_ins::sim::sensors::ScanPolicy::All, 10.0)?;
+            let (h, recs) = lidar_ins::sim::sensors::simulate(
+                &sc,
+                seed.unwrap_or(sc.seed),
+                lidar_ins::sim::sensors::ScanPolicy::All,
+                10.0,
+            )?;
             let mut all = vec![lidar_ins::log::Record::Header(Box::new(h))];
             all.extend(recs);
             lidar_ins::log::write_log(&out, &all).map_err(|e| format!("{}: {e}", out.display()))?;
             eprintln!("wrote {} records to {}", all.len(), out.display());
         }
-        Cmd::Replay { log, out, aiding, every_s } => {
-            let (h, recs) = lidar_ins::log::read_log(&log).map_err(|e| format!("{}: {e}", log.display()))?;
+        Cmd::Replay {
+            log,
+            out,
+            aiding,
+            every_s,
+        } => {
+            let (h, recs) =
+                lidar_ins::log::read_log(&log).map_err(|e| format!("{}: {e}", log.display()))?;
             let every = lidar_ins::conventions::s_to_ns(every_s).max(1);
             let res = lidar_ins::replay::run(&h, &recs, aiding, every)?;
-            lidar_ins::replay::write_csv(&out, &res.rows).map_err(|e| format!("{}: {e}", out.display()))?;
-            eprintln!("wrote {} rows to {} ({} GNSS, {} LIDAR updates; {} late, {} refused IMU)", res.rows.len(), out.display(), res.counts.gnss_applied, res.counts.lidar_applied, res.counts.late_dropped, res.counts.imu_rejected + res.counts.imu_not_increasing);
+            lidar_ins::replay::write_csv(&out, &res.rows)
+                .map_err(|e| format!("{}: {e}", out.display()))?;
+            eprintln!(
+                "wrote {} rows to {} ({} GNSS, {} LIDAR updates; {} late, {} refused IMU)",
+                res.rows.len(),
+                out.display(),
+                res.counts.gnss_applied,
+                res.counts.lidar_applied,
+                res.counts.late_dropped,
+                res.counts.imu_rejected + res.counts.imu_not_increasing
+            );
         }
-        Cmd::Eval { scenario, log, seed, runs, aiding, json } => {
+        Cmd::Eval {
+            scenario,
+            log,
+            seed,
+            runs,
+            aiding,
+            json,
+        } => {
             let rep = match (scenario, log) {
                 (Some(s), _) => {
                     let sc = Scenario::load(&s)?;
                     lidar_ins::eval::evaluate(&sc, seed.unwrap_or(sc.seed), runs.max(1), aiding)?
                 }
                 (None, Some(l)) => {
-                    let (h, recs) = lidar_ins::log::read_log(&l).map_err(|e| format!("{}: {e}", l.display()))?;
+                    let (h, recs) = lidar_ins::log::read_log(&l)
+                        .map_err(|e| format!("{}: {e}", l.display()))?;
                     lidar_ins::eval::evaluate_log(&h, &recs, aiding)?
                 }
                 (None, None) => return Err("eval needs --scenario or --log".into()),
             };
             if json {
-                println!("{}", serde_json::to_string_pretty(&rep).expect("serializable"));
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(&rep).expect("serializable")
+                );
             } else {
                 print!("{}", lidar_ins::eval::table(&rep));
             }
         }
+        Cmd::Report {
+            scenario,
+            seed,
+            aiding,
+            out,
+        } => {
+            let sc = Scenario::load(&scenario)?;
+            let (h, recs, run) =
+                lidar_ins::eval::simulate_and_run(&sc, seed.unwrap_or(sc.seed), aiding)?;
+            let scored = lidar_ins::eval::score(&h, &recs, &run);
+            for f in lidar_ins::report::write_all(&out, &run, &scored)
+                .map_err(|e| format!("{}: {e}", out.display()))?
+            {
+                println!("{}", f.display());
+            }
+        }
         Cmd::Extract { log, json } => {
-            let (h, recs) = lidar_ins::log::read_log(&log).map_err(|e| format!("{}: {e}", log.display()))?;
-            let mut ex = h.lidars.iter().map(|l| lidar_ins::lidar::Extractor::new(l.extractor.clone())).collect::<Result<Vec<_>, _>>()?;
+            let (h, recs) =
+                lidar_ins::log::read_log(&log).map_err(|e| format!("{}: {e}", log.display()))?;
+            let mut ex = h
+                .lidars
+                .iter()
+                .map(|l| lidar_ins::lidar::Extractor::new(l.extractor.clone()))
+                .collect::<Result<Vec<_>, _>>()?;
             let mut lines = Vec::new();
             for r in &recs {
                 if let lidar_ins::log::Record::Scan { sensor, scan } = r {
-                    let Some(e) = ex.get_mut(*sensor as usize) else { continue };
+                    let Some(e) = ex.get_mut(*sensor as usize) else {
+                        continue;
+                    };
                     let oc = e.extract(scan, &mut lines);
                     let v = serde_json::json!({"t_ns": scan.t_ns, "sensor": scan.sensor, "outcome": oc, "lines": lines});
                     if json {
                         println!("{v}");
                     } else {
-                        println!("{} {} lines {} valid {} invalid {}", scan.t_ns, scan.sensor, oc.lines, oc.valid, oc.invalid.total());
+                        println!(
+                            "{} {} lines {} valid {} invalid {}",
+                            scan.t_ns,
+                            scan.sensor,
+                            oc.lines,
+                            oc.valid,
+                            oc.invalid.total()
+                        );
                     }
                 }
             }
         }
-        Cmd::Bench { what, json, carmen_dir } => {
+        Cmd::Bench {
+            what,
+            json,
+            carmen_dir,
+        } => {
             let v = match what {
-                BenchWhat::Extract => serde_json::to_value(lidar_ins::bench::extract(40)).expect("serializable"),
-                BenchWhat::Carmen => serde_json::to_value(lidar_ins::bench::carmen(&carmen_dir)?).expect("serializable"),
+                BenchWhat::Extract => {
+                    serde_json::to_value(lidar_ins::bench::extract(40)).expect("serializable")
+                }
+                BenchWhat::Carmen => serde_json::to_value(lidar_ins::bench::carmen(&carmen_dir)?)
+                    .expect("serializable"),
             };
             if json {
-                println!("{}", serde_json::to_string_pretty(&v).expect("serializable"));
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(&v).expect("serializable")
+                );
             } else {
                 println!("{v:#}");
             }

@@ -46,7 +46,15 @@ pub struct Row {
 impl Row {
     fn of(t_ns: TimeNs, f: &Filter) -> Row {
         let b = |i: usize, p: &Mat15| p.fixed_view::<3, 3>(i, i).clone_owned();
-        Row { t_ns, p_g_i: f.x.p_g_i, v_g_i: f.x.v_g_i, q_g_i: f.x.q_g_i, p_pos: b(0, &f.p), p_vel: b(3, &f.p), p_att: b(6, &f.p) }
+        Row {
+            t_ns,
+            p_g_i: f.x.p_g_i,
+            v_g_i: f.x.v_g_i,
+            q_g_i: f.x.q_g_i,
+            p_pos: b(0, &f.p),
+            p_vel: b(3, &f.p),
+            p_att: b(6, &f.p),
+        }
     }
 }
 
@@ -76,14 +84,31 @@ pub fn engine_for(h: &Header, window_ns: TimeNs) -> Engine {
         p0[(i, i)] = s * s;
     }
     let filter = Filter::new(h.init_state, p0, h.filter.clone());
-    let lidars = h.lidars.iter().map(|l| LidarUse { extrinsics: l.extrinsics, range_max_m: l.range_max_m, aiding_period_ns: period_ns(l.aiding_rate_hz) }).collect();
+    let lidars = h
+        .lidars
+        .iter()
+        .map(|l| LidarUse {
+            extrinsics: l.extrinsics,
+            range_max_m: l.range_max_m,
+            aiding_period_ns: period_ns(l.aiding_rate_hz),
+        })
+        .collect();
     Engine::new(filter, lidars, h.map.clone(), window_ns)
 }
 
 /// Run the filter over `records`, keeping a row every `row_every_ns` (on the IMU grid).
-pub fn run(h: &Header, records: &[Record], aiding: Aiding, row_every_ns: TimeNs) -> Result<RunOutput, String> {
+pub fn run(
+    h: &Header,
+    records: &[Record],
+    aiding: Aiding,
+    row_every_ns: TimeNs,
+) -> Result<RunOutput, String> {
     let mut engine = engine_for(h, 0);
-    let mut extractors = h.lidars.iter().map(|l| Extractor::new(l.extractor.clone())).collect::<Result<Vec<_>, _>>()?;
+    let mut extractors = h
+        .lidars
+        .iter()
+        .map(|l| Extractor::new(l.extractor.clone()))
+        .collect::<Result<Vec<_>, _>>()?;
     let mut res = RunOutput::default();
     let mut outs = Vec::new();
     let mut lines = Vec::new();
@@ -92,7 +117,9 @@ pub fn run(h: &Header, records: &[Record], aiding: Aiding, row_every_ns: TimeNs)
             Record::Imu(s) => engine.push_imu(*s, &mut outs),
             Record::Gnss(g) if aiding != Aiding::None => engine.push_gnss(*g),
             Record::Scan { sensor, scan } if aiding == Aiding::GnssLidar => {
-                let Some(ex) = extractors.get_mut(*sensor as usize) else { continue };
+                let Some(ex) = extractors.get_mut(*sensor as usize) else {
+                    continue;
+                };
                 let oc = ex.extract(scan, &mut lines);
                 res.scans += 1;
                 res.invalid_returns.add(&oc.invalid);
@@ -111,9 +138,21 @@ pub fn run(h: &Header, records: &[Record], aiding: Aiding, row_every_ns: TimeNs)
 fn collect(outs: &mut Vec<Output>, engine: &Engine, every: TimeNs, res: &mut RunOutput) {
     for o in outs.drain(..) {
         match o {
-            Output::Step { t_ns } if every > 0 && t_ns % every == 0 => res.rows.push(Row::of(t_ns, &engine.filter)),
+            Output::Step { t_ns } if every > 0 && t_ns % every == 0 => {
+                res.rows.push(Row::of(t_ns, &engine.filter))
+            }
             Output::Gnss { t_ns, nis } => res.gnss_nis.push((t_ns, nis)),
-            Output::Lidar { t_ns, sensor, report, lines } => res.lidar.push(LidarStep { t_ns, sensor, report, lines }),
+            Output::Lidar {
+                t_ns,
+                sensor,
+                report,
+                lines,
+            } => res.lidar.push(LidarStep {
+                t_ns,
+                sensor,
+                report,
+                lines,
+            }),
             _ => {}
         }
     }

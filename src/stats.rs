@@ -101,7 +101,10 @@ pub fn chi2_quantile(k: f64, p: f64) -> f64 {
 pub fn chi2_mean_band(k: f64, n: usize, prob: f64) -> (f64, f64) {
     let a = 0.5 * (1.0 - prob);
     let nk = k * n as f64;
-    (chi2_quantile(nk, a) / n as f64, chi2_quantile(nk, 1.0 - a) / n as f64)
+    (
+        chi2_quantile(nk, a) / n as f64,
+        chi2_quantile(nk, 1.0 - a) / n as f64,
+    )
 }
 
 #[cfg(test)]

@@ -30,7 +30,9 @@ static A: Counting = Counting;
 fn no_allocation_per_scan_once_warm() {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
     let sc = Scanner::new(1081, 270.0, 40.0, 0.02);
-    let scans: Vec<_> = (0..20).map(|_| render(&urban_scene(), &sc, &mut rng).0).collect();
+    let scans: Vec<_> = (0..20)
+        .map(|_| render(&urban_scene(), &sc, &mut rng).0)
+        .collect();
     let mut ex = Extractor::new(ExtractorConfig::default()).unwrap();
     let mut out = Vec::new();
     for s in &scans {

@@ -19,16 +19,22 @@ fn range_value() -> impl Strategy<Value = f32> {
 
 /// Mostly smooth ranges (walls) with arbitrary junk mixed in.
 fn ranges() -> impl Strategy<Value = Vec<f32>> {
-    (prop::collection::vec(range_value(), 0..1200), 1.0f32..30.0, -0.02f32..0.02, any::<bool>()).prop_map(|(mut v, base, slope, smooth)| {
-        if smooth {
-            for (k, r) in v.iter_mut().enumerate() {
-                if k % 7 != 0 {
-                    *r = base + slope * k as f32;
+    (
+        prop::collection::vec(range_value(), 0..1200),
+        1.0f32..30.0,
+        -0.02f32..0.02,
+        any::<bool>(),
+    )
+        .prop_map(|(mut v, base, slope, smooth)| {
+            if smooth {
+                for (k, r) in v.iter_mut().enumerate() {
+                    if k % 7 != 0 {
+                        *r = base + slope * k as f32;
+                    }
                 }
             }
-        }
-        v
-    })
+            v
+        })
 }
 
 proptest! {
@@ -62,19 +68,49 @@ fn invalid_returns_are_counted_by_reason() {
     r[3] = -1.0;
     r[4] = 0.01;
     r[5] = 100.0;
-    let scan = Scan { t_ns: 0, sensor: "s".into(), angle_min: -0.5, angle_increment: 0.01, range_min: 0.05, range_max: 30.0, ranges: r, intensities: None };
+    let scan = Scan {
+        t_ns: 0,
+        sensor: "s".into(),
+        angle_min: -0.5,
+        angle_increment: 0.01,
+        range_min: 0.05,
+        range_max: 30.0,
+        ranges: r,
+        intensities: None,
+    };
     let mut ex = Extractor::new(ExtractorConfig::default()).unwrap();
     let mut out = Vec::new();
     let oc = ex.extract(&scan, &mut out);
-    assert_eq!((oc.invalid.nan, oc.invalid.infinite, oc.invalid.non_positive, oc.invalid.below_min, oc.invalid.beyond_max), (1, 1, 2, 1, 1));
+    assert_eq!(
+        (
+            oc.invalid.nan,
+            oc.invalid.infinite,
+            oc.invalid.non_positive,
+            oc.invalid.below_min,
+            oc.invalid.beyond_max
+        ),
+        (1, 1, 2, 1, 1)
+    );
     assert_eq!(oc.valid, 34);
     // an empty scan and a short one give no lines and a reason
     for n in [0usize, 3] {
-        let s = Scan { ranges: vec![5.0; n], ..scan.clone() };
+        let s = Scan {
+            ranges: vec![5.0; n],
+            ..scan.clone()
+        };
         let oc = ex.extract(&s, &mut out);
         assert!(out.is_empty());
-        assert_eq!(oc.reason, Some(lidar_ins::lidar::extractor::NoLinesReason::TooFewValidReturns));
+        assert_eq!(
+            oc.reason,
+            Some(lidar_ins::lidar::extractor::NoLinesReason::TooFewValidReturns)
+        );
     }
-    let s = Scan { angle_increment: f64::NAN, ..scan };
-    assert_eq!(ex.extract(&s, &mut out).reason, Some(lidar_ins::lidar::extractor::NoLinesReason::BadLayout));
+    let s = Scan {
+        angle_increment: f64::NAN,
+        ..scan
+    };
+    assert_eq!(
+        ex.extract(&s, &mut out).reason,
+        Some(lidar_ins::lidar::extractor::NoLinesReason::BadLayout)
+    );
 }

@@ -16,7 +16,10 @@ fn random_scene(rng: &mut ChaCha8Rng) -> Scene2d {
         let off = rng.random_range(-0.8..0.8) * rho;
         let (n, t) = ([phi.cos(), phi.sin()], [-phi.sin(), phi.cos()]);
         let c = [rho * n[0] + off * t[0], rho * n[1] + off * t[1]];
-        walls.push(Wall { a: [c[0] - 0.5 * len * t[0], c[1] - 0.5 * len * t[1]], b: [c[0] + 0.5 * len * t[0], c[1] + 0.5 * len * t[1]] });
+        walls.push(Wall {
+            a: [c[0] - 0.5 * len * t[0], c[1] - 0.5 * len * t[1]],
+            b: [c[0] + 0.5 * len * t[0], c[1] + 0.5 * len * t[1]],
+        });
     }
     let mut circles = Vec::new();
     for _ in 0..rng.random_range(2..=5) {
@@ -25,7 +28,10 @@ fn random_scene(rng: &mut ChaCha8Rng) -> Scene2d {
         let c = if rng.random_bool(0.7) {
             let w = walls[rng.random_range(0..walls.len())];
             let s = rng.random_range(0.1..0.9);
-            let p = [w.a[0] + s * (w.b[0] - w.a[0]), w.a[1] + s * (w.b[1] - w.a[1])];
+            let p = [
+                w.a[0] + s * (w.b[0] - w.a[0]),
+                w.a[1] + s * (w.b[1] - w.a[1]),
+            ];
             let k = rng.random_range(0.3..0.9);
             [p[0] * k, p[1] * k]
         } else {
@@ -78,9 +84,15 @@ fn longest_run(hits: &[Hit], ranges: &[f32], sc: &Scanner, w: usize) -> (usize, 
     (best, best_len)
 }
 
+#[allow(clippy::needless_range_loop)] // wall indices are the identities the hits carry
 fn run(sc: &Scanner, seed: u64, scans: usize, t: &mut Tally) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut ex = Extractor::new(ExtractorConfig { sigma_range_m: sc.sigma_range, sigma_angle_rad: sc.sigma_angle, ..Default::default() }).unwrap();
+    let mut ex = Extractor::new(ExtractorConfig {
+        sigma_range_m: sc.sigma_range,
+        sigma_angle_rad: sc.sigma_angle,
+        ..Default::default()
+    })
+    .unwrap();
     let mut out = Vec::new();
     for _ in 0..scans {
         let scene = random_scene(&mut rng);
@@ -106,7 +118,9 @@ fn run(sc: &Scanner, seed: u64, scans: usize, t: &mut Tally) {
             let n: usize = owner[i].iter().sum();
             let (phi, rho) = scene.walls[w].chi();
             let l = &out[i];
-            owner[i][w] * 10 >= n * 9 && wrap_angle(l.phi - phi).abs() < 5.0 * l.cov[(0, 0)].sqrt() + 1e-3 && (l.rho - rho).abs() < 5.0 * l.cov[(1, 1)].sqrt() + 5e-3
+            owner[i][w] * 10 >= n * 9
+                && wrap_angle(l.phi - phi).abs() < 5.0 * l.cov[(0, 0)].sqrt() + 1e-3
+                && (l.rho - rho).abs() < 5.0 * l.cov[(1, 1)].sqrt() + 5e-3
         };
         for i in 0..out.len() {
             if !(0..scene.walls.len()).any(|w| line_matches(i, w)) {
@@ -119,7 +133,9 @@ fn run(sc: &Scanner, seed: u64, scans: usize, t: &mut Tally) {
                 continue;
             }
             t.walls_qualifying += 1;
-            let on_wall: Vec<usize> = (0..hits.len()).filter(|&k| hits[k] == Hit::Wall(w)).collect();
+            let on_wall: Vec<usize> = (0..hits.len())
+                .filter(|&k| hits[k] == Hit::Wall(w))
+                .collect();
             t.wall_returns += on_wall.len();
             let matching: Vec<usize> = (0..out.len()).filter(|&i| line_matches(i, w)).collect();
             if !matching.is_empty() {
@@ -138,12 +154,18 @@ fn run(sc: &Scanner, seed: u64, scans: usize, t: &mut Tally) {
                 k += 1;
             }
             let big: Vec<_> = runs.iter().filter(|r| r.2 >= 5).collect();
-            let occluded = big.windows(2).all(|p| (p[0].1 + 1..p[1].0).all(|b| matches!(hits[b], Hit::Circle(_))));
+            let occluded = big
+                .windows(2)
+                .all(|p| (p[0].1 + 1..p[1].0).all(|b| matches!(hits[b], Hit::Circle(_))));
             if big.len() >= 2 && occluded {
                 t.broken += 1;
                 // one line, holding the bulk of every piece
                 let in_run = |i: usize, r: &(usize, usize, usize)| {
-                    ex.line_point_ranges(i).iter().flat_map(|&(s, e)| s..e).filter(|&p| (r.0..=r.1).contains(&(ex.points().beam[p as usize] as usize))).count()
+                    ex.line_point_ranges(i)
+                        .iter()
+                        .flat_map(|&(s, e)| s..e)
+                        .filter(|&p| (r.0..=r.1).contains(&(ex.points().beam[p as usize] as usize)))
+                        .count()
                 };
                 if matching.len() == 1 && big.iter().all(|r| in_run(matching[0], r) * 2 >= r.2) {
                     t.broken_bridged += 1;
@@ -183,8 +205,15 @@ fn detection_quality_on_random_scenes() {
     let coverage = total.wall_returns_assigned as f64 / total.wall_returns as f64;
     eprintln!("found {found:.4} false/scan {false_per_scan:.4} bridged {bridged:.3} ({} broken) coverage {coverage:.4}", total.broken);
     assert!(found >= 0.995, "walls found {found}");
-    assert!(false_per_scan <= 0.01, "false lines per scan {false_per_scan}");
-    assert!(total.broken >= 50, "too few broken walls to judge: {}", total.broken);
+    assert!(
+        false_per_scan <= 0.01,
+        "false lines per scan {false_per_scan}"
+    );
+    assert!(
+        total.broken >= 50,
+        "too few broken walls to judge: {}",
+        total.broken
+    );
     assert!(bridged >= 0.90, "broken walls bridged {bridged}");
     assert!(coverage >= 0.97, "wall returns assigned {coverage}");
 }

@@ -35,15 +35,37 @@ fn nees_is_consistent_on_the_paper_experiment() {
         // the mean over all epochs and runs of a χ²(3) variable: band of χ²(3·N)/N with N the number
         // of (nearly independent) runs — epochs within a run are correlated, so use K, not K·epochs
         let (lo, hi) = chi2_mean_band(3.0, k as usize, 0.99);
-        assert!(rep.nees_pos_mean > lo && rep.nees_pos_mean < hi, "{aiding:?}: position NEES {} outside [{lo:.2}, {hi:.2}]", rep.nees_pos_mean);
-        assert!(rep.nees_att_mean > lo && rep.nees_att_mean < hi, "{aiding:?}: attitude NEES {} outside [{lo:.2}, {hi:.2}]", rep.nees_att_mean);
+        assert!(
+            rep.nees_pos_mean > lo && rep.nees_pos_mean < hi,
+            "{aiding:?}: position NEES {} outside [{lo:.2}, {hi:.2}]",
+            rep.nees_pos_mean
+        );
+        assert!(
+            rep.nees_att_mean > lo && rep.nees_att_mean < hi,
+            "{aiding:?}: attitude NEES {} outside [{lo:.2}, {hi:.2}]",
+            rep.nees_att_mean
+        );
         if aiding == Aiding::GnssLidar {
             assert!(rep.lidar.lines_associated > 0);
-            assert!(rep.lidar.residuals_within_3sigma > 0.97, "{}", rep.lidar.residuals_within_3sigma);
+            assert!(
+                rep.lidar.residuals_within_3sigma > 0.97,
+                "{}",
+                rep.lidar.residuals_within_3sigma
+            );
             // Fig. 5: after GNSS is lost the wall holds north, east and down grow
-            let (a, b) = (rep.sigma.at_gnss_off.unwrap(), rep.sigma.at_outage_end.unwrap());
+            let (a, b) = (
+                rep.sigma.at_gnss_off.unwrap(),
+                rep.sigma.at_outage_end.unwrap(),
+            );
             assert!(b.n_m <= 2.0 * a.n_m, "north σ {} -> {}", a.n_m, b.n_m);
-            assert!(b.e_m >= 5.0 * a.e_m && b.d_m >= 5.0 * a.d_m, "east {} -> {}, down {} -> {}", a.e_m, b.e_m, a.d_m, b.d_m);
+            assert!(
+                b.e_m >= 5.0 * a.e_m && b.d_m >= 5.0 * a.d_m,
+                "east {} -> {}, down {} -> {}",
+                a.e_m,
+                b.e_m,
+                a.d_m,
+                b.d_m
+            );
         }
     }
 }
@@ -56,22 +78,59 @@ fn map_error_states_keep_the_city_drive_honest() {
     sc.gnss.outages_s = vec![[120.0, 260.0]];
     let (h, recs) = simulate(&sc, 3, ScanPolicy::AidingOnly, 10.0).unwrap();
     let with = run(&h, &recs, Aiding::GnssLidar, EPOCH_NS).unwrap();
-    let rep_with = summarize(&h, &[(score(&h, &recs, &with), with)], Aiding::GnssLidar, 0.0);
+    let rep_with = summarize(
+        &h,
+        &[(score(&h, &recs, &with), with)],
+        Aiding::GnssLidar,
+        0.0,
+    );
     let mut h_exact = h.clone();
     h_exact.filter.map_error_states = false;
     let without = run(&h_exact, &recs, Aiding::GnssLidar, EPOCH_NS).unwrap();
-    let rep_without = summarize(&h_exact, &[(score(&h_exact, &recs, &without), without)], Aiding::GnssLidar, 0.0);
-    assert!(rep_with.nees_pos_mean < 4.5, "with map states: position NEES {}", rep_with.nees_pos_mean);
-    assert!(rep_with.outage.rms_lateral_m < 0.2, "lateral RMS in the outage {}", rep_with.outage.rms_lateral_m);
-    assert!(rep_without.nees_pos_mean > 2.0 * rep_with.nees_pos_mean, "exact-map filter NEES {} vs {}", rep_without.nees_pos_mean, rep_with.nees_pos_mean);
+    let rep_without = summarize(
+        &h_exact,
+        &[(score(&h_exact, &recs, &without), without)],
+        Aiding::GnssLidar,
+        0.0,
+    );
+    assert!(
+        rep_with.nees_pos_mean < 4.5,
+        "with map states: position NEES {}",
+        rep_with.nees_pos_mean
+    );
+    assert!(
+        rep_with.outage.rms_lateral_m < 0.2,
+        "lateral RMS in the outage {}",
+        rep_with.outage.rms_lateral_m
+    );
+    assert!(
+        rep_without.nees_pos_mean > 2.0 * rep_with.nees_pos_mean,
+        "exact-map filter NEES {} vs {}",
+        rep_without.nees_pos_mean,
+        rep_with.nees_pos_mean
+    );
 }
 
 fn filter() -> Filter {
-    let x = NavState { t_ns: 0, p_g_i: Vec3::new(10.0, 20.0, -1.0), v_g_i: Vec3::new(5.0, 1.0, 0.0), q_g_i: from_yaw_pitch_roll(0.3, 0.02, -0.01), b_a: Vec3::zeros(), b_g: Vec3::zeros() };
+    let x = NavState {
+        t_ns: 0,
+        p_g_i: Vec3::new(10.0, 20.0, -1.0),
+        v_g_i: Vec3::new(5.0, 1.0, 0.0),
+        q_g_i: from_yaw_pitch_roll(0.3, 0.02, -0.01),
+        b_a: Vec3::zeros(),
+        b_g: Vec3::zeros(),
+    };
     let mut p = Mat15::identity() * 0.01;
     p[(0, 3)] = 0.005;
     p[(3, 0)] = 0.005;
-    Filter::new(x, p, FilterConfig { gnss_lever_arm: Vec3::new(0.5, -0.3, -1.2), ..FilterConfig::default() })
+    Filter::new(
+        x,
+        p,
+        FilterConfig {
+            gnss_lever_arm: Vec3::new(0.5, -0.3, -1.2),
+            ..FilterConfig::default()
+        },
+    )
 }
 
 /// The GNSS lever-arm Jacobian matches central finite differences of the antenna position.
@@ -98,14 +157,28 @@ fn gnss_jacobian_matches_finite_differences() {
 #[test]
 fn covariance_stays_spd_and_bad_fixes_change_nothing() {
     let mut f = filter();
-    let mut s0 = lidar_ins::ins::ImuSample { t_ns: 0, gyro: Vec3::new(0.0, 0.0, 0.01), accel: f.x.q_g_i.inverse() * Vec3::new(0.0, 0.0, -9.80665) };
+    let mut s0 = lidar_ins::ins::ImuSample {
+        t_ns: 0,
+        gyro: Vec3::new(0.0, 0.0, 0.01),
+        accel: f.x.q_g_i.inverse() * Vec3::new(0.0, 0.0, -9.80665),
+    };
     f.propagate(&s0).unwrap();
     for k in 1..=2000 {
-        let s1 = lidar_ins::ins::ImuSample { t_ns: k * 5_000_000, ..s0 };
+        let s1 = lidar_ins::ins::ImuSample {
+            t_ns: k * 5_000_000,
+            ..s0
+        };
         f.propagate(&s1).unwrap();
         s0 = s1;
         if k % 20 == 0 {
-            let fix = GnssFix { t_ns: f.time(), p_g_ant: f.x.p_g_i + f.x.q_g_i * f.cfg.gnss_lever_arm + Vec3::new(1e-3, -2e-3, 1e-3) * if k % 40 == 0 { 1.0 } else { -1.0 }, sigma_h: 2e-3, sigma_v: 2e-3 };
+            let fix = GnssFix {
+                t_ns: f.time(),
+                p_g_ant: f.x.p_g_i
+                    + f.x.q_g_i * f.cfg.gnss_lever_arm
+                    + Vec3::new(1e-3, -2e-3, 1e-3) * if k % 40 == 0 { 1.0 } else { -1.0 },
+                sigma_h: 2e-3,
+                sigma_v: 2e-3,
+            };
             f.update_gnss(&fix).unwrap();
             let eig = f.p.symmetric_eigen().eigenvalues;
             assert!(eig.min() > 0.0, "P not PD after update {k}: {}", eig.min());
@@ -114,18 +187,45 @@ fn covariance_stays_spd_and_bad_fixes_change_nothing() {
     }
     let before = (f.x, f.p);
     for bad in [
-        GnssFix { t_ns: f.time(), p_g_ant: Vec3::new(f64::NAN, 0.0, 0.0), sigma_h: 1.0, sigma_v: 1.0 },
-        GnssFix { t_ns: f.time(), p_g_ant: f.x.p_g_i, sigma_h: 0.0, sigma_v: 1.0 },
-        GnssFix { t_ns: f.time() + 1, p_g_ant: f.x.p_g_i, sigma_h: 1.0, sigma_v: 1.0 },
-        GnssFix { t_ns: f.time(), p_g_ant: f.x.p_g_i + Vec3::new(500.0, 0.0, 0.0), sigma_h: 0.1, sigma_v: 0.1 },
+        GnssFix {
+            t_ns: f.time(),
+            p_g_ant: Vec3::new(f64::NAN, 0.0, 0.0),
+            sigma_h: 1.0,
+            sigma_v: 1.0,
+        },
+        GnssFix {
+            t_ns: f.time(),
+            p_g_ant: f.x.p_g_i,
+            sigma_h: 0.0,
+            sigma_v: 1.0,
+        },
+        GnssFix {
+            t_ns: f.time() + 1,
+            p_g_ant: f.x.p_g_i,
+            sigma_h: 1.0,
+            sigma_v: 1.0,
+        },
+        GnssFix {
+            t_ns: f.time(),
+            p_g_ant: f.x.p_g_i + Vec3::new(500.0, 0.0, 0.0),
+            sigma_h: 0.1,
+            sigma_v: 0.1,
+        },
     ] {
         assert!(f.update_gnss(&bad).is_err());
         assert_eq!((f.x, f.p), before);
     }
     // IMU samples that repeat or go backwards, or are non-finite, are refused and change nothing
-    let s_bad = lidar_ins::ins::ImuSample { t_ns: f.time(), ..s0 };
+    let s_bad = lidar_ins::ins::ImuSample {
+        t_ns: f.time(),
+        ..s0
+    };
     assert!(f.propagate(&s_bad).is_err());
-    let s_nan = lidar_ins::ins::ImuSample { t_ns: f.time() + 5_000_000, gyro: Vec3::new(f64::NAN, 0.0, 0.0), ..s0 };
+    let s_nan = lidar_ins::ins::ImuSample {
+        t_ns: f.time() + 5_000_000,
+        gyro: Vec3::new(f64::NAN, 0.0, 0.0),
+        ..s0
+    };
     assert!(f.propagate(&s_nan).is_err());
     assert_eq!((f.x, f.p), before);
     let _ = idx::P;

@@ -85,11 +85,22 @@ fn in_outage(h: &Header, t: f64) -> bool {
 
 /// Score a run against the truth records of its log.
 pub fn score(h: &Header, records: &[Record], out: &RunOutput) -> Vec<Scored> {
-    let truth: HashMap<TimeNs, Truth> = records.iter().filter_map(|r| if let Record::Truth(t) = r { Some((t.t_ns, *t)) } else { None }).collect();
+    let truth: HashMap<TimeNs, Truth> = records
+        .iter()
+        .filter_map(|r| {
+            if let Record::Truth(t) = r {
+                Some((t.t_ns, *t))
+            } else {
+                None
+            }
+        })
+        .collect();
     let mut dir = Vec3::new(1.0, 0.0, 0.0);
     let mut res = Vec::new();
     for row in &out.rows {
-        let Some(tr) = truth.get(&row.t_ns) else { continue };
+        let Some(tr) = truth.get(&row.t_ns) else {
+            continue;
+        };
         let vh = Vec3::new(tr.v_g_i.x, tr.v_g_i.y, 0.0);
         if vh.norm() > 0.5 {
             dir = vh.normalize();
@@ -99,7 +110,10 @@ pub fn score(h: &Header, records: &[Record], out: &RunOutput) -> Vec<Scored> {
         let dth = attitude_error(&tr.q_g_i, &row.q_g_i);
         let (yt, _, _) = yaw_pitch_roll(&tr.q_g_i);
         let (ye, _, _) = yaw_pitch_roll(&row.q_g_i);
-        let nees = |m: &crate::conventions::Mat3, v: &Vec3| m.try_inverse().map_or(f64::NAN, |mi| (v.transpose() * mi * v)[0]);
+        let nees = |m: &crate::conventions::Mat3, v: &Vec3| {
+            m.try_inverse()
+                .map_or(f64::NAN, |mi| (v.transpose() * mi * v)[0])
+        };
         res.push(Scored {
             t_ns: row.t_ns,
             in_outage: in_outage(h, ns_to_s(row.t_ns)),
@@ -109,7 +123,13 @@ pub fn score(h: &Header, records: &[Record], out: &RunOutput) -> Vec<Scored> {
             yaw_err: wrap_angle(yt - ye),
             nees_pos: nees(&row.p_pos, &e),
             nees_att: nees(&row.p_att, &dth),
-            sigma: Sigma { t_s: ns_to_s(row.t_ns), n_m: row.p_pos[(0, 0)].sqrt(), e_m: row.p_pos[(1, 1)].sqrt(), d_m: row.p_pos[(2, 2)].sqrt(), yaw_deg: row.p_att[(2, 2)].sqrt().to_degrees() },
+            sigma: Sigma {
+                t_s: ns_to_s(row.t_ns),
+                n_m: row.p_pos[(0, 0)].sqrt(),
+                e_m: row.p_pos[(1, 1)].sqrt(),
+                d_m: row.p_pos[(2, 2)].sqrt(),
+                yaw_deg: row.p_att[(2, 2)].sqrt().to_degrees(),
+            },
         });
     }
     res
@@ -137,14 +157,23 @@ fn error_stats<'a>(it: impl Iterator<Item = &'a Scored>) -> ErrorStats {
 }
 
 /// One simulated run: the log, its filter output and the scores.
-pub fn simulate_and_run(sc: &Scenario, seed: u64, aiding: Aiding) -> Result<(Header, Vec<Record>, RunOutput), String> {
+pub fn simulate_and_run(
+    sc: &Scenario,
+    seed: u64,
+    aiding: Aiding,
+) -> Result<(Header, Vec<Record>, RunOutput), String> {
     let (h, recs) = simulate(sc, seed, ScanPolicy::AidingOnly, 10.0)?;
     let out = run(&h, &recs, aiding, EPOCH_NS)?;
     Ok((h, recs, out))
 }
 
 /// Summarize K scored runs of the same scenario into the report.
-pub fn summarize(h: &Header, runs: &[(Vec<Scored>, RunOutput)], aiding: Aiding, wall_s: f64) -> Report {
+pub fn summarize(
+    h: &Header,
+    runs: &[(Vec<Scored>, RunOutput)],
+    aiding: Aiding,
+    wall_s: f64,
+) -> Report {
     let all: Vec<&Scored> = runs.iter().flat_map(|r| r.0.iter()).collect();
     let k = runs.len();
     // run-averaged NEES per epoch (epochs line up across runs: same scenario, same grid)
@@ -157,11 +186,16 @@ pub fn summarize(h: &Header, runs: &[(Vec<Scored>, RunOutput)], aiding: Aiding, 
         inp += (mp >= lo && mp <= hi) as usize;
         ina += (ma >= lo && ma <= hi) as usize;
     }
-    let mean = |f: &dyn Fn(&Scored) -> f64| all.iter().map(|s| f(s)).sum::<f64>() / all.len().max(1) as f64;
+    let mean = |f: &dyn Fn(&Scored) -> f64| {
+        all.iter().map(|s| f(s)).sum::<f64>() / all.len().max(1) as f64
+    };
     // σ at the first GNSS loss and at the end of that outage, averaged over runs
     let outage = h.gnss_outages_s.first().copied();
     let sigma_at = |t_s: f64| -> Option<Sigma> {
-        let picks: Vec<&Scored> = runs.iter().filter_map(|r| r.0.iter().rev().find(|s| s.sigma.t_s <= t_s + 1e-9)).collect();
+        let picks: Vec<&Scored> = runs
+            .iter()
+            .filter_map(|r| r.0.iter().rev().find(|s| s.sigma.t_s <= t_s + 1e-9))
+            .collect();
         if picks.is_empty() {
             return None;
         }
@@ -175,7 +209,10 @@ pub fn summarize(h: &Header, runs: &[(Vec<Scored>, RunOutput)], aiding: Aiding, 
         })
     };
     let sigma = match outage {
-        Some([a, b]) => SigmaPair { at_gnss_off: sigma_at(a), at_outage_end: sigma_at(b) },
+        Some([a, b]) => SigmaPair {
+            at_gnss_off: sigma_at(a),
+            at_outage_end: sigma_at(b),
+        },
         None => SigmaPair::default(),
     };
     let mut lidar = LidarStats::default();
@@ -187,16 +224,29 @@ pub fn summarize(h: &Header, runs: &[(Vec<Scored>, RunOutput)], aiding: Aiding, 
             for l in &st.report.lines {
                 if let (Some(r), Some(s)) = (l.residual, l.s) {
                     assoc += 1;
-                    inside += (r[0].abs() <= 3.0 * s[0].sqrt() && r[1].abs() <= 3.0 * s[3].sqrt()) as u64;
+                    inside +=
+                        (r[0].abs() <= 3.0 * s[0].sqrt() && r[1].abs() <= 3.0 * s[3].sqrt()) as u64;
                     nis += l.nis.unwrap_or(0.0);
                 }
             }
         }
     }
     lidar.lines_associated = assoc;
-    lidar.residuals_within_3sigma = if assoc > 0 { inside as f64 / assoc as f64 } else { 0.0 };
+    lidar.residuals_within_3sigma = if assoc > 0 {
+        inside as f64 / assoc as f64
+    } else {
+        0.0
+    };
     lidar.nis_mean = if assoc > 0 { nis / assoc as f64 } else { 0.0 };
-    let c = runs.iter().map(|r| r.1.counts.late_dropped + r.1.counts.imu_rejected + r.1.counts.imu_not_increasing + r.1.counts.duplicate).sum();
+    let c = runs
+        .iter()
+        .map(|r| {
+            r.1.counts.late_dropped
+                + r.1.counts.imu_rejected
+                + r.1.counts.imu_not_increasing
+                + r.1.counts.duplicate
+        })
+        .sum();
     Report {
         source: h.source.clone(),
         aiding: aiding.name().into(),
@@ -217,11 +267,17 @@ pub fn summarize(h: &Header, runs: &[(Vec<Scored>, RunOutput)], aiding: Aiding, 
 /// `lidar-ins eval --scenario …`: K Monte Carlo runs (seeds `seed..seed+K`) on all cores.
 pub fn evaluate(sc: &Scenario, seed: u64, runs: usize, aiding: Aiding) -> Result<Report, String> {
     let t0 = std::time::Instant::now();
-    let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(runs.max(1));
+    let threads = std::thread::available_parallelism()
+        .map_or(1, |n| n.get())
+        .min(runs.max(1));
     let seeds: Vec<u64> = (0..runs as u64).map(|k| seed + k).collect();
-    let mut results: Vec<Option<Result<(Header, Vec<Scored>, RunOutput), String>>> = (0..runs).map(|_| None).collect();
+    type RunResult = Result<(Header, Vec<Scored>, RunOutput), String>;
+    let mut results: Vec<Option<RunResult>> = (0..runs).map(|_| None).collect();
     std::thread::scope(|s| {
-        let chunks: Vec<_> = results.chunks_mut(runs.div_ceil(threads)).zip(seeds.chunks(runs.div_ceil(threads))).collect();
+        let chunks: Vec<_> = results
+            .chunks_mut(runs.div_ceil(threads))
+            .zip(seeds.chunks(runs.div_ceil(threads)))
+            .collect();
         for (slot, sd) in chunks {
             s.spawn(move || {
                 for (o, &seed) in slot.iter_mut().zip(sd) {
@@ -252,21 +308,51 @@ pub fn evaluate_log(h: &Header, records: &[Record], aiding: Aiding) -> Result<Re
     if s.is_empty() {
         return Err("the log carries no truth records on the 10 Hz grid".into());
     }
-    Ok(summarize(h, &[(s, out)], aiding, t0.elapsed().as_secs_f64()))
+    Ok(summarize(
+        h,
+        &[(s, out)],
+        aiding,
+        t0.elapsed().as_secs_f64(),
+    ))
 }
 
 /// A readable table of a report.
 pub fn table(r: &Report) -> String {
-    let mut s = format!("{} — aiding {} — {} run(s), {:.1} s\n", r.source, r.aiding, r.runs, r.wall_s);
+    let mut s = format!(
+        "{} — aiding {} — {} run(s), {:.1} s\n",
+        r.source, r.aiding, r.runs, r.wall_s
+    );
     s += "                  lateral RMS  lateral max  along RMS  down RMS  yaw RMS\n";
     for (name, e) in [("GNSS outage", &r.outage), ("whole run", &r.overall)] {
-        s += &format!("{name:<17} {:>9.3} m  {:>9.3} m  {:>7.3} m  {:>6.3} m  {:>5.3}°  ({} epochs)\n", e.rms_lateral_m, e.max_lateral_m, e.rms_along_m, e.rms_down_m, e.rms_yaw_deg, e.epochs);
+        s += &format!(
+            "{name:<17} {:>9.3} m  {:>9.3} m  {:>7.3} m  {:>6.3} m  {:>5.3}°  ({} epochs)\n",
+            e.rms_lateral_m, e.max_lateral_m, e.rms_along_m, e.rms_down_m, e.rms_yaw_deg, e.epochs
+        );
     }
-    s += &format!("NEES position {:.2} (in 95% band {:.0}%), attitude {:.2} ({:.0}%) — 3 is consistent\n", r.nees_pos_mean, 100.0 * r.nees_pos_in_95, r.nees_att_mean, 100.0 * r.nees_att_in_95);
-    s += &format!("LIDAR: {} scans, {} lines, {} associated, {:.1}% of residuals within 3σ, mean NIS {:.2}\n", r.lidar.scans, r.lidar.lines_extracted, r.lidar.lines_associated, 100.0 * r.lidar.residuals_within_3sigma, r.lidar.nis_mean);
-    for (name, sg) in [("σ at GNSS off", &r.sigma.at_gnss_off), ("σ at outage end", &r.sigma.at_outage_end)] {
+    s += &format!(
+        "NEES position {:.2} (in 95% band {:.0}%), attitude {:.2} ({:.0}%) — 3 is consistent\n",
+        r.nees_pos_mean,
+        100.0 * r.nees_pos_in_95,
+        r.nees_att_mean,
+        100.0 * r.nees_att_in_95
+    );
+    s += &format!(
+        "LIDAR: {} scans, {} lines, {} associated, {:.1}% of residuals within 3σ, mean NIS {:.2}\n",
+        r.lidar.scans,
+        r.lidar.lines_extracted,
+        r.lidar.lines_associated,
+        100.0 * r.lidar.residuals_within_3sigma,
+        r.lidar.nis_mean
+    );
+    for (name, sg) in [
+        ("σ at GNSS off", &r.sigma.at_gnss_off),
+        ("σ at outage end", &r.sigma.at_outage_end),
+    ] {
         if let Some(x) = sg {
-            s += &format!("{name:<16} t {:>6.1} s: N {:.3} m  E {:.3} m  D {:.3} m  yaw {:.3}°\n", x.t_s, x.n_m, x.e_m, x.d_m, x.yaw_deg);
+            s += &format!(
+                "{name:<16} t {:>6.1} s: N {:.3} m  E {:.3} m  D {:.3} m  yaw {:.3}°\n",
+                x.t_s, x.n_m, x.e_m, x.d_m, x.yaw_deg
+            );
         }
     }
     s

@@ -30,18 +30,38 @@ pub struct LidarUse {
 #[derive(Debug, Clone, PartialEq)]
 enum Pending {
     Gnss(GnssFix),
-    Lines { sensor: u8, lines: Vec<ExtractedLine> },
+    Lines {
+        sensor: u8,
+        lines: Vec<ExtractedLine>,
+    },
 }
 
 /// What processing produced, in time order.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Output {
-    Gnss { t_ns: TimeNs, nis: f64 },
-    GnssRejected { t_ns: TimeNs, why: String },
-    Lidar { t_ns: TimeNs, sensor: u8, report: LidarReport, lines: Vec<ExtractedLine> },
-    LidarFailed { t_ns: TimeNs, sensor: u8, why: String },
+    Gnss {
+        t_ns: TimeNs,
+        nis: f64,
+    },
+    GnssRejected {
+        t_ns: TimeNs,
+        why: String,
+    },
+    Lidar {
+        t_ns: TimeNs,
+        sensor: u8,
+        report: LidarReport,
+        lines: Vec<ExtractedLine>,
+    },
+    LidarFailed {
+        t_ns: TimeNs,
+        sensor: u8,
+        why: String,
+    },
     /// The filter state after an IMU step.
-    Step { t_ns: TimeNs },
+    Step {
+        t_ns: TimeNs,
+    },
 }
 
 /// Counters of refused inputs, by reason.
@@ -75,7 +95,17 @@ impl Engine {
     /// `window_ns` is how long inputs may lag the newest IMU sample (0 for offline replay).
     pub fn new(filter: Filter, lidars: Vec<LidarUse>, map: Vec<Plane>, window_ns: TimeNs) -> Self {
         let n = lidars.len();
-        Self { filter, lidars, map, window_ns, imu: VecDeque::new(), newest_imu: TimeNs::MIN, pending: BTreeMap::new(), next_aid: vec![TimeNs::MIN; n], counts: EngineCounts::default() }
+        Self {
+            filter,
+            lidars,
+            map,
+            window_ns,
+            imu: VecDeque::new(),
+            newest_imu: TimeNs::MIN,
+            pending: BTreeMap::new(),
+            next_aid: vec![TimeNs::MIN; n],
+            counts: EngineCounts::default(),
+        }
     }
 
     /// Time up to which everything has been processed.
@@ -90,7 +120,11 @@ impl Engine {
     pub fn push_gnss(&mut self, fix: GnssFix) {
         if self.is_late(fix.t_ns) {
             self.counts.late_dropped += 1;
-        } else if self.pending.insert((fix.t_ns, 0), Pending::Gnss(fix)).is_some() {
+        } else if self
+            .pending
+            .insert((fix.t_ns, 0), Pending::Gnss(fix))
+            .is_some()
+        {
             self.counts.duplicate += 1;
         }
     }
@@ -100,7 +134,11 @@ impl Engine {
             self.counts.unknown_sensor += 1;
         } else if self.is_late(t_ns) {
             self.counts.late_dropped += 1;
-        } else if self.pending.insert((t_ns, 1 + sensor), Pending::Lines { sensor, lines }).is_some() {
+        } else if self
+            .pending
+            .insert((t_ns, 1 + sensor), Pending::Lines { sensor, lines })
+            .is_some()
+        {
             self.counts.duplicate += 1;
         }
     }
@@ -168,11 +206,17 @@ impl Engine {
             Pending::Gnss(fix) => match self.filter.update_gnss(&fix) {
                 Ok(nis) => {
                     self.counts.gnss_applied += 1;
-                    out.push(Output::Gnss { t_ns: fix.t_ns, nis });
+                    out.push(Output::Gnss {
+                        t_ns: fix.t_ns,
+                        nis,
+                    });
                 }
                 Err(e) => {
                     self.counts.gnss_rejected += 1;
-                    out.push(Output::GnssRejected { t_ns: fix.t_ns, why: e.to_string() });
+                    out.push(Output::GnssRejected {
+                        t_ns: fix.t_ns,
+                        why: e.to_string(),
+                    });
                 }
             },
             Pending::Lines { sensor, lines } => {
@@ -185,13 +229,28 @@ impl Engine {
                 let l = &self.lidars[k];
                 // tolerate 1 ms of jitter in the scan clock
                 self.next_aid[k] = t + (l.aiding_period_ns - 1_000_000).max(0);
-                let lines: Vec<ExtractedLine> = lines.into_iter().map(|x| ExtractedLine { t_ns: t, ..x }).collect();
-                match self.filter.update_lidar(&lines, &l.extrinsics, &self.map, l.range_max_m) {
+                let lines: Vec<ExtractedLine> = lines
+                    .into_iter()
+                    .map(|x| ExtractedLine { t_ns: t, ..x })
+                    .collect();
+                match self
+                    .filter
+                    .update_lidar(&lines, &l.extrinsics, &self.map, l.range_max_m)
+                {
                     Ok(report) => {
                         self.counts.lidar_applied += 1;
-                        out.push(Output::Lidar { t_ns: t, sensor, report, lines });
+                        out.push(Output::Lidar {
+                            t_ns: t,
+                            sensor,
+                            report,
+                            lines,
+                        });
                     }
-                    Err(e) => out.push(Output::LidarFailed { t_ns: t, sensor, why: e.to_string() }),
+                    Err(e) => out.push(Output::LidarFailed {
+                        t_ns: t,
+                        sensor,
+                        why: e.to_string(),
+                    }),
                 }
             }
         }

@@ -3,7 +3,9 @@
 
 use super::map_error::MapErrors;
 use super::plane_line::{jacobians, predict, Extrinsics, LinePrediction};
-use crate::conventions::{correct_attitude, dt_s, idx, skew, wrap_angle, Mat3, TimeNs, Vec3, STANDARD_GRAVITY};
+use crate::conventions::{
+    correct_attitude, dt_s, idx, skew, wrap_angle, Mat3, TimeNs, Vec3, STANDARD_GRAVITY,
+};
 use crate::ins::error_model::{discretize, error_dynamics, Mat15};
 use crate::ins::{propagate, ImuNoise, ImuSample, NavState};
 use crate::lidar::ExtractedLine;
@@ -129,8 +131,20 @@ impl Filter {
     pub fn new(x0: NavState, p0: Mat15, cfg: FilterConfig) -> Self {
         let lidar_gate = chi2_quantile(2.0, cfg.lidar_gate_prob);
         let gnss_gate = chi2_quantile(3.0, cfg.gnss_gate_prob);
-        let max = if cfg.map_error_states { cfg.max_map_planes } else { 0 };
-        Self { cfg, x: x0, p: p0, last_imu: None, map_err: MapErrors::new(max), lidar_gate, gnss_gate }
+        let max = if cfg.map_error_states {
+            cfg.max_map_planes
+        } else {
+            0
+        };
+        Self {
+            cfg,
+            x: x0,
+            p: p0,
+            last_imu: None,
+            map_err: MapErrors::new(max),
+            lidar_gate,
+            gnss_gate,
+        }
     }
 
     pub fn time(&self) -> TimeNs {
@@ -152,7 +166,10 @@ impl Filter {
             return Ok(());
         };
         if s.t_ns <= prev.t_ns {
-            return Err(FilterError::NotIncreasing { t: s.t_ns, now: prev.t_ns });
+            return Err(FilterError::NotIncreasing {
+                t: s.t_ns,
+                now: prev.t_ns,
+            });
         }
         let dt = dt_s(prev.t_ns, s.t_ns);
         if dt > self.cfg.max_imu_gap_s {
@@ -181,16 +198,26 @@ impl Filter {
 
     /// Innovation covariance `S = H P Hᵀ + H P_xc H_cᵀ + H_c P_cx Hᵀ + H_c P_cc H_cᵀ + R`, with
     /// the map states of one plane (its slot), if it has any.
-    fn innovation<const M: usize>(&self, h: &SMatrix<f64, M, 15>, hc: Option<(Option<usize>, &SMatrix<f64, M, 3>)>, r: &SMatrix<f64, M, M>) -> SMatrix<f64, M, M> {
+    fn innovation<const M: usize>(
+        &self,
+        h: &SMatrix<f64, M, 15>,
+        hc: Option<(Option<usize>, &SMatrix<f64, M, 3>)>,
+        r: &SMatrix<f64, M, M>,
+    ) -> SMatrix<f64, M, M> {
         let mut s = h * self.p * h.transpose() + r;
-        match hc {
-            Some((Some(slot), hc)) => {
-                let pxc: SMatrix<f64, 15, 3> = self.map_err.pxc.fixed_view::<15, 3>(0, 3 * slot).into_owned();
-                let pcc: Matrix3<f64> = self.map_err.pcc.fixed_view::<3, 3>(3 * slot, 3 * slot).into_owned();
-                let cross = h * pxc * hc.transpose();
-                s += cross + cross.transpose() + hc * pcc * hc.transpose();
-            }
-            _ => {}
+        if let Some((Some(slot), hc)) = hc {
+            let pxc: SMatrix<f64, 15, 3> = self
+                .map_err
+                .pxc
+                .fixed_view::<15, 3>(0, 3 * slot)
+                .into_owned();
+            let pcc: Matrix3<f64> = self
+                .map_err
+                .pcc
+                .fixed_view::<3, 3>(3 * slot, 3 * slot)
+                .into_owned();
+            let cross = h * pxc * hc.transpose();
+            s += cross + cross.transpose() + hc * pcc * hc.transpose();
         }
         (s + s.transpose()) * 0.5
     }
@@ -199,14 +226,21 @@ impl Filter {
     /// `P⁺ = (I − KH) P (I − KH)ᵀ + K R Kᵀ` (evaluated as `P₁ = P − K (P Hᵀ)ᵀ`,
     /// `P⁺ = P₁ − (P₁ Hᵀ) Kᵀ + K R Kᵀ`, the same products ordered to use the low rank of KH),
     /// then injection of the correction into the nominal state and the map estimates, and reset.
-    fn update<const M: usize>(&mut self, h: &SMatrix<f64, M, 15>, hc: Option<(usize, &SMatrix<f64, M, 3>)>, resid: &SMatrix<f64, M, 1>, r: &SMatrix<f64, M, M>) -> Result<(), FilterError> {
+    fn update<const M: usize>(
+        &mut self,
+        h: &SMatrix<f64, M, 15>,
+        hc: Option<(usize, &SMatrix<f64, M, 3>)>,
+        resid: &SMatrix<f64, M, 1>,
+        r: &SMatrix<f64, M, M>,
+    ) -> Result<(), FilterError> {
         let m3 = 3 * self.map_err.len();
         let n = 15 + m3;
         let mut p = DMatrix::<f64>::zeros(n, n);
         p.view_mut((0, 0), (15, 15)).copy_from(&self.p);
         if m3 > 0 {
             p.view_mut((0, 15), (15, m3)).copy_from(&self.map_err.pxc);
-            p.view_mut((15, 0), (m3, 15)).copy_from(&self.map_err.pxc.transpose());
+            p.view_mut((15, 0), (m3, 15))
+                .copy_from(&self.map_err.pxc.transpose());
             p.view_mut((15, 15), (m3, m3)).copy_from(&self.map_err.pcc);
         }
         let mut hd = DMatrix::<f64>::zeros(M, n);
@@ -247,18 +281,32 @@ impl Filter {
     /// Loosely coupled GNSS position update; the fix must be at the filter time.
     pub fn update_gnss(&mut self, fix: &GnssFix) -> Result<f64, FilterError> {
         if fix.t_ns != self.x.t_ns {
-            return Err(FilterError::TimeMismatch { t: fix.t_ns, now: self.x.t_ns });
+            return Err(FilterError::TimeMismatch {
+                t: fix.t_ns,
+                now: self.x.t_ns,
+            });
         }
-        if !(fix.p_g_ant.iter().all(|v| v.is_finite()) && fix.sigma_h > 0.0 && fix.sigma_v > 0.0 && fix.sigma_h.is_finite() && fix.sigma_v.is_finite()) {
+        if !(fix.p_g_ant.iter().all(|v| v.is_finite())
+            && fix.sigma_h > 0.0
+            && fix.sigma_v > 0.0
+            && fix.sigma_h.is_finite()
+            && fix.sigma_v.is_finite())
+        {
             return Err(FilterError::NonFinite);
         }
         self.map_err.sync();
         let lever_g = self.x.q_g_i * self.cfg.gnss_lever_arm;
         let resid = fix.p_g_ant - (self.x.p_g_i + lever_g);
         let mut h = SMatrix::<f64, 3, 15>::zeros();
-        h.fixed_view_mut::<3, 3>(0, idx::P).copy_from(&Mat3::identity());
-        h.fixed_view_mut::<3, 3>(0, idx::TH).copy_from(&(-skew(&lever_g)));
-        let r = Matrix3::from_diagonal(&Vec3::new(fix.sigma_h.powi(2), fix.sigma_h.powi(2), fix.sigma_v.powi(2)));
+        h.fixed_view_mut::<3, 3>(0, idx::P)
+            .copy_from(&Mat3::identity());
+        h.fixed_view_mut::<3, 3>(0, idx::TH)
+            .copy_from(&(-skew(&lever_g)));
+        let r = Matrix3::from_diagonal(&Vec3::new(
+            fix.sigma_h.powi(2),
+            fix.sigma_h.powi(2),
+            fix.sigma_v.powi(2),
+        ));
         let s = self.innovation(&h, None, &r);
         let nis = (resid.transpose() * s.try_inverse().ok_or(FilterError::Singular)? * resid)[0];
         if nis > self.gnss_gate {
@@ -301,7 +349,8 @@ impl Filter {
         let along = row.dot(&vh) / n;
         if along.abs() < self.cfg.along_track_constraint_deg.to_radians().sin() {
             let fixed = row - vh * row.dot(&vh);
-            h.fixed_view_mut::<1, 3>(1, idx::P).copy_from(&fixed.transpose());
+            h.fixed_view_mut::<1, 3>(1, idx::P)
+                .copy_from(&fixed.transpose());
         }
     }
 
@@ -330,7 +379,11 @@ impl Filter {
             return None;
         }
         let inside = (s_range.1.min(1.0) - s_range.0.max(0.0)).max(0.0);
-        Some(if s_range.1 > s_range.0 { inside / (s_range.1 - s_range.0) } else { 1.0 })
+        Some(if s_range.1 > s_range.0 {
+            inside / (s_range.1 - s_range.0)
+        } else {
+            1.0
+        })
     }
 
     /// LIDAR aiding with one scan's lines (Sec. V-B3, V-C, V-D); the lines must be at the filter time.
@@ -339,10 +392,19 @@ impl Filter {
     /// alone as the paper writes: the predicted line is uncertain through the state too, and after
     /// a GNSS outage `H P Hᵀ` dominates `P_χ` by orders of magnitude, so a `P_χ`-only gate would
     /// reject every correct association exactly when LIDAR aiding is needed.
-    pub fn update_lidar(&mut self, lines: &[ExtractedLine], ext: &Extrinsics, planes: &[Plane], range_max: f64) -> Result<LidarReport, FilterError> {
+    pub fn update_lidar(
+        &mut self,
+        lines: &[ExtractedLine],
+        ext: &Extrinsics,
+        planes: &[Plane],
+        range_max: f64,
+    ) -> Result<LidarReport, FilterError> {
         let mut rep = LidarReport::default();
         if let Some(l) = lines.iter().find(|l| l.t_ns != self.x.t_ns) {
-            return Err(FilterError::TimeMismatch { t: l.t_ns, now: self.x.t_ns });
+            return Err(FilterError::TimeMismatch {
+                t: l.t_ns,
+                now: self.x.t_ns,
+            });
         }
         self.map_err.sync();
         let o = self.x.p_g_i + self.x.q_g_i * ext.p_i_l;
@@ -364,7 +426,14 @@ impl Filter {
         let mut cands: Vec<(usize, usize, f64)> = Vec::new();
         for (pk, (k, pr)) in preds.iter().enumerate() {
             let pl = &planes[*k];
-            let (mut h, hc) = jacobians(&self.map_err.effective(pl), &pl.error_frame(), pr, &self.x.p_g_i, &self.x.q_g_i, ext);
+            let (mut h, hc) = jacobians(
+                &self.map_err.effective(pl),
+                &pl.error_frame(),
+                pr,
+                &self.x.p_g_i,
+                &self.x.q_g_i,
+                ext,
+            );
             self.constrain_along_track(&mut h, pl);
             let slot = self.map_err.find(pl.id);
             let prior = Matrix3::from_diagonal(&MapErrors::prior(pl));
@@ -396,30 +465,67 @@ impl Filter {
                 pairs.push((li, pk));
             }
         }
-        rep.lines = (0..lines.len()).map(|line| LineReport { line, plane_id: None, predicted: None, residual: None, s: None, nis: None }).collect();
+        rep.lines = (0..lines.len())
+            .map(|line| LineReport {
+                line,
+                plane_id: None,
+                predicted: None,
+                residual: None,
+                s: None,
+                nis: None,
+            })
+            .collect();
         // sequential updates, each re-linearized at the current estimate
         pairs.sort_unstable();
         for (li, pk) in pairs {
             let pl = &planes[preds[pk].0];
             let l = &lines[li];
-            let slot = if self.cfg.map_error_states { self.map_err.slot_for(pl, self.x.t_ns) } else { None };
+            let slot = if self.cfg.map_error_states {
+                self.map_err.slot_for(pl, self.x.t_ns)
+            } else {
+                None
+            };
             let pe = self.map_err.effective(pl);
-            let Some(pr) = predict(&pe.normal, pe.d, &self.x.p_g_i, &self.x.q_g_i, ext) else { continue };
-            let (mut h, hc) = jacobians(&pe, &pl.error_frame(), &pr, &self.x.p_g_i, &self.x.q_g_i, ext);
+            let Some(pr) = predict(&pe.normal, pe.d, &self.x.p_g_i, &self.x.q_g_i, ext) else {
+                continue;
+            };
+            let (mut h, hc) = jacobians(
+                &pe,
+                &pl.error_frame(),
+                &pr,
+                &self.x.p_g_i,
+                &self.x.q_g_i,
+                ext,
+            );
             self.constrain_along_track(&mut h, pl);
             let resid = Vector2::new(wrap_angle(l.phi - pr.phi), l.rho - pr.rho);
             let s = self.innovation(&h, slot.map(|s| (Some(s), &hc)), &l.cov);
-            let nis = (resid.transpose() * s.try_inverse().ok_or(FilterError::Singular)? * resid)[0];
+            let nis =
+                (resid.transpose() * s.try_inverse().ok_or(FilterError::Singular)? * resid)[0];
             let before = self.p[(0, 0)].sqrt();
             self.update(&h, slot.map(|s| (s, &hc)), &resid, &l.cov)?;
             if tracing::enabled!(tracing::Level::TRACE) {
                 let (e, se) = match slot.and_then(|_| self.map_err.find(pl.id)) {
-                    Some(i) => (self.map_err.slots[i].e_hat, Vec3::new(self.map_err.pcc[(3 * i, 3 * i)].sqrt(), self.map_err.pcc[(3 * i + 1, 3 * i + 1)].sqrt(), self.map_err.pcc[(3 * i + 2, 3 * i + 2)].sqrt())),
+                    Some(i) => (
+                        self.map_err.slots[i].e_hat,
+                        Vec3::new(
+                            self.map_err.pcc[(3 * i, 3 * i)].sqrt(),
+                            self.map_err.pcc[(3 * i + 1, 3 * i + 1)].sqrt(),
+                            self.map_err.pcc[(3 * i + 2, 3 * i + 2)].sqrt(),
+                        ),
+                    ),
                     None => (Vec3::zeros(), Vec3::zeros()),
                 };
                 tracing::trace!(t = self.x.t_ns, plane = pl.id, resid = ?resid, e = ?e, sigma_e = ?se, "σn {before:.3} -> {:.3}", self.p[(0, 0)].sqrt());
             }
-            rep.lines[li] = LineReport { line: li, plane_id: Some(pl.id), predicted: Some([pr.phi, pr.rho]), residual: Some([resid.x, resid.y]), s: Some([s[(0, 0)], s[(0, 1)], s[(1, 0)], s[(1, 1)]]), nis: Some(nis) };
+            rep.lines[li] = LineReport {
+                line: li,
+                plane_id: Some(pl.id),
+                predicted: Some([pr.phi, pr.rho]),
+                residual: Some([resid.x, resid.y]),
+                s: Some([s[(0, 0)], s[(0, 1)], s[(1, 0)], s[(1, 1)]]),
+                nis: Some(nis),
+            };
             rep.associated += 1;
         }
         rep.gated_out = lines.len() - rep.associated;

@@ -46,7 +46,15 @@ pub struct MapErrors {
 
 impl MapErrors {
     pub fn new(max_slots: usize) -> Self {
-        Self { slots: Vec::new(), pxc: DMatrix::zeros(15, 0), pcc: DMatrix::zeros(0, 0), phi_acc: Mat15::identity(), phi_pending: false, max_slots, marginalized: 0 }
+        Self {
+            slots: Vec::new(),
+            pxc: DMatrix::zeros(15, 0),
+            pcc: DMatrix::zeros(0, 0),
+            phi_acc: Mat15::identity(),
+            phi_pending: false,
+            max_slots,
+            marginalized: 0,
+        }
     }
 
     pub fn len(&self) -> usize {
@@ -106,11 +114,20 @@ impl MapErrors {
             return Some(i);
         }
         if self.slots.len() >= self.max_slots {
-            let (i, _) = self.slots.iter().enumerate().min_by_key(|(_, s)| (s.last_used, s.plane_id)).expect("non-empty");
+            let (i, _) = self
+                .slots
+                .iter()
+                .enumerate()
+                .min_by_key(|(_, s)| (s.last_used, s.plane_id))
+                .expect("non-empty");
             self.remove(i);
         }
         let m = self.slots.len();
-        self.slots.push(Slot { plane_id: plane.id, e_hat: Vector3::zeros(), last_used: t_ns });
+        self.slots.push(Slot {
+            plane_id: plane.id,
+            e_hat: Vector3::zeros(),
+            last_used: t_ns,
+        });
         let pxc = std::mem::replace(&mut self.pxc, DMatrix::zeros(0, 0));
         self.pxc = pxc.resize_horizontally(3 * m + 3, 0.0);
         let pcc = std::mem::replace(&mut self.pcc, DMatrix::zeros(0, 0));

@@ -23,16 +23,24 @@ pub type Mat15 = SMatrix<f64, 15, 15>;
 /// Continuous-time error dynamics at one instant: `F_c` and `Q_c = G_c Q G_cᵀ` (eqn 15).
 pub fn error_dynamics(r_g_i: &Mat3, f_g: &Vec3, noise: &ImuNoise) -> (Mat15, Mat15) {
     let mut f = Mat15::zeros();
-    f.fixed_view_mut::<3, 3>(idx::P, idx::V).copy_from(&Mat3::identity());
-    f.fixed_view_mut::<3, 3>(idx::V, idx::TH).copy_from(&(-skew(f_g)));
-    f.fixed_view_mut::<3, 3>(idx::V, idx::BA).copy_from(&(-r_g_i));
-    f.fixed_view_mut::<3, 3>(idx::TH, idx::BG).copy_from(&(-r_g_i));
+    f.fixed_view_mut::<3, 3>(idx::P, idx::V)
+        .copy_from(&Mat3::identity());
+    f.fixed_view_mut::<3, 3>(idx::V, idx::TH)
+        .copy_from(&(-skew(f_g)));
+    f.fixed_view_mut::<3, 3>(idx::V, idx::BA)
+        .copy_from(&(-r_g_i));
+    f.fixed_view_mut::<3, 3>(idx::TH, idx::BG)
+        .copy_from(&(-r_g_i));
     let mut qc = Mat15::zeros();
     let rrt = r_g_i * r_g_i.transpose();
-    qc.fixed_view_mut::<3, 3>(idx::V, idx::V).copy_from(&(rrt * noise.accel_noise.powi(2)));
-    qc.fixed_view_mut::<3, 3>(idx::TH, idx::TH).copy_from(&(rrt * noise.gyro_noise.powi(2)));
-    qc.fixed_view_mut::<3, 3>(idx::BA, idx::BA).copy_from(&(Mat3::identity() * noise.accel_bias_walk.powi(2)));
-    qc.fixed_view_mut::<3, 3>(idx::BG, idx::BG).copy_from(&(Mat3::identity() * noise.gyro_bias_walk.powi(2)));
+    qc.fixed_view_mut::<3, 3>(idx::V, idx::V)
+        .copy_from(&(rrt * noise.accel_noise.powi(2)));
+    qc.fixed_view_mut::<3, 3>(idx::TH, idx::TH)
+        .copy_from(&(rrt * noise.gyro_noise.powi(2)));
+    qc.fixed_view_mut::<3, 3>(idx::BA, idx::BA)
+        .copy_from(&(Mat3::identity() * noise.accel_bias_walk.powi(2)));
+    qc.fixed_view_mut::<3, 3>(idx::BG, idx::BG)
+        .copy_from(&(Mat3::identity() * noise.gyro_bias_walk.powi(2)));
     (f, qc)
 }
 
@@ -70,12 +78,16 @@ pub fn discretize(f: &Mat15, qc: &Mat15, dt: f64) -> Discrete {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::conventions::{attitude_error, correct_attitude, from_yaw_pitch_roll, STANDARD_GRAVITY};
+    use crate::conventions::{
+        attitude_error, correct_attitude, from_yaw_pitch_roll, STANDARD_GRAVITY,
+    };
     use crate::ins::mechanization::{propagate, ImuSample, NavState};
     use nalgebra::DMatrix;
 
     fn sample_dynamics() -> (Mat15, Mat15) {
-        let r = from_yaw_pitch_roll(0.8, 0.05, -0.04).to_rotation_matrix().into_inner();
+        let r = from_yaw_pitch_roll(0.8, 0.05, -0.04)
+            .to_rotation_matrix()
+            .into_inner();
         error_dynamics(&r, &Vec3::new(0.6, -1.1, -9.7), &ImuNoise::default())
     }
 
@@ -88,14 +100,18 @@ mod tests {
         let mut m = DMatrix::<f64>::zeros(30, 30);
         m.view_mut((0, 0), (15, 15)).copy_from(&(-f * dt));
         m.view_mut((0, 15), (15, 15)).copy_from(&(qc * dt));
-        m.view_mut((15, 15), (15, 15)).copy_from(&(f.transpose() * dt));
+        m.view_mut((15, 15), (15, 15))
+            .copy_from(&(f.transpose() * dt));
         let e = m.exp();
         let phi_vl = e.view((15, 15), (15, 15)).transpose();
         let qd_vl = &phi_vl * e.view((0, 15), (15, 15));
         let dphi = (DMatrix::from_iterator(15, 15, d.phi.iter().cloned()) - &phi_vl).amax();
         let dqd = (DMatrix::from_iterator(15, 15, d.qd.iter().cloned()) - &qd_vl).amax();
         assert!(dphi < 1e-12, "Φ differs by {dphi}");
-        assert!(dqd < 1e-12 * qd_vl.amax().max(1e-12) + 1e-20, "Qd differs by {dqd}");
+        assert!(
+            dqd < 1e-12 * qd_vl.amax().max(1e-12) + 1e-20,
+            "Qd differs by {dqd}"
+        );
         // nilpotency that the closed form relies on
         assert!((f * f * f * f).amax() == 0.0);
     }
@@ -113,11 +129,16 @@ mod tests {
 
     fn difference(truth: &NavState, est: &NavState) -> SMatrix<f64, 15, 1> {
         let mut d = SMatrix::<f64, 15, 1>::zeros();
-        d.fixed_rows_mut::<3>(idx::P).copy_from(&(truth.p_g_i - est.p_g_i));
-        d.fixed_rows_mut::<3>(idx::V).copy_from(&(truth.v_g_i - est.v_g_i));
-        d.fixed_rows_mut::<3>(idx::TH).copy_from(&attitude_error(&truth.q_g_i, &est.q_g_i));
-        d.fixed_rows_mut::<3>(idx::BA).copy_from(&(truth.b_a - est.b_a));
-        d.fixed_rows_mut::<3>(idx::BG).copy_from(&(truth.b_g - est.b_g));
+        d.fixed_rows_mut::<3>(idx::P)
+            .copy_from(&(truth.p_g_i - est.p_g_i));
+        d.fixed_rows_mut::<3>(idx::V)
+            .copy_from(&(truth.v_g_i - est.v_g_i));
+        d.fixed_rows_mut::<3>(idx::TH)
+            .copy_from(&attitude_error(&truth.q_g_i, &est.q_g_i));
+        d.fixed_rows_mut::<3>(idx::BA)
+            .copy_from(&(truth.b_a - est.b_a));
+        d.fixed_rows_mut::<3>(idx::BG)
+            .copy_from(&(truth.b_g - est.b_g));
         d
     }
 
@@ -125,8 +146,16 @@ mod tests {
         let t = k as f64 * 0.005;
         ImuSample {
             t_ns: k * 5_000_000,
-            gyro: Vec3::new(0.2 * (1.3 * t).sin(), 0.1 * (0.7 * t).cos(), 0.4 * (0.5 * t).sin() + 0.1),
-            accel: Vec3::new(1.5 * (0.9 * t).cos(), 2.0 * (0.4 * t).sin(), -STANDARD_GRAVITY + 0.3 * t.sin()),
+            gyro: Vec3::new(
+                0.2 * (1.3 * t).sin(),
+                0.1 * (0.7 * t).cos(),
+                0.4 * (0.5 * t).sin() + 0.1,
+            ),
+            accel: Vec3::new(
+                1.5 * (0.9 * t).cos(),
+                2.0 * (0.4 * t).sin(),
+                -STANDARD_GRAVITY + 0.3 * t.sin(),
+            ),
         }
     }
 
@@ -144,7 +173,10 @@ mod tests {
             b_g: Vec3::new(1e-3, -2e-3, 5e-4),
         };
         let mut dx0 = SMatrix::<f64, 15, 1>::zeros();
-        let vals = [0.3, -0.2, 0.1, 0.05, -0.04, 0.02, 2e-3, -1e-3, 3e-3, 0.02, -0.03, 0.01, 4e-4, -3e-4, 2e-4];
+        let vals = [
+            0.3, -0.2, 0.1, 0.05, -0.04, 0.02, 2e-3, -1e-3, 3e-3, 0.02, -0.03, 0.01, 4e-4, -3e-4,
+            2e-4,
+        ];
         for (i, v) in vals.iter().enumerate() {
             dx0[i] = *v;
         }
@@ -160,7 +192,9 @@ mod tests {
             phi = discretize(&f, &qc, 0.005).phi * phi;
             let mut f_bad = f;
             let blk = -f.fixed_view::<3, 3>(idx::V, idx::TH).clone_owned();
-            f_bad.fixed_view_mut::<3, 3>(idx::V, idx::TH).copy_from(&blk);
+            f_bad
+                .fixed_view_mut::<3, 3>(idx::V, idx::TH)
+                .copy_from(&blk);
             phi_flipped = discretize(&f_bad, &qc, 0.005).phi * phi_flipped;
             est = propagate(&est, &s0, &s1, STANDARD_GRAVITY);
             tru = propagate(&tru, &s0, &s1, STANDARD_GRAVITY);
@@ -168,11 +202,20 @@ mod tests {
         let actual = difference(&tru, &est);
         let predicted = phi * dx0;
         for i in 0..15 {
-            let tol = 0.02 * actual[i].abs().max(predicted[i].abs()) + 2e-4 * dx0.norm() * if i < 6 { 1.0 } else { 1e-2 };
-            assert!((actual[i] - predicted[i]).abs() < tol, "component {i}: actual {} predicted {}", actual[i], predicted[i]);
+            let tol = 0.02 * actual[i].abs().max(predicted[i].abs())
+                + 2e-4 * dx0.norm() * if i < 6 { 1.0 } else { 1e-2 };
+            assert!(
+                (actual[i] - predicted[i]).abs() < tol,
+                "component {i}: actual {} predicted {}",
+                actual[i],
+                predicted[i]
+            );
         }
         // a flipped sign of ⌊f×⌋ in F_c would be far off
         let bad = phi_flipped * dx0;
-        assert!((bad.fixed_rows::<3>(idx::V) - actual.fixed_rows::<3>(idx::V)).norm() > 10.0 * (predicted - actual).fixed_rows::<3>(idx::V).norm());
+        assert!(
+            (bad.fixed_rows::<3>(idx::V) - actual.fixed_rows::<3>(idx::V)).norm()
+                > 10.0 * (predicted - actual).fixed_rows::<3>(idx::V).norm()
+        );
     }
 }

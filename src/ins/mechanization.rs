@@ -20,13 +20,20 @@ pub struct ImuSample {
 
 impl ImuSample {
     pub fn is_finite(&self) -> bool {
-        self.gyro.iter().chain(self.accel.iter()).all(|v| v.is_finite())
+        self.gyro
+            .iter()
+            .chain(self.accel.iter())
+            .all(|v| v.is_finite())
     }
 
     /// Linear interpolation at `t_ns` between `self` and `next` (for a measurement between samples).
     pub fn interpolate(&self, next: &ImuSample, t_ns: TimeNs) -> ImuSample {
         let span = (next.t_ns - self.t_ns) as f64;
-        let s = if span > 0.0 { (t_ns - self.t_ns) as f64 / span } else { 0.0 };
+        let s = if span > 0.0 {
+            (t_ns - self.t_ns) as f64 / span
+        } else {
+            0.0
+        };
         ImuSample {
             t_ns,
             gyro: self.gyro + (next.gyro - self.gyro) * s,
@@ -52,7 +59,12 @@ pub struct NavState {
 impl NavState {
     pub fn is_finite(&self) -> bool {
         let q = self.q_g_i.quaternion();
-        self.p_g_i.iter().chain(self.v_g_i.iter()).chain(self.b_a.iter()).chain(self.b_g.iter()).all(|v| v.is_finite())
+        self.p_g_i
+            .iter()
+            .chain(self.v_g_i.iter())
+            .chain(self.b_a.iter())
+            .chain(self.b_g.iter())
+            .all(|v| v.is_finite())
             && q.coords.iter().all(|v| v.is_finite())
     }
 }
@@ -67,12 +79,19 @@ pub fn propagate(x: &NavState, s0: &ImuSample, s1: &ImuSample, gravity: f64) -> 
     // rotation increment of a linearly varying rate, with the coning correction
     let dtheta = (w0 + w1) * (0.5 * dt) + w0.cross(&w1) * (dt * dt / 12.0);
     let q1 = x.q_g_i * exp_so3(&dtheta); // eqn 7: body-frame increment on the right
-    // eqn 8 at both ends
+                                         // eqn 8 at both ends
     let a0 = x.q_g_i * (s0.accel - x.b_a) + g;
     let a1 = q1 * (s1.accel - x.b_a) + g;
     let v1 = x.v_g_i + (a0 + a1) * (0.5 * dt);
     let p1 = x.p_g_i + x.v_g_i * dt + (a0 * 2.0 + a1) * (dt * dt / 6.0);
-    NavState { t_ns: s1.t_ns, p_g_i: p1, v_g_i: v1, q_g_i: Quat::new_normalize(*q1.quaternion()), b_a: x.b_a, b_g: x.b_g }
+    NavState {
+        t_ns: s1.t_ns,
+        p_g_i: p1,
+        v_g_i: v1,
+        q_g_i: Quat::new_normalize(*q1.quaternion()),
+        b_a: x.b_a,
+        b_g: x.b_g,
+    }
 }
 
 #[cfg(test)]
@@ -82,13 +101,24 @@ mod tests {
 
     fn still(t: TimeNs, q: &Quat) -> ImuSample {
         // a level-or-tilted IMU at rest measures −g rotated into I (eqn 2 with a = 0)
-        ImuSample { t_ns: t, gyro: Vec3::zeros(), accel: q.inverse() * (-gravity_g(STANDARD_GRAVITY)) }
+        ImuSample {
+            t_ns: t,
+            gyro: Vec3::zeros(),
+            accel: q.inverse() * (-gravity_g(STANDARD_GRAVITY)),
+        }
     }
 
     #[test]
     fn stationary_stays_put() {
         let q = from_yaw_pitch_roll(0.4, 0.05, -0.03);
-        let mut x = NavState { t_ns: 0, p_g_i: Vec3::new(1.0, 2.0, 3.0), v_g_i: Vec3::zeros(), q_g_i: q, b_a: Vec3::zeros(), b_g: Vec3::zeros() };
+        let mut x = NavState {
+            t_ns: 0,
+            p_g_i: Vec3::new(1.0, 2.0, 3.0),
+            v_g_i: Vec3::zeros(),
+            q_g_i: q,
+            b_a: Vec3::zeros(),
+            b_g: Vec3::zeros(),
+        };
         let mut s0 = still(0, &q);
         for k in 1..=2000 {
             let s1 = still(k * 5_000_000, &q);
@@ -112,16 +142,31 @@ mod tests {
         };
         let sample = |k: i64| {
             // centripetal accel v²/r to the right (body +y) minus gravity
-            ImuSample { t_ns: k * 5_000_000, gyro: Vec3::new(0.0, 0.0, wz), accel: Vec3::new(0.0, v * v / r, -STANDARD_GRAVITY) }
+            ImuSample {
+                t_ns: k * 5_000_000,
+                gyro: Vec3::new(0.0, 0.0, wz),
+                accel: Vec3::new(0.0, v * v / r, -STANDARD_GRAVITY),
+            }
         };
         let (p0, v0, q0) = truth(0.0);
-        let mut x = NavState { t_ns: 0, p_g_i: p0, v_g_i: v0, q_g_i: q0, b_a: Vec3::zeros(), b_g: Vec3::zeros() };
+        let mut x = NavState {
+            t_ns: 0,
+            p_g_i: p0,
+            v_g_i: v0,
+            q_g_i: q0,
+            b_a: Vec3::zeros(),
+            b_g: Vec3::zeros(),
+        };
         let n = 6000; // 30 s at 200 Hz, more than a full circle
         for k in 0..n {
             x = propagate(&x, &sample(k), &sample(k + 1), STANDARD_GRAVITY);
         }
         let (p, vel, q) = truth(n as f64 * 0.005);
-        assert!((x.p_g_i - p).norm() < 2e-3, "pos err {}", (x.p_g_i - p).norm());
+        assert!(
+            (x.p_g_i - p).norm() < 2e-3,
+            "pos err {}",
+            (x.p_g_i - p).norm()
+        );
         assert!((x.v_g_i - vel).norm() < 2e-4);
         assert!(x.q_g_i.angle_to(&q) < 1e-9);
     }
@@ -133,17 +178,36 @@ mod tests {
         let b_g = Vec3::new(0.01, 0.02, -0.03);
         let biased = |t| {
             let s = still(t, &q);
-            ImuSample { t_ns: t, gyro: s.gyro + b_g, accel: s.accel + b_a }
+            ImuSample {
+                t_ns: t,
+                gyro: s.gyro + b_g,
+                accel: s.accel + b_a,
+            }
         };
-        let x = NavState { t_ns: 0, p_g_i: Vec3::zeros(), v_g_i: Vec3::zeros(), q_g_i: q, b_a, b_g };
+        let x = NavState {
+            t_ns: 0,
+            p_g_i: Vec3::zeros(),
+            v_g_i: Vec3::zeros(),
+            q_g_i: q,
+            b_a,
+            b_g,
+        };
         let x1 = propagate(&x, &biased(0), &biased(10_000_000), STANDARD_GRAVITY);
         assert!(x1.v_g_i.norm() < 1e-12 && x1.q_g_i.angle() < 1e-12);
     }
 
     #[test]
     fn interpolation_is_linear() {
-        let a = ImuSample { t_ns: 0, gyro: Vec3::new(0.0, 0.0, 1.0), accel: Vec3::new(2.0, 0.0, 0.0) };
-        let b = ImuSample { t_ns: 10, gyro: Vec3::new(0.0, 0.0, 3.0), accel: Vec3::new(4.0, 0.0, 0.0) };
+        let a = ImuSample {
+            t_ns: 0,
+            gyro: Vec3::new(0.0, 0.0, 1.0),
+            accel: Vec3::new(2.0, 0.0, 0.0),
+        };
+        let b = ImuSample {
+            t_ns: 10,
+            gyro: Vec3::new(0.0, 0.0, 3.0),
+            accel: Vec3::new(4.0, 0.0, 0.0),
+        };
         let m = a.interpolate(&b, 5);
         assert_eq!(m.gyro.z, 2.0);
         assert_eq!(m.accel.x, 3.0);

@@ -25,24 +25,43 @@ pub enum CarmenError {
 }
 
 /// Parse one `FLASER` line; `None` for other message types.
-pub fn parse_line(line: &str, lineno: usize, range_max: Option<f64>) -> Result<Option<CarmenScan>, CarmenError> {
+pub fn parse_line(
+    line: &str,
+    lineno: usize,
+    range_max: Option<f64>,
+) -> Result<Option<CarmenScan>, CarmenError> {
     let mut it = line.split_ascii_whitespace();
     if it.next() != Some("FLASER") {
         return Ok(None);
     }
-    let err = |why: &str| CarmenError::Parse { line: lineno, why: why.to_string() };
-    let n: usize = it.next().ok_or_else(|| err("missing beam count"))?.parse().map_err(|_| err("bad beam count"))?;
+    let err = |why: &str| CarmenError::Parse {
+        line: lineno,
+        why: why.to_string(),
+    };
+    let n: usize = it
+        .next()
+        .ok_or_else(|| err("missing beam count"))?
+        .parse()
+        .map_err(|_| err("bad beam count"))?;
     if n == 0 || n > 10_000 {
         return Err(err("beam count out of range"));
     }
     let mut ranges = Vec::with_capacity(n);
     for _ in 0..n {
-        let v: f32 = it.next().ok_or_else(|| err("too few ranges"))?.parse().map_err(|_| err("bad range"))?;
+        let v: f32 = it
+            .next()
+            .ok_or_else(|| err("too few ranges"))?
+            .parse()
+            .map_err(|_| err("bad range"))?;
         ranges.push(v);
     }
     let mut nums = [0.0f64; 7];
     for v in nums.iter_mut() {
-        *v = it.next().ok_or_else(|| err("missing pose or timestamp"))?.parse().map_err(|_| err("bad pose or timestamp"))?;
+        *v = it
+            .next()
+            .ok_or_else(|| err("missing pose or timestamp"))?
+            .parse()
+            .map_err(|_| err("bad pose or timestamp"))?;
     }
     let inc = std::f64::consts::PI / n as f64;
     let scan = Scan {
@@ -55,7 +74,10 @@ pub fn parse_line(line: &str, lineno: usize, range_max: Option<f64>) -> Result<O
         ranges,
         intensities: None,
     };
-    Ok(Some(CarmenScan { scan, pose: [nums[0], nums[1], nums[2]] }))
+    Ok(Some(CarmenScan {
+        scan,
+        pose: [nums[0], nums[1], nums[2]],
+    }))
 }
 
 /// Read every FLASER scan of a (optionally gzip-compressed) CARMEN log.
@@ -75,7 +97,10 @@ pub fn read_log(path: &std::path::Path) -> Result<Vec<CarmenScan>, CarmenError> 
     }
     // Each log marks no-returns with its scanner's maximum reading (81.83, 50 or 81.91 m):
     // the largest value in the log is that marker.
-    let marker = out.iter().flat_map(|s| s.scan.ranges.iter()).fold(0.0f32, |m, &r| if r.is_finite() { m.max(r) } else { m });
+    let marker = out
+        .iter()
+        .flat_map(|s| s.scan.ranges.iter())
+        .fold(0.0f32, |m, &r| if r.is_finite() { m.max(r) } else { m });
     for s in &mut out {
         s.scan.range_max = marker as f64 - 0.005;
     }
@@ -89,7 +114,11 @@ use serde::Serialize;
 
 /// Extractor settings for these SICK-class logs (1° beams, centimetre ranges).
 pub fn default_config() -> ExtractorConfig {
-    ExtractorConfig { sigma_range_m: 0.02, sigma_angle_rad: 1e-3, ..ExtractorConfig::default() }
+    ExtractorConfig {
+        sigma_range_m: 0.02,
+        sigma_angle_rad: 1e-3,
+        ..ExtractorConfig::default()
+    }
 }
 
 /// What the extractor makes of a real log.
@@ -123,14 +152,18 @@ pub fn to_world(l: &ExtractedLine, pose: [f64; 3]) -> (Vector2<f64>, Matrix2<f64
         j[(1, 0)] = -j[(1, 0)];
         j[(1, 1)] = -1.0;
     }
-    (Vector2::new(wrap_angle(phi_w), rho), j * l.cov * j.transpose())
+    (
+        Vector2::new(wrap_angle(phi_w), rho),
+        j * l.cov * j.transpose(),
+    )
 }
 
 pub fn report(name: &str, scans: &[CarmenScan], cfg: &ExtractorConfig) -> LogReport {
     let mut ex = Extractor::new(cfg.clone()).expect("valid config");
     let mut lines = Vec::new();
     let mut prev: Vec<(Vector2<f64>, Matrix2<f64>)> = Vec::new();
-    let (mut n_lines, mut valid, mut assigned, mut chi2, mut dof, mut bad) = (0usize, 0u64, 0u64, 0.0, 0.0, 0usize);
+    let (mut n_lines, mut valid, mut assigned, mut chi2, mut dof, mut bad) =
+        (0usize, 0u64, 0u64, 0.0, 0.0, 0usize);
     let mut d2s = Vec::new();
     for s in scans {
         let oc = ex.extract(&s.scan, &mut lines);
@@ -139,7 +172,11 @@ pub fn report(name: &str, scans: &[CarmenScan], cfg: &ExtractorConfig) -> LogRep
         assigned += oc.assigned_points as u64;
         let mut cur = Vec::with_capacity(lines.len());
         for l in &lines {
-            let ok = l.phi.is_finite() && l.rho.is_finite() && l.cov.iter().all(|v| v.is_finite()) && l.cov[(0, 0)] > 0.0 && l.cov.determinant() > 0.0;
+            let ok = l.phi.is_finite()
+                && l.rho.is_finite()
+                && l.cov.iter().all(|v| v.is_finite())
+                && l.cov[(0, 0)] > 0.0
+                && l.cov.determinant() > 0.0;
             if !ok {
                 bad += 1;
                 continue;
@@ -150,10 +187,17 @@ pub fn report(name: &str, scans: &[CarmenScan], cfg: &ExtractorConfig) -> LogRep
         }
         // the same wall in consecutive scans: nearest line within 5° and 0.3 m
         for (c, pc) in &cur {
-            let best = prev.iter().filter(|(p, _)| wrap_angle(c.x - p.x).abs() < 5f64.to_radians() && (c.y - p.y).abs() < 0.3).map(|(p, pp)| {
-                let d = Vector2::new(wrap_angle(c.x - p.x), c.y - p.y);
-                (pc + pp).try_inverse().map_or(f64::INFINITY, |si| (d.transpose() * si * d)[0])
-            });
+            let best = prev
+                .iter()
+                .filter(|(p, _)| {
+                    wrap_angle(c.x - p.x).abs() < 5f64.to_radians() && (c.y - p.y).abs() < 0.3
+                })
+                .map(|(p, pp)| {
+                    let d = Vector2::new(wrap_angle(c.x - p.x), c.y - p.y);
+                    (pc + pp)
+                        .try_inverse()
+                        .map_or(f64::INFINITY, |si| (d.transpose() * si * d)[0])
+                });
             if let Some(m) = best.fold(None, |a: Option<f64>, v| Some(a.map_or(v, |a| a.min(v)))) {
                 d2s.push(m);
             }

@@ -78,7 +78,10 @@ impl ExtractorConfig {
                 return Err(format!("extractor {n} must be finite and > 0, got {v}"));
             }
         }
-        for (n, p) in [("line_quality_prob", self.line_quality_prob), ("merge_prob", self.merge_prob)] {
+        for (n, p) in [
+            ("line_quality_prob", self.line_quality_prob),
+            ("merge_prob", self.merge_prob),
+        ] {
             if !(p > 0.0 && p < 1.0) {
                 return Err(format!("extractor {n} must be in (0, 1), got {p}"));
             }
@@ -86,8 +89,14 @@ impl ExtractorConfig {
         if self.min_piece_points < 3 || self.min_points < self.min_piece_points {
             return Err("extractor needs 3 <= min_piece_points <= min_points".into());
         }
-        if !(self.merge_max_gap_m >= 0.0 && self.min_length_m >= 0.0 && self.breakpoint_lambda_deg < 90.0) {
-            return Err("extractor merge_max_gap_m, min_length_m >= 0 and breakpoint_lambda_deg < 90".into());
+        if !(self.merge_max_gap_m >= 0.0
+            && self.min_length_m >= 0.0
+            && self.breakpoint_lambda_deg < 90.0)
+        {
+            return Err(
+                "extractor merge_max_gap_m, min_length_m >= 0 and breakpoint_lambda_deg < 90"
+                    .into(),
+            );
         }
         Ok(())
     }
@@ -159,8 +168,15 @@ pub struct Extractor {
 impl Extractor {
     pub fn new(cfg: ExtractorConfig) -> Result<Self, String> {
         cfg.validate()?;
-        let noise = BeamNoise { sigma_range: cfg.sigma_range_m, sigma_angle: cfg.sigma_angle_rad };
-        let fit_cfg = FitConfig { tolerance: cfg.fit_tolerance, max_iterations: cfg.max_iterations, min_rho: cfg.min_rho_m };
+        let noise = BeamNoise {
+            sigma_range: cfg.sigma_range_m,
+            sigma_angle: cfg.sigma_angle_rad,
+        };
+        let fit_cfg = FitConfig {
+            tolerance: cfg.fit_tolerance,
+            max_iterations: cfg.max_iterations,
+            min_rho: cfg.min_rho_m,
+        };
         let merge_gate = chi2_quantile(2.0, cfg.merge_prob);
         let mut ext = Self {
             cfg,
@@ -208,7 +224,11 @@ impl Extractor {
         self.out_cands[i].ranges()
     }
 
-    fn fit(&mut self, ranges: &[(u32, u32)], init: Option<(f64, f64)>) -> Result<LineFit, FitError> {
+    fn fit(
+        &mut self,
+        ranges: &[(u32, u32)],
+        init: Option<(f64, f64)>,
+    ) -> Result<LineFit, FitError> {
         fit_line(&self.pts, ranges, &self.noise, &self.fit_cfg, init)
     }
 
@@ -243,11 +263,26 @@ impl Extractor {
         self.ensure_quality_gate(self.pts.len());
         // 2. segmentation
         let lambda = self.cfg.breakpoint_lambda_deg.to_radians();
-        breakpoints(&self.pts, scan.angle_increment, lambda, self.cfg.breakpoint_sigma, &self.noise, &mut self.runs);
+        breakpoints(
+            &self.pts,
+            scan.angle_increment,
+            lambda,
+            self.cfg.breakpoint_sigma,
+            &self.noise,
+            &mut self.runs,
+        );
         self.pieces.clear();
         for ri in 0..self.runs.len() {
             let run = self.runs[ri];
-            split(&self.pts, run, &self.noise, self.cfg.split_sigma, self.cfg.min_piece_points, &mut self.stack, &mut self.pieces);
+            split(
+                &self.pts,
+                run,
+                &self.noise,
+                self.cfg.split_sigma,
+                self.cfg.min_piece_points,
+                &mut self.stack,
+                &mut self.pieces,
+            );
         }
         // 3. fit every piece (eqns 28–33); keep those that are lines
         self.cands.clear();
@@ -259,7 +294,13 @@ impl Extractor {
                     pieces[0] = piece;
                     let beam_lo = self.pts.beam[piece.0 as usize];
                     let beam_hi = self.pts.beam[piece.1 as usize - 1];
-                    self.cands.push(Candidate { fit: f, pieces, n_pieces: 1, beam_lo, beam_hi });
+                    self.cands.push(Candidate {
+                        fit: f,
+                        pieces,
+                        n_pieces: 1,
+                        beam_lo,
+                        beam_hi,
+                    });
                 }
                 _ => oc.rejected_fit += 1,
             }
@@ -270,7 +311,8 @@ impl Extractor {
         for ci in 0..self.cands.len() {
             let c = self.cands[ci];
             let ends = self.endpoints(&c);
-            let len = ((ends[1][0] - ends[0][0]).powi(2) + (ends[1][1] - ends[0][1]).powi(2)).sqrt();
+            let len =
+                ((ends[1][0] - ends[0][0]).powi(2) + (ends[1][1] - ends[0][1]).powi(2)).sqrt();
             if c.fit.n < self.cfg.min_points || len < self.cfg.min_length_m {
                 oc.rejected_small += 1;
                 continue;
@@ -303,7 +345,10 @@ impl Extractor {
             for i in 0..self.cands.len() {
                 for j in i + 1..self.cands.len() {
                     let d2 = mahalanobis2(&self.cands[i].fit, &self.cands[j].fit);
-                    if d2 >= self.merge_gate || best.is_some_and(|b| b.2 <= d2) || self.rejected_pairs.contains(&(i, j)) {
+                    if d2 >= self.merge_gate
+                        || best.is_some_and(|b| b.2 <= d2)
+                        || self.rejected_pairs.contains(&(i, j))
+                    {
                         continue;
                     }
                     let (a, b) = (&self.cands[i], &self.cands[j]);
@@ -322,10 +367,20 @@ impl Extractor {
             pieces[..a.n_pieces].copy_from_slice(a.ranges());
             pieces[a.n_pieces..n].copy_from_slice(b.ranges());
             pieces[..n].sort_unstable();
-            let init = if a.fit.n >= b.fit.n { (a.fit.phi, a.fit.rho) } else { (b.fit.phi, b.fit.rho) };
+            let init = if a.fit.n >= b.fit.n {
+                (a.fit.phi, a.fit.rho)
+            } else {
+                (b.fit.phi, b.fit.rho)
+            };
             match self.fit(&pieces[..n], Some(init)) {
                 Ok(f) if self.is_line(&f) => {
-                    self.cands[i] = Candidate { fit: f, pieces, n_pieces: n, beam_lo: a.beam_lo.min(b.beam_lo), beam_hi: a.beam_hi.max(b.beam_hi) };
+                    self.cands[i] = Candidate {
+                        fit: f,
+                        pieces,
+                        n_pieces: n,
+                        beam_lo: a.beam_lo.min(b.beam_lo),
+                        beam_hi: a.beam_hi.max(b.beam_hi),
+                    };
                     self.cands.remove(j);
                     // indices shifted: forget earlier rejections
                     self.rejected_pairs.clear();
@@ -360,7 +415,16 @@ impl Extractor {
             let p = [self.pts.x[i], self.pts.y[i]];
             let q = [self.pts.x[j], self.pts.y[j]];
             let gap = along_gap([p, p], [q, q], phi);
-            let view = gap_view(scan, self.trig.cos(), self.trig.sin(), self.pts.beam[i], self.pts.beam[j], phi, rho, margin);
+            let view = gap_view(
+                scan,
+                self.trig.cos(),
+                self.trig.sin(),
+                self.pts.beam[i],
+                self.pts.beam[j],
+                phi,
+                rho,
+                margin,
+            );
             if !gap_allows_merge(gap, &view, self.cfg.merge_max_gap_m) {
                 return false;
             }

@@ -24,7 +24,9 @@ impl BeamNoise {
     pub fn distance_variance(&self, cphi: f64, sphi: f64, c: f64, s: f64, r: f64) -> f64 {
         let along = cphi * c + sphi * s; // N·u
         let across = -cphi * s + sphi * c; // N·u⊥
-        self.sigma_range * self.sigma_range * along * along + self.sigma_angle * self.sigma_angle * r * r * across * across + 1e-12
+        self.sigma_range * self.sigma_range * along * along
+            + self.sigma_angle * self.sigma_angle * r * r * across * across
+            + 1e-12
     }
 }
 
@@ -104,9 +106,16 @@ fn weighted_sums(pts: &Points, ranges: &[(u32, u32)], wt: &Weighting, noise: &Be
     let mut tail = Sums::default();
     for &(a, b) in ranges {
         let (a, b) = (a as usize, b as usize);
-        let (x, y, c, s, r) = (&pts.x[a..b], &pts.y[a..b], &pts.cos[a..b], &pts.sin[a..b], &pts.r[a..b]);
+        let (x, y, c, s, r) = (
+            &pts.x[a..b],
+            &pts.y[a..b],
+            &pts.cos[a..b],
+            &pts.sin[a..b],
+            &pts.r[a..b],
+        );
         let chunks = x.len() / L;
         for k in 0..chunks {
+            #[allow(clippy::needless_range_loop)] // the lane index keeps the accumulators apart
             for l in 0..L {
                 let i = k * L + l;
                 let w = wt.weight(noise, c[i], s[i], r[i]);
@@ -151,10 +160,20 @@ struct Solve {
 /// (`r22² ≥ 10⁻⁶ s22`, true for every wall not seen nearly end-on); otherwise the second column is
 /// orthogonalized against the first point by point (two-pass Gram–Schmidt), so the factor is the
 /// one an explicit QR would give.
-fn solve(pts: &Points, ranges: &[(u32, u32)], s: &Sums, wt: &Weighting, noise: &BeamNoise) -> Option<Solve> {
+fn solve(
+    pts: &Points,
+    ranges: &[(u32, u32)],
+    s: &Sums,
+    wt: &Weighting,
+    noise: &BeamNoise,
+) -> Option<Solve> {
     // column pivoting: the larger column goes first
     let swap = s.syy > s.sxx;
-    let (s11, s12, s22, s1b, s2b) = if swap { (s.syy, s.sxy, s.sxx, s.sy, s.sx) } else { (s.sxx, s.sxy, s.syy, s.sx, s.sy) };
+    let (s11, s12, s22, s1b, s2b) = if swap {
+        (s.syy, s.sxy, s.sxx, s.sy, s.sx)
+    } else {
+        (s.sxx, s.sxy, s.syy, s.sx, s.sy)
+    };
     if !(s11 > 0.0 && s11.is_finite()) {
         return None;
     }
@@ -164,7 +183,11 @@ fn solve(pts: &Points, ranges: &[(u32, u32)], s: &Sums, wt: &Weighting, noise: &
     let mut r22sq = s22 - r12 * r12;
     let mut z2r = s2b - r12 * z1; // r22 · z2
     if r22sq < 1e-6 * s22 {
-        let (c1, c2): (&[f64], &[f64]) = if swap { (&pts.y, &pts.x) } else { (&pts.x, &pts.y) };
+        let (c1, c2): (&[f64], &[f64]) = if swap {
+            (&pts.y, &pts.x)
+        } else {
+            (&pts.x, &pts.y)
+        };
         let kx = s12 / s11;
         let cb = s1b / s11;
         let (mut q, mut z) = (0.0, 0.0);
@@ -189,9 +212,15 @@ fn solve(pts: &Points, ranges: &[(u32, u32)], s: &Sums, wt: &Weighting, noise: &
     let ri = Matrix2::new(1.0 / r11, -r12 / (r11 * r22), 0.0, 1.0 / r22);
     let p = ri * ri.transpose();
     Some(if swap {
-        Solve { eta: Vector2::new(e2, e1), p_eta: Matrix2::new(p[(1, 1)], p[(0, 1)], p[(1, 0)], p[(0, 0)]) }
+        Solve {
+            eta: Vector2::new(e2, e1),
+            p_eta: Matrix2::new(p[(1, 1)], p[(0, 1)], p[(1, 0)], p[(0, 0)]),
+        }
     } else {
-        Solve { eta: Vector2::new(e1, e2), p_eta: p }
+        Solve {
+            eta: Vector2::new(e1, e2),
+            p_eta: p,
+        }
     })
 }
 
@@ -202,7 +231,13 @@ fn h(eta: &Vector2<f64>) -> (f64, f64) {
 
 /// Fit a line to the points in `ranges` (eqns 28–33), starting from OLS (the paper's
 /// initialization) or, when refitting merged pieces, from a known nearby line `init`.
-pub fn fit_line(pts: &Points, ranges: &[(u32, u32)], noise: &BeamNoise, cfg: &FitConfig, init: Option<(f64, f64)>) -> Result<LineFit, FitError> {
+pub fn fit_line(
+    pts: &Points,
+    ranges: &[(u32, u32)],
+    noise: &BeamNoise,
+    cfg: &FitConfig,
+    init: Option<(f64, f64)>,
+) -> Result<LineFit, FitError> {
     let n: usize = ranges.iter().map(|&(s, e)| (e - s) as usize).sum();
     if n < 3 {
         return Err(FitError::TooFewPoints);
@@ -213,7 +248,9 @@ pub fn fit_line(pts: &Points, ranges: &[(u32, u32)], noise: &BeamNoise, cfg: &Fi
     let plain = weighted_sums(pts, ranges, &unit, noise);
     let (mut phi, mut rho) = match init {
         Some(c) => c,
-        None => h(&solve(pts, ranges, &plain, &unit, noise).ok_or(FitError::NearOrigin)?.eta),
+        None => h(&solve(pts, ranges, &plain, &unit, noise)
+            .ok_or(FitError::NearOrigin)?
+            .eta),
     };
     let mut iterations = 0;
     let mut converged = false;
@@ -240,7 +277,9 @@ pub fn fit_line(pts: &Points, ranges: &[(u32, u32)], noise: &BeamNoise, cfg: &Fi
             return Err(FitError::NearOrigin);
         }
     }
-    let Some((sol, s, rho_prev)) = last.filter(|_| converged) else { return Err(FitError::NotConverged) };
+    let Some((sol, s, rho_prev)) = last.filter(|_| converged) else {
+        return Err(FitError::NotConverged);
+    };
     if !(rho.is_finite() && rho >= cfg.min_rho) {
         return Err(FitError::NearOrigin);
     }
@@ -254,12 +293,24 @@ pub fn fit_line(pts: &Points, ranges: &[(u32, u32)], noise: &BeamNoise, cfg: &Fi
     // residuals at the solution, from the sums: Σ w (ηᵀp − 1)² with the last weights, rescaled
     // from ρ^{k−1} to ρ^k, is Σ r_l² / P_rl (eqns 24, 27)
     let e = &sol.eta;
-    let wss = e.x * e.x * s.sxx + 2.0 * e.x * e.y * s.sxy + e.y * e.y * s.syy - 2.0 * (e.x * s.sx + e.y * s.sy) + s.sw;
+    let wss = e.x * e.x * s.sxx + 2.0 * e.x * e.y * s.sxy + e.y * e.y * s.syy
+        - 2.0 * (e.x * s.sx + e.y * s.sy)
+        + s.sw;
     let chi2 = (wss * (rho / rho_prev).powi(2)).max(0.0);
     let (sp, cp) = phi.sin_cos();
-    let ss = cp * cp * plain.sxx + 2.0 * cp * sp * plain.sxy + sp * sp * plain.syy - 2.0 * rho * (cp * plain.sx + sp * plain.sy) + n as f64 * rho * rho;
+    let ss = cp * cp * plain.sxx + 2.0 * cp * sp * plain.sxy + sp * sp * plain.syy
+        - 2.0 * rho * (cp * plain.sx + sp * plain.sy)
+        + n as f64 * rho * rho;
     if !(chi2.is_finite() && cov.iter().all(|v| v.is_finite())) {
         return Err(FitError::NearOrigin);
     }
-    Ok(LineFit { phi, rho, cov, n, chi2, rms_m: (ss.max(0.0) / n as f64).sqrt(), iterations })
+    Ok(LineFit {
+        phi,
+        rho,
+        cov,
+        n,
+        chi2,
+        rms_m: (ss.max(0.0) / n as f64).sqrt(),
+        iterations,
+    })
 }

@@ -50,7 +50,17 @@ pub struct GapView {
 }
 
 /// Classify the beams strictly between `lo` and `hi` against the line.
-pub fn gap_view(scan: &Scan, cos: &[f64], sin: &[f64], lo: u32, hi: u32, phi: f64, rho: f64, margin: f64) -> GapView {
+#[allow(clippy::too_many_arguments)] // a hot inner call: plain arguments, no packing
+pub fn gap_view(
+    scan: &Scan,
+    cos: &[f64],
+    sin: &[f64],
+    lo: u32,
+    hi: u32,
+    phi: f64,
+    rho: f64,
+    margin: f64,
+) -> GapView {
     let mut g = GapView::default();
     let (sp, cp) = phi.sin_cos();
     for k in lo as usize + 1..hi as usize {
@@ -62,7 +72,11 @@ pub fn gap_view(scan: &Scan, cos: &[f64], sin: &[f64], lo: u32, hi: u32, phi: f6
         }
         let r_line = rho / c;
         let r = scan.ranges[k];
-        if !(r.is_finite() && r > 0.0 && (r as f64) >= scan.range_min && (r as f64) < scan.range_max) {
+        if !(r.is_finite()
+            && r > 0.0
+            && (r as f64) >= scan.range_min
+            && (r as f64) < scan.range_max)
+        {
             g.no_return += 1;
             continue;
         }
@@ -82,8 +96,14 @@ pub fn gap_view(scan: &Scan, cos: &[f64], sin: &[f64], lo: u32, hi: u32, phi: f6
 pub fn along_gap(a_ends: [[f64; 2]; 2], b_ends: [[f64; 2]; 2], phi: f64) -> f64 {
     let (sp, cp) = phi.sin_cos();
     let t = |p: [f64; 2]| -sp * p[0] + cp * p[1];
-    let (a0, a1) = (t(a_ends[0]).min(t(a_ends[1])), t(a_ends[0]).max(t(a_ends[1])));
-    let (b0, b1) = (t(b_ends[0]).min(t(b_ends[1])), t(b_ends[0]).max(t(b_ends[1])));
+    let (a0, a1) = (
+        t(a_ends[0]).min(t(a_ends[1])),
+        t(a_ends[0]).max(t(a_ends[1])),
+    );
+    let (b0, b1) = (
+        t(b_ends[0]).min(t(b_ends[1])),
+        t(b_ends[0]).max(t(b_ends[1])),
+    );
     (a0.max(b0) - a1.min(b1)).max(0.0)
 }
 

@@ -34,7 +34,11 @@ impl Scan {
         if self.angle_increment <= 0.0 || self.angle_increment > 0.2 {
             return Some("angle_increment must be in (0, 0.2] rad");
         }
-        if !(self.range_min.is_finite() && self.range_max.is_finite() && self.range_min >= 0.0 && self.range_max > self.range_min) {
+        if !(self.range_min.is_finite()
+            && self.range_max.is_finite()
+            && self.range_min >= 0.0
+            && self.range_max > self.range_min)
+        {
             return Some("range limits must be finite with 0 <= range_min < range_max");
         }
         if (self.ranges.len() as f64 - 1.0) * self.angle_increment > std::f64::consts::TAU + 1e-6 {
@@ -134,7 +138,11 @@ pub struct TrigTable {
 
 impl TrigTable {
     pub fn prepare(&mut self, scan: &Scan) {
-        let key = (scan.ranges.len(), scan.angle_min.to_bits(), scan.angle_increment.to_bits());
+        let key = (
+            scan.ranges.len(),
+            scan.angle_min.to_bits(),
+            scan.angle_increment.to_bits(),
+        );
         if key != self.key || self.cos.len() != scan.ranges.len() {
             self.cos.clear();
             self.sin.clear();
@@ -152,7 +160,13 @@ impl TrigTable {
 pub fn to_points(scan: &Scan, trig: &mut TrigTable, out: &mut Points) -> InvalidCounts {
     trig.prepare(scan);
     let n = scan.ranges.len();
-    for v in [&mut out.x, &mut out.y, &mut out.r, &mut out.cos, &mut out.sin] {
+    for v in [
+        &mut out.x,
+        &mut out.y,
+        &mut out.r,
+        &mut out.cos,
+        &mut out.sin,
+    ] {
         v.resize(n, 0.0);
     }
     out.beam.resize(n, 0);
@@ -170,7 +184,13 @@ pub fn to_points(scan: &Scan, trig: &mut TrigTable, out: &mut Points) -> Invalid
             m += 1;
         }
     }
-    for v in [&mut out.x, &mut out.y, &mut out.r, &mut out.cos, &mut out.sin] {
+    for v in [
+        &mut out.x,
+        &mut out.y,
+        &mut out.r,
+        &mut out.cos,
+        &mut out.sin,
+    ] {
         v.truncate(m);
     }
     out.beam.truncate(m);

@@ -9,7 +9,14 @@ use super::scan::Points;
 /// `‖p_i − p_{i−1}‖ > r_{i−1} sin Δφ / sin(λ − Δφ) + k σ_R`, a threshold that grows with range and
 /// with the angular step (missing beams widen Δφ). Runs of valid points go to `runs` as
 /// half-open index ranges into `pts`.
-pub fn breakpoints(pts: &Points, angle_increment: f64, lambda: f64, k_sigma: f64, noise: &BeamNoise, runs: &mut Vec<(u32, u32)>) {
+pub fn breakpoints(
+    pts: &Points,
+    angle_increment: f64,
+    lambda: f64,
+    k_sigma: f64,
+    noise: &BeamNoise,
+    runs: &mut Vec<(u32, u32)>,
+) {
     runs.clear();
     let n = pts.len();
     if n == 0 {
@@ -19,7 +26,11 @@ pub fn breakpoints(pts: &Points, angle_increment: f64, lambda: f64, k_sigma: f64
     let mut factor = [0.0f64; 8];
     for (g, f) in factor.iter_mut().enumerate() {
         let dphi = g as f64 * angle_increment;
-        *f = if dphi < lambda { dphi.sin() / (lambda - dphi).sin() } else { f64::INFINITY };
+        *f = if dphi < lambda {
+            dphi.sin() / (lambda - dphi).sin()
+        } else {
+            f64::INFINITY
+        };
     }
     let mut start = 0usize;
     for i in 1..n {
@@ -28,7 +39,11 @@ pub fn breakpoints(pts: &Points, angle_increment: f64, lambda: f64, k_sigma: f64
         let brk = if dphi >= lambda {
             true
         } else {
-            let f = if gap < factor.len() { factor[gap] } else { dphi.sin() / (lambda - dphi).sin() };
+            let f = if gap < factor.len() {
+                factor[gap]
+            } else {
+                dphi.sin() / (lambda - dphi).sin()
+            };
             let dmax = pts.r[i - 1] * f + k_sigma * noise.sigma_range;
             let (dx, dy) = (pts.x[i] - pts.x[i - 1], pts.y[i] - pts.y[i - 1]);
             dx * dx + dy * dy > dmax * dmax
@@ -94,7 +109,15 @@ fn farthest_from_chord(pts: &Points, s: usize, e: usize) -> usize {
 /// Iterative end-point fit inside one run: a range whose points all lie within `split_sigma`
 /// noise σ (eqn 25) of their best line is a segment; otherwise it is split at the point farthest
 /// from its chord. Ranges with fewer than `min_points` are dropped.
-pub fn split(pts: &Points, run: (u32, u32), noise: &BeamNoise, split_sigma: f64, min_points: usize, stack: &mut Vec<(u32, u32)>, out: &mut Vec<(u32, u32)>) {
+pub fn split(
+    pts: &Points,
+    run: (u32, u32),
+    noise: &BeamNoise,
+    split_sigma: f64,
+    min_points: usize,
+    stack: &mut Vec<(u32, u32)>,
+    out: &mut Vec<(u32, u32)>,
+) {
     stack.clear();
     stack.push(run);
     while let Some((s, e)) = stack.pop() {

@@ -57,7 +57,15 @@ impl Scanner {
     /// `beams` over `fov_deg`, centred on x.
     pub fn new(beams: usize, fov_deg: f64, range_max: f64, sigma_range: f64) -> Self {
         let fov = fov_deg.to_radians();
-        Self { beams, angle_min: -fov / 2.0, angle_increment: fov / (beams - 1) as f64, range_min: 0.1, range_max, sigma_range, sigma_angle: 1e-4 }
+        Self {
+            beams,
+            angle_min: -fov / 2.0,
+            angle_increment: fov / (beams - 1) as f64,
+            range_min: 0.1,
+            range_max,
+            sigma_range,
+            sigma_angle: 1e-4,
+        }
     }
 }
 
@@ -133,20 +141,53 @@ pub fn render<R: Rng>(scene: &Scene2d, sc: &Scanner, rng: &mut R) -> (Scan, Vec<
 pub fn urban_scene() -> Scene2d {
     Scene2d {
         walls: vec![
-            Wall { a: [-20.0, -8.0], b: [25.0, -8.0] },
-            Wall { a: [-15.0, 9.0], b: [4.0, 9.0] },
-            Wall { a: [7.0, 10.5], b: [30.0, 10.5] },
-            Wall { a: [4.0, 9.0], b: [4.0, 14.0] },
-            Wall { a: [26.0, -8.0], b: [26.0, 6.0] },
+            Wall {
+                a: [-20.0, -8.0],
+                b: [25.0, -8.0],
+            },
+            Wall {
+                a: [-15.0, 9.0],
+                b: [4.0, 9.0],
+            },
+            Wall {
+                a: [7.0, 10.5],
+                b: [30.0, 10.5],
+            },
+            Wall {
+                a: [4.0, 9.0],
+                b: [4.0, 14.0],
+            },
+            Wall {
+                a: [26.0, -8.0],
+                b: [26.0, 6.0],
+            },
             // parked car: 4.5 m side and 1.8 m end
-            Wall { a: [2.0, -5.5], b: [6.5, -5.5] },
-            Wall { a: [6.5, -5.5], b: [6.5, -7.3] },
+            Wall {
+                a: [2.0, -5.5],
+                b: [6.5, -5.5],
+            },
+            Wall {
+                a: [6.5, -5.5],
+                b: [6.5, -7.3],
+            },
         ],
         circles: vec![
-            Circle { c: [-3.0, -6.5], r: 0.3 },
-            Circle { c: [10.0, -6.8], r: 0.25 },
-            Circle { c: [-6.0, 7.5], r: 0.35 },
-            Circle { c: [12.0, 8.8], r: 0.2 },
+            Circle {
+                c: [-3.0, -6.5],
+                r: 0.3,
+            },
+            Circle {
+                c: [10.0, -6.8],
+                r: 0.25,
+            },
+            Circle {
+                c: [-6.0, 7.5],
+                r: 0.35,
+            },
+            Circle {
+                c: [12.0, 8.8],
+                r: 0.2,
+            },
         ],
     }
 }

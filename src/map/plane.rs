@@ -16,7 +16,10 @@ impl Rect {
     /// Rectangle coordinates `(s, t)` of the point's projection.
     pub fn coords(&self, p: &Vec3) -> (f64, f64) {
         let d = p - self.origin;
-        (d.dot(&self.u) / self.u.norm_squared(), d.dot(&self.v) / self.v.norm_squared())
+        (
+            d.dot(&self.u) / self.u.norm_squared(),
+            d.dot(&self.v) / self.v.norm_squared(),
+        )
     }
 
     pub fn center(&self) -> Vec3 {
@@ -78,7 +81,13 @@ impl Plane {
     /// A vertical wall over the ground segment `a → b` (north, east; m), between the down
     /// coordinates `down_top < down_bottom` (NED: up is negative). The normal is horizontal and
     /// chosen so that `d ≥ 0`.
-    pub fn vertical_wall(id: u32, a: [f64; 2], b: [f64; 2], down_top: f64, down_bottom: f64) -> Plane {
+    pub fn vertical_wall(
+        id: u32,
+        a: [f64; 2],
+        b: [f64; 2],
+        down_top: f64,
+        down_bottom: f64,
+    ) -> Plane {
         let u = Vec3::new(b[0] - a[0], b[1] - a[1], 0.0);
         let mut n = Vec3::new(-u.y, u.x, 0.0).normalize();
         let origin = Vec3::new(a[0], a[1], down_bottom);
@@ -87,13 +96,32 @@ impl Plane {
             n = -n;
             d = -d;
         }
-        Plane { id, normal: n, d, extent: Rect { origin, u, v: Vec3::new(0.0, 0.0, down_top - down_bottom) }, sigma_d: 0.0, sigma_normal: 0.0, vertical: true }
+        Plane {
+            id,
+            normal: n,
+            d,
+            extent: Rect {
+                origin,
+                u,
+                v: Vec3::new(0.0, 0.0, down_top - down_bottom),
+            },
+            sigma_d: 0.0,
+            sigma_normal: 0.0,
+            vertical: true,
+        }
     }
 
     /// Check everything a map update must satisfy.
     pub fn validate(&self) -> Result<(), PlaneError> {
         let e = &self.extent;
-        let finite = self.normal.iter().chain(e.origin.iter()).chain(e.u.iter()).chain(e.v.iter()).all(|v| v.is_finite()) && self.d.is_finite();
+        let finite = self
+            .normal
+            .iter()
+            .chain(e.origin.iter())
+            .chain(e.u.iter())
+            .chain(e.v.iter())
+            .all(|v| v.is_finite())
+            && self.d.is_finite();
         if !finite {
             return Err(PlaneError::NonFinite(self.id));
         }
@@ -104,34 +132,60 @@ impl Plane {
         if self.d < 0.0 {
             return Err(PlaneError::NegativeOffset(self.id));
         }
-        if !(self.sigma_d.is_finite() && self.sigma_d >= 0.0 && self.sigma_normal.is_finite() && self.sigma_normal >= 0.0) {
+        if !(self.sigma_d.is_finite()
+            && self.sigma_d >= 0.0
+            && self.sigma_normal.is_finite()
+            && self.sigma_normal >= 0.0)
+        {
             return Err(PlaneError::BadSigma(self.id));
         }
         if self.vertical && self.normal.z.abs() > 1e-6 {
-            return Err(PlaneError::BadExtent(self.id, "a vertical plane needs a horizontal normal"));
+            return Err(PlaneError::BadExtent(
+                self.id,
+                "a vertical plane needs a horizontal normal",
+            ));
         }
         let (lu, lv) = (e.u.norm(), e.v.norm());
         if !(lu > 0.01 && lv > 0.01) {
-            return Err(PlaneError::BadExtent(self.id, "edges must be longer than 1 cm"));
+            return Err(PlaneError::BadExtent(
+                self.id,
+                "edges must be longer than 1 cm",
+            ));
         }
         if lu > MAX_EDGE_M || lv > MAX_EDGE_M {
-            return Err(PlaneError::BadExtent(self.id, "edges must be shorter than 5 km"));
+            return Err(PlaneError::BadExtent(
+                self.id,
+                "edges must be shorter than 5 km",
+            ));
         }
         if (e.u.dot(&self.normal) / lu).abs() > 0.02 || (e.v.dot(&self.normal) / lv).abs() > 0.02 {
-            return Err(PlaneError::BadExtent(self.id, "edges must lie in the plane"));
+            return Err(PlaneError::BadExtent(
+                self.id,
+                "edges must lie in the plane",
+            ));
         }
         if (e.u.dot(&e.v) / (lu * lv)).abs() > 0.02 {
-            return Err(PlaneError::BadExtent(self.id, "edges must be perpendicular"));
+            return Err(PlaneError::BadExtent(
+                self.id,
+                "edges must be perpendicular",
+            ));
         }
         if (self.normal.dot(&e.origin) - self.d).abs() > 1.0 {
-            return Err(PlaneError::BadExtent(self.id, "origin is more than 1 m off the plane"));
+            return Err(PlaneError::BadExtent(
+                self.id,
+                "origin is more than 1 m off the plane",
+            ));
         }
         Ok(())
     }
 
     /// Prior variances of the error parameters `(δd, e1, e2)`.
     pub fn error_variances(&self) -> [f64; 3] {
-        let tilt = if self.vertical { 0.0 } else { self.sigma_normal.powi(2) };
+        let tilt = if self.vertical {
+            0.0
+        } else {
+            self.sigma_normal.powi(2)
+        };
         [self.sigma_d.powi(2), self.sigma_normal.powi(2), tilt]
     }
 
@@ -139,7 +193,11 @@ impl Plane {
     /// (for a vertical plane, `t1` is horizontal: e1 is the azimuth error, e2 the tilt).
     pub fn tangents(&self) -> (Vec3, Vec3) {
         let n = self.normal;
-        let helper = if n.z.abs() < 0.9 { Vec3::z() } else { Vec3::x() };
+        let helper = if n.z.abs() < 0.9 {
+            Vec3::z()
+        } else {
+            Vec3::x()
+        };
         let t1 = helper.cross(&n).normalize();
         let t2 = n.cross(&t1);
         (t1, t2)
@@ -148,7 +206,11 @@ impl Plane {
     /// The frame of the map-error parameters `(δd, e1, e2)`: tangents and pivot.
     pub fn error_frame(&self) -> ErrorFrame {
         let (t1, t2) = self.tangents();
-        ErrorFrame { t1, t2, pivot: self.pivot() }
+        ErrorFrame {
+            t1,
+            t2,
+            pivot: self.pivot(),
+        }
     }
 
     /// The point of the plane the normal's error pivots about: the extent's centre, projected.
@@ -166,7 +228,11 @@ impl Plane {
         let (t1, t2) = self.tangents();
         let c = self.pivot();
         let n = (self.normal + t1 * e1 + t2 * e2).normalize();
-        Plane { normal: n, d: n.dot(&c) + dd, ..*self }
+        Plane {
+            normal: n,
+            d: n.dot(&c) + dd,
+            ..*self
+        }
     }
 }
 
@@ -181,7 +247,11 @@ mod tests {
         assert!((w.normal - Vec3::new(1.0, 0.0, 0.0)).norm() < 1e-12);
         assert!((w.d - 10.0).abs() < 1e-12);
         let (t1, t2) = w.tangents();
-        assert!(t1.dot(&w.normal).abs() < 1e-12 && t2.dot(&w.normal).abs() < 1e-12 && t1.cross(&t2).dot(&w.normal) > 0.99);
+        assert!(
+            t1.dot(&w.normal).abs() < 1e-12
+                && t2.dot(&w.normal).abs() < 1e-12
+                && t1.cross(&t2).dot(&w.normal) > 0.99
+        );
         let (s, t) = w.extent.coords(&Vec3::new(10.0, 5.0, -5.5));
         assert!((s - 0.25).abs() < 1e-12 && (t - 0.5).abs() < 1e-12);
     }
@@ -189,13 +259,32 @@ mod tests {
     #[test]
     fn invalid_planes_are_rejected() {
         let w = Plane::vertical_wall(1, [10.0, 0.0], [10.0, 20.0], -12.0, 1.0);
-        assert!(matches!(Plane { normal: Vec3::new(1.0, 0.1, 0.0), ..w }.validate(), Err(PlaneError::NotUnit(..))));
-        assert!(matches!(Plane { d: -1.0, ..w }.validate(), Err(PlaneError::NegativeOffset(_))));
-        assert!(matches!(Plane { d: f64::NAN, ..w }.validate(), Err(PlaneError::NonFinite(_))));
-        assert!(matches!(Plane { sigma_d: -0.1, ..w }.validate(), Err(PlaneError::BadSigma(_))));
+        assert!(matches!(
+            Plane {
+                normal: Vec3::new(1.0, 0.1, 0.0),
+                ..w
+            }
+            .validate(),
+            Err(PlaneError::NotUnit(..))
+        ));
+        assert!(matches!(
+            Plane { d: -1.0, ..w }.validate(),
+            Err(PlaneError::NegativeOffset(_))
+        ));
+        assert!(matches!(
+            Plane { d: f64::NAN, ..w }.validate(),
+            Err(PlaneError::NonFinite(_))
+        ));
+        assert!(matches!(
+            Plane { sigma_d: -0.1, ..w }.validate(),
+            Err(PlaneError::BadSigma(_))
+        ));
         let mut bad = w;
         bad.extent.u = Vec3::new(1e5, 0.0, 0.0);
         assert!(bad.validate().is_err());
-        assert!(Plane { d: 30.0, ..w }.validate().is_err(), "extent far off the plane");
+        assert!(
+            Plane { d: 30.0, ..w }.validate().is_err(),
+            "extent far off the plane"
+        );
     }
 }

@@ -62,7 +62,10 @@ pub struct LidarSpec {
 impl LidarSpec {
     pub fn extrinsics(&self) -> Extrinsics {
         let [y, p, r] = self.ypr_deg;
-        Extrinsics { q_i_l: from_yaw_pitch_roll(y.to_radians(), p.to_radians(), r.to_radians()), p_i_l: Vec3::from(self.position_m) }
+        Extrinsics {
+            q_i_l: from_yaw_pitch_roll(y.to_radians(), p.to_radians(), r.to_radians()),
+            p_i_l: Vec3::from(self.position_m),
+        }
     }
 
     pub fn angle_min(&self) -> f64 {
@@ -75,7 +78,11 @@ impl LidarSpec {
 
     /// The extractor configured with this scanner's noise.
     pub fn extractor_config(&self, base: &ExtractorConfig) -> ExtractorConfig {
-        ExtractorConfig { sigma_range_m: self.sigma_range_m, sigma_angle_rad: self.sigma_angle_rad, ..base.clone() }
+        ExtractorConfig {
+            sigma_range_m: self.sigma_range_m,
+            sigma_angle_rad: self.sigma_angle_rad,
+            ..base.clone()
+        }
     }
 }
 
@@ -160,8 +167,14 @@ fn default_gravity() -> f64 {
 
 /// The scenarios shipped with the product, by name.
 pub const BUILTIN: [(&str, &str); 2] = [
-    ("paper-parking-lot", include_str!("../../deploy/scenarios/paper-parking-lot.toml")),
-    ("urban-canyon", include_str!("../../deploy/scenarios/urban-canyon.toml")),
+    (
+        "paper-parking-lot",
+        include_str!("../../deploy/scenarios/paper-parking-lot.toml"),
+    ),
+    (
+        "urban-canyon",
+        include_str!("../../deploy/scenarios/urban-canyon.toml"),
+    ),
 ];
 
 impl Scenario {
@@ -169,9 +182,15 @@ impl Scenario {
     pub fn load(name_or_path: &str) -> Result<Scenario, String> {
         let text = match BUILTIN.iter().find(|(n, _)| *n == name_or_path) {
             Some((_, t)) => t.to_string(),
-            None => std::fs::read_to_string(name_or_path).map_err(|e| format!("scenario '{name_or_path}': not built in ({}) and not readable: {e}", BUILTIN.map(|b| b.0).join(", ")))?,
+            None => std::fs::read_to_string(name_or_path).map_err(|e| {
+                format!(
+                    "scenario '{name_or_path}': not built in ({}) and not readable: {e}",
+                    BUILTIN.map(|b| b.0).join(", ")
+                )
+            })?,
         };
-        let sc: Scenario = toml::from_str(&text).map_err(|e| format!("scenario '{name_or_path}': {e}"))?;
+        let sc: Scenario =
+            toml::from_str(&text).map_err(|e| format!("scenario '{name_or_path}': {e}"))?;
         sc.validate()?;
         Ok(sc)
     }
@@ -185,11 +204,23 @@ impl Scenario {
             return Err("gnss rate and sigmas must be > 0".into());
         }
         for l in &self.lidar {
-            if l.beams < 2 || !(l.fov_deg > 0.0 && l.fov_deg <= 360.0) || !(l.range_max_m > l.range_min_m) || !(l.scan_rate_hz > 0.0) || !(l.aiding_rate_hz >= 0.0) {
+            #[allow(clippy::nonminimal_bool)] // written as the conditions that must hold
+            if l.beams < 2
+                || !(l.fov_deg > 0.0 && l.fov_deg <= 360.0)
+                || !(l.range_max_m > l.range_min_m)
+                || !(l.scan_rate_hz > 0.0)
+                || !(l.aiding_rate_hz >= 0.0)
+            {
                 return Err(format!("lidar '{}': beams >= 2, 0 < fov_deg <= 360, range_min < range_max, scan_rate_hz > 0", l.name));
             }
-            if !(l.sigma_range_m > 0.0 && l.sigma_angle_rad >= 0.0 && (0.0..1.0).contains(&l.dropout_prob)) {
-                return Err(format!("lidar '{}': sigma_range_m > 0, sigma_angle_rad >= 0, 0 <= dropout_prob < 1", l.name));
+            if !(l.sigma_range_m > 0.0
+                && l.sigma_angle_rad >= 0.0
+                && (0.0..1.0).contains(&l.dropout_prob))
+            {
+                return Err(format!(
+                    "lidar '{}': sigma_range_m > 0, sigma_angle_rad >= 0, 0 <= dropout_prob < 1",
+                    l.name
+                ));
             }
         }
         self.extractor.validate()
@@ -203,11 +234,24 @@ impl Scenario {
     pub fn world(&self, tr: &Trajectory) -> World {
         let mut w = World::default();
         for (i, ws) in self.map.walls.iter().enumerate() {
-            w.walls.push(Plane::vertical_wall(i as u32 + 1, ws.a_ne_m, ws.b_ne_m, ws.down_top_m, ws.down_bottom_m));
+            w.walls.push(Plane::vertical_wall(
+                i as u32 + 1,
+                ws.a_ne_m,
+                ws.b_ne_m,
+                ws.down_top_m,
+                ws.down_bottom_m,
+            ));
         }
         w.trees.extend(self.map.trees.iter().copied());
         for c in &self.map.cars {
-            w.add_car(c.center_ne_m, c.heading_deg.to_radians(), 4.5, 1.8, 1.5, c.down_ground_m);
+            w.add_car(
+                c.center_ne_m,
+                c.heading_deg.to_radians(),
+                4.5,
+                1.8,
+                1.5,
+                c.down_ground_m,
+            );
         }
         if let Some(city) = &self.city {
             let mut rng = ChaCha8Rng::seed_from_u64(self.seed ^ 0xC17E);
@@ -226,15 +270,24 @@ impl Scenario {
             .walls
             .iter()
             .map(|w| {
-                let (a, b, c): (f64, f64, f64) = (StandardNormal.sample(&mut rng), StandardNormal.sample(&mut rng), StandardNormal.sample(&mut rng));
+                let (a, b, c): (f64, f64, f64) = (
+                    StandardNormal.sample(&mut rng),
+                    StandardNormal.sample(&mut rng),
+                    StandardNormal.sample(&mut rng),
+                );
                 let tilt = if w.vertical { 0.0 } else { c * sn };
-                Plane { sigma_d: sd, sigma_normal: sn, ..w.perturbed(a * sd, b * sn, tilt) }
+                Plane {
+                    sigma_d: sd,
+                    sigma_normal: sn,
+                    ..w.perturbed(a * sd, b * sn, tilt)
+                }
             })
             .collect()
     }
 
     pub fn duration(&self, tr: &Trajectory) -> f64 {
-        self.duration_s.map_or(tr.duration_s, |d| d.min(tr.duration_s))
+        self.duration_s
+            .map_or(tr.duration_s, |d| d.min(tr.duration_s))
     }
 
     pub fn in_gnss_outage(&self, t: f64) -> bool {

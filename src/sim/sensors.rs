@@ -15,11 +15,17 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 
 fn gauss3<R: Rng>(rng: &mut R) -> Vec3 {
-    Vec3::new(StandardNormal.sample(rng), StandardNormal.sample(rng), StandardNormal.sample(rng))
+    Vec3::new(
+        StandardNormal.sample(rng),
+        StandardNormal.sample(rng),
+        StandardNormal.sample(rng),
+    )
 }
 
 fn stream(seed: u64, kind: u64, k: u64) -> ChaCha8Rng {
-    let mut r = ChaCha8Rng::seed_from_u64(seed ^ kind.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ k.wrapping_mul(0xD1B5_4A32_D192_ED03));
+    let mut r = ChaCha8Rng::seed_from_u64(
+        seed ^ kind.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ k.wrapping_mul(0xD1B5_4A32_D192_ED03),
+    );
     r.set_stream(kind);
     r
 }
@@ -34,7 +40,15 @@ pub enum ScanPolicy {
 }
 
 /// One scan of `lidar` at the truth `kin`, ray cast against `world`.
-pub fn scan_at(world: &World, near: &mut Nearby, lidar: &LidarSpec, kin: &Kinematics, ground_below_imu: f64, t_ns: TimeNs, rng: &mut ChaCha8Rng) -> Scan {
+pub fn scan_at(
+    world: &World,
+    near: &mut Nearby,
+    lidar: &LidarSpec,
+    kin: &Kinematics,
+    ground_below_imu: f64,
+    t_ns: TimeNs,
+    rng: &mut ChaCha8Rng,
+) -> Scan {
     let ext = lidar.extrinsics();
     let q_g_l = kin.q_g_i * ext.q_i_l;
     let o = kin.p_g_i + kin.q_g_i * ext.p_i_l;
@@ -58,16 +72,35 @@ pub fn scan_at(world: &World, near: &mut Nearby, lidar: &LidarSpec, kin: &Kinema
         };
         ranges.push(r as f32);
     }
-    Scan { t_ns, sensor: lidar.name.clone(), angle_min: amin, angle_increment: inc, range_min: lidar.range_min_m, range_max: lidar.range_max_m, ranges, intensities: None }
+    Scan {
+        t_ns,
+        sensor: lidar.name.clone(),
+        angle_min: amin,
+        angle_increment: inc,
+        range_min: lidar.range_min_m,
+        range_max: lidar.range_max_m,
+        ranges,
+        intensities: None,
+    }
 }
 
 /// The filter configuration a scenario implies (its noise models, lever arm, gravity).
 pub fn filter_config(sc: &Scenario) -> FilterConfig {
-    FilterConfig { imu_noise: sc.imu.noise, gravity: sc.gravity_mps2, gnss_lever_arm: Vec3::from(sc.gnss.lever_arm_m), ..FilterConfig::default() }
+    FilterConfig {
+        imu_noise: sc.imu.noise,
+        gravity: sc.gravity_mps2,
+        gnss_lever_arm: Vec3::from(sc.gnss.lever_arm_m),
+        ..FilterConfig::default()
+    }
 }
 
 /// Simulate a run of `sc` with noise seed `seed`: the log header and the time-ordered records.
-pub fn simulate(sc: &Scenario, seed: u64, policy: ScanPolicy, truth_rate_hz: f64) -> Result<(Header, Vec<Record>), String> {
+pub fn simulate(
+    sc: &Scenario,
+    seed: u64,
+    policy: ScanPolicy,
+    truth_rate_hz: f64,
+) -> Result<(Header, Vec<Record>), String> {
     let tr: Trajectory = sc.trajectory()?;
     let world = sc.world(&tr);
     let map = sc.noisy_map(&world, seed);
@@ -79,17 +112,35 @@ pub fn simulate(sc: &Scenario, seed: u64, policy: ScanPolicy, truth_rate_hz: f64
     let mut rng = stream(seed, 3, 0);
     let k0 = tr.at(0.0);
     let (ip, iv) = (sc.init.sigma_pos_m, sc.init.sigma_vel_mps);
-    let (irp, iy) = (sc.init.sigma_roll_pitch_deg.to_radians(), sc.init.sigma_yaw_deg.to_radians());
+    let (irp, iy) = (
+        sc.init.sigma_roll_pitch_deg.to_radians(),
+        sc.init.sigma_yaw_deg.to_radians(),
+    );
     let dth = gauss3(&mut rng).component_mul(&Vec3::new(irp, irp, iy));
     let b_a_true = gauss3(&mut rng) * sc.imu.accel_bias_sigma;
     let b_g_true = gauss3(&mut rng) * sc.imu.gyro_bias_sigma;
-    let init_state = NavState { t_ns: 0, p_g_i: k0.p_g_i + gauss3(&mut rng) * ip, v_g_i: k0.v_g_i + gauss3(&mut rng) * iv, q_g_i: exp_so3(&(-dth)) * k0.q_g_i, b_a: Vec3::zeros(), b_g: Vec3::zeros() };
+    let init_state = NavState {
+        t_ns: 0,
+        p_g_i: k0.p_g_i + gauss3(&mut rng) * ip,
+        v_g_i: k0.v_g_i + gauss3(&mut rng) * iv,
+        q_g_i: exp_so3(&(-dth)) * k0.q_g_i,
+        b_a: Vec3::zeros(),
+        b_g: Vec3::zeros(),
+    };
     let (sba, sbg) = (sc.imu.accel_bias_sigma, sc.imu.gyro_bias_sigma);
-    let init_sigma = [ip, ip, ip, iv, iv, iv, irp, irp, iy, sba, sba, sba, sbg, sbg, sbg];
+    let init_sigma = [
+        ip, ip, ip, iv, iv, iv, irp, irp, iy, sba, sba, sba, sbg, sbg, sbg,
+    ];
     let lidars = sc
         .lidar
         .iter()
-        .map(|l| LidarConfig { name: l.name.clone(), extrinsics: l.extrinsics(), range_max_m: l.range_max_m, aiding_rate_hz: l.aiding_rate_hz, extractor: l.extractor_config(&sc.extractor) })
+        .map(|l| LidarConfig {
+            name: l.name.clone(),
+            extrinsics: l.extrinsics(),
+            range_max_m: l.range_max_m,
+            aiding_rate_hz: l.aiding_rate_hz,
+            extractor: l.extractor_config(&sc.extractor),
+        })
         .collect();
     let header = Header {
         format: FORMAT.into(),
@@ -118,7 +169,16 @@ pub fn simulate(sc: &Scenario, seed: u64, policy: ScanPolicy, truth_rate_hz: f64
         let accel = kin.f_i + b_a + gauss3(&mut rng) * (n.accel_noise * sq);
         recs.push((t_ns, 20, Record::Imu(ImuSample { t_ns, gyro, accel })));
         if k % truth_every == 0 {
-            recs.push((t_ns, 21, Record::Truth(Truth { t_ns, p_g_i: kin.p_g_i, v_g_i: kin.v_g_i, q_g_i: kin.q_g_i })));
+            recs.push((
+                t_ns,
+                21,
+                Record::Truth(Truth {
+                    t_ns,
+                    p_g_i: kin.p_g_i,
+                    v_g_i: kin.v_g_i,
+                    q_g_i: kin.q_g_i,
+                }),
+            ));
         }
         b_a += gauss3(&mut rng) * (n.accel_bias_walk * walk);
         b_g += gauss3(&mut rng) * (n.gyro_bias_walk * walk);
@@ -133,21 +193,53 @@ pub fn simulate(sc: &Scenario, seed: u64, policy: ScanPolicy, truth_rate_hz: f64
         }
         let kin = tr.at(t);
         let mut rng = stream(seed, 2, k);
-        let e = gauss3(&mut rng).component_mul(&Vec3::new(sc.gnss.sigma_h_m, sc.gnss.sigma_h_m, sc.gnss.sigma_v_m));
+        let e = gauss3(&mut rng).component_mul(&Vec3::new(
+            sc.gnss.sigma_h_m,
+            sc.gnss.sigma_h_m,
+            sc.gnss.sigma_v_m,
+        ));
         let t_ns = t_of(k, 1.0 / sc.gnss.rate_hz);
-        recs.push((t_ns, 0, Record::Gnss(GnssFix { t_ns, p_g_ant: kin.p_g_i + kin.q_g_i * lever + e, sigma_h: sc.gnss.sigma_h_m, sigma_v: sc.gnss.sigma_v_m })));
+        recs.push((
+            t_ns,
+            0,
+            Record::Gnss(GnssFix {
+                t_ns,
+                p_g_ant: kin.p_g_i + kin.q_g_i * lever + e,
+                sigma_h: sc.gnss.sigma_h_m,
+                sigma_v: sc.gnss.sigma_v_m,
+            }),
+        ));
     }
     // LIDAR
     let mut near = Nearby::default();
     for (si, l) in sc.lidar.iter().enumerate() {
         let n_scans = (duration * l.scan_rate_hz).floor() as u64;
-        let every = if policy == ScanPolicy::AidingOnly && l.aiding_rate_hz > 0.0 { ((l.scan_rate_hz / l.aiding_rate_hz).round() as u64).max(1) } else { 1 };
+        let every = if policy == ScanPolicy::AidingOnly && l.aiding_rate_hz > 0.0 {
+            ((l.scan_rate_hz / l.aiding_rate_hz).round() as u64).max(1)
+        } else {
+            1
+        };
         for k in (0..=n_scans).step_by(every as usize) {
             let t = k as f64 / l.scan_rate_hz;
             let t_ns = t_of(k, 1.0 / l.scan_rate_hz);
             let mut rng = stream(seed, 10 + si as u64, k);
-            let scan = scan_at(&world, &mut near, l, &tr.at(t), sc.imu_height_m, t_ns, &mut rng);
-            recs.push((t_ns, 1 + si as u8, Record::Scan { sensor: si as u8, scan }));
+            let scan = scan_at(
+                &world,
+                &mut near,
+                l,
+                &tr.at(t),
+                sc.imu_height_m,
+                t_ns,
+                &mut rng,
+            );
+            recs.push((
+                t_ns,
+                1 + si as u8,
+                Record::Scan {
+                    sensor: si as u8,
+                    scan,
+                },
+            ));
         }
     }
     // measurements before the IMU sample of the same time: they apply at that sample

@@ -14,7 +14,11 @@ pub enum Segment {
     Straight { length_m: f64, speed_mps: f64 },
     /// Change heading by `angle_deg` (positive = right, clockwise seen from above) over
     /// `length_m` of arc, at constant `speed_mps`.
-    Turn { angle_deg: f64, length_m: f64, speed_mps: f64 },
+    Turn {
+        angle_deg: f64,
+        length_m: f64,
+        speed_mps: f64,
+    },
     /// Stand still for `duration_s`.
     Stop { duration_s: f64 },
 }
@@ -64,7 +68,11 @@ fn default_accel() -> f64 {
 fn s5(u: f64) -> (f64, f64, f64) {
     let u = u.clamp(0.0, 1.0);
     let (u2, u3) = (u * u, u * u * u);
-    (u3 * (10.0 - 15.0 * u + 6.0 * u2), 30.0 * u2 * (1.0 - u) * (1.0 - u), 60.0 * u * (1.0 - u) * (1.0 - 2.0 * u))
+    (
+        u3 * (10.0 - 15.0 * u + 6.0 * u2),
+        30.0 * u2 * (1.0 - u) * (1.0 - u),
+        60.0 * u * (1.0 - u) * (1.0 - 2.0 * u),
+    )
 }
 
 fn s5_integral(u: f64) -> f64 {
@@ -81,7 +89,10 @@ fn bump_shape(u: f64) -> (f64, f64) {
     let tp = std::f64::consts::TAU;
     let (s1, c1) = (std::f64::consts::PI * u).sin_cos();
     let (s2, c2) = (tp * u).sin_cos();
-    (s2 * s1 * s1 / PEAK, tp * (c2 * s1 * s1 + s2 * s1 * c1) / PEAK)
+    (
+        s2 * s1 * s1 / PEAK,
+        tp * (c2 * s1 * s1 + s2 * s1 * c1) / PEAK,
+    )
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -139,7 +150,8 @@ impl Trajectory {
         let mut geo = Vec::new();
         let mut speed = Vec::new();
         let mut straights: Vec<(f64, f64)> = Vec::new();
-        let (mut sigma, mut t, mut v, mut psi) = (0.0, 0.0, 0.0, spec.start_heading_deg.to_radians());
+        let (mut sigma, mut t, mut v, mut psi) =
+            (0.0, 0.0, 0.0, spec.start_heading_deg.to_radians());
         let amax = spec.max_accel_mps2;
         if !(amax > 0.0) {
             return Err("drive max_accel_mps2 must be > 0".into());
@@ -148,9 +160,14 @@ impl Trajectory {
         let segs = &spec.segments;
         for (k, seg) in segs.iter().enumerate() {
             match *seg {
-                Segment::Straight { length_m, speed_mps } => {
+                Segment::Straight {
+                    length_m,
+                    speed_mps,
+                } => {
                     if !(length_m > 0.0 && speed_mps > 0.0 && speed_mps <= 40.0) {
-                        return Err(format!("segment {k}: straight needs length_m > 0 and 0 < speed_mps <= 40"));
+                        return Err(format!(
+                            "segment {k}: straight needs length_m > 0 and 0 < speed_mps <= 40"
+                        ));
                     }
                     let v_out = match segs.get(k + 1) {
                         Some(Segment::Turn { speed_mps: vt, .. }) => *vt,
@@ -163,16 +180,31 @@ impl Trajectory {
                     if cruise < 0.0 {
                         return Err(format!("segment {k}: {length_m} m is too short to reach {speed_mps} m/s and slow to {v_out} m/s at {amax} m/s²"));
                     }
-                    geo.push(GeoPiece { sigma0: sigma, len: length_m, psi0: psi, dpsi: 0.0 });
+                    geo.push(GeoPiece {
+                        sigma0: sigma,
+                        len: length_m,
+                        psi0: psi,
+                        dpsi: 0.0,
+                    });
                     // straights with only stops between them are one street
                     match straights.last_mut() {
                         Some(last) if last.1 == sigma => last.1 = sigma + length_m,
                         _ => straights.push((sigma, sigma + length_m)),
                     }
                     let mut s = sigma;
-                    for (dur, v0, v1, dist) in [(tu, v, speed_mps, du), (cruise / speed_mps, speed_mps, speed_mps, cruise), (td, speed_mps, v_out, dd)] {
+                    for (dur, v0, v1, dist) in [
+                        (tu, v, speed_mps, du),
+                        (cruise / speed_mps, speed_mps, speed_mps, cruise),
+                        (td, speed_mps, v_out, dd),
+                    ] {
                         if dur > 0.0 {
-                            speed.push(SpeedPiece { t0: t, dur, sigma0: s, v0, v1 });
+                            speed.push(SpeedPiece {
+                                t0: t,
+                                dur,
+                                sigma0: s,
+                                v0,
+                                v1,
+                            });
                             t += dur;
                             s += dist;
                         }
@@ -180,13 +212,28 @@ impl Trajectory {
                     sigma += length_m;
                     v = v_out;
                 }
-                Segment::Turn { angle_deg, length_m, speed_mps } => {
+                Segment::Turn {
+                    angle_deg,
+                    length_m,
+                    speed_mps,
+                } => {
                     if !(length_m > 0.0 && speed_mps > 0.0) || (v - speed_mps).abs() > 1e-9 {
                         return Err(format!("segment {k}: a turn needs length_m > 0 and must follow a straight that slows to its speed_mps"));
                     }
                     let dpsi = angle_deg.to_radians();
-                    geo.push(GeoPiece { sigma0: sigma, len: length_m, psi0: psi, dpsi });
-                    speed.push(SpeedPiece { t0: t, dur: length_m / speed_mps, sigma0: sigma, v0: v, v1: v });
+                    geo.push(GeoPiece {
+                        sigma0: sigma,
+                        len: length_m,
+                        psi0: psi,
+                        dpsi,
+                    });
+                    speed.push(SpeedPiece {
+                        t0: t,
+                        dur: length_m / speed_mps,
+                        sigma0: sigma,
+                        v0: v,
+                        v1: v,
+                    });
                     t += length_m / speed_mps;
                     sigma += length_m;
                     psi += dpsi;
@@ -195,7 +242,13 @@ impl Trajectory {
                     if !(duration_s > 0.0) || v != 0.0 {
                         return Err(format!("segment {k}: a stop needs duration_s > 0 and must follow a straight (which slows to 0), or start the drive"));
                     }
-                    speed.push(SpeedPiece { t0: t, dur: duration_s, sigma0: sigma, v0: 0.0, v1: 0.0 });
+                    speed.push(SpeedPiece {
+                        t0: t,
+                        dur: duration_s,
+                        sigma0: sigma,
+                        v0: 0.0,
+                        v1: 0.0,
+                    });
                     t += duration_s;
                 }
             }
@@ -245,13 +298,20 @@ impl Trajectory {
 
     /// Heading ψ and its first two σ-derivatives.
     fn heading(&self, sigma: f64) -> (f64, f64, f64) {
-        let i = self.geo.partition_point(|g| g.sigma0 <= sigma).saturating_sub(1);
+        let i = self
+            .geo
+            .partition_point(|g| g.sigma0 <= sigma)
+            .saturating_sub(1);
         let g = &self.geo[i];
         if g.dpsi == 0.0 {
             return (g.psi0, 0.0, 0.0);
         }
         let (s, ds, dds) = s5((sigma - g.sigma0) / g.len);
-        (g.psi0 + g.dpsi * s, g.dpsi * ds / g.len, g.dpsi * dds / (g.len * g.len))
+        (
+            g.psi0 + g.dpsi * s,
+            g.dpsi * ds / g.len,
+            g.dpsi * dds / (g.len * g.len),
+        )
     }
 
     /// Grade angle γ (positive uphill) and dγ/dσ.
@@ -290,8 +350,20 @@ impl Trajectory {
     }
 
     fn integrate_tangent(&self, a: f64, b: f64) -> Vec3 {
-        const X: [f64; 5] = [0.0, -0.538_469_310_105_683, 0.538_469_310_105_683, -0.906_179_845_938_664, 0.906_179_845_938_664];
-        const W: [f64; 5] = [0.568_888_888_888_889, 0.478_628_670_499_366, 0.478_628_670_499_366, 0.236_926_885_056_189, 0.236_926_885_056_189];
+        const X: [f64; 5] = [
+            0.0,
+            -0.538_469_310_105_683,
+            0.538_469_310_105_683,
+            -0.906_179_845_938_664,
+            0.906_179_845_938_664,
+        ];
+        const W: [f64; 5] = [
+            0.568_888_888_888_889,
+            0.478_628_670_499_366,
+            0.478_628_670_499_366,
+            0.236_926_885_056_189,
+            0.236_926_885_056_189,
+        ];
         let (m, h) = (0.5 * (a + b), 0.5 * (b - a));
         let mut acc = Vec3::zeros();
         for k in 0..5 {
@@ -319,7 +391,11 @@ impl Trajectory {
         let tau = ((t - p.t0) / p.dur).clamp(0.0, 1.0);
         let (s, ds, _) = s5(tau);
         let dv = p.v1 - p.v0;
-        (p.sigma0 + p.v0 * tau * p.dur + dv * p.dur * s5_integral(tau), p.v0 + dv * s, dv * ds / p.dur)
+        (
+            p.sigma0 + p.v0 * tau * p.dur + dv * p.dur * s5_integral(tau),
+            p.v0 + dv * s,
+            dv * ds / p.dur,
+        )
     }
 
     /// The exact kinematics at time `t` (s), clamped to the drive.
@@ -331,14 +407,29 @@ impl Trajectory {
         let (bp, dbp, br, dbr) = self.bump(sigma);
         let (pitch, roll) = (gam + bp, br);
         let u = Vec3::new(gam.cos() * psi.cos(), gam.cos() * psi.sin(), -gam.sin());
-        let du = Vec3::new(-gam.sin() * psi.cos(), -gam.sin() * psi.sin(), -gam.cos()) * dgam + Vec3::new(-gam.cos() * psi.sin(), gam.cos() * psi.cos(), 0.0) * dpsi;
+        let du = Vec3::new(-gam.sin() * psi.cos(), -gam.sin() * psi.sin(), -gam.cos()) * dgam
+            + Vec3::new(-gam.cos() * psi.sin(), gam.cos() * psi.cos(), 0.0) * dpsi;
         let a_g = u * vdot + du * (v * v);
         let q = from_yaw_pitch_roll(psi, pitch, roll);
         let (yd, pd, rd) = (dpsi * v, (dgam + dbp) * v, dbr * v);
         // ZYX Euler-rate kinematics
-        let omega = Vec3::new(rd - yd * pitch.sin(), pd * roll.cos() + yd * roll.sin() * pitch.cos(), -pd * roll.sin() + yd * roll.cos() * pitch.cos());
+        let omega = Vec3::new(
+            rd - yd * pitch.sin(),
+            pd * roll.cos() + yd * roll.sin() * pitch.cos(),
+            -pd * roll.sin() + yd * roll.cos() * pitch.cos(),
+        );
         let f_i = q.inverse() * (a_g - gravity_g(self.gravity));
-        Kinematics { sigma, p_g_i: self.position_at_sigma(sigma), v_g_i: u * v, q_g_i: q, omega_i: omega, f_i, speed: v, heading: psi, grade: gam }
+        Kinematics {
+            sigma,
+            p_g_i: self.position_at_sigma(sigma),
+            v_g_i: u * v,
+            q_g_i: q,
+            omega_i: omega,
+            f_i,
+            speed: v,
+            heading: psi,
+            grade: gam,
+        }
     }
 }
 
@@ -355,14 +446,55 @@ mod tests {
             max_accel_mps2: 2.0,
             segments: vec![
                 Segment::Stop { duration_s: 2.0 },
-                Segment::Straight { length_m: 160.0, speed_mps: 10.0 },
-                Segment::Turn { angle_deg: 90.0, length_m: 20.0, speed_mps: 5.0 },
-                Segment::Straight { length_m: 90.0, speed_mps: 8.0 },
-                Segment::Turn { angle_deg: -90.0, length_m: 25.0, speed_mps: 6.0 },
-                Segment::Straight { length_m: 60.0, speed_mps: 9.0 },
+                Segment::Straight {
+                    length_m: 160.0,
+                    speed_mps: 10.0,
+                },
+                Segment::Turn {
+                    angle_deg: 90.0,
+                    length_m: 20.0,
+                    speed_mps: 5.0,
+                },
+                Segment::Straight {
+                    length_m: 90.0,
+                    speed_mps: 8.0,
+                },
+                Segment::Turn {
+                    angle_deg: -90.0,
+                    length_m: 25.0,
+                    speed_mps: 6.0,
+                },
+                Segment::Straight {
+                    length_m: 60.0,
+                    speed_mps: 9.0,
+                },
             ],
-            grades: vec![Grade { at_m: 30.0, length_m: 40.0, grade_pct: 4.0 }, Grade { at_m: 150.0, length_m: 30.0, grade_pct: -2.0 }],
-            bumps: vec![Bump { at_m: 60.0, length_m: 4.0, pitch_deg: 2.5, roll_deg: 1.5 }, Bump { at_m: 170.0, length_m: 3.0, pitch_deg: -2.0, roll_deg: 2.5 }],
+            grades: vec![
+                Grade {
+                    at_m: 30.0,
+                    length_m: 40.0,
+                    grade_pct: 4.0,
+                },
+                Grade {
+                    at_m: 150.0,
+                    length_m: 30.0,
+                    grade_pct: -2.0,
+                },
+            ],
+            bumps: vec![
+                Bump {
+                    at_m: 60.0,
+                    length_m: 4.0,
+                    pitch_deg: 2.5,
+                    roll_deg: 1.5,
+                },
+                Bump {
+                    at_m: 170.0,
+                    length_m: 3.0,
+                    pitch_deg: -2.0,
+                    roll_deg: 2.5,
+                },
+            ],
         }
     }
 
@@ -372,11 +504,22 @@ mod tests {
     fn exact_imu_reproduces_the_trajectory() {
         let tr = Trajectory::new(&spec(), STANDARD_GRAVITY).unwrap();
         let k0 = tr.at(0.0);
-        let mut x = NavState { t_ns: 0, p_g_i: k0.p_g_i, v_g_i: k0.v_g_i, q_g_i: k0.q_g_i, b_a: Vec3::zeros(), b_g: Vec3::zeros() };
+        let mut x = NavState {
+            t_ns: 0,
+            p_g_i: k0.p_g_i,
+            v_g_i: k0.v_g_i,
+            q_g_i: k0.q_g_i,
+            b_a: Vec3::zeros(),
+            b_g: Vec3::zeros(),
+        };
         let dt_ns = 2_500_000; // 400 Hz
         let sample = |k: i64| {
             let kin = tr.at(k as f64 * 2.5e-3);
-            ImuSample { t_ns: k * dt_ns, gyro: kin.omega_i, accel: kin.f_i }
+            ImuSample {
+                t_ns: k * dt_ns,
+                gyro: kin.omega_i,
+                accel: kin.f_i,
+            }
         };
         let n = (tr.duration_s / 2.5e-3) as i64;
         let mut worst: f64 = 0.0;
@@ -387,7 +530,11 @@ mod tests {
             }
         }
         let kn = tr.at(n as f64 * 2.5e-3);
-        assert!((x.p_g_i - kn.p_g_i).norm() < 0.05, "final position error {}", (x.p_g_i - kn.p_g_i).norm());
+        assert!(
+            (x.p_g_i - kn.p_g_i).norm() < 0.05,
+            "final position error {}",
+            (x.p_g_i - kn.p_g_i).norm()
+        );
         assert!(x.q_g_i.angle_to(&kn.q_g_i) < 1e-4);
         assert!(worst < 0.05, "{worst}");
         assert!(tr.duration_s > 40.0);
@@ -412,7 +559,10 @@ mod tests {
     #[test]
     fn bad_drives_are_rejected() {
         let mut s = spec();
-        s.segments[1] = Segment::Straight { length_m: 10.0, speed_mps: 12.0 };
+        s.segments[1] = Segment::Straight {
+            length_m: 10.0,
+            speed_mps: 12.0,
+        };
         assert!(Trajectory::new(&s, STANDARD_GRAVITY).is_err());
         let mut s = spec();
         s.segments.insert(2, Segment::Stop { duration_s: 1.0 });

@@ -91,7 +91,9 @@ impl World {
             }
         }
         for (i, c) in self.trees.iter().enumerate() {
-            if ((c.center_ne[0] - o.x).powi(2) + (c.center_ne[1] - o.y).powi(2)).sqrt() <= range + c.radius {
+            if ((c.center_ne[0] - o.x).powi(2) + (c.center_ne[1] - o.y).powi(2)).sqrt()
+                <= range + c.radius
+            {
                 out.trees.push(i);
             }
         }
@@ -99,7 +101,13 @@ impl World {
 
     /// First hit along the unit ray `o + t d` among the nearby objects and the ground plane
     /// `{x | n·x = c}`.
-    pub fn cast(&self, near: &Nearby, o: &Vec3, d: &Vec3, ground: Option<(Vec3, f64)>) -> Option<(f64, Hit)> {
+    pub fn cast(
+        &self,
+        near: &Nearby,
+        o: &Vec3,
+        d: &Vec3,
+        ground: Option<(Vec3, f64)>,
+    ) -> Option<(f64, Hit)> {
         let mut best: Option<(f64, Hit)> = None;
         let mut take = |t: Option<f64>, h: Hit| {
             if let Some(t) = t {
@@ -109,7 +117,10 @@ impl World {
             }
         };
         for &i in &near.walls {
-            take(rect_hit(&self.walls[i].extent, o, d), Hit::Wall(self.walls[i].id));
+            take(
+                rect_hit(&self.walls[i].extent, o, d),
+                Hit::Wall(self.walls[i].id),
+            );
         }
         for &i in &near.clutter {
             take(rect_hit(&self.clutter[i], o, d), Hit::Clutter);
@@ -129,14 +140,34 @@ impl World {
 
     /// A parked car as four vertical sides (a box without a roof: the scan plane is above roofs
     /// unless the vehicle pitches into them).
-    pub fn add_car(&mut self, center_ne: [f64; 2], heading: f64, length: f64, width: f64, height: f64, down_ground: f64) {
-        let (f, r) = (Vec3::new(heading.cos(), heading.sin(), 0.0), Vec3::new(-heading.sin(), heading.cos(), 0.0));
+    pub fn add_car(
+        &mut self,
+        center_ne: [f64; 2],
+        heading: f64,
+        length: f64,
+        width: f64,
+        height: f64,
+        down_ground: f64,
+    ) {
+        let (f, r) = (
+            Vec3::new(heading.cos(), heading.sin(), 0.0),
+            Vec3::new(-heading.sin(), heading.cos(), 0.0),
+        );
         let c = Vec3::new(center_ne[0], center_ne[1], down_ground);
         let up = Vec3::new(0.0, 0.0, -height);
-        let corners = [c - f * (length / 2.0) - r * (width / 2.0), c + f * (length / 2.0) - r * (width / 2.0), c + f * (length / 2.0) + r * (width / 2.0), c - f * (length / 2.0) + r * (width / 2.0)];
+        let corners = [
+            c - f * (length / 2.0) - r * (width / 2.0),
+            c + f * (length / 2.0) - r * (width / 2.0),
+            c + f * (length / 2.0) + r * (width / 2.0),
+            c - f * (length / 2.0) + r * (width / 2.0),
+        ];
         for k in 0..4 {
             let (a, b) = (corners[k], corners[(k + 1) % 4]);
-            self.clutter.push(Rect { origin: a, u: b - a, v: up });
+            self.clutter.push(Rect {
+                origin: a,
+                u: b - a,
+                v: up,
+            });
         }
     }
 }
@@ -195,9 +226,21 @@ impl Default for CitySpec {
 }
 
 /// Place façades, trees and cars along the straights of `tr`; façade ids start at `first_id`.
-pub fn generate_city<R: Rng>(tr: &Trajectory, spec: &CitySpec, first_id: u32, rng: &mut R, world: &mut World) {
+pub fn generate_city<R: Rng>(
+    tr: &Trajectory,
+    spec: &CitySpec,
+    first_id: u32,
+    rng: &mut R,
+    world: &mut World,
+) {
     let mut id = first_id;
-    let uni = |rng: &mut R, r: [f64; 2]| if r[1] > r[0] { rng.random_range(r[0]..r[1]) } else { r[0] };
+    let uni = |rng: &mut R, r: [f64; 2]| {
+        if r[1] > r[0] {
+            rng.random_range(r[0]..r[1])
+        } else {
+            r[0]
+        }
+    };
     for &(s0, s1) in &tr.straights {
         let p0 = tr.position_at_sigma(s0);
         let p1 = tr.position_at_sigma(s1);
@@ -208,13 +251,26 @@ pub fn generate_city<R: Rng>(tr: &Trajectory, spec: &CitySpec, first_id: u32, rn
         if len < 5.0 {
             continue;
         }
-        let base = |along: f64, lateral: f64| [p0.x + fwd[0] * along + right[0] * lateral, p0.y + fwd[1] * along + right[1] * lateral];
+        let base = |along: f64, lateral: f64| {
+            [
+                p0.x + fwd[0] * along + right[0] * lateral,
+                p0.y + fwd[1] * along + right[1] * lateral,
+            ]
+        };
         // façade stretches along the street line (arc length from the straight's start)
         let total = s1 - s0;
         let (cc, ext) = (spec.cross_street_clearance_m, spec.cross_street_extension_m);
-        let stretches = [(-cc - ext, -cc), (spec.corner_clearance_m, total - spec.corner_clearance_m), (total + cc, total + cc + ext)];
+        let stretches = [
+            (-cc - ext, -cc),
+            (spec.corner_clearance_m, total - spec.corner_clearance_m),
+            (total + cc, total + cc + ext),
+        ];
         for side in [-1.0f64, 1.0] {
-            let offset = if side > 0.0 { spec.facade_offset_right_m } else { spec.facade_offset_left_m };
+            let offset = if side > 0.0 {
+                spec.facade_offset_right_m
+            } else {
+                spec.facade_offset_left_m
+            };
             for &(from, to) in &stretches {
                 if to - from < 3.0 {
                     continue;
@@ -223,9 +279,17 @@ pub fn generate_city<R: Rng>(tr: &Trajectory, spec: &CitySpec, first_id: u32, rn
                 while s < to {
                     let l = uni(rng, spec.facade_length_m).min(to - s);
                     if l >= 3.0 {
-                        let lat = side * (offset + rng.random_range(-spec.setback_jitter_m..=spec.setback_jitter_m));
+                        let lat = side
+                            * (offset
+                                + rng.random_range(-spec.setback_jitter_m..=spec.setback_jitter_m));
                         let h = uni(rng, spec.facade_height_m);
-                        world.walls.push(Plane::vertical_wall(id, base(s, lat), base(s + l, lat), ground - h, ground + 0.5));
+                        world.walls.push(Plane::vertical_wall(
+                            id,
+                            base(s, lat),
+                            base(s + l, lat),
+                            ground - h,
+                            ground + 0.5,
+                        ));
                         id += 1;
                     }
                     s += l + uni(rng, spec.gap_length_m);
@@ -235,7 +299,12 @@ pub fn generate_city<R: Rng>(tr: &Trajectory, spec: &CitySpec, first_id: u32, rn
             let mut s = spec.corner_clearance_m + uni(rng, spec.tree_spacing_m) * 0.5;
             while s < spec.corner_clearance_m + len {
                 let c = base(s, side * (offset - spec.tree_setback_m));
-                world.trees.push(Cylinder { center_ne: c, radius: uni(rng, spec.tree_radius_m), down_top: ground - 8.0, down_bottom: ground + 0.5 });
+                world.trees.push(Cylinder {
+                    center_ne: c,
+                    radius: uni(rng, spec.tree_radius_m),
+                    down_top: ground - 8.0,
+                    down_bottom: ground + 0.5,
+                });
                 s += uni(rng, spec.tree_spacing_m);
             }
         }
@@ -243,7 +312,14 @@ pub fn generate_city<R: Rng>(tr: &Trajectory, spec: &CitySpec, first_id: u32, rn
         let mut s = spec.corner_clearance_m + 4.0;
         while s + 4.0 < spec.corner_clearance_m + len {
             if rng.random_bool(spec.parked_car_prob.clamp(0.0, 1.0)) {
-                world.add_car(base(s, spec.parked_car_offset_m), psi, 4.5, 1.8, 1.5, ground);
+                world.add_car(
+                    base(s, spec.parked_car_offset_m),
+                    psi,
+                    4.5,
+                    1.8,
+                    1.5,
+                    ground,
+                );
             }
             s += 7.0;
         }

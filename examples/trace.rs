@@ -1,0 +1,19 @@
+use lidar_ins::eval::*;
+use lidar_ins::replay::Aiding;
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let sc = lidar_ins::sim::scenario::Scenario::load(&args[1]).unwrap();
+    let (h, recs, out) = simulate_and_run(&sc, sc.seed, Aiding::GnssLidar).unwrap();
+    let s = score(&h, &recs, &out);
+    let mut li = 0;
+    for e in s.iter().step_by(50) {
+        let (mut a, mut n) = (0, 0);
+        while li < out.lidar.len() && out.lidar[li].t_ns <= e.t_ns {
+            a += out.lidar[li].report.associated;
+            n += out.lidar[li].lines.len();
+            li += 1;
+        }
+        println!("t {:6.1} lat {:8.3} along {:8.3} down {:7.3} yaw {:7.4} sig n {:.3} e {:.3} nees {:8.2} assoc {a}/{n}", e.t_ns as f64 * 1e-9, e.lateral, e.along, e.down, e.yaw_err.to_degrees(), e.sigma.n_m, e.sigma.e_m, e.nees_pos);
+    }
+    println!("{:?}", out.counts);
+}
