@@ -170,13 +170,21 @@ impl Engine {
                 break;
             }
             self.imu.pop_front();
+            if self.filter.last_imu().is_none() {
+                // the first sample starts the filter at its time
+                if let Err(e) = self.filter.propagate(&s) {
+                    tracing::warn!("first IMU sample refused: {e}");
+                    self.counts.imu_rejected += 1;
+                    continue;
+                }
+            }
             // measurements up to and including this sample's time
             while let Some((&(t, key), _)) = self.pending.first_key_value() {
                 if t > s.t_ns {
                     break;
                 }
                 let m = self.pending.remove(&(t, key)).expect("present");
-                if self.filter.last_imu().is_none() || t < self.filter.time() {
+                if t < self.filter.time() {
                     self.counts.late_dropped += 1;
                     continue;
                 }
@@ -190,7 +198,7 @@ impl Engine {
                 }
                 self.apply(m, out);
             }
-            if s.t_ns > self.filter.time() || self.filter.last_imu().is_none() {
+            if s.t_ns > self.filter.time() {
                 if let Err(e) = self.filter.propagate(&s) {
                     tracing::warn!("IMU sample refused: {e}");
                     self.counts.imu_rejected += 1;

@@ -1,0 +1,189 @@
+//! Same seed, same data, bit for bit; a log written and read back replays to the same
+//! trajectory; the delayed-horizon engine gives the same result whatever the arrival order
+//! inside its window, and counts what arrives later than that.
+
+use lidar_ins::fusion::engine::Output;
+use lidar_ins::log::{read_log, write_log, Record};
+use lidar_ins::replay::{engine_for, run, Aiding};
+use lidar_ins::sim::scenario::Scenario;
+use lidar_ins::sim::sensors::{simulate, ScanPolicy};
+
+fn scenario() -> Scenario {
+    let mut sc = Scenario::load("paper-parking-lot").unwrap();
+    sc.duration_s = Some(75.0);
+    sc
+}
+
+#[test]
+fn same_seed_same_data_and_subsets_agree() {
+    let sc = scenario();
+    let (h1, a) = simulate(&sc, 5, ScanPolicy::All, 10.0).unwrap();
+    let (h2, b) = simulate(&sc, 5, ScanPolicy::All, 10.0).unwrap();
+    assert_eq!(h1, h2);
+    assert_eq!(a, b);
+    let (_, c) = simulate(&sc, 6, ScanPolicy::All, 10.0).unwrap();
+    assert_ne!(a, c, "another seed, other noise");
+    // the fast evaluation's scans are the full log's scans at the aiding rate, bit for bit
+    let (_, fast) = simulate(&sc, 5, ScanPolicy::AidingOnly, 10.0).unwrap();
+    let scans = |v: &[Record]| {
+        v.iter()
+            .filter_map(|r| {
+                if let Record::Scan { scan, .. } = r {
+                    Some(scan.clone())
+                } else {
+                    None
+                }
+            })
+            .collect::<Vec<_>>()
+    };
+    let (all, some) = (scans(&a), scans(&fast));
+    assert!(!some.is_empty() && some.len() < all.len());
+    for s in &some {
+        assert!(all.contains(s));
+    }
+}
+
+#[test]
+fn a_log_replays_to_the_same_trajectory() {
+    let sc = scenario();
+    let (h, recs) = simulate(&sc, 2, ScanPolicy::All, 10.0).unwrap();
+    let dir = std::env::temp_dir().join(format!("lidar-ins-det-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("run.jsonl.gz");
+    let mut all = vec![Record::Header(Box::new(h.clone()))];
+    all.extend(recs.iter().cloned());
+    write_log(&path, &all).unwrap();
+    let (h2, recs2) = read_log(&path).unwrap();
+    assert_eq!(h2, h);
+    assert_eq!(recs2, recs);
+    let a = run(&h, &recs, Aiding::GnssLidar, 100_000_000).unwrap();
+    let b = run(&h2, &recs2, Aiding::GnssLidar, 100_000_000).unwrap();
+    assert_eq!(a.rows, b.rows, "bitwise equal");
+    assert!(a.counts.lidar_applied > 0 && a.counts.gnss_applied > 0);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// Measurements delivered up to `lag` late (extraction takes time, workers finish in any order)
+/// give exactly the states of on-time delivery, once the engine's window covers the lag.
+#[test]
+fn late_and_reordered_inputs_inside_the_window_change_nothing() {
+    let sc = scenario();
+    let (h, recs) = simulate(&sc, 3, ScanPolicy::AidingOnly, 10.0).unwrap();
+    let mut ex: Vec<_> = h
+        .lidars
+        .iter()
+        .map(|l| lidar_ins::lidar::Extractor::new(l.extractor.clone()).unwrap())
+        .collect();
+    // pre-extract the lines, as the extractor stage would
+    enum In {
+        Imu(lidar_ins::ins::ImuSample),
+        Gnss(lidar_ins::fusion::GnssFix),
+        Lines(u8, i64, Vec<lidar_ins::lidar::ExtractedLine>),
+    }
+    let mut inputs = Vec::new();
+    let mut buf = Vec::new();
+    for r in &recs {
+        match r {
+            Record::Imu(s) => inputs.push(In::Imu(*s)),
+            Record::Gnss(g) => inputs.push(In::Gnss(*g)),
+            Record::Scan { sensor, scan } => {
+                ex[*sensor as usize].extract(scan, &mut buf);
+                inputs.push(In::Lines(*sensor, scan.t_ns, buf.clone()));
+            }
+            Record::Truth(_) | Record::Header(_) => {}
+        }
+    }
+    let states = |window_ns: i64, lag_imu: usize| {
+        let mut e = engine_for(&h, window_ns);
+        let mut out = Vec::new();
+        // measurements are held back by `lag_imu` IMU samples and released in reverse order
+        let mut held: Vec<&In> = Vec::new();
+        let mut imu_seen = 0usize;
+        for i in &inputs {
+            match i {
+                In::Imu(s) => {
+                    imu_seen += 1;
+                    if imu_seen % lag_imu.max(1) == 0 {
+                        for m in held.drain(..).rev() {
+                            match m {
+                                In::Gnss(g) => e.push_gnss(*g),
+                                In::Lines(k, t, l) => e.push_lines(*k, *t, l.clone()),
+                                In::Imu(_) => {}
+                            }
+                        }
+                    }
+                    e.push_imu(*s, &mut out);
+                }
+                other => held.push(other),
+            }
+            out.retain(|o| !matches!(o, Output::Step { .. }));
+        }
+        for m in held.drain(..).rev() {
+            match m {
+                In::Gnss(g) => e.push_gnss(*g),
+                In::Lines(k, t, l) => e.push_lines(*k, *t, l.clone()),
+                In::Imu(_) => {}
+            }
+        }
+        e.flush(&mut out);
+        (e.filter.x, e.filter.p, e.counts.clone())
+    };
+    let (x0, p0, c0) = states(0, 1);
+    let (x1, p1, c1) = states(200_000_000, 10); // 50 ms late, reordered, inside a 200 ms window
+    assert_eq!(c1.late_dropped, 0, "{c1:?} vs {c0:?}");
+    assert_eq!(
+        (x0, p0),
+        (x1, p1),
+        "late delivery inside the window must be exact"
+    );
+    assert_eq!(c0.lidar_applied, c1.lidar_applied);
+    let (_, _, c2) = states(20_000_000, 10); // later than the window: counted and dropped
+    assert!(c2.late_dropped > 0, "{c2:?}");
+}
+
+#[test]
+fn repeated_or_backwards_imu_is_counted_and_harmless() {
+    let sc = scenario();
+    let (h, recs) = simulate(&sc, 4, ScanPolicy::AidingOnly, 10.0).unwrap();
+    let imu: Vec<_> = recs
+        .iter()
+        .filter_map(|r| {
+            if let Record::Imu(s) = r {
+                Some(*s)
+            } else {
+                None
+            }
+        })
+        .take(400)
+        .collect();
+    let mut clean = engine_for(&h, 0);
+    let mut dirty = engine_for(&h, 0);
+    let mut out = Vec::new();
+    for (k, s) in imu.iter().enumerate() {
+        clean.push_imu(*s, &mut out);
+        dirty.push_imu(*s, &mut out);
+        if k % 7 == 0 {
+            dirty.push_imu(*s, &mut out); // repeated
+        }
+        if k % 11 == 0 && k > 0 {
+            dirty.push_imu(imu[k - 1], &mut out); // backwards
+        }
+        if k % 13 == 0 {
+            dirty.push_imu(
+                lidar_ins::ins::ImuSample {
+                    t_ns: s.t_ns + 1,
+                    gyro: lidar_ins::conventions::Vec3::new(f64::NAN, 0.0, 0.0),
+                    ..*s
+                },
+                &mut out,
+            );
+        }
+    }
+    assert_eq!(clean.filter.x, dirty.filter.x);
+    assert_eq!(clean.filter.p, dirty.filter.p);
+    assert!(
+        dirty.counts.imu_not_increasing > 50 && dirty.counts.imu_rejected > 20,
+        "{:?}",
+        dirty.counts
+    );
+}
