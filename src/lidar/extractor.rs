@@ -1,6 +1,6 @@
 //! The scan-to-lines pipeline of Sec. V-B, owning every buffer it needs.
 
-use super::fit::{fit_line, BeamNoise, FitConfig, FitError, LineFit};
+use super::fit::{combine, fit_line, BeamNoise, FitConfig, FitError, LineFit, Sums};
 use super::merge::{along_gap, gap_allows_merge, gap_view, mahalanobis2, Candidate, MAX_PIECES};
 use super::scan::{to_points, InvalidCounts, Points, Scan, TrigTable};
 use super::segment::{breakpoints, split};
@@ -228,8 +228,9 @@ impl Extractor {
         &mut self,
         ranges: &[(u32, u32)],
         init: Option<(f64, f64)>,
+        plain: Option<Sums>,
     ) -> Result<LineFit, FitError> {
-        fit_line(&self.pts, ranges, &self.noise, &self.fit_cfg, init)
+        fit_line(&self.pts, ranges, &self.noise, &self.fit_cfg, init, plain)
     }
 
     fn endpoints(&self, c: &Candidate) -> [[f64; 2]; 2] {
@@ -288,7 +289,7 @@ impl Extractor {
         self.cands.clear();
         for pi in 0..self.pieces.len() {
             let piece = self.pieces[pi];
-            match self.fit(&[piece], None) {
+            match self.fit(&[piece], None, None) {
                 Ok(f) if self.is_line(&f) => {
                     let mut pieces = [(0, 0); MAX_PIECES];
                     pieces[0] = piece;
@@ -307,9 +308,23 @@ impl Extractor {
         }
         // 4. merge (eqn 37) until no pair passes
         oc.merges = self.merge_all(scan);
-        // 5. report
+        // 5. exact refit of merged lines (eqns 28–33 on the union), then report
         for ci in 0..self.cands.len() {
-            let c = self.cands[ci];
+            let mut c = self.cands[ci];
+            if c.fit.iterations == 0 {
+                let ranges = c.pieces;
+                match self.fit(
+                    &ranges[..c.n_pieces],
+                    Some((c.fit.phi, c.fit.rho)),
+                    Some(c.fit.plain),
+                ) {
+                    Ok(f) if self.is_line(&f) => c.fit = f,
+                    _ => {
+                        oc.rejected_fit += 1;
+                        continue;
+                    }
+                }
+            }
             let ends = self.endpoints(&c);
             let len =
                 ((ends[1][0] - ends[0][0]).powi(2) + (ends[1][1] - ends[0][1]).powi(2)).sqrt();
@@ -367,12 +382,23 @@ impl Extractor {
             pieces[..a.n_pieces].copy_from_slice(a.ranges());
             pieces[a.n_pieces..n].copy_from_slice(b.ranges());
             pieces[..n].sort_unstable();
-            let init = if a.fit.n >= b.fit.n {
-                (a.fit.phi, a.fit.rho)
-            } else {
-                (b.fit.phi, b.fit.rho)
+            // from the two fits' sums; an exact refit follows once merging is done
+            let merged = match combine(&a.fit, &b.fit, &self.fit_cfg) {
+                Some(f) => Ok(f),
+                None => {
+                    let init = if a.fit.n >= b.fit.n {
+                        (a.fit.phi, a.fit.rho)
+                    } else {
+                        (b.fit.phi, b.fit.rho)
+                    };
+                    self.fit(
+                        &pieces[..n],
+                        Some(init),
+                        Some(a.fit.plain.add(&b.fit.plain)),
+                    )
+                }
             };
-            match self.fit(&pieces[..n], Some(init)) {
+            match merged {
                 Ok(f) if self.is_line(&f) => {
                     self.cands[i] = Candidate {
                         fit: f,

@@ -41,8 +41,12 @@ pub struct LineFit {
     pub chi2: f64,
     /// RMS of the point-to-line distances (m).
     pub rms_m: f64,
-    /// Weighted solves until `‖χᵏ − χᵏ⁻¹‖ ≤ δ_c` (Steps 1–3).
+    /// Weighted solves until `‖χᵏ − χᵏ⁻¹‖ ≤ δ_c` (Steps 1–3); 0 for a [`combine`]d estimate.
     pub iterations: u32,
+    /// Unweighted sums of the points (for RMS and for merging without another pass).
+    pub plain: Sums,
+    /// Sums weighted by `1/P_rl` at the solution's last linearization (for merging).
+    pub info: Sums,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -61,15 +65,46 @@ pub struct FitConfig {
 }
 
 /// Weighted sums over the points of `ranges`: the Gram matrix of the whitened design matrix
-/// `W^{1/2} A` and its products with `W^{1/2} b` (b = 1, eqn 29).
-#[derive(Debug, Default, Clone, Copy)]
-struct Sums {
-    sw: f64,
-    sx: f64,
-    sy: f64,
-    sxx: f64,
-    sxy: f64,
-    syy: f64,
+/// `W^{1/2} A` and its products with `W^{1/2} b` (b = 1, eqn 29). Additive over point sets.
+#[derive(Debug, Default, Clone, Copy, PartialEq)]
+pub struct Sums {
+    pub sw: f64,
+    pub sx: f64,
+    pub sy: f64,
+    pub sxx: f64,
+    pub sxy: f64,
+    pub syy: f64,
+}
+
+impl Sums {
+    pub fn add(&self, o: &Sums) -> Sums {
+        Sums {
+            sw: self.sw + o.sw,
+            sx: self.sx + o.sx,
+            sy: self.sy + o.sy,
+            sxx: self.sxx + o.sxx,
+            sxy: self.sxy + o.sxy,
+            syy: self.syy + o.syy,
+        }
+    }
+
+    fn scaled(&self, k: f64) -> Sums {
+        Sums {
+            sw: self.sw * k,
+            sx: self.sx * k,
+            sy: self.sy * k,
+            sxx: self.sxx * k,
+            sxy: self.sxy * k,
+            syy: self.syy * k,
+        }
+    }
+
+    /// `Σ w (ηᵀp − 1)²` for the weights these sums were taken with.
+    fn residual(&self, e: &Vector2<f64>) -> f64 {
+        e.x * e.x * self.sxx + 2.0 * e.x * e.y * self.sxy + e.y * e.y * self.syy
+            - 2.0 * (e.x * self.sx + e.y * self.sy)
+            + self.sw
+    }
 }
 
 /// Weights of eqn 29: `w_i = 1/P_nL,i = ρ² / P_rl,i` from the line `(φ, ρ)` (eqns 24–25), or unit
@@ -224,6 +259,42 @@ fn solve(
     })
 }
 
+/// [`solve`] by the Gram route only; `None` where that would lose more than six digits.
+fn solve_gram(s: &Sums) -> Option<Solve> {
+    let swap = s.syy > s.sxx;
+    let (s11, s12, s22, s1b, s2b) = if swap {
+        (s.syy, s.sxy, s.sxx, s.sy, s.sx)
+    } else {
+        (s.sxx, s.sxy, s.syy, s.sx, s.sy)
+    };
+    if !(s11 > 0.0 && s11.is_finite()) {
+        return None;
+    }
+    let r11 = s11.sqrt();
+    let r12 = s12 / r11;
+    let z1 = s1b / r11;
+    let r22sq = s22 - r12 * r12;
+    if !(r22sq >= 1e-6 * s22 && r22sq > 0.0) {
+        return None;
+    }
+    let r22 = r22sq.sqrt();
+    let e2 = (s2b - r12 * z1) / r22sq;
+    let e1 = (z1 - r12 * e2) / r11;
+    let ri = Matrix2::new(1.0 / r11, -r12 / (r11 * r22), 0.0, 1.0 / r22);
+    let p = ri * ri.transpose();
+    Some(if swap {
+        Solve {
+            eta: Vector2::new(e2, e1),
+            p_eta: Matrix2::new(p[(1, 1)], p[(0, 1)], p[(1, 0)], p[(0, 0)]),
+        }
+    } else {
+        Solve {
+            eta: Vector2::new(e1, e2),
+            p_eta: p,
+        }
+    })
+}
+
 /// χ = h(η) of eqn 30, as the direction of the foot of the perpendicular.
 fn h(eta: &Vector2<f64>) -> (f64, f64) {
     (eta.y.atan2(eta.x), 1.0 / eta.norm())
@@ -237,6 +308,7 @@ pub fn fit_line(
     noise: &BeamNoise,
     cfg: &FitConfig,
     init: Option<(f64, f64)>,
+    plain: Option<Sums>,
 ) -> Result<LineFit, FitError> {
     let n: usize = ranges.iter().map(|&(s, e)| (e - s) as usize).sum();
     if n < 3 {
@@ -245,7 +317,7 @@ pub fn fit_line(
     // Initialization: P_nL = I, ordinary least squares (AᵀA) η⁰ = Aᵀ b. Its unweighted sums also
     // give the RMS distance at the end.
     let unit = Weighting::new(None);
-    let plain = weighted_sums(pts, ranges, &unit, noise);
+    let plain = plain.unwrap_or_else(|| weighted_sums(pts, ranges, &unit, noise));
     let (mut phi, mut rho) = match init {
         Some(c) => c,
         None => h(&solve(pts, ranges, &plain, &unit, noise)
@@ -283,6 +355,24 @@ pub fn fit_line(
     if !(rho.is_finite() && rho >= cfg.min_rho) {
         return Err(FitError::NearOrigin);
     }
+    // the weights were ρ_{k−1}² / P_rl: without the ρ² they are the information sums
+    let info = s.scaled(1.0 / (rho_prev * rho_prev));
+    finish(&sol, &info, plain, n, iterations, cfg)
+}
+
+/// Eqns 31–32 and the residual statistics, from a solution and its sums.
+fn finish(
+    sol: &Solve,
+    info: &Sums,
+    plain: Sums,
+    n: usize,
+    iterations: u32,
+    cfg: &FitConfig,
+) -> Result<LineFit, FitError> {
+    let (phi, rho) = h(&sol.eta);
+    if !(rho.is_finite() && rho >= cfg.min_rho) {
+        return Err(FitError::NearOrigin);
+    }
     // eqn 31: Jacobian of h at η; eqn 32: P_χ = H P_η Hᵀ
     let (a, b) = (sol.eta.x, sol.eta.y);
     let q = a * a + b * b;
@@ -290,13 +380,8 @@ pub fn fit_line(
     let hj = Matrix2::new(-b / q, a / q, -a / nrm3, -b / nrm3);
     let mut cov = hj * sol.p_eta * hj.transpose();
     cov = (cov + cov.transpose()) * 0.5;
-    // residuals at the solution, from the sums: Σ w (ηᵀp − 1)² with the last weights, rescaled
-    // from ρ^{k−1} to ρ^k, is Σ r_l² / P_rl (eqns 24, 27)
-    let e = &sol.eta;
-    let wss = e.x * e.x * s.sxx + 2.0 * e.x * e.y * s.sxy + e.y * e.y * s.syy
-        - 2.0 * (e.x * s.sx + e.y * s.sy)
-        + s.sw;
-    let chi2 = (wss * (rho / rho_prev).powi(2)).max(0.0);
+    // Σ r_l² / P_rl = ρ² Σ (1/P_rl)(ηᵀp − 1)² at the solution (eqns 24, 27)
+    let chi2 = (rho * rho * info.residual(&sol.eta)).max(0.0);
     let (sp, cp) = phi.sin_cos();
     let ss = cp * cp * plain.sxx + 2.0 * cp * sp * plain.sxy + sp * sp * plain.syy
         - 2.0 * rho * (cp * plain.sx + sp * plain.sy)
@@ -312,5 +397,23 @@ pub fn fit_line(
         chi2,
         rms_m: (ss.max(0.0) / n as f64).sqrt(),
         iterations,
+        plain,
+        info: *info,
     })
+}
+
+/// The fit of the union of two fitted point sets, from their sums alone (no pass over the
+/// points): one solve of eqn 29 with each set's weights from its own line. Exact up to the
+/// difference of the two lines' weights, which the merge gate keeps small; the extractor refits
+/// every merged line exactly once merging is done. `None` when the Gram route is ill-conditioned.
+pub fn combine(a: &LineFit, b: &LineFit, cfg: &FitConfig) -> Option<LineFit> {
+    let info = a.info.add(&b.info);
+    let sol = solve_gram(&info)?;
+    let rho = 1.0 / sol.eta.norm();
+    // P_η of eqn 33 with the weights ρ² / P_rl
+    let sol = Solve {
+        eta: sol.eta,
+        p_eta: sol.p_eta / (rho * rho),
+    };
+    finish(&sol, &info, a.plain.add(&b.plain), a.n + b.n, 0, cfg).ok()
 }
