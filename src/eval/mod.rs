@@ -210,7 +210,7 @@ pub fn summarize(
     };
     let sigma = match outage {
         Some([a, b]) => SigmaPair {
-        // the last epochs before GNSS goes and before it comes back
+            // the last epochs before GNSS goes and before it comes back
             at_gnss_off: sigma_at(a),
             at_outage_end: sigma_at(b - 1e-3),
         },

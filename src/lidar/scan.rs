@@ -97,7 +97,8 @@ impl InvalidCounts {
     }
 }
 
-/// Valid points of one scan, as parallel arrays (reused across scans).
+/// Valid points of one scan, as parallel arrays (reused across scans: only the first
+/// [`Points::len`] entries are this scan's).
 #[derive(Debug, Default, Clone)]
 pub struct Points {
     pub x: Vec<f64>,
@@ -107,24 +108,36 @@ pub struct Points {
     pub sin: Vec<f64>,
     /// Beam index of each valid point in the scan.
     pub beam: Vec<u32>,
+    n: usize,
 }
 
 impl Points {
     pub fn len(&self) -> usize {
-        self.x.len()
+        self.n
     }
 
     pub fn is_empty(&self) -> bool {
-        self.x.is_empty()
+        self.n == 0
     }
 
     pub fn clear(&mut self) {
-        self.x.clear();
-        self.y.clear();
-        self.r.clear();
-        self.cos.clear();
-        self.sin.clear();
-        self.beam.clear();
+        self.n = 0;
+    }
+
+    /// Make room for `n` points (grows the arrays once; later scans reuse them).
+    fn ensure(&mut self, n: usize) {
+        if self.x.len() < n {
+            for v in [
+                &mut self.x,
+                &mut self.y,
+                &mut self.r,
+                &mut self.cos,
+                &mut self.sin,
+            ] {
+                v.resize(n, 0.0);
+            }
+            self.beam.resize(n, 0);
+        }
     }
 }
 
@@ -159,17 +172,7 @@ impl TrigTable {
 /// Polar to Cartesian for the valid returns of `scan`, counting the invalid ones by reason.
 pub fn to_points(scan: &Scan, trig: &mut TrigTable, out: &mut Points) -> InvalidCounts {
     trig.prepare(scan);
-    let n = scan.ranges.len();
-    for v in [
-        &mut out.x,
-        &mut out.y,
-        &mut out.r,
-        &mut out.cos,
-        &mut out.sin,
-    ] {
-        v.resize(n, 0.0);
-    }
-    out.beam.resize(n, 0);
+    out.ensure(scan.ranges.len());
     let mut bad = InvalidCounts::default();
     let mut m = 0;
     for (k, &r) in scan.ranges.iter().enumerate() {
@@ -184,16 +187,7 @@ pub fn to_points(scan: &Scan, trig: &mut TrigTable, out: &mut Points) -> Invalid
             m += 1;
         }
     }
-    for v in [
-        &mut out.x,
-        &mut out.y,
-        &mut out.r,
-        &mut out.cos,
-        &mut out.sin,
-    ] {
-        v.truncate(m);
-    }
-    out.beam.truncate(m);
+    out.n = m;
     bad
 }
 

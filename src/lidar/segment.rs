@@ -76,9 +76,22 @@ fn all_within_tls(pts: &Points, s: usize, e: usize, noise: &BeamNoise, k: f64) -
     let syy = syy - m * my * my;
     let sxy = sxy - m * mx * my;
     let (mx, my) = (mx + ox, my + oy);
-    let dir = 0.5 * (2.0 * sxy).atan2(sxx - syy);
-    let (sd, cd) = dir.sin_cos();
-    let (nx, ny) = (-sd, cd); // unit normal
+    // unit normal: eigenvector of the scatter matrix for its smaller eigenvalue
+    let half = 0.5 * (sxx - syy);
+    let lmin = 0.5 * (sxx + syy) - (half * half + sxy * sxy).sqrt();
+    let (ax, ay) = (sxy, lmin - sxx);
+    let (bx, by) = (lmin - syy, sxy);
+    let (vx, vy) = if ax * ax + ay * ay >= bx * bx + by * by {
+        (ax, ay)
+    } else {
+        (bx, by)
+    };
+    let norm = (vx * vx + vy * vy).sqrt();
+    let (nx, ny) = if norm > 0.0 {
+        (vx / norm, vy / norm)
+    } else {
+        (0.0, 1.0)
+    };
     let c = nx * mx + ny * my;
     let k2 = k * k;
     for i in s..e {
