@@ -15,6 +15,7 @@ pub mod ins;
 pub mod lidar;
 pub mod log;
 pub mod map;
+pub mod msg;
 pub mod replay;
 pub mod report;
 pub mod sim;

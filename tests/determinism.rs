@@ -103,7 +103,7 @@ fn late_and_reordered_inputs_inside_the_window_change_nothing() {
             match i {
                 In::Imu(s) => {
                     imu_seen += 1;
-                    if imu_seen % lag_imu.max(1) == 0 {
+                    if imu_seen.is_multiple_of(lag_imu.max(1)) {
                         for m in held.drain(..).rev() {
                             match m {
                                 In::Gnss(g) => e.push_gnss(*g),

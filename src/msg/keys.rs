@@ -1,0 +1,142 @@
+//! Every Zenoh key expression of the service, built in one place. Vehicle data lives under
+//! `lins/<vehicle>/…`; the map is fleet-wide under `lins/fleet/map/…`.
+
+use std::fmt;
+
+pub const ROOT: &str = "lins";
+
+/// A name usable as one key-expression chunk: non-empty, at most 64 characters of
+/// `[A-Za-z0-9_.-]` (no `/`, no wildcards, no `$`).
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct Name(String);
+
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("'{0}' is not a valid name: use 1–64 characters of A–Z a–z 0–9 _ . -")]
+pub struct BadName(pub String);
+
+impl Name {
+    pub fn new(s: &str) -> Result<Name, BadName> {
+        let ok = !s.is_empty()
+            && s.len() <= 64
+            && s.chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '.' || c == '-');
+        if ok {
+            Ok(Name(s.to_string()))
+        } else {
+            Err(BadName(s.to_string()))
+        }
+    }
+
+    /// A vehicle name: a [`Name`] other than `fleet`, which is the map's namespace.
+    pub fn vehicle(s: &str) -> Result<Name, BadName> {
+        if s == "fleet" {
+            return Err(BadName(s.to_string()));
+        }
+        Name::new(s)
+    }
+
+    pub fn as_str(&self) -> &str {
+        &self.0
+    }
+}
+
+impl fmt::Display for Name {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+/// `lins/<vehicle>/imu` — [`super::ImuMsg`], at the IMU rate.
+pub fn imu(vehicle: &Name) -> String {
+    format!("{ROOT}/{vehicle}/imu")
+}
+
+/// `lins/<vehicle>/lidar/<sensor>/scan/<shard>` — [`super::ScanMsg`], at the scan rate; scan
+/// number `seq` goes to shard `seq mod shards`, so N extractor workers each take one shard.
+pub fn scan(vehicle: &Name, sensor: &Name, shard: u32) -> String {
+    format!("{ROOT}/{vehicle}/lidar/{sensor}/scan/{shard}")
+}
+
+/// `lins/<vehicle>/lidar/*/scan/<shard>` — what extractor worker `shard` subscribes to.
+pub fn scan_shard_all_sensors(vehicle: &Name, shard: u32) -> String {
+    format!("{ROOT}/{vehicle}/lidar/*/scan/{shard}")
+}
+
+/// `lins/<vehicle>/lidar/<sensor>/lines` — [`super::LinesMsg`], one per scan.
+pub fn lines(vehicle: &Name, sensor: &Name) -> String {
+    format!("{ROOT}/{vehicle}/lidar/{sensor}/lines")
+}
+
+/// `lins/<vehicle>/lidar/*/lines` — fusion's subscription to every sensor's lines.
+pub fn lines_all(vehicle: &Name) -> String {
+    format!("{ROOT}/{vehicle}/lidar/*/lines")
+}
+
+/// `lins/<vehicle>/gnss` — [`super::GnssMsg`], at the GNSS rate.
+pub fn gnss(vehicle: &Name) -> String {
+    format!("{ROOT}/{vehicle}/gnss")
+}
+
+/// `lins/<vehicle>/nav` — [`super::NavMsg`], the propagator's output at the IMU rate.
+pub fn nav(vehicle: &Name) -> String {
+    format!("{ROOT}/{vehicle}/nav")
+}
+
+/// `lins/<vehicle>/fusion/state` — [`super::FusionStateMsg`], fusion's snapshots.
+pub fn fusion_state(vehicle: &Name) -> String {
+    format!("{ROOT}/{vehicle}/fusion/state")
+}
+
+/// `lins/fleet/map/query` — queryable: [`super::MapQuery`] in, [`super::MapReply`] out.
+pub fn map_query() -> String {
+    format!("{ROOT}/fleet/map/query")
+}
+
+/// `lins/fleet/map/update` — queryable: [`super::MapUpdate`] in, [`super::MapUpdateAck`] out.
+pub fn map_update() -> String {
+    format!("{ROOT}/fleet/map/update")
+}
+
+/// `lins/fleet/map/updates` — [`super::MapNotice`], published after each accepted update.
+pub fn map_notices() -> String {
+    format!("{ROOT}/fleet/map/updates")
+}
+
+/// `lins/<vehicle>/health/<stage>` — liveliness token of a stage.
+pub fn health(vehicle: &Name, stage: &str) -> String {
+    format!("{ROOT}/{vehicle}/health/{stage}")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_are_single_chunks() {
+        for bad in ["", "a/b", "*", "**", "a$b", "x?", "a b", &"v".repeat(65)] {
+            assert!(Name::new(bad).is_err(), "{bad:?}");
+        }
+        for good in ["car-7", "lidar_left", "v1.2"] {
+            assert!(Name::new(good).is_ok());
+        }
+    }
+
+    #[test]
+    fn keys_are_scoped() {
+        let (v, s) = (Name::new("car7").unwrap(), Name::new("right").unwrap());
+        assert_eq!(imu(&v), "lins/car7/imu");
+        assert_eq!(scan(&v, &s, 2), "lins/car7/lidar/right/scan/2");
+        assert_eq!(scan_shard_all_sensors(&v, 2), "lins/car7/lidar/*/scan/2");
+        assert_eq!(lines(&v, &s), "lins/car7/lidar/right/lines");
+        assert_eq!(lines_all(&v), "lins/car7/lidar/*/lines");
+        assert_eq!(gnss(&v), "lins/car7/gnss");
+        assert_eq!(nav(&v), "lins/car7/nav");
+        assert_eq!(fusion_state(&v), "lins/car7/fusion/state");
+        assert_eq!(map_query(), "lins/fleet/map/query");
+        assert_eq!(map_update(), "lins/fleet/map/update");
+        assert_eq!(map_notices(), "lins/fleet/map/updates");
+        assert_eq!(health(&v, "fusion"), "lins/car7/health/fusion");
+        // vehicle data never lands in the fleet namespace
+        assert!(Name::vehicle("fleet").is_err() && Name::new("fleet").is_ok());
+    }
+}

@@ -1,0 +1,387 @@
+//! Wire types: plain arrays and integers, SI units, frames as in `conventions`.
+
+use super::Validate;
+use crate::conventions::{Quat, TimeNs, Vec3};
+use crate::fusion::GnssFix;
+use crate::ins::ImuSample;
+use crate::lidar::{ExtractedLine, Scan};
+use crate::map::Plane;
+use nalgebra::Matrix2;
+use serde::{Deserialize, Serialize};
+
+fn finite(v: &[f64]) -> bool {
+    v.iter().all(|x| x.is_finite())
+}
+
+/// One IMU sample (eqns 1, 2), in I. Key: `lins/<vehicle>/imu`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ImuMsg {
+    pub t_ns: TimeNs,
+    /// ω_m (rad/s).
+    pub gyro: [f64; 3],
+    /// a_m (m/s²).
+    pub accel: [f64; 3],
+}
+
+impl Validate for ImuMsg {
+    fn validate(&self) -> Result<(), &'static str> {
+        if !(finite(&self.gyro) && finite(&self.accel)) {
+            return Err("non-finite IMU sample");
+        }
+        if self.gyro.iter().any(|w| w.abs() > 50.0) || self.accel.iter().any(|a| a.abs() > 2000.0) {
+            return Err("IMU sample beyond any sensor's range");
+        }
+        Ok(())
+    }
+}
+
+impl From<&ImuSample> for ImuMsg {
+    fn from(s: &ImuSample) -> Self {
+        ImuMsg {
+            t_ns: s.t_ns,
+            gyro: s.gyro.into(),
+            accel: s.accel.into(),
+        }
+    }
+}
+
+impl From<&ImuMsg> for ImuSample {
+    fn from(m: &ImuMsg) -> Self {
+        ImuSample {
+            t_ns: m.t_ns,
+            gyro: Vec3::from(m.gyro),
+            accel: Vec3::from(m.accel),
+        }
+    }
+}
+
+/// One raw scan. Key: `lins/<vehicle>/lidar/<sensor>/scan/<seq mod shards>`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ScanMsg {
+    pub t_ns: TimeNs,
+    /// Scan number of this sensor, consecutive.
+    pub seq: u64,
+    pub sensor: String,
+    pub angle_min: f64,
+    pub angle_increment: f64,
+    pub range_min: f64,
+    pub range_max: f64,
+    /// Ranges (m); invalid returns travel as they are and are counted by the extractor.
+    pub ranges: Vec<f32>,
+}
+
+impl Validate for ScanMsg {
+    fn validate(&self) -> Result<(), &'static str> {
+        if self.ranges.len() > 100_000 {
+            return Err("more than 100000 beams");
+        }
+        Ok(())
+    }
+}
+
+impl ScanMsg {
+    pub fn to_scan(&self) -> Scan {
+        Scan {
+            t_ns: self.t_ns,
+            sensor: self.sensor.clone(),
+            angle_min: self.angle_min,
+            angle_increment: self.angle_increment,
+            range_min: self.range_min,
+            range_max: self.range_max,
+            ranges: self.ranges.clone(),
+            intensities: None,
+        }
+    }
+
+    pub fn from_scan(s: &Scan, seq: u64) -> Self {
+        ScanMsg {
+            t_ns: s.t_ns,
+            seq,
+            sensor: s.sensor.clone(),
+            angle_min: s.angle_min,
+            angle_increment: s.angle_increment,
+            range_min: s.range_min,
+            range_max: s.range_max,
+            ranges: s.ranges.clone(),
+        }
+    }
+}
+
+/// One line measurement χ = [φ ρ]ᵀ in L.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct LineMsg {
+    pub phi: f64,
+    pub rho: f64,
+    /// P_χ as `[σ_φφ, σ_φρ, σ_ρρ]` (rad², rad·m, m²).
+    pub cov: [f64; 3],
+    pub n_points: u32,
+    /// End points in L (m).
+    pub endpoints: [[f64; 2]; 2],
+    pub rms_m: f64,
+}
+
+/// The lines of one scan. Key: `lins/<vehicle>/lidar/<sensor>/lines`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LinesMsg {
+    pub t_ns: TimeNs,
+    pub seq: u64,
+    pub sensor: String,
+    pub lines: Vec<LineMsg>,
+    /// Valid and invalid returns of the scan.
+    pub valid: u32,
+    pub invalid: u32,
+}
+
+impl Validate for LinesMsg {
+    fn validate(&self) -> Result<(), &'static str> {
+        for l in &self.lines {
+            let ok = finite(&[l.phi, l.rho, l.rms_m])
+                && finite(&l.cov)
+                && l.endpoints.iter().all(|e| finite(e));
+            if !ok {
+                return Err("non-finite line");
+            }
+            let det = l.cov[0] * l.cov[2] - l.cov[1] * l.cov[1];
+            if !(l.cov[0] > 0.0 && det > 0.0 && l.rho > 0.0) {
+                return Err("line covariance not positive definite, or ρ ≤ 0");
+            }
+        }
+        Ok(())
+    }
+}
+
+impl LineMsg {
+    pub fn from_line(l: &ExtractedLine) -> Self {
+        LineMsg {
+            phi: l.phi,
+            rho: l.rho,
+            cov: [l.cov[(0, 0)], l.cov[(0, 1)], l.cov[(1, 1)]],
+            n_points: l.n_points,
+            endpoints: l.endpoints,
+            rms_m: l.rms_m,
+        }
+    }
+
+    pub fn to_line(&self, t_ns: TimeNs) -> ExtractedLine {
+        ExtractedLine {
+            t_ns,
+            phi: self.phi,
+            rho: self.rho,
+            cov: Matrix2::new(self.cov[0], self.cov[1], self.cov[1], self.cov[2]),
+            n_points: self.n_points,
+            endpoints: self.endpoints,
+            rms_m: self.rms_m,
+            chi2_per_dof: f64::NAN,
+            iterations: 0,
+        }
+    }
+}
+
+/// A GNSS position fix of the antenna, in G. Key: `lins/<vehicle>/gnss`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct GnssMsg {
+    pub t_ns: TimeNs,
+    pub p_g_ant: [f64; 3],
+    pub sigma_h: f64,
+    pub sigma_v: f64,
+}
+
+impl Validate for GnssMsg {
+    fn validate(&self) -> Result<(), &'static str> {
+        if !(finite(&self.p_g_ant)
+            && self.sigma_h > 0.0
+            && self.sigma_v > 0.0
+            && self.sigma_h.is_finite()
+            && self.sigma_v.is_finite())
+        {
+            return Err("non-finite fix or σ ≤ 0");
+        }
+        Ok(())
+    }
+}
+
+impl From<&GnssFix> for GnssMsg {
+    fn from(g: &GnssFix) -> Self {
+        GnssMsg {
+            t_ns: g.t_ns,
+            p_g_ant: g.p_g_ant.into(),
+            sigma_h: g.sigma_h,
+            sigma_v: g.sigma_v,
+        }
+    }
+}
+
+impl From<&GnssMsg> for GnssFix {
+    fn from(m: &GnssMsg) -> Self {
+        GnssFix {
+            t_ns: m.t_ns,
+            p_g_ant: Vec3::from(m.p_g_ant),
+            sigma_h: m.sigma_h,
+            sigma_v: m.sigma_v,
+        }
+    }
+}
+
+/// Navigation state at one instant. Key: `lins/<vehicle>/nav` (propagator, IMU rate).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct NavMsg {
+    pub t_ns: TimeNs,
+    pub p_g_i: [f64; 3],
+    pub v_g_i: [f64; 3],
+    /// `q_g_i` as `[w, x, y, z]`.
+    pub q_g_i: [f64; 4],
+    /// 1σ of position (m), velocity (m/s) and attitude δθ (rad), each about N, E, D.
+    pub sigma_p: [f64; 3],
+    pub sigma_v: [f64; 3],
+    pub sigma_att: [f64; 3],
+    /// Time of the fusion snapshot this state was propagated from.
+    pub base_t_ns: TimeNs,
+    /// 0: fused; 1: dead reckoning (fusion silent).
+    pub status: u8,
+}
+
+impl Validate for NavMsg {
+    fn validate(&self) -> Result<(), &'static str> {
+        if !(finite(&self.p_g_i)
+            && finite(&self.v_g_i)
+            && finite(&self.q_g_i)
+            && finite(&self.sigma_p)
+            && finite(&self.sigma_v)
+            && finite(&self.sigma_att))
+        {
+            return Err("non-finite navigation state");
+        }
+        Ok(())
+    }
+}
+
+pub fn quat_to_wire(q: &Quat) -> [f64; 4] {
+    let q = q.quaternion();
+    [q.w, q.i, q.j, q.k]
+}
+
+pub fn quat_from_wire(q: &[f64; 4]) -> Quat {
+    Quat::new_normalize(nalgebra::Quaternion::new(q[0], q[1], q[2], q[3]))
+}
+
+/// A fusion snapshot: the full state and its 15 × 15 covariance at a (past) time.
+/// Key: `lins/<vehicle>/fusion/state`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FusionStateMsg {
+    pub t_ns: TimeNs,
+    pub p_g_i: [f64; 3],
+    pub v_g_i: [f64; 3],
+    pub q_g_i: [f64; 4],
+    pub b_a: [f64; 3],
+    pub b_g: [f64; 3],
+    /// Upper triangle of P, row by row (120 values), order of eqn 11.
+    pub cov_upper: Vec<f64>,
+}
+
+impl Validate for FusionStateMsg {
+    fn validate(&self) -> Result<(), &'static str> {
+        if self.cov_upper.len() != 120 {
+            return Err("covariance needs 120 values");
+        }
+        if !(finite(&self.p_g_i)
+            && finite(&self.v_g_i)
+            && finite(&self.q_g_i)
+            && finite(&self.b_a)
+            && finite(&self.b_g)
+            && finite(&self.cov_upper))
+        {
+            return Err("non-finite fusion state");
+        }
+        Ok(())
+    }
+}
+
+/// Planes within `radius_m` of `center_ne_m`. Sent to `lins/fleet/map/query`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct MapQuery {
+    pub center_ne_m: [f64; 2],
+    pub radius_m: f64,
+}
+
+impl Validate for MapQuery {
+    fn validate(&self) -> Result<(), &'static str> {
+        if !(finite(&self.center_ne_m) && self.radius_m > 0.0 && self.radius_m <= 50_000.0) {
+            return Err("query needs a finite centre and 0 < radius ≤ 50 km");
+        }
+        Ok(())
+    }
+}
+
+/// The planes of a region, at a map version.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MapReply {
+    pub version: u64,
+    pub planes: Vec<Plane>,
+}
+
+impl Validate for MapReply {
+    fn validate(&self) -> Result<(), &'static str> {
+        if self.planes.iter().any(|p| p.validate().is_err()) {
+            return Err("invalid plane");
+        }
+        Ok(())
+    }
+}
+
+/// One change to the map.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum MapOp {
+    Add(Plane),
+    Change(Plane),
+    Retire(u32),
+}
+
+/// A fleet map update, applied only if the map is at `expected_version` (compare-and-set).
+/// Sent to `lins/fleet/map/update`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MapUpdate {
+    pub expected_version: u64,
+    pub ops: Vec<MapOp>,
+}
+
+impl Validate for MapUpdate {
+    fn validate(&self) -> Result<(), &'static str> {
+        if self.ops.is_empty() || self.ops.len() > 10_000 {
+            return Err("an update needs 1 to 10000 operations");
+        }
+        for op in &self.ops {
+            if let MapOp::Add(p) | MapOp::Change(p) = op {
+                if p.validate().is_err() {
+                    return Err("invalid plane");
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The answer to a [`MapUpdate`]: the new version once written durably, or why not.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum MapUpdateAck {
+    Applied { version: u64 },
+    Conflict { current_version: u64 },
+    Rejected { reason: String },
+}
+
+impl Validate for MapUpdateAck {
+    fn validate(&self) -> Result<(), &'static str> {
+        Ok(())
+    }
+}
+
+/// Published on `lins/fleet/map/updates` after every applied update.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct MapNotice {
+    pub version: u64,
+}
+
+impl Validate for MapNotice {
+    fn validate(&self) -> Result<(), &'static str> {
+        Ok(())
+    }
+}

@@ -1,0 +1,252 @@
+//! Wire messages: round trips, malformed payloads, and the schema document kept in step.
+
+use lidar_ins::map::Plane;
+use lidar_ins::msg::*;
+use proptest::prelude::*;
+
+fn plane() -> Plane {
+    Plane {
+        sigma_d: 0.03,
+        sigma_normal: 0.0035,
+        ..Plane::vertical_wall(7, [10.0, 0.0], [10.0, 20.0], -12.0, 1.0)
+    }
+}
+
+/// The canonical example of every message, as documented in `schemas/messages.md`.
+pub fn examples() -> Vec<(&'static str, Vec<u8>)> {
+    vec![
+        (
+            "ImuMsg",
+            encode(&ImuMsg {
+                t_ns: 5_000_000,
+                gyro: [0.01, -0.02, 0.5],
+                accel: [0.1, 0.2, -9.8],
+            }),
+        ),
+        (
+            "ScanMsg",
+            encode(&ScanMsg {
+                t_ns: 50_000_000,
+                seq: 1,
+                sensor: "right".into(),
+                angle_min: -1.5,
+                angle_increment: 0.5,
+                range_min: 0.3,
+                range_max: 30.0,
+                ranges: vec![4.0, f32::NAN, 30.0],
+            }),
+        ),
+        (
+            "LinesMsg",
+            encode(&LinesMsg {
+                t_ns: 50_000_000,
+                seq: 1,
+                sensor: "right".into(),
+                lines: vec![LineMsg {
+                    phi: 0.1,
+                    rho: 8.5,
+                    cov: [1e-6, 2e-7, 1e-4],
+                    n_points: 120,
+                    endpoints: [[8.0, -3.0], [8.2, 4.0]],
+                    rms_m: 0.02,
+                }],
+                valid: 700,
+                invalid: 21,
+            }),
+        ),
+        (
+            "GnssMsg",
+            encode(&GnssMsg {
+                t_ns: 1_000_000_000,
+                p_g_ant: [2700.0, -15.0, -0.3],
+                sigma_h: 0.05,
+                sigma_v: 0.1,
+            }),
+        ),
+        (
+            "NavMsg",
+            encode(&NavMsg {
+                t_ns: 5_000_000,
+                p_g_i: [1.0, 2.0, 3.0],
+                v_g_i: [4.0, 0.0, 0.0],
+                q_g_i: [1.0, 0.0, 0.0, 0.0],
+                sigma_p: [0.1, 0.1, 0.2],
+                sigma_v: [0.01, 0.01, 0.02],
+                sigma_att: [0.001, 0.001, 0.002],
+                base_t_ns: 0,
+                status: 0,
+            }),
+        ),
+        (
+            "FusionStateMsg",
+            encode(&FusionStateMsg {
+                t_ns: 1,
+                p_g_i: [0.0; 3],
+                v_g_i: [0.0; 3],
+                q_g_i: [1.0, 0.0, 0.0, 0.0],
+                b_a: [0.0; 3],
+                b_g: [0.0; 3],
+                cov_upper: vec![0.5; 120],
+            }),
+        ),
+        (
+            "MapQuery",
+            encode(&MapQuery {
+                center_ne_m: [100.0, 200.0],
+                radius_m: 80.0,
+            }),
+        ),
+        (
+            "MapReply",
+            encode(&MapReply {
+                version: 3,
+                planes: vec![plane()],
+            }),
+        ),
+        (
+            "MapUpdate",
+            encode(&MapUpdate {
+                expected_version: 3,
+                ops: vec![MapOp::Add(plane()), MapOp::Retire(2)],
+            }),
+        ),
+        (
+            "MapUpdateAck",
+            encode(&MapUpdateAck::Applied { version: 4 }),
+        ),
+        ("MapNotice", encode(&MapNotice { version: 4 })),
+    ]
+}
+
+fn hex(b: &[u8]) -> String {
+    b.iter().map(|x| format!("{x:02x}")).collect()
+}
+
+/// A type that changes without its document (and version) fails here: the document lists the
+/// exact bytes of every canonical example under the current schema version.
+#[test]
+fn schema_document_matches_the_wire() {
+    let doc = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/schemas/messages.md"))
+        .unwrap();
+    assert!(
+        doc.contains(&format!("Schema version: **{SCHEMA_VERSION}**")),
+        "document the schema version"
+    );
+    let mut missing = Vec::new();
+    for (name, bytes) in examples() {
+        let line = format!("`{name}` example: `{}`", hex(&bytes));
+        if !doc.contains(&line) {
+            missing.push(line);
+        }
+    }
+    assert!(
+        missing.is_empty(),
+        "schemas/messages.md is out of date (bump SCHEMA_VERSION when a type changes):\n{}",
+        missing.join("\n")
+    );
+}
+
+#[test]
+fn messages_round_trip() {
+    let m = ImuMsg {
+        t_ns: 7,
+        gyro: [0.1, 0.2, 0.3],
+        accel: [1.0, 2.0, 3.0],
+    };
+    assert_eq!(decode::<ImuMsg>(&encode(&m)).unwrap(), m);
+    let u = MapUpdate {
+        expected_version: 9,
+        ops: vec![MapOp::Change(plane()), MapOp::Retire(1)],
+    };
+    assert_eq!(decode::<MapUpdate>(&encode(&u)).unwrap(), u);
+    let r = MapReply {
+        version: 2,
+        planes: vec![plane(), plane()],
+    };
+    assert_eq!(decode::<MapReply>(&encode(&r)).unwrap(), r);
+}
+
+#[test]
+fn bad_payloads_are_typed_errors() {
+    let good = encode(&GnssMsg {
+        t_ns: 1,
+        p_g_ant: [1.0, 2.0, 3.0],
+        sigma_h: 1.0,
+        sigma_v: 1.0,
+    });
+    assert!(matches!(
+        decode::<GnssMsg>(&good[..good.len() - 1]),
+        Err(DecodeError::Malformed(_))
+    ));
+    let mut extra = good.clone();
+    extra.push(0);
+    assert!(matches!(
+        decode::<GnssMsg>(&extra),
+        Err(DecodeError::Malformed(_))
+    ));
+    let mut wrong_version = good.clone();
+    wrong_version[0] = 9;
+    assert!(matches!(
+        decode::<GnssMsg>(&wrong_version),
+        Err(DecodeError::Version { got: 9, .. })
+    ));
+    let nan = encode(&GnssMsg {
+        t_ns: 1,
+        p_g_ant: [f64::NAN, 2.0, 3.0],
+        sigma_h: 1.0,
+        sigma_v: 1.0,
+    });
+    assert_eq!(decode::<GnssMsg>(&nan).unwrap_err().reason(), "invalid");
+    let bad_plane = MapUpdate {
+        expected_version: 1,
+        ops: vec![MapOp::Add(Plane { d: -1.0, ..plane() })],
+    };
+    assert!(matches!(
+        decode::<MapUpdate>(&encode(&bad_plane)),
+        Err(DecodeError::Invalid(_))
+    ));
+    let bad_line = LinesMsg {
+        t_ns: 1,
+        seq: 0,
+        sensor: "s".into(),
+        lines: vec![LineMsg {
+            phi: 0.0,
+            rho: 1.0,
+            cov: [-1.0, 0.0, 1.0],
+            n_points: 3,
+            endpoints: [[0.0; 2]; 2],
+            rms_m: 0.0,
+        }],
+        valid: 3,
+        invalid: 0,
+    };
+    assert!(matches!(
+        decode::<LinesMsg>(&encode(&bad_line)),
+        Err(DecodeError::Invalid(_))
+    ));
+}
+
+proptest! {
+    #[test]
+    fn arbitrary_bytes_never_panic(bytes in prop::collection::vec(any::<u8>(), 0..512)) {
+        let _ = decode::<ImuMsg>(&bytes);
+        let _ = decode::<ScanMsg>(&bytes);
+        let _ = decode::<LinesMsg>(&bytes);
+        let _ = decode::<GnssMsg>(&bytes);
+        let _ = decode::<NavMsg>(&bytes);
+        let _ = decode::<FusionStateMsg>(&bytes);
+        let _ = decode::<MapQuery>(&bytes);
+        let _ = decode::<MapReply>(&bytes);
+        let _ = decode::<MapUpdate>(&bytes);
+        let _ = decode::<MapUpdateAck>(&bytes);
+        let _ = decode::<MapNotice>(&bytes);
+    }
+}
+
+#[test]
+#[ignore = "prints the canonical examples for schemas/messages.md"]
+fn print_examples() {
+    for (name, bytes) in examples() {
+        println!("`{name}` example: `{}`", hex(&bytes));
+    }
+}
