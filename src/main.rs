@@ -69,6 +69,14 @@ enum Cmd {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Write a scenario's map (the planes a vehicle would be given, with their 1σ) to a map-store
+    /// file (`schemas/map_store.md`).
+    MapExport {
+        #[arg(long)]
+        scenario: String,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Run the extractor alone over the scans of a log and print the lines of every scan (JSON).
     Extract {
         log: PathBuf,
@@ -192,6 +200,14 @@ fn real_main(cli: Cli) -> Result<(), String> {
             {
                 println!("{}", f.display());
             }
+        }
+        Cmd::MapExport { scenario, out } => {
+            let sc = Scenario::load(&scenario)?;
+            let tr = sc.trajectory()?;
+            let map = sc.noisy_map(&sc.world(&tr), sc.seed);
+            let s = lidar_ins::map::store::MapStore::create(&out, map)
+                .map_err(|e| format!("{}: {e}", out.display()))?;
+            eprintln!("wrote {} planes to {}", s.len(), out.display());
         }
         Cmd::Extract { log, json } => {
             let (h, recs) =

@@ -1,0 +1,132 @@
+//! The map store: real files, compare-and-set versions, validation, durability, region queries.
+
+use lidar_ins::conventions::Vec3;
+use lidar_ins::map::store::{MapStore, StoreError};
+use lidar_ins::map::Plane;
+use lidar_ins::msg::{MapOp, MapUpdate};
+
+fn wall(id: u32, north: f64) -> Plane {
+    Plane {
+        sigma_d: 0.03,
+        sigma_normal: 0.0035,
+        ..Plane::vertical_wall(id, [north, 0.0], [north, 40.0], -10.0, 1.0)
+    }
+}
+
+fn tmpdir(tag: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("lidar-ins-store-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+#[test]
+fn updates_are_versioned_validated_and_durable() {
+    let dir = tmpdir("cas");
+    let path = dir.join("city.json");
+    let mut s = MapStore::create(&path, vec![wall(1, 10.0), wall(2, 30.0)]).unwrap();
+    assert_eq!(s.version(), 0);
+    // compare-and-set
+    let up = MapUpdate {
+        expected_version: 0,
+        ops: vec![MapOp::Add(wall(3, 50.0)), MapOp::Retire(1)],
+    };
+    assert_eq!(s.apply(&up).unwrap(), 1);
+    assert!(matches!(
+        s.apply(&up),
+        Err(StoreError::Conflict {
+            current: 1,
+            expected: 0
+        })
+    ));
+    // invalid updates change nothing
+    let before: Vec<Plane> = s.planes().copied().collect();
+    for bad in [
+        MapUpdate {
+            expected_version: 1,
+            ops: vec![MapOp::Add(wall(2, 0.0))],
+        },
+        MapUpdate {
+            expected_version: 1,
+            ops: vec![MapOp::Change(wall(9, 0.0))],
+        },
+        MapUpdate {
+            expected_version: 1,
+            ops: vec![MapOp::Retire(1)],
+        },
+        MapUpdate {
+            expected_version: 1,
+            ops: vec![MapOp::Add(Plane {
+                normal: Vec3::new(1.0, 1.0, 0.0),
+                ..wall(4, 0.0)
+            })],
+        },
+        MapUpdate {
+            expected_version: 1,
+            ops: vec![
+                MapOp::Add(wall(5, 0.0)),
+                MapOp::Add(Plane {
+                    d: f64::NAN,
+                    ..wall(6, 0.0)
+                }),
+            ],
+        },
+        MapUpdate {
+            expected_version: 1,
+            ops: vec![],
+        },
+    ] {
+        assert!(s.apply(&bad).is_err(), "{bad:?}");
+        assert_eq!(s.version(), 1);
+        assert_eq!(s.planes().copied().collect::<Vec<_>>(), before);
+    }
+    // a restart loses no acknowledged update, and a stale temporary file is ignored
+    std::fs::write(dir.join(".city.json.tmp"), b"garbage").unwrap();
+    drop(s);
+    let s = MapStore::open(&path).unwrap();
+    assert_eq!(s.version(), 1);
+    assert_eq!(s.planes().map(|p| p.id).collect::<Vec<_>>(), vec![2, 3]);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn region_queries_use_the_extents() {
+    let dir = tmpdir("query");
+    let s = MapStore::create(
+        &dir.join("m.json"),
+        (0..50).map(|k| wall(k + 1, 100.0 * k as f64)).collect(),
+    )
+    .unwrap();
+    let near: Vec<u32> = s.query([1000.0, 20.0], 60.0).iter().map(|p| p.id).collect();
+    assert_eq!(near, vec![11]);
+    let wide: Vec<u32> = s
+        .query([1000.0, 20.0], 150.0)
+        .iter()
+        .map(|p| p.id)
+        .collect();
+    assert_eq!(wide, vec![10, 11, 12]);
+    assert!(s.query([1000.0, 500.0], 100.0).is_empty());
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn corrupt_or_foreign_files_are_errors() {
+    let dir = tmpdir("bad");
+    let p = dir.join("x.json");
+    std::fs::write(&p, b"{not json").unwrap();
+    assert!(matches!(MapStore::open(&p), Err(StoreError::Format(_))));
+    std::fs::write(&p, br#"{"format":"other","version":0,"planes":[]}"#).unwrap();
+    assert!(matches!(MapStore::open(&p), Err(StoreError::Format(_))));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// The maps shipped in `map_store/` open, validate and hold the scenarios' walls.
+#[test]
+fn shipped_maps_open() {
+    for (name, min) in [("paper-parking-lot", 1), ("urban-canyon", 100)] {
+        let p =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("map_store/{name}.json"));
+        let s = MapStore::open(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+        assert!(s.len() >= min, "{name}: {} planes", s.len());
+    }
+}
