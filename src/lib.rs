@@ -18,5 +18,6 @@ pub mod map;
 pub mod msg;
 pub mod replay;
 pub mod report;
+pub mod service;
 pub mod sim;
 pub mod stats;

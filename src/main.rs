@@ -17,6 +17,37 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Cmd {
+    /// Run the pipeline — fusion and extractor workers as stages over one Zenoh peer session on
+    /// loopback — over a simulated drive or a log, paced by fusion's progress, and print the
+    /// accuracy summary (when the data carries truth).
+    Run {
+        /// Built-in scenario name or TOML file to simulate.
+        #[arg(long, conflicts_with = "replay")]
+        scenario: Option<String>,
+        /// A data log to replay instead.
+        #[arg(long)]
+        replay: Option<PathBuf>,
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Extractor workers sharing the scans.
+        #[arg(long, default_value_t = 1)]
+        workers: u32,
+        /// Fusion's delay window (ms): measurements may arrive this late.
+        #[arg(long, default_value_t = 300)]
+        window_ms: u64,
+        /// Vehicle name (key expressions `lins/<vehicle>/…`).
+        #[arg(long, default_value = "car1")]
+        vehicle: String,
+        /// Zenoh endpoints to listen on.
+        #[arg(long, default_value = "tcp/127.0.0.1:0")]
+        listen: Vec<String>,
+        /// Zenoh endpoints to connect to.
+        #[arg(long)]
+        connect: Vec<String>,
+        /// Write the trajectory CSV here.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Simulate a scenario and write its data log (IMU, scans, GNSS, truth, map, sensor config).
     Sim {
         /// Built-in scenario name (paper-parking-lot, urban-canyon) or a TOML file.
@@ -117,6 +148,91 @@ fn main() {
 fn real_main(cli: Cli) -> Result<(), String> {
     use lidar_ins::sim::scenario::Scenario;
     match cli.cmd {
+        Cmd::Run {
+            scenario,
+            replay,
+            seed,
+            workers,
+            window_ms,
+            vehicle,
+            listen,
+            connect,
+            out,
+        } => {
+            let (h, recs) = match (scenario, replay) {
+                (Some(name), _) => {
+                    let sc = Scenario::load(&name)?;
+                    lidar_ins::sim::sensors::simulate(
+                        &sc,
+                        seed.unwrap_or(sc.seed),
+                        lidar_ins::sim::sensors::ScanPolicy::All,
+                        10.0,
+                    )?
+                }
+                (None, Some(log)) => {
+                    lidar_ins::log::read_log(&log).map_err(|e| format!("{}: {e}", log.display()))?
+                }
+                (None, None) => return Err("run needs --scenario or --replay".into()),
+            };
+            let vehicle =
+                lidar_ins::msg::keys::Name::vehicle(&vehicle).map_err(|e| e.to_string())?;
+            let opts = lidar_ins::service::ZenohOpts { listen, connect };
+            let rt = tokio::runtime::Builder::new_multi_thread()
+                .enable_all()
+                .build()
+                .map_err(|e| e.to_string())?;
+            let t0 = std::time::Instant::now();
+            eprintln!("lidar-ins run: vehicle '{vehicle}', {workers} extractor worker(s), window {window_ms} ms, {} records", recs.len());
+            let rows = rt.block_on(lidar_ins::service::run_pipeline(
+                &opts,
+                &vehicle,
+                &h,
+                &recs,
+                workers,
+                window_ms as i64 * 1_000_000,
+                lidar_ins::eval::EPOCH_NS,
+            ))?;
+            let wall = t0.elapsed().as_secs_f64();
+            let span = rows
+                .last()
+                .map_or(0.0, |r| lidar_ins::conventions::ns_to_s(r.t_ns));
+            eprintln!(
+                "{} states in {wall:.1} s ({:.0}x real time)",
+                rows.len(),
+                span / wall.max(1e-9)
+            );
+            for r in rows.iter().step_by(100) {
+                eprintln!(
+                    "  t {:7.1} s  N {:10.3}  E {:10.3}  D {:8.3} m   sigma N {:.3} E {:.3} m",
+                    lidar_ins::conventions::ns_to_s(r.t_ns),
+                    r.p_g_i.x,
+                    r.p_g_i.y,
+                    r.p_g_i.z,
+                    r.p_pos[(0, 0)].sqrt(),
+                    r.p_pos[(1, 1)].sqrt()
+                );
+            }
+            if let Some(out) = &out {
+                lidar_ins::replay::write_csv(out, &rows)
+                    .map_err(|e| format!("{}: {e}", out.display()))?;
+            }
+            let run = lidar_ins::replay::RunOutput {
+                rows,
+                ..Default::default()
+            };
+            let scored = lidar_ins::eval::score(&h, &recs, &run);
+            if !scored.is_empty() {
+                print!(
+                    "{}",
+                    lidar_ins::eval::table(&lidar_ins::eval::summarize(
+                        &h,
+                        &[(scored, run)],
+                        Aiding::GnssLidar,
+                        wall
+                    ))
+                );
+            }
+        }
         Cmd::Sim {
             scenario,
             seed,

@@ -5,6 +5,7 @@ use crate::conventions::{Mat3, Quat, TimeNs, Vec3};
 use crate::fusion::engine::{period_ns, Engine, EngineCounts, LidarUse, Output};
 use crate::fusion::{Filter, LidarReport};
 use crate::ins::error_model::Mat15;
+use crate::ins::NavState;
 use crate::lidar::{ExtractedLine, Extractor, InvalidCounts};
 use crate::log::{Header, Record};
 use serde::{Deserialize, Serialize};
@@ -44,16 +45,16 @@ pub struct Row {
 }
 
 impl Row {
-    fn of(t_ns: TimeNs, f: &Filter) -> Row {
-        let b = |i: usize, p: &Mat15| p.fixed_view::<3, 3>(i, i).clone_owned();
+    pub fn of(x: &NavState, p: &Mat15) -> Row {
+        let b = |i: usize| p.fixed_view::<3, 3>(i, i).clone_owned();
         Row {
-            t_ns,
-            p_g_i: f.x.p_g_i,
-            v_g_i: f.x.v_g_i,
-            q_g_i: f.x.q_g_i,
-            p_pos: b(0, &f.p),
-            p_vel: b(3, &f.p),
-            p_att: b(6, &f.p),
+            t_ns: x.t_ns,
+            p_g_i: x.p_g_i,
+            v_g_i: x.v_g_i,
+            q_g_i: x.q_g_i,
+            p_pos: b(0),
+            p_vel: b(3),
+            p_att: b(6),
         }
     }
 }
@@ -104,6 +105,7 @@ pub fn run(
     row_every_ns: TimeNs,
 ) -> Result<RunOutput, String> {
     let mut engine = engine_for(h, 0);
+    engine.snapshot_every_ns = row_every_ns.max(0);
     let mut extractors = h
         .lidars
         .iter()
@@ -127,20 +129,19 @@ pub fn run(
             }
             _ => {}
         }
-        collect(&mut outs, &engine, row_every_ns, &mut res);
+        collect(&mut outs, &mut res);
     }
     engine.flush(&mut outs);
-    collect(&mut outs, &engine, row_every_ns, &mut res);
+    collect(&mut outs, &mut res);
     res.counts = engine.counts.clone();
     Ok(res)
 }
 
-fn collect(outs: &mut Vec<Output>, engine: &Engine, every: TimeNs, res: &mut RunOutput) {
+/// Rows, LIDAR steps and GNSS NIS from the engine's outputs.
+pub fn collect(outs: &mut Vec<Output>, res: &mut RunOutput) {
     for o in outs.drain(..) {
         match o {
-            Output::Step { t_ns } if every > 0 && t_ns % every == 0 => {
-                res.rows.push(Row::of(t_ns, &engine.filter))
-            }
+            Output::Snapshot { state, cov } => res.rows.push(Row::of(&state, &cov)),
             Output::Gnss { t_ns, nis } => res.gnss_nis.push((t_ns, nis)),
             Output::Lidar {
                 t_ns,

@@ -115,6 +115,16 @@ pub fn examples() -> Vec<(&'static str, Vec<u8>)> {
             encode(&MapUpdateAck::Applied { version: 4 }),
         ),
         ("MapNotice", encode(&MapNotice { version: 4 })),
+        (
+            "ProgressMsg",
+            encode(&ProgressMsg {
+                gnss_t_ns: 1_000_000_000,
+                lines_seq: vec![("right".into(), 20)],
+                snapshots: 9,
+                done: false,
+            }),
+        ),
+        ("ControlMsg", encode(&ControlMsg::EndOfLog)),
     ]
 }
 
@@ -240,6 +250,8 @@ proptest! {
         let _ = decode::<MapUpdate>(&bytes);
         let _ = decode::<MapUpdateAck>(&bytes);
         let _ = decode::<MapNotice>(&bytes);
+        let _ = decode::<ProgressMsg>(&bytes);
+        let _ = decode::<ControlMsg>(&bytes);
     }
 }
 

@@ -12,7 +12,8 @@
 use super::filter::{Filter, GnssFix, LidarReport};
 use super::plane_line::Extrinsics;
 use crate::conventions::{s_to_ns, TimeNs};
-use crate::ins::ImuSample;
+use crate::ins::error_model::Mat15;
+use crate::ins::{ImuSample, NavState};
 use crate::lidar::ExtractedLine;
 use crate::map::Plane;
 use serde::{Deserialize, Serialize};
@@ -62,6 +63,11 @@ pub enum Output {
     Step {
         t_ns: TimeNs,
     },
+    /// The full state and covariance after an IMU step on the snapshot grid.
+    Snapshot {
+        state: NavState,
+        cov: Box<Mat15>,
+    },
 }
 
 /// Counters of refused inputs, by reason.
@@ -89,6 +95,8 @@ pub struct Engine {
     pending: BTreeMap<(TimeNs, u8), Pending>,
     next_aid: Vec<TimeNs>,
     pub counts: EngineCounts,
+    /// Emit [`Output::Snapshot`] at IMU steps whose time is a multiple of this (0: never).
+    pub snapshot_every_ns: TimeNs,
 }
 
 impl Engine {
@@ -105,6 +113,7 @@ impl Engine {
             pending: BTreeMap::new(),
             next_aid: vec![TimeNs::MIN; n],
             counts: EngineCounts::default(),
+            snapshot_every_ns: 0,
         }
     }
 
@@ -206,6 +215,12 @@ impl Engine {
                 }
             }
             out.push(Output::Step { t_ns: s.t_ns });
+            if self.snapshot_every_ns > 0 && s.t_ns % self.snapshot_every_ns == 0 {
+                out.push(Output::Snapshot {
+                    state: self.filter.x,
+                    cov: Box::new(self.filter.p),
+                });
+            }
         }
     }
 

@@ -87,6 +87,16 @@ pub fn fusion_state(vehicle: &Name) -> String {
     format!("{ROOT}/{vehicle}/fusion/state")
 }
 
+/// `lins/<vehicle>/fusion/progress` — [`super::ProgressMsg`], after each measurement received.
+pub fn fusion_progress(vehicle: &Name) -> String {
+    format!("{ROOT}/{vehicle}/fusion/progress")
+}
+
+/// `lins/<vehicle>/control` — [`super::ControlMsg`].
+pub fn control(vehicle: &Name) -> String {
+    format!("{ROOT}/{vehicle}/control")
+}
+
 /// `lins/fleet/map/query` — queryable: [`super::MapQuery`] in, [`super::MapReply`] out.
 pub fn map_query() -> String {
     format!("{ROOT}/fleet/map/query")
@@ -132,6 +142,8 @@ mod tests {
         assert_eq!(gnss(&v), "lins/car7/gnss");
         assert_eq!(nav(&v), "lins/car7/nav");
         assert_eq!(fusion_state(&v), "lins/car7/fusion/state");
+        assert_eq!(fusion_progress(&v), "lins/car7/fusion/progress");
+        assert_eq!(control(&v), "lins/car7/control");
         assert_eq!(map_query(), "lins/fleet/map/query");
         assert_eq!(map_update(), "lins/fleet/map/update");
         assert_eq!(map_notices(), "lins/fleet/map/updates");

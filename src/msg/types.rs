@@ -385,3 +385,77 @@ impl Validate for MapNotice {
         Ok(())
     }
 }
+
+/// Fusion's progress, for sources that pace a replay on the pipeline.
+/// Key: `lins/<vehicle>/fusion/progress`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ProgressMsg {
+    /// Newest GNSS fix received (ns; `i64::MIN` before any).
+    pub gnss_t_ns: TimeNs,
+    /// Highest scan number whose lines were received, per sensor.
+    pub lines_seq: Vec<(String, u64)>,
+    /// Snapshots (`FusionStateMsg`) published so far.
+    pub snapshots: u64,
+    /// The log's end was seen and everything buffered was processed.
+    pub done: bool,
+}
+
+impl Validate for ProgressMsg {
+    fn validate(&self) -> Result<(), &'static str> {
+        Ok(())
+    }
+}
+
+/// Commands to the stages. Key: `lins/<vehicle>/control`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum ControlMsg {
+    /// The replayed log ended: process everything buffered, then report `done`.
+    EndOfLog,
+}
+
+impl Validate for ControlMsg {
+    fn validate(&self) -> Result<(), &'static str> {
+        Ok(())
+    }
+}
+
+impl FusionStateMsg {
+    pub fn from_filter(x: &crate::ins::NavState, p: &crate::ins::error_model::Mat15) -> Self {
+        let mut cov_upper = Vec::with_capacity(120);
+        for i in 0..15 {
+            for j in i..15 {
+                cov_upper.push(p[(i, j)]);
+            }
+        }
+        FusionStateMsg {
+            t_ns: x.t_ns,
+            p_g_i: x.p_g_i.into(),
+            v_g_i: x.v_g_i.into(),
+            q_g_i: quat_to_wire(&x.q_g_i),
+            b_a: x.b_a.into(),
+            b_g: x.b_g.into(),
+            cov_upper,
+        }
+    }
+
+    pub fn to_filter(&self) -> (crate::ins::NavState, crate::ins::error_model::Mat15) {
+        let mut p = crate::ins::error_model::Mat15::zeros();
+        let mut k = 0;
+        for i in 0..15 {
+            for j in i..15 {
+                p[(i, j)] = self.cov_upper[k];
+                p[(j, i)] = self.cov_upper[k];
+                k += 1;
+            }
+        }
+        let x = crate::ins::NavState {
+            t_ns: self.t_ns,
+            p_g_i: Vec3::from(self.p_g_i),
+            v_g_i: Vec3::from(self.v_g_i),
+            q_g_i: quat_from_wire(&self.q_g_i),
+            b_a: Vec3::from(self.b_a),
+            b_g: Vec3::from(self.b_g),
+        };
+        (x, p)
+    }
+}
