@@ -192,16 +192,10 @@ struct Solve {
 }
 
 /// Solve eqn 29 for η. R comes from the Gram sums when that loses at most six of sixteen digits
-/// (`r22² ≥ 10⁻⁶ s22`, true for every wall not seen nearly end-on); otherwise the second column is
-/// orthogonalized against the first point by point (two-pass Gram–Schmidt), so the factor is the
-/// one an explicit QR would give.
-fn solve(
-    pts: &Points,
-    ranges: &[(u32, u32)],
-    s: &Sums,
-    wt: &Weighting,
-    noise: &BeamNoise,
-) -> Option<Solve> {
+/// (`r22² ≥ 10⁻⁶ s22`, true for every wall not seen nearly end-on); otherwise `refine` gives the
+/// second column orthogonalized against the first point by point (two-pass Gram–Schmidt), so the
+/// factor is the one an explicit QR would give. Without `refine`, such a system is refused.
+fn solve_core(s: &Sums, refine: Option<&dyn Fn(bool, f64, f64) -> (f64, f64)>) -> Option<Solve> {
     // column pivoting: the larger column goes first
     let swap = s.syy > s.sxx;
     let (s11, s12, s22, s1b, s2b) = if swap {
@@ -218,24 +212,7 @@ fn solve(
     let mut r22sq = s22 - r12 * r12;
     let mut z2r = s2b - r12 * z1; // r22 · z2
     if r22sq < 1e-6 * s22 {
-        let (c1, c2): (&[f64], &[f64]) = if swap {
-            (&pts.y, &pts.x)
-        } else {
-            (&pts.x, &pts.y)
-        };
-        let kx = s12 / s11;
-        let cb = s1b / s11;
-        let (mut q, mut z) = (0.0, 0.0);
-        for &(a, b) in ranges {
-            for i in a as usize..b as usize {
-                let w = wt.weight(noise, pts.cos[i], pts.sin[i], pts.r[i]);
-                let u = c2[i] - kx * c1[i];
-                q += w * u * u;
-                z += w * u * (1.0 - cb * c1[i]);
-            }
-        }
-        r22sq = q;
-        z2r = z;
+        (r22sq, z2r) = refine?(swap, s12 / s11, s1b / s11);
     }
     if !(r22sq > 1e-14 * s11) {
         return None;
@@ -259,40 +236,37 @@ fn solve(
     })
 }
 
-/// [`solve`] by the Gram route only; `None` where that would lose more than six digits.
-fn solve_gram(s: &Sums) -> Option<Solve> {
-    let swap = s.syy > s.sxx;
-    let (s11, s12, s22, s1b, s2b) = if swap {
-        (s.syy, s.sxy, s.sxx, s.sy, s.sx)
-    } else {
-        (s.sxx, s.sxy, s.syy, s.sx, s.sy)
+/// [`solve_core`] with the point-wise refinement over `ranges` weighted by `wt`.
+fn solve(
+    pts: &Points,
+    ranges: &[(u32, u32)],
+    s: &Sums,
+    wt: &Weighting,
+    noise: &BeamNoise,
+) -> Option<Solve> {
+    let refine = |swap: bool, kx: f64, cb: f64| {
+        let (c1, c2): (&[f64], &[f64]) = if swap {
+            (&pts.y, &pts.x)
+        } else {
+            (&pts.x, &pts.y)
+        };
+        let (mut q, mut z) = (0.0, 0.0);
+        for &(a, b) in ranges {
+            for i in a as usize..b as usize {
+                let w = wt.weight(noise, pts.cos[i], pts.sin[i], pts.r[i]);
+                let u = c2[i] - kx * c1[i];
+                q += w * u * u;
+                z += w * u * (1.0 - cb * c1[i]);
+            }
+        }
+        (q, z)
     };
-    if !(s11 > 0.0 && s11.is_finite()) {
-        return None;
-    }
-    let r11 = s11.sqrt();
-    let r12 = s12 / r11;
-    let z1 = s1b / r11;
-    let r22sq = s22 - r12 * r12;
-    if !(r22sq >= 1e-6 * s22 && r22sq > 0.0) {
-        return None;
-    }
-    let r22 = r22sq.sqrt();
-    let e2 = (s2b - r12 * z1) / r22sq;
-    let e1 = (z1 - r12 * e2) / r11;
-    let ri = Matrix2::new(1.0 / r11, -r12 / (r11 * r22), 0.0, 1.0 / r22);
-    let p = ri * ri.transpose();
-    Some(if swap {
-        Solve {
-            eta: Vector2::new(e2, e1),
-            p_eta: Matrix2::new(p[(1, 1)], p[(0, 1)], p[(1, 0)], p[(0, 0)]),
-        }
-    } else {
-        Solve {
-            eta: Vector2::new(e1, e2),
-            p_eta: p,
-        }
-    })
+    solve_core(s, Some(&refine))
+}
+
+/// [`solve_core`] by the Gram route only (for sums without their points).
+fn solve_gram(s: &Sums) -> Option<Solve> {
+    solve_core(s, None)
 }
 
 /// χ = h(η) of eqn 30, as the direction of the foot of the perpendicular.
