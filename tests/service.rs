@@ -9,9 +9,10 @@ use lidar_ins::sim::sensors::{simulate, ScanPolicy};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn pipeline_equals_offline_with_one_and_three_workers() {
-    let mut sc = Scenario::load("paper-parking-lot").unwrap();
-    sc.duration_s = Some(72.0);
-    let (h, recs) = simulate(&sc, 11, ScanPolicy::AidingOnly, 10.0).unwrap();
+    // two LIDARs at 20 Hz through a city: many scans in flight, finishing out of order
+    let mut sc = Scenario::load("urban-canyon").unwrap();
+    sc.duration_s = Some(45.0);
+    let (h, recs) = simulate(&sc, 11, ScanPolicy::All, 10.0).unwrap();
     let offline = run(&h, &recs, Aiding::GnssLidar, 100_000_000).unwrap();
     assert!(offline.counts.lidar_applied > 3);
     let vehicle = Name::vehicle("test-car").unwrap();

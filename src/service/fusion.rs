@@ -72,7 +72,8 @@ pub async fn run(
         snapshots: 0,
         done: false,
     };
-    let mut seen_lines = vec![false; names.len()];
+    // per sensor: scan numbers received above the contiguous watermark reported in progress
+    let mut above: Vec<std::collections::BTreeSet<u64>> = vec![Default::default(); names.len()];
     let mut counts = FusionCounts::default();
     let mut outs = Vec::new();
     loop {
@@ -101,9 +102,12 @@ pub async fn run(
                         Some(k) => {
                             counts.lines += 1;
                             engine.push_lines(k as u8, m.t_ns, m.lines.iter().map(|l| l.to_line(m.t_ns)).collect());
-                            if !seen_lines[k] || m.seq > progress.lines_seq[k].1 {
-                                progress.lines_seq[k].1 = m.seq;
-                                seen_lines[k] = true;
+                            // workers finish in any order: report only scans 1..=w all received
+                            if m.seq > progress.lines_seq[k].1 {
+                                above[k].insert(m.seq);
+                                while above[k].remove(&(progress.lines_seq[k].1 + 1)) {
+                                    progress.lines_seq[k].1 += 1;
+                                }
                             }
                             report = true;
                         }

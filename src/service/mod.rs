@@ -111,7 +111,15 @@ pub async fn run_pipeline(
     }
     // let every subscriber come up before the first message
     tokio::time::sleep(std::time::Duration::from_millis(200)).await;
-    let replayed = source::replay(&session, vehicle, header, records, workers.max(1)).await;
+    let replayed = source::replay(
+        &session,
+        vehicle,
+        header,
+        records,
+        workers.max(1),
+        window_ns,
+    )
+    .await;
     if replayed.is_err() {
         let _ = stop_tx.send(true);
     }

@@ -3,8 +3,10 @@
 //! replay at any speed gives exactly the offline result (back-pressure on the pipeline).
 
 use super::PROGRESS_TIMEOUT_NS;
+use crate::conventions::TimeNs;
 use crate::log::{Header, Record};
 use crate::msg::{decode, encode, keys, ControlMsg, GnssMsg, ImuMsg, ProgressMsg, ScanMsg};
+use std::collections::VecDeque;
 use std::time::Duration;
 use zenoh::qos::CongestionControl;
 
@@ -15,6 +17,7 @@ pub async fn replay(
     header: &Header,
     records: &[Record],
     workers: u32,
+    window_ns: TimeNs,
 ) -> Result<(), String> {
     let e = |e: zenoh::Error| e.to_string();
     let progress = session
@@ -54,13 +57,27 @@ pub async fn replay(
     }
     let mut seq = vec![0u64; names.len()];
     let mut latest: Option<ProgressMsg> = None;
+    // What fusion must have received before IMU may run past its time plus half the window:
+    // then fusion's horizon (newest IMU − window) never passes a measurement still in flight,
+    // while several scans are extracted at once.
+    let margin = window_ns / 2;
+    let mut outstanding: VecDeque<(TimeNs, Awaited)> = VecDeque::new();
     for r in records {
         match r {
-            Record::Imu(s) => imu_pub.put(encode(&ImuMsg::from(s))).await.map_err(e)?,
+            Record::Imu(s) => {
+                while let Some((t, a)) = outstanding.front() {
+                    if *t > s.t_ns - margin {
+                        break;
+                    }
+                    let a = a.clone();
+                    wait_for(&progress, &mut latest, |p| a.met(p)).await?;
+                    outstanding.pop_front();
+                }
+                imu_pub.put(encode(&ImuMsg::from(s))).await.map_err(e)?
+            }
             Record::Gnss(g) => {
                 gnss_pub.put(encode(&GnssMsg::from(g))).await.map_err(e)?;
-                let t = g.t_ns;
-                wait_for(&progress, &mut latest, |p| p.gnss_t_ns >= t).await?;
+                outstanding.push_back((g.t_ns, Awaited::Gnss(g.t_ns)));
             }
             Record::Scan { sensor, scan } => {
                 let k = *sensor as usize;
@@ -74,20 +91,36 @@ pub async fn replay(
                     .put(encode(&ScanMsg::from_scan(scan, s)))
                     .await
                     .map_err(e)?;
-                let name = names[k].as_str().to_string();
-                wait_for(&progress, &mut latest, |p| {
-                    p.lines_seq.iter().any(|(n, q)| *n == name && *q >= s)
-                })
-                .await?;
+                outstanding
+                    .push_back((scan.t_ns, Awaited::Lines(names[k].as_str().to_string(), s)));
             }
             _ => {}
         }
+    }
+    while let Some((_, a)) = outstanding.pop_front() {
+        wait_for(&progress, &mut latest, |p| a.met(p)).await?;
     }
     session
         .put(keys::control(vehicle), encode(&ControlMsg::EndOfLog))
         .await
         .map_err(e)?;
     wait_for(&progress, &mut latest, |p| p.done).await
+}
+
+/// A receipt fusion must report.
+#[derive(Debug, Clone)]
+enum Awaited {
+    Gnss(TimeNs),
+    Lines(String, u64),
+}
+
+impl Awaited {
+    fn met(&self, p: &ProgressMsg) -> bool {
+        match self {
+            Awaited::Gnss(t) => p.gnss_t_ns >= *t,
+            Awaited::Lines(n, s) => p.lines_seq.iter().any(|(m, q)| m == n && q >= s),
+        }
+    }
 }
 
 type Sub = zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
