@@ -337,14 +337,17 @@ pub fn table(r: &Report) -> String {
         r.nees_att_mean,
         100.0 * r.nees_att_in_95
     );
-    s += &format!(
-        "LIDAR: {} scans, {} lines, {} associated, {:.1}% of residuals within 3σ, mean NIS {:.2}\n",
-        r.lidar.scans,
-        r.lidar.lines_extracted,
-        r.lidar.lines_associated,
-        100.0 * r.lidar.residuals_within_3sigma,
-        r.lidar.nis_mean
-    );
+    // (a run through the stages records states only)
+    if r.lidar.scans > 0 {
+        s += &format!(
+            "LIDAR: {} scans, {} lines, {} associated, {:.1}% of residuals within 3σ, mean NIS {:.2}\n",
+            r.lidar.scans,
+            r.lidar.lines_extracted,
+            r.lidar.lines_associated,
+            100.0 * r.lidar.residuals_within_3sigma,
+            r.lidar.nis_mean
+        );
+    }
     for (name, sg) in [
         ("σ at GNSS off", &r.sigma.at_gnss_off),
         ("σ at outage end", &r.sigma.at_outage_end),
