@@ -355,16 +355,22 @@ impl Filter {
     }
 
     /// How a line's end points, placed in G with the current estimate, fall on a plane's extent:
-    /// `None` when off it (beyond the configured margin plus 3σ of position: horizontal σ along
+    /// `None` when off it (beyond the configured margin plus 3σ of position: `sigma_h` along
     /// the extent's first edge, the σ along its second edge — vertical for a wall — across it),
     /// else the fraction of the segment on the extent itself (no margin).
-    fn extent_overlap(&self, line: &ExtractedLine, ext: &Extrinsics, plane: &Plane) -> Option<f64> {
+    fn extent_overlap(
+        &self,
+        line: &ExtractedLine,
+        ext: &Extrinsics,
+        plane: &Plane,
+        sigma_h: f64,
+    ) -> Option<f64> {
         let q_g_l = self.x.q_g_i * ext.q_i_l;
         let o = self.x.p_g_i + self.x.q_g_i * ext.p_i_l;
         let (lu, lv) = (plane.extent.u.norm(), plane.extent.v.norm());
         let pp = self.p.fixed_view::<3, 3>(idx::P, idx::P).clone_owned();
         let sigma_along = |e: &Vec3| (e.transpose() * pp * e)[0].max(0.0).sqrt() / e.norm();
-        let mu = (self.cfg.extent_margin_m + 3.0 * self.sigma_horizontal()) / lu;
+        let mu = (self.cfg.extent_margin_m + 3.0 * sigma_h) / lu;
         let mv = (self.cfg.extent_margin_m + 3.0 * sigma_along(&plane.extent.v)) / lv;
         let mut s_range = (f64::INFINITY, f64::NEG_INFINITY);
         for e in &line.endpoints {
@@ -423,6 +429,7 @@ impl Filter {
             }
         }
         // gated candidates (line, plane index, d²)
+        let sigma_h = self.sigma_horizontal();
         let mut cands: Vec<(usize, usize, f64)> = Vec::new();
         for (pk, (k, pr)) in preds.iter().enumerate() {
             let pl = &planes[*k];
@@ -446,7 +453,7 @@ impl Filter {
                 let Some(si) = s.try_inverse() else { continue };
                 let d2 = (resid.transpose() * si * resid)[0];
                 if d2 < self.lidar_gate {
-                    if let Some(overlap) = self.extent_overlap(l, ext, pl) {
+                    if let Some(overlap) = self.extent_overlap(l, ext, pl, sigma_h) {
                         // collinear façades share (φ, ρ): prefer the one the segment lies on
                         cands.push((li, pk, d2 + if overlap >= 0.5 { 0.0 } else { 1e6 }));
                     }
@@ -531,9 +538,4 @@ impl Filter {
         rep.gated_out = lines.len() - rep.associated;
         Ok(rep)
     }
-}
-
-/// Innovation 1σ bounds of a report line, for ±3σ plots (Fig. 4).
-pub fn sigma_of(s: &[f64; 4]) -> [f64; 2] {
-    [s[0].sqrt(), s[3].sqrt()]
 }

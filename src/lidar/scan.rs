@@ -167,6 +167,14 @@ impl TrigTable {
             self.key = key;
         }
     }
+
+    pub fn cos(&self) -> &[f64] {
+        &self.cos
+    }
+
+    pub fn sin(&self) -> &[f64] {
+        &self.sin
+    }
 }
 
 /// Polar to Cartesian for the valid returns of `scan`, counting the invalid ones by reason.
@@ -189,14 +197,4 @@ pub fn to_points(scan: &Scan, trig: &mut TrigTable, out: &mut Points) -> Invalid
     }
     out.n = m;
     bad
-}
-
-impl TrigTable {
-    pub fn cos(&self) -> &[f64] {
-        &self.cos
-    }
-
-    pub fn sin(&self) -> &[f64] {
-        &self.sin
-    }
 }

@@ -61,6 +61,18 @@ fn footprint(p: &Plane) -> Rectangle<[f64; 2]> {
     Rectangle::from_corners(lo, hi)
 }
 
+/// Planes keyed by id, refusing duplicate ids and invalid planes.
+fn by_id(planes: Vec<Plane>) -> Result<BTreeMap<u32, Plane>, String> {
+    let mut map = BTreeMap::new();
+    for p in planes {
+        if map.insert(p.id, p).is_some() {
+            return Err(format!("plane id {} appears twice", p.id));
+        }
+    }
+    check(&map)?;
+    Ok(map)
+}
+
 fn check(planes: &BTreeMap<u32, Plane>) -> Result<(), String> {
     for (id, p) in planes {
         if *id != p.id {
@@ -92,16 +104,7 @@ impl MapStore {
                 planes: Vec::new(),
             }
         };
-        let mut planes = BTreeMap::new();
-        for p in file.planes {
-            if planes.insert(p.id, p).is_some() {
-                return Err(StoreError::Format(format!(
-                    "plane id {} appears twice",
-                    p.id
-                )));
-            }
-        }
-        check(&planes).map_err(StoreError::Format)?;
+        let planes = by_id(file.planes).map_err(StoreError::Format)?;
         let mut s = MapStore {
             path: path.to_path_buf(),
             version: file.version,
@@ -114,23 +117,14 @@ impl MapStore {
 
     /// Write a whole map file (for shipping maps); the same durable write as updates.
     pub fn create(path: &Path, planes: Vec<Plane>) -> Result<MapStore, StoreError> {
-        let mut map = BTreeMap::new();
-        for p in planes {
-            if map.insert(p.id, p).is_some() {
-                return Err(StoreError::Invalid(format!(
-                    "plane id {} appears twice",
-                    p.id
-                )));
-            }
-        }
-        check(&map).map_err(StoreError::Invalid)?;
+        let map = by_id(planes).map_err(StoreError::Invalid)?;
         let mut s = MapStore {
             path: path.to_path_buf(),
             version: 0,
             planes: map,
             index: RTree::new(),
         };
-        s.persist(0, &s.planes.clone())?;
+        s.persist(0, &s.planes)?;
         s.reindex();
         Ok(s)
     }
