@@ -1,4 +1,7 @@
-//! `lidar-ins`: simulate, replay, evaluate, extract and benchmark (the service stages come next).
+//! `lidar-ins`: the service's stages (together in `run`, or each alone), and the tools: simulate,
+//! replay, evaluate, report, extract and benchmark.
+
+mod stages;
 
 use clap::{Parser, Subcommand};
 use lidar_ins::replay::Aiding;
@@ -17,9 +20,9 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Cmd {
-    /// Run the pipeline — fusion and extractor workers as stages over one Zenoh peer session on
-    /// loopback — over a simulated drive or a log, paced by fusion's progress, and print the
-    /// accuracy summary (when the data carries truth).
+    /// Run the service — map server, extractor workers, fusion, propagator — over one Zenoh
+    /// peer session on loopback, fed by a simulated drive or a log (paced on fusion's progress,
+    /// or live with --speed); prints the pose stream, the metrics address and the accuracy.
     Run {
         /// Built-in scenario name or TOML file to simulate.
         #[arg(long, conflicts_with = "replay")]
@@ -35,6 +38,13 @@ enum Cmd {
         /// Fusion's delay window (ms): measurements may arrive this late.
         #[arg(long, default_value_t = 300)]
         window_ms: u64,
+        /// Publish the sensors live at this multiple of real time (the window then decides what
+        /// is late). Default: paced on fusion's progress, as fast as the pipeline goes, exact.
+        #[arg(long)]
+        speed: Option<f64>,
+        /// Map file the in-process map server serves (default: a copy of the scenario's map).
+        #[arg(long)]
+        map: Option<PathBuf>,
         /// Vehicle name (key expressions `lins/<vehicle>/…`).
         #[arg(long, default_value = "car1")]
         vehicle: String,
@@ -44,9 +54,77 @@ enum Cmd {
         /// Zenoh endpoints to connect to.
         #[arg(long)]
         connect: Vec<String>,
+        /// Address of /metrics and /health (port 0 picks a free one).
+        #[arg(long, default_value = "127.0.0.1:9100")]
+        metrics: String,
         /// Write the trajectory CSV here.
         #[arg(long)]
         out: Option<PathBuf>,
+    },
+    /// Extractor stage: scans of the served shards in, lines out.
+    Extractor {
+        #[command(flatten)]
+        stage: stages::StageArgs,
+        /// Shards the scans are split into (scan seq → shard seq mod shards).
+        #[arg(long)]
+        shards: Option<u32>,
+        /// Shards this process serves (repeatable; default all).
+        #[arg(long)]
+        serve: Vec<u32>,
+    },
+    /// Map server stage: the fleet map by region, compare-and-set updates, notices.
+    MapServer {
+        #[command(flatten)]
+        stage: stages::StageArgs,
+        /// Map store file (`lidar-ins-map` JSON, schemas/map_store.md).
+        #[arg(long)]
+        file: Option<PathBuf>,
+    },
+    /// INS propagator stage: IMU in, navigation state out at the IMU rate, re-based on fusion.
+    Propagator {
+        #[command(flatten)]
+        stage: stages::StageArgs,
+        /// Dead reckoning when fusion has been silent this long (ms of IMU time).
+        #[arg(long)]
+        stale_after_ms: Option<u64>,
+    },
+    /// Fusion EKF stage: IMU, lines and GNSS in, snapshots with covariance out.
+    Fusion {
+        #[command(flatten)]
+        stage: stages::StageArgs,
+        /// How late a measurement may arrive (ms).
+        #[arg(long)]
+        window_ms: Option<u64>,
+        /// Map source: remote (the map server) or description.
+        #[arg(long)]
+        map: Option<String>,
+        /// Start from the description's initial state even if a propagator has a state.
+        #[arg(long)]
+        no_resume: bool,
+    },
+    /// A simulated vehicle: publishes raw IMU, scans and GNSS in real time (or --speed N).
+    VehicleSim {
+        #[command(flatten)]
+        stage: stages::StageArgs,
+        #[arg(long)]
+        speed: Option<f64>,
+        /// Pace on fusion's progress instead of the clock (exact at any speed).
+        #[arg(long)]
+        paced: bool,
+        /// Scan shards (the extractors' --shards).
+        #[arg(long)]
+        shards: Option<u32>,
+    },
+    /// A Zenoh router for stages on several computers (stands in for zenohd).
+    Router {
+        #[command(flatten)]
+        stage: stages::StageArgs,
+    },
+    /// Send a fleet map update (a MapUpdate as JSON, schemas/messages.md) and print the ack.
+    MapUpdate {
+        #[command(flatten)]
+        stage: stages::StageArgs,
+        file: PathBuf,
     },
     /// Simulate a scenario and write its data log (IMU, scans, GNSS, truth, map, sensor config).
     Sim {
@@ -135,7 +213,10 @@ enum BenchWhat {
 fn main() {
     tracing_subscriber::fmt()
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
+                // gossip is off on purpose (scouting only through configured endpoints)
+                "warn,zenoh::net::routing::hat::peer=error".into()
+            }),
         )
         .with_writer(std::io::stderr)
         .init();
@@ -154,85 +235,51 @@ fn real_main(cli: Cli) -> Result<(), String> {
             seed,
             workers,
             window_ms,
+            speed,
+            map,
             vehicle,
             listen,
             connect,
+            metrics,
             out,
-        } => {
-            let (h, recs) = match (scenario, replay) {
-                (Some(name), _) => {
-                    let sc = Scenario::load(&name)?;
-                    lidar_ins::sim::sensors::simulate(
-                        &sc,
-                        seed.unwrap_or(sc.seed),
-                        lidar_ins::sim::sensors::ScanPolicy::All,
-                        10.0,
-                    )?
-                }
-                (None, Some(log)) => {
-                    lidar_ins::log::read_log(&log).map_err(|e| format!("{}: {e}", log.display()))?
-                }
-                (None, None) => return Err("run needs --scenario or --replay".into()),
-            };
-            let vehicle =
-                lidar_ins::msg::keys::Name::vehicle(&vehicle).map_err(|e| e.to_string())?;
-            let opts = lidar_ins::service::ZenohOpts { listen, connect };
-            let rt = tokio::runtime::Builder::new_multi_thread()
-                .enable_all()
-                .build()
-                .map_err(|e| e.to_string())?;
-            let t0 = std::time::Instant::now();
-            eprintln!("lidar-ins run: vehicle '{vehicle}', {workers} extractor worker(s), window {window_ms} ms, {} records", recs.len());
-            let rows = rt.block_on(lidar_ins::service::run_pipeline(
-                &opts,
-                &vehicle,
-                &h,
-                &recs,
-                workers,
-                window_ms as i64 * 1_000_000,
-                lidar_ins::eval::EPOCH_NS,
-            ))?;
-            let wall = t0.elapsed().as_secs_f64();
-            let span = rows
-                .last()
-                .map_or(0.0, |r| lidar_ins::conventions::ns_to_s(r.t_ns));
-            eprintln!(
-                "{} states in {wall:.1} s ({:.0}x real time)",
-                rows.len(),
-                span / wall.max(1e-9)
-            );
-            for r in rows.iter().step_by(100) {
-                eprintln!(
-                    "  t {:7.1} s  N {:10.3}  E {:10.3}  D {:8.3} m   sigma N {:.3} E {:.3} m",
-                    lidar_ins::conventions::ns_to_s(r.t_ns),
-                    r.p_g_i.x,
-                    r.p_g_i.y,
-                    r.p_g_i.z,
-                    r.p_pos[(0, 0)].sqrt(),
-                    r.p_pos[(1, 1)].sqrt()
-                );
-            }
-            if let Some(out) = &out {
-                lidar_ins::replay::write_csv(out, &rows)
-                    .map_err(|e| format!("{}: {e}", out.display()))?;
-            }
-            let run = lidar_ins::replay::RunOutput {
-                rows,
-                ..Default::default()
-            };
-            let scored = lidar_ins::eval::score(&h, &recs, &run);
-            if !scored.is_empty() {
-                print!(
-                    "{}",
-                    lidar_ins::eval::table(&lidar_ins::eval::summarize(
-                        &h,
-                        &[(scored, run)],
-                        Aiding::GnssLidar,
-                        wall
-                    ))
-                );
-            }
-        }
+        } => run(RunArgs {
+            scenario,
+            replay,
+            seed,
+            workers,
+            window_ms,
+            speed,
+            map,
+            vehicle,
+            listen,
+            connect,
+            metrics,
+            out,
+        })?,
+        Cmd::Extractor {
+            stage,
+            shards,
+            serve,
+        } => stages::extractor(stage, shards, serve)?,
+        Cmd::MapServer { stage, file } => stages::map_server(stage, file)?,
+        Cmd::Propagator {
+            stage,
+            stale_after_ms,
+        } => stages::propagator(stage, stale_after_ms)?,
+        Cmd::Fusion {
+            stage,
+            window_ms,
+            map,
+            no_resume,
+        } => stages::fusion(stage, window_ms, map, no_resume)?,
+        Cmd::VehicleSim {
+            stage,
+            speed,
+            paced,
+            shards,
+        } => stages::vehicle_sim(stage, speed, paced, shards)?,
+        Cmd::Router { stage } => stages::router(stage)?,
+        Cmd::MapUpdate { stage, file } => stages::map_update(stage, file)?,
         Cmd::Sim {
             scenario,
             seed,
@@ -377,6 +424,139 @@ fn real_main(cli: Cli) -> Result<(), String> {
                 println!("{v:#}");
             }
         }
+    }
+    Ok(())
+}
+
+struct RunArgs {
+    scenario: Option<String>,
+    replay: Option<PathBuf>,
+    seed: Option<u64>,
+    workers: u32,
+    window_ms: u64,
+    speed: Option<f64>,
+    map: Option<PathBuf>,
+    vehicle: String,
+    listen: Vec<String>,
+    connect: Vec<String>,
+    metrics: String,
+    out: Option<PathBuf>,
+}
+
+/// `lidar-ins run`: every stage in one process over one Zenoh session.
+fn run(a: RunArgs) -> Result<(), String> {
+    use lidar_ins::service::{self as svc, Pace, PipelineOpts};
+    use lidar_ins::sim::scenario::Scenario;
+    let (h, recs) = match (&a.scenario, &a.replay) {
+        (Some(name), _) => {
+            let sc = Scenario::load(name)?;
+            lidar_ins::sim::sensors::simulate(
+                &sc,
+                a.seed.unwrap_or(sc.seed),
+                lidar_ins::sim::sensors::ScanPolicy::All,
+                10.0,
+            )?
+        }
+        (None, Some(log)) => {
+            lidar_ins::log::read_log(log).map_err(|e| format!("{}: {e}", log.display()))?
+        }
+        (None, None) => return Err("run needs --scenario or --replay".into()),
+    };
+    let vehicle = lidar_ins::msg::keys::Name::vehicle(&a.vehicle).map_err(|e| e.to_string())?;
+    // the map server serves the given file, or a copy of the vehicle's map (updates sent to
+    // it then never touch a shipped file)
+    let map_file = match &a.map {
+        Some(p) => p.clone(),
+        None => {
+            let dir = std::env::temp_dir().join(format!("lidar-ins-run-{}", std::process::id()));
+            std::fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+            let p = dir.join("map.json");
+            lidar_ins::map::store::MapStore::create(&p, h.map.clone())
+                .map_err(|e| format!("{}: {e}", p.display()))?;
+            p
+        }
+    };
+    let mut opts = PipelineOpts::paced(
+        a.workers,
+        a.window_ms as i64 * 1_000_000,
+        lidar_ins::eval::EPOCH_NS,
+    );
+    opts.map_file = Some(map_file.clone());
+    opts.fusion.map = svc::map_client::MapSource::Remote {
+        radius_m: 3000.0,
+        refresh_m: 1000.0,
+    };
+    opts.propagator = true;
+    if let Some(speed) = a.speed {
+        if !(speed > 0.0 && speed.is_finite()) {
+            return Err("--speed must be > 0".into());
+        }
+        opts.pace = Pace::Live { speed };
+    }
+    let zopts = svc::ZenohOpts {
+        mode: "peer".into(),
+        listen: a.listen.clone(),
+        connect: a.connect.clone(),
+    };
+    let rt = stages::runtime()?;
+    let t0 = std::time::Instant::now();
+    let (out, wall) = rt.block_on(async {
+        let session = svc::open_session(&zopts).await?;
+        let tel = svc::telemetry::Telemetry::new();
+        let addr = match svc::telemetry::serve(&a.metrics, tel.clone(), None).await {
+            Ok(addr) => addr,
+            Err(e) => {
+                eprintln!("{e}; using a free port");
+                svc::telemetry::serve("127.0.0.1:0", tel.clone(), None).await?
+            }
+        };
+        eprintln!("lidar-ins run: vehicle '{vehicle}', {} extractor worker(s), window {} ms, {} records, {}", a.workers, a.window_ms, recs.len(),
+            match opts.pace { Pace::Paced => "paced on fusion's progress".to_string(), Pace::Live { speed } => format!("live at {speed}x") });
+        eprintln!("  map server: {} ({} planes)", map_file.display(), h.map.len());
+        eprintln!("  metrics: http://{addr}/metrics   health: http://{addr}/health");
+        let poses = stages::print_poses(&session, &vehicle, 30.0).await?;
+        let out = svc::run_pipeline(&session, &tel, &vehicle, &h, &recs, &opts).await;
+        let wall = t0.elapsed().as_secs_f64();
+        drop(poses);
+        session.close().await.map_err(|e| e.to_string())?;
+        out.map(|o| (o, wall))
+    })?;
+    let rows = out.rows;
+    let span = rows
+        .last()
+        .map_or(0.0, |r| lidar_ins::conventions::ns_to_s(r.t_ns));
+    eprintln!(
+        "{} fused states in {wall:.1} s ({:.0}x real time); fusion: {} IMU, {} GNSS, {} scans' lines, {} late, map version {}",
+        rows.len(),
+        span / wall.max(1e-9),
+        out.fusion.imu,
+        out.fusion.gnss,
+        out.fusion.lines,
+        out.fusion.engine.late_dropped,
+        out.fusion.map_version,
+    );
+    if let Some(path) = &a.out {
+        lidar_ins::replay::write_csv(path, &rows)
+            .map_err(|e| format!("{}: {e}", path.display()))?;
+    }
+    let run = lidar_ins::replay::RunOutput {
+        rows,
+        ..Default::default()
+    };
+    let scored = lidar_ins::eval::score(&h, &recs, &run);
+    if !scored.is_empty() {
+        print!(
+            "{}",
+            lidar_ins::eval::table(&lidar_ins::eval::summarize(
+                &h,
+                &[(scored, run)],
+                Aiding::GnssLidar,
+                wall
+            ))
+        );
+    }
+    if a.map.is_none() {
+        let _ = std::fs::remove_dir_all(map_file.parent().expect("a temp dir"));
     }
     Ok(())
 }

@@ -90,6 +90,25 @@ pub fn examples() -> Vec<(&'static str, Vec<u8>)> {
             }),
         ),
         (
+            "ResumeMsg",
+            encode(&ResumeMsg {
+                state: FusionStateMsg {
+                    t_ns: 5_000_000,
+                    p_g_i: [1.0, 2.0, 3.0],
+                    v_g_i: [0.0; 3],
+                    q_g_i: [1.0, 0.0, 0.0, 0.0],
+                    b_a: [0.0; 3],
+                    b_g: [0.0; 3],
+                    cov_upper: vec![0.25; 120],
+                },
+                imu: ImuMsg {
+                    t_ns: 5_000_000,
+                    gyro: [0.0; 3],
+                    accel: [0.0, 0.0, -9.8],
+                },
+            }),
+        ),
+        (
             "MapQuery",
             encode(&MapQuery {
                 center_ne_m: [100.0, 200.0],

@@ -101,8 +101,15 @@ pub struct Engine {
 
 impl Engine {
     /// `window_ns` is how long inputs may lag the newest IMU sample (0 for offline replay).
-    pub fn new(filter: Filter, lidars: Vec<LidarUse>, map: Vec<Plane>, window_ns: TimeNs) -> Self {
+    pub fn new(
+        filter: Filter,
+        lidars: Vec<LidarUse>,
+        mut map: Vec<Plane>,
+        window_ns: TimeNs,
+    ) -> Self {
         let n = lidars.len();
+        // one order whatever the map's source (a file, a query reply): ties break alike
+        map.sort_by_key(|p| p.id);
         Self {
             filter,
             lidars,
@@ -115,6 +122,42 @@ impl Engine {
             counts: EngineCounts::default(),
             snapshot_every_ns: 0,
         }
+    }
+
+    /// Replace the map (a refreshed region or a fleet update), effective from the next
+    /// measurement processed. Map-error states of planes that changed or left are marginalized;
+    /// those of unchanged planes are kept. Returns whether anything changed.
+    pub fn set_map(&mut self, mut planes: Vec<Plane>) -> bool {
+        planes.sort_by_key(|p| p.id);
+        if planes == self.map {
+            return false;
+        }
+        let old = std::mem::take(&mut self.map);
+        let same = |id: u32| {
+            let a = old
+                .binary_search_by_key(&id, |p| p.id)
+                .ok()
+                .map(|i| &old[i]);
+            let b = planes
+                .binary_search_by_key(&id, |p| p.id)
+                .ok()
+                .map(|i| &planes[i]);
+            a.is_some() && a == b
+        };
+        self.filter.map_err.retain(same);
+        self.map = planes;
+        true
+    }
+
+    /// Continue after IMU sample `t_ns`, which the filter already stands on
+    /// ([`Filter::resumed`]): earlier samples are refused as not increasing.
+    pub fn resume_after(&mut self, t_ns: TimeNs) {
+        self.newest_imu = t_ns;
+    }
+
+    /// Newest IMU time taken (`i64::MIN` before any).
+    pub fn newest_imu(&self) -> TimeNs {
+        self.newest_imu
     }
 
     /// Time up to which everything has been processed.

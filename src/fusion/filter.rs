@@ -6,8 +6,8 @@ use super::plane_line::{jacobians, predict, Extrinsics, LinePrediction};
 use crate::conventions::{
     correct_attitude, dt_s, idx, skew, wrap_angle, Mat3, TimeNs, Vec3, STANDARD_GRAVITY,
 };
-use crate::ins::error_model::{discretize, error_dynamics, Mat15};
-use crate::ins::{propagate, ImuNoise, ImuSample, NavState};
+use crate::ins::error_model::Mat15;
+use crate::ins::{step_with_cov, ImuNoise, ImuSample, NavState};
 use crate::lidar::ExtractedLine;
 use crate::map::Plane;
 use crate::stats::chi2_quantile;
@@ -147,6 +147,21 @@ impl Filter {
         }
     }
 
+    /// Resume from a state already propagated to IMU sample `last` (a restarted fusion taking
+    /// over the propagator's state): the next sample continues from `last` with no jump.
+    pub fn resumed(x: NavState, p0: Mat15, last: ImuSample, cfg: FilterConfig) -> Self {
+        let mut f = Filter::new(
+            NavState {
+                t_ns: last.t_ns,
+                ..x
+            },
+            p0,
+            cfg,
+        );
+        f.last_imu = Some(last);
+        f
+    }
+
     pub fn time(&self) -> TimeNs {
         self.x.t_ns
     }
@@ -175,14 +190,17 @@ impl Filter {
         if dt > self.cfg.max_imu_gap_s {
             return Err(FilterError::Gap(dt));
         }
-        let r = self.x.q_g_i.to_rotation_matrix().into_inner();
-        let f_g = r * (prev.accel - self.x.b_a);
-        let (f, qc) = error_dynamics(&r, &f_g, &self.cfg.imu_noise);
-        let d = discretize(&f, &qc, dt);
-        self.p = d.phi * self.p * d.phi.transpose() + d.qd;
-        self.p = (self.p + self.p.transpose()) * 0.5;
-        self.map_err.on_propagate(&d.phi);
-        self.x = propagate(&self.x, &prev, s, self.cfg.gravity);
+        let (x, p, phi) = step_with_cov(
+            &self.x,
+            &self.p,
+            &prev,
+            s,
+            &self.cfg.imu_noise,
+            self.cfg.gravity,
+        );
+        self.map_err.on_propagate(&phi);
+        self.x = x;
+        self.p = p;
         self.last_imu = Some(*s);
         Ok(())
     }

@@ -150,6 +150,17 @@ impl MapErrors {
         self.marginalized += 1;
     }
 
+    /// Marginalize the states of every plane for which `keep` is false (planes changed or
+    /// retired in a map update: their error estimate no longer describes them).
+    pub fn retain(&mut self, keep: impl Fn(u32) -> bool) {
+        self.sync();
+        for i in (0..self.slots.len()).rev() {
+            if !keep(self.slots[i].plane_id) {
+                self.remove(i);
+            }
+        }
+    }
+
     /// Drop every map state (after the map changed under the filter).
     pub fn clear(&mut self) {
         *self = MapErrors::new(self.max_slots);

@@ -4,7 +4,10 @@
 pub mod error_model;
 pub mod mechanization;
 pub mod noise;
+pub mod propagator;
+pub mod step;
 
 pub use error_model::{discretize, error_dynamics, Discrete};
 pub use mechanization::{propagate, ImuSample, NavState};
 pub use noise::ImuNoise;
+pub use step::step_with_cov;

@@ -82,6 +82,12 @@ pub fn nav(vehicle: &Name) -> String {
     format!("{ROOT}/{vehicle}/nav")
 }
 
+/// `lins/<vehicle>/nav/resume` — the propagator's queryable: empty query in,
+/// [`super::ResumeMsg`] out (what a restarted fusion resumes from).
+pub fn nav_resume(vehicle: &Name) -> String {
+    format!("{ROOT}/{vehicle}/nav/resume")
+}
+
 /// `lins/<vehicle>/fusion/state` — [`super::FusionStateMsg`], fusion's snapshots.
 pub fn fusion_state(vehicle: &Name) -> String {
     format!("{ROOT}/{vehicle}/fusion/state")
@@ -112,9 +118,20 @@ pub fn map_notices() -> String {
     format!("{ROOT}/fleet/map/updates")
 }
 
-/// `lins/<vehicle>/health/<stage>` — liveliness token of a stage.
+/// `lins/<vehicle>/health/<stage>` — liveliness token of a stage (the map server's under
+/// `lins/fleet/health/…`).
 pub fn health(vehicle: &Name, stage: &str) -> String {
     format!("{ROOT}/{vehicle}/health/{stage}")
+}
+
+/// `lins/<vehicle>/health/*` — every stage token of a vehicle, for liveliness queries.
+pub fn health_all(vehicle: &Name) -> String {
+    format!("{ROOT}/{vehicle}/health/*")
+}
+
+/// The namespace of fleet-wide stages (the map server's liveliness token).
+pub fn fleet() -> Name {
+    Name("fleet".to_string())
 }
 
 #[cfg(test)]
@@ -141,6 +158,12 @@ mod tests {
         assert_eq!(lines_all(&v), "lins/car7/lidar/*/lines");
         assert_eq!(gnss(&v), "lins/car7/gnss");
         assert_eq!(nav(&v), "lins/car7/nav");
+        assert_eq!(nav_resume(&v), "lins/car7/nav/resume");
+        assert_eq!(health_all(&v), "lins/car7/health/*");
+        assert_eq!(
+            health(&fleet(), "map-server"),
+            "lins/fleet/health/map-server"
+        );
         assert_eq!(fusion_state(&v), "lins/car7/fusion/state");
         assert_eq!(fusion_progress(&v), "lins/car7/fusion/progress");
         assert_eq!(control(&v), "lins/car7/control");

@@ -296,6 +296,25 @@ impl Validate for FusionStateMsg {
     }
 }
 
+/// The propagator's newest full state and the IMU sample it stands on, for a restarted fusion
+/// to resume from. Queryable: `lins/<vehicle>/nav/resume` (empty query payload).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ResumeMsg {
+    pub state: FusionStateMsg,
+    pub imu: ImuMsg,
+}
+
+impl Validate for ResumeMsg {
+    fn validate(&self) -> Result<(), &'static str> {
+        self.state.validate()?;
+        self.imu.validate()?;
+        if self.state.t_ns != self.imu.t_ns {
+            return Err("the state must stand on its IMU sample");
+        }
+        Ok(())
+    }
+}
+
 /// Planes within `radius_m` of `center_ne_m`. Sent to `lins/fleet/map/query`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct MapQuery {

@@ -1,33 +1,58 @@
 //! Extractor stage: `ScanMsg` of one shard in, `LinesMsg` out, one per scan.
 
+use super::telemetry::ExtractorMetrics;
+use super::{recv_msg, Ctx, Sub};
 use crate::lidar::Extractor;
 use crate::log::LidarConfig;
-use crate::msg::{decode, encode, keys, LineMsg, LinesMsg, ScanMsg};
+use crate::msg::{encode, keys, LineMsg, LinesMsg, ScanMsg};
+use rand::{Rng, SeedableRng};
 use std::collections::HashMap;
-use tokio::sync::watch;
 use zenoh::qos::CongestionControl;
 
 /// Counters of one worker.
 #[derive(Debug, Default, Clone, PartialEq, Eq)]
 pub struct ExtractorCounts {
     pub scans: u64,
-    pub decode_failures: u64,
+    pub rejected: u64,
     pub unknown_sensor: u64,
 }
 
-/// Run extractor worker `shard` until `stop` turns true.
+/// Fault injection for tests of delay tolerance: hold each output back by a random delay up to
+/// `max_delay_ms` (so outputs also reorder). 0: none.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct InjectDelay {
+    pub max_delay_ms: u64,
+    pub seed: u64,
+}
+
+pub fn stage_name(shard: u32) -> String {
+    format!("extractor-{shard}")
+}
+
+/// Run extractor worker `shard` until `stop` turns true. `metrics` is shared by the workers of
+/// one process.
 pub async fn run(
-    session: zenoh::Session,
-    vehicle: keys::Name,
+    ctx: Ctx,
     lidars: Vec<LidarConfig>,
     shard: u32,
-    mut stop: watch::Receiver<bool>,
+    metrics: std::sync::Arc<ExtractorMetrics>,
+    inject: InjectDelay,
 ) -> Result<ExtractorCounts, String> {
-    let sub = session
-        .declare_subscriber(keys::scan_shard_all_sensors(&vehicle, shard))
-        .with(zenoh::handlers::FifoChannel::new(super::QUEUE))
+    let Ctx {
+        session,
+        vehicle,
+        telemetry: tel,
+        mut stop,
+    } = ctx;
+    let stage = stage_name(shard);
+    let e = |e: zenoh::Error| e.to_string();
+    let _token = session
+        .liveliness()
+        .declare_token(keys::health(&vehicle, &stage))
         .await
-        .map_err(|e| e.to_string())?;
+        .map_err(e)?;
+    let sub: Sub =
+        super::subscribe(&session, keys::scan_shard_all_sensors(&vehicle, shard)).await?;
     let mut extractors: HashMap<String, Extractor> = HashMap::new();
     for l in &lidars {
         extractors.insert(l.name.clone(), Extractor::new(l.extractor.clone())?);
@@ -39,34 +64,50 @@ pub async fn run(
             .declare_publisher(keys::lines(&vehicle, &name))
             .congestion_control(CongestionControl::Block)
             .await
-            .map_err(|e| e.to_string())?;
-        publishers.insert(l.name.clone(), p);
+            .map_err(e)?;
+        publishers.insert(l.name.clone(), std::sync::Arc::new(p));
     }
+    tel.set_health(&stage, "ok", format!("shard {shard}"));
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(inject.seed ^ shard as u64);
     let mut counts = ExtractorCounts::default();
     let mut lines = Vec::new();
     loop {
         tokio::select! {
             s = sub.recv_async() => {
                 let Ok(sample) = s else { break };
-                let msg: ScanMsg = match decode(&sample.payload().to_bytes()) {
-                    Ok(m) => m,
-                    Err(e) => {
-                        counts.decode_failures += 1;
-                        tracing::warn!("extractor {shard}: dropped a scan: {e}");
-                        continue;
-                    }
+                let started = std::time::Instant::now();
+                let Some(msg) = recv_msg::<ScanMsg>(&tel, &stage, "scan", &sample) else {
+                    counts.rejected += 1;
+                    continue;
                 };
                 let (Some(ex), Some(publ)) = (extractors.get_mut(&msg.sensor), publishers.get(&msg.sensor)) else {
                     counts.unknown_sensor += 1;
+                    tracing::warn!("{stage}: scan of unknown sensor {}", msg.sensor);
                     continue;
                 };
                 let oc = ex.extract(&msg.to_scan(), &mut lines);
                 counts.scans += 1;
-                let out = LinesMsg { t_ns: msg.t_ns, seq: msg.seq, sensor: msg.sensor.clone(), lines: lines.iter().map(LineMsg::from_line).collect(), valid: oc.valid, invalid: oc.invalid.total() };
-                publ.put(encode(&out)).await.map_err(|e| e.to_string())?;
+                metrics.lines.inc_by(lines.len() as u64);
+                metrics.invalid_returns.inc_by(oc.invalid.total() as u64);
+                let out = encode(&LinesMsg { t_ns: msg.t_ns, seq: msg.seq, sensor: msg.sensor.clone(), lines: lines.iter().map(LineMsg::from_line).collect(), valid: oc.valid, invalid: oc.invalid.total() });
+                tel.io.processing.with_label_values(&[&stage]).observe(started.elapsed().as_secs_f64());
+                if inject.max_delay_ms > 0 {
+                    let delay = std::time::Duration::from_micros(rng.random_range(0..=inject.max_delay_ms * 1000));
+                    let publ = publ.clone();
+                    tokio::spawn(async move {
+                        tokio::time::sleep(delay).await;
+                        if let Err(err) = publ.put(out).await {
+                            tracing::warn!("delayed lines lost: {err}");
+                        }
+                    });
+                } else {
+                    publ.put(out).await.map_err(e)?;
+                }
+                tel.published(&stage, "lines");
             }
             _ = stop.changed() => if *stop.borrow() { break },
         }
     }
+    tel.set_health(&stage, "stopped", "");
     Ok(counts)
 }

@@ -1,58 +1,74 @@
-//! Fusion stage: IMU, GNSS and lines in; the engine on a delayed horizon; snapshots
-//! (`FusionStateMsg`) on the snapshot grid and progress (`ProgressMsg`) out.
+//! Fusion stage: IMU, GNSS and lines in; the engine on a delayed horizon (see
+//! `fusion::engine`: measurements that arrive late but inside the window land exactly where
+//! they belong, no rollback needed); snapshots (`FusionStateMsg`) and progress out. The map
+//! comes from the map server (refreshed as the vehicle moves and on every fleet update) or from
+//! the vehicle description.
 
+use super::map_client::{fetch_map, MapSource};
+use super::telemetry::FusionMetrics;
+use super::{recv_msg, Ctx, Sub};
 use crate::conventions::TimeNs;
-use crate::fusion::engine::Output;
+use crate::fusion::engine::{Engine, Output};
+use crate::fusion::filter::Filter;
 use crate::log::Header;
 use crate::msg::{
-    decode, encode, keys, ControlMsg, FusionStateMsg, GnssMsg, ImuMsg, LinesMsg, ProgressMsg,
+    encode, keys, ControlMsg, FusionStateMsg, GnssMsg, ImuMsg, LinesMsg, MapNotice, MapReply,
+    ProgressMsg, ResumeMsg,
 };
 use crate::replay::engine_for;
-use tokio::sync::watch;
+use std::time::Duration;
 use zenoh::qos::CongestionControl;
+
+pub const STAGE: &str = "fusion";
+
+/// Fusion's parameters.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FusionOpts {
+    /// How late a measurement may arrive (ns of sensor time behind the newest IMU sample).
+    pub window_ns: TimeNs,
+    /// Snapshot period on the IMU grid (ns).
+    pub snapshot_every_ns: TimeNs,
+    pub map: MapSource,
+    /// Ask the propagator for its state first (a restarted fusion), before starting from the
+    /// vehicle description's initial state.
+    pub resume: bool,
+}
 
 #[derive(Debug, Default, Clone, PartialEq, Eq)]
 pub struct FusionCounts {
     pub imu: u64,
     pub gnss: u64,
     pub lines: u64,
-    pub decode_failures: u64,
+    pub rejected: u64,
     pub unknown_sensor: u64,
     pub snapshots: u64,
+    pub map_version: u64,
+    pub resumed: bool,
     pub engine: crate::fusion::engine::EngineCounts,
 }
 
 /// Run fusion for the vehicle described by `header` until `stop` turns true or, after an
 /// end-of-log, everything is processed.
-pub async fn run(
-    session: zenoh::Session,
-    vehicle: keys::Name,
-    header: Header,
-    window_ns: TimeNs,
-    snapshot_every_ns: TimeNs,
-    mut stop: watch::Receiver<bool>,
-) -> Result<FusionCounts, String> {
+pub async fn run(ctx: Ctx, header: Header, opts: FusionOpts) -> Result<FusionCounts, String> {
+    let Ctx {
+        session,
+        vehicle,
+        telemetry: tel,
+        mut stop,
+    } = ctx;
     let e = |e: zenoh::Error| e.to_string();
-    let imu = session
-        .declare_subscriber(keys::imu(&vehicle))
-        .with(zenoh::handlers::FifoChannel::new(super::QUEUE))
+    tel.set_health(STAGE, "starting", "");
+    let m = FusionMetrics::register(&tel);
+    let _token = session
+        .liveliness()
+        .declare_token(keys::health(&vehicle, STAGE))
         .await
         .map_err(e)?;
-    let gnss = session
-        .declare_subscriber(keys::gnss(&vehicle))
-        .with(zenoh::handlers::FifoChannel::new(super::QUEUE))
-        .await
-        .map_err(e)?;
-    let lines = session
-        .declare_subscriber(keys::lines_all(&vehicle))
-        .with(zenoh::handlers::FifoChannel::new(super::QUEUE))
-        .await
-        .map_err(e)?;
-    let control = session
-        .declare_subscriber(keys::control(&vehicle))
-        .with(zenoh::handlers::FifoChannel::new(super::QUEUE))
-        .await
-        .map_err(e)?;
+    let imu: Sub = super::subscribe(&session, keys::imu(&vehicle)).await?;
+    let gnss: Sub = super::subscribe(&session, keys::gnss(&vehicle)).await?;
+    let lines: Sub = super::subscribe(&session, keys::lines_all(&vehicle)).await?;
+    let control: Sub = super::subscribe(&session, keys::control(&vehicle)).await?;
+    let notices: Sub = super::subscribe(&session, keys::map_notices()).await?;
     let state_pub = session
         .declare_publisher(keys::fusion_state(&vehicle))
         .congestion_control(CongestionControl::Block)
@@ -63,8 +79,48 @@ pub async fn run(
         .congestion_control(CongestionControl::Block)
         .await
         .map_err(e)?;
-    let mut engine = engine_for(&header, window_ns);
-    engine.snapshot_every_ns = snapshot_every_ns;
+    let mut counts = FusionCounts::default();
+    let mut engine = engine_for(&header, opts.window_ns);
+    engine.snapshot_every_ns = opts.snapshot_every_ns;
+    if opts.resume {
+        if let Some(r) = ask_resume(&session, &vehicle).await {
+            let (x, p) = r.state.to_filter();
+            let filter = Filter::resumed(x, p, (&r.imu).into(), header.filter.clone());
+            let map = std::mem::take(&mut engine.map);
+            engine = Engine::new(filter, engine.lidars.clone(), map, opts.window_ns);
+            engine.snapshot_every_ns = opts.snapshot_every_ns;
+            engine.resume_after(r.imu.t_ns);
+            counts.resumed = true;
+            tracing::info!(
+                "fusion: resumed from the propagator's state at {} ns",
+                x.t_ns
+            );
+        }
+    }
+    // the map before any measurement, so every run with the same map processes alike
+    let mut map_center = [header.init_state.p_g_i.x, header.init_state.p_g_i.y];
+    if let MapSource::Remote { radius_m, .. } = opts.map {
+        loop {
+            match fetch_map(&session, map_center, radius_m).await {
+                Ok(r) => {
+                    counts.map_version = r.version;
+                    engine.set_map(r.planes);
+                    break;
+                }
+                Err(err) => {
+                    tracing::warn!("fusion: waiting for the map server: {err}");
+                    tel.set_health(STAGE, "starting", format!("waiting for the map: {err}"));
+                    tokio::select! {
+                        _ = tokio::time::sleep(Duration::from_millis(200)) => {}
+                        _ = stop.changed() => if *stop.borrow() { return Ok(counts) },
+                    }
+                }
+            }
+        }
+    }
+    m.map_version.set(counts.map_version as i64);
+    m.map_planes.set(engine.map.len() as i64);
+    tel.set_health(STAGE, "ok", format!("map version {}", counts.map_version));
     let names: Vec<String> = header.lidars.iter().map(|l| l.name.clone()).collect();
     let mut progress = ProgressMsg {
         gnss_t_ns: TimeNs::MIN,
@@ -74,37 +130,43 @@ pub async fn run(
     };
     // per sensor: scan numbers received above the contiguous watermark reported in progress
     let mut above: Vec<std::collections::BTreeSet<u64>> = vec![Default::default(); names.len()];
-    let mut counts = FusionCounts::default();
+    let (map_tx, mut map_rx) = tokio::sync::mpsc::channel::<MapReply>(4);
+    let mut refreshing = false;
     let mut outs = Vec::new();
     loop {
         let mut report = false;
+        let started = std::time::Instant::now();
         // biased: inputs before control, so an end-of-log never overtakes queued samples
         tokio::select! {
             biased;
             s = imu.recv_async() => {
                 let Ok(s) = s else { break };
-                match decode::<ImuMsg>(&s.payload().to_bytes()) {
-                    Ok(m) => { counts.imu += 1; engine.push_imu((&m).into(), &mut outs) }
-                    Err(err) => { counts.decode_failures += 1; tracing::warn!("fusion: bad IMU payload: {err}") }
+                if let Some(msg) = recv_msg::<ImuMsg>(&tel, STAGE, "imu", &s) {
+                    counts.imu += 1;
+                    engine.push_imu((&msg).into(), &mut outs);
                 }
             }
             s = gnss.recv_async() => {
                 let Ok(s) = s else { break };
-                match decode::<GnssMsg>(&s.payload().to_bytes()) {
-                    Ok(m) => { counts.gnss += 1; engine.push_gnss((&m).into()); progress.gnss_t_ns = progress.gnss_t_ns.max(m.t_ns); report = true }
-                    Err(err) => { counts.decode_failures += 1; tracing::warn!("fusion: bad GNSS payload: {err}") }
+                if let Some(msg) = recv_msg::<GnssMsg>(&tel, STAGE, "gnss", &s) {
+                    counts.gnss += 1;
+                    observe_age(&m, &engine, msg.t_ns);
+                    engine.push_gnss((&msg).into());
+                    progress.gnss_t_ns = progress.gnss_t_ns.max(msg.t_ns);
+                    report = true;
                 }
             }
             s = lines.recv_async() => {
                 let Ok(s) = s else { break };
-                match decode::<LinesMsg>(&s.payload().to_bytes()) {
-                    Ok(m) => match names.iter().position(|n| *n == m.sensor) {
+                if let Some(msg) = recv_msg::<LinesMsg>(&tel, STAGE, "lines", &s) {
+                    match names.iter().position(|n| *n == msg.sensor) {
                         Some(k) => {
                             counts.lines += 1;
-                            engine.push_lines(k as u8, m.t_ns, m.lines.iter().map(|l| l.to_line(m.t_ns)).collect());
+                            observe_age(&m, &engine, msg.t_ns);
+                            engine.push_lines(k as u8, msg.t_ns, msg.lines.iter().map(|l| l.to_line(msg.t_ns)).collect());
                             // workers finish in any order: report only scans 1..=w all received
-                            if m.seq > progress.lines_seq[k].1 {
-                                above[k].insert(m.seq);
+                            if msg.seq > progress.lines_seq[k].1 {
+                                above[k].insert(msg.seq);
                                 while above[k].remove(&(progress.lines_seq[k].1 + 1)) {
                                     progress.lines_seq[k].1 += 1;
                                 }
@@ -112,13 +174,34 @@ pub async fn run(
                             report = true;
                         }
                         None => counts.unknown_sensor += 1,
-                    },
-                    Err(err) => { counts.decode_failures += 1; tracing::warn!("fusion: bad lines payload: {err}") }
+                    }
+                }
+            }
+            s = notices.recv_async() => {
+                let Ok(s) = s else { break };
+                if let Some(n) = recv_msg::<MapNotice>(&tel, STAGE, "map_notices", &s) {
+                    if n.version > counts.map_version {
+                        if let MapSource::Remote { radius_m, .. } = opts.map {
+                            refresh(&session, &map_tx, map_center, radius_m);
+                            refreshing = true;
+                        }
+                    }
+                }
+            }
+            r = map_rx.recv() => {
+                let Some(r) = r else { break };
+                refreshing = false;
+                if r.version >= counts.map_version {
+                    counts.map_version = r.version;
+                    let changed = engine.set_map(r.planes);
+                    m.map_version.set(r.version as i64);
+                    m.map_planes.set(engine.map.len() as i64);
+                    tracing::info!("fusion: map version {} in use (changed: {changed})", r.version);
                 }
             }
             s = control.recv_async() => {
                 let Ok(s) = s else { break };
-                if let Ok(ControlMsg::EndOfLog) = decode::<ControlMsg>(&s.payload().to_bytes()) {
+                if let Some(ControlMsg::EndOfLog) = recv_msg::<ControlMsg>(&tel, STAGE, "control", &s) {
                     if !(imu.is_empty() && gnss.is_empty() && lines.is_empty()) {
                         // inputs arrived meanwhile: take them first, then this end-of-log again
                         session.put(keys::control(&vehicle), encode(&ControlMsg::EndOfLog)).await.map_err(e)?;
@@ -132,22 +215,111 @@ pub async fn run(
             _ = stop.changed() => if *stop.borrow() { break },
         }
         for o in outs.drain(..) {
-            if let Output::Snapshot { state, cov } = o {
-                state_pub
-                    .put(encode(&FusionStateMsg::from_filter(&state, &cov)))
-                    .await
-                    .map_err(e)?;
-                progress.snapshots += 1;
+            match o {
+                Output::Snapshot { state, cov } => {
+                    state_pub
+                        .put(encode(&FusionStateMsg::from_filter(&state, &cov)))
+                        .await
+                        .map_err(e)?;
+                    tel.published(STAGE, "fusion_state");
+                    progress.snapshots += 1;
+                    m.cov_trace_pos.set(cov.fixed_view::<3, 3>(0, 0).trace());
+                    m.cov_trace_att.set(cov.fixed_view::<3, 3>(6, 6).trace());
+                    // keep the cached region around the vehicle
+                    if let MapSource::Remote {
+                        radius_m,
+                        refresh_m,
+                    } = opts.map
+                    {
+                        let d =
+                            (state.p_g_i.x - map_center[0]).hypot(state.p_g_i.y - map_center[1]);
+                        if d > refresh_m && !refreshing {
+                            map_center = [state.p_g_i.x, state.p_g_i.y];
+                            refresh(&session, &map_tx, map_center, radius_m);
+                            refreshing = true;
+                        }
+                    }
+                }
+                Output::Lidar {
+                    report: r, lines, ..
+                } => {
+                    m.lines_extracted.inc_by(lines.len() as u64);
+                    m.lines_associated.inc_by(r.associated as u64);
+                    m.lines_gated_out.inc_by(r.gated_out as u64);
+                    for l in &r.lines {
+                        if let Some(nis) = l.nis {
+                            m.lidar_nis.observe(nis);
+                        }
+                    }
+                }
+                Output::Gnss { nis, .. } => m.gnss_nis.observe(nis),
+                Output::GnssRejected { .. } => m.gnss_rejected.inc(),
+                _ => {}
             }
         }
+        m.late_dropped
+            .inc_by(engine.counts.late_dropped - m.late_dropped.get());
         if report {
             progress_pub.put(encode(&progress)).await.map_err(e)?;
         }
+        tel.io
+            .processing
+            .with_label_values(&[STAGE])
+            .observe(started.elapsed().as_secs_f64());
         if progress.done {
             break;
         }
     }
+    tel.set_health(STAGE, "stopped", "");
+    counts.rejected = ["imu", "gnss", "lines", "control", "map_notices"]
+        .iter()
+        .map(|k| tel.rejected_count(STAGE, k))
+        .sum();
     counts.engine = engine.counts.clone();
     counts.snapshots = progress.snapshots;
     Ok(counts)
+}
+
+/// How far behind the newest IMU sample a measurement arrives (sensor time).
+fn observe_age(m: &FusionMetrics, engine: &Engine, t_ns: TimeNs) {
+    let newest = engine.newest_imu();
+    if newest > TimeNs::MIN {
+        m.measurement_age
+            .observe(((newest - t_ns).max(0)) as f64 * 1e-9);
+    }
+}
+
+/// Query the map in the background; the reply comes back on `tx`.
+fn refresh(
+    session: &zenoh::Session,
+    tx: &tokio::sync::mpsc::Sender<MapReply>,
+    center: [f64; 2],
+    radius_m: f64,
+) {
+    let (session, tx) = (session.clone(), tx.clone());
+    tokio::spawn(async move {
+        match fetch_map(&session, center, radius_m).await {
+            Ok(r) => {
+                let _ = tx.send(r).await;
+            }
+            Err(err) => tracing::warn!("fusion: map refresh failed: {err}"),
+        }
+    });
+}
+
+/// The propagator's newest state, if one answers within a second.
+async fn ask_resume(session: &zenoh::Session, vehicle: &keys::Name) -> Option<ResumeMsg> {
+    let replies = session
+        .get(keys::nav_resume(vehicle))
+        .timeout(Duration::from_secs(1))
+        .await
+        .ok()?;
+    while let Ok(r) = replies.recv_async().await {
+        if let Ok(s) = r.result() {
+            if let Ok(m) = crate::msg::decode::<ResumeMsg>(&s.payload().to_bytes()) {
+                return Some(m);
+            }
+        }
+    }
+    None
 }

@@ -3,19 +3,104 @@
 //!
 //! - [`extractor`]: scans of one shard in, lines out (N workers share a vehicle's scans).
 //! - [`fusion`]: IMU, GNSS and lines in, the engine on a delayed horizon, snapshots and progress out.
-//! - [`source`]: replays a log, pacing itself on fusion's progress so that any speed is exact.
+//! - [`propagator`]: IMU and fusion snapshots in, the navigation state at the IMU rate out.
+//! - [`map_server`]: the fleet map: region queries, compare-and-set updates, notices.
+//! - [`source`]: a vehicle's raw data: a log paced on fusion's progress, or live in real time.
+//! - [`telemetry`]: Prometheus metrics and health over HTTP.
 
+pub mod config;
 pub mod extractor;
 pub mod fusion;
+pub mod map_client;
+pub mod map_server;
+pub mod propagator;
 pub mod source;
+pub mod telemetry;
 
 use crate::conventions::TimeNs;
+use crate::msg::{decode, keys::Name, Validate};
+use telemetry::Telemetry;
+use tokio::sync::watch;
 
-/// Where a stage's Zenoh session listens and connects (peer mode, multicast scouting off).
-#[derive(Debug, Clone, Default, PartialEq)]
+/// What every stage runs with: the process's one Zenoh session, the vehicle it serves, the
+/// process's telemetry and the stop signal.
+#[derive(Clone)]
+pub struct Ctx {
+    pub session: zenoh::Session,
+    pub vehicle: Name,
+    pub telemetry: Telemetry,
+    pub stop: watch::Receiver<bool>,
+}
+
+/// A subscriber that takes every sample in order (fusion, extractors: exactness first). Its
+/// queue ([`QUEUE`]) holds minutes of a vehicle's data; replays pace themselves on fusion's
+/// progress so it never fills.
+pub type Sub =
+    zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
+
+pub async fn subscribe(session: &zenoh::Session, key: String) -> Result<Sub, String> {
+    session
+        .declare_subscriber(key)
+        .with(zenoh::handlers::FifoChannel::new(QUEUE))
+        .await
+        .map_err(|e| e.to_string())
+}
+
+/// A subscriber with a small ring queue (the propagator: freshness first): a slow consumer
+/// drops its oldest samples rather than ever holding Zenoh back.
+pub type RingSub =
+    zenoh::pubsub::Subscriber<zenoh::handlers::RingChannelHandler<zenoh::sample::Sample>>;
+
+pub async fn subscribe_ring(
+    session: &zenoh::Session,
+    key: String,
+    depth: usize,
+) -> Result<RingSub, String> {
+    session
+        .declare_subscriber(key)
+        .with(zenoh::handlers::RingChannel::new(depth))
+        .await
+        .map_err(|e| e.to_string())
+}
+
+/// Decode a sample, counting it as received or rejected (by reason) on `input`.
+pub fn recv_msg<T: serde::de::DeserializeOwned + Validate>(
+    tel: &Telemetry,
+    stage: &str,
+    input: &str,
+    s: &zenoh::sample::Sample,
+) -> Option<T> {
+    match decode::<T>(&s.payload().to_bytes()) {
+        Ok(m) => {
+            tel.received(stage, input);
+            Some(m)
+        }
+        Err(err) => {
+            tel.rejected(stage, input, &err);
+            None
+        }
+    }
+}
+
+/// A stage's Zenoh session: its mode (`peer`, or `client` of a router, or `router`) and
+/// endpoints. Multicast and gossip scouting are always off: stages find each other only
+/// through the endpoints configured (or a router), never by probing every interface.
+#[derive(Debug, Clone, PartialEq, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct ZenohOpts {
+    pub mode: String,
     pub listen: Vec<String>,
     pub connect: Vec<String>,
+}
+
+impl Default for ZenohOpts {
+    fn default() -> Self {
+        ZenohOpts {
+            mode: "peer".into(),
+            listen: vec![],
+            connect: vec![],
+        }
+    }
 }
 
 impl ZenohOpts {
@@ -23,15 +108,21 @@ impl ZenohOpts {
     pub fn loopback() -> Self {
         ZenohOpts {
             listen: vec!["tcp/127.0.0.1:0".into()],
-            connect: vec![],
+            ..Default::default()
         }
     }
 }
 
-/// Open a peer session on the given endpoints with multicast and gossip scouting off.
+/// Open a session on the given endpoints with multicast and gossip scouting off.
 pub async fn open_session(opts: &ZenohOpts) -> Result<zenoh::Session, String> {
+    if !["peer", "client", "router"].contains(&opts.mode.as_str()) {
+        return Err(format!(
+            "zenoh mode '{}': use peer, client or router",
+            opts.mode
+        ));
+    }
     let cfg = serde_json::json!({
-        "mode": "peer",
+        "mode": opts.mode,
         "listen": { "endpoints": opts.listen },
         "connect": { "endpoints": opts.connect },
         "scouting": { "multicast": { "enabled": false }, "gossip": { "enabled": false } },
@@ -51,27 +142,76 @@ pub const QUEUE: usize = 65_536;
 /// How long a replay waits for the pipeline before giving up (a stage is missing).
 pub const PROGRESS_TIMEOUT_NS: TimeNs = 20_000_000_000;
 
-/// Everything in one process over one shared loopback session: fusion, `workers` extractor
-/// workers, a recorder of fusion's snapshots, and the replay source. Returns the snapshots as
-/// trajectory rows.
+/// How the source feeds the pipeline.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Pace {
+    /// Back-pressure on fusion's progress: exact at any speed.
+    Paced,
+    /// On the sensors' clock, `speed`× real time: the fusion window decides.
+    Live { speed: f64 },
+}
+
+/// The stages `run_pipeline` starts in one process.
+#[derive(Debug, Clone)]
+pub struct PipelineOpts {
+    pub workers: u32,
+    pub fusion: fusion::FusionOpts,
+    /// Serve this map file with a map server in the process (fusion's map then comes from it
+    /// when `fusion.map` is remote).
+    pub map_file: Option<std::path::PathBuf>,
+    pub propagator: bool,
+    pub pace: Pace,
+    pub inject: extractor::InjectDelay,
+}
+
+impl PipelineOpts {
+    /// Every stage, the map from the vehicle description, paced, no propagator.
+    pub fn paced(workers: u32, window_ns: TimeNs, snapshot_every_ns: TimeNs) -> Self {
+        PipelineOpts {
+            workers,
+            fusion: fusion::FusionOpts {
+                window_ns,
+                snapshot_every_ns,
+                map: map_client::MapSource::Description,
+                resume: false,
+            },
+            map_file: None,
+            propagator: false,
+            pace: Pace::Paced,
+            inject: Default::default(),
+        }
+    }
+}
+
+/// What a pipeline run gives back.
+#[derive(Debug, Clone)]
+pub struct PipelineOutput {
+    /// Fusion's snapshots as trajectory rows, in time order.
+    pub rows: Vec<crate::replay::Row>,
+    pub fusion: fusion::FusionCounts,
+}
+
+/// Everything in one process over one shared session: a map server (optional), fusion,
+/// `workers` extractor workers, a propagator (optional), a recorder of fusion's snapshots, and
+/// the source. Stops the stages it started when the source's log is done.
 pub async fn run_pipeline(
-    opts: &ZenohOpts,
-    vehicle: &crate::msg::keys::Name,
+    session: &zenoh::Session,
+    telemetry: &Telemetry,
+    vehicle: &Name,
     header: &crate::log::Header,
     records: &[crate::log::Record],
-    workers: u32,
-    window_ns: TimeNs,
-    snapshot_every_ns: TimeNs,
-) -> Result<Vec<crate::replay::Row>, String> {
+    opts: &PipelineOpts,
+) -> Result<PipelineOutput, String> {
     use crate::msg::{decode, keys, FusionStateMsg};
-    let session = open_session(opts).await?;
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let ctx = Ctx {
+        session: session.clone(),
+        vehicle: vehicle.clone(),
+        telemetry: telemetry.clone(),
+        stop: stop_rx.clone(),
+    };
     let (count_tx, mut count_rx) = tokio::sync::oneshot::channel::<u64>();
-    let sub = session
-        .declare_subscriber(keys::fusion_state(vehicle))
-        .with(zenoh::handlers::FifoChannel::new(QUEUE))
-        .await
-        .map_err(|e| e.to_string())?;
+    let sub = subscribe(session, keys::fusion_state(vehicle)).await?;
     // the recorder drains fusion's snapshots as they come, until it has all of them
     let recorder = tokio::spawn(async move {
         let mut rows = Vec::new();
@@ -83,44 +223,70 @@ pub async fn run_pipeline(
             tokio::select! {
                 s = sub.recv_async() => {
                     let s = s.map_err(|e| e.to_string())?;
-                    let m: FusionStateMsg = decode(&s.payload().to_bytes()).map_err(|e| e.to_string())?;
-                    let (x, p) = m.to_filter();
-                    rows.push(crate::replay::Row::of(&x, &p));
+                    match decode::<FusionStateMsg>(&s.payload().to_bytes()) {
+                        Ok(m) => {
+                            let (x, p) = m.to_filter();
+                            rows.push(crate::replay::Row::of(&x, &p));
+                        }
+                        Err(e) => tracing::warn!("recorder: refused a snapshot: {e}"),
+                    }
                 }
                 n = &mut count_rx, if target.is_none() => target = Some(n.map_err(|e| e.to_string())?),
             }
         }
     });
+    let map_server = opts
+        .map_file
+        .as_ref()
+        .map(|path| tokio::spawn(map_server::run(ctx.clone(), path.clone())));
+    let propagator = opts.propagator.then(|| {
+        let cfg = propagator::config_from(&header.filter, opts.fusion.window_ns, 2_000_000_000);
+        tokio::spawn(propagator::run(ctx.clone(), cfg))
+    });
     let fusion = tokio::spawn(fusion::run(
-        session.clone(),
-        vehicle.clone(),
+        ctx.clone(),
         header.clone(),
-        window_ns,
-        snapshot_every_ns,
-        stop_rx.clone(),
+        opts.fusion.clone(),
     ));
+    let metrics = std::sync::Arc::new(telemetry::ExtractorMetrics::register(telemetry));
     let mut extractors = Vec::new();
-    for w in 0..workers.max(1) {
+    for w in 0..opts.workers.max(1) {
         extractors.push(tokio::spawn(extractor::run(
-            session.clone(),
-            vehicle.clone(),
+            ctx.clone(),
             header.lidars.clone(),
             w,
-            stop_rx.clone(),
+            metrics.clone(),
+            opts.inject,
         )));
     }
     // let every subscriber come up before the first message
     tokio::time::sleep(std::time::Duration::from_millis(200)).await;
-    let replayed = source::replay(
-        &session,
-        vehicle,
-        header,
-        records,
-        workers.max(1),
-        window_ns,
-    )
-    .await;
-    if replayed.is_err() {
+    let sent = match opts.pace {
+        Pace::Paced => {
+            source::replay(
+                session,
+                vehicle,
+                header,
+                records,
+                opts.workers.max(1),
+                opts.fusion.window_ns,
+            )
+            .await
+        }
+        Pace::Live { speed } => source::live(
+            session,
+            vehicle,
+            header,
+            records,
+            opts.workers.max(1),
+            speed,
+            opts.fusion.window_ns,
+            stop_rx.clone(),
+        )
+        .await
+        .map(|_| ()),
+    };
+    if sent.is_err() {
         let _ = stop_tx.send(true);
     }
     let fusion_counts = fusion.await.map_err(|e| e.to_string())?;
@@ -128,13 +294,18 @@ pub async fn run_pipeline(
     for x in extractors {
         x.await.map_err(|e| e.to_string())??;
     }
-    replayed?;
+    if let Some(p) = propagator {
+        p.await.map_err(|e| e.to_string())??;
+    }
+    if let Some(m) = map_server {
+        m.await.map_err(|e| e.to_string())??;
+    }
+    sent?;
     let fc = fusion_counts?;
     let _ = count_tx.send(fc.snapshots);
     let rows = tokio::time::timeout(std::time::Duration::from_secs(20), recorder)
         .await
         .map_err(|_| "snapshots went missing".to_string())?
         .map_err(|e| e.to_string())??;
-    session.close().await.map_err(|e| e.to_string())?;
-    Ok(rows)
+    Ok(PipelineOutput { rows, fusion: fc })
 }

@@ -1,6 +1,8 @@
-//! Replay source: publishes a log's IMU, GNSS and scans in time order, and after each GNSS fix
-//! and each scan waits until fusion reports it received the fix or the scan's lines — so a
-//! replay at any speed gives exactly the offline result (back-pressure on the pipeline).
+//! Sources of a vehicle's raw data. [`replay`] publishes a log's IMU, GNSS and scans in time
+//! order and waits on fusion's progress so that a replay at any speed gives exactly the offline
+//! result (back-pressure on the pipeline). [`live`] publishes on the sensors' own clock (real
+//! time, or `speed`× faster) and waits for nobody, as a vehicle does: there the fusion window
+//! decides what is late.
 
 use super::PROGRESS_TIMEOUT_NS;
 use crate::conventions::TimeNs;
@@ -25,36 +27,12 @@ pub async fn replay(
         .with(zenoh::handlers::FifoChannel::new(super::QUEUE))
         .await
         .map_err(e)?;
-    let imu_pub = session
-        .declare_publisher(keys::imu(vehicle))
-        .congestion_control(CongestionControl::Block)
-        .await
-        .map_err(e)?;
-    let gnss_pub = session
-        .declare_publisher(keys::gnss(vehicle))
-        .congestion_control(CongestionControl::Block)
-        .await
-        .map_err(e)?;
-    let names: Vec<keys::Name> = header
-        .lidars
-        .iter()
-        .map(|l| keys::Name::new(&l.name))
-        .collect::<Result<_, _>>()
-        .map_err(|e| e.to_string())?;
-    let mut scan_pubs = Vec::new();
-    for n in &names {
-        let mut shards = Vec::new();
-        for w in 0..workers.max(1) {
-            shards.push(
-                session
-                    .declare_publisher(keys::scan(vehicle, n, w))
-                    .congestion_control(CongestionControl::Block)
-                    .await
-                    .map_err(e)?,
-            );
-        }
-        scan_pubs.push(shards);
-    }
+    let Pubs {
+        imu: imu_pub,
+        gnss: gnss_pub,
+        scans: scan_pubs,
+        names,
+    } = publishers(session, vehicle, header, workers, false).await?;
     let mut seq = vec![0u64; names.len()];
     let mut latest: Option<ProgressMsg> = None;
     // What fusion must have received before IMU may run past its time plus half the window:
@@ -105,6 +83,126 @@ pub async fn replay(
         .await
         .map_err(e)?;
     wait_for(&progress, &mut latest, |p| p.done).await
+}
+
+/// Publishers of a vehicle's raw streams.
+struct Pubs {
+    imu: zenoh::pubsub::Publisher<'static>,
+    gnss: zenoh::pubsub::Publisher<'static>,
+    scans: Vec<Vec<zenoh::pubsub::Publisher<'static>>>,
+    names: Vec<keys::Name>,
+}
+
+async fn publishers(
+    session: &zenoh::Session,
+    vehicle: &keys::Name,
+    header: &Header,
+    workers: u32,
+    express: bool,
+) -> Result<Pubs, String> {
+    let e = |e: zenoh::Error| e.to_string();
+    let imu = session
+        .declare_publisher(keys::imu(vehicle))
+        .congestion_control(CongestionControl::Block)
+        .express(express)
+        .await
+        .map_err(e)?;
+    let gnss = session
+        .declare_publisher(keys::gnss(vehicle))
+        .congestion_control(CongestionControl::Block)
+        .await
+        .map_err(e)?;
+    let names: Vec<keys::Name> = header
+        .lidars
+        .iter()
+        .map(|l| keys::Name::new(&l.name))
+        .collect::<Result<_, _>>()
+        .map_err(|e| e.to_string())?;
+    let mut scans = Vec::new();
+    for n in &names {
+        let mut shards = Vec::new();
+        for w in 0..workers.max(1) {
+            shards.push(
+                session
+                    .declare_publisher(keys::scan(vehicle, n, w))
+                    .congestion_control(CongestionControl::Block)
+                    .await
+                    .map_err(e)?,
+            );
+        }
+        scans.push(shards);
+    }
+    Ok(Pubs {
+        imu,
+        gnss,
+        scans,
+        names,
+    })
+}
+
+/// Publish `records` on their own clock, `speed`× real time, then — once the fusion window
+/// has passed, so measurements still in flight count — an end-of-log; stops early when `stop`
+/// turns true. Scan `seq` of a sensor goes to shard `seq mod workers`.
+#[allow(clippy::too_many_arguments)]
+pub async fn live(
+    session: &zenoh::Session,
+    vehicle: &keys::Name,
+    header: &Header,
+    records: &[Record],
+    workers: u32,
+    speed: f64,
+    window_ns: TimeNs,
+    mut stop: tokio::sync::watch::Receiver<bool>,
+) -> Result<u64, String> {
+    let e = |e: zenoh::Error| e.to_string();
+    let pubs = publishers(session, vehicle, header, workers, true).await?;
+    let t0 = records.iter().find_map(record_time).unwrap_or(0);
+    let start = tokio::time::Instant::now();
+    let mut seq = vec![0u64; pubs.names.len()];
+    let mut sent = 0u64;
+    for r in records {
+        let Some(t) = record_time(r) else { continue };
+        let due = start + Duration::from_secs_f64(((t - t0) as f64 * 1e-9 / speed).max(0.0));
+        if due > tokio::time::Instant::now() {
+            tokio::select! {
+                _ = tokio::time::sleep_until(due) => {}
+                _ = stop.changed() => if *stop.borrow() { return Ok(sent) },
+            }
+        }
+        match r {
+            Record::Imu(s) => pubs.imu.put(encode(&ImuMsg::from(s))).await.map_err(e)?,
+            Record::Gnss(g) => pubs.gnss.put(encode(&GnssMsg::from(g))).await.map_err(e)?,
+            Record::Scan { sensor, scan } => {
+                let k = *sensor as usize;
+                if k >= pubs.names.len() {
+                    continue;
+                }
+                seq[k] += 1;
+                let shard = (seq[k] % workers.max(1) as u64) as usize;
+                pubs.scans[k][shard]
+                    .put(encode(&ScanMsg::from_scan(scan, seq[k])))
+                    .await
+                    .map_err(e)?;
+            }
+            _ => continue,
+        }
+        sent += 1;
+    }
+    tokio::time::sleep(Duration::from_secs_f64(window_ns as f64 * 1e-9 / speed)).await;
+    session
+        .put(keys::control(vehicle), encode(&ControlMsg::EndOfLog))
+        .await
+        .map_err(e)?;
+    Ok(sent)
+}
+
+fn record_time(r: &Record) -> Option<TimeNs> {
+    match r {
+        Record::Imu(s) => Some(s.t_ns),
+        Record::Gnss(g) => Some(g.t_ns),
+        Record::Scan { scan, .. } => Some(scan.t_ns),
+        _ => None,
+    }
 }
 
 /// A receipt fusion must report.

@@ -1,0 +1,281 @@
+//! Stage configuration: one TOML file holds every parameter of every stage (a process reads the
+//! sections of the stages it runs); each value can be overridden by a command-line flag.
+//! `deploy/` has the files of a two-computer vehicle and a fleet map server.
+
+use super::map_client::MapSource;
+use super::ZenohOpts;
+use crate::conventions::TimeNs;
+use crate::log::{Header, Record};
+use serde::Deserialize;
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct StageConfig {
+    /// Vehicle name: key expressions `lins/<vehicle>/…`.
+    pub vehicle: String,
+    pub zenoh: ZenohOpts,
+    /// HTTP address of `/metrics` and `/health` (e.g. `127.0.0.1:9101`); none: not served.
+    pub metrics: Option<String>,
+    pub description: Description,
+    pub fusion: FusionSection,
+    pub extractor: ExtractorSection,
+    pub propagator: PropagatorSection,
+    pub map_server: MapServerSection,
+    pub vehicle_sim: VehicleSimSection,
+}
+
+impl Default for StageConfig {
+    fn default() -> Self {
+        StageConfig {
+            vehicle: "car1".into(),
+            zenoh: ZenohOpts::default(),
+            metrics: None,
+            description: Description::default(),
+            fusion: FusionSection::default(),
+            extractor: ExtractorSection::default(),
+            propagator: PropagatorSection::default(),
+            map_server: MapServerSection::default(),
+            vehicle_sim: VehicleSimSection::default(),
+        }
+    }
+}
+
+/// What vehicle this is: its sensors, their extrinsics, the filter's configuration and initial
+/// state — from a scenario (name or TOML file, with its noise seed) or a log's header.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Description {
+    pub scenario: Option<String>,
+    pub seed: Option<u64>,
+    pub log: Option<PathBuf>,
+}
+
+impl Default for Description {
+    fn default() -> Self {
+        Description {
+            scenario: Some("urban-canyon".into()),
+            seed: None,
+            log: None,
+        }
+    }
+}
+
+impl Description {
+    /// The vehicle's header and, when `with_records`, its whole data (for a source).
+    pub fn load(&self, with_records: bool) -> Result<(Header, Vec<Record>), String> {
+        if let Some(log) = &self.log {
+            let (h, r) =
+                crate::log::read_log(log).map_err(|e| format!("{}: {e}", log.display()))?;
+            return Ok((h, if with_records { r } else { vec![] }));
+        }
+        let name = self
+            .scenario
+            .as_deref()
+            .ok_or("the vehicle description needs a scenario or a log")?;
+        let mut sc = crate::sim::scenario::Scenario::load(name)?;
+        if !with_records {
+            // the header does not depend on the duration: simulate a moment only
+            sc.duration_s = Some(0.05);
+        }
+        let seed = self.seed.unwrap_or(sc.seed);
+        crate::sim::sensors::simulate(&sc, seed, crate::sim::sensors::ScanPolicy::All, 10.0)
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FusionSection {
+    /// How late a measurement may arrive (ms of sensor time).
+    pub window_ms: u64,
+    /// Snapshot period (ms, on the IMU grid).
+    pub snapshot_ms: u64,
+    /// `remote` (the map server) or `description`.
+    pub map: String,
+    pub map_radius_m: f64,
+    pub map_refresh_m: f64,
+    /// Resume from the propagator's state when (re)starting.
+    pub resume: bool,
+}
+
+impl Default for FusionSection {
+    fn default() -> Self {
+        FusionSection {
+            window_ms: 300,
+            snapshot_ms: 100,
+            map: "remote".into(),
+            map_radius_m: 3000.0,
+            map_refresh_m: 1000.0,
+            resume: true,
+        }
+    }
+}
+
+impl FusionSection {
+    pub fn opts(&self) -> Result<super::fusion::FusionOpts, String> {
+        let map = match self.map.as_str() {
+            "remote" => MapSource::Remote {
+                radius_m: self.map_radius_m,
+                refresh_m: self.map_refresh_m,
+            },
+            "description" => MapSource::Description,
+            m => return Err(format!("fusion.map '{m}': use remote or description")),
+        };
+        if self.snapshot_ms == 0 || self.window_ms > 60_000 {
+            return Err("fusion needs snapshot_ms > 0 and window_ms ≤ 60000".into());
+        }
+        Ok(super::fusion::FusionOpts {
+            window_ns: ms(self.window_ms),
+            snapshot_every_ns: ms(self.snapshot_ms),
+            map,
+            resume: self.resume,
+        })
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ExtractorSection {
+    /// Shards the vehicle's scans are split into (scan `seq` → shard `seq mod shards`).
+    pub shards: u32,
+    /// The shards this process works on (empty: all).
+    pub serve: Vec<u32>,
+    /// Fault injection: delay each output by up to this (ms), reordering them. 0 in service.
+    pub inject_delay_ms: u64,
+}
+
+impl Default for ExtractorSection {
+    fn default() -> Self {
+        ExtractorSection {
+            shards: 1,
+            serve: vec![],
+            inject_delay_ms: 0,
+        }
+    }
+}
+
+impl ExtractorSection {
+    pub fn served(&self) -> Result<Vec<u32>, String> {
+        if self.shards == 0 {
+            return Err("extractor.shards must be ≥ 1".into());
+        }
+        if let Some(s) = self.serve.iter().find(|s| **s >= self.shards) {
+            return Err(format!("shard {s} ≥ shards {}", self.shards));
+        }
+        Ok(if self.serve.is_empty() {
+            (0..self.shards).collect()
+        } else {
+            self.serve.clone()
+        })
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PropagatorSection {
+    /// Dead reckoning when no fusion snapshot is newer than this behind the IMU (ms).
+    pub stale_after_ms: u64,
+}
+
+impl Default for PropagatorSection {
+    fn default() -> Self {
+        PropagatorSection {
+            stale_after_ms: 2000,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MapServerSection {
+    pub file: PathBuf,
+}
+
+impl Default for MapServerSection {
+    fn default() -> Self {
+        MapServerSection {
+            file: PathBuf::from("map_store/urban-canyon.json"),
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct VehicleSimSection {
+    /// Multiple of real time.
+    pub speed: f64,
+    /// Pace on fusion's progress instead of the clock (exact replays).
+    pub paced: bool,
+    /// Scan shards to publish to (the extractors' `shards`).
+    pub shards: u32,
+}
+
+impl Default for VehicleSimSection {
+    fn default() -> Self {
+        VehicleSimSection {
+            speed: 1.0,
+            paced: false,
+            shards: 1,
+        }
+    }
+}
+
+fn ms(v: u64) -> TimeNs {
+    v as TimeNs * 1_000_000
+}
+
+impl StageConfig {
+    /// Read a config file (TOML); unknown keys are errors, missing ones take defaults.
+    pub fn load(path: &Path) -> Result<StageConfig, String> {
+        let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        toml::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))
+    }
+
+    pub fn vehicle_name(&self) -> Result<crate::msg::keys::Name, String> {
+        crate::msg::keys::Name::vehicle(&self.vehicle).map_err(|e| e.to_string())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_deploy_config_parses_and_is_valid() {
+        let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/deploy");
+        let mut n = 0;
+        for entry in walk(Path::new(dir)) {
+            if entry.extension().is_some_and(|e| e == "toml")
+                && !entry.starts_with(format!("{dir}/scenarios"))
+            {
+                let c = StageConfig::load(&entry).unwrap();
+                c.vehicle_name().unwrap();
+                c.fusion.opts().unwrap();
+                c.extractor.served().unwrap();
+                n += 1;
+            }
+        }
+        assert!(n >= 4, "deploy/ holds the stage configs ({n} found)");
+    }
+
+    fn walk(p: &Path) -> Vec<PathBuf> {
+        let mut out = vec![];
+        for e in std::fs::read_dir(p).unwrap() {
+            let path = e.unwrap().path();
+            if path.is_dir() {
+                out.extend(walk(&path));
+            } else {
+                out.push(path);
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn unknown_keys_are_refused() {
+        assert!(toml::from_str::<StageConfig>("vehicle = \"a\"\n[fusion]\nwindw_ms = 3").is_err());
+        let c: StageConfig = toml::from_str("[fusion]\nwindow_ms = 500").unwrap();
+        assert_eq!(c.fusion.window_ms, 500);
+        assert_eq!(c.fusion.snapshot_ms, 100);
+    }
+}

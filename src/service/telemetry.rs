@@ -1,0 +1,389 @@
+//! Telemetry of the stages: Prometheus metrics (one registry per process, every stage's metrics
+//! in it) and health, served over HTTP at `/metrics` and `/health`.
+//!
+//! Names follow Prometheus conventions: `lins_` prefix, base units in the name, `_total` for
+//! counters, histograms for latencies; the `stage` label tells the stages of one process apart.
+
+use crate::msg::DecodeError;
+use prometheus::{
+    exponential_buckets, Encoder, Gauge, GaugeVec, Histogram, HistogramOpts, HistogramVec,
+    IntCounter, IntCounterVec, IntGauge, Opts, Registry, TextEncoder,
+};
+use std::collections::BTreeMap;
+use std::sync::{Arc, Mutex};
+
+/// Latency buckets from 10 µs to about 2.6 s.
+fn latency_buckets() -> Vec<f64> {
+    exponential_buckets(1e-5, 2.0, 19).expect("valid buckets")
+}
+
+fn reg<T: prometheus::core::Collector + Clone + 'static>(r: &Registry, m: T) -> T {
+    r.register(Box::new(m.clone()))
+        .expect("each metric is registered once per registry");
+    m
+}
+
+fn counter_vec(r: &Registry, name: &str, help: &str, labels: &[&str]) -> IntCounterVec {
+    reg(
+        r,
+        IntCounterVec::new(Opts::new(name, help), labels).expect("valid metric"),
+    )
+}
+
+fn counter(r: &Registry, name: &str, help: &str) -> IntCounter {
+    reg(r, IntCounter::new(name, help).expect("valid metric"))
+}
+
+fn gauge(r: &Registry, name: &str, help: &str) -> Gauge {
+    reg(r, Gauge::new(name, help).expect("valid metric"))
+}
+
+fn int_gauge(r: &Registry, name: &str, help: &str) -> IntGauge {
+    reg(r, IntGauge::new(name, help).expect("valid metric"))
+}
+
+fn histogram(r: &Registry, name: &str, help: &str, buckets: Vec<f64>) -> Histogram {
+    reg(
+        r,
+        Histogram::with_opts(HistogramOpts::new(name, help).buckets(buckets)).expect("valid"),
+    )
+}
+
+/// Message traffic of every stage, labelled by stage and by input or output.
+pub struct Io {
+    pub received: IntCounterVec,
+    pub rejected: IntCounterVec,
+    pub published: IntCounterVec,
+    pub processing: HistogramVec,
+    pub up: GaugeVec,
+}
+
+/// Health of one stage, as `/health` reports it.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct StageHealth {
+    /// `starting`, `ok`, `degraded` or `stopped`.
+    pub status: String,
+    pub detail: String,
+}
+
+/// The process's registry, its I/O metrics and the health of its stages.
+#[derive(Clone)]
+pub struct Telemetry {
+    pub registry: Registry,
+    pub io: Arc<Io>,
+    health: Arc<Mutex<BTreeMap<String, StageHealth>>>,
+}
+
+impl Default for Telemetry {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl Telemetry {
+    pub fn new() -> Self {
+        let r = Registry::new();
+        let io = Io {
+            received: counter_vec(
+                &r,
+                "lins_messages_received_total",
+                "Messages received and decoded, by stage and input key",
+                &["stage", "input"],
+            ),
+            rejected: counter_vec(
+                &r,
+                "lins_messages_rejected_total",
+                "Messages that failed to decode or validate, by stage, input and reason",
+                &["stage", "input", "reason"],
+            ),
+            published: counter_vec(
+                &r,
+                "lins_messages_published_total",
+                "Messages published, by stage and output",
+                &["stage", "output"],
+            ),
+            processing: reg(
+                &r,
+                HistogramVec::new(
+                    HistogramOpts::new(
+                        "lins_processing_seconds",
+                        "Time to process one input message, by stage",
+                    )
+                    .buckets(latency_buckets()),
+                    &["stage"],
+                )
+                .expect("valid"),
+            ),
+            up: reg(
+                &r,
+                GaugeVec::new(
+                    Opts::new("lins_stage_up", "1 while the stage runs, by stage"),
+                    &["stage"],
+                )
+                .expect("valid"),
+            ),
+        };
+        Telemetry {
+            registry: r,
+            io: Arc::new(io),
+            health: Default::default(),
+        }
+    }
+
+    /// Count a received message.
+    pub fn received(&self, stage: &str, input: &str) {
+        self.io.received.with_label_values(&[stage, input]).inc();
+    }
+
+    /// Count and log a refused message; the stage goes on.
+    pub fn rejected(&self, stage: &str, input: &str, err: &DecodeError) {
+        self.io
+            .rejected
+            .with_label_values(&[stage, input, err.reason()])
+            .inc();
+        tracing::warn!("{stage}: refused a message on {input}: {err}");
+    }
+
+    pub fn published(&self, stage: &str, output: &str) {
+        self.io.published.with_label_values(&[stage, output]).inc();
+    }
+
+    /// Number of refused messages of a stage's input, over every reason.
+    pub fn rejected_count(&self, stage: &str, input: &str) -> u64 {
+        ["malformed", "version", "invalid"]
+            .iter()
+            .map(|r| self.io.rejected.with_label_values(&[stage, input, r]).get())
+            .sum()
+    }
+
+    pub fn set_health(&self, stage: &str, status: &str, detail: impl Into<String>) {
+        self.io
+            .up
+            .with_label_values(&[stage])
+            .set(if status == "stopped" { 0.0 } else { 1.0 });
+        let h = StageHealth {
+            status: status.into(),
+            detail: detail.into(),
+        };
+        self.health
+            .lock()
+            .expect("health lock")
+            .insert(stage.into(), h);
+    }
+
+    pub fn health(&self) -> BTreeMap<String, StageHealth> {
+        self.health.lock().expect("health lock").clone()
+    }
+
+    /// The Prometheus text exposition of every metric.
+    pub fn render(&self) -> String {
+        let mut buf = Vec::new();
+        TextEncoder::new()
+            .encode(&self.registry.gather(), &mut buf)
+            .expect("text encoding of gathered metrics");
+        String::from_utf8(buf).expect("the text format is UTF-8")
+    }
+}
+
+/// Fusion's own metrics.
+pub struct FusionMetrics {
+    pub late_dropped: IntCounter,
+    pub lines_extracted: IntCounter,
+    pub lines_associated: IntCounter,
+    pub lines_gated_out: IntCounter,
+    pub lidar_nis: Histogram,
+    pub gnss_nis: Histogram,
+    pub gnss_rejected: IntCounter,
+    pub cov_trace_pos: Gauge,
+    pub cov_trace_att: Gauge,
+    pub map_version: IntGauge,
+    pub map_planes: IntGauge,
+    pub measurement_age: Histogram,
+}
+
+impl FusionMetrics {
+    pub fn register(t: &Telemetry) -> Self {
+        let r = &t.registry;
+        let nis = || vec![0.1, 0.5, 1.0, 2.0, 3.0, 5.0, 7.8, 10.0, 15.0, 25.0, 50.0];
+        FusionMetrics {
+            late_dropped: counter(
+                r,
+                "lins_fusion_late_measurements_dropped_total",
+                "Measurements that arrived after the fusion window and were dropped",
+            ),
+            lines_extracted: counter(
+                r,
+                "lins_fusion_lines_extracted_total",
+                "Extracted lines that reached the filter",
+            ),
+            lines_associated: counter(
+                r,
+                "lins_fusion_lines_associated_total",
+                "Lines associated with a mapped plane and used",
+            ),
+            lines_gated_out: counter(
+                r,
+                "lins_fusion_lines_rejected_total",
+                "Lines near a plane's prediction but outside the Mahalanobis gate",
+            ),
+            lidar_nis: histogram(
+                r,
+                "lins_fusion_lidar_nis",
+                "Normalized innovation squared of associated lines (2 dof)",
+                nis(),
+            ),
+            gnss_nis: histogram(
+                r,
+                "lins_fusion_gnss_nis",
+                "Normalized innovation squared of GNSS fixes (3 dof)",
+                nis(),
+            ),
+            gnss_rejected: counter(
+                r,
+                "lins_fusion_gnss_rejected_total",
+                "GNSS fixes refused by the outlier gate",
+            ),
+            cov_trace_pos: gauge(
+                r,
+                "lins_fusion_position_covariance_trace_square_meters",
+                "Trace of the position covariance at the latest snapshot",
+            ),
+            cov_trace_att: gauge(
+                r,
+                "lins_fusion_attitude_covariance_trace_square_radians",
+                "Trace of the attitude covariance at the latest snapshot",
+            ),
+            map_version: int_gauge(r, "lins_fusion_map_version", "Map version in use"),
+            map_planes: int_gauge(r, "lins_fusion_map_planes", "Planes in the map in use"),
+            measurement_age: histogram(
+                r,
+                "lins_fusion_measurement_age_seconds",
+                "Sensor time of a measurement behind the newest IMU time, at arrival",
+                latency_buckets(),
+            ),
+        }
+    }
+}
+
+/// The propagator's own metrics.
+pub struct PropagatorMetrics {
+    pub since_fusion: Gauge,
+    pub dead_reckoning: IntGauge,
+    pub rebases: IntCounterVec,
+    pub sigma_horizontal: Gauge,
+}
+
+impl PropagatorMetrics {
+    pub fn register(t: &Telemetry) -> Self {
+        let r = &t.registry;
+        PropagatorMetrics {
+            since_fusion: gauge(
+                r,
+                "lins_propagator_seconds_since_fusion_update",
+                "IMU time since the fusion snapshot the state was re-based on",
+            ),
+            dead_reckoning: int_gauge(
+                r,
+                "lins_propagator_dead_reckoning",
+                "1 while fusion is silent and the state is dead reckoning",
+            ),
+            rebases: counter_vec(
+                r,
+                "lins_propagator_rebases_total",
+                "Fusion snapshots handed to the propagator, by outcome",
+                &["outcome"],
+            ),
+            sigma_horizontal: gauge(
+                r,
+                "lins_propagator_horizontal_sigma_meters",
+                "Horizontal 1σ (root of the N and E variances) of the published state",
+            ),
+        }
+    }
+}
+
+/// The extractor's own metrics.
+pub struct ExtractorMetrics {
+    pub lines: IntCounter,
+    pub invalid_returns: IntCounter,
+}
+
+impl ExtractorMetrics {
+    pub fn register(t: &Telemetry) -> Self {
+        let r = &t.registry;
+        ExtractorMetrics {
+            lines: counter(
+                r,
+                "lins_extractor_lines_total",
+                "Lines extracted, over every worker of the process",
+            ),
+            invalid_returns: counter(
+                r,
+                "lins_extractor_invalid_returns_total",
+                "Returns refused (NaN, inf, out of range) before extraction",
+            ),
+        }
+    }
+}
+
+/// The map server's own metrics.
+pub struct MapMetrics {
+    pub version: IntGauge,
+    pub planes: IntGauge,
+    pub updates: IntCounterVec,
+}
+
+impl MapMetrics {
+    pub fn register(t: &Telemetry) -> Self {
+        let r = &t.registry;
+        MapMetrics {
+            version: int_gauge(r, "lins_map_version", "Version of the served map"),
+            planes: int_gauge(r, "lins_map_planes", "Planes in the served map"),
+            updates: counter_vec(
+                r,
+                "lins_map_updates_total",
+                "Map updates, by result (applied, conflict, rejected)",
+                &["result"],
+            ),
+        }
+    }
+}
+
+/// Serve `/metrics` and `/health` (plus `extra` routes) on `addr`; returns the bound address.
+pub async fn serve(
+    addr: &str,
+    telemetry: Telemetry,
+    extra: Option<axum::Router>,
+) -> Result<std::net::SocketAddr, String> {
+    use axum::routing::get;
+    let t1 = telemetry.clone();
+    let t2 = telemetry;
+    let mut app = axum::Router::new()
+        .route(
+            "/metrics",
+            get(move || {
+                let t = t1.clone();
+                async move { ([("content-type", "text/plain; version=0.0.4")], t.render()) }
+            }),
+        )
+        .route(
+            "/health",
+            get(move || {
+                let t = t2.clone();
+                async move { axum::Json(t.health()) }
+            }),
+        );
+    if let Some(x) = extra {
+        app = app.merge(x);
+    }
+    let listener = tokio::net::TcpListener::bind(addr)
+        .await
+        .map_err(|e| format!("metrics address {addr}: {e}"))?;
+    let bound = listener.local_addr().map_err(|e| e.to_string())?;
+    tokio::spawn(async move {
+        if let Err(e) = axum::serve(listener, app).await {
+            tracing::error!("HTTP server stopped: {e}");
+        }
+    });
+    Ok(bound)
+}
