@@ -132,7 +132,9 @@ async fn shutdown_signal() {
 pub fn extractor(args: StageArgs, shards: Option<u32>, serve_: Vec<u32>) -> Result<(), String> {
     let mut cfg = args.config()?;
     if let Some(s) = shards {
+        // new shards: serve them all unless told which
         cfg.extractor.shards = s;
+        cfg.extractor.serve.clear();
     }
     if !serve_.is_empty() {
         cfg.extractor.serve = serve_;

@@ -124,7 +124,13 @@ pub async fn open_session(opts: &ZenohOpts) -> Result<zenoh::Session, String> {
     let cfg = serde_json::json!({
         "mode": opts.mode,
         "listen": { "endpoints": opts.listen },
-        "connect": { "endpoints": opts.connect },
+        // wait for the configured endpoints (a router started later) rather than give up
+        "connect": {
+            "endpoints": opts.connect,
+            "timeout_ms": -1,
+            "exit_on_failure": false,
+            "retry": { "period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2 },
+        },
         "scouting": { "multicast": { "enabled": false }, "gossip": { "enabled": false } },
     });
     let cfg =

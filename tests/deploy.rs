@@ -1,0 +1,524 @@
+//! The deploy/ layout run as separate processes on loopback: two Zenoh routers (fleet and
+//! vehicle), the map server, fusion, the propagator, extractor processes and the simulated
+//! vehicle, each started from its deploy/ config file with its addresses moved to loopback by
+//! flags. The same log gives the same trajectory as offline with 1 and 3 extractor processes;
+//! killed stages come back; the map server keeps an acknowledged update across a kill.
+
+use lidar_ins::log::{Header, Record};
+use lidar_ins::msg::keys::{self, Name};
+use lidar_ins::msg::{decode, FusionStateMsg, MapOp, MapUpdate, MapUpdateAck, NavMsg};
+use lidar_ins::replay::{run, Aiding, Row};
+use lidar_ins::service::{open_session, subscribe, ZenohOpts};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+const BIN: &str = env!("CARGO_BIN_EXE_lidar-ins");
+const ROOT: &str = env!("CARGO_MANIFEST_DIR");
+
+/// A stage process, killed when dropped.
+struct Proc {
+    name: String,
+    child: Child,
+}
+
+impl Proc {
+    fn start(dir: &Path, name: &str, args: &[&str]) -> Proc {
+        let log = std::fs::File::create(dir.join(format!("{name}.log"))).unwrap();
+        let child = Command::new(BIN)
+            .args(args)
+            .current_dir(ROOT)
+            .env("RUST_LOG", "info,zenoh=warn,zenoh::net::routing::hat=error")
+            .stdout(Stdio::null())
+            .stderr(log)
+            .spawn()
+            .unwrap();
+        Proc {
+            name: name.into(),
+            child,
+        }
+    }
+
+    /// SIGKILL: no chance to clean up.
+    fn kill(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+
+    fn wait(&mut self, timeout: Duration) -> bool {
+        let t0 = Instant::now();
+        while t0.elapsed() < timeout {
+            if let Some(st) = self.child.try_wait().unwrap() {
+                assert!(st.success(), "{} failed: {st}", self.name);
+                return true;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        false
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        self.kill();
+    }
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+fn tcp(port: u16) -> String {
+    format!("tcp/127.0.0.1:{port}")
+}
+
+fn cfg(rel: &str) -> String {
+    format!("{ROOT}/deploy/{rel}")
+}
+
+struct Layout {
+    dir: PathBuf,
+    log: PathBuf,
+    map: PathBuf,
+    fleet_port: u16,
+    vehicle_port: u16,
+    header: Header,
+    records: Vec<Record>,
+}
+
+fn layout(tag: &str, duration_s: f64) -> Layout {
+    let dir = std::env::temp_dir().join(format!("lidar-ins-deploy-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut sc = lidar_ins::sim::scenario::Scenario::load("urban-canyon").unwrap();
+    sc.duration_s = Some(duration_s);
+    let (header, records) =
+        lidar_ins::sim::sensors::simulate(&sc, 11, lidar_ins::sim::sensors::ScanPolicy::All, 10.0)
+            .unwrap();
+    let log = dir.join("drive.jsonl");
+    let mut all = vec![Record::Header(Box::new(header.clone()))];
+    all.extend(records.iter().cloned());
+    lidar_ins::log::write_log(&log, &all).unwrap();
+    let map = dir.join("map.json");
+    lidar_ins::map::store::MapStore::create(&map, header.map.clone()).unwrap();
+    Layout {
+        dir,
+        log,
+        map,
+        fleet_port: free_port(),
+        vehicle_port: free_port(),
+        header,
+        records,
+    }
+}
+
+impl Layout {
+    fn routers(&self) -> Vec<Proc> {
+        let (f, v) = (tcp(self.fleet_port), tcp(self.vehicle_port));
+        let fleet = Proc::start(
+            &self.dir,
+            "router-fleet",
+            &[
+                "router",
+                "--config",
+                &cfg("fleet/router.toml"),
+                "--listen",
+                &f,
+                "--metrics",
+                "127.0.0.1:0",
+            ],
+        );
+        std::thread::sleep(Duration::from_millis(300));
+        let vehicle = Proc::start(
+            &self.dir,
+            "router-vehicle",
+            &[
+                "router",
+                "--config",
+                &cfg("vehicle/computer-b/router.toml"),
+                "--listen",
+                &v,
+                "--connect",
+                &f,
+                "--metrics",
+                "127.0.0.1:0",
+            ],
+        );
+        vec![fleet, vehicle]
+    }
+
+    fn map_server(&self) -> Proc {
+        let f = tcp(self.fleet_port);
+        let map = self.map.to_str().unwrap();
+        Proc::start(
+            &self.dir,
+            "map-server",
+            &[
+                "map-server",
+                "--config",
+                &cfg("fleet/map-server.toml"),
+                "--connect",
+                &f,
+                "--file",
+                map,
+                "--metrics",
+                "127.0.0.1:0",
+            ],
+        )
+    }
+
+    /// A vehicle stage from its deploy/ file, on the vehicle router, described by the log.
+    fn stage(&self, name: &str, file: &str, vehicle: &str, extra: &[&str]) -> Proc {
+        let v = tcp(self.vehicle_port);
+        let log = self.log.to_str().unwrap();
+        let stage = name.split('-').next().unwrap();
+        let stage = if stage == "vehicle" {
+            "vehicle-sim"
+        } else {
+            stage
+        };
+        let mut args = vec![
+            stage,
+            "--config",
+            file,
+            "--connect",
+            &v,
+            "--log",
+            log,
+            "--vehicle",
+            vehicle,
+            "--metrics",
+            "127.0.0.1:0",
+        ];
+        args.extend_from_slice(extra);
+        Proc::start(&self.dir, name, &args)
+    }
+}
+
+async fn client(port: u16) -> zenoh::Session {
+    open_session(&ZenohOpts {
+        mode: "client".into(),
+        listen: vec![],
+        connect: vec![tcp(port)],
+    })
+    .await
+    .unwrap()
+}
+
+/// Wait until every named stage's liveliness token is visible.
+async fn wait_alive(session: &zenoh::Session, vehicle: &Name, stages: &[String]) {
+    let t0 = Instant::now();
+    loop {
+        let mut alive = Vec::new();
+        for key in [keys::health_all(vehicle), keys::health_all(&keys::fleet())] {
+            let replies = session.liveliness().get(key).await.unwrap();
+            while let Ok(r) = replies.recv_async().await {
+                if let Ok(s) = r.result() {
+                    alive.push(
+                        s.key_expr()
+                            .as_str()
+                            .rsplit('/')
+                            .next()
+                            .unwrap()
+                            .to_string(),
+                    );
+                }
+            }
+        }
+        if stages.iter().all(|s| alive.contains(s)) {
+            return;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "stages not alive: {alive:?} of {stages:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+fn rows_of(samples: &[FusionStateMsg]) -> Vec<Row> {
+    samples
+        .iter()
+        .map(|m| {
+            let (x, p) = m.to_filter();
+            Row::of(&x, &p)
+        })
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn deploy_layout_as_processes_equals_offline_with_one_and_three_extractors() {
+    let l = layout("same", 30.0);
+    let offline = run(&l.header, &l.records, Aiding::GnssLidar, 100_000_000).unwrap();
+    let _routers = l.routers();
+    let _map = l.map_server();
+    let session = client(l.vehicle_port).await;
+    for workers in [1u32, 3] {
+        let name = format!("car-w{workers}");
+        let vehicle = Name::vehicle(&name).unwrap();
+        let states = subscribe(&session, keys::fusion_state(&vehicle))
+            .await
+            .unwrap();
+        let mut fusion = l.stage("fusion", &cfg("vehicle/computer-b/fusion.toml"), &name, &[]);
+        let _prop = l.stage(
+            "propagator",
+            &cfg("vehicle/computer-b/propagator.toml"),
+            &name,
+            &[],
+        );
+        let shards = workers.to_string();
+        let mut extractors = Vec::new();
+        let mut expect = vec![
+            "fusion".to_string(),
+            "propagator".into(),
+            "map-server".into(),
+        ];
+        for k in 0..workers {
+            let ks = k.to_string();
+            extractors.push(l.stage(
+                &format!("extractor-{k}"),
+                &cfg("vehicle/computer-a/extractor.toml"),
+                &name,
+                &["--shards", &shards, "--serve", &ks],
+            ));
+            expect.push(format!("extractor-{k}"));
+        }
+        wait_alive(&session, &vehicle, &expect).await;
+        let mut sim = l.stage(
+            "vehicle-sim",
+            &cfg("vehicle/computer-a/vehicle-sim.toml"),
+            &name,
+            &["--paced", "--shards", &shards],
+        );
+        let t0 = Instant::now();
+        assert!(
+            sim.wait(Duration::from_secs(240)),
+            "the paced replay did not finish"
+        );
+        assert!(
+            fusion.wait(Duration::from_secs(30)),
+            "fusion did not finish"
+        );
+        eprintln!(
+            "{workers} extractor process(es): replay through the processes in {:.1} s",
+            t0.elapsed().as_secs_f64()
+        );
+        let mut got = Vec::new();
+        while got.len() < offline.rows.len() {
+            let s = tokio::time::timeout(Duration::from_secs(10), states.recv_async())
+                .await
+                .expect("snapshots missing")
+                .unwrap();
+            got.push(decode::<FusionStateMsg>(&s.payload().to_bytes()).unwrap());
+        }
+        let rows = rows_of(&got);
+        assert_eq!(rows.len(), offline.rows.len());
+        for (a, b) in rows.iter().zip(&offline.rows) {
+            assert_eq!(a.t_ns, b.t_ns);
+            assert!(
+                (a.p_g_i - b.p_g_i).norm() < 1e-9,
+                "{workers} at {}: {:?} vs {:?}",
+                a.t_ns,
+                a.p_g_i,
+                b.p_g_i
+            );
+            assert!((a.v_g_i - b.v_g_i).norm() < 1e-9);
+            assert!(a.q_g_i.angle_to(&b.q_g_i) < 1e-9);
+            assert!((a.p_pos - b.p_pos).norm() < 1e-12);
+        }
+    }
+    session.close().await.unwrap();
+}
+
+/// Position error of a snapshot against the log's truth (m, horizontal).
+fn horizontal_error(records: &[Record], m: &FusionStateMsg) -> f64 {
+    let t = records
+        .iter()
+        .filter_map(|r| match r {
+            Record::Truth(t) => Some(t),
+            _ => None,
+        })
+        .min_by_key(|t| (t.t_ns - m.t_ns).abs())
+        .unwrap();
+    assert!((t.t_ns - m.t_ns).abs() <= 50_000_000);
+    let dt = (m.t_ns - t.t_ns) as f64 * 1e-9;
+    let p = t.p_g_i + t.v_g_i * dt;
+    (p.x - m.p_g_i[0]).hypot(p.y - m.p_g_i[1])
+}
+
+/// Live, real time: an extractor, fusion and the propagator are each killed (SIGKILL) and
+/// started again. The extractor's lines resume; while fusion is down the propagator says dead
+/// reckoning, and the restarted fusion resumes from the propagator's state (its snapshots stay
+/// on the truth); the restarted propagator re-bases on fusion's next snapshot.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn killed_stages_come_back() {
+    let l = layout("kill", 34.0);
+    let _routers = l.routers();
+    let _map = l.map_server();
+    let session = client(l.vehicle_port).await;
+    let name = "car-k";
+    let vehicle = Name::vehicle(name).unwrap();
+    let fusion_cfg = cfg("vehicle/computer-b/fusion.toml");
+    let prop_cfg = cfg("vehicle/computer-b/propagator.toml");
+    let ex_cfg = cfg("vehicle/computer-a/extractor.toml");
+    let prop_args = ["--stale-after-ms", "1000"];
+    let ex_args = ["--shards", "1"];
+    let mut fusion = l.stage("fusion", &fusion_cfg, name, &[]);
+    let mut prop = l.stage("propagator", &prop_cfg, name, &prop_args);
+    let mut ex = l.stage("extractor-0", &ex_cfg, name, &ex_args);
+    let states = subscribe(&session, keys::fusion_state(&vehicle))
+        .await
+        .unwrap();
+    let nav = subscribe(&session, keys::nav(&vehicle)).await.unwrap();
+    let lines = subscribe(&session, keys::lines_all(&vehicle))
+        .await
+        .unwrap();
+    wait_alive(
+        &session,
+        &vehicle,
+        &[
+            "fusion".into(),
+            "propagator".into(),
+            "extractor-0".into(),
+            "map-server".into(),
+        ],
+    )
+    .await;
+    let _sim = l.stage(
+        "vehicle-sim",
+        &cfg("vehicle/computer-a/vehicle-sim.toml"),
+        name,
+        &["--shards", "1"],
+    );
+    let drain = |s: &lidar_ins::service::Sub| {
+        let mut v = Vec::new();
+        while let Ok(Some(x)) = s.try_recv() {
+            v.push(x);
+        }
+        v
+    };
+    tokio::time::sleep(Duration::from_secs(5)).await;
+    assert!(!drain(&lines).is_empty(), "lines flow");
+    assert!(!drain(&states).is_empty(), "snapshots flow");
+
+    // the extractor
+    ex.kill();
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    drain(&lines);
+    let _ex = l.stage("extractor-0", &ex_cfg, name, &ex_args);
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let after = drain(&lines).len();
+    assert!(after > 10, "lines after the extractor's restart: {after}");
+
+    // fusion
+    fusion.kill();
+    tokio::time::sleep(Duration::from_millis(2500)).await;
+    let navs: Vec<NavMsg> = drain(&nav)
+        .iter()
+        .filter_map(|s| decode(&s.payload().to_bytes()).ok())
+        .collect();
+    assert!(
+        navs.last().is_some_and(|n| n.status == 1),
+        "dead reckoning while fusion is down"
+    );
+    drain(&states);
+    let _fusion = l.stage("fusion", &fusion_cfg, name, &[]);
+    tokio::time::sleep(Duration::from_secs(4)).await;
+    let resumed: Vec<FusionStateMsg> = drain(&states)
+        .iter()
+        .filter_map(|s| decode(&s.payload().to_bytes()).ok())
+        .collect();
+    assert!(
+        resumed.len() > 10,
+        "snapshots after fusion's restart: {}",
+        resumed.len()
+    );
+    // resumed, not restarted from the initial state (which is ~100 m behind by now): on the
+    // truth within its own (dead-reckoning-grown) covariance
+    for m in &resumed {
+        let err = horizontal_error(&l.records, m);
+        let (x, p) = m.to_filter();
+        let sigma_h = (p[(0, 0)] + p[(1, 1)]).sqrt();
+        assert!(
+            err < 5.0 && err < 4.0 * sigma_h.max(0.05),
+            "resumed fusion at {} ns is off the truth by {err:.2} m (σ {sigma_h:.2} m)",
+            x.t_ns
+        );
+    }
+    let navs: Vec<NavMsg> = drain(&nav)
+        .iter()
+        .filter_map(|s| decode(&s.payload().to_bytes()).ok())
+        .collect();
+    assert!(navs.last().is_some_and(|n| n.status == 0), "fused again");
+
+    // the propagator
+    prop.kill();
+    tokio::time::sleep(Duration::from_millis(1000)).await;
+    drain(&nav);
+    let _prop = l.stage("propagator", &prop_cfg, name, &prop_args);
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let navs: Vec<NavMsg> = drain(&nav)
+        .iter()
+        .filter_map(|s| decode(&s.payload().to_bytes()).ok())
+        .collect();
+    assert!(
+        navs.len() > 100,
+        "nav after the propagator's restart: {}",
+        navs.len()
+    );
+    let last = navs.last().unwrap();
+    assert_eq!(last.status, 0);
+    assert!(
+        last.t_ns - last.base_t_ns < 1_000_000_000,
+        "re-based on a recent snapshot"
+    );
+    session.close().await.unwrap();
+}
+
+/// The map server acknowledges an update only once it is on disk: killed right after the
+/// acknowledgement, it serves the update after its restart.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_map_server_keeps_an_acknowledged_update_across_a_kill() {
+    let l = layout("map", 1.0);
+    let _routers = l.routers();
+    let session = client(l.fleet_port).await;
+    let mut server = l.map_server();
+    let mut plane = l.header.map[0];
+    plane.id = 900_001;
+    let up = MapUpdate {
+        expected_version: 0,
+        ops: vec![MapOp::Add(plane), MapOp::Retire(l.header.map[1].id)],
+    };
+    let t0 = Instant::now();
+    let ack = loop {
+        match lidar_ins::service::map_server::send_update(&session, &up).await {
+            Ok(a) => break a,
+            Err(e) => {
+                assert!(t0.elapsed() < Duration::from_secs(30), "{e}");
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+        }
+    };
+    assert_eq!(ack, MapUpdateAck::Applied { version: 1 });
+    server.kill();
+    let _server = l.map_server();
+    let center = [plane.extent.origin.x, plane.extent.origin.y];
+    let t0 = Instant::now();
+    let reply = loop {
+        match lidar_ins::service::map_client::fetch_map(&session, center, 50.0).await {
+            Ok(r) => break r,
+            Err(e) => {
+                assert!(t0.elapsed() < Duration::from_secs(30), "{e}");
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+        }
+    };
+    assert_eq!(reply.version, 1);
+    assert!(reply.planes.iter().any(|p| *p == plane));
+    assert!(reply.planes.iter().all(|p| p.id != l.header.map[1].id));
+    session.close().await.unwrap();
+}
