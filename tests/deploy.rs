@@ -518,7 +518,7 @@ async fn the_map_server_keeps_an_acknowledged_update_across_a_kill() {
         }
     };
     assert_eq!(reply.version, 1);
-    assert!(reply.planes.iter().any(|p| *p == plane));
+    assert!(reply.planes.contains(&plane));
     assert!(reply.planes.iter().all(|p| p.id != l.header.map[1].id));
     session.close().await.unwrap();
 }
