@@ -26,7 +26,8 @@ pub fn bench_scans(beams: usize, fov_deg: f64, n: usize) -> Vec<crate::lidar::Sc
         .collect()
 }
 
-fn percentile(sorted: &[f64], q: f64) -> f64 {
+/// The `q` quantile of sorted values (nearest rank).
+pub fn percentile(sorted: &[f64], q: f64) -> f64 {
     let i = ((sorted.len() - 1) as f64 * q).round() as usize;
     sorted[i]
 }

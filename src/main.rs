@@ -192,7 +192,8 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
-    /// Benchmarks (JSON): `extract` (per-scan extractor time), `carmen` (real-scan report).
+    /// Benchmarks (JSON): `extract` (per-scan extractor time), `carmen` (real-scan report),
+    /// `latency` (IMU → navigation state, in one process and across processes).
     Bench {
         #[arg(value_enum)]
         what: BenchWhat,
@@ -208,6 +209,8 @@ enum Cmd {
 enum BenchWhat {
     Extract,
     Carmen,
+    /// IMU published → navigation state received, propagator in this process and in another.
+    Latency,
 }
 
 fn main() {
@@ -414,6 +417,9 @@ fn real_main(cli: Cli) -> Result<(), String> {
                 }
                 BenchWhat::Carmen => serde_json::to_value(lidar_ins::bench::carmen(&carmen_dir)?)
                     .expect("serializable"),
+                BenchWhat::Latency => {
+                    serde_json::to_value(stages::bench_latency(4000, 200.0)?).expect("serializable")
+                }
             };
             if json {
                 println!(

@@ -344,3 +344,101 @@ pub async fn print_poses(
         .await
         .map_err(|e| e.to_string())
 }
+
+/// `bench latency`: the propagator in this process (one shared session), then in a child
+/// process (`lidar-ins propagator`) reached over loopback TCP.
+pub fn bench_latency(n: usize, rate_hz: f64) -> Result<Vec<svc::latency::LatencyReport>, String> {
+    use lidar_ins::service::ZenohOpts;
+    let rt = runtime()?;
+    rt.block_on(async {
+        let filter = lidar_ins::fusion::filter::FilterConfig::default();
+        let pc = svc::propagator::config_from(&filter, 300_000_000, 2_000_000_000);
+        let mut out = Vec::new();
+        // one process
+        {
+            let session = open_session(&ZenohOpts::loopback()).await?;
+            let (stop_tx, stop) = tokio::sync::watch::channel(false);
+            let vehicle = Name::vehicle("bench-local").map_err(|e| e.to_string())?;
+            let ctx = Ctx {
+                session: session.clone(),
+                vehicle: vehicle.clone(),
+                telemetry: Telemetry::new(),
+                stop,
+            };
+            let prop = tokio::spawn(svc::propagator::run(ctx, pc.clone()));
+            tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+            out.push(
+                svc::latency::measure(&session, &vehicle, "one process", n, 200, rate_hz).await?,
+            );
+            let _ = stop_tx.send(true);
+            prop.await.map_err(|e| e.to_string())??;
+            session.close().await.map_err(|e| e.to_string())?;
+        }
+        // across processes
+        {
+            let port = std::net::TcpListener::bind("127.0.0.1:0")
+                .and_then(|l| l.local_addr())
+                .map_err(|e| e.to_string())?
+                .port();
+            let ep = format!("tcp/127.0.0.1:{port}");
+            let exe = std::env::current_exe().map_err(|e| e.to_string())?;
+            let mut child = tokio::process::Command::new(exe)
+                .args([
+                    "propagator",
+                    "--mode",
+                    "peer",
+                    "--listen",
+                    &ep,
+                    "--vehicle",
+                    "bench-remote",
+                    "--scenario",
+                    "paper-parking-lot",
+                ])
+                .stderr(std::process::Stdio::null())
+                .kill_on_drop(true)
+                .spawn()
+                .map_err(|e| e.to_string())?;
+            let session = open_session(&ZenohOpts {
+                mode: "peer".into(),
+                listen: vec![],
+                connect: vec![ep],
+            })
+            .await?;
+            let vehicle = Name::vehicle("bench-remote").map_err(|e| e.to_string())?;
+            // wait for the propagator's liveliness token
+            let t0 = std::time::Instant::now();
+            loop {
+                let r = session
+                    .liveliness()
+                    .get(lidar_ins::msg::keys::health(
+                        &vehicle,
+                        svc::propagator::STAGE,
+                    ))
+                    .await
+                    .map_err(|e| e.to_string())?;
+                if r.recv_async().await.is_ok() {
+                    break;
+                }
+                if t0.elapsed().as_secs() > 30 {
+                    return Err("the propagator process did not come up".into());
+                }
+                tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+            }
+            tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+            out.push(
+                svc::latency::measure(
+                    &session,
+                    &vehicle,
+                    "across processes (peer, loopback TCP)",
+                    n,
+                    200,
+                    rate_hz,
+                )
+                .await?,
+            );
+            let _ = child.kill().await;
+            session.close().await.map_err(|e| e.to_string())?;
+        }
+        Ok(out)
+    })
+}

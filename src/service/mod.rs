@@ -11,6 +11,7 @@
 pub mod config;
 pub mod extractor;
 pub mod fusion;
+pub mod latency;
 pub mod map_client;
 pub mod map_server;
 pub mod propagator;

@@ -1,6 +1,7 @@
 //! INS propagator stage: IMU in, the navigation state (`NavMsg`) out at the IMU rate, re-based
 //! on every fusion snapshot (`ins::propagator`). Answers a restarted fusion's resume query
-//! with its newest full state. Publishes with `express` (no batching) for low latency.
+//! with its newest full state. The IMU path runs in a Zenoh callback and publishes with
+//! `express` (no batching), for low latency.
 
 use super::telemetry::PropagatorMetrics;
 use super::{recv_msg, Ctx, RingSub};
@@ -19,7 +20,15 @@ pub struct PropagatorCounts {
     pub refused_imu: u64,
 }
 
+/// The propagator and what the stage says about it, shared by the IMU callback and the task.
+struct Shared {
+    prop: Propagator,
+    counts: PropagatorCounts,
+    status: &'static str,
+}
+
 pub async fn run(ctx: Ctx, cfg: PropagatorConfig) -> Result<PropagatorCounts, String> {
+    use zenoh::Wait;
     let Ctx {
         session,
         vehicle,
@@ -27,17 +36,11 @@ pub async fn run(ctx: Ctx, cfg: PropagatorConfig) -> Result<PropagatorCounts, St
         mut stop,
     } = ctx;
     let e = |e: zenoh::Error| e.to_string();
-    let m = PropagatorMetrics::register(&tel);
+    let m = std::sync::Arc::new(PropagatorMetrics::register(&tel));
     tel.set_health(STAGE, "starting", "waiting for a fusion snapshot");
     let _token = session
         .liveliness()
         .declare_token(keys::health(&vehicle, STAGE))
-        .await
-        .map_err(e)?;
-    let imu: RingSub = super::subscribe_ring(&session, keys::imu(&vehicle), 1024).await?;
-    let states: RingSub = super::subscribe_ring(&session, keys::fusion_state(&vehicle), 64).await?;
-    let resume = session
-        .declare_queryable(keys::nav_resume(&vehicle))
         .await
         .map_err(e)?;
     let nav_pub = session
@@ -46,66 +49,103 @@ pub async fn run(ctx: Ctx, cfg: PropagatorConfig) -> Result<PropagatorCounts, St
         .express(true)
         .await
         .map_err(e)?;
-    let mut prop = Propagator::new(cfg);
-    let mut counts = PropagatorCounts::default();
-    let mut status = "starting";
+    let shared = std::sync::Arc::new(std::sync::Mutex::new(Shared {
+        prop: Propagator::new(cfg),
+        counts: PropagatorCounts::default(),
+        status: "starting",
+    }));
+    // The IMU path runs in a callback on Zenoh's delivery thread: a sample in, its state out,
+    // with no task scheduling in between (the latency budget is a few hundred µs).
+    let on_imu = {
+        let (shared, tel, m) = (shared.clone(), tel.clone(), m.clone());
+        move |s: zenoh::sample::Sample| {
+            let started = std::time::Instant::now();
+            let Some(msg) = recv_msg::<ImuMsg>(&tel, STAGE, "imu", &s) else {
+                return;
+            };
+            let mut sh = shared.lock().expect("propagator lock");
+            sh.counts.imu += 1;
+            match sh.prop.push_imu((&msg).into()) {
+                Ok(Some(out)) => {
+                    if let Err(err) = nav_pub.put(encode(&nav_msg(&out))).wait() {
+                        tracing::warn!("propagator: nav not sent: {err}");
+                        return;
+                    }
+                    tel.published(STAGE, "nav");
+                    sh.counts.nav += 1;
+                    let since = (out.x.t_ns - out.base_t_ns) as f64 * 1e-9;
+                    m.since_fusion.set(since);
+                    m.dead_reckoning.set(out.dead_reckoning as i64);
+                    m.sigma_horizontal
+                        .set((out.p[(0, 0)] + out.p[(1, 1)]).sqrt());
+                    let now = if out.dead_reckoning { "degraded" } else { "ok" };
+                    if now != sh.status {
+                        sh.status = now;
+                        let why = if out.dead_reckoning {
+                            format!("dead reckoning: fusion silent for {since:.1} s")
+                        } else {
+                            "fused".into()
+                        };
+                        tracing::info!("propagator: {why}");
+                        tel.set_health(STAGE, now, why);
+                    }
+                }
+                Ok(None) => {}
+                Err(why) => {
+                    sh.counts.refused_imu += 1;
+                    tracing::warn!("propagator: IMU sample refused: {why:?}");
+                }
+            }
+            drop(sh);
+            tel.io
+                .processing
+                .with_label_values(&[STAGE])
+                .observe(started.elapsed().as_secs_f64());
+        }
+    };
+    let _imu = session
+        .declare_subscriber(keys::imu(&vehicle))
+        .callback(on_imu)
+        .await
+        .map_err(e)?;
+    let states: RingSub = super::subscribe_ring(&session, keys::fusion_state(&vehicle), 64).await?;
+    let resume = session
+        .declare_queryable(keys::nav_resume(&vehicle))
+        .await
+        .map_err(e)?;
     loop {
-        // biased: a snapshot first (rare, and every IMU sample after it should use it)
         tokio::select! {
-            biased;
             s = states.recv_async() => {
                 let Ok(s) = s else { break };
                 let Some(msg) = recv_msg::<FusionStateMsg>(&tel, STAGE, "fusion_state", &s) else { continue };
                 let (x, p) = msg.to_filter();
-                let r = prop.rebase(x, p);
+                let mut sh = shared.lock().expect("propagator lock");
+                let r = sh.prop.rebase(x, p);
                 if r == Rebase::Applied {
-                    counts.rebased += 1;
+                    sh.counts.rebased += 1;
                 }
+                drop(sh);
                 m.rebases.with_label_values(&[rebase_label(r)]).inc();
-            }
-            s = imu.recv_async() => {
-                let Ok(s) = s else { break };
-                let started = std::time::Instant::now();
-                let Some(msg) = recv_msg::<ImuMsg>(&tel, STAGE, "imu", &s) else { continue };
-                counts.imu += 1;
-                match prop.push_imu((&msg).into()) {
-                    Ok(Some(out)) => {
-                        nav_pub.put(encode(&nav_msg(&out))).await.map_err(e)?;
-                        tel.published(STAGE, "nav");
-                        counts.nav += 1;
-                        let since = (out.x.t_ns - out.base_t_ns) as f64 * 1e-9;
-                        m.since_fusion.set(since);
-                        m.dead_reckoning.set(out.dead_reckoning as i64);
-                        m.sigma_horizontal.set((out.p[(0, 0)] + out.p[(1, 1)]).sqrt());
-                        let now = if out.dead_reckoning { "degraded" } else { "ok" };
-                        if now != status {
-                            status = now;
-                            let why = if out.dead_reckoning { format!("dead reckoning: fusion silent for {since:.1} s") } else { "fused".into() };
-                            tracing::info!("propagator: {why}");
-                            tel.set_health(STAGE, status, why);
-                        }
-                    }
-                    Ok(None) => {}
-                    Err(why) => {
-                        counts.refused_imu += 1;
-                        tracing::warn!("propagator: IMU sample refused: {why:?}");
-                    }
-                }
-                tel.io.processing.with_label_values(&[STAGE]).observe(started.elapsed().as_secs_f64());
             }
             q = resume.recv_async() => {
                 let Ok(q) = q else { break };
-                if let (Some(c), Some(s)) = (prop.current(), prop.newest_imu()) {
-                    let r = ResumeMsg { state: FusionStateMsg::from_filter(&c.x, &c.p), imu: ImuMsg::from(s) };
-                    q.reply(q.key_expr().clone(), encode(&r)).await.map_err(e)?;
-                } else {
-                    q.reply_err("no state yet").await.map_err(e)?;
+                let r = {
+                    let sh = shared.lock().expect("propagator lock");
+                    match (sh.prop.current(), sh.prop.newest_imu()) {
+                        (Some(c), Some(s)) => Some(ResumeMsg { state: FusionStateMsg::from_filter(&c.x, &c.p), imu: ImuMsg::from(s) }),
+                        _ => None,
+                    }
+                };
+                match r {
+                    Some(r) => q.reply(q.key_expr().clone(), encode(&r)).await.map_err(e)?,
+                    None => q.reply_err("no state yet").await.map_err(e)?,
                 }
             }
             _ = stop.changed() => if *stop.borrow() { break },
         }
     }
     tel.set_health(STAGE, "stopped", "");
+    let counts = shared.lock().expect("propagator lock").counts.clone();
     Ok(counts)
 }
 
