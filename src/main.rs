@@ -60,6 +60,12 @@ enum Cmd {
         /// Write the trajectory CSV here.
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Leave the propagator out (its re-basing costs more than fusion in fast replays).
+        #[arg(long)]
+        no_propagator: bool,
+        /// Serve the live view (also on the metrics address); off with --no-viz.
+        #[arg(long)]
+        no_viz: bool,
     },
     /// Extractor stage: scans of the served shards in, lines out.
     Extractor {
@@ -245,6 +251,8 @@ fn real_main(cli: Cli) -> Result<(), String> {
             connect,
             metrics,
             out,
+            no_propagator,
+            no_viz,
         } => run(RunArgs {
             scenario,
             replay,
@@ -258,6 +266,8 @@ fn real_main(cli: Cli) -> Result<(), String> {
             connect,
             metrics,
             out,
+            no_propagator,
+            no_viz,
         })?,
         Cmd::Extractor {
             stage,
@@ -447,6 +457,8 @@ struct RunArgs {
     connect: Vec<String>,
     metrics: String,
     out: Option<PathBuf>,
+    no_propagator: bool,
+    no_viz: bool,
 }
 
 /// `lidar-ins run`: every stage in one process over one Zenoh session.
@@ -492,7 +504,7 @@ fn run(a: RunArgs) -> Result<(), String> {
         radius_m: 3000.0,
         refresh_m: 1000.0,
     };
-    opts.propagator = true;
+    opts.propagator = !a.no_propagator;
     if let Some(speed) = a.speed {
         if !(speed > 0.0 && speed.is_finite()) {
             return Err("--speed must be > 0".into());

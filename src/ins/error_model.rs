@@ -51,25 +51,82 @@ pub struct Discrete {
     pub qd: Mat15,
 }
 
+/// Nonzero 3 × 3 blocks `(block row, block col, block)` of a 15 × 15 matrix.
+type Blocks = Vec<(usize, usize, Mat3)>;
+
+fn blocks_of(m: &Mat15) -> Blocks {
+    let mut out = Vec::new();
+    for i in 0..5 {
+        for j in 0..5 {
+            let b: Mat3 = m.fixed_view::<3, 3>(3 * i, 3 * j).into_owned();
+            if b.iter().any(|v| *v != 0.0) {
+                out.push((i, j, b));
+            }
+        }
+    }
+    out
+}
+
+fn mul_blocks(a: &Blocks, b: &Blocks) -> Blocks {
+    let mut acc: [[Option<Mat3>; 5]; 5] = Default::default();
+    for (i, k, x) in a {
+        for (k2, j, y) in b {
+            if k == k2 {
+                let s = acc[*i][*j].get_or_insert_with(Mat3::zeros);
+                *s += x * y;
+            }
+        }
+    }
+    let mut out = Vec::new();
+    for (i, row) in acc.iter().enumerate() {
+        for (j, b) in row.iter().enumerate() {
+            if let Some(b) = b {
+                if b.iter().any(|v| *v != 0.0) {
+                    out.push((i, j, *b));
+                }
+            }
+        }
+    }
+    out
+}
+
 /// Exact discretization of a constant `(F_c, Q_c)` over `dt` seconds (see the module doc).
+/// `F_c` and its powers have a handful of nonzero 3 × 3 blocks and `Q_c` is block diagonal, so
+/// the sums are formed block by block (a few hundred 3 × 3 products instead of 32 dense
+/// 15 × 15 ones); the result is the same closed form.
 pub fn discretize(f: &Mat15, qc: &Mat15, dt: f64) -> Discrete {
-    let f2 = f * f;
-    let f3 = f2 * f;
-    let pows = [Mat15::identity(), *f, f2, f3];
+    let s0: Blocks = (0..5).map(|i| (i, i, Mat3::identity())).collect();
+    let s1 = blocks_of(f);
+    let s2 = mul_blocks(&s1, &s1);
+    let s3 = mul_blocks(&s2, &s1);
+    let pows = [s0, s1, s2, s3];
     let fact = [1.0, 1.0, 2.0, 6.0];
     let mut phi = Mat15::zeros();
-    for j in 0..4 {
-        phi += pows[j] * (dt.powi(j as i32) / fact[j]);
-    }
-    // Qd = Σ_j F^j Qc N_j with N_j = Σ_k c_jk F^kᵀ
-    let mut qd = Mat15::zeros();
-    for j in 0..4 {
-        let mut n_j = Mat15::zeros();
-        for k in 0..4 {
-            let c = dt.powi((j + k + 1) as i32) / (fact[j] * fact[k] * (j + k + 1) as f64);
-            n_j += pows[k].transpose() * c;
+    for (j, sj) in pows.iter().enumerate() {
+        let c = dt.powi(j as i32) / fact[j];
+        for (r, col, b) in sj {
+            let mut v = phi.fixed_view_mut::<3, 3>(3 * r, 3 * col);
+            v += b * c;
         }
-        qd += pows[j] * qc * n_j;
+    }
+    // Qd = Σ_{j,k} c_jk F^j Qc F^kᵀ, block by block
+    let mut qcb: [[Option<Mat3>; 5]; 5] = Default::default();
+    for (r, col, b) in blocks_of(qc) {
+        qcb[r][col] = Some(b);
+    }
+    let mut qd = Mat15::zeros();
+    for (j, sj) in pows.iter().enumerate() {
+        for (k, sk) in pows.iter().enumerate() {
+            let c = dt.powi((j + k + 1) as i32) / (fact[j] * fact[k] * (j + k + 1) as f64);
+            for (i, a, x) in sj {
+                for (m, b, y) in sk {
+                    if let Some(q) = &qcb[*a][*b] {
+                        let mut v = qd.fixed_view_mut::<3, 3>(3 * i, 3 * m);
+                        v += (x * q * y.transpose()) * c;
+                    }
+                }
+            }
+        }
     }
     let qd = (qd + qd.transpose()) * 0.5;
     Discrete { phi, qd }
