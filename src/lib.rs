@@ -21,3 +21,4 @@ pub mod report;
 pub mod service;
 pub mod sim;
 pub mod stats;
+pub mod viz;

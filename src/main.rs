@@ -32,6 +32,9 @@ enum Cmd {
         replay: Option<PathBuf>,
         #[arg(long)]
         seed: Option<u64>,
+        /// Simulate only this long (s) instead of the scenario's whole drive.
+        #[arg(long)]
+        duration_s: Option<f64>,
         /// Extractor workers sharing the scans.
         #[arg(long, default_value_t = 1)]
         workers: u32,
@@ -120,6 +123,12 @@ enum Cmd {
         /// Scan shards (the extractors' --shards).
         #[arg(long)]
         shards: Option<u32>,
+    },
+    /// The live view (paper Figs. 2, 4, 5 in a browser) of a vehicle's running stages; the page
+    /// is served on --metrics (default 127.0.0.1:9180).
+    Viz {
+        #[command(flatten)]
+        stage: stages::StageArgs,
     },
     /// A Zenoh router for stages on several computers (stands in for zenohd).
     Router {
@@ -242,6 +251,7 @@ fn real_main(cli: Cli) -> Result<(), String> {
             scenario,
             replay,
             seed,
+            duration_s,
             workers,
             window_ms,
             speed,
@@ -257,6 +267,7 @@ fn real_main(cli: Cli) -> Result<(), String> {
             scenario,
             replay,
             seed,
+            duration_s,
             workers,
             window_ms,
             speed,
@@ -292,6 +303,7 @@ fn real_main(cli: Cli) -> Result<(), String> {
             shards,
         } => stages::vehicle_sim(stage, speed, paced, shards)?,
         Cmd::Router { stage } => stages::router(stage)?,
+        Cmd::Viz { stage } => stages::viz(stage)?,
         Cmd::MapUpdate { stage, file } => stages::map_update(stage, file)?,
         Cmd::Sim {
             scenario,
@@ -448,6 +460,7 @@ struct RunArgs {
     scenario: Option<String>,
     replay: Option<PathBuf>,
     seed: Option<u64>,
+    duration_s: Option<f64>,
     workers: u32,
     window_ms: u64,
     speed: Option<f64>,
@@ -467,7 +480,10 @@ fn run(a: RunArgs) -> Result<(), String> {
     use lidar_ins::sim::scenario::Scenario;
     let (h, recs) = match (&a.scenario, &a.replay) {
         (Some(name), _) => {
-            let sc = Scenario::load(name)?;
+            let mut sc = Scenario::load(name)?;
+            if a.duration_s.is_some() {
+                sc.duration_s = a.duration_s;
+            }
             lidar_ins::sim::sensors::simulate(
                 &sc,
                 a.seed.unwrap_or(sc.seed),
@@ -521,21 +537,40 @@ fn run(a: RunArgs) -> Result<(), String> {
     let (out, wall) = rt.block_on(async {
         let session = svc::open_session(&zopts).await?;
         let tel = svc::telemetry::Telemetry::new();
-        let addr = match svc::telemetry::serve(&a.metrics, tel.clone(), None).await {
+        let hub = svc::viz::VizHub::new();
+        let routes = || (!a.no_viz).then(|| hub.router());
+        let addr = match svc::telemetry::serve(&a.metrics, tel.clone(), routes()).await {
             Ok(addr) => addr,
             Err(e) => {
                 eprintln!("{e}; using a free port");
-                svc::telemetry::serve("127.0.0.1:0", tel.clone(), None).await?
+                svc::telemetry::serve("127.0.0.1:0", tel.clone(), routes()).await?
             }
         };
+        let (viz_stop_tx, viz_stop) = tokio::sync::watch::channel(false);
+        let viz = (!a.no_viz).then(|| {
+            let ctx = svc::Ctx {
+                session: session.clone(),
+                vehicle: vehicle.clone(),
+                telemetry: tel.clone(),
+                stop: viz_stop,
+            };
+            tokio::spawn(svc::viz::run(ctx, hub.clone(), 10.0))
+        });
         eprintln!("lidar-ins run: vehicle '{vehicle}', {} extractor worker(s), window {} ms, {} records, {}", a.workers, a.window_ms, recs.len(),
             match opts.pace { Pace::Paced => "paced on fusion's progress".to_string(), Pace::Live { speed } => format!("live at {speed}x") });
         eprintln!("  map server: {} ({} planes)", map_file.display(), h.map.len());
         eprintln!("  metrics: http://{addr}/metrics   health: http://{addr}/health");
+        if !a.no_viz {
+            eprintln!("  live view: http://{addr}/");
+        }
         let poses = stages::print_poses(&session, &vehicle, 30.0).await?;
         let out = svc::run_pipeline(&session, &tel, &vehicle, &h, &recs, &opts).await;
         let wall = t0.elapsed().as_secs_f64();
         drop(poses);
+        let _ = viz_stop_tx.send(true);
+        if let Some(v) = viz {
+            v.await.map_err(|e| e.to_string())??;
+        }
         session.close().await.map_err(|e| e.to_string())?;
         out.map(|o| (o, wall))
     })?;

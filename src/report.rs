@@ -99,6 +99,12 @@ pub mod figures {
         }
     }
 
+    /// The figures' definitions without data (titles, panels, series, units, colours): what the
+    /// live view fills from the running service, so page and report show the same plots.
+    pub fn layouts() -> Vec<Figure> {
+        vec![residuals(&RunOutput::default()), sigmas(&[])]
+    }
+
     /// Fig. 5: the filter's 1σ of north, east, down and yaw.
     pub fn sigmas(scored: &[Scored]) -> Figure {
         let pick = |f: &dyn Fn(&Scored) -> f64| {

@@ -442,3 +442,16 @@ pub fn bench_latency(n: usize, rate_hz: f64) -> Result<Vec<svc::latency::Latency
         Ok(out)
     })
 }
+
+/// The live view alone: subscribes to the vehicle's stages over Zenoh and serves the page on
+/// the metrics address.
+pub fn viz(args: StageArgs) -> Result<(), String> {
+    let mut cfg = args.config()?;
+    let addr = cfg.metrics.take().unwrap_or("127.0.0.1:9180".into());
+    runtime()?.block_on(with_stage(&cfg, "viz", |ctx| async move {
+        let hub = svc::viz::VizHub::new();
+        let a = serve(&addr, ctx.telemetry.clone(), Some(hub.router())).await?;
+        eprintln!("viz: live view on http://{a}/");
+        svc::viz::run(ctx, hub, 10.0).await
+    }))
+}

@@ -90,6 +90,28 @@ pub fn examples() -> Vec<(&'static str, Vec<u8>)> {
             }),
         ),
         (
+            "LidarReportMsg",
+            encode(&LidarReportMsg {
+                t_ns: 50_000_000,
+                sensor: "right".into(),
+                lines: vec![LineMsg {
+                    phi: 0.1,
+                    rho: 5.0,
+                    cov: [1e-4, 0.0, 4e-4],
+                    n_points: 40,
+                    endpoints: [[5.0, -1.0], [4.9, 1.0]],
+                    rms_m: 0.01,
+                }],
+                uses: vec![LineUseMsg {
+                    plane_id: Some(7),
+                    residual: Some([0.001, -0.02]),
+                    s: Some([2e-4, 0.0, 8e-4]),
+                    nis: Some(0.5),
+                }],
+                predictions: vec![(7, 0.099, 5.02)],
+            }),
+        ),
+        (
             "ResumeMsg",
             encode(&ResumeMsg {
                 state: FusionStateMsg {

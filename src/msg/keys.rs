@@ -72,6 +72,27 @@ pub fn lines_all(vehicle: &Name) -> String {
     format!("{ROOT}/{vehicle}/lidar/*/lines")
 }
 
+/// `lins/<vehicle>/lidar/*/scan/*` — every scan of a vehicle (the live view).
+pub fn scan_all(vehicle: &Name) -> String {
+    format!("{ROOT}/{vehicle}/lidar/*/scan/*")
+}
+
+/// `lins/<vehicle>/lidar/<sensor>/report` — [`super::LidarReportMsg`], per aided scan.
+pub fn lidar_report(vehicle: &Name, sensor: &Name) -> String {
+    format!("{ROOT}/{vehicle}/lidar/{sensor}/report")
+}
+
+/// `lins/<vehicle>/lidar/*/report` — every sensor's reports.
+pub fn lidar_report_all(vehicle: &Name) -> String {
+    format!("{ROOT}/{vehicle}/lidar/*/report")
+}
+
+/// `lins/<vehicle>/sim/truth` — [`super::NavMsg`] of the true state (σ = 0), from a
+/// simulated vehicle only, at the truth rate.
+pub fn truth(vehicle: &Name) -> String {
+    format!("{ROOT}/{vehicle}/sim/truth")
+}
+
 /// `lins/<vehicle>/gnss` — [`super::GnssMsg`], at the GNSS rate.
 pub fn gnss(vehicle: &Name) -> String {
     format!("{ROOT}/{vehicle}/gnss")
@@ -157,6 +178,10 @@ mod tests {
         assert_eq!(lines(&v, &s), "lins/car7/lidar/right/lines");
         assert_eq!(lines_all(&v), "lins/car7/lidar/*/lines");
         assert_eq!(gnss(&v), "lins/car7/gnss");
+        assert_eq!(scan_all(&v), "lins/car7/lidar/*/scan/*");
+        assert_eq!(lidar_report(&v, &s), "lins/car7/lidar/right/report");
+        assert_eq!(lidar_report_all(&v), "lins/car7/lidar/*/report");
+        assert_eq!(truth(&v), "lins/car7/sim/truth");
         assert_eq!(nav(&v), "lins/car7/nav");
         assert_eq!(nav_resume(&v), "lins/car7/nav/resume");
         assert_eq!(health_all(&v), "lins/car7/health/*");

@@ -9,7 +9,7 @@ pub mod types;
 pub use types::*;
 
 /// Schema version of every message; bumped whenever any wire type changes.
-pub const SCHEMA_VERSION: u16 = 2;
+pub const SCHEMA_VERSION: u16 = 3;
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum DecodeError {

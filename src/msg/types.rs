@@ -177,6 +177,46 @@ impl LineMsg {
     }
 }
 
+/// How fusion used one line of a scan (same order as the scan's `LinesMsg`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct LineUseMsg {
+    /// The plane it was associated with (eqn 39's Mahalanobis gate), if any.
+    pub plane_id: Option<u32>,
+    /// Residual `[φ − φ̂, ρ − ρ̂]` (rad, m; eqns 40–41).
+    pub residual: Option<[f64; 2]>,
+    /// Innovation covariance `S` as `[S_φφ, S_φρ, S_ρρ]`.
+    pub s: Option<[f64; 3]>,
+    pub nis: Option<f64>,
+}
+
+/// Fusion's use of one scan: its lines, how each was used, and the predicted line (eqn 21) of
+/// every mapped plane in view. Key: `lins/<vehicle>/lidar/<sensor>/report`, per aided scan.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LidarReportMsg {
+    pub t_ns: TimeNs,
+    pub sensor: String,
+    pub lines: Vec<LineMsg>,
+    pub uses: Vec<LineUseMsg>,
+    /// `(plane id, φ̂, ρ̂)` of every plane predicted in the scan plane.
+    pub predictions: Vec<(u32, f64, f64)>,
+}
+
+impl Validate for LidarReportMsg {
+    fn validate(&self) -> Result<(), &'static str> {
+        if self.uses.len() != self.lines.len() {
+            return Err("one use per line");
+        }
+        if self
+            .predictions
+            .iter()
+            .any(|(_, a, b)| !(a.is_finite() && b.is_finite()))
+        {
+            return Err("non-finite prediction");
+        }
+        Ok(())
+    }
+}
+
 /// A GNSS position fix of the antenna, in G. Key: `lins/<vehicle>/gnss`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct GnssMsg {

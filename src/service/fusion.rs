@@ -79,6 +79,17 @@ pub async fn run(ctx: Ctx, header: Header, opts: FusionOpts) -> Result<FusionCou
         .congestion_control(CongestionControl::Block)
         .await
         .map_err(e)?;
+    let mut report_pubs = Vec::new();
+    for l in &header.lidars {
+        let n = keys::Name::new(&l.name).map_err(|e| e.to_string())?;
+        report_pubs.push(
+            session
+                .declare_publisher(keys::lidar_report(&vehicle, &n))
+                .congestion_control(CongestionControl::Drop)
+                .await
+                .map_err(e)?,
+        );
+    }
     let mut counts = FusionCounts::default();
     let mut engine = engine_for(&header, opts.window_ns);
     engine.snapshot_every_ns = opts.snapshot_every_ns;
@@ -241,8 +252,16 @@ pub async fn run(ctx: Ctx, header: Header, opts: FusionOpts) -> Result<FusionCou
                     }
                 }
                 Output::Lidar {
-                    report: r, lines, ..
+                    report: r,
+                    lines,
+                    t_ns,
+                    sensor,
                 } => {
+                    if let Some(p) = report_pubs.get(sensor as usize) {
+                        let msg = report_msg(t_ns, &names[sensor as usize], &r, &lines);
+                        p.put(encode(&msg)).await.map_err(e)?;
+                        tel.published(STAGE, "lidar_report");
+                    }
                     m.lines_extracted.inc_by(lines.len() as u64);
                     m.lines_associated.inc_by(r.associated as u64);
                     m.lines_gated_out.inc_by(r.gated_out as u64);
@@ -278,6 +297,42 @@ pub async fn run(ctx: Ctx, header: Header, opts: FusionOpts) -> Result<FusionCou
     counts.engine = engine.counts.clone();
     counts.snapshots = progress.snapshots;
     Ok(counts)
+}
+
+/// The wire form of fusion's use of one scan.
+pub fn report_msg(
+    t_ns: TimeNs,
+    sensor: &str,
+    r: &crate::fusion::filter::LidarReport,
+    lines: &[crate::lidar::ExtractedLine],
+) -> crate::msg::LidarReportMsg {
+    use crate::msg::{LineMsg, LineUseMsg};
+    let mut uses = vec![
+        LineUseMsg {
+            plane_id: None,
+            residual: None,
+            s: None,
+            nis: None,
+        };
+        lines.len()
+    ];
+    for l in &r.lines {
+        if let Some(u) = uses.get_mut(l.line) {
+            *u = LineUseMsg {
+                plane_id: l.plane_id,
+                residual: l.residual,
+                s: l.s.map(|s| [s[0], s[1], s[3]]),
+                nis: l.nis,
+            };
+        }
+    }
+    crate::msg::LidarReportMsg {
+        t_ns,
+        sensor: sensor.to_string(),
+        lines: lines.iter().map(LineMsg::from_line).collect(),
+        uses,
+        predictions: r.predictions.clone(),
+    }
 }
 
 /// How far behind the newest IMU sample a measurement arrives (sensor time).

@@ -17,6 +17,7 @@ pub mod map_server;
 pub mod propagator;
 pub mod source;
 pub mod telemetry;
+pub mod viz;
 
 use crate::conventions::TimeNs;
 use crate::msg::{decode, keys::Name, Validate};

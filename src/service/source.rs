@@ -28,6 +28,7 @@ pub async fn replay(
         .await
         .map_err(e)?;
     let Pubs {
+        truth: truth_pub,
         imu: imu_pub,
         gnss: gnss_pub,
         scans: scan_pubs,
@@ -53,6 +54,7 @@ pub async fn replay(
                 }
                 imu_pub.put(encode(&ImuMsg::from(s))).await.map_err(e)?
             }
+            Record::Truth(t) => truth_pub.put(encode(&truth_msg(t))).await.map_err(e)?,
             Record::Gnss(g) => {
                 gnss_pub.put(encode(&GnssMsg::from(g))).await.map_err(e)?;
                 outstanding.push_back((g.t_ns, Awaited::Gnss(g.t_ns)));
@@ -87,6 +89,7 @@ pub async fn replay(
 
 /// Publishers of a vehicle's raw streams.
 struct Pubs {
+    truth: zenoh::pubsub::Publisher<'static>,
     imu: zenoh::pubsub::Publisher<'static>,
     gnss: zenoh::pubsub::Publisher<'static>,
     scans: Vec<Vec<zenoh::pubsub::Publisher<'static>>>,
@@ -132,7 +135,13 @@ async fn publishers(
         }
         scans.push(shards);
     }
+    let truth = session
+        .declare_publisher(keys::truth(vehicle))
+        .congestion_control(CongestionControl::Drop)
+        .await
+        .map_err(e)?;
     Ok(Pubs {
+        truth,
         imu,
         gnss,
         scans,
@@ -172,6 +181,7 @@ pub async fn live(
         match r {
             Record::Imu(s) => pubs.imu.put(encode(&ImuMsg::from(s))).await.map_err(e)?,
             Record::Gnss(g) => pubs.gnss.put(encode(&GnssMsg::from(g))).await.map_err(e)?,
+            Record::Truth(t) => pubs.truth.put(encode(&truth_msg(t))).await.map_err(e)?,
             Record::Scan { sensor, scan } => {
                 let k = *sensor as usize;
                 if k >= pubs.names.len() {
@@ -196,8 +206,24 @@ pub async fn live(
     Ok(sent)
 }
 
+/// The true state on the wire (σ = 0), for the live view.
+pub fn truth_msg(t: &crate::log::Truth) -> crate::msg::NavMsg {
+    crate::msg::NavMsg {
+        t_ns: t.t_ns,
+        p_g_i: t.p_g_i.into(),
+        v_g_i: t.v_g_i.into(),
+        q_g_i: crate::msg::quat_to_wire(&t.q_g_i),
+        sigma_p: [0.0; 3],
+        sigma_v: [0.0; 3],
+        sigma_att: [0.0; 3],
+        base_t_ns: t.t_ns,
+        status: 0,
+    }
+}
+
 fn record_time(r: &Record) -> Option<TimeNs> {
     match r {
+        Record::Truth(t) => Some(t.t_ns),
         Record::Imu(s) => Some(s.t_ns),
         Record::Gnss(g) => Some(g.t_ns),
         Record::Scan { scan, .. } => Some(scan.t_ns),
