@@ -117,7 +117,17 @@ pub async fn run(ctx: Ctx, cfg: PropagatorConfig) -> Result<PropagatorCounts, St
         tokio::select! {
             s = states.recv_async() => {
                 let Ok(s) = s else { break };
-                let Some(msg) = recv_msg::<FusionStateMsg>(&tel, STAGE, "fusion_state", &s) else { continue };
+                let Some(mut msg) = recv_msg::<FusionStateMsg>(&tel, STAGE, "fusion_state", &s) else { continue };
+                // snapshots are full states: when several wait, re-basing on the newest gives
+                // what re-basing on each in turn would, for a fraction of the work
+                while let Ok(Some(s)) = states.try_recv() {
+                    if let Some(newer) = recv_msg::<FusionStateMsg>(&tel, STAGE, "fusion_state", &s) {
+                        if newer.t_ns > msg.t_ns {
+                            m.rebases.with_label_values(&["superseded"]).inc();
+                            msg = newer;
+                        }
+                    }
+                }
                 let (x, p) = msg.to_filter();
                 let mut sh = shared.lock().expect("propagator lock");
                 let r = sh.prop.rebase(x, p);
