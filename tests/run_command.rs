@@ -1,0 +1,91 @@
+//! `lidar-ins run` itself (the binary, every stage in one process) gives the offline
+//! trajectory: this test's Zenoh session listens, `run` connects to it, and the snapshots
+//! fusion publishes are compared with the offline filter at full precision.
+
+use lidar_ins::msg::{decode, keys, FusionStateMsg};
+use lidar_ins::replay::{run, Aiding, Row};
+use lidar_ins::service::{open_session, subscribe, ZenohOpts};
+use std::time::Duration;
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_run_command_equals_offline() {
+    let mut sc = lidar_ins::sim::scenario::Scenario::load("urban-canyon").unwrap();
+    sc.duration_s = Some(30.0);
+    let (h, recs) = lidar_ins::sim::sensors::simulate(
+        &sc,
+        sc.seed,
+        lidar_ins::sim::sensors::ScanPolicy::All,
+        10.0,
+    )
+    .unwrap();
+    let offline = run(&h, &recs, Aiding::GnssLidar, lidar_ins::eval::EPOCH_NS).unwrap();
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let session = open_session(&ZenohOpts {
+        mode: "peer".into(),
+        listen: vec![format!("tcp/127.0.0.1:{port}")],
+        connect: vec![],
+    })
+    .await
+    .unwrap();
+    let vehicle = keys::Name::vehicle("run-car").unwrap();
+    let states = subscribe(&session, keys::fusion_state(&vehicle))
+        .await
+        .unwrap();
+    let out = tokio::process::Command::new(env!("CARGO_BIN_EXE_lidar-ins"))
+        .args([
+            "run",
+            "--scenario",
+            "urban-canyon",
+            "--duration-s",
+            "30",
+            "--workers",
+            "3",
+            "--vehicle",
+            "run-car",
+            "--no-viz",
+            "--metrics",
+            "127.0.0.1:0",
+            "--listen",
+            "tcp/127.0.0.1:0",
+            "--connect",
+            &format!("tcp/127.0.0.1:{port}"),
+        ])
+        .output();
+    let out = tokio::time::timeout(Duration::from_secs(300), out)
+        .await
+        .expect("run timed out")
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let mut rows = Vec::new();
+    while let Ok(Some(s)) = states.try_recv() {
+        let m: FusionStateMsg = decode(&s.payload().to_bytes()).unwrap();
+        let (x, p) = m.to_filter();
+        rows.push(Row::of(&x, &p));
+    }
+    assert_eq!(rows.len(), offline.rows.len());
+    for (a, b) in rows.iter().zip(&offline.rows) {
+        assert_eq!(a.t_ns, b.t_ns);
+        assert!(
+            (a.p_g_i - b.p_g_i).norm() < 1e-9,
+            "at {}: {:?} vs {:?}",
+            a.t_ns,
+            a.p_g_i,
+            b.p_g_i
+        );
+        assert!((a.v_g_i - b.v_g_i).norm() < 1e-9);
+        assert!(a.q_g_i.angle_to(&b.q_g_i) < 1e-9);
+        assert!((a.p_pos - b.p_pos).norm() < 1e-12);
+    }
+    // the summary the newcomer sees
+    let summary = String::from_utf8_lossy(&out.stdout);
+    assert!(summary.contains("NEES position"), "{summary}");
+    session.close().await.unwrap();
+}
