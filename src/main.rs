@@ -20,56 +20,10 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Cmd {
-    /// Run the service — map server, extractor workers, fusion, propagator — over one Zenoh
+    /// Run the service — map server, extractor workers, fusion, propagator, live view — over one Zenoh
     /// peer session on loopback, fed by a simulated drive or a log (paced on fusion's progress,
     /// or live with --speed); prints the pose stream, the metrics address and the accuracy.
-    Run {
-        /// Built-in scenario name or TOML file to simulate.
-        #[arg(long, conflicts_with = "replay")]
-        scenario: Option<String>,
-        /// A data log to replay instead.
-        #[arg(long)]
-        replay: Option<PathBuf>,
-        #[arg(long)]
-        seed: Option<u64>,
-        /// Simulate only this long (s) instead of the scenario's whole drive.
-        #[arg(long)]
-        duration_s: Option<f64>,
-        /// Extractor workers sharing the scans.
-        #[arg(long, default_value_t = 1)]
-        workers: u32,
-        /// Fusion's delay window (ms): measurements may arrive this late.
-        #[arg(long, default_value_t = 300)]
-        window_ms: u64,
-        /// Publish the sensors live at this multiple of real time (the window then decides what
-        /// is late). Default: paced on fusion's progress, as fast as the pipeline goes, exact.
-        #[arg(long)]
-        speed: Option<f64>,
-        /// Map file the in-process map server serves (default: a copy of the scenario's map).
-        #[arg(long)]
-        map: Option<PathBuf>,
-        /// Vehicle name (key expressions `lins/<vehicle>/…`).
-        #[arg(long, default_value = "car1")]
-        vehicle: String,
-        /// Zenoh endpoints to listen on.
-        #[arg(long, default_value = "tcp/127.0.0.1:0")]
-        listen: Vec<String>,
-        /// Zenoh endpoints to connect to.
-        #[arg(long)]
-        connect: Vec<String>,
-        /// Address of /metrics and /health (port 0 picks a free one).
-        #[arg(long, default_value = "127.0.0.1:9100")]
-        metrics: String,
-        /// Write the trajectory CSV here.
-        #[arg(long)]
-        out: Option<PathBuf>,
-        /// Leave the propagator out (its re-basing costs more than fusion in fast replays).
-        #[arg(long)]
-        no_propagator: bool,
-        /// Serve the live view (also on the metrics address); off with --no-viz.
-        #[arg(long)]
-        no_viz: bool,
-    },
+    Run(RunArgs),
     /// Extractor stage: scans of the served shards in, lines out.
     Extractor {
         #[command(flatten)]
@@ -247,39 +201,7 @@ fn main() {
 fn real_main(cli: Cli) -> Result<(), String> {
     use lidar_ins::sim::scenario::Scenario;
     match cli.cmd {
-        Cmd::Run {
-            scenario,
-            replay,
-            seed,
-            duration_s,
-            workers,
-            window_ms,
-            speed,
-            map,
-            vehicle,
-            listen,
-            connect,
-            metrics,
-            out,
-            no_propagator,
-            no_viz,
-        } => run(RunArgs {
-            scenario,
-            replay,
-            seed,
-            duration_s,
-            workers,
-            window_ms,
-            speed,
-            map,
-            vehicle,
-            listen,
-            connect,
-            metrics,
-            out,
-            no_propagator,
-            no_viz,
-        })?,
+        Cmd::Run(args) => run(args)?,
         Cmd::Extractor {
             stage,
             shards,
@@ -456,21 +378,53 @@ fn real_main(cli: Cli) -> Result<(), String> {
     Ok(())
 }
 
+/// `lidar-ins run`'s flags.
+#[derive(clap::Args)]
 struct RunArgs {
+    /// Built-in scenario name or TOML file to simulate.
+    #[arg(long, conflicts_with = "replay")]
     scenario: Option<String>,
+    /// A data log to replay instead.
+    #[arg(long)]
     replay: Option<PathBuf>,
+    #[arg(long)]
     seed: Option<u64>,
+    /// Simulate only this long (s) instead of the scenario's whole drive.
+    #[arg(long)]
     duration_s: Option<f64>,
+    /// Extractor workers sharing the scans.
+    #[arg(long, default_value_t = 1)]
     workers: u32,
+    /// Fusion's delay window (ms): measurements may arrive this late.
+    #[arg(long, default_value_t = 300)]
     window_ms: u64,
+    /// Publish the sensors live at this multiple of real time (the window then decides what
+    /// is late). Default: paced on fusion's progress, as fast as the pipeline goes, exact.
+    #[arg(long)]
     speed: Option<f64>,
+    /// Map file the in-process map server serves (default: a copy of the scenario's map).
+    #[arg(long)]
     map: Option<PathBuf>,
+    /// Vehicle name (key expressions `lins/<vehicle>/…`).
+    #[arg(long, default_value = "car1")]
     vehicle: String,
+    /// Zenoh endpoints to listen on.
+    #[arg(long, default_value = "tcp/127.0.0.1:0")]
     listen: Vec<String>,
+    /// Zenoh endpoints to connect to.
+    #[arg(long)]
     connect: Vec<String>,
+    /// Address of /metrics and /health (port 0 picks a free one).
+    #[arg(long, default_value = "127.0.0.1:9100")]
     metrics: String,
+    /// Write the trajectory CSV here.
+    #[arg(long)]
     out: Option<PathBuf>,
+    /// Leave the propagator out (its re-basing costs more than fusion in fast replays).
+    #[arg(long)]
     no_propagator: bool,
+    /// Serve the live view (also on the metrics address); off with --no-viz.
+    #[arg(long)]
     no_viz: bool,
 }
 

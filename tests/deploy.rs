@@ -4,6 +4,8 @@
 //! flags. The same log gives the same trajectory as offline with 1 and 3 extractor processes;
 //! killed stages come back; the map server keeps an acknowledged update across a kill.
 
+mod common;
+
 use lidar_ins::log::{Header, Record};
 use lidar_ins::msg::keys::{self, Name};
 use lidar_ins::msg::{decode, FusionStateMsg, MapOp, MapUpdate, MapUpdateAck, NavMsg};
@@ -316,20 +318,11 @@ async fn deploy_layout_as_processes_equals_offline_with_one_and_three_extractors
             got.push(decode::<FusionStateMsg>(&s.payload().to_bytes()).unwrap());
         }
         let rows = rows_of(&got);
-        assert_eq!(rows.len(), offline.rows.len());
-        for (a, b) in rows.iter().zip(&offline.rows) {
-            assert_eq!(a.t_ns, b.t_ns);
-            assert!(
-                (a.p_g_i - b.p_g_i).norm() < 1e-9,
-                "{workers} at {}: {:?} vs {:?}",
-                a.t_ns,
-                a.p_g_i,
-                b.p_g_i
-            );
-            assert!((a.v_g_i - b.v_g_i).norm() < 1e-9);
-            assert!(a.q_g_i.angle_to(&b.q_g_i) < 1e-9);
-            assert!((a.p_pos - b.p_pos).norm() < 1e-12);
-        }
+        common::assert_same_trajectory(
+            &rows,
+            &offline.rows,
+            &format!("{workers} extractor process(es)"),
+        );
     }
     session.close().await.unwrap();
 }

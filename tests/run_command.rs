@@ -2,6 +2,8 @@
 //! trajectory: this test's Zenoh session listens, `run` connects to it, and the snapshots
 //! fusion publishes are compared with the offline filter at full precision.
 
+mod common;
+
 use lidar_ins::msg::{decode, keys, FusionStateMsg};
 use lidar_ins::replay::{run, Aiding, Row};
 use lidar_ins::service::{open_session, subscribe, ZenohOpts};
@@ -70,20 +72,7 @@ async fn the_run_command_equals_offline() {
         let (x, p) = m.to_filter();
         rows.push(Row::of(&x, &p));
     }
-    assert_eq!(rows.len(), offline.rows.len());
-    for (a, b) in rows.iter().zip(&offline.rows) {
-        assert_eq!(a.t_ns, b.t_ns);
-        assert!(
-            (a.p_g_i - b.p_g_i).norm() < 1e-9,
-            "at {}: {:?} vs {:?}",
-            a.t_ns,
-            a.p_g_i,
-            b.p_g_i
-        );
-        assert!((a.v_g_i - b.v_g_i).norm() < 1e-9);
-        assert!(a.q_g_i.angle_to(&b.q_g_i) < 1e-9);
-        assert!((a.p_pos - b.p_pos).norm() < 1e-12);
-    }
+    common::assert_same_trajectory(&rows, &offline.rows, "lidar-ins run");
     // the summary the newcomer sees
     let summary = String::from_utf8_lossy(&out.stdout);
     assert!(summary.contains("NEES position"), "{summary}");

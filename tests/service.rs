@@ -4,6 +4,8 @@
 //! the window change nothing; malformed payloads on every input are survived and counted; a
 //! map update reaches fusion within a second.
 
+mod common;
+
 use lidar_ins::log::{Header, Record};
 use lidar_ins::msg::keys::{self, Name};
 use lidar_ins::replay::{run, Aiding, RunOutput};
@@ -21,20 +23,7 @@ fn city(duration_s: f64) -> (Header, Vec<Record>) {
 }
 
 fn assert_same(rows: &[lidar_ins::replay::Row], offline: &RunOutput, what: &str) {
-    assert_eq!(rows.len(), offline.rows.len(), "{what}");
-    for (a, b) in rows.iter().zip(&offline.rows) {
-        assert_eq!(a.t_ns, b.t_ns);
-        assert!(
-            (a.p_g_i - b.p_g_i).norm() < 1e-9,
-            "{what} at {}: {:?} vs {:?}",
-            a.t_ns,
-            a.p_g_i,
-            b.p_g_i
-        );
-        assert!((a.v_g_i - b.v_g_i).norm() < 1e-9);
-        assert!(a.q_g_i.angle_to(&b.q_g_i) < 1e-9);
-        assert!((a.p_pos - b.p_pos).norm() < 1e-12);
-    }
+    common::assert_same_trajectory(rows, &offline.rows, what);
 }
 
 fn map_file(h: &Header, tag: &str) -> std::path::PathBuf {
