@@ -111,6 +111,7 @@ pub async fn run(ctx: Ctx, header: Header, opts: FusionOpts) -> Result<FusionCou
     // the map before any measurement, so every run with the same map processes alike
     let mut map_center = [header.init_state.p_g_i.x, header.init_state.p_g_i.y];
     if let MapSource::Remote { radius_m, .. } = opts.map {
+        let mut waited = 0u32;
         loop {
             match fetch_map(&session, map_center, radius_m).await {
                 Ok(r) => {
@@ -119,7 +120,11 @@ pub async fn run(ctx: Ctx, header: Header, opts: FusionOpts) -> Result<FusionCou
                     break;
                 }
                 Err(err) => {
-                    tracing::warn!("fusion: waiting for the map server: {err}");
+                    waited += 1;
+                    // a map server starting beside fusion answers within a moment
+                    if waited % 25 == 10 {
+                        tracing::warn!("fusion: waiting for the map server: {err}");
+                    }
                     tel.set_health(STAGE, "starting", format!("waiting for the map: {err}"));
                     tokio::select! {
                         _ = tokio::time::sleep(Duration::from_millis(200)) => {}
