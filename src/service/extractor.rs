@@ -46,11 +46,7 @@ pub async fn run(
     } = ctx;
     let stage = stage_name(shard);
     let e = |e: zenoh::Error| e.to_string();
-    let _token = session
-        .liveliness()
-        .declare_token(keys::health(&vehicle, &stage))
-        .await
-        .map_err(e)?;
+    let _token = super::declare_alive(&session, &vehicle, &stage).await?;
     let sub: Sub =
         super::subscribe(&session, keys::scan_shard_all_sensors(&vehicle, shard)).await?;
     let mut extractors: HashMap<String, Extractor> = HashMap::new();

@@ -59,11 +59,7 @@ pub async fn run(ctx: Ctx, header: Header, opts: FusionOpts) -> Result<FusionCou
     let e = |e: zenoh::Error| e.to_string();
     tel.set_health(STAGE, "starting", "");
     let m = FusionMetrics::register(&tel);
-    let _token = session
-        .liveliness()
-        .declare_token(keys::health(&vehicle, STAGE))
-        .await
-        .map_err(e)?;
+    let _token = super::declare_alive(&session, &vehicle, STAGE).await?;
     let imu: Sub = super::subscribe(&session, keys::imu(&vehicle)).await?;
     let gnss: Sub = super::subscribe(&session, keys::gnss(&vehicle)).await?;
     let lines: Sub = super::subscribe(&session, keys::lines_all(&vehicle)).await?;

@@ -25,11 +25,7 @@ pub async fn run(ctx: Ctx, path: PathBuf) -> Result<(), String> {
     let mut store = MapStore::open(&path).map_err(|e| format!("{}: {e}", path.display()))?;
     m.version.set(store.version() as i64);
     m.planes.set(store.len() as i64);
-    let _token = session
-        .liveliness()
-        .declare_token(keys::health(&keys::fleet(), STAGE))
-        .await
-        .map_err(e)?;
+    let _token = super::declare_alive(&session, &keys::fleet(), STAGE).await?;
     let queries = session
         .declare_queryable(keys::map_query())
         .await

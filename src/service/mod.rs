@@ -34,6 +34,20 @@ pub struct Ctx {
     pub stop: watch::Receiver<bool>,
 }
 
+/// Declare stage `stage`'s liveliness token `lins/<ns>/health/<stage>` (`ns`: the vehicle, or
+/// `fleet` for fleet-wide stages); it is withdrawn when the returned token drops.
+pub async fn declare_alive(
+    session: &zenoh::Session,
+    ns: &Name,
+    stage: &str,
+) -> Result<zenoh::liveliness::LivelinessToken, String> {
+    session
+        .liveliness()
+        .declare_token(crate::msg::keys::health(ns, stage))
+        .await
+        .map_err(|e| e.to_string())
+}
+
 /// A subscriber that takes every sample in order (fusion, extractors: exactness first). Its
 /// queue ([`QUEUE`]) holds minutes of a vehicle's data; replays pace themselves on fusion's
 /// progress so it never fills.

@@ -38,11 +38,7 @@ pub async fn run(ctx: Ctx, cfg: PropagatorConfig) -> Result<PropagatorCounts, St
     let e = |e: zenoh::Error| e.to_string();
     let m = std::sync::Arc::new(PropagatorMetrics::register(&tel));
     tel.set_health(STAGE, "starting", "waiting for a fusion snapshot");
-    let _token = session
-        .liveliness()
-        .declare_token(keys::health(&vehicle, STAGE))
-        .await
-        .map_err(e)?;
+    let _token = super::declare_alive(&session, &vehicle, STAGE).await?;
     let nav_pub = session
         .declare_publisher(keys::nav(&vehicle))
         .congestion_control(CongestionControl::Drop)

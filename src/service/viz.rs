@@ -132,12 +132,7 @@ pub async fn run(ctx: Ctx, hub: VizHub, push_hz: f64) -> Result<(), String> {
         telemetry: tel,
         mut stop,
     } = ctx;
-    let e = |e: zenoh::Error| e.to_string();
-    let _token = session
-        .liveliness()
-        .declare_token(keys::health(&vehicle, STAGE))
-        .await
-        .map_err(e)?;
+    let _token = super::declare_alive(&session, &vehicle, STAGE).await?;
     let ring = |k: String, n: usize| super::subscribe_ring(&session, k, n);
     let scans: RingSub = ring(keys::scan_all(&vehicle), 64).await?;
     let lines: RingSub = ring(keys::lines_all(&vehicle), 64).await?;

@@ -38,6 +38,18 @@ pub struct LineView {
     pub plane_id: Option<u32>,
 }
 
+impl LineView {
+    fn of(l: &crate::msg::LineMsg, plane_id: Option<u32>) -> Self {
+        LineView {
+            phi: l.phi,
+            rho: l.rho,
+            endpoints: l.endpoints,
+            n_points: l.n_points,
+            plane_id,
+        }
+    }
+}
+
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct PredictionView {
     pub plane_id: u32,
@@ -184,17 +196,7 @@ impl ViewModel {
             sensor: m.sensor.clone(),
             t_ns: m.t_ns,
             points: self.points_at(&m.sensor, m.t_ns),
-            lines: m
-                .lines
-                .iter()
-                .map(|l| LineView {
-                    phi: l.phi,
-                    rho: l.rho,
-                    endpoints: l.endpoints,
-                    n_points: l.n_points,
-                    plane_id: None,
-                })
-                .collect(),
+            lines: m.lines.iter().map(|l| LineView::of(l, None)).collect(),
             predictions: vec![],
             reported: false,
         };
@@ -210,13 +212,7 @@ impl ViewModel {
                 .lines
                 .iter()
                 .zip(&r.uses)
-                .map(|(l, u)| LineView {
-                    phi: l.phi,
-                    rho: l.rho,
-                    endpoints: l.endpoints,
-                    n_points: l.n_points,
-                    plane_id: u.plane_id,
-                })
+                .map(|(l, u)| LineView::of(l, u.plane_id))
                 .collect(),
             predictions: r
                 .predictions
