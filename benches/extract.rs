@@ -1,5 +1,5 @@
 use criterion::{criterion_group, criterion_main, Criterion};
-use lidar_ins::bench::bench_scans;
+use lidar_ins::app::bench::bench_scans;
 use lidar_ins::lidar::{Extractor, ExtractorConfig};
 
 fn extract(c: &mut Criterion) {

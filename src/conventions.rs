@@ -11,6 +11,8 @@
 //!   `R = exp(⌊δθ×⌋) R̂` — δθ is a small rotation resolved in G, applied on the left.
 //! * Error state (eqn 11) is ordered `[δp, δv, δθ, δb_a, δb_g]`, with `x̃ = x − x̂`.
 //! * Units: SI (m, s, rad, m/s², rad/s); time is integer nanoseconds ([`TimeNs`]).
+//! * ROS (REP-103/105) uses FLU bodies and ENU worlds; [`ros`] converts them, and nothing else
+//!   in the crate may.
 
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
@@ -94,6 +96,59 @@ pub fn from_yaw_pitch_roll(yaw: f64, pitch: f64, roll: f64) -> Quat {
     Quat::from_euler_angles(roll, pitch, yaw)
 }
 
+/// The one conversion between ROS's conventions (REP-103: body x forward, y left, z up — FLU;
+/// world East-North-Up — ENU) and this crate's (FRD bodies, NED world).
+pub mod ros {
+    use super::{Mat3, Quat, Vec3};
+    use nalgebra::Matrix3;
+
+    /// FLU ↔ FRD: flips y and z (its own inverse).
+    pub fn r_frd_flu() -> Mat3 {
+        Matrix3::from_diagonal(&Vec3::new(1.0, -1.0, -1.0))
+    }
+
+    /// ENU ↔ NED: swaps x and y, flips z (its own inverse).
+    pub fn r_ned_enu() -> Mat3 {
+        Matrix3::new(0.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, -1.0)
+    }
+
+    /// A body-frame vector (IMU rates, specific force, lever arm) from FLU to FRD.
+    pub fn frd_from_flu(v_flu: &Vec3) -> Vec3 {
+        r_frd_flu() * v_flu
+    }
+
+    /// A world vector from ENU to NED.
+    pub fn ned_from_enu(v_enu: &Vec3) -> Vec3 {
+        r_ned_enu() * v_enu
+    }
+
+    /// A world covariance from ENU to NED.
+    pub fn ned_cov_from_enu(c_enu: &Mat3) -> Mat3 {
+        r_ned_enu() * c_enu * r_ned_enu().transpose()
+    }
+
+    fn quat_of(m: Mat3) -> Quat {
+        Quat::from_rotation_matrix(&nalgebra::Rotation3::from_matrix_unchecked(m))
+    }
+
+    /// A body→world orientation from ROS (`q_enu_flu`) to this crate's `q_g_i` (NED ← FRD).
+    pub fn q_ned_frd(q_enu_flu: &Quat) -> Quat {
+        quat_of(r_ned_enu() * q_enu_flu.to_rotation_matrix().matrix() * r_frd_flu())
+    }
+
+    /// A sensor mounting from ROS (`q_flu_sensor`, a sensor frame in a FLU body) to FRD; the
+    /// sensor's own axes stay as ROS defines them (a LaserScan's angle from x towards y).
+    /// When the sensor is itself FLU-like, its z is up: L's beam angle runs counter-clockwise.
+    pub fn q_frd_sensor(q_flu_sensor: &Quat) -> Quat {
+        quat_of(r_frd_flu() * q_flu_sensor.to_rotation_matrix().matrix())
+    }
+
+    /// Back to ROS for outputs: `q_enu_flu` from `q_g_i`.
+    pub fn q_enu_flu(q_ned_frd: &Quat) -> Quat {
+        quat_of(r_ned_enu() * q_ned_frd.to_rotation_matrix().matrix() * r_frd_flu())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -149,5 +204,39 @@ mod tests {
         assert!((wrap_angle(7.0) - (7.0 - std::f64::consts::TAU)).abs() < 1e-12);
         assert_eq!(s_to_ns(1.5), 1_500_000_000);
         assert!((dt_s(0, 5_000_000) - 0.005).abs() < 1e-15);
+    }
+
+    #[test]
+    fn ros_frames_convert_once_and_correctly() {
+        use super::ros::*;
+        // A ROS vehicle facing east (yaw 0 in ENU) faces east in NED: yaw 90°.
+        let q_ros = Quat::identity();
+        let q = q_ned_frd(&q_ros);
+        assert!((q * Vec3::x() - Vec3::new(0.0, 1.0, 0.0)).norm() < 1e-12);
+        // its left (ROS +y, north) is our −y body axis, pointing north
+        assert!((q * Vec3::new(0.0, -1.0, 0.0) - Vec3::new(1.0, 0.0, 0.0)).norm() < 1e-12);
+        let (yaw, pitch, roll) = yaw_pitch_roll(&q);
+        assert!(
+            (yaw - std::f64::consts::FRAC_PI_2).abs() < 1e-12
+                && pitch.abs() < 1e-12
+                && roll.abs() < 1e-12
+        );
+        // ROS yaw +30° (counter-clockwise from east, towards north) is NED yaw 60°
+        let q30 = q_ned_frd(&Quat::from_euler_angles(0.0, 0.0, 30f64.to_radians()));
+        assert!((yaw_pitch_roll(&q30).0 - 60f64.to_radians()).abs() < 1e-12);
+        assert!(
+            q_enu_flu(&q30).angle_to(&Quat::from_euler_angles(0.0, 0.0, 30f64.to_radians()))
+                < 1e-12
+        );
+        // a level IMU at rest reads +g up in FLU, and specific force is −g along NED down in FRD
+        let f = frd_from_flu(&Vec3::new(0.0, 0.0, 9.8));
+        assert!((f - Vec3::new(0.0, 0.0, -9.8)).norm() < 1e-12);
+        // ENU east 1, north 2, up 3 → NED north 2, east 1, down −3
+        assert_eq!(
+            ned_from_enu(&Vec3::new(1.0, 2.0, 3.0)),
+            Vec3::new(2.0, 1.0, -3.0)
+        );
+        let c = ned_cov_from_enu(&Mat3::from_diagonal(&Vec3::new(1.0, 4.0, 9.0)));
+        assert_eq!(c, Mat3::from_diagonal(&Vec3::new(4.0, 1.0, 9.0)));
     }
 }

@@ -7,10 +7,11 @@
 // `!(x > 0.0)` is how this crate rejects NaN along with out-of-range values; keep it.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
-pub mod bench;
+pub mod app;
 pub mod conventions;
 pub mod eval;
 pub mod fusion;
+pub mod geo;
 pub mod ins;
 pub mod lidar;
 pub mod log;

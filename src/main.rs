@@ -112,7 +112,7 @@ enum Cmd {
         log: PathBuf,
         #[arg(long)]
         out: PathBuf,
-        #[arg(long, value_enum, default_value = "gnss+lidar")]
+        #[arg(long, default_value = "gnss+lidar")]
         aiding: Aiding,
         /// Row spacing of the CSV (s).
         #[arg(long, default_value_t = 0.1)]
@@ -130,7 +130,7 @@ enum Cmd {
         /// Monte Carlo runs (seeds seed, seed+1, …).
         #[arg(long, default_value_t = 1)]
         runs: usize,
-        #[arg(long, value_enum, default_value = "gnss+lidar")]
+        #[arg(long, default_value = "gnss+lidar")]
         aiding: Aiding,
         #[arg(long)]
         json: bool,
@@ -142,7 +142,7 @@ enum Cmd {
         scenario: String,
         #[arg(long)]
         seed: Option<u64>,
-        #[arg(long, value_enum, default_value = "gnss+lidar")]
+        #[arg(long, default_value = "gnss+lidar")]
         aiding: Aiding,
         #[arg(long)]
         out: PathBuf,
@@ -277,12 +277,19 @@ fn real_main(cli: Cli) -> Result<(), String> {
             let rep = match (scenario, log) {
                 (Some(s), _) => {
                     let sc = Scenario::load(&s)?;
-                    lidar_ins::eval::evaluate(&sc, seed.unwrap_or(sc.seed), runs.max(1), aiding)?
+                    lidar_ins::app::eval::evaluate(
+                        &sc,
+                        seed.unwrap_or(sc.seed),
+                        runs.max(1),
+                        aiding,
+                    )
+                    .map_err(|e| format!("{e:#}"))?
                 }
                 (None, Some(l)) => {
                     let (h, recs) = lidar_ins::log::read_log(&l)
                         .map_err(|e| format!("{}: {e}", l.display()))?;
-                    lidar_ins::eval::evaluate_log(&h, &recs, aiding)?
+                    lidar_ins::app::eval::evaluate_log(&h, &recs, aiding)
+                        .map_err(|e| format!("{e:#}"))?
                 }
                 (None, None) => return Err("eval needs --scenario or --log".into()),
             };
@@ -355,16 +362,17 @@ fn real_main(cli: Cli) -> Result<(), String> {
             json,
             carmen_dir,
         } => {
-            let v = match what {
-                BenchWhat::Extract => {
-                    serde_json::to_value(lidar_ins::bench::extract(40)).expect("serializable")
-                }
-                BenchWhat::Carmen => serde_json::to_value(lidar_ins::bench::carmen(&carmen_dir)?)
-                    .expect("serializable"),
-                BenchWhat::Latency => {
-                    serde_json::to_value(stages::bench_latency(4000, 200.0)?).expect("serializable")
-                }
-            };
+            let v =
+                match what {
+                    BenchWhat::Extract => serde_json::to_value(lidar_ins::app::bench::extract(40))
+                        .expect("serializable"),
+                    BenchWhat::Carmen => {
+                        serde_json::to_value(lidar_ins::app::bench::carmen(&carmen_dir)?)
+                            .expect("serializable")
+                    }
+                    BenchWhat::Latency => serde_json::to_value(stages::bench_latency(4000, 200.0)?)
+                        .expect("serializable"),
+                };
             if json {
                 println!(
                     "{}",

@@ -11,24 +11,46 @@ use crate::log::{Header, Record};
 use serde::{Deserialize, Serialize};
 
 /// Which aiding the filter gets.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Aiding {
     /// Free inertial navigation.
     None,
     Gnss,
-    #[value(name = "gnss+lidar")]
     #[serde(rename = "gnss+lidar")]
     GnssLidar,
 }
 
 impl Aiding {
+    pub const ALL: [Aiding; 3] = [Aiding::None, Aiding::Gnss, Aiding::GnssLidar];
+
     pub fn name(&self) -> &'static str {
         match self {
             Aiding::None => "none",
             Aiding::Gnss => "gnss",
             Aiding::GnssLidar => "gnss+lidar",
         }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+#[error("aiding '{0}': use one of none, gnss, gnss+lidar")]
+pub struct UnknownAiding(String);
+
+/// The spelling of the command line and of eval's JSON (`gnss+lidar`).
+impl std::str::FromStr for Aiding {
+    type Err = UnknownAiding;
+    fn from_str(s: &str) -> Result<Aiding, UnknownAiding> {
+        Aiding::ALL
+            .into_iter()
+            .find(|a| a.name() == s)
+            .ok_or_else(|| UnknownAiding(s.to_string()))
+    }
+}
+
+impl std::fmt::Display for Aiding {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
     }
 }
 

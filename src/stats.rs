@@ -71,6 +71,12 @@ fn ln_gamma(x: f64) -> f64 {
     0.5 * (2.0 * std::f64::consts::PI).ln() + (x + 0.5) * t.ln() - t + a.ln()
 }
 
+/// The `q` quantile of sorted values (nearest rank).
+pub fn percentile(sorted: &[f64], q: f64) -> f64 {
+    let i = ((sorted.len() - 1) as f64 * q).round() as usize;
+    sorted[i]
+}
+
 /// CDF of χ²(k) at x.
 pub fn chi2_cdf(k: f64, x: f64) -> f64 {
     gamma_p(0.5 * k, 0.5 * x)

@@ -265,58 +265,6 @@ pub fn summarize(
     }
 }
 
-/// `lidar-ins eval --scenario …`: K Monte Carlo runs (seeds `seed..seed+K`) on all cores.
-pub fn evaluate(sc: &Scenario, seed: u64, runs: usize, aiding: Aiding) -> Result<Report, String> {
-    let t0 = std::time::Instant::now();
-    let threads = std::thread::available_parallelism()
-        .map_or(1, |n| n.get())
-        .min(runs.max(1));
-    let seeds: Vec<u64> = (0..runs as u64).map(|k| seed + k).collect();
-    type RunResult = Result<(Header, Vec<Scored>, RunOutput), String>;
-    let mut results: Vec<Option<RunResult>> = (0..runs).map(|_| None).collect();
-    std::thread::scope(|s| {
-        let chunks: Vec<_> = results
-            .chunks_mut(runs.div_ceil(threads))
-            .zip(seeds.chunks(runs.div_ceil(threads)))
-            .collect();
-        for (slot, sd) in chunks {
-            s.spawn(move || {
-                for (o, &seed) in slot.iter_mut().zip(sd) {
-                    *o = Some(simulate_and_run(sc, seed, aiding).map(|(h, recs, out)| {
-                        let sc = score(&h, &recs, &out);
-                        (h, sc, out)
-                    }));
-                }
-            });
-        }
-    });
-    let mut header = None;
-    let mut scored = Vec::new();
-    for r in results {
-        let (h, s, o) = r.expect("every run ran")?;
-        header.get_or_insert(h);
-        scored.push((s, o));
-    }
-    let h = header.ok_or("no runs")?;
-    Ok(summarize(&h, &scored, aiding, t0.elapsed().as_secs_f64()))
-}
-
-/// Score a log that carries truth (`lidar-ins eval --log`).
-pub fn evaluate_log(h: &Header, records: &[Record], aiding: Aiding) -> Result<Report, String> {
-    let t0 = std::time::Instant::now();
-    let out = run(h, records, aiding, EPOCH_NS)?;
-    let s = score(h, records, &out);
-    if s.is_empty() {
-        return Err("the log carries no truth records on the 10 Hz grid".into());
-    }
-    Ok(summarize(
-        h,
-        &[(s, out)],
-        aiding,
-        t0.elapsed().as_secs_f64(),
-    ))
-}
-
 /// A readable table of a report.
 pub fn table(r: &Report) -> String {
     let mut s = format!(

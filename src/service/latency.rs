@@ -102,7 +102,7 @@ pub async fn measure(
     if lat.is_empty() {
         return Err("no navigation state came back (is the propagator running?)".into());
     }
-    let pct = |q: f64| crate::bench::percentile(&lat, q);
+    let pct = |q: f64| crate::stats::percentile(&lat, q);
     Ok(LatencyReport {
         setup: setup.into(),
         rate_hz,

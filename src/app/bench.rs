@@ -2,6 +2,7 @@
 
 use crate::lidar::synth::{render, urban_scene, Scanner};
 use crate::lidar::{Extractor, ExtractorConfig};
+use crate::stats::percentile;
 use rand::SeedableRng;
 use serde::Serialize;
 use std::time::Instant;
@@ -24,12 +25,6 @@ pub fn bench_scans(beams: usize, fov_deg: f64, n: usize) -> Vec<crate::lidar::Sc
     (0..n)
         .map(|_| render(&urban_scene(), &sc, &mut rng).0)
         .collect()
-}
-
-/// The `q` quantile of sorted values (nearest rank).
-pub fn percentile(sorted: &[f64], q: f64) -> f64 {
-    let i = ((sorted.len() - 1) as f64 * q).round() as usize;
-    sorted[i]
 }
 
 /// Time `reps` passes over 50 distinct noisy scans, one extraction at a time, on this thread.

@@ -1,0 +1,64 @@
+//! `lidar-ins eval`: Monte Carlo runs on every core, timed (the core's scoring has no clock).
+
+use crate::eval::{score, simulate_and_run, summarize, Report, Scored, EPOCH_NS};
+use crate::log::{Header, Record};
+use crate::replay::{run, Aiding, RunOutput};
+use crate::sim::scenario::Scenario;
+use anyhow::{anyhow, bail, Result};
+
+/// K Monte Carlo runs (seeds `seed..seed+K`) on all cores.
+pub fn evaluate(sc: &Scenario, seed: u64, runs: usize, aiding: Aiding) -> Result<Report> {
+    let t0 = std::time::Instant::now();
+    let runs = runs.max(1);
+    let threads = std::thread::available_parallelism()
+        .map_or(1, |n| n.get())
+        .min(runs);
+    let seeds: Vec<u64> = (0..runs as u64).map(|k| seed + k).collect();
+    type RunResult = Result<(Header, Vec<Scored>, RunOutput)>;
+    let mut results: Vec<Option<RunResult>> = (0..runs).map(|_| None).collect();
+    std::thread::scope(|s| {
+        let chunks: Vec<_> = results
+            .chunks_mut(runs.div_ceil(threads))
+            .zip(seeds.chunks(runs.div_ceil(threads)))
+            .collect();
+        for (slot, sd) in chunks {
+            s.spawn(move || {
+                for (o, &seed) in slot.iter_mut().zip(sd) {
+                    *o = Some(one_run(sc, seed, aiding));
+                }
+            });
+        }
+    });
+    let mut header = None;
+    let mut scored = Vec::new();
+    for r in results {
+        let (h, s, o) = r.ok_or_else(|| anyhow!("a Monte Carlo run did not run"))??;
+        header.get_or_insert(h);
+        scored.push((s, o));
+    }
+    let h = header.ok_or_else(|| anyhow!("no runs"))?;
+    Ok(summarize(&h, &scored, aiding, t0.elapsed().as_secs_f64()))
+}
+
+fn one_run(sc: &Scenario, seed: u64, aiding: Aiding) -> Result<(Header, Vec<Scored>, RunOutput)> {
+    let (h, recs, out) = simulate_and_run(sc, seed, aiding)
+        .map_err(|e| anyhow!("scenario '{}', seed {seed}: {e}", sc.name))?;
+    let scored = score(&h, &recs, &out);
+    Ok((h, scored, out))
+}
+
+/// Score a log that carries truth (`lidar-ins eval --log`).
+pub fn evaluate_log(h: &Header, records: &[Record], aiding: Aiding) -> Result<Report> {
+    let t0 = std::time::Instant::now();
+    let out = run(h, records, aiding, EPOCH_NS).map_err(|e| anyhow!("replay: {e}"))?;
+    let s = score(h, records, &out);
+    if s.is_empty() {
+        bail!("the log carries no truth records on the 10 Hz grid");
+    }
+    Ok(summarize(
+        h,
+        &[(s, out)],
+        aiding,
+        t0.elapsed().as_secs_f64(),
+    ))
+}
