@@ -37,6 +37,11 @@ pub fn ns_to_s(t: TimeNs) -> f64 {
     t as f64 * 1e-9
 }
 
+/// A configured duration in milliseconds as nanoseconds.
+pub const fn ms_to_ns(ms: u64) -> TimeNs {
+    ms as TimeNs * 1_000_000
+}
+
 /// Standard gravity magnitude (m/s²); the default of every configuration.
 pub const STANDARD_GRAVITY: f64 = 9.80665;
 

@@ -67,7 +67,7 @@ async fn live_view_in_headless_chromium() {
     let _run = Kill(run);
     // what the service publishes, from its own session
     let session = open_session(&ZenohOpts {
-        mode: "peer".into(),
+        mode: lidar_ins::service::Mode::Peer,
         listen: vec![],
         connect: vec![format!("tcp/127.0.0.1:{zport}")],
     })

@@ -203,7 +203,7 @@ impl Layout {
 
 async fn client(port: u16) -> zenoh::Session {
     open_session(&ZenohOpts {
-        mode: "client".into(),
+        mode: lidar_ins::service::Mode::Client,
         listen: vec![],
         connect: vec![tcp(port)],
     })
@@ -415,7 +415,8 @@ async fn killed_stages_come_back() {
         .filter_map(|s| decode(&s.payload().to_bytes()).ok())
         .collect();
     assert!(
-        navs.last().is_some_and(|n| n.status == 1),
+        navs.last()
+            .is_some_and(|n| n.status == lidar_ins::msg::NavStatus::DeadReckoning),
         "dead reckoning while fusion is down"
     );
     drain(&states);
@@ -446,7 +447,11 @@ async fn killed_stages_come_back() {
         .iter()
         .filter_map(|s| decode(&s.payload().to_bytes()).ok())
         .collect();
-    assert!(navs.last().is_some_and(|n| n.status == 0), "fused again");
+    assert!(
+        navs.last()
+            .is_some_and(|n| n.status == lidar_ins::msg::NavStatus::Fused),
+        "fused again"
+    );
 
     // the propagator
     prop.kill();
@@ -464,7 +469,7 @@ async fn killed_stages_come_back() {
         navs.len()
     );
     let last = navs.last().unwrap();
-    assert_eq!(last.status, 0);
+    assert_eq!(last.status, lidar_ins::msg::NavStatus::Fused);
     assert!(
         last.t_ns - last.base_t_ns < 1_000_000_000,
         "re-based on a recent snapshot"

@@ -74,7 +74,7 @@ pub fn examples() -> Vec<(&'static str, Vec<u8>)> {
                 sigma_v: [0.01, 0.01, 0.02],
                 sigma_att: [0.001, 0.001, 0.002],
                 base_t_ns: 0,
-                status: 0,
+                status: lidar_ins::msg::NavStatus::Fused,
             }),
         ),
         (

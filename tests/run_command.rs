@@ -27,7 +27,7 @@ async fn the_run_command_equals_offline() {
         .unwrap()
         .port();
     let session = open_session(&ZenohOpts {
-        mode: "peer".into(),
+        mode: lidar_ins::service::Mode::Peer,
         listen: vec![format!("tcp/127.0.0.1:{port}")],
         connect: vec![],
     })

@@ -247,7 +247,11 @@ async fn a_map_update_while_driving_is_used_within_a_second() {
         let (session, tel) = (session.clone(), tel.clone());
         tokio::spawn(async move {
             // wait until fusion has the map and is driving
-            while tel.health().get("fusion").is_none_or(|h| h.status != "ok") {
+            while tel
+                .health()
+                .get("fusion")
+                .is_none_or(|h| h.status != lidar_ins::service::telemetry::HealthStatus::Ok)
+            {
                 tokio::time::sleep(std::time::Duration::from_millis(20)).await;
             }
             tokio::time::sleep(std::time::Duration::from_secs(2)).await;

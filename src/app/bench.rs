@@ -2,7 +2,11 @@
 
 use crate::lidar::synth::{render, urban_scene, Scanner};
 use crate::lidar::{Extractor, ExtractorConfig};
+use crate::msg::keys::Name;
+use crate::service::telemetry::Telemetry;
+use crate::service::{self as svc, open_session, Ctx, ZenohOpts};
 use crate::stats::percentile;
+use anyhow::Result;
 use rand::SeedableRng;
 use serde::Serialize;
 use std::time::Instant;
@@ -60,7 +64,7 @@ pub fn extract(reps: usize) -> Vec<ExtractBench> {
 }
 
 /// The real-scan report on the CARMEN logs (see `lidar::carmen`).
-pub fn carmen(dir: &std::path::Path) -> Result<Vec<crate::lidar::carmen::LogReport>, String> {
+pub fn carmen(dir: &std::path::Path) -> Result<Vec<crate::lidar::carmen::LogReport>> {
     let mut out = Vec::new();
     for name in [
         "intel-corrected.log.gz",
@@ -68,8 +72,8 @@ pub fn carmen(dir: &std::path::Path) -> Result<Vec<crate::lidar::carmen::LogRepo
         "freiburg-079-corrected.log.gz",
     ] {
         let p = dir.join(name);
-        let scans =
-            crate::lidar::carmen::read_log(&p).map_err(|e| format!("{}: {e}", p.display()))?;
+        let scans = crate::lidar::carmen::read_log(&p)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
         out.push(crate::lidar::carmen::report(
             name,
             &scans,
@@ -77,4 +81,97 @@ pub fn carmen(dir: &std::path::Path) -> Result<Vec<crate::lidar::carmen::LogRepo
         ));
     }
     Ok(out)
+}
+
+/// `bench latency`: the propagator in this process (one shared session), then in a child
+/// process (`lidar-ins propagator`) reached over loopback TCP.
+pub fn bench_latency(n: usize, rate_hz: f64) -> Result<Vec<svc::latency::LatencyReport>> {
+    let rt = super::stages::runtime()?;
+    rt.block_on(async {
+        let filter = crate::fusion::filter::FilterConfig::default();
+        let pc = svc::propagator::config_from(&filter, 300_000_000, 2_000_000_000);
+        let mut out = Vec::new();
+        // one process
+        {
+            let session = open_session(&ZenohOpts::loopback()).await?;
+            let (stop_tx, stop) = tokio::sync::watch::channel(false);
+            let vehicle = Name::vehicle("bench-local").map_err(anyhow::Error::msg)?;
+            let ctx = Ctx {
+                session: session.clone(),
+                vehicle: vehicle.clone(),
+                telemetry: Telemetry::new(),
+                stop,
+            };
+            let prop = tokio::spawn(svc::propagator::run(ctx, pc.clone()));
+            tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+            out.push(
+                svc::latency::measure(&session, &vehicle, "one process", n, 200, rate_hz).await?,
+            );
+            let _ = stop_tx.send(true);
+            prop.await.map_err(anyhow::Error::msg)??;
+            session.close().await.map_err(anyhow::Error::msg)?;
+        }
+        // across processes
+        {
+            let port = std::net::TcpListener::bind("127.0.0.1:0")
+                .and_then(|l| l.local_addr())
+                .map_err(anyhow::Error::msg)?
+                .port();
+            let ep = format!("tcp/127.0.0.1:{port}");
+            let exe = std::env::current_exe().map_err(anyhow::Error::msg)?;
+            let mut child = tokio::process::Command::new(exe)
+                .args([
+                    "propagator",
+                    "--mode",
+                    "peer",
+                    "--listen",
+                    &ep,
+                    "--vehicle",
+                    "bench-remote",
+                    "--scenario",
+                    "paper-parking-lot",
+                ])
+                .stderr(std::process::Stdio::null())
+                .kill_on_drop(true)
+                .spawn()
+                .map_err(anyhow::Error::msg)?;
+            let session = open_session(&ZenohOpts {
+                connect: vec![ep],
+                ..ZenohOpts::default()
+            })
+            .await?;
+            let vehicle = Name::vehicle("bench-remote").map_err(anyhow::Error::msg)?;
+            // wait for the propagator's liveliness token
+            let t0 = std::time::Instant::now();
+            loop {
+                let r = session
+                    .liveliness()
+                    .get(crate::msg::keys::health(&vehicle, svc::propagator::STAGE))
+                    .await
+                    .map_err(anyhow::Error::msg)?;
+                if r.recv_async().await.is_ok() {
+                    break;
+                }
+                if t0.elapsed().as_secs() > 30 {
+                    return Err(anyhow::anyhow!("the propagator process did not come up"));
+                }
+                tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+            }
+            tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+            out.push(
+                svc::latency::measure(
+                    &session,
+                    &vehicle,
+                    "across processes (peer, loopback TCP)",
+                    n,
+                    200,
+                    rate_hz,
+                )
+                .await?,
+            );
+            let _ = child.kill().await;
+            session.close().await.map_err(anyhow::Error::msg)?;
+        }
+        Ok(out)
+    })
 }

@@ -62,3 +62,24 @@ pub fn evaluate_log(h: &Header, records: &[Record], aiding: Aiding) -> Result<Re
         t0.elapsed().as_secs_f64(),
     ))
 }
+
+/// `eval`: simulate a scenario's Monte Carlo runs, or score a log that carries truth.
+pub fn eval(
+    scenario: Option<&str>,
+    log: Option<&std::path::Path>,
+    seed: Option<u64>,
+    runs: usize,
+    aiding: Aiding,
+) -> Result<Report> {
+    match (scenario, log) {
+        (Some(name), _) => {
+            let sc = Scenario::load(name).map_err(anyhow::Error::msg)?;
+            evaluate(&sc, seed.unwrap_or(sc.seed), runs, aiding)
+        }
+        (None, Some(l)) => {
+            let (h, recs) = crate::log::read_log(l).map_err(|e| anyhow!("{}: {e}", l.display()))?;
+            evaluate_log(&h, &recs, aiding)
+        }
+        (None, None) => bail!("eval needs --scenario or --log"),
+    }
+}

@@ -1,5 +1,8 @@
 //! The application layer: one function per command of the binary, each returning a summary the
-//! binary prints. Timing, threads and process management live here, never in the core.
+//! binary prints. Timing, threads, processes and the tokio runtime live here, never in the core.
 
 pub mod bench;
 pub mod eval;
+pub mod run;
+pub mod stages;
+pub mod tools;

@@ -2,5 +2,7 @@
 
 pub mod plane;
 pub mod store;
+pub mod update;
 
 pub use plane::{ErrorFrame, Plane, PlaneError, Rect};
+pub use update::{MapOp, MapUpdate};

@@ -3,7 +3,7 @@
 //! rename, fsync of the folder) before they are acknowledged. Format: `schemas/map_store.md`.
 
 use super::plane::Plane;
-use crate::msg::{MapOp, MapUpdate};
+use super::{MapOp, MapUpdate};
 use rstar::{primitives::GeomWithData, primitives::Rectangle, RTree, AABB};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;

@@ -276,8 +276,17 @@ pub struct NavMsg {
     pub sigma_att: [f64; 3],
     /// Time of the fusion snapshot this state was propagated from.
     pub base_t_ns: TimeNs,
-    /// 0: fused; 1: dead reckoning (fusion silent).
-    pub status: u8,
+    pub status: NavStatus,
+}
+
+/// Whether a navigation state is fused or dead-reckoned. On the wire a varint of the variant
+/// index: the same bytes as the `u8` (0, 1) of schema 3.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum NavStatus {
+    /// Re-based on a recent fusion snapshot.
+    Fused,
+    /// Fusion silent for longer than the propagator's `stale_after`.
+    DeadReckoning,
 }
 
 impl Validate for NavMsg {
@@ -387,21 +396,8 @@ impl Validate for MapReply {
     }
 }
 
-/// One change to the map.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub enum MapOp {
-    Add(Plane),
-    Change(Plane),
-    Retire(u32),
-}
-
-/// A fleet map update, applied only if the map is at `expected_version` (compare-and-set).
-/// Sent to `lins/fleet/map/update`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct MapUpdate {
-    pub expected_version: u64,
-    pub ops: Vec<MapOp>,
-}
+/// The map-update types are the core's (`map::update`); the wire carries them as they are.
+pub use crate::map::update::{MapOp, MapUpdate};
 
 impl Validate for MapUpdate {
     fn validate(&self) -> Result<(), &'static str> {

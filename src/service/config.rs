@@ -4,8 +4,8 @@
 
 use super::map_client::MapSource;
 use super::ZenohOpts;
-use crate::conventions::TimeNs;
-use crate::log::{Header, Record};
+use crate::conventions::ms_to_ns;
+use anyhow::Context as _;
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
 
@@ -61,25 +61,24 @@ impl Default for Description {
     }
 }
 
-impl Description {
-    /// The vehicle's header and, when `with_records`, its whole data (for a source).
-    pub fn load(&self, with_records: bool) -> Result<(Header, Vec<Record>), String> {
-        if let Some(log) = &self.log {
-            let (h, r) =
-                crate::log::read_log(log).map_err(|e| format!("{}: {e}", log.display()))?;
-            return Ok((h, if with_records { r } else { vec![] }));
+/// Where fusion's map comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum MapChoice {
+    /// The fleet map server, by region around the vehicle.
+    Remote,
+    /// The vehicle description's own map (a scenario's or a log's).
+    Description,
+}
+
+impl std::str::FromStr for MapChoice {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> anyhow::Result<MapChoice> {
+        match s {
+            "remote" => Ok(MapChoice::Remote),
+            "description" => Ok(MapChoice::Description),
+            _ => anyhow::bail!("fusion map '{s}': use remote or description"),
         }
-        let name = self
-            .scenario
-            .as_deref()
-            .ok_or("the vehicle description needs a scenario or a log")?;
-        let mut sc = crate::sim::scenario::Scenario::load(name)?;
-        if !with_records {
-            // the header does not depend on the duration: simulate a moment only
-            sc.duration_s = Some(0.05);
-        }
-        let seed = self.seed.unwrap_or(sc.seed);
-        crate::sim::sensors::simulate(&sc, seed, crate::sim::sensors::ScanPolicy::All, 10.0)
     }
 }
 
@@ -90,8 +89,7 @@ pub struct FusionSection {
     pub window_ms: u64,
     /// Snapshot period (ms, on the IMU grid).
     pub snapshot_ms: u64,
-    /// `remote` (the map server) or `description`.
-    pub map: String,
+    pub map: MapChoice,
     pub map_radius_m: f64,
     pub map_refresh_m: f64,
     /// Resume from the propagator's state when (re)starting.
@@ -103,7 +101,7 @@ impl Default for FusionSection {
         FusionSection {
             window_ms: 300,
             snapshot_ms: 100,
-            map: "remote".into(),
+            map: MapChoice::Remote,
             map_radius_m: 3000.0,
             map_refresh_m: 1000.0,
             resume: true,
@@ -112,21 +110,22 @@ impl Default for FusionSection {
 }
 
 impl FusionSection {
-    pub fn opts(&self) -> Result<super::fusion::FusionOpts, String> {
-        let map = match self.map.as_str() {
-            "remote" => MapSource::Remote {
+    pub fn opts(&self) -> anyhow::Result<super::fusion::FusionOpts> {
+        let map = match self.map {
+            MapChoice::Remote => MapSource::Remote {
                 radius_m: self.map_radius_m,
                 refresh_m: self.map_refresh_m,
             },
-            "description" => MapSource::Description,
-            m => return Err(format!("fusion.map '{m}': use remote or description")),
+            MapChoice::Description => MapSource::Description,
         };
         if self.snapshot_ms == 0 || self.window_ms > 60_000 {
-            return Err("fusion needs snapshot_ms > 0 and window_ms ≤ 60000".into());
+            return Err(anyhow::anyhow!(
+                "fusion needs snapshot_ms > 0 and window_ms ≤ 60000"
+            ));
         }
         Ok(super::fusion::FusionOpts {
-            window_ns: ms(self.window_ms),
-            snapshot_every_ns: ms(self.snapshot_ms),
+            window_ns: ms_to_ns(self.window_ms),
+            snapshot_every_ns: ms_to_ns(self.snapshot_ms),
             map,
             resume: self.resume,
         })
@@ -155,12 +154,12 @@ impl Default for ExtractorSection {
 }
 
 impl ExtractorSection {
-    pub fn served(&self) -> Result<Vec<u32>, String> {
+    pub fn served(&self) -> anyhow::Result<Vec<u32>> {
         if self.shards == 0 {
-            return Err("extractor.shards must be ≥ 1".into());
+            return Err(anyhow::anyhow!("extractor.shards must be ≥ 1"));
         }
         if let Some(s) = self.serve.iter().find(|s| **s >= self.shards) {
-            return Err(format!("shard {s} ≥ shards {}", self.shards));
+            return Err(anyhow::anyhow!("shard {s} ≥ shards {}", self.shards));
         }
         Ok(if self.serve.is_empty() {
             (0..self.shards).collect()
@@ -220,19 +219,15 @@ impl Default for VehicleSimSection {
     }
 }
 
-fn ms(v: u64) -> TimeNs {
-    v as TimeNs * 1_000_000
-}
-
 impl StageConfig {
     /// Read a config file (TOML); unknown keys are errors, missing ones take defaults.
-    pub fn load(path: &Path) -> Result<StageConfig, String> {
-        let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
-        toml::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))
+    pub fn load(path: &Path) -> anyhow::Result<StageConfig> {
+        let text = std::fs::read_to_string(path).with_context(|| path.display().to_string())?;
+        toml::from_str(&text).with_context(|| path.display().to_string())
     }
 
-    pub fn vehicle_name(&self) -> Result<crate::msg::keys::Name, String> {
-        crate::msg::keys::Name::vehicle(&self.vehicle).map_err(|e| e.to_string())
+    pub fn vehicle_name(&self) -> anyhow::Result<crate::msg::keys::Name> {
+        crate::msg::keys::Name::vehicle(&self.vehicle).map_err(anyhow::Error::msg)
     }
 }
 

@@ -1,6 +1,7 @@
 //! Extractor stage: `ScanMsg` of one shard in, `LinesMsg` out, one per scan.
 
 use super::telemetry::ExtractorMetrics;
+use super::telemetry::HealthStatus;
 use super::{recv_msg, Ctx, Sub};
 use crate::lidar::Extractor;
 use crate::log::LidarConfig;
@@ -37,7 +38,7 @@ pub async fn run(
     shard: u32,
     metrics: std::sync::Arc<ExtractorMetrics>,
     inject: InjectDelay,
-) -> Result<ExtractorCounts, String> {
+) -> anyhow::Result<ExtractorCounts> {
     let Ctx {
         session,
         vehicle,
@@ -45,17 +46,20 @@ pub async fn run(
         mut stop,
     } = ctx;
     let stage = stage_name(shard);
-    let e = |e: zenoh::Error| e.to_string();
+    let e = |e: zenoh::Error| anyhow::anyhow!(e);
     let _token = super::declare_alive(&session, &vehicle, &stage).await?;
     let sub: Sub =
         super::subscribe(&session, keys::scan_shard_all_sensors(&vehicle, shard)).await?;
     let mut extractors: HashMap<String, Extractor> = HashMap::new();
     for l in &lidars {
-        extractors.insert(l.name.clone(), Extractor::new(l.extractor.clone())?);
+        extractors.insert(
+            l.name.clone(),
+            Extractor::new(l.extractor.clone()).map_err(anyhow::Error::msg)?,
+        );
     }
     let mut publishers = HashMap::new();
     for l in &lidars {
-        let name = keys::Name::new(&l.name).map_err(|e| e.to_string())?;
+        let name = keys::Name::new(&l.name).map_err(anyhow::Error::msg)?;
         let p = session
             .declare_publisher(keys::lines(&vehicle, &name))
             .congestion_control(CongestionControl::Block)
@@ -63,7 +67,7 @@ pub async fn run(
             .map_err(e)?;
         publishers.insert(l.name.clone(), std::sync::Arc::new(p));
     }
-    tel.set_health(&stage, "ok", format!("shard {shard}"));
+    tel.set_health(&stage, HealthStatus::Ok, format!("shard {shard}"));
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(inject.seed ^ shard as u64);
     let mut counts = ExtractorCounts::default();
     let mut lines = Vec::new();
@@ -104,6 +108,6 @@ pub async fn run(
             _ = stop.changed() => if *stop.borrow() { break },
         }
     }
-    tel.set_health(&stage, "stopped", "");
+    tel.set_health(&stage, HealthStatus::Stopped, "");
     Ok(counts)
 }

@@ -6,6 +6,7 @@
 
 use super::map_client::{fetch_map, MapSource};
 use super::telemetry::FusionMetrics;
+use super::telemetry::HealthStatus;
 use super::{recv_msg, Ctx, Sub};
 use crate::conventions::TimeNs;
 use crate::fusion::engine::{Engine, Output};
@@ -49,15 +50,15 @@ pub struct FusionCounts {
 
 /// Run fusion for the vehicle described by `header` until `stop` turns true or, after an
 /// end-of-log, everything is processed.
-pub async fn run(ctx: Ctx, header: Header, opts: FusionOpts) -> Result<FusionCounts, String> {
+pub async fn run(ctx: Ctx, header: Header, opts: FusionOpts) -> anyhow::Result<FusionCounts> {
     let Ctx {
         session,
         vehicle,
         telemetry: tel,
         mut stop,
     } = ctx;
-    let e = |e: zenoh::Error| e.to_string();
-    tel.set_health(STAGE, "starting", "");
+    let e = |e: zenoh::Error| anyhow::anyhow!(e);
+    tel.set_health(STAGE, HealthStatus::Starting, "");
     let m = FusionMetrics::register(&tel);
     let _token = super::declare_alive(&session, &vehicle, STAGE).await?;
     let imu: Sub = super::subscribe(&session, keys::imu(&vehicle)).await?;
@@ -77,7 +78,7 @@ pub async fn run(ctx: Ctx, header: Header, opts: FusionOpts) -> Result<FusionCou
         .map_err(e)?;
     let mut report_pubs = Vec::new();
     for l in &header.lidars {
-        let n = keys::Name::new(&l.name).map_err(|e| e.to_string())?;
+        let n = keys::Name::new(&l.name).map_err(anyhow::Error::msg)?;
         report_pubs.push(
             session
                 .declare_publisher(keys::lidar_report(&vehicle, &n))
@@ -121,7 +122,11 @@ pub async fn run(ctx: Ctx, header: Header, opts: FusionOpts) -> Result<FusionCou
                     if waited % 25 == 10 {
                         tracing::warn!("fusion: waiting for the map server: {err}");
                     }
-                    tel.set_health(STAGE, "starting", format!("waiting for the map: {err}"));
+                    tel.set_health(
+                        STAGE,
+                        HealthStatus::Starting,
+                        format!("waiting for the map: {err}"),
+                    );
                     tokio::select! {
                         _ = tokio::time::sleep(Duration::from_millis(200)) => {}
                         _ = stop.changed() => if *stop.borrow() { return Ok(counts) },
@@ -132,7 +137,11 @@ pub async fn run(ctx: Ctx, header: Header, opts: FusionOpts) -> Result<FusionCou
     }
     m.map_version.set(counts.map_version as i64);
     m.map_planes.set(engine.map.len() as i64);
-    tel.set_health(STAGE, "ok", format!("map version {}", counts.map_version));
+    tel.set_health(
+        STAGE,
+        HealthStatus::Ok,
+        format!("map version {}", counts.map_version),
+    );
     let names: Vec<String> = header.lidars.iter().map(|l| l.name.clone()).collect();
     let mut progress = ProgressMsg {
         gnss_t_ns: TimeNs::MIN,
@@ -290,7 +299,7 @@ pub async fn run(ctx: Ctx, header: Header, opts: FusionOpts) -> Result<FusionCou
             break;
         }
     }
-    tel.set_health(STAGE, "stopped", "");
+    tel.set_health(STAGE, HealthStatus::Stopped, "");
     counts.rejected = ["imu", "gnss", "lines", "control", "map_notices"]
         .iter()
         .map(|k| tel.rejected_count(STAGE, k))
@@ -341,7 +350,7 @@ fn observe_age(m: &FusionMetrics, engine: &Engine, t_ns: TimeNs) {
     let newest = engine.newest_imu();
     if newest > TimeNs::MIN {
         m.measurement_age
-            .observe(((newest - t_ns).max(0)) as f64 * 1e-9);
+            .observe(crate::conventions::ns_to_s((newest - t_ns).max(0)));
     }
 }
 

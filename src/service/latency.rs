@@ -30,8 +30,8 @@ pub async fn measure(
     n: usize,
     warmup: usize,
     rate_hz: f64,
-) -> Result<LatencyReport, String> {
-    let e = |e: zenoh::Error| e.to_string();
+) -> anyhow::Result<LatencyReport> {
+    let e = |e: zenoh::Error| anyhow::anyhow!(e);
     let got: Arc<Mutex<HashMap<i64, Instant>>> = Default::default();
     let sink = got.clone();
     // a callback subscriber: timestamps on Zenoh's delivery thread, no scheduler in the way
@@ -100,7 +100,9 @@ pub async fn measure(
         .collect();
     lat.sort_by(|a, b| a.total_cmp(b));
     if lat.is_empty() {
-        return Err("no navigation state came back (is the propagator running?)".into());
+        return Err(anyhow::anyhow!(
+            "no navigation state came back (is the propagator running?)"
+        ));
     }
     let pct = |q: f64| crate::stats::percentile(&lat, q);
     Ok(LatencyReport {

@@ -18,7 +18,7 @@ pub async fn fetch_map(
     session: &zenoh::Session,
     center_ne_m: [f64; 2],
     radius_m: f64,
-) -> Result<MapReply, String> {
+) -> anyhow::Result<MapReply> {
     let q = MapQuery {
         center_ne_m,
         radius_m,
@@ -30,7 +30,7 @@ pub async fn fetch_map(
         .congestion_control(zenoh::qos::CongestionControl::Block)
         .timeout(Duration::from_secs(2))
         .await
-        .map_err(|e| e.to_string())?;
+        .map_err(anyhow::Error::msg)?;
     let mut best: Option<MapReply> = None;
     let mut why = "no map server answered".to_string();
     while let Ok(r) = replies.recv_async().await {
@@ -48,5 +48,5 @@ pub async fn fetch_map(
             }
         }
     }
-    best.ok_or(why)
+    best.ok_or_else(|| anyhow::anyhow!(why))
 }

@@ -2,10 +2,12 @@
 //! queryable; compare-and-set updates written durably before they are acknowledged, then
 //! announced on the notices key so every vehicle's fusion refreshes.
 
+use super::telemetry::HealthStatus;
 use super::telemetry::MapMetrics;
 use super::Ctx;
 use crate::map::store::{MapStore, StoreError};
 use crate::msg::{decode, encode, keys, MapNotice, MapQuery, MapReply, MapUpdate, MapUpdateAck};
+use anyhow::Context as _;
 use std::path::PathBuf;
 use zenoh::qos::CongestionControl;
 
@@ -13,16 +15,16 @@ pub const STAGE: &str = "map-server";
 
 /// Serve the map file at `path` until `stop` turns true. `ctx.vehicle` is unused: the map is
 /// fleet-wide.
-pub async fn run(ctx: Ctx, path: PathBuf) -> Result<(), String> {
+pub async fn run(ctx: Ctx, path: PathBuf) -> anyhow::Result<()> {
     let Ctx {
         session,
         telemetry: tel,
         mut stop,
         ..
     } = ctx;
-    let e = |e: zenoh::Error| e.to_string();
+    let e = |e: zenoh::Error| anyhow::anyhow!(e);
     let m = MapMetrics::register(&tel);
-    let mut store = MapStore::open(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let mut store = MapStore::open(&path).with_context(|| path.display().to_string())?;
     m.version.set(store.version() as i64);
     m.planes.set(store.len() as i64);
     let _token = super::declare_alive(&session, &keys::fleet(), STAGE).await?;
@@ -41,7 +43,7 @@ pub async fn run(ctx: Ctx, path: PathBuf) -> Result<(), String> {
         .map_err(e)?;
     tel.set_health(
         STAGE,
-        "ok",
+        HealthStatus::Ok,
         format!("{} planes at version {}", store.len(), store.version()),
     );
     tracing::info!(
@@ -100,23 +102,26 @@ pub async fn run(ctx: Ctx, path: PathBuf) -> Result<(), String> {
             _ = stop.changed() => if *stop.borrow() { break },
         }
     }
-    tel.set_health(STAGE, "stopped", "");
+    tel.set_health(STAGE, HealthStatus::Stopped, "");
     Ok(())
 }
 
 /// Send a map update and wait for the server's acknowledgement.
-pub async fn send_update(session: &zenoh::Session, up: &MapUpdate) -> Result<MapUpdateAck, String> {
+pub async fn send_update(session: &zenoh::Session, up: &MapUpdate) -> anyhow::Result<MapUpdateAck> {
     let replies = session
         .get(keys::map_update())
         .payload(encode(up))
         .timeout(std::time::Duration::from_secs(5))
         .await
-        .map_err(|e| e.to_string())?;
+        .map_err(anyhow::Error::msg)?;
     match replies.recv_async().await {
         Ok(r) => match r.result() {
-            Ok(s) => decode::<MapUpdateAck>(&s.payload().to_bytes()).map_err(|e| e.to_string()),
-            Err(err) => Err(String::from_utf8_lossy(&err.payload().to_bytes()).into_owned()),
+            Ok(s) => decode::<MapUpdateAck>(&s.payload().to_bytes()).map_err(anyhow::Error::msg),
+            Err(err) => Err(anyhow::anyhow!(
+                "map server: {}",
+                String::from_utf8_lossy(&err.payload().to_bytes())
+            )),
         },
-        Err(_) => Err("no map server answered".into()),
+        Err(_) => Err(anyhow::anyhow!("no map server answered")),
     }
 }

@@ -24,6 +24,18 @@ use crate::msg::{decode, keys::Name, Validate};
 use telemetry::Telemetry;
 use tokio::sync::watch;
 
+/// Context for Zenoh's errors (boxed, so `anyhow::Context` does not apply): the operation and
+/// the key expression or endpoint it concerned.
+pub trait ZenohContext<T> {
+    fn zenoh_context<D: std::fmt::Display>(self, what: impl FnOnce() -> D) -> anyhow::Result<T>;
+}
+
+impl<T> ZenohContext<T> for zenoh::Result<T> {
+    fn zenoh_context<D: std::fmt::Display>(self, what: impl FnOnce() -> D) -> anyhow::Result<T> {
+        self.map_err(|e| anyhow::anyhow!("{}: {e}", what()))
+    }
+}
+
 /// What every stage runs with: the process's one Zenoh session, the vehicle it serves, the
 /// process's telemetry and the stop signal.
 #[derive(Clone)]
@@ -40,12 +52,12 @@ pub async fn declare_alive(
     session: &zenoh::Session,
     ns: &Name,
     stage: &str,
-) -> Result<zenoh::liveliness::LivelinessToken, String> {
+) -> anyhow::Result<zenoh::liveliness::LivelinessToken> {
     session
         .liveliness()
         .declare_token(crate::msg::keys::health(ns, stage))
         .await
-        .map_err(|e| e.to_string())
+        .map_err(anyhow::Error::msg)
 }
 
 /// A subscriber that takes every sample in order (fusion, extractors: exactness first). Its
@@ -54,12 +66,12 @@ pub async fn declare_alive(
 pub type Sub =
     zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
 
-pub async fn subscribe(session: &zenoh::Session, key: String) -> Result<Sub, String> {
+pub async fn subscribe(session: &zenoh::Session, key: String) -> anyhow::Result<Sub> {
     session
         .declare_subscriber(key)
         .with(zenoh::handlers::FifoChannel::new(QUEUE))
         .await
-        .map_err(|e| e.to_string())
+        .map_err(anyhow::Error::msg)
 }
 
 /// A subscriber with a small ring queue (the propagator: freshness first): a slow consumer
@@ -71,12 +83,12 @@ pub async fn subscribe_ring(
     session: &zenoh::Session,
     key: String,
     depth: usize,
-) -> Result<RingSub, String> {
+) -> anyhow::Result<RingSub> {
     session
         .declare_subscriber(key)
         .with(zenoh::handlers::RingChannel::new(depth))
         .await
-        .map_err(|e| e.to_string())
+        .map_err(anyhow::Error::msg)
 }
 
 /// Decode a sample, counting it as received or rejected (by reason) on `input`.
@@ -98,13 +110,51 @@ pub fn recv_msg<T: serde::de::DeserializeOwned + Validate>(
     }
 }
 
+/// Zenoh's session modes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    Peer,
+    /// Of a router.
+    Client,
+    Router,
+}
+
+impl Mode {
+    pub const ALL: [Mode; 3] = [Mode::Peer, Mode::Client, Mode::Router];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Mode::Peer => "peer",
+            Mode::Client => "client",
+            Mode::Router => "router",
+        }
+    }
+}
+
+impl std::fmt::Display for Mode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Mode {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> anyhow::Result<Mode> {
+        Mode::ALL
+            .into_iter()
+            .find(|m| m.name() == s)
+            .ok_or_else(|| anyhow::anyhow!("zenoh mode '{s}': use peer, client or router"))
+    }
+}
+
 /// A stage's Zenoh session: its mode (`peer`, or `client` of a router, or `router`) and
 /// endpoints. Multicast and gossip scouting are always off: stages find each other only
 /// through the endpoints configured (or a router), never by probing every interface.
 #[derive(Debug, Clone, PartialEq, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ZenohOpts {
-    pub mode: String,
+    pub mode: Mode,
     pub listen: Vec<String>,
     pub connect: Vec<String>,
 }
@@ -112,7 +162,7 @@ pub struct ZenohOpts {
 impl Default for ZenohOpts {
     fn default() -> Self {
         ZenohOpts {
-            mode: "peer".into(),
+            mode: Mode::Peer,
             listen: vec![],
             connect: vec![],
         }
@@ -130,15 +180,9 @@ impl ZenohOpts {
 }
 
 /// Open a session on the given endpoints with multicast and gossip scouting off.
-pub async fn open_session(opts: &ZenohOpts) -> Result<zenoh::Session, String> {
-    if !["peer", "client", "router"].contains(&opts.mode.as_str()) {
-        return Err(format!(
-            "zenoh mode '{}': use peer, client or router",
-            opts.mode
-        ));
-    }
+pub async fn open_session(opts: &ZenohOpts) -> anyhow::Result<zenoh::Session> {
     let cfg = serde_json::json!({
-        "mode": opts.mode,
+        "mode": opts.mode.name(),
         "listen": { "endpoints": opts.listen },
         // wait for the configured endpoints (a router started later) rather than give up
         "connect": {
@@ -149,11 +193,14 @@ pub async fn open_session(opts: &ZenohOpts) -> Result<zenoh::Session, String> {
         },
         "scouting": { "multicast": { "enabled": false }, "gossip": { "enabled": false } },
     });
-    let cfg =
-        zenoh::Config::from_json5(&cfg.to_string()).map_err(|e| format!("zenoh config: {e}"))?;
-    zenoh::open(cfg)
-        .await
-        .map_err(|e| format!("zenoh open: {e}"))
+    let cfg = zenoh::Config::from_json5(&cfg.to_string())
+        .map_err(|e| anyhow::anyhow!("zenoh config: {e}"))?;
+    zenoh::open(cfg).await.zenoh_context(|| {
+        format!(
+            "zenoh open ({:?}, listen {:?}, connect {:?})",
+            opts.mode, opts.listen, opts.connect
+        )
+    })
 }
 
 /// Depth of every subscriber queue. A replay paces itself on fusion's progress, so at most a
@@ -223,7 +270,7 @@ pub async fn run_pipeline(
     header: &crate::log::Header,
     records: &[crate::log::Record],
     opts: &PipelineOpts,
-) -> Result<PipelineOutput, String> {
+) -> anyhow::Result<PipelineOutput> {
     use crate::msg::{decode, keys, FusionStateMsg};
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     let ctx = Ctx {
@@ -240,11 +287,11 @@ pub async fn run_pipeline(
         let mut target: Option<u64> = None;
         loop {
             if target.is_some_and(|n| rows.len() as u64 >= n) {
-                return Ok::<_, String>(rows);
+                return Ok::<_, anyhow::Error>(rows);
             }
             tokio::select! {
                 s = sub.recv_async() => {
-                    let s = s.map_err(|e| e.to_string())?;
+                    let s = s.map_err(anyhow::Error::msg)?;
                     match decode::<FusionStateMsg>(&s.payload().to_bytes()) {
                         Ok(m) => {
                             let (x, p) = m.to_filter();
@@ -253,7 +300,7 @@ pub async fn run_pipeline(
                         Err(e) => tracing::warn!("recorder: refused a snapshot: {e}"),
                     }
                 }
-                n = &mut count_rx, if target.is_none() => target = Some(n.map_err(|e| e.to_string())?),
+                n = &mut count_rx, if target.is_none() => target = Some(n.map_err(anyhow::Error::msg)?),
             }
         }
     });
@@ -311,23 +358,23 @@ pub async fn run_pipeline(
     if sent.is_err() {
         let _ = stop_tx.send(true);
     }
-    let fusion_counts = fusion.await.map_err(|e| e.to_string())?;
+    let fusion_counts = fusion.await.map_err(anyhow::Error::msg)?;
     let _ = stop_tx.send(true);
     for x in extractors {
-        x.await.map_err(|e| e.to_string())??;
+        x.await.map_err(anyhow::Error::msg)??;
     }
     if let Some(p) = propagator {
-        p.await.map_err(|e| e.to_string())??;
+        p.await.map_err(anyhow::Error::msg)??;
     }
     if let Some(m) = map_server {
-        m.await.map_err(|e| e.to_string())??;
+        m.await.map_err(anyhow::Error::msg)??;
     }
     sent?;
     let fc = fusion_counts?;
     let _ = count_tx.send(fc.snapshots);
     let rows = tokio::time::timeout(std::time::Duration::from_secs(20), recorder)
         .await
-        .map_err(|_| "snapshots went missing".to_string())?
-        .map_err(|e| e.to_string())??;
+        .map_err(|_| anyhow::anyhow!("snapshots went missing"))?
+        .map_err(anyhow::Error::msg)??;
     Ok(PipelineOutput { rows, fusion: fc })
 }

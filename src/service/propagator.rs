@@ -3,11 +3,12 @@
 //! with its newest full state. The IMU path runs in a Zenoh callback and publishes with
 //! `express` (no batching), for low latency.
 
+use super::telemetry::HealthStatus;
 use super::telemetry::PropagatorMetrics;
 use super::{recv_msg, Ctx, RingSub};
 use crate::conventions::TimeNs;
 use crate::ins::propagator::{Propagated, Propagator, PropagatorConfig, Rebase};
-use crate::msg::{encode, keys, FusionStateMsg, ImuMsg, NavMsg, ResumeMsg};
+use crate::msg::{encode, keys, FusionStateMsg, ImuMsg, NavMsg, NavStatus, ResumeMsg};
 use zenoh::qos::CongestionControl;
 
 pub const STAGE: &str = "propagator";
@@ -24,10 +25,10 @@ pub struct PropagatorCounts {
 struct Shared {
     prop: Propagator,
     counts: PropagatorCounts,
-    status: &'static str,
+    status: HealthStatus,
 }
 
-pub async fn run(ctx: Ctx, cfg: PropagatorConfig) -> Result<PropagatorCounts, String> {
+pub async fn run(ctx: Ctx, cfg: PropagatorConfig) -> anyhow::Result<PropagatorCounts> {
     use zenoh::Wait;
     let Ctx {
         session,
@@ -35,9 +36,13 @@ pub async fn run(ctx: Ctx, cfg: PropagatorConfig) -> Result<PropagatorCounts, St
         telemetry: tel,
         mut stop,
     } = ctx;
-    let e = |e: zenoh::Error| e.to_string();
+    let e = |e: zenoh::Error| anyhow::anyhow!(e);
     let m = std::sync::Arc::new(PropagatorMetrics::register(&tel));
-    tel.set_health(STAGE, "starting", "waiting for a fusion snapshot");
+    tel.set_health(
+        STAGE,
+        HealthStatus::Starting,
+        "waiting for a fusion snapshot",
+    );
     let _token = super::declare_alive(&session, &vehicle, STAGE).await?;
     let nav_pub = session
         .declare_publisher(keys::nav(&vehicle))
@@ -48,7 +53,7 @@ pub async fn run(ctx: Ctx, cfg: PropagatorConfig) -> Result<PropagatorCounts, St
     let shared = std::sync::Arc::new(std::sync::Mutex::new(Shared {
         prop: Propagator::new(cfg),
         counts: PropagatorCounts::default(),
-        status: "starting",
+        status: HealthStatus::Starting,
     }));
     // The IMU path runs in a callback on Zenoh's delivery thread: a sample in, its state out,
     // with no task scheduling in between (the latency budget is a few hundred µs).
@@ -69,12 +74,16 @@ pub async fn run(ctx: Ctx, cfg: PropagatorConfig) -> Result<PropagatorCounts, St
                     }
                     tel.published(STAGE, "nav");
                     sh.counts.nav += 1;
-                    let since = (out.x.t_ns - out.base_t_ns) as f64 * 1e-9;
+                    let since = crate::conventions::dt_s(out.base_t_ns, out.x.t_ns);
                     m.since_fusion.set(since);
                     m.dead_reckoning.set(out.dead_reckoning as i64);
                     m.sigma_horizontal
                         .set((out.p[(0, 0)] + out.p[(1, 1)]).sqrt());
-                    let now = if out.dead_reckoning { "degraded" } else { "ok" };
+                    let now = if out.dead_reckoning {
+                        HealthStatus::Degraded
+                    } else {
+                        HealthStatus::Ok
+                    };
                     if now != sh.status {
                         sh.status = now;
                         let why = if out.dead_reckoning {
@@ -150,7 +159,7 @@ pub async fn run(ctx: Ctx, cfg: PropagatorConfig) -> Result<PropagatorCounts, St
             _ = stop.changed() => if *stop.borrow() { break },
         }
     }
-    tel.set_health(STAGE, "stopped", "");
+    tel.set_health(STAGE, HealthStatus::Stopped, "");
     let counts = shared.lock().expect("propagator lock").counts.clone();
     Ok(counts)
 }
@@ -181,7 +190,11 @@ pub fn nav_msg(o: &Propagated) -> NavMsg {
         sigma_v: sigma(&o.p, idx::V),
         sigma_att: sigma(&o.p, idx::TH),
         base_t_ns: o.base_t_ns,
-        status: o.dead_reckoning as u8,
+        status: if o.dead_reckoning {
+            NavStatus::DeadReckoning
+        } else {
+            NavStatus::Fused
+        },
     }
 }
 

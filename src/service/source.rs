@@ -20,8 +20,8 @@ pub async fn replay(
     records: &[Record],
     workers: u32,
     window_ns: TimeNs,
-) -> Result<(), String> {
-    let e = |e: zenoh::Error| e.to_string();
+) -> anyhow::Result<()> {
+    let e = |e: zenoh::Error| anyhow::anyhow!(e);
     let progress = session
         .declare_subscriber(keys::fusion_progress(vehicle))
         .with(zenoh::handlers::FifoChannel::new(super::QUEUE))
@@ -102,8 +102,8 @@ async fn publishers(
     header: &Header,
     workers: u32,
     express: bool,
-) -> Result<Pubs, String> {
-    let e = |e: zenoh::Error| e.to_string();
+) -> anyhow::Result<Pubs> {
+    let e = |e: zenoh::Error| anyhow::anyhow!(e);
     let imu = session
         .declare_publisher(keys::imu(vehicle))
         .congestion_control(CongestionControl::Block)
@@ -120,7 +120,7 @@ async fn publishers(
         .iter()
         .map(|l| keys::Name::new(&l.name))
         .collect::<Result<_, _>>()
-        .map_err(|e| e.to_string())?;
+        .map_err(anyhow::Error::msg)?;
     let mut scans = Vec::new();
     for n in &names {
         let mut shards = Vec::new();
@@ -162,8 +162,8 @@ pub async fn live(
     speed: f64,
     window_ns: TimeNs,
     mut stop: tokio::sync::watch::Receiver<bool>,
-) -> Result<u64, String> {
-    let e = |e: zenoh::Error| e.to_string();
+) -> anyhow::Result<u64> {
+    let e = |e: zenoh::Error| anyhow::anyhow!(e);
     let pubs = publishers(session, vehicle, header, workers, true).await?;
     let t0 = records.iter().find_map(record_time).unwrap_or(0);
     let start = tokio::time::Instant::now();
@@ -171,7 +171,8 @@ pub async fn live(
     let mut sent = 0u64;
     for r in records {
         let Some(t) = record_time(r) else { continue };
-        let due = start + Duration::from_secs_f64(((t - t0) as f64 * 1e-9 / speed).max(0.0));
+        let due =
+            start + Duration::from_secs_f64((crate::conventions::dt_s(t0, t) / speed).max(0.0));
         if due > tokio::time::Instant::now() {
             tokio::select! {
                 _ = tokio::time::sleep_until(due) => {}
@@ -198,7 +199,10 @@ pub async fn live(
         }
         sent += 1;
     }
-    tokio::time::sleep(Duration::from_secs_f64(window_ns as f64 * 1e-9 / speed)).await;
+    tokio::time::sleep(Duration::from_secs_f64(
+        crate::conventions::ns_to_s(window_ns) / speed,
+    ))
+    .await;
     session
         .put(keys::control(vehicle), encode(&ControlMsg::EndOfLog))
         .await
@@ -217,7 +221,7 @@ pub fn truth_msg(t: &crate::log::Truth) -> crate::msg::NavMsg {
         sigma_v: [0.0; 3],
         sigma_att: [0.0; 3],
         base_t_ns: t.t_ns,
-        status: 0,
+        status: crate::msg::NavStatus::Fused,
     }
 }
 
@@ -253,7 +257,7 @@ async fn wait_for(
     sub: &Sub,
     latest: &mut Option<ProgressMsg>,
     ok: impl Fn(&ProgressMsg) -> bool,
-) -> Result<(), String> {
+) -> anyhow::Result<()> {
     if latest.as_ref().is_some_and(&ok) {
         return Ok(());
     }
@@ -262,10 +266,11 @@ async fn wait_for(
         let s = tokio::time::timeout(deadline, sub.recv_async())
             .await
             .map_err(|_| {
-                "the pipeline stopped making progress (is fusion or an extractor missing?)"
-                    .to_string()
+                anyhow::anyhow!(
+                    "the pipeline stopped making progress (is fusion or an extractor missing?)"
+                )
             })?
-            .map_err(|e| e.to_string())?;
+            .map_err(anyhow::Error::msg)?;
         if let Ok(p) = decode::<ProgressMsg>(&s.payload().to_bytes()) {
             let good = ok(&p);
             *latest = Some(p);

@@ -5,6 +5,7 @@
 //! counters, histograms for latencies; the `stage` label tells the stages of one process apart.
 
 use crate::msg::DecodeError;
+use anyhow::Context as _;
 use prometheus::{
     exponential_buckets, Encoder, Gauge, GaugeVec, Histogram, HistogramOpts, HistogramVec,
     IntCounter, IntCounterVec, IntGauge, Opts, Registry, TextEncoder,
@@ -58,11 +59,20 @@ pub struct Io {
     pub up: GaugeVec,
 }
 
+/// A stage's state of health.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum HealthStatus {
+    Starting,
+    Ok,
+    Degraded,
+    Stopped,
+}
+
 /// Health of one stage, as `/health` reports it.
 #[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
 pub struct StageHealth {
-    /// `starting`, `ok`, `degraded` or `stopped`.
-    pub status: String,
+    pub status: HealthStatus,
     pub detail: String,
 }
 
@@ -156,13 +166,14 @@ impl Telemetry {
             .sum()
     }
 
-    pub fn set_health(&self, stage: &str, status: &str, detail: impl Into<String>) {
+    pub fn set_health(&self, stage: &str, status: HealthStatus, detail: impl Into<String>) {
+        let up = status != HealthStatus::Stopped;
         self.io
             .up
             .with_label_values(&[stage])
-            .set(if status == "stopped" { 0.0 } else { 1.0 });
+            .set(if up { 1.0 } else { 0.0 });
         let h = StageHealth {
-            status: status.into(),
+            status,
             detail: detail.into(),
         };
         self.health
@@ -354,7 +365,7 @@ pub async fn serve(
     addr: &str,
     telemetry: Telemetry,
     extra: Option<axum::Router>,
-) -> Result<std::net::SocketAddr, String> {
+) -> anyhow::Result<std::net::SocketAddr> {
     use axum::routing::get;
     let t1 = telemetry.clone();
     let t2 = telemetry;
@@ -378,8 +389,8 @@ pub async fn serve(
     }
     let listener = tokio::net::TcpListener::bind(addr)
         .await
-        .map_err(|e| format!("metrics address {addr}: {e}"))?;
-    let bound = listener.local_addr().map_err(|e| e.to_string())?;
+        .with_context(|| format!("metrics address {addr}"))?;
+    let bound = listener.local_addr().map_err(anyhow::Error::msg)?;
     tokio::spawn(async move {
         if let Err(e) = axum::serve(listener, app).await {
             tracing::error!("HTTP server stopped: {e}");

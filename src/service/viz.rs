@@ -5,6 +5,7 @@
 //! gets the bounded history (`HISTORY_*`), then the live frames.
 
 use super::map_client::fetch_map;
+use super::telemetry::HealthStatus;
 use super::{recv_msg, Ctx, RingSub};
 use crate::msg::{
     keys, FusionStateMsg, GnssMsg, LidarReportMsg, LinesMsg, MapNotice, NavMsg, ScanMsg,
@@ -125,7 +126,7 @@ fn count(rates: &mut std::collections::BTreeMap<&'static str, u64>, k: &'static 
 }
 
 /// Run the view of `ctx.vehicle` until `stop`, pushing `push_hz` frames a second.
-pub async fn run(ctx: Ctx, hub: VizHub, push_hz: f64) -> Result<(), String> {
+pub async fn run(ctx: Ctx, hub: VizHub, push_hz: f64) -> anyhow::Result<()> {
     let Ctx {
         session,
         vehicle,
@@ -148,7 +149,7 @@ pub async fn run(ctx: Ctx, hub: VizHub, push_hz: f64) -> Result<(), String> {
     let mut rates = std::collections::BTreeMap::new();
     let mut map_center: Option<[f64; 2]> = None;
     let (map_tx, mut map_rx) = tokio::sync::mpsc::channel(2);
-    tel.set_health(STAGE, "ok", "");
+    tel.set_health(STAGE, HealthStatus::Ok, "");
     let fetch = |c: [f64; 2]| {
         let (session, tx) = (session.clone(), map_tx.clone());
         tokio::spawn(async move {
@@ -206,7 +207,7 @@ pub async fn run(ctx: Ctx, hub: VizHub, push_hz: f64) -> Result<(), String> {
                     let h = health.get(name);
                     model.set_stage(name, serde_json::json!({
                         "alive": alive.contains(name),
-                        "status": h.map(|h| h.status.clone()),
+                        "status": h.map(|h| h.status),
                         "detail": h.map(|h| h.detail.clone()),
                     }));
                 }
@@ -217,7 +218,7 @@ pub async fn run(ctx: Ctx, hub: VizHub, push_hz: f64) -> Result<(), String> {
             _ = stop.changed() => if *stop.borrow() { break },
         }
     }
-    tel.set_health(STAGE, "stopped", "");
+    tel.set_health(STAGE, HealthStatus::Stopped, "");
     Ok(())
 }
 

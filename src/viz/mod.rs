@@ -9,7 +9,7 @@
 //!   the true track when simulated.
 //! - Time plots: the panels of `report::figures` (Fig. 4 residuals, Fig. 5 σ), one definition.
 
-use crate::conventions::TimeNs;
+use crate::conventions::{dt_s, ns_to_s, TimeNs};
 use crate::map::Plane;
 use crate::msg::{FusionStateMsg, GnssMsg, LidarReportMsg, LinesMsg, NavMsg, ScanMsg};
 use serde::Serialize;
@@ -229,7 +229,7 @@ impl ViewModel {
         for (l, u) in r.lines.iter().zip(&r.uses) {
             if let (Some(res), Some(s)) = (u.residual, u.s) {
                 self.pending.residuals.push(ResidualPoint {
-                    t_s: r.t_ns as f64 * 1e-9,
+                    t_s: ns_to_s(r.t_ns),
                     r_phi_deg: res[0].to_degrees(),
                     three_sigma_phi_deg: 3.0 * s[0].max(0.0).sqrt().to_degrees(),
                     r_rho_m: res[1],
@@ -244,7 +244,7 @@ impl ViewModel {
         let (x, p) = m.to_filter();
         let sd = |i: usize| p[(i, i)].max(0.0).sqrt();
         self.pending.track.push(TrackPoint {
-            t_s: x.t_ns as f64 * 1e-9,
+            t_s: ns_to_s(x.t_ns),
             n: x.p_g_i.x,
             e: x.p_g_i.y,
             d: x.p_g_i.z,
@@ -259,8 +259,8 @@ impl ViewModel {
     pub fn on_nav(&mut self, n: &NavMsg) {
         self.newest = self.newest.max(n.t_ns);
         self.pending.nav = Some((
-            [n.t_ns as f64 * 1e-9, n.p_g_i[0], n.p_g_i[1], n.p_g_i[2]],
-            n.status == 1,
+            [ns_to_s(n.t_ns), n.p_g_i[0], n.p_g_i[1], n.p_g_i[2]],
+            n.status == crate::msg::NavStatus::DeadReckoning,
         ));
     }
 
@@ -270,7 +270,7 @@ impl ViewModel {
             self.last_truth = n.t_ns;
             self.pending
                 .truth
-                .push([n.t_ns as f64 * 1e-9, n.p_g_i[0], n.p_g_i[1]]);
+                .push([ns_to_s(n.t_ns), n.p_g_i[0], n.p_g_i[1]]);
         }
     }
 
@@ -278,7 +278,7 @@ impl ViewModel {
         self.last_gnss = Some(self.last_gnss.map_or(g.t_ns, |t| t.max(g.t_ns)));
         self.pending
             .gnss
-            .push([g.t_ns as f64 * 1e-9, g.p_g_ant[0], g.p_g_ant[1]]);
+            .push([ns_to_s(g.t_ns), g.p_g_ant[0], g.p_g_ant[1]]);
     }
 
     pub fn on_map(&mut self, version: u64, planes: &[Plane]) {
@@ -311,7 +311,7 @@ impl ViewModel {
         f.seq = self.seq;
         f.lidar = self.views.values().cloned().collect();
         f.gnss_silent_s = match self.last_gnss {
-            Some(t) if self.newest > TimeNs::MIN => ((self.newest - t) as f64 * 1e-9).max(0.0),
+            Some(t) if self.newest > TimeNs::MIN => dt_s(t, self.newest).max(0.0),
             _ => 0.0,
         };
         // stage entries persist: they describe state, not events

@@ -1,0 +1,338 @@
+//! The service's stage commands: each stage alone (`extractor`, `map-server`, `propagator`,
+//! `fusion`, `vehicle-sim`, `viz`, `router`) and the `map-update` client. Each reads a TOML config (`--config`, see `deploy/`) whose values the flags
+//! override, opens one Zenoh session, serves `/metrics` and `/health`, and stops on Ctrl-C or
+//! SIGTERM.
+
+use crate::conventions::ms_to_ns;
+use crate::log::{Header, Record};
+use crate::msg::{MapUpdate, MapUpdateAck};
+use crate::service::config::{Description, StageConfig};
+use crate::service::telemetry::{serve, Telemetry};
+use crate::service::{self as svc, open_session, Ctx, Mode};
+use anyhow::{Context as _, Result};
+use std::path::{Path, PathBuf};
+
+/// What a stage's command line overrides in its config file; `None`/empty: the file's value.
+#[derive(Clone, Debug, Default)]
+pub struct StageOverrides {
+    /// TOML config file (sections per stage; see deploy/).
+    pub config: Option<PathBuf>,
+    pub vehicle: Option<String>,
+    pub mode: Option<Mode>,
+    pub listen: Vec<String>,
+    pub connect: Vec<String>,
+    /// Address of /metrics and /health.
+    pub metrics: Option<String>,
+    /// Vehicle description: a scenario (name or TOML file) and its seed, or a log's header.
+    pub scenario: Option<String>,
+    pub seed: Option<u64>,
+    pub log: Option<PathBuf>,
+}
+
+impl StageOverrides {
+    /// The config file with the flags applied.
+    pub fn config(&self) -> Result<StageConfig> {
+        let mut c = match &self.config {
+            Some(p) => StageConfig::load(p)?,
+            None => StageConfig::default(),
+        };
+        if let Some(v) = &self.vehicle {
+            c.vehicle = v.clone();
+        }
+        if let Some(m) = self.mode {
+            c.zenoh.mode = m;
+        }
+        if !self.listen.is_empty() {
+            c.zenoh.listen = self.listen.clone();
+        }
+        if !self.connect.is_empty() {
+            c.zenoh.connect = self.connect.clone();
+        }
+        if let Some(m) = &self.metrics {
+            c.metrics = Some(m.clone());
+        }
+        if self.scenario.is_some() || self.log.is_some() {
+            c.description.scenario = self.scenario.clone();
+            c.description.log = self.log.clone();
+        }
+        if let Some(s) = self.seed {
+            c.description.seed = Some(s);
+        }
+        Ok(c)
+    }
+}
+
+pub fn runtime() -> Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .map_err(anyhow::Error::msg)
+}
+
+/// Open the session, serve telemetry, wire Ctrl-C/SIGTERM to the stop signal, run `body`.
+pub async fn with_stage<F, Fut>(cfg: &StageConfig, name: &str, body: F) -> Result<()>
+where
+    F: FnOnce(Ctx) -> Fut,
+    Fut: std::future::Future<Output = Result<()>>,
+{
+    let session = open_session(&cfg.zenoh).await?;
+    let telemetry = Telemetry::new();
+    if let Some(addr) = &cfg.metrics {
+        let a = serve(addr, telemetry.clone(), None).await?;
+        eprintln!("{name}: metrics on http://{a}/metrics");
+    }
+    let (stop_tx, stop) = tokio::sync::watch::channel(false);
+    tokio::spawn(async move {
+        shutdown_signal().await;
+        let _ = stop_tx.send(true);
+    });
+    let ctx = Ctx {
+        session: session.clone(),
+        vehicle: cfg.vehicle_name()?,
+        telemetry,
+        stop,
+    };
+    eprintln!(
+        "{name}: vehicle '{}', zenoh {} listen {:?} connect {:?}",
+        cfg.vehicle, cfg.zenoh.mode, cfg.zenoh.listen, cfg.zenoh.connect
+    );
+    let r = body(ctx).await;
+    session.close().await.map_err(anyhow::Error::msg)?;
+    r
+}
+
+async fn shutdown_signal() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{signal, SignalKind};
+        if let Ok(mut term) = signal(SignalKind::terminate()) {
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = term.recv() => {}
+            }
+            return;
+        }
+    }
+    let _ = tokio::signal::ctrl_c().await;
+}
+
+pub fn extractor(args: &StageOverrides, shards: Option<u32>, serve_: Vec<u32>) -> Result<()> {
+    let mut cfg = args.config()?;
+    if let Some(s) = shards {
+        // new shards: serve them all unless told which
+        cfg.extractor.shards = s;
+        cfg.extractor.serve.clear();
+    }
+    if !serve_.is_empty() {
+        cfg.extractor.serve = serve_;
+    }
+    let served = cfg.extractor.served()?;
+    let (header, _) = describe(&cfg.description, false)?;
+    let inject = svc::extractor::InjectDelay {
+        max_delay_ms: cfg.extractor.inject_delay_ms,
+        seed: 1,
+    };
+    runtime()?.block_on(with_stage(&cfg, "extractor", |ctx| async move {
+        let metrics =
+            std::sync::Arc::new(svc::telemetry::ExtractorMetrics::register(&ctx.telemetry));
+        let mut tasks = Vec::new();
+        for shard in served {
+            tasks.push(tokio::spawn(svc::extractor::run(
+                ctx.clone(),
+                header.lidars.clone(),
+                shard,
+                metrics.clone(),
+                inject,
+            )));
+        }
+        for t in tasks {
+            let c = t.await.map_err(anyhow::Error::msg)??;
+            eprintln!("extractor: {c:?}");
+        }
+        Ok(())
+    }))
+}
+
+pub fn map_server(args: &StageOverrides, file: Option<PathBuf>) -> Result<()> {
+    let mut cfg = args.config()?;
+    if let Some(f) = file {
+        cfg.map_server.file = f;
+    }
+    let path = cfg.map_server.file.clone();
+    runtime()?.block_on(with_stage(&cfg, "map-server", |ctx| {
+        svc::map_server::run(ctx, path)
+    }))
+}
+
+pub fn propagator(args: &StageOverrides, stale_after_ms: Option<u64>) -> Result<()> {
+    let mut cfg = args.config()?;
+    if let Some(s) = stale_after_ms {
+        cfg.propagator.stale_after_ms = s;
+    }
+    let (header, _) = describe(&cfg.description, false)?;
+    let pc = svc::propagator::config_from(
+        &header.filter,
+        ms_to_ns(cfg.fusion.window_ms),
+        ms_to_ns(cfg.propagator.stale_after_ms),
+    );
+    runtime()?.block_on(with_stage(&cfg, "propagator", |ctx| async move {
+        let c = svc::propagator::run(ctx, pc).await?;
+        eprintln!("propagator: {c:?}");
+        Ok(())
+    }))
+}
+
+pub fn fusion(
+    args: &StageOverrides,
+    window_ms: Option<u64>,
+    map: Option<crate::service::config::MapChoice>,
+    no_resume: bool,
+) -> Result<()> {
+    let mut cfg = args.config()?;
+    if let Some(w) = window_ms {
+        cfg.fusion.window_ms = w;
+    }
+    if let Some(m) = map {
+        cfg.fusion.map = m;
+    }
+    if no_resume {
+        cfg.fusion.resume = false;
+    }
+    let opts = cfg.fusion.opts()?;
+    let (header, _) = describe(&cfg.description, false)?;
+    runtime()?.block_on(with_stage(&cfg, "fusion", |ctx| async move {
+        let c = svc::fusion::run(ctx, header, opts).await?;
+        eprintln!("fusion: {c:?}");
+        Ok(())
+    }))
+}
+
+pub fn vehicle_sim(
+    args: &StageOverrides,
+    speed: Option<f64>,
+    paced: bool,
+    shards: Option<u32>,
+) -> Result<()> {
+    let mut cfg = args.config()?;
+    if let Some(s) = speed {
+        cfg.vehicle_sim.speed = s;
+    }
+    if paced {
+        cfg.vehicle_sim.paced = true;
+    }
+    if let Some(s) = shards {
+        cfg.vehicle_sim.shards = s;
+    }
+    let vs = cfg.vehicle_sim.clone();
+    if !(vs.speed > 0.0 && vs.speed.is_finite()) || vs.shards == 0 {
+        return Err(anyhow::anyhow!(
+            "vehicle-sim needs speed > 0 and shards ≥ 1"
+        ));
+    }
+    let window_ns = ms_to_ns(cfg.fusion.window_ms);
+    let (header, records) = describe(&cfg.description, true)?;
+    runtime()?.block_on(with_stage(&cfg, "vehicle-sim", |ctx| async move {
+        // let the other stages' subscriptions reach this session first
+        tokio::time::sleep(std::time::Duration::from_millis(500)).await;
+        if vs.paced {
+            svc::source::replay(
+                &ctx.session,
+                &ctx.vehicle,
+                &header,
+                &records,
+                vs.shards,
+                window_ns,
+            )
+            .await?;
+        } else {
+            let n = svc::source::live(
+                &ctx.session,
+                &ctx.vehicle,
+                &header,
+                &records,
+                vs.shards,
+                vs.speed,
+                window_ns,
+                ctx.stop.clone(),
+            )
+            .await?;
+            eprintln!("vehicle-sim: published {n} messages");
+        }
+        Ok(())
+    }))
+}
+
+/// A Zenoh router for stages on several computers (where `zenohd` is not installed).
+pub fn router(args: &StageOverrides) -> Result<()> {
+    let mut cfg = args.config()?;
+    cfg.zenoh.mode = Mode::Router;
+    runtime()?.block_on(with_stage(&cfg, "router", |mut ctx| async move {
+        while !*ctx.stop.borrow() {
+            if ctx.stop.changed().await.is_err() {
+                break;
+            }
+        }
+        Ok(())
+    }))
+}
+
+/// Send a fleet map update (a `MapUpdate` as JSON): the acknowledgement when applied, an error
+/// naming the conflict or the reason otherwise. A client: it never serves metrics (the config's
+/// `metrics` address belongs to the stage that config is for).
+pub fn map_update(args: &StageOverrides, file: &Path) -> Result<MapUpdateAck> {
+    let mut cfg = args.config()?;
+    cfg.metrics = None;
+    let text = std::fs::read_to_string(file).with_context(|| file.display().to_string())?;
+    let up: MapUpdate =
+        serde_json::from_str(&text).with_context(|| format!("{}: a MapUpdate", file.display()))?;
+    let ack = runtime()?.block_on(async {
+        let session = open_session(&cfg.zenoh).await?;
+        let ack = svc::map_server::send_update(&session, &up).await;
+        let _ = session.close().await;
+        ack
+    })?;
+    match &ack {
+        MapUpdateAck::Applied { .. } => Ok(ack),
+        MapUpdateAck::Conflict { current_version } => anyhow::bail!(
+            "{}: conflict: expected version {}, the map is at {current_version}",
+            file.display(),
+            up.expected_version
+        ),
+        MapUpdateAck::Rejected { reason } => {
+            anyhow::bail!("{}: rejected: {reason}", file.display())
+        }
+    }
+}
+
+/// The live view alone: subscribes to the vehicle's stages over Zenoh and serves the page on
+/// the metrics address.
+pub fn viz(args: &StageOverrides) -> Result<()> {
+    let mut cfg = args.config()?;
+    let addr = cfg.metrics.take().unwrap_or("127.0.0.1:9180".into());
+    runtime()?.block_on(with_stage(&cfg, "viz", |ctx| async move {
+        let hub = svc::viz::VizHub::new();
+        let a = serve(&addr, ctx.telemetry.clone(), Some(hub.router())).await?;
+        eprintln!("viz: live view on http://{a}/");
+        svc::viz::run(ctx, hub, 10.0).await
+    }))
+}
+
+/// The vehicle a stage serves: its header and, when `with_records`, its whole data (a source's).
+pub fn describe(d: &Description, with_records: bool) -> Result<(Header, Vec<Record>)> {
+    if let Some(log) = &d.log {
+        let (h, r) = crate::log::read_log(log).with_context(|| log.display().to_string())?;
+        return Ok((h, if with_records { r } else { vec![] }));
+    }
+    let name = d
+        .scenario
+        .as_deref()
+        .context("the vehicle description needs a scenario or a log")?;
+    let mut sc = crate::sim::scenario::Scenario::load(name).map_err(anyhow::Error::msg)?;
+    if !with_records {
+        // the header does not depend on the duration: simulate a moment only
+        sc.duration_s = Some(0.05);
+    }
+    let seed = d.seed.unwrap_or(sc.seed);
+    crate::sim::sensors::simulate(&sc, seed, crate::sim::sensors::ScanPolicy::All, 10.0)
+        .map_err(anyhow::Error::msg)
+}

@@ -1,0 +1,165 @@
+//! The offline tools: `sim`, `replay`, `report`, `map-export`, `extract`.
+
+use crate::conventions::s_to_ns;
+use crate::eval::{score, simulate_and_run};
+use crate::log::{read_log, write_log, Record};
+use crate::replay::{self, Aiding};
+use crate::sim::scenario::Scenario;
+use anyhow::{Context as _, Result};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+
+fn scenario(name: &str) -> Result<Scenario> {
+    Scenario::load(name).map_err(anyhow::Error::msg)
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Written {
+    pub path: PathBuf,
+    pub items: usize,
+    pub what: &'static str,
+}
+
+impl std::fmt::Display for Written {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "wrote {} {} to {}",
+            self.items,
+            self.what,
+            self.path.display()
+        )
+    }
+}
+
+/// `sim`: a scenario's data log (IMU, scans, GNSS, truth, map, sensor configuration).
+pub fn sim(name: &str, seed: Option<u64>, out: &Path) -> Result<Written> {
+    let sc = scenario(name)?;
+    let seed = seed.unwrap_or(sc.seed);
+    let (h, recs) =
+        crate::sim::sensors::simulate(&sc, seed, crate::sim::sensors::ScanPolicy::All, 10.0)
+            .map_err(|e| anyhow::anyhow!("scenario '{name}', seed {seed}: {e}"))?;
+    let mut all = vec![Record::Header(Box::new(h))];
+    all.extend(recs);
+    write_log(out, &all).with_context(|| out.display().to_string())?;
+    Ok(Written {
+        path: out.into(),
+        items: all.len(),
+        what: "records",
+    })
+}
+
+/// What `replay` did.
+#[derive(Debug, Clone, Serialize)]
+pub struct ReplaySummary {
+    pub written: Written,
+    pub counts: crate::fusion::engine::EngineCounts,
+}
+
+impl std::fmt::Display for ReplaySummary {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let c = &self.counts;
+        write!(
+            f,
+            "{} ({} GNSS, {} LIDAR updates; {} late, {} refused IMU)",
+            self.written,
+            c.gnss_applied,
+            c.lidar_applied,
+            c.late_dropped,
+            c.imu_rejected + c.imu_not_increasing
+        )
+    }
+}
+
+/// `replay`: the filter over a log, the trajectory with its 1σ as CSV, a row every `every_s`.
+pub fn replay(log: &Path, out: &Path, aiding: Aiding, every_s: f64) -> Result<ReplaySummary> {
+    let (h, recs) = read_log(log).with_context(|| log.display().to_string())?;
+    let res = replay::run(&h, &recs, aiding, s_to_ns(every_s).max(1))
+        .map_err(|e| anyhow::anyhow!("{}: {e}", log.display()))?;
+    replay::write_csv(out, &res.rows).with_context(|| out.display().to_string())?;
+    Ok(ReplaySummary {
+        written: Written {
+            path: out.into(),
+            items: res.rows.len(),
+            what: "rows",
+        },
+        counts: res.counts,
+    })
+}
+
+/// `report`: simulate, run and draw Fig. 4, Fig. 5 and the errors as SVG files in `out`.
+pub fn report(name: &str, seed: Option<u64>, aiding: Aiding, out: &Path) -> Result<Vec<PathBuf>> {
+    let sc = scenario(name)?;
+    let (h, recs, run) = simulate_and_run(&sc, seed.unwrap_or(sc.seed), aiding)
+        .map_err(|e| anyhow::anyhow!("scenario '{name}': {e}"))?;
+    let scored = score(&h, &recs, &run);
+    crate::report::write_all(out, &run, &scored).with_context(|| out.display().to_string())
+}
+
+/// `map-export`: a scenario's map (the planes a vehicle is given, with their 1σ).
+pub fn map_export(name: &str, out: &Path) -> Result<Written> {
+    let sc = scenario(name)?;
+    let tr = sc.trajectory().map_err(anyhow::Error::msg)?;
+    let map = sc.noisy_map(&sc.world(&tr), sc.seed);
+    let s =
+        crate::map::store::MapStore::create(out, map).with_context(|| out.display().to_string())?;
+    Ok(Written {
+        path: out.into(),
+        items: s.len(),
+        what: "planes",
+    })
+}
+
+/// One scan's extraction, as `extract` prints it.
+#[derive(Debug, Clone, Serialize)]
+pub struct ScanLines<'a> {
+    pub t_ns: crate::conventions::TimeNs,
+    pub sensor: String,
+    pub outcome: crate::lidar::ScanOutcome,
+    pub lines: &'a [crate::lidar::ExtractedLine],
+}
+
+/// What `extract` went through.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct ExtractSummary {
+    pub scans: usize,
+    /// Scans of a sensor index the header does not configure (reported, not extracted).
+    pub unknown_sensor: usize,
+}
+
+/// `extract`: the extractor alone over a log's scans; `each` gets every scan's lines.
+pub fn extract(log: &Path, mut each: impl FnMut(&ScanLines)) -> Result<ExtractSummary> {
+    let (h, recs) = read_log(log).with_context(|| log.display().to_string())?;
+    let mut ex = h
+        .lidars
+        .iter()
+        .map(|l| crate::lidar::Extractor::new(l.extractor.clone()))
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| anyhow::anyhow!("{}: extractor configuration: {e}", log.display()))?;
+    let mut lines = Vec::new();
+    let mut n = ExtractSummary::default();
+    for r in &recs {
+        let Record::Scan { sensor, scan } = r else {
+            continue;
+        };
+        let Some(e) = ex.get_mut(*sensor as usize) else {
+            if n.unknown_sensor == 0 {
+                tracing::warn!(
+                    "{}: scans of sensor {sensor}, which the header does not configure, are skipped",
+                    log.display()
+                );
+            }
+            n.unknown_sensor += 1;
+            continue;
+        };
+        let outcome = e.extract(scan, &mut lines);
+        each(&ScanLines {
+            t_ns: scan.t_ns,
+            sensor: scan.sensor.clone(),
+            outcome,
+            lines: &lines,
+        });
+        n.scans += 1;
+    }
+    Ok(n)
+}

@@ -1,0 +1,355 @@
+//! The command line (clap): every command's flags, converted into the library's options. The
+//! binary's only other module is `main`, which dispatches.
+
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use lidar_ins::app::run::{RunInput, RunOpts};
+use lidar_ins::app::stages::StageOverrides;
+use lidar_ins::replay::Aiding;
+use lidar_ins::service::config::MapChoice;
+use lidar_ins::service::Mode;
+use std::path::PathBuf;
+
+#[derive(Parser)]
+#[command(
+    name = "lidar-ins",
+    version,
+    about = "2D-LIDAR-aided INS (Zhao & Farrell 2013): estimation core, service stages and tools"
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+pub enum Cmd {
+    /// Run the service — map server, extractor workers, fusion, propagator, live view — over one
+    /// Zenoh peer session, fed by a simulated drive or a log (paced on fusion's progress, or
+    /// live with --speed); prints the pose stream, the metrics address and the accuracy.
+    Run(RunArgs),
+    /// Extractor stage: scans of the served shards in, lines out.
+    Extractor {
+        #[command(flatten)]
+        session: SessionArgs,
+        #[command(flatten)]
+        vehicle: VehicleArgs,
+        /// Shards the scans are split into (scan seq → shard seq mod shards).
+        #[arg(long)]
+        shards: Option<u32>,
+        /// Shards this process serves (repeatable; default all).
+        #[arg(long)]
+        serve: Vec<u32>,
+    },
+    /// Map server stage: the fleet map by region, compare-and-set updates, notices.
+    MapServer {
+        #[command(flatten)]
+        session: SessionArgs,
+        #[command(flatten)]
+        metrics: MetricsArgs,
+        /// Map store file (`lidar-ins-map` JSON, schemas/map_store.md).
+        #[arg(long)]
+        file: Option<PathBuf>,
+    },
+    /// INS propagator stage: IMU in, navigation state out at the IMU rate, re-based on fusion.
+    Propagator {
+        #[command(flatten)]
+        session: SessionArgs,
+        #[command(flatten)]
+        vehicle: VehicleArgs,
+        /// Dead reckoning when fusion has been silent this long (ms of IMU time).
+        #[arg(long)]
+        stale_after_ms: Option<u64>,
+    },
+    /// Fusion EKF stage: IMU, lines and GNSS in, snapshots with covariance out.
+    Fusion {
+        #[command(flatten)]
+        session: SessionArgs,
+        #[command(flatten)]
+        vehicle: VehicleArgs,
+        /// How late a measurement may arrive (ms).
+        #[arg(long)]
+        window_ms: Option<u64>,
+        /// Map source: remote (the map server) or description.
+        #[arg(long)]
+        map: Option<MapChoice>,
+        /// Start from the description's initial state even if a propagator has a state.
+        #[arg(long)]
+        no_resume: bool,
+    },
+    /// A simulated vehicle: publishes raw IMU, scans and GNSS in real time (or --speed N).
+    VehicleSim {
+        #[command(flatten)]
+        session: SessionArgs,
+        #[command(flatten)]
+        vehicle: VehicleArgs,
+        #[arg(long)]
+        speed: Option<f64>,
+        /// Pace on fusion's progress instead of the clock (exact at any speed).
+        #[arg(long)]
+        paced: bool,
+        /// Scan shards (the extractors' --shards).
+        #[arg(long)]
+        shards: Option<u32>,
+    },
+    /// The live view (paper Figs. 2, 4, 5 in a browser) of a vehicle's running stages; the page
+    /// is served on --metrics (default 127.0.0.1:9180).
+    Viz {
+        #[command(flatten)]
+        session: SessionArgs,
+        #[command(flatten)]
+        metrics: MetricsArgs,
+        /// Vehicle name (key expressions lins/<vehicle>/…).
+        #[arg(long)]
+        vehicle: Option<String>,
+    },
+    /// A Zenoh router for stages on several computers (stands in for zenohd).
+    Router {
+        #[command(flatten)]
+        session: SessionArgs,
+        #[command(flatten)]
+        metrics: MetricsArgs,
+    },
+    /// Send a fleet map update (a MapUpdate as JSON, schemas/messages.md) and print the
+    /// acknowledgement; exits non-zero on a conflict or a rejection.
+    MapUpdate {
+        #[command(flatten)]
+        session: SessionArgs,
+        file: PathBuf,
+    },
+    /// Simulate a scenario and write its data log (IMU, scans, GNSS, truth, map, sensor config).
+    Sim {
+        /// Built-in scenario name (paper-parking-lot, urban-canyon) or a TOML file.
+        #[arg(long)]
+        scenario: String,
+        /// Noise seed (default: the scenario's).
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Output log (JSON Lines; `.gz` compresses).
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Run the filter over a log and write the estimated trajectory as CSV.
+    Replay {
+        log: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value = "gnss+lidar")]
+        aiding: Aiding,
+        /// Row spacing of the CSV (s).
+        #[arg(long, default_value_t = 0.1)]
+        every_s: f64,
+    },
+    /// Simulate and score: errors, NEES, LIDAR residuals, σ at GNSS loss (JSON with --json).
+    Eval {
+        #[arg(long, conflicts_with = "log", required_unless_present = "log")]
+        scenario: Option<String>,
+        /// Score a log that carries truth instead of simulating.
+        #[arg(long)]
+        log: Option<PathBuf>,
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Monte Carlo runs (seeds seed, seed+1, …).
+        #[arg(long, default_value_t = 1)]
+        runs: usize,
+        #[arg(long, default_value = "gnss+lidar")]
+        aiding: Aiding,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Simulate, run and draw Fig. 4 (residuals, ±3σ, points per line), Fig. 5 (1σ) and the
+    /// errors against truth as SVG files in DIR.
+    Report {
+        #[arg(long)]
+        scenario: String,
+        #[arg(long)]
+        seed: Option<u64>,
+        #[arg(long, default_value = "gnss+lidar")]
+        aiding: Aiding,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Write a scenario's map (the planes a vehicle would be given, with their 1σ) to a
+    /// map-store file (`schemas/map_store.md`).
+    MapExport {
+        #[arg(long)]
+        scenario: String,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Run the extractor alone over the scans of a log and print the lines of every scan.
+    Extract {
+        log: PathBuf,
+        /// One JSON object per scan.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Benchmarks (JSON): `extract` (per-scan extractor time), `carmen` (real-scan report),
+    /// `latency` (IMU → navigation state, in one process and across processes).
+    Bench {
+        #[arg(value_enum)]
+        what: BenchWhat,
+        #[arg(long)]
+        json: bool,
+        /// Folder of the CARMEN logs (for `carmen`).
+        #[arg(long, default_value = "../shared/data/carmen")]
+        carmen_dir: PathBuf,
+    },
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+pub enum BenchWhat {
+    Extract,
+    Carmen,
+    /// IMU published → navigation state received, propagator in this process and in another.
+    Latency,
+}
+
+/// The Zenoh session of a stage and its config file; flags override the file's values.
+#[derive(Args, Clone, Debug, Default)]
+pub struct SessionArgs {
+    /// TOML config file (sections per stage; see deploy/). Flags override its values.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Zenoh mode: peer, client (of a router) or router.
+    #[arg(long)]
+    pub mode: Option<Mode>,
+    /// Zenoh endpoints to listen on (e.g. tcp/127.0.0.1:7447); replaces the config's list.
+    #[arg(long)]
+    pub listen: Vec<String>,
+    /// Zenoh endpoints to connect to; replaces the config's list.
+    #[arg(long)]
+    pub connect: Vec<String>,
+}
+
+/// Where a stage serves /metrics and /health.
+#[derive(Args, Clone, Debug, Default)]
+pub struct MetricsArgs {
+    /// Address of /metrics and /health (e.g. 127.0.0.1:9101; port 0 picks one).
+    #[arg(long)]
+    pub metrics: Option<String>,
+}
+
+/// The vehicle a stage serves, and its description (sensors, filter, initial state).
+#[derive(Args, Clone, Debug, Default)]
+pub struct VehicleArgs {
+    /// Vehicle name (key expressions lins/<vehicle>/…).
+    #[arg(long)]
+    pub vehicle: Option<String>,
+    #[command(flatten)]
+    pub metrics: MetricsArgs,
+    /// Vehicle description: a built-in scenario name or a scenario TOML file.
+    #[arg(long, conflicts_with = "log")]
+    pub scenario: Option<String>,
+    /// Noise seed of the scenario (its initial estimate and map).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Vehicle description from a log's header instead of a scenario.
+    #[arg(long)]
+    pub log: Option<PathBuf>,
+}
+
+impl SessionArgs {
+    pub fn overrides(&self) -> StageOverrides {
+        StageOverrides {
+            config: self.config.clone(),
+            mode: self.mode,
+            listen: self.listen.clone(),
+            connect: self.connect.clone(),
+            ..Default::default()
+        }
+    }
+
+    pub fn with_metrics(&self, m: &MetricsArgs) -> StageOverrides {
+        StageOverrides {
+            metrics: m.metrics.clone(),
+            ..self.overrides()
+        }
+    }
+
+    pub fn with_vehicle(&self, v: &VehicleArgs) -> StageOverrides {
+        StageOverrides {
+            vehicle: v.vehicle.clone(),
+            scenario: v.scenario.clone(),
+            seed: v.seed,
+            log: v.log.clone(),
+            ..self.with_metrics(&v.metrics)
+        }
+    }
+}
+
+/// `lidar-ins run`'s flags.
+#[derive(Args)]
+pub struct RunArgs {
+    /// Built-in scenario name or TOML file to simulate.
+    #[arg(long, conflicts_with = "replay", required_unless_present = "replay")]
+    scenario: Option<String>,
+    /// A data log to replay instead.
+    #[arg(long)]
+    replay: Option<PathBuf>,
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Simulate only this long (s) instead of the scenario's whole drive.
+    #[arg(long)]
+    duration_s: Option<f64>,
+    /// Extractor workers sharing the scans.
+    #[arg(long, default_value_t = 1)]
+    workers: u32,
+    /// Fusion's delay window (ms): measurements may arrive this late.
+    #[arg(long, default_value_t = 300)]
+    window_ms: u64,
+    /// Publish the sensors live at this multiple of real time (the window then decides what
+    /// is late). Default: paced on fusion's progress, as fast as the pipeline goes, exact.
+    #[arg(long)]
+    speed: Option<f64>,
+    /// Map file the in-process map server serves (default: a copy of the scenario's map).
+    #[arg(long)]
+    map: Option<PathBuf>,
+    /// Vehicle name (key expressions `lins/<vehicle>/…`).
+    #[arg(long, default_value = "car1")]
+    vehicle: String,
+    /// Zenoh endpoints to listen on.
+    #[arg(long, default_value = "tcp/127.0.0.1:0")]
+    listen: Vec<String>,
+    /// Zenoh endpoints to connect to.
+    #[arg(long)]
+    connect: Vec<String>,
+    /// Address of /metrics and /health (port 0 picks a free one).
+    #[arg(long, default_value = "127.0.0.1:9100")]
+    metrics: String,
+    /// Write the trajectory CSV here.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Leave the propagator out (its re-basing costs more than fusion in fast replays).
+    #[arg(long)]
+    no_propagator: bool,
+    /// Serve the live view (also on the metrics address); off with --no-viz.
+    #[arg(long)]
+    no_viz: bool,
+}
+
+impl From<RunArgs> for RunOpts {
+    fn from(a: RunArgs) -> RunOpts {
+        let input = match (a.scenario, a.replay) {
+            (Some(name), _) => RunInput::Scenario {
+                name,
+                seed: a.seed,
+                duration_s: a.duration_s,
+            },
+            (None, Some(log)) => RunInput::Log(log),
+            (None, None) => unreachable!("clap requires --scenario or --replay"),
+        };
+        RunOpts {
+            input,
+            workers: a.workers,
+            window_ms: a.window_ms,
+            speed: a.speed,
+            map: a.map,
+            vehicle: a.vehicle,
+            listen: a.listen,
+            connect: a.connect,
+            metrics: a.metrics,
+            out: a.out,
+            propagator: !a.no_propagator,
+            viz: !a.no_viz,
+        }
+    }
+}
