@@ -119,20 +119,9 @@ fn dispatch(cmd: Cmd) -> Result<()> {
         }
         Cmd::MapExport { scenario, out } => eprintln!("{}", tools::map_export(&scenario, &out)?),
         Cmd::Extract { log, json } => {
-            let s = tools::extract(&log, |s| {
-                if json {
-                    println!("{}", serde_json::to_string(s).unwrap_or_default());
-                } else {
-                    let o = &s.outcome;
-                    println!(
-                        "{} {} lines {} valid {} invalid {}",
-                        s.t_ns,
-                        s.sensor,
-                        o.lines,
-                        o.valid,
-                        o.invalid.total()
-                    );
-                }
+            let s = tools::extract(&log, |s| match json {
+                true => println!("{}", serde_json::to_string(s).unwrap_or_default()),
+                false => println!("{s}"),
             })?;
             eprintln!(
                 "{} scans, {} of unconfigured sensors skipped",

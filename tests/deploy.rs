@@ -83,6 +83,7 @@ fn cfg(rel: &str) -> String {
 }
 
 struct Layout {
+    _tmp: tempfile::TempDir,
     dir: PathBuf,
     log: PathBuf,
     map: PathBuf,
@@ -93,21 +94,15 @@ struct Layout {
 }
 
 fn layout(tag: &str, duration_s: f64) -> Layout {
-    let dir = std::env::temp_dir().join(format!("lidar-ins-deploy-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    let mut sc = lidar_ins::sim::scenario::Scenario::load("urban-canyon").unwrap();
-    sc.duration_s = Some(duration_s);
-    let (header, records) =
-        lidar_ins::sim::sensors::simulate(&sc, 11, lidar_ins::sim::sensors::ScanPolicy::All, 10.0)
-            .unwrap();
+    let tmp = common::temp_dir(&format!("deploy-{tag}"));
+    let dir = tmp.path().to_path_buf();
+    let (header, records) = common::drive("urban-canyon", duration_s, 11);
     let log = dir.join("drive.jsonl");
-    let mut all = vec![Record::Header(Box::new(header.clone()))];
-    all.extend(records.iter().cloned());
-    lidar_ins::log::write_log(&log, &all).unwrap();
+    common::write_log(&log, &header, &records);
     let map = dir.join("map.json");
     lidar_ins::map::store::MapStore::create(&map, header.map.clone()).unwrap();
     Layout {
+        _tmp: tmp,
         dir,
         log,
         map,
@@ -327,6 +322,55 @@ async fn deploy_layout_as_processes_equals_offline_with_one_and_three_extractors
     session.close().await.unwrap();
 }
 
+/// Everything queued on a subscriber, discarded.
+fn drain(s: &lidar_ins::service::Sub) {
+    while let Ok(Some(_)) = s.try_recv() {}
+}
+
+/// Messages of `sub` from now on, decoded, until `done` holds for them (or 30 s pass: fail
+/// naming `what`).
+async fn until<T: serde::de::DeserializeOwned + lidar_ins::msg::Validate>(
+    sub: &lidar_ins::service::Sub,
+    what: &str,
+    mut done: impl FnMut(&Vec<T>) -> bool,
+) -> Vec<T> {
+    let t0 = Instant::now();
+    let mut got = Vec::new();
+    loop {
+        while let Ok(Some(s)) = sub.try_recv() {
+            got.extend(decode::<T>(&s.payload().to_bytes()).ok());
+        }
+        if done(&got) {
+            return got;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "{what}: not within 30 s"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+/// Until a killed stage's liveliness token is withdrawn.
+async fn wait_gone(session: &zenoh::Session, vehicle: &Name, stage: &str) {
+    let t0 = Instant::now();
+    loop {
+        let replies = session
+            .liveliness()
+            .get(keys::health(vehicle, stage))
+            .await
+            .unwrap();
+        if replies.recv_async().await.is_err() {
+            return;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "{stage} still alive"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
 /// Position error of a snapshot against the log's truth (m, horizontal).
 fn horizontal_error(records: &[Record], m: &FusionStateMsg) -> f64 {
     let t = records
@@ -387,50 +431,37 @@ async fn killed_stages_come_back() {
         name,
         &["--shards", "1"],
     );
-    let drain = |s: &lidar_ins::service::Sub| {
-        let mut v = Vec::new();
-        while let Ok(Some(x)) = s.try_recv() {
-            v.push(x);
-        }
-        v
-    };
-    tokio::time::sleep(Duration::from_secs(5)).await;
-    assert!(!drain(&lines).is_empty(), "lines flow");
-    assert!(!drain(&states).is_empty(), "snapshots flow");
+    let lines_n = |v: &Vec<lidar_ins::msg::LinesMsg>| v.len();
+    until(&lines, "lines flow", |v| lines_n(v) > 0).await;
+    until(&states, "snapshots flow", |v: &Vec<FusionStateMsg>| {
+        !v.is_empty()
+    })
+    .await;
 
     // the extractor
     ex.kill();
-    tokio::time::sleep(Duration::from_millis(1500)).await;
+    wait_gone(&session, &vehicle, "extractor-0").await;
     drain(&lines);
     let _ex = l.stage("extractor-0", &ex_cfg, name, &ex_args);
-    tokio::time::sleep(Duration::from_secs(3)).await;
-    let after = drain(&lines).len();
-    assert!(after > 10, "lines after the extractor's restart: {after}");
+    until(&lines, "lines after the extractor's restart", |v| {
+        lines_n(v) > 10
+    })
+    .await;
 
     // fusion
     fusion.kill();
-    tokio::time::sleep(Duration::from_millis(2500)).await;
-    let navs: Vec<NavMsg> = drain(&nav)
-        .iter()
-        .filter_map(|s| decode(&s.payload().to_bytes()).ok())
-        .collect();
-    assert!(
-        navs.last()
-            .is_some_and(|n| n.status == lidar_ins::msg::NavStatus::DeadReckoning),
-        "dead reckoning while fusion is down"
-    );
+    let dead_reckoning = |v: &Vec<NavMsg>| {
+        v.last()
+            .is_some_and(|n| n.status == lidar_ins::msg::NavStatus::DeadReckoning)
+    };
+    until(&nav, "dead reckoning while fusion is down", dead_reckoning).await;
+    wait_gone(&session, &vehicle, "fusion").await;
     drain(&states);
     let _fusion = l.stage("fusion", &fusion_cfg, name, &[]);
-    tokio::time::sleep(Duration::from_secs(4)).await;
-    let resumed: Vec<FusionStateMsg> = drain(&states)
-        .iter()
-        .filter_map(|s| decode(&s.payload().to_bytes()).ok())
-        .collect();
-    assert!(
-        resumed.len() > 10,
-        "snapshots after fusion's restart: {}",
-        resumed.len()
-    );
+    let resumed = until(&states, "snapshots after fusion's restart", |v| {
+        v.len() > 10
+    })
+    .await;
     // resumed, not restarted from the initial state (which is ~100 m behind by now): on the
     // truth within its own (dead-reckoning-grown) covariance
     for m in &resumed {
@@ -443,31 +474,23 @@ async fn killed_stages_come_back() {
             x.t_ns
         );
     }
-    let navs: Vec<NavMsg> = drain(&nav)
-        .iter()
-        .filter_map(|s| decode(&s.payload().to_bytes()).ok())
-        .collect();
-    assert!(
-        navs.last()
-            .is_some_and(|n| n.status == lidar_ins::msg::NavStatus::Fused),
-        "fused again"
-    );
+    let fused = |v: &Vec<NavMsg>| {
+        v.last()
+            .is_some_and(|n| n.status == lidar_ins::msg::NavStatus::Fused)
+    };
+    until(&nav, "fused again", fused).await;
 
     // the propagator
     prop.kill();
-    tokio::time::sleep(Duration::from_millis(1000)).await;
+    wait_gone(&session, &vehicle, "propagator").await;
     drain(&nav);
     let _prop = l.stage("propagator", &prop_cfg, name, &prop_args);
-    tokio::time::sleep(Duration::from_secs(3)).await;
-    let navs: Vec<NavMsg> = drain(&nav)
-        .iter()
-        .filter_map(|s| decode(&s.payload().to_bytes()).ok())
-        .collect();
-    assert!(
-        navs.len() > 100,
-        "nav after the propagator's restart: {}",
-        navs.len()
-    );
+    let navs = until(
+        &nav,
+        "nav after the propagator's restart",
+        |v: &Vec<NavMsg>| v.len() > 100 && fused(v),
+    )
+    .await;
     let last = navs.last().unwrap();
     assert_eq!(last.status, lidar_ins::msg::NavStatus::Fused);
     assert!(

@@ -8,10 +8,10 @@ use lidar_ins::replay::{engine_for, run, Aiding};
 use lidar_ins::sim::scenario::Scenario;
 use lidar_ins::sim::sensors::{simulate, ScanPolicy};
 
+mod common;
+
 fn scenario() -> Scenario {
-    let mut sc = Scenario::load("paper-parking-lot").unwrap();
-    sc.duration_s = Some(75.0);
-    sc
+    common::scenario("paper-parking-lot", Some(75.0))
 }
 
 #[test]
@@ -47,9 +47,8 @@ fn same_seed_same_data_and_subsets_agree() {
 fn a_log_replays_to_the_same_trajectory() {
     let sc = scenario();
     let (h, recs) = simulate(&sc, 2, ScanPolicy::All, 10.0).unwrap();
-    let dir = std::env::temp_dir().join(format!("lidar-ins-det-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let path = dir.join("run.jsonl.gz");
+    let dir = common::temp_dir("det");
+    let path = dir.path().join("run.jsonl.gz");
     let mut all = vec![Record::Header(Box::new(h.clone()))];
     all.extend(recs.iter().cloned());
     write_log(&path, &all).unwrap();

@@ -10,10 +10,10 @@ use lidar_ins::sim::scenario::Scenario;
 use lidar_ins::sim::sensors::{simulate, ScanPolicy};
 use lidar_ins::stats::chi2_mean_band;
 
+mod common;
+
 fn short(name: &str, seconds: f64) -> Scenario {
-    let mut sc = Scenario::load(name).unwrap();
-    sc.duration_s = Some(seconds);
-    sc
+    common::scenario(name, Some(seconds))
 }
 
 /// Monte Carlo NEES of position and attitude over K runs lies in the 95% band of χ²(3K)/K

@@ -13,16 +13,18 @@ fn wall(id: u32, north: f64) -> Plane {
     }
 }
 
-fn tmpdir(tag: &str) -> std::path::PathBuf {
-    let d = std::env::temp_dir().join(format!("lidar-ins-store-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+mod common;
+
+/// A temporary folder (removed when dropped) and its path.
+fn tmpdir(tag: &str) -> (tempfile::TempDir, std::path::PathBuf) {
+    let d = common::temp_dir(&format!("store-{tag}"));
+    let p = d.path().to_path_buf();
+    (d, p)
 }
 
 #[test]
 fn updates_are_versioned_validated_and_durable() {
-    let dir = tmpdir("cas");
+    let (_tmp, dir) = tmpdir("cas");
     let path = dir.join("city.json");
     let mut s = MapStore::create(&path, vec![wall(1, 10.0), wall(2, 30.0)]).unwrap();
     assert_eq!(s.version(), 0);
@@ -91,7 +93,7 @@ fn updates_are_versioned_validated_and_durable() {
 
 #[test]
 fn region_queries_use_the_extents() {
-    let dir = tmpdir("query");
+    let (_tmp, dir) = tmpdir("query");
     let s = MapStore::create(
         &dir.join("m.json"),
         (0..50).map(|k| wall(k + 1, 100.0 * k as f64)).collect(),
@@ -111,7 +113,7 @@ fn region_queries_use_the_extents() {
 
 #[test]
 fn corrupt_or_foreign_files_are_errors() {
-    let dir = tmpdir("bad");
+    let (_tmp, dir) = tmpdir("bad");
     let p = dir.join("x.json");
     std::fs::write(&p, b"{not json").unwrap();
     assert!(matches!(MapStore::open(&p), Err(StoreError::Format(_))));

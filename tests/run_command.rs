@@ -11,15 +11,8 @@ use std::time::Duration;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_run_command_equals_offline() {
-    let mut sc = lidar_ins::sim::scenario::Scenario::load("urban-canyon").unwrap();
-    sc.duration_s = Some(30.0);
-    let (h, recs) = lidar_ins::sim::sensors::simulate(
-        &sc,
-        sc.seed,
-        lidar_ins::sim::sensors::ScanPolicy::All,
-        10.0,
-    )
-    .unwrap();
+    let seed = common::scenario("urban-canyon", None).seed;
+    let (h, recs) = common::drive("urban-canyon", 30.0, seed);
     let offline = run(&h, &recs, Aiding::GnssLidar, lidar_ins::eval::EPOCH_NS).unwrap();
     let port = std::net::TcpListener::bind("127.0.0.1:0")
         .unwrap()

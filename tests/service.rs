@@ -12,26 +12,22 @@ use lidar_ins::replay::{run, Aiding, RunOutput};
 use lidar_ins::service::map_client::MapSource;
 use lidar_ins::service::telemetry::Telemetry;
 use lidar_ins::service::{open_session, run_pipeline, Pace, PipelineOpts, ZenohOpts};
-use lidar_ins::sim::scenario::Scenario;
-use lidar_ins::sim::sensors::{simulate, ScanPolicy};
 
 fn city(duration_s: f64) -> (Header, Vec<Record>) {
     // two LIDARs at 20 Hz through a city: many scans in flight, finishing out of order
-    let mut sc = Scenario::load("urban-canyon").unwrap();
-    sc.duration_s = Some(duration_s);
-    simulate(&sc, 11, ScanPolicy::All, 10.0).unwrap()
+    common::drive("urban-canyon", duration_s, 11)
 }
 
 fn assert_same(rows: &[lidar_ins::replay::Row], offline: &RunOutput, what: &str) {
     common::assert_same_trajectory(rows, &offline.rows, what);
 }
 
-fn map_file(h: &Header, tag: &str) -> std::path::PathBuf {
-    let dir = std::env::temp_dir().join(format!("lidar-ins-test-{tag}-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let p = dir.join("map.json");
+/// The map file and the folder holding it (removed when dropped).
+fn map_file(h: &Header, tag: &str) -> (std::path::PathBuf, tempfile::TempDir) {
+    let dir = common::temp_dir(tag);
+    let p = dir.path().join("map.json");
     lidar_ins::map::store::MapStore::create(&p, h.map.clone()).unwrap();
-    p
+    (p, dir)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -44,7 +40,8 @@ async fn pipeline_equals_offline_with_one_and_three_workers() {
     for workers in [1u32, 3] {
         let mut opts = PipelineOpts::paced(workers, 300_000_000, 100_000_000);
         // the map from a map server in the process, the propagator beside fusion
-        opts.map_file = Some(map_file(&h, &format!("w{workers}")));
+        let (map, _dir) = map_file(&h, &format!("w{workers}"));
+        opts.map_file = Some(map);
         opts.fusion.map = MapSource::Remote {
             radius_m: 3000.0,
             refresh_m: 1000.0,
@@ -101,7 +98,8 @@ async fn malformed_payloads_on_every_input_are_counted_and_change_nothing() {
     let vehicle = Name::vehicle("fuzzed-car").unwrap();
     let session = open_session(&ZenohOpts::loopback()).await.unwrap();
     let mut opts = PipelineOpts::paced(2, 300_000_000, 100_000_000);
-    opts.map_file = Some(map_file(&h, "fuzz"));
+    let (map, _dir) = map_file(&h, "fuzz");
+    opts.map_file = Some(map);
     opts.fusion.map = MapSource::Remote {
         radius_m: 3000.0,
         refresh_m: 1000.0,
@@ -232,7 +230,8 @@ async fn a_map_update_while_driving_is_used_within_a_second() {
     let session = open_session(&ZenohOpts::loopback()).await.unwrap();
     let mut opts = PipelineOpts::paced(1, 300_000_000, 100_000_000);
     opts.pace = Pace::Live { speed: 1.0 };
-    opts.map_file = Some(map_file(&h, "update"));
+    let (map, _dir) = map_file(&h, "update");
+    opts.map_file = Some(map);
     opts.fusion.map = MapSource::Remote {
         radius_m: 3000.0,
         refresh_m: 1000.0,

@@ -119,6 +119,21 @@ pub struct ScanLines<'a> {
     pub lines: &'a [crate::lidar::ExtractedLine],
 }
 
+impl std::fmt::Display for ScanLines<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let o = &self.outcome;
+        write!(
+            f,
+            "{} {} lines {} valid {} invalid {}",
+            self.t_ns,
+            self.sensor,
+            o.lines,
+            o.valid,
+            o.invalid.total()
+        )
+    }
+}
+
 /// What `extract` went through.
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct ExtractSummary {

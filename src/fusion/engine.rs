@@ -155,6 +155,17 @@ impl Engine {
         self.newest_imu = t_ns;
     }
 
+    /// Continue from `filter` (a restarted fusion resuming from the propagator's state):
+    /// the same LIDARs, map, window and snapshot period; IMU samples up to `imu_t_ns` are
+    /// already in the filter's state.
+    pub fn continue_from(&mut self, filter: Filter, imu_t_ns: TimeNs) {
+        let map = std::mem::take(&mut self.map);
+        let every = self.snapshot_every_ns;
+        *self = Engine::new(filter, self.lidars.clone(), map, self.window_ns);
+        self.snapshot_every_ns = every;
+        self.resume_after(imu_t_ns);
+    }
+
     /// Newest IMU time taken (`i64::MIN` before any).
     pub fn newest_imu(&self) -> TimeNs {
         self.newest_imu

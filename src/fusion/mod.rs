@@ -5,6 +5,7 @@ pub mod engine;
 pub mod filter;
 pub mod map_error;
 pub mod plane_line;
+pub mod watermark;
 
 pub use filter::{Filter, FilterConfig, FilterError, GnssFix, LidarReport, LineReport};
 pub use plane_line::{Extrinsics, LinePrediction};

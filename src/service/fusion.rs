@@ -7,11 +7,14 @@
 use super::map_client::{fetch_map, MapSource};
 use super::telemetry::FusionMetrics;
 use super::telemetry::HealthStatus;
+use super::ZenohContext;
 use super::{recv_msg, Ctx, Sub};
 use crate::conventions::TimeNs;
 use crate::fusion::engine::{Engine, Output};
 use crate::fusion::filter::Filter;
+use crate::fusion::watermark::ScanWatermark;
 use crate::log::Header;
+use crate::map::region::CachedRegion;
 use crate::msg::{
     encode, keys, ControlMsg, FusionStateMsg, GnssMsg, ImuMsg, LinesMsg, MapNotice, MapReply,
     ProgressMsg, ResumeMsg,
@@ -48,6 +51,112 @@ pub struct FusionCounts {
     pub engine: crate::fusion::engine::EngineCounts,
 }
 
+/// Fusion's publishers.
+struct Outputs {
+    state: zenoh::pubsub::Publisher<'static>,
+    progress: zenoh::pubsub::Publisher<'static>,
+    /// One per LIDAR of the header, in its order.
+    reports: Vec<zenoh::pubsub::Publisher<'static>>,
+}
+
+async fn declare_outputs(
+    session: &zenoh::Session,
+    vehicle: &keys::Name,
+    header: &Header,
+) -> anyhow::Result<Outputs> {
+    let publisher = |key: String, cc: CongestionControl| async move {
+        session
+            .declare_publisher(key.clone())
+            .congestion_control(cc)
+            .await
+            .zenoh_context(|| format!("declare publisher {key}"))
+    };
+    let mut reports = Vec::new();
+    for l in &header.lidars {
+        let n = keys::Name::new(&l.name)
+            .map_err(|e| anyhow::anyhow!("lidar name '{}': {e}", l.name))?;
+        reports.push(publisher(keys::lidar_report(vehicle, &n), CongestionControl::Drop).await?);
+    }
+    Ok(Outputs {
+        state: publisher(keys::fusion_state(vehicle), CongestionControl::Block).await?,
+        progress: publisher(keys::fusion_progress(vehicle), CongestionControl::Block).await?,
+        reports,
+    })
+}
+
+/// Fusion's subscriptions.
+struct Inputs {
+    imu: Sub,
+    gnss: Sub,
+    lines: Sub,
+    control: Sub,
+    notices: Sub,
+}
+
+impl Inputs {
+    async fn declare(session: &zenoh::Session, vehicle: &keys::Name) -> anyhow::Result<Inputs> {
+        Ok(Inputs {
+            imu: super::subscribe(session, keys::imu(vehicle)).await?,
+            gnss: super::subscribe(session, keys::gnss(vehicle)).await?,
+            lines: super::subscribe(session, keys::lines_all(vehicle)).await?,
+            control: super::subscribe(session, keys::control(vehicle)).await?,
+            notices: super::subscribe(session, keys::map_notices()).await?,
+        })
+    }
+
+    fn measurements_queued(&self) -> bool {
+        !(self.imu.is_empty() && self.gnss.is_empty() && self.lines.is_empty())
+    }
+}
+
+/// One thing that happened to fusion.
+enum Event {
+    Sample(&'static str, zenoh::sample::Sample),
+    /// A background map fetch answered (or failed).
+    Map(anyhow::Result<MapReply>),
+    Stop,
+    Nothing,
+}
+
+async fn next_event(
+    inp: &Inputs,
+    map_rx: &mut tokio::sync::mpsc::Receiver<anyhow::Result<MapReply>>,
+    stop: &mut tokio::sync::watch::Receiver<bool>,
+) -> Event {
+    let sample = |name, s: Result<zenoh::sample::Sample, _>| match s {
+        Ok(s) => Event::Sample(name, s),
+        Err(_) => Event::Stop,
+    };
+    // biased: inputs before control, so an end-of-log never overtakes queued samples
+    tokio::select! {
+        biased;
+        s = inp.imu.recv_async() => sample("imu", s),
+        s = inp.gnss.recv_async() => sample("gnss", s),
+        s = inp.lines.recv_async() => sample("lines", s),
+        s = inp.notices.recv_async() => sample("map_notices", s),
+        r = map_rx.recv() => r.map_or(Event::Stop, Event::Map),
+        s = inp.control.recv_async() => sample("control", s),
+        r = stop.changed() => if r.is_err() || *stop.borrow() { Event::Stop } else { Event::Nothing },
+    }
+}
+
+/// The running stage: engine, map region, progress and counts.
+struct Fusion {
+    session: zenoh::Session,
+    vehicle: keys::Name,
+    tel: super::telemetry::Telemetry,
+    m: FusionMetrics,
+    opts: FusionOpts,
+    engine: Engine,
+    region: Option<CachedRegion>,
+    map_tx: tokio::sync::mpsc::Sender<anyhow::Result<MapReply>>,
+    names: Vec<String>,
+    watermark: ScanWatermark,
+    progress: ProgressMsg,
+    counts: FusionCounts,
+    outs: Vec<Output>,
+}
+
 /// Run fusion for the vehicle described by `header` until `stop` turns true or, after an
 /// end-of-log, everything is processed.
 pub async fn run(ctx: Ctx, header: Header, opts: FusionOpts) -> anyhow::Result<FusionCounts> {
@@ -57,209 +166,261 @@ pub async fn run(ctx: Ctx, header: Header, opts: FusionOpts) -> anyhow::Result<F
         telemetry: tel,
         mut stop,
     } = ctx;
-    let e = |e: zenoh::Error| anyhow::anyhow!(e);
     tel.set_health(STAGE, HealthStatus::Starting, "");
-    let m = FusionMetrics::register(&tel);
     let _token = super::declare_alive(&session, &vehicle, STAGE).await?;
-    let imu: Sub = super::subscribe(&session, keys::imu(&vehicle)).await?;
-    let gnss: Sub = super::subscribe(&session, keys::gnss(&vehicle)).await?;
-    let lines: Sub = super::subscribe(&session, keys::lines_all(&vehicle)).await?;
-    let control: Sub = super::subscribe(&session, keys::control(&vehicle)).await?;
-    let notices: Sub = super::subscribe(&session, keys::map_notices()).await?;
-    let state_pub = session
-        .declare_publisher(keys::fusion_state(&vehicle))
-        .congestion_control(CongestionControl::Block)
-        .await
-        .map_err(e)?;
-    let progress_pub = session
-        .declare_publisher(keys::fusion_progress(&vehicle))
-        .congestion_control(CongestionControl::Block)
-        .await
-        .map_err(e)?;
-    let mut report_pubs = Vec::new();
-    for l in &header.lidars {
-        let n = keys::Name::new(&l.name).map_err(anyhow::Error::msg)?;
-        report_pubs.push(
-            session
-                .declare_publisher(keys::lidar_report(&vehicle, &n))
-                .congestion_control(CongestionControl::Drop)
+    let inp = Inputs::declare(&session, &vehicle).await?;
+    let out = declare_outputs(&session, &vehicle, &header).await?;
+    let (map_tx, mut map_rx) = tokio::sync::mpsc::channel(4);
+    let mut f = Fusion::new(&session, &vehicle, &tel, &header, opts, map_tx);
+    f.resume_if_asked(&header).await;
+    if !f.load_map(&mut stop).await {
+        return Ok(f.counts);
+    }
+    loop {
+        let ev = next_event(&inp, &mut map_rx, &mut stop).await;
+        let started = std::time::Instant::now();
+        let report = match ev {
+            Event::Stop => break,
+            Event::Nothing => false,
+            Event::Map(r) => {
+                f.on_map(r);
+                false
+            }
+            Event::Sample(input, s) => f.on_sample(input, &s, &inp).await?,
+        };
+        f.publish(&out).await?;
+        if report {
+            out.progress
+                .put(encode(&f.progress))
                 .await
-                .map_err(e)?,
+                .zenoh_context(|| "publish fusion progress")?;
+        }
+        tel.io
+            .processing
+            .with_label_values(&[STAGE])
+            .observe(started.elapsed().as_secs_f64());
+        if f.progress.done {
+            break;
+        }
+    }
+    Ok(f.finish())
+}
+
+impl Fusion {
+    fn new(
+        session: &zenoh::Session,
+        vehicle: &keys::Name,
+        tel: &super::telemetry::Telemetry,
+        header: &Header,
+        opts: FusionOpts,
+        map_tx: tokio::sync::mpsc::Sender<anyhow::Result<MapReply>>,
+    ) -> Fusion {
+        let mut engine = engine_for(header, opts.window_ns);
+        engine.snapshot_every_ns = opts.snapshot_every_ns;
+        let center = [header.init_state.p_g_i.x, header.init_state.p_g_i.y];
+        let region = match opts.map {
+            MapSource::Remote {
+                radius_m,
+                refresh_m,
+            } => Some(CachedRegion::new(center, radius_m, refresh_m)),
+            MapSource::Description => None,
+        };
+        let names: Vec<String> = header.lidars.iter().map(|l| l.name.clone()).collect();
+        Fusion {
+            session: session.clone(),
+            vehicle: vehicle.clone(),
+            tel: tel.clone(),
+            m: FusionMetrics::register(tel),
+            opts,
+            engine,
+            region,
+            map_tx,
+            watermark: ScanWatermark::new(names.len()),
+            progress: ProgressMsg {
+                gnss_t_ns: TimeNs::MIN,
+                lines_seq: names.iter().map(|n| (n.clone(), 0)).collect(),
+                snapshots: 0,
+                done: false,
+            },
+            names,
+            counts: FusionCounts::default(),
+            outs: Vec::new(),
+        }
+    }
+
+    /// A restarted fusion continues from the propagator's newest state, if one answers.
+    async fn resume_if_asked(&mut self, header: &Header) {
+        if !self.opts.resume {
+            return;
+        }
+        let Some(r) = ask_resume(&self.session, &self.vehicle).await else {
+            return;
+        };
+        let (x, p) = r.state.to_filter();
+        let filter = Filter::resumed(x, p, (&r.imu).into(), header.filter.clone());
+        self.engine.continue_from(filter, r.imu.t_ns);
+        self.counts.resumed = true;
+        tracing::info!(
+            "fusion: resumed from the propagator's state at {} ns",
+            x.t_ns
         );
     }
-    let mut counts = FusionCounts::default();
-    let mut engine = engine_for(&header, opts.window_ns);
-    engine.snapshot_every_ns = opts.snapshot_every_ns;
-    if opts.resume {
-        if let Some(r) = ask_resume(&session, &vehicle).await {
-            let (x, p) = r.state.to_filter();
-            let filter = Filter::resumed(x, p, (&r.imu).into(), header.filter.clone());
-            let map = std::mem::take(&mut engine.map);
-            engine = Engine::new(filter, engine.lidars.clone(), map, opts.window_ns);
-            engine.snapshot_every_ns = opts.snapshot_every_ns;
-            engine.resume_after(r.imu.t_ns);
-            counts.resumed = true;
+
+    /// The map before any measurement, so every run with the same map processes alike.
+    /// False when stopped while waiting.
+    async fn load_map(&mut self, stop: &mut tokio::sync::watch::Receiver<bool>) -> bool {
+        if let Some(region) = &mut self.region {
+            let mut waited = 0u32;
+            loop {
+                match fetch_map(&self.session, region.center, region.radius_m).await {
+                    Ok(r) => {
+                        region.on_reply(r.version);
+                        self.counts.map_version = r.version;
+                        self.engine.set_map(r.planes);
+                        break;
+                    }
+                    Err(err) => {
+                        waited += 1;
+                        // a map server starting beside fusion answers within a moment
+                        if waited % 25 == 10 {
+                            tracing::warn!("fusion: waiting for the map server: {err:#}");
+                        }
+                        let why = format!("waiting for the map: {err:#}");
+                        self.tel.set_health(STAGE, HealthStatus::Starting, why);
+                        tokio::select! {
+                            _ = tokio::time::sleep(Duration::from_millis(200)) => {}
+                            _ = stop.changed() => if *stop.borrow() { return false },
+                        }
+                    }
+                }
+            }
+        }
+        self.m.map_version.set(self.counts.map_version as i64);
+        self.m.map_planes.set(self.engine.map.len() as i64);
+        let detail = format!("map version {}", self.counts.map_version);
+        self.tel.set_health(STAGE, HealthStatus::Ok, detail);
+        true
+    }
+
+    /// One input sample; true when progress should be reported.
+    async fn on_sample(
+        &mut self,
+        input: &'static str,
+        s: &zenoh::sample::Sample,
+        inp: &Inputs,
+    ) -> anyhow::Result<bool> {
+        let tel = self.tel.clone();
+        Ok(match input {
+            "imu" => recv_msg::<ImuMsg>(&tel, STAGE, input, s).is_some_and(|m| {
+                self.counts.imu += 1;
+                self.engine.push_imu((&m).into(), &mut self.outs);
+                false
+            }),
+            "gnss" => recv_msg::<GnssMsg>(&tel, STAGE, input, s).is_some_and(|m| self.on_gnss(&m)),
+            "lines" => {
+                recv_msg::<LinesMsg>(&tel, STAGE, input, s).is_some_and(|m| self.on_lines(&m))
+            }
+            "map_notices" => {
+                if let Some(n) = recv_msg::<MapNotice>(&tel, STAGE, input, s) {
+                    self.on_notice(&n);
+                }
+                false
+            }
+            "control" => match recv_msg::<ControlMsg>(&tel, STAGE, input, s) {
+                Some(ControlMsg::EndOfLog) => self.on_end_of_log(inp).await?,
+                _ => false,
+            },
+            _ => false,
+        })
+    }
+
+    fn on_gnss(&mut self, msg: &GnssMsg) -> bool {
+        self.counts.gnss += 1;
+        observe_age(&self.m, &self.engine, msg.t_ns);
+        self.engine.push_gnss(msg.into());
+        self.progress.gnss_t_ns = self.progress.gnss_t_ns.max(msg.t_ns);
+        true
+    }
+
+    fn on_lines(&mut self, msg: &LinesMsg) -> bool {
+        let Some(k) = self.names.iter().position(|n| *n == msg.sensor) else {
+            self.counts.unknown_sensor += 1;
+            return false;
+        };
+        self.counts.lines += 1;
+        observe_age(&self.m, &self.engine, msg.t_ns);
+        let lines = msg.lines.iter().map(|l| l.to_line(msg.t_ns)).collect();
+        self.engine.push_lines(k as u8, msg.t_ns, lines);
+        // workers finish in any order: report only scans 1..=w all received
+        self.watermark.receive(k, msg.seq);
+        self.progress.lines_seq[k].1 = self.watermark.contiguous(k);
+        true
+    }
+
+    fn on_notice(&mut self, n: &MapNotice) {
+        if let Some(center) = self.region.as_mut().and_then(|r| r.on_notice(n.version)) {
+            let radius = self.region.as_ref().map_or(0.0, |r| r.radius_m);
+            refresh(&self.session, &self.map_tx, center, radius);
+        }
+    }
+
+    fn on_map(&mut self, r: anyhow::Result<MapReply>) {
+        let Some(region) = &mut self.region else {
+            return;
+        };
+        let r = match r {
+            Ok(r) => r,
+            Err(err) => {
+                // the next position or notice asks again
+                tracing::warn!("fusion: map refresh failed: {err:#}");
+                region.on_failure();
+                return;
+            }
+        };
+        if region.on_reply(r.version) {
+            self.counts.map_version = r.version;
+            let changed = self.engine.set_map(r.planes);
+            self.m.map_version.set(r.version as i64);
+            self.m.map_planes.set(self.engine.map.len() as i64);
             tracing::info!(
-                "fusion: resumed from the propagator's state at {} ns",
-                x.t_ns
+                "fusion: map version {} in use (changed: {changed})",
+                r.version
             );
         }
     }
-    // the map before any measurement, so every run with the same map processes alike
-    let mut map_center = [header.init_state.p_g_i.x, header.init_state.p_g_i.y];
-    if let MapSource::Remote { radius_m, .. } = opts.map {
-        let mut waited = 0u32;
-        loop {
-            match fetch_map(&session, map_center, radius_m).await {
-                Ok(r) => {
-                    counts.map_version = r.version;
-                    engine.set_map(r.planes);
-                    break;
-                }
-                Err(err) => {
-                    waited += 1;
-                    // a map server starting beside fusion answers within a moment
-                    if waited % 25 == 10 {
-                        tracing::warn!("fusion: waiting for the map server: {err}");
-                    }
-                    tel.set_health(
-                        STAGE,
-                        HealthStatus::Starting,
-                        format!("waiting for the map: {err}"),
-                    );
-                    tokio::select! {
-                        _ = tokio::time::sleep(Duration::from_millis(200)) => {}
-                        _ = stop.changed() => if *stop.borrow() { return Ok(counts) },
-                    }
-                }
-            }
+
+    /// End of the log: everything queued first (then this end-of-log again), then a flush.
+    async fn on_end_of_log(&mut self, inp: &Inputs) -> anyhow::Result<bool> {
+        if inp.measurements_queued() {
+            self.session
+                .put(keys::control(&self.vehicle), encode(&ControlMsg::EndOfLog))
+                .await
+                .zenoh_context(|| "re-queue the end of log")?;
+            return Ok(false);
         }
+        self.engine.flush(&mut self.outs);
+        self.progress.done = true;
+        Ok(true)
     }
-    m.map_version.set(counts.map_version as i64);
-    m.map_planes.set(engine.map.len() as i64);
-    tel.set_health(
-        STAGE,
-        HealthStatus::Ok,
-        format!("map version {}", counts.map_version),
-    );
-    let names: Vec<String> = header.lidars.iter().map(|l| l.name.clone()).collect();
-    let mut progress = ProgressMsg {
-        gnss_t_ns: TimeNs::MIN,
-        lines_seq: names.iter().map(|n| (n.clone(), 0)).collect(),
-        snapshots: 0,
-        done: false,
-    };
-    // per sensor: scan numbers received above the contiguous watermark reported in progress
-    let mut above: Vec<std::collections::BTreeSet<u64>> = vec![Default::default(); names.len()];
-    let (map_tx, mut map_rx) = tokio::sync::mpsc::channel::<MapReply>(4);
-    let mut refreshing = false;
-    let mut outs = Vec::new();
-    loop {
-        let mut report = false;
-        let started = std::time::Instant::now();
-        // biased: inputs before control, so an end-of-log never overtakes queued samples
-        tokio::select! {
-            biased;
-            s = imu.recv_async() => {
-                let Ok(s) = s else { break };
-                if let Some(msg) = recv_msg::<ImuMsg>(&tel, STAGE, "imu", &s) {
-                    counts.imu += 1;
-                    engine.push_imu((&msg).into(), &mut outs);
-                }
-            }
-            s = gnss.recv_async() => {
-                let Ok(s) = s else { break };
-                if let Some(msg) = recv_msg::<GnssMsg>(&tel, STAGE, "gnss", &s) {
-                    counts.gnss += 1;
-                    observe_age(&m, &engine, msg.t_ns);
-                    engine.push_gnss((&msg).into());
-                    progress.gnss_t_ns = progress.gnss_t_ns.max(msg.t_ns);
-                    report = true;
-                }
-            }
-            s = lines.recv_async() => {
-                let Ok(s) = s else { break };
-                if let Some(msg) = recv_msg::<LinesMsg>(&tel, STAGE, "lines", &s) {
-                    match names.iter().position(|n| *n == msg.sensor) {
-                        Some(k) => {
-                            counts.lines += 1;
-                            observe_age(&m, &engine, msg.t_ns);
-                            engine.push_lines(k as u8, msg.t_ns, msg.lines.iter().map(|l| l.to_line(msg.t_ns)).collect());
-                            // workers finish in any order: report only scans 1..=w all received
-                            if msg.seq > progress.lines_seq[k].1 {
-                                above[k].insert(msg.seq);
-                                while above[k].remove(&(progress.lines_seq[k].1 + 1)) {
-                                    progress.lines_seq[k].1 += 1;
-                                }
-                            }
-                            report = true;
-                        }
-                        None => counts.unknown_sensor += 1,
-                    }
-                }
-            }
-            s = notices.recv_async() => {
-                let Ok(s) = s else { break };
-                if let Some(n) = recv_msg::<MapNotice>(&tel, STAGE, "map_notices", &s) {
-                    if n.version > counts.map_version {
-                        if let MapSource::Remote { radius_m, .. } = opts.map {
-                            refresh(&session, &map_tx, map_center, radius_m);
-                            refreshing = true;
-                        }
-                    }
-                }
-            }
-            r = map_rx.recv() => {
-                let Some(r) = r else { break };
-                refreshing = false;
-                if r.version >= counts.map_version {
-                    counts.map_version = r.version;
-                    let changed = engine.set_map(r.planes);
-                    m.map_version.set(r.version as i64);
-                    m.map_planes.set(engine.map.len() as i64);
-                    tracing::info!("fusion: map version {} in use (changed: {changed})", r.version);
-                }
-            }
-            s = control.recv_async() => {
-                let Ok(s) = s else { break };
-                if let Some(ControlMsg::EndOfLog) = recv_msg::<ControlMsg>(&tel, STAGE, "control", &s) {
-                    if !(imu.is_empty() && gnss.is_empty() && lines.is_empty()) {
-                        // inputs arrived meanwhile: take them first, then this end-of-log again
-                        session.put(keys::control(&vehicle), encode(&ControlMsg::EndOfLog)).await.map_err(e)?;
-                        continue;
-                    }
-                    engine.flush(&mut outs);
-                    progress.done = true;
-                    report = true;
-                }
-            }
-            _ = stop.changed() => if *stop.borrow() { break },
-        }
-        for o in outs.drain(..) {
+
+    /// The engine's outputs: snapshots, LIDAR reports, NIS metrics.
+    async fn publish(&mut self, out: &Outputs) -> anyhow::Result<()> {
+        for o in std::mem::take(&mut self.outs) {
             match o {
                 Output::Snapshot { state, cov } => {
-                    state_pub
+                    out.state
                         .put(encode(&FusionStateMsg::from_filter(&state, &cov)))
                         .await
-                        .map_err(e)?;
-                    tel.published(STAGE, "fusion_state");
-                    progress.snapshots += 1;
-                    m.cov_trace_pos.set(cov.fixed_view::<3, 3>(0, 0).trace());
-                    m.cov_trace_att.set(cov.fixed_view::<3, 3>(6, 6).trace());
-                    // keep the cached region around the vehicle
-                    if let MapSource::Remote {
-                        radius_m,
-                        refresh_m,
-                    } = opts.map
-                    {
-                        let d =
-                            (state.p_g_i.x - map_center[0]).hypot(state.p_g_i.y - map_center[1]);
-                        if d > refresh_m && !refreshing {
-                            map_center = [state.p_g_i.x, state.p_g_i.y];
-                            refresh(&session, &map_tx, map_center, radius_m);
-                            refreshing = true;
-                        }
-                    }
+                        .zenoh_context(|| "publish fusion state")?;
+                    self.tel.published(STAGE, "fusion_state");
+                    self.progress.snapshots += 1;
+                    self.m
+                        .cov_trace_pos
+                        .set(cov.fixed_view::<3, 3>(0, 0).trace());
+                    self.m
+                        .cov_trace_att
+                        .set(cov.fixed_view::<3, 3>(6, 6).trace());
+                    self.keep_region_around([state.p_g_i.x, state.p_g_i.y]);
                 }
                 Output::Lidar {
                     report: r,
@@ -267,46 +428,51 @@ pub async fn run(ctx: Ctx, header: Header, opts: FusionOpts) -> anyhow::Result<F
                     t_ns,
                     sensor,
                 } => {
-                    if let Some(p) = report_pubs.get(sensor as usize) {
-                        let msg = report_msg(t_ns, &names[sensor as usize], &r, &lines);
-                        p.put(encode(&msg)).await.map_err(e)?;
-                        tel.published(STAGE, "lidar_report");
+                    if let Some(p) = out.reports.get(sensor as usize) {
+                        let msg = report_msg(t_ns, &self.names[sensor as usize], &r, &lines);
+                        p.put(encode(&msg))
+                            .await
+                            .zenoh_context(|| "publish lidar report")?;
+                        self.tel.published(STAGE, "lidar_report");
                     }
-                    m.lines_extracted.inc_by(lines.len() as u64);
-                    m.lines_associated.inc_by(r.associated as u64);
-                    m.lines_gated_out.inc_by(r.gated_out as u64);
-                    for l in &r.lines {
-                        if let Some(nis) = l.nis {
-                            m.lidar_nis.observe(nis);
-                        }
-                    }
+                    self.observe_lidar(&r, lines.len());
                 }
-                Output::Gnss { nis, .. } => m.gnss_nis.observe(nis),
-                Output::GnssRejected { .. } => m.gnss_rejected.inc(),
+                Output::Gnss { nis, .. } => self.m.gnss_nis.observe(nis),
+                Output::GnssRejected { .. } => self.m.gnss_rejected.inc(),
                 _ => {}
             }
         }
-        m.late_dropped
-            .inc_by(engine.counts.late_dropped - m.late_dropped.get());
-        if report {
-            progress_pub.put(encode(&progress)).await.map_err(e)?;
-        }
-        tel.io
-            .processing
-            .with_label_values(&[STAGE])
-            .observe(started.elapsed().as_secs_f64());
-        if progress.done {
-            break;
+        let late = self.engine.counts.late_dropped;
+        self.m.late_dropped.inc_by(late - self.m.late_dropped.get());
+        Ok(())
+    }
+
+    fn keep_region_around(&mut self, p: [f64; 2]) {
+        if let Some(center) = self.region.as_mut().and_then(|r| r.on_position(p)) {
+            let radius = self.region.as_ref().map_or(0.0, |r| r.radius_m);
+            refresh(&self.session, &self.map_tx, center, radius);
         }
     }
-    tel.set_health(STAGE, HealthStatus::Stopped, "");
-    counts.rejected = ["imu", "gnss", "lines", "control", "map_notices"]
-        .iter()
-        .map(|k| tel.rejected_count(STAGE, k))
-        .sum();
-    counts.engine = engine.counts.clone();
-    counts.snapshots = progress.snapshots;
-    Ok(counts)
+
+    fn observe_lidar(&self, r: &crate::fusion::filter::LidarReport, extracted: usize) {
+        self.m.lines_extracted.inc_by(extracted as u64);
+        self.m.lines_associated.inc_by(r.associated as u64);
+        self.m.lines_gated_out.inc_by(r.gated_out as u64);
+        for nis in r.lines.iter().filter_map(|l| l.nis) {
+            self.m.lidar_nis.observe(nis);
+        }
+    }
+
+    fn finish(mut self) -> FusionCounts {
+        self.tel.set_health(STAGE, HealthStatus::Stopped, "");
+        self.counts.rejected = ["imu", "gnss", "lines", "control", "map_notices"]
+            .iter()
+            .map(|k| self.tel.rejected_count(STAGE, k))
+            .sum();
+        self.counts.engine = self.engine.counts.clone();
+        self.counts.snapshots = self.progress.snapshots;
+        self.counts
+    }
 }
 
 /// The wire form of fusion's use of one scan.
@@ -357,18 +523,13 @@ fn observe_age(m: &FusionMetrics, engine: &Engine, t_ns: TimeNs) {
 /// Query the map in the background; the reply comes back on `tx`.
 fn refresh(
     session: &zenoh::Session,
-    tx: &tokio::sync::mpsc::Sender<MapReply>,
+    tx: &tokio::sync::mpsc::Sender<anyhow::Result<MapReply>>,
     center: [f64; 2],
     radius_m: f64,
 ) {
     let (session, tx) = (session.clone(), tx.clone());
     tokio::spawn(async move {
-        match fetch_map(&session, center, radius_m).await {
-            Ok(r) => {
-                let _ = tx.send(r).await;
-            }
-            Err(err) => tracing::warn!("fusion: map refresh failed: {err}"),
-        }
+        let _ = tx.send(fetch_map(&session, center, radius_m).await).await;
     });
 }
 

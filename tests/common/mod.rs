@@ -1,6 +1,50 @@
-//! Shared by the service tests: two trajectories are the same to 1e-9.
+//! Shared by the integration tests: simulated drives, temporary folders, trajectory equality.
+// each test binary uses its own subset of these
+#![allow(dead_code)]
 
+use lidar_ins::log::{Header, Record};
 use lidar_ins::replay::Row;
+use lidar_ins::sim::scenario::Scenario;
+use lidar_ins::sim::sensors::{simulate, ScanPolicy};
+
+/// A built-in scenario (or TOML file) shortened to `seconds` (`None`: the whole drive).
+pub fn scenario(name: &str, seconds: Option<f64>) -> Scenario {
+    let mut sc = Scenario::load(name).unwrap_or_else(|e| panic!("scenario {name}: {e}"));
+    if seconds.is_some() {
+        sc.duration_s = seconds;
+    }
+    sc
+}
+
+/// A scenario's first `seconds` simulated with `seed`, every scan in the log.
+pub fn drive(name: &str, seconds: f64, seed: u64) -> (Header, Vec<Record>) {
+    drive_with(name, seconds, seed, ScanPolicy::All)
+}
+
+pub fn drive_with(
+    name: &str,
+    seconds: f64,
+    seed: u64,
+    policy: ScanPolicy,
+) -> (Header, Vec<Record>) {
+    let sc = scenario(name, Some(seconds));
+    simulate(&sc, seed, policy, 10.0).unwrap_or_else(|e| panic!("simulate {name}: {e}"))
+}
+
+/// A temporary folder, removed when dropped.
+pub fn temp_dir(tag: &str) -> tempfile::TempDir {
+    tempfile::Builder::new()
+        .prefix(&format!("lidar-ins-{tag}-"))
+        .tempdir()
+        .unwrap()
+}
+
+/// A log file of a header and its records.
+pub fn write_log(path: &std::path::Path, h: &Header, recs: &[Record]) {
+    let mut all = vec![Record::Header(Box::new(h.clone()))];
+    all.extend(recs.iter().cloned());
+    lidar_ins::log::write_log(path, &all).unwrap();
+}
 
 /// Positions, velocities, attitudes to 1e-9 and position covariances to 1e-12, row by row.
 pub fn assert_same_trajectory(rows: &[Row], offline: &[Row], what: &str) {
