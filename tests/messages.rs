@@ -86,7 +86,7 @@ pub fn examples() -> Vec<(&'static str, Vec<u8>)> {
                 q_g_i: [1.0, 0.0, 0.0, 0.0],
                 b_a: [0.0; 3],
                 b_g: [0.0; 3],
-                cov_upper: vec![0.5; 120],
+                cov_upper: diagonal_upper(0.5),
             }),
         ),
         (
@@ -167,6 +167,72 @@ pub fn examples() -> Vec<(&'static str, Vec<u8>)> {
         ),
         ("ControlMsg", encode(&ControlMsg::EndOfLog)),
     ]
+}
+
+/// The upper triangle (120 values) of `v` times the 15×15 identity.
+fn diagonal_upper(v: f64) -> Vec<f64> {
+    (0..15)
+        .flat_map(|i| (i..15).map(move |j| if i == j { v } else { 0.0 }))
+        .collect()
+}
+
+/// Snapshots a stranger could publish to steer the propagator (issue 15's attacks): each is
+/// refused by validation, with its reason.
+#[test]
+fn implausible_fusion_states_are_refused() {
+    let good = FusionStateMsg {
+        t_ns: 1_000_000_000,
+        p_g_i: [1.0, 2.0, 3.0],
+        v_g_i: [0.0; 3],
+        q_g_i: [1.0, 0.0, 0.0, 0.0],
+        b_a: [0.0; 3],
+        b_g: [0.0; 3],
+        cov_upper: diagonal_upper(0.01),
+    };
+    assert!(decode::<FusionStateMsg>(&encode(&good)).is_ok());
+    let singular = FusionStateMsg {
+        cov_upper: vec![0.5; 120],
+        ..good.clone()
+    };
+    let mut negative = diagonal_upper(0.01);
+    negative[0] = -1.0;
+    let mut nan = good.clone();
+    nan.cov_upper[5] = f64::NAN;
+    for (what, m) in [
+        (
+            "zero quaternion",
+            FusionStateMsg {
+                q_g_i: [0.0; 4],
+                ..good.clone()
+            },
+        ),
+        (
+            "negative variance",
+            FusionStateMsg {
+                cov_upper: negative,
+                ..good.clone()
+            },
+        ),
+        ("singular covariance", singular),
+        ("NaN in the covariance", nan),
+        (
+            "negative time",
+            FusionStateMsg {
+                t_ns: -5,
+                ..good.clone()
+            },
+        ),
+        (
+            "short covariance",
+            FusionStateMsg {
+                cov_upper: vec![0.01; 10],
+                ..good.clone()
+            },
+        ),
+    ] {
+        let e = decode::<FusionStateMsg>(&encode(&m)).unwrap_err();
+        assert_eq!(e.reason(), "invalid", "{what}: {e}");
+    }
 }
 
 fn hex(b: &[u8]) -> String {

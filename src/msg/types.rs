@@ -341,6 +341,25 @@ impl Validate for FusionStateMsg {
         {
             return Err("non-finite fusion state");
         }
+        let qn = self.q_g_i.iter().map(|v| v * v).sum::<f64>().sqrt();
+        if (qn - 1.0).abs() > 1e-6 {
+            return Err("attitude quaternion is not of unit length");
+        }
+        if self.t_ns < 0 {
+            return Err("negative time");
+        }
+        // symmetric (it is, from its upper triangle) and positive-definite: positive variances
+        // and a correlation matrix (scale-free: variances span 1e-12 … 1e4) that is not singular
+        let (_, p) = self.to_filter();
+        let d = p.diagonal();
+        if d.iter().any(|v| !(*v > 0.0)) {
+            return Err("covariance has a variance that is not positive");
+        }
+        let s = d.map(|v| 1.0 / v.sqrt());
+        let corr = crate::ins::error_model::Mat15::from_fn(|i, j| p[(i, j)] * s[i] * s[j]);
+        if corr.symmetric_eigenvalues().min() < 1e-9 {
+            return Err("covariance is not positive-definite");
+        }
         Ok(())
     }
 }

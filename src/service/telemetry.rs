@@ -59,6 +59,41 @@ pub struct Io {
     pub up: GaugeVec,
 }
 
+/// At most one log line per key and interval; the count of what it held back goes with the
+/// next line. Every refusal is still counted in the metrics.
+pub struct RateLimit {
+    every: std::time::Duration,
+    keys: Mutex<BTreeMap<(String, String), (Option<std::time::Instant>, u64)>>,
+}
+
+impl RateLimit {
+    pub fn new(every: std::time::Duration) -> RateLimit {
+        RateLimit {
+            every,
+            keys: Mutex::new(BTreeMap::new()),
+        }
+    }
+
+    /// `Some(held back since the last line)` when a line may be logged now.
+    pub fn admit(&self, stage: &str, input: &str) -> Option<u64> {
+        let now = std::time::Instant::now();
+        let mut keys = self.keys.lock().expect("rate-limit lock");
+        let e = keys
+            .entry((stage.to_string(), input.to_string()))
+            .or_insert((None, 0));
+        if e.0
+            .is_none_or(|last| now.duration_since(last) >= self.every)
+        {
+            let held = e.1;
+            *e = (Some(now), 0);
+            Some(held)
+        } else {
+            e.1 += 1;
+            None
+        }
+    }
+}
+
 /// A stage's state of health.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -82,6 +117,7 @@ pub struct Telemetry {
     pub registry: Registry,
     pub io: Arc<Io>,
     health: Arc<Mutex<BTreeMap<String, StageHealth>>>,
+    refusal_log: Arc<RateLimit>,
 }
 
 impl Default for Telemetry {
@@ -137,6 +173,7 @@ impl Telemetry {
             registry: r,
             io: Arc::new(io),
             health: Default::default(),
+            refusal_log: Arc::new(RateLimit::new(std::time::Duration::from_secs(5))),
         }
     }
 
@@ -151,7 +188,13 @@ impl Telemetry {
             .rejected
             .with_label_values(&[stage, input, err.reason()])
             .inc();
-        tracing::warn!("{stage}: refused a message on {input}: {err}");
+        if let Some(suppressed) = self.refusal_log.admit(stage, input) {
+            let more = match suppressed {
+                0 => String::new(),
+                n => format!(" ({n} more refused on {input} in the last interval)"),
+            };
+            tracing::warn!("{stage}: refused a message on {input}: {err}{more}");
+        }
     }
 
     pub fn published(&self, stage: &str, output: &str) {
@@ -381,7 +424,16 @@ pub async fn serve(
             "/health",
             get(move || {
                 let t = t2.clone();
-                async move { axum::Json(t.health()) }
+                async move {
+                    let h = t.health();
+                    // a load balancer or probe reads the code: 200 only when every stage is ok
+                    let code = if h.values().all(|s| s.status == HealthStatus::Ok) {
+                        axum::http::StatusCode::OK
+                    } else {
+                        axum::http::StatusCode::SERVICE_UNAVAILABLE
+                    };
+                    (code, axum::Json(h))
+                }
             }),
         );
     if let Some(x) = extra {
@@ -397,4 +449,30 @@ pub async fn serve(
         }
     });
     Ok(bound)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn refusals_are_logged_once_per_interval_with_the_count_held_back() {
+        let r = RateLimit::new(std::time::Duration::from_millis(200));
+        assert_eq!(r.admit("fusion", "imu"), Some(0));
+        for _ in 0..1000 {
+            assert_eq!(r.admit("fusion", "imu"), None);
+        }
+        assert_eq!(r.admit("fusion", "gnss"), Some(0), "keys are independent");
+        std::thread::sleep(std::time::Duration::from_millis(250));
+        assert_eq!(r.admit("fusion", "imu"), Some(1000));
+    }
+
+    #[test]
+    fn health_is_ok_only_when_every_stage_is() {
+        let t = Telemetry::new();
+        t.set_health("fusion", HealthStatus::Ok, "");
+        assert!(t.health().values().all(|s| s.status == HealthStatus::Ok));
+        t.set_health("propagator", HealthStatus::Degraded, "dead reckoning");
+        assert!(!t.health().values().all(|s| s.status == HealthStatus::Ok));
+    }
 }
