@@ -126,37 +126,79 @@ pub fn run(
     aiding: Aiding,
     row_every_ns: TimeNs,
 ) -> Result<RunOutput, String> {
-    let mut engine = engine_for(h, 0);
-    engine.snapshot_every_ns = row_every_ns.max(0);
-    let mut extractors = h
-        .lidars
-        .iter()
-        .map(|l| Extractor::new(l.extractor.clone()))
-        .collect::<Result<Vec<_>, _>>()?;
-    let mut res = RunOutput::default();
-    let mut outs = Vec::new();
-    let mut lines = Vec::new();
+    let mut runner = Runner::new(h, aiding, row_every_ns).map_err(|e| e.to_string())?;
     for r in records {
+        runner.push(r);
+    }
+    Ok(runner.finish())
+}
+
+#[derive(Debug, thiserror::Error)]
+#[error("lidar {sensor}: extractor config: {why}")]
+pub struct BadExtractor {
+    pub sensor: usize,
+    pub why: String,
+}
+
+/// [`run`] one record at a time, for streamed sources (a bag replay): the same calls in the
+/// same order, so a stream gives the same result as the slice. `res` fills as records go;
+/// a caller may drain `res.lidar` to keep memory flat.
+pub struct Runner {
+    engine: Engine,
+    extractors: Vec<Extractor>,
+    aiding: Aiding,
+    outs: Vec<Output>,
+    lines: Vec<ExtractedLine>,
+    pub res: RunOutput,
+}
+
+impl Runner {
+    pub fn new(h: &Header, aiding: Aiding, row_every_ns: TimeNs) -> Result<Runner, BadExtractor> {
+        let mut engine = engine_for(h, 0);
+        engine.snapshot_every_ns = row_every_ns.max(0);
+        let extractors = h
+            .lidars
+            .iter()
+            .enumerate()
+            .map(|(sensor, l)| {
+                Extractor::new(l.extractor.clone()).map_err(|why| BadExtractor { sensor, why })
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(Runner {
+            engine,
+            extractors,
+            aiding,
+            outs: Vec::new(),
+            lines: Vec::new(),
+            res: RunOutput::default(),
+        })
+    }
+
+    pub fn push(&mut self, r: &Record) {
         match r {
-            Record::Imu(s) => engine.push_imu(*s, &mut outs),
-            Record::Gnss(g) if aiding != Aiding::None => engine.push_gnss(*g),
-            Record::Scan { sensor, scan } if aiding == Aiding::GnssLidar => {
-                let Some(ex) = extractors.get_mut(*sensor as usize) else {
-                    continue;
+            Record::Imu(s) => self.engine.push_imu(*s, &mut self.outs),
+            Record::Gnss(g) if self.aiding != Aiding::None => self.engine.push_gnss(*g),
+            Record::Scan { sensor, scan } if self.aiding == Aiding::GnssLidar => {
+                let Some(ex) = self.extractors.get_mut(*sensor as usize) else {
+                    return;
                 };
-                let oc = ex.extract(scan, &mut lines);
-                res.scans += 1;
-                res.invalid_returns.add(&oc.invalid);
-                engine.push_lines(*sensor, scan.t_ns, lines.clone());
+                let oc = ex.extract(scan, &mut self.lines);
+                self.res.scans += 1;
+                self.res.invalid_returns.add(&oc.invalid);
+                self.engine
+                    .push_lines(*sensor, scan.t_ns, self.lines.clone());
             }
             _ => {}
         }
-        collect(&mut outs, &mut res);
+        collect(&mut self.outs, &mut self.res);
     }
-    engine.flush(&mut outs);
-    collect(&mut outs, &mut res);
-    res.counts = engine.counts.clone();
-    Ok(res)
+
+    pub fn finish(mut self) -> RunOutput {
+        self.engine.flush(&mut self.outs);
+        collect(&mut self.outs, &mut self.res);
+        self.res.counts = self.engine.counts.clone();
+        self.res
+    }
 }
 
 /// Rows, LIDAR steps and GNSS NIS from the engine's outputs.

@@ -1,0 +1,364 @@
+//! rosbag2 bags written by an independent implementation (Python's `rosbags`, with its own
+//! FRD/NED → FLU/ENU conversion and pymap3d's geodesy, `tests/python/write_rosbag.py`) from a
+//! simulated drive: importing them gives the drive's records, and replaying them gives the
+//! drive's trajectory, for MCAP and sqlite3 storage. Bad input is counted, never fatal.
+
+use lidar_ins::conventions::{TimeNs, NS_PER_S};
+use lidar_ins::log::{Header, Record};
+use lidar_ins::replay::{Aiding, Row};
+use lidar_ins::ros::import::{Drop, InitSource};
+use lidar_ins::ros::replay::{replay_with, ReplayOpts};
+use lidar_ins::ros::topics::{InitConfig, Role, RosConfig, TopicConfig};
+use lidar_ins::ros::ImportError;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+/// ROS stamps are epoch times: the bag's clock starts here.
+const STAMP_OFFSET_S: i64 = 1_700_000_000;
+const DATUM: [f64; 3] = [37.4275, -122.1697, 30.0];
+const ROW_EVERY_NS: TimeNs = 100_000_000;
+
+fn python() -> PathBuf {
+    let p = std::env::var_os("LIDAR_INS_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("target/pyenv/bin/python"));
+    assert!(
+        p.exists(),
+        "no Python interpreter at {} — run tests/run (it creates target/pyenv with tests/python/requirements.txt)",
+        p.display()
+    );
+    p
+}
+
+fn tmp(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("lidar-ins-ros-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// A drive as a ROS driver would record it: scan angles and limits are `float32` in a
+/// LaserScan, so the drive's own log carries them rounded to `f32` too.
+fn drive(duration_s: f64) -> (Header, Vec<Record>) {
+    let mut sc = lidar_ins::sim::scenario::Scenario::load("urban-canyon").unwrap();
+    sc.duration_s = Some(duration_s);
+    let (h, mut recs) =
+        lidar_ins::sim::sensors::simulate(&sc, 3, lidar_ins::sim::sensors::ScanPolicy::All, 10.0)
+            .unwrap();
+    let f32_of = |x: f64| x as f32 as f64;
+    for r in &mut recs {
+        if let Record::Scan { scan, .. } = r {
+            scan.angle_min = f32_of(scan.angle_min);
+            scan.angle_increment = f32_of(scan.angle_increment);
+            scan.range_min = f32_of(scan.range_min);
+            scan.range_max = f32_of(scan.range_max);
+        }
+    }
+    (h, recs)
+}
+
+fn write_native(dir: &Path, h: &Header, recs: &[Record]) -> PathBuf {
+    let log = dir.join("drive.jsonl");
+    let mut all = vec![Record::Header(Box::new(h.clone()))];
+    all.extend(recs.iter().cloned());
+    lidar_ins::log::write_log(&log, &all).unwrap();
+    log
+}
+
+fn write_bag(log: &Path, out: &Path, storage: &str, extra: &[&str]) {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/write_rosbag.py");
+    let st = Command::new(python())
+        .arg(script)
+        .arg(log)
+        .arg(out)
+        .args(["--storage", storage, "--stamp-offset-s"])
+        .arg(STAMP_OFFSET_S.to_string())
+        .arg("--datum")
+        .args(DATUM.map(|x| x.to_string()))
+        .args(extra)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "write_rosbag.py failed (missing packages? run tests/run): {}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+}
+
+/// The import configuration for the drive: its map, datum, filter, initial estimate and lidars.
+fn config(dir: &Path, h: &Header) -> RosConfig {
+    let map = dir.join("map.json");
+    lidar_ins::map::store::MapStore::create(&map, h.map.clone()).unwrap();
+    let s = &h.init_state;
+    let q = s.q_g_i.quaternion();
+    let mut topic: Vec<TopicConfig> = h
+        .lidars
+        .iter()
+        .map(|l| TopicConfig {
+            name: Some(l.name.clone()),
+            aiding_rate_hz: l.aiding_rate_hz,
+            extractor: Some(l.extractor.clone()),
+            ..TopicConfig::default_for(&format!("/scan/{}", l.name), Role::Lidar)
+        })
+        .collect();
+    topic.push(TopicConfig::default_for("/ground_truth", Role::Truth));
+    topic.push(TopicConfig::default_for("/wheel/odom", Role::WheelOdometry));
+    RosConfig {
+        base_frame: "base_link".into(),
+        map: Some(map),
+        datum: Some(lidar_ins::geo::Geodetic::new(DATUM[0], DATUM[1], DATUM[2]).unwrap()),
+        reorder_window_s: 0.5,
+        type_defaults: true,
+        filter: h.filter.clone(),
+        init: InitConfig {
+            p_g_i: Some(s.p_g_i.into()),
+            v_g_i: Some(s.v_g_i.into()),
+            q_g_i: Some([q.i, q.j, q.k, q.w]),
+            b_a: s.b_a.into(),
+            b_g: s.b_g.into(),
+            sigma: h.init_sigma,
+        },
+        topic,
+    }
+}
+
+fn opts() -> ReplayOpts {
+    ReplayOpts {
+        aiding: Aiding::GnssLidar,
+        row_every_ns: ROW_EVERY_NS,
+        keep_lidar_steps: true,
+    }
+}
+
+fn shifted(rows: &[Row]) -> Vec<Row> {
+    rows.iter()
+        .map(|r| Row {
+            t_ns: r.t_ns - STAMP_OFFSET_S * NS_PER_S,
+            ..*r
+        })
+        .collect()
+}
+
+fn assert_same_rows(bag: &[Row], native: &[Row], what: &str) {
+    assert_eq!(bag.len(), native.len(), "{what}: row count");
+    let mut worst = 0.0f64;
+    for (a, b) in bag.iter().zip(native) {
+        assert_eq!(a.t_ns, b.t_ns, "{what}");
+        worst = worst.max((a.p_g_i - b.p_g_i).norm());
+        assert!(a.q_g_i.angle_to(&b.q_g_i) < 1e-8, "{what} at {}", a.t_ns);
+    }
+    println!(
+        "{what}: {} rows, worst position difference {worst:.3e} m",
+        bag.len()
+    );
+    assert!(worst < 1e-6, "{what}: position differs by {worst} m");
+}
+
+/// The imported records are the drive's: IMU and scans exactly, GNSS through WGS84 to 1e-6 m,
+/// truth (pose via ENU/FLU) to 1e-9.
+fn assert_same_records(bag: &[Record], native: &[Record]) {
+    let off = STAMP_OFFSET_S * NS_PER_S;
+    assert_eq!(bag.len(), native.len(), "record count");
+    for (a, b) in bag.iter().zip(native) {
+        match (a, b) {
+            (Record::Imu(x), Record::Imu(y)) => {
+                assert_eq!(x.t_ns - off, y.t_ns);
+                assert_eq!((x.gyro, x.accel), (y.gyro, y.accel), "IMU at {}", y.t_ns);
+            }
+            (Record::Scan { sensor: s, scan: x }, Record::Scan { sensor: t, scan: y }) => {
+                assert_eq!(s, t);
+                assert_eq!(x.t_ns - off, y.t_ns);
+                // returns exactly; a no-return stays one (the driver wrote NaN or +inf for it)
+                let is_return =
+                    |r: f32| r > 0.0 && (r as f64) >= y.range_min && (r as f64) < y.range_max;
+                let bad = x.ranges.iter().zip(&y.ranges).position(|(&a, &b)| {
+                    if is_return(b) {
+                        a != b
+                    } else {
+                        is_return(a)
+                    }
+                });
+                assert_eq!(
+                    bad.map(|k| (k, x.ranges[k], y.ranges[k])),
+                    None,
+                    "scan at {}",
+                    y.t_ns
+                );
+                assert_eq!(
+                    (x.angle_min, x.angle_increment),
+                    (y.angle_min, y.angle_increment)
+                );
+            }
+            (Record::Gnss(x), Record::Gnss(y)) => {
+                assert_eq!(x.t_ns - off, y.t_ns);
+                assert!((x.p_g_ant - y.p_g_ant).norm() < 1e-6, "{x:?} vs {y:?}");
+                assert!(
+                    (x.sigma_h - y.sigma_h).abs() < 1e-12 && (x.sigma_v - y.sigma_v).abs() < 1e-12
+                );
+            }
+            (Record::Truth(x), Record::Truth(y)) => {
+                assert_eq!(x.t_ns - off, y.t_ns);
+                assert!((x.p_g_i - y.p_g_i).norm() < 1e-9);
+                assert!((x.v_g_i - y.v_g_i).norm() < 1e-9);
+                assert!(x.q_g_i.angle_to(&y.q_g_i) < 1e-9);
+            }
+            _ => panic!("record kinds differ: {a:?} vs {b:?}"),
+        }
+    }
+}
+
+#[test]
+fn rosbags_bags_replay_like_the_native_log_in_both_storages() {
+    let dir = tmp("equal");
+    let (h, recs) = drive(30.0);
+    let log = write_native(&dir, &h, &recs);
+    let native = lidar_ins::replay::run(&h, &recs, Aiding::GnssLidar, ROW_EVERY_NS).unwrap();
+    let associated: usize = native.lidar.iter().map(|l| l.report.associated).sum();
+    assert!(
+        native.counts.lidar_applied > 50 && associated > 100,
+        "the drive must be LIDAR-aided"
+    );
+    let cfg = config(&dir, &h);
+    for storage in ["mcap", "sqlite3"] {
+        let bag = dir.join(format!("bag-{storage}"));
+        write_bag(&log, &bag, storage, &[]);
+        let out_log = dir.join(format!("imported-{storage}.jsonl"));
+        let cfg_path = dir.join("ros.toml");
+        std::fs::write(&cfg_path, toml::to_string(&cfg).unwrap()).unwrap();
+        let s = lidar_ins::ros::import(&bag, &cfg_path, &out_log, &mut |_| {}).unwrap();
+        assert_eq!(s.init_from, InitSource::Config);
+        assert!(s.dropped.is_empty(), "{storage}: {:?}", s.dropped);
+        let (ih, irecs) = lidar_ins::log::read_log(&out_log).unwrap();
+        assert_same_records(&irecs, &recs);
+        assert_eq!(ih.lidars.len(), h.lidars.len());
+        for (a, b) in ih.lidars.iter().zip(&h.lidars) {
+            assert!(
+                a.extrinsics.q_i_l.angle_to(&b.extrinsics.q_i_l) < 1e-12,
+                "{}",
+                a.name
+            );
+            assert!(
+                (a.extrinsics.p_i_l - b.extrinsics.p_i_l).norm() < 1e-12,
+                "{}",
+                a.name
+            );
+        }
+        assert!((ih.filter.gnss_lever_arm - h.filter.gnss_lever_arm).norm() < 1e-12);
+        let r = replay_with(&bag, cfg.clone(), opts(), &mut |_| {}).unwrap();
+        assert_eq!(r.run.counts, native.counts, "{storage}");
+        assert_same_rows(&shifted(&r.run.rows), &native.rows, storage);
+    }
+}
+
+/// A bag with faults: NaN in an IMU sample, a repeated and a 2 s late IMU stamp, a truncated
+/// LaserScan payload, a no-fix, and a mapped topic of the wrong type. Each is counted once (the
+/// wrong type once per message), and the replay runs to the end of the drive.
+#[test]
+fn bad_messages_are_counted_and_the_replay_goes_on() {
+    let dir = tmp("faults");
+    let (h, recs) = drive(20.0);
+    let log = write_native(&dir, &h, &recs);
+    let bag = dir.join("bag");
+    write_bag(&log, &bag, "mcap", &["--faults"]);
+    let r = replay_with(&bag, config(&dir, &h), opts(), &mut |_| {}).unwrap();
+    let d = &r.import.dropped;
+    let n_imu = recs.iter().filter(|r| matches!(r, Record::Imu(_))).count() as u64;
+    assert_eq!(d.get(&Drop::NonFinite), Some(&1), "{d:?}");
+    assert_eq!(d.get(&Drop::RepeatedStamp), Some(&1), "{d:?}");
+    assert_eq!(d.get(&Drop::OutOfOrder), Some(&1), "{d:?}");
+    assert_eq!(d.get(&Drop::Decode), Some(&1), "{d:?}");
+    assert_eq!(d.get(&Drop::NoFix), Some(&1), "{d:?}");
+    assert_eq!(d.get(&Drop::UnknownType), Some(&(n_imu / 20)), "{d:?}");
+    assert_eq!(d.len(), 6, "nothing else refused: {d:?}");
+    let wheel = r
+        .import
+        .topics
+        .iter()
+        .find(|t| t.topic == "/wheel/odom")
+        .unwrap();
+    assert_eq!(wheel.records, 0);
+    assert_eq!(r.import.records["imu"], n_imu - 1);
+    let native = lidar_ins::replay::run(&h, &recs, Aiding::GnssLidar, ROW_EVERY_NS).unwrap();
+    assert_eq!(
+        r.run.rows.len(),
+        native.rows.len(),
+        "the whole drive is replayed"
+    );
+    let last = shifted(&r.run.rows).last().unwrap().p_g_i - native.rows.last().unwrap().p_g_i;
+    assert!(
+        last.norm() < 0.5,
+        "one lost IMU sample costs little: {last:?}"
+    );
+}
+
+/// A LaserScan frame `/tf_static` does not know is an error naming that frame.
+#[test]
+fn a_missing_frame_is_named() {
+    let dir = tmp("frame");
+    let (h, recs) = drive(5.0);
+    let log = write_native(&dir, &h, &recs);
+    let bag = dir.join("bag");
+    let frame = format!("laser_{}", h.lidars[1].name);
+    write_bag(&log, &bag, "sqlite3", &["--drop-frame", &frame]);
+    match replay_with(&bag, config(&dir, &h), opts(), &mut |_| {}) {
+        Err(ImportError::Frame(e)) => {
+            assert!(e.to_string().contains(&format!("'{frame}'")), "{e}")
+        }
+        other => panic!(
+            "expected a missing-frame error, got {:?}",
+            other.map(|r| r.import)
+        ),
+    }
+}
+
+/// Byte offsets of the top-level chunk records of an MCAP file.
+fn chunk_offsets(b: &[u8]) -> Vec<usize> {
+    let mut out = Vec::new();
+    let mut pos = 8;
+    while pos + 9 <= b.len() {
+        let len = u64::from_le_bytes(b[pos + 1..pos + 9].try_into().unwrap()) as usize;
+        if b[pos] == 0x06 {
+            out.push(pos);
+        }
+        if b[pos] == 0x02 {
+            break; // footer
+        }
+        pos += 9 + len;
+    }
+    out
+}
+
+/// A chunk whose first inner record claims more bytes than the chunk holds is skipped whole
+/// and counted; the chunks after it are read, and the replay finishes.
+#[test]
+fn a_corrupt_chunk_is_skipped_and_counted() {
+    let dir = tmp("chunk");
+    let (h, recs) = drive(20.0);
+    let log = write_native(&dir, &h, &recs);
+    let bag = dir.join("bag");
+    write_bag(&log, &bag, "mcap", &[]);
+    let file = bag.join("bag.mcap");
+    let mut b = std::fs::read(&file).unwrap();
+    let chunks = chunk_offsets(&b);
+    assert!(chunks.len() >= 3, "{} chunks", chunks.len());
+    // chunk body: start, end, uncompressed size (u64), crc (u32), compression (u32 + bytes),
+    // records length (u64), then the records
+    let body = chunks[1] + 9;
+    let clen = u32::from_le_bytes(b[body + 28..body + 32].try_into().unwrap()) as usize;
+    let first = body + 32 + clen + 8;
+    b[first + 1..first + 9].copy_from_slice(&(1u64 << 40).to_le_bytes());
+    std::fs::write(&file, &b).unwrap();
+    let r = replay_with(&bag, config(&dir, &h), opts(), &mut |_| {}).unwrap();
+    assert_eq!(r.import.read.corrupt_chunks, 1, "{:?}", r.import.read);
+    assert_eq!(r.import.read.truncated, None);
+    let imported: u64 = r.import.records.values().sum();
+    assert!(
+        imported < recs.len() as u64 && imported > recs.len() as u64 / 2,
+        "{imported} of {}",
+        recs.len()
+    );
+    // every record after the lost chunk is imported, to the end of the drive
+    let end = r.import.last_stamp_ns.unwrap() - STAMP_OFFSET_S * NS_PER_S;
+    assert_eq!(end, recs.last().unwrap().t_ns());
+    println!("after a lost chunk: {:?}", r.run.counts);
+}
