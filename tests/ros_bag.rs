@@ -362,3 +362,45 @@ fn a_corrupt_chunk_is_skipped_and_counted() {
     assert_eq!(end, recs.last().unwrap().t_ns());
     println!("after a lost chunk: {:?}", r.run.counts);
 }
+
+/// Not a test: writes the bench bag (the `urban-canyon` drive with the sensor set, two
+/// 1081-beam 270° scanners at 20 Hz, IMU 200 Hz, GNSS 10 Hz) of `LIDAR_INS_ROS_BENCH_S` seconds
+/// into `LIDAR_INS_ROS_BENCH_DIR`, with its config `ros.toml` beside it:
+/// `LIDAR_INS_ROS_BENCH_S=600 LIDAR_INS_ROS_BENCH_DIR=/tmp/b cargo test --release --test ros_bag write_bench_bag -- --ignored`
+#[test]
+#[ignore]
+fn write_bench_bag() {
+    let secs: f64 = std::env::var("LIDAR_INS_ROS_BENCH_S").map_or(600.0, |s| s.parse().unwrap());
+    let dir = PathBuf::from(std::env::var("LIDAR_INS_ROS_BENCH_DIR").unwrap());
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut sc = lidar_ins::sim::scenario::Scenario::load("urban-canyon").unwrap();
+    sc.duration_s = Some(secs);
+    sc.gnss.rate_hz = 10.0;
+    for l in &mut sc.lidar {
+        (l.beams, l.fov_deg) = (1081, 270.0);
+    }
+    let (h, recs) =
+        lidar_ins::sim::sensors::simulate(&sc, 3, lidar_ins::sim::sensors::ScanPolicy::All, 10.0)
+            .unwrap();
+    let log = write_native(&dir, &h, &recs);
+    drop(recs);
+    write_bag(&log, &dir.join("bag"), "mcap", &[]);
+    std::fs::remove_file(&log).unwrap();
+    std::fs::write(
+        dir.join("ros.toml"),
+        toml::to_string(&config(&dir, &h)).unwrap(),
+    )
+    .unwrap();
+}
+
+/// Not a test: `lidar_ins::app::ros_bench::bench` on the bench bag, alone in this process (so
+/// its peak RSS is the bench's), printed as JSON:
+/// `LIDAR_INS_ROS_BENCH_DIR=/tmp/b cargo test --release --test ros_bag bench_bag -- --ignored --nocapture`
+#[test]
+#[ignore]
+fn bench_bag() {
+    let dir = PathBuf::from(std::env::var("LIDAR_INS_ROS_BENCH_DIR").unwrap());
+    let b = lidar_ins::app::ros_bench::bench(&dir.join("bag"), &dir.join("ros.toml"), &mut |_| {})
+        .unwrap();
+    println!("{}", serde_json::to_string_pretty(&b).unwrap());
+}

@@ -11,7 +11,7 @@ use crate::conventions::{ros as rc, s_to_ns, TimeNs, Vec3};
 use crate::fusion::{Extrinsics, GnssFix};
 use crate::geo::{Datum, Geodetic};
 use crate::ins::{ImuSample, NavState};
-use crate::lidar::{ExtractorConfig, Scan};
+use crate::lidar::Scan;
 use crate::log::{Header, LidarConfig, Record, Truth, FORMAT, VERSION};
 use crate::ros::bag::{Bag, BagError, ReadCounts, Storage, TopicInfo};
 use crate::ros::cdr;
@@ -249,9 +249,9 @@ impl Importer {
                 for t in cdr::tf_message(data).unwrap_or_default() {
                     let _ = survey.frames.add(&t);
                 }
-            } else if !survey.first.contains_key(&i) {
+            } else if let std::collections::hash_map::Entry::Vacant(e) = survey.first.entry(i) {
                 if let Some(first) = first_message(r.cfg.role, data, r.offset_ns) {
-                    survey.first.insert(i, first);
+                    e.insert(first);
                 }
             }
             if survey_done(routes, survey, cfg) {
@@ -369,7 +369,7 @@ impl Importer {
         let mut n = 0u64;
         let read = bag.for_each(|topic, _, data| {
             n += 1;
-            if n % 8192 == 0 {
+            if n.is_multiple_of(8192) {
                 progress(Progress { messages: n, total });
             }
             let Some(i) = self.route_of(&topic.name) else {
@@ -582,10 +582,7 @@ fn lidar_config(
     imu_l: &Rigid,
     range_max: f64,
 ) -> Result<LidarConfig, ImportError> {
-    let extractor = cfg
-        .extractor
-        .clone()
-        .unwrap_or_else(ExtractorConfig::default);
+    let extractor = cfg.extractor.clone().unwrap_or_default();
     crate::lidar::Extractor::new(extractor.clone()).map_err(|why| ImportError::Extractor {
         name: cfg.lidar_name(),
         why,
