@@ -20,9 +20,14 @@ pub struct RosBench {
     pub duration_s: f64,
     /// Reading every message, no decoding or filtering (s).
     pub read_only_s: f64,
+    /// Reading and converting every message to records, no filter (s).
+    pub import_only_s: f64,
     /// Import and filter (gnss+lidar), streamed (s).
     pub replay_s: f64,
     pub replay_x_real_time: f64,
+    /// CPU time of the replay (user + system, s; Linux): the figure a loaded machine does not skew.
+    pub replay_cpu_s: Option<f64>,
+    pub replay_x_real_time_cpu: Option<f64>,
     pub read_only_x_real_time: f64,
     /// `replay_s / read_only_s`.
     pub replay_over_read: f64,
@@ -37,6 +42,16 @@ fn bag_bytes(bag: &Bag) -> u64 {
         .filter_map(|f| std::fs::metadata(f).ok())
         .map(|m| m.len())
         .sum()
+}
+
+/// CPU time of this process so far (user + system, s), from `/proc/self/stat` (Linux).
+pub fn cpu_s() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // fields after the parenthesised command name; utime and stime are the 14th and 15th
+    let rest = s.rsplit_once(')')?.1;
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
+    Some(ticks / 100.0)
 }
 
 /// Peak RSS from `/proc/self/status` (MB).
@@ -62,14 +77,19 @@ pub fn bench(
     })?;
     std::hint::black_box(sum);
     let read_only_s = t0.elapsed().as_secs_f64();
+    let t_import = Instant::now();
+    let (im, _) = crate::ros::import::Importer::open(bag_dir, cfg.clone())?;
+    im.stream(&mut |r| drop(std::hint::black_box(r)), &mut |_| {})?;
+    let import_only_s = t_import.elapsed().as_secs_f64();
     let opts = ReplayOpts {
         aiding: Aiding::GnssLidar,
         row_every_ns: crate::conventions::NS_PER_S,
         keep_lidar_steps: false,
     };
-    let t1 = Instant::now();
+    let (t1, c1) = (Instant::now(), cpu_s());
     let r = replay_with(bag_dir, cfg, opts, progress)?;
     let replay_s = t1.elapsed().as_secs_f64();
+    let replay_cpu_s = c1.zip(cpu_s()).map(|(a, b)| b - a);
     let duration_s = match (r.import.first_stamp_ns, r.import.last_stamp_ns) {
         (Some(a), Some(b)) => crate::conventions::dt_s(a, b),
         _ => 0.0,
@@ -80,8 +100,11 @@ pub fn bench(
         messages: read.messages,
         duration_s,
         read_only_s,
+        import_only_s,
         replay_s,
         replay_x_real_time: duration_s / replay_s,
+        replay_cpu_s,
+        replay_x_real_time_cpu: replay_cpu_s.map(|c| duration_s / c),
         read_only_x_real_time: duration_s / read_only_s,
         replay_over_read: replay_s / read_only_s,
         rows: r.run.rows.len(),
