@@ -3,6 +3,7 @@
 
 pub mod bench;
 pub mod eval;
+pub mod ros_bench;
 pub mod run;
 pub mod stages;
 pub mod tools;
