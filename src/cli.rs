@@ -127,9 +127,14 @@ pub enum Cmd {
         #[arg(long)]
         out: PathBuf,
     },
-    /// Run the filter over a log and write the estimated trajectory as CSV.
+    /// Run the filter over a log (or, with --ros, a ROS 2 bag) and write the estimated
+    /// trajectory as CSV.
     Replay {
+        /// A lidar-ins log, or a rosbag2 folder with --ros.
         log: PathBuf,
+        /// Topic mapping of a ROS 2 bag (deploy/ros/example.toml).
+        #[arg(long)]
+        ros: Option<PathBuf>,
         #[arg(long)]
         out: PathBuf,
         #[arg(long, default_value = "gnss+lidar")]
@@ -137,6 +142,15 @@ pub enum Cmd {
         /// Row spacing of the CSV (s).
         #[arg(long, default_value_t = 0.1)]
         every_s: f64,
+    },
+    /// Convert a ROS 2 bag (rosbag2 folder, MCAP or sqlite3 storage) to a lidar-ins log.
+    Import {
+        bag: PathBuf,
+        /// Topic mapping (deploy/ros/example.toml).
+        #[arg(long)]
+        ros: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
     },
     /// Simulate and score: errors, NEES, LIDAR residuals, σ at GNSS loss (JSON with --json).
     Eval {
@@ -192,6 +206,12 @@ pub enum Cmd {
         /// Folder of the CARMEN logs (for `carmen`).
         #[arg(long, default_value = "../shared/data/carmen")]
         carmen_dir: PathBuf,
+        /// A rosbag2 folder (for `ros`).
+        #[arg(long, required_if_eq("what", "ros"))]
+        bag: Option<PathBuf>,
+        /// Its topic mapping (for `ros`).
+        #[arg(long, required_if_eq("what", "ros"))]
+        ros: Option<PathBuf>,
     },
 }
 
@@ -201,6 +221,8 @@ pub enum BenchWhat {
     Carmen,
     /// IMU published → navigation state received, propagator in this process and in another.
     Latency,
+    /// A ROS 2 bag's replay against reading it without filtering, and peak memory.
+    Ros,
 }
 
 /// The Zenoh session of a stage and its config file; flags override the file's values.

@@ -86,12 +86,23 @@ fn dispatch(cmd: Cmd) -> Result<()> {
         } => eprintln!("{}", tools::sim(&scenario, seed, &out)?),
         Cmd::Replay {
             log,
+            ros: Some(cfg),
+            out,
+            aiding,
+            every_s,
+        } => {
+            eprintln!("{}", tools::replay_bag(&log, &cfg, &out, aiding, every_s)?)
+        }
+        Cmd::Replay {
+            log,
+            ros: None,
             out,
             aiding,
             every_s,
         } => {
             eprintln!("{}", tools::replay(&log, &out, aiding, every_s)?)
         }
+        Cmd::Import { bag, ros, out } => print_json(&tools::import_bag(&bag, &ros, &out)?)?,
         Cmd::Eval {
             scenario,
             log,
@@ -132,10 +143,13 @@ fn dispatch(cmd: Cmd) -> Result<()> {
             what,
             json: _,
             carmen_dir,
+            bag,
+            ros,
         } => match what {
             BenchWhat::Extract => print_json(&bench::extract(40))?,
             BenchWhat::Carmen => print_json(&bench::carmen(&carmen_dir)?)?,
             BenchWhat::Latency => print_json(&bench::bench_latency(4000, 200.0)?)?,
+            BenchWhat::Ros => print_json(&bench::ros(bag.as_deref(), ros.as_deref())?)?,
         },
     }
     Ok(())

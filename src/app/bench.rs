@@ -175,3 +175,15 @@ pub fn bench_latency(n: usize, rate_hz: f64) -> Result<Vec<svc::latency::Latency
         Ok(out)
     })
 }
+
+/// `bench ros --bag DIR --ros CONFIG`: see [`super::ros_bench`].
+pub fn ros(
+    bag: Option<&std::path::Path>,
+    config: Option<&std::path::Path>,
+) -> Result<super::ros_bench::RosBench> {
+    let (Some(bag), Some(config)) = (bag, config) else {
+        anyhow::bail!("bench ros needs --bag and --ros");
+    };
+    super::ros_bench::bench(bag, config, &mut |_| {})
+        .map_err(|e| anyhow::anyhow!("{}: {e}", bag.display()))
+}

@@ -178,3 +178,64 @@ pub fn extract(log: &Path, mut each: impl FnMut(&ScanLines)) -> Result<ExtractSu
     }
     Ok(n)
 }
+
+/// A progress bar on stderr for a bag's messages; hidden when stderr is not a terminal.
+fn bag_progress() -> (
+    indicatif::ProgressBar,
+    impl FnMut(crate::ros::import::Progress),
+) {
+    let bar = indicatif::ProgressBar::new(0);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} messages ({eta} left)")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let b = bar.clone();
+    let update = move |p: crate::ros::import::Progress| {
+        if p.total > 0 {
+            b.set_length(p.total);
+        }
+        b.set_position(p.messages);
+    };
+    (bar, update)
+}
+
+/// `import`: a ROS 2 bag (rosbag2 folder, MCAP or sqlite3) to the project's log.
+pub fn import_bag(
+    bag: &Path,
+    config: &Path,
+    out: &Path,
+) -> Result<crate::ros::import::ImportSummary> {
+    let (bar, mut update) = bag_progress();
+    let s = crate::ros::import::import(bag, config, out, &mut update)
+        .with_context(|| format!("import {} with {}", bag.display(), config.display()))?;
+    bar.finish_and_clear();
+    Ok(s)
+}
+
+/// `replay BAG --ros CONFIG`: the filter over a ROS 2 bag, streamed, the trajectory as CSV.
+pub fn replay_bag(
+    bag: &Path,
+    config: &Path,
+    out: &Path,
+    aiding: Aiding,
+    every_s: f64,
+) -> Result<ReplaySummary> {
+    let (bar, mut update) = bag_progress();
+    let opts = crate::ros::replay::ReplayOpts {
+        aiding,
+        row_every_ns: s_to_ns(every_s).max(1),
+        keep_lidar_steps: false,
+    };
+    let r = crate::ros::replay::replay(bag, config, opts, &mut update)
+        .with_context(|| format!("replay {} with {}", bag.display(), config.display()))?;
+    bar.finish_and_clear();
+    replay::write_csv(out, &r.run.rows).with_context(|| out.display().to_string())?;
+    Ok(ReplaySummary {
+        written: Written {
+            path: out.into(),
+            items: r.run.rows.len(),
+            what: "rows",
+        },
+        counts: r.run.counts,
+    })
+}
