@@ -1,45 +1,195 @@
-//! The extractor on real scans (CARMEN logs): no panic, finite lines with positive-definite
-//! P_χ, and the report figures (printed with `--nocapture`; `lidar-ins bench carmen` prints them
-//! for the full logs).
+//! The CARMEN reader and the extractor on real scans: each shipped log's header facts (beam
+//! count, angular step, no-return code, counts), the SICK no-return codes, and sane lines
+//! (printed with `--nocapture`; `lidar-ins bench carmen` prints them for the full logs).
 
-use lidar_ins::lidar::carmen::{default_config, read_log, report};
+use lidar_ins::lidar::carmen::{
+    default_config, parse_line, read_log, read_log_with, report, BeamStep, CarmenOptions, NoReturn,
+};
+use lidar_ins::lidar::Extractor;
+use std::f64::consts::PI;
+use std::io::Write;
 use std::path::{Path, PathBuf};
 
-fn logs() -> Vec<(String, PathBuf)> {
-    let full = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/carmen");
-    let small = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/carmen");
-    ["intel", "aces", "freiburg-079"]
-        .iter()
-        .map(|n| {
-            let f = full.join(format!("{n}-corrected.log.gz"));
-            let p = if f.exists() {
-                f
-            } else {
-                small.join(format!("{n}-first60.log.gz"))
-            };
-            (n.to_string(), p)
-        })
-        .collect()
+/// What each log is known to hold (counted independently with awk over the text).
+struct Known {
+    name: &'static str,
+    beams: usize,
+    step: f64,
+    no_return_at_m: f64,
+    saturation: bool,
+    /// (scans, readings, no-returns) of the full log and of the 60-scan excerpt.
+    full: (usize, u64, u64),
+    first60: (usize, u64, u64),
+}
+
+const KNOWN: [Known; 3] = [
+    Known {
+        name: "intel",
+        beams: 180,
+        step: PI / 180.0,
+        no_return_at_m: 81.83,
+        saturation: false,
+        full: (910, 163_800, 4172),
+        first60: (60, 10_800, 519),
+    },
+    Known {
+        name: "aces",
+        beams: 180,
+        step: PI / 180.0,
+        no_return_at_m: 50.0,
+        saturation: true,
+        full: (440, 79_200, 620),
+        first60: (60, 10_800, 83),
+    },
+    Known {
+        name: "freiburg-079",
+        beams: 360,
+        step: PI / 360.0,
+        no_return_at_m: 81.83,
+        saturation: false,
+        full: (4791, 1_724_760, 36_004),
+        first60: (60, 21_600, 29),
+    },
+];
+
+/// The full log when `shared/data` is present, otherwise the excerpt; and which it is.
+fn path_of(name: &str) -> (PathBuf, bool) {
+    let full = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../shared/data/carmen")
+        .join(format!("{name}-corrected.log.gz"));
+    if full.exists() {
+        return (full, true);
+    }
+    let small = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/data/carmen")
+        .join(format!("{name}-first60.log.gz"));
+    (small, false)
+}
+
+fn check_facts(k: &Known, path: &Path, counts: (usize, u64, u64)) {
+    let log = read_log(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let f = &log.facts;
+    assert_eq!(f.beams, k.beams, "{}", k.name);
+    assert!(f.uniform_beams, "{}", k.name);
+    assert!((f.angle_increment_rad - k.step).abs() < 1e-15, "{}", k.name);
+    assert!(
+        (f.no_return_at_m - k.no_return_at_m).abs() < 1e-6,
+        "{}: {f:?}",
+        k.name
+    );
+    assert_eq!(f.saturation_detected, k.saturation, "{}", k.name);
+    assert_eq!((f.scans, f.readings, f.no_returns), counts, "{}", k.name);
+    assert_eq!(f.non_ranges, 0, "{}", k.name);
+    let s = &log.scans[0].scan;
+    assert_eq!(s.angle_min, -PI / 2.0);
+}
+
+#[test]
+fn each_shipped_log_has_its_header_facts() {
+    for k in &KNOWN {
+        let excerpt = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/data/carmen")
+            .join(format!("{}-first60.log.gz", k.name));
+        check_facts(k, &excerpt, k.first60);
+        let (path, full) = path_of(k.name);
+        if full {
+            check_facts(k, &path, k.full);
+        }
+    }
+}
+
+#[test]
+fn beam_step_is_carmens_table_and_closed_otherwise() {
+    let c = BeamStep::Carmen;
+    assert_eq!(c.step(180), PI / 180.0);
+    assert_eq!(c.step(181), PI / 180.0);
+    assert_eq!(c.step(360), PI / 360.0);
+    assert_eq!(c.step(361), PI / 360.0);
+    assert_eq!(c.step(401), PI / 720.0);
+    assert_eq!(c.step(541), PI / 540.0);
+    assert_eq!(c.step(91), PI / 90.0);
+    assert_eq!(BeamStep::ClosedInterval.step(180), PI / 179.0);
+    // a 181-beam scan ends at +90°: the last beam looks straight left
+    let line = format!(
+        "FLASER 181 {} 0 0 0 0 0 0 1.0 host 1.0",
+        vec!["2.0"; 181].join(" ")
+    );
+    let s = parse_line(&line, 1, &CarmenOptions::default(), 81.0)
+        .unwrap()
+        .unwrap()
+        .scan;
+    assert!((s.angle(180) - PI / 2.0).abs() < 1e-12);
+    assert!((s.angle(0) + PI / 2.0).abs() < 1e-12);
+}
+
+/// A small log written here: SICK codes below the log's maximum, a 1e30 reading, NaN and
+/// negative readings — none becomes a point, and the threshold stays at the first code.
+#[test]
+fn codes_and_non_ranges_never_become_points() {
+    let mut ranges: Vec<String> = (0..181)
+        .map(|k| format!("{:.2}", 2.0 + (k % 37) as f64 * 0.1))
+        .collect();
+    let codes = [
+        "81.83", "81.86", "81.87", "81.89", "81.90", "81.91", "1e30", "nan", "-1", "0",
+    ];
+    for (i, c) in codes.iter().enumerate() {
+        ranges[10 + 7 * i] = c.to_string();
+    }
+    let dir = std::env::temp_dir().join(format!("carmen-codes-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let p = dir.join("codes.log");
+    let mut f = std::fs::File::create(&p).unwrap();
+    for k in 0..5 {
+        writeln!(
+            f,
+            "FLASER 181 {} 0 0 0 0 0 0 {k}.0 host {k}.0",
+            ranges.join(" ")
+        )
+        .unwrap();
+    }
+    drop(f);
+    let log = read_log(&p).unwrap();
+    assert!((log.facts.no_return_at_m - 81.83).abs() < 1e-9);
+    assert!(!log.facts.saturation_detected);
+    assert_eq!(log.facts.no_returns, 5 * 7);
+    assert_eq!(log.facts.non_ranges, 5 * 3);
+    let mut ex = Extractor::new(default_config()).unwrap();
+    let mut out = Vec::new();
+    let oc = ex.extract(&log.scans[0].scan, &mut out);
+    assert_eq!(oc.valid, 181 - codes.len() as u32);
+    let pts = ex.points();
+    assert!((0..pts.len()).all(|i| pts.r[i] >= 2.0 - 1e-6 && pts.r[i] <= 5.6 + 1e-6));
+    // a configured threshold overrides the codes
+    let opts = CarmenOptions {
+        no_return: NoReturn::AtOrAbove(2.5),
+        ..Default::default()
+    };
+    let log = read_log_with(&p, &opts).unwrap();
+    let above: usize = (0..181)
+        .filter(|&k| ranges[k].parse::<f64>().is_ok_and(|r| r >= 2.5 - 0.005))
+        .count();
+    assert_eq!(log.facts.no_returns, 5 * above as u64);
+    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
 fn real_scans_give_sane_lines() {
-    for (name, path) in logs() {
-        let scans = read_log(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-        assert!(scans.len() >= 60, "{name}: {} scans", scans.len());
-        let n = scans[0].scan.ranges.len();
-        assert!(n == 180 || n == 360, "{name}: {n} beams");
-        let rep = report(&name, &scans, &default_config());
+    for k in &KNOWN {
+        let (path, _) = path_of(k.name);
+        let log = read_log(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        let rep = report(k.name, &log.scans, &default_config()).unwrap();
         eprintln!("{}", serde_json::to_string(&rep).unwrap());
         assert_eq!(rep.non_finite_or_non_spd, 0);
         assert!(
             rep.lines_per_scan > 1.0,
-            "{name}: walls are found ({} lines per scan)",
+            "{}: {} lines per scan",
+            k.name,
             rep.lines_per_scan
         );
         assert!(
             rep.assigned_fraction > 0.2,
-            "{name}: {}",
+            "{}: {}",
+            k.name,
             rep.assigned_fraction
         );
         assert!(rep.matched_pairs > 0);
@@ -48,15 +198,15 @@ fn real_scans_give_sane_lines() {
 
 #[test]
 fn malformed_lines_are_errors_not_panics() {
-    use lidar_ins::lidar::carmen::parse_line;
-    assert!(parse_line("ODOM 1 2 3 0 0 0 1 h 1", 1, None)
+    let o = CarmenOptions::default();
+    assert!(parse_line("ODOM 1 2 3 0 0 0 1 h 1", 1, &o, 81.0)
         .unwrap()
         .is_none());
-    assert!(parse_line("FLASER 3 1.0 2.0", 2, None).is_err());
-    assert!(parse_line("FLASER x", 3, None).is_err());
-    assert!(parse_line("FLASER 0", 4, None).is_err());
+    assert!(parse_line("FLASER 3 1.0 2.0", 2, &o, 81.0).is_err());
+    assert!(parse_line("FLASER x", 3, &o, 81.0).is_err());
+    assert!(parse_line("FLASER 0", 4, &o, 81.0).is_err());
     assert!(
-        parse_line("FLASER 2 1.0 nan 0 0 0 0 0 0 1.0 host 1.0", 5, None)
+        parse_line("FLASER 2 1.0 nan 0 0 0 0 0 0 1.0 host 1.0", 5, &o, 81.0)
             .unwrap()
             .is_some()
     );

@@ -59,22 +59,47 @@ pub fn extract(reps: usize) -> Vec<ExtractBench> {
     res
 }
 
+/// Why the CARMEN benchmark could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum CarmenBenchError {
+    #[error(transparent)]
+    Read(#[from] crate::lidar::carmen::CarmenError),
+    #[error(transparent)]
+    Config(#[from] crate::lidar::ConfigError),
+}
+
+/// One log's reader facts and extractor report.
+#[derive(Debug, Serialize)]
+pub struct CarmenBench {
+    pub facts: crate::lidar::carmen::LogFacts,
+    pub report: crate::lidar::carmen::LogReport,
+}
+
 /// The real-scan report on the CARMEN logs (see `lidar::carmen`).
-pub fn carmen(dir: &std::path::Path) -> Result<Vec<crate::lidar::carmen::LogReport>, String> {
+pub fn carmen(dir: &std::path::Path) -> Result<Vec<CarmenBench>, CarmenBenchError> {
     let mut out = Vec::new();
     for name in [
         "intel-corrected.log.gz",
         "aces-corrected.log.gz",
         "freiburg-079-corrected.log.gz",
     ] {
-        let p = dir.join(name);
-        let scans =
-            crate::lidar::carmen::read_log(&p).map_err(|e| format!("{}: {e}", p.display()))?;
-        out.push(crate::lidar::carmen::report(
+        let log = crate::lidar::carmen::read_log(&dir.join(name))?;
+        let report = crate::lidar::carmen::report(
             name,
-            &scans,
+            &log.scans,
             &crate::lidar::carmen::default_config(),
-        ));
+        )?;
+        out.push(CarmenBench {
+            facts: log.facts,
+            report,
+        });
     }
     Ok(out)
+}
+
+/// For the binary, which still reports errors as text.
+impl From<CarmenBenchError> for String {
+    fn from(e: CarmenBenchError) -> String {
+        e.to_string()
+    }
 }

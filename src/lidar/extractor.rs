@@ -63,8 +63,33 @@ impl Default for ExtractorConfig {
     }
 }
 
+/// An extractor setting out of its domain, by field name.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ConfigError {
+    #[error("extractor {field} must be finite and > 0, got {value}")]
+    NotPositive { field: &'static str, value: f64 },
+    #[error("extractor {field} must be in (0, 1), got {value}")]
+    NotProbability { field: &'static str, value: f64 },
+    #[error(
+        "extractor needs 3 <= min_piece_points ({min_piece_points}) <= min_points ({min_points})"
+    )]
+    PointCounts {
+        min_piece_points: usize,
+        min_points: usize,
+    },
+    #[error("extractor {field} out of range: {value}")]
+    OutOfRange { field: &'static str, value: f64 },
+}
+
+/// For callers that still report errors as text.
+impl From<ConfigError> for String {
+    fn from(e: ConfigError) -> String {
+        e.to_string()
+    }
+}
+
 impl ExtractorConfig {
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), ConfigError> {
         let pos = [
             ("sigma_range_m", self.sigma_range_m),
             ("sigma_angle_rad", self.sigma_angle_rad),
@@ -73,30 +98,41 @@ impl ExtractorConfig {
             ("fit_tolerance", self.fit_tolerance),
             ("min_rho_m", self.min_rho_m),
         ];
-        for (n, v) in pos {
-            if !(v.is_finite() && v > 0.0) {
-                return Err(format!("extractor {n} must be finite and > 0, got {v}"));
+        for (field, value) in pos {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(ConfigError::NotPositive { field, value });
             }
         }
-        for (n, p) in [
+        for (field, value) in [
             ("line_quality_prob", self.line_quality_prob),
             ("merge_prob", self.merge_prob),
         ] {
-            if !(p > 0.0 && p < 1.0) {
-                return Err(format!("extractor {n} must be in (0, 1), got {p}"));
+            if !(value > 0.0 && value < 1.0) {
+                return Err(ConfigError::NotProbability { field, value });
             }
         }
         if self.min_piece_points < 3 || self.min_points < self.min_piece_points {
-            return Err("extractor needs 3 <= min_piece_points <= min_points".into());
+            return Err(ConfigError::PointCounts {
+                min_piece_points: self.min_piece_points,
+                min_points: self.min_points,
+            });
         }
-        if !(self.merge_max_gap_m >= 0.0
-            && self.min_length_m >= 0.0
-            && self.breakpoint_lambda_deg < 90.0)
-        {
-            return Err(
-                "extractor merge_max_gap_m, min_length_m >= 0 and breakpoint_lambda_deg < 90"
-                    .into(),
-            );
+        for (field, value, ok) in [
+            (
+                "merge_max_gap_m",
+                self.merge_max_gap_m,
+                self.merge_max_gap_m >= 0.0,
+            ),
+            ("min_length_m", self.min_length_m, self.min_length_m >= 0.0),
+            (
+                "breakpoint_lambda_deg",
+                self.breakpoint_lambda_deg,
+                self.breakpoint_lambda_deg < 90.0,
+            ),
+        ] {
+            if !ok {
+                return Err(ConfigError::OutOfRange { field, value });
+            }
         }
         Ok(())
     }
@@ -166,7 +202,7 @@ pub struct Extractor {
 }
 
 impl Extractor {
-    pub fn new(cfg: ExtractorConfig) -> Result<Self, String> {
+    pub fn new(cfg: ExtractorConfig) -> Result<Self, ConfigError> {
         cfg.validate()?;
         let noise = BeamNoise {
             sigma_range: cfg.sigma_range_m,

@@ -14,5 +14,5 @@ pub mod scan;
 pub mod segment;
 pub mod synth;
 
-pub use extractor::{ExtractedLine, Extractor, ExtractorConfig, ScanOutcome};
+pub use extractor::{ConfigError, ExtractedLine, Extractor, ExtractorConfig, ScanOutcome};
 pub use scan::{InvalidCounts, Scan};

@@ -223,7 +223,7 @@ impl Scenario {
                 ));
             }
         }
-        self.extractor.validate()
+        Ok(self.extractor.validate()?)
     }
 
     pub fn trajectory(&self) -> Result<Trajectory, String> {
