@@ -15,6 +15,12 @@ pub struct ExtractBench {
     pub median_us: f64,
     pub p99_us: f64,
     pub lines_per_scan: f64,
+    /// The first scan of a freshly built extractor (median over fresh extractors, each on a
+    /// different scan), and its ratio to the warm median.
+    pub first_scan_us: f64,
+    pub first_over_warm: f64,
+    /// Building the extractor (`Extractor::new`), median.
+    pub construct_us: f64,
 }
 
 /// The two fixed scanner models of the urban scene: 721 beams over 180°, 1081 over 270°.
@@ -27,11 +33,30 @@ pub fn bench_scans(beams: usize, fov_deg: f64, n: usize) -> Vec<crate::lidar::Sc
         .collect()
 }
 
+/// Median time of the first extraction by fresh extractors (one per scan), and of building one.
+fn first_scans(scans: &[crate::lidar::Scan]) -> (f64, f64) {
+    let mut first = Vec::with_capacity(scans.len());
+    let mut construct = Vec::with_capacity(scans.len());
+    let mut out = Vec::with_capacity(64);
+    for s in scans {
+        let t0 = Instant::now();
+        let mut ex = Extractor::new(ExtractorConfig::default()).expect("default config");
+        construct.push(t0.elapsed().as_secs_f64() * 1e6);
+        let t0 = Instant::now();
+        ex.extract(std::hint::black_box(s), &mut out);
+        first.push(t0.elapsed().as_secs_f64() * 1e6);
+    }
+    first.sort_by(|a, b| a.total_cmp(b));
+    construct.sort_by(|a, b| a.total_cmp(b));
+    (percentile(&first, 0.5), percentile(&construct, 0.5))
+}
+
 /// Time `reps` passes over 50 distinct noisy scans, one extraction at a time, on this thread.
 pub fn extract(reps: usize) -> Vec<ExtractBench> {
     let mut res = Vec::new();
     for (beams, fov) in [(721usize, 180.0), (1081, 270.0)] {
         let scans = bench_scans(beams, fov, 50);
+        let (first_scan_us, construct_us) = first_scans(&scans);
         let mut ex = Extractor::new(ExtractorConfig::default()).expect("default config");
         let mut out = Vec::with_capacity(64);
         let mut times = Vec::with_capacity(reps * scans.len());
@@ -47,13 +72,17 @@ pub fn extract(reps: usize) -> Vec<ExtractBench> {
             }
         }
         times.sort_by(|a, b| a.total_cmp(b));
+        let median_us = percentile(&times, 0.5);
         res.push(ExtractBench {
             scanner: format!("{beams} beams / {fov}°"),
             beams,
             scans: times.len(),
-            median_us: percentile(&times, 0.5),
+            median_us,
             p99_us: percentile(&times, 0.99),
             lines_per_scan: lines as f64 / times.len() as f64,
+            first_scan_us,
+            first_over_warm: first_scan_us / median_us,
+            construct_us,
         });
     }
     res

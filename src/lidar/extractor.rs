@@ -1,6 +1,7 @@
 //! The scan-to-lines pipeline of Sec. V-B, owning every buffer it needs.
 
 use super::fit::{combine, fit_line, BeamNoise, FitConfig, FitError, LineFit, Sums};
+use super::gate::Chi2Gate;
 use super::merge::{along_gap, gap_allows_merge, gap_view, mahalanobis2, Candidate, MAX_PIECES};
 use super::scan::{to_points, InvalidCounts, Points, Scan, TrigTable};
 use super::segment::{breakpoints, split};
@@ -189,8 +190,8 @@ pub struct Extractor {
     noise: BeamNoise,
     fit_cfg: FitConfig,
     merge_gate: f64,
-    /// χ²(k) quantiles of the line-quality test, k = index (0 unused).
-    quality_gate: Vec<f64>,
+    /// χ²(n − 2) quantiles of the line-quality test.
+    quality_gate: Chi2Gate,
     trig: TrigTable,
     pts: Points,
     runs: Vec<(u32, u32)>,
@@ -214,12 +215,11 @@ impl Extractor {
             min_rho: cfg.min_rho_m,
         };
         let merge_gate = chi2_quantile(2.0, cfg.merge_prob);
-        let mut ext = Self {
-            cfg,
+        Ok(Self {
             noise,
             fit_cfg,
             merge_gate,
-            quality_gate: vec![0.0],
+            quality_gate: Chi2Gate::new(cfg.line_quality_prob),
             trig: TrigTable::default(),
             pts: Points::default(),
             runs: Vec::new(),
@@ -228,26 +228,17 @@ impl Extractor {
             cands: Vec::new(),
             rejected_pairs: Vec::new(),
             out_cands: Vec::new(),
-        };
-        ext.ensure_quality_gate(64);
-        Ok(ext)
+            cfg,
+        })
     }
 
     pub fn config(&self) -> &ExtractorConfig {
         &self.cfg
     }
 
-    fn ensure_quality_gate(&mut self, dof: usize) {
-        let p = self.cfg.line_quality_prob;
-        while self.quality_gate.len() <= dof {
-            let k = self.quality_gate.len() as f64;
-            self.quality_gate.push(chi2_quantile(k, p));
-        }
-    }
-
     fn is_line(&self, f: &LineFit) -> bool {
         let dof = f.n.saturating_sub(2);
-        dof > 0 && f.chi2 <= self.quality_gate[dof]
+        dof > 0 && f.chi2 <= self.quality_gate.quantile(dof)
     }
 
     /// The valid points of the last scan.
@@ -297,7 +288,6 @@ impl Extractor {
             oc.reason = Some(NoLinesReason::TooFewValidReturns);
             return oc;
         }
-        self.ensure_quality_gate(self.pts.len());
         // 2. segmentation
         let lambda = self.cfg.breakpoint_lambda_deg.to_radians();
         breakpoints(

@@ -9,6 +9,7 @@
 pub mod carmen;
 pub mod extractor;
 pub mod fit;
+pub mod gate;
 pub mod merge;
 pub mod scan;
 pub mod segment;

@@ -149,23 +149,37 @@ pub struct TrigTable {
     sin: Vec<f64>,
 }
 
+/// Beams between exact `sin_cos` evaluations of [`TrigTable`]; the rotation recurrence in
+/// between drifts by about one rounding per step (≤ 1e-14 here).
+const TRIG_RESYNC: usize = 32;
+
 impl TrigTable {
+    /// Build the table for `scan`'s layout, unless it already holds it. Cheap enough for a
+    /// first scan: one `sin_cos` per [`TRIG_RESYNC`] beams, a rotation by the step in between.
     pub fn prepare(&mut self, scan: &Scan) {
         let key = (
             scan.ranges.len(),
             scan.angle_min.to_bits(),
             scan.angle_increment.to_bits(),
         );
-        if key != self.key || self.cos.len() != scan.ranges.len() {
-            self.cos.clear();
-            self.sin.clear();
-            for k in 0..scan.ranges.len() {
-                let (s, c) = scan.angle(k).sin_cos();
-                self.cos.push(c);
-                self.sin.push(s);
-            }
-            self.key = key;
+        if key == self.key && self.cos.len() == scan.ranges.len() {
+            return;
         }
+        let n = scan.ranges.len();
+        self.cos.resize(n, 0.0);
+        self.sin.resize(n, 0.0);
+        let (sd, cd) = scan.angle_increment.sin_cos();
+        let (mut s, mut c) = (0.0, 1.0);
+        for k in 0..n {
+            if k % TRIG_RESYNC == 0 {
+                (s, c) = scan.angle(k).sin_cos();
+            } else {
+                (s, c) = (s * cd + c * sd, c * cd - s * sd);
+            }
+            self.cos[k] = c;
+            self.sin[k] = s;
+        }
+        self.key = key;
     }
 
     pub fn cos(&self) -> &[f64] {
@@ -197,4 +211,32 @@ pub fn to_points(scan: &Scan, trig: &mut TrigTable, out: &mut Points) -> Invalid
     }
     out.n = m;
     bad
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn trig_table_matches_sin_cos() {
+        let scan = Scan {
+            t_ns: 0,
+            sensor: "t".into(),
+            angle_min: -2.356_194_490_192_345,
+            angle_increment: 0.004_363_323_129_985_824,
+            range_min: 0.1,
+            range_max: 40.0,
+            ranges: vec![1.0; 1081],
+            intensities: None,
+        };
+        let mut t = TrigTable::default();
+        t.prepare(&scan);
+        for k in 0..1081 {
+            let (s, c) = scan.angle(k).sin_cos();
+            assert!(
+                (t.cos()[k] - c).abs() < 1e-14 && (t.sin()[k] - s).abs() < 1e-14,
+                "beam {k}"
+            );
+        }
+    }
 }
