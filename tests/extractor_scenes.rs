@@ -2,48 +2,10 @@
 //! radius, σ_R 0.01–0.03 m, on a 721-beam 180° and a 1081-beam 270° scanner.
 
 use lidar_ins::conventions::wrap_angle;
-use lidar_ins::lidar::synth::{render, Circle, Hit, Scanner, Scene2d, Wall};
+use lidar_ins::lidar::synth::{random_scene, render, Hit, Scanner};
 use lidar_ins::lidar::{Extractor, ExtractorConfig};
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-
-fn random_scene(rng: &mut ChaCha8Rng) -> Scene2d {
-    let mut walls = Vec::new();
-    for _ in 0..rng.random_range(3..=6) {
-        let rho = rng.random_range(4.0..32.0);
-        let phi: f64 = rng.random_range(-2.2..2.2);
-        let len = rng.random_range(2.0..20.0);
-        let off = rng.random_range(-0.8..0.8) * rho;
-        let (n, t) = ([phi.cos(), phi.sin()], [-phi.sin(), phi.cos()]);
-        let c = [rho * n[0] + off * t[0], rho * n[1] + off * t[1]];
-        walls.push(Wall {
-            a: [c[0] - 0.5 * len * t[0], c[1] - 0.5 * len * t[1]],
-            b: [c[0] + 0.5 * len * t[0], c[1] + 0.5 * len * t[1]],
-        });
-    }
-    let mut circles = Vec::new();
-    for _ in 0..rng.random_range(2..=5) {
-        // trees stand in front of a wall, or anywhere
-        let r = rng.random_range(0.05..0.4);
-        let c = if rng.random_bool(0.7) {
-            let w = walls[rng.random_range(0..walls.len())];
-            let s = rng.random_range(0.1..0.9);
-            let p = [
-                w.a[0] + s * (w.b[0] - w.a[0]),
-                w.a[1] + s * (w.b[1] - w.a[1]),
-            ];
-            let k = rng.random_range(0.3..0.9);
-            [p[0] * k, p[1] * k]
-        } else {
-            let (d, a) = (rng.random_range(2.0..25.0), rng.random_range(-2.3..2.3f64));
-            [d * a.cos(), d * a.sin()]
-        };
-        if (c[0] * c[0] + c[1] * c[1]).sqrt() > r + 0.5 {
-            circles.push(Circle { c, r });
-        }
-    }
-    Scene2d { walls, circles }
-}
 
 #[derive(Default, Debug)]
 struct Tally {

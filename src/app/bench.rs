@@ -97,12 +97,15 @@ pub enum CarmenBenchError {
     Config(#[from] crate::lidar::ConfigError),
 }
 
-/// One log's reader facts and extractor report.
+/// One log's reader facts and extractor reports, one per configured σ_R prior of [`SIGMA_SWEEP`].
 #[derive(Debug, Serialize)]
 pub struct CarmenBench {
     pub facts: crate::lidar::carmen::LogFacts,
-    pub report: crate::lidar::carmen::LogReport,
+    pub reports: Vec<crate::lidar::carmen::LogReport>,
 }
+
+/// Configured σ_R (the prior of the learned model) swept by `bench carmen`.
+pub const SIGMA_SWEEP: [f64; 3] = [0.01, 0.02, 0.04];
 
 /// The real-scan report on the CARMEN logs (see `lidar::carmen`).
 pub fn carmen(dir: &std::path::Path) -> Result<Vec<CarmenBench>, CarmenBenchError> {
@@ -113,14 +116,17 @@ pub fn carmen(dir: &std::path::Path) -> Result<Vec<CarmenBench>, CarmenBenchErro
         "freiburg-079-corrected.log.gz",
     ] {
         let log = crate::lidar::carmen::read_log(&dir.join(name))?;
-        let report = crate::lidar::carmen::report(
-            name,
-            &log.scans,
-            &crate::lidar::carmen::default_config(),
-        )?;
+        let mut reports = Vec::new();
+        for sigma in SIGMA_SWEEP {
+            let cfg = crate::lidar::ExtractorConfig {
+                sigma_range_m: sigma,
+                ..crate::lidar::carmen::default_config()
+            };
+            reports.push(crate::lidar::carmen::report(name, &log.scans, &cfg)?);
+        }
         out.push(CarmenBench {
             facts: log.facts,
-            report,
+            reports,
         });
     }
     Ok(out)

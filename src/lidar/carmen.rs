@@ -293,11 +293,13 @@ fn facts(scans: &[CarmenScan], threshold: f64, saturation_detected: bool) -> Log
     }
 }
 
-/// Extractor settings for these SICK-class logs (1° beams, centimetre ranges).
+/// Extractor settings for these SICK-class logs (1° beams, centimetre ranges); σ_R is learned,
+/// 2 cm its prior.
 pub fn default_config() -> ExtractorConfig {
     ExtractorConfig {
         sigma_range_m: 0.02,
         sigma_angle_rad: 1e-3,
+        learn_noise: true,
         ..ExtractorConfig::default()
     }
 }
@@ -320,6 +322,9 @@ pub struct LogReport {
     /// Lines of scan k with a line of scan k+1 within [`REDETECT_GATE`] (world frame).
     pub redetected_fraction: f64,
     pub non_finite_or_non_spd: usize,
+    /// The range-noise model the extractor used by the end of the log (learned when
+    /// `learn_noise`).
+    pub sigma_range: super::noise::RangeNoiseReport,
 }
 
 /// A line moved from the sensor at `pose` into the world frame, with its covariance.
@@ -435,5 +440,6 @@ pub fn report(
         median_mahalanobis_sq: med,
         redetected_fraction: redetect_hit as f64 / redetect_base.max(1) as f64,
         non_finite_or_non_spd: bad,
+        sigma_range: ex.range_noise(),
     })
 }

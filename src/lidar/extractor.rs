@@ -3,6 +3,7 @@
 use super::fit::{combine, fit_line, BeamNoise, FitConfig, FitError, LineFit, Sums};
 use super::gate::Chi2Gate;
 use super::merge::{along_gap, gap_allows_merge, gap_view, mahalanobis2, Candidate, MAX_PIECES};
+use super::noise::{PieceEvidence, RangeNoise, RangeNoiseReport};
 use super::scan::{to_points, InvalidCounts, Points, Scan, TrigTable};
 use super::segment::{breakpoints, split};
 use crate::conventions::TimeNs;
@@ -41,6 +42,9 @@ pub struct ExtractorConfig {
     pub merge_prob: f64,
     /// Pieces farther apart than this along the line merge only across an occluder (m).
     pub merge_max_gap_m: f64,
+    /// Learn σ_R(r) from the fits (`sigma_range_m` is then the prior). Off keeps every scan
+    /// independent of the ones before (sharded workers give identical lines).
+    pub learn_noise: bool,
 }
 
 impl Default for ExtractorConfig {
@@ -60,6 +64,7 @@ impl Default for ExtractorConfig {
             line_quality_prob: 0.999,
             merge_prob: 0.999,
             merge_max_gap_m: 1.5,
+            learn_noise: false,
         }
     }
 }
@@ -188,6 +193,8 @@ pub struct ScanOutcome {
 pub struct Extractor {
     cfg: ExtractorConfig,
     noise: BeamNoise,
+    range_noise: RangeNoise,
+    evidence: Vec<PieceEvidence>,
     fit_cfg: FitConfig,
     merge_gate: f64,
     /// χ²(n − 2) quantiles of the line-quality test.
@@ -205,10 +212,8 @@ pub struct Extractor {
 impl Extractor {
     pub fn new(cfg: ExtractorConfig) -> Result<Self, ConfigError> {
         cfg.validate()?;
-        let noise = BeamNoise {
-            sigma_range: cfg.sigma_range_m,
-            sigma_angle: cfg.sigma_angle_rad,
-        };
+        let noise = BeamNoise::uniform(cfg.sigma_range_m, cfg.sigma_angle_rad);
+        let range_noise = RangeNoise::new(cfg.sigma_range_m, cfg.learn_noise);
         let fit_cfg = FitConfig {
             tolerance: cfg.fit_tolerance,
             max_iterations: cfg.max_iterations,
@@ -217,6 +222,8 @@ impl Extractor {
         let merge_gate = chi2_quantile(2.0, cfg.merge_prob);
         Ok(Self {
             noise,
+            range_noise,
+            evidence: Vec::new(),
             fit_cfg,
             merge_gate,
             quality_gate: Chi2Gate::new(cfg.line_quality_prob),
@@ -234,6 +241,19 @@ impl Extractor {
 
     pub fn config(&self) -> &ExtractorConfig {
         &self.cfg
+    }
+
+    /// The range-noise model in use (learned when `learn_noise`, else the configured σ_R).
+    pub fn range_noise(&self) -> RangeNoiseReport {
+        self.range_noise.report()
+    }
+
+    /// Fold this scan's piece fits into the learned noise and use it from the next scan on.
+    fn learn_noise(&mut self) {
+        if self.cfg.learn_noise {
+            self.range_noise.update(&mut self.evidence);
+            self.noise.range_var = self.range_noise.variances();
+        }
     }
 
     fn is_line(&self, f: &LineFit) -> bool {
@@ -313,9 +333,15 @@ impl Extractor {
         }
         // 3. fit every piece (eqns 28–33); keep those that are lines
         self.cands.clear();
+        self.evidence.clear();
         for pi in 0..self.pieces.len() {
             let piece = self.pieces[pi];
-            match self.fit(&[piece], None, None) {
+            let fitted = self.fit(&[piece], None, None);
+            if let Ok(f) = &fitted {
+                let r_mid = 0.5 * (self.pts.r[piece.0 as usize] + self.pts.r[piece.1 as usize - 1]);
+                self.evidence.extend(PieceEvidence::new(r_mid, f.chi2, f.n));
+            }
+            match fitted {
                 Ok(f) if self.is_line(&f) => {
                     let mut pieces = [(0, 0); MAX_PIECES];
                     pieces[0] = piece;
@@ -373,6 +399,7 @@ impl Extractor {
             self.out_cands.push(c);
         }
         oc.lines = out.len() as u32;
+        self.learn_noise();
         oc
     }
 

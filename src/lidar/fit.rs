@@ -10,21 +10,35 @@ use super::scan::Points;
 use crate::conventions::wrap_angle;
 use nalgebra::{Matrix2, Vector2};
 
-/// The range/bearing noise of eqn 22.
+/// The range/bearing noise of eqn 22: σ_R² per range octave ([`super::noise::bin_of`]), σ_θ.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BeamNoise {
-    pub sigma_range: f64,
+    pub range_var: [f64; super::noise::BINS],
     pub sigma_angle: f64,
 }
 
 impl BeamNoise {
+    /// The same σ_R at every range.
+    pub fn uniform(sigma_range: f64, sigma_angle: f64) -> Self {
+        Self {
+            range_var: [sigma_range * sigma_range; super::noise::BINS],
+            sigma_angle,
+        }
+    }
+
+    /// σ_R at range `r`.
+    #[inline]
+    pub fn sigma_range_at(&self, r: f64) -> f64 {
+        self.range_var[super::noise::bin_of(r)].sqrt()
+    }
+
     /// Variance of a point's distance to a line of unit normal at angle `phi` (eqn 25):
     /// `P_rl = σ_R² (N·u)² + σ_θ² R² (N·u⊥)²`, `u = [cos θ, sin θ]`.
     #[inline]
     pub fn distance_variance(&self, cphi: f64, sphi: f64, c: f64, s: f64, r: f64) -> f64 {
         let along = cphi * c + sphi * s; // N·u
         let across = -cphi * s + sphi * c; // N·u⊥
-        self.sigma_range * self.sigma_range * along * along
+        self.range_var[super::noise::bin_of(r)] * along * along
             + self.sigma_angle * self.sigma_angle * r * r * across * across
             + 1e-12
     }

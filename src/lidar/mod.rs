@@ -11,6 +11,7 @@ pub mod extractor;
 pub mod fit;
 pub mod gate;
 pub mod merge;
+pub mod noise;
 pub mod scan;
 pub mod segment;
 pub mod synth;

@@ -44,7 +44,7 @@ pub fn breakpoints(
             } else {
                 dphi.sin() / (lambda - dphi).sin()
             };
-            let dmax = pts.r[i - 1] * f + k_sigma * noise.sigma_range;
+            let dmax = pts.r[i - 1] * f + k_sigma * noise.sigma_range_at(pts.r[i - 1]);
             let (dx, dy) = (pts.x[i] - pts.x[i - 1], pts.y[i] - pts.y[i - 1]);
             dx * dx + dy * dy > dmax * dmax
         };

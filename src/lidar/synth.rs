@@ -50,6 +50,8 @@ pub struct Scanner {
     pub range_min: f64,
     pub range_max: f64,
     pub sigma_range: f64,
+    /// Range noise grows by this much per metre of range (σ_R(r) = sigma_range + r · this).
+    pub sigma_range_per_m: f64,
     pub sigma_angle: f64,
 }
 
@@ -64,6 +66,7 @@ impl Scanner {
             range_min: 0.1,
             range_max,
             sigma_range,
+            sigma_range_per_m: 0.0,
             sigma_angle: 1e-4,
         }
     }
@@ -109,7 +112,7 @@ pub fn cast(scene: &Scene2d, d: [f64; 2]) -> (f64, Hit) {
 
 /// Render a scan of `scene`; also returns what each beam hit.
 pub fn render<R: Rng>(scene: &Scene2d, sc: &Scanner, rng: &mut R) -> (Scan, Vec<Hit>) {
-    let nr = Normal::new(0.0, sc.sigma_range).unwrap();
+    let unit = Normal::new(0.0, 1.0).unwrap();
     let na = Normal::new(0.0, sc.sigma_angle.max(1e-15)).unwrap();
     let mut ranges = Vec::with_capacity(sc.beams);
     let mut hits = Vec::with_capacity(sc.beams);
@@ -117,7 +120,8 @@ pub fn render<R: Rng>(scene: &Scene2d, sc: &Scanner, rng: &mut R) -> (Scan, Vec<
         let th = sc.angle_min + k as f64 * sc.angle_increment + na.sample(rng);
         let (t, hit) = cast(scene, [th.cos(), th.sin()]);
         if t.is_finite() && t < sc.range_max {
-            ranges.push((t + nr.sample(rng)) as f32);
+            let sigma = sc.sigma_range + sc.sigma_range_per_m * t;
+            ranges.push((t + sigma * unit.sample(rng)) as f32);
             hits.push(hit);
         } else {
             ranges.push(sc.range_max as f32);
@@ -135,6 +139,46 @@ pub fn render<R: Rng>(scene: &Scene2d, sc: &Scanner, rng: &mut R) -> (Scan, Vec<
         intensities: None,
     };
     (scan, hits)
+}
+
+/// A randomized street scene: 3–6 walls at 4–32 m, 2–5 trees/poles of 0.05–0.4 m radius (most in
+/// front of a wall).
+pub fn random_scene<R: Rng>(rng: &mut R) -> Scene2d {
+    let mut walls = Vec::new();
+    for _ in 0..rng.random_range(3..=6) {
+        let rho = rng.random_range(4.0..32.0);
+        let phi: f64 = rng.random_range(-2.2..2.2);
+        let len = rng.random_range(2.0..20.0);
+        let off = rng.random_range(-0.8..0.8) * rho;
+        let (n, t) = ([phi.cos(), phi.sin()], [-phi.sin(), phi.cos()]);
+        let c = [rho * n[0] + off * t[0], rho * n[1] + off * t[1]];
+        walls.push(Wall {
+            a: [c[0] - 0.5 * len * t[0], c[1] - 0.5 * len * t[1]],
+            b: [c[0] + 0.5 * len * t[0], c[1] + 0.5 * len * t[1]],
+        });
+    }
+    let mut circles = Vec::new();
+    for _ in 0..rng.random_range(2..=5) {
+        // trees stand in front of a wall, or anywhere
+        let r = rng.random_range(0.05..0.4);
+        let c = if rng.random_bool(0.7) {
+            let w = walls[rng.random_range(0..walls.len())];
+            let s = rng.random_range(0.1..0.9);
+            let p = [
+                w.a[0] + s * (w.b[0] - w.a[0]),
+                w.a[1] + s * (w.b[1] - w.a[1]),
+            ];
+            let k = rng.random_range(0.3..0.9);
+            [p[0] * k, p[1] * k]
+        } else {
+            let (d, a) = (rng.random_range(2.0..25.0), rng.random_range(-2.3..2.3f64));
+            [d * a.cos(), d * a.sin()]
+        };
+        if (c[0] * c[0] + c[1] * c[1]).sqrt() > r + 0.5 {
+            circles.push(Circle { c, r });
+        }
+    }
+    Scene2d { walls, circles }
 }
 
 /// A fixed urban-looking scene for benchmarks: five façades, four trees, a parked car's side.

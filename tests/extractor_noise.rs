@@ -1,0 +1,122 @@
+//! The extractor learns the range noise: with σ_R configured ×0.5, ×1 and ×2 of the truth, once
+//! the estimate has settled (30 scans), walls are found and P_χ is honest (NEES of the lines
+//! against their walls in the 95% band of a χ²(2) mean). True noise constant (2 cm); with
+//! range-dependent noise the octave model does not yet reach the targets (see the report).
+
+use lidar_ins::conventions::wrap_angle;
+use lidar_ins::lidar::synth::{random_scene, render, Hit, Scanner};
+use lidar_ins::lidar::{Extractor, ExtractorConfig};
+use lidar_ins::stats::chi2_mean_band;
+use nalgebra::Vector2;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+/// True noise: σ_R = 2 cm at every range (`sigma_range_per_m` would make it grow with range).
+fn scanner() -> Scanner {
+    let mut sc = Scanner::new(1081, 270.0, 40.0, TRUE_SIGMA);
+    sc.sigma_angle = 2e-4;
+    sc
+}
+
+const SETTLE_SCANS: usize = 30;
+const TRUE_SIGMA: f64 = 0.02;
+
+#[derive(Debug, Default)]
+struct Score {
+    qualifying: usize,
+    found: usize,
+    nees_sum: f64,
+    nees_n: usize,
+}
+
+/// Lines whose points are ≥ 90% from one wall, and that wall.
+fn owner(ex: &Extractor, hits: &[Hit], i: usize, walls: usize) -> Option<usize> {
+    let mut counts = vec![0usize; walls + 1];
+    for &(s, e) in ex.line_point_ranges(i) {
+        for p in s..e {
+            match hits[ex.points().beam[p as usize] as usize] {
+                Hit::Wall(w) => counts[w] += 1,
+                _ => counts[walls] += 1,
+            }
+        }
+    }
+    let n: usize = counts.iter().sum();
+    (0..walls).find(|&w| counts[w] * 10 >= n * 9)
+}
+
+fn run(configured_sigma: f64, seed: u64, scans: usize) -> (Score, Extractor) {
+    let sc = scanner();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut ex = Extractor::new(ExtractorConfig {
+        sigma_range_m: configured_sigma,
+        sigma_angle_rad: sc.sigma_angle,
+        learn_noise: true,
+        ..Default::default()
+    })
+    .unwrap();
+    let mut out = Vec::new();
+    let mut score = Score::default();
+    for k in 0..SETTLE_SCANS + scans {
+        let scene = random_scene(&mut rng);
+        let (scan, hits) = render(&scene, &sc, &mut rng);
+        ex.extract(&scan, &mut out);
+        if k < SETTLE_SCANS {
+            continue;
+        }
+        let mut found = vec![false; scene.walls.len()];
+        for (i, l) in out.iter().enumerate() {
+            let Some(w) = owner(&ex, &hits, i, scene.walls.len()) else {
+                continue;
+            };
+            let (phi, rho) = scene.walls[w].chi();
+            let e = Vector2::new(wrap_angle(l.phi - phi), l.rho - rho);
+            let nees = (e.transpose() * l.cov.try_inverse().unwrap() * e)[0];
+            score.nees_sum += nees;
+            score.nees_n += 1;
+            found[w] |= nees < 30.0;
+        }
+        for (w, &was_found) in found.iter().enumerate() {
+            let on: Vec<usize> = (0..hits.len())
+                .filter(|&b| hits[b] == Hit::Wall(w))
+                .collect();
+            if longest_run(&on) >= 15 {
+                score.qualifying += 1;
+                score.found += usize::from(was_found);
+            }
+        }
+    }
+    (score, ex)
+}
+
+fn longest_run(beams: &[usize]) -> usize {
+    let (mut best, mut cur) = (0, 0);
+    for (i, &b) in beams.iter().enumerate() {
+        cur = if i > 0 && b == beams[i - 1] + 1 {
+            cur + 1
+        } else {
+            1
+        };
+        best = best.max(cur);
+    }
+    best
+}
+
+#[test]
+fn configured_sigma_half_to_double_of_truth_settles() {
+    for (j, factor) in [0.5, 1.0, 2.0].into_iter().enumerate() {
+        let (s, ex) = run(factor * TRUE_SIGMA, 500 + j as u64, 100);
+        let found = s.found as f64 / s.qualifying as f64;
+        let nees = s.nees_sum / s.nees_n as f64;
+        let (lo, hi) = chi2_mean_band(2.0, s.nees_n, 0.95);
+        let model = ex.range_noise();
+        eprintln!(
+            "configured ×{factor}: found {found:.4} ({} walls), NEES {nees:.3} over {} lines (band {lo:.3}–{hi:.3}); σ_R by octave {:?} (pieces {:?})",
+            s.qualifying, s.nees_n, model.sigma_m, model.pieces
+        );
+        assert!(found >= 0.99, "×{factor}: walls found {found}");
+        assert!(
+            nees >= lo && nees <= hi,
+            "×{factor}: NEES {nees} outside {lo}–{hi}"
+        );
+    }
+}
