@@ -137,7 +137,7 @@ pub fn run(
 #[error("lidar {sensor}: extractor config: {why}")]
 pub struct BadExtractor {
     pub sensor: usize,
-    pub why: String,
+    pub why: crate::lidar::ConfigError,
 }
 
 /// [`run`] one record at a time, for streamed sources (a bag replay): the same calls in the

@@ -1,7 +1,9 @@
 //! The scan-to-lines pipeline of Sec. V-B, owning every buffer it needs.
 
 use super::fit::{combine, fit_line, BeamNoise, FitConfig, FitError, LineFit, Sums};
+use super::gate::Chi2Gate;
 use super::merge::{along_gap, gap_allows_merge, gap_view, mahalanobis2, Candidate, MAX_PIECES};
+use super::noise::{PieceEvidence, RangeNoise, RangeNoiseReport};
 use super::scan::{to_points, InvalidCounts, Points, Scan, TrigTable};
 use super::segment::{breakpoints, split};
 use crate::conventions::TimeNs;
@@ -40,6 +42,9 @@ pub struct ExtractorConfig {
     pub merge_prob: f64,
     /// Pieces farther apart than this along the line merge only across an occluder (m).
     pub merge_max_gap_m: f64,
+    /// Learn σ_R(r) from the fits (`sigma_range_m` is then the prior). Off keeps every scan
+    /// independent of the ones before (sharded workers give identical lines).
+    pub learn_noise: bool,
 }
 
 impl Default for ExtractorConfig {
@@ -59,12 +64,38 @@ impl Default for ExtractorConfig {
             line_quality_prob: 0.999,
             merge_prob: 0.999,
             merge_max_gap_m: 1.5,
+            learn_noise: false,
         }
     }
 }
 
+/// An extractor setting out of its domain, by field name.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ConfigError {
+    #[error("extractor {field} must be finite and > 0, got {value}")]
+    NotPositive { field: &'static str, value: f64 },
+    #[error("extractor {field} must be in (0, 1), got {value}")]
+    NotProbability { field: &'static str, value: f64 },
+    #[error(
+        "extractor needs 3 <= min_piece_points ({min_piece_points}) <= min_points ({min_points})"
+    )]
+    PointCounts {
+        min_piece_points: usize,
+        min_points: usize,
+    },
+    #[error("extractor {field} out of range: {value}")]
+    OutOfRange { field: &'static str, value: f64 },
+}
+
+/// For callers that still report errors as text.
+impl From<ConfigError> for String {
+    fn from(e: ConfigError) -> String {
+        e.to_string()
+    }
+}
+
 impl ExtractorConfig {
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), ConfigError> {
         let pos = [
             ("sigma_range_m", self.sigma_range_m),
             ("sigma_angle_rad", self.sigma_angle_rad),
@@ -73,30 +104,41 @@ impl ExtractorConfig {
             ("fit_tolerance", self.fit_tolerance),
             ("min_rho_m", self.min_rho_m),
         ];
-        for (n, v) in pos {
-            if !(v.is_finite() && v > 0.0) {
-                return Err(format!("extractor {n} must be finite and > 0, got {v}"));
+        for (field, value) in pos {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(ConfigError::NotPositive { field, value });
             }
         }
-        for (n, p) in [
+        for (field, value) in [
             ("line_quality_prob", self.line_quality_prob),
             ("merge_prob", self.merge_prob),
         ] {
-            if !(p > 0.0 && p < 1.0) {
-                return Err(format!("extractor {n} must be in (0, 1), got {p}"));
+            if !(value > 0.0 && value < 1.0) {
+                return Err(ConfigError::NotProbability { field, value });
             }
         }
         if self.min_piece_points < 3 || self.min_points < self.min_piece_points {
-            return Err("extractor needs 3 <= min_piece_points <= min_points".into());
+            return Err(ConfigError::PointCounts {
+                min_piece_points: self.min_piece_points,
+                min_points: self.min_points,
+            });
         }
-        if !(self.merge_max_gap_m >= 0.0
-            && self.min_length_m >= 0.0
-            && self.breakpoint_lambda_deg < 90.0)
-        {
-            return Err(
-                "extractor merge_max_gap_m, min_length_m >= 0 and breakpoint_lambda_deg < 90"
-                    .into(),
-            );
+        for (field, value, ok) in [
+            (
+                "merge_max_gap_m",
+                self.merge_max_gap_m,
+                self.merge_max_gap_m >= 0.0,
+            ),
+            ("min_length_m", self.min_length_m, self.min_length_m >= 0.0),
+            (
+                "breakpoint_lambda_deg",
+                self.breakpoint_lambda_deg,
+                self.breakpoint_lambda_deg < 90.0,
+            ),
+        ] {
+            if !ok {
+                return Err(ConfigError::OutOfRange { field, value });
+            }
         }
         Ok(())
     }
@@ -151,10 +193,12 @@ pub struct ScanOutcome {
 pub struct Extractor {
     cfg: ExtractorConfig,
     noise: BeamNoise,
+    range_noise: RangeNoise,
+    evidence: Vec<PieceEvidence>,
     fit_cfg: FitConfig,
     merge_gate: f64,
-    /// χ²(k) quantiles of the line-quality test, k = index (0 unused).
-    quality_gate: Vec<f64>,
+    /// χ²(n − 2) quantiles of the line-quality test.
+    quality_gate: Chi2Gate,
     trig: TrigTable,
     pts: Points,
     runs: Vec<(u32, u32)>,
@@ -166,24 +210,23 @@ pub struct Extractor {
 }
 
 impl Extractor {
-    pub fn new(cfg: ExtractorConfig) -> Result<Self, String> {
+    pub fn new(cfg: ExtractorConfig) -> Result<Self, ConfigError> {
         cfg.validate()?;
-        let noise = BeamNoise {
-            sigma_range: cfg.sigma_range_m,
-            sigma_angle: cfg.sigma_angle_rad,
-        };
+        let noise = BeamNoise::uniform(cfg.sigma_range_m, cfg.sigma_angle_rad);
+        let range_noise = RangeNoise::new(cfg.sigma_range_m, cfg.learn_noise);
         let fit_cfg = FitConfig {
             tolerance: cfg.fit_tolerance,
             max_iterations: cfg.max_iterations,
             min_rho: cfg.min_rho_m,
         };
         let merge_gate = chi2_quantile(2.0, cfg.merge_prob);
-        let mut ext = Self {
-            cfg,
+        Ok(Self {
             noise,
+            range_noise,
+            evidence: Vec::new(),
             fit_cfg,
             merge_gate,
-            quality_gate: vec![0.0],
+            quality_gate: Chi2Gate::new(cfg.line_quality_prob),
             trig: TrigTable::default(),
             pts: Points::default(),
             runs: Vec::new(),
@@ -192,26 +235,30 @@ impl Extractor {
             cands: Vec::new(),
             rejected_pairs: Vec::new(),
             out_cands: Vec::new(),
-        };
-        ext.ensure_quality_gate(64);
-        Ok(ext)
+            cfg,
+        })
     }
 
     pub fn config(&self) -> &ExtractorConfig {
         &self.cfg
     }
 
-    fn ensure_quality_gate(&mut self, dof: usize) {
-        let p = self.cfg.line_quality_prob;
-        while self.quality_gate.len() <= dof {
-            let k = self.quality_gate.len() as f64;
-            self.quality_gate.push(chi2_quantile(k, p));
+    /// The range-noise model in use (learned when `learn_noise`, else the configured σ_R).
+    pub fn range_noise(&self) -> RangeNoiseReport {
+        self.range_noise.report()
+    }
+
+    /// Fold this scan's piece fits into the learned noise and use it from the next scan on.
+    fn learn_noise(&mut self) {
+        if self.cfg.learn_noise {
+            self.range_noise.update(&mut self.evidence);
+            self.noise.range_var = self.range_noise.variances();
         }
     }
 
     fn is_line(&self, f: &LineFit) -> bool {
         let dof = f.n.saturating_sub(2);
-        dof > 0 && f.chi2 <= self.quality_gate[dof]
+        dof > 0 && f.chi2 <= self.quality_gate.quantile(dof)
     }
 
     /// The valid points of the last scan.
@@ -261,7 +308,6 @@ impl Extractor {
             oc.reason = Some(NoLinesReason::TooFewValidReturns);
             return oc;
         }
-        self.ensure_quality_gate(self.pts.len());
         // 2. segmentation
         let lambda = self.cfg.breakpoint_lambda_deg.to_radians();
         breakpoints(
@@ -287,9 +333,15 @@ impl Extractor {
         }
         // 3. fit every piece (eqns 28–33); keep those that are lines
         self.cands.clear();
+        self.evidence.clear();
         for pi in 0..self.pieces.len() {
             let piece = self.pieces[pi];
-            match self.fit(&[piece], None, None) {
+            let fitted = self.fit(&[piece], None, None);
+            if let Ok(f) = &fitted {
+                let r_mid = 0.5 * (self.pts.r[piece.0 as usize] + self.pts.r[piece.1 as usize - 1]);
+                self.evidence.extend(PieceEvidence::new(r_mid, f.chi2, f.n));
+            }
+            match fitted {
                 Ok(f) if self.is_line(&f) => {
                     let mut pieces = [(0, 0); MAX_PIECES];
                     pieces[0] = piece;
@@ -347,6 +399,7 @@ impl Extractor {
             self.out_cands.push(c);
         }
         oc.lines = out.len() as u32;
+        self.learn_noise();
         oc
     }
 

@@ -9,10 +9,12 @@
 pub mod carmen;
 pub mod extractor;
 pub mod fit;
+pub mod gate;
 pub mod merge;
+pub mod noise;
 pub mod scan;
 pub mod segment;
 pub mod synth;
 
-pub use extractor::{ExtractedLine, Extractor, ExtractorConfig, ScanOutcome};
+pub use extractor::{ConfigError, ExtractedLine, Extractor, ExtractorConfig, ScanOutcome};
 pub use scan::{InvalidCounts, Scan};

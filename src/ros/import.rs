@@ -43,7 +43,10 @@ pub enum ImportError {
         source: crate::map::store::StoreError,
     },
     #[error("lidar '{name}': extractor config: {why}")]
-    Extractor { name: String, why: String },
+    Extractor {
+        name: String,
+        why: crate::lidar::ConfigError,
+    },
     #[error(transparent)]
     Replay(#[from] crate::replay::BadExtractor),
     #[error("{path}: {source}")]
