@@ -22,7 +22,7 @@ pub struct Geodetic {
     pub h_m: f64,
 }
 
-#[derive(Debug, thiserror::Error, PartialEq)]
+#[derive(Debug, Clone, thiserror::Error, PartialEq)]
 pub enum GeoError {
     #[error("latitude {0}° outside [-90, 90]")]
     Latitude(f64),

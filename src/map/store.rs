@@ -3,6 +3,7 @@
 //! rename, fsync of the folder) before they are acknowledged. Format: `schemas/map_store.md`.
 
 use super::plane::Plane;
+use crate::geo::{Datum, GeoError};
 use crate::msg::{MapOp, MapUpdate};
 use rstar::{primitives::GeomWithData, primitives::Rectangle, RTree, AABB};
 use serde::{Deserialize, Serialize};
@@ -18,7 +19,48 @@ pub struct MapFile {
     pub format: String,
     /// Map version: 0 for a new map, +1 per applied update.
     pub version: u64,
+    /// The WGS84 origin of the map's frame G; absent: a local map, anchored nowhere on Earth.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub datum: Option<Datum>,
     pub planes: Vec<Plane>,
+}
+
+/// Two maps (or a map and geodetic input) whose frames G are not the same frame.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum DatumError {
+    #[error("datum mismatch: {0:?} vs {1:?} (convert one map first; maps are never mixed)")]
+    Different(Datum, Datum),
+    #[error("a local map (no datum) and a map anchored at {0:?} cannot be combined")]
+    LocalVsAnchored(Datum),
+    #[error("invalid datum: {0}")]
+    Invalid(#[from] GeoError),
+}
+
+/// Refuse to combine frames unless both are local or both are the same WGS84 origin (within
+/// the millimetre of [`Datum::ensure_same`]).
+pub fn ensure_same_datum(a: Option<&Datum>, b: Option<&Datum>) -> Result<(), DatumError> {
+    match (a, b) {
+        (None, None) => Ok(()),
+        (Some(x), None) | (None, Some(x)) => Err(DatumError::LocalVsAnchored(*x)),
+        (Some(x), Some(y)) => x.ensure_same(y).map_err(|_| DatumError::Different(*x, *y)),
+    }
+}
+
+/// Read and check a map file (format, datum, unique valid planes) without opening a store.
+pub fn read_map_file(path: &Path) -> Result<MapFile, StoreError> {
+    let text = std::fs::read_to_string(path)?;
+    let f: MapFile = serde_json::from_str(&text).map_err(|e| StoreError::Format(e.to_string()))?;
+    if f.format != FORMAT {
+        return Err(StoreError::Format(format!(
+            "format '{}', expected '{FORMAT}'",
+            f.format
+        )));
+    }
+    if let Some(d) = &f.datum {
+        d.origin.validate().map_err(DatumError::from)?;
+    }
+    by_id(f.planes.clone()).map_err(StoreError::Format)?;
+    Ok(f)
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -31,6 +73,8 @@ pub enum StoreError {
     Conflict { current: u64, expected: u64 },
     #[error("update rejected: {0}")]
     Invalid(String),
+    #[error("map datum: {0}")]
+    Datum(#[from] DatumError),
 }
 
 type Entry = GeomWithData<Rectangle<[f64; 2]>, u32>;
@@ -39,6 +83,7 @@ type Entry = GeomWithData<Rectangle<[f64; 2]>, u32>;
 pub struct MapStore {
     path: PathBuf,
     version: u64,
+    datum: Option<Datum>,
     planes: BTreeMap<u32, Plane>,
     index: RTree<Entry>,
 }
@@ -87,20 +132,12 @@ impl MapStore {
     /// Open `path`, or create an empty map there if it does not exist.
     pub fn open(path: &Path) -> Result<MapStore, StoreError> {
         let file = if path.exists() {
-            let text = std::fs::read_to_string(path)?;
-            let f: MapFile =
-                serde_json::from_str(&text).map_err(|e| StoreError::Format(e.to_string()))?;
-            if f.format != FORMAT {
-                return Err(StoreError::Format(format!(
-                    "format '{}', expected '{FORMAT}'",
-                    f.format
-                )));
-            }
-            f
+            read_map_file(path)?
         } else {
             MapFile {
                 format: FORMAT.into(),
                 version: 0,
+                datum: None,
                 planes: Vec::new(),
             }
         };
@@ -108,6 +145,7 @@ impl MapStore {
         let mut s = MapStore {
             path: path.to_path_buf(),
             version: file.version,
+            datum: file.datum,
             planes,
             index: RTree::new(),
         };
@@ -117,10 +155,23 @@ impl MapStore {
 
     /// Write a whole map file (for shipping maps); the same durable write as updates.
     pub fn create(path: &Path, planes: Vec<Plane>) -> Result<MapStore, StoreError> {
+        Self::create_anchored(path, planes, None)
+    }
+
+    /// Write a whole map file whose frame G is anchored at `datum` (None: a local map).
+    pub fn create_anchored(
+        path: &Path,
+        planes: Vec<Plane>,
+        datum: Option<Datum>,
+    ) -> Result<MapStore, StoreError> {
+        if let Some(d) = &datum {
+            d.origin.validate().map_err(DatumError::from)?;
+        }
         let map = by_id(planes).map_err(StoreError::Invalid)?;
         let mut s = MapStore {
             path: path.to_path_buf(),
             version: 0,
+            datum,
             planes: map,
             index: RTree::new(),
         };
@@ -140,6 +191,16 @@ impl MapStore {
 
     pub fn version(&self) -> u64 {
         self.version
+    }
+
+    /// The WGS84 origin of the map's frame G (None: a local map).
+    pub fn datum(&self) -> Option<&Datum> {
+        self.datum.as_ref()
+    }
+
+    /// Refuse input in another frame than this map's (see [`ensure_same_datum`]).
+    pub fn ensure_datum(&self, other: Option<&Datum>) -> Result<(), StoreError> {
+        Ok(ensure_same_datum(self.datum.as_ref(), other)?)
     }
 
     pub fn len(&self) -> usize {
@@ -222,6 +283,7 @@ impl MapStore {
         let file = MapFile {
             format: FORMAT.into(),
             version,
+            datum: self.datum,
             planes: planes.values().copied().collect(),
         };
         let dir = self
@@ -250,5 +312,75 @@ impl MapStore {
         std::fs::rename(&tmp, &self.path)?;
         std::fs::File::open(dir)?.sync_all()?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geo::Geodetic;
+
+    fn tmp(tag: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("lidar-ins-datum-{tag}-{}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        d.join("map.json")
+    }
+
+    fn datum(lat: f64) -> Datum {
+        Datum::new(Geodetic::new(lat, 8.5, 410.0).unwrap()).unwrap()
+    }
+
+    #[test]
+    fn a_file_without_datum_is_a_local_map() {
+        let p = tmp("old");
+        let wall = Plane::vertical_wall(1, [10.0, 0.0], [10.0, 20.0], -8.0, 1.0);
+        let old = serde_json::json!({"format": FORMAT, "version": 3, "planes": [wall]});
+        std::fs::write(&p, old.to_string()).unwrap();
+        let s = MapStore::open(&p).unwrap();
+        assert_eq!((s.version(), s.len(), s.datum()), (3, 1, None));
+        assert!(s.ensure_datum(None).is_ok());
+        assert!(matches!(
+            s.ensure_datum(Some(&datum(47.0))),
+            Err(StoreError::Datum(DatumError::LocalVsAnchored(_)))
+        ));
+    }
+
+    #[test]
+    fn the_datum_survives_writes_and_other_datums_are_refused() {
+        let p = tmp("anchored");
+        let wall = Plane::vertical_wall(1, [10.0, 0.0], [10.0, 20.0], -8.0, 1.0);
+        let mut s = MapStore::create_anchored(&p, vec![wall], Some(datum(47.0))).unwrap();
+        let up = MapUpdate {
+            expected_version: 0,
+            ops: vec![MapOp::Retire(1)],
+        };
+        s.apply(&up).unwrap();
+        let back = read_map_file(&p).unwrap();
+        assert_eq!(back.datum, Some(datum(47.0)));
+        let s = MapStore::open(&p).unwrap();
+        assert!(s.ensure_datum(Some(&datum(47.0))).is_ok());
+        // 1e-5° of latitude is about a metre: another frame, refused
+        assert!(matches!(
+            s.ensure_datum(Some(&datum(47.00001))),
+            Err(StoreError::Datum(DatumError::Different(..)))
+        ));
+        assert!(matches!(
+            s.ensure_datum(None),
+            Err(StoreError::Datum(DatumError::LocalVsAnchored(_)))
+        ));
+    }
+
+    #[test]
+    fn an_invalid_datum_in_a_file_is_refused() {
+        let p = tmp("bad");
+        let bad = serde_json::json!({"format": FORMAT, "version": 0,
+            "datum": {"origin": {"lat_deg": 95.0, "lon_deg": 0.0, "h_m": 0.0}}, "planes": []});
+        std::fs::write(&p, bad.to_string()).unwrap();
+        assert!(matches!(
+            MapStore::open(&p),
+            Err(StoreError::Datum(DatumError::Invalid(GeoError::Latitude(
+                _
+            ))))
+        ));
     }
 }
