@@ -1,5 +1,6 @@
 //! The prior map of planes (Sec. V-A): `^G Π = {^G π_i, ^G d_i}` with bounded extents and 1σ.
 
+pub mod build;
 pub mod footprints;
 pub mod plane;
 pub mod store;

@@ -1,0 +1,608 @@
+//! The map builder: a survey's scan lines (the extractor's χ with P_χ, Sec. V-B) lifted into G
+//! with a reference pose and its 1σ, clustered into surfaces across scans and passes, and each
+//! cluster fitted as a vertical plane `(π, d)` with an honest 1σ.
+//!
+//! Model. A line of a scan meets a vertical façade in a segment whose ground trace lies on the
+//! façade's trace `n(α)·x = c` (north, east) whatever the scan plane's tilt, so each line
+//! measures the trace. A cluster keeps a reference (normal `n₀`, point `P₀`) and each line's
+//! measurement `z = (δα, o)` (azimuth from `n₀`, offset of the line at `P₀`), with its
+//! covariance by central differences through the lifting: `J_χ P_χ J_χᵀ` (independent from
+//! scan to scan) and `J_pose Σ_pose J_poseᵀ` (the reference pose's error: treated as common to
+//! every line of one pass, since a post-processed trajectory errs slowly — averaging it over the
+//! scans of one pass would make the map overconfident). Per pass the lines are averaged by
+//! information; the passes (independent pose errors) are then combined by information.
+//!
+//! Transients: a cluster becomes a plane only if it holds ≥ `min_lines` lines over ≥
+//! `min_length_m` (trees' arcs, people, a car's short sides fail), its lines agree with its fit
+//! (χ² per dof ≤ `max_chi2_per_dof`: a curved surface fails), and — when another pass drove
+//! within range of it — it was seen by at least two passes (a car parked during one pass only).
+
+use crate::conventions::{exp_so3, Quat, Vec3};
+use crate::fusion::plane_line::Extrinsics;
+use crate::lidar::ExtractedLine;
+use crate::map::Plane;
+use nalgebra::{Matrix2, SMatrix, Vector2};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+
+/// A reference pose of I in G with its 1σ (per axis: position m, attitude rad about G's axes).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ReferencePose {
+    pub p_g_i: Vec3,
+    pub q_g_i: Quat,
+    pub sigma_p_m: Vec3,
+    pub sigma_theta_rad: Vec3,
+}
+
+/// One scan's lines with the pose it was taken at.
+#[derive(Debug, Clone, Copy)]
+pub struct SurveyScan<'a> {
+    /// Survey pass (drive) the scan belongs to.
+    pub pass: u32,
+    pub pose: ReferencePose,
+    pub extrinsics: Extrinsics,
+    /// Range of the scanner (m): which passes could have seen a surface.
+    pub range_max_m: f64,
+    pub lines: &'a [ExtractedLine],
+}
+
+/// Clustering and acceptance rules.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct BuildParams {
+    /// A line joins a cluster within this azimuth (rad) …
+    pub gate_azimuth_rad: f64,
+    /// … whose end points lie within this distance of the cluster's trace (m) …
+    pub gate_offset_m: f64,
+    /// … and whose extent it overlaps or approaches within this gap (m).
+    pub gate_gap_m: f64,
+    pub min_lines: usize,
+    pub min_length_m: f64,
+    pub max_chi2_per_dof: f64,
+    /// Vertical margin added above and below the observed band (m).
+    pub extent_pad_m: f64,
+    pub first_id: u32,
+}
+
+impl Default for BuildParams {
+    fn default() -> Self {
+        BuildParams {
+            gate_azimuth_rad: 3f64.to_radians(),
+            gate_offset_m: 0.3,
+            gate_gap_m: 1.5,
+            min_lines: 8,
+            min_length_m: 5.0,
+            max_chi2_per_dof: 6.0,
+            extent_pad_m: 0.5,
+            first_id: 1,
+        }
+    }
+}
+
+/// Why a cluster did not become a plane.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ClusterRejection {
+    FewLines,
+    Short,
+    Inconsistent,
+    OnePassOfSeveral,
+}
+
+/// What a build did, counted.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct BuildSummary {
+    pub scans: usize,
+    pub lines: usize,
+    pub clusters: usize,
+    pub planes: usize,
+    pub facade_length_m: f64,
+    pub rejected: BTreeMap<ClusterRejection, usize>,
+}
+
+type Mat2 = Matrix2<f64>;
+type Vec2 = Vector2<f64>;
+
+fn normal_of(alpha: f64) -> Vec2 {
+    Vec2::new(alpha.cos(), alpha.sin())
+}
+
+type Mat26 = SMatrix<f64, 2, 6>;
+type Mat6 = SMatrix<f64, 6, 6>;
+
+/// One pass's information about a cluster: measurement information `Λ = Σ W_k`, `η = Σ W_k z_k`,
+/// and the sum of its lines' pose covariances. The pass mean's pose covariance is taken as the
+/// mean of the lines' (`J_k Σ_pose J_kᵀ`): a pose error common to the pass would partly cancel
+/// in the fit (`Λ⁻¹ (Σ W_k J_k) Σ_pose (…)ᵀ Λ⁻¹`, measured NEES 7–25: a reference error that
+/// drifts during a façade's passage does not cancel), the mean of the lines' is conservative
+/// (measured NEES ≈ 0.8–1.0 of 2).
+#[derive(Debug, Clone, Default)]
+struct PassInfo {
+    info: Mat2,
+    eta: Vec2,
+    pose_cov_sum: Mat2,
+    lines: usize,
+}
+
+/// One line's contribution to a cluster.
+#[derive(Debug, Clone, Copy)]
+struct Obs {
+    pass: u32,
+    z: Vec2,
+    meas: Mat2,
+    pose: Mat2,
+    /// Its interval along the reference direction from `p0`, and its down band (m).
+    s: [f64; 2],
+    down: [f64; 2],
+}
+
+#[derive(Debug, Clone)]
+struct Cluster {
+    /// Ids given to the cluster's pieces so far, by a position along the trace.
+    ids: Vec<(f64, u32)>,
+    obs: Vec<Obs>,
+    alpha0: f64,
+    p0: Vec2,
+    passes: BTreeMap<u32, PassInfo>,
+    /// Prior (an existing map's plane): its estimate and covariance in the local parameters.
+    prior: Option<(Vec2, Mat2)>,
+    /// Extent along the trace direction from `p0` (m), and the observed down band.
+    s_range: [f64; 2],
+    down_range: [f64; 2],
+    /// Every line's measurement and its covariance (measurement and pose), for the consistency
+    /// test.
+    z: Vec<(Vec2, Mat2)>,
+    vertical_extent: Option<(f64, f64)>,
+    /// The trace (normal, point) of the current estimate, refreshed on every line.
+    trace: (Vec2, Vec2),
+}
+
+/// A line lifted into G: its end points (north, east, down).
+#[derive(Debug, Clone, Copy)]
+struct Lifted {
+    a: Vec3,
+    b: Vec3,
+}
+
+/// The end points of `line` in G with the pose perturbed by `x = [δφ, δρ, δp(3), δθ(3)]`.
+fn lift(line: &ExtractedLine, pose: &ReferencePose, ext: &Extrinsics, x: &[f64; 8]) -> Lifted {
+    let (phi, rho) = (line.phi + x[0], line.rho + x[1]);
+    let foot = Vec3::new(phi.cos(), phi.sin(), 0.0) * rho;
+    let dir = Vec3::new(-phi.sin(), phi.cos(), 0.0);
+    let s = |e: [f64; 2]| {
+        let d0 = Vec3::new(-line.phi.sin(), line.phi.cos(), 0.0);
+        Vec3::new(e[0], e[1], 0.0).dot(&d0)
+    };
+    let q_g_i = exp_so3(&Vec3::new(x[5], x[6], x[7])) * pose.q_g_i;
+    let p_g_i = pose.p_g_i + Vec3::new(x[2], x[3], x[4]);
+    let to_g = |p_l: Vec3| p_g_i + q_g_i * (ext.p_i_l + ext.q_i_l * p_l);
+    Lifted {
+        a: to_g(foot + dir * s(line.endpoints[0])),
+        b: to_g(foot + dir * s(line.endpoints[1])),
+    }
+}
+
+/// A lifted line in a cluster's local parameters `(δα, o)`.
+fn local(l: &Lifted, alpha0: f64, p0: &Vec2) -> Vec2 {
+    let (a, b) = (l.a.xy(), l.b.xy());
+    let u = (b - a).normalize();
+    let mut n = Vec2::new(-u.y, u.x);
+    if n.dot(&normal_of(alpha0)) < 0.0 {
+        n = -n;
+    }
+    let dalpha = crate::conventions::wrap_angle(n.y.atan2(n.x) - alpha0);
+    Vec2::new(dalpha, n.dot(&(a - p0)))
+}
+
+/// `(z, J)` of a line in local parameters, `J` by central differences over the 8 inputs.
+fn measure(
+    line: &ExtractedLine,
+    scan: &SurveyScan,
+    alpha0: f64,
+    p0: &Vec2,
+) -> (Vec2, SMatrix<f64, 2, 8>) {
+    let f = |x: &[f64; 8]| local(&lift(line, &scan.pose, &scan.extrinsics, x), alpha0, p0);
+    let steps = [1e-6, 1e-5, 1e-5, 1e-5, 1e-5, 1e-7, 1e-7, 1e-7];
+    let mut j = SMatrix::<f64, 2, 8>::zeros();
+    for k in 0..8 {
+        let (mut xp, mut xm) = ([0.0; 8], [0.0; 8]);
+        xp[k] = steps[k];
+        xm[k] = -steps[k];
+        j.set_column(k, &((f(&xp) - f(&xm)) / (2.0 * steps[k])));
+    }
+    (f(&[0.0; 8]), j)
+}
+
+/// Measurement and pose covariances of a line's `(δα, o)`.
+fn covariances(
+    line: &ExtractedLine,
+    pose: &ReferencePose,
+    j: &SMatrix<f64, 2, 8>,
+) -> (Mat2, Mat26, Mat6) {
+    let jc = j.fixed_view::<2, 2>(0, 0);
+    let meas = jc * line.cov * jc.transpose();
+    let mut pose_var = Mat6::zeros();
+    for k in 0..3 {
+        pose_var[(k, k)] = pose.sigma_p_m[k].powi(2);
+        pose_var[(k + 3, k + 3)] = pose.sigma_theta_rad[k].powi(2);
+    }
+    (meas, j.fixed_view::<2, 6>(0, 2).into_owned(), pose_var)
+}
+
+impl Cluster {
+    fn new(l: &Lifted) -> Cluster {
+        let (a, b) = (l.a.xy(), l.b.xy());
+        let u = (b - a).normalize();
+        let n = Vec2::new(-u.y, u.x);
+        Cluster {
+            ids: Vec::new(),
+            obs: Vec::new(),
+            alpha0: n.y.atan2(n.x),
+            p0: (a + b) * 0.5,
+            passes: BTreeMap::new(),
+            prior: None,
+            s_range: [f64::INFINITY, f64::NEG_INFINITY],
+            down_range: [f64::INFINITY, f64::NEG_INFINITY],
+            z: Vec::new(),
+            vertical_extent: None,
+            trace: (n, (a + b) * 0.5),
+        }
+    }
+
+    /// The combined estimate of `(δα, o)` and its covariance (passes independent, lines within
+    /// a pass sharing their pose error), or None before any information.
+    fn estimate(&self) -> Option<(Vec2, Mat2)> {
+        let mut info = Mat2::zeros();
+        let mut eta = Vec2::zeros();
+        let mut add = |x: Vec2, p: Mat2| {
+            if let Some(w) = p.try_inverse() {
+                info += w;
+                eta += w * x;
+            }
+        };
+        for pass in self.passes.values() {
+            let Some(p_meas) = pass.info.try_inverse() else {
+                continue;
+            };
+            let x = p_meas * pass.eta;
+            add(x, p_meas + pass.pose_cov_sum / pass.lines as f64);
+        }
+        if let Some((x, p)) = self.prior {
+            add(x, p);
+        }
+        let p = info.try_inverse()?;
+        Some((p * eta, p))
+    }
+
+    /// The trace's normal and a point on it, from the current estimate (or the reference).
+    fn refresh_trace(&mut self) {
+        let x = self.estimate().map_or(Vec2::zeros(), |e| e.0);
+        let n = normal_of(self.alpha0 + x[0]);
+        self.trace = (n, self.p0 + n * x[1]);
+    }
+
+    /// Does the lifted line belong to this cluster's surface?
+    fn accepts(&self, l: &Lifted, p: &BuildParams) -> bool {
+        let (n, q) = self.trace;
+        let (a, b) = (l.a.xy(), l.b.xy());
+        let u = (b - a).normalize();
+        if u.dot(&n).abs() > p.gate_azimuth_rad.sin() {
+            return false;
+        }
+        if n.dot(&(a - q)).abs() > p.gate_offset_m || n.dot(&(b - q)).abs() > p.gate_offset_m {
+            return false;
+        }
+        let t = Vec2::new(-n.y, n.x);
+        let (sa, sb) = (t.dot(&(a - self.p0)), t.dot(&(b - self.p0)));
+        let (lo, hi) = (sa.min(sb), sa.max(sb));
+        self.s_range[0].is_infinite()
+            || (lo <= self.s_range[1] + p.gate_gap_m && hi >= self.s_range[0] - p.gate_gap_m)
+    }
+
+    fn add(&mut self, line: &ExtractedLine, scan: &SurveyScan, l: &Lifted) {
+        let (z, j) = measure(line, scan, self.alpha0, &self.p0);
+        let (meas, j_pose, pose_var) = covariances(line, &scan.pose, &j);
+        let pose = j_pose * pose_var * j_pose.transpose();
+        let Some(w) = meas.try_inverse() else {
+            return;
+        };
+        let t = Vec2::new(-self.alpha0.sin(), self.alpha0.cos());
+        let (sa, sb) = (t.dot(&(l.a.xy() - self.p0)), t.dot(&(l.b.xy() - self.p0)));
+        let obs = Obs {
+            pass: scan.pass,
+            z,
+            meas,
+            pose,
+            s: [sa.min(sb), sa.max(sb)],
+            down: [l.a.z.min(l.b.z), l.a.z.max(l.b.z)],
+        };
+        self.push(obs, w);
+        self.refresh_trace();
+    }
+
+    fn push(&mut self, o: Obs, w: Mat2) {
+        let pass = self.passes.entry(o.pass).or_default();
+        pass.info += w;
+        pass.eta += w * o.z;
+        pass.pose_cov_sum += o.pose;
+        pass.lines += 1;
+        self.z.push((o.z, o.meas + o.pose));
+        self.s_range = [self.s_range[0].min(o.s[0]), self.s_range[1].max(o.s[1])];
+        self.down_range = [
+            self.down_range[0].min(o.down[0]),
+            self.down_range[1].max(o.down[1]),
+        ];
+        self.obs.push(o);
+    }
+
+    /// The cluster cut where its observed support has a gap wider than `gap` (an alley
+    /// between two façades in line): each piece with only its own lines (and the prior).
+    fn pieces(&self, gap: f64) -> Vec<Cluster> {
+        let mut order: Vec<usize> = (0..self.obs.len()).collect();
+        order.sort_by(|a, b| self.obs[*a].s[0].total_cmp(&self.obs[*b].s[0]));
+        let mut groups: Vec<Vec<usize>> = Vec::new();
+        let mut reach = f64::NEG_INFINITY;
+        for k in order {
+            let o = &self.obs[k];
+            if groups.is_empty() || o.s[0] > reach + gap {
+                groups.push(Vec::new());
+            }
+            reach = reach.max(o.s[1]);
+            groups.last_mut().unwrap().push(k);
+        }
+        if groups.len() <= 1 {
+            return vec![self.clone()];
+        }
+        groups
+            .iter()
+            .map(|g| {
+                let mut c = Cluster {
+                    obs: Vec::new(),
+                    passes: BTreeMap::new(),
+                    z: Vec::new(),
+                    s_range: [f64::INFINITY, f64::NEG_INFINITY],
+                    down_range: [f64::INFINITY, f64::NEG_INFINITY],
+                    ..self.clone()
+                };
+                for &k in g {
+                    if let Some(w) = self.obs[k].meas.try_inverse() {
+                        c.push(self.obs[k], w);
+                    }
+                }
+                c
+            })
+            .collect()
+    }
+
+    /// The centre of the observed support along the reference direction (m from `p0`).
+    fn s_mid(&self) -> f64 {
+        0.5 * (self.s_range[0] + self.s_range[1])
+    }
+
+    fn lines(&self) -> usize {
+        self.z.len()
+    }
+
+    /// χ² per degree of freedom of the lines about the fit, each with its measurement and pose
+    /// covariance (a curved or moving surface's lines disagree by far more).
+    fn chi2_per_dof(&self) -> f64 {
+        let Some((x, _)) = self.estimate() else {
+            return f64::INFINITY;
+        };
+        let chi2: f64 = self
+            .z
+            .iter()
+            .filter_map(|(z, p)| {
+                let r = z - x;
+                p.try_inverse().map(|w| (r.transpose() * w * r)[0])
+            })
+            .sum();
+        let dof = (2 * self.z.len()).saturating_sub(2).max(1);
+        chi2 / dof as f64
+    }
+}
+
+/// An incremental map builder: feed scans (any passes, any order of passes), then `planes`.
+#[derive(Debug, Clone)]
+pub struct MapBuilder {
+    params: BuildParams,
+    clusters: Vec<Cluster>,
+    /// Each pass's scanner positions (north, east) and range, decimated, for the transient rule.
+    tracks: BTreeMap<u32, Vec<(Vec2, f64)>>,
+    next_id: u32,
+    scans: usize,
+    lines: usize,
+}
+
+impl MapBuilder {
+    pub fn new(params: BuildParams) -> MapBuilder {
+        MapBuilder {
+            params,
+            clusters: Vec::new(),
+            tracks: BTreeMap::new(),
+            next_id: params.first_id,
+            scans: 0,
+            lines: 0,
+        }
+    }
+
+    /// Refine an existing map: its vertical planes become clusters with their 1σ as a prior and
+    /// keep their ids; new surfaces get ids above the largest.
+    pub fn from_planes(params: BuildParams, planes: &[Plane]) -> MapBuilder {
+        let mut b = MapBuilder::new(params);
+        for p in planes.iter().filter(|p| p.vertical) {
+            b.clusters.push(prior_cluster(p));
+            b.next_id = b.next_id.max(p.id + 1);
+        }
+        b
+    }
+
+    /// Lift and cluster one scan's lines.
+    pub fn add_scan(&mut self, scan: &SurveyScan) {
+        self.scans += 1;
+        self.record_track(scan);
+        for line in scan.lines {
+            let l = lift(line, &scan.pose, &scan.extrinsics, &[0.0; 8]);
+            if (l.b.xy() - l.a.xy()).norm() < 1e-3 {
+                continue;
+            }
+            self.lines += 1;
+            let k = match self
+                .clusters
+                .iter()
+                .position(|c| c.accepts(&l, &self.params))
+            {
+                Some(k) => k,
+                None => {
+                    self.clusters.push(Cluster::new(&l));
+                    self.clusters.len() - 1
+                }
+            };
+            self.clusters[k].add(line, scan, &l);
+        }
+    }
+
+    fn record_track(&mut self, scan: &SurveyScan) {
+        let track = self.tracks.entry(scan.pass).or_default();
+        let p = scan.pose.p_g_i.xy();
+        if track.last().is_none_or(|(q, _)| (p - q).norm() > 2.0) {
+            track.push((p, scan.range_max_m));
+        }
+    }
+
+    /// Passes that drove within range of the point.
+    fn passes_near(&self, q: &Vec2) -> usize {
+        self.tracks
+            .values()
+            .filter(|t| t.iter().any(|(p, r)| (p - q).norm() < *r))
+            .count()
+    }
+
+    /// The accepted planes (ids stable across calls and refinements) and the counts.
+    pub fn planes(&mut self) -> (Vec<Plane>, BuildSummary) {
+        let mut summary = BuildSummary {
+            scans: self.scans,
+            lines: self.lines,
+            clusters: self.clusters.len(),
+            ..BuildSummary::default()
+        };
+        let mut out = Vec::new();
+        for k in 0..self.clusters.len() {
+            for piece in self.clusters[k].pieces(self.params.gate_gap_m) {
+                if let Err(why) = self.judge(&piece) {
+                    *summary.rejected.entry(why).or_default() += 1;
+                    continue;
+                }
+                let id = self.piece_id(k, &piece);
+                if let Some(p) = to_plane(&piece, id, &self.params) {
+                    summary.facade_length_m += p.extent.u.norm();
+                    out.push(p);
+                }
+            }
+        }
+        out.sort_by_key(|p| p.id);
+        summary.planes = out.len();
+        (out, summary)
+    }
+
+    /// A piece keeps the id of the piece it was before (an earlier id whose position lies in
+    /// its support), else gets a new one.
+    fn piece_id(&mut self, k: usize, piece: &Cluster) -> u32 {
+        let c = &mut self.clusters[k];
+        let [lo, hi] = piece.s_range;
+        if let Some((_, id)) = c.ids.iter().find(|(s, _)| (lo..=hi).contains(s)) {
+            return *id;
+        }
+        let id = self.next_id;
+        self.next_id += 1;
+        c.ids.push((piece.s_mid(), id));
+        id
+    }
+
+    fn judge(&self, c: &Cluster) -> Result<(), ClusterRejection> {
+        if c.prior.is_some() && c.z.is_empty() {
+            return Ok(());
+        }
+        if c.lines() < self.params.min_lines {
+            return Err(ClusterRejection::FewLines);
+        }
+        if c.s_range[1] - c.s_range[0] < self.params.min_length_m {
+            return Err(ClusterRejection::Short);
+        }
+        if c.chi2_per_dof() > self.params.max_chi2_per_dof {
+            return Err(ClusterRejection::Inconsistent);
+        }
+        let centre = c.p0 + Vec2::new(-c.alpha0.sin(), c.alpha0.cos()) * c.s_mid();
+        if c.prior.is_none() && c.passes.len() == 1 && self.passes_near(&centre) >= 2 {
+            return Err(ClusterRejection::OnePassOfSeveral);
+        }
+        Ok(())
+    }
+}
+
+/// An existing plane as a cluster: reference = the plane at its pivot, prior = its 1σ.
+fn prior_cluster(p: &Plane) -> Cluster {
+    let pivot = p.pivot();
+    let n = p.normal.xy().normalize();
+    let t = Vec2::new(-n.y, n.x);
+    let e = &p.extent;
+    let ends = [e.origin.xy(), (e.origin + e.u).xy()].map(|q| t.dot(&(q - pivot.xy())));
+    let downs = [e.origin.z, e.origin.z + e.v.z];
+    Cluster {
+        ids: vec![(0.5 * (ends[0] + ends[1]), p.id)],
+        obs: Vec::new(),
+        alpha0: n.y.atan2(n.x),
+        p0: pivot.xy(),
+        passes: BTreeMap::new(),
+        prior: Some((
+            Vec2::zeros(),
+            Mat2::new(
+                p.sigma_normal.powi(2).max(1e-12),
+                0.0,
+                0.0,
+                p.sigma_d.powi(2).max(1e-12),
+            ),
+        )),
+        s_range: [ends[0].min(ends[1]), ends[0].max(ends[1])],
+        down_range: [downs[0].min(downs[1]), downs[0].max(downs[1])],
+        z: Vec::new(),
+        vertical_extent: Some((downs[0].min(downs[1]), downs[0].max(downs[1]))),
+        trace: (n, pivot.xy()),
+    }
+}
+
+/// The cluster's plane: trace from the estimate, extent from the union of its segments, 1σ of
+/// the offset at the extent's centre and of the azimuth.
+fn to_plane(c: &Cluster, id: u32, p: &BuildParams) -> Option<Plane> {
+    let (x, cov) = c.estimate()?;
+    let n = normal_of(c.alpha0 + x[0]);
+    let t = Vec2::new(-n.y, n.x);
+    let on = c.p0 + n * x[1];
+    let t0 = Vec2::new(-c.alpha0.sin(), c.alpha0.cos());
+    // the extent's ends, measured along the reference direction, put on the fitted trace
+    let end = |s: f64| {
+        let q = c.p0 + t0 * s;
+        on + t * t.dot(&(q - on))
+    };
+    let (a, b) = (end(c.s_range[0]), end(c.s_range[1]));
+    let (top, bottom) = match c.vertical_extent {
+        Some((lo, hi)) => (
+            lo.min(c.down_range[0] - p.extent_pad_m),
+            hi.max(c.down_range[1] + p.extent_pad_m),
+        ),
+        None => (
+            c.down_range[0] - p.extent_pad_m,
+            c.down_range[1] + p.extent_pad_m,
+        ),
+    };
+    let centre = (a + b) * 0.5;
+    let dn = Vec2::new(-(c.alpha0 + x[0]).sin(), (c.alpha0 + x[0]).cos());
+    let j = Vector2::new(dn.dot(&(c.p0 - centre)), 1.0);
+    let sigma_d = (j.transpose() * cov * j)[0].max(0.0).sqrt();
+    let wall = Plane::vertical_wall(id, [a.x, a.y], [b.x, b.y], top, bottom);
+    let plane = Plane {
+        sigma_d,
+        sigma_normal: cov[(0, 0)].max(0.0).sqrt(),
+        ..wall
+    };
+    plane.validate().ok().map(|_| plane)
+}

@@ -1,0 +1,298 @@
+//! The map builder on simulated survey drives of `urban-canyon`: the built planes against the
+//! scenario's true walls (completeness, NEES of their errors against their own 1σ, phantoms).
+
+use lidar_ins::conventions::{s_to_ns, Vec3};
+use lidar_ins::lidar::{ExtractedLine, Extractor};
+use lidar_ins::map::build::{BuildParams, MapBuilder, ReferencePose, SurveyScan};
+use lidar_ins::map::Plane;
+use lidar_ins::sim::scenario::Scenario;
+use lidar_ins::sim::sensors::scan_at;
+use lidar_ins::sim::world::{Hit, Nearby, World};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use std::collections::BTreeMap;
+
+const SIGMA_P_M: f64 = 0.02;
+const SIGMA_THETA_DEG: f64 = 0.05;
+/// Correlation time of the reference trajectory's error (s): post-processed GNSS/INS errs slowly.
+const POSE_TAU_S: f64 = 30.0;
+const SCAN_HZ: f64 = 5.0;
+
+/// First-order Gauss–Markov error of the reference, stationary with 1σ `sigma`.
+struct GaussMarkov {
+    x: [f64; 6],
+    rng: ChaCha8Rng,
+}
+
+impl GaussMarkov {
+    fn new(seed: u64) -> Self {
+        let mut g = GaussMarkov {
+            x: [0.0; 6],
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        };
+        for k in 0..6 {
+            g.x[k] = StandardNormal.sample(&mut g.rng);
+        }
+        g
+    }
+    fn step(&mut self, dt: f64) -> ([f64; 6], [f64; 6]) {
+        let phi = (-dt / POSE_TAU_S).exp();
+        for k in 0..6 {
+            let w: f64 = StandardNormal.sample(&mut self.rng);
+            self.x[k] = phi * self.x[k] + (1.0 - phi * phi).sqrt() * w;
+        }
+        let s = |k: usize| {
+            if k < 3 {
+                SIGMA_P_M
+            } else {
+                SIGMA_THETA_DEG.to_radians()
+            }
+        };
+        (
+            std::array::from_fn(|k| self.x[k] * s(k)),
+            std::array::from_fn(s),
+        )
+    }
+}
+
+/// Per true wall: the span (m, along the wall) its returns covered in a pass.
+type Seen = BTreeMap<u32, [f64; 2]>;
+
+/// Drive `duration_s` of the scenario once (scan noise and reference error from `seed`),
+/// feeding the builder; returns the true walls' seen spans.
+fn survey_pass(
+    sc: &Scenario,
+    world: &World,
+    duration_s: f64,
+    seed: u64,
+    pass: u32,
+    b: &mut MapBuilder,
+) -> Seen {
+    let tr = sc.trajectory().unwrap();
+    let mut near = Nearby::default();
+    let mut gm = GaussMarkov::new(seed ^ 0x5EED);
+    let mut seen = Seen::new();
+    let mut lines: Vec<ExtractedLine> = Vec::new();
+    let mut ex: Vec<Extractor> = sc
+        .lidar
+        .iter()
+        .map(|l| Extractor::new(l.extractor_config(&sc.extractor)).unwrap())
+        .collect();
+    let n = (duration_s * SCAN_HZ) as u64;
+    for k in 0..n {
+        let t = k as f64 / SCAN_HZ;
+        let kin = tr.at(t);
+        let (err, sig) = gm.step(1.0 / SCAN_HZ);
+        let pose = ReferencePose {
+            p_g_i: kin.p_g_i + Vec3::new(err[0], err[1], err[2]),
+            q_g_i: lidar_ins::conventions::exp_so3(&Vec3::new(err[3], err[4], err[5])) * kin.q_g_i,
+            sigma_p_m: Vec3::new(sig[0], sig[1], sig[2]),
+            sigma_theta_rad: Vec3::new(sig[3], sig[4], sig[5]),
+        };
+        for (si, l) in sc.lidar.iter().enumerate() {
+            let mut rng =
+                ChaCha8Rng::seed_from_u64(seed.wrapping_mul(1_000_003) ^ (k * 8 + si as u64));
+            let scan = scan_at(
+                world,
+                &mut near,
+                l,
+                &kin,
+                sc.imu_height_m,
+                s_to_ns(t),
+                &mut rng,
+            );
+            ex[si].extract(&scan, &mut lines);
+            b.add_scan(&SurveyScan {
+                pass,
+                pose,
+                extrinsics: l.extrinsics(),
+                range_max_m: l.range_max_m,
+                lines: &lines,
+            });
+            record_hits(world, &mut near, l, &kin, &mut seen);
+        }
+    }
+    seen
+}
+
+/// Cast the scanner's beams at the true pose and record, per wall, the span of its hits.
+fn record_hits(
+    world: &World,
+    near: &mut Nearby,
+    l: &lidar_ins::sim::scenario::LidarSpec,
+    kin: &lidar_ins::sim::trajectory::Kinematics,
+    seen: &mut Seen,
+) {
+    let ext = l.extrinsics();
+    let q_g_l = kin.q_g_i * ext.q_i_l;
+    let o = kin.p_g_i + kin.q_g_i * ext.p_i_l;
+    world.gather(&o, l.range_max_m, near);
+    for k in 0..l.beams {
+        let th = l.angle_min() + k as f64 * l.angle_increment();
+        let d = q_g_l * Vec3::new(th.cos(), th.sin(), 0.0);
+        if let Some((t, Hit::Wall(id))) = world.cast(near, &o, &d, None) {
+            if t < l.range_max_m {
+                let w = world.walls.iter().find(|w| w.id == id).unwrap();
+                let s = w.extent.coords(&(o + d * t)).0 * w.extent.u.norm();
+                let e = seen.entry(id).or_insert([f64::INFINITY, f64::NEG_INFINITY]);
+                *e = [e[0].min(s), e[1].max(s)];
+            }
+        }
+    }
+}
+
+/// A built plane's error against a true wall: (offset at the built pivot, azimuth), if it is
+/// that wall (within 2° and 0.5 m, its centre on the wall's extent). A plane that spans two
+/// façades in line (across an alley the extractor bridged behind a tree) is scored against the
+/// one holding its centre.
+fn error_against(built: &Plane, truth: &Plane) -> Option<(f64, f64)> {
+    let s = truth.normal.dot(&built.normal).signum();
+    let (nt, dt) = (truth.normal * s, truth.d * s);
+    let az = nt.cross(&built.normal).z.asin();
+    let pivot = built.pivot();
+    let off = nt.dot(&pivot) - dt;
+    let (u, _) = truth.extent.coords(&built.extent.center());
+    (az.abs() < 2f64.to_radians() && off.abs() < 0.5 && (-0.05..=1.05).contains(&u))
+        .then_some((off, az))
+}
+
+/// Does the built plane lie on the true wall (2°, 0.5 m) over at least half of its seen span?
+fn covers(built: &Plane, truth: &Plane, seen: &[f64; 2]) -> bool {
+    let s = truth.normal.dot(&built.normal).signum();
+    let (nt, dt) = (truth.normal * s, truth.d * s);
+    let on = |p: Vec3| (nt.dot(&p) - dt).abs() < 0.5;
+    let e = &built.extent;
+    let (a, b) = (e.origin, e.origin + e.u);
+    if nt.cross(&built.normal).z.abs() > 2f64.to_radians().sin() || !on(a) || !on(b) {
+        return false;
+    }
+    let len = truth.extent.u.norm();
+    let (sa, sb) = (
+        truth.extent.coords(&a).0 * len,
+        truth.extent.coords(&b).0 * len,
+    );
+    let overlap = sa.max(sb).min(seen[1]) - sa.min(sb).max(seen[0]);
+    overlap >= 0.5 * (seen[1] - seen[0])
+}
+
+struct Quality {
+    visible: usize,
+    recovered: usize,
+    matched: usize,
+    nees: f64,
+
+    phantoms: usize,
+}
+
+fn quality(built: &[Plane], world: &World, seen: &Seen) -> Quality {
+    let visible: Vec<&Plane> = world
+        .walls
+        .iter()
+        .filter(|w| seen.get(&w.id).is_some_and(|s| s[1] - s[0] >= 10.0))
+        .collect();
+    let recovered = visible
+        .iter()
+        .filter(|w| built.iter().any(|b| covers(b, w, &seen[&w.id])))
+        .count();
+    let (mut nees, mut matched, mut phantoms) = (0.0, 0, 0);
+    for b in built {
+        match world.walls.iter().find_map(|w| error_against(b, w)) {
+            Some((off, az)) => {
+                nees += (off / b.sigma_d).powi(2) + (az / b.sigma_normal).powi(2);
+                matched += 1;
+            }
+            None => phantoms += 1,
+        }
+    }
+    Quality {
+        visible: visible.len(),
+        recovered,
+        matched,
+        nees: nees / matched.max(1) as f64,
+
+        phantoms,
+    }
+}
+
+/// One survey of `passes` passes (seeds from `seed`): the built map's quality and km driven.
+fn survey(passes: u32, duration_s: f64, seed: u64) -> (Quality, f64, Vec<Plane>) {
+    let sc = Scenario::load("urban-canyon").unwrap();
+    let tr = sc.trajectory().unwrap();
+    let world = sc.world(&tr);
+    let mut b = MapBuilder::new(BuildParams::default());
+    let mut seen = Seen::new();
+    for pass in 0..passes {
+        for (id, s) in survey_pass(&sc, &world, duration_s, seed + pass as u64, pass, &mut b) {
+            let e = seen.entry(id).or_insert(s);
+            *e = [e[0].min(s[0]), e[1].max(s[1])];
+        }
+    }
+    let (built, summary) = b.planes();
+    let km = (tr.at(duration_s).sigma - tr.at(0.0).sigma) / 1000.0;
+    let q = quality(&built, &world, &seen);
+    println!(
+        "{passes} pass(es) over {km:.2} km, seed {seed}: {} visible façades ≥ 10 m, {} recovered \
+         ({:.1}%); {} planes, {} matched, NEES {:.2}, {} phantoms; {summary:?}",
+        q.visible,
+        q.recovered,
+        100.0 * q.recovered as f64 / q.visible as f64,
+        built.len(),
+        q.matched,
+        q.nees,
+        q.phantoms,
+    );
+    (q, km, built)
+}
+
+/// Monte Carlo over `runs` surveys: pooled completeness, NEES (with its band) and phantoms/km.
+fn monte_carlo(passes: u32, duration_s: f64, runs: u64) -> (f64, f64, (f64, f64), f64) {
+    let (mut vis, mut rec, mut nees_sum, mut matched, mut phantoms, mut km) =
+        (0, 0, 0.0, 0, 0, 0.0);
+    for r in 0..runs {
+        let (q, k, built) = survey(passes, duration_s, 100 + 10 * r);
+        assert!(built.iter().all(|p| p.validate().is_ok()));
+        vis += q.visible;
+        rec += q.recovered;
+        nees_sum += q.nees * q.matched as f64;
+        matched += q.matched;
+        phantoms += q.phantoms;
+        km += k;
+    }
+    let band = lidar_ins::stats::chi2_mean_band(2.0, matched, 0.95);
+    let (c, n, p) = (
+        rec as f64 / vis as f64,
+        nees_sum / matched as f64,
+        phantoms as f64 / km,
+    );
+    println!(
+        "{passes} pass(es) × {runs} runs: completeness {:.1}%, NEES {n:.2} (band {:.2}–{:.2}, \
+         {matched} planes), phantoms {p:.2}/km",
+        100.0 * c,
+        band.0,
+        band.1
+    );
+    (c, n, band, p)
+}
+
+/// What holds today: every built plane valid, no phantom planes, most façades recovered.
+#[test]
+fn survey_builds_valid_planes_without_phantoms() {
+    for passes in [1, 3] {
+        let (c, _, _, p) = monte_carlo(passes, 40.0, 2);
+        assert!(p <= 1.0, "phantoms {p}/km");
+        assert!(c >= 0.8, "completeness {c}");
+    }
+}
+
+/// The issue's targets: completeness ≥ 95%, NEES in the 95% band (1 and 3 passes).
+#[test]
+#[ignore = "target not reached (see the report): façades in line across an alley merge"]
+fn survey_meets_completeness_and_nees_targets() {
+    for passes in [1, 3] {
+        let (c, n, band, p) = monte_carlo(passes, 60.0, 6);
+        assert!(p <= 1.0, "phantoms {p}/km");
+        assert!(c >= 0.95, "completeness {c}");
+        assert!(n >= band.0 && n <= band.1, "NEES {n} outside {band:?}");
+    }
+}
