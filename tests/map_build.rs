@@ -296,3 +296,42 @@ fn survey_meets_completeness_and_nees_targets() {
         assert!(n >= band.0 && n <= band.1, "NEES {n} outside {band:?}");
     }
 }
+
+/// A second survey refines a built map: the planes keep their ids and their σ shrinks.
+#[test]
+#[ignore = "not done: a prior plane (MapBuilder::from_planes) does not yet collect the new survey's lines (σ unchanged)"]
+fn a_new_survey_refines_a_map_with_stable_ids() {
+    let sc = Scenario::load("urban-canyon").unwrap();
+    let tr = sc.trajectory().unwrap();
+    let world = sc.world(&tr);
+    let mut b = MapBuilder::new(BuildParams::default());
+    survey_pass(&sc, &world, 30.0, 300, 0, &mut b);
+    let (first, _) = b.planes();
+    let mut refine = MapBuilder::from_planes(BuildParams::default(), &first);
+    survey_pass(&sc, &world, 30.0, 400, 1, &mut refine);
+    let (second, _) = refine.planes();
+    let mut kept = 0;
+    for p in &first {
+        if let Some(q) = second.iter().find(|q| q.id == p.id) {
+            kept += 1;
+            assert!(
+                (q.extent.center() - p.extent.center()).norm() < 5.0,
+                "id {} moved",
+                p.id
+            );
+            assert!(
+                q.sigma_d < p.sigma_d,
+                "id {}: σ_d {} → {}",
+                p.id,
+                p.sigma_d,
+                q.sigma_d
+            );
+        }
+    }
+    println!(
+        "{} planes, {} kept their id after refinement",
+        first.len(),
+        kept
+    );
+    assert_eq!(kept, first.len());
+}
