@@ -3,7 +3,7 @@
 //! recordings; documented in `schemas/log.md`. A `.gz` suffix means gzip.
 
 use crate::conventions::{Quat, TimeNs, Vec3};
-use crate::fusion::{Extrinsics, FilterConfig, GnssFix};
+use crate::fusion::{Extrinsics, FilterConfig, GnssFix, WheelSpeed};
 use crate::ins::{ImuSample, NavState};
 use crate::lidar::{ExtractorConfig, Scan};
 use crate::map::Plane;
@@ -64,6 +64,8 @@ pub enum Record {
         scan: Scan,
     },
     Gnss(GnssFix),
+    /// Wheel speed from the car's bus: the forward speed of the rear-axle centre.
+    Odom(WheelSpeed),
     Truth(Truth),
 }
 
@@ -74,6 +76,7 @@ impl Record {
             Record::Imu(s) => s.t_ns,
             Record::Scan { scan, .. } => scan.t_ns,
             Record::Gnss(g) => g.t_ns,
+            Record::Odom(w) => w.t_ns,
             Record::Truth(t) => t.t_ns,
         }
     }

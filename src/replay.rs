@@ -3,54 +3,121 @@
 
 use crate::conventions::{Mat3, Quat, TimeNs, Vec3};
 use crate::fusion::engine::{period_ns, Engine, EngineCounts, LidarUse, Output};
-use crate::fusion::{Filter, LidarReport};
+use crate::fusion::odometry::nhc_period_ns;
+use crate::fusion::{AidKind, Filter, LidarReport};
 use crate::ins::error_model::Mat15;
 use crate::ins::NavState;
 use crate::lidar::{ExtractedLine, Extractor, InvalidCounts};
 use crate::log::{Header, Record};
 use serde::{Deserialize, Serialize};
 
-/// Which aiding the filter gets.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Aiding {
+/// Which aids the filter gets: a set, spelled `gnss+lidar+odo+nhc` (`none` for free inertial).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(try_from = "String", into = "String")]
+pub struct Aiding {
+    pub gnss: bool,
+    pub lidar: bool,
+    /// Wheel speed (with ZUPT at standstill).
+    pub odo: bool,
+    /// Non-holonomic constraint of the rear axle.
+    pub nhc: bool,
+}
+
+// The former enum's variant names, kept for callers.
+#[allow(non_upper_case_globals)]
+impl Aiding {
     /// Free inertial navigation.
-    None,
-    Gnss,
-    #[serde(rename = "gnss+lidar")]
-    GnssLidar,
+    pub const None: Aiding = Aiding {
+        gnss: false,
+        lidar: false,
+        odo: false,
+        nhc: false,
+    };
+    pub const Gnss: Aiding = Aiding {
+        gnss: true,
+        ..Aiding::None
+    };
+    pub const GnssLidar: Aiding = Aiding {
+        lidar: true,
+        ..Aiding::Gnss
+    };
+    /// Every aid.
+    pub const All: Aiding = Aiding {
+        odo: true,
+        nhc: true,
+        ..Aiding::GnssLidar
+    };
 }
 
 impl Aiding {
     pub const ALL: [Aiding; 3] = [Aiding::None, Aiding::Gnss, Aiding::GnssLidar];
+    /// The aid names in spelling order.
+    pub const NAMES: [&'static str; 4] = ["gnss", "lidar", "odo", "nhc"];
 
-    pub fn name(&self) -> &'static str {
-        match self {
-            Aiding::None => "none",
-            Aiding::Gnss => "gnss",
-            Aiding::GnssLidar => "gnss+lidar",
+    fn flags(&self) -> [bool; 4] {
+        [self.gnss, self.lidar, self.odo, self.nhc]
+    }
+
+    pub fn name(&self) -> String {
+        let names: Vec<&str> = Self::NAMES
+            .iter()
+            .zip(self.flags())
+            .filter_map(|(n, on)| on.then_some(*n))
+            .collect();
+        if names.is_empty() {
+            "none".into()
+        } else {
+            names.join("+")
         }
     }
 }
 
 #[derive(Debug, thiserror::Error)]
-#[error("aiding '{0}': use one of none, gnss, gnss+lidar")]
+#[error("aiding '{0}': use none, or aids joined by '+' from gnss, lidar, odo, nhc (e.g. gnss+lidar+odo+nhc)")]
 pub struct UnknownAiding(String);
 
-/// The spelling of the command line and of eval's JSON (`gnss+lidar`).
+/// The spelling of the command line and of eval's JSON (`gnss+lidar`, `gnss+lidar+odo+nhc`).
 impl std::str::FromStr for Aiding {
     type Err = UnknownAiding;
     fn from_str(s: &str) -> Result<Aiding, UnknownAiding> {
-        Aiding::ALL
-            .into_iter()
-            .find(|a| a.name() == s)
-            .ok_or_else(|| UnknownAiding(s.to_string()))
+        let bad = || UnknownAiding(s.to_string());
+        if s == "none" {
+            return Ok(Aiding::None);
+        }
+        let mut a = Aiding::None;
+        for part in s.split('+') {
+            let flag = match part {
+                "gnss" => &mut a.gnss,
+                "lidar" => &mut a.lidar,
+                "odo" => &mut a.odo,
+                "nhc" => &mut a.nhc,
+                _ => return Err(bad()),
+            };
+            if *flag {
+                return Err(bad());
+            }
+            *flag = true;
+        }
+        Ok(a)
+    }
+}
+
+impl TryFrom<String> for Aiding {
+    type Error = UnknownAiding;
+    fn try_from(s: String) -> Result<Aiding, UnknownAiding> {
+        s.parse()
+    }
+}
+
+impl From<Aiding> for String {
+    fn from(a: Aiding) -> String {
+        a.name()
     }
 }
 
 impl std::fmt::Display for Aiding {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
+        f.write_str(&self.name())
     }
 }
 
@@ -95,6 +162,8 @@ pub struct RunOutput {
     pub rows: Vec<Row>,
     pub lidar: Vec<LidarStep>,
     pub gnss_nis: Vec<(TimeNs, f64)>,
+    /// Motion-aid updates: time, kind, NIS, degrees of freedom.
+    pub aid_nis: Vec<(TimeNs, AidKind, f64, usize)>,
     pub counts: EngineCounts,
     pub scans: u64,
     pub invalid_returns: InvalidCounts,
@@ -128,6 +197,9 @@ pub fn run(
 ) -> Result<RunOutput, String> {
     let mut engine = engine_for(h, 0);
     engine.snapshot_every_ns = row_every_ns.max(0);
+    if aiding.nhc {
+        engine.nhc_every_ns = nhc_period_ns(&h.filter.odometry);
+    }
     let mut extractors = h
         .lidars
         .iter()
@@ -139,8 +211,9 @@ pub fn run(
     for r in records {
         match r {
             Record::Imu(s) => engine.push_imu(*s, &mut outs),
-            Record::Gnss(g) if aiding != Aiding::None => engine.push_gnss(*g),
-            Record::Scan { sensor, scan } if aiding == Aiding::GnssLidar => {
+            Record::Gnss(g) if aiding.gnss => engine.push_gnss(*g),
+            Record::Odom(w) if aiding.odo => engine.push_odometry(*w),
+            Record::Scan { sensor, scan } if aiding.lidar => {
                 let Some(ex) = extractors.get_mut(*sensor as usize) else {
                     continue;
                 };
@@ -165,6 +238,12 @@ pub fn collect(outs: &mut Vec<Output>, res: &mut RunOutput) {
         match o {
             Output::Snapshot { state, cov } => res.rows.push(Row::of(&state, &cov)),
             Output::Gnss { t_ns, nis } => res.gnss_nis.push((t_ns, nis)),
+            Output::Aid {
+                t_ns,
+                kind,
+                nis,
+                dof,
+            } => res.aid_nis.push((t_ns, kind, nis, dof)),
             Output::Lidar {
                 t_ns,
                 sensor,

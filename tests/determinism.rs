@@ -11,6 +11,8 @@ use lidar_ins::sim::sensors::{simulate, ScanPolicy};
 fn scenario() -> Scenario {
     let mut sc = Scenario::load("paper-parking-lot").unwrap();
     sc.duration_s = Some(75.0);
+    // with the car's wheel speed, so odometry's time ordering is covered too
+    sc.odometry = Some(lidar_ins::sim::odometry::OdometrySpec::default());
     sc
 }
 
@@ -79,6 +81,7 @@ fn late_and_reordered_inputs_inside_the_window_change_nothing() {
         Imu(lidar_ins::ins::ImuSample),
         Gnss(lidar_ins::fusion::GnssFix),
         Lines(u8, i64, Vec<lidar_ins::lidar::ExtractedLine>),
+        Odom(lidar_ins::fusion::WheelSpeed),
     }
     let mut inputs = Vec::new();
     let mut buf = Vec::new();
@@ -90,11 +93,13 @@ fn late_and_reordered_inputs_inside_the_window_change_nothing() {
                 ex[*sensor as usize].extract(scan, &mut buf);
                 inputs.push(In::Lines(*sensor, scan.t_ns, buf.clone()));
             }
+            Record::Odom(w) => inputs.push(In::Odom(*w)),
             Record::Truth(_) | Record::Header(_) => {}
         }
     }
     let states = |window_ns: i64, lag_imu: usize| {
         let mut e = engine_for(&h, window_ns);
+        e.nhc_every_ns = 100_000_000;
         let mut out = Vec::new();
         // measurements are held back by `lag_imu` IMU samples and released in reverse order
         let mut held: Vec<&In> = Vec::new();
@@ -108,6 +113,7 @@ fn late_and_reordered_inputs_inside_the_window_change_nothing() {
                             match m {
                                 In::Gnss(g) => e.push_gnss(*g),
                                 In::Lines(k, t, l) => e.push_lines(*k, *t, l.clone()),
+                                In::Odom(w) => e.push_odometry(*w),
                                 In::Imu(_) => {}
                             }
                         }
@@ -122,6 +128,7 @@ fn late_and_reordered_inputs_inside_the_window_change_nothing() {
             match m {
                 In::Gnss(g) => e.push_gnss(*g),
                 In::Lines(k, t, l) => e.push_lines(*k, *t, l.clone()),
+                In::Odom(w) => e.push_odometry(*w),
                 In::Imu(_) => {}
             }
         }
@@ -137,6 +144,7 @@ fn late_and_reordered_inputs_inside_the_window_change_nothing() {
         "late delivery inside the window must be exact"
     );
     assert_eq!(c0.lidar_applied, c1.lidar_applied);
+    assert!(c0.odometry_applied > 0 && c0.nhc_applied > 0, "{c0:?}");
     let (_, _, c2) = states(20_000_000, 10); // later than the window: counted and dropped
     assert!(c2.late_dropped > 0, "{c2:?}");
 }

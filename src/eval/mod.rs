@@ -250,7 +250,7 @@ pub fn summarize(
         .sum();
     Report {
         source: h.source.clone(),
-        aiding: aiding.name().into(),
+        aiding: aiding.name(),
         runs: k,
         outage: error_stats(all.iter().copied().filter(|s| s.in_outage)),
         overall: error_stats(all.iter().copied()),

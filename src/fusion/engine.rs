@@ -10,6 +10,7 @@
 //! Scans are decimated to each sensor's aiding rate here, in time order, for the same reason.
 
 use super::filter::{Filter, GnssFix, LidarReport};
+use super::odometry::{AidKind, WheelSpeed, ODOMETRY_KEY};
 use super::plane_line::Extrinsics;
 use crate::conventions::{s_to_ns, TimeNs};
 use crate::ins::error_model::Mat15;
@@ -35,6 +36,7 @@ enum Pending {
         sensor: u8,
         lines: Vec<ExtractedLine>,
     },
+    Odometry(WheelSpeed),
 }
 
 /// What processing produced, in time order.
@@ -57,6 +59,17 @@ pub enum Output {
     LidarFailed {
         t_ns: TimeNs,
         sensor: u8,
+        why: String,
+    },
+    /// A motion-aid update (wheel speed, NHC, ZUPT) and its NIS with `dof` degrees of freedom.
+    Aid {
+        t_ns: TimeNs,
+        kind: AidKind,
+        nis: f64,
+        dof: usize,
+    },
+    AidRejected {
+        t_ns: TimeNs,
         why: String,
     },
     /// The filter state after an IMU step.
@@ -83,6 +96,15 @@ pub struct EngineCounts {
     pub gnss_applied: u64,
     pub gnss_rejected: u64,
     pub lidar_applied: u64,
+    #[serde(default)]
+    pub odometry_applied: u64,
+    #[serde(default)]
+    pub zupt_applied: u64,
+    #[serde(default)]
+    pub nhc_applied: u64,
+    /// Motion-aid updates refused (outlier NIS, non-finite input).
+    #[serde(default)]
+    pub aid_rejected: u64,
 }
 
 pub struct Engine {
@@ -97,6 +119,8 @@ pub struct Engine {
     pub counts: EngineCounts,
     /// Emit [`Output::Snapshot`] at IMU steps whose time is a multiple of this (0: never).
     pub snapshot_every_ns: TimeNs,
+    /// Apply the NHC at IMU steps whose time is a multiple of this (0: off).
+    pub nhc_every_ns: TimeNs,
 }
 
 impl Engine {
@@ -121,6 +145,7 @@ impl Engine {
             next_aid: vec![TimeNs::MIN; n],
             counts: EngineCounts::default(),
             snapshot_every_ns: 0,
+            nhc_every_ns: 0,
         }
     }
 
@@ -195,6 +220,19 @@ impl Engine {
         }
     }
 
+    /// A wheel-speed report (the car's bus); a missing wheel sensor just means no such aiding.
+    pub fn push_odometry(&mut self, w: WheelSpeed) {
+        if self.is_late(w.t_ns) {
+            self.counts.late_dropped += 1;
+        } else if self
+            .pending
+            .insert((w.t_ns, ODOMETRY_KEY), Pending::Odometry(w))
+            .is_some()
+        {
+            self.counts.duplicate += 1;
+        }
+    }
+
     /// Buffer an IMU sample and process everything up to the watermark.
     pub fn push_imu(&mut self, s: ImuSample, out: &mut Vec<Output>) {
         if s.t_ns <= self.newest_imu {
@@ -257,6 +295,9 @@ impl Engine {
                     continue;
                 }
             }
+            if self.nhc_every_ns > 0 && s.t_ns % self.nhc_every_ns == 0 {
+                self.apply_nhc(out);
+            }
             out.push(Output::Step { t_ns: s.t_ns });
             if self.snapshot_every_ns > 0 && s.t_ns % self.snapshot_every_ns == 0 {
                 out.push(Output::Snapshot {
@@ -267,8 +308,54 @@ impl Engine {
         }
     }
 
+    fn apply_nhc(&mut self, out: &mut Vec<Output>) {
+        let t_ns = self.filter.time();
+        match self.filter.update_nhc() {
+            Ok(nis) => {
+                self.counts.nhc_applied += 1;
+                out.push(Output::Aid {
+                    t_ns,
+                    kind: AidKind::Nhc,
+                    nis,
+                    dof: 2,
+                });
+            }
+            Err(e) => self.aid_rejected(t_ns, e, out),
+        }
+    }
+
+    fn aid_rejected(&mut self, t_ns: TimeNs, e: impl std::fmt::Display, out: &mut Vec<Output>) {
+        self.counts.aid_rejected += 1;
+        out.push(Output::AidRejected {
+            t_ns,
+            why: e.to_string(),
+        });
+    }
+
+    fn apply_odometry(&mut self, w: WheelSpeed, out: &mut Vec<Output>) {
+        match self.filter.update_odometry(&w) {
+            Ok((kind, nis)) => {
+                let dof = if kind == AidKind::Zupt {
+                    self.counts.zupt_applied += 1;
+                    3
+                } else {
+                    self.counts.odometry_applied += 1;
+                    1
+                };
+                out.push(Output::Aid {
+                    t_ns: w.t_ns,
+                    kind,
+                    nis,
+                    dof,
+                });
+            }
+            Err(e) => self.aid_rejected(w.t_ns, e, out),
+        }
+    }
+
     fn apply(&mut self, m: Pending, out: &mut Vec<Output>) {
         match m {
+            Pending::Odometry(w) => self.apply_odometry(w, out),
             Pending::Gnss(fix) => match self.filter.update_gnss(&fix) {
                 Ok(nis) => {
                     self.counts.gnss_applied += 1;

@@ -2,6 +2,7 @@
 //! Schmidt consider states for map error, error-state injection and reset, GNSS and LIDAR aiding.
 
 use super::map_error::MapErrors;
+use super::odometry::{OdometryConfig, WheelScale};
 use super::plane_line::{jacobians, predict, Extrinsics, LinePrediction};
 use crate::conventions::{
     correct_attitude, dt_s, idx, skew, wrap_angle, Mat3, TimeNs, Vec3, STANDARD_GRAVITY,
@@ -46,6 +47,8 @@ pub struct FilterConfig {
     /// Walls within this angle of the travel direction give no along-track information
     /// (see `constrain_along_track`) (deg).
     pub along_track_constraint_deg: f64,
+    /// Wheel speed, NHC and ZUPT models (used only when those aids are on).
+    pub odometry: OdometryConfig,
 }
 
 impl Default for FilterConfig {
@@ -62,6 +65,7 @@ impl Default for FilterConfig {
             extent_margin_m: 1.0,
             max_imu_gap_s: 1.0,
             along_track_constraint_deg: 2.0,
+            odometry: OdometryConfig::default(),
         }
     }
 }
@@ -123,14 +127,19 @@ pub struct Filter {
     pub p: Mat15,
     last_imu: Option<ImuSample>,
     pub map_err: MapErrors,
+    /// The wheel scale-factor state, once odometry arrives (see `odometry`).
+    pub wheel: Option<WheelScale>,
     lidar_gate: f64,
     gnss_gate: f64,
+    /// Motion-aid gates: the χ²(1), χ²(2), χ²(3) quantiles of `odometry.gate_prob`.
+    pub(super) aid_gates: [f64; 3],
 }
 
 impl Filter {
     pub fn new(x0: NavState, p0: Mat15, cfg: FilterConfig) -> Self {
         let lidar_gate = chi2_quantile(2.0, cfg.lidar_gate_prob);
         let gnss_gate = chi2_quantile(3.0, cfg.gnss_gate_prob);
+        let cfg_gate = cfg.odometry.gate_prob;
         let max = if cfg.map_error_states {
             cfg.max_map_planes
         } else {
@@ -142,8 +151,10 @@ impl Filter {
             p: p0,
             last_imu: None,
             map_err: MapErrors::new(max),
+            wheel: None,
             lidar_gate,
             gnss_gate,
+            aid_gates: [1.0, 2.0, 3.0].map(|k| chi2_quantile(k, cfg_gate)),
         }
     }
 
@@ -199,6 +210,9 @@ impl Filter {
             self.cfg.gravity,
         );
         self.map_err.on_propagate(&phi);
+        if let Some(w) = &mut self.wheel {
+            w.propagate(&phi, dt, self.cfg.odometry.scale_walk_per_sqrt_s);
+        }
         self.x = x;
         self.p = p;
         self.last_imu = Some(*s);
@@ -240,31 +254,29 @@ impl Filter {
         (s + s.transpose()) * 0.5
     }
 
-    /// Eqn 61 on the covariance augmented with the map states, in Joseph form
-    /// `P⁺ = (I − KH) P (I − KH)ᵀ + K R Kᵀ` (evaluated as `P₁ = P − K (P Hᵀ)ᵀ`,
-    /// `P⁺ = P₁ − (P₁ Hᵀ) Kᵀ + K R Kᵀ`, the same products ordered to use the low rank of KH),
-    /// then injection of the correction into the nominal state and the map estimates, and reset.
-    fn update<const M: usize>(
+    /// Eqn 61 on the covariance augmented with the wheel scale state (when carried) and the map
+    /// states, in Joseph form `P⁺ = (I − KH) P (I − KH)ᵀ + K R Kᵀ` (evaluated as
+    /// `P₁ = P − K (P Hᵀ)ᵀ`, `P⁺ = P₁ − (P₁ Hᵀ) Kᵀ + K R Kᵀ`, the same products ordered to use the
+    /// low rank of KH), then injection of the correction into the nominal state, the scale and
+    /// the map estimates, and reset. State order: 15 INS, `na` scale, `3m` map.
+    pub(super) fn update<const M: usize>(
         &mut self,
         h: &SMatrix<f64, M, 15>,
+        ha: Option<&SMatrix<f64, M, 1>>,
         hc: Option<(usize, &SMatrix<f64, M, 3>)>,
         resid: &SMatrix<f64, M, 1>,
         r: &SMatrix<f64, M, M>,
     ) -> Result<(), FilterError> {
-        let m3 = 3 * self.map_err.len();
-        let n = 15 + m3;
-        let mut p = DMatrix::<f64>::zeros(n, n);
-        p.view_mut((0, 0), (15, 15)).copy_from(&self.p);
-        if m3 > 0 {
-            p.view_mut((0, 15), (15, m3)).copy_from(&self.map_err.pxc);
-            p.view_mut((15, 0), (m3, 15))
-                .copy_from(&self.map_err.pxc.transpose());
-            p.view_mut((15, 15), (m3, m3)).copy_from(&self.map_err.pcc);
-        }
+        let p = self.augmented_covariance();
+        let (na, m3) = (self.wheel.is_some() as usize, 3 * self.map_err.len());
+        let n = p.nrows();
         let mut hd = DMatrix::<f64>::zeros(M, n);
         hd.view_mut((0, 0), (M, 15)).copy_from(h);
+        if let (Some(ha), 1) = (ha, na) {
+            hd.view_mut((0, 15), (M, 1)).copy_from(ha);
+        }
         if let Some((slot, hc)) = hc {
-            hd.view_mut((0, 15 + 3 * slot), (M, 3)).copy_from(hc);
+            hd.view_mut((0, 15 + na + 3 * slot), (M, 3)).copy_from(hc);
         }
         let rd = DMatrix::from_column_slice(M, M, r.as_slice());
         let pht = &p * hd.transpose();
@@ -274,7 +286,7 @@ impl Filter {
         let mut k = &pht * s_inv;
         if self.cfg.map_error_consider_only && m3 > 0 {
             // Schmidt: the map states are considered, never estimated (zero gain rows)
-            k.rows_mut(15, m3).fill(0.0);
+            k.rows_mut(15 + na, m3).fill(0.0);
         }
         let p1 = &p - &k * pht.transpose();
         let p_new = &p1 - (&p1 * hd.transpose()) * k.transpose() + &k * &rd * k.transpose();
@@ -283,17 +295,103 @@ impl Filter {
         if !(dx.iter().all(|v| v.is_finite()) && p_new.iter().all(|v| v.is_finite())) {
             return Err(FilterError::NonFinite);
         }
-        self.p.copy_from(&p_new.view((0, 0), (15, 15)));
+        self.store_augmented(&p_new, &dx);
+        Ok(())
+    }
+
+    /// [`Self::update`] for a measurement of the INS and scale states only, when the map states
+    /// are considered (zero gain rows): exactly the same Joseph form, but without the map
+    /// blocks' products — `P⁺_xx = (I − K H) P_xx (I − K H)ᵀ + K R Kᵀ`, `P⁺_xc = (I − K H) P_xc`,
+    /// `P_cc` unchanged. The motion aids run at 50 Hz, so this is most of their cost.
+    pub(super) fn update_nav<const M: usize>(
+        &mut self,
+        h: &SMatrix<f64, M, 15>,
+        ha: Option<&SMatrix<f64, M, 1>>,
+        resid: &SMatrix<f64, M, 1>,
+        r: &SMatrix<f64, M, M>,
+    ) -> Result<(), FilterError> {
+        if !self.cfg.map_error_consider_only {
+            return self.update(h, ha, None, resid, r);
+        }
+        let na = self.wheel.is_some() as usize;
+        let nx = 15 + na;
+        let mut pxx = DMatrix::<f64>::zeros(nx, nx);
+        pxx.view_mut((0, 0), (15, 15)).copy_from(&self.p);
+        if let Some(w) = &self.wheel {
+            pxx.view_mut((0, 15), (15, 1)).copy_from(&w.p_xs);
+            pxx.view_mut((15, 0), (1, 15))
+                .copy_from(&w.p_xs.transpose());
+            pxx[(15, 15)] = w.p_ss;
+        }
+        let mut hd = DMatrix::<f64>::zeros(M, nx);
+        hd.view_mut((0, 0), (M, 15)).copy_from(h);
+        if let (Some(ha), 1) = (ha, na) {
+            hd.view_mut((0, 15), (M, 1)).copy_from(ha);
+        }
+        let rd = DMatrix::from_column_slice(M, M, r.as_slice());
+        let pht = &pxx * hd.transpose();
+        let s = &hd * &pht + &rd;
+        let s = (&s + s.transpose()) * 0.5;
+        let k = &pht * s.cholesky().ok_or(FilterError::Singular)?.inverse();
+        let a = DMatrix::<f64>::identity(nx, nx) - &k * &hd;
+        let pxx_new = &a * &pxx * a.transpose() + &k * &rd * k.transpose();
+        let pxx_new = (&pxx_new + pxx_new.transpose()) * 0.5;
+        let dx: DVector<f64> = &k * DVector::from_column_slice(resid.as_slice());
+        if !(dx.iter().all(|v| v.is_finite()) && pxx_new.iter().all(|v| v.is_finite())) {
+            return Err(FilterError::NonFinite);
+        }
+        if !self.map_err.is_empty() {
+            self.map_err.pxc = &a * &self.map_err.pxc;
+        }
+        self.p.copy_from(&pxx_new.view((0, 0), (15, 15)));
+        if let Some(w) = &mut self.wheel {
+            w.p_xs.copy_from(&pxx_new.view((0, 15), (15, 1)));
+            w.p_ss = pxx_new[(15, 15)];
+            w.s_hat += dx[15];
+        }
+        self.inject(&Vec15::from_column_slice(&dx.as_slice()[..15]));
+        Ok(())
+    }
+
+    /// `P` of the INS states, the scale state and the map states as one matrix.
+    fn augmented_covariance(&self) -> DMatrix<f64> {
+        let (na, m3) = (self.wheel.is_some() as usize, 3 * self.map_err.len());
+        let (nx, n) = (15 + na, 15 + na + m3);
+        let mut p = DMatrix::<f64>::zeros(n, n);
+        p.view_mut((0, 0), (15, 15)).copy_from(&self.p);
+        if let Some(w) = &self.wheel {
+            p.view_mut((0, 15), (15, 1)).copy_from(&w.p_xs);
+            p.view_mut((15, 0), (1, 15)).copy_from(&w.p_xs.transpose());
+            p[(15, 15)] = w.p_ss;
+        }
         if m3 > 0 {
-            self.map_err.pxc.copy_from(&p_new.view((0, 15), (15, m3)));
-            self.map_err.pcc.copy_from(&p_new.view((15, 15), (m3, m3)));
+            p.view_mut((0, nx), (nx, m3)).copy_from(&self.map_err.pxc);
+            p.view_mut((nx, 0), (m3, nx))
+                .copy_from(&self.map_err.pxc.transpose());
+            p.view_mut((nx, nx), (m3, m3)).copy_from(&self.map_err.pcc);
+        }
+        p
+    }
+
+    /// Split an updated augmented covariance and correction back into their owners.
+    fn store_augmented(&mut self, p_new: &DMatrix<f64>, dx: &DVector<f64>) {
+        let (na, m3) = (self.wheel.is_some() as usize, 3 * self.map_err.len());
+        let nx = 15 + na;
+        self.p.copy_from(&p_new.view((0, 0), (15, 15)));
+        if let Some(w) = &mut self.wheel {
+            w.p_xs.copy_from(&p_new.view((0, 15), (15, 1)));
+            w.p_ss = p_new[(15, 15)];
+            w.s_hat += dx[15];
+        }
+        if m3 > 0 {
+            self.map_err.pxc.copy_from(&p_new.view((0, nx), (nx, m3)));
+            self.map_err.pcc.copy_from(&p_new.view((nx, nx), (m3, m3)));
             for (i, sl) in self.map_err.slots.iter_mut().enumerate() {
-                sl.e_hat += dx.fixed_rows::<3>(15 + 3 * i);
+                sl.e_hat += dx.fixed_rows::<3>(nx + 3 * i);
             }
         }
         let dx15 = Vec15::from_column_slice(&dx.as_slice()[..15]);
         self.inject(&dx15);
-        Ok(())
     }
 
     /// Loosely coupled GNSS position update; the fix must be at the filter time.
@@ -330,7 +428,7 @@ impl Filter {
         if nis > self.gnss_gate {
             return Err(FilterError::Outlier(nis));
         }
-        self.update(&h, None, &resid, &r)?;
+        self.update(&h, None, None, &resid, &r)?;
         Ok(nis)
     }
 
@@ -528,7 +626,7 @@ impl Filter {
             let nis =
                 (resid.transpose() * s.try_inverse().ok_or(FilterError::Singular)? * resid)[0];
             let before = self.p[(0, 0)].sqrt();
-            self.update(&h, slot.map(|s| (s, &hc)), &resid, &l.cov)?;
+            self.update(&h, None, slot.map(|s| (s, &hc)), &resid, &l.cov)?;
             if tracing::enabled!(tracing::Level::TRACE) {
                 let (e, se) = match slot.and_then(|_| self.map_err.find(pl.id)) {
                     Some(i) => (

@@ -34,13 +34,17 @@ pub struct Slot {
 #[derive(Debug, Clone)]
 pub struct MapErrors {
     pub slots: Vec<Slot>,
-    /// Cross-covariance of the 15 navigation error states with the map states (15 × 3m).
+    /// Cross-covariance of the 15 navigation error states (and the `extra` states after them,
+    /// e.g. the wheel scale factor) with the map states ((15 + extra) × 3m).
     pub pxc: DMatrix<f64>,
     /// Covariance of the map states (3m × 3m).
     pub pcc: DMatrix<f64>,
     phi_acc: Mat15,
     phi_pending: bool,
     max_slots: usize,
+    /// Rows of `pxc` after the 15 INS states: states with no coupling in `F` (random walks), so
+    /// their cross-covariance with the (constant) map states does not change between updates.
+    extra: usize,
     pub marginalized: u64,
 }
 
@@ -53,8 +57,16 @@ impl MapErrors {
             phi_acc: Mat15::identity(),
             phi_pending: false,
             max_slots,
+            extra: 0,
             marginalized: 0,
         }
+    }
+
+    /// Carry `extra` more non-map states in `pxc` (new rows start uncorrelated).
+    pub fn set_extra_rows(&mut self, extra: usize) {
+        let pxc = std::mem::replace(&mut self.pxc, DMatrix::zeros(0, 0));
+        self.pxc = pxc.resize_vertically(15 + extra, 0.0);
+        self.extra = extra;
     }
 
     pub fn len(&self) -> usize {
@@ -76,7 +88,12 @@ impl MapErrors {
     pub fn sync(&mut self) {
         if self.phi_pending {
             let phi = DMatrix::from_column_slice(15, 15, self.phi_acc.as_slice());
-            self.pxc = &phi * &self.pxc;
+            if self.extra == 0 {
+                self.pxc = &phi * &self.pxc;
+            } else {
+                let top = &phi * self.pxc.rows(0, 15);
+                self.pxc.rows_mut(0, 15).copy_from(&top);
+            }
         }
         self.phi_acc = Mat15::identity();
         self.phi_pending = false;
@@ -163,6 +180,8 @@ impl MapErrors {
 
     /// Drop every map state (after the map changed under the filter).
     pub fn clear(&mut self) {
+        let extra = self.extra;
         *self = MapErrors::new(self.max_slots);
+        self.set_extra_rows(extra);
     }
 }

@@ -4,7 +4,9 @@
 pub mod engine;
 pub mod filter;
 pub mod map_error;
+pub mod odometry;
 pub mod plane_line;
 
 pub use filter::{Filter, FilterConfig, FilterError, GnssFix, LidarReport, LineReport};
+pub use odometry::{AidKind, OdometryConfig, WheelSpeed};
 pub use plane_line::{Extrinsics, LinePrediction};

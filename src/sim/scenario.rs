@@ -155,6 +155,9 @@ pub struct Scenario {
     pub city: Option<CitySpec>,
     #[serde(default)]
     pub extractor: ExtractorConfig,
+    /// The car's wheel-speed sensor (none: no odometry records).
+    #[serde(default)]
+    pub odometry: Option<super::odometry::OdometrySpec>,
 }
 
 fn default_imu_height() -> f64 {
@@ -222,6 +225,9 @@ impl Scenario {
                     l.name
                 ));
             }
+        }
+        if let Some(o) = &self.odometry {
+            o.validate().map_err(|e| e.to_string())?;
         }
         self.extractor.validate()
     }

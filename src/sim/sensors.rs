@@ -90,6 +90,11 @@ pub fn filter_config(sc: &Scenario) -> FilterConfig {
         imu_noise: sc.imu.noise,
         gravity: sc.gravity_mps2,
         gnss_lever_arm: Vec3::from(sc.gnss.lever_arm_m),
+        odometry: sc
+            .odometry
+            .as_ref()
+            .map(|o| o.filter_config())
+            .unwrap_or_default(),
         ..FilterConfig::default()
     }
 }
@@ -209,6 +214,13 @@ pub fn simulate(
                 sigma_v: sc.gnss.sigma_v_m,
             }),
         ));
+    }
+    // wheel speed: before the IMU sample of the same time, after the scans
+    if let Some(o) = &sc.odometry {
+        let mut rng = stream(seed, 4, 0);
+        for w in super::odometry::synthesize(o, &tr, duration, sc.gravity_mps2, &mut rng) {
+            recs.push((w.t_ns, 15, Record::Odom(w)));
+        }
     }
     // LIDAR
     let mut near = Nearby::default();

@@ -1,0 +1,373 @@
+//! Motion aiding from the car itself: wheel speed with a scale-factor error state, the
+//! non-holonomic constraint (NHC) and zero-velocity updates (ZUPT).
+//!
+//! All three observe the velocity of the rear-axle centre R in the body frame,
+//! `^I v_R = R̂ᵀ v̂ + ω̂ × ^I p_R` with `ω̂ = gyro − b̂_g` (the rigid-body velocity of the point at
+//! lever arm `^I p_R` from the IMU). A car's rear axle does not slide sideways or leave the road,
+//! so `^I v_R` is `[speed, 0, 0]` up to tyre slip:
+//! - wheel speed measures `(1 + s) ^I v_R,x` — `s` the scale-factor error (tyre radius, wear,
+//!   pressure), a random walk carried as one augmented error state (see [`WheelScale`]);
+//! - NHC asserts `^I v_R,y = ^I v_R,z = 0` with a σ that covers real slip;
+//! - ZUPT asserts `^G v_I = 0` while the wheels report a standstill.
+//!
+//! Linearization with the attitude error of eqn 12 (`R = exp(⌊δθ×⌋) R̂`) and `x̃ = x − x̂`:
+//! `∂ ^I v_R / ∂δv = R̂ᵀ`, `∂ ^I v_R / ∂δθ = R̂ᵀ ⌊v̂×⌋`, `∂ ^I v_R / ∂δb_g = ⌊^I p_R×⌋`
+//! (finite-difference checked in the tests).
+
+use super::filter::{Filter, Vec15};
+use crate::conventions::{idx, skew, Mat3, TimeNs, Vec3};
+use crate::ins::error_model::Mat15;
+use crate::ins::NavState;
+use nalgebra::{SMatrix, Vector2, Vector3};
+use serde::{Deserialize, Serialize};
+
+/// Engine tie-break key of odometry among measurements of the same time (after GNSS, LIDAR).
+pub const ODOMETRY_KEY: u8 = 250;
+
+/// The car's odometry as the filter models it (units in the names).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OdometryConfig {
+    /// `^I p_R`: the rear-axle centre (the point that does not slide) in I (m).
+    pub rear_axle_m: Vec3,
+    /// White noise of one wheel-speed report (m/s), slip included.
+    pub sigma_speed_mps: f64,
+    /// Quantization step of the reported speed (m/s): adds `q²/12` of variance.
+    pub quantum_mps: f64,
+    /// Initial 1σ of the scale-factor error (fraction).
+    pub scale_sigma: f64,
+    /// Random walk of the scale-factor error (1/√s).
+    pub scale_walk_per_sqrt_s: f64,
+    /// NHC 1σ of the rear-axle lateral and vertical velocity (m/s): covers tyre slip.
+    pub nhc_sigma_lateral_mps: f64,
+    pub nhc_sigma_vertical_mps: f64,
+    /// NHC pseudo-measurements per second (on the IMU grid).
+    pub nhc_rate_hz: f64,
+    /// ZUPT 1σ of each velocity axis at a standstill (m/s).
+    pub zupt_sigma_mps: f64,
+    /// A reported speed below this is a standstill (m/s).
+    pub standstill_mps: f64,
+    /// Updates whose NIS exceeds this χ² quantile are refused (a bump, a skid).
+    pub gate_prob: f64,
+}
+
+impl Default for OdometryConfig {
+    fn default() -> Self {
+        Self {
+            rear_axle_m: Vec3::zeros(),
+            sigma_speed_mps: 0.03,
+            quantum_mps: 0.02,
+            scale_sigma: 0.01,
+            scale_walk_per_sqrt_s: 1.0e-5,
+            nhc_sigma_lateral_mps: 0.05,
+            nhc_sigma_vertical_mps: 0.05,
+            nhc_rate_hz: 10.0,
+            zupt_sigma_mps: 0.01,
+            standstill_mps: 0.01,
+            gate_prob: 0.9999,
+        }
+    }
+}
+
+/// One wheel-speed report: the signed forward speed of the rear-axle centre (m/s).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct WheelSpeed {
+    pub t_ns: TimeNs,
+    pub speed_mps: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum OdometryError {
+    #[error("odometry at {t} ns: non-finite speed")]
+    NonFinite { t: TimeNs },
+    #[error("odometry at {t} ns does not match the filter time {now} ns")]
+    TimeMismatch { t: TimeNs, now: TimeNs },
+    #[error("odometry needs an IMU sample first (for the angular rate)")]
+    NoImu,
+    #[error("{what} refused as an outlier (NIS {nis:.1})")]
+    Outlier { what: AidKind, nis: f64 },
+    #[error("innovation covariance is not positive definite")]
+    Singular,
+    #[error("update failed: {0}")]
+    Filter(#[from] super::filter::FilterError),
+}
+
+/// Which motion aid produced an update.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AidKind {
+    WheelSpeed,
+    Nhc,
+    Zupt,
+}
+
+impl std::fmt::Display for AidKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            AidKind::WheelSpeed => "wheel speed",
+            AidKind::Nhc => "NHC",
+            AidKind::Zupt => "ZUPT",
+        })
+    }
+}
+
+/// The wheel scale-factor error as an augmented state beside the 15 INS states (the INS blocks,
+/// `Mat15`, snapshots and the wire stay as they are): its estimate, variance and
+/// cross-covariance with the navigation error. A random walk with no coupling in `F`, so
+/// `P_xs ← Φ P_xs` and `P_ss ← P_ss + q dt` per step; its cross-covariance with the map states is
+/// the extra row of [`super::map_error::MapErrors::pxc`] (constant between updates).
+#[derive(Debug, Clone, PartialEq)]
+pub struct WheelScale {
+    pub s_hat: f64,
+    pub p_ss: f64,
+    pub p_xs: Vec15,
+}
+
+impl WheelScale {
+    pub fn new(sigma: f64) -> Self {
+        Self {
+            s_hat: 0.0,
+            p_ss: sigma * sigma,
+            p_xs: Vec15::zeros(),
+        }
+    }
+
+    pub fn propagate(&mut self, phi: &Mat15, dt: f64, walk: f64) {
+        self.p_xs = phi * self.p_xs;
+        self.p_ss += walk * walk * dt;
+    }
+}
+
+/// `^I v_R` and its Jacobian with respect to the 15 error states.
+pub fn rear_axle_velocity(x: &NavState, gyro: &Vec3, p_i_r: &Vec3) -> (Vec3, SMatrix<f64, 3, 15>) {
+    let rt: Mat3 = x.q_g_i.to_rotation_matrix().into_inner().transpose();
+    let omega = gyro - x.b_g;
+    let v_i_r = rt * x.v_g_i + omega.cross(p_i_r);
+    let mut h = SMatrix::<f64, 3, 15>::zeros();
+    h.fixed_view_mut::<3, 3>(0, idx::V).copy_from(&rt);
+    h.fixed_view_mut::<3, 3>(0, idx::TH)
+        .copy_from(&(rt * skew(&x.v_g_i)));
+    h.fixed_view_mut::<3, 3>(0, idx::BG).copy_from(&skew(p_i_r));
+    (v_i_r, h)
+}
+
+/// Wheel speed `z = (1 + s) ^I v_R,x`: prediction, `H` (15 states) and `∂z/∂s`.
+pub fn wheel_speed_model(
+    x: &NavState,
+    gyro: &Vec3,
+    p_i_r: &Vec3,
+    s_hat: f64,
+) -> (f64, SMatrix<f64, 1, 15>, f64) {
+    let (v, hv) = rear_axle_velocity(x, gyro, p_i_r);
+    (
+        (1.0 + s_hat) * v.x,
+        hv.fixed_rows::<1>(0) * (1.0 + s_hat),
+        v.x,
+    )
+}
+
+/// NHC: the predicted lateral and vertical rear-axle velocity and their `H`.
+pub fn nhc_model(x: &NavState, gyro: &Vec3, p_i_r: &Vec3) -> (Vector2<f64>, SMatrix<f64, 2, 15>) {
+    let (v, hv) = rear_axle_velocity(x, gyro, p_i_r);
+    (Vector2::new(v.y, v.z), hv.fixed_rows::<2>(1).into_owned())
+}
+
+impl Filter {
+    /// Carry the wheel scale-factor state from now on (idempotent): its error is independent
+    /// of everything estimated so far, so adding it mid-run is exact.
+    pub fn enable_wheel_scale(&mut self) {
+        if self.wheel.is_none() {
+            self.map_err.set_extra_rows(1);
+            self.wheel = Some(WheelScale::new(self.cfg.odometry.scale_sigma));
+        }
+    }
+
+    /// The angular rate at the filter time (bias-corrected in the models).
+    fn gyro_now(&self, t_ns: TimeNs) -> Result<Vec3, OdometryError> {
+        if t_ns != self.x.t_ns {
+            return Err(OdometryError::TimeMismatch {
+                t: t_ns,
+                now: self.x.t_ns,
+            });
+        }
+        self.last_imu().map(|s| s.gyro).ok_or(OdometryError::NoImu)
+    }
+
+    /// Wheel-speed update, or a ZUPT when the report is a standstill; returns the kind and NIS.
+    pub fn update_odometry(&mut self, w: &WheelSpeed) -> Result<(AidKind, f64), OdometryError> {
+        if !w.speed_mps.is_finite() {
+            return Err(OdometryError::NonFinite { t: w.t_ns });
+        }
+        let gyro = self.gyro_now(w.t_ns)?;
+        if w.speed_mps.abs() < self.cfg.odometry.standstill_mps {
+            return self.update_zupt().map(|nis| (AidKind::Zupt, nis));
+        }
+        self.enable_wheel_scale();
+        let c = self.cfg.odometry.clone();
+        let s_hat = self.wheel.as_ref().map_or(0.0, |s| s.s_hat);
+        let (z_hat, h, hs) = wheel_speed_model(&self.x, &gyro, &c.rear_axle_m, s_hat);
+        let r = SMatrix::<f64, 1, 1>::new(c.sigma_speed_mps.powi(2) + c.quantum_mps.powi(2) / 12.0);
+        let resid = SMatrix::<f64, 1, 1>::new(w.speed_mps - z_hat);
+        let ha = SMatrix::<f64, 1, 1>::new(hs);
+        self.gated_update(AidKind::WheelSpeed, &h, Some(&ha), &resid, &r)
+            .map(|nis| (AidKind::WheelSpeed, nis))
+    }
+
+    /// NHC pseudo-measurement at the filter time: zero lateral and vertical rear-axle velocity.
+    pub fn update_nhc(&mut self) -> Result<f64, OdometryError> {
+        let gyro = self.gyro_now(self.x.t_ns)?;
+        let c = &self.cfg.odometry;
+        let (pred, h) = nhc_model(&self.x, &gyro, &c.rear_axle_m);
+        let r = SMatrix::<f64, 2, 2>::from_diagonal(&Vector2::new(
+            c.nhc_sigma_lateral_mps.powi(2),
+            c.nhc_sigma_vertical_mps.powi(2),
+        ));
+        self.gated_update(AidKind::Nhc, &h, None, &(-pred), &r)
+    }
+
+    /// ZUPT: `^G v_I = 0` while standing still.
+    pub fn update_zupt(&mut self) -> Result<f64, OdometryError> {
+        let mut h = SMatrix::<f64, 3, 15>::zeros();
+        h.fixed_view_mut::<3, 3>(0, idx::V)
+            .copy_from(&Mat3::identity());
+        let sz = self.cfg.odometry.zupt_sigma_mps.powi(2);
+        let r = SMatrix::<f64, 3, 3>::from_diagonal(&Vector3::new(sz, sz, sz));
+        let resid = -self.x.v_g_i;
+        self.gated_update(AidKind::Zupt, &h, None, &resid, &r)
+    }
+
+    /// NIS against the χ²(M) gate with the scale state's share of `S`, then the Joseph update.
+    fn gated_update<const M: usize>(
+        &mut self,
+        what: AidKind,
+        h: &SMatrix<f64, M, 15>,
+        ha: Option<&SMatrix<f64, M, 1>>,
+        resid: &SMatrix<f64, M, 1>,
+        r: &SMatrix<f64, M, M>,
+    ) -> Result<f64, OdometryError> {
+        self.map_err.sync();
+        let mut s = h * self.p * h.transpose() + r;
+        if let (Some(ha), Some(w)) = (ha, &self.wheel) {
+            let cross = h * w.p_xs * ha.transpose();
+            s += cross + cross.transpose() + ha * ha.transpose() * w.p_ss;
+        }
+        let s = (s + s.transpose()) * 0.5;
+        let si = s.try_inverse().ok_or(OdometryError::Singular)?;
+        let nis = (resid.transpose() * si * resid)[0];
+        if nis > self.aid_gates[M - 1] {
+            return Err(OdometryError::Outlier { what, nis });
+        }
+        self.update_nav(h, ha, resid, r)?;
+        Ok(nis)
+    }
+}
+
+/// NHC period on the IMU grid (ns); 0 when off.
+pub fn nhc_period_ns(cfg: &OdometryConfig) -> TimeNs {
+    super::engine::period_ns(cfg.nhc_rate_hz.max(0.0)).max(0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::conventions::{correct_attitude, from_yaw_pitch_roll};
+
+    fn state() -> NavState {
+        NavState {
+            t_ns: 0,
+            p_g_i: Vec3::new(3.0, -2.0, 1.0),
+            v_g_i: Vec3::new(8.0, 3.0, -0.4),
+            q_g_i: from_yaw_pitch_roll(0.7, 0.05, -0.03),
+            b_a: Vec3::new(0.01, -0.02, 0.03),
+            b_g: Vec3::new(1e-3, -2e-3, 5e-4),
+        }
+    }
+
+    /// The truth for error state `dx`: `x = x̂ + x̃`, attitude by eqn 12.
+    fn perturbed(x: &NavState, dx: &Vec15) -> NavState {
+        NavState {
+            p_g_i: x.p_g_i + dx.fixed_rows::<3>(idx::P),
+            v_g_i: x.v_g_i + dx.fixed_rows::<3>(idx::V),
+            q_g_i: correct_attitude(&x.q_g_i, &dx.fixed_rows::<3>(idx::TH).into()),
+            b_a: x.b_a + dx.fixed_rows::<3>(idx::BA),
+            b_g: x.b_g + dx.fixed_rows::<3>(idx::BG),
+            ..*x
+        }
+    }
+
+    /// Every column of the rear-axle velocity Jacobian against central differences.
+    #[test]
+    fn rear_axle_jacobian_matches_finite_differences() {
+        let x = state();
+        let gyro = Vec3::new(0.05, -0.1, 0.4);
+        let p_i_r = Vec3::new(-1.2, 0.1, 1.4);
+        let (_, h) = rear_axle_velocity(&x, &gyro, &p_i_r);
+        let eps = 1e-6;
+        for k in 0..15 {
+            let mut d = Vec15::zeros();
+            d[k] = eps;
+            let (vp, _) = rear_axle_velocity(&perturbed(&x, &d), &gyro, &p_i_r);
+            let (vm, _) = rear_axle_velocity(&perturbed(&x, &(-d)), &gyro, &p_i_r);
+            let fd = (vp - vm) / (2.0 * eps);
+            assert!(
+                (fd - h.column(k)).norm() < 1e-7,
+                "column {k}: fd {fd:?} vs {:?}",
+                h.column(k)
+            );
+        }
+    }
+
+    /// Wheel speed's state and scale Jacobians, and NHC's rows, against central differences.
+    #[test]
+    fn wheel_and_nhc_jacobians_match_finite_differences() {
+        let x = state();
+        let gyro = Vec3::new(-0.02, 0.03, -0.3);
+        let p_i_r = Vec3::new(-1.0, 0.0, 1.2);
+        let s = 0.013;
+        let (_, h, hs) = wheel_speed_model(&x, &gyro, &p_i_r, s);
+        let (_, hn) = nhc_model(&x, &gyro, &p_i_r);
+        let eps = 1e-6;
+        for k in 0..15 {
+            let mut d = Vec15::zeros();
+            d[k] = eps;
+            let (xp, xm) = (perturbed(&x, &d), perturbed(&x, &(-d)));
+            let fd = (wheel_speed_model(&xp, &gyro, &p_i_r, s).0
+                - wheel_speed_model(&xm, &gyro, &p_i_r, s).0)
+                / (2.0 * eps);
+            assert!(
+                (fd - h[k]).abs() < 1e-7,
+                "wheel column {k}: {fd} vs {}",
+                h[k]
+            );
+            let fdn =
+                (nhc_model(&xp, &gyro, &p_i_r).0 - nhc_model(&xm, &gyro, &p_i_r).0) / (2.0 * eps);
+            assert!((fdn - hn.column(k)).norm() < 1e-7, "NHC column {k}");
+        }
+        let fds = (wheel_speed_model(&x, &gyro, &p_i_r, s + eps).0
+            - wheel_speed_model(&x, &gyro, &p_i_r, s - eps).0)
+            / (2.0 * eps);
+        assert!((fds - hs).abs() < 1e-7);
+    }
+
+    /// Frame sign: a car yawing right (+z rate) with the rear axle behind the IMU sees the axle
+    /// move left (−y) in I; driving north with a 90° heading (east) reads as lateral velocity.
+    #[test]
+    fn rear_axle_signs() {
+        let x = NavState {
+            v_g_i: Vec3::zeros(),
+            q_g_i: from_yaw_pitch_roll(0.0, 0.0, 0.0),
+            b_g: Vec3::zeros(),
+            ..state()
+        };
+        let (v, _) = rear_axle_velocity(&x, &Vec3::new(0.0, 0.0, 1.0), &Vec3::new(-1.0, 0.0, 0.0));
+        assert!((v - Vec3::new(0.0, -1.0, 0.0)).norm() < 1e-12, "{v:?}");
+        let x = NavState {
+            v_g_i: Vec3::new(10.0, 0.0, 0.0),
+            q_g_i: from_yaw_pitch_roll(std::f64::consts::FRAC_PI_2, 0.0, 0.0),
+            ..x
+        };
+        let (v, _) = rear_axle_velocity(&x, &Vec3::zeros(), &Vec3::zeros());
+        // facing east, moving north: north is to the car's left (−y)
+        assert!((v - Vec3::new(0.0, -10.0, 0.0)).norm() < 1e-9, "{v:?}");
+    }
+}
