@@ -123,7 +123,11 @@ fn corrupt_or_foreign_files_are_errors() {
 /// The maps shipped in `map_store/` open, validate and hold the scenarios' walls.
 #[test]
 fn shipped_maps_open() {
-    for (name, min) in [("paper-parking-lot", 1), ("urban-canyon", 100)] {
+    for (name, min) in [
+        ("paper-parking-lot", 1),
+        ("urban-canyon", 100),
+        ("urban-canyon-road", 600),
+    ] {
         let p =
             std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("map_store/{name}.json"));
         let s = MapStore::open(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));

@@ -63,6 +63,22 @@ pub struct Report {
     pub sigma: SigmaPair,
     pub late_or_refused_inputs: u64,
     pub wall_s: f64,
+    /// NEES means over the GNSS-outage epochs only.
+    pub nees_pos_mean_outage: f64,
+    pub nees_att_mean_outage: f64,
+    /// Motion aids (wheel speed, NHC, ZUPT): NIS statistics per kind.
+    pub aids: Vec<AidStats>,
+}
+
+/// One motion aid's updates over all runs.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct AidStats {
+    pub kind: String,
+    pub updates: u64,
+    /// Mean NIS divided by its degrees of freedom (1 is consistent).
+    pub nis_mean_per_dof: f64,
+    /// Fraction of NIS values within the χ²(dof) 95% quantile (0.95 is consistent).
+    pub nis_within_95: f64,
 }
 
 /// Per-epoch scores of one run.
@@ -248,7 +264,12 @@ pub fn summarize(
                 + r.1.counts.duplicate
         })
         .sum();
+    let outage_epochs = || all.iter().filter(|s| s.in_outage);
+    let n_out = outage_epochs().count().max(1) as f64;
     Report {
+        nees_pos_mean_outage: outage_epochs().map(|s| s.nees_pos).sum::<f64>() / n_out,
+        nees_att_mean_outage: outage_epochs().map(|s| s.nees_att).sum::<f64>() / n_out,
+        aids: aid_stats(runs),
         source: h.source.clone(),
         aiding: aiding.name(),
         runs: k,
@@ -265,6 +286,45 @@ pub fn summarize(
     }
 }
 
+/// NIS statistics of each motion aid, in a fixed order.
+fn aid_stats(runs: &[(Vec<Scored>, RunOutput)]) -> Vec<AidStats> {
+    use crate::fusion::AidKind;
+    let mut out = Vec::new();
+    for kind in [AidKind::WheelSpeed, AidKind::Nhc, AidKind::Zupt] {
+        let (mut n, mut sum, mut inside) = (0u64, 0.0, 0u64);
+        for (_, o) in runs {
+            for &(_, k, nis, dof) in &o.aid_nis {
+                if k == kind {
+                    n += 1;
+                    sum += nis / dof as f64;
+                    inside += (nis <= crate::stats::chi2_quantile(dof as f64, 0.95)) as u64;
+                }
+            }
+        }
+        if n > 0 {
+            out.push(AidStats {
+                kind: serde_json::to_value(kind)
+                    .ok()
+                    .and_then(|v| v.as_str().map(str::to_string))
+                    .unwrap_or_default(),
+                updates: n,
+                nis_mean_per_dof: sum / n as f64,
+                nis_within_95: inside as f64 / n as f64,
+            });
+        }
+    }
+    out
+}
+
+/// A length for the table: millimetres below 10 cm (0.6 mm would print as 0.001 m).
+fn len_m(x: f64) -> String {
+    if x.abs() < 0.1 {
+        format!("{:.1} mm", x * 1e3)
+    } else {
+        format!("{x:.3} m")
+    }
+}
+
 /// A readable table of a report.
 pub fn table(r: &Report) -> String {
     let mut s = format!(
@@ -274,8 +334,13 @@ pub fn table(r: &Report) -> String {
     s += "                  lateral RMS  lateral max  along RMS  down RMS  yaw RMS\n";
     for (name, e) in [("GNSS outage", &r.outage), ("whole run", &r.overall)] {
         s += &format!(
-            "{name:<17} {:>9.3} m  {:>9.3} m  {:>7.3} m  {:>6.3} m  {:>5.3}°  ({} epochs)\n",
-            e.rms_lateral_m, e.max_lateral_m, e.rms_along_m, e.rms_down_m, e.rms_yaw_deg, e.epochs
+            "{name:<17} {:>11}  {:>11}  {:>9}  {:>8}  {:>5.3}°  ({} epochs)\n",
+            len_m(e.rms_lateral_m),
+            len_m(e.max_lateral_m),
+            len_m(e.rms_along_m),
+            len_m(e.rms_down_m),
+            e.rms_yaw_deg,
+            e.epochs
         );
     }
     s += &format!(
@@ -285,6 +350,21 @@ pub fn table(r: &Report) -> String {
         r.nees_att_mean,
         100.0 * r.nees_att_in_95
     );
+    if r.outage.epochs > 0 {
+        s += &format!(
+            "NEES in the GNSS outage: position {:.2}, attitude {:.2}\n",
+            r.nees_pos_mean_outage, r.nees_att_mean_outage
+        );
+    }
+    for a in &r.aids {
+        s += &format!(
+            "{}: {} updates, NIS/dof {:.2}, {:.1}% within the 95% χ² quantile\n",
+            a.kind,
+            a.updates,
+            a.nis_mean_per_dof,
+            100.0 * a.nis_within_95
+        );
+    }
     // (a run through the stages records states only)
     if r.lidar.scans > 0 {
         s += &format!(
@@ -302,8 +382,12 @@ pub fn table(r: &Report) -> String {
     ] {
         if let Some(x) = sg {
             s += &format!(
-                "{name:<16} t {:>6.1} s: N {:.3} m  E {:.3} m  D {:.3} m  yaw {:.3}°\n",
-                x.t_s, x.n_m, x.e_m, x.d_m, x.yaw_deg
+                "{name:<16} t {:>6.1} s: N {}  E {}  D {}  yaw {:.3}°\n",
+                x.t_s,
+                len_m(x.n_m),
+                len_m(x.e_m),
+                len_m(x.d_m),
+                x.yaw_deg
             );
         }
     }

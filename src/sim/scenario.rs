@@ -169,7 +169,7 @@ fn default_gravity() -> f64 {
 }
 
 /// The scenarios shipped with the product, by name.
-pub const BUILTIN: [(&str, &str); 2] = [
+pub const BUILTIN: [(&str, &str); 3] = [
     (
         "paper-parking-lot",
         include_str!("../../deploy/scenarios/paper-parking-lot.toml"),
@@ -178,24 +178,28 @@ pub const BUILTIN: [(&str, &str); 2] = [
         "urban-canyon",
         include_str!("../../deploy/scenarios/urban-canyon.toml"),
     ),
+    (
+        "urban-canyon-road",
+        include_str!("../../deploy/scenarios/urban-canyon-road.toml"),
+    ),
 ];
 
 impl Scenario {
-    /// A built-in scenario by name, or a TOML file by path.
+    /// A built-in scenario by name, or a TOML file by path. A file may start from another
+    /// scenario with `extends = "NAME_OR_PATH"`: its tables merge into the base's key by key,
+    /// any other value (arrays such as `[[lidar]]` included) replaces the base's.
     pub fn load(name_or_path: &str) -> Result<Scenario, String> {
-        let text = match BUILTIN.iter().find(|(n, _)| *n == name_or_path) {
-            Some((_, t)) => t.to_string(),
-            None => std::fs::read_to_string(name_or_path).map_err(|e| {
-                format!(
-                    "scenario '{name_or_path}': not built in ({}) and not readable: {e}",
-                    BUILTIN.map(|b| b.0).join(", ")
-                )
-            })?,
-        };
-        let sc: Scenario =
-            toml::from_str(&text).map_err(|e| format!("scenario '{name_or_path}': {e}"))?;
+        let value = super::extends::load_value(name_or_path, 0)?;
+        let sc: Scenario = value
+            .try_into()
+            .map_err(|e| format!("scenario '{name_or_path}': {e}"))?;
         sc.validate()?;
         Ok(sc)
+    }
+
+    /// The text of a built-in scenario.
+    pub fn builtin_text(name: &str) -> Option<&'static str> {
+        BUILTIN.iter().find(|(n, _)| *n == name).map(|b| b.1)
     }
 
     pub fn validate(&self) -> Result<(), String> {
@@ -262,6 +266,7 @@ impl Scenario {
         if let Some(city) = &self.city {
             let mut rng = ChaCha8Rng::seed_from_u64(self.seed ^ 0xC17E);
             generate_city(tr, city, 1000, &mut rng, &mut w);
+            super::world::generate_road(tr, city, &mut w);
         }
         w
     }
@@ -282,11 +287,16 @@ impl Scenario {
                     StandardNormal.sample(&mut rng),
                 );
                 let tilt = if w.vertical { 0.0 } else { c * sn };
-                Plane {
+                let mut p = Plane {
                     sigma_d: sd,
                     sigma_normal: sn,
                     ..w.perturbed(a * sd, b * sn, tilt)
+                };
+                if p.d < 0.0 {
+                    // a road tile passing near G's origin: keep d ≥ 0
+                    (p.normal, p.d) = (-p.normal, -p.d);
                 }
+                p
             })
             .collect()
     }

@@ -201,6 +201,10 @@ pub struct CitySpec {
     /// `cross_street_extension_m` (m).
     pub cross_street_clearance_m: f64,
     pub cross_street_extension_m: f64,
+    /// Map the road surface: planar tiles of this length along the whole drive (m; 0: none),
+    /// `road_width_m` wide, through the road under the IMU at the tile's ends.
+    pub road_tile_m: f64,
+    pub road_width_m: f64,
 }
 
 impl Default for CitySpec {
@@ -221,7 +225,59 @@ impl Default for CitySpec {
             imu_height_m: 1.5,
             cross_street_clearance_m: 26.0,
             cross_street_extension_m: 60.0,
+            road_tile_m: 0.0,
+            road_width_m: 14.0,
         }
+    }
+}
+
+/// First id of road tiles (façades count up from the generator's `first_id`).
+pub const ROAD_FIRST_ID: u32 = 1_000_000;
+
+/// Road-surface tiles along the whole drive: each the plane through the road points (the IMU
+/// minus its height along the road normal) at both ends, tilted with the grade, level across.
+pub fn generate_road(tr: &Trajectory, spec: &CitySpec, world: &mut World) {
+    if !(spec.road_tile_m > 0.0) {
+        return;
+    }
+    let road = |sigma: f64| {
+        let p = tr.position_at_sigma(sigma);
+        let q = tr.position_at_sigma((sigma + 0.01).min(tr.length_m()));
+        let q0 = tr.position_at_sigma((sigma - 0.01).max(0.0));
+        let t = (q - q0).normalize();
+        let n = Vec3::new(-t.z * t.x, -t.z * t.y, t.x * t.x + t.y * t.y).normalize();
+        p + n * spec.imu_height_m
+    };
+    let total = tr.length_m();
+    let mut id = ROAD_FIRST_ID;
+    let mut s0 = 0.0;
+    while s0 < total - 0.5 {
+        let s1 = (s0 + spec.road_tile_m).min(total);
+        let (a, b) = (road(s0), road(s1));
+        let u = b - a;
+        let across = Vec3::new(-u.y, u.x, 0.0).normalize() * spec.road_width_m;
+        let mut n = u.cross(&across).normalize();
+        let origin = a - across * 0.5;
+        let mut d = n.dot(&origin);
+        if d < 0.0 {
+            n = -n;
+            d = -d;
+        }
+        world.walls.push(Plane {
+            id,
+            normal: n,
+            d,
+            extent: Rect {
+                origin,
+                u,
+                v: across,
+            },
+            sigma_d: 0.0,
+            sigma_normal: 0.0,
+            vertical: false,
+        });
+        id += 1;
+        s0 = s1;
     }
 }
 
