@@ -156,6 +156,7 @@ fn rank(r: &Record) -> u8 {
     match r {
         Record::Gnss(_) => 0,
         Record::Scan { sensor, .. } => 1 + sensor,
+        Record::Odom(_) => 15,
         Record::Imu(_) => 200,
         Record::Truth(_) => 201,
         Record::Header(_) => 255,
@@ -792,6 +793,7 @@ fn kind(r: &Record) -> &'static str {
         Record::Imu(_) => "imu",
         Record::Scan { .. } => "scan",
         Record::Gnss(_) => "gnss",
+        Record::Odom(_) => "odom",
         Record::Truth(_) => "truth",
     }
 }
