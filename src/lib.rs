@@ -19,6 +19,7 @@ pub mod map;
 pub mod msg;
 pub mod replay;
 pub mod report;
+pub mod selfinit;
 pub mod service;
 pub mod sim;
 pub mod stats;

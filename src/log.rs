@@ -36,9 +36,15 @@ pub struct Header {
     pub lidars: Vec<LidarConfig>,
     /// The map the filter uses.
     pub map: Vec<Plane>,
-    /// Initial estimate and the 1σ of its 15 error states (order of eqn 11).
-    pub init_state: NavState,
+    /// Initial estimate and the 1σ of its 15 error states (order of eqn 11). Without one the
+    /// filter aligns itself from the data (`fusion::navigator`); `init_sigma` then gives the
+    /// turn-on bias 1σ (indices 9–14) the alignment assumes.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init_state: Option<NavState>,
     pub init_sigma: [f64; 15],
+    /// A coarse prior (a centre, a radius) for a map search when GNSS is absent at the start.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init_prior: Option<crate::fusion::map_search::SearchPrior>,
     /// GNSS outage windows (s), for scoring.
     #[serde(default)]
     pub gnss_outages_s: Vec<[f64; 2]>,

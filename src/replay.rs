@@ -100,13 +100,22 @@ pub struct RunOutput {
     pub invalid_returns: InvalidCounts,
 }
 
-/// The engine a log's header describes.
+/// The engine a log's header describes; a header without an initial state starts at rest at
+/// the origin (callers self-initialize such logs instead: `selfinit::run_self`).
 pub fn engine_for(h: &Header, window_ns: TimeNs) -> Engine {
     let mut p0 = Mat15::zeros();
     for (i, s) in h.init_sigma.iter().enumerate() {
         p0[(i, i)] = s * s;
     }
-    let filter = Filter::new(h.init_state, p0, h.filter.clone());
+    let x0 = h.init_state.unwrap_or(NavState {
+        t_ns: 0,
+        p_g_i: Vec3::zeros(),
+        v_g_i: Vec3::zeros(),
+        q_g_i: Quat::identity(),
+        b_a: Vec3::zeros(),
+        b_g: Vec3::zeros(),
+    });
+    let filter = Filter::new(x0, p0, h.filter.clone());
     let lidars = h
         .lidars
         .iter()
@@ -126,6 +135,13 @@ pub fn run(
     aiding: Aiding,
     row_every_ns: TimeNs,
 ) -> Result<RunOutput, String> {
+    if h.init_state.is_none() {
+        // no initial estimate: the filter aligns itself from the data
+        let cfg = crate::fusion::navigator::NavigatorConfig::default();
+        return crate::selfinit::run_self(h, records, aiding, row_every_ns, &cfg, None)
+            .map(|r| r.out)
+            .map_err(|e| e.to_string());
+    }
     let mut engine = engine_for(h, 0);
     engine.snapshot_every_ns = row_every_ns.max(0);
     let mut extractors = h

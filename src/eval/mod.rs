@@ -11,6 +11,9 @@ use crate::stats::chi2_mean_band;
 use serde::Serialize;
 use std::collections::HashMap;
 
+pub mod gnss;
+pub mod init;
+
 /// Scoring epoch spacing (10 Hz).
 pub const EPOCH_NS: TimeNs = 100_000_000;
 
@@ -135,7 +138,7 @@ pub fn score(h: &Header, records: &[Record], out: &RunOutput) -> Vec<Scored> {
     res
 }
 
-fn error_stats<'a>(it: impl Iterator<Item = &'a Scored>) -> ErrorStats {
+pub fn error_stats<'a>(it: impl Iterator<Item = &'a Scored>) -> ErrorStats {
     let mut s = ErrorStats::default();
     let (mut l2, mut a2, mut d2, mut y2) = (0.0, 0.0, 0.0, 0.0);
     for e in it {

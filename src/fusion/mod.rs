@@ -3,7 +3,11 @@
 
 pub mod engine;
 pub mod filter;
+pub mod init;
+pub mod integrity;
 pub mod map_error;
+pub mod map_search;
+pub mod navigator;
 pub mod plane_line;
 
 pub use filter::{Filter, FilterConfig, FilterError, GnssFix, LidarReport, LineReport};

@@ -105,7 +105,13 @@ pub async fn run(ctx: Ctx, header: Header, opts: FusionOpts) -> Result<FusionCou
         }
     }
     // the map before any measurement, so every run with the same map processes alike
-    let mut map_center = [header.init_state.p_g_i.x, header.init_state.p_g_i.y];
+    // (a header without an initial state: the map around the search prior, else the origin)
+    let c0 = header
+        .init_state
+        .map(|x| x.p_g_i)
+        .or(header.init_prior.map(|p| p.center))
+        .unwrap_or_default();
+    let mut map_center = [c0.x, c0.y];
     if let MapSource::Remote { radius_m, .. } = opts.map {
         let mut waited = 0u32;
         loop {

@@ -35,6 +35,9 @@ pub struct GnssSpec {
     /// Windows `[start, end]` (s) without fixes.
     #[serde(default)]
     pub outages_s: Vec<[f64; 2]>,
+    /// Street-canyon multipath and NLOS errors (`sim::multipath`); none when absent.
+    #[serde(default)]
+    pub multipath: Option<super::multipath::MultipathSpec>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -86,10 +89,19 @@ impl LidarSpec {
     }
 }
 
-/// 1σ of the filter's initial error (the simulator draws the initial estimate from it).
+/// How the filter starts, and the 1σ of its initial error (in `given` mode the simulator draws
+/// the initial estimate from it; in `self` mode only the bias 1σ reaches the log).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct InitSpec {
+    /// `self` (default): no initial state in the log, the filter aligns itself; `given`: the
+    /// truth perturbed by the 1σ below.
+    #[serde(default)]
+    pub mode: crate::fusion::init::InitMode,
+    /// In `self` mode, a coarse prior for a map search: the true start displaced uniformly
+    /// within this radius (m); none when absent.
+    #[serde(default)]
+    pub prior_radius_m: Option<f64>,
     pub sigma_pos_m: f64,
     pub sigma_vel_mps: f64,
     pub sigma_roll_pitch_deg: f64,

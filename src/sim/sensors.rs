@@ -2,10 +2,13 @@
 //! Every random stream is seeded from the run seed and the sample's identity, so the same seed
 //! gives the same data bit for bit, whichever subset of scans is generated.
 
+use super::multipath::Multipath;
 use super::scenario::{LidarSpec, Scenario};
 use super::trajectory::{Kinematics, Trajectory};
 use super::world::{Nearby, World};
 use crate::conventions::{exp_so3, s_to_ns, TimeNs, Vec3};
+use crate::fusion::init::InitMode;
+use crate::fusion::map_search::SearchPrior;
 use crate::fusion::{FilterConfig, GnssFix};
 use crate::ins::{ImuSample, NavState};
 use crate::lidar::Scan;
@@ -84,6 +87,17 @@ pub fn scan_at(
     }
 }
 
+/// A prior centre displaced uniformly within `radius_m` of the true start (its own stream).
+fn coarse_prior(p_true: &Vec3, radius_m: f64, seed: u64) -> SearchPrior {
+    let mut rng = stream(seed, 4, 0);
+    let (u, a): (f64, f64) = (rng.random(), rng.random());
+    let (r, th) = (radius_m * u.sqrt(), a * std::f64::consts::TAU);
+    SearchPrior {
+        center: p_true + Vec3::new(r * th.cos(), r * th.sin(), 0.0),
+        radius_m,
+    }
+}
+
 /// The filter configuration a scenario implies (its noise models, lever arm, gravity).
 pub fn filter_config(sc: &Scenario) -> FilterConfig {
     FilterConfig {
@@ -149,8 +163,12 @@ pub fn simulate(
         filter: filter_config(sc),
         lidars,
         map,
-        init_state,
+        init_state: (sc.init.mode == InitMode::Given).then_some(init_state),
         init_sigma,
+        init_prior: match (sc.init.mode, sc.init.prior_radius_m) {
+            (InitMode::SelfAlign, Some(r)) => Some(coarse_prior(&k0.p_g_i, r, seed)),
+            _ => None,
+        },
         gnss_outages_s: sc.gnss.outages_s.clone(),
     };
     let mut recs: Vec<(TimeNs, u8, Record)> = Vec::new();
@@ -186,18 +204,24 @@ pub fn simulate(
     // GNSS
     let lever = Vec3::from(sc.gnss.lever_arm_m);
     let n_gnss = (duration * sc.gnss.rate_hz).floor() as u64;
+    let mut multipath = sc.gnss.multipath.clone().map(Multipath::new);
+    let mut mp_rng = stream(seed, 5, 0);
     for k in 0..=n_gnss {
         let t = k as f64 / sc.gnss.rate_hz;
+        let kin = tr.at(t);
+        // the canyon error runs on through outages (one sequential stream)
+        let mp = multipath.as_mut().map_or(Vec3::zeros(), |m| {
+            m.error(&world, t, &kin.p_g_i, kin.heading, &mut mp_rng)
+        });
         if sc.in_gnss_outage(t) {
             continue;
         }
-        let kin = tr.at(t);
         let mut rng = stream(seed, 2, k);
         let e = gauss3(&mut rng).component_mul(&Vec3::new(
             sc.gnss.sigma_h_m,
             sc.gnss.sigma_h_m,
             sc.gnss.sigma_v_m,
-        ));
+        )) + mp;
         let t_ns = t_of(k, 1.0 / sc.gnss.rate_hz);
         recs.push((
             t_ns,

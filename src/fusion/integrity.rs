@@ -1,0 +1,183 @@
+//! Integrity: a navigation status from windowed statistics of the aiding and from the covariance.
+//!
+//! Rules (over the last `window_s` of aiding, evaluated after every measurement):
+//! - **Lost** when the LIDAR sees the map's walls but its lines stopped fitting them — at least
+//!   `lost_min_lines` lines extracted with planes predicted in view, and fewer than
+//!   `lost_assoc_fraction` of them associated — or `lost_gnss_rejections` GNSS fixes in a row
+//!   are rejected while the LIDAR does not vouch for the estimate, or the horizontal 1σ exceeds
+//!   `lost_sigma_h_m`.
+//! - **Degraded** when nothing was applied for `window_s`, when the mean NIS of the associated
+//!   lines is above the 99.9% χ² band of its count, or when the horizontal 1σ exceeds
+//!   `degraded_sigma_h_m`.
+//! - **Fused** otherwise. **Initializing** until the filter has a state.
+
+use crate::conventions::{s_to_ns, TimeNs};
+use crate::stats::chi2_mean_band;
+use serde::{Deserialize, Serialize};
+use std::collections::VecDeque;
+
+/// What the navigation solution can be trusted for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum NavStatus {
+    /// No state yet: aligning or searching the map.
+    Initializing,
+    /// Aided and consistent.
+    Fused,
+    /// Usable with care: no recent aiding, inconsistent residuals, or a large covariance.
+    Degraded,
+    /// The estimate disagrees with what the sensors see: re-initialize.
+    Lost,
+}
+
+impl NavStatus {
+    pub fn name(&self) -> &'static str {
+        match self {
+            NavStatus::Initializing => "initializing",
+            NavStatus::Fused => "fused",
+            NavStatus::Degraded => "degraded",
+            NavStatus::Lost => "lost",
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct IntegrityConfig {
+    pub window_s: f64,
+    pub lost_min_lines: u32,
+    pub lost_assoc_fraction: f64,
+    pub lost_gnss_rejections: u32,
+    pub degraded_sigma_h_m: f64,
+    pub lost_sigma_h_m: f64,
+}
+
+impl Default for IntegrityConfig {
+    fn default() -> Self {
+        Self {
+            window_s: 3.0,
+            lost_min_lines: 12,
+            lost_assoc_fraction: 0.1,
+            lost_gnss_rejections: 4,
+            degraded_sigma_h_m: 2.0,
+            lost_sigma_h_m: 20.0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+struct LidarEpoch {
+    t_ns: TimeNs,
+    lines: u32,
+    associated: u32,
+    nis_sum: f64,
+    planes_in_view: bool,
+}
+
+/// The windowed monitor.
+#[derive(Debug, Clone)]
+pub struct IntegrityMonitor {
+    cfg: IntegrityConfig,
+    lidar: VecDeque<LidarEpoch>,
+    gnss_applied: VecDeque<TimeNs>,
+    gnss_rejected_in_row: u32,
+    started_ns: Option<TimeNs>,
+    status: NavStatus,
+}
+
+impl IntegrityMonitor {
+    pub fn new(cfg: IntegrityConfig) -> Self {
+        Self {
+            cfg,
+            lidar: VecDeque::new(),
+            gnss_applied: VecDeque::new(),
+            gnss_rejected_in_row: 0,
+            started_ns: None,
+            status: NavStatus::Initializing,
+        }
+    }
+
+    pub fn status(&self) -> NavStatus {
+        self.status
+    }
+
+    /// The filter (re)started at `t_ns`: forget the evidence about the previous estimate.
+    pub fn restart(&mut self, t_ns: TimeNs) {
+        self.lidar.clear();
+        self.gnss_applied.clear();
+        self.gnss_rejected_in_row = 0;
+        self.started_ns = Some(t_ns);
+        self.status = NavStatus::Degraded;
+    }
+
+    /// One LIDAR update: lines extracted, associated, their NIS sum, whether planes were in view.
+    pub fn on_lidar(
+        &mut self,
+        t_ns: TimeNs,
+        lines: u32,
+        associated: u32,
+        nis_sum: f64,
+        in_view: bool,
+    ) {
+        self.lidar.push_back(LidarEpoch {
+            t_ns,
+            lines,
+            associated,
+            nis_sum,
+            planes_in_view: in_view,
+        });
+    }
+
+    pub fn on_gnss(&mut self, t_ns: TimeNs, accepted: bool) {
+        if accepted {
+            self.gnss_applied.push_back(t_ns);
+            self.gnss_rejected_in_row = 0;
+        } else {
+            self.gnss_rejected_in_row += 1;
+        }
+    }
+
+    fn trim(&mut self, now: TimeNs) {
+        let from = now - s_to_ns(self.cfg.window_s);
+        while self.lidar.front().is_some_and(|e| e.t_ns < from) {
+            self.lidar.pop_front();
+        }
+        while self.gnss_applied.front().is_some_and(|&t| t < from) {
+            self.gnss_applied.pop_front();
+        }
+    }
+
+    /// The status at `now` with horizontal 1σ `sigma_h_m`.
+    pub fn evaluate(&mut self, now: TimeNs, sigma_h_m: f64) -> NavStatus {
+        let Some(t0) = self.started_ns else {
+            return NavStatus::Initializing;
+        };
+        self.trim(now);
+        let (mut lines, mut assoc, mut nis) = (0u32, 0u32, 0.0);
+        for e in self.lidar.iter().filter(|e| e.planes_in_view) {
+            lines += e.lines;
+            assoc += e.associated;
+            nis += e.nis_sum;
+        }
+        let lidar_lost = lines >= self.cfg.lost_min_lines
+            && (assoc as f64) < self.cfg.lost_assoc_fraction * lines as f64;
+        let lidar_vouches = assoc >= 3;
+        let gnss_lost =
+            self.gnss_rejected_in_row >= self.cfg.lost_gnss_rejections && !lidar_vouches;
+        let full_window = now - t0 >= s_to_ns(self.cfg.window_s);
+        self.status = if !(sigma_h_m <= self.cfg.lost_sigma_h_m)
+            || (full_window && (lidar_lost || gnss_lost))
+        {
+            NavStatus::Lost
+        } else if !full_window
+            || (assoc == 0 && self.gnss_applied.is_empty())
+            || sigma_h_m > self.cfg.degraded_sigma_h_m
+            || (assoc > 0 && nis / assoc as f64 > chi2_mean_band(2.0, assoc as usize, 0.999).1)
+        {
+            NavStatus::Degraded
+        } else {
+            NavStatus::Fused
+        };
+        self.status
+    }
+}

@@ -1,0 +1,482 @@
+//! The filter that starts and keeps itself: self-alignment (see [`super::init`]) or a map search
+//! (see [`super::map_search`]) gives the first state, the engine runs from it, the integrity
+//! monitor (see [`super::integrity`]) watches it, and on `Lost` the map search re-initializes.
+
+use super::engine::{Engine, LidarUse, Output};
+use super::init::{initial_cov, AlignConfig, AlignPriors, Aligned, Aligner, Level};
+use super::integrity::{IntegrityConfig, IntegrityMonitor, NavStatus};
+use super::map_search::{search, SearchConfig, SearchLine, SearchPrior, SearchResult};
+use super::{Filter, FilterConfig, GnssFix};
+use crate::conventions::{exp_so3, idx, s_to_ns, yaw_pitch_roll, Quat, TimeNs, Vec3};
+use crate::ins::error_model::Mat15;
+use crate::ins::{ImuSample, NavState};
+use crate::lidar::ExtractedLine;
+use crate::map::Plane;
+use serde::{Deserialize, Serialize};
+use std::collections::VecDeque;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct NavigatorConfig {
+    pub align: AlignConfig,
+    pub search: SearchConfig,
+    pub integrity: IntegrityConfig,
+    /// Radius of the map search around the last GNSS fix or the estimate when lost (m).
+    pub reinit_radius_m: f64,
+    /// Search the map at rest when no GNSS fix came for this long (s).
+    pub search_without_gnss_s: f64,
+    /// A search while moving uses the scans of this many seconds (s).
+    pub search_window_s: f64,
+    /// 1σ the filter starts with after a map search: horizontal position (m), yaw (deg),
+    /// velocity (m/s) when moving.
+    pub search_sigma_pos_m: f64,
+    pub search_sigma_yaw_deg: f64,
+    pub search_sigma_vel_mps: f64,
+    /// Re-initialize on `Lost` (off: only report it).
+    pub reinit_on_lost: bool,
+}
+
+impl Default for NavigatorConfig {
+    fn default() -> Self {
+        Self {
+            align: AlignConfig::default(),
+            search: SearchConfig::default(),
+            integrity: IntegrityConfig::default(),
+            reinit_radius_m: 30.0,
+            search_without_gnss_s: 2.0,
+            search_window_s: 2.0,
+            search_sigma_pos_m: 0.5,
+            search_sigma_yaw_deg: 0.5,
+            search_sigma_vel_mps: 0.3,
+            reinit_on_lost: true,
+        }
+    }
+}
+
+/// How the filter got a state.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StartedBy {
+    GnssAlignment,
+    MapSearch,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "event", rename_all = "snake_case")]
+pub enum NavEvent {
+    Started {
+        t_ns: TimeNs,
+        by: StartedBy,
+        moving_since_ns: Option<TimeNs>,
+    },
+    Status {
+        t_ns: TimeNs,
+        status: NavStatus,
+    },
+    /// A map search when lost: whether it was confident and applied.
+    Reinit {
+        t_ns: TimeNs,
+        applied: bool,
+        score_m: f64,
+        runner_up_m: f64,
+    },
+}
+
+#[derive(Debug, Clone)]
+struct Recent {
+    t_ns: TimeNs,
+    sensor: u8,
+    lines: Vec<ExtractedLine>,
+    x: Option<NavState>,
+}
+
+pub struct Navigator {
+    cfg: NavigatorConfig,
+    filter_cfg: FilterConfig,
+    lidars: Vec<LidarUse>,
+    map: Vec<Plane>,
+    pri: AlignPriors,
+    prior: Option<SearchPrior>,
+    aligner: Aligner,
+    engine: Option<Engine>,
+    monitor: IntegrityMonitor,
+    /// Recent scans' lines, with the filter's state at their time once it processed them.
+    recent: VecDeque<Recent>,
+    last_fix: Option<GnssFix>,
+    last_imu: Option<ImuSample>,
+    first_imu_ns: Option<TimeNs>,
+    last_search_ns: Option<TimeNs>,
+    pub snapshot_every_ns: TimeNs,
+    pub events: Vec<NavEvent>,
+}
+
+impl Navigator {
+    /// `prior`: where the car is known to be roughly (for a map search before any GNSS).
+    pub fn new(
+        cfg: NavigatorConfig,
+        filter_cfg: FilterConfig,
+        lidars: Vec<LidarUse>,
+        map: Vec<Plane>,
+        pri: AlignPriors,
+        prior: Option<SearchPrior>,
+    ) -> Self {
+        Self {
+            aligner: Aligner::new(cfg.align.clone(), pri),
+            monitor: IntegrityMonitor::new(cfg.integrity.clone()),
+            recent: VecDeque::new(),
+            cfg,
+            filter_cfg,
+            lidars,
+            map,
+            pri,
+            prior,
+            engine: None,
+            last_fix: None,
+            last_imu: None,
+            first_imu_ns: None,
+            last_search_ns: None,
+            snapshot_every_ns: 0,
+            events: Vec::new(),
+        }
+    }
+
+    pub fn status(&self) -> NavStatus {
+        self.monitor.status()
+    }
+
+    pub fn engine(&self) -> Option<&Engine> {
+        self.engine.as_ref()
+    }
+
+    pub fn push_gnss(&mut self, fix: GnssFix) {
+        self.last_fix = Some(fix);
+        match &mut self.engine {
+            Some(e) => e.push_gnss(fix),
+            None => self.aligner.push_gnss(&fix),
+        }
+    }
+
+    pub fn push_lines(&mut self, sensor: u8, t_ns: TimeNs, lines: Vec<ExtractedLine>) {
+        if (sensor as usize) < self.lidars.len() {
+            let keep = s_to_ns(self.cfg.search_window_s + 0.5);
+            while self.recent.front().is_some_and(|r| r.t_ns < t_ns - keep) {
+                self.recent.pop_front();
+            }
+            self.recent.push_back(Recent {
+                t_ns,
+                sensor,
+                lines: lines.clone(),
+                x: None,
+            });
+        }
+        if let Some(e) = &mut self.engine {
+            e.push_lines(sensor, t_ns, lines);
+        }
+    }
+
+    /// Take an IMU sample; outputs of the running engine are appended to `out`.
+    pub fn push_imu(&mut self, s: ImuSample, out: &mut Vec<Output>) {
+        self.first_imu_ns.get_or_insert(s.t_ns);
+        let from = out.len();
+        match &mut self.engine {
+            Some(e) => e.push_imu(s, out),
+            None => self.initialize(&s),
+        }
+        self.last_imu = Some(s);
+        if self.engine.is_some() {
+            self.watch(&out[from..], &s);
+        }
+    }
+
+    fn initialize(&mut self, s: &ImuSample) {
+        self.aligner.push_imu(s);
+        if let Some(a) = self.aligner.poll() {
+            self.start_aligned(a, s);
+            return;
+        }
+        let quiet = self
+            .last_fix
+            .map_or(s.t_ns - self.first_imu_ns.unwrap_or(s.t_ns), |f| {
+                s.t_ns - f.t_ns
+            });
+        if quiet < s_to_ns(self.cfg.search_without_gnss_s) {
+            return;
+        }
+        if let (Some(level), Some(prior)) = (self.aligner.level_at_rest(), self.prior) {
+            self.start_by_search(&level, &prior, s);
+        }
+    }
+
+    fn start_engine(
+        &mut self,
+        x: NavState,
+        p: Mat15,
+        s: &ImuSample,
+        by: StartedBy,
+        moving: Option<TimeNs>,
+    ) {
+        let filter = Filter::resumed(x, p, *s, self.filter_cfg.clone());
+        let mut e = Engine::new(filter, self.lidars.clone(), self.map.clone(), 0);
+        e.resume_after(s.t_ns);
+        e.snapshot_every_ns = self.snapshot_every_ns;
+        self.engine = Some(e);
+        self.monitor.restart(s.t_ns);
+        self.events.push(NavEvent::Started {
+            t_ns: s.t_ns,
+            by,
+            moving_since_ns: moving,
+        });
+    }
+
+    fn start_aligned(&mut self, a: Aligned, s: &ImuSample) {
+        self.start_engine(
+            a.state,
+            a.cov,
+            s,
+            StartedBy::GnssAlignment,
+            Some(a.moving_since_ns),
+        );
+    }
+
+    /// At rest: the lines of every scanner at the newest scan time, levelled by `q_level`.
+    fn lines_at_rest(&self, q_level: &Quat) -> Option<(TimeNs, Vec<SearchLine>)> {
+        let t = self.recent.back()?.t_ns;
+        let lines = self
+            .recent
+            .iter()
+            .filter(|r| r.t_ns == t)
+            .flat_map(|r| {
+                let ext = self.lidars[r.sensor as usize].extrinsics;
+                r.lines
+                    .iter()
+                    .map(move |l| SearchLine::at_reference(ext, *l, q_level))
+            })
+            .collect();
+        Some((t, lines))
+    }
+
+    /// Moving: the lines of the last `search_window_s`, placed by the filter's relative motion
+    /// (right over seconds even when its absolute pose is lost), in H of the newest one.
+    fn lines_moving(&self) -> Option<(TimeNs, Vec<SearchLine>)> {
+        let newest = self.recent.iter().rev().find_map(|r| r.x)?;
+        let (yaw, _, _) = yaw_pitch_roll(&newest.q_g_i);
+        let q_h_g = exp_so3(&Vec3::new(0.0, 0.0, -yaw));
+        let from = newest.t_ns - s_to_ns(self.cfg.search_window_s);
+        let lines = self
+            .recent
+            .iter()
+            .filter(|r| r.t_ns >= from)
+            .filter_map(|r| r.x.map(|x| (r, x)))
+            .flat_map(|(r, x)| {
+                let ext = self.lidars[r.sensor as usize].extrinsics;
+                r.lines.iter().map(move |l| SearchLine {
+                    ext,
+                    line: *l,
+                    p_h_i: q_h_g * (x.p_g_i - newest.p_g_i),
+                    q_h_i: q_h_g * x.q_g_i,
+                })
+            })
+            .collect();
+        Some((newest.t_ns, lines))
+    }
+
+    fn run_search(
+        &mut self,
+        at_rest: Option<&Quat>,
+        prior: &SearchPrior,
+        now: TimeNs,
+    ) -> Option<(TimeNs, SearchResult)> {
+        if self.last_search_ns.is_some_and(|t| now - t < s_to_ns(1.0)) {
+            return None;
+        }
+        let (t, lines) = match at_rest {
+            Some(q) => self.lines_at_rest(q)?,
+            None => self.lines_moving()?,
+        };
+        if now - t > s_to_ns(0.25) {
+            return None;
+        }
+        self.last_search_ns = Some(now);
+        let r = search(&lines, &self.map, prior, &self.cfg.search).ok()?;
+        Some((t, r))
+    }
+
+    fn start_by_search(&mut self, level: &Level, prior: &SearchPrior, s: &ImuSample) {
+        let Some((_, r)) = self.run_search(Some(&level.q_h_i), prior, s.t_ns) else {
+            return;
+        };
+        let (Some(pose), true) = (r.pose, r.confident) else {
+            return;
+        };
+        let q = exp_so3(&Vec3::new(0.0, 0.0, pose.yaw_rad)) * level.q_h_i;
+        let x = NavState {
+            t_ns: s.t_ns,
+            p_g_i: Vec3::new(pose.north_m, pose.east_m, prior.center.z),
+            v_g_i: Vec3::zeros(),
+            q_g_i: q,
+            b_a: Vec3::zeros(),
+            b_g: level.b_g,
+        };
+        let sp = self.cfg.search_sigma_pos_m;
+        // height: the prior's, known to its radius
+        let pos_sigma = Vec3::new(sp, sp, prior.radius_m);
+        let p = initial_cov(
+            &self.pri,
+            level,
+            &x,
+            &pos_sigma,
+            self.cfg.search_sigma_yaw_deg.to_radians(),
+            self.cfg.align.velocity_sigma_floor_mps,
+        );
+        self.start_engine(x, p, s, StartedBy::MapSearch, None);
+    }
+
+    /// Feed the monitor with the engine's outputs; on `Lost`, search the map.
+    fn watch(&mut self, outs: &[Output], s: &ImuSample) {
+        let mut changed = false;
+        for o in outs {
+            match o {
+                Output::Lidar {
+                    t_ns,
+                    sensor,
+                    report,
+                    lines,
+                } => {
+                    if let Some(e) = &self.engine {
+                        // the state at the scan: the filter stands at most one IMU step past it
+                        let mut x = e.filter.x;
+                        x.p_g_i -= x.v_g_i * crate::conventions::dt_s(*t_ns, x.t_ns);
+                        x.t_ns = *t_ns;
+                        if let Some(r) = self
+                            .recent
+                            .iter_mut()
+                            .rev()
+                            .find(|r| r.t_ns == *t_ns && r.sensor == *sensor)
+                        {
+                            r.x = Some(x);
+                        }
+                    }
+                    let nis: f64 = report.lines.iter().filter_map(|l| l.nis).sum();
+                    self.monitor.on_lidar(
+                        *t_ns,
+                        lines.len() as u32,
+                        report.associated as u32,
+                        nis,
+                        !report.predictions.is_empty(),
+                    );
+                    changed = true;
+                }
+                Output::Gnss { t_ns, .. } => {
+                    self.monitor.on_gnss(*t_ns, true);
+                    changed = true;
+                }
+                Output::GnssRejected { t_ns, .. } => {
+                    self.monitor.on_gnss(*t_ns, false);
+                    changed = true;
+                }
+                _ => {}
+            }
+        }
+        if !changed {
+            return;
+        }
+        let before = self.monitor.status();
+        let sigma_h = self
+            .engine
+            .as_ref()
+            .map_or(f64::INFINITY, |e| e.filter.sigma_horizontal());
+        let now = self.monitor.evaluate(s.t_ns, sigma_h);
+        if now != before {
+            self.events.push(NavEvent::Status {
+                t_ns: s.t_ns,
+                status: now,
+            });
+        }
+        if now == NavStatus::Lost && self.cfg.reinit_on_lost {
+            self.reinit(s);
+        }
+    }
+
+    /// Re-initialize position and heading by a map search around the last GNSS fix (if recent)
+    /// or the estimate; roll, pitch, biases and speed are kept.
+    fn reinit(&mut self, s: &ImuSample) {
+        let Some(e) = &self.engine else { return };
+        let x = e.filter.x;
+        let center = match self.last_fix {
+            Some(f) if s.t_ns - f.t_ns < s_to_ns(2.0) => f.p_g_ant,
+            _ => x.p_g_i,
+        };
+        let prior = SearchPrior {
+            center,
+            radius_m: self.cfg.reinit_radius_m,
+        };
+        let Some((t_lines, r)) = self.run_search(None, &prior, s.t_ns) else {
+            return;
+        };
+        let applied = r.confident && r.pose.is_some();
+        self.events.push(NavEvent::Reinit {
+            t_ns: s.t_ns,
+            applied,
+            score_m: r.score_m,
+            runner_up_m: r.runner_up_m,
+        });
+        if let (true, Some(pose)) = (applied, r.pose) {
+            self.apply_pose(&pose, t_lines, s.t_ns);
+        }
+    }
+
+    fn apply_pose(&mut self, pose: &super::map_search::Pose2, t_lines: TimeNs, now: TimeNs) {
+        let cfg = self.cfg.clone();
+        let Some(e) = &mut self.engine else { return };
+        let f = &mut e.filter;
+        let (yaw, _, _) = yaw_pitch_roll(&f.x.q_g_i);
+        let rz = exp_so3(&Vec3::new(
+            0.0,
+            0.0,
+            crate::conventions::wrap_angle(pose.yaw_rad - yaw),
+        ));
+        f.x.q_g_i = rz * f.x.q_g_i;
+        f.x.v_g_i = rz * f.x.v_g_i;
+        let dt = crate::conventions::dt_s(t_lines, now);
+        f.x.p_g_i.x = pose.north_m + f.x.v_g_i.x * dt;
+        f.x.p_g_i.y = pose.east_m + f.x.v_g_i.y * dt;
+        // position, velocity and yaw start afresh; tilt and biases keep what they knew
+        for i in (idx::P..idx::P + 6).chain([idx::TH + 2]) {
+            for j in 0..15 {
+                f.p[(i, j)] = 0.0;
+                f.p[(j, i)] = 0.0;
+            }
+        }
+        let (sp, sv) = (cfg.search_sigma_pos_m, cfg.search_sigma_vel_mps);
+        for (i, v) in [sp, sp, cfg.reinit_radius_m.min(5.0), sv, sv, sv]
+            .iter()
+            .enumerate()
+        {
+            f.p[(i, i)] = v * v;
+        }
+        f.p[(idx::TH + 2, idx::TH + 2)] = cfg.search_sigma_yaw_deg.to_radians().powi(2);
+        f.map_err.clear();
+        self.monitor.restart(now);
+        self.events.push(NavEvent::Status {
+            t_ns: now,
+            status: NavStatus::Degraded,
+        });
+    }
+
+    /// What a kidnapped (teleported) vehicle looks like to the filter: the estimate jumps by
+    /// `dp` and `dyaw` while the covariance still claims it is right.
+    pub fn kidnap(&mut self, dp: Vec3, dyaw_rad: f64) {
+        if let Some(e) = &mut self.engine {
+            let rz = exp_so3(&Vec3::new(0.0, 0.0, dyaw_rad));
+            e.filter.x.p_g_i += dp;
+            e.filter.x.q_g_i = rz * e.filter.x.q_g_i;
+            e.filter.x.v_g_i = rz * e.filter.x.v_g_i;
+        }
+    }
+
+    pub fn flush(&mut self, out: &mut Vec<Output>) {
+        if let Some(e) = &mut self.engine {
+            e.flush(out);
+        }
+    }
+}

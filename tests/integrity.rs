@@ -1,0 +1,81 @@
+//! Integrity (issue 10 §5): a kidnapped vehicle — the estimate teleported 5 m and 8° while the
+//! covariance still claims it is right — turns `lost` within 5 s, the map search re-initializes
+//! it, and the status returns to `fused` with the error back under a metre.
+
+use lidar_ins::conventions::{ns_to_s, s_to_ns};
+use lidar_ins::eval::{score, EPOCH_NS};
+use lidar_ins::fusion::init::InitMode;
+use lidar_ins::fusion::integrity::NavStatus;
+use lidar_ins::fusion::navigator::{NavEvent, NavigatorConfig};
+use lidar_ins::replay::Aiding;
+use lidar_ins::selfinit::{run_self, Kidnap};
+use lidar_ins::sim::scenario::Scenario;
+use lidar_ins::sim::sensors::{simulate, ScanPolicy};
+
+#[test]
+fn kidnapped_vehicle_is_lost_then_recovered() {
+    let mut sc = Scenario::load("urban-canyon").unwrap();
+    sc.duration_s = Some(140.0);
+    sc.init.mode = InitMode::SelfAlign;
+    sc.gnss.outages_s = vec![[60.0, 1.0e9]];
+    let at_s = 90.0;
+    let kid = Kidnap {
+        at_s,
+        dp_m: [3.0, -4.0, 0.0],
+        dyaw_deg: 8.0,
+    };
+    for seed in [11u64, 12] {
+        let (h, recs) = simulate(&sc, seed, ScanPolicy::AidingOnly, 10.0).unwrap();
+        let r = run_self(
+            &h,
+            &recs,
+            Aiding::GnssLidar,
+            EPOCH_NS,
+            &NavigatorConfig::default(),
+            Some(kid),
+        )
+        .unwrap();
+        for e in &r.events {
+            println!("seed {seed}: {}", serde_json::to_string(e).unwrap());
+        }
+        let status_at = |from: f64, s: NavStatus| {
+            r.events.iter().find_map(|e| match e {
+                NavEvent::Status { t_ns, status } if *status == s && ns_to_s(*t_ns) >= from => {
+                    Some(ns_to_s(*t_ns))
+                }
+                _ => None,
+            })
+        };
+        // fused before the kidnap, and no false alarm before it
+        assert!(status_at(0.0, NavStatus::Fused).is_some_and(|t| t < at_s));
+        let lost = status_at(0.0, NavStatus::Lost).expect("never lost");
+        assert!(
+            lost >= at_s && lost <= at_s + 5.0,
+            "seed {seed}: lost at {lost} s"
+        );
+        let applied = r.events.iter().find_map(|e| match e {
+            NavEvent::Reinit {
+                t_ns,
+                applied: true,
+                ..
+            } => Some(ns_to_s(*t_ns)),
+            _ => None,
+        });
+        let re = applied.expect("no re-initialization applied");
+        let fused = status_at(re, NavStatus::Fused).expect("never fused again");
+        println!(
+            "seed {seed}: lost at {lost:.1} s, re-initialized at {re:.1} s, fused at {fused:.1} s"
+        );
+        // the error is back under a metre 10 s after the re-initialization, and stays
+        let sc_rows = score(&h, &recs, &r.out);
+        let worst = sc_rows
+            .iter()
+            .filter(|s| s.t_ns >= s_to_ns(re + 10.0))
+            .map(|s| (s.lateral.powi(2) + s.along.powi(2)).sqrt())
+            .fold(0.0, f64::max);
+        assert!(
+            worst < 1.0,
+            "seed {seed}: horizontal error {worst:.2} m after recovery"
+        );
+    }
+}

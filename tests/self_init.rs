@@ -1,0 +1,97 @@
+//! Self-initialization from the data alone (issue 10 §1): standstill levelling and GNSS heading
+//! on the shipped drives, the honesty of the initial covariance, and the map search from a
+//! coarse prior with unknown heading.
+
+use lidar_ins::eval::init::{init_stats, judge, map_search_trial_inputs};
+use lidar_ins::eval::{score, EPOCH_NS};
+use lidar_ins::fusion::init::InitMode;
+use lidar_ins::fusion::map_search::{search, SearchConfig};
+use lidar_ins::fusion::navigator::{NavEvent, NavigatorConfig, StartedBy};
+use lidar_ins::replay::Aiding;
+use lidar_ins::selfinit::run_self;
+use lidar_ins::sim::scenario::Scenario;
+use lidar_ins::sim::sensors::{simulate, ScanPolicy};
+
+fn self_init(name: &str, seconds: f64) -> Scenario {
+    let mut sc = Scenario::load(name).unwrap();
+    sc.duration_s = Some(seconds);
+    sc.init.mode = InitMode::SelfAlign;
+    sc
+}
+
+/// K runs from data only: the heading is within 0.5° 10 s after the car moves and stays there,
+/// and the run-averaged NEES of the first 60 s lies in the 95% band at most epochs.
+fn check_alignment(name: &str, k: u64, seconds: f64) {
+    let sc = self_init(name, seconds);
+    let mut runs = Vec::new();
+    for seed in 0..k {
+        let (h, recs) = simulate(&sc, 300 + seed, ScanPolicy::AidingOnly, 10.0).unwrap();
+        assert!(
+            h.init_state.is_none(),
+            "a self-init log carries no initial state"
+        );
+        let r = run_self(
+            &h,
+            &recs,
+            Aiding::GnssLidar,
+            EPOCH_NS,
+            &NavigatorConfig::default(),
+            None,
+        )
+        .unwrap();
+        assert!(
+            matches!(
+                r.events.first(),
+                Some(NavEvent::Started {
+                    by: StartedBy::GnssAlignment,
+                    ..
+                })
+            ),
+            "{name} seed {seed}: {:?}",
+            r.events.first()
+        );
+        runs.push((score(&h, &recs, &r.out), r.events));
+    }
+    let views: Vec<_> = runs
+        .iter()
+        .map(|(s, e)| (s.as_slice(), e.as_slice()))
+        .collect();
+    let st = init_stats(&views);
+    println!("{name}: {}", serde_json::to_string(&st).unwrap());
+    assert_eq!(st.runs_started, k as usize);
+    assert!(st.heading_err_deg_at_10s_max <= 0.5, "{name}: {st:?}");
+    assert!(st.heading_err_deg_10_to_60s_max <= 0.5, "{name}: {st:?}");
+    assert!(st.nees_pos_first_60s_in_95 >= 0.8, "{name}: {st:?}");
+    assert!(st.nees_att_first_60s_in_95 >= 0.8, "{name}: {st:?}");
+}
+
+#[test]
+fn urban_canyon_aligns_from_data() {
+    check_alignment("urban-canyon", 6, 80.0);
+}
+
+#[test]
+fn paper_parking_lot_aligns_from_data() {
+    check_alignment("paper-parking-lot", 6, 80.0);
+}
+
+/// Seeded trials of the map search from a 30 m prior with unknown heading (the bench runs 100):
+/// right in at least 95%, never wrong while confident.
+#[test]
+fn map_search_finds_the_pose_from_a_coarse_prior() {
+    let sc = Scenario::load("urban-canyon").unwrap();
+    let tr = sc.trajectory().unwrap();
+    let world = sc.world(&tr);
+    let n = 25;
+    let (mut correct, mut wrong) = (0, 0);
+    for seed in 0..n {
+        let inp = map_search_trial_inputs(&sc, &tr, &world, 1000 + seed, 30.0, 2.0).unwrap();
+        let r = search(&inp.lines, &inp.map, &inp.prior, &SearchConfig::default()).unwrap();
+        let o = judge(&inp, &r);
+        correct += o.correct as u32;
+        wrong += (o.confident && !o.correct) as u32;
+        println!("{}", serde_json::to_string(&o).unwrap());
+    }
+    assert_eq!(wrong, 0, "confident but wrong");
+    assert!(correct as f64 >= 0.95 * n as f64 - 0.5, "{correct} of {n}");
+}
