@@ -42,6 +42,9 @@ fn multipath_errors_and_the_filter() {
             lm / lc
         );
         // the simulator makes canyon errors far beyond the reported σ
-        assert!(over > 20, "multipath should produce fixes beyond 5σ, got {over}");
+        assert!(
+            over > 20,
+            "multipath should produce fixes beyond 5σ, got {over}"
+        );
     }
 }

@@ -1,9 +1,13 @@
 //! `lidar-ins eval`: Monte Carlo runs on every core, timed (the core's scoring has no clock).
 
-use crate::eval::{score, simulate_and_run, summarize, Report, Scored, EPOCH_NS};
+use crate::eval::init::init_stats;
+use crate::eval::{score, summarize, Report, Scored, EPOCH_NS};
+use crate::fusion::navigator::{NavEvent, NavigatorConfig};
 use crate::log::{Header, Record};
 use crate::replay::{run, Aiding, RunOutput};
+use crate::selfinit::run_self;
 use crate::sim::scenario::Scenario;
+use crate::sim::sensors::{simulate, ScanPolicy};
 use anyhow::{anyhow, bail, Result};
 
 /// K Monte Carlo runs (seeds `seed..seed+K`) on all cores.
@@ -14,7 +18,7 @@ pub fn evaluate(sc: &Scenario, seed: u64, runs: usize, aiding: Aiding) -> Result
         .map_or(1, |n| n.get())
         .min(runs);
     let seeds: Vec<u64> = (0..runs as u64).map(|k| seed + k).collect();
-    type RunResult = Result<(Header, Vec<Scored>, RunOutput)>;
+    type RunResult = Result<(Header, Vec<Scored>, RunOutput, Vec<NavEvent>)>;
     let mut results: Vec<Option<RunResult>> = (0..runs).map(|_| None).collect();
     std::thread::scope(|s| {
         let chunks: Vec<_> = results
@@ -31,20 +35,50 @@ pub fn evaluate(sc: &Scenario, seed: u64, runs: usize, aiding: Aiding) -> Result
     });
     let mut header = None;
     let mut scored = Vec::new();
+    let mut events = Vec::new();
     for r in results {
-        let (h, s, o) = r.ok_or_else(|| anyhow!("a Monte Carlo run did not run"))??;
+        let (h, s, o, ev) = r.ok_or_else(|| anyhow!("a Monte Carlo run did not run"))??;
         header.get_or_insert(h);
         scored.push((s, o));
+        events.push(ev);
     }
     let h = header.ok_or_else(|| anyhow!("no runs"))?;
-    Ok(summarize(&h, &scored, aiding, t0.elapsed().as_secs_f64()))
+    let mut rep = summarize(&h, &scored, aiding, t0.elapsed().as_secs_f64());
+    if h.init_state.is_none() {
+        let views: Vec<_> = scored
+            .iter()
+            .zip(&events)
+            .map(|((s, _), e)| (s.as_slice(), e.as_slice()))
+            .collect();
+        rep.init = Some(init_stats(&views));
+    }
+    Ok(rep)
 }
 
-fn one_run(sc: &Scenario, seed: u64, aiding: Aiding) -> Result<(Header, Vec<Scored>, RunOutput)> {
-    let (h, recs, out) = simulate_and_run(sc, seed, aiding)
-        .map_err(|e| anyhow!("scenario '{}', seed {seed}: {e}", sc.name))?;
+/// One run: through the self-initializing navigator when the log has no initial state.
+fn one_run(
+    sc: &Scenario,
+    seed: u64,
+    aiding: Aiding,
+) -> Result<(Header, Vec<Scored>, RunOutput, Vec<NavEvent>)> {
+    let ctx = |e: String| anyhow!("scenario '{}', seed {seed}: {e}", sc.name);
+    let (h, recs) = simulate(sc, seed, ScanPolicy::AidingOnly, 10.0).map_err(ctx)?;
+    let (out, events) = if h.init_state.is_none() {
+        let r = run_self(
+            &h,
+            &recs,
+            aiding,
+            EPOCH_NS,
+            &NavigatorConfig::default(),
+            None,
+        )
+        .map_err(|e| ctx(e.to_string()))?;
+        (r.out, r.events)
+    } else {
+        (run(&h, &recs, aiding, EPOCH_NS).map_err(ctx)?, Vec::new())
+    };
     let scored = score(&h, &recs, &out);
-    Ok((h, scored, out))
+    Ok((h, scored, out, events))
 }
 
 /// Score a log that carries truth (`lidar-ins eval --log`).

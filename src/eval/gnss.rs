@@ -22,7 +22,12 @@ pub struct GnssAcceptance {
 }
 
 /// Score the GNSS fixes of a log against its truth records (antenna lever arm applied).
-pub fn gnss_acceptance(h: &Header, records: &[Record], out: &RunOutput, scored: &[Scored]) -> GnssAcceptance {
+pub fn gnss_acceptance(
+    h: &Header,
+    records: &[Record],
+    out: &RunOutput,
+    scored: &[Scored],
+) -> GnssAcceptance {
     let truth: HashMap<TimeNs, _> = records
         .iter()
         .filter_map(|r| match r {
@@ -34,7 +39,9 @@ pub fn gnss_acceptance(h: &Header, records: &[Record], out: &RunOutput, scored: 
     let mut a = GnssAcceptance::default();
     for r in records {
         let Record::Gnss(f) = r else { continue };
-        let Some(t) = truth.get(&f.t_ns) else { continue };
+        let Some(t) = truth.get(&f.t_ns) else {
+            continue;
+        };
         a.fixes += 1;
         let ant = t.p_g_i + t.q_g_i * h.filter.gnss_lever_arm;
         let e = f.p_g_ant - ant;

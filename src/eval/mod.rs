@@ -66,6 +66,9 @@ pub struct Report {
     pub sigma: SigmaPair,
     pub late_or_refused_inputs: u64,
     pub wall_s: f64,
+    /// Self-initialization figures, for runs started from the data alone.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub init: Option<init::InitStats>,
 }
 
 /// Per-epoch scores of one run.
@@ -179,13 +182,20 @@ pub fn summarize(
 ) -> Report {
     let all: Vec<&Scored> = runs.iter().flat_map(|r| r.0.iter()).collect();
     let k = runs.len();
-    // run-averaged NEES per epoch (epochs line up across runs: same scenario, same grid)
-    let n_ep = runs.iter().map(|r| r.0.len()).min().unwrap_or(0);
+    // run-averaged NEES per epoch, at the epochs every run has (self-initialized runs start
+    // at slightly different times)
+    let mut by_t: std::collections::BTreeMap<TimeNs, (usize, f64, f64)> = Default::default();
+    for r in runs {
+        for s in &r.0 {
+            let c = by_t.entry(s.t_ns).or_default();
+            *c = (c.0 + 1, c.1 + s.nees_pos, c.2 + s.nees_att);
+        }
+    }
     let (lo, hi) = chi2_mean_band(3.0, k.max(1), 0.95);
-    let (mut inp, mut ina) = (0usize, 0usize);
-    for i in 0..n_ep {
-        let mp = runs.iter().map(|r| r.0[i].nees_pos).sum::<f64>() / k as f64;
-        let ma = runs.iter().map(|r| r.0[i].nees_att).sum::<f64>() / k as f64;
+    let (mut inp, mut ina, mut n_ep) = (0usize, 0usize, 0usize);
+    for &(n, sp, sa) in by_t.values().filter(|c| c.0 == k) {
+        let (mp, ma) = (sp / n as f64, sa / n as f64);
+        n_ep += 1;
         inp += (mp >= lo && mp <= hi) as usize;
         ina += (ma >= lo && ma <= hi) as usize;
     }
@@ -265,6 +275,7 @@ pub fn summarize(
         sigma,
         late_or_refused_inputs: c,
         wall_s,
+        init: None,
     }
 }
 

@@ -55,7 +55,7 @@ impl Default for SearchConfig {
             range_m: 40.0,
             min_score_m: 25.0,
             min_segments: 3,
-            ambiguity_ratio: 0.75,
+            ambiguity_ratio: 0.6,
             distinct_m: 2.0,
             distinct_deg: 3.0,
         }
