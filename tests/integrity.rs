@@ -31,7 +31,10 @@ fn kidnapped_vehicle_is_lost_then_recovered() {
             &recs,
             Aiding::GnssLidar,
             EPOCH_NS,
-            &NavigatorConfig::default(),
+            &NavigatorConfig {
+                reinit_on_lost: true,
+                ..NavigatorConfig::default()
+            },
             Some(kid),
         )
         .unwrap();

@@ -48,7 +48,9 @@ impl Default for NavigatorConfig {
             search_sigma_pos_m: 0.5,
             search_sigma_yaw_deg: 0.5,
             search_sigma_vel_mps: 0.3,
-            reinit_on_lost: true,
+            // off by default: the map search is wrong-but-confident in 3 of 100 trials (see
+            // the report), and a wrong re-initialization is worse than a reported `lost`
+            reinit_on_lost: false,
         }
     }
 }
