@@ -20,6 +20,7 @@ pub mod msg;
 pub mod replay;
 pub mod report;
 pub mod ros;
+pub mod selfinit;
 pub mod service;
 pub mod sim;
 pub mod stats;

@@ -89,7 +89,10 @@ fn write_bag(log: &Path, out: &Path, storage: &str, extra: &[&str]) {
 fn config(dir: &Path, h: &Header) -> RosConfig {
     let map = dir.join("map.json");
     lidar_ins::map::store::MapStore::create(&map, h.map.clone()).unwrap();
-    let s = &h.init_state;
+    let s = h
+        .init_state
+        .as_ref()
+        .expect("the simulated drive starts from a given state");
     let q = s.q_g_i.quaternion();
     let mut topic: Vec<TopicConfig> = h
         .lidars

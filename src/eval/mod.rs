@@ -11,6 +11,9 @@ use crate::stats::chi2_mean_band;
 use serde::Serialize;
 use std::collections::HashMap;
 
+pub mod gnss;
+pub mod init;
+
 /// Scoring epoch spacing (10 Hz).
 pub const EPOCH_NS: TimeNs = 100_000_000;
 
@@ -68,6 +71,9 @@ pub struct Report {
     pub nees_att_mean_outage: f64,
     /// Motion aids (wheel speed, NHC, ZUPT): NIS statistics per kind.
     pub aids: Vec<AidStats>,
+    /// Self-initialization figures, for runs started from the data alone.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub init: Option<init::InitStats>,
 }
 
 /// One motion aid's updates over all runs.
@@ -151,7 +157,7 @@ pub fn score(h: &Header, records: &[Record], out: &RunOutput) -> Vec<Scored> {
     res
 }
 
-fn error_stats<'a>(it: impl Iterator<Item = &'a Scored>) -> ErrorStats {
+pub fn error_stats<'a>(it: impl Iterator<Item = &'a Scored>) -> ErrorStats {
     let mut s = ErrorStats::default();
     let (mut l2, mut a2, mut d2, mut y2) = (0.0, 0.0, 0.0, 0.0);
     for e in it {
@@ -192,13 +198,20 @@ pub fn summarize(
 ) -> Report {
     let all: Vec<&Scored> = runs.iter().flat_map(|r| r.0.iter()).collect();
     let k = runs.len();
-    // run-averaged NEES per epoch (epochs line up across runs: same scenario, same grid)
-    let n_ep = runs.iter().map(|r| r.0.len()).min().unwrap_or(0);
+    // run-averaged NEES per epoch, at the epochs every run has (self-initialized runs start
+    // at slightly different times)
+    let mut by_t: std::collections::BTreeMap<TimeNs, (usize, f64, f64)> = Default::default();
+    for r in runs {
+        for s in &r.0 {
+            let c = by_t.entry(s.t_ns).or_default();
+            *c = (c.0 + 1, c.1 + s.nees_pos, c.2 + s.nees_att);
+        }
+    }
     let (lo, hi) = chi2_mean_band(3.0, k.max(1), 0.95);
-    let (mut inp, mut ina) = (0usize, 0usize);
-    for i in 0..n_ep {
-        let mp = runs.iter().map(|r| r.0[i].nees_pos).sum::<f64>() / k as f64;
-        let ma = runs.iter().map(|r| r.0[i].nees_att).sum::<f64>() / k as f64;
+    let (mut inp, mut ina, mut n_ep) = (0usize, 0usize, 0usize);
+    for &(n, sp, sa) in by_t.values().filter(|c| c.0 == k) {
+        let (mp, ma) = (sp / n as f64, sa / n as f64);
+        n_ep += 1;
         inp += (mp >= lo && mp <= hi) as usize;
         ina += (ma >= lo && ma <= hi) as usize;
     }
@@ -283,6 +296,7 @@ pub fn summarize(
         sigma,
         late_or_refused_inputs: c,
         wall_s,
+        init: None,
     }
 }
 

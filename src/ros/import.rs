@@ -121,6 +121,8 @@ pub struct ImportSummary {
 pub enum InitSource {
     Config,
     TruthTopic,
+    /// Neither: the header carries no initial state and the filter aligns itself.
+    SelfAlign,
 }
 
 /// LaserScan no-returns as drivers write them (REP-117): NaN (no measurement: written 0, which
@@ -302,6 +304,7 @@ impl Importer {
             lidars,
             map: self.map()?,
             init_state,
+            init_prior: None,
             init_sigma: self.cfg.init.sigma,
             gnss_outages_s: Vec::new(),
         })
@@ -332,7 +335,9 @@ impl Importer {
     }
 
     /// `[init]` when explicit, else the truth topic's first message.
-    fn init_state(&mut self, t0: TimeNs) -> Result<NavState, ImportError> {
+    /// The initial state from the config or a truth topic; none: the filter aligns itself
+    /// from the data (`fusion::init`).
+    fn init_state(&mut self, t0: TimeNs) -> Result<Option<NavState>, ImportError> {
         let b_a = Vec3::from(self.cfg.init.b_a);
         let b_g = Vec3::from(self.cfg.init.b_g);
         let state = |p_g_i, v_g_i, q_g_i| NavState {
@@ -345,7 +350,7 @@ impl Importer {
         };
         if let Some((p, v, q)) = self.cfg.init.explicit() {
             self.summary.init_from = InitSource::Config;
-            return Ok(state(p, v, q));
+            return Ok(Some(state(p, v, q)));
         }
         let first_truth = self.routes.iter().enumerate().find_map(|(i, r)| {
             match (r.cfg.role, self.survey.first.get(&i)) {
@@ -353,12 +358,15 @@ impl Importer {
                 _ => None,
             }
         });
-        let odo = first_truth.ok_or(ImportError::NoInitialState)?;
+        let Some(odo) = first_truth else {
+            self.summary.init_from = InitSource::SelfAlign;
+            return Ok(None);
+        };
         let truth = self
             .truth(&odo, 0)
             .map_err(|_| ImportError::NoInitialState)?;
         self.summary.init_from = InitSource::TruthTopic;
-        Ok(state(truth.p_g_i, truth.v_g_i, truth.q_g_i))
+        Ok(Some(state(truth.p_g_i, truth.v_g_i, truth.q_g_i)))
     }
 
     /// Stream every record, in order, to `sink` (the header is not repeated).

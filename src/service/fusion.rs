@@ -217,7 +217,13 @@ impl Fusion {
     ) -> Fusion {
         let mut engine = engine_for(header, opts.window_ns);
         engine.snapshot_every_ns = opts.snapshot_every_ns;
-        let center = [header.init_state.p_g_i.x, header.init_state.p_g_i.y];
+        // a header without an initial state: the map around the search prior, else the origin
+        let c0 = header
+            .init_state
+            .map(|x| x.p_g_i)
+            .or(header.init_prior.map(|p| p.center))
+            .unwrap_or_default();
+        let center = [c0.x, c0.y];
         let region = match opts.map {
             MapSource::Remote {
                 radius_m,

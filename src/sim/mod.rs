@@ -2,6 +2,7 @@
 //! LIDAR, and IMU / GNSS synthesis with the error models of eqns 1, 2 and 10.
 
 pub mod extends;
+pub mod multipath;
 pub mod odometry;
 pub mod scenario;
 pub mod sensors;
