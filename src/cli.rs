@@ -4,6 +4,7 @@
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use lidar_ins::app::run::{RunInput, RunOpts};
 use lidar_ins::app::stages::StageOverrides;
+use lidar_ins::fusion::init::InitMode;
 use lidar_ins::replay::Aiding;
 use lidar_ins::service::config::MapChoice;
 use lidar_ins::service::Mode;
@@ -143,6 +144,17 @@ pub enum Cmd {
         #[arg(long, default_value_t = 0.1)]
         every_s: f64,
     },
+    /// Building footprints (GeoJSON, RFC 7946) → a map of vertical planes anchored at a WGS84
+    /// datum (schemas/map_store.md).
+    MapImport {
+        #[arg(long)]
+        geojson: PathBuf,
+        /// The map's WGS84 origin: latitude, longitude (degrees), ellipsoidal height (m).
+        #[arg(long, value_name = "LAT,LON,H")]
+        datum: String,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Convert a ROS 2 bag (rosbag2 folder, MCAP or sqlite3 storage) to a lidar-ins log.
     Import {
         bag: PathBuf,
@@ -166,6 +178,10 @@ pub enum Cmd {
         runs: usize,
         #[arg(long, default_value = "gnss+lidar")]
         aiding: Aiding,
+        /// How the filter starts: `given` (the scenario's initial estimate) or `self` (from the
+        /// data alone); default: the scenario's `[init] mode`.
+        #[arg(long)]
+        init: Option<InitMode>,
         #[arg(long)]
         json: bool,
     },
@@ -197,22 +213,54 @@ pub enum Cmd {
         json: bool,
     },
     /// Benchmarks (JSON): `extract` (per-scan extractor time), `carmen` (real-scan report),
-    /// `latency` (IMU → navigation state, in one process and across processes).
-    Bench {
-        #[arg(value_enum)]
-        what: BenchWhat,
-        #[arg(long)]
-        json: bool,
-        /// Folder of the CARMEN logs (for `carmen`).
-        #[arg(long, default_value = "../shared/data/carmen")]
-        carmen_dir: PathBuf,
-        /// A rosbag2 folder (for `ros`).
-        #[arg(long, required_if_eq("what", "ros"))]
-        bag: Option<PathBuf>,
-        /// Its topic mapping (for `ros`).
-        #[arg(long, required_if_eq("what", "ros"))]
-        ros: Option<PathBuf>,
-    },
+    /// `latency` (IMU → navigation state, in one process and across processes), `ros` (a bag's
+    /// replay), `map-search` (start from a coarse prior).
+    Bench(BenchArgs),
+}
+
+#[derive(Args)]
+pub struct BenchArgs {
+    #[arg(value_enum)]
+    what: BenchWhat,
+    /// Accepted for compatibility: the output is always JSON.
+    #[arg(long)]
+    json: bool,
+    /// Folder of the CARMEN logs (for `carmen`).
+    #[arg(long, default_value = "../shared/data/carmen")]
+    carmen_dir: PathBuf,
+    /// A rosbag2 folder (for `ros`).
+    #[arg(long, required_if_eq("what", "ros"))]
+    bag: Option<PathBuf>,
+    /// Its topic mapping (for `ros`).
+    #[arg(long, required_if_eq("what", "ros"))]
+    ros: Option<PathBuf>,
+    /// Scenario and trials of `map-search` (a 30 m / unknown-heading prior each).
+    #[arg(long, default_value = "urban-canyon")]
+    scenario: String,
+    #[arg(long, default_value_t = 100)]
+    trials: usize,
+}
+
+impl BenchArgs {
+    /// The benchmark's report as JSON.
+    pub fn run(&self) -> anyhow::Result<serde_json::Value> {
+        use lidar_ins::app::{bench, map_search};
+        Ok(match self.what {
+            BenchWhat::Extract => serde_json::to_value(bench::extract(40))?,
+            BenchWhat::Carmen => serde_json::to_value(bench::carmen(&self.carmen_dir)?)?,
+            BenchWhat::Latency => serde_json::to_value(bench::bench_latency(4000, 200.0)?)?,
+            BenchWhat::Ros => {
+                serde_json::to_value(bench::ros(self.bag.as_deref(), self.ros.as_deref())?)?
+            }
+            BenchWhat::MapSearch => serde_json::to_value(map_search::bench_map_search(
+                &self.scenario,
+                self.trials,
+                5000,
+                30.0,
+                2.0,
+            )?)?,
+        })
+    }
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -223,6 +271,9 @@ pub enum BenchWhat {
     Latency,
     /// A ROS 2 bag's replay against reading it without filtering, and peak memory.
     Ros,
+    /// Map search from a coarse prior (30 m, unknown heading): correct, wrong-but-confident,
+    /// declined, and the time of each search.
+    MapSearch,
 }
 
 /// The Zenoh session of a stage and its config file; flags override the file's values.

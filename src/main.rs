@@ -5,8 +5,8 @@ mod cli;
 
 use anyhow::Result;
 use clap::Parser;
-use cli::{BenchWhat, Cli, Cmd};
-use lidar_ins::app::{bench, eval, run, stages, tools};
+use cli::{Cli, Cmd};
+use lidar_ins::app::{eval, run, stages, tools};
 use serde::Serialize;
 
 fn main() {
@@ -74,10 +74,7 @@ fn dispatch(cmd: Cmd) -> Result<()> {
         }
         Cmd::Router { session, metrics } => stages::router(&session.with_metrics(&metrics))?,
         Cmd::MapUpdate { session, file } => {
-            println!(
-                "{}",
-                serde_json::to_string(&stages::map_update(&session.overrides(), &file)?)?
-            )
+            print_json(&stages::map_update(&session.overrides(), &file)?)?
         }
         Cmd::Sim {
             scenario,
@@ -86,21 +83,15 @@ fn dispatch(cmd: Cmd) -> Result<()> {
         } => eprintln!("{}", tools::sim(&scenario, seed, &out)?),
         Cmd::Replay {
             log,
-            ros: Some(cfg),
+            ros,
             out,
             aiding,
             every_s,
         } => {
-            eprintln!("{}", tools::replay_bag(&log, &cfg, &out, aiding, every_s)?)
-        }
-        Cmd::Replay {
-            log,
-            ros: None,
-            out,
-            aiding,
-            every_s,
-        } => {
-            eprintln!("{}", tools::replay(&log, &out, aiding, every_s)?)
+            eprintln!(
+                "{}",
+                tools::replay_any(&log, ros.as_deref(), &out, aiding, every_s)?
+            )
         }
         Cmd::Import { bag, ros, out } => print_json(&tools::import_bag(&bag, &ros, &out)?)?,
         Cmd::Eval {
@@ -109,15 +100,27 @@ fn dispatch(cmd: Cmd) -> Result<()> {
             seed,
             runs,
             aiding,
+            init,
             json,
         } => {
-            let rep = eval::eval(scenario.as_deref(), log.as_deref(), seed, runs, aiding)?;
-            if json {
-                print_json(&rep)?
-            } else {
-                print!("{}", lidar_ins::eval::table(&rep))
+            let rep = eval::eval(
+                scenario.as_deref(),
+                log.as_deref(),
+                seed,
+                runs,
+                aiding,
+                init,
+            )?;
+            match json {
+                true => print_json(&rep)?,
+                false => print!("{}", lidar_ins::eval::table(&rep)),
             }
         }
+        Cmd::MapImport {
+            geojson,
+            datum,
+            out,
+        } => print_json(&tools::map_import(&geojson, &datum, &out)?)?,
         Cmd::Report {
             scenario,
             seed,
@@ -139,18 +142,7 @@ fn dispatch(cmd: Cmd) -> Result<()> {
                 s.scans, s.unknown_sensor
             );
         }
-        Cmd::Bench {
-            what,
-            json: _,
-            carmen_dir,
-            bag,
-            ros,
-        } => match what {
-            BenchWhat::Extract => print_json(&bench::extract(40))?,
-            BenchWhat::Carmen => print_json(&bench::carmen(&carmen_dir)?)?,
-            BenchWhat::Latency => print_json(&bench::bench_latency(4000, 200.0)?)?,
-            BenchWhat::Ros => print_json(&bench::ros(bag.as_deref(), ros.as_deref())?)?,
-        },
+        Cmd::Bench(b) => print_json(&b.run()?)?,
     }
     Ok(())
 }

@@ -104,10 +104,14 @@ pub fn eval(
     seed: Option<u64>,
     runs: usize,
     aiding: Aiding,
+    init: Option<crate::fusion::init::InitMode>,
 ) -> Result<Report> {
     match (scenario, log) {
         (Some(name), _) => {
-            let sc = Scenario::load(name).map_err(anyhow::Error::msg)?;
+            let mut sc = Scenario::load(name).map_err(anyhow::Error::msg)?;
+            if let Some(mode) = init {
+                sc.init.mode = mode;
+            }
             evaluate(&sc, seed.unwrap_or(sc.seed), runs, aiding)
         }
         (None, Some(l)) => {

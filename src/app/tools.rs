@@ -239,3 +239,33 @@ pub fn replay_bag(
         counts: r.run.counts,
     })
 }
+
+/// `map-import`: building footprints (GeoJSON) as a map anchored at `datum` ("LAT,LON,H").
+pub fn map_import(
+    geojson: &Path,
+    datum: &str,
+    out: &Path,
+) -> Result<crate::map::footprints::ImportSummary> {
+    let datum = crate::map::footprints::parse_datum(datum).context("--datum")?;
+    let opts = crate::map::footprints::ImportOpts {
+        geojson: geojson.into(),
+        datum,
+        out: out.into(),
+        params: Default::default(),
+    };
+    crate::map::footprints::import(&opts).with_context(|| geojson.display().to_string())
+}
+
+/// `replay`: a lidar-ins log, or with a topic mapping a ROS 2 bag.
+pub fn replay_any(
+    input: &Path,
+    ros: Option<&Path>,
+    out: &Path,
+    aiding: Aiding,
+    every_s: f64,
+) -> Result<ReplaySummary> {
+    match ros {
+        Some(cfg) => replay_bag(input, cfg, out, aiding, every_s),
+        None => replay(input, out, aiding, every_s),
+    }
+}

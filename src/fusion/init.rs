@@ -34,6 +34,21 @@ pub enum InitMode {
     SelfAlign,
 }
 
+impl std::str::FromStr for InitMode {
+    type Err = UnknownInitMode;
+    fn from_str(s: &str) -> Result<InitMode, UnknownInitMode> {
+        match s {
+            "given" => Ok(InitMode::Given),
+            "self" => Ok(InitMode::SelfAlign),
+            _ => Err(UnknownInitMode(s.to_string())),
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+#[error("init mode '{0}': use given or self")]
+pub struct UnknownInitMode(String);
+
 /// Alignment parameters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]

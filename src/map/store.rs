@@ -320,9 +320,14 @@ mod tests {
     use super::*;
     use crate::geo::Geodetic;
 
+    /// A map path in a fresh temporary folder (kept for the test's process; the OS cleans
+    /// its temp space).
     fn tmp(tag: &str) -> PathBuf {
-        let d = std::env::temp_dir().join(format!("lidar-ins-datum-{tag}-{}", std::process::id()));
-        std::fs::create_dir_all(&d).unwrap();
+        let d = tempfile::Builder::new()
+            .prefix(&format!("lidar-ins-datum-{tag}-"))
+            .tempdir()
+            .unwrap()
+            .keep();
         d.join("map.json")
     }
 

@@ -59,11 +59,14 @@ pub struct Io {
     pub up: GaugeVec,
 }
 
+/// When a key last logged, and how many lines it has held back since.
+type Held = (Option<std::time::Instant>, u64);
+
 /// At most one log line per key and interval; the count of what it held back goes with the
 /// next line. Every refusal is still counted in the metrics.
 pub struct RateLimit {
     every: std::time::Duration,
-    keys: Mutex<BTreeMap<(String, String), (Option<std::time::Instant>, u64)>>,
+    keys: Mutex<BTreeMap<(String, String), Held>>,
 }
 
 impl RateLimit {

@@ -110,8 +110,8 @@ mod tests {
 
     #[test]
     fn cycles_and_bad_extends_are_refused() {
-        let dir = std::env::temp_dir().join(format!("lins-extends-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path();
         let a = dir.join("a.toml");
         std::fs::write(&a, "extends = \"a.toml\"\n").unwrap();
         let e = Scenario::load(a.to_str().unwrap()).unwrap_err();
@@ -119,6 +119,5 @@ mod tests {
         std::fs::write(&a, "extends = 3\n").unwrap();
         let e = Scenario::load(a.to_str().unwrap()).unwrap_err();
         assert!(e.contains("must be a string"), "{e}");
-        std::fs::remove_dir_all(&dir).ok();
     }
 }
