@@ -160,6 +160,11 @@ fn assert_same_rows(bag: &[Row], native: &[Row], what: &str) {
 /// The imported records are the drive's: IMU and scans exactly, GNSS through WGS84 to 1e-6 m,
 /// truth (pose via ENU/FLU) to 1e-9.
 fn assert_same_records(bag: &[Record], native: &[Record]) {
+    // the bags carry no wheel speed yet (the import does not map odometry topics to records)
+    let native: Vec<&Record> = native
+        .iter()
+        .filter(|r| !matches!(r, Record::Odom(_)))
+        .collect();
     let off = STAMP_OFFSET_S * NS_PER_S;
     assert_eq!(bag.len(), native.len(), "record count");
     for (a, b) in bag.iter().zip(native) {
@@ -406,4 +411,12 @@ fn bench_bag() {
     let b = lidar_ins::app::ros_bench::bench(&dir.join("bag"), &dir.join("ros.toml"), &mut |_| {})
         .unwrap();
     println!("{}", serde_json::to_string_pretty(&b).unwrap());
+}
+
+/// The shipped example mapping is a valid configuration.
+#[test]
+fn the_shipped_example_config_loads() {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("deploy/ros/example.toml");
+    let cfg = RosConfig::load(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+    let _ = cfg;
 }
