@@ -185,16 +185,19 @@ pub fn engine_for(h: &Header, window_ns: TimeNs) -> Engine {
         b_g: Vec3::zeros(),
     });
     let filter = Filter::new(x0, p0, h.filter.clone());
-    let lidars = h
-        .lidars
+    Engine::new(filter, lidar_uses(h), h.map.clone(), window_ns)
+}
+
+/// How the engine uses each LIDAR of a header.
+pub fn lidar_uses(h: &Header) -> Vec<LidarUse> {
+    h.lidars
         .iter()
         .map(|l| LidarUse {
             extrinsics: l.extrinsics,
             range_max_m: l.range_max_m,
             aiding_period_ns: period_ns(l.aiding_rate_hz),
         })
-        .collect();
-    Engine::new(filter, lidars, h.map.clone(), window_ns)
+        .collect()
 }
 
 /// Run the filter over `records`, keeping a row every `row_every_ns` (on the IMU grid).

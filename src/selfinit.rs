@@ -2,7 +2,6 @@
 //! self-initializing [`Navigator`], deterministically (the same loop as `replay::run`).
 
 use crate::conventions::{s_to_ns, TimeNs, Vec3};
-use crate::fusion::engine::{period_ns, LidarUse};
 use crate::fusion::init::AlignPriors;
 use crate::fusion::navigator::{NavEvent, Navigator, NavigatorConfig};
 use crate::lidar::Extractor;
@@ -37,15 +36,7 @@ pub struct SelfRun {
 /// The navigator a header describes (its filter, scanners, map, bias priors and search prior).
 pub fn navigator_for(h: &Header, cfg: &NavigatorConfig) -> Result<Navigator, SelfRunError> {
     cfg.align.validate()?;
-    let lidars = h
-        .lidars
-        .iter()
-        .map(|l| LidarUse {
-            extrinsics: l.extrinsics,
-            range_max_m: l.range_max_m,
-            aiding_period_ns: period_ns(l.aiding_rate_hz),
-        })
-        .collect();
+    let lidars = crate::replay::lidar_uses(h);
     let pri = AlignPriors {
         accel_bias_sigma: h.init_sigma[9],
         gyro_bias_sigma: h.init_sigma[12],
