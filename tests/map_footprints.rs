@@ -110,24 +110,12 @@ fn walls_json(
 /// Largest distance (m) between the two planes over the true wall's corners, and whether the
 /// extents coincide (corner sets within `tol`).
 fn plane_gap(truth: &Plane, got: &Plane) -> (f64, f64) {
-    let e = &truth.extent;
-    let corners = [
-        e.origin,
-        e.origin + e.u,
-        e.origin + e.v,
-        e.origin + e.u + e.v,
-    ];
+    let corners = truth.extent.corners();
     let off = corners
         .iter()
         .map(|c| (got.normal.dot(c) - got.d).abs())
         .fold(0.0, f64::max);
-    let g = &got.extent;
-    let got_c = [
-        g.origin,
-        g.origin + g.u,
-        g.origin + g.v,
-        g.origin + g.u + g.v,
-    ];
+    let got_c = got.extent.corners();
     let ext = corners
         .iter()
         .map(|c| {

@@ -287,6 +287,18 @@ fn score(
     (total, pairs)
 }
 
+/// Keep the pose (translation `t`, heading `psi`) when it lies inside the prior's circle.
+fn push_in_prior(t: [f64; 2], psi: f64, prior: &SearchPrior, out: &mut Vec<Pose2>) {
+    let dc = [t[0] - prior.center.x, t[1] - prior.center.y];
+    if dot(dc, dc) <= prior.radius_m * prior.radius_m {
+        out.push(Pose2 {
+            north_m: t[0],
+            east_m: t[1],
+            yaw_rad: psi,
+        });
+    }
+}
+
 /// Hypotheses from one segment and one wall: both sides, each end of the segment on each end of
 /// the wall.
 fn hypotheses(s: &Seg, w: &Wall, prior: &SearchPrior, out: &mut Vec<Pose2>) {
@@ -295,15 +307,7 @@ fn hypotheses(s: &Seg, w: &Wall, prior: &SearchPrior, out: &mut Vec<Pose2>) {
         for e in [s.a, s.b] {
             let r = rot(psi, e);
             for we in [w.a, w.b] {
-                let t = sub(we, r);
-                let dc = [t[0] - prior.center.x, t[1] - prior.center.y];
-                if dot(dc, dc) <= prior.radius_m * prior.radius_m {
-                    out.push(Pose2 {
-                        north_m: t[0],
-                        east_m: t[1],
-                        yaw_rad: psi,
-                    });
-                }
+                push_in_prior(sub(we, r), psi, prior, out);
             }
         }
     }
@@ -343,14 +347,7 @@ fn corner_hypotheses(
                             (c1 * n2[1] - c2 * n1[1]) / det,
                             (n1[0] * c2 - n2[0] * c1) / det,
                         ];
-                        let dc = [t[0] - prior.center.x, t[1] - prior.center.y];
-                        if dot(dc, dc) <= prior.radius_m * prior.radius_m {
-                            out.push(Pose2 {
-                                north_m: t[0],
-                                east_m: t[1],
-                                yaw_rad: psi,
-                            });
-                        }
+                        push_in_prior(t, psi, prior, out);
                     }
                 }
             }

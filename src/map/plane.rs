@@ -22,6 +22,16 @@ impl Rect {
         )
     }
 
+    /// The four corners: origin, +u, +v, +u+v.
+    pub fn corners(&self) -> [Vec3; 4] {
+        [
+            self.origin,
+            self.origin + self.u,
+            self.origin + self.v,
+            self.origin + self.u + self.v,
+        ]
+    }
+
     pub fn center(&self) -> Vec3 {
         self.origin + (self.u + self.v) * 0.5
     }

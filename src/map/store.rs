@@ -89,13 +89,7 @@ pub struct MapStore {
 }
 
 fn footprint(p: &Plane) -> Rectangle<[f64; 2]> {
-    let e = &p.extent;
-    let corners = [
-        e.origin,
-        e.origin + e.u,
-        e.origin + e.v,
-        e.origin + e.u + e.v,
-    ];
+    let corners = p.extent.corners();
     let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
     for c in corners {
         for k in 0..2 {
