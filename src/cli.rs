@@ -144,6 +144,9 @@ pub enum Cmd {
         #[arg(long, default_value_t = 0.1)]
         every_s: f64,
     },
+    /// Survey drives (logs with scans) and their reference trajectories (trajectory CSV) → a
+    /// map of planes with their 1σ (schemas/map_store.md).
+    MapBuild(MapBuildArgs),
     /// Building footprints (GeoJSON, RFC 7946) → a map of vertical planes anchored at a WGS84
     /// datum (schemas/map_store.md).
     MapImport {
@@ -216,6 +219,49 @@ pub enum Cmd {
     /// `latency` (IMU → navigation state, in one process and across processes), `ros` (a bag's
     /// replay), `map-search` (start from a coarse prior).
     Bench(BenchArgs),
+}
+
+#[derive(Args)]
+pub struct MapBuildArgs {
+    /// A survey log; repeat for several passes, each followed by its --poses.
+    #[arg(long, required = true)]
+    log: Vec<PathBuf>,
+    /// The reference trajectory of each --log, in the same order (schemas/trajectory.md).
+    #[arg(long, required = true)]
+    poses: Vec<PathBuf>,
+    /// Refine this map: its planes keep their ids, new surfaces get new ones.
+    #[arg(long)]
+    refine: Option<PathBuf>,
+    #[arg(long)]
+    out: PathBuf,
+}
+
+impl MapBuildArgs {
+    /// The build's summary as JSON.
+    pub fn run(&self) -> anyhow::Result<lidar_ins::app::map_build::MapBuildSummary> {
+        use lidar_ins::app::map_build::{map_build, SurveyPass};
+        anyhow::ensure!(
+            self.log.len() == self.poses.len(),
+            "map-build needs one --poses per --log ({} logs, {} pose files)",
+            self.log.len(),
+            self.poses.len()
+        );
+        let passes: Vec<SurveyPass> = self
+            .log
+            .iter()
+            .zip(&self.poses)
+            .map(|(log, poses)| SurveyPass {
+                log: log.clone(),
+                poses: poses.clone(),
+            })
+            .collect();
+        map_build(
+            &passes,
+            self.refine.as_deref(),
+            &self.out,
+            Default::default(),
+        )
+    }
 }
 
 #[derive(Args)]
@@ -363,6 +409,10 @@ pub struct RunArgs {
     /// Simulate only this long (s) instead of the scenario's whole drive.
     #[arg(long)]
     duration_s: Option<f64>,
+    /// The aids fusion applies (as `replay --aiding`): wheel speed with `odo`, the rear axle's
+    /// non-holonomic constraint with `nhc`.
+    #[arg(long, default_value = "gnss+lidar")]
+    aiding: Aiding,
     /// Extractor workers sharing the scans.
     #[arg(long, default_value_t = 1)]
     workers: u32,
@@ -423,6 +473,7 @@ impl From<RunArgs> for RunOpts {
             out: a.out,
             propagator: !a.no_propagator,
             viz: !a.no_viz,
+            aiding: a.aiding,
         }
     }
 }

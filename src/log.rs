@@ -113,49 +113,222 @@ pub enum LogError {
     Bad { line: usize, why: String },
 }
 
-/// Read a log: the header and the records in file order.
-pub fn read_log(path: &std::path::Path) -> Result<(Header, Vec<Record>), LogError> {
+/// Why one record line of a log was skipped (the rest of the log is still read).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SkipReason {
+    #[error("not a valid record: {0}")]
+    Malformed(String),
+    #[error("scan of sensor {sensor}, but the header configures {lidars} lidar(s)")]
+    UnknownSensor { sensor: u8, lidars: usize },
+    #[error("a second header (a log has one, first)")]
+    SecondHeader,
+}
+
+/// One skipped line, by 1-based line number.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SkippedLine {
+    pub line: usize,
+    pub why: SkipReason,
+}
+
+/// A log as read: the header, the records in file order, and the lines skipped.
+#[derive(Debug, Clone)]
+pub struct LogContents {
+    pub header: Header,
+    pub records: Vec<Record>,
+    /// The first [`MAX_SKIPS_KEPT`] skipped lines; `skipped_total` counts them all.
+    pub skipped: Vec<SkippedLine>,
+    pub skipped_total: usize,
+}
+
+/// Skipped lines kept with their reason (the count goes on): memory stays bounded on a log
+/// that is mostly garbage.
+pub const MAX_SKIPS_KEPT: usize = 100;
+
+impl LogContents {
+    fn skip(&mut self, line: usize, why: SkipReason) {
+        self.skipped_total += 1;
+        if self.skipped.len() < MAX_SKIPS_KEPT {
+            self.skipped.push(SkippedLine { line, why });
+        }
+    }
+}
+
+/// Read a log. A bad or missing header is fatal; a bad record line is skipped and reported
+/// in [`LogContents::skipped`] with its line number.
+pub fn read_log(path: &std::path::Path) -> Result<LogContents, LogError> {
     let f = std::fs::File::open(path)?;
     let r: Box<dyn BufRead> = if path.extension().is_some_and(|e| e == "gz") {
         Box::new(std::io::BufReader::new(flate2::read::GzDecoder::new(f)))
     } else {
         Box::new(std::io::BufReader::new(f))
     };
-    let mut header = None;
-    let mut out = Vec::new();
-    for (i, line) in r.lines().enumerate() {
-        let line = line?;
-        if line.trim().is_empty() {
-            continue;
-        }
-        let rec: Record = serde_json::from_str(&line).map_err(|e| LogError::Bad {
-            line: i + 1,
-            why: e.to_string(),
-        })?;
-        match rec {
-            Record::Header(h) => {
-                if h.format != FORMAT || h.version != VERSION {
-                    return Err(LogError::Bad {
-                        line: i + 1,
-                        why: format!("unsupported format {} v{}", h.format, h.version),
-                    });
-                }
-                header = Some(*h);
-            }
-            other => {
-                if header.is_none() {
-                    return Err(LogError::Bad {
-                        line: i + 1,
-                        why: "the first record must be the header".into(),
-                    });
-                }
-                out.push(other);
-            }
+    let mut lines = r.lines().enumerate().filter(|(_, l)| match l {
+        Ok(l) => !l.trim().is_empty(),
+        Err(_) => true,
+    });
+    let Some((i, first)) = lines.next() else {
+        return Err(bad(0, "empty log"));
+    };
+    let mut log = LogContents {
+        header: read_header(i + 1, &first?)?,
+        records: Vec::new(),
+        skipped: Vec::new(),
+        skipped_total: 0,
+    };
+    for (i, line) in lines {
+        match record_of(&line?, &log.header) {
+            Ok(rec) => log.records.push(rec),
+            Err(why) => log.skip(i + 1, why),
         }
     }
-    let header = header.ok_or(LogError::Bad {
-        line: 0,
-        why: "empty log".into(),
-    })?;
-    Ok((header, out))
+    Ok(log)
+}
+
+fn bad(line: usize, why: impl Into<String>) -> LogError {
+    LogError::Bad {
+        line,
+        why: why.into(),
+    }
+}
+
+/// The first record: a header of this format and version.
+fn read_header(line: usize, text: &str) -> Result<Header, LogError> {
+    match serde_json::from_str::<Record>(text) {
+        Ok(Record::Header(h)) if h.format == FORMAT && h.version == VERSION => Ok(*h),
+        Ok(Record::Header(h)) => Err(bad(
+            line,
+            format!("unsupported format {} v{}", h.format, h.version),
+        )),
+        Ok(_) => Err(bad(line, "the first record must be the header")),
+        Err(e) => Err(bad(line, format!("header: {e}"))),
+    }
+}
+
+/// One record line after the header.
+fn record_of(text: &str, h: &Header) -> Result<Record, SkipReason> {
+    let rec: Record =
+        serde_json::from_str(text).map_err(|e| SkipReason::Malformed(e.to_string()))?;
+    match &rec {
+        Record::Header(_) => Err(SkipReason::SecondHeader),
+        Record::Scan { sensor, .. } if *sensor as usize >= h.lidars.len() => {
+            Err(SkipReason::UnknownSensor {
+                sensor: *sensor,
+                lidars: h.lidars.len(),
+            })
+        }
+        _ => Ok(rec),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn header() -> Header {
+        Header {
+            format: FORMAT.into(),
+            version: VERSION,
+            source: "test".into(),
+            filter: FilterConfig::default(),
+            lidars: vec![LidarConfig {
+                name: "right".into(),
+                extrinsics: Extrinsics {
+                    q_i_l: Quat::identity(),
+                    p_i_l: Vec3::zeros(),
+                },
+                range_max_m: 80.0,
+                aiding_rate_hz: 0.0,
+                extractor: ExtractorConfig::default(),
+            }],
+            map: Vec::new(),
+            init_state: None,
+            init_sigma: [0.1; 15],
+            init_prior: None,
+            gnss_outages_s: Vec::new(),
+        }
+    }
+
+    fn scan(sensor: u8, ranges: Vec<f32>) -> Record {
+        Record::Scan {
+            sensor,
+            scan: Scan {
+                t_ns: 5,
+                sensor: "right".into(),
+                angle_min: -1.0,
+                angle_increment: 0.01,
+                range_min: 0.1,
+                range_max: 80.0,
+                ranges,
+                intensities: Some(vec![1.0, f32::NAN, 3.0]),
+            },
+        }
+    }
+
+    /// serde_json writes a NaN range as `null`; the reader takes `null` back as NaN, so a log
+    /// with no-returns written by this project reads back.
+    #[test]
+    fn nan_no_returns_round_trip_through_json() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("nan.jsonl");
+        let recs = [
+            Record::Header(Box::new(header())),
+            scan(0, vec![1.5, f32::NAN, 2.0]),
+        ];
+        write_log(&path, &recs).unwrap();
+        let text = std::fs::read_to_string(&path).unwrap();
+        assert!(text.contains("[1.5,null,2.0]"), "NaN spelled null");
+        let log = read_log(&path).unwrap();
+        assert_eq!(log.skipped_total, 0, "{:?}", log.skipped);
+        let Record::Scan { scan, .. } = &log.records[0] else {
+            panic!("a scan")
+        };
+        assert_eq!(scan.ranges[0], 1.5);
+        assert!(scan.ranges[1].is_nan());
+        assert!(scan.intensities.as_ref().unwrap()[1].is_nan());
+    }
+
+    /// One bad line costs that line (reported with its number), not the log; a scan of a
+    /// sensor the header does not configure is reported, not replayed; a bad header is fatal.
+    #[test]
+    fn bad_records_are_skipped_and_reported_bad_headers_are_fatal() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("mixed.jsonl");
+        let recs = [
+            Record::Header(Box::new(header())),
+            scan(0, vec![1.0, 2.0]),
+            scan(7, vec![1.0, 2.0]),
+            scan(0, vec![3.0]),
+        ];
+        write_log(&path, &recs).unwrap();
+        let mut text = std::fs::read_to_string(&path).unwrap();
+        text.insert_str(
+            text.find("\n").unwrap() + 1,
+            "{\"type\":\"imu\",\"t_ns\":\"x\"}\n",
+        );
+        std::fs::write(&path, &text).unwrap();
+        let log = read_log(&path).unwrap();
+        assert_eq!(log.records.len(), 2, "both good scans kept");
+        assert_eq!(log.skipped_total, 2);
+        assert_eq!(log.skipped[0].line, 2);
+        assert!(matches!(log.skipped[0].why, SkipReason::Malformed(_)));
+        assert_eq!(log.skipped[1].line, 4);
+        assert_eq!(
+            log.skipped[1].why,
+            SkipReason::UnknownSensor {
+                sensor: 7,
+                lidars: log.header.lidars.len()
+            }
+        );
+        std::fs::write(&path, text.replacen("lidar-ins-log", "other-log", 1)).unwrap();
+        assert!(matches!(
+            read_log(&path),
+            Err(LogError::Bad { line: 1, .. })
+        ));
+        std::fs::write(&path, "\n\n").unwrap();
+        assert!(matches!(
+            read_log(&path),
+            Err(LogError::Bad { line: 0, .. })
+        ));
+    }
 }

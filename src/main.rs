@@ -116,6 +116,7 @@ fn dispatch(cmd: Cmd) -> Result<()> {
                 false => print!("{}", lidar_ins::eval::table(&rep)),
             }
         }
+        Cmd::MapBuild(a) => print_json(&a.run()?)?,
         Cmd::MapImport {
             geojson,
             datum,

@@ -206,23 +206,42 @@ pub fn run(
     records: &[Record],
     aiding: Aiding,
     row_every_ns: TimeNs,
-) -> Result<RunOutput, String> {
+) -> Result<RunOutput, RunError> {
     if h.init_state.is_none() {
         // no initial estimate: the filter aligns itself from the data
         let cfg = crate::fusion::navigator::NavigatorConfig::default();
-        return crate::selfinit::run_self(h, records, aiding, row_every_ns, &cfg, None)
-            .map(|r| r.out)
-            .map_err(|e| e.to_string());
+        let run = crate::selfinit::run_self(h, records, aiding, row_every_ns, &cfg, None)?;
+        return Ok(run.out);
     }
-    let mut runner = Runner::new(h, aiding, row_every_ns).map_err(|e| e.to_string())?;
+    let mut runner = Runner::new(h, aiding, row_every_ns)?;
     for r in records {
         runner.push(r);
     }
     Ok(runner.finish())
 }
 
+/// Why a log could not be replayed.
 #[derive(Debug, thiserror::Error)]
-#[error("lidar {sensor}: extractor config: {why}")]
+pub enum RunError {
+    #[error(transparent)]
+    Extractor(#[from] BadExtractor),
+    #[error("self-initialization: {0}")]
+    SelfInit(#[from] crate::selfinit::SelfRunError),
+}
+
+/// One extractor per LIDAR of the header, configured as the header says.
+pub fn extractors_for(h: &Header) -> Result<Vec<Extractor>, BadExtractor> {
+    h.lidars
+        .iter()
+        .enumerate()
+        .map(|(sensor, l)| {
+            Extractor::new(l.extractor.clone()).map_err(|why| BadExtractor { sensor, why })
+        })
+        .collect()
+}
+
+#[derive(Debug, thiserror::Error)]
+#[error("lidar {sensor} of the log header: extractor config: {why}")]
 pub struct BadExtractor {
     pub sensor: usize,
     pub why: crate::lidar::ConfigError,
@@ -247,14 +266,7 @@ impl Runner {
         if aiding.nhc {
             engine.nhc_every_ns = nhc_period_ns(&h.filter.odometry);
         }
-        let extractors = h
-            .lidars
-            .iter()
-            .enumerate()
-            .map(|(sensor, l)| {
-                Extractor::new(l.extractor.clone()).map_err(|why| BadExtractor { sensor, why })
-            })
-            .collect::<Result<Vec<_>, _>>()?;
+        let extractors = extractors_for(h)?;
         Ok(Runner {
             engine,
             extractors,
@@ -355,4 +367,117 @@ pub fn write_csv(path: &std::path::Path, rows: &[Row]) -> std::io::Result<()> {
         )?;
     }
     w.flush()
+}
+
+/// A trajectory CSV that cannot be read, by line (1-based; the header is line 1).
+#[derive(Debug, thiserror::Error)]
+pub enum CsvError {
+    #[error("{0}")]
+    Io(#[from] std::io::Error),
+    #[error("line {line}: {why}")]
+    Bad { line: u64, why: String },
+}
+
+/// One row of `schemas/trajectory.md`, by column name.
+#[derive(Debug, Deserialize)]
+struct CsvRow {
+    t_s: f64,
+    p_n_m: f64,
+    p_e_m: f64,
+    p_d_m: f64,
+    v_n_mps: f64,
+    v_e_mps: f64,
+    v_d_mps: f64,
+    q_w: f64,
+    q_x: f64,
+    q_y: f64,
+    q_z: f64,
+    sigma_p_n_m: f64,
+    sigma_p_e_m: f64,
+    sigma_p_d_m: f64,
+    sigma_v_n_mps: f64,
+    sigma_v_e_mps: f64,
+    sigma_v_d_mps: f64,
+    sigma_roll_rad: f64,
+    sigma_pitch_rad: f64,
+    sigma_yaw_rad: f64,
+}
+
+impl CsvRow {
+    /// The row as an estimate with a diagonal covariance, or why not.
+    fn to_row(&self) -> Result<Row, String> {
+        let all = [
+            self.t_s,
+            self.p_n_m,
+            self.p_e_m,
+            self.p_d_m,
+            self.v_n_mps,
+            self.v_e_mps,
+            self.v_d_mps,
+            self.q_w,
+            self.q_x,
+            self.q_y,
+            self.q_z,
+        ];
+        let sigmas = [
+            self.sigma_p_n_m,
+            self.sigma_p_e_m,
+            self.sigma_p_d_m,
+            self.sigma_v_n_mps,
+            self.sigma_v_e_mps,
+            self.sigma_v_d_mps,
+            self.sigma_roll_rad,
+            self.sigma_pitch_rad,
+            self.sigma_yaw_rad,
+        ];
+        if !all.iter().chain(&sigmas).all(|v| v.is_finite()) || sigmas.iter().any(|s| *s < 0.0) {
+            return Err("a value is not finite, or a σ is negative".into());
+        }
+        let q = nalgebra::Quaternion::new(self.q_w, self.q_x, self.q_y, self.q_z);
+        if (q.norm() - 1.0).abs() > 1e-6 {
+            return Err(format!("quaternion norm {} is not 1", q.norm()));
+        }
+        let diag = |a: f64, b: f64, c: f64| Mat3::from_diagonal(&Vec3::new(a * a, b * b, c * c));
+        Ok(Row {
+            t_ns: crate::conventions::s_to_ns(self.t_s),
+            p_g_i: Vec3::new(self.p_n_m, self.p_e_m, self.p_d_m),
+            v_g_i: Vec3::new(self.v_n_mps, self.v_e_mps, self.v_d_mps),
+            q_g_i: Quat::from_quaternion(q),
+            p_pos: diag(self.sigma_p_n_m, self.sigma_p_e_m, self.sigma_p_d_m),
+            p_vel: diag(self.sigma_v_n_mps, self.sigma_v_e_mps, self.sigma_v_d_mps),
+            p_att: diag(
+                self.sigma_roll_rad,
+                self.sigma_pitch_rad,
+                self.sigma_yaw_rad,
+            ),
+        })
+    }
+}
+
+/// Read a trajectory CSV ([`write_csv`]'s format, columns by name, so a reference trajectory
+/// from another tool works if it names its columns so): rows strictly increasing in time,
+/// covariances diagonal (the file carries only the 1σ).
+pub fn read_csv(path: &std::path::Path) -> Result<Vec<Row>, CsvError> {
+    let mut rd = csv::Reader::from_path(path).map_err(|e| csv_error(e, 1))?;
+    let mut rows: Vec<Row> = Vec::new();
+    for rec in rd.deserialize::<CsvRow>() {
+        let rec = rec.map_err(|e| csv_error(e, 0))?;
+        let line = rows.len() as u64 + 2;
+        let row = rec.to_row().map_err(|why| CsvError::Bad { line, why })?;
+        if rows.last().is_some_and(|r| r.t_ns >= row.t_ns) {
+            let why = "time does not increase".to_string();
+            return Err(CsvError::Bad { line, why });
+        }
+        rows.push(row);
+    }
+    Ok(rows)
+}
+
+fn csv_error(e: csv::Error, fallback_line: u64) -> CsvError {
+    let line = e.position().map_or(fallback_line, |p| p.line());
+    let why = e.to_string();
+    match e.into_kind() {
+        csv::ErrorKind::Io(io) => CsvError::Io(io),
+        _ => CsvError::Bad { line, why },
+    }
 }

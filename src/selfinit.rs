@@ -4,7 +4,6 @@
 use crate::conventions::{s_to_ns, TimeNs, Vec3};
 use crate::fusion::init::AlignPriors;
 use crate::fusion::navigator::{NavEvent, Navigator, NavigatorConfig};
-use crate::lidar::Extractor;
 use crate::log::{Header, Record};
 use crate::replay::{collect, Aiding, RunOutput};
 use serde::{Deserialize, Serialize};
@@ -19,11 +18,8 @@ pub struct Kidnap {
 
 #[derive(Debug, thiserror::Error)]
 pub enum SelfRunError {
-    #[error("lidar {sensor} of the log header: extractor config: {why}")]
-    Extractor {
-        sensor: usize,
-        why: crate::lidar::ConfigError,
-    },
+    #[error(transparent)]
+    Extractor(#[from] crate::replay::BadExtractor),
     #[error("navigator config: {0}")]
     Config(#[from] crate::fusion::init::AlignError),
 }
@@ -65,15 +61,7 @@ pub fn run_self(
 ) -> Result<SelfRun, SelfRunError> {
     let mut nav = navigator_for(h, cfg)?;
     nav.snapshot_every_ns = row_every_ns.max(0);
-    let mut extractors = h
-        .lidars
-        .iter()
-        .enumerate()
-        .map(|(sensor, l)| {
-            Extractor::new(l.extractor.clone())
-                .map_err(|why| SelfRunError::Extractor { sensor, why })
-        })
-        .collect::<Result<Vec<_>, _>>()?;
+    let mut extractors = crate::replay::extractors_for(h)?;
     let mut kidnap_at = kidnap.map(|k| (s_to_ns(k.at_s), k));
     let mut res = RunOutput::default();
     let (mut outs, mut lines) = (Vec::new(), Vec::new());

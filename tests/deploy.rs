@@ -1,7 +1,8 @@
 //! The deploy/ layout run as separate processes on loopback: two Zenoh routers (fleet and
 //! vehicle), the map server, fusion, the propagator, extractor processes and the simulated
 //! vehicle, each started from its deploy/ config file with its addresses moved to loopback by
-//! flags. The same log gives the same trajectory as offline with 1 and 3 extractor processes;
+//! flags. The same log gives the same trajectory as offline (every aid of the shipped fusion
+//! config, wheel speed and NHC included) with 1 and 3 extractor processes;
 //! killed stages come back; the map server keeps an acknowledged update across a kill.
 
 mod common;
@@ -250,7 +251,7 @@ fn rows_of(samples: &[FusionStateMsg]) -> Vec<Row> {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn deploy_layout_as_processes_equals_offline_with_one_and_three_extractors() {
     let l = layout("same", 30.0);
-    let offline = run(&l.header, &l.records, Aiding::GnssLidar, 100_000_000).unwrap();
+    let offline = run(&l.header, &l.records, Aiding::All, 100_000_000).unwrap();
     let _routers = l.routers();
     let _map = l.map_server();
     let session = client(l.vehicle_port).await;

@@ -55,7 +55,9 @@ fn a_log_replays_to_the_same_trajectory() {
     let mut all = vec![Record::Header(Box::new(h.clone()))];
     all.extend(recs.iter().cloned());
     write_log(&path, &all).unwrap();
-    let (h2, recs2) = read_log(&path).unwrap();
+    let log = read_log(&path).unwrap();
+    assert_eq!(log.skipped_total, 0);
+    let (h2, recs2) = (log.header, log.records);
     assert_eq!(h2, h);
     assert_eq!(recs2, recs);
     let a = run(&h, &recs, Aiding::GnssLidar, 100_000_000).unwrap();

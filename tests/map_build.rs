@@ -1,7 +1,9 @@
 //! The map builder on simulated survey drives of `urban-canyon`: the built planes against the
 //! scenario's true walls (completeness, NEES of their errors against their own 1σ, phantoms).
 
-use lidar_ins::conventions::{s_to_ns, Vec3};
+mod common;
+
+use lidar_ins::conventions::{s_to_ns, Mat3, Vec3};
 use lidar_ins::lidar::{ExtractedLine, Extractor};
 use lidar_ins::map::build::{BuildParams, MapBuilder, ReferencePose, SurveyScan};
 use lidar_ins::map::Plane;
@@ -334,4 +336,124 @@ fn a_new_survey_refines_a_map_with_stable_ids() {
         kept
     );
     assert_eq!(kept, first.len());
+}
+
+/// `map-build` from files: a simulated survey log and its reference trajectory CSV (the truth,
+/// labelled with a 2 cm / 0.05° 1σ) give a map file whose planes are all true walls; a second
+/// build refining the first keeps its datum-less frame and its plane ids; a pose file that
+/// does not overlap the log is an error that names it.
+#[test]
+fn map_build_command_builds_true_walls_from_a_log_and_a_pose_file() {
+    use lidar_ins::app::map_build::{map_build, SurveyPass};
+    use lidar_ins::log::Record;
+    let (h, recs) = common::drive("urban-canyon", 40.0, 21);
+    let dir = common::temp_dir("map-build");
+    let log = dir.path().join("survey.jsonl");
+    lidar_ins::log::write_log(&log, &recs_with_header(&h, &recs)).unwrap();
+    let sp = SIGMA_P_M * SIGMA_P_M;
+    let st = SIGMA_THETA_DEG.to_radians().powi(2);
+    let rows: Vec<lidar_ins::replay::Row> = recs
+        .iter()
+        .filter_map(|r| match r {
+            Record::Truth(t) => Some(lidar_ins::replay::Row {
+                t_ns: t.t_ns,
+                p_g_i: t.p_g_i,
+                v_g_i: t.v_g_i,
+                q_g_i: t.q_g_i,
+                p_pos: Mat3::identity() * sp,
+                p_vel: Mat3::identity() * 1e-4,
+                p_att: Mat3::identity() * st,
+            }),
+            _ => None,
+        })
+        .collect();
+    let poses = dir.path().join("reference.csv");
+    lidar_ins::replay::write_csv(&poses, &rows).unwrap();
+    assert_eq!(
+        lidar_ins::replay::read_csv(&poses).unwrap().len(),
+        rows.len()
+    );
+    let out = dir.path().join("built.json");
+    let pass = SurveyPass {
+        log: log.clone(),
+        poses: poses.clone(),
+    };
+    let s = map_build(
+        std::slice::from_ref(&pass),
+        None,
+        &out,
+        BuildParams::default(),
+    )
+    .unwrap();
+    println!("{s:?}");
+    let built = lidar_ins::map::store::read_map_file(&out).unwrap().planes;
+    let sc = common::scenario("urban-canyon", Some(40.0));
+    let world = sc.world(&sc.trajectory().unwrap());
+    assert!(built.len() >= 10, "{} planes", built.len());
+    for b in &built {
+        assert!(
+            world.walls.iter().any(|w| error_against(b, w).is_some()),
+            "plane {} is no true wall",
+            b.id
+        );
+    }
+    assert!(s.passes[0].scans_used > 100 && s.passes[0].scans_without_pose < 10);
+    // refine with the same drive again: ids of the first build kept
+    let out2 = dir.path().join("refined.json");
+    map_build(&[pass], Some(&out), &out2, BuildParams::default()).unwrap();
+    let refined = lidar_ins::map::store::read_map_file(&out2).unwrap().planes;
+    let kept = built
+        .iter()
+        .filter(|p| refined.iter().any(|q| q.id == p.id))
+        .count();
+    assert_eq!(kept, built.len(), "every id kept");
+    // a reference of another time: refused, naming the files
+    let late: Vec<_> = rows
+        .iter()
+        .map(|r| lidar_ins::replay::Row {
+            t_ns: r.t_ns + s_to_ns(1000.0),
+            ..*r
+        })
+        .collect();
+    lidar_ins::replay::write_csv(&poses, &late).unwrap();
+    let e = map_build(
+        &[SurveyPass { log, poses }],
+        None,
+        &out2,
+        BuildParams::default(),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        e.contains("reference.csv") && e.contains("survey.jsonl"),
+        "{e}"
+    );
+}
+
+fn recs_with_header(
+    h: &lidar_ins::log::Header,
+    recs: &[lidar_ins::log::Record],
+) -> Vec<lidar_ins::log::Record> {
+    let mut all = vec![lidar_ins::log::Record::Header(Box::new(h.clone()))];
+    all.extend_from_slice(recs);
+    all
+}
+
+/// A reference CSV with a broken row is refused with its line number.
+#[test]
+fn a_bad_reference_row_is_refused_with_its_line() {
+    let dir = common::temp_dir("bad-csv");
+    let p = dir.path().join("bad.csv");
+    let head = "t_s,p_n_m,p_e_m,p_d_m,v_n_mps,v_e_mps,v_d_mps,q_w,q_x,q_y,q_z,sigma_p_n_m,sigma_p_e_m,sigma_p_d_m,sigma_v_n_mps,sigma_v_e_mps,sigma_v_d_mps,sigma_roll_rad,sigma_pitch_rad,sigma_yaw_rad";
+    let good = "0.1,1,2,3,0,0,0,1,0,0,0,0.1,0.1,0.1,0.1,0.1,0.1,0.01,0.01,0.01";
+    let unnormed = "0.2,1,2,3,0,0,0,2,0,0,0,0.1,0.1,0.1,0.1,0.1,0.1,0.01,0.01,0.01";
+    std::fs::write(&p, format!("{head}\n{good}\n{unnormed}\n")).unwrap();
+    let e = lidar_ins::replay::read_csv(&p).unwrap_err().to_string();
+    assert!(e.starts_with("line 3:") && e.contains("quaternion"), "{e}");
+    std::fs::write(&p, format!("{head}\n{good}\n{good}\n")).unwrap();
+    let e = lidar_ins::replay::read_csv(&p).unwrap_err().to_string();
+    assert!(e.starts_with("line 3:") && e.contains("increase"), "{e}");
+    std::fs::write(&p, format!("{head}\n0.1,1,2\n")).unwrap();
+    let e = lidar_ins::replay::read_csv(&p).unwrap_err().to_string();
+    assert!(e.starts_with("line 2:"), "{e}");
 }

@@ -64,6 +64,13 @@ pub fn examples() -> Vec<(&'static str, Vec<u8>)> {
             }),
         ),
         (
+            "OdomMsg",
+            encode(&OdomMsg {
+                t_ns: 1_020_000_000,
+                speed_mps: 8.25,
+            }),
+        ),
+        (
             "NavMsg",
             encode(&NavMsg {
                 t_ns: 5_000_000,
@@ -163,6 +170,7 @@ pub fn examples() -> Vec<(&'static str, Vec<u8>)> {
                 lines_seq: vec![("right".into(), 20)],
                 snapshots: 9,
                 done: false,
+                odom_t_ns: 1_020_000_000,
             }),
         ),
         ("ControlMsg", encode(&ControlMsg::EndOfLog)),
@@ -350,6 +358,7 @@ proptest! {
         let _ = decode::<ScanMsg>(&bytes);
         let _ = decode::<LinesMsg>(&bytes);
         let _ = decode::<GnssMsg>(&bytes);
+        let _ = decode::<OdomMsg>(&bytes);
         let _ = decode::<NavMsg>(&bytes);
         let _ = decode::<FusionStateMsg>(&bytes);
         let _ = decode::<MapQuery>(&bytes);

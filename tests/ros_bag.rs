@@ -236,7 +236,9 @@ fn rosbags_bags_replay_like_the_native_log_in_both_storages() {
         let s = lidar_ins::ros::import(&bag, &cfg_path, &out_log, &mut |_| {}).unwrap();
         assert_eq!(s.init_from, InitSource::Config);
         assert!(s.dropped.is_empty(), "{storage}: {:?}", s.dropped);
-        let (ih, irecs) = lidar_ins::log::read_log(&out_log).unwrap();
+        let log = lidar_ins::log::read_log(&out_log).unwrap();
+        assert_eq!(log.skipped_total, 0);
+        let (ih, irecs) = (log.header, log.records);
         assert_same_records(&irecs, &recs);
         assert_eq!(ih.lidars.len(), h.lidars.len());
         for (a, b) in ih.lidars.iter().zip(&h.lidars) {

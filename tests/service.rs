@@ -22,6 +22,24 @@ fn assert_same(rows: &[lidar_ins::replay::Row], offline: &RunOutput, what: &str)
     common::assert_same_trajectory(rows, &offline.rows, what);
 }
 
+/// The pipeline over `recs`, failing the test if it takes more than 300 s.
+async fn pipeline_within_300_s(
+    session: &zenoh::Session,
+    tel: &Telemetry,
+    vehicle: &Name,
+    h: &Header,
+    recs: &[Record],
+    opts: &PipelineOpts,
+) -> lidar_ins::service::PipelineOutput {
+    tokio::time::timeout(
+        std::time::Duration::from_secs(300),
+        run_pipeline(session, tel, vehicle, h, recs, opts),
+    )
+    .await
+    .expect("pipeline timed out")
+    .unwrap()
+}
+
 /// The map file and the folder holding it (removed when dropped).
 fn map_file(h: &Header, tag: &str) -> (std::path::PathBuf, tempfile::TempDir) {
     let dir = common::temp_dir(tag);
@@ -48,19 +66,41 @@ async fn pipeline_equals_offline_with_one_and_three_workers() {
         };
         opts.propagator = true;
         let tel = Telemetry::new();
-        let out = tokio::time::timeout(
-            std::time::Duration::from_secs(300),
-            run_pipeline(&session, &tel, &vehicle, &h, &recs, &opts),
-        )
-        .await
-        .expect("pipeline timed out")
-        .unwrap();
+        let out = pipeline_within_300_s(&session, &tel, &vehicle, &h, &recs, &opts).await;
         assert_same(&out.rows, &offline, &format!("{workers} workers"));
         assert_eq!(out.fusion.engine.late_dropped, 0);
         assert!(tel
             .render()
             .contains("lins_propagator_rebases_total{outcome=\"applied\"}"));
     }
+    session.close().await.unwrap();
+}
+
+/// Wheel speed travels as `OdomMsg` and fusion applies it and the rear axle's NHC as the
+/// offline replay does with `gnss+lidar+odo+nhc`: the same trajectory through the pipeline.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn wheel_speed_and_nhc_through_the_pipeline_equal_offline() {
+    let (h, recs) = city(30.0);
+    assert!(recs.iter().any(|r| matches!(r, Record::Odom(_))));
+    let offline = run(&h, &recs, Aiding::All, 100_000_000).unwrap();
+    assert!(offline.counts.odometry_applied > 100 && offline.counts.nhc_applied > 100);
+    let vehicle = Name::vehicle("odo-car").unwrap();
+    let session = open_session(&ZenohOpts::loopback()).await.unwrap();
+    let mut opts = PipelineOpts::paced(2, 300_000_000, 100_000_000);
+    opts.fusion.aiding = Aiding::All;
+    let tel = Telemetry::new();
+    let out = pipeline_within_300_s(&session, &tel, &vehicle, &h, &recs, &opts).await;
+    let odom_records = recs.iter().filter(|r| matches!(r, Record::Odom(_))).count();
+    assert_eq!(
+        out.fusion.odom as usize, odom_records,
+        "every wheel-speed sample received"
+    );
+    assert_eq!(
+        out.fusion.engine.odometry_applied,
+        offline.counts.odometry_applied
+    );
+    assert_eq!(out.fusion.engine.nhc_applied, offline.counts.nhc_applied);
+    assert_same(&out.rows, &offline, "odo+nhc");
     session.close().await.unwrap();
 }
 
@@ -132,6 +172,7 @@ async fn malformed_payloads_on_every_input_are_counted_and_change_nothing() {
     let inputs = vec![
         keys::imu(&vehicle),
         keys::gnss(&vehicle),
+        keys::odom(&vehicle),
         keys::lines(&vehicle, &sensor),
         keys::scan(&vehicle, &sensor, 0),
         keys::scan(&vehicle, &sensor, 1),
@@ -190,6 +231,7 @@ async fn malformed_payloads_on_every_input_are_counted_and_change_nothing() {
     for (stage, input) in [
         ("fusion", "imu"),
         ("fusion", "gnss"),
+        ("fusion", "odom"),
         ("fusion", "lines"),
         ("fusion", "control"),
         ("fusion", "map_notices"),

@@ -8,7 +8,7 @@ use crate::replay::{run, Aiding, RunOutput};
 use crate::selfinit::run_self;
 use crate::sim::scenario::Scenario;
 use crate::sim::sensors::{simulate, ScanPolicy};
-use anyhow::{anyhow, bail, Result};
+use anyhow::{anyhow, bail, Context as _, Result};
 
 /// K Monte Carlo runs (seeds `seed..seed+K`) on all cores.
 pub fn evaluate(sc: &Scenario, seed: u64, runs: usize, aiding: Aiding) -> Result<Report> {
@@ -61,8 +61,8 @@ fn one_run(
     seed: u64,
     aiding: Aiding,
 ) -> Result<(Header, Vec<Scored>, RunOutput, Vec<NavEvent>)> {
-    let ctx = |e: String| anyhow!("scenario '{}', seed {seed}: {e}", sc.name);
-    let (h, recs) = simulate(sc, seed, ScanPolicy::AidingOnly, 10.0).map_err(ctx)?;
+    let ctx = || format!("scenario '{}', seed {seed}", sc.name);
+    let (h, recs) = simulate(sc, seed, ScanPolicy::AidingOnly, 10.0).with_context(ctx)?;
     let (out, events) = if h.init_state.is_none() {
         let r = run_self(
             &h,
@@ -72,10 +72,13 @@ fn one_run(
             &NavigatorConfig::default(),
             None,
         )
-        .map_err(|e| ctx(e.to_string()))?;
+        .with_context(ctx)?;
         (r.out, r.events)
     } else {
-        (run(&h, &recs, aiding, EPOCH_NS).map_err(ctx)?, Vec::new())
+        (
+            run(&h, &recs, aiding, EPOCH_NS).with_context(ctx)?,
+            Vec::new(),
+        )
     };
     let scored = score(&h, &recs, &out);
     Ok((h, scored, out, events))
@@ -115,7 +118,7 @@ pub fn eval(
             evaluate(&sc, seed.unwrap_or(sc.seed), runs, aiding)
         }
         (None, Some(l)) => {
-            let (h, recs) = crate::log::read_log(l).map_err(|e| anyhow!("{}: {e}", l.display()))?;
+            let (h, recs) = super::tools::load_log(l)?;
             evaluate_log(&h, &recs, aiding)
         }
         (None, None) => bail!("eval needs --scenario or --log"),

@@ -3,6 +3,7 @@
 
 pub mod bench;
 pub mod eval;
+pub mod map_build;
 pub mod map_search;
 pub mod ros_bench;
 pub mod run;

@@ -31,6 +31,8 @@ pub struct RunOpts {
     pub out: Option<PathBuf>,
     pub propagator: bool,
     pub viz: bool,
+    /// The aids fusion applies; the summary scores the same set offline.
+    pub aiding: crate::replay::Aiding,
 }
 
 #[derive(Debug, Clone)]
@@ -86,7 +88,7 @@ pub fn load_input(input: &RunInput) -> Result<(Header, Vec<Record>)> {
             crate::sim::sensors::simulate(&sc, seed, crate::sim::sensors::ScanPolicy::All, 10.0)
                 .map_err(|e| anyhow::anyhow!("scenario '{name}', seed {seed}: {e}"))
         }
-        RunInput::Log(log) => crate::log::read_log(log).with_context(|| log.display().to_string()),
+        RunInput::Log(log) => super::tools::load_log(log),
     }
 }
 
@@ -113,6 +115,7 @@ fn pipeline_opts(opts: &RunOpts, map_file: PathBuf) -> Result<PipelineOpts> {
         refresh_m: 1000.0,
     };
     p.propagator = opts.propagator;
+    p.fusion.aiding = opts.aiding;
     if let Some(speed) = opts.speed {
         anyhow::ensure!(speed > 0.0 && speed.is_finite(), "--speed must be > 0");
         p.pace = Pace::Live { speed };
@@ -142,7 +145,7 @@ pub fn run(opts: &RunOpts) -> Result<RunSummary> {
     if let Some(path) = &opts.out {
         write_csv(path, &out.rows).with_context(|| path.display().to_string())?;
     }
-    Ok(summary(&h, &recs, out, wall_s))
+    Ok(summary(&h, &recs, out, opts.aiding, wall_s))
 }
 
 /// Telemetry and the live view on the metrics address, the pose stream, then the pipeline.
@@ -202,7 +205,13 @@ async fn serve_and_run(
     out
 }
 
-fn summary(h: &Header, recs: &[Record], out: svc::PipelineOutput, wall_s: f64) -> RunSummary {
+fn summary(
+    h: &Header,
+    recs: &[Record],
+    out: svc::PipelineOutput,
+    aiding: Aiding,
+    wall_s: f64,
+) -> RunSummary {
     let span = out.rows.last().map_or(0.0, |r: &Row| ns_to_s(r.t_ns));
     let fused_states = out.rows.len();
     let run = RunOutput {
@@ -210,8 +219,7 @@ fn summary(h: &Header, recs: &[Record], out: svc::PipelineOutput, wall_s: f64) -
         ..Default::default()
     };
     let scored = score(h, recs, &run);
-    let accuracy =
-        (!scored.is_empty()).then(|| summarize(h, &[(scored, run)], Aiding::GnssLidar, wall_s));
+    let accuracy = (!scored.is_empty()).then(|| summarize(h, &[(scored, run)], aiding, wall_s));
     RunSummary {
         fused_states,
         wall_s,

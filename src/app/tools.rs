@@ -2,7 +2,7 @@
 
 use crate::conventions::s_to_ns;
 use crate::eval::{score, simulate_and_run};
-use crate::log::{read_log, write_log, Record};
+use crate::log::{read_log, write_log, Header, Record};
 use crate::replay::{self, Aiding};
 use crate::sim::scenario::Scenario;
 use anyhow::{Context as _, Result};
@@ -71,9 +71,30 @@ impl std::fmt::Display for ReplaySummary {
     }
 }
 
+/// A log's header and records; lines skipped as bad are reported (a count and the first few
+/// with their line numbers) so a user sees what the log lost.
+pub fn load_log(path: &Path) -> Result<(Header, Vec<Record>)> {
+    let log = read_log(path).with_context(|| path.display().to_string())?;
+    if log.skipped_total > 0 {
+        let first: Vec<String> = log
+            .skipped
+            .iter()
+            .take(5)
+            .map(|s| format!("line {}: {}", s.line, s.why))
+            .collect();
+        tracing::warn!(
+            "{}: {} record line(s) skipped; {}",
+            path.display(),
+            log.skipped_total,
+            first.join("; ")
+        );
+    }
+    Ok((log.header, log.records))
+}
+
 /// `replay`: the filter over a log, the trajectory with its 1σ as CSV, a row every `every_s`.
 pub fn replay(log: &Path, out: &Path, aiding: Aiding, every_s: f64) -> Result<ReplaySummary> {
-    let (h, recs) = read_log(log).with_context(|| log.display().to_string())?;
+    let (h, recs) = load_log(log)?;
     let res = replay::run(&h, &recs, aiding, s_to_ns(every_s).max(1))
         .map_err(|e| anyhow::anyhow!("{}: {e}", log.display()))?;
     replay::write_csv(out, &res.rows).with_context(|| out.display().to_string())?;
@@ -144,7 +165,7 @@ pub struct ExtractSummary {
 
 /// `extract`: the extractor alone over a log's scans; `each` gets every scan's lines.
 pub fn extract(log: &Path, mut each: impl FnMut(&ScanLines)) -> Result<ExtractSummary> {
-    let (h, recs) = read_log(log).with_context(|| log.display().to_string())?;
+    let (h, recs) = load_log(log)?;
     let mut ex = h
         .lidars
         .iter()

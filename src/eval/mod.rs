@@ -179,11 +179,21 @@ pub fn error_stats<'a>(it: impl Iterator<Item = &'a Scored>) -> ErrorStats {
 }
 
 /// One simulated run: the log, its filter output and the scores.
+/// A scored run that could not be made: the scenario or the replay failed.
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    #[error(transparent)]
+    Scenario(#[from] crate::sim::scenario::ScenarioError),
+    #[error(transparent)]
+    Run(#[from] crate::replay::RunError),
+}
+
+/// Simulate `sc` with noise seed `seed` (aiding scans only) and replay it with `aiding`.
 pub fn simulate_and_run(
     sc: &Scenario,
     seed: u64,
     aiding: Aiding,
-) -> Result<(Header, Vec<Record>, RunOutput), String> {
+) -> Result<(Header, Vec<Record>, RunOutput), EvalError> {
     let (h, recs) = simulate(sc, seed, ScanPolicy::AidingOnly, 10.0)?;
     let out = run(&h, &recs, aiding, EPOCH_NS)?;
     Ok((h, recs, out))

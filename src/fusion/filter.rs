@@ -110,6 +110,42 @@ pub struct LineReport {
     pub nis: Option<f64>,
 }
 
+impl LineReport {
+    /// A line no plane was associated with.
+    fn unassociated(line: usize) -> LineReport {
+        LineReport {
+            line,
+            plane_id: None,
+            predicted: None,
+            residual: None,
+            s: None,
+            nis: None,
+        }
+    }
+}
+
+/// Each line to at most one plane and each plane to at most one line, greedily by d² (the
+/// nearest pairs first); pairs returned in line order.
+fn pair_greedily(
+    mut cands: Vec<(usize, usize, f64)>,
+    n_lines: usize,
+    n_preds: usize,
+) -> Vec<(usize, usize)> {
+    cands.sort_by(|a, b| a.2.total_cmp(&b.2));
+    let mut line_taken = vec![false; n_lines];
+    let mut plane_taken = vec![false; n_preds];
+    let mut pairs = Vec::new();
+    for &(li, pk, _) in &cands {
+        if !line_taken[li] && !plane_taken[pk] {
+            line_taken[li] = true;
+            plane_taken[pk] = true;
+            pairs.push((li, pk));
+        }
+    }
+    pairs.sort_unstable();
+    pairs
+}
+
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct LidarReport {
     pub lines: Vec<LineReport>,
@@ -521,7 +557,6 @@ impl Filter {
         planes: &[Plane],
         range_max: f64,
     ) -> Result<LidarReport, FilterError> {
-        let mut rep = LidarReport::default();
         if let Some(l) = lines.iter().find(|l| l.t_ns != self.x.t_ns) {
             return Err(FilterError::TimeMismatch {
                 t: l.t_ns,
@@ -529,9 +564,36 @@ impl Filter {
             });
         }
         self.map_err.sync();
+        let preds = self.predict_in_view(planes, ext, range_max);
+        let cands = self.gated_candidates(lines, planes, &preds, ext);
+        let mut rep = LidarReport {
+            lines: (0..lines.len()).map(LineReport::unassociated).collect(),
+            predictions: preds
+                .iter()
+                .map(|(k, pr)| (planes[*k].id, pr.phi, pr.rho))
+                .collect(),
+            ..LidarReport::default()
+        };
+        // sequential updates, each re-linearized at the current estimate
+        for (li, pk) in pair_greedily(cands, lines.len(), preds.len()) {
+            if let Some(r) = self.update_pair(li, &lines[li], &planes[preds[pk].0], ext)? {
+                rep.lines[li] = r;
+                rep.associated += 1;
+            }
+        }
+        rep.gated_out = lines.len() - rep.associated;
+        Ok(rep)
+    }
+
+    /// Eqn 21's line prediction of every plane near enough to be seen: (plane index, χ̂).
+    fn predict_in_view(
+        &self,
+        planes: &[Plane],
+        ext: &Extrinsics,
+        range_max: f64,
+    ) -> Vec<(usize, LinePrediction)> {
         let o = self.x.p_g_i + self.x.q_g_i * ext.p_i_l;
-        // predictions of the planes in view
-        let mut preds: Vec<(usize, LinePrediction)> = Vec::new();
+        let mut preds = Vec::new();
         for (k, pl) in planes.iter().enumerate() {
             if (pl.extent.center() - o).norm() > range_max + pl.extent.radius() {
                 continue;
@@ -539,14 +601,24 @@ impl Filter {
             let pe = self.map_err.effective(pl);
             if let Some(pr) = predict(&pe.normal, pe.d, &self.x.p_g_i, &self.x.q_g_i, ext) {
                 if pr.rho < range_max {
-                    rep.predictions.push((pl.id, pr.phi, pr.rho));
                     preds.push((k, pr));
                 }
             }
         }
-        // gated candidates (line, plane index, d²)
+        preds
+    }
+
+    /// Line–plane pairs inside the χ² gate on `S` and on the plane's extent: (line, prediction
+    /// index, d²), with a large penalty where the segment lies mostly off the plane's extent.
+    fn gated_candidates(
+        &self,
+        lines: &[ExtractedLine],
+        planes: &[Plane],
+        preds: &[(usize, LinePrediction)],
+        ext: &Extrinsics,
+    ) -> Vec<(usize, usize, f64)> {
         let sigma_h = self.sigma_horizontal();
-        let mut cands: Vec<(usize, usize, f64)> = Vec::new();
+        let mut cands = Vec::new();
         for (pk, (k, pr)) in preds.iter().enumerate() {
             let pl = &planes[*k];
             let (mut h, hc) = jacobians(
@@ -576,82 +648,68 @@ impl Filter {
                 }
             }
         }
-        // each line to at most one plane and each plane to at most one line: greedy by distance
-        cands.sort_by(|a, b| a.2.total_cmp(&b.2));
-        let mut line_taken = vec![false; lines.len()];
-        let mut plane_taken = vec![false; preds.len()];
-        let mut pairs = Vec::new();
-        for &(li, pk, _) in &cands {
-            if !line_taken[li] && !plane_taken[pk] {
-                line_taken[li] = true;
-                plane_taken[pk] = true;
-                pairs.push((li, pk));
-            }
+        cands
+    }
+
+    /// The EKF update (eqns 38–61) with one associated line, re-predicted at the current
+    /// estimate; `None` when the plane is no longer predictable there.
+    fn update_pair(
+        &mut self,
+        li: usize,
+        l: &ExtractedLine,
+        pl: &Plane,
+        ext: &Extrinsics,
+    ) -> Result<Option<LineReport>, FilterError> {
+        let slot = if self.cfg.map_error_states {
+            self.map_err.slot_for(pl, self.x.t_ns)
+        } else {
+            None
+        };
+        let pe = self.map_err.effective(pl);
+        let Some(pr) = predict(&pe.normal, pe.d, &self.x.p_g_i, &self.x.q_g_i, ext) else {
+            return Ok(None);
+        };
+        let (mut h, hc) = jacobians(
+            &pe,
+            &pl.error_frame(),
+            &pr,
+            &self.x.p_g_i,
+            &self.x.q_g_i,
+            ext,
+        );
+        self.constrain_along_track(&mut h, pl);
+        let resid = Vector2::new(wrap_angle(l.phi - pr.phi), l.rho - pr.rho);
+        let s = self.innovation(&h, slot.map(|s| (Some(s), &hc)), &l.cov);
+        let nis = (resid.transpose() * s.try_inverse().ok_or(FilterError::Singular)? * resid)[0];
+        let sigma_n_before = self.p[(0, 0)].sqrt();
+        self.update(&h, None, slot.map(|s| (s, &hc)), &resid, &l.cov)?;
+        if tracing::enabled!(tracing::Level::TRACE) {
+            self.trace_update(pl, slot.is_some(), &resid, sigma_n_before);
         }
-        rep.lines = (0..lines.len())
-            .map(|line| LineReport {
-                line,
-                plane_id: None,
-                predicted: None,
-                residual: None,
-                s: None,
-                nis: None,
-            })
-            .collect();
-        // sequential updates, each re-linearized at the current estimate
-        pairs.sort_unstable();
-        for (li, pk) in pairs {
-            let pl = &planes[preds[pk].0];
-            let l = &lines[li];
-            let slot = if self.cfg.map_error_states {
-                self.map_err.slot_for(pl, self.x.t_ns)
-            } else {
-                None
-            };
-            let pe = self.map_err.effective(pl);
-            let Some(pr) = predict(&pe.normal, pe.d, &self.x.p_g_i, &self.x.q_g_i, ext) else {
-                continue;
-            };
-            let (mut h, hc) = jacobians(
-                &pe,
-                &pl.error_frame(),
-                &pr,
-                &self.x.p_g_i,
-                &self.x.q_g_i,
-                ext,
-            );
-            self.constrain_along_track(&mut h, pl);
-            let resid = Vector2::new(wrap_angle(l.phi - pr.phi), l.rho - pr.rho);
-            let s = self.innovation(&h, slot.map(|s| (Some(s), &hc)), &l.cov);
-            let nis =
-                (resid.transpose() * s.try_inverse().ok_or(FilterError::Singular)? * resid)[0];
-            let before = self.p[(0, 0)].sqrt();
-            self.update(&h, None, slot.map(|s| (s, &hc)), &resid, &l.cov)?;
-            if tracing::enabled!(tracing::Level::TRACE) {
-                let (e, se) = match slot.and_then(|_| self.map_err.find(pl.id)) {
-                    Some(i) => (
-                        self.map_err.slots[i].e_hat,
-                        Vec3::new(
-                            self.map_err.pcc[(3 * i, 3 * i)].sqrt(),
-                            self.map_err.pcc[(3 * i + 1, 3 * i + 1)].sqrt(),
-                            self.map_err.pcc[(3 * i + 2, 3 * i + 2)].sqrt(),
-                        ),
-                    ),
-                    None => (Vec3::zeros(), Vec3::zeros()),
-                };
-                tracing::trace!(t = self.x.t_ns, plane = pl.id, resid = ?resid, e = ?e, sigma_e = ?se, "σn {before:.3} -> {:.3}", self.p[(0, 0)].sqrt());
-            }
-            rep.lines[li] = LineReport {
-                line: li,
-                plane_id: Some(pl.id),
-                predicted: Some([pr.phi, pr.rho]),
-                residual: Some([resid.x, resid.y]),
-                s: Some([s[(0, 0)], s[(0, 1)], s[(1, 0)], s[(1, 1)]]),
-                nis: Some(nis),
-            };
-            rep.associated += 1;
-        }
-        rep.gated_out = lines.len() - rep.associated;
-        Ok(rep)
+        Ok(Some(LineReport {
+            line: li,
+            plane_id: Some(pl.id),
+            predicted: Some([pr.phi, pr.rho]),
+            residual: Some([resid.x, resid.y]),
+            s: Some([s[(0, 0)], s[(0, 1)], s[(1, 0)], s[(1, 1)]]),
+            nis: Some(nis),
+        }))
+    }
+
+    /// One TRACE line per LIDAR update: the plane, residual, its map error and σ_N's change.
+    fn trace_update(&self, pl: &Plane, has_slot: bool, resid: &Vector2<f64>, sigma_n_before: f64) {
+        let (e, se) = match self.map_err.find(pl.id).filter(|_| has_slot) {
+            Some(i) => (
+                self.map_err.slots[i].e_hat,
+                Vec3::new(
+                    self.map_err.pcc[(3 * i, 3 * i)].sqrt(),
+                    self.map_err.pcc[(3 * i + 1, 3 * i + 1)].sqrt(),
+                    self.map_err.pcc[(3 * i + 2, 3 * i + 2)].sqrt(),
+                ),
+            ),
+            None => (Vec3::zeros(), Vec3::zeros()),
+        };
+        tracing::trace!(t = self.x.t_ns, plane = pl.id, resid = ?resid, e = ?e, sigma_e = ?se,
+            "σn {sigma_n_before:.3} -> {:.3}", self.p[(0, 0)].sqrt());
     }
 }

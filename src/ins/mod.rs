@@ -9,5 +9,5 @@ pub mod step;
 
 pub use error_model::{discretize, error_dynamics, Discrete};
 pub use mechanization::{propagate, ImuSample, NavState};
-pub use noise::ImuNoise;
+pub use noise::{ImuNoise, NoiseError};
 pub use step::step_with_cov;

@@ -29,8 +29,16 @@ impl Default for ImuNoise {
     }
 }
 
+/// An IMU noise density that is not a finite positive number, by field name.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("imu noise {field} must be finite and > 0, got {value}")]
+pub struct NoiseError {
+    pub field: &'static str,
+    pub value: f64,
+}
+
 impl ImuNoise {
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), NoiseError> {
         for (name, v) in [
             ("accel_noise", self.accel_noise),
             ("gyro_noise", self.gyro_noise),
@@ -38,7 +46,10 @@ impl ImuNoise {
             ("gyro_bias_walk", self.gyro_bias_walk),
         ] {
             if !(v.is_finite() && v > 0.0) {
-                return Err(format!("imu noise {name} must be finite and > 0, got {v}"));
+                return Err(NoiseError {
+                    field: name,
+                    value: v,
+                });
             }
         }
         Ok(())

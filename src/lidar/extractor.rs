@@ -87,13 +87,6 @@ pub enum ConfigError {
     OutOfRange { field: &'static str, value: f64 },
 }
 
-/// For callers that still report errors as text.
-impl From<ConfigError> for String {
-    fn from(e: ConfigError) -> String {
-        e.to_string()
-    }
-}
-
 impl ExtractorConfig {
     pub fn validate(&self) -> Result<(), ConfigError> {
         let pos = [
@@ -302,17 +295,29 @@ impl Extractor {
             oc.reason = Some(NoLinesReason::BadLayout);
             return oc;
         }
+        // 1. returns to points
         oc.invalid = to_points(scan, &mut self.trig, &mut self.pts);
         oc.valid = self.pts.len() as u32;
         if self.pts.len() < self.cfg.min_points {
             oc.reason = Some(NoLinesReason::TooFewValidReturns);
             return oc;
         }
-        // 2. segmentation
+        self.segment(scan.angle_increment);
+        oc.rejected_fit += self.fit_pieces();
+        // 4. merge (eqn 37) until no pair passes
+        oc.merges = self.merge_all(scan);
+        self.refit_and_report(scan.t_ns, &mut oc, out);
+        oc.lines = out.len() as u32;
+        self.learn_noise();
+        oc
+    }
+
+    /// Step 2: breakpoints into runs, each run split into pieces that could be single lines.
+    fn segment(&mut self, angle_increment: f64) {
         let lambda = self.cfg.breakpoint_lambda_deg.to_radians();
         breakpoints(
             &self.pts,
-            scan.angle_increment,
+            angle_increment,
             lambda,
             self.cfg.breakpoint_sigma,
             &self.noise,
@@ -331,9 +336,14 @@ impl Extractor {
                 &mut self.pieces,
             );
         }
-        // 3. fit every piece (eqns 28–33); keep those that are lines
+    }
+
+    /// Step 3: fit every piece (eqns 28–33) and keep those that are lines as merge candidates;
+    /// every fit is evidence for the noise learner. Returns the number of pieces rejected.
+    fn fit_pieces(&mut self) -> u32 {
         self.cands.clear();
         self.evidence.clear();
+        let mut rejected = 0;
         for pi in 0..self.pieces.len() {
             let piece = self.pieces[pi];
             let fitted = self.fit(&[piece], None, None);
@@ -345,22 +355,28 @@ impl Extractor {
                 Ok(f) if self.is_line(&f) => {
                     let mut pieces = [(0, 0); MAX_PIECES];
                     pieces[0] = piece;
-                    let beam_lo = self.pts.beam[piece.0 as usize];
-                    let beam_hi = self.pts.beam[piece.1 as usize - 1];
                     self.cands.push(Candidate {
                         fit: f,
                         pieces,
                         n_pieces: 1,
-                        beam_lo,
-                        beam_hi,
+                        beam_lo: self.pts.beam[piece.0 as usize],
+                        beam_hi: self.pts.beam[piece.1 as usize - 1],
                     });
                 }
-                _ => oc.rejected_fit += 1,
+                _ => rejected += 1,
             }
         }
-        // 4. merge (eqn 37) until no pair passes
-        oc.merges = self.merge_all(scan);
-        // 5. exact refit of merged lines (eqns 28–33 on the union), then report
+        rejected
+    }
+
+    /// Step 5: exact refit of merged lines (eqns 28–33 on the union of their pieces), then
+    /// the length and support rules; the survivors are the scan's lines.
+    fn refit_and_report(
+        &mut self,
+        t_ns: TimeNs,
+        oc: &mut ScanOutcome,
+        out: &mut Vec<ExtractedLine>,
+    ) {
         for ci in 0..self.cands.len() {
             let mut c = self.cands[ci];
             if c.fit.iterations == 0 {
@@ -386,7 +402,7 @@ impl Extractor {
             }
             oc.assigned_points += c.fit.n as u32;
             out.push(ExtractedLine {
-                t_ns: scan.t_ns,
+                t_ns,
                 phi: c.fit.phi,
                 rho: c.fit.rho,
                 cov: c.fit.cov,
@@ -398,9 +414,6 @@ impl Extractor {
             });
             self.out_cands.push(c);
         }
-        oc.lines = out.len() as u32;
-        self.learn_noise();
-        oc
     }
 
     fn merge_all(&mut self, scan: &Scan) -> u32 {

@@ -3,6 +3,50 @@
 use crate::conventions::TimeNs;
 use serde::{Deserialize, Serialize};
 
+/// `f32` arrays whose NaN is spelled `null` in human-readable formats (JSON); binary formats
+/// (postcard) carry NaN as it is and read as plain `f32`.
+mod nan_as_null {
+    use serde::de::{Deserializer, SeqAccess, Visitor};
+    use serde::Deserialize;
+
+    struct Floats;
+
+    impl<'de> Visitor<'de> for Floats {
+        type Value = Vec<f32>;
+        fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+            f.write_str("an array of numbers or null (no return)")
+        }
+        fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<Vec<f32>, A::Error> {
+            let mut v = Vec::with_capacity(seq.size_hint().unwrap_or(0).min(1 << 16));
+            while let Some(r) = seq.next_element::<Option<f32>>()? {
+                v.push(r.unwrap_or(f32::NAN));
+            }
+            Ok(v)
+        }
+    }
+
+    pub fn ranges<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f32>, D::Error> {
+        if d.is_human_readable() {
+            d.deserialize_seq(Floats)
+        } else {
+            Vec::deserialize(d)
+        }
+    }
+
+    pub fn intensities<'de, D: Deserializer<'de>>(d: D) -> Result<Option<Vec<f32>>, D::Error> {
+        if !d.is_human_readable() {
+            return Option::deserialize(d);
+        }
+        struct Wrapped(Vec<f32>);
+        impl<'de> Deserialize<'de> for Wrapped {
+            fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+                d.deserialize_seq(Floats).map(Wrapped)
+            }
+        }
+        Ok(Option::<Wrapped>::deserialize(d)?.map(|w| w.0))
+    }
+}
+
 /// One 2D scan as a scanner driver delivers it. Beam `k` is at `angle_min + k·angle_increment`
 /// (rad, from L's x axis towards y).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -14,9 +58,11 @@ pub struct Scan {
     /// Returns at or beyond `range_max` are no-returns.
     pub range_min: f64,
     pub range_max: f64,
-    /// Ranges (m); NaN, ±inf, ≤ 0 and out-of-limit values are invalid returns.
+    /// Ranges (m); NaN, ±inf, ≤ 0 and out-of-limit values are invalid returns. JSON has no
+    /// NaN: serde_json writes it `null`, and `null` reads back as NaN.
+    #[serde(deserialize_with = "nan_as_null::ranges")]
     pub ranges: Vec<f32>,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "nan_as_null::intensities")]
     pub intensities: Option<Vec<f32>>,
 }
 

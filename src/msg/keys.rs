@@ -98,6 +98,11 @@ pub fn gnss(vehicle: &Name) -> String {
     format!("{ROOT}/{vehicle}/gnss")
 }
 
+/// `lins/<vehicle>/odom` — [`super::OdomMsg`], wheel speed at the bus rate.
+pub fn odom(vehicle: &Name) -> String {
+    format!("{ROOT}/{vehicle}/odom")
+}
+
 /// `lins/<vehicle>/nav` — [`super::NavMsg`], the propagator's output at the IMU rate.
 pub fn nav(vehicle: &Name) -> String {
     format!("{ROOT}/{vehicle}/nav")

@@ -2,7 +2,7 @@
 
 use super::Validate;
 use crate::conventions::{Quat, TimeNs, Vec3};
-use crate::fusion::GnssFix;
+use crate::fusion::{GnssFix, WheelSpeed};
 use crate::ins::ImuSample;
 use crate::lidar::{ExtractedLine, Scan};
 use crate::map::Plane;
@@ -262,6 +262,44 @@ impl From<&GnssMsg> for GnssFix {
     }
 }
 
+/// Wheel speed from the car's bus: the signed forward speed of the rear-axle centre.
+/// Key: `lins/<vehicle>/odom`, at the bus rate.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct OdomMsg {
+    pub t_ns: TimeNs,
+    pub speed_mps: f64,
+}
+
+/// Faster than any road vehicle: a value beyond it is a corrupt or foreign message.
+const MAX_WHEEL_SPEED_MPS: f64 = 100.0;
+
+impl Validate for OdomMsg {
+    fn validate(&self) -> Result<(), &'static str> {
+        if !(self.speed_mps.is_finite() && self.speed_mps.abs() <= MAX_WHEEL_SPEED_MPS) {
+            return Err("wheel speed not finite or beyond 100 m/s");
+        }
+        Ok(())
+    }
+}
+
+impl From<&WheelSpeed> for OdomMsg {
+    fn from(w: &WheelSpeed) -> Self {
+        OdomMsg {
+            t_ns: w.t_ns,
+            speed_mps: w.speed_mps,
+        }
+    }
+}
+
+impl From<&OdomMsg> for WheelSpeed {
+    fn from(m: &OdomMsg) -> Self {
+        WheelSpeed {
+            t_ns: m.t_ns,
+            speed_mps: m.speed_mps,
+        }
+    }
+}
+
 /// Navigation state at one instant. Key: `lins/<vehicle>/nav` (propagator, IMU rate).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct NavMsg {
@@ -472,6 +510,8 @@ pub struct ProgressMsg {
     pub snapshots: u64,
     /// The log's end was seen and everything buffered was processed.
     pub done: bool,
+    /// Newest wheel-speed sample received (ns; `i64::MIN` before any).
+    pub odom_t_ns: TimeNs,
 }
 
 impl Validate for ProgressMsg {

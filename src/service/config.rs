@@ -94,6 +94,10 @@ pub struct FusionSection {
     pub map_refresh_m: f64,
     /// Resume from the propagator's state when (re)starting.
     pub resume: bool,
+    /// The aids applied, spelled as `--aiding` (default `gnss+lidar+odo`: wheel speed is used
+    /// when the car publishes it). Add `+nhc` once `filter.odometry.rear_axle_m` of the vehicle
+    /// description is measured: the constraint holds at the rear axle only.
+    pub aiding: crate::replay::Aiding,
 }
 
 impl Default for FusionSection {
@@ -105,6 +109,10 @@ impl Default for FusionSection {
             map_radius_m: 3000.0,
             map_refresh_m: 1000.0,
             resume: true,
+            aiding: crate::replay::Aiding {
+                odo: true,
+                ..crate::replay::Aiding::GnssLidar
+            },
         }
     }
 }
@@ -128,6 +136,7 @@ impl FusionSection {
             snapshot_every_ns: ms_to_ns(self.snapshot_ms),
             map,
             resume: self.resume,
+            aiding: self.aiding,
         })
     }
 }

@@ -12,14 +12,15 @@ use super::{recv_msg, Ctx, Sub};
 use crate::conventions::TimeNs;
 use crate::fusion::engine::{Engine, Output};
 use crate::fusion::filter::Filter;
+use crate::fusion::odometry::nhc_period_ns;
 use crate::fusion::watermark::ScanWatermark;
 use crate::log::Header;
 use crate::map::region::CachedRegion;
 use crate::msg::{
     encode, keys, ControlMsg, FusionStateMsg, GnssMsg, ImuMsg, LinesMsg, MapNotice, MapReply,
-    ProgressMsg, ResumeMsg,
+    OdomMsg, ProgressMsg, ResumeMsg,
 };
-use crate::replay::engine_for;
+use crate::replay::{engine_for, Aiding};
 use std::time::Duration;
 use zenoh::qos::CongestionControl;
 
@@ -36,12 +37,16 @@ pub struct FusionOpts {
     /// Ask the propagator for its state first (a restarted fusion), before starting from the
     /// vehicle description's initial state.
     pub resume: bool,
+    /// The aids applied (the same set as `replay --aiding`); inputs of the others are counted
+    /// and acknowledged but not applied.
+    pub aiding: Aiding,
 }
 
 #[derive(Debug, Default, Clone, PartialEq, Eq)]
 pub struct FusionCounts {
     pub imu: u64,
     pub gnss: u64,
+    pub odom: u64,
     pub lines: u64,
     pub rejected: u64,
     pub unknown_sensor: u64,
@@ -88,6 +93,7 @@ async fn declare_outputs(
 struct Inputs {
     imu: Sub,
     gnss: Sub,
+    odom: Sub,
     lines: Sub,
     control: Sub,
     notices: Sub,
@@ -98,6 +104,7 @@ impl Inputs {
         Ok(Inputs {
             imu: super::subscribe(session, keys::imu(vehicle)).await?,
             gnss: super::subscribe(session, keys::gnss(vehicle)).await?,
+            odom: super::subscribe(session, keys::odom(vehicle)).await?,
             lines: super::subscribe(session, keys::lines_all(vehicle)).await?,
             control: super::subscribe(session, keys::control(vehicle)).await?,
             notices: super::subscribe(session, keys::map_notices()).await?,
@@ -105,7 +112,10 @@ impl Inputs {
     }
 
     fn measurements_queued(&self) -> bool {
-        !(self.imu.is_empty() && self.gnss.is_empty() && self.lines.is_empty())
+        !(self.imu.is_empty()
+            && self.gnss.is_empty()
+            && self.odom.is_empty()
+            && self.lines.is_empty())
     }
 }
 
@@ -132,6 +142,7 @@ async fn next_event(
         biased;
         s = inp.imu.recv_async() => sample("imu", s),
         s = inp.gnss.recv_async() => sample("gnss", s),
+        s = inp.odom.recv_async() => sample("odom", s),
         s = inp.lines.recv_async() => sample("lines", s),
         s = inp.notices.recv_async() => sample("map_notices", s),
         r = map_rx.recv() => r.map_or(Event::Stop, Event::Map),
@@ -217,6 +228,9 @@ impl Fusion {
     ) -> Fusion {
         let mut engine = engine_for(header, opts.window_ns);
         engine.snapshot_every_ns = opts.snapshot_every_ns;
+        if opts.aiding.nhc {
+            engine.nhc_every_ns = nhc_period_ns(&header.filter.odometry);
+        }
         // a header without an initial state: the map around the search prior, else the origin
         let c0 = header
             .init_state
@@ -247,6 +261,7 @@ impl Fusion {
                 lines_seq: names.iter().map(|n| (n.clone(), 0)).collect(),
                 snapshots: 0,
                 done: false,
+                odom_t_ns: TimeNs::MIN,
             },
             names,
             counts: FusionCounts::default(),
@@ -323,6 +338,7 @@ impl Fusion {
                 false
             }),
             "gnss" => recv_msg::<GnssMsg>(&tel, STAGE, input, s).is_some_and(|m| self.on_gnss(&m)),
+            "odom" => recv_msg::<OdomMsg>(&tel, STAGE, input, s).is_some_and(|m| self.on_odom(&m)),
             "lines" => {
                 recv_msg::<LinesMsg>(&tel, STAGE, input, s).is_some_and(|m| self.on_lines(&m))
             }
@@ -343,8 +359,20 @@ impl Fusion {
     fn on_gnss(&mut self, msg: &GnssMsg) -> bool {
         self.counts.gnss += 1;
         observe_age(&self.m, &self.engine, msg.t_ns);
-        self.engine.push_gnss(msg.into());
+        if self.opts.aiding.gnss {
+            self.engine.push_gnss(msg.into());
+        }
         self.progress.gnss_t_ns = self.progress.gnss_t_ns.max(msg.t_ns);
+        true
+    }
+
+    fn on_odom(&mut self, msg: &OdomMsg) -> bool {
+        self.counts.odom += 1;
+        observe_age(&self.m, &self.engine, msg.t_ns);
+        if self.opts.aiding.odo {
+            self.engine.push_odometry(msg.into());
+        }
+        self.progress.odom_t_ns = self.progress.odom_t_ns.max(msg.t_ns);
         true
     }
 
@@ -355,8 +383,10 @@ impl Fusion {
         };
         self.counts.lines += 1;
         observe_age(&self.m, &self.engine, msg.t_ns);
-        let lines = msg.lines.iter().map(|l| l.to_line(msg.t_ns)).collect();
-        self.engine.push_lines(k as u8, msg.t_ns, lines);
+        if self.opts.aiding.lidar {
+            let lines = msg.lines.iter().map(|l| l.to_line(msg.t_ns)).collect();
+            self.engine.push_lines(k as u8, msg.t_ns, lines);
+        }
         // workers finish in any order: report only scans 1..=w all received
         self.watermark.receive(k, msg.seq);
         self.progress.lines_seq[k].1 = self.watermark.contiguous(k);
@@ -471,7 +501,7 @@ impl Fusion {
 
     fn finish(mut self) -> FusionCounts {
         self.tel.set_health(STAGE, HealthStatus::Stopped, "");
-        self.counts.rejected = ["imu", "gnss", "lines", "control", "map_notices"]
+        self.counts.rejected = ["imu", "gnss", "odom", "lines", "control", "map_notices"]
             .iter()
             .map(|k| self.tel.rejected_count(STAGE, k))
             .sum();

@@ -243,6 +243,7 @@ impl PipelineOpts {
                 snapshot_every_ns,
                 map: map_client::MapSource::Description,
                 resume: false,
+                aiding: crate::replay::Aiding::GnssLidar,
             },
             map_file: None,
             propagator: false,

@@ -7,7 +7,9 @@
 use super::PROGRESS_TIMEOUT_NS;
 use crate::conventions::TimeNs;
 use crate::log::{Header, Record};
-use crate::msg::{decode, encode, keys, ControlMsg, GnssMsg, ImuMsg, ProgressMsg, ScanMsg};
+use crate::msg::{
+    decode, encode, keys, ControlMsg, GnssMsg, ImuMsg, OdomMsg, ProgressMsg, ScanMsg,
+};
 use std::collections::VecDeque;
 use std::time::Duration;
 use zenoh::qos::CongestionControl;
@@ -31,6 +33,7 @@ pub async fn replay(
         truth: truth_pub,
         imu: imu_pub,
         gnss: gnss_pub,
+        odom: odom_pub,
         scans: scan_pubs,
         names,
     } = publishers(session, vehicle, header, workers, false).await?;
@@ -58,6 +61,10 @@ pub async fn replay(
             Record::Gnss(g) => {
                 gnss_pub.put(encode(&GnssMsg::from(g))).await.map_err(e)?;
                 outstanding.push_back((g.t_ns, Awaited::Gnss(g.t_ns)));
+            }
+            Record::Odom(w) => {
+                odom_pub.put(encode(&OdomMsg::from(w))).await.map_err(e)?;
+                outstanding.push_back((w.t_ns, Awaited::Odom(w.t_ns)));
             }
             Record::Scan { sensor, scan } => {
                 let k = *sensor as usize;
@@ -92,6 +99,7 @@ struct Pubs {
     truth: zenoh::pubsub::Publisher<'static>,
     imu: zenoh::pubsub::Publisher<'static>,
     gnss: zenoh::pubsub::Publisher<'static>,
+    odom: zenoh::pubsub::Publisher<'static>,
     scans: Vec<Vec<zenoh::pubsub::Publisher<'static>>>,
     names: Vec<keys::Name>,
 }
@@ -112,6 +120,11 @@ async fn publishers(
         .map_err(e)?;
     let gnss = session
         .declare_publisher(keys::gnss(vehicle))
+        .congestion_control(CongestionControl::Block)
+        .await
+        .map_err(e)?;
+    let odom = session
+        .declare_publisher(keys::odom(vehicle))
         .congestion_control(CongestionControl::Block)
         .await
         .map_err(e)?;
@@ -144,6 +157,7 @@ async fn publishers(
         truth,
         imu,
         gnss,
+        odom,
         scans,
         names,
     })
@@ -182,6 +196,7 @@ pub async fn live(
         match r {
             Record::Imu(s) => pubs.imu.put(encode(&ImuMsg::from(s))).await.map_err(e)?,
             Record::Gnss(g) => pubs.gnss.put(encode(&GnssMsg::from(g))).await.map_err(e)?,
+            Record::Odom(w) => pubs.odom.put(encode(&OdomMsg::from(w))).await.map_err(e)?,
             Record::Truth(t) => pubs.truth.put(encode(&truth_msg(t))).await.map_err(e)?,
             Record::Scan { sensor, scan } => {
                 let k = *sensor as usize;
@@ -230,6 +245,7 @@ fn record_time(r: &Record) -> Option<TimeNs> {
         Record::Truth(t) => Some(t.t_ns),
         Record::Imu(s) => Some(s.t_ns),
         Record::Gnss(g) => Some(g.t_ns),
+        Record::Odom(w) => Some(w.t_ns),
         Record::Scan { scan, .. } => Some(scan.t_ns),
         _ => None,
     }
@@ -239,6 +255,7 @@ fn record_time(r: &Record) -> Option<TimeNs> {
 #[derive(Debug, Clone)]
 enum Awaited {
     Gnss(TimeNs),
+    Odom(TimeNs),
     Lines(String, u64),
 }
 
@@ -246,6 +263,7 @@ impl Awaited {
     fn met(&self, p: &ProgressMsg) -> bool {
         match self {
             Awaited::Gnss(t) => p.gnss_t_ns >= *t,
+            Awaited::Odom(t) => p.odom_t_ns >= *t,
             Awaited::Lines(n, s) => p.lines_seq.iter().any(|(m, q)| m == n && q >= s),
         }
     }

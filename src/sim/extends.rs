@@ -28,8 +28,8 @@ pub enum ExtendsError {
 }
 
 /// The scenario's TOML table with its `extends` chain resolved.
-pub fn load_value(name_or_path: &str, depth: usize) -> Result<Value, String> {
-    resolve(name_or_path, depth).map_err(|e| e.to_string())
+pub fn load_value(name_or_path: &str, depth: usize) -> Result<Value, ExtendsError> {
+    resolve(name_or_path, depth)
 }
 
 fn resolve(name_or_path: &str, depth: usize) -> Result<Value, ExtendsError> {
@@ -95,6 +95,7 @@ fn merge(base: &mut Value, over: Value) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::sim::scenario::ScenarioError;
 
     /// The road variant is urban-canyon with its own name, one more LIDAR and road planes.
     #[test]
@@ -115,9 +116,17 @@ mod tests {
         let a = dir.join("a.toml");
         std::fs::write(&a, "extends = \"a.toml\"\n").unwrap();
         let e = Scenario::load(a.to_str().unwrap()).unwrap_err();
-        assert!(e.contains("deeper"), "{e}");
+        assert!(
+            matches!(e, ScenarioError::Extends(ExtendsError::TooDeep { .. })),
+            "{e}"
+        );
+        assert!(e.to_string().contains("deeper"), "{e}");
         std::fs::write(&a, "extends = 3\n").unwrap();
         let e = Scenario::load(a.to_str().unwrap()).unwrap_err();
-        assert!(e.contains("must be a string"), "{e}");
+        assert!(matches!(
+            e,
+            ScenarioError::Extends(ExtendsError::ExtendsNotString { .. })
+        ));
+        assert!(e.to_string().contains("must be a string"), "{e}");
     }
 }

@@ -1,12 +1,14 @@
 //! Scenario files (TOML). Every field is documented in `deploy/scenarios/README.md`; units are in
 //! the field names.
 
-use super::trajectory::{DriveSpec, Trajectory};
+use super::extends::ExtendsError;
+use super::odometry::OdometrySpecError;
+use super::trajectory::{DriveError, DriveSpec, Trajectory};
 use super::world::{generate_city, CitySpec, Cylinder, World};
 use crate::conventions::{from_yaw_pitch_roll, Vec3, STANDARD_GRAVITY};
 use crate::fusion::Extrinsics;
-use crate::ins::ImuNoise;
-use crate::lidar::ExtractorConfig;
+use crate::ins::{ImuNoise, NoiseError};
+use crate::lidar::{ConfigError, ExtractorConfig};
 use crate::map::Plane;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -38,6 +40,32 @@ pub struct GnssSpec {
     /// Street-canyon multipath and NLOS errors (`sim::multipath`); none when absent.
     #[serde(default)]
     pub multipath: Option<super::multipath::MultipathSpec>,
+}
+
+/// A scenario that cannot be loaded or simulated, naming the file, section or field.
+#[derive(Debug, thiserror::Error)]
+pub enum ScenarioError {
+    #[error(transparent)]
+    Extends(#[from] ExtendsError),
+    #[error("scenario '{name}': {source}")]
+    Parse {
+        name: String,
+        source: Box<toml::de::Error>,
+    },
+    #[error(transparent)]
+    ImuNoise(#[from] NoiseError),
+    #[error("imu.rate_hz must be in [50, 2000], got {0}")]
+    ImuRate(f64),
+    #[error("gnss rate_hz, sigma_h_m and sigma_v_m must be > 0")]
+    Gnss,
+    #[error("lidar '{name}': {rule}")]
+    Lidar { name: String, rule: &'static str },
+    #[error(transparent)]
+    Odometry(#[from] OdometrySpecError),
+    #[error(transparent)]
+    Extractor(#[from] ConfigError),
+    #[error(transparent)]
+    Drive(#[from] DriveError),
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -77,6 +105,32 @@ impl LidarSpec {
 
     pub fn angle_increment(&self) -> f64 {
         self.fov_deg.to_radians() / (self.beams.max(2) - 1) as f64
+    }
+
+    /// The scanner's geometry and noise within their domains.
+    pub fn validate(&self) -> Result<(), ScenarioError> {
+        let bad = |rule| {
+            Err(ScenarioError::Lidar {
+                name: self.name.clone(),
+                rule,
+            })
+        };
+        #[allow(clippy::nonminimal_bool)] // written as the conditions that must hold
+        if self.beams < 2
+            || !(self.fov_deg > 0.0 && self.fov_deg <= 360.0)
+            || !(self.range_max_m > self.range_min_m)
+            || !(self.scan_rate_hz > 0.0)
+            || !(self.aiding_rate_hz >= 0.0)
+        {
+            return bad("beams >= 2, 0 < fov_deg <= 360, range_min < range_max, scan_rate_hz > 0, aiding_rate_hz >= 0");
+        }
+        if !(self.sigma_range_m > 0.0
+            && self.sigma_angle_rad >= 0.0
+            && (0.0..1.0).contains(&self.dropout_prob))
+        {
+            return bad("sigma_range_m > 0, sigma_angle_rad >= 0, 0 <= dropout_prob < 1");
+        }
+        Ok(())
     }
 
     /// The extractor configured with this scanner's noise.
@@ -200,11 +254,12 @@ impl Scenario {
     /// A built-in scenario by name, or a TOML file by path. A file may start from another
     /// scenario with `extends = "NAME_OR_PATH"`: its tables merge into the base's key by key,
     /// any other value (arrays such as `[[lidar]]` included) replaces the base's.
-    pub fn load(name_or_path: &str) -> Result<Scenario, String> {
+    pub fn load(name_or_path: &str) -> Result<Scenario, ScenarioError> {
         let value = super::extends::load_value(name_or_path, 0)?;
-        let sc: Scenario = value
-            .try_into()
-            .map_err(|e| format!("scenario '{name_or_path}': {e}"))?;
+        let sc: Scenario = value.try_into().map_err(|e| ScenarioError::Parse {
+            name: name_or_path.to_string(),
+            source: Box::new(e),
+        })?;
         sc.validate()?;
         Ok(sc)
     }
@@ -214,41 +269,24 @@ impl Scenario {
         BUILTIN.iter().find(|(n, _)| *n == name).map(|b| b.1)
     }
 
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), ScenarioError> {
         self.imu.noise.validate()?;
         if !(self.imu.rate_hz >= 50.0 && self.imu.rate_hz <= 2000.0) {
-            return Err("imu.rate_hz must be in [50, 2000]".into());
+            return Err(ScenarioError::ImuRate(self.imu.rate_hz));
         }
         if !(self.gnss.rate_hz > 0.0 && self.gnss.sigma_h_m > 0.0 && self.gnss.sigma_v_m > 0.0) {
-            return Err("gnss rate and sigmas must be > 0".into());
+            return Err(ScenarioError::Gnss);
         }
         for l in &self.lidar {
-            #[allow(clippy::nonminimal_bool)] // written as the conditions that must hold
-            if l.beams < 2
-                || !(l.fov_deg > 0.0 && l.fov_deg <= 360.0)
-                || !(l.range_max_m > l.range_min_m)
-                || !(l.scan_rate_hz > 0.0)
-                || !(l.aiding_rate_hz >= 0.0)
-            {
-                return Err(format!("lidar '{}': beams >= 2, 0 < fov_deg <= 360, range_min < range_max, scan_rate_hz > 0", l.name));
-            }
-            if !(l.sigma_range_m > 0.0
-                && l.sigma_angle_rad >= 0.0
-                && (0.0..1.0).contains(&l.dropout_prob))
-            {
-                return Err(format!(
-                    "lidar '{}': sigma_range_m > 0, sigma_angle_rad >= 0, 0 <= dropout_prob < 1",
-                    l.name
-                ));
-            }
+            l.validate()?;
         }
         if let Some(o) = &self.odometry {
-            o.validate().map_err(|e| e.to_string())?;
+            o.validate()?;
         }
         Ok(self.extractor.validate()?)
     }
 
-    pub fn trajectory(&self) -> Result<Trajectory, String> {
+    pub fn trajectory(&self) -> Result<Trajectory, DriveError> {
         Trajectory::new(&self.drive, self.gravity_mps2)
     }
 

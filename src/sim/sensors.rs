@@ -3,7 +3,7 @@
 //! gives the same data bit for bit, whichever subset of scans is generated.
 
 use super::multipath::Multipath;
-use super::scenario::{LidarSpec, Scenario};
+use super::scenario::{LidarSpec, Scenario, ScenarioError};
 use super::trajectory::{Kinematics, Trajectory};
 use super::world::{Nearby, World};
 use crate::conventions::{exp_so3, s_to_ns, TimeNs, Vec3};
@@ -119,7 +119,8 @@ pub fn simulate(
     seed: u64,
     policy: ScanPolicy,
     truth_rate_hz: f64,
-) -> Result<(Header, Vec<Record>), String> {
+) -> Result<(Header, Vec<Record>), ScenarioError> {
+    sc.validate()?;
     let tr: Trajectory = sc.trajectory()?;
     let world = sc.world(&tr);
     let map = sc.noisy_map(&world, seed);

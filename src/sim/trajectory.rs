@@ -112,6 +112,178 @@ struct SpeedPiece {
     v1: f64,
 }
 
+/// A drive that cannot be driven as specified, by segment index (0-based, in file order).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum DriveError {
+    #[error("drive max_accel_mps2 must be > 0, got {0}")]
+    MaxAccel(f64),
+    #[error("drive segment {0}: a straight needs length_m > 0 and 0 < speed_mps <= 40")]
+    Straight(usize),
+    #[error("drive segment {segment}: {length_m} m is too short to reach {speed_mps} m/s and slow to {exit_mps} m/s at {accel_mps2} m/s²")]
+    TooShort {
+        segment: usize,
+        length_m: f64,
+        speed_mps: f64,
+        exit_mps: f64,
+        accel_mps2: f64,
+    },
+    #[error("drive segment {0}: a turn needs length_m > 0 and must follow a straight that slows to its speed_mps")]
+    Turn(usize),
+    #[error("drive segment {0}: a stop needs duration_s > 0 and must follow a straight (which slows to 0), or start the drive")]
+    Stop(usize),
+    #[error("drive needs at least one straight")]
+    NoStraight,
+    #[error("drive grade {0}: needs length_m > 0 and |grade_pct| < 30")]
+    Grade(usize),
+    #[error("drive bump {0}: needs length_m > 0 and |pitch_deg|, |roll_deg| < 15")]
+    Bump(usize),
+}
+
+/// The speed a straight slows to for what follows it: a turn's speed, 0 before a stop, else
+/// its own cruise speed.
+fn exit_speed(segs: &[Segment], k: usize, cruise_mps: f64) -> f64 {
+    match segs.get(k + 1) {
+        Some(Segment::Turn { speed_mps, .. }) => *speed_mps,
+        Some(Segment::Stop { .. }) => 0.0,
+        _ => cruise_mps,
+    }
+}
+
+/// Grades sorted along the drive, each checked (index in file order).
+fn checked_grades(grades: &[Grade]) -> Result<Vec<Grade>, DriveError> {
+    for (i, g) in grades.iter().enumerate() {
+        if !(g.length_m > 0.0 && g.grade_pct.abs() < 30.0) {
+            return Err(DriveError::Grade(i));
+        }
+    }
+    let mut sorted = grades.to_vec();
+    sorted.sort_by(|a, b| a.at_m.total_cmp(&b.at_m));
+    Ok(sorted)
+}
+
+fn check_bumps(bumps: &[Bump]) -> Result<(), DriveError> {
+    for (i, b) in bumps.iter().enumerate() {
+        if !(b.length_m > 0.0 && b.pitch_deg.abs() < 15.0 && b.roll_deg.abs() < 15.0) {
+            return Err(DriveError::Bump(i));
+        }
+    }
+    Ok(())
+}
+
+/// The drive laid out so far: arc length σ, time t, speed v and heading ψ at its end.
+struct Layout {
+    geo: Vec<GeoPiece>,
+    speed: Vec<SpeedPiece>,
+    /// Arc-length intervals of straights (straights with only stops between them are one).
+    straights: Vec<(f64, f64)>,
+    sigma: f64,
+    t: f64,
+    v: f64,
+    psi: f64,
+    amax: f64,
+}
+
+impl Layout {
+    fn new(psi0: f64, amax: f64) -> Layout {
+        Layout {
+            geo: Vec::new(),
+            speed: Vec::new(),
+            straights: Vec::new(),
+            sigma: 0.0,
+            t: 0.0,
+            v: 0.0,
+            psi: psi0,
+            amax,
+        }
+    }
+
+    /// Duration of a quintic ramp between two speeds at peak acceleration `amax`.
+    fn ramp_s(&self, v0: f64, v1: f64) -> f64 {
+        1.875 * (v1 - v0).abs() / self.amax
+    }
+
+    /// A straight: ramp from the current speed to `cruise`, cruise, ramp to `exit`.
+    fn straight(&mut self, k: usize, len: f64, cruise: f64, exit: f64) -> Result<(), DriveError> {
+        if !(len > 0.0 && cruise > 0.0 && cruise <= 40.0) {
+            return Err(DriveError::Straight(k));
+        }
+        let (tu, td) = (self.ramp_s(self.v, cruise), self.ramp_s(cruise, exit));
+        let (du, dd) = (tu * (self.v + cruise) / 2.0, td * (cruise + exit) / 2.0);
+        let cruise_len = len - du - dd;
+        if cruise_len < 0.0 {
+            return Err(DriveError::TooShort {
+                segment: k,
+                length_m: len,
+                speed_mps: cruise,
+                exit_mps: exit,
+                accel_mps2: self.amax,
+            });
+        }
+        self.push_geo(len, 0.0);
+        match self.straights.last_mut() {
+            Some(last) if last.1 == self.sigma => last.1 = self.sigma + len,
+            _ => self.straights.push((self.sigma, self.sigma + len)),
+        }
+        let mut s = self.sigma;
+        for (dur, v0, v1, dist) in [
+            (tu, self.v, cruise, du),
+            (cruise_len / cruise, cruise, cruise, cruise_len),
+            (td, cruise, exit, dd),
+        ] {
+            if dur > 0.0 {
+                self.push_speed(dur, s, v0, v1);
+                s += dist;
+            }
+        }
+        self.sigma += len;
+        self.v = exit;
+        Ok(())
+    }
+
+    /// A turn at constant speed, which the previous straight slowed to.
+    fn turn(&mut self, k: usize, angle_deg: f64, len: f64, v: f64) -> Result<(), DriveError> {
+        if !(len > 0.0 && v > 0.0) || (self.v - v).abs() > 1e-9 {
+            return Err(DriveError::Turn(k));
+        }
+        let dpsi = angle_deg.to_radians();
+        self.push_geo(len, dpsi);
+        self.push_speed(len / v, self.sigma, self.v, self.v);
+        self.sigma += len;
+        self.psi += dpsi;
+        Ok(())
+    }
+
+    /// Standing still, at the start or after a straight that slowed to 0.
+    fn stop(&mut self, k: usize, duration_s: f64) -> Result<(), DriveError> {
+        if !(duration_s > 0.0) || self.v != 0.0 {
+            return Err(DriveError::Stop(k));
+        }
+        self.push_speed(duration_s, self.sigma, 0.0, 0.0);
+        Ok(())
+    }
+
+    fn push_geo(&mut self, len: f64, dpsi: f64) {
+        self.geo.push(GeoPiece {
+            sigma0: self.sigma,
+            len,
+            psi0: self.psi,
+            dpsi,
+        });
+    }
+
+    /// A speed piece from now, advancing time.
+    fn push_speed(&mut self, dur: f64, sigma0: f64, v0: f64, v1: f64) {
+        self.speed.push(SpeedPiece {
+            t0: self.t,
+            dur,
+            sigma0,
+            v0,
+            v1,
+        });
+        self.t += dur;
+    }
+}
+
 /// The exact truth at one instant.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Kinematics {
@@ -146,150 +318,61 @@ pub struct Trajectory {
 }
 
 impl Trajectory {
-    pub fn new(spec: &DriveSpec, gravity: f64) -> Result<Self, String> {
-        let mut geo = Vec::new();
-        let mut speed = Vec::new();
-        let mut straights: Vec<(f64, f64)> = Vec::new();
-        let (mut sigma, mut t, mut v, mut psi) =
-            (0.0, 0.0, 0.0, spec.start_heading_deg.to_radians());
+    /// Lay out the drive's segments (geometry in σ, speed in time), check its grades and
+    /// bumps, and tabulate position at every metre of arc.
+    pub fn new(spec: &DriveSpec, gravity: f64) -> Result<Self, DriveError> {
         let amax = spec.max_accel_mps2;
         if !(amax > 0.0) {
-            return Err("drive max_accel_mps2 must be > 0".into());
+            return Err(DriveError::MaxAccel(amax));
         }
-        let ramp = |v0: f64, v1: f64| 1.875 * (v1 - v0).abs() / amax;
+        let mut lay = Layout::new(spec.start_heading_deg.to_radians(), amax);
         let segs = &spec.segments;
         for (k, seg) in segs.iter().enumerate() {
             match *seg {
                 Segment::Straight {
                     length_m,
                     speed_mps,
-                } => {
-                    if !(length_m > 0.0 && speed_mps > 0.0 && speed_mps <= 40.0) {
-                        return Err(format!(
-                            "segment {k}: straight needs length_m > 0 and 0 < speed_mps <= 40"
-                        ));
-                    }
-                    let v_out = match segs.get(k + 1) {
-                        Some(Segment::Turn { speed_mps: vt, .. }) => *vt,
-                        Some(Segment::Stop { .. }) => 0.0,
-                        _ => speed_mps,
-                    };
-                    let (tu, td) = (ramp(v, speed_mps), ramp(speed_mps, v_out));
-                    let (du, dd) = (tu * (v + speed_mps) / 2.0, td * (speed_mps + v_out) / 2.0);
-                    let cruise = length_m - du - dd;
-                    if cruise < 0.0 {
-                        return Err(format!("segment {k}: {length_m} m is too short to reach {speed_mps} m/s and slow to {v_out} m/s at {amax} m/s²"));
-                    }
-                    geo.push(GeoPiece {
-                        sigma0: sigma,
-                        len: length_m,
-                        psi0: psi,
-                        dpsi: 0.0,
-                    });
-                    // straights with only stops between them are one street
-                    match straights.last_mut() {
-                        Some(last) if last.1 == sigma => last.1 = sigma + length_m,
-                        _ => straights.push((sigma, sigma + length_m)),
-                    }
-                    let mut s = sigma;
-                    for (dur, v0, v1, dist) in [
-                        (tu, v, speed_mps, du),
-                        (cruise / speed_mps, speed_mps, speed_mps, cruise),
-                        (td, speed_mps, v_out, dd),
-                    ] {
-                        if dur > 0.0 {
-                            speed.push(SpeedPiece {
-                                t0: t,
-                                dur,
-                                sigma0: s,
-                                v0,
-                                v1,
-                            });
-                            t += dur;
-                            s += dist;
-                        }
-                    }
-                    sigma += length_m;
-                    v = v_out;
-                }
+                } => lay.straight(k, length_m, speed_mps, exit_speed(segs, k, speed_mps))?,
                 Segment::Turn {
                     angle_deg,
                     length_m,
                     speed_mps,
-                } => {
-                    if !(length_m > 0.0 && speed_mps > 0.0) || (v - speed_mps).abs() > 1e-9 {
-                        return Err(format!("segment {k}: a turn needs length_m > 0 and must follow a straight that slows to its speed_mps"));
-                    }
-                    let dpsi = angle_deg.to_radians();
-                    geo.push(GeoPiece {
-                        sigma0: sigma,
-                        len: length_m,
-                        psi0: psi,
-                        dpsi,
-                    });
-                    speed.push(SpeedPiece {
-                        t0: t,
-                        dur: length_m / speed_mps,
-                        sigma0: sigma,
-                        v0: v,
-                        v1: v,
-                    });
-                    t += length_m / speed_mps;
-                    sigma += length_m;
-                    psi += dpsi;
-                }
-                Segment::Stop { duration_s } => {
-                    if !(duration_s > 0.0) || v != 0.0 {
-                        return Err(format!("segment {k}: a stop needs duration_s > 0 and must follow a straight (which slows to 0), or start the drive"));
-                    }
-                    speed.push(SpeedPiece {
-                        t0: t,
-                        dur: duration_s,
-                        sigma0: sigma,
-                        v0: 0.0,
-                        v1: 0.0,
-                    });
-                    t += duration_s;
-                }
+                } => lay.turn(k, angle_deg, length_m, speed_mps)?,
+                Segment::Stop { duration_s } => lay.stop(k, duration_s)?,
             }
         }
-        if geo.is_empty() {
-            return Err("drive needs at least one straight".into());
+        if lay.geo.is_empty() {
+            return Err(DriveError::NoStraight);
         }
-        let mut grades = spec.grades.clone();
-        grades.sort_by(|a, b| a.at_m.total_cmp(&b.at_m));
-        for g in &grades {
-            if !(g.length_m > 0.0 && g.grade_pct.abs() < 30.0) {
-                return Err("grade needs length_m > 0 and |grade_pct| < 30".into());
-            }
-        }
-        for b in &spec.bumps {
-            if !(b.length_m > 0.0 && b.pitch_deg.abs() < 15.0 && b.roll_deg.abs() < 15.0) {
-                return Err("bump needs length_m > 0 and |pitch_deg|, |roll_deg| < 15".into());
-            }
-        }
+        let grades = checked_grades(&spec.grades)?;
+        check_bumps(&spec.bumps)?;
         let mut tr = Trajectory {
             start: Vec3::from(spec.start_ned_m),
-            geo,
-            speed,
+            geo: lay.geo,
+            speed: lay.speed,
             grades,
             bumps: spec.bumps.clone(),
             table: Vec::new(),
-            total_len: sigma,
-            duration_s: t,
+            total_len: lay.sigma,
+            duration_s: lay.t,
             gravity,
-            straights,
+            straights: lay.straights,
         };
-        let n = sigma.ceil() as usize + 1;
+        tr.table = tr.position_table();
+        Ok(tr)
+    }
+
+    /// Position at σ = 0, 1, 2, … m (and one past the end).
+    fn position_table(&self) -> Vec<Vec3> {
+        let n = self.total_len.ceil() as usize + 1;
         let mut table = Vec::with_capacity(n + 1);
-        let mut p = tr.start;
+        let mut p = self.start;
         table.push(p);
         for k in 0..n {
-            p += tr.integrate_tangent(k as f64, k as f64 + 1.0);
+            p += self.integrate_tangent(k as f64, k as f64 + 1.0);
             table.push(p);
         }
-        tr.table = table;
-        Ok(tr)
+        table
     }
 
     pub fn length_m(&self) -> f64 {

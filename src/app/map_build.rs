@@ -1,0 +1,67 @@
+//! `map-build`: survey logs with their reference trajectories → a map file of planes with
+//! their 1σ (`map::build`), optionally refining an existing map (its plane ids kept).
+
+use crate::map::build::{BuildParams, BuildSummary, MapBuilder};
+use crate::map::store::{read_map_file, MapStore};
+use crate::survey::{add_pass, PassCounts, PoseTrack};
+use anyhow::{Context as _, Result};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+
+/// One survey pass: a log with scans, and the reference trajectory CSV of the same drive.
+#[derive(Debug, Clone)]
+pub struct SurveyPass {
+    pub log: PathBuf,
+    pub poses: PathBuf,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct MapBuildSummary {
+    pub out: PathBuf,
+    pub passes: Vec<PassCounts>,
+    pub build: BuildSummary,
+}
+
+/// Build (or with `refine`, refine) a map from `passes` and write it to `out`. A refined map
+/// keeps its datum; a new one is local unless the survey's reference was anchored elsewhere.
+pub fn map_build(
+    passes: &[SurveyPass],
+    refine: Option<&Path>,
+    out: &Path,
+    params: BuildParams,
+) -> Result<MapBuildSummary> {
+    anyhow::ensure!(
+        !passes.is_empty(),
+        "map-build needs at least one --log with its --poses"
+    );
+    let (mut builder, datum) = match refine {
+        Some(p) => {
+            let f = read_map_file(p).with_context(|| p.display().to_string())?;
+            (MapBuilder::from_planes(params, &f.planes), f.datum)
+        }
+        None => (MapBuilder::new(params), None),
+    };
+    let mut counts = Vec::new();
+    for (k, pass) in passes.iter().enumerate() {
+        let (h, recs) = super::tools::load_log(&pass.log)?;
+        let rows = crate::replay::read_csv(&pass.poses)
+            .with_context(|| pass.poses.display().to_string())?;
+        let track = PoseTrack::new(rows).with_context(|| pass.poses.display().to_string())?;
+        let c = add_pass(&mut builder, k as u32, &h, &recs, &track)
+            .with_context(|| pass.log.display().to_string())?;
+        anyhow::ensure!(
+            c.scans_used > 0,
+            "{}: no scan lies inside the reference trajectory {} (same clock?)",
+            pass.log.display(),
+            pass.poses.display()
+        );
+        counts.push(c);
+    }
+    let (planes, build) = builder.planes();
+    MapStore::create_anchored(out, planes, datum).with_context(|| out.display().to_string())?;
+    Ok(MapBuildSummary {
+        out: out.into(),
+        passes: counts,
+        build,
+    })
+}
