@@ -109,6 +109,16 @@ pub enum Cmd {
         #[command(flatten)]
         metrics: MetricsArgs,
     },
+    /// Issue the fleet CA (when OUT has none) and a TLS certificate to every identity of the
+    /// file without one (OUT/<identity>.pem, .key; see deploy/pki/).
+    Pki {
+        /// Who gets a certificate (e.g. deploy/pki/identities.toml).
+        #[arg(long)]
+        identities: PathBuf,
+        /// Directory of the CA and the certificates (keys written owner-only).
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Send a fleet map update (a MapUpdate as JSON, schemas/messages.md) and print the
     /// acknowledgement; exits non-zero on a conflict or a rejection.
     MapUpdate {

@@ -6,7 +6,7 @@ mod cli;
 use anyhow::Result;
 use clap::Parser;
 use cli::{Cli, Cmd};
-use lidar_ins::app::{eval, run, stages, tools};
+use lidar_ins::app::{eval, pki, run, stages, tools};
 use serde::Serialize;
 
 fn main() {
@@ -73,6 +73,7 @@ fn dispatch(cmd: Cmd) -> Result<()> {
             stages::viz(&o)?
         }
         Cmd::Router { session, metrics } => stages::router(&session.with_metrics(&metrics))?,
+        Cmd::Pki { identities, out } => eprintln!("{}", pki::command(&identities, &out)?),
         Cmd::MapUpdate { session, file } => {
             print_json(&stages::map_update(&session.overrides(), &file)?)?
         }

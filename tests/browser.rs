@@ -5,6 +5,8 @@
 //! test listens to the same Zenoh session). The screenshot is kept in
 //! `target/test-artifacts/live-view.png`.
 
+mod common;
+
 use lidar_ins::msg::keys::{self, Name};
 use lidar_ins::msg::{decode, LinesMsg};
 use lidar_ins::service::{open_session, subscribe, ZenohOpts};
@@ -13,14 +15,6 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 const ROOT: &str = env!("CARGO_MANIFEST_DIR");
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn live_view_in_headless_chromium() {
@@ -36,7 +30,7 @@ async fn live_view_in_headless_chromium() {
         .exists(),
         "playwright-core missing: .ci/run runs npm ci in tests/browser"
     );
-    let (http, zport) = (free_port(), free_port());
+    let (http, zport) = (common::free_port(), common::free_port());
     let run = Command::new(env!("CARGO_BIN_EXE_lidar-ins"))
         .args([
             "run",
@@ -70,6 +64,7 @@ async fn live_view_in_headless_chromium() {
         mode: lidar_ins::service::Mode::Peer,
         listen: vec![],
         connect: vec![format!("tcp/127.0.0.1:{zport}")],
+        ..Default::default()
     })
     .await
     .unwrap();

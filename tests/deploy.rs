@@ -66,20 +66,41 @@ impl Drop for Proc {
     }
 }
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
 fn tcp(port: u16) -> String {
     format!("tcp/127.0.0.1:{port}")
 }
 
+/// deploy/'s config `rel` without its security settings (TLS identity, access control, metrics
+/// token), whose files a test machine lacks: this test runs the data path of the layout over
+/// plain loopback TCP (the flags move every endpoint there); tests/security.rs runs the same
+/// files' security with certificates it issues.
 fn cfg(rel: &str) -> String {
-    format!("{ROOT}/deploy/{rel}")
+    static PLAIN: std::sync::OnceLock<tempfile::TempDir> = std::sync::OnceLock::new();
+    let dir = PLAIN.get_or_init(|| {
+        let d = common::temp_dir("deploy-plain");
+        for f in [
+            "fleet/router.toml",
+            "fleet/map-server.toml",
+            "vehicle/computer-a/extractor.toml",
+            "vehicle/computer-a/vehicle-sim.toml",
+            "vehicle/computer-b/router.toml",
+            "vehicle/computer-b/fusion.toml",
+            "vehicle/computer-b/propagator.toml",
+        ] {
+            let text = std::fs::read_to_string(format!("{ROOT}/deploy/{f}")).unwrap();
+            let mut v: toml::Table = toml::from_str(&text).unwrap();
+            v.remove("metrics_token_file");
+            if let Some(z) = v.get_mut("zenoh").and_then(|z| z.as_table_mut()) {
+                z.remove("tls");
+                z.remove("access_control");
+            }
+            let out = d.path().join(f);
+            std::fs::create_dir_all(out.parent().unwrap()).unwrap();
+            std::fs::write(out, toml::to_string(&v).unwrap()).unwrap();
+        }
+        d
+    });
+    dir.path().join(rel).display().to_string()
 }
 
 struct Layout {
@@ -106,8 +127,8 @@ fn layout(tag: &str, duration_s: f64) -> Layout {
         dir,
         log,
         map,
-        fleet_port: free_port(),
-        vehicle_port: free_port(),
+        fleet_port: common::free_port(),
+        vehicle_port: common::free_port(),
         header,
         records,
     }
@@ -201,6 +222,7 @@ async fn client(port: u16) -> zenoh::Session {
         mode: lidar_ins::service::Mode::Client,
         listen: vec![],
         connect: vec![tcp(port)],
+        ..Default::default()
     })
     .await
     .unwrap()

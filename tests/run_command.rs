@@ -23,6 +23,7 @@ async fn the_run_command_equals_offline() {
         mode: lidar_ins::service::Mode::Peer,
         listen: vec![format!("tcp/127.0.0.1:{port}")],
         connect: vec![],
+        ..Default::default()
     })
     .await
     .unwrap();

@@ -4,6 +4,7 @@
 pub mod bench;
 pub mod eval;
 pub mod map_search;
+pub mod pki;
 pub mod ros_bench;
 pub mod run;
 pub mod stages;

@@ -158,11 +158,13 @@ async fn serve_and_run(
     let tel = svc::telemetry::Telemetry::new();
     let hub = svc::viz::VizHub::new();
     let routes = || opts.viz.then(|| hub.router());
-    let addr = match svc::telemetry::serve(&opts.metrics, tel.clone(), routes()).await {
+    let addr = match svc::telemetry::serve(&opts.metrics, Default::default(), tel.clone(), routes())
+        .await
+    {
         Ok(addr) => addr,
         Err(e) => {
             eprintln!("{e:#}; using a free port");
-            svc::telemetry::serve("127.0.0.1:0", tel.clone(), routes()).await?
+            svc::telemetry::serve("127.0.0.1:0", Default::default(), tel.clone(), routes()).await?
         }
     };
     let (viz_stop_tx, viz_stop) = tokio::sync::watch::channel(false);

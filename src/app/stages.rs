@@ -78,7 +78,7 @@ where
     let session = open_session(&cfg.zenoh).await?;
     let telemetry = Telemetry::new();
     if let Some(addr) = &cfg.metrics {
-        let a = serve(addr, telemetry.clone(), None).await?;
+        let a = serve(addr, cfg.http_access()?, telemetry.clone(), None).await?;
         eprintln!("{name}: metrics on http://{a}/metrics");
     }
     let (stop_tx, stop) = tokio::sync::watch::channel(false);
@@ -309,9 +309,10 @@ pub fn map_update(args: &StageOverrides, file: &Path) -> Result<MapUpdateAck> {
 pub fn viz(args: &StageOverrides) -> Result<()> {
     let mut cfg = args.config()?;
     let addr = cfg.metrics.take().unwrap_or("127.0.0.1:9180".into());
+    let access = cfg.http_access()?;
     runtime()?.block_on(with_stage(&cfg, "viz", |ctx| async move {
         let hub = svc::viz::VizHub::new();
-        let a = serve(&addr, ctx.telemetry.clone(), Some(hub.router())).await?;
+        let a = serve(&addr, access, ctx.telemetry.clone(), Some(hub.router())).await?;
         eprintln!("viz: live view on http://{a}/");
         svc::viz::run(ctx, hub, 10.0).await
     }))

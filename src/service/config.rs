@@ -17,6 +17,9 @@ pub struct StageConfig {
     pub zenoh: ZenohOpts,
     /// HTTP address of `/metrics` and `/health` (e.g. `127.0.0.1:9101`); none: not served.
     pub metrics: Option<String>,
+    /// A file holding the bearer token `/metrics`, `/health` and the live view require (needed
+    /// to serve them on an address other than loopback).
+    pub metrics_token_file: Option<PathBuf>,
     pub description: Description,
     pub fusion: FusionSection,
     pub extractor: ExtractorSection,
@@ -31,6 +34,7 @@ impl Default for StageConfig {
             vehicle: "car1".into(),
             zenoh: ZenohOpts::default(),
             metrics: None,
+            metrics_token_file: None,
             description: Description::default(),
             fusion: FusionSection::default(),
             extractor: ExtractorSection::default(),
@@ -224,6 +228,14 @@ impl StageConfig {
     pub fn load(path: &Path) -> anyhow::Result<StageConfig> {
         let text = std::fs::read_to_string(path).with_context(|| path.display().to_string())?;
         toml::from_str(&text).with_context(|| path.display().to_string())
+    }
+
+    /// Who may read the HTTP endpoints (`metrics_token_file`).
+    pub fn http_access(&self) -> anyhow::Result<super::telemetry::HttpAccess> {
+        match &self.metrics_token_file {
+            Some(p) => super::telemetry::HttpAccess::from_token_file(p),
+            None => Ok(Default::default()),
+        }
     }
 
     pub fn vehicle_name(&self) -> anyhow::Result<crate::msg::keys::Name> {

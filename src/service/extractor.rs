@@ -87,8 +87,8 @@ pub async fn run(
                 };
                 let oc = ex.extract(&msg.to_scan(), &mut lines);
                 counts.scans += 1;
-                metrics.lines.inc_by(lines.len() as u64);
-                metrics.invalid_returns.inc_by(oc.invalid.total() as u64);
+                metrics.lines.with_label_values(&[&stage]).inc_by(lines.len() as u64);
+                metrics.invalid_returns.with_label_values(&[&stage]).inc_by(oc.invalid.total() as u64);
                 let out = encode(&LinesMsg { t_ns: msg.t_ns, seq: msg.seq, sensor: msg.sensor.clone(), lines: lines.iter().map(LineMsg::from_line).collect(), valid: oc.valid, invalid: oc.invalid.total() });
                 tel.io.processing.with_label_values(&[&stage]).observe(started.elapsed().as_secs_f64());
                 if inject.max_delay_ms > 0 {

@@ -14,7 +14,7 @@ use crate::fusion::engine::{Engine, Output};
 use crate::fusion::filter::Filter;
 use crate::fusion::watermark::ScanWatermark;
 use crate::log::Header;
-use crate::map::region::CachedRegion;
+use crate::map::region::{CachedRegion, MapVerdict, ShrinkGuard};
 use crate::msg::{
     encode, keys, ControlMsg, FusionStateMsg, GnssMsg, ImuMsg, LinesMsg, MapNotice, MapReply,
     ProgressMsg, ResumeMsg,
@@ -149,6 +149,8 @@ struct Fusion {
     opts: FusionOpts,
     engine: Engine,
     region: Option<CachedRegion>,
+    /// Holds a reply that would empty or shrink the map until confirmed.
+    guard: ShrinkGuard,
     map_tx: tokio::sync::mpsc::Sender<anyhow::Result<MapReply>>,
     names: Vec<String>,
     watermark: ScanWatermark,
@@ -178,16 +180,19 @@ pub async fn run(ctx: Ctx, header: Header, opts: FusionOpts) -> anyhow::Result<F
     }
     loop {
         let ev = next_event(&inp, &mut map_rx, &mut stop).await;
+        // the histogram times the work an input causes, not the wait for it nor the
+        // publishing (which may wait on the network)
         let started = std::time::Instant::now();
         let report = match ev {
             Event::Stop => break,
-            Event::Nothing => false,
+            Event::Nothing => continue,
             Event::Map(r) => {
                 f.on_map(r);
                 false
             }
             Event::Sample(input, s) => f.on_sample(input, &s, &inp).await?,
         };
+        let worked = started.elapsed();
         f.publish(&out).await?;
         if report {
             out.progress
@@ -198,7 +203,7 @@ pub async fn run(ctx: Ctx, header: Header, opts: FusionOpts) -> anyhow::Result<F
         tel.io
             .processing
             .with_label_values(&[STAGE])
-            .observe(started.elapsed().as_secs_f64());
+            .observe(worked.as_secs_f64());
         if f.progress.done {
             break;
         }
@@ -240,6 +245,7 @@ impl Fusion {
             opts,
             engine,
             region,
+            guard: ShrinkGuard::default(),
             map_tx,
             watermark: ScanWatermark::new(names.len()),
             progress: ProgressMsg {
@@ -383,6 +389,22 @@ impl Fusion {
                 return;
             }
         };
+        let now = self.engine.newest_imu();
+        let in_use = self.engine.map.len();
+        if self.guard.judge(in_use, r.version, r.planes.len(), now) == MapVerdict::Held {
+            // the map in use stays; a later fetch confirms (or not) what the reply says
+            self.m.map_replies_held.inc();
+            tracing::warn!(
+                "fusion: map version {} with {} planes held (the map in use has {in_use}): \
+                 more than {:.0} % fewer; used only if confirmed after {} s",
+                r.version,
+                r.planes.len(),
+                100.0 * self.guard.max_shrink,
+                crate::conventions::ns_to_s(self.guard.confirm_after_ns)
+            );
+            region.on_failure();
+            return;
+        }
         if region.on_reply(r.version) {
             self.counts.map_version = r.version;
             let changed = self.engine.set_map(r.planes);
@@ -454,7 +476,12 @@ impl Fusion {
     }
 
     fn keep_region_around(&mut self, p: [f64; 2]) {
-        if let Some(center) = self.region.as_mut().and_then(|r| r.on_position(p)) {
+        let confirm = self.guard.confirmation_due(self.engine.newest_imu());
+        let due = self.region.as_mut().and_then(|r| {
+            let center = r.center;
+            r.on_position(p).or(confirm.then_some(center))
+        });
+        if let Some(center) = due {
             let radius = self.region.as_ref().map_or(0.0, |r| r.radius_m);
             refresh(&self.session, &self.map_tx, center, radius);
         }

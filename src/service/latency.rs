@@ -32,6 +32,9 @@ pub async fn measure(
     rate_hz: f64,
 ) -> anyhow::Result<LatencyReport> {
     let e = |e: zenoh::Error| anyhow::anyhow!(e);
+    // this stands in for fusion (its snapshots): the propagator takes snapshots only while a
+    // fusion is alive
+    let _fusion = super::declare_alive(session, vehicle, super::fusion::STAGE).await?;
     let got: Arc<Mutex<HashMap<i64, Instant>>> = Default::default();
     let sink = got.clone();
     // a callback subscriber: timestamps on Zenoh's delivery thread, no scheduler in the way

@@ -21,6 +21,8 @@ pub mod viz;
 
 use crate::conventions::TimeNs;
 use crate::msg::{decode, keys::Name, Validate};
+use anyhow::Context as _;
+use std::path::{Path, PathBuf};
 use telemetry::Telemetry;
 use tokio::sync::watch;
 
@@ -111,9 +113,10 @@ pub fn recv_msg<T: serde::de::DeserializeOwned + Validate>(
 }
 
 /// Zenoh's session modes.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Mode {
+    #[default]
     Peer,
     /// Of a router.
     Client,
@@ -150,22 +153,67 @@ impl std::str::FromStr for Mode {
 
 /// A stage's Zenoh session: its mode (`peer`, or `client` of a router, or `router`) and
 /// endpoints. Multicast and gossip scouting are always off: stages find each other only
-/// through the endpoints configured (or a router), never by probing every interface.
-#[derive(Debug, Clone, PartialEq, serde::Deserialize)]
+/// through the endpoints configured (or a router), never by probing every interface (scouting
+/// would also let a peer reach others around a router's access control).
+#[derive(Debug, Clone, PartialEq, Default, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ZenohOpts {
     pub mode: Mode,
     pub listen: Vec<String>,
     pub connect: Vec<String>,
+    /// The process's TLS identity, for `tls/` endpoints (both ways, mutual).
+    pub tls: Option<TlsOpts>,
+    /// Zenoh's `access_control` section (its own JSON5 schema, passed through unchanged) in a
+    /// file: the policy a router enforces on every transport.
+    pub access_control: Option<PathBuf>,
 }
 
-impl Default for ZenohOpts {
-    fn default() -> Self {
-        ZenohOpts {
-            mode: Mode::Peer,
-            listen: vec![],
-            connect: vec![],
+/// A typed subset of Zenoh's `transport.link.tls`: one identity per process, used both when
+/// it listens and when it connects, and mutual authentication always on (a TLS link without
+/// a client certificate would have no common name for access control to judge).
+#[derive(Debug, Clone, PartialEq, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TlsOpts {
+    /// The fleet CA's certificate (PEM): the only issuer trusted.
+    pub root_ca: PathBuf,
+    /// This process's certificate (PEM, issued by the fleet CA; its common name is its identity).
+    pub cert: PathBuf,
+    /// Its private key (PEM).
+    pub key: PathBuf,
+}
+
+impl TlsOpts {
+    /// The certificate files of identity `name` in a directory written by `lidar-ins pki`.
+    pub fn in_dir(dir: &Path, name: &str) -> TlsOpts {
+        TlsOpts {
+            root_ca: dir.join("ca.pem"),
+            cert: dir.join(format!("{name}.pem")),
+            key: dir.join(format!("{name}.key")),
         }
+    }
+
+    /// Zenoh's `transport.link.tls` section; every file must exist (named in the error).
+    fn zenoh_section(&self) -> anyhow::Result<serde_json::Value> {
+        for (field, p) in [
+            ("zenoh.tls.root_ca", &self.root_ca),
+            ("zenoh.tls.cert", &self.cert),
+            ("zenoh.tls.key", &self.key),
+        ] {
+            if !p.is_file() {
+                anyhow::bail!("{field}: no file {}", p.display());
+            }
+        }
+        let s = |p: &PathBuf| p.display().to_string();
+        Ok(serde_json::json!({
+            "root_ca_certificate": s(&self.root_ca),
+            "listen_certificate": s(&self.cert),
+            "listen_private_key": s(&self.key),
+            "connect_certificate": s(&self.cert),
+            "connect_private_key": s(&self.key),
+            "enable_mtls": true,
+            "verify_name_on_connect": true,
+            "close_link_on_expiration": true,
+        }))
     }
 }
 
@@ -177,24 +225,48 @@ impl ZenohOpts {
             ..Default::default()
         }
     }
+
+    /// A client of the router at `endpoint`, with no TLS identity.
+    pub fn client(endpoint: String) -> Self {
+        ZenohOpts {
+            mode: Mode::Client,
+            connect: vec![endpoint],
+            ..Default::default()
+        }
+    }
+
+    /// The Zenoh configuration: endpoints, TLS, access control, scouting off.
+    pub fn zenoh_config(&self) -> anyhow::Result<zenoh::Config> {
+        let mut cfg = serde_json::json!({
+            "mode": self.mode.name(),
+            "listen": { "endpoints": self.listen },
+            // wait for the configured endpoints (a router started later) rather than give up
+            "connect": {
+                "endpoints": self.connect,
+                "timeout_ms": -1,
+                "exit_on_failure": false,
+                "retry": { "period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2 },
+            },
+            "scouting": { "multicast": { "enabled": false }, "gossip": { "enabled": false } },
+        });
+        if let Some(tls) = &self.tls {
+            cfg["transport"] = serde_json::json!({ "link": { "tls": tls.zenoh_section()? } });
+        }
+        let mut zc = zenoh::Config::from_json5(&cfg.to_string())
+            .map_err(|e| anyhow::anyhow!("zenoh config: {e}"))?;
+        if let Some(path) = &self.access_control {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("zenoh.access_control: {}", path.display()))?;
+            zc.insert_json5("access_control", &text)
+                .map_err(|e| anyhow::anyhow!("zenoh.access_control {}: {e}", path.display()))?;
+        }
+        Ok(zc)
+    }
 }
 
 /// Open a session on the given endpoints with multicast and gossip scouting off.
 pub async fn open_session(opts: &ZenohOpts) -> anyhow::Result<zenoh::Session> {
-    let cfg = serde_json::json!({
-        "mode": opts.mode.name(),
-        "listen": { "endpoints": opts.listen },
-        // wait for the configured endpoints (a router started later) rather than give up
-        "connect": {
-            "endpoints": opts.connect,
-            "timeout_ms": -1,
-            "exit_on_failure": false,
-            "retry": { "period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2 },
-        },
-        "scouting": { "multicast": { "enabled": false }, "gossip": { "enabled": false } },
-    });
-    let cfg = zenoh::Config::from_json5(&cfg.to_string())
-        .map_err(|e| anyhow::anyhow!("zenoh config: {e}"))?;
+    let cfg = opts.zenoh_config()?;
     zenoh::open(cfg).await.zenoh_context(|| {
         format!(
             "zenoh open ({:?}, listen {:?}, connect {:?})",

@@ -26,6 +26,38 @@ struct Shared {
     prop: Propagator,
     counts: PropagatorCounts,
     status: HealthStatus,
+    /// The silence the health detail states, to a tenth of a second (as the metric reads).
+    silent_tenths: i64,
+}
+
+/// Health after a published state: a change of status is logged; while dead reckoning the
+/// detail follows the silence (`…_since_fusion_update_seconds`) to the tenth of a second.
+fn report_health(sh: &mut Shared, tel: &super::telemetry::Telemetry, dead: bool, since: f64) {
+    let now = if dead {
+        HealthStatus::Degraded
+    } else {
+        HealthStatus::Ok
+    };
+    let tenths = (since * 10.0).round() as i64;
+    let changed = now != sh.status;
+    let silence_moved = dead && tenths != sh.silent_tenths;
+    if !(changed || silence_moved) {
+        return;
+    }
+    sh.status = now;
+    sh.silent_tenths = tenths;
+    let why = if dead {
+        format!(
+            "dead reckoning: fusion silent for {:.1} s",
+            tenths as f64 / 10.0
+        )
+    } else {
+        "fused".into()
+    };
+    if changed {
+        tracing::info!("propagator: {why}");
+    }
+    tel.set_health(STAGE, now, why);
 }
 
 pub async fn run(ctx: Ctx, cfg: PropagatorConfig) -> anyhow::Result<PropagatorCounts> {
@@ -54,6 +86,7 @@ pub async fn run(ctx: Ctx, cfg: PropagatorConfig) -> anyhow::Result<PropagatorCo
         prop: Propagator::new(cfg),
         counts: PropagatorCounts::default(),
         status: HealthStatus::Starting,
+        silent_tenths: 0,
     }));
     // The IMU path runs in a callback on Zenoh's delivery thread: a sample in, its state out,
     // with no task scheduling in between (the latency budget is a few hundred µs).
@@ -79,21 +112,7 @@ pub async fn run(ctx: Ctx, cfg: PropagatorConfig) -> anyhow::Result<PropagatorCo
                     m.dead_reckoning.set(out.dead_reckoning as i64);
                     m.sigma_horizontal
                         .set((out.p[(0, 0)] + out.p[(1, 1)]).sqrt());
-                    let now = if out.dead_reckoning {
-                        HealthStatus::Degraded
-                    } else {
-                        HealthStatus::Ok
-                    };
-                    if now != sh.status {
-                        sh.status = now;
-                        let why = if out.dead_reckoning {
-                            format!("dead reckoning: fusion silent for {since:.1} s")
-                        } else {
-                            "fused".into()
-                        };
-                        tracing::info!("propagator: {why}");
-                        tel.set_health(STAGE, now, why);
-                    }
+                    report_health(&mut sh, &tel, out.dead_reckoning, since);
                 }
                 Ok(None) => {}
                 Err(why) => {
@@ -114,6 +133,7 @@ pub async fn run(ctx: Ctx, cfg: PropagatorConfig) -> anyhow::Result<PropagatorCo
         .await
         .map_err(e)?;
     let states: RingSub = super::subscribe_ring(&session, keys::fusion_state(&vehicle), 64).await?;
+    let fusion_alive = FusionWatch::declare(&session, &vehicle).await?;
     let resume = session
         .declare_queryable(keys::nav_resume(&vehicle))
         .await
@@ -123,6 +143,10 @@ pub async fn run(ctx: Ctx, cfg: PropagatorConfig) -> anyhow::Result<PropagatorCo
             s = states.recv_async() => {
                 let Ok(s) = s else { break };
                 let Some(mut msg) = recv_msg::<FusionStateMsg>(&tel, STAGE, "fusion_state", &s) else { continue };
+                if !fusion_alive.alive() {
+                    m.rebases.with_label_values(&["no_fusion"]).inc();
+                    continue;
+                }
                 // snapshots are full states: when several wait, re-basing on the newest gives
                 // what re-basing on each in turn would, for a fraction of the work
                 while let Ok(Some(s)) = states.try_recv() {
@@ -162,6 +186,37 @@ pub async fn run(ctx: Ctx, cfg: PropagatorConfig) -> anyhow::Result<PropagatorCo
     tel.set_health(STAGE, HealthStatus::Stopped, "");
     let counts = shared.lock().expect("propagator lock").counts.clone();
     Ok(counts)
+}
+
+/// Whether the vehicle's fusion is alive: its liveliness token `lins/<vehicle>/health/fusion`
+/// (which only the fusion identity may declare, deploy/*/acl.json5) is present. Snapshots
+/// arriving while it is not come from no declared fusion and are refused.
+struct FusionWatch {
+    tokens: std::sync::Arc<std::sync::atomic::AtomicI64>,
+    _sub: zenoh::pubsub::Subscriber<()>,
+}
+
+impl FusionWatch {
+    async fn declare(session: &zenoh::Session, vehicle: &keys::Name) -> anyhow::Result<Self> {
+        use std::sync::atomic::Ordering::SeqCst;
+        let tokens = std::sync::Arc::new(std::sync::atomic::AtomicI64::new(0));
+        let t = tokens.clone();
+        let sub = session
+            .liveliness()
+            .declare_subscriber(keys::health(vehicle, super::fusion::STAGE))
+            .history(true)
+            .callback(move |s| match s.kind() {
+                zenoh::sample::SampleKind::Put => _ = t.fetch_add(1, SeqCst),
+                zenoh::sample::SampleKind::Delete => _ = t.fetch_sub(1, SeqCst),
+            })
+            .await
+            .map_err(anyhow::Error::msg)?;
+        Ok(FusionWatch { tokens, _sub: sub })
+    }
+
+    fn alive(&self) -> bool {
+        self.tokens.load(std::sync::atomic::Ordering::SeqCst) > 0
+    }
 }
 
 fn rebase_label(r: Rebase) -> &'static str {

@@ -57,6 +57,7 @@ pub struct Io {
     pub published: IntCounterVec,
     pub processing: HistogramVec,
     pub up: GaugeVec,
+    pub http_unauthorized: IntCounter,
 }
 
 /// When a key last logged, and how many lines it has held back since.
@@ -171,6 +172,11 @@ impl Telemetry {
                 )
                 .expect("valid"),
             ),
+            http_unauthorized: counter(
+                &r,
+                "lins_http_requests_unauthorized_total",
+                "HTTP requests refused for a missing or wrong bearer token",
+            ),
         };
         Telemetry {
             registry: r,
@@ -255,6 +261,7 @@ pub struct FusionMetrics {
     pub cov_trace_att: Gauge,
     pub map_version: IntGauge,
     pub map_planes: IntGauge,
+    pub map_replies_held: IntCounter,
     pub measurement_age: Histogram,
 }
 
@@ -312,6 +319,11 @@ impl FusionMetrics {
             ),
             map_version: int_gauge(r, "lins_fusion_map_version", "Map version in use"),
             map_planes: int_gauge(r, "lins_fusion_map_planes", "Planes in the map in use"),
+            map_replies_held: counter(
+                r,
+                "lins_fusion_map_replies_held_total",
+                "Map replies that would empty or shrink the map by more than half, held until confirmed",
+            ),
             measurement_age: histogram(
                 r,
                 "lins_fusion_measurement_age_seconds",
@@ -336,7 +348,7 @@ impl PropagatorMetrics {
         PropagatorMetrics {
             since_fusion: gauge(
                 r,
-                "lins_propagator_seconds_since_fusion_update",
+                "lins_propagator_since_fusion_update_seconds",
                 "IMU time since the fusion snapshot the state was re-based on",
             ),
             dead_reckoning: int_gauge(
@@ -359,25 +371,27 @@ impl PropagatorMetrics {
     }
 }
 
-/// The extractor's own metrics.
+/// The extractor's own metrics, by worker (`stage` = `extractor-<shard>`, as on the I/O metrics).
 pub struct ExtractorMetrics {
-    pub lines: IntCounter,
-    pub invalid_returns: IntCounter,
+    pub lines: IntCounterVec,
+    pub invalid_returns: IntCounterVec,
 }
 
 impl ExtractorMetrics {
     pub fn register(t: &Telemetry) -> Self {
         let r = &t.registry;
         ExtractorMetrics {
-            lines: counter(
+            lines: counter_vec(
                 r,
                 "lins_extractor_lines_total",
-                "Lines extracted, over every worker of the process",
+                "Lines extracted, by worker",
+                &["stage"],
             ),
-            invalid_returns: counter(
+            invalid_returns: counter_vec(
                 r,
                 "lins_extractor_invalid_returns_total",
-                "Returns refused (NaN, inf, out of range) before extraction",
+                "Returns refused (NaN, inf, out of range) before extraction, by worker",
+                &["stage"],
             ),
         }
     }
@@ -406,16 +420,65 @@ impl MapMetrics {
     }
 }
 
-/// Serve `/metrics` and `/health` (plus `extra` routes) on `addr`; returns the bound address.
-pub async fn serve(
-    addr: &str,
-    telemetry: Telemetry,
-    extra: Option<axum::Router>,
-) -> anyhow::Result<std::net::SocketAddr> {
+/// Who may read a stage's HTTP endpoints: anyone who reaches a loopback address, or, with a
+/// token, only requests carrying `Authorization: Bearer <token>` (Prometheus's
+/// `authorization.credentials_file`). A non-loopback address without a token is refused.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct HttpAccess {
+    pub token: Option<String>,
+}
+
+impl HttpAccess {
+    /// The token in `path` (surrounding whitespace ignored; an empty file is an error).
+    pub fn from_token_file(path: &std::path::Path) -> anyhow::Result<HttpAccess> {
+        let t = std::fs::read_to_string(path)
+            .with_context(|| format!("metrics_token_file {}", path.display()))?;
+        let t = t.trim();
+        if t.is_empty() {
+            anyhow::bail!("metrics_token_file {}: empty", path.display());
+        }
+        Ok(HttpAccess {
+            token: Some(t.to_string()),
+        })
+    }
+
+    /// Whether an `Authorization` header value grants access (compared in constant time).
+    fn admits(&self, header: Option<&[u8]>) -> bool {
+        let Some(token) = &self.token else {
+            return true;
+        };
+        let want = format!("Bearer {token}");
+        header.is_some_and(|h| {
+            h.len() == want.len()
+                && h.iter()
+                    .zip(want.as_bytes())
+                    .fold(0u8, |a, (x, y)| a | (x ^ y))
+                    == 0
+        })
+    }
+}
+
+async fn require_token(
+    axum::extract::State((access, refused)): axum::extract::State<(Arc<HttpAccess>, IntCounter)>,
+    req: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> axum::response::Response {
+    use axum::response::IntoResponse as _;
+    let h = req.headers().get(axum::http::header::AUTHORIZATION);
+    if access.admits(h.map(|v| v.as_bytes())) {
+        next.run(req).await
+    } else {
+        refused.inc();
+        let www = [(axum::http::header::WWW_AUTHENTICATE, "Bearer")];
+        (axum::http::StatusCode::UNAUTHORIZED, www).into_response()
+    }
+}
+
+fn telemetry_routes(telemetry: Telemetry) -> axum::Router {
     use axum::routing::get;
     let t1 = telemetry.clone();
     let t2 = telemetry;
-    let mut app = axum::Router::new()
+    axum::Router::new()
         .route(
             "/metrics",
             get(move || {
@@ -438,7 +501,19 @@ pub async fn serve(
                     (code, axum::Json(h))
                 }
             }),
-        );
+        )
+}
+
+/// Serve `/metrics` and `/health` (plus `extra` routes) on `addr`, to whom `access` admits;
+/// returns the bound address.
+pub async fn serve(
+    addr: &str,
+    access: HttpAccess,
+    telemetry: Telemetry,
+    extra: Option<axum::Router>,
+) -> anyhow::Result<std::net::SocketAddr> {
+    let refused = telemetry.io.http_unauthorized.clone();
+    let mut app = telemetry_routes(telemetry);
     if let Some(x) = extra {
         app = app.merge(x);
     }
@@ -446,6 +521,13 @@ pub async fn serve(
         .await
         .with_context(|| format!("metrics address {addr}"))?;
     let bound = listener.local_addr().map_err(anyhow::Error::msg)?;
+    if access.token.is_none() && !bound.ip().is_loopback() {
+        anyhow::bail!("metrics address {addr} is not loopback: set metrics_token_file");
+    }
+    let app = app.layer(axum::middleware::from_fn_with_state(
+        (Arc::new(access), refused),
+        require_token,
+    ));
     tokio::spawn(async move {
         if let Err(e) = axum::serve(listener, app).await {
             tracing::error!("HTTP server stopped: {e}");
@@ -468,6 +550,20 @@ mod tests {
         assert_eq!(r.admit("fusion", "gnss"), Some(0), "keys are independent");
         std::thread::sleep(std::time::Duration::from_millis(250));
         assert_eq!(r.admit("fusion", "imu"), Some(1000));
+    }
+
+    #[test]
+    fn a_token_admits_only_its_bearer() {
+        let open = HttpAccess::default();
+        assert!(open.admits(None));
+        let a = HttpAccess {
+            token: Some("s3cret".into()),
+        };
+        assert!(a.admits(Some(b"Bearer s3cret")));
+        for bad in [&b"Bearer s3creT"[..], b"Bearer s3cret ", b"s3cret", b""] {
+            assert!(!a.admits(Some(bad)), "{bad:?}");
+        }
+        assert!(!a.admits(None));
     }
 
     #[test]

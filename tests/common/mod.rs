@@ -63,3 +63,12 @@ pub fn assert_same_trajectory(rows: &[Row], offline: &[Row], what: &str) {
         assert!((a.p_pos - b.p_pos).norm() < 1e-12, "{what} at {}", a.t_ns);
     }
 }
+
+/// A TCP port free on loopback now.
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
