@@ -252,10 +252,12 @@ mod tests {
         let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/deploy");
         let mut n = 0;
         for entry in walk(Path::new(dir)) {
-            // scenarios and ROS topic mappings are other formats (their own tests load them)
+            // scenarios, ROS topic mappings and the PKI's identities are other formats (their
+            // own tests load them)
             if entry.extension().is_some_and(|e| e == "toml")
                 && !entry.starts_with(format!("{dir}/scenarios"))
                 && !entry.starts_with(format!("{dir}/ros"))
+                && !entry.starts_with(format!("{dir}/pki"))
             {
                 let c = StageConfig::load(&entry).unwrap();
                 c.vehicle_name().unwrap();
