@@ -5,6 +5,7 @@ pub mod bench;
 pub mod eval;
 pub mod map_build;
 pub mod map_search;
+pub mod pki;
 pub mod ros_bench;
 pub mod run;
 pub mod stages;

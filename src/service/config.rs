@@ -17,6 +17,9 @@ pub struct StageConfig {
     pub zenoh: ZenohOpts,
     /// HTTP address of `/metrics` and `/health` (e.g. `127.0.0.1:9101`); none: not served.
     pub metrics: Option<String>,
+    /// A file holding the bearer token `/metrics`, `/health` and the live view require (needed
+    /// to serve them on an address other than loopback).
+    pub metrics_token_file: Option<PathBuf>,
     pub description: Description,
     pub fusion: FusionSection,
     pub extractor: ExtractorSection,
@@ -31,6 +34,7 @@ impl Default for StageConfig {
             vehicle: "car1".into(),
             zenoh: ZenohOpts::default(),
             metrics: None,
+            metrics_token_file: None,
             description: Description::default(),
             fusion: FusionSection::default(),
             extractor: ExtractorSection::default(),
@@ -235,6 +239,14 @@ impl StageConfig {
         toml::from_str(&text).with_context(|| path.display().to_string())
     }
 
+    /// Who may read the HTTP endpoints (`metrics_token_file`).
+    pub fn http_access(&self) -> anyhow::Result<super::telemetry::HttpAccess> {
+        match &self.metrics_token_file {
+            Some(p) => super::telemetry::HttpAccess::from_token_file(p),
+            None => Ok(Default::default()),
+        }
+    }
+
     pub fn vehicle_name(&self) -> anyhow::Result<crate::msg::keys::Name> {
         crate::msg::keys::Name::vehicle(&self.vehicle).map_err(anyhow::Error::msg)
     }
@@ -249,10 +261,12 @@ mod tests {
         let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/deploy");
         let mut n = 0;
         for entry in walk(Path::new(dir)) {
-            // scenarios and ROS topic mappings are other formats (their own tests load them)
+            // scenarios, ROS topic mappings and the PKI's identities are other formats (their
+            // own tests load them)
             if entry.extension().is_some_and(|e| e == "toml")
                 && !entry.starts_with(format!("{dir}/scenarios"))
                 && !entry.starts_with(format!("{dir}/ros"))
+                && !entry.starts_with(format!("{dir}/pki"))
             {
                 let c = StageConfig::load(&entry).unwrap();
                 c.vehicle_name().unwrap();
