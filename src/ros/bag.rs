@@ -195,20 +195,143 @@ struct Held {
     data: Vec<u8>,
 }
 
+/// The largest MCAP record read (a chunk, compressed or not, or one message): a length field
+/// beyond it is a broken file, not an allocation. Far above rosbag2's chunks (768 KiB by
+/// default) and any single 2D-LIDAR, IMU or camera message.
+pub const MAX_RECORD_BYTES: usize = 256 << 20;
+
+/// Bytes read from the file per read request: the reader's buffer grows with what the file
+/// holds, never with what a length field claims.
+const READ_BLOCK: usize = 1 << 20;
+
+/// `mcap::parse_record`, after checking that every length-prefixed string of the record fits in
+/// it: mcap's parser reserves a string's claimed length (a `u32`: up to 4 GiB) before reading.
+/// Only the records this reader uses are parsed; a chunk holds no others.
+fn parse_record(opcode: u8, body: &[u8]) -> Result<mcap::records::Record<'_>, mcap::McapError> {
+    use mcap::records::op;
+    // fixed bytes before the strings, the strings, and whether a string map follows
+    let (fixed, strings, map) = match opcode {
+        op::SCHEMA => (2, 2, false),
+        op::CHANNEL => (4, 2, true),
+        op::CHUNK => (8 + 8 + 8 + 4, 1, false),
+        op::MESSAGE => (0, 0, false),
+        other => return Err(mcap::McapError::UnexpectedChunkRecord(other)),
+    };
+    let mut fields = Fields { body, pos: 0 };
+    fields.take(opcode, fixed)?;
+    for _ in 0..strings {
+        fields.string(opcode)?;
+    }
+    if map {
+        let n = fields.u32(opcode)?;
+        let start = fields.pos;
+        fields.take(opcode, n)?;
+        fields.pos = start;
+        while fields.pos < start + n {
+            fields.string(opcode)?;
+            fields.string(opcode)?;
+        }
+    }
+    mcap::parse_record(opcode, body)
+}
+
+/// A cursor over a record's fields, refusing a length beyond the record.
+struct Fields<'a> {
+    body: &'a [u8],
+    pos: usize,
+}
+
+impl Fields<'_> {
+    fn take(&mut self, opcode: u8, n: usize) -> Result<(), mcap::McapError> {
+        let end = self.pos.saturating_add(n);
+        if end > self.body.len() {
+            return Err(mcap::McapError::RecordTooShort {
+                opcode,
+                len: self.body.len() as u64,
+                expected: end as u64,
+            });
+        }
+        self.pos = end;
+        Ok(())
+    }
+
+    fn u32(&mut self, opcode: u8) -> Result<usize, mcap::McapError> {
+        let at = self.pos;
+        self.take(opcode, 4)?;
+        let b: [u8; 4] = self.body[at..at + 4].try_into().expect("4 bytes");
+        Ok(u32::from_le_bytes(b) as usize)
+    }
+
+    fn string(&mut self, opcode: u8) -> Result<(), mcap::McapError> {
+        let n = self.u32(opcode)?;
+        self.take(opcode, n)
+    }
+}
+
+/// A chunk's records, decompressed (zstd, lz4 or none) within [`MAX_RECORD_BYTES`] and the
+/// chunk's own uncompressed size, and checked against its CRC. Decompressed here rather than by
+/// mcap's sans-io reader, which spins for ever on a frame that ends before the size it claims.
+fn chunk_records(body: &[u8]) -> Result<Vec<u8>, mcap::McapError> {
+    let mcap::records::Record::Chunk { header, data } =
+        parse_record(mcap::records::op::CHUNK, body)?
+    else {
+        return Err(mcap::McapError::UnexpectedEoc);
+    };
+    let size = usize::try_from(header.uncompressed_size)
+        .ok()
+        .filter(|&n| n <= MAX_RECORD_BYTES)
+        .ok_or(mcap::McapError::ChunkTooLarge(header.uncompressed_size))?;
+    let mut out = Vec::new();
+    let limit = size as u64 + 1;
+    match header.compression.as_str() {
+        "" => out.extend_from_slice(&data),
+        "zstd" => zstd::stream::read::Decoder::with_buffer(&data[..])?
+            .take(limit)
+            .read_to_end(&mut out)
+            .map(drop)?,
+        "lz4" => lz4::Decoder::new(&data[..])?
+            .take(limit)
+            .read_to_end(&mut out)
+            .map(drop)?,
+        other => return Err(mcap::McapError::UnsupportedCompression(other.into())),
+    }
+    if out.len() != size {
+        return Err(mcap::McapError::DecompressionError(format!(
+            "chunk declares {size} bytes, holds {}",
+            out.len()
+        )));
+    }
+    let calculated = crc32fast::hash(&out);
+    if header.uncompressed_crc != 0 && calculated != header.uncompressed_crc {
+        return Err(mcap::McapError::BadChunkCrc {
+            saved: header.uncompressed_crc,
+            calculated,
+        });
+    }
+    Ok(out)
+}
+
 /// The records of one chunk, or the reason it is corrupt.
 fn unpack_chunk(
     body: &[u8],
     channels: &mut Channels,
     declared: &[TopicInfo],
 ) -> Result<Vec<Held>, mcap::McapError> {
-    let mcap::records::Record::Chunk { header, data } =
-        mcap::parse_record(mcap::records::op::CHUNK, body)?
-    else {
-        return Ok(Vec::new());
-    };
+    let records = chunk_records(body)?;
+    let mut rest = &records[..];
     let mut held = Vec::new();
-    for rec in mcap::read::ChunkReader::new(header, &data)? {
-        match rec? {
+    while !rest.is_empty() {
+        let (head, tail) = rest
+            .split_at_checked(9)
+            .ok_or(mcap::McapError::UnexpectedEoc)?;
+        let len = u64::from_le_bytes(head[1..].try_into().expect("8 bytes"));
+        let n = usize::try_from(len)
+            .ok()
+            .filter(|&n| n <= tail.len())
+            .ok_or(mcap::McapError::UnexpectedEoc)?;
+        let (record, after) = tail.split_at(n);
+        rest = after;
+        match parse_record(head[0], record)? {
             mcap::records::Record::Message { header, data } => held.push(Held {
                 channel: header.channel_id,
                 log_time: header.log_time,
@@ -253,13 +376,16 @@ where
         source,
     };
     let mut file = std::fs::File::open(path).map_err(io)?;
-    let mut reader =
-        LinearReader::new_with_options(LinearReaderOptions::default().with_emit_chunks(true));
+    let mut reader = LinearReader::new_with_options(
+        LinearReaderOptions::default()
+            .with_emit_chunks(true)
+            .with_record_length_limit(MAX_RECORD_BYTES),
+    );
     let mut channels = Channels::default();
     while let Some(event) = reader.next_event() {
         let (opcode, data) = match event {
             Ok(LinearReadEvent::ReadRequest(n)) => {
-                let got = file.read(reader.insert(n)).map_err(io)?;
+                let got = file.read(reader.insert(n.min(READ_BLOCK))).map_err(io)?;
                 reader.notify_read(got);
                 continue;
             }
@@ -279,7 +405,7 @@ where
                     ControlFlow::Continue(())
                 }
             },
-            mcap::records::op::MESSAGE => match mcap::parse_record(opcode, data) {
+            mcap::records::op::MESSAGE => match parse_record(opcode, data) {
                 Ok(mcap::records::Record::Message { header, data }) => deliver(
                     &channels,
                     header.channel_id,
@@ -291,7 +417,7 @@ where
                 _ => ControlFlow::Continue(()),
             },
             mcap::records::op::SCHEMA | mcap::records::op::CHANNEL => {
-                if let Ok(rec) = mcap::parse_record(opcode, data) {
+                if let Ok(rec) = parse_record(opcode, data) {
                     channels.add_record(&rec, declared);
                 }
                 ControlFlow::Continue(())
