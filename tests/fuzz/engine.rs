@@ -157,11 +157,13 @@ const INTERESTING_U64: [u64; 12] = [
     i64::MAX as u64,
     u64::MAX,
 ];
-const INTERESTING_F64: [f64; 14] = [
+/// Reals decoders get wrong: signed zeros, NaN, infinities, extremes, subnormals, π.
+pub const INTERESTING_F64: [f64; 18] = [
     0.0,
     -0.0,
     1.0,
     -1.0,
+    0.5,
     f64::NAN,
     f64::INFINITY,
     f64::NEG_INFINITY,
@@ -170,8 +172,11 @@ const INTERESTING_F64: [f64; 14] = [
     f64::MIN_POSITIVE,
     5e-324,
     1e-300,
+    1e-12,
+    1e12,
     1e300,
-    1e9,
+    std::f64::consts::PI,
+    -std::f64::consts::PI,
 ];
 const TOKENS: [&str; 24] = [
     "NaN",

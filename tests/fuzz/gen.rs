@@ -6,24 +6,7 @@ use lidar_ins::conventions::Vec3;
 use lidar_ins::map::{Plane, Rect};
 use lidar_ins::msg::*;
 
-const SPECIAL: [f64; 16] = [
-    0.0,
-    -0.0,
-    1.0,
-    -1.0,
-    0.5,
-    f64::NAN,
-    f64::INFINITY,
-    f64::NEG_INFINITY,
-    f64::MAX,
-    f64::MIN,
-    f64::MIN_POSITIVE,
-    5e-324,
-    1e-12,
-    1e12,
-    std::f64::consts::PI,
-    -std::f64::consts::PI,
-];
+use super::engine::INTERESTING_F64 as SPECIAL;
 
 /// A real number: a special value, a moderate one, or any bit pattern.
 pub fn real(u: &mut Unstructured) -> Result<f64> {
