@@ -446,6 +446,10 @@ where
     let db =
         rusqlite::Connection::open_with_flags(path, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)
             .map_err(sq)?;
+    // a row's blob longer than an MCAP record may be is refused (SQLITE_TOOBIG), not allocated
+    let limit = i32::try_from(MAX_RECORD_BYTES).expect("the limit fits SQLite's");
+    db.set_limit(rusqlite::limits::Limit::SQLITE_LIMIT_LENGTH, limit)
+        .map_err(sq)?;
     let mut topics = HashMap::new();
     let mut st = db
         .prepare("SELECT id, name, type, serialization_format FROM topics")

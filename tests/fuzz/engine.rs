@@ -213,7 +213,7 @@ fn offset(rng: &mut ChaCha8Rng, len: usize) -> usize {
     }
 }
 
-fn overwrite(data: &mut Vec<u8>, at: usize, bytes: &[u8]) {
+fn overwrite(data: &mut [u8], at: usize, bytes: &[u8]) {
     let end = (at + bytes.len()).min(data.len());
     data[at..end].copy_from_slice(&bytes[..end - at]);
 }

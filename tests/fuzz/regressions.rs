@@ -32,8 +32,8 @@ fn first(f: &[u8], opcode: u8) -> usize {
 fn last(f: &[u8], opcode: u8) -> usize {
     records(f)
         .into_iter()
-        .filter(|r| r.1 == opcode)
-        .last()
+        .rev()
+        .find(|r| r.1 == opcode)
         .expect("the record is in the file")
         .0
 }
@@ -104,4 +104,38 @@ fn an_lz4_chunk_shorter_than_it_claims_is_skipped_not_spun_on() {
     assert!(counts.corrupt_chunks >= 1, "{counts:?}");
     assert_eq!(counts.corrupt_chunks, 1, "{counts:?}");
     assert!(counts.messages > 0, "the other chunks are read: {counts:?}");
+}
+
+/// Not a fuzzer finding but the same rule for sqlite3 storage: a row longer than
+/// `MAX_RECORD_BYTES` ends the file (SQLite's "too big"), and the rows before it are read.
+#[test]
+fn a_db3_row_beyond_the_record_limit_ends_the_file() {
+    let dir = super::seeds::scratch("regression-db3");
+    let path = dir.path().join("bag.db3");
+    std::fs::write(&path, super::ros::db3_bytes(false)).unwrap();
+    let db = rusqlite::Connection::open(&path).unwrap();
+    let big = lidar_ins::ros::bag::MAX_RECORD_BYTES as i64 + 1;
+    db.execute(
+        "INSERT INTO messages(topic_id, timestamp, data) VALUES (2, 0, zeroblob(?1))",
+        [big],
+    )
+    .unwrap();
+    drop(db);
+    std::fs::write(
+        dir.path().join("metadata.yaml"),
+        metadata_yaml("sqlite3", "bag.db3"),
+    )
+    .unwrap();
+    let bag = Bag::open(dir.path()).unwrap();
+    let counts = bag
+        .for_each(|_, _, _| std::ops::ControlFlow::Continue(()))
+        .unwrap();
+    assert_eq!(counts.messages, messages(false).len() as u64, "{counts:?}");
+    assert!(
+        counts
+            .truncated
+            .as_deref()
+            .is_some_and(|t| t.contains("too big")),
+        "{counts:?}"
+    );
 }

@@ -260,7 +260,7 @@ pub fn mcap_bytes(compression: Option<mcap::Compression>, chunked: bool) -> Vec<
     w.into_inner().into_inner()
 }
 
-fn db3_bytes(be: bool) -> Vec<u8> {
+pub fn db3_bytes(be: bool) -> Vec<u8> {
     let dir = seeds::scratch("db3-seed");
     let path = dir.path().join("seed.db3");
     let db = rusqlite::Connection::open(&path).unwrap();
