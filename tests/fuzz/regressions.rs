@@ -1,5 +1,9 @@
-//! Inputs the fuzzer found, kept as tests; each failed before its fix in `src/ros/bag.rs`
-//! (an abort on a petabyte allocation, a 4 GiB reservation, a reader spinning for ever).
+//! Inputs the fuzzer found, kept as tests of the fixes in `src/ros/bag.rs`. Run against the
+//! reader before the fixes: the record-length test aborted on a 2 PB allocation, the string
+//! test on a 4 GiB one (refused by this binary's allocator; a 4 GiB reservation elsewhere), the
+//! fuzzer's lz4 input on a 36 PB one, the `.db3` row was read whole. The lz4 chunk whose frame
+//! ends early passed before too: the endless loop it guards against is in mcap's sans-io
+//! decompression, which the fuzzer hit while the reader drove it for every chunk.
 
 use super::engine::measure;
 use super::ros::{mcap_bytes, messages, metadata_yaml};
@@ -138,4 +142,23 @@ fn a_db3_row_beyond_the_record_limit_ends_the_file() {
             .is_some_and(|t| t.contains("too big")),
         "{counts:?}"
     );
+}
+
+/// The fuzzer's input itself (ros_mcap, input 8898 of the default seed when it was found; the
+/// mode byte, then the file): mcap's sans-io chunk decompression spun on it for ever, and the
+/// reader before the fixes aborted on it (a 36 PB allocation).
+#[test]
+fn the_fuzzers_lz4_input_is_read_in_bounded_time() {
+    let input = include_bytes!("inputs/mcap-lz4-spin.bin");
+    let file = input[1..].to_vec();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || tx.send(read(&file)).unwrap());
+    let (counts, growth, _) = rx
+        .recv_timeout(Duration::from_secs(20))
+        .expect("the bag is read within 20 s");
+    assert!(
+        counts.corrupt_chunks + counts.truncated.iter().count() as u64 >= 1,
+        "{counts:?}"
+    );
+    assert!(growth < 8 << 20, "{growth} B");
 }
