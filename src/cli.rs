@@ -46,9 +46,13 @@ pub enum Cmd {
         session: SessionArgs,
         #[command(flatten)]
         metrics: MetricsArgs,
-        /// Map store file (`lidar-ins-map` JSON, schemas/map_store.md).
+        /// A map (`lidar-ins-map` JSON, schemas/map_store.md) loaded into an empty store; alone,
+        /// the store is SQLite beside it (`FILE.db`).
         #[arg(long)]
         file: Option<PathBuf>,
+        /// The store: `sqlite:PATH` or `postgres:CONNINFO` (default: the config's).
+        #[arg(long)]
+        store: Option<String>,
     },
     /// INS propagator stage: IMU in, navigation state out at the IMU rate, re-based on fusion.
     Propagator {
@@ -115,6 +119,30 @@ pub enum Cmd {
         #[command(flatten)]
         session: SessionArgs,
         file: PathBuf,
+        /// How long to wait for the acknowledgement (ms); resending after a timeout is safe.
+        #[arg(long, default_value_t = 5000)]
+        timeout_ms: u64,
+    },
+    /// The applied map updates (sender, time, comment, planes before and after) as JSON.
+    MapHistory {
+        /// `sqlite:PATH` or `postgres:CONNINFO`.
+        #[arg(long)]
+        store: String,
+        /// Only updates after this version.
+        #[arg(long, default_value_t = 0)]
+        after: u64,
+    },
+    /// Undo every map update after --to as one new update, sent through the map server.
+    MapRevert {
+        #[command(flatten)]
+        session: SessionArgs,
+        /// The store the map server serves (read for the history).
+        #[arg(long)]
+        store: String,
+        #[arg(long)]
+        to: u64,
+        #[arg(long, default_value_t = 5000)]
+        timeout_ms: u64,
     },
     /// Simulate a scenario and write its data log (IMU, scans, GNSS, truth, map, sensor config).
     Sim {
@@ -145,15 +173,21 @@ pub enum Cmd {
         every_s: f64,
     },
     /// Building footprints (GeoJSON, RFC 7946) → a map of vertical planes anchored at a WGS84
-    /// datum (schemas/map_store.md).
+    /// datum (schemas/map_store.md); or, with --map, a map file into an empty store.
     MapImport {
-        #[arg(long)]
-        geojson: PathBuf,
+        #[arg(long, required_unless_present = "map", requires_all = ["datum", "out"])]
+        geojson: Option<PathBuf>,
         /// The map's WGS84 origin: latitude, longitude (degrees), ellipsoidal height (m).
         #[arg(long, value_name = "LAT,LON,H")]
-        datum: String,
+        datum: Option<String>,
         #[arg(long)]
-        out: PathBuf,
+        out: Option<PathBuf>,
+        /// A map file (`lidar-ins-map` JSON) to load into --store.
+        #[arg(long, conflicts_with = "geojson", requires = "store")]
+        map: Option<PathBuf>,
+        /// `sqlite:PATH` or `postgres:CONNINFO`.
+        #[arg(long)]
+        store: Option<String>,
     },
     /// Convert a ROS 2 bag (rosbag2 folder, MCAP or sqlite3 storage) to a lidar-ins log.
     Import {
@@ -200,8 +234,11 @@ pub enum Cmd {
     /// Write a scenario's map (the planes a vehicle would be given, with their 1σ) to a
     /// map-store file (`schemas/map_store.md`).
     MapExport {
-        #[arg(long)]
-        scenario: String,
+        #[arg(long, required_unless_present = "store")]
+        scenario: Option<String>,
+        /// Export a store's map instead (`sqlite:PATH` or `postgres:CONNINFO`).
+        #[arg(long, conflicts_with = "scenario")]
+        store: Option<String>,
         #[arg(long)]
         out: PathBuf,
     },
@@ -239,6 +276,16 @@ pub struct BenchArgs {
     scenario: String,
     #[arg(long, default_value_t = 100)]
     trials: usize,
+    /// Planes of the city (for `map`).
+    #[arg(long, default_value_t = 100_000)]
+    planes: usize,
+    /// Concurrent senders on distinct tiles (for `map`).
+    #[arg(long, default_value_t = 100)]
+    senders: usize,
+    /// PostgreSQL to bench on too (for `map`): a connection string without dbname (default
+    /// $LIDAR_INS_PG; absent: SQLite only).
+    #[arg(long)]
+    pg: Option<String>,
 }
 
 impl BenchArgs {
@@ -259,6 +306,11 @@ impl BenchArgs {
                 30.0,
                 2.0,
             )?)?,
+            BenchWhat::Map => serde_json::to_value(lidar_ins::app::map_bench::bench_map(
+                self.planes,
+                self.senders,
+                self.pg.clone(),
+            )?)?,
         })
     }
 }
@@ -274,6 +326,8 @@ pub enum BenchWhat {
     /// Map search from a coarse prior (30 m, unknown heading): correct, wrong-but-confident,
     /// declined, and the time of each search.
     MapSearch,
+    /// The map stores (SQLite, and PostgreSQL with --pg) at city scale (--planes).
+    Map,
 }
 
 /// The Zenoh session of a stage and its config file; flags override the file's values.

@@ -24,4 +24,5 @@ pub mod selfinit;
 pub mod service;
 pub mod sim;
 pub mod stats;
+pub mod store;
 pub mod viz;

@@ -6,7 +6,7 @@ mod cli;
 use anyhow::Result;
 use clap::Parser;
 use cli::{Cli, Cmd};
-use lidar_ins::app::{eval, run, stages, tools};
+use lidar_ins::app::{eval, map_db, run, stages, tools};
 use serde::Serialize;
 
 fn main() {
@@ -43,7 +43,8 @@ fn dispatch(cmd: Cmd) -> Result<()> {
             session,
             metrics,
             file,
-        } => stages::map_server(&session.with_metrics(&metrics), file)?,
+            store,
+        } => stages::map_server(&session.with_metrics(&metrics), file, store.as_deref())?,
         Cmd::Propagator {
             session,
             vehicle,
@@ -73,9 +74,27 @@ fn dispatch(cmd: Cmd) -> Result<()> {
             stages::viz(&o)?
         }
         Cmd::Router { session, metrics } => stages::router(&session.with_metrics(&metrics))?,
-        Cmd::MapUpdate { session, file } => {
-            print_json(&stages::map_update(&session.overrides(), &file)?)?
-        }
+        Cmd::MapUpdate {
+            session,
+            file,
+            timeout_ms,
+        } => print_json(&stages::map_update(
+            &session.overrides(),
+            &file,
+            timeout_ms,
+        )?)?,
+        Cmd::MapHistory { store, after } => print_json(&map_db::map_history(&store, after)?)?,
+        Cmd::MapRevert {
+            session,
+            store,
+            to,
+            timeout_ms,
+        } => print_json(&map_db::map_revert(
+            &session.overrides(),
+            &store,
+            to,
+            timeout_ms,
+        )?)?,
         Cmd::Sim {
             scenario,
             seed,
@@ -120,7 +139,19 @@ fn dispatch(cmd: Cmd) -> Result<()> {
             geojson,
             datum,
             out,
-        } => print_json(&tools::map_import(&geojson, &datum, &out)?)?,
+            map,
+            store,
+        } => match (geojson, map) {
+            (Some(g), _) => {
+                let (d, o) = (datum.unwrap_or_default(), out.unwrap_or_default());
+                print_json(&tools::map_import(&g, &d, &o)?)?;
+                if let Some(s) = store {
+                    print_json(&map_db::map_load(&o, &s)?)?
+                }
+            }
+            (None, Some(m)) => print_json(&map_db::map_load(&m, &store.unwrap_or_default())?)?,
+            (None, None) => anyhow::bail!("map-import needs --geojson or --map"),
+        },
         Cmd::Report {
             scenario,
             seed,
@@ -131,7 +162,15 @@ fn dispatch(cmd: Cmd) -> Result<()> {
                 println!("{}", f.display());
             }
         }
-        Cmd::MapExport { scenario, out } => eprintln!("{}", tools::map_export(&scenario, &out)?),
+        Cmd::MapExport {
+            scenario,
+            store,
+            out,
+        } => match (scenario, store) {
+            (_, Some(s)) => eprintln!("{}", map_db::map_dump(&s, &out)?),
+            (Some(sc), None) => eprintln!("{}", tools::map_export(&sc, &out)?),
+            (None, None) => anyhow::bail!("map-export needs --scenario or --store"),
+        },
         Cmd::Extract { log, json } => {
             let s = tools::extract(&log, |s| match json {
                 true => println!("{}", serde_json::to_string(s).unwrap_or_default()),

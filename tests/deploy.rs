@@ -511,12 +511,17 @@ async fn the_map_server_keeps_an_acknowledged_update_across_a_kill() {
     let mut plane = l.header.map[0];
     plane.id = 900_001;
     let up = MapUpdate {
-        expected_version: 0,
+        id: "deploy-1".into(),
+        sender: "test".into(),
+        comment: String::new(),
+        expected_tiles: vec![],
         ops: vec![MapOp::Add(plane), MapOp::Retire(l.header.map[1].id)],
     };
     let t0 = Instant::now();
     let ack = loop {
-        match lidar_ins::service::map_server::send_update(&session, &up).await {
+        match lidar_ins::service::map_server::send_update(&session, &up, Duration::from_secs(5))
+            .await
+        {
             Ok(a) => break a,
             Err(e) => {
                 assert!(t0.elapsed() < Duration::from_secs(30), "{e}");
@@ -524,7 +529,9 @@ async fn the_map_server_keeps_an_acknowledged_update_across_a_kill() {
             }
         }
     };
-    assert_eq!(ack, MapUpdateAck::Applied { version: 1 });
+    let MapUpdateAck::Applied { version: 1, .. } = &ack else {
+        panic!("{ack:?}")
+    };
     server.kill();
     let _server = l.map_server();
     let center = [plane.extent.origin.x, plane.extent.origin.y];
@@ -541,5 +548,113 @@ async fn the_map_server_keeps_an_acknowledged_update_across_a_kill() {
     assert_eq!(reply.version, 1);
     assert!(reply.planes.contains(&plane));
     assert!(reply.planes.iter().all(|p| p.id != l.header.map[1].id));
+    session.close().await.unwrap();
+}
+
+/// `lidar-ins map-update` as a process: FILE with the fleet config (whose metrics address the
+/// client must not bind), on the fleet router; its exit status and stdout.
+fn map_update_cli(l: &Layout, file: &Path, timeout_ms: u64) -> (bool, String, String) {
+    let out = Command::new(BIN)
+        .args(["map-update", "--config", &cfg("fleet/map-server.toml")])
+        .args(["--connect", &tcp(l.fleet_port)])
+        .arg(file)
+        .args(["--timeout-ms", &timeout_ms.to_string()])
+        .current_dir(ROOT)
+        .output()
+        .unwrap();
+    let text = |b: &[u8]| String::from_utf8_lossy(b).to_string();
+    (out.status.success(), text(&out.stdout), text(&out.stderr))
+}
+
+/// The history of the map server's SQLite store (`--file map.json` → `map.db`), read beside it.
+fn history(l: &Layout) -> Vec<lidar_ins::store::HistoryEntry> {
+    use lidar_ins::store::MapBackend;
+    lidar_ins::store::sqlite::SqliteStore::open(&l.map.with_extension("db"))
+        .unwrap()
+        .history(0)
+        .unwrap()
+}
+
+/// Retrying an update after a timeout or a crash is safe: the client is killed right after the
+/// server applied its update, the server is killed and restarted, and the same file sent again
+/// gets the acknowledgement of the first application; the update is in the history once.
+/// A stale update (another id) conflicts and the client exits non-zero.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_retried_update_id_applies_once_across_client_and_server_kills() {
+    let l = layout("retry", 1.0);
+    let _routers = l.routers();
+    let session = client(l.fleet_port).await;
+    let mut server = l.map_server();
+    let t0 = Instant::now();
+    while lidar_ins::service::map_client::fetch_map(&session, [0.0, 0.0], 10.0)
+        .await
+        .is_err()
+    {
+        assert!(t0.elapsed() < Duration::from_secs(30), "no map server");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let mut plane = l.header.map[0];
+    plane.id = 900_002;
+    let up = MapUpdate {
+        id: "retry-1".into(),
+        sender: "test".into(),
+        comment: "a new wall".into(),
+        expected_tiles: vec![],
+        ops: vec![MapOp::Add(plane)],
+    };
+    let file = l.dir.join("update.json");
+    std::fs::write(&file, serde_json::to_string(&up).unwrap()).unwrap();
+    // the client, killed as soon as the server has applied its update
+    let mut first = Proc::start(
+        &l.dir,
+        "map-update-1",
+        &[
+            "map-update",
+            "--connect",
+            &tcp(l.fleet_port),
+            file.to_str().unwrap(),
+        ],
+    );
+    let t0 = Instant::now();
+    while history(&l).is_empty() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "the update never applied"
+        );
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    first.kill();
+    server.kill();
+    let _server = l.map_server();
+    let t0 = Instant::now();
+    let (ok, ack, err) = loop {
+        let r = map_update_cli(&l, &file, 2000);
+        if r.0 || t0.elapsed() > Duration::from_secs(30) {
+            break r;
+        }
+    };
+    assert!(ok, "{err}");
+    let h = history(&l);
+    assert_eq!(h.len(), 1, "applied once");
+    let ack: MapUpdateAck = serde_json::from_str(&ack).unwrap();
+    assert_eq!(
+        ack,
+        MapUpdateAck::Applied {
+            version: h[0].version,
+            tiles: h[0].tiles.clone()
+        }
+    );
+    let again = map_update_cli(&l, &file, 2000);
+    assert!(again.0, "{}", again.2);
+    assert_eq!(serde_json::from_str::<MapUpdateAck>(&again.1).unwrap(), ack);
+    // another id on the versions before the update: a conflict, exit status 1
+    let stale = MapUpdate {
+        id: "retry-2".into(),
+        ..up
+    };
+    std::fs::write(&file, serde_json::to_string(&stale).unwrap()).unwrap();
+    let (ok, _, err) = map_update_cli(&l, &file, 2000);
+    assert!(!ok && err.contains("conflict"), "{err}");
+    assert_eq!(history(&l).len(), 1);
     session.close().await.unwrap();
 }

@@ -1,9 +1,9 @@
-//! The map store: real files, compare-and-set versions, validation, durability, region queries.
+//! The map file (the import/export format of the stores): real files, validation, region
+//! queries. Updates are the database stores' (tests/map_db.rs).
 
 use lidar_ins::conventions::Vec3;
 use lidar_ins::map::store::{MapStore, StoreError};
 use lidar_ins::map::Plane;
-use lidar_ins::msg::{MapOp, MapUpdate};
 
 fn wall(id: u32, north: f64) -> Plane {
     Plane {
@@ -20,75 +20,6 @@ fn tmpdir(tag: &str) -> (tempfile::TempDir, std::path::PathBuf) {
     let d = common::temp_dir(&format!("store-{tag}"));
     let p = d.path().to_path_buf();
     (d, p)
-}
-
-#[test]
-fn updates_are_versioned_validated_and_durable() {
-    let (_tmp, dir) = tmpdir("cas");
-    let path = dir.join("city.json");
-    let mut s = MapStore::create(&path, vec![wall(1, 10.0), wall(2, 30.0)]).unwrap();
-    assert_eq!(s.version(), 0);
-    // compare-and-set
-    let up = MapUpdate {
-        expected_version: 0,
-        ops: vec![MapOp::Add(wall(3, 50.0)), MapOp::Retire(1)],
-    };
-    assert_eq!(s.apply(&up).unwrap(), 1);
-    assert!(matches!(
-        s.apply(&up),
-        Err(StoreError::Conflict {
-            current: 1,
-            expected: 0
-        })
-    ));
-    // invalid updates change nothing
-    let before: Vec<Plane> = s.planes().copied().collect();
-    for bad in [
-        MapUpdate {
-            expected_version: 1,
-            ops: vec![MapOp::Add(wall(2, 0.0))],
-        },
-        MapUpdate {
-            expected_version: 1,
-            ops: vec![MapOp::Change(wall(9, 0.0))],
-        },
-        MapUpdate {
-            expected_version: 1,
-            ops: vec![MapOp::Retire(1)],
-        },
-        MapUpdate {
-            expected_version: 1,
-            ops: vec![MapOp::Add(Plane {
-                normal: Vec3::new(1.0, 1.0, 0.0),
-                ..wall(4, 0.0)
-            })],
-        },
-        MapUpdate {
-            expected_version: 1,
-            ops: vec![
-                MapOp::Add(wall(5, 0.0)),
-                MapOp::Add(Plane {
-                    d: f64::NAN,
-                    ..wall(6, 0.0)
-                }),
-            ],
-        },
-        MapUpdate {
-            expected_version: 1,
-            ops: vec![],
-        },
-    ] {
-        assert!(s.apply(&bad).is_err(), "{bad:?}");
-        assert_eq!(s.version(), 1);
-        assert_eq!(s.planes().copied().collect::<Vec<_>>(), before);
-    }
-    // a restart loses no acknowledged update, and a stale temporary file is ignored
-    std::fs::write(dir.join(".city.json.tmp"), b"garbage").unwrap();
-    drop(s);
-    let s = MapStore::open(&path).unwrap();
-    assert_eq!(s.version(), 1);
-    assert_eq!(s.planes().map(|p| p.id).collect::<Vec<_>>(), vec![2, 3]);
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]

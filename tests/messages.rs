@@ -141,21 +141,46 @@ pub fn examples() -> Vec<(&'static str, Vec<u8>)> {
             "MapReply",
             encode(&MapReply {
                 version: 3,
+                tiles: vec![TileVersion {
+                    tile: [0, -1],
+                    version: 3,
+                }],
                 planes: vec![plane()],
             }),
         ),
         (
             "MapUpdate",
             encode(&MapUpdate {
-                expected_version: 3,
+                id: "u1".into(),
+                sender: "v7".into(),
+                comment: "".into(),
+                expected_tiles: vec![TileVersion {
+                    tile: [0, -1],
+                    version: 3,
+                }],
                 ops: vec![MapOp::Add(plane()), MapOp::Retire(2)],
             }),
         ),
         (
             "MapUpdateAck",
-            encode(&MapUpdateAck::Applied { version: 4 }),
+            encode(&MapUpdateAck::Applied {
+                version: 4,
+                tiles: vec![TileVersion {
+                    tile: [0, -1],
+                    version: 4,
+                }],
+            }),
         ),
-        ("MapNotice", encode(&MapNotice { version: 4 })),
+        (
+            "MapNotice",
+            encode(&MapNotice {
+                version: 4,
+                tiles: vec![TileVersion {
+                    tile: [0, -1],
+                    version: 4,
+                }],
+            }),
+        ),
         (
             "ProgressMsg",
             encode(&ProgressMsg {
@@ -272,12 +297,16 @@ fn messages_round_trip() {
     };
     assert_eq!(decode::<ImuMsg>(&encode(&m)).unwrap(), m);
     let u = MapUpdate {
-        expected_version: 9,
+        id: "x".into(),
+        sender: String::new(),
+        comment: "why".into(),
+        expected_tiles: vec![],
         ops: vec![MapOp::Change(plane()), MapOp::Retire(1)],
     };
     assert_eq!(decode::<MapUpdate>(&encode(&u)).unwrap(), u);
     let r = MapReply {
         version: 2,
+        tiles: vec![],
         planes: vec![plane(), plane()],
     };
     assert_eq!(decode::<MapReply>(&encode(&r)).unwrap(), r);
@@ -314,12 +343,16 @@ fn bad_payloads_are_typed_errors() {
         sigma_v: 1.0,
     });
     assert_eq!(decode::<GnssMsg>(&nan).unwrap_err().reason(), "invalid");
-    let bad_plane = MapUpdate {
-        expected_version: 1,
-        ops: vec![MapOp::Add(Plane { d: -1.0, ..plane() })],
+    // the wire checks its bounds; a plane's rules are the store's (its reason names the plane)
+    let no_ops = MapUpdate {
+        id: "e".into(),
+        sender: String::new(),
+        comment: String::new(),
+        expected_tiles: vec![],
+        ops: vec![],
     };
     assert!(matches!(
-        decode::<MapUpdate>(&encode(&bad_plane)),
+        decode::<MapUpdate>(&encode(&no_ops)),
         Err(DecodeError::Invalid(_))
     ));
     let bad_line = LinesMsg {

@@ -22,12 +22,16 @@ fn assert_same(rows: &[lidar_ins::replay::Row], offline: &RunOutput, what: &str)
     common::assert_same_trajectory(rows, &offline.rows, what);
 }
 
-/// The map file and the folder holding it (removed when dropped).
-fn map_file(h: &Header, tag: &str) -> (std::path::PathBuf, tempfile::TempDir) {
+/// A map server's SQLite store seeded with the vehicle's map, and the folder holding both
+/// (removed when dropped).
+fn map_file(
+    h: &Header,
+    tag: &str,
+) -> (lidar_ins::service::map_server::MapServe, tempfile::TempDir) {
     let dir = common::temp_dir(tag);
     let p = dir.path().join("map.json");
     lidar_ins::map::store::MapStore::create(&p, h.map.clone()).unwrap();
-    (p, dir)
+    (lidar_ins::app::run::seeded_store(dir.path(), p), dir)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -41,7 +45,7 @@ async fn pipeline_equals_offline_with_one_and_three_workers() {
         let mut opts = PipelineOpts::paced(workers, 300_000_000, 100_000_000);
         // the map from a map server in the process, the propagator beside fusion
         let (map, _dir) = map_file(&h, &format!("w{workers}"));
-        opts.map_file = Some(map);
+        opts.map_server = Some(map);
         opts.fusion.map = MapSource::Remote {
             radius_m: 3000.0,
             refresh_m: 1000.0,
@@ -99,7 +103,7 @@ async fn malformed_payloads_on_every_input_are_counted_and_change_nothing() {
     let session = open_session(&ZenohOpts::loopback()).await.unwrap();
     let mut opts = PipelineOpts::paced(2, 300_000_000, 100_000_000);
     let (map, _dir) = map_file(&h, "fuzz");
-    opts.map_file = Some(map);
+    opts.map_server = Some(map);
     opts.fusion.map = MapSource::Remote {
         radius_m: 3000.0,
         refresh_m: 1000.0,
@@ -231,7 +235,7 @@ async fn a_map_update_while_driving_is_used_within_a_second() {
     let mut opts = PipelineOpts::paced(1, 300_000_000, 100_000_000);
     opts.pace = Pace::Live { speed: 1.0 };
     let (map, _dir) = map_file(&h, "update");
-    opts.map_file = Some(map);
+    opts.map_server = Some(map);
     opts.fusion.map = MapSource::Remote {
         radius_m: 3000.0,
         refresh_m: 1000.0,
@@ -256,19 +260,39 @@ async fn a_map_update_while_driving_is_used_within_a_second() {
             tokio::time::sleep(std::time::Duration::from_secs(2)).await;
             let planes_before = gauge(&tel, "lins_fusion_map_planes").unwrap();
             let up = MapUpdate {
-                expected_version: 0,
+                id: "drive-1".into(),
+                sender: "test".into(),
+                comment: String::new(),
+                expected_tiles: vec![],
                 ops: vec![MapOp::Add(added), MapOp::Change(changed)],
             };
-            let ack = lidar_ins::service::map_server::send_update(&session, &up)
-                .await
-                .unwrap();
-            assert_eq!(ack, MapUpdateAck::Applied { version: 1 });
+            let wait = std::time::Duration::from_secs(5);
+            let send = |up: MapUpdate| {
+                let session = session.clone();
+                async move {
+                    lidar_ins::service::map_server::send_update(&session, &up, wait)
+                        .await
+                        .unwrap()
+                }
+            };
+            let ack = send(up.clone()).await;
+            let MapUpdateAck::Applied { version: 1, tiles } = &ack else {
+                panic!("{ack:?}")
+            };
             let acked = std::time::Instant::now();
-            // a second update against the old version conflicts and changes nothing
-            let stale = lidar_ins::service::map_server::send_update(&session, &up)
-                .await
-                .unwrap();
-            assert_eq!(stale, MapUpdateAck::Conflict { current_version: 1 });
+            // a second update against the old versions (another id) conflicts, names the
+            // tiles and changes nothing
+            let stale = send(MapUpdate {
+                id: "drive-2".into(),
+                ..up.clone()
+            })
+            .await;
+            assert_eq!(
+                stale,
+                MapUpdateAck::Conflict {
+                    tiles: tiles.clone()
+                }
+            );
             while gauge(&tel, "lins_fusion_map_version") != Some(1.0) {
                 assert!(
                     acked.elapsed().as_secs_f64() < 1.0,

@@ -3,6 +3,8 @@
 
 pub mod bench;
 pub mod eval;
+pub mod map_bench;
+pub mod map_db;
 pub mod map_search;
 pub mod ros_bench;
 pub mod run;

@@ -90,24 +90,36 @@ pub fn load_input(input: &RunInput) -> Result<(Header, Vec<Record>)> {
     }
 }
 
-/// The map file the in-process map server serves, and whether it is a temporary copy.
-fn map_file(opts: &RunOpts, h: &Header) -> Result<(PathBuf, Option<tempfile::TempDir>)> {
-    if let Some(p) = &opts.map {
-        return Ok((p.clone(), None));
-    }
+/// The map file the in-process map server is seeded with (`--map`, else the description's,
+/// written to a temporary folder), and that folder, which also holds the server's SQLite store.
+fn map_file(opts: &RunOpts, h: &Header) -> Result<(PathBuf, tempfile::TempDir)> {
     let dir = tempfile::Builder::new()
         .prefix("lidar-ins-run-")
         .tempdir()
         .context("a temporary folder for the run's map")?;
+    if let Some(p) = &opts.map {
+        return Ok((p.clone(), dir));
+    }
     let p = dir.path().join("map.json");
     crate::map::store::MapStore::create(&p, h.map.clone())
         .with_context(|| p.display().to_string())?;
-    Ok((p, Some(dir)))
+    Ok((p, dir))
 }
 
-fn pipeline_opts(opts: &RunOpts, map_file: PathBuf) -> Result<PipelineOpts> {
+/// An SQLite store in `dir` seeded with the map file.
+pub fn seeded_store(dir: &std::path::Path, map_file: PathBuf) -> svc::map_server::MapServe {
+    svc::map_server::MapServe {
+        store: crate::store::StoreConfig::Sqlite {
+            path: dir.join("map.db"),
+        },
+        seed: Some(map_file),
+        limits: Default::default(),
+    }
+}
+
+fn pipeline_opts(opts: &RunOpts, map: svc::map_server::MapServe) -> Result<PipelineOpts> {
     let mut p = PipelineOpts::paced(opts.workers, ms_to_ns(opts.window_ms), EPOCH_NS);
-    p.map_file = Some(map_file);
+    p.map_server = Some(map);
     p.fusion.map = svc::map_client::MapSource::Remote {
         radius_m: 3000.0,
         refresh_m: 1000.0,
@@ -124,8 +136,8 @@ fn pipeline_opts(opts: &RunOpts, map_file: PathBuf) -> Result<PipelineOpts> {
 pub fn run(opts: &RunOpts) -> Result<RunSummary> {
     let (h, recs) = load_input(&opts.input)?;
     let vehicle = Name::vehicle(&opts.vehicle).map_err(anyhow::Error::msg)?;
-    let (map_path, _tmp) = map_file(opts, &h)?;
-    let popts = pipeline_opts(opts, map_path.clone())?;
+    let (map_path, tmp) = map_file(opts, &h)?;
+    let popts = pipeline_opts(opts, seeded_store(tmp.path(), map_path.clone()))?;
     let zopts = ZenohOpts {
         listen: opts.listen.clone(),
         connect: opts.connect.clone(),

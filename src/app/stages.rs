@@ -153,14 +153,22 @@ pub fn extractor(args: &StageOverrides, shards: Option<u32>, serve_: Vec<u32>) -
     }))
 }
 
-pub fn map_server(args: &StageOverrides, file: Option<PathBuf>) -> Result<()> {
+/// The map server. `store`: `sqlite:PATH` or `postgres:URL` (else the config's); `file`: a JSON
+/// map to seed an empty store with (alone: an SQLite store beside it, `FILE.db`).
+pub fn map_server(args: &StageOverrides, file: Option<PathBuf>, store: Option<&str>) -> Result<()> {
     let mut cfg = args.config()?;
     if let Some(f) = file {
-        cfg.map_server.file = f;
+        cfg.map_server.store = crate::store::StoreConfig::Sqlite {
+            path: f.with_extension("db"),
+        };
+        cfg.map_server.seed = Some(f);
     }
-    let path = cfg.map_server.file.clone();
+    if let Some(s) = store {
+        cfg.map_server.store = crate::store::StoreConfig::parse(s).map_err(anyhow::Error::msg)?;
+    }
+    let serve = cfg.map_server.serve();
     runtime()?.block_on(with_stage(&cfg, "map-server", |ctx| {
-        svc::map_server::run(ctx, path)
+        svc::map_server::run(ctx, serve)
     }))
 }
 
@@ -277,29 +285,40 @@ pub fn router(args: &StageOverrides) -> Result<()> {
 }
 
 /// Send a fleet map update (a `MapUpdate` as JSON): the acknowledgement when applied, an error
-/// naming the conflict or the reason otherwise. A client: it never serves metrics (the config's
-/// `metrics` address belongs to the stage that config is for).
-pub fn map_update(args: &StageOverrides, file: &Path) -> Result<MapUpdateAck> {
-    let mut cfg = args.config()?;
-    cfg.metrics = None;
+/// naming the conflicting tiles or the reason otherwise. A client: it never serves metrics (the
+/// config's `metrics` address belongs to the stage that config is for). Waits `timeout_ms` for
+/// the answer; sending the same file again is safe (the update's id).
+pub fn map_update(args: &StageOverrides, file: &Path, timeout_ms: u64) -> Result<MapUpdateAck> {
     let text = std::fs::read_to_string(file).with_context(|| file.display().to_string())?;
     let up: MapUpdate =
         serde_json::from_str(&text).with_context(|| format!("{}: a MapUpdate", file.display()))?;
+    send_checked(args, &up, timeout_ms).with_context(|| file.display().to_string())
+}
+
+/// Send `up` over a client session; an error unless it was applied.
+pub fn send_checked(
+    args: &StageOverrides,
+    up: &MapUpdate,
+    timeout_ms: u64,
+) -> Result<MapUpdateAck> {
+    let mut cfg = args.config()?;
+    cfg.metrics = None;
+    let timeout = std::time::Duration::from_millis(timeout_ms);
     let ack = runtime()?.block_on(async {
         let session = open_session(&cfg.zenoh).await?;
-        let ack = svc::map_server::send_update(&session, &up).await;
+        let ack = svc::map_server::send_update(&session, up, timeout).await;
         let _ = session.close().await;
         ack
     })?;
     match &ack {
         MapUpdateAck::Applied { .. } => Ok(ack),
-        MapUpdateAck::Conflict { current_version } => anyhow::bail!(
-            "{}: conflict: expected version {}, the map is at {current_version}",
-            file.display(),
-            up.expected_version
+        MapUpdateAck::Conflict { tiles } => anyhow::bail!(
+            "update '{}': conflict: tiles changed since (now at {tiles:?}); re-read them and \
+             send a new update with a new id",
+            up.id
         ),
         MapUpdateAck::Rejected { reason } => {
-            anyhow::bail!("{}: rejected: {reason}", file.display())
+            anyhow::bail!("update '{}': rejected: {reason}", up.id)
         }
     }
 }

@@ -1,6 +1,10 @@
 //! The region of the fleet map a vehicle keeps: fetched around a centre, fetched again when
-//! the vehicle has moved `refresh_m` from it or when a newer map version is announced, one
-//! fetch at a time; a reply older than the map in use is ignored.
+//! the vehicle has moved `refresh_m` from it or when an update of one of its tiles is announced
+//! (updates elsewhere in the city cost the vehicle nothing), one fetch at a time; a reply older
+//! than the map in use is ignored.
+
+use super::update::{tile_of_point, Tile, TileVersion};
+use std::collections::BTreeMap;
 
 /// A cached region and its refresh rule.
 #[derive(Debug, Clone, PartialEq)]
@@ -10,6 +14,8 @@ pub struct CachedRegion {
     pub refresh_m: f64,
     /// Version of the map in use.
     pub version: u64,
+    /// Versions of the region's tiles in use (absent: 0).
+    tiles: BTreeMap<Tile, u64>,
     in_flight: bool,
 }
 
@@ -20,6 +26,7 @@ impl CachedRegion {
             radius_m,
             refresh_m,
             version: 0,
+            tiles: BTreeMap::new(),
             in_flight: false,
         }
     }
@@ -34,20 +41,29 @@ impl CachedRegion {
         })
     }
 
-    /// A newer version was announced: fetch the current region again.
-    pub fn on_notice(&mut self, version: u64) -> Option<[f64; 2]> {
-        (version > self.version).then(|| {
+    /// An update changed `tiles`: fetch the region again if one of its tiles is newer than
+    /// the one in use.
+    pub fn on_notice(&mut self, tiles: &[TileVersion]) -> Option<[f64; 2]> {
+        let r = self.radius_m;
+        let lo = tile_of_point([self.center[0] - r, self.center[1] - r]);
+        let hi = tile_of_point([self.center[0] + r, self.center[1] + r]);
+        let inside = |t: &Tile| (lo[0]..=hi[0]).contains(&t[0]) && (lo[1]..=hi[1]).contains(&t[1]);
+        let newer = tiles
+            .iter()
+            .any(|t| inside(&t.tile) && t.version > self.tiles.get(&t.tile).copied().unwrap_or(0));
+        newer.then(|| {
             self.in_flight = true;
             self.center
         })
     }
 
-    /// A fetch answered with `version`: whether to use its planes.
-    pub fn on_reply(&mut self, version: u64) -> bool {
+    /// A fetch answered with `version` and its tiles' versions: whether to use its planes.
+    pub fn on_reply(&mut self, version: u64, tiles: &[TileVersion]) -> bool {
         self.in_flight = false;
         let newer = version >= self.version;
         if newer {
             self.version = version;
+            self.tiles = tiles.iter().map(|t| (t.tile, t.version)).collect();
         }
         newer
     }
@@ -62,18 +78,29 @@ impl CachedRegion {
 mod tests {
     use super::*;
 
+    fn tv(tile: Tile, version: u64) -> TileVersion {
+        TileVersion { tile, version }
+    }
+
     #[test]
-    fn refetches_after_moving_and_on_newer_versions_only() {
+    fn refetches_after_moving_and_on_newer_tiles_of_the_region_only() {
         let mut r = CachedRegion::new([0.0, 0.0], 3000.0, 1000.0);
         assert_eq!(r.on_position([600.0, 700.0]), None, "921 m: not yet");
         assert_eq!(r.on_position([800.0, 700.0]), Some([800.0, 700.0]));
         assert_eq!(r.on_position([5000.0, 0.0]), None, "one fetch at a time");
-        assert!(r.on_reply(3));
+        assert!(r.on_reply(3, &[tv([1, 2], 3)]));
         assert_eq!(r.version, 3);
-        assert_eq!(r.on_notice(3), None, "not newer");
-        assert_eq!(r.on_notice(4), Some([800.0, 700.0]));
-        assert!(!r.on_reply(2), "an older reply is ignored");
+        assert_eq!(r.on_notice(&[tv([1, 2], 3)]), None, "not newer");
+        // 40 km north: a tile outside the 3 km region
+        assert_eq!(r.on_notice(&[tv([160, 2], 4)]), None, "not in the region");
+        assert_eq!(r.on_notice(&[tv([1, 2], 4)]), Some([800.0, 700.0]));
+        assert!(!r.on_reply(2, &[]), "an older reply is ignored");
         assert_eq!(r.version, 3);
+        assert_eq!(
+            r.on_notice(&[tv([-5, 0], 5)]),
+            Some([800.0, 700.0]),
+            "a tile never seen"
+        );
         r.on_failure();
         assert_eq!(r.on_position([5000.0, 0.0]), Some([5000.0, 0.0]));
     }

@@ -1,9 +1,9 @@
-//! The map store: a versioned set of planes in a file of `map_store/`, a spatial index for
-//! region queries, and validated compare-and-set updates written durably (temporary file, fsync,
-//! rename, fsync of the folder) before they are acknowledged. Format: `schemas/map_store.md`.
+//! The map file: a versioned set of planes in a file of `map_store/` (the import and export
+//! format of the map stores in `crate::store`), with a spatial index for region queries,
+//! written durably (temporary file, fsync, rename, fsync of the folder). Format:
+//! `schemas/map_store.md`.
 
 use super::plane::Plane;
-use super::{MapOp, MapUpdate};
 use crate::geo::{Datum, GeoError};
 use rstar::{primitives::GeomWithData, primitives::Rectangle, RTree, AABB};
 use serde::{Deserialize, Serialize};
@@ -225,53 +225,6 @@ impl MapStore {
         ids.iter().map(|id| self.planes[id]).collect()
     }
 
-    /// Apply an update if the map is at `expected_version`; on success the new map is on disk
-    /// before this returns the new version. A failed update changes nothing.
-    pub fn apply(&mut self, up: &MapUpdate) -> Result<u64, StoreError> {
-        if up.expected_version != self.version {
-            return Err(StoreError::Conflict {
-                current: self.version,
-                expected: up.expected_version,
-            });
-        }
-        if up.ops.is_empty() {
-            return Err(StoreError::Invalid("no operations".into()));
-        }
-        let mut next = self.planes.clone();
-        for op in &up.ops {
-            match op {
-                MapOp::Add(p) => {
-                    if next.insert(p.id, *p).is_some() {
-                        return Err(StoreError::Invalid(format!(
-                            "plane {} already exists",
-                            p.id
-                        )));
-                    }
-                }
-                MapOp::Change(p) => {
-                    if next.insert(p.id, *p).is_none() {
-                        return Err(StoreError::Invalid(format!(
-                            "plane {} does not exist",
-                            p.id
-                        )));
-                    }
-                }
-                MapOp::Retire(id) => {
-                    if next.remove(id).is_none() {
-                        return Err(StoreError::Invalid(format!("plane {id} does not exist")));
-                    }
-                }
-            }
-        }
-        check(&next).map_err(StoreError::Invalid)?;
-        let version = self.version + 1;
-        self.persist(version, &next)?;
-        self.planes = next;
-        self.version = version;
-        self.reindex();
-        Ok(version)
-    }
-
     /// Temporary file in the same folder, fsync, rename over the map, fsync the folder.
     fn persist(&self, version: u64, planes: &BTreeMap<u32, Plane>) -> Result<(), StoreError> {
         let file = MapFile {
@@ -348,12 +301,7 @@ mod tests {
     fn the_datum_survives_writes_and_other_datums_are_refused() {
         let p = tmp("anchored");
         let wall = Plane::vertical_wall(1, [10.0, 0.0], [10.0, 20.0], -8.0, 1.0);
-        let mut s = MapStore::create_anchored(&p, vec![wall], Some(datum(47.0))).unwrap();
-        let up = MapUpdate {
-            expected_version: 0,
-            ops: vec![MapOp::Retire(1)],
-        };
-        s.apply(&up).unwrap();
+        MapStore::create_anchored(&p, vec![wall], Some(datum(47.0))).unwrap();
         let back = read_map_file(&p).unwrap();
         assert_eq!(back.datum, Some(datum(47.0)));
         let s = MapStore::open(&p).unwrap();

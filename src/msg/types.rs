@@ -399,10 +399,12 @@ impl Validate for MapQuery {
     }
 }
 
-/// The planes of a region, at a map version.
+/// The planes of a region, at a map version, with the versions of the region's tiles.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct MapReply {
     pub version: u64,
+    /// Tiles meeting the query square that were ever changed (absent: version 0).
+    pub tiles: Vec<TileVersion>,
     pub planes: Vec<Plane>,
 }
 
@@ -416,30 +418,20 @@ impl Validate for MapReply {
 }
 
 /// The map-update types are the core's (`map::update`); the wire carries them as they are.
-pub use crate::map::update::{MapOp, MapUpdate};
+pub use crate::map::update::{MapOp, MapUpdate, TileVersion, UpdateAck as MapUpdateAck};
 
+/// The wire's bounds only; the map server's limits and the planes' rules are checked by the
+/// store, whose rejection names the plane and the rule.
 impl Validate for MapUpdate {
     fn validate(&self) -> Result<(), &'static str> {
-        if self.ops.is_empty() || self.ops.len() > 10_000 {
-            return Err("an update needs 1 to 10000 operations");
+        if self.ops.is_empty() || self.ops.len() > 100_000 {
+            return Err("an update needs 1 to 100000 operations");
         }
-        for op in &self.ops {
-            if let MapOp::Add(p) | MapOp::Change(p) = op {
-                if p.validate().is_err() {
-                    return Err("invalid plane");
-                }
-            }
+        if self.id.is_empty() {
+            return Err("an update needs an id");
         }
         Ok(())
     }
-}
-
-/// The answer to a [`MapUpdate`]: the new version once written durably, or why not.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub enum MapUpdateAck {
-    Applied { version: u64 },
-    Conflict { current_version: u64 },
-    Rejected { reason: String },
 }
 
 impl Validate for MapUpdateAck {
@@ -448,10 +440,12 @@ impl Validate for MapUpdateAck {
     }
 }
 
-/// Published on `lins/fleet/map/updates` after every applied update.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+/// Published on `lins/fleet/map/updates` after every applied update: the new map version and
+/// the tiles it changed, at their new versions.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct MapNotice {
     pub version: u64,
+    pub tiles: Vec<TileVersion>,
 }
 
 impl Validate for MapNotice {

@@ -187,13 +187,41 @@ impl Default for PropagatorSection {
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct MapServerSection {
-    pub file: PathBuf,
+    /// The database (`[map_server.store]`, `backend = "sqlite"` or `"postgres"`).
+    pub store: crate::store::StoreConfig,
+    /// A `map_store/` JSON map loaded into the store when it is empty.
+    pub seed: Option<PathBuf>,
+    pub max_ops: usize,
+    pub max_bytes: usize,
+    pub max_planes_per_tile: u64,
 }
 
 impl Default for MapServerSection {
     fn default() -> Self {
+        let l = crate::map::update::Limits::default();
         MapServerSection {
-            file: PathBuf::from("map_store/urban-canyon.json"),
+            store: crate::store::StoreConfig::Sqlite {
+                path: PathBuf::from("map_store/urban-canyon.db"),
+            },
+            seed: Some(PathBuf::from("map_store/urban-canyon.json")),
+            max_ops: l.max_ops,
+            max_bytes: l.max_bytes,
+            max_planes_per_tile: l.max_planes_per_tile,
+        }
+    }
+}
+
+impl MapServerSection {
+    pub fn serve(&self) -> super::map_server::MapServe {
+        super::map_server::MapServe {
+            store: self.store.clone(),
+            seed: self.seed.clone(),
+            limits: crate::map::update::Limits {
+                max_ops: self.max_ops,
+                max_bytes: self.max_bytes,
+                max_planes_per_tile: self.max_planes_per_tile,
+                ..Default::default()
+            },
         }
     }
 }

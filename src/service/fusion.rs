@@ -280,7 +280,7 @@ impl Fusion {
             loop {
                 match fetch_map(&self.session, region.center, region.radius_m).await {
                     Ok(r) => {
-                        region.on_reply(r.version);
+                        region.on_reply(r.version, &r.tiles);
                         self.counts.map_version = r.version;
                         self.engine.set_map(r.planes);
                         break;
@@ -364,7 +364,7 @@ impl Fusion {
     }
 
     fn on_notice(&mut self, n: &MapNotice) {
-        if let Some(center) = self.region.as_mut().and_then(|r| r.on_notice(n.version)) {
+        if let Some(center) = self.region.as_mut().and_then(|r| r.on_notice(&n.tiles)) {
             let radius = self.region.as_ref().map_or(0.0, |r| r.radius_m);
             refresh(&self.session, &self.map_tx, center, radius);
         }
@@ -383,7 +383,7 @@ impl Fusion {
                 return;
             }
         };
-        if region.on_reply(r.version) {
+        if region.on_reply(r.version, &r.tiles) {
             self.counts.map_version = r.version;
             let changed = self.engine.set_map(r.planes);
             self.m.map_version.set(r.version as i64);

@@ -1,21 +1,122 @@
-//! Map server stage: the fleet map in `map_store/`, served by region through a Zenoh
-//! queryable; compare-and-set updates written durably before they are acknowledged, then
-//! announced on the notices key so every vehicle's fusion refreshes.
+//! Map server stage: the fleet map in a database ([`crate::store`]: SQLite or PostgreSQL),
+//! served by region through a Zenoh queryable; per-tile compare-and-set updates, committed
+//! durably before they are acknowledged, then announced on the notices key (with the tiles
+//! they changed) so every vehicle's fusion refreshes. Several servers may share one PostgreSQL
+//! database; each answers from it, so replicas never disagree.
 
-use super::telemetry::HealthStatus;
-use super::telemetry::MapMetrics;
+use super::telemetry::{HealthStatus, MapMetrics, Telemetry};
 use super::Ctx;
-use crate::map::store::{MapStore, StoreError};
+use crate::map::update::Limits;
 use crate::msg::{decode, encode, keys, MapNotice, MapQuery, MapReply, MapUpdate, MapUpdateAck};
+use crate::store::{MapBackend, StoreConfig, StoreError, Summary};
 use anyhow::Context as _;
 use std::path::PathBuf;
+use tokio::sync::{mpsc, oneshot};
 use zenoh::qos::CongestionControl;
 
 pub const STAGE: &str = "map-server";
 
-/// Serve the map file at `path` until `stop` turns true. `ctx.vehicle` is unused: the map is
+/// What a map server serves.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MapServe {
+    pub store: StoreConfig,
+    /// A `map_store/` JSON file loaded when the store is empty (its first start).
+    pub seed: Option<PathBuf>,
+    pub limits: Limits,
+}
+
+type Job = Box<dyn FnOnce(&mut dyn MapBackend) + Send>;
+
+/// The store on a thread of its own: database clients block (and PostgreSQL's runs its own
+/// runtime), so the async workers only send it jobs.
+#[derive(Clone)]
+pub struct StoreWorker {
+    jobs: mpsc::Sender<Job>,
+}
+
+impl StoreWorker {
+    /// Open the store (and seed it when empty) on its thread.
+    pub async fn start(serve: &MapServe) -> anyhow::Result<StoreWorker> {
+        let (jobs, mut rx) = mpsc::channel::<Job>(64);
+        let (ready_tx, ready) = oneshot::channel::<anyhow::Result<()>>();
+        let serve = serve.clone();
+        std::thread::spawn(move || {
+            let mut store = match open_seeded(&serve) {
+                Ok(s) => {
+                    let _ = ready_tx.send(Ok(()));
+                    s
+                }
+                Err(e) => {
+                    let _ = ready_tx.send(Err(e));
+                    return;
+                }
+            };
+            while let Some(job) = rx.blocking_recv() {
+                job(store.as_mut());
+            }
+        });
+        ready.await.context("the map store's thread ended")??;
+        Ok(StoreWorker { jobs })
+    }
+
+    /// Run `f` on the store.
+    pub async fn call<R: Send + 'static>(
+        &self,
+        f: impl FnOnce(&mut dyn MapBackend) -> R + Send + 'static,
+    ) -> anyhow::Result<R> {
+        let (tx, rx) = oneshot::channel();
+        let job: Job = Box::new(move |s| {
+            let _ = tx.send(f(s));
+        });
+        self.jobs
+            .send(job)
+            .await
+            .map_err(|_| anyhow::anyhow!("the map store's thread ended"))?;
+        rx.await.context("the map store's thread ended")
+    }
+}
+
+/// Open the configured store; load the seed file into it when it holds nothing yet.
+pub fn open_seeded(serve: &MapServe) -> anyhow::Result<Box<dyn MapBackend>> {
+    let mut store = serve
+        .store
+        .open()
+        .with_context(|| format!("map store {:?}", serve.store))?;
+    if let Some(seed) = &serve.seed {
+        let s = store.summary()?;
+        if s.planes == 0 && s.version == 0 {
+            let file = crate::map::store::read_map_file(seed)
+                .with_context(|| seed.display().to_string())?;
+            match store.load(&file) {
+                // another replica sharing the database loaded it first
+                Err(StoreError::Refused(_)) if store.summary()?.planes > 0 => {}
+                r => r.with_context(|| seed.display().to_string())?,
+            }
+        }
+    }
+    Ok(store)
+}
+
+fn now_ns() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as i64)
+        .unwrap_or(0)
+}
+
+fn show(s: &Summary, m: &MapMetrics, tel: &Telemetry) {
+    m.version.set(s.version as i64);
+    m.planes.set(s.planes as i64);
+    tel.set_health(
+        STAGE,
+        HealthStatus::Ok,
+        format!("{} planes at version {}", s.planes, s.version),
+    );
+}
+
+/// Serve the configured store until `stop` turns true. `ctx.vehicle` is unused: the map is
 /// fleet-wide.
-pub async fn run(ctx: Ctx, path: PathBuf) -> anyhow::Result<()> {
+pub async fn run(ctx: Ctx, serve: MapServe) -> anyhow::Result<()> {
     let Ctx {
         session,
         telemetry: tel,
@@ -24,9 +125,9 @@ pub async fn run(ctx: Ctx, path: PathBuf) -> anyhow::Result<()> {
     } = ctx;
     let e = |e: zenoh::Error| anyhow::anyhow!(e);
     let m = MapMetrics::register(&tel);
-    let mut store = MapStore::open(&path).with_context(|| path.display().to_string())?;
-    m.version.set(store.version() as i64);
-    m.planes.set(store.len() as i64);
+    let store = StoreWorker::start(&serve).await?;
+    let summary = store.call(|s| s.summary()).await??;
+    show(&summary, &m, &tel);
     let _token = super::declare_alive(&session, &keys::fleet(), STAGE).await?;
     let queries = session
         .declare_queryable(keys::map_query())
@@ -41,62 +142,31 @@ pub async fn run(ctx: Ctx, path: PathBuf) -> anyhow::Result<()> {
         .congestion_control(CongestionControl::Block)
         .await
         .map_err(e)?;
-    tel.set_health(
-        STAGE,
-        HealthStatus::Ok,
-        format!("{} planes at version {}", store.len(), store.version()),
-    );
     tracing::info!(
-        "map server: {} planes at version {} from {}",
-        store.len(),
-        store.version(),
-        path.display()
+        "map server: {} planes at version {} from {:?}",
+        summary.planes,
+        summary.version,
+        serve.store
     );
     loop {
         tokio::select! {
             q = queries.recv_async() => {
                 let Ok(q) = q else { break };
-                let bytes = q.payload().map(|p| p.to_bytes().to_vec()).unwrap_or_default();
-                match decode::<MapQuery>(&bytes) {
-                    Ok(mq) => {
-                        tel.received(STAGE, "map_query");
-                        let reply = MapReply { version: store.version(), planes: store.query(mq.center_ne_m, mq.radius_m) };
-                        q.reply(q.key_expr().clone(), encode(&reply)).await.map_err(e)?;
-                        tel.published(STAGE, "map_reply");
-                    }
-                    Err(err) => {
-                        tel.rejected(STAGE, "map_query", &err);
-                        q.reply_err(err.to_string()).await.map_err(e)?;
-                    }
-                }
+                answer_query(&store, &tel, q).await?;
             }
             q = updates.recv_async() => {
                 let Ok(q) = q else { break };
-                let bytes = q.payload().map(|p| p.to_bytes().to_vec()).unwrap_or_default();
-                let ack = match decode::<MapUpdate>(&bytes) {
-                    Ok(up) => {
-                        tel.received(STAGE, "map_update");
-                        // the durable write (fsync) blocks: keep it off the async workers
-                        match tokio::task::block_in_place(|| store.apply(&up)) {
-                            Ok(v) => MapUpdateAck::Applied { version: v },
-                            Err(StoreError::Conflict { current, .. }) => MapUpdateAck::Conflict { current_version: current },
-                            Err(err) => MapUpdateAck::Rejected { reason: err.to_string() },
-                        }
-                    }
-                    Err(err) => {
-                        tel.rejected(STAGE, "map_update", &err);
-                        MapUpdateAck::Rejected { reason: err.to_string() }
-                    }
-                };
+                let ack = take_update(&store, &tel, &serve.limits, &q).await;
                 let result = match &ack { MapUpdateAck::Applied { .. } => "applied", MapUpdateAck::Conflict { .. } => "conflict", MapUpdateAck::Rejected { .. } => "rejected" };
                 m.updates.with_label_values(&[result]).inc();
                 q.reply(q.key_expr().clone(), encode(&ack)).await.map_err(e)?;
-                if let MapUpdateAck::Applied { version } = ack {
-                    m.version.set(version as i64);
-                    m.planes.set(store.len() as i64);
-                    tracing::info!("map server: version {version} ({} planes)", store.len());
-                    notices.put(encode(&MapNotice { version })).await.map_err(e)?;
+                if let MapUpdateAck::Applied { version, tiles } = ack {
+                    notices.put(encode(&MapNotice { version, tiles })).await.map_err(e)?;
                     tel.published(STAGE, "map_notice");
+                    if let Ok(Ok(s)) = store.call(|s| s.summary()).await {
+                        tracing::info!("map server: version {} ({} planes)", s.version, s.planes);
+                        show(&s, &m, &tel);
+                    }
                 }
             }
             _ = stop.changed() => if *stop.borrow() { break },
@@ -106,12 +176,106 @@ pub async fn run(ctx: Ctx, path: PathBuf) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Send a map update and wait for the server's acknowledgement.
-pub async fn send_update(session: &zenoh::Session, up: &MapUpdate) -> anyhow::Result<MapUpdateAck> {
+async fn answer_query(
+    store: &StoreWorker,
+    tel: &Telemetry,
+    q: zenoh::query::Query,
+) -> anyhow::Result<()> {
+    let e = |e: zenoh::Error| anyhow::anyhow!(e);
+    let bytes = q
+        .payload()
+        .map(|p| p.to_bytes().to_vec())
+        .unwrap_or_default();
+    let mq = match decode::<MapQuery>(&bytes) {
+        Ok(mq) => mq,
+        Err(err) => {
+            tel.rejected(STAGE, "map_query", &err);
+            return q.reply_err(err.to_string()).await.map_err(e);
+        }
+    };
+    tel.received(STAGE, "map_query");
+    match store
+        .call(move |s| s.region(mq.center_ne_m, mq.radius_m))
+        .await?
+    {
+        Ok(r) => {
+            let reply = MapReply {
+                version: r.version,
+                tiles: r.tiles,
+                planes: r.planes,
+            };
+            q.reply(q.key_expr().clone(), encode(&reply))
+                .await
+                .map_err(e)?;
+            tel.published(STAGE, "map_reply");
+        }
+        Err(err) => {
+            tracing::warn!("map server: region query failed: {err}");
+            q.reply_err(format!("map store: {err}")).await.map_err(e)?;
+        }
+    }
+    Ok(())
+}
+
+/// Decode, check the size and apply an update: the acknowledgement to send.
+async fn take_update(
+    store: &StoreWorker,
+    tel: &Telemetry,
+    limits: &Limits,
+    q: &zenoh::query::Query,
+) -> MapUpdateAck {
+    let bytes = q
+        .payload()
+        .map(|p| p.to_bytes().to_vec())
+        .unwrap_or_default();
+    if bytes.len() > limits.max_bytes {
+        return MapUpdateAck::Rejected {
+            reason: format!(
+                "update of {} bytes: the limit is {} bytes per update",
+                bytes.len(),
+                limits.max_bytes
+            ),
+        };
+    }
+    let up = match decode::<MapUpdate>(&bytes) {
+        Ok(up) => up,
+        Err(err) => {
+            tel.rejected(STAGE, "map_update", &err);
+            return MapUpdateAck::Rejected {
+                reason: err.to_string(),
+            };
+        }
+    };
+    tel.received(STAGE, "map_update");
+    let limits = *limits;
+    let res = store.call(move |s| s.apply(&up, now_ns(), &limits)).await;
+    match res {
+        Ok(Ok(ack)) => ack,
+        Ok(Err(err)) => store_failure(err),
+        Err(err) => MapUpdateAck::Rejected {
+            reason: err.to_string(),
+        },
+    }
+}
+
+fn store_failure(err: StoreError) -> MapUpdateAck {
+    tracing::warn!("map server: update failed: {err}");
+    MapUpdateAck::Rejected {
+        reason: format!("map store: {err} (not applied; retry with the same id)"),
+    }
+}
+
+/// Send a map update and wait for the server's acknowledgement (up to `timeout`). Safe to
+/// call again with the same update after a timeout: the id makes it apply at most once.
+pub async fn send_update(
+    session: &zenoh::Session,
+    up: &MapUpdate,
+    timeout: std::time::Duration,
+) -> anyhow::Result<MapUpdateAck> {
     let replies = session
         .get(keys::map_update())
         .payload(encode(up))
-        .timeout(std::time::Duration::from_secs(5))
+        .timeout(timeout)
         .await
         .map_err(anyhow::Error::msg)?;
     match replies.recv_async().await {

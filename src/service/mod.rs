@@ -225,9 +225,9 @@ pub enum Pace {
 pub struct PipelineOpts {
     pub workers: u32,
     pub fusion: fusion::FusionOpts,
-    /// Serve this map file with a map server in the process (fusion's map then comes from it
-    /// when `fusion.map` is remote).
-    pub map_file: Option<std::path::PathBuf>,
+    /// Run a map server in the process serving this (fusion's map then comes from it when
+    /// `fusion.map` is remote).
+    pub map_server: Option<map_server::MapServe>,
     pub propagator: bool,
     pub pace: Pace,
     pub inject: extractor::InjectDelay,
@@ -244,7 +244,7 @@ impl PipelineOpts {
                 map: map_client::MapSource::Description,
                 resume: false,
             },
-            map_file: None,
+            map_server: None,
             propagator: false,
             pace: Pace::Paced,
             inject: Default::default(),
@@ -305,9 +305,9 @@ pub async fn run_pipeline(
         }
     });
     let map_server = opts
-        .map_file
+        .map_server
         .as_ref()
-        .map(|path| tokio::spawn(map_server::run(ctx.clone(), path.clone())));
+        .map(|serve| tokio::spawn(map_server::run(ctx.clone(), serve.clone())));
     let propagator = opts.propagator.then(|| {
         let cfg = propagator::config_from(&header.filter, opts.fusion.window_ns, 2_000_000_000);
         tokio::spawn(propagator::run(ctx.clone(), cfg))

@@ -1,0 +1,447 @@
+//! The fleet map on a database: one [`MapBackend`] trait, two backends — [`sqlite`] (embedded,
+//! one file, WAL, the R*Tree module) and [`postgres`] (a server several map-server replicas
+//! share) — and the update logic they share ([`apply_in`] over a [`Txn`]), so both enforce the
+//! same rules: per-tile compare-and-set, ids chosen by the sender (a repeated id gets the first
+//! acknowledgement), limits, and an audit entry for every applied update.
+//!
+//! Synchronous like the core (the map server calls it off its async workers); the clock is the
+//! caller's (`time_ns`).
+
+pub mod postgres;
+pub mod sqlite;
+
+use crate::geo::Datum;
+use crate::map::store::{MapFile, FORMAT};
+use crate::map::update::{tile_of, Limits, MapOp, MapUpdate, Tile, TileVersion, UpdateAck};
+use crate::map::Plane;
+use serde::{Deserialize, Serialize};
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::PathBuf;
+
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("sqlite: {0}")]
+    Sqlite(#[from] rusqlite::Error),
+    #[error("postgres: {0}")]
+    Postgres(#[from] ::postgres::Error),
+    #[error("map store content: {0}")]
+    Corrupt(String),
+    #[error("{0}")]
+    Refused(String),
+    /// A concurrent transaction changed what this one read; the backend tries again.
+    #[error("{0}")]
+    Retry(String),
+}
+
+/// Which database holds the map (the map server's `[map_server.store]`).
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(tag = "backend", rename_all = "lowercase", deny_unknown_fields)]
+pub enum StoreConfig {
+    /// An SQLite file (created when missing).
+    Sqlite { path: PathBuf },
+    /// A PostgreSQL connection string (`host=/run/postgresql dbname=lidar_ins`, or a
+    /// `postgresql://` URL); the tables are created when missing.
+    Postgres { url: String },
+}
+
+impl StoreConfig {
+    /// `sqlite:PATH` or `postgres:URL` (the command line's `--store`).
+    pub fn parse(s: &str) -> Result<StoreConfig, String> {
+        match s.split_once(':') {
+            Some(("sqlite", p)) => Ok(StoreConfig::Sqlite { path: p.into() }),
+            Some(("postgres", u)) => Ok(StoreConfig::Postgres { url: u.into() }),
+            _ => Err(format!("store '{s}': use sqlite:PATH or postgres:URL")),
+        }
+    }
+
+    pub fn open(&self) -> Result<Box<dyn MapBackend>, StoreError> {
+        Ok(match self {
+            StoreConfig::Sqlite { path } => Box::new(sqlite::SqliteStore::open(path)?),
+            StoreConfig::Postgres { url } => Box::new(postgres::PgStore::open(url)?),
+        })
+    }
+}
+
+/// The planes of a region with the versions of its tiles.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Region {
+    /// The map version: the newest applied update's.
+    pub version: u64,
+    /// The tiles meeting the query square that were ever changed, by tile.
+    pub tiles: Vec<TileVersion>,
+    /// The planes whose footprint meets the query square, by id.
+    pub planes: Vec<Plane>,
+}
+
+/// What the store holds.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Summary {
+    pub version: u64,
+    pub planes: u64,
+    pub datum: Option<Datum>,
+}
+
+/// One plane before and after an update (None: absent).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlaneChange {
+    pub id: u32,
+    pub before: Option<Plane>,
+    pub after: Option<Plane>,
+}
+
+/// An applied update, as the history keeps it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HistoryEntry {
+    pub version: u64,
+    pub id: String,
+    pub sender: String,
+    pub comment: String,
+    /// When the store applied it (ns since the Unix epoch, the server's clock).
+    pub time_ns: i64,
+    pub tiles: Vec<TileVersion>,
+    pub changes: Vec<PlaneChange>,
+}
+
+/// A map store.
+pub trait MapBackend: Send {
+    fn summary(&mut self) -> Result<Summary, StoreError>;
+    /// The planes whose footprint meets the square `center ± radius` (north, east, m).
+    fn region(&mut self, center: [f64; 2], radius: f64) -> Result<Region, StoreError>;
+    /// Apply `up` (see [`apply_in`]); `Applied` is returned only once durably committed.
+    fn apply(
+        &mut self,
+        up: &MapUpdate,
+        time_ns: i64,
+        limits: &Limits,
+    ) -> Result<UpdateAck, StoreError>;
+    /// Applied updates with a version above `after`, oldest first.
+    fn history(&mut self, after: u64) -> Result<Vec<HistoryEntry>, StoreError>;
+    /// Load a map file into an empty store (its version becomes the store's base version).
+    fn load(&mut self, file: &MapFile) -> Result<(), StoreError>;
+    /// Every plane, as a map file.
+    fn export(&mut self) -> Result<MapFile, StoreError>;
+}
+
+/// One tile's row: the version of the last update that changed it, and its plane count.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct TileRow {
+    pub version: u64,
+    pub planes: u64,
+}
+
+/// The reads and writes of one update's transaction, as each backend does them.
+pub trait Txn {
+    /// The request and acknowledgement recorded under an update id.
+    fn prior_ack(&mut self, id: &str) -> Result<Option<(String, UpdateAck)>, StoreError>;
+    fn plane(&mut self, id: u32) -> Result<Option<Plane>, StoreError>;
+    /// Read a tile's row and hold it until the transaction ends (sorted order: no deadlock).
+    fn lock_tiles(&mut self, tiles: &[Tile]) -> Result<Vec<TileRow>, StoreError>;
+    fn next_version(&mut self) -> Result<u64, StoreError>;
+    /// Insert, replace (`Some`) or delete (`None`) a plane and its index entry.
+    fn write_plane(&mut self, id: u32, plane: Option<&Plane>) -> Result<(), StoreError>;
+    fn write_tile(&mut self, tile: Tile, row: TileRow) -> Result<(), StoreError>;
+    fn record(&mut self, entry: &HistoryEntry) -> Result<(), StoreError>;
+    fn record_ack(&mut self, id: &str, request: &str, ack: &UpdateAck) -> Result<(), StoreError>;
+}
+
+/// The planes an update leaves, per plane id it touches: (before, after).
+type Resolved = BTreeMap<u32, (Option<Plane>, Option<Plane>)>;
+
+/// Replay the operations on the current planes; a reason naming the plane and rule if one
+/// does not apply.
+fn resolve(tx: &mut impl Txn, ops: &[MapOp]) -> Result<Result<Resolved, String>, StoreError> {
+    let mut out: Resolved = BTreeMap::new();
+    for op in ops {
+        let id = op.plane_id();
+        let now = match out.get(&id) {
+            Some((_, after)) => *after,
+            None => {
+                let p = tx.plane(id)?;
+                out.insert(id, (p, p));
+                p
+            }
+        };
+        let after = match (op, now) {
+            (MapOp::Add(p), None) | (MapOp::Change(p), Some(_)) => Some(*p),
+            (MapOp::Retire(_), Some(_)) => None,
+            (MapOp::Add(_), Some(_)) => {
+                return Ok(Err(format!("plane {id}: Add of a plane that exists")))
+            }
+            _ => {
+                return Ok(Err(format!(
+                    "plane {id}: no such plane to change or retire"
+                )))
+            }
+        };
+        out.get_mut(&id).expect("inserted above").1 = after;
+    }
+    Ok(Ok(out))
+}
+
+/// Every tile a resolved update touches (before and after of each plane), sorted.
+fn touched(r: &Resolved) -> Vec<Tile> {
+    let set: BTreeSet<Tile> = r
+        .values()
+        .flat_map(|(b, a)| b.iter().chain(a.iter()).map(tile_of))
+        .collect();
+    set.into_iter().collect()
+}
+
+/// Planes per tile after the update; a reason naming a plane added to a tile over the limit.
+fn count_planes(
+    r: &Resolved,
+    tiles: &[Tile],
+    rows: &[TileRow],
+    limits: &Limits,
+) -> Result<BTreeMap<Tile, u64>, String> {
+    let mut count: BTreeMap<Tile, i64> = tiles
+        .iter()
+        .zip(rows)
+        .map(|(t, r)| (*t, r.planes as i64))
+        .collect();
+    for (b, a) in r.values() {
+        b.iter()
+            .for_each(|p| *count.entry(tile_of(p)).or_default() -= 1);
+        a.iter()
+            .for_each(|p| *count.entry(tile_of(p)).or_default() += 1);
+    }
+    for (id, (_, a)) in r {
+        if let Some(p) = a {
+            let n = count[&tile_of(p)];
+            if n as u64 > limits.max_planes_per_tile {
+                return Err(format!(
+                    "plane {id}: tile {:?} would hold {n} planes, the limit is {} per tile",
+                    tile_of(p),
+                    limits.max_planes_per_tile
+                ));
+            }
+        }
+    }
+    Ok(count
+        .into_iter()
+        .map(|(t, n)| (t, n.max(0) as u64))
+        .collect())
+}
+
+/// The conflicting tiles' current versions (empty: every touched tile is as expected).
+fn conflicts(up: &MapUpdate, tiles: &[Tile], rows: &[TileRow]) -> Vec<TileVersion> {
+    let expected: BTreeMap<Tile, u64> = up
+        .expected_tiles
+        .iter()
+        .map(|t| (t.tile, t.version))
+        .collect();
+    tiles
+        .iter()
+        .zip(rows)
+        .filter(|(t, r)| expected.get(*t).copied().unwrap_or(0) != r.version)
+        .map(|(t, r)| TileVersion {
+            tile: *t,
+            version: r.version,
+        })
+        .collect()
+}
+
+/// Apply an update in an open transaction (the caller commits whatever this returns, and rolls
+/// back on `Err`): the prior answer for a known id; else limits, the operations, the tiles'
+/// versions and plane counts are checked; an applied update writes its planes, tiles and
+/// history entry. Every answer is recorded under the update's id.
+pub fn apply_in(
+    tx: &mut impl Txn,
+    up: &MapUpdate,
+    time_ns: i64,
+    limits: &Limits,
+) -> Result<UpdateAck, StoreError> {
+    let request = serde_json::to_string(up).map_err(|e| StoreError::Corrupt(e.to_string()))?;
+    if let Some((req, ack)) = tx.prior_ack(&up.id)? {
+        if req == request {
+            return Ok(ack);
+        }
+        return Ok(UpdateAck::Rejected {
+            reason: format!("update id '{}' was used for another update", up.id),
+        });
+    }
+    let ack = decide(tx, up, time_ns, limits)?;
+    tx.record_ack(&up.id, &request, &ack)?;
+    Ok(ack)
+}
+
+fn decide(
+    tx: &mut impl Txn,
+    up: &MapUpdate,
+    time_ns: i64,
+    limits: &Limits,
+) -> Result<UpdateAck, StoreError> {
+    let reject = |reason: String| Ok(UpdateAck::Rejected { reason });
+    if let Err(why) = limits.check(up) {
+        return reject(why);
+    }
+    let first = match resolve(tx, &up.ops)? {
+        Ok(r) => r,
+        Err(why) => return reject(why),
+    };
+    let tiles = touched(&first);
+    let rows = tx.lock_tiles(&tiles)?;
+    // read again under the tiles' locks: what a concurrent update changed before the lock
+    let resolved = match resolve(tx, &up.ops)? {
+        Ok(r) if touched(&r).iter().all(|t| tiles.contains(t)) => r,
+        Ok(_) => return Err(StoreError::Retry("the planes moved meanwhile".into())),
+        Err(why) => return reject(why),
+    };
+    let conflicting = conflicts(up, &tiles, &rows);
+    if !conflicting.is_empty() {
+        return Ok(UpdateAck::Conflict { tiles: conflicting });
+    }
+    let counts = match count_planes(&resolved, &tiles, &rows, limits) {
+        Ok(c) => c,
+        Err(why) => return reject(why),
+    };
+    let version = tx.next_version()?;
+    write(tx, &resolved, &counts, version)?;
+    let new_tiles: Vec<TileVersion> = tiles
+        .iter()
+        .map(|t| TileVersion { tile: *t, version })
+        .collect();
+    tx.record(&HistoryEntry {
+        version,
+        id: up.id.clone(),
+        sender: up.sender.clone(),
+        comment: up.comment.clone(),
+        time_ns,
+        tiles: new_tiles.clone(),
+        changes: resolved
+            .iter()
+            .map(|(id, (b, a))| PlaneChange {
+                id: *id,
+                before: *b,
+                after: *a,
+            })
+            .collect(),
+    })?;
+    Ok(UpdateAck::Applied {
+        version,
+        tiles: new_tiles,
+    })
+}
+
+fn write(
+    tx: &mut impl Txn,
+    resolved: &Resolved,
+    counts: &BTreeMap<Tile, u64>,
+    version: u64,
+) -> Result<(), StoreError> {
+    for (id, (b, a)) in resolved {
+        if b != a {
+            tx.write_plane(*id, a.as_ref())?;
+        }
+    }
+    for (tile, planes) in counts {
+        tx.write_tile(
+            *tile,
+            TileRow {
+                version,
+                planes: *planes,
+            },
+        )?;
+    }
+    Ok(())
+}
+
+/// The update that takes the map back to its state at `version`, from the history after it:
+/// each plane changed since goes back to its state before the first such change. Its expected
+/// tiles are the current versions (the newest entry touching each tile).
+pub fn revert_update(history: &[HistoryEntry], version: u64, id: String) -> MapUpdate {
+    let mut first_before: BTreeMap<u32, Option<Plane>> = BTreeMap::new();
+    let mut last_after: BTreeMap<u32, Option<Plane>> = BTreeMap::new();
+    let mut tiles: BTreeMap<Tile, u64> = BTreeMap::new();
+    for e in history.iter().filter(|e| e.version > version) {
+        for c in &e.changes {
+            first_before.entry(c.id).or_insert(c.before);
+            last_after.insert(c.id, c.after);
+        }
+        for t in &e.tiles {
+            let v = tiles.entry(t.tile).or_default();
+            *v = (*v).max(t.version);
+        }
+    }
+    let ops = first_before
+        .iter()
+        .filter_map(|(id, target)| match (last_after[id], target) {
+            (Some(_), None) => Some(MapOp::Retire(*id)),
+            (None, Some(t)) => Some(MapOp::Add(*t)),
+            (Some(c), Some(t)) if c != *t => Some(MapOp::Change(*t)),
+            _ => None,
+        })
+        .collect();
+    MapUpdate {
+        id,
+        sender: String::new(),
+        comment: format!("revert to version {version}"),
+        expected_tiles: tiles
+            .into_iter()
+            .map(|(tile, version)| TileVersion { tile, version })
+            .collect(),
+        ops,
+    }
+}
+
+/// The footprint (north, east) of a plane's extent: `[min_n, max_n, min_e, max_e]`.
+pub fn footprint(p: &Plane) -> [f64; 4] {
+    let mut f = [
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+    ];
+    for c in p.extent.corners() {
+        f[0] = f[0].min(c.x);
+        f[1] = f[1].max(c.x);
+        f[2] = f[2].min(c.y);
+        f[3] = f[3].max(c.y);
+    }
+    f
+}
+
+/// Does the footprint meet the square `center ± radius`? (The exact test after an index's
+/// coarser one: both backends answer the same planes.)
+pub fn meets(f: &[f64; 4], center: [f64; 2], radius: f64) -> bool {
+    f[1] >= center[0] - radius
+        && f[0] <= center[0] + radius
+        && f[3] >= center[1] - radius
+        && f[2] <= center[1] + radius
+}
+
+/// Plane counts per tile of a map file (the tiles' rows of a freshly loaded store).
+pub fn tile_counts(planes: &[Plane]) -> BTreeMap<Tile, u64> {
+    let mut out = BTreeMap::new();
+    for p in planes {
+        *out.entry(tile_of(p)).or_insert(0) += 1;
+    }
+    out
+}
+
+/// A map file of the given content.
+pub fn map_file(version: u64, datum: Option<Datum>, planes: Vec<Plane>) -> MapFile {
+    MapFile {
+        format: FORMAT.into(),
+        version,
+        datum,
+        planes,
+    }
+}
+
+/// A plane as stored (postcard: compact and fast to decode).
+pub fn plane_bytes(p: &Plane) -> Vec<u8> {
+    postcard::to_stdvec(p).expect("in-memory serialization of plain data does not fail")
+}
+
+pub fn plane_from_bytes(b: &[u8]) -> Result<Plane, StoreError> {
+    postcard::from_bytes(b).map_err(|e| StoreError::Corrupt(format!("plane row: {e}")))
+}
+
+pub fn to_json<T: Serialize>(v: &T) -> String {
+    serde_json::to_string(v).expect("in-memory serialization of plain data does not fail")
+}
+
+pub fn from_json<T: serde::de::DeserializeOwned>(what: &str, s: &str) -> Result<T, StoreError> {
+    serde_json::from_str(s).map_err(|e| StoreError::Corrupt(format!("{what}: {e}")))
+}

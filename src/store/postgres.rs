@@ -1,0 +1,324 @@
+//! The fleet's map store on PostgreSQL: several map-server replicas share one database. Plane
+//! footprints are PostgreSQL's built-in `box` under a GiST index (the map's frame G is a local
+//! NED plane, so a box overlap is the whole region test: PostGIS would add geodesy the frame
+//! does not need). Updates lock their tiles' rows (`SELECT … FOR UPDATE`, sorted) so updates
+//! of different tiles run concurrently; versions come from a sequence (increasing, with gaps
+//! where a transaction rolled back).
+
+use super::{
+    apply_in, footprint, from_json, map_file, meets, plane_bytes, plane_from_bytes, tile_counts,
+    to_json, HistoryEntry, MapBackend, Region, StoreError, Summary, TileRow, Txn,
+};
+use crate::map::store::MapFile;
+use crate::map::update::{tile_of_point, Limits, MapUpdate, Tile, TileVersion, UpdateAck};
+use crate::map::Plane;
+use ::postgres::error::SqlState;
+use ::postgres::{Client, IsolationLevel, NoTls, Transaction};
+
+const SCHEMA: &str = "
+SELECT pg_advisory_xact_lock(744701);
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS planes (id BIGINT PRIMARY KEY, footprint BOX NOT NULL,
+  body BYTEA NOT NULL);
+CREATE INDEX IF NOT EXISTS planes_footprint ON planes USING gist (footprint);
+CREATE TABLE IF NOT EXISTS tiles (tile_n INT NOT NULL, tile_e INT NOT NULL,
+  version BIGINT NOT NULL, planes BIGINT NOT NULL, PRIMARY KEY (tile_n, tile_e));
+CREATE TABLE IF NOT EXISTS history (version BIGINT PRIMARY KEY, id TEXT NOT NULL,
+  entry TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS acks (id TEXT PRIMARY KEY, request TEXT NOT NULL, ack TEXT NOT NULL);
+CREATE SEQUENCE IF NOT EXISTS map_version;
+";
+
+const VERSION: &str = "SELECT greatest((SELECT coalesce(max(version), 0) FROM history), \
+    (SELECT coalesce(max(value::bigint), 0) FROM meta WHERE key = 'base_version'))";
+
+pub struct PgStore {
+    client: Client,
+}
+
+impl PgStore {
+    /// Connect to `url` and create the tables when missing (under an advisory lock: replicas
+    /// starting together do not race).
+    pub fn open(url: &str) -> Result<PgStore, StoreError> {
+        let mut client = Client::connect(url, NoTls)?;
+        let mut tx = client.transaction()?;
+        tx.batch_execute(SCHEMA)?;
+        tx.commit()?;
+        Ok(PgStore { client })
+    }
+}
+
+struct PgTxn<'a> {
+    tx: Transaction<'a>,
+}
+
+impl Txn for PgTxn<'_> {
+    fn prior_ack(&mut self, id: &str) -> Result<Option<(String, UpdateAck)>, StoreError> {
+        let row = self
+            .tx
+            .query_opt("SELECT request, ack FROM acks WHERE id = $1", &[&id])?;
+        row.map(|r| Ok((r.get(0), from_json("ack", r.get(1))?)))
+            .transpose()
+    }
+
+    fn plane(&mut self, id: u32) -> Result<Option<Plane>, StoreError> {
+        let row = self
+            .tx
+            .query_opt("SELECT body FROM planes WHERE id = $1", &[&(id as i64)])?;
+        row.map(|r| plane_from_bytes(r.get(0))).transpose()
+    }
+
+    fn lock_tiles(&mut self, tiles: &[Tile]) -> Result<Vec<TileRow>, StoreError> {
+        let mut out = Vec::with_capacity(tiles.len());
+        for t in tiles {
+            self.tx.execute(
+                "INSERT INTO tiles VALUES ($1, $2, 0, 0) ON CONFLICT DO NOTHING",
+                &[&t[0], &t[1]],
+            )?;
+            let r = self.tx.query_one(
+                "SELECT version, planes FROM tiles WHERE tile_n = $1 AND tile_e = $2 FOR UPDATE",
+                &[&t[0], &t[1]],
+            )?;
+            out.push(TileRow {
+                version: r.get::<_, i64>(0) as u64,
+                planes: r.get::<_, i64>(1) as u64,
+            });
+        }
+        Ok(out)
+    }
+
+    fn next_version(&mut self) -> Result<u64, StoreError> {
+        let r = self.tx.query_one("SELECT nextval('map_version')", &[])?;
+        Ok(r.get::<_, i64>(0) as u64)
+    }
+
+    fn write_plane(&mut self, id: u32, plane: Option<&Plane>) -> Result<(), StoreError> {
+        self.tx
+            .execute("DELETE FROM planes WHERE id = $1", &[&(id as i64)])?;
+        if let Some(p) = plane {
+            let f = footprint(p);
+            self.tx.execute(
+                "INSERT INTO planes VALUES ($1, box(point($2, $3), point($4, $5)), $6)",
+                &[&(id as i64), &f[0], &f[2], &f[1], &f[3], &plane_bytes(p)],
+            )?;
+        }
+        Ok(())
+    }
+
+    fn write_tile(&mut self, tile: Tile, row: TileRow) -> Result<(), StoreError> {
+        self.tx.execute(
+            "UPDATE tiles SET version = $3, planes = $4 WHERE tile_n = $1 AND tile_e = $2",
+            &[
+                &tile[0],
+                &tile[1],
+                &(row.version as i64),
+                &(row.planes as i64),
+            ],
+        )?;
+        Ok(())
+    }
+
+    fn record(&mut self, entry: &HistoryEntry) -> Result<(), StoreError> {
+        self.tx.execute(
+            "INSERT INTO history VALUES ($1, $2, $3)",
+            &[&(entry.version as i64), &entry.id, &to_json(entry)],
+        )?;
+        Ok(())
+    }
+
+    fn record_ack(&mut self, id: &str, request: &str, ack: &UpdateAck) -> Result<(), StoreError> {
+        self.tx.execute(
+            "INSERT INTO acks VALUES ($1, $2, $3)",
+            &[&id, &request, &to_json(ack)],
+        )?;
+        Ok(())
+    }
+}
+
+/// A concurrent transaction won a race this one can retry (the same id or plane id inserted
+/// meanwhile, a deadlock, the planes moved between reading and locking).
+fn retryable(e: &StoreError) -> bool {
+    match e {
+        StoreError::Retry(_) => true,
+        StoreError::Postgres(e) => e.code().is_some_and(|c| {
+            *c == SqlState::UNIQUE_VIOLATION
+                || *c == SqlState::T_R_DEADLOCK_DETECTED
+                || *c == SqlState::T_R_SERIALIZATION_FAILURE
+        }),
+        _ => false,
+    }
+}
+
+impl MapBackend for PgStore {
+    fn summary(&mut self) -> Result<Summary, StoreError> {
+        let v: i64 = self.client.query_one(VERSION, &[])?.get(0);
+        let n: i64 = self
+            .client
+            .query_one("SELECT count(*) FROM planes", &[])?
+            .get(0);
+        let datum = self
+            .client
+            .query_opt("SELECT value FROM meta WHERE key = 'datum'", &[])?
+            .map(|r| from_json("datum", r.get(0)))
+            .transpose()?;
+        Ok(Summary {
+            version: v as u64,
+            planes: n as u64,
+            datum,
+        })
+    }
+
+    fn region(&mut self, center: [f64; 2], radius: f64) -> Result<Region, StoreError> {
+        let r = radius.max(0.0);
+        let (lo, hi) = (
+            tile_of_point([center[0] - r, center[1] - r]),
+            tile_of_point([center[0] + r, center[1] + r]),
+        );
+        let mut tx = self
+            .client
+            .build_transaction()
+            .isolation_level(IsolationLevel::RepeatableRead)
+            .read_only(true)
+            .start()?;
+        let rows = tx.query(
+            "SELECT body FROM planes WHERE footprint && box(point($1, $2), point($3, $4)) \
+             ORDER BY id",
+            &[
+                &(center[0] - r),
+                &(center[1] - r),
+                &(center[0] + r),
+                &(center[1] + r),
+            ],
+        )?;
+        let mut planes = Vec::with_capacity(rows.len());
+        for row in rows {
+            let p = plane_from_bytes(row.get(0))?;
+            if meets(&footprint(&p), center, r) {
+                planes.push(p);
+            }
+        }
+        let tiles = tx
+            .query(
+                "SELECT tile_n, tile_e, version FROM tiles WHERE tile_n BETWEEN $1 AND $2 \
+                 AND tile_e BETWEEN $3 AND $4 AND version > 0 ORDER BY tile_n, tile_e",
+                &[&lo[0], &hi[0], &lo[1], &hi[1]],
+            )?
+            .iter()
+            .map(|r| TileVersion {
+                tile: [r.get(0), r.get(1)],
+                version: r.get::<_, i64>(2) as u64,
+            })
+            .collect();
+        let version: i64 = tx.query_one(VERSION, &[])?.get(0);
+        tx.commit()?;
+        Ok(Region {
+            version: version as u64,
+            tiles,
+            planes,
+        })
+    }
+
+    fn apply(
+        &mut self,
+        up: &MapUpdate,
+        time_ns: i64,
+        limits: &Limits,
+    ) -> Result<UpdateAck, StoreError> {
+        let mut attempt = 0;
+        loop {
+            let mut t = PgTxn {
+                tx: self.client.transaction()?,
+            };
+            match apply_in(&mut t, up, time_ns, limits) {
+                Ok(ack) => {
+                    t.tx.commit()?;
+                    return Ok(ack);
+                }
+                Err(e) if retryable(&e) && attempt < 5 => attempt += 1,
+                Err(e) => return Err(e),
+            }
+        }
+    }
+
+    fn history(&mut self, after: u64) -> Result<Vec<HistoryEntry>, StoreError> {
+        self.client
+            .query(
+                "SELECT entry FROM history WHERE version > $1 ORDER BY version",
+                &[&(after as i64)],
+            )?
+            .iter()
+            .map(|r| from_json("history entry", r.get(0)))
+            .collect()
+    }
+
+    fn load(&mut self, file: &MapFile) -> Result<(), StoreError> {
+        let mut tx = self.client.transaction()?;
+        tx.execute(
+            "LOCK TABLE planes, history, meta, tiles IN EXCLUSIVE MODE",
+            &[],
+        )?;
+        let n: i64 = tx
+            .query_one(
+                "SELECT (SELECT count(*) FROM planes) + (SELECT count(*) FROM history)",
+                &[],
+            )?
+            .get(0);
+        if n > 0 {
+            return Err(StoreError::Refused(
+                "the store is not empty: load into a new one".into(),
+            ));
+        }
+        for chunk in file.planes.chunks(10_000) {
+            insert_planes(&mut tx, chunk)?;
+        }
+        let counts: Vec<_> = tile_counts(&file.planes).into_iter().collect();
+        let (tn, te, tc): (Vec<i32>, Vec<i32>, Vec<i64>) = (
+            counts.iter().map(|c| c.0[0]).collect(),
+            counts.iter().map(|c| c.0[1]).collect(),
+            counts.iter().map(|c| c.1 as i64).collect(),
+        );
+        tx.execute(
+            "INSERT INTO tiles SELECT n, e, 0, c FROM unnest($1::int[], $2::int[], $3::bigint[]) \
+             AS t(n, e, c)",
+            &[&tn, &te, &tc],
+        )?;
+        tx.execute("DELETE FROM meta", &[])?;
+        let base = file.version.to_string();
+        tx.execute("INSERT INTO meta VALUES ('base_version', $1)", &[&base])?;
+        if let Some(d) = &file.datum {
+            tx.execute("INSERT INTO meta VALUES ('datum', $1)", &[&to_json(d)])?;
+        }
+        tx.execute(
+            "SELECT setval('map_version', greatest($1::bigint, 1), $1::bigint > 0)",
+            &[&(file.version as i64)],
+        )?;
+        tx.commit()?;
+        Ok(())
+    }
+
+    fn export(&mut self) -> Result<MapFile, StoreError> {
+        let s = self.summary()?;
+        let planes = self
+            .client
+            .query("SELECT body FROM planes ORDER BY id", &[])?
+            .iter()
+            .map(|r| plane_from_bytes(r.get(0)))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(map_file(s.version, s.datum, planes))
+    }
+}
+
+/// One batch of planes in one statement (arrays unnested server-side).
+fn insert_planes(tx: &mut Transaction<'_>, planes: &[Plane]) -> Result<(), StoreError> {
+    let f: Vec<[f64; 4]> = planes.iter().map(footprint).collect();
+    let col = |k: usize| f.iter().map(|x| x[k]).collect::<Vec<f64>>();
+    let ids: Vec<i64> = planes.iter().map(|p| p.id as i64).collect();
+    let bodies: Vec<Vec<u8>> = planes.iter().map(plane_bytes).collect();
+    tx.execute(
+        "INSERT INTO planes SELECT i, box(point(a, c), point(b, d)), x FROM \
+         unnest($1::bigint[], $2::float8[], $3::float8[], $4::float8[], $5::float8[], \
+         $6::bytea[]) AS t(i, a, b, c, d, x)",
+        &[&ids, &col(0), &col(1), &col(2), &col(3), &bodies],
+    )?;
+    Ok(())
+}

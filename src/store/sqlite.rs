@@ -1,0 +1,306 @@
+//! The embedded map store: one SQLite file in WAL mode (readers never wait for the writer;
+//! `synchronous=FULL` so an acknowledged update survives a power cut), planes indexed by the
+//! R*Tree module for region queries, one writer at a time (`BEGIN IMMEDIATE`).
+
+use super::{
+    apply_in, footprint, from_json, map_file, meets, plane_bytes, plane_from_bytes, tile_counts,
+    to_json, HistoryEntry, MapBackend, Region, StoreError, Summary, TileRow, Txn,
+};
+use crate::map::store::MapFile;
+use crate::map::update::{Limits, MapUpdate, Tile, TileVersion, UpdateAck};
+use crate::map::Plane;
+use rusqlite::{params, Connection, OptionalExtension, Transaction, TransactionBehavior};
+use std::path::Path;
+
+const SCHEMA: &str = "
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS planes (id INTEGER PRIMARY KEY, body BLOB NOT NULL);
+CREATE VIRTUAL TABLE IF NOT EXISTS plane_index USING rtree(id, min_n, max_n, min_e, max_e);
+CREATE TABLE IF NOT EXISTS tiles (tile_n INTEGER NOT NULL, tile_e INTEGER NOT NULL,
+  version INTEGER NOT NULL, planes INTEGER NOT NULL, PRIMARY KEY (tile_n, tile_e)) WITHOUT ROWID;
+CREATE TABLE IF NOT EXISTS history (version INTEGER PRIMARY KEY, id TEXT NOT NULL,
+  entry TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS acks (id TEXT PRIMARY KEY, request TEXT NOT NULL, ack TEXT NOT NULL);
+";
+
+pub struct SqliteStore {
+    conn: Connection,
+}
+
+impl SqliteStore {
+    /// Open (creating when missing) the store at `path`.
+    pub fn open(path: &Path) -> Result<SqliteStore, StoreError> {
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir)
+                .map_err(|e| StoreError::Refused(format!("{}: {e}", dir.display())))?;
+        }
+        let conn = Connection::open(path)?;
+        conn.busy_timeout(std::time::Duration::from_secs(5))?;
+        conn.pragma_update(None, "journal_mode", "WAL")?;
+        conn.pragma_update(None, "synchronous", "FULL")?;
+        conn.execute_batch(SCHEMA)?;
+        Ok(SqliteStore { conn })
+    }
+
+    fn meta(&self, key: &str) -> Result<Option<String>, StoreError> {
+        Ok(self
+            .conn
+            .query_row("SELECT value FROM meta WHERE key = ?1", [key], |r| r.get(0))
+            .optional()?)
+    }
+}
+
+struct SqliteTxn<'a> {
+    tx: Transaction<'a>,
+    base: u64,
+}
+
+impl Txn for SqliteTxn<'_> {
+    fn prior_ack(&mut self, id: &str) -> Result<Option<(String, UpdateAck)>, StoreError> {
+        let row: Option<(String, String)> = self
+            .tx
+            .query_row("SELECT request, ack FROM acks WHERE id = ?1", [id], |r| {
+                Ok((r.get(0)?, r.get(1)?))
+            })
+            .optional()?;
+        row.map(|(req, ack)| Ok((req, from_json("ack", &ack)?)))
+            .transpose()
+    }
+
+    fn plane(&mut self, id: u32) -> Result<Option<Plane>, StoreError> {
+        let b: Option<Vec<u8>> = self
+            .tx
+            .prepare_cached("SELECT body FROM planes WHERE id = ?1")?
+            .query_row([id], |r| r.get(0))
+            .optional()?;
+        b.map(|b| plane_from_bytes(&b)).transpose()
+    }
+
+    fn lock_tiles(&mut self, tiles: &[Tile]) -> Result<Vec<TileRow>, StoreError> {
+        // BEGIN IMMEDIATE already holds the only write lock
+        let mut q = self.tx.prepare_cached(
+            "SELECT version, planes FROM tiles WHERE tile_n = ?1 AND tile_e = ?2",
+        )?;
+        tiles
+            .iter()
+            .map(|t| {
+                let row = q
+                    .query_row([t[0], t[1]], |r| {
+                        Ok(TileRow {
+                            version: r.get::<_, i64>(0)? as u64,
+                            planes: r.get::<_, i64>(1)? as u64,
+                        })
+                    })
+                    .optional()?;
+                Ok(row.unwrap_or_default())
+            })
+            .collect()
+    }
+
+    fn next_version(&mut self) -> Result<u64, StoreError> {
+        let top: Option<i64> = self
+            .tx
+            .query_row("SELECT max(version) FROM history", [], |r| r.get(0))?;
+        Ok(self.base.max(top.unwrap_or(0) as u64) + 1)
+    }
+
+    fn write_plane(&mut self, id: u32, plane: Option<&Plane>) -> Result<(), StoreError> {
+        self.tx.execute("DELETE FROM planes WHERE id = ?1", [id])?;
+        self.tx
+            .execute("DELETE FROM plane_index WHERE id = ?1", [id])?;
+        if let Some(p) = plane {
+            insert_plane(&self.tx, p)?;
+        }
+        Ok(())
+    }
+
+    fn write_tile(&mut self, tile: Tile, row: TileRow) -> Result<(), StoreError> {
+        self.tx.execute(
+            "INSERT OR REPLACE INTO tiles (tile_n, tile_e, version, planes) VALUES (?1, ?2, ?3, ?4)",
+            params![tile[0], tile[1], row.version as i64, row.planes as i64],
+        )?;
+        Ok(())
+    }
+
+    fn record(&mut self, entry: &HistoryEntry) -> Result<(), StoreError> {
+        self.tx.execute(
+            "INSERT INTO history (version, id, entry) VALUES (?1, ?2, ?3)",
+            params![entry.version as i64, entry.id, to_json(entry)],
+        )?;
+        Ok(())
+    }
+
+    fn record_ack(&mut self, id: &str, request: &str, ack: &UpdateAck) -> Result<(), StoreError> {
+        self.tx.execute(
+            "INSERT INTO acks (id, request, ack) VALUES (?1, ?2, ?3)",
+            params![id, request, to_json(ack)],
+        )?;
+        Ok(())
+    }
+}
+
+fn insert_plane(tx: &Connection, p: &Plane) -> Result<(), StoreError> {
+    let f = footprint(p);
+    tx.prepare_cached("INSERT INTO planes (id, body) VALUES (?1, ?2)")?
+        .execute(params![p.id, plane_bytes(p)])?;
+    tx.prepare_cached("INSERT INTO plane_index VALUES (?1, ?2, ?3, ?4, ?5)")?
+        .execute(params![p.id, f[0], f[1], f[2], f[3]])?;
+    Ok(())
+}
+
+impl MapBackend for SqliteStore {
+    fn summary(&mut self) -> Result<Summary, StoreError> {
+        let planes: i64 = self
+            .conn
+            .query_row("SELECT count(*) FROM planes", [], |r| r.get(0))?;
+        let datum = self
+            .meta("datum")?
+            .map(|d| from_json("datum", &d))
+            .transpose()?;
+        Ok(Summary {
+            version: Self::version_in(&self.conn)?,
+            planes: planes as u64,
+            datum,
+        })
+    }
+
+    fn region(&mut self, center: [f64; 2], radius: f64) -> Result<Region, StoreError> {
+        let r = radius.max(0.0);
+        let tx = self.conn.transaction()?; // one snapshot for planes, tiles and version
+        let mut planes = Vec::new();
+        {
+            let mut q = tx.prepare_cached(
+                "SELECT p.body FROM plane_index i JOIN planes p ON p.id = i.id \
+                 WHERE i.max_n >= ?1 AND i.min_n <= ?2 AND i.max_e >= ?3 AND i.min_e <= ?4 \
+                 ORDER BY p.id",
+            )?;
+            let mut rows = q.query(params![
+                center[0] - r,
+                center[0] + r,
+                center[1] - r,
+                center[1] + r
+            ])?;
+            while let Some(row) = rows.next()? {
+                let p =
+                    plane_from_bytes(row.get_ref(0)?.as_blob().map_err(rusqlite::Error::from)?)?;
+                // the R*Tree keeps 32-bit bounds rounded outwards: the exact test here
+                if meets(&footprint(&p), center, r) {
+                    planes.push(p);
+                }
+            }
+        }
+        let tiles = region_tiles(&tx, center, r)?;
+        let s = SqliteStore::version_in(&tx)?;
+        tx.finish()?;
+        Ok(Region {
+            version: s,
+            tiles,
+            planes,
+        })
+    }
+
+    fn apply(
+        &mut self,
+        up: &MapUpdate,
+        time_ns: i64,
+        limits: &Limits,
+    ) -> Result<UpdateAck, StoreError> {
+        let base = self
+            .meta("base_version")?
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(0);
+        let tx = self
+            .conn
+            .transaction_with_behavior(TransactionBehavior::Immediate)?;
+        let mut t = SqliteTxn { tx, base };
+        let ack = apply_in(&mut t, up, time_ns, limits)?;
+        t.tx.commit()?;
+        Ok(ack)
+    }
+
+    fn history(&mut self, after: u64) -> Result<Vec<HistoryEntry>, StoreError> {
+        let mut q = self
+            .conn
+            .prepare("SELECT entry FROM history WHERE version > ?1 ORDER BY version")?;
+        let rows = q.query_map([after as i64], |r| r.get::<_, String>(0))?;
+        rows.map(|e| from_json("history entry", &e?)).collect()
+    }
+
+    fn load(&mut self, file: &MapFile) -> Result<(), StoreError> {
+        let tx = self
+            .conn
+            .transaction_with_behavior(TransactionBehavior::Immediate)?;
+        let n: i64 = tx.query_row(
+            "SELECT (SELECT count(*) FROM planes) + (SELECT count(*) FROM history)",
+            [],
+            |r| r.get(0),
+        )?;
+        if n > 0 {
+            return Err(StoreError::Refused(
+                "the store is not empty: load into a new one".into(),
+            ));
+        }
+        for p in &file.planes {
+            insert_plane(&tx, p)?;
+        }
+        for (t, n) in tile_counts(&file.planes) {
+            tx.execute(
+                "INSERT INTO tiles (tile_n, tile_e, version, planes) VALUES (?1, ?2, 0, ?3)",
+                params![t[0], t[1], n as i64],
+            )?;
+        }
+        let datum = file.datum.as_ref().map(to_json);
+        tx.execute("DELETE FROM meta", [])?;
+        tx.execute(
+            "INSERT INTO meta (key, value) VALUES ('base_version', ?1)",
+            [file.version.to_string()],
+        )?;
+        if let Some(d) = datum {
+            tx.execute("INSERT INTO meta (key, value) VALUES ('datum', ?1)", [d])?;
+        }
+        tx.commit()?;
+        Ok(())
+    }
+
+    fn export(&mut self) -> Result<MapFile, StoreError> {
+        let s = self.summary()?;
+        let mut q = self.conn.prepare("SELECT body FROM planes ORDER BY id")?;
+        let rows = q.query_map([], |r| r.get::<_, Vec<u8>>(0))?;
+        let planes = rows
+            .map(|b| plane_from_bytes(&b?))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(map_file(s.version, s.datum, planes))
+    }
+}
+
+impl SqliteStore {
+    fn version_in(c: &Connection) -> Result<u64, StoreError> {
+        let base: Option<String> = c
+            .query_row(
+                "SELECT value FROM meta WHERE key = 'base_version'",
+                [],
+                |r| r.get(0),
+            )
+            .optional()?;
+        let top: Option<i64> = c.query_row("SELECT max(version) FROM history", [], |r| r.get(0))?;
+        let base: u64 = base.and_then(|v| v.parse().ok()).unwrap_or(0);
+        Ok(base.max(top.unwrap_or(0) as u64))
+    }
+}
+
+/// The changed tiles meeting the square `center ± r`.
+fn region_tiles(c: &Connection, center: [f64; 2], r: f64) -> Result<Vec<TileVersion>, StoreError> {
+    let lo = crate::map::update::tile_of_point([center[0] - r, center[1] - r]);
+    let hi = crate::map::update::tile_of_point([center[0] + r, center[1] + r]);
+    let mut q = c.prepare_cached(
+        "SELECT tile_n, tile_e, version FROM tiles WHERE tile_n BETWEEN ?1 AND ?2 \
+         AND tile_e BETWEEN ?3 AND ?4 AND version > 0 ORDER BY tile_n, tile_e",
+    )?;
+    let rows = q.query_map(params![lo[0], hi[0], lo[1], hi[1]], |r| {
+        Ok(TileVersion {
+            tile: [r.get(0)?, r.get(1)?],
+            version: r.get::<_, i64>(2)? as u64,
+        })
+    })?;
+    Ok(rows.collect::<Result<_, _>>()?)
+}

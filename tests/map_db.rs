@@ -1,0 +1,301 @@
+//! The map store's one test suite, run on both backends: SQLite (a real file) and PostgreSQL
+//! (a real server: `tests/services.sh` starts one and exports `LIDAR_INS_PG`; each test makes
+//! its own database). Without `LIDAR_INS_PG` the PostgreSQL cases skip, unless
+//! `LIDAR_INS_REQUIRE_PG` is set (as `tests/run` does): then they fail.
+
+use lidar_ins::map::update::{tile_of, Limits, MapOp, MapUpdate, TileVersion, UpdateAck};
+use lidar_ins::map::Plane;
+use lidar_ins::store::{revert_update, MapBackend, StoreConfig};
+
+mod common;
+
+/// A wall of 20 m along east at `north`, starting at `east`.
+fn wall(id: u32, north: f64, east: f64) -> Plane {
+    Plane {
+        sigma_d: 0.03,
+        sigma_normal: 0.0035,
+        ..Plane::vertical_wall(id, [north, east], [north, east + 20.0], -10.0, 1.0)
+    }
+}
+
+/// 50 walls 100 m apart northwards (ids 1..=50; wall k in tile [⌊100(k-1)/250⌋, 0]).
+fn city() -> Vec<Plane> {
+    (0..50)
+        .map(|k| wall(k + 1, 100.0 * k as f64 + 5.0, 10.0))
+        .collect()
+}
+
+fn update(id: &str, expected: &[TileVersion], ops: Vec<MapOp>) -> MapUpdate {
+    MapUpdate {
+        id: id.into(),
+        sender: "vehicle-7".into(),
+        comment: format!("test {id}"),
+        expected_tiles: expected.to_vec(),
+        ops,
+    }
+}
+
+fn ids(s: &mut dyn MapBackend, center: [f64; 2], r: f64) -> Vec<u32> {
+    s.region(center, r)
+        .unwrap()
+        .planes
+        .iter()
+        .map(|p| p.id)
+        .collect()
+}
+
+/// A fresh store with the city loaded (base version 0).
+fn loaded(cfg: &StoreConfig) -> Box<dyn MapBackend> {
+    let mut s = cfg.open().unwrap();
+    let file = lidar_ins::store::map_file(0, None, city());
+    s.load(&file).unwrap();
+    s
+}
+
+fn applied(ack: &UpdateAck) -> (u64, Vec<TileVersion>) {
+    match ack {
+        UpdateAck::Applied { version, tiles } => (*version, tiles.clone()),
+        other => panic!("not applied: {other:?}"),
+    }
+}
+
+fn rejected(ack: UpdateAck) -> String {
+    match ack {
+        UpdateAck::Rejected { reason } => reason,
+        other => panic!("not rejected: {other:?}"),
+    }
+}
+
+fn load_query_export(cfg: &StoreConfig) {
+    let mut s = loaded(cfg);
+    assert_eq!(ids(s.as_mut(), [1005.0, 20.0], 60.0), vec![11]);
+    assert_eq!(ids(s.as_mut(), [1005.0, 20.0], 150.0), vec![10, 11, 12]);
+    assert!(ids(s.as_mut(), [1000.0, 500.0], 100.0).is_empty());
+    // a footprint touching the square's edge is in: the exact test, not the index's bounds
+    assert_eq!(ids(s.as_mut(), [1005.0, 60.0], 30.0), vec![11]);
+    assert_eq!(ids(s.as_mut(), [1005.0, 60.001], 29.999), Vec::<u32>::new());
+    let r = s.region([0.0, 0.0], 100.0).unwrap();
+    assert_eq!((r.version, r.tiles.len()), (0, 0), "no tile changed yet");
+    let back = s.export().unwrap();
+    assert_eq!(back.planes, city());
+    assert_eq!(s.summary().unwrap().planes, 50);
+    let again = s.load(&lidar_ins::store::map_file(0, None, city()));
+    assert!(again.is_err(), "a second load into a full store is refused");
+}
+
+fn updates_of_different_tiles_never_conflict(cfg: &StoreConfig) {
+    let mut s = loaded(cfg);
+    let t_south = tile_of(&wall(1, 5.0, 10.0));
+    let t_north = tile_of(&wall(50, 4905.0, 10.0));
+    assert_ne!(t_south, t_north);
+    // two senders who both saw the map at version 0
+    let a = update("a", &[], vec![MapOp::Change(wall(1, 6.0, 10.0))]);
+    let b = update("b", &[], vec![MapOp::Retire(50)]);
+    let (va, ta) = applied(&s.apply(&a, 1, &Limits::default()).unwrap());
+    let (vb, tb) = applied(&s.apply(&b, 2, &Limits::default()).unwrap());
+    assert!(vb > va);
+    assert_eq!(
+        ta,
+        vec![TileVersion {
+            tile: t_south,
+            version: va
+        }]
+    );
+    assert_eq!(
+        tb,
+        vec![TileVersion {
+            tile: t_north,
+            version: vb
+        }]
+    );
+    // a third who saw tile south at 0 conflicts, and learns its version
+    let c = update("c", &[], vec![MapOp::Retire(2)]);
+    let ack = s.apply(&c, 3, &Limits::default()).unwrap();
+    assert_eq!(ack, UpdateAck::Conflict { tiles: ta.clone() });
+    let c2 = update("c2", &ta, vec![MapOp::Retire(2)]);
+    applied(&s.apply(&c2, 4, &Limits::default()).unwrap());
+    let r = s.region([0.0, 0.0], 100.0).unwrap();
+    assert_eq!(r.version, vb + 1);
+    assert_eq!(r.tiles.len(), 1);
+    assert_eq!(r.planes.iter().map(|p| p.id).collect::<Vec<_>>(), vec![1]);
+    assert_eq!(r.planes[0], wall(1, 6.0, 10.0));
+}
+
+fn rejections_name_the_plane_and_the_rule(cfg: &StoreConfig) {
+    let mut s = loaded(cfg);
+    let l = Limits::default();
+    let dup = s.apply(
+        &update("r1", &[], vec![MapOp::Add(wall(3, 9.0, 0.0))]),
+        1,
+        &l,
+    );
+    assert_eq!(
+        rejected(dup.unwrap()),
+        "plane 3: Add of a plane that exists"
+    );
+    let bad = Plane {
+        d: -1.0,
+        ..wall(77, 9.0, 0.0)
+    };
+    let why = rejected(
+        s.apply(&update("r2", &[], vec![MapOp::Add(bad)]), 1, &l)
+            .unwrap(),
+    );
+    assert!(why.starts_with("plane 77: d must be >= 0"), "{why}");
+    let gone = s.apply(&update("r3", &[], vec![MapOp::Retire(999)]), 1, &l);
+    assert!(rejected(gone.unwrap()).starts_with("plane 999: no such plane"));
+    let many: Vec<MapOp> = (0..1001).map(|k| MapOp::Retire(k + 1)).collect();
+    let why = rejected(s.apply(&update("r4", &[], many), 1, &l).unwrap());
+    assert_eq!(why, "1001 operations: an update holds 1 to 1000");
+    // tile [0, 0] holds walls 1..=3 (north 5, 105, 205 m): a limit of 4 planes per tile
+    let tight = Limits {
+        max_planes_per_tile: 4,
+        ..l
+    };
+    let two = vec![
+        MapOp::Add(wall(60, 30.0, 50.0)),
+        MapOp::Add(wall(61, 40.0, 50.0)),
+    ];
+    let why = rejected(s.apply(&update("r5", &[], two), 1, &tight).unwrap());
+    assert_eq!(
+        why,
+        "plane 60: tile [0, 0] would hold 5 planes, the limit is 4 per tile"
+    );
+    // nothing of a rejected update was applied
+    assert_eq!(s.export().unwrap().planes, city());
+    assert_eq!(s.summary().unwrap().version, 0);
+    assert!(s.history(0).unwrap().is_empty());
+}
+
+fn a_repeated_id_gets_the_first_answer_and_applies_once(cfg: &StoreConfig) {
+    let mut s = loaded(cfg);
+    let up = update("once", &[], vec![MapOp::Add(wall(100, 12.0, 50.0))]);
+    let first = s.apply(&up, 10, &Limits::default()).unwrap();
+    applied(&first);
+    drop(s);
+    let mut s = cfg.open().unwrap(); // a restarted server
+    assert_eq!(s.apply(&up, 20, &Limits::default()).unwrap(), first);
+    assert_eq!(s.history(0).unwrap().len(), 1);
+    assert_eq!(s.summary().unwrap().planes, 51);
+    let other = update("once", &[], vec![MapOp::Retire(100)]);
+    let why = rejected(s.apply(&other, 30, &Limits::default()).unwrap());
+    assert_eq!(why, "update id 'once' was used for another update");
+}
+
+fn history_and_revert(cfg: &StoreConfig) {
+    let mut s = loaded(cfg);
+    let l = Limits::default();
+    let (v1, t1) = applied(
+        &s.apply(&update("h1", &[], vec![MapOp::Retire(1)]), 111, &l)
+            .unwrap(),
+    );
+    let at_v1 = s.export().unwrap().planes;
+    let ops = vec![
+        MapOp::Add(wall(200, 20.0, 60.0)),
+        MapOp::Change(wall(2, 106.0, 10.0)),
+    ];
+    applied(&s.apply(&update("h2", &t1, ops), 222, &l).unwrap());
+    applied(
+        &s.apply(&update("h3", &[], vec![MapOp::Retire(40)]), 333, &l)
+            .unwrap(),
+    );
+    let h = s.history(0).unwrap();
+    assert_eq!(
+        h.iter().map(|e| e.id.as_str()).collect::<Vec<_>>(),
+        ["h1", "h2", "h3"]
+    );
+    assert_eq!(
+        (h[0].time_ns, h[0].sender.as_str(), h[0].comment.as_str()),
+        (111, "vehicle-7", "test h1")
+    );
+    assert_eq!(h[0].changes[0].before, Some(wall(1, 5.0, 10.0)));
+    assert_eq!(h[0].changes[0].after, None);
+    assert_eq!(h[1].changes.len(), 2);
+    let undo = revert_update(&s.history(v1).unwrap(), v1, "undo".into());
+    assert_eq!(undo.ops.len(), 3, "{:?}", undo.ops);
+    applied(&s.apply(&undo, 444, &l).unwrap());
+    assert_eq!(s.export().unwrap().planes, at_v1);
+    assert_eq!(
+        s.history(0).unwrap().len(),
+        4,
+        "the revert is an update of its own"
+    );
+}
+
+/// Senders on distinct tiles, each with its own connection, at once: all applied, each once.
+fn concurrent_senders_on_distinct_tiles(cfg: &StoreConfig) {
+    drop(loaded(cfg));
+    let senders = 8;
+    let per = 5;
+    std::thread::scope(|sc| {
+        for k in 0..senders {
+            sc.spawn(move || {
+                let mut s = cfg.open().unwrap();
+                let mut seen: Vec<TileVersion> = vec![];
+                for j in 0..per {
+                    // sender k works in its own tile, 2 km east of the others': it knows the
+                    // tile's version from its own previous update, and nobody else's matters
+                    let p = wall(1000 + k * 100 + j, 30.0 + j as f64, 2000.0 * (k + 1) as f64);
+                    let up = update(&format!("s{k}-{j}"), &seen, vec![MapOp::Add(p)]);
+                    seen = applied(&s.apply(&up, 1, &Limits::default()).unwrap()).1;
+                }
+            });
+        }
+    });
+    let mut s = cfg.open().unwrap();
+    let h = s.history(0).unwrap();
+    assert_eq!(h.len(), (senders * per) as usize);
+    assert_eq!(s.summary().unwrap().planes, 50 + (senders * per) as u64);
+}
+
+fn sqlite_config(tag: &str) -> (StoreConfig, tempfile::TempDir) {
+    let dir = common::temp_dir(&format!("db-{tag}"));
+    let path = dir.path().join("map.db");
+    (StoreConfig::Sqlite { path }, dir)
+}
+
+/// A fresh database on the test server, or None (skip) when none is configured and none is
+/// required.
+fn postgres_config(tag: &str) -> Option<StoreConfig> {
+    let Ok(base) = std::env::var("LIDAR_INS_PG") else {
+        assert!(
+            std::env::var_os("LIDAR_INS_REQUIRE_PG").is_none(),
+            "LIDAR_INS_REQUIRE_PG is set but LIDAR_INS_PG is not: no PostgreSQL to test on"
+        );
+        eprintln!("skipped: set LIDAR_INS_PG (tests/services.sh) to test the PostgreSQL store");
+        return None;
+    };
+    let db = format!("t_{tag}_{}", std::process::id());
+    let mut admin =
+        ::postgres::Client::connect(&format!("{base} dbname=postgres"), ::postgres::NoTls)
+            .unwrap_or_else(|e| panic!("PostgreSQL at '{base}': {e}"));
+    admin
+        .batch_execute(&format!("DROP DATABASE IF EXISTS {db}"))
+        .unwrap();
+    admin
+        .batch_execute(&format!("CREATE DATABASE {db}"))
+        .unwrap();
+    Some(StoreConfig::Postgres {
+        url: format!("{base} dbname={db}"),
+    })
+}
+
+macro_rules! on_both_backends {
+    ($($case:ident),* $(,)?) => {
+        mod sqlite {
+            $(#[test] fn $case() { let (c, _d) = super::sqlite_config(stringify!($case)); super::$case(&c); })*
+        }
+        mod postgres {
+            $(#[test] fn $case() { if let Some(c) = super::postgres_config(stringify!($case)) { super::$case(&c); } })*
+        }
+    };
+}
+
+on_both_backends!(
+    load_query_export,
+    updates_of_different_tiles_never_conflict,
+    rejections_name_the_plane_and_the_rule,
+    a_repeated_id_gets_the_first_answer_and_applies_once,
+    history_and_revert,
+    concurrent_senders_on_distinct_tiles,
+);
