@@ -647,9 +647,11 @@ async fn a_retried_update_id_applies_once_across_client_and_server_kills() {
     let again = map_update_cli(&l, &file, 2000);
     assert!(again.0, "{}", again.2);
     assert_eq!(serde_json::from_str::<MapUpdateAck>(&again.1).unwrap(), ack);
-    // another id on the versions before the update: a conflict, exit status 1
+    // another id changing the new wall on the tile versions before the update: a conflict,
+    // exit status 1
     let stale = MapUpdate {
         id: "retry-2".into(),
+        ops: vec![MapOp::Change(plane)],
         ..up
     };
     std::fs::write(&file, serde_json::to_string(&stale).unwrap()).unwrap();

@@ -187,6 +187,20 @@ fn touched(r: &Resolved) -> Vec<Tile> {
     set.into_iter().collect()
 }
 
+/// The tiles the operations name: each new plane's and each existing plane's, sorted.
+fn op_tiles(tx: &mut impl Txn, ops: &[MapOp]) -> Result<Vec<Tile>, StoreError> {
+    let mut set = BTreeSet::new();
+    for op in ops {
+        if let MapOp::Add(p) | MapOp::Change(p) = op {
+            set.insert(tile_of(p));
+        }
+        if let Some(p) = tx.plane(op.plane_id())? {
+            set.insert(tile_of(&p));
+        }
+    }
+    Ok(set.into_iter().collect())
+}
+
 /// Planes per tile after the update; a reason naming a plane added to a tile over the limit.
 fn count_planes(
     r: &Resolved,
@@ -275,22 +289,19 @@ fn decide(
     if let Err(why) = limits.check(up) {
         return reject(why);
     }
-    let first = match resolve(tx, &up.ops)? {
-        Ok(r) => r,
-        Err(why) => return reject(why),
-    };
-    let tiles = touched(&first);
+    let tiles = op_tiles(tx, &up.ops)?;
     let rows = tx.lock_tiles(&tiles)?;
-    // read again under the tiles' locks: what a concurrent update changed before the lock
+    // versions first: a sender with a stale view learns the tiles to re-read
+    let conflicting = conflicts(up, &tiles, &rows);
+    if !conflicting.is_empty() {
+        return Ok(UpdateAck::Conflict { tiles: conflicting });
+    }
+    // read under the tiles' locks; a plane moved into another tile meanwhile: start again
     let resolved = match resolve(tx, &up.ops)? {
         Ok(r) if touched(&r).iter().all(|t| tiles.contains(t)) => r,
         Ok(_) => return Err(StoreError::Retry("the planes moved meanwhile".into())),
         Err(why) => return reject(why),
     };
-    let conflicting = conflicts(up, &tiles, &rows);
-    if !conflicting.is_empty() {
-        return Ok(UpdateAck::Conflict { tiles: conflicting });
-    }
     let counts = match count_planes(&resolved, &tiles, &rows, limits) {
         Ok(c) => c,
         Err(why) => return reject(why),
