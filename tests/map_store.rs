@@ -1,7 +1,6 @@
 //! The map file (the import/export format of the stores): real files, validation, region
 //! queries. Updates are the database stores' (tests/map_db.rs).
 
-use lidar_ins::conventions::Vec3;
 use lidar_ins::map::store::{MapStore, StoreError};
 use lidar_ins::map::Plane;
 
