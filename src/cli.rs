@@ -46,9 +46,13 @@ pub enum Cmd {
         session: SessionArgs,
         #[command(flatten)]
         metrics: MetricsArgs,
-        /// Map store file (`lidar-ins-map` JSON, schemas/map_store.md).
+        /// A map (`lidar-ins-map` JSON, schemas/map_store.md) loaded into an empty store; alone,
+        /// the store is SQLite beside it (`FILE.db`).
         #[arg(long)]
         file: Option<PathBuf>,
+        /// The store: `sqlite:PATH` or `postgres:CONNINFO` (default: the config's).
+        #[arg(long)]
+        store: Option<String>,
     },
     /// INS propagator stage: IMU in, navigation state out at the IMU rate, re-based on fusion.
     Propagator {
@@ -121,11 +125,18 @@ pub enum Cmd {
     },
     /// Send a fleet map update (a MapUpdate as JSON, schemas/messages.md) and print the
     /// acknowledgement; exits non-zero on a conflict or a rejection.
-    MapUpdate {
-        #[command(flatten)]
-        session: SessionArgs,
-        file: PathBuf,
+    MapUpdate(MapUpdateArgs),
+    /// The applied map updates (sender, time, comment, planes before and after) as JSON.
+    MapHistory {
+        /// `sqlite:PATH` or `postgres:CONNINFO`.
+        #[arg(long)]
+        store: String,
+        /// Only updates after this version.
+        #[arg(long, default_value_t = 0)]
+        after: u64,
     },
+    /// Undo every map update after --to as one new update, sent through the map server.
+    MapRevert(MapRevertArgs),
     /// Simulate a scenario and write its data log (IMU, scans, GNSS, truth, map, sensor config).
     Sim {
         /// Built-in scenario name (paper-parking-lot, urban-canyon) or a TOML file.
@@ -158,16 +169,8 @@ pub enum Cmd {
     /// map of planes with their 1σ (schemas/map_store.md).
     MapBuild(MapBuildArgs),
     /// Building footprints (GeoJSON, RFC 7946) → a map of vertical planes anchored at a WGS84
-    /// datum (schemas/map_store.md).
-    MapImport {
-        #[arg(long)]
-        geojson: PathBuf,
-        /// The map's WGS84 origin: latitude, longitude (degrees), ellipsoidal height (m).
-        #[arg(long, value_name = "LAT,LON,H")]
-        datum: String,
-        #[arg(long)]
-        out: PathBuf,
-    },
+    /// datum (schemas/map_store.md); or, with --map, a map file into an empty store.
+    MapImport(MapImportArgs),
     /// Convert a ROS 2 bag (rosbag2 folder, MCAP or sqlite3 storage) to a lidar-ins log.
     Import {
         bag: PathBuf,
@@ -212,12 +215,7 @@ pub enum Cmd {
     },
     /// Write a scenario's map (the planes a vehicle would be given, with their 1σ) to a
     /// map-store file (`schemas/map_store.md`).
-    MapExport {
-        #[arg(long)]
-        scenario: String,
-        #[arg(long)]
-        out: PathBuf,
-    },
+    MapExport(MapExportArgs),
     /// Run the extractor alone over the scans of a log and print the lines of every scan.
     Extract {
         log: PathBuf,
@@ -229,6 +227,106 @@ pub enum Cmd {
     /// `latency` (IMU → navigation state, in one process and across processes), `ros` (a bag's
     /// replay), `map-search` (start from a coarse prior).
     Bench(BenchArgs),
+}
+
+#[derive(Args)]
+pub struct MapUpdateArgs {
+    #[command(flatten)]
+    session: SessionArgs,
+    file: PathBuf,
+    /// How long to wait for the acknowledgement (ms); resending after a timeout is safe.
+    #[arg(long, default_value_t = 5000)]
+    timeout_ms: u64,
+}
+
+#[derive(Args)]
+pub struct MapRevertArgs {
+    #[command(flatten)]
+    session: SessionArgs,
+    /// The store the map server serves (read for the history).
+    #[arg(long)]
+    store: String,
+    #[arg(long)]
+    to: u64,
+    #[arg(long, default_value_t = 5000)]
+    timeout_ms: u64,
+}
+
+#[derive(Args)]
+pub struct MapImportArgs {
+    #[arg(long, required_unless_present = "map", requires_all = ["datum", "out"])]
+    geojson: Option<PathBuf>,
+    /// The map's WGS84 origin: latitude, longitude (degrees), ellipsoidal height (m).
+    #[arg(long, value_name = "LAT,LON,H")]
+    datum: Option<String>,
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// A map file (`lidar-ins-map` JSON) to load into --store.
+    #[arg(long, conflicts_with = "geojson", requires = "store")]
+    map: Option<PathBuf>,
+    /// `sqlite:PATH` or `postgres:CONNINFO`.
+    #[arg(long)]
+    store: Option<String>,
+}
+
+#[derive(Args)]
+pub struct MapExportArgs {
+    #[arg(long, required_unless_present = "store")]
+    scenario: Option<String>,
+    /// Export a store's map instead (`sqlite:PATH` or `postgres:CONNINFO`).
+    #[arg(long, conflicts_with = "scenario")]
+    store: Option<String>,
+    #[arg(long)]
+    out: PathBuf,
+}
+
+impl MapUpdateArgs {
+    pub fn run(&self) -> anyhow::Result<lidar_ins::msg::MapUpdateAck> {
+        lidar_ins::app::stages::map_update(&self.session.overrides(), &self.file, self.timeout_ms)
+    }
+}
+
+impl MapRevertArgs {
+    pub fn run(&self) -> anyhow::Result<lidar_ins::msg::MapUpdateAck> {
+        let o = self.session.overrides();
+        lidar_ins::app::map_db::map_revert(&o, &self.store, self.to, self.timeout_ms)
+    }
+}
+
+impl MapImportArgs {
+    /// What was imported and loaded, as JSON (footprints, then the store load if asked).
+    pub fn run(&self) -> anyhow::Result<Vec<serde_json::Value>> {
+        use lidar_ins::app::{map_db, tools};
+        let mut out = Vec::new();
+        match (&self.geojson, &self.map) {
+            (Some(g), _) => {
+                let d = self.datum.clone().unwrap_or_default();
+                let o = self.out.clone().unwrap_or_default();
+                out.push(serde_json::to_value(tools::map_import(g, &d, &o)?)?);
+                if let Some(s) = &self.store {
+                    out.push(serde_json::to_value(map_db::map_load(&o, s)?)?);
+                }
+            }
+            (None, Some(m)) => {
+                let s = self.store.clone().unwrap_or_default();
+                out.push(serde_json::to_value(map_db::map_load(m, &s)?)?);
+            }
+            (None, None) => anyhow::bail!("map-import needs --geojson or --map"),
+        }
+        Ok(out)
+    }
+}
+
+impl MapExportArgs {
+    /// What was written, as a sentence.
+    pub fn run(&self) -> anyhow::Result<String> {
+        use lidar_ins::app::{map_db, tools};
+        Ok(match (&self.scenario, &self.store) {
+            (_, Some(s)) => map_db::map_dump(s, &self.out)?.to_string(),
+            (Some(sc), None) => tools::map_export(sc, &self.out)?.to_string(),
+            (None, None) => anyhow::bail!("map-export needs --scenario or --store"),
+        })
+    }
 }
 
 #[derive(Args)]
@@ -295,6 +393,16 @@ pub struct BenchArgs {
     scenario: String,
     #[arg(long, default_value_t = 100)]
     trials: usize,
+    /// Planes of the city (for `map`).
+    #[arg(long, default_value_t = 100_000)]
+    planes: usize,
+    /// Concurrent senders on distinct tiles (for `map`).
+    #[arg(long, default_value_t = 100)]
+    senders: usize,
+    /// PostgreSQL to bench on too (for `map`): a connection string without dbname (default
+    /// $LIDAR_INS_PG; absent: SQLite only).
+    #[arg(long)]
+    pg: Option<String>,
 }
 
 impl BenchArgs {
@@ -315,6 +423,11 @@ impl BenchArgs {
                 30.0,
                 2.0,
             )?)?,
+            BenchWhat::Map => serde_json::to_value(lidar_ins::app::map_bench::bench_map(
+                self.planes,
+                self.senders,
+                self.pg.clone(),
+            )?)?,
         })
     }
 }
@@ -330,6 +443,8 @@ pub enum BenchWhat {
     /// Map search from a coarse prior (30 m, unknown heading): correct, wrong-but-confident,
     /// declined, and the time of each search.
     MapSearch,
+    /// The map stores (SQLite, and PostgreSQL with --pg) at city scale (--planes).
+    Map,
 }
 
 /// The Zenoh session of a stage and its config file; flags override the file's values.

@@ -24,5 +24,6 @@ pub mod selfinit;
 pub mod service;
 pub mod sim;
 pub mod stats;
+pub mod store;
 pub mod survey;
 pub mod viz;

@@ -6,7 +6,7 @@ mod cli;
 use anyhow::Result;
 use clap::Parser;
 use cli::{Cli, Cmd};
-use lidar_ins::app::{eval, pki, run, stages, tools};
+use lidar_ins::app::{eval, map_db, pki, run, stages, tools};
 use serde::Serialize;
 
 fn main() {
@@ -43,7 +43,8 @@ fn dispatch(cmd: Cmd) -> Result<()> {
             session,
             metrics,
             file,
-        } => stages::map_server(&session.with_metrics(&metrics), file)?,
+            store,
+        } => stages::map_server(&session.with_metrics(&metrics), file, store.as_deref())?,
         Cmd::Propagator {
             session,
             vehicle,
@@ -74,9 +75,9 @@ fn dispatch(cmd: Cmd) -> Result<()> {
         }
         Cmd::Router { session, metrics } => stages::router(&session.with_metrics(&metrics))?,
         Cmd::Pki { identities, out } => eprintln!("{}", pki::command(&identities, &out)?),
-        Cmd::MapUpdate { session, file } => {
-            print_json(&stages::map_update(&session.overrides(), &file)?)?
-        }
+        Cmd::MapUpdate(a) => print_json(&a.run()?)?,
+        Cmd::MapHistory { store, after } => print_json(&map_db::map_history(&store, after)?)?,
+        Cmd::MapRevert(a) => print_json(&a.run()?)?,
         Cmd::Sim {
             scenario,
             seed,
@@ -118,11 +119,7 @@ fn dispatch(cmd: Cmd) -> Result<()> {
             }
         }
         Cmd::MapBuild(a) => print_json(&a.run()?)?,
-        Cmd::MapImport {
-            geojson,
-            datum,
-            out,
-        } => print_json(&tools::map_import(&geojson, &datum, &out)?)?,
+        Cmd::MapImport(a) => a.run()?.iter().try_for_each(print_json)?,
         Cmd::Report {
             scenario,
             seed,
@@ -133,7 +130,7 @@ fn dispatch(cmd: Cmd) -> Result<()> {
                 println!("{}", f.display());
             }
         }
-        Cmd::MapExport { scenario, out } => eprintln!("{}", tools::map_export(&scenario, &out)?),
+        Cmd::MapExport(a) => eprintln!("{}", a.run()?),
         Cmd::Extract { log, json } => {
             let s = tools::extract(&log, |s| match json {
                 true => println!("{}", serde_json::to_string(s).unwrap_or_default()),

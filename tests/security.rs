@@ -340,7 +340,7 @@ async fn only_the_map_server_serves_and_only_the_fleet_tool_updates_the_map() {
             telemetry: Default::default(),
             stop,
         },
-        map.clone(),
+        lidar_ins::app::run::seeded_store(dir.path(), map.clone()),
     ));
     let fusion = pki.client("car1.fusion", r.vehicle_port).await;
     let notices = lidar_ins::service::subscribe(&fusion, keys::map_notices())
@@ -354,6 +354,7 @@ async fn only_the_map_server_serves_and_only_the_fleet_tool_updates_the_map() {
         while let Ok(q) = rogue_q.recv_async().await {
             let empty = MapReply {
                 version: 999,
+                tiles: vec![],
                 planes: vec![],
             };
             let _ = q.reply(q.key_expr().clone(), encode(&empty)).await;
@@ -370,14 +371,24 @@ async fn only_the_map_server_serves_and_only_the_fleet_tool_updates_the_map() {
         assert_eq!(reply.planes.len(), region);
     }
     rogue
-        .put(keys::map_notices(), encode(&MapNotice { version: 999 }))
+        .put(
+            keys::map_notices(),
+            encode(&MapNotice {
+                version: 999,
+                tiles: vec![],
+            }),
+        )
         .await
         .unwrap();
     let up = MapUpdate {
-        expected_version: 0,
+        id: "security-retire-1".into(),
+        sender: String::new(),
+        comment: String::new(),
+        expected_tiles: vec![],
         ops: vec![MapOp::Retire(h.map[0].id)],
     };
-    let by_vehicle = lidar_ins::service::map_server::send_update(&rogue, &up).await;
+    let wait = std::time::Duration::from_secs(5);
+    let by_vehicle = lidar_ins::service::map_server::send_update(&rogue, &up, wait).await;
     assert!(
         by_vehicle.is_err(),
         "a vehicle's update was answered: {by_vehicle:?}"
@@ -388,15 +399,18 @@ async fn only_the_map_server_serves_and_only_the_fleet_tool_updates_the_map() {
         "a rogue notice arrived"
     );
     let tool = pki.client("fleet.fleet-tool", r.fleet_port).await;
-    let ack = lidar_ins::service::map_server::send_update(&tool, &up)
+    let ack = lidar_ins::service::map_server::send_update(&tool, &up, wait)
         .await
         .unwrap();
-    assert_eq!(ack, MapUpdateAck::Applied { version: 1 });
+    assert!(
+        matches!(ack, MapUpdateAck::Applied { version: 1, .. }),
+        "{ack:?}"
+    );
     settle().await;
     let n: Vec<MapNotice> = drained(&notices);
     assert_eq!(
-        n,
-        vec![MapNotice { version: 1 }],
+        n.iter().map(|m| m.version).collect::<Vec<_>>(),
+        vec![1],
         "the real notice reaches fusion"
     );
     let _ = stop_tx.send(true);

@@ -3,7 +3,9 @@
 
 pub mod bench;
 pub mod eval;
+pub mod map_bench;
 pub mod map_build;
+pub mod map_db;
 pub mod map_search;
 pub mod pki;
 pub mod ros_bench;

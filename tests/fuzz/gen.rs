@@ -46,7 +46,7 @@ macro_rules! gen_arbitrary {
         fn gen(u: &mut Unstructured) -> Result<Self> { u.arbitrary() }
     })* };
 }
-gen_arbitrary!(u8, u16, u32, u64, i64, bool);
+gen_arbitrary!(u8, u16, u32, u64, i32, i64, bool);
 
 impl Gen for String {
     fn gen(u: &mut Unstructured) -> Result<Self> {
@@ -114,9 +114,10 @@ gen_struct! {
     NavMsg { t_ns, p_g_i, v_g_i, q_g_i, sigma_p, sigma_v, sigma_att, base_t_ns, status }
     ResumeMsg { state, imu }
     MapQuery { center_ne_m, radius_m }
-    MapReply { version, planes }
-    MapUpdate { expected_version, ops }
-    MapNotice { version }
+    MapReply { version, tiles, planes }
+    MapUpdate { id, sender, comment, expected_tiles, ops }
+    MapNotice { version, tiles }
+    TileVersion { tile, version }
     ProgressMsg { gnss_t_ns, lines_seq, snapshots, done, odom_t_ns }
     Rect { origin, u, v }
     Plane { id, normal, d, extent, sigma_d, sigma_normal, vertical }
@@ -184,9 +185,10 @@ impl Gen for MapUpdateAck {
         Ok(match u.int_in_range(0u8..=2)? {
             0 => MapUpdateAck::Applied {
                 version: u.arbitrary()?,
+                tiles: Gen::gen(u)?,
             },
             1 => MapUpdateAck::Conflict {
-                current_version: u.arbitrary()?,
+                tiles: Gen::gen(u)?,
             },
             _ => MapUpdateAck::Rejected {
                 reason: Gen::gen(u)?,

@@ -1,6 +1,6 @@
-//! Map-update validation (`map::store`): updates decoded from arbitrary bytes or built from a
-//! real map's planes (perturbed, duplicated, retired twice, …) applied to a fresh store, against
-//! a model of the compare-and-set rules; and the store's map file itself from mutated bytes.
+//! Map-update validation (`store`): updates decoded from arbitrary bytes or built from a real
+//! map's planes (perturbed, duplicated, retired twice, …) applied to a fresh SQLite store (in
+//! memory), against a model of the update rules; and the map file format from mutated bytes.
 //!
 //! Selector byte: < 64 a `MapUpdate` payload (`msg::decode`), 64–127 a map file, ≥ 128 bytes
 //! from which `arbitrary` builds the update.
@@ -9,9 +9,11 @@ use super::engine::Target;
 use super::gen::{real, Gen};
 use super::seeds;
 use arbitrary::{Result, Unstructured};
-use lidar_ins::map::store::MapStore;
+use lidar_ins::map::store::{read_map_file, MapStore};
+use lidar_ins::map::update::{Limits, UpdateAck};
 use lidar_ins::map::{MapOp, MapUpdate, Plane};
 use lidar_ins::msg::{decode, encode, Validate};
+use lidar_ins::store::{map_file, MapBackend, StoreConfig};
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -27,11 +29,17 @@ pub fn target() -> Target {
     };
     let updates = [
         MapUpdate {
-            expected_version: 0,
+            id: "seed-1".into(),
+            sender: String::new(),
+            comment: String::new(),
+            expected_tiles: Vec::new(),
             ops: vec![MapOp::Add(add), MapOp::Retire(planes[1].id)],
         },
         MapUpdate {
-            expected_version: 0,
+            id: "seed-2".into(),
+            sender: String::new(),
+            comment: String::new(),
+            expected_tiles: Vec::new(),
             ops: vec![MapOp::Change(Plane {
                 d: planes[2].d + 0.1,
                 extent: lidar_ins::map::Rect {
@@ -107,17 +115,20 @@ fn built_update(u: &mut Unstructured, planes: &[Plane]) -> Result<MapUpdate> {
             _ => MapOp::Retire(id),
         });
     }
-    let expected_version = if u.ratio(7u8, 8)? { 0 } else { u.arbitrary()? };
     Ok(MapUpdate {
-        expected_version,
+        id: format!("fuzz-{}", u.arbitrary::<u16>()?),
+        sender: String::new(),
+        comment: String::new(),
+        expected_tiles: Vec::new(),
         ops,
     })
 }
 
-/// The compare-and-set rules: at version 0, every op legal in turn, every final plane valid.
+/// The update rules on a fresh store (every tile at its first version, so no conflict): every
+/// op legal in turn, every final plane valid, the limits kept.
 fn model(planes: &[Plane], up: &MapUpdate) -> Option<BTreeMap<u32, Plane>> {
     let mut m: BTreeMap<u32, Plane> = planes.iter().map(|p| (p.id, *p)).collect();
-    if up.expected_version != 0 || up.ops.is_empty() {
+    if up.ops.is_empty() || up.ops.len() > Limits::default().max_ops {
         return None;
     }
     for op in &up.ops {
@@ -133,35 +144,43 @@ fn model(planes: &[Plane], up: &MapUpdate) -> Option<BTreeMap<u32, Plane>> {
     m.values().all(|p| p.validate().is_ok()).then_some(m)
 }
 
-fn planes_of(s: &MapStore) -> BTreeMap<u32, Plane> {
-    s.planes().map(|p| (p.id, *p)).collect()
+fn planes_of(s: &mut dyn MapBackend) -> BTreeMap<u32, Plane> {
+    s.export()
+        .unwrap()
+        .planes
+        .iter()
+        .map(|p| (p.id, *p))
+        .collect()
 }
 
-/// Apply to a fresh store: the outcome is the model's, a refusal changes nothing (in memory or
-/// on disk), an acceptance is on disk as applied.
-fn apply_checked(dir: &Path, up: &MapUpdate) {
+/// Apply to a fresh store: an acceptance is the model's, a refusal changes nothing; the
+/// region query after it answers.
+fn apply_checked(_dir: &Path, up: &MapUpdate) {
     let planes = base_planes();
-    let path = dir.join("map.json");
-    let _ = std::fs::remove_file(&path);
-    let mut store = MapStore::create(&path, planes.clone()).unwrap();
-    let before = planes_of(&store);
+    let cfg = StoreConfig::Sqlite {
+        path: ":memory:".into(),
+    };
+    let mut store = cfg.open().unwrap();
+    store.load(&map_file(0, None, planes.clone())).unwrap();
+    let before = planes_of(store.as_mut());
     let expected = model(&planes, up);
-    match (store.apply(up), expected) {
-        (Ok(v), Some(m)) => {
+    let ack = store.apply(up, 1, &Limits::default()).unwrap();
+    match (&ack, expected) {
+        (UpdateAck::Applied { .. }, Some(m)) => {
             super::engine::reached();
-            assert_eq!(v, 1);
-            assert_eq!(planes_of(&store), m);
-            let reopened = MapStore::open(&path).unwrap();
-            assert_eq!((reopened.version(), planes_of(&reopened)), (1, m));
+            assert_eq!(planes_of(store.as_mut()), m);
         }
-        (Err(_), None) => {
-            assert_eq!((store.version(), planes_of(&store)), (0, before.clone()));
-            let reopened = MapStore::open(&path).unwrap();
-            assert_eq!((reopened.version(), planes_of(&reopened)), (0, before));
+        (UpdateAck::Applied { .. }, None) => panic!("store applied what the model refuses"),
+        (_, want) => {
+            // a refusal (or a limit the model does not know, e.g. planes per tile)
+            assert!(
+                want.is_none() || matches!(ack, UpdateAck::Rejected { .. }),
+                "{ack:?}"
+            );
+            assert_eq!(planes_of(store.as_mut()), before);
         }
-        (got, want) => panic!("store {got:?}, model accepts: {}", want.is_some()),
     }
-    let _ = store.query([real_or(0.0, up), 0.0], 50.0);
+    let _ = store.region([real_or(0.0, up), 0.0], 50.0);
 }
 
 fn real_or(x: f64, up: &MapUpdate) -> f64 {
@@ -183,10 +202,9 @@ pub fn check(dir: &Path, data: &[u8]) {
         64..=127 => {
             let path = dir.join("file.json");
             std::fs::write(&path, rest).unwrap();
-            if let Ok(s) = MapStore::open(&path) {
+            if let Ok(f) = read_map_file(&path) {
                 super::engine::reached();
-                assert!(s.planes().all(|p| p.validate().is_ok()));
-                let _ = s.query([0.0, 0.0], 1e9);
+                assert!(f.planes.iter().all(|p| p.validate().is_ok()));
             }
         }
         _ => {
