@@ -118,27 +118,38 @@ impl Default for Limits {
     }
 }
 
+/// A rule an update breaks before any map is read; its text is the rejection's reason.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum LimitError {
+    #[error("update id: 1 to 128 bytes")]
+    Id,
+    #[error("{field}: more than {max} bytes")]
+    Text { field: &'static str, max: usize },
+    #[error("{n} operations: an update holds 1 to {max}")]
+    Ops { n: usize, max: usize },
+    #[error(transparent)]
+    Plane(#[from] super::PlaneError),
+}
+
 impl Limits {
     /// The first rule `up` breaks that needs no map to check (counts, sizes, plane validity).
-    pub fn check(&self, up: &MapUpdate) -> Result<(), String> {
+    pub fn check(&self, up: &MapUpdate) -> Result<(), LimitError> {
         if up.id.is_empty() || up.id.len() > 128 {
-            return Err("update id: 1 to 128 bytes".into());
+            return Err(LimitError::Id);
         }
         for (field, text) in [("sender", &up.sender), ("comment", &up.comment)] {
             if text.len() > self.max_text {
-                return Err(format!("{field}: more than {} bytes", self.max_text));
+                let max = self.max_text;
+                return Err(LimitError::Text { field, max });
             }
         }
         if up.ops.is_empty() || up.ops.len() > self.max_ops {
-            return Err(format!(
-                "{} operations: an update holds 1 to {}",
-                up.ops.len(),
-                self.max_ops
-            ));
+            let (n, max) = (up.ops.len(), self.max_ops);
+            return Err(LimitError::Ops { n, max });
         }
         for op in &up.ops {
             if let MapOp::Add(p) | MapOp::Change(p) = op {
-                p.validate().map_err(|e| e.to_string())?;
+                p.validate()?;
             }
         }
         Ok(())

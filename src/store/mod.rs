@@ -46,11 +46,11 @@ pub enum StoreConfig {
 
 impl StoreConfig {
     /// `sqlite:PATH` or `postgres:URL` (the command line's `--store`).
-    pub fn parse(s: &str) -> Result<StoreConfig, String> {
+    pub fn parse(s: &str) -> Result<StoreConfig, BadStoreSpec> {
         match s.split_once(':') {
             Some(("sqlite", p)) => Ok(StoreConfig::Sqlite { path: p.into() }),
             Some(("postgres", u)) => Ok(StoreConfig::Postgres { url: u.into() }),
-            _ => Err(format!("store '{s}': use sqlite:PATH or postgres:URL")),
+            _ => Err(BadStoreSpec(s.to_string())),
         }
     }
 
@@ -61,6 +61,11 @@ impl StoreConfig {
         })
     }
 }
+
+/// A `--store` that names no backend.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("store '{0}': use sqlite:PATH or postgres:URL")]
+pub struct BadStoreSpec(pub String);
 
 /// The planes of a region with the versions of its tiles.
 #[derive(Debug, Clone, PartialEq)]
@@ -287,7 +292,7 @@ fn decide(
 ) -> Result<UpdateAck, StoreError> {
     let reject = |reason: String| Ok(UpdateAck::Rejected { reason });
     if let Err(why) = limits.check(up) {
-        return reject(why);
+        return reject(why.to_string());
     }
     let tiles = op_tiles(tx, &up.ops)?;
     let rows = tx.lock_tiles(&tiles)?;
