@@ -88,7 +88,12 @@ impl Record {
     }
 }
 
-pub fn write_log(path: &std::path::Path, records: &[Record]) -> std::io::Result<()> {
+/// Write a log: `header` first (as [`read_log`] requires), then `records` in the given order.
+pub fn write_log(
+    path: &std::path::Path,
+    header: &Header,
+    records: &[Record],
+) -> std::io::Result<()> {
     let f = std::fs::File::create(path)?;
     let mut w: Box<dyn Write> = if path.extension().is_some_and(|e| e == "gz") {
         Box::new(std::io::BufWriter::new(flate2::write::GzEncoder::new(
@@ -98,6 +103,8 @@ pub fn write_log(path: &std::path::Path, records: &[Record]) -> std::io::Result<
     } else {
         Box::new(std::io::BufWriter::new(f))
     };
+    serde_json::to_writer(&mut w, &Record::Header(Box::new(header.clone())))?;
+    w.write_all(b"\n")?;
     for r in records {
         serde_json::to_writer(&mut w, r)?;
         w.write_all(b"\n")?;
@@ -271,11 +278,7 @@ mod tests {
     fn nan_no_returns_round_trip_through_json() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("nan.jsonl");
-        let recs = [
-            Record::Header(Box::new(header())),
-            scan(0, vec![1.5, f32::NAN, 2.0]),
-        ];
-        write_log(&path, &recs).unwrap();
+        write_log(&path, &header(), &[scan(0, vec![1.5, f32::NAN, 2.0])]).unwrap();
         let text = std::fs::read_to_string(&path).unwrap();
         assert!(text.contains("[1.5,null,2.0]"), "NaN spelled null");
         let log = read_log(&path).unwrap();
@@ -295,12 +298,11 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("mixed.jsonl");
         let recs = [
-            Record::Header(Box::new(header())),
             scan(0, vec![1.0, 2.0]),
             scan(7, vec![1.0, 2.0]),
             scan(0, vec![3.0]),
         ];
-        write_log(&path, &recs).unwrap();
+        write_log(&path, &header(), &recs).unwrap();
         let mut text = std::fs::read_to_string(&path).unwrap();
         text.insert_str(
             text.find("\n").unwrap() + 1,

@@ -52,9 +52,7 @@ fn a_log_replays_to_the_same_trajectory() {
     let (h, recs) = simulate(&sc, 2, ScanPolicy::All, 10.0).unwrap();
     let dir = common::temp_dir("det");
     let path = dir.path().join("run.jsonl.gz");
-    let mut all = vec![Record::Header(Box::new(h.clone()))];
-    all.extend(recs.iter().cloned());
-    write_log(&path, &all).unwrap();
+    write_log(&path, &h, &recs).unwrap();
     let log = read_log(&path).unwrap();
     assert_eq!(log.skipped_total, 0);
     let (h2, recs2) = (log.header, log.records);

@@ -349,7 +349,7 @@ fn map_build_command_builds_true_walls_from_a_log_and_a_pose_file() {
     let (h, recs) = common::drive("urban-canyon", 40.0, 21);
     let dir = common::temp_dir("map-build");
     let log = dir.path().join("survey.jsonl");
-    lidar_ins::log::write_log(&log, &recs_with_header(&h, &recs)).unwrap();
+    common::write_log(&log, &h, &recs);
     let sp = SIGMA_P_M * SIGMA_P_M;
     let st = SIGMA_THETA_DEG.to_radians().powi(2);
     let rows: Vec<lidar_ins::replay::Row> = recs
@@ -428,15 +428,6 @@ fn map_build_command_builds_true_walls_from_a_log_and_a_pose_file() {
         e.contains("reference.csv") && e.contains("survey.jsonl"),
         "{e}"
     );
-}
-
-fn recs_with_header(
-    h: &lidar_ins::log::Header,
-    recs: &[lidar_ins::log::Record],
-) -> Vec<lidar_ins::log::Record> {
-    let mut all = vec![lidar_ins::log::Record::Header(Box::new(h.clone()))];
-    all.extend_from_slice(recs);
-    all
 }
 
 /// A reference CSV with a broken row is refused with its line number.

@@ -59,9 +59,7 @@ fn drive(duration_s: f64) -> (Header, Vec<Record>) {
 
 fn write_native(dir: &Path, h: &Header, recs: &[Record]) -> PathBuf {
     let log = dir.join("drive.jsonl");
-    let mut all = vec![Record::Header(Box::new(h.clone()))];
-    all.extend(recs.iter().cloned());
-    lidar_ins::log::write_log(&log, &all).unwrap();
+    lidar_ins::log::write_log(&log, h, recs).unwrap();
     log
 }
 

@@ -39,12 +39,10 @@ pub fn sim(name: &str, seed: Option<u64>, out: &Path) -> Result<Written> {
     let (h, recs) =
         crate::sim::sensors::simulate(&sc, seed, crate::sim::sensors::ScanPolicy::All, 10.0)
             .map_err(|e| anyhow::anyhow!("scenario '{name}', seed {seed}: {e}"))?;
-    let mut all = vec![Record::Header(Box::new(h))];
-    all.extend(recs);
-    write_log(out, &all).with_context(|| out.display().to_string())?;
+    write_log(out, &h, &recs).with_context(|| out.display().to_string())?;
     Ok(Written {
         path: out.into(),
-        items: all.len(),
+        items: recs.len() + 1,
         what: "records",
     })
 }

@@ -41,9 +41,7 @@ pub fn temp_dir(tag: &str) -> tempfile::TempDir {
 
 /// A log file of a header and its records.
 pub fn write_log(path: &std::path::Path, h: &Header, recs: &[Record]) {
-    let mut all = vec![Record::Header(Box::new(h.clone()))];
-    all.extend(recs.iter().cloned());
-    lidar_ins::log::write_log(path, &all).unwrap();
+    lidar_ins::log::write_log(path, h, recs).unwrap();
 }
 
 /// Positions, velocities, attitudes to 1e-9 and position covariances to 1e-12, row by row.

@@ -155,7 +155,7 @@ fn planes_of(s: &mut dyn MapBackend) -> BTreeMap<u32, Plane> {
 
 /// Apply to a fresh store: an acceptance is the model's, a refusal changes nothing; the
 /// region query after it answers.
-fn apply_checked(_dir: &Path, up: &MapUpdate) {
+fn apply_checked(up: &MapUpdate) {
     let planes = base_planes();
     let cfg = StoreConfig::Sqlite {
         path: ":memory:".into(),
@@ -196,7 +196,7 @@ pub fn check(dir: &Path, data: &[u8]) {
         0..=63 => {
             if let Ok(up) = decode::<MapUpdate>(rest) {
                 assert!(up.validate().is_ok());
-                apply_checked(dir, &up);
+                apply_checked(&up);
             }
         }
         64..=127 => {
@@ -210,7 +210,7 @@ pub fn check(dir: &Path, data: &[u8]) {
         _ => {
             let u = &mut Unstructured::new(rest);
             if let Ok(up) = built_update(u, &base_planes()) {
-                apply_checked(dir, &up);
+                apply_checked(&up);
             }
         }
     }

@@ -64,9 +64,7 @@ pub fn small_log_bytes() -> Vec<u8> {
     let (h, recs) = small_drive();
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("seed.jsonl");
-    let mut all = vec![Record::Header(Box::new(h.clone()))];
-    all.extend(recs.iter().cloned());
-    lidar_ins::log::write_log(&path, &all).unwrap();
+    lidar_ins::log::write_log(&path, h, recs).unwrap();
     std::fs::read(&path).unwrap()
 }
 
