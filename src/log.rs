@@ -114,7 +114,7 @@ pub fn write_log(
 
 #[derive(Debug, thiserror::Error)]
 pub enum LogError {
-    #[error("{0}")]
+    #[error(transparent)]
     Io(#[from] std::io::Error),
     #[error("line {line}: {why}")]
     Bad { line: usize, why: String },

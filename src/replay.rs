@@ -372,7 +372,7 @@ pub fn write_csv(path: &std::path::Path, rows: &[Row]) -> std::io::Result<()> {
 /// A trajectory CSV that cannot be read, by line (1-based; the header is line 1).
 #[derive(Debug, thiserror::Error)]
 pub enum CsvError {
-    #[error("{0}")]
+    #[error(transparent)]
     Io(#[from] std::io::Error),
     #[error("line {line}: {why}")]
     Bad { line: u64, why: String },

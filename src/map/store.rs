@@ -65,7 +65,7 @@ pub fn read_map_file(path: &Path) -> Result<MapFile, StoreError> {
 
 #[derive(Debug, thiserror::Error)]
 pub enum StoreError {
-    #[error("{0}")]
+    #[error(transparent)]
     Io(#[from] std::io::Error),
     #[error("map file: {0}")]
     Format(String),

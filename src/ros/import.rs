@@ -29,7 +29,7 @@ pub enum ImportError {
     Bag(#[from] BagError),
     #[error(transparent)]
     Config(#[from] ConfigError),
-    #[error("{0}")]
+    #[error(transparent)]
     Frame(#[from] FrameError),
     #[error("no sensor_msgs/msg/Imu topic is mapped (or none sent a message)")]
     NoImu,
