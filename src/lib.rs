@@ -14,6 +14,7 @@ pub mod fusion;
 pub mod geo;
 pub mod ins;
 pub mod lidar;
+pub mod lines;
 pub mod log;
 pub mod map;
 pub mod msg;

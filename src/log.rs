@@ -6,6 +6,7 @@ use crate::conventions::{Quat, TimeNs, Vec3};
 use crate::fusion::{Extrinsics, FilterConfig, GnssFix, WheelSpeed};
 use crate::ins::{ImuSample, NavState};
 use crate::lidar::{ExtractorConfig, Scan};
+use crate::lines::{BoundedLines, Line};
 use crate::map::Plane;
 use serde::{Deserialize, Serialize};
 use std::io::{BufRead, Write};
@@ -129,6 +130,10 @@ pub enum SkipReason {
     UnknownSensor { sensor: u8, lidars: usize },
     #[error("a second header (a log has one, first)")]
     SecondHeader,
+    #[error("a line of {bytes} bytes (the limit is {limit})")]
+    TooLong { bytes: u64, limit: usize },
+    #[error("not UTF-8 text")]
+    NotUtf8,
 }
 
 /// One skipped line, by 1-based line number.
@@ -170,26 +175,43 @@ pub fn read_log(path: &std::path::Path) -> Result<LogContents, LogError> {
     } else {
         Box::new(std::io::BufReader::new(f))
     };
-    let mut lines = r.lines().enumerate().filter(|(_, l)| match l {
-        Ok(l) => !l.trim().is_empty(),
-        Err(_) => true,
+    let mut lines = BoundedLines::new(r, MAX_LINE_BYTES).filter(|l| match l {
+        Ok((_, Line::Text(t))) => !t.trim().is_empty(),
+        _ => true,
     });
-    let Some((i, first)) = lines.next() else {
+    let Some(first) = lines.next() else {
         return Err(bad(0, "empty log"));
     };
+    let (i, first) = first?;
     let mut log = LogContents {
-        header: read_header(i + 1, &first?)?,
+        header: read_header(i, first)?,
         records: Vec::new(),
         skipped: Vec::new(),
         skipped_total: 0,
     };
-    for (i, line) in lines {
-        match record_of(&line?, &log.header) {
+    for line in lines {
+        let (i, line) = line?;
+        match record_of(line, &log.header) {
             Ok(rec) => log.records.push(rec),
-            Err(why) => log.skip(i + 1, why),
+            Err(why) => log.skip(i, why),
         }
     }
     Ok(log)
+}
+
+/// The longest line a log may hold: a 100 000-beam scan is ~1.5 MB of JSON.
+pub const MAX_LINE_BYTES: usize = 16 << 20;
+
+/// The text of a line, or why it cannot be a record.
+fn text_of(line: Line) -> Result<String, SkipReason> {
+    match line {
+        Line::Text(t) => Ok(t),
+        Line::TooLong { bytes } => Err(SkipReason::TooLong {
+            bytes,
+            limit: MAX_LINE_BYTES,
+        }),
+        Line::NotUtf8(_) => Err(SkipReason::NotUtf8),
+    }
 }
 
 fn bad(line: usize, why: impl Into<String>) -> LogError {
@@ -200,8 +222,9 @@ fn bad(line: usize, why: impl Into<String>) -> LogError {
 }
 
 /// The first record: a header of this format and version.
-fn read_header(line: usize, text: &str) -> Result<Header, LogError> {
-    match serde_json::from_str::<Record>(text) {
+fn read_header(line: usize, text: Line) -> Result<Header, LogError> {
+    let text = text_of(text).map_err(|why| bad(line, format!("header: {why}")))?;
+    match serde_json::from_str::<Record>(&text) {
         Ok(Record::Header(h)) if h.format == FORMAT && h.version == VERSION => Ok(*h),
         Ok(Record::Header(h)) => Err(bad(
             line,
@@ -213,9 +236,9 @@ fn read_header(line: usize, text: &str) -> Result<Header, LogError> {
 }
 
 /// One record line after the header.
-fn record_of(text: &str, h: &Header) -> Result<Record, SkipReason> {
+fn record_of(line: Line, h: &Header) -> Result<Record, SkipReason> {
     let rec: Record =
-        serde_json::from_str(text).map_err(|e| SkipReason::Malformed(e.to_string()))?;
+        serde_json::from_str(&text_of(line)?).map_err(|e| SkipReason::Malformed(e.to_string()))?;
     match &rec {
         Record::Header(_) => Err(SkipReason::SecondHeader),
         Record::Scan { sensor, .. } if *sensor as usize >= h.lidars.len() => {
@@ -332,5 +355,41 @@ mod tests {
             read_log(&path),
             Err(LogError::Bad { line: 0, .. })
         ));
+    }
+
+    /// A line over the limit (here one that never ends in a newline) or one that is not UTF-8
+    /// costs that line only, in bounded memory; the records before and after are kept.
+    #[test]
+    fn overlong_and_binary_lines_are_skipped_with_their_reason() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("hostile.jsonl");
+        write_log(&path, &header(), &[scan(0, vec![1.0])]).unwrap();
+        let mut bytes = std::fs::read(&path).unwrap();
+        bytes.extend_from_slice(b"\xff\xfe{}\n");
+        let good = std::fs::read_to_string(&path).unwrap();
+        bytes.extend_from_slice(good.lines().nth(1).unwrap().as_bytes());
+        bytes.push(b'\n');
+        bytes.extend(std::iter::repeat_n(b' ', MAX_LINE_BYTES + 10));
+        std::fs::write(&path, &bytes).unwrap();
+        let log = read_log(&path).unwrap();
+        assert_eq!(log.records.len(), 2, "the scans before and after kept");
+        let why: Vec<_> = log
+            .skipped
+            .iter()
+            .map(|s| (s.line, s.why.clone()))
+            .collect();
+        assert_eq!(
+            why,
+            vec![
+                (3, SkipReason::NotUtf8),
+                (
+                    5,
+                    SkipReason::TooLong {
+                        bytes: MAX_LINE_BYTES as u64 + 10,
+                        limit: MAX_LINE_BYTES
+                    }
+                )
+            ]
+        );
     }
 }

@@ -211,3 +211,33 @@ fn malformed_lines_are_errors_not_panics() {
             .is_some()
     );
 }
+
+/// Lines a CARMEN log should never hold: bytes that are not text in a line of another kind are
+/// ignored like any other non-FLASER message; a FLASER that is not text and a line over the
+/// limit are refused with their line number (the overlong one read in bounded memory).
+#[test]
+fn binary_and_overlong_lines_are_named_not_fatal_to_memory() {
+    use lidar_ins::lidar::carmen::{CarmenError, ParseProblem, MAX_LINE_BYTES};
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("hostile.log");
+    let flaser = "FLASER 2 1.0 2.0 0 0 0 0 0 0 1.0 host 1.0\n";
+    let mut bytes = Vec::new();
+    bytes.extend_from_slice(b"PARAM \xff\xfe binary\n");
+    bytes.extend_from_slice(flaser.as_bytes());
+    std::fs::write(&path, &bytes).unwrap();
+    assert_eq!(read_log(&path).unwrap().scans.len(), 1);
+
+    let problem = |bytes: &[u8]| {
+        std::fs::write(&path, bytes).unwrap();
+        match read_log(&path) {
+            Err(CarmenError::Parse { line, what }) => (line, what),
+            other => panic!("expected a parse error, got {other:?}"),
+        }
+    };
+    let mut not_text = bytes.clone();
+    not_text.extend_from_slice(b"FLASER 2 1.0 \xff 0 0 0 0 0 0 1.0 host 1.0\n");
+    assert_eq!(problem(&not_text), (3, ParseProblem::NotText));
+    let mut long = bytes;
+    long.extend(std::iter::repeat_n(b'1', MAX_LINE_BYTES + 1));
+    assert_eq!(problem(&long), (3, ParseProblem::LineTooLong));
+}

@@ -8,6 +8,7 @@
 use super::scan::Scan;
 use super::{ExtractedLine, Extractor, ExtractorConfig};
 use crate::conventions::{s_to_ns, wrap_angle};
+use crate::lines::{BoundedLines, Line};
 use nalgebra::{Matrix2, Vector2};
 use serde::Serialize;
 use std::f64::consts::PI;
@@ -104,6 +105,10 @@ pub enum CarmenError {
 /// What is wrong with a FLASER line.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 pub enum ParseProblem {
+    #[error("line longer than 1 MiB")]
+    LineTooLong,
+    #[error("FLASER line that is not text")]
+    NotText,
     #[error("missing beam count")]
     MissingBeamCount,
     #[error("bad beam count")]
@@ -242,6 +247,25 @@ fn open(path: &std::path::Path) -> Result<Box<dyn BufRead>, CarmenError> {
     })
 }
 
+/// The longest line of a CARMEN log: 10 000 beams of `%.2f` are ~70 kB.
+pub const MAX_LINE_BYTES: usize = 1 << 20;
+
+/// A line of any kind: other messages (ODOM, PARAM, …) are ignored, as is a line that is
+/// not text unless it claims to be a FLASER; an overlong line is refused.
+fn parse_any(
+    line: Line,
+    number: usize,
+    opts: &CarmenOptions,
+) -> Result<Option<CarmenScan>, CarmenError> {
+    let err = |what| CarmenError::Parse { line: number, what };
+    match line {
+        Line::Text(t) => parse_line(&t, number, opts, f64::INFINITY),
+        Line::TooLong { .. } => Err(err(ParseProblem::LineTooLong)),
+        Line::NotUtf8(b) if b.starts_with(b"FLASER") => Err(err(ParseProblem::NotText)),
+        Line::NotUtf8(_) => Ok(None),
+    }
+}
+
 /// Read every FLASER scan of a (optionally gzip-compressed) CARMEN log with the default options.
 pub fn read_log(path: &std::path::Path) -> Result<CarmenLog, CarmenError> {
     read_log_with(path, &CarmenOptions::default())
@@ -253,12 +277,12 @@ pub fn read_log_with(
     opts: &CarmenOptions,
 ) -> Result<CarmenLog, CarmenError> {
     let mut scans = Vec::new();
-    for (i, line) in open(path)?.lines().enumerate() {
-        let line = line.map_err(|source| CarmenError::Io {
+    for line in BoundedLines::new(open(path)?, MAX_LINE_BYTES) {
+        let (number, line) = line.map_err(|source| CarmenError::Io {
             path: path.to_path_buf(),
             source,
         })?;
-        if let Some(s) = parse_line(&line, i + 1, opts, f64::INFINITY)? {
+        if let Some(s) = parse_any(line, number, opts)? {
             scans.push(s);
         }
     }
