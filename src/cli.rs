@@ -382,6 +382,12 @@ pub struct BenchArgs {
     /// Folder of the CARMEN logs (for `carmen`).
     #[arg(long, default_value = "../shared/data/carmen")]
     carmen_dir: PathBuf,
+    /// Shortest surface and fewest lines that become a plane (for `carmen-map`: indoor walls,
+    /// shorter than the builder's façade defaults of 5 m and 8 lines).
+    #[arg(long, default_value_t = 2.0)]
+    min_length_m: f64,
+    #[arg(long, default_value_t = 5)]
+    min_lines: usize,
     /// A rosbag2 folder (for `ros`).
     #[arg(long, required_if_eq("what", "ros"))]
     bag: Option<PathBuf>,
@@ -406,12 +412,23 @@ pub struct BenchArgs {
 }
 
 impl BenchArgs {
+    fn build_params(&self) -> lidar_ins::map::build::BuildParams {
+        lidar_ins::map::build::BuildParams {
+            min_length_m: self.min_length_m,
+            min_lines: self.min_lines,
+            ..Default::default()
+        }
+    }
+
     /// The benchmark's report as JSON.
     pub fn run(&self) -> anyhow::Result<serde_json::Value> {
         use lidar_ins::app::{bench, map_search};
         Ok(match self.what {
             BenchWhat::Extract => serde_json::to_value(bench::extract(40))?,
             BenchWhat::Carmen => serde_json::to_value(bench::carmen(&self.carmen_dir)?)?,
+            BenchWhat::CarmenMap => {
+                serde_json::to_value(bench::carmen_maps(&self.carmen_dir, self.build_params())?)?
+            }
             BenchWhat::Latency => serde_json::to_value(bench::bench_latency(4000, 200.0)?)?,
             BenchWhat::Ros => {
                 serde_json::to_value(bench::ros(self.bag.as_deref(), self.ros.as_deref())?)?
@@ -436,6 +453,9 @@ impl BenchArgs {
 pub enum BenchWhat {
     Extract,
     Carmen,
+    /// Maps built from the first half of each CARMEN log (corrected poses, their 1σ calibrated
+    /// on the first half), checked on the second half's scans.
+    CarmenMap,
     /// IMU published → navigation state received, propagator in this process and in another.
     Latency,
     /// A ROS 2 bag's replay against reading it without filtering, and peak memory.

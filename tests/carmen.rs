@@ -60,10 +60,14 @@ fn path_of(name: &str) -> (PathBuf, bool) {
     if full.exists() {
         return (full, true);
     }
-    let small = Path::new(env!("CARGO_MANIFEST_DIR"))
+    (excerpt_of(name), false)
+}
+
+/// The shipped 60-scan excerpt of a log.
+fn excerpt_of(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("tests/data/carmen")
-        .join(format!("{name}-first60.log.gz"));
-    (small, false)
+        .join(format!("{name}-first60.log.gz"))
 }
 
 fn check_facts(k: &Known, path: &Path, counts: (usize, u64, u64)) {
@@ -87,9 +91,7 @@ fn check_facts(k: &Known, path: &Path, counts: (usize, u64, u64)) {
 #[test]
 fn each_shipped_log_has_its_header_facts() {
     for k in &KNOWN {
-        let excerpt = Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("tests/data/carmen")
-            .join(format!("{}-first60.log.gz", k.name));
+        let excerpt = excerpt_of(k.name);
         check_facts(k, &excerpt, k.first60);
         let (path, full) = path_of(k.name);
         if full {
@@ -240,4 +242,28 @@ fn binary_and_overlong_lines_are_named_not_fatal_to_memory() {
     let mut long = bytes;
     long.extend(std::iter::repeat_n(b'1', MAX_LINE_BYTES + 1));
     assert_eq!(problem(&long), (3, ParseProblem::LineTooLong));
+}
+
+/// A map from the first half of each shipped excerpt (corrected poses, their 1σ calibrated on
+/// the first half): every plane valid, the calibrated 1σ from the grid, and the held-out report
+/// counts every second-half line (`lidar-ins bench carmen-map --json` gives the full logs').
+#[test]
+fn maps_from_corrected_poses_are_valid_and_checked_on_held_out_scans() {
+    use lidar_ins::map::build::BuildParams;
+    use lidar_ins::survey::carmen::{holdout, SIGMA_GRID_M};
+    for k in &KNOWN {
+        let excerpt = excerpt_of(k.name);
+        let log = read_log(&excerpt).unwrap();
+        let params = BuildParams {
+            min_length_m: 2.0,
+            min_lines: 5,
+            ..Default::default()
+        };
+        let h = holdout(&log.scans, &default_config(), params, Default::default()).unwrap();
+        println!("{}: {:?} {:?}", k.name, h.build, h.check);
+        assert!(h.planes.iter().all(|p| p.validate().is_ok()), "{}", k.name);
+        assert!(SIGMA_GRID_M.contains(&h.calibrated_sigma.position_m));
+        assert_eq!(h.check.scans, log.scans.len() - log.scans.len() / 2);
+        assert!(h.check.paired <= h.check.lines);
+    }
 }

@@ -69,7 +69,7 @@ fn survey_pass(
     duration_s: f64,
     seed: u64,
     pass: u32,
-    b: &mut MapBuilder,
+    sink: &mut impl FnMut(&SurveyScan),
 ) -> Seen {
     let tr = sc.trajectory().unwrap();
     let mut near = Nearby::default();
@@ -105,7 +105,7 @@ fn survey_pass(
                 &mut rng,
             );
             ex[si].extract(&scan, &mut lines);
-            b.add_scan(&SurveyScan {
+            sink(&SurveyScan {
                 pass,
                 pose,
                 extrinsics: l.extrinsics(),
@@ -225,7 +225,14 @@ fn survey(passes: u32, duration_s: f64, seed: u64) -> (Quality, f64, Vec<Plane>)
     let mut b = MapBuilder::new(BuildParams::default());
     let mut seen = Seen::new();
     for pass in 0..passes {
-        for (id, s) in survey_pass(&sc, &world, duration_s, seed + pass as u64, pass, &mut b) {
+        for (id, s) in survey_pass(
+            &sc,
+            &world,
+            duration_s,
+            seed + pass as u64,
+            pass,
+            &mut |s| b.add_scan(s),
+        ) {
             let e = seen.entry(id).or_insert(s);
             *e = [e[0].min(s[0]), e[1].max(s[1])];
         }
@@ -307,10 +314,10 @@ fn a_new_survey_refines_a_map_with_stable_ids() {
     let tr = sc.trajectory().unwrap();
     let world = sc.world(&tr);
     let mut b = MapBuilder::new(BuildParams::default());
-    survey_pass(&sc, &world, 30.0, 300, 0, &mut b);
+    survey_pass(&sc, &world, 30.0, 300, 0, &mut |s| b.add_scan(s));
     let (first, _) = b.planes();
     let mut refine = MapBuilder::from_planes(BuildParams::default(), &first);
-    survey_pass(&sc, &world, 30.0, 400, 1, &mut refine);
+    survey_pass(&sc, &world, 30.0, 400, 1, &mut |s| refine.add_scan(s));
     let (second, _) = refine.planes();
     let mut kept = 0;
     for p in &first {
@@ -447,4 +454,44 @@ fn a_bad_reference_row_is_refused_with_its_line() {
     std::fs::write(&p, format!("{head}\n0.1,1,2\n")).unwrap();
     let e = lidar_ins::replay::read_csv(&p).unwrap_err().to_string();
     assert!(e.starts_with("line 2:"), "{e}");
+}
+
+/// The held-out check (`map::check`): a map built from one survey pass, checked on another pass
+/// with independent scan noise and reference error, gives offset residuals in units of their σ
+/// (median |r_ρ|/σ_ρ of a unit normal: 0.674), the joint `√(rᵀS⁻¹r)` at or below a χ with 2 dof
+/// (median 1.18: the builder's σ are conservative, not optimistic), and it flags the same map
+/// with every plane moved by 0.15 m.
+#[test]
+fn held_out_residuals_are_in_units_of_their_sigma() {
+    use lidar_ins::map::check::{CheckParams, MapChecker};
+    let sc = Scenario::load("urban-canyon").unwrap();
+    let tr = sc.trajectory().unwrap();
+    let world = sc.world(&tr);
+    let mut b = MapBuilder::new(BuildParams::default());
+    survey_pass(&sc, &world, 40.0, 7, 0, &mut |s| b.add_scan(s));
+    let (built, _) = b.planes();
+    let moved: Vec<Plane> = built
+        .iter()
+        .map(|p| Plane {
+            d: p.d + 0.15,
+            ..*p
+        })
+        .collect();
+    let mut right = MapChecker::new(&built, CheckParams::default());
+    let mut wrong = MapChecker::new(&moved, CheckParams::default());
+    survey_pass(&sc, &world, 40.0, 8, 1, &mut |s| {
+        right.add_scan(s);
+        wrong.add_scan(s);
+    });
+    let (r, w) = (right.report(), wrong.report());
+    println!("right map: {r:?}\nmoved map: {w:?}");
+    assert!(r.paired > 200, "{r:?}");
+    assert!(
+        (0.8..=1.6).contains(&r.median_normalized),
+        "median {}",
+        r.median_normalized
+    );
+    assert!(r.within_95 >= 0.85, "{r:?}");
+    assert!((0.55..=0.8).contains(&r.median_rho_sigmas), "{r:?}");
+    assert!(w.median_normalized > 3.0, "{w:?}");
 }

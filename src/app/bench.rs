@@ -114,11 +114,7 @@ pub const SIGMA_SWEEP: [f64; 3] = [0.01, 0.02, 0.04];
 /// The real-scan report on the CARMEN logs (see `lidar::carmen`).
 pub fn carmen(dir: &std::path::Path) -> Result<Vec<CarmenBench>, CarmenBenchError> {
     let mut out = Vec::new();
-    for name in [
-        "intel-corrected.log.gz",
-        "aces-corrected.log.gz",
-        "freiburg-079-corrected.log.gz",
-    ] {
+    for name in CARMEN_LOGS {
         let log = crate::lidar::carmen::read_log(&dir.join(name))?;
         let mut reports = Vec::new();
         for sigma in SIGMA_SWEEP {
@@ -131,6 +127,43 @@ pub fn carmen(dir: &std::path::Path) -> Result<Vec<CarmenBench>, CarmenBenchErro
         out.push(CarmenBench {
             facts: log.facts,
             reports,
+        });
+    }
+    Ok(out)
+}
+
+/// The CARMEN logs whose scans `bench carmen` and `bench carmen-map` read.
+pub const CARMEN_LOGS: [&str; 3] = [
+    "intel-corrected.log.gz",
+    "aces-corrected.log.gz",
+    "freiburg-079-corrected.log.gz",
+];
+
+/// One log's map, built from its first half and checked on its second half.
+#[derive(Debug, Serialize)]
+pub struct CarmenMapBench {
+    pub log: String,
+    #[serde(flatten)]
+    pub holdout: crate::survey::carmen::Holdout,
+}
+
+/// Maps from the CARMEN logs' corrected poses (see `survey::carmen`).
+pub fn carmen_maps(
+    dir: &std::path::Path,
+    build: crate::map::build::BuildParams,
+) -> Result<Vec<CarmenMapBench>, CarmenBenchError> {
+    let mut out = Vec::new();
+    for name in CARMEN_LOGS {
+        let log = crate::lidar::carmen::read_log(&dir.join(name))?;
+        let holdout = crate::survey::carmen::holdout(
+            &log.scans,
+            &crate::lidar::carmen::default_config(),
+            build,
+            Default::default(),
+        )?;
+        out.push(CarmenMapBench {
+            log: name.into(),
+            holdout,
         });
     }
     Ok(out)

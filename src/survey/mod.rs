@@ -2,6 +2,8 @@
 //! extractor configuration (P_χ, Sec. V-B), at the reference pose interpolated to the scan's
 //! time (position linearly, attitude by slerp, 1σ linearly), passed to [`MapBuilder`].
 
+pub mod carmen;
+
 use crate::conventions::{TimeNs, Vec3};
 use crate::lidar::ExtractedLine;
 use crate::log::{Header, Record};
