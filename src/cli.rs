@@ -168,6 +168,9 @@ pub enum Cmd {
     /// Survey drives (logs with scans) and their reference trajectories (trajectory CSV) → a
     /// map of planes with their 1σ (schemas/map_store.md).
     MapBuild(MapBuildArgs),
+    /// A map file against drives it was not built from (logs with scans and their reference
+    /// trajectories): each line's residual in units of its predicted σ.
+    MapCheck(MapCheckArgs),
     /// Building footprints (GeoJSON, RFC 7946) → a map of vertical planes anchored at a WGS84
     /// datum (schemas/map_store.md); or, with --map, a map file into an empty store.
     MapImport(MapImportArgs),
@@ -331,12 +334,8 @@ impl MapExportArgs {
 
 #[derive(Args)]
 pub struct MapBuildArgs {
-    /// A survey log; repeat for several passes, each followed by its --poses.
-    #[arg(long, required = true)]
-    log: Vec<PathBuf>,
-    /// The reference trajectory of each --log, in the same order (schemas/trajectory.md).
-    #[arg(long, required = true)]
-    poses: Vec<PathBuf>,
+    #[command(flatten)]
+    drives: DriveArgs,
     /// Refine this map: its planes keep their ids, new surfaces get new ones.
     #[arg(long)]
     refine: Option<PathBuf>,
@@ -344,31 +343,61 @@ pub struct MapBuildArgs {
     out: PathBuf,
 }
 
-impl MapBuildArgs {
-    /// The build's summary as JSON.
-    pub fn run(&self) -> anyhow::Result<lidar_ins::app::map_build::MapBuildSummary> {
-        use lidar_ins::app::map_build::{map_build, SurveyPass};
+/// Drives with scans and their reference trajectories (map-build, map-check).
+#[derive(Args)]
+pub struct DriveArgs {
+    /// A drive's log; repeat for several, each followed by its --poses.
+    #[arg(long, required = true)]
+    log: Vec<PathBuf>,
+    /// The reference trajectory of each --log, in the same order (schemas/trajectory.md).
+    #[arg(long, required = true)]
+    poses: Vec<PathBuf>,
+}
+
+impl DriveArgs {
+    fn passes(&self) -> anyhow::Result<Vec<lidar_ins::app::map_build::SurveyPass>> {
         anyhow::ensure!(
             self.log.len() == self.poses.len(),
-            "map-build needs one --poses per --log ({} logs, {} pose files)",
+            "one --poses per --log is needed ({} logs, {} pose files)",
             self.log.len(),
             self.poses.len()
         );
-        let passes: Vec<SurveyPass> = self
+        Ok(self
             .log
             .iter()
             .zip(&self.poses)
-            .map(|(log, poses)| SurveyPass {
+            .map(|(log, poses)| lidar_ins::app::map_build::SurveyPass {
                 log: log.clone(),
                 poses: poses.clone(),
             })
-            .collect();
-        map_build(
-            &passes,
+            .collect())
+    }
+}
+
+impl MapBuildArgs {
+    /// The build's summary as JSON.
+    pub fn run(&self) -> anyhow::Result<lidar_ins::app::map_build::MapBuildSummary> {
+        lidar_ins::app::map_build::map_build(
+            &self.drives.passes()?,
             self.refine.as_deref(),
             &self.out,
             Default::default(),
         )
+    }
+}
+
+#[derive(Args)]
+pub struct MapCheckArgs {
+    /// The map file to check.
+    #[arg(long)]
+    map: PathBuf,
+    #[command(flatten)]
+    drives: DriveArgs,
+}
+
+impl MapCheckArgs {
+    pub fn run(&self) -> anyhow::Result<lidar_ins::app::map_build::MapCheckSummary> {
+        lidar_ins::app::map_build::map_check(&self.map, &self.drives.passes()?)
     }
 }
 

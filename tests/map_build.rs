@@ -352,39 +352,10 @@ fn a_new_survey_refines_a_map_with_stable_ids() {
 #[test]
 fn map_build_command_builds_true_walls_from_a_log_and_a_pose_file() {
     use lidar_ins::app::map_build::{map_build, SurveyPass};
-    use lidar_ins::log::Record;
-    let (h, recs) = common::drive("urban-canyon", 40.0, 21);
     let dir = common::temp_dir("map-build");
-    let log = dir.path().join("survey.jsonl");
-    common::write_log(&log, &h, &recs);
-    let sp = SIGMA_P_M * SIGMA_P_M;
-    let st = SIGMA_THETA_DEG.to_radians().powi(2);
-    let rows: Vec<lidar_ins::replay::Row> = recs
-        .iter()
-        .filter_map(|r| match r {
-            Record::Truth(t) => Some(lidar_ins::replay::Row {
-                t_ns: t.t_ns,
-                p_g_i: t.p_g_i,
-                v_g_i: t.v_g_i,
-                q_g_i: t.q_g_i,
-                p_pos: Mat3::identity() * sp,
-                p_vel: Mat3::identity() * 1e-4,
-                p_att: Mat3::identity() * st,
-            }),
-            _ => None,
-        })
-        .collect();
-    let poses = dir.path().join("reference.csv");
-    lidar_ins::replay::write_csv(&poses, &rows).unwrap();
-    assert_eq!(
-        lidar_ins::replay::read_csv(&poses).unwrap().len(),
-        rows.len()
-    );
+    let (pass, rows) = survey_files(dir.path(), 21);
+    let (log, poses) = (pass.log.clone(), pass.poses.clone());
     let out = dir.path().join("built.json");
-    let pass = SurveyPass {
-        log: log.clone(),
-        poses: poses.clone(),
-    };
     let s = map_build(
         std::slice::from_ref(&pass),
         None,
@@ -432,7 +403,7 @@ fn map_build_command_builds_true_walls_from_a_log_and_a_pose_file() {
     .unwrap_err()
     .to_string();
     assert!(
-        e.contains("reference.csv") && e.contains("survey.jsonl"),
+        e.contains("reference-21.csv") && e.contains("survey-21.jsonl"),
         "{e}"
     );
 }
@@ -454,6 +425,73 @@ fn a_bad_reference_row_is_refused_with_its_line() {
     std::fs::write(&p, format!("{head}\n0.1,1,2\n")).unwrap();
     let e = lidar_ins::replay::read_csv(&p).unwrap_err().to_string();
     assert!(e.starts_with("line 2:"), "{e}");
+}
+
+/// A 40 s `urban-canyon` drive's log and its reference trajectory (the truth, with the stated
+/// 1σ) written to `dir`, named by seed.
+fn survey_files(
+    dir: &std::path::Path,
+    seed: u64,
+) -> (
+    lidar_ins::app::map_build::SurveyPass,
+    Vec<lidar_ins::replay::Row>,
+) {
+    use lidar_ins::log::Record;
+    let (h, recs) = common::drive("urban-canyon", 40.0, seed);
+    let log = dir.join(format!("survey-{seed}.jsonl"));
+    common::write_log(&log, &h, &recs);
+    let sp = SIGMA_P_M * SIGMA_P_M;
+    let st = SIGMA_THETA_DEG.to_radians().powi(2);
+    let rows: Vec<lidar_ins::replay::Row> = recs
+        .iter()
+        .filter_map(|r| match r {
+            Record::Truth(t) => Some(lidar_ins::replay::Row {
+                t_ns: t.t_ns,
+                p_g_i: t.p_g_i,
+                v_g_i: t.v_g_i,
+                q_g_i: t.q_g_i,
+                p_pos: Mat3::identity() * sp,
+                p_vel: Mat3::identity() * 1e-4,
+                p_att: Mat3::identity() * st,
+            }),
+            _ => None,
+        })
+        .collect();
+    let poses = dir.join(format!("reference-{seed}.csv"));
+    lidar_ins::replay::write_csv(&poses, &rows).unwrap();
+    let pass = lidar_ins::app::map_build::SurveyPass { log, poses };
+    (pass, rows)
+}
+
+/// `map-check`: a map built from one drive, checked on another drive's files — residuals in
+/// units of their σ (the target median ≤ 2; here well below 1, since these references are the
+/// truth stated with 2 cm / 0.05°) — and the same map moved 0.15 m flagged.
+#[test]
+fn map_check_command_scores_a_built_map_on_another_drive() {
+    use lidar_ins::app::map_build::{map_build, map_check};
+    use lidar_ins::map::store::{read_map_file, MapStore};
+    let dir = common::temp_dir("map-check");
+    let (build, _) = survey_files(dir.path(), 31);
+    let (other, _) = survey_files(dir.path(), 32);
+    let built = dir.path().join("built.json");
+    map_build(&[build], None, &built, BuildParams::default()).unwrap();
+    let right = map_check(&built, std::slice::from_ref(&other)).unwrap();
+    let moved: Vec<Plane> = read_map_file(&built)
+        .unwrap()
+        .planes
+        .iter()
+        .map(|p| Plane {
+            d: p.d + 0.15,
+            ..*p
+        })
+        .collect();
+    let moved_path = dir.path().join("moved.json");
+    MapStore::create_anchored(&moved_path, moved, None).unwrap();
+    let wrong = map_check(&moved_path, &[other]).unwrap();
+    println!("right: {right:?}\nmoved: {wrong:?}");
+    assert!(right.check.paired > 100, "{right:?}");
+    assert!(right.check.median_normalized <= 2.0, "{right:?}");
+    assert!(wrong.check.median_normalized > 3.0, "{wrong:?}");
 }
 
 /// The held-out check (`map::check`): a map built from one survey pass, checked on another pass

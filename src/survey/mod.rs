@@ -92,6 +92,18 @@ pub fn add_pass(
     records: &[Record],
     poses: &PoseTrack,
 ) -> Result<PassCounts, SurveyError> {
+    for_each_scan(pass, header, records, poses, |s| builder.add_scan(s))
+}
+
+/// Every scan of a log that has a reference pose, extracted, as pass `pass`, to `sink` (the
+/// builder, or a [`crate::map::check::MapChecker`]).
+pub fn for_each_scan(
+    pass: u32,
+    header: &Header,
+    records: &[Record],
+    poses: &PoseTrack,
+    mut sink: impl FnMut(&SurveyScan),
+) -> Result<PassCounts, SurveyError> {
     let mut extractors = crate::replay::extractors_for(header)?;
     let mut counts = PassCounts::default();
     let mut lines: Vec<ExtractedLine> = Vec::new();
@@ -110,7 +122,7 @@ pub fn add_pass(
         ex.extract(scan, &mut lines);
         counts.scans_used += 1;
         counts.lines += lines.len();
-        builder.add_scan(&SurveyScan {
+        sink(&SurveyScan {
             pass,
             pose,
             extrinsics: cfg.extrinsics,
