@@ -1,14 +1,16 @@
 //! Offline runs: a log through the extractors and the engine, in one thread, deterministically.
 //! The service stages wire the same calls to messages.
 
-use crate::conventions::{Mat3, Quat, TimeNs, Vec3};
+use crate::conventions::{s_to_ns, Mat3, Quat, TimeNs, Vec3};
 use crate::fusion::engine::{period_ns, Engine, EngineCounts, LidarUse, Output};
-use crate::fusion::odometry::nhc_period_ns;
+use crate::fusion::navigator::{NavEvent, Navigator, NavigatorConfig};
+use crate::fusion::sequencer::{Input, Sequenced};
 use crate::fusion::{AidKind, Filter, LidarReport};
 use crate::ins::error_model::Mat15;
 use crate::ins::NavState;
 use crate::lidar::{ExtractedLine, Extractor, InvalidCounts};
 use crate::log::{Header, Record};
+use crate::selfinit::{Kidnap, SelfRunError};
 use serde::{Deserialize, Serialize};
 
 /// Which aids the filter gets: a set, spelled `gnss+lidar+odo+nhc` (`none` for free inertial).
@@ -167,15 +169,22 @@ pub struct RunOutput {
     pub counts: EngineCounts,
     pub scans: u64,
     pub invalid_returns: InvalidCounts,
+    /// How the navigator started and its integrity status changes.
+    pub events: Vec<NavEvent>,
 }
 
-/// The engine a log's header describes; a header without an initial state starts at rest at
-/// the origin (callers self-initialize such logs instead: `selfinit::run_self`).
-pub fn engine_for(h: &Header, window_ns: TimeNs) -> Engine {
+/// The initial covariance a log's header gives (`init_sigma`, each state's 1σ).
+pub fn initial_p(h: &Header) -> Mat15 {
     let mut p0 = Mat15::zeros();
     for (i, s) in h.init_sigma.iter().enumerate() {
         p0[(i, i)] = s * s;
     }
+    p0
+}
+
+/// The engine a log's header describes; a header without an initial state starts at rest at
+/// the origin (runs self-initialize such logs instead: [`Runner`]).
+pub fn engine_for(h: &Header, window_ns: TimeNs) -> Engine {
     let x0 = h.init_state.unwrap_or(NavState {
         t_ns: 0,
         p_g_i: Vec3::zeros(),
@@ -184,7 +193,7 @@ pub fn engine_for(h: &Header, window_ns: TimeNs) -> Engine {
         b_a: Vec3::zeros(),
         b_g: Vec3::zeros(),
     });
-    let filter = Filter::new(x0, p0, h.filter.clone());
+    let filter = Filter::new(x0, initial_p(h), h.filter.clone());
     Engine::new(filter, lidar_uses(h), h.map.clone(), window_ns)
 }
 
@@ -200,19 +209,14 @@ pub fn lidar_uses(h: &Header) -> Vec<LidarUse> {
         .collect()
 }
 
-/// Run the filter over `records`, keeping a row every `row_every_ns` (on the IMU grid).
+/// Run the filter over `records`, keeping a row every `row_every_ns` (on the IMU grid): from
+/// the header's initial state, or, without one, aligned from the data (see [`Runner`]).
 pub fn run(
     h: &Header,
     records: &[Record],
     aiding: Aiding,
     row_every_ns: TimeNs,
 ) -> Result<RunOutput, RunError> {
-    if h.init_state.is_none() {
-        // no initial estimate: the filter aligns itself from the data
-        let cfg = crate::fusion::navigator::NavigatorConfig::default();
-        let run = crate::selfinit::run_self(h, records, aiding, row_every_ns, &cfg, None)?;
-        return Ok(run.out);
-    }
     let mut runner = Runner::new(h, aiding, row_every_ns)?;
     for r in records {
         runner.push(r);
@@ -247,50 +251,84 @@ pub struct BadExtractor {
     pub why: crate::lidar::ConfigError,
 }
 
-/// [`run`] one record at a time, for streamed sources (a bag replay): the same calls in the
-/// same order, so a stream gives the same result as the slice. `res` fills as records go;
-/// a caller may drain `res.lidar` to keep memory flat.
+/// [`run`] one record at a time, for streamed sources (a bag replay): the records through the
+/// extractors into the time-ordered [`Navigator`] (`fusion::sequencer`), the same calls the
+/// fusion stage makes live, so a stream gives the same result as the slice and as the service.
+/// `res` fills as records go; a caller may drain `res.lidar` to keep memory flat.
 pub struct Runner {
-    engine: Engine,
+    seq: Sequenced,
     extractors: Vec<Extractor>,
-    aiding: Aiding,
     outs: Vec<Output>,
     lines: Vec<ExtractedLine>,
+    kidnap: Option<Kidnap>,
     pub res: RunOutput,
 }
 
 impl Runner {
+    /// The default navigator: the header's initial state if it has one, else self-initialized.
     pub fn new(h: &Header, aiding: Aiding, row_every_ns: TimeNs) -> Result<Runner, BadExtractor> {
-        let mut engine = engine_for(h, 0);
-        engine.snapshot_every_ns = row_every_ns.max(0);
-        if aiding.nhc {
-            engine.nhc_every_ns = nhc_period_ns(&h.filter.odometry);
+        let nav = crate::selfinit::navigator(h, &NavigatorConfig::default(), aiding, row_every_ns);
+        Runner::build(h, nav, aiding)
+    }
+
+    /// A navigator configured by `cfg`; `self_init` aligns from the data even when the header
+    /// has an initial state; `kidnap` teleports the estimate once (the integrity tests).
+    pub fn with_config(
+        h: &Header,
+        aiding: Aiding,
+        row_every_ns: TimeNs,
+        cfg: &NavigatorConfig,
+        self_init: bool,
+        kidnap: Option<Kidnap>,
+    ) -> Result<Runner, RunError> {
+        cfg.align.validate().map_err(SelfRunError::Config)?;
+        let mut h0 = h.clone();
+        if self_init {
+            h0.init_state = None;
         }
-        let extractors = extractors_for(h)?;
+        let nav = crate::selfinit::navigator(&h0, cfg, aiding, row_every_ns);
+        let mut r = Runner::build(h, nav, aiding)?;
+        r.kidnap = kidnap;
+        Ok(r)
+    }
+
+    fn build(h: &Header, nav: Navigator, aiding: Aiding) -> Result<Runner, BadExtractor> {
         Ok(Runner {
-            engine,
-            extractors,
-            aiding,
+            seq: Sequenced::new(nav, aiding, 0),
+            extractors: extractors_for(h)?,
             outs: Vec::new(),
             lines: Vec::new(),
+            kidnap: None,
             res: RunOutput::default(),
         })
     }
 
     pub fn push(&mut self, r: &Record) {
         match r {
-            Record::Imu(s) => self.engine.push_imu(*s, &mut self.outs),
-            Record::Gnss(g) if self.aiding.gnss => self.engine.push_gnss(*g),
-            Record::Odom(w) if self.aiding.odo => self.engine.push_odometry(*w),
-            Record::Scan { sensor, scan } if self.aiding.lidar => {
+            Record::Imu(s) => {
+                self.seq.push(Input::Imu(*s), &mut self.outs);
+                if let Some(k) = self.kidnap.filter(|k| s.t_ns >= s_to_ns(k.at_s)) {
+                    self.seq
+                        .nav
+                        .kidnap(Vec3::from(k.dp_m), k.dyaw_deg.to_radians());
+                    self.kidnap = None;
+                }
+            }
+            Record::Gnss(g) => self.seq.push(Input::Gnss(*g), &mut self.outs),
+            Record::Odom(w) => self.seq.push(Input::Odometry(*w), &mut self.outs),
+            Record::Scan { sensor, scan } if self.seq.aiding.lidar => {
                 let Some(ex) = self.extractors.get_mut(*sensor as usize) else {
                     return;
                 };
                 let oc = ex.extract(scan, &mut self.lines);
                 self.res.scans += 1;
                 self.res.invalid_returns.add(&oc.invalid);
-                self.engine
-                    .push_lines(*sensor, scan.t_ns, self.lines.clone());
+                let lines = Input::Lines {
+                    sensor: *sensor,
+                    t_ns: scan.t_ns,
+                    lines: self.lines.clone(),
+                };
+                self.seq.push(lines, &mut self.outs);
             }
             _ => {}
         }
@@ -298,9 +336,10 @@ impl Runner {
     }
 
     pub fn finish(mut self) -> RunOutput {
-        self.engine.flush(&mut self.outs);
+        self.seq.flush(&mut self.outs);
         collect(&mut self.outs, &mut self.res);
-        self.res.counts = self.engine.counts.clone();
+        self.res.counts = self.seq.engine_counts();
+        self.res.events = std::mem::take(&mut self.seq.nav.events);
         self.res
     }
 }

@@ -1,11 +1,12 @@
-//! Offline runs of a log without an initial state: the records through the extractors and the
-//! self-initializing [`Navigator`], deterministically (the same loop as `replay::run`).
+//! The navigator a log's header describes, and offline runs that align from the data alone (the
+//! same [`Runner`] as `replay::run`), deterministically.
 
-use crate::conventions::{s_to_ns, TimeNs, Vec3};
+use crate::conventions::TimeNs;
 use crate::fusion::init::AlignPriors;
 use crate::fusion::navigator::{NavEvent, Navigator, NavigatorConfig};
+use crate::fusion::odometry::nhc_period_ns;
 use crate::log::{Header, Record};
-use crate::replay::{collect, Aiding, RunOutput};
+use crate::replay::{Aiding, RunOutput, Runner};
 use serde::{Deserialize, Serialize};
 
 /// A teleport of the estimate during a run (a kidnapped vehicle, for the integrity test).
@@ -29,10 +30,16 @@ pub struct SelfRun {
     pub events: Vec<NavEvent>,
 }
 
-/// The navigator a header describes (its filter, scanners, map, bias priors and search prior).
-pub fn navigator_for(h: &Header, cfg: &NavigatorConfig) -> Result<Navigator, SelfRunError> {
-    cfg.align.validate()?;
-    let lidars = crate::replay::lidar_uses(h);
+/// The navigator a header describes (its filter, scanners, map, bias priors and search prior),
+/// starting from the header's initial state when it has one, else aligning from the data; a
+/// snapshot every `row_every_ns`, the NHC when `aiding` has it. Offline runs and the fusion
+/// stage build theirs here.
+pub fn navigator(
+    h: &Header,
+    cfg: &NavigatorConfig,
+    aiding: Aiding,
+    row_every_ns: TimeNs,
+) -> Navigator {
     let pri = AlignPriors {
         accel_bias_sigma: h.init_sigma[9],
         gyro_bias_sigma: h.init_sigma[12],
@@ -40,17 +47,26 @@ pub fn navigator_for(h: &Header, cfg: &NavigatorConfig) -> Result<Navigator, Sel
         gnss_lever_arm: h.filter.gnss_lever_arm,
         gravity: h.filter.gravity,
     };
-    Ok(Navigator::new(
+    let mut nav = Navigator::new(
         cfg.clone(),
         h.filter.clone(),
-        lidars,
+        crate::replay::lidar_uses(h),
         h.map.clone(),
         pri,
         h.init_prior,
-    ))
+    );
+    nav.snapshot_every_ns = row_every_ns.max(0);
+    if aiding.nhc {
+        nav.nhc_every_ns = nhc_period_ns(&h.filter.odometry);
+    }
+    if let Some(x0) = h.init_state {
+        nav.start_from(x0, crate::replay::initial_p(h));
+    }
+    nav
 }
 
-/// Run the self-initializing filter over `records`, keeping a row every `row_every_ns`.
+/// Run the self-initializing filter over `records` (an initial state in the header is
+/// ignored), keeping a row every `row_every_ns`: [`crate::replay::Runner`] with `cfg`.
 pub fn run_self(
     h: &Header,
     records: &[Record],
@@ -58,44 +74,12 @@ pub fn run_self(
     row_every_ns: TimeNs,
     cfg: &NavigatorConfig,
     kidnap: Option<Kidnap>,
-) -> Result<SelfRun, SelfRunError> {
-    let mut nav = navigator_for(h, cfg)?;
-    nav.snapshot_every_ns = row_every_ns.max(0);
-    let mut extractors = crate::replay::extractors_for(h)?;
-    let mut kidnap_at = kidnap.map(|k| (s_to_ns(k.at_s), k));
-    let mut res = RunOutput::default();
-    let (mut outs, mut lines) = (Vec::new(), Vec::new());
+) -> Result<SelfRun, crate::replay::RunError> {
+    let mut runner = Runner::with_config(h, aiding, row_every_ns, cfg, true, kidnap)?;
     for r in records {
-        match r {
-            Record::Imu(s) => {
-                nav.push_imu(*s, &mut outs);
-                if let Some((t, k)) = kidnap_at.filter(|(t, _)| s.t_ns >= *t) {
-                    let _ = t;
-                    nav.kidnap(Vec3::from(k.dp_m), k.dyaw_deg.to_radians());
-                    kidnap_at = None;
-                }
-            }
-            Record::Gnss(g) if aiding != Aiding::None => nav.push_gnss(*g),
-            Record::Scan { sensor, scan } if aiding == Aiding::GnssLidar => {
-                let Some(ex) = extractors.get_mut(*sensor as usize) else {
-                    continue;
-                };
-                let oc = ex.extract(scan, &mut lines);
-                res.scans += 1;
-                res.invalid_returns.add(&oc.invalid);
-                nav.push_lines(*sensor, scan.t_ns, lines.clone());
-            }
-            _ => {}
-        }
-        collect(&mut outs, &mut res);
+        runner.push(r);
     }
-    nav.flush(&mut outs);
-    collect(&mut outs, &mut res);
-    if let Some(e) = nav.engine() {
-        res.counts = e.counts.clone();
-    }
-    Ok(SelfRun {
-        out: res,
-        events: nav.events,
-    })
+    let mut out = runner.finish();
+    let events = std::mem::take(&mut out.events);
+    Ok(SelfRun { out, events })
 }

@@ -82,6 +82,7 @@ pub fn examples() -> Vec<(&'static str, Vec<u8>)> {
                 sigma_att: [0.001, 0.001, 0.002],
                 base_t_ns: 0,
                 status: lidar_ins::msg::NavStatus::Fused,
+                integrity: lidar_ins::msg::Integrity::Degraded,
             }),
         ),
         (
@@ -94,6 +95,7 @@ pub fn examples() -> Vec<(&'static str, Vec<u8>)> {
                 b_a: [0.0; 3],
                 b_g: [0.0; 3],
                 cov_upper: diagonal_upper(0.5),
+                integrity: lidar_ins::msg::Integrity::Fused,
             }),
         ),
         (
@@ -129,6 +131,7 @@ pub fn examples() -> Vec<(&'static str, Vec<u8>)> {
                     b_a: [0.0; 3],
                     b_g: [0.0; 3],
                     cov_upper: vec![0.25; 120],
+                    integrity: lidar_ins::msg::Integrity::Lost,
                 },
                 imu: ImuMsg {
                     t_ns: 5_000_000,
@@ -221,6 +224,7 @@ fn implausible_fusion_states_are_refused() {
         b_a: [0.0; 3],
         b_g: [0.0; 3],
         cov_upper: diagonal_upper(0.01),
+        integrity: lidar_ins::msg::Integrity::Fused,
     };
     assert!(decode::<FusionStateMsg>(&encode(&good)).is_ok());
     let singular = FusionStateMsg {
@@ -262,10 +266,22 @@ fn implausible_fusion_states_are_refused() {
                 ..good.clone()
             },
         ),
+        (
+            "a state that says it is initializing",
+            FusionStateMsg {
+                integrity: lidar_ins::msg::Integrity::Initializing,
+                ..good.clone()
+            },
+        ),
     ] {
         let e = decode::<FusionStateMsg>(&encode(&m)).unwrap_err();
         assert_eq!(e.reason(), "invalid", "{what}: {e}");
     }
+    // the integrity is the last byte: an index past `lost` does not decode
+    let mut bytes = encode(&good);
+    *bytes.last_mut().unwrap() = 4;
+    let e = decode::<FusionStateMsg>(&bytes).unwrap_err();
+    assert_eq!(e.reason(), "malformed", "integrity 4: {e}");
 }
 
 fn hex(b: &[u8]) -> String {

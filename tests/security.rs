@@ -173,7 +173,7 @@ fn snapshot() -> FusionStateMsg {
     let p = lidar_ins::ins::error_model::Mat15::from_diagonal(
         &nalgebra::SVector::<f64, 15>::from_iterator(h.init_sigma.iter().map(|s| s * s)),
     );
-    FusionStateMsg::from_filter(&x, &p)
+    FusionStateMsg::from_filter(&x, &p, lidar_ins::msg::Integrity::Fused)
 }
 
 fn imu(t_ns: i64) -> Vec<u8> {

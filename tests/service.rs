@@ -364,3 +364,212 @@ async fn a_map_update_while_driving_is_used_within_a_second() {
     assert_eq!(out.fusion.map_version, 1);
     session.close().await.unwrap();
 }
+
+/// Issue 10 §1 live: a drive whose description has no initial state (the scenario's
+/// `init = "self"`) self-initializes in the pipeline — standstill levelling, then GNSS heading —
+/// publishes no state before it has one, and gives exactly the offline navigator's trajectory
+/// and integrity at every snapshot.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_drive_without_an_initial_state_self_initializes_live_as_offline() {
+    use lidar_ins::fusion::init::InitMode;
+    use lidar_ins::fusion::navigator::{status_at, NavEvent, StartedBy};
+    use lidar_ins::msg::Integrity;
+    let mut sc = common::scenario("urban-canyon", Some(40.0));
+    sc.init.mode = InitMode::SelfAlign;
+    let (h, recs) = lidar_ins::sim::sensors::simulate(
+        &sc,
+        21,
+        lidar_ins::sim::sensors::ScanPolicy::AidingOnly,
+        10.0,
+    )
+    .unwrap();
+    assert!(h.init_state.is_none(), "no truth in the input");
+    let offline = run(&h, &recs, Aiding::GnssLidar, 100_000_000).unwrap();
+    let Some(NavEvent::Started {
+        t_ns: started,
+        by: StartedBy::GnssAlignment,
+        ..
+    }) = offline.events.first().cloned()
+    else {
+        panic!("offline: {:?}", offline.events.first())
+    };
+    let vehicle = Name::vehicle("self-init-car").unwrap();
+    let session = open_session(&ZenohOpts::loopback()).await.unwrap();
+    let mut opts = PipelineOpts::paced(2, 300_000_000, 100_000_000);
+    opts.propagator = true;
+    let tel = Telemetry::new();
+    let out = pipeline_within_300_s(&session, &tel, &vehicle, &h, &recs, &opts).await;
+    assert_same(&out.rows, &offline, "self-initialized");
+    assert!(out.rows.len() > 100, "{} snapshots", out.rows.len());
+    assert!(
+        out.rows[0].t_ns >= started,
+        "a state before the alignment: {} < {started}",
+        out.rows[0].t_ns
+    );
+    for (r, i) in out.rows.iter().zip(&out.integrity) {
+        let want = Integrity::from(status_at(&offline.events, r.t_ns));
+        assert_eq!(*i, want, "integrity at {} ns", r.t_ns);
+    }
+    assert!(out.integrity.contains(&Integrity::Fused));
+    eprintln!(
+        "self-initialized at {:.2} s; {} snapshots, first at {:.2} s, equal to offline",
+        lidar_ins::conventions::ns_to_s(started),
+        out.rows.len(),
+        lidar_ins::conventions::ns_to_s(out.rows[0].t_ns)
+    );
+    session.close().await.unwrap();
+}
+
+/// The ids of the façades within `radius_m` of the truth at `at_s` (a block).
+fn block(h: &Header, recs: &[Record], at_s: f64, radius_m: f64) -> Vec<u32> {
+    let t = lidar_ins::conventions::s_to_ns(at_s);
+    let p = recs
+        .iter()
+        .find_map(|r| match r {
+            Record::Truth(x) if x.t_ns >= t => Some(x.p_g_i),
+            _ => None,
+        })
+        .expect("truth at the block");
+    let mut moved = Vec::new();
+    for pl in &h.map {
+        let c = pl.extent.center();
+        if pl.vertical && ((c - p).xy().norm() < radius_m) {
+            moved.push(pl.id);
+        }
+    }
+    moved
+}
+
+/// Issue 10 §5 live: the map is wrong for a block (its façades 3 m off). Through the pipeline
+/// (re-initialization on `lost` switched on by the `[fusion]` section of a stage config) the
+/// status turns `lost` within 5 s of the LIDAR seeing only the wrong block, on `NavMsg`, in
+/// fusion's `/health` and on the metrics, then returns to `fused` after it; trajectory and
+/// integrity equal the offline navigator's with the same configuration.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_wrong_map_block_turns_lost_live_and_recovers() {
+    use lidar_ins::conventions::ns_to_s;
+    use lidar_ins::fusion::navigator::status_at;
+    use lidar_ins::msg::{decode, Integrity, NavMsg};
+    use lidar_ins::service::telemetry::HealthStatus;
+    let (mut h, recs) = city(60.0);
+    let moved = block(&h, &recs, 30.0, 70.0);
+    assert!(moved.len() >= 4, "{} planes in the block", moved.len());
+    for pl in h.map.iter_mut().filter(|p| moved.contains(&p.id)) {
+        pl.d += 3.0;
+        pl.extent.origin += pl.normal * 3.0;
+    }
+    let cfg: lidar_ins::service::config::StageConfig = toml::from_str(
+        "vehicle = \"wrong-map-car\"\n[fusion]\nreinit_on_lost = true\nmap = \"description\"",
+    )
+    .unwrap();
+    let mut opts = PipelineOpts::paced(2, 300_000_000, 100_000_000);
+    opts.fusion = cfg.fusion.opts().unwrap();
+    opts.fusion.aiding = Aiding::GnssLidar;
+    opts.fusion.snapshot_every_ns = 100_000_000;
+    opts.fusion.resume = false;
+    assert!(opts.fusion.navigator.reinit_on_lost);
+    opts.propagator = true;
+    let mut runner = lidar_ins::replay::Runner::with_config(
+        &h,
+        Aiding::GnssLidar,
+        100_000_000,
+        &opts.fusion.navigator,
+        false,
+        None,
+    )
+    .unwrap();
+    for r in &recs {
+        runner.push(r);
+    }
+    let offline = runner.finish();
+    // when the LIDAR sees only the wrong block: every plane it predicts is a moved one
+    let inside = |s: &lidar_ins::replay::LidarStep| {
+        !s.report.predictions.is_empty()
+            && s.report.predictions.iter().all(|p| moved.contains(&p.0))
+    };
+    let entered = offline
+        .lidar
+        .iter()
+        .find(|s| inside(s))
+        .expect("never in the block")
+        .t_ns;
+    let vehicle = Name::vehicle("wrong-map-car").unwrap();
+    let session = open_session(&ZenohOpts::loopback()).await.unwrap();
+    let navs = lidar_ins::service::subscribe(&session, keys::nav(&vehicle))
+        .await
+        .unwrap();
+    let tel = Telemetry::new();
+    // fusion's health as it changes (what `/health` serves)
+    let watcher = {
+        let tel = tel.clone();
+        tokio::spawn(async move {
+            let mut seen: Vec<(HealthStatus, String)> = Vec::new();
+            for _ in 0..30_000 {
+                if let Some(f) = tel.health().get("fusion") {
+                    if seen.last() != Some(&(f.status, f.detail.clone())) {
+                        seen.push((f.status, f.detail.clone()));
+                    }
+                    if f.status == HealthStatus::Stopped {
+                        break;
+                    }
+                }
+                tokio::time::sleep(std::time::Duration::from_millis(2)).await;
+            }
+            seen
+        })
+    };
+    let out = pipeline_within_300_s(&session, &tel, &vehicle, &h, &recs, &opts).await;
+    assert_same(&out.rows, &offline, "wrong block");
+    let status: Vec<(f64, Integrity)> = out
+        .rows
+        .iter()
+        .zip(&out.integrity)
+        .map(|(r, i)| (ns_to_s(r.t_ns), *i))
+        .collect();
+    for (r, i) in out.rows.iter().zip(&out.integrity) {
+        assert_eq!(*i, Integrity::from(status_at(&offline.events, r.t_ns)));
+    }
+    let t_in = ns_to_s(entered);
+    assert!(
+        status
+            .iter()
+            .all(|(t, i)| *t >= t_in || *i != Integrity::Lost),
+        "a false alarm before the block"
+    );
+    let lost = status
+        .iter()
+        .find(|(_, i)| *i == Integrity::Lost)
+        .map(|s| s.0)
+        .expect("never lost");
+    assert!(
+        lost <= t_in + 5.0,
+        "in the block at {t_in:.1} s, lost at {lost:.1} s"
+    );
+    let fused_again = status
+        .iter()
+        .find(|(t, i)| *t > lost && *i == Integrity::Fused)
+        .map(|s| s.0)
+        .expect("never fused again");
+    // on the propagator's NavMsg too
+    let mut nav_lost = 0;
+    while let Ok(Some(s)) = navs.try_recv() {
+        if let Ok(m) = decode::<NavMsg>(&s.payload().to_bytes()) {
+            nav_lost += (m.integrity == Integrity::Lost) as u32;
+        }
+    }
+    assert!(nav_lost > 0, "no NavMsg said lost");
+    let seen = watcher.await.unwrap();
+    assert!(
+        seen.iter()
+            .any(|(s, d)| *s == HealthStatus::Degraded && d.contains("lost")),
+        "{seen:?}"
+    );
+    let metrics = tel.render();
+    assert!(metrics.contains("lins_nav_integrity_transitions_total{stage=\"fusion\",to=\"lost\"}"));
+    eprintln!(
+        "wrong block: LIDAR in it at {t_in:.1} s, lost at {lost:.1} s, fused again at \
+         {fused_again:.1} s; {nav_lost} NavMsg said lost; events {:?}",
+        offline.events
+    );
+    session.close().await.unwrap();
+}

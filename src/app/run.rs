@@ -271,7 +271,7 @@ pub async fn print_poses(
 
 fn pose_line(n: &NavMsg) -> String {
     format!(
-        "  nav t {:7.1} s  N {:9.2} E {:9.2} D {:7.2} m  1σ N {:.3} E {:.3} m  {}",
+        "  nav t {:7.1} s  N {:9.2} E {:9.2} D {:7.2} m  1σ N {:.3} E {:.3} m  {}, integrity {}",
         ns_to_s(n.t_ns),
         n.p_g_i[0],
         n.p_g_i[1],
@@ -281,6 +281,7 @@ fn pose_line(n: &NavMsg) -> String {
         match n.status {
             NavStatus::Fused => "fused",
             NavStatus::DeadReckoning => "dead reckoning",
-        }
+        },
+        n.integrity.name()
     )
 }

@@ -10,6 +10,7 @@ pub mod map_search;
 pub mod navigator;
 pub mod odometry;
 pub mod plane_line;
+pub mod sequencer;
 pub mod watermark;
 
 pub use filter::{Filter, FilterConfig, FilterError, GnssFix, LidarReport, LineReport};

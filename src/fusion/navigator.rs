@@ -61,6 +61,10 @@ impl Default for NavigatorConfig {
 pub enum StartedBy {
     GnssAlignment,
     MapSearch,
+    /// The initial state the log or vehicle description gives.
+    Given,
+    /// A restarted fusion continuing from the propagator's state.
+    Resumed,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -82,6 +86,34 @@ pub enum NavEvent {
         score_m: f64,
         runner_up_m: f64,
     },
+}
+
+impl NavEvent {
+    pub fn t_ns(&self) -> TimeNs {
+        match self {
+            NavEvent::Started { t_ns, .. }
+            | NavEvent::Status { t_ns, .. }
+            | NavEvent::Reinit { t_ns, .. } => *t_ns,
+        }
+    }
+
+    /// The status after this event, `before` it: a (re)started filter is `Degraded` until the
+    /// monitor has a full window (see [`IntegrityMonitor::restart`]).
+    pub fn status_after(&self, before: NavStatus) -> NavStatus {
+        match self {
+            NavEvent::Started { .. } => NavStatus::Degraded,
+            NavEvent::Status { status, .. } => *status,
+            NavEvent::Reinit { .. } => before,
+        }
+    }
+}
+
+/// The status at `t_ns` of a run with `events` (in time order).
+pub fn status_at(events: &[NavEvent], t_ns: TimeNs) -> NavStatus {
+    events
+        .iter()
+        .take_while(|e| e.t_ns() <= t_ns)
+        .fold(NavStatus::Initializing, |s, e| e.status_after(s))
 }
 
 #[derive(Debug, Clone)]
@@ -108,7 +140,12 @@ pub struct Navigator {
     last_imu: Option<ImuSample>,
     first_imu_ns: Option<TimeNs>,
     last_search_ns: Option<TimeNs>,
+    /// A given initial state, started at the first IMU sample.
+    given: Option<(NavState, Mat15)>,
+    given_unstarted: bool,
     pub snapshot_every_ns: TimeNs,
+    /// The NHC period of the engine (0: off), see [`Engine::nhc_every_ns`].
+    pub nhc_every_ns: TimeNs,
     pub events: Vec<NavEvent>,
 }
 
@@ -118,10 +155,12 @@ impl Navigator {
         cfg: NavigatorConfig,
         filter_cfg: FilterConfig,
         lidars: Vec<LidarUse>,
-        map: Vec<Plane>,
+        mut map: Vec<Plane>,
         pri: AlignPriors,
         prior: Option<SearchPrior>,
     ) -> Self {
+        // the engine's order, whatever the map's source (a file, a query reply)
+        map.sort_by_key(|p| p.id);
         Self {
             aligner: Aligner::new(cfg.align.clone(), pri),
             monitor: IntegrityMonitor::new(cfg.integrity.clone()),
@@ -137,9 +176,85 @@ impl Navigator {
             last_imu: None,
             first_imu_ns: None,
             last_search_ns: None,
+            given: None,
+            given_unstarted: false,
             snapshot_every_ns: 0,
+            nhc_every_ns: 0,
             events: Vec::new(),
         }
+    }
+
+    /// Start from a given state and covariance at the first IMU sample instead of aligning:
+    /// the engine of a log with `init_state` (the same filter `replay` always built).
+    pub fn start_from(&mut self, x0: NavState, p0: Mat15) {
+        self.given = Some((x0, p0));
+    }
+
+    /// Continue from `x`, `p` standing on IMU sample `s` (a restarted fusion resuming from the
+    /// propagator's state); later samples only are taken.
+    pub fn resume(&mut self, x: NavState, p: Mat15, s: &ImuSample) {
+        self.given = None;
+        self.given_unstarted = false;
+        self.first_imu_ns.get_or_insert(s.t_ns);
+        self.start_engine(x, p, s, StartedBy::Resumed, None);
+    }
+
+    /// Replace the map (a refreshed region or a fleet update); see [`Engine::set_map`].
+    pub fn set_map(&mut self, mut planes: Vec<Plane>) -> bool {
+        planes.sort_by_key(|p| p.id);
+        if planes == self.map {
+            return false;
+        }
+        if let Some(e) = &mut self.engine {
+            e.set_map(planes.clone());
+        }
+        self.map = planes;
+        true
+    }
+
+    pub fn map(&self) -> &[Plane] {
+        &self.map
+    }
+
+    pub fn push_odometry(&mut self, w: super::WheelSpeed) {
+        self.build_given();
+        if let Some(e) = &mut self.engine {
+            e.push_odometry(w);
+        }
+    }
+
+    /// The engine of a given state, built at the first input (the periods are set by then).
+    fn build_given(&mut self) {
+        let Some((x0, p0)) = self.given.take() else {
+            return;
+        };
+        let filter = Filter::new(x0, p0, self.filter_cfg.clone());
+        self.install(Engine::new(
+            filter,
+            self.lidars.clone(),
+            self.map.clone(),
+            0,
+        ));
+        self.given_unstarted = true;
+    }
+
+    /// The monitor of a given state starts with its first IMU sample.
+    fn start_given(&mut self, s: &ImuSample) {
+        self.build_given();
+        if std::mem::take(&mut self.given_unstarted) {
+            self.monitor.restart(s.t_ns);
+            self.events.push(NavEvent::Started {
+                t_ns: s.t_ns,
+                by: StartedBy::Given,
+                moving_since_ns: None,
+            });
+        }
+    }
+
+    fn install(&mut self, mut e: Engine) {
+        e.snapshot_every_ns = self.snapshot_every_ns;
+        e.nhc_every_ns = self.nhc_every_ns;
+        self.engine = Some(e);
     }
 
     pub fn status(&self) -> NavStatus {
@@ -151,6 +266,7 @@ impl Navigator {
     }
 
     pub fn push_gnss(&mut self, fix: GnssFix) {
+        self.build_given();
         self.last_fix = Some(fix);
         match &mut self.engine {
             Some(e) => e.push_gnss(fix),
@@ -159,6 +275,7 @@ impl Navigator {
     }
 
     pub fn push_lines(&mut self, sensor: u8, t_ns: TimeNs, lines: Vec<ExtractedLine>) {
+        self.build_given();
         if (sensor as usize) < self.lidars.len() {
             let keep = s_to_ns(self.cfg.search_window_s + 0.5);
             while self.recent.front().is_some_and(|r| r.t_ns < t_ns - keep) {
@@ -179,6 +296,7 @@ impl Navigator {
     /// Take an IMU sample; outputs of the running engine are appended to `out`.
     pub fn push_imu(&mut self, s: ImuSample, out: &mut Vec<Output>) {
         self.first_imu_ns.get_or_insert(s.t_ns);
+        self.start_given(&s);
         let from = out.len();
         match &mut self.engine {
             Some(e) => e.push_imu(s, out),
@@ -220,8 +338,7 @@ impl Navigator {
         let filter = Filter::resumed(x, p, *s, self.filter_cfg.clone());
         let mut e = Engine::new(filter, self.lidars.clone(), self.map.clone(), 0);
         e.resume_after(s.t_ns);
-        e.snapshot_every_ns = self.snapshot_every_ns;
-        self.engine = Some(e);
+        self.install(e);
         self.monitor.restart(s.t_ns);
         self.events.push(NavEvent::Started {
             t_ns: s.t_ns,

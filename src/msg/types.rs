@@ -314,7 +314,10 @@ pub struct NavMsg {
     pub sigma_att: [f64; 3],
     /// Time of the fusion snapshot this state was propagated from.
     pub base_t_ns: TimeNs,
+    /// Freshness: re-based on a recent snapshot, or dead reckoning.
     pub status: NavStatus,
+    /// The integrity of the snapshot this state was propagated from (schema 5).
+    pub integrity: Integrity,
 }
 
 /// Whether a navigation state is fused or dead-reckoned. On the wire a varint of the variant
@@ -327,8 +330,75 @@ pub enum NavStatus {
     DeadReckoning,
 }
 
+/// What a navigation solution can be trusted for (`fusion::integrity`, issue 10 §5): fusion's
+/// integrity monitor over windowed NIS of LIDAR and GNSS and the covariance. On the wire a
+/// varint of the variant index (0 … 3); an unknown index does not decode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Integrity {
+    /// No state yet (aligning, searching the map). Never on a state message: fusion publishes
+    /// no state before it has one, and a receiver refuses a state that says so.
+    Initializing,
+    /// Aided and consistent.
+    Fused,
+    /// Usable with care: no recent aiding, inconsistent residuals, or a large covariance.
+    Degraded,
+    /// The estimate disagrees with what the sensors see (re-initializing if configured).
+    Lost,
+}
+
+impl Integrity {
+    pub const ALL: [Integrity; 4] = [
+        Integrity::Initializing,
+        Integrity::Fused,
+        Integrity::Degraded,
+        Integrity::Lost,
+    ];
+
+    pub fn name(&self) -> &'static str {
+        crate::fusion::integrity::NavStatus::from(*self).name()
+    }
+
+    /// The variant index, as on the wire and on the `lins_nav_integrity` gauge.
+    pub fn index(&self) -> i64 {
+        *self as i64
+    }
+
+    /// A state message (`FusionStateMsg`, `NavMsg`) carries a state: never `Initializing`.
+    fn validate_on_state(&self) -> Result<(), &'static str> {
+        match self {
+            Integrity::Initializing => Err("a navigation state cannot be initializing"),
+            _ => Ok(()),
+        }
+    }
+}
+
+impl From<crate::fusion::integrity::NavStatus> for Integrity {
+    fn from(s: crate::fusion::integrity::NavStatus) -> Self {
+        use crate::fusion::integrity::NavStatus as S;
+        match s {
+            S::Initializing => Integrity::Initializing,
+            S::Fused => Integrity::Fused,
+            S::Degraded => Integrity::Degraded,
+            S::Lost => Integrity::Lost,
+        }
+    }
+}
+
+impl From<Integrity> for crate::fusion::integrity::NavStatus {
+    fn from(s: Integrity) -> Self {
+        use crate::fusion::integrity::NavStatus as S;
+        match s {
+            Integrity::Initializing => S::Initializing,
+            Integrity::Fused => S::Fused,
+            Integrity::Degraded => S::Degraded,
+            Integrity::Lost => S::Lost,
+        }
+    }
+}
+
 impl Validate for NavMsg {
     fn validate(&self) -> Result<(), &'static str> {
+        self.integrity.validate_on_state()?;
         if !(finite(&self.p_g_i)
             && finite(&self.v_g_i)
             && finite(&self.q_g_i)
@@ -363,10 +433,13 @@ pub struct FusionStateMsg {
     pub b_g: [f64; 3],
     /// Upper triangle of P, row by row (120 values), order of eqn 11.
     pub cov_upper: Vec<f64>,
+    /// The integrity monitor's status at this snapshot (schema 5).
+    pub integrity: Integrity,
 }
 
 impl Validate for FusionStateMsg {
     fn validate(&self) -> Result<(), &'static str> {
+        self.integrity.validate_on_state()?;
         if self.cov_upper.len() != 120 {
             return Err("covariance needs 120 values");
         }
@@ -528,7 +601,11 @@ impl Validate for ControlMsg {
 }
 
 impl FusionStateMsg {
-    pub fn from_filter(x: &crate::ins::NavState, p: &crate::ins::error_model::Mat15) -> Self {
+    pub fn from_filter(
+        x: &crate::ins::NavState,
+        p: &crate::ins::error_model::Mat15,
+        integrity: Integrity,
+    ) -> Self {
         let mut cov_upper = Vec::with_capacity(120);
         for i in 0..15 {
             for j in i..15 {
@@ -543,6 +620,7 @@ impl FusionStateMsg {
             b_a: x.b_a.into(),
             b_g: x.b_g.into(),
             cov_upper,
+            integrity,
         }
     }
 

@@ -102,6 +102,12 @@ pub struct FusionSection {
     /// when the car publishes it). Add `+nhc` once `filter.odometry.rear_axle_m` of the vehicle
     /// description is measured: the constraint holds at the rear axle only.
     pub aiding: crate::replay::Aiding,
+    /// Align from the data (standstill, GNSS heading, or a map search) even when the vehicle
+    /// description has an initial state; without one fusion always does.
+    pub self_init: bool,
+    /// On integrity `lost`, re-initialize position and heading by a map search (off: only
+    /// report it; the search can be wrong-but-confident, see `fusion::navigator`).
+    pub reinit_on_lost: bool,
 }
 
 impl Default for FusionSection {
@@ -117,6 +123,8 @@ impl Default for FusionSection {
                 odo: true,
                 ..crate::replay::Aiding::GnssLidar
             },
+            self_init: false,
+            reinit_on_lost: false,
         }
     }
 }
@@ -141,6 +149,11 @@ impl FusionSection {
             map,
             resume: self.resume,
             aiding: self.aiding,
+            self_init: self.self_init,
+            navigator: crate::fusion::navigator::NavigatorConfig {
+                reinit_on_lost: self.reinit_on_lost,
+                ..Default::default()
+            },
         })
     }
 }

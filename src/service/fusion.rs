@@ -1,8 +1,11 @@
-//! Fusion stage: IMU, GNSS and lines in; the engine on a delayed horizon (see
-//! `fusion::engine`: measurements that arrive late but inside the window land exactly where
-//! they belong, no rollback needed); snapshots (`FusionStateMsg`) and progress out. The map
-//! comes from the map server (refreshed as the vehicle moves and on every fleet update) or from
-//! the vehicle description.
+//! Fusion stage: IMU, GNSS and lines in; the navigator on a delayed horizon (see
+//! `fusion::sequencer`: inputs that arrive late but inside the window are put in time order
+//! before the navigator sees them, no rollback needed — the calls `replay` makes offline);
+//! snapshots (`FusionStateMsg`, with the integrity status) and progress out. The navigator
+//! starts from the vehicle description's initial state or, without one (or with `self_init`),
+//! aligns itself from the data; before it has a state nothing is published. The map comes from
+//! the map server (refreshed as the vehicle moves and on every fleet update) or from the
+//! vehicle description.
 
 use super::map_client::{fetch_map, MapSource};
 use super::telemetry::FusionMetrics;
@@ -10,17 +13,18 @@ use super::telemetry::HealthStatus;
 use super::ZenohContext;
 use super::{recv_msg, Ctx, Sub};
 use crate::conventions::TimeNs;
-use crate::fusion::engine::{Engine, Output};
-use crate::fusion::filter::Filter;
-use crate::fusion::odometry::nhc_period_ns;
+use crate::fusion::engine::Output;
+use crate::fusion::integrity::NavStatus;
+use crate::fusion::navigator::NavigatorConfig;
+use crate::fusion::sequencer::{Input, Sequenced};
 use crate::fusion::watermark::ScanWatermark;
 use crate::log::Header;
 use crate::map::region::{CachedRegion, MapVerdict, ShrinkGuard};
 use crate::msg::{
-    encode, keys, ControlMsg, FusionStateMsg, GnssMsg, ImuMsg, LinesMsg, MapNotice, MapReply,
-    OdomMsg, ProgressMsg, ResumeMsg,
+    encode, keys, ControlMsg, FusionStateMsg, GnssMsg, ImuMsg, Integrity, LinesMsg, MapNotice,
+    MapReply, OdomMsg, ProgressMsg, ResumeMsg,
 };
-use crate::replay::{engine_for, Aiding};
+use crate::replay::Aiding;
 use std::time::Duration;
 use zenoh::qos::CongestionControl;
 
@@ -40,6 +44,10 @@ pub struct FusionOpts {
     /// The aids applied (the same set as `replay --aiding`); inputs of the others are counted
     /// and acknowledged but not applied.
     pub aiding: Aiding,
+    /// Align from the data even when the vehicle description has an initial state.
+    pub self_init: bool,
+    /// Alignment, map search, integrity monitor and re-initialization on `lost`.
+    pub navigator: NavigatorConfig,
 }
 
 #[derive(Debug, Default, Clone, PartialEq, Eq)]
@@ -158,7 +166,9 @@ struct Fusion {
     tel: super::telemetry::Telemetry,
     m: FusionMetrics,
     opts: FusionOpts,
-    engine: Engine,
+    seq: Sequenced,
+    /// The integrity status as of the last snapshot published (and of the events consumed).
+    status: NavStatus,
     region: Option<CachedRegion>,
     /// Holds a reply that would empty or shrink the map until confirmed.
     guard: ShrinkGuard,
@@ -185,7 +195,7 @@ pub async fn run(ctx: Ctx, header: Header, opts: FusionOpts) -> anyhow::Result<F
     let out = declare_outputs(&session, &vehicle, &header).await?;
     let (map_tx, mut map_rx) = tokio::sync::mpsc::channel(4);
     let mut f = Fusion::new(&session, &vehicle, &tel, &header, opts, map_tx);
-    f.resume_if_asked(&header).await;
+    f.resume_if_asked().await;
     if !f.load_map(&mut stop).await {
         return Ok(f.counts);
     }
@@ -231,11 +241,17 @@ impl Fusion {
         opts: FusionOpts,
         map_tx: tokio::sync::mpsc::Sender<anyhow::Result<MapReply>>,
     ) -> Fusion {
-        let mut engine = engine_for(header, opts.window_ns);
-        engine.snapshot_every_ns = opts.snapshot_every_ns;
-        if opts.aiding.nhc {
-            engine.nhc_every_ns = nhc_period_ns(&header.filter.odometry);
+        let mut described = header.clone();
+        if opts.self_init {
+            described.init_state = None;
         }
+        let nav = crate::selfinit::navigator(
+            &described,
+            &opts.navigator,
+            opts.aiding,
+            opts.snapshot_every_ns,
+        );
+        let seq = Sequenced::new(nav, opts.aiding, opts.window_ns);
         // a header without an initial state: the map around the search prior, else the origin
         let c0 = header
             .init_state
@@ -257,7 +273,8 @@ impl Fusion {
             tel: tel.clone(),
             m: FusionMetrics::register(tel),
             opts,
-            engine,
+            seq,
+            status: NavStatus::Initializing,
             region,
             guard: ShrinkGuard::default(),
             map_tx,
@@ -276,7 +293,7 @@ impl Fusion {
     }
 
     /// A restarted fusion continues from the propagator's newest state, if one answers.
-    async fn resume_if_asked(&mut self, header: &Header) {
+    async fn resume_if_asked(&mut self) {
         if !self.opts.resume {
             return;
         }
@@ -284,8 +301,7 @@ impl Fusion {
             return;
         };
         let (x, p) = r.state.to_filter();
-        let filter = Filter::resumed(x, p, (&r.imu).into(), header.filter.clone());
-        self.engine.continue_from(filter, r.imu.t_ns);
+        self.seq.nav.resume(x, p, &(&r.imu).into());
         self.counts.resumed = true;
         tracing::info!(
             "fusion: resumed from the propagator's state at {} ns",
@@ -303,7 +319,7 @@ impl Fusion {
                     Ok(r) => {
                         region.on_reply(r.version, &r.tiles);
                         self.counts.map_version = r.version;
-                        self.engine.set_map(r.planes);
+                        self.seq.nav.set_map(r.planes);
                         break;
                     }
                     Err(err) => {
@@ -323,9 +339,8 @@ impl Fusion {
             }
         }
         self.m.map_version.set(self.counts.map_version as i64);
-        self.m.map_planes.set(self.engine.map.len() as i64);
-        let detail = format!("map version {}", self.counts.map_version);
-        self.tel.set_health(STAGE, HealthStatus::Ok, detail);
+        self.m.map_planes.set(self.seq.nav.map().len() as i64);
+        self.report_integrity();
         true
     }
 
@@ -340,7 +355,7 @@ impl Fusion {
         Ok(match input {
             "imu" => recv_msg::<ImuMsg>(&tel, STAGE, input, s).is_some_and(|m| {
                 self.counts.imu += 1;
-                self.engine.push_imu((&m).into(), &mut self.outs);
+                self.seq.push(Input::Imu((&m).into()), &mut self.outs);
                 false
             }),
             "gnss" => recv_msg::<GnssMsg>(&tel, STAGE, input, s).is_some_and(|m| self.on_gnss(&m)),
@@ -364,20 +379,16 @@ impl Fusion {
 
     fn on_gnss(&mut self, msg: &GnssMsg) -> bool {
         self.counts.gnss += 1;
-        observe_age(&self.m, &self.engine, msg.t_ns);
-        if self.opts.aiding.gnss {
-            self.engine.push_gnss(msg.into());
-        }
+        observe_age(&self.m, &self.seq, msg.t_ns);
+        self.seq.push(Input::Gnss(msg.into()), &mut self.outs);
         self.progress.gnss_t_ns = self.progress.gnss_t_ns.max(msg.t_ns);
         true
     }
 
     fn on_odom(&mut self, msg: &OdomMsg) -> bool {
         self.counts.odom += 1;
-        observe_age(&self.m, &self.engine, msg.t_ns);
-        if self.opts.aiding.odo {
-            self.engine.push_odometry(msg.into());
-        }
+        observe_age(&self.m, &self.seq, msg.t_ns);
+        self.seq.push(Input::Odometry(msg.into()), &mut self.outs);
         self.progress.odom_t_ns = self.progress.odom_t_ns.max(msg.t_ns);
         true
     }
@@ -388,10 +399,14 @@ impl Fusion {
             return false;
         };
         self.counts.lines += 1;
-        observe_age(&self.m, &self.engine, msg.t_ns);
+        observe_age(&self.m, &self.seq, msg.t_ns);
         if self.opts.aiding.lidar {
-            let lines = msg.lines.iter().map(|l| l.to_line(msg.t_ns)).collect();
-            self.engine.push_lines(k as u8, msg.t_ns, lines);
+            let lines = Input::Lines {
+                sensor: k as u8,
+                t_ns: msg.t_ns,
+                lines: msg.lines.iter().map(|l| l.to_line(msg.t_ns)).collect(),
+            };
+            self.seq.push(lines, &mut self.outs);
         }
         // workers finish in any order: report only scans 1..=w all received
         self.watermark.receive(k, msg.seq);
@@ -419,8 +434,8 @@ impl Fusion {
                 return;
             }
         };
-        let now = self.engine.newest_imu();
-        let in_use = self.engine.map.len();
+        let now = self.seq.newest_imu();
+        let in_use = self.seq.nav.map().len();
         if self.guard.judge(in_use, r.version, r.planes.len(), now) == MapVerdict::Held {
             // the map in use stays; a later fetch confirms (or not) what the reply says
             self.m.map_replies_held.inc();
@@ -437,9 +452,9 @@ impl Fusion {
         }
         if region.on_reply(r.version, &r.tiles) {
             self.counts.map_version = r.version;
-            let changed = self.engine.set_map(r.planes);
+            let changed = self.seq.nav.set_map(r.planes);
             self.m.map_version.set(r.version as i64);
-            self.m.map_planes.set(self.engine.map.len() as i64);
+            self.m.map_planes.set(self.seq.nav.map().len() as i64);
             tracing::info!(
                 "fusion: map version {} in use (changed: {changed})",
                 r.version
@@ -456,7 +471,7 @@ impl Fusion {
                 .zenoh_context(|| "re-queue the end of log")?;
             return Ok(false);
         }
-        self.engine.flush(&mut self.outs);
+        self.seq.flush(&mut self.outs);
         self.progress.done = true;
         Ok(true)
     }
@@ -466,8 +481,11 @@ impl Fusion {
         for o in std::mem::take(&mut self.outs) {
             match o {
                 Output::Snapshot { state, cov } => {
+                    let integrity = self.integrity_at(state.t_ns).into();
                     out.state
-                        .put(encode(&FusionStateMsg::from_filter(&state, &cov)))
+                        .put(encode(&FusionStateMsg::from_filter(
+                            &state, &cov, integrity,
+                        )))
                         .await
                         .zenoh_context(|| "publish fusion state")?;
                     self.tel.published(STAGE, "fusion_state");
@@ -500,13 +518,70 @@ impl Fusion {
                 _ => {}
             }
         }
-        let late = self.engine.counts.late_dropped;
+        self.integrity_at(TimeNs::MAX);
+        let late = self.seq.engine_counts().late_dropped;
         self.m.late_dropped.inc_by(late - self.m.late_dropped.get());
         Ok(())
     }
 
+    /// The integrity status at `t_ns`: the navigator's events up to then consumed (counted,
+    /// on the gauge and in `/health` as they change).
+    fn integrity_at(&mut self, t_ns: TimeNs) -> NavStatus {
+        let n = self
+            .seq
+            .nav
+            .events
+            .iter()
+            .take_while(|e| e.t_ns() <= t_ns)
+            .count();
+        let before = self.status;
+        for e in self.seq.nav.events.drain(..n) {
+            let now = e.status_after(self.status);
+            if now != self.status {
+                self.status = now;
+                self.tel
+                    .io
+                    .integrity_transitions
+                    .with_label_values(&[STAGE, now.name()])
+                    .inc();
+                tracing::info!("fusion: integrity {} at {} ns", now.name(), e.t_ns());
+            }
+        }
+        if self.status != before {
+            self.report_integrity();
+        }
+        self.status
+    }
+
+    /// `/health` and the gauge from the integrity status: OK only when fused.
+    fn report_integrity(&self) {
+        let integrity = Integrity::from(self.status);
+        self.tel
+            .io
+            .integrity
+            .with_label_values(&[STAGE])
+            .set(integrity.index());
+        let (health, why) = match self.status {
+            NavStatus::Initializing => (
+                HealthStatus::Starting,
+                "initializing (aligning from the data or searching the map)",
+            ),
+            NavStatus::Fused => (HealthStatus::Ok, "fused"),
+            NavStatus::Degraded => (
+                HealthStatus::Degraded,
+                "degraded (no recent aiding, inconsistent residuals or a large covariance)",
+            ),
+            NavStatus::Lost => (
+                HealthStatus::Degraded,
+                "lost (the estimate disagrees with what the sensors see)",
+            ),
+        };
+        let detail = format!("integrity {why}; map version {}", self.counts.map_version);
+        self.tel.set_health(STAGE, health, detail);
+    }
+
     fn keep_region_around(&mut self, p: [f64; 2]) {
-        let confirm = self.guard.confirmation_due(self.engine.newest_imu());
+        let confirm = self.guard.confirmation_due(self.seq.newest_imu());
         let due = self.region.as_mut().and_then(|r| {
             let center = r.center;
             r.on_position(p).or(confirm.then_some(center))
@@ -532,7 +607,7 @@ impl Fusion {
             .iter()
             .map(|k| self.tel.rejected_count(STAGE, k))
             .sum();
-        self.counts.engine = self.engine.counts.clone();
+        self.counts.engine = self.seq.engine_counts();
         self.counts.snapshots = self.progress.snapshots;
         self.counts
     }
@@ -575,8 +650,8 @@ pub fn report_msg(
 }
 
 /// How far behind the newest IMU sample a measurement arrives (sensor time).
-fn observe_age(m: &FusionMetrics, engine: &Engine, t_ns: TimeNs) {
-    let newest = engine.newest_imu();
+fn observe_age(m: &FusionMetrics, seq: &Sequenced, t_ns: TimeNs) {
+    let newest = seq.newest_imu();
     if newest > TimeNs::MIN {
         m.measurement_age
             .observe(crate::conventions::ns_to_s((newest - t_ns).max(0)));

@@ -74,7 +74,11 @@ pub async fn measure(
             session
                 .put(
                     keys::fusion_state(vehicle),
-                    encode(&FusionStateMsg::from_filter(&b, &p0)),
+                    encode(&FusionStateMsg::from_filter(
+                        &b,
+                        &p0,
+                        crate::msg::Integrity::Fused,
+                    )),
                 )
                 .await
                 .map_err(e)?;

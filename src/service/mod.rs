@@ -316,6 +316,8 @@ impl PipelineOpts {
                 map: map_client::MapSource::Description,
                 resume: false,
                 aiding: crate::replay::Aiding::GnssLidar,
+                self_init: false,
+                navigator: Default::default(),
             },
             map_server: None,
             propagator: false,
@@ -330,6 +332,8 @@ impl PipelineOpts {
 pub struct PipelineOutput {
     /// Fusion's snapshots as trajectory rows, in time order.
     pub rows: Vec<crate::replay::Row>,
+    /// The integrity each snapshot carried.
+    pub integrity: Vec<crate::msg::Integrity>,
     pub fusion: fusion::FusionCounts,
 }
 
@@ -368,7 +372,7 @@ pub async fn run_pipeline(
                     match decode::<FusionStateMsg>(&s.payload().to_bytes()) {
                         Ok(m) => {
                             let (x, p) = m.to_filter();
-                            rows.push(crate::replay::Row::of(&x, &p));
+                            rows.push((crate::replay::Row::of(&x, &p), m.integrity));
                         }
                         Err(e) => tracing::warn!("recorder: refused a snapshot: {e}"),
                     }
@@ -445,9 +449,14 @@ pub async fn run_pipeline(
     sent?;
     let fc = fusion_counts?;
     let _ = count_tx.send(fc.snapshots);
-    let rows = tokio::time::timeout(std::time::Duration::from_secs(20), recorder)
+    let recorded = tokio::time::timeout(std::time::Duration::from_secs(20), recorder)
         .await
         .map_err(|_| anyhow::anyhow!("snapshots went missing"))?
         .map_err(anyhow::Error::msg)??;
-    Ok(PipelineOutput { rows, fusion: fc })
+    let (rows, integrity) = recorded.into_iter().unzip();
+    Ok(PipelineOutput {
+        rows,
+        integrity,
+        fusion: fc,
+    })
 }

@@ -8,7 +8,7 @@ use super::telemetry::PropagatorMetrics;
 use super::{recv_msg, Ctx, RingSub};
 use crate::conventions::TimeNs;
 use crate::ins::propagator::{Propagated, Propagator, PropagatorConfig, Rebase};
-use crate::msg::{encode, keys, FusionStateMsg, ImuMsg, NavMsg, NavStatus, ResumeMsg};
+use crate::msg::{encode, keys, FusionStateMsg, ImuMsg, Integrity, NavMsg, NavStatus, ResumeMsg};
 use zenoh::qos::CongestionControl;
 
 pub const STAGE: &str = "propagator";
@@ -28,6 +28,8 @@ struct Shared {
     status: HealthStatus,
     /// The silence the health detail states, to a tenth of a second (as the metric reads).
     silent_tenths: i64,
+    /// The integrity of the snapshot the state was last re-based on.
+    integrity: Integrity,
 }
 
 /// Health after a published state: a change of status is logged; while dead reckoning the
@@ -87,6 +89,7 @@ pub async fn run(ctx: Ctx, cfg: PropagatorConfig) -> anyhow::Result<PropagatorCo
         counts: PropagatorCounts::default(),
         status: HealthStatus::Starting,
         silent_tenths: 0,
+        integrity: Integrity::Initializing,
     }));
     // The IMU path runs in a callback on Zenoh's delivery thread: a sample in, its state out,
     // with no task scheduling in between (the latency budget is a few hundred µs).
@@ -101,7 +104,7 @@ pub async fn run(ctx: Ctx, cfg: PropagatorConfig) -> anyhow::Result<PropagatorCo
             sh.counts.imu += 1;
             match sh.prop.push_imu((&msg).into()) {
                 Ok(Some(out)) => {
-                    if let Err(err) = nav_pub.put(encode(&nav_msg(&out))).wait() {
+                    if let Err(err) = nav_pub.put(encode(&nav_msg(&out, sh.integrity))).wait() {
                         tracing::warn!("propagator: nav not sent: {err}");
                         return;
                     }
@@ -162,6 +165,8 @@ pub async fn run(ctx: Ctx, cfg: PropagatorConfig) -> anyhow::Result<PropagatorCo
                 let r = sh.prop.rebase(x, p);
                 if r == Rebase::Applied {
                     sh.counts.rebased += 1;
+                    sh.integrity = msg.integrity;
+                    tel.io.integrity.with_label_values(&[STAGE]).set(msg.integrity.index());
                 }
                 drop(sh);
                 m.rebases.with_label_values(&[rebase_label(r)]).inc();
@@ -171,7 +176,7 @@ pub async fn run(ctx: Ctx, cfg: PropagatorConfig) -> anyhow::Result<PropagatorCo
                 let r = {
                     let sh = shared.lock().expect("propagator lock");
                     match (sh.prop.current(), sh.prop.newest_imu()) {
-                        (Some(c), Some(s)) => Some(ResumeMsg { state: FusionStateMsg::from_filter(&c.x, &c.p), imu: ImuMsg::from(s) }),
+                        (Some(c), Some(s)) => Some(ResumeMsg { state: FusionStateMsg::from_filter(&c.x, &c.p, sh.integrity), imu: ImuMsg::from(s) }),
                         _ => None,
                     }
                 };
@@ -233,8 +238,8 @@ fn sigma(p: &crate::ins::error_model::Mat15, at: usize) -> [f64; 3] {
     [0, 1, 2].map(|i| p[(at + i, at + i)].max(0.0).sqrt())
 }
 
-/// The wire form of a propagated state.
-pub fn nav_msg(o: &Propagated) -> NavMsg {
+/// The wire form of a propagated state, with the integrity of its base snapshot.
+pub fn nav_msg(o: &Propagated, integrity: Integrity) -> NavMsg {
     use crate::conventions::idx;
     NavMsg {
         t_ns: o.x.t_ns,
@@ -250,6 +255,7 @@ pub fn nav_msg(o: &Propagated) -> NavMsg {
         } else {
             NavStatus::Fused
         },
+        integrity,
     }
 }
 

@@ -237,6 +237,7 @@ pub fn truth_msg(t: &crate::log::Truth) -> crate::msg::NavMsg {
         sigma_att: [0.0; 3],
         base_t_ns: t.t_ns,
         status: crate::msg::NavStatus::Fused,
+        integrity: crate::msg::Integrity::Fused,
     }
 }
 

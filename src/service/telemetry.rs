@@ -8,7 +8,7 @@ use crate::msg::DecodeError;
 use anyhow::Context as _;
 use prometheus::{
     exponential_buckets, Encoder, Gauge, GaugeVec, Histogram, HistogramOpts, HistogramVec,
-    IntCounter, IntCounterVec, IntGauge, Opts, Registry, TextEncoder,
+    IntCounter, IntCounterVec, IntGauge, IntGaugeVec, Opts, Registry, TextEncoder,
 };
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
@@ -58,6 +58,10 @@ pub struct Io {
     pub processing: HistogramVec,
     pub up: GaugeVec,
     pub http_unauthorized: IntCounter,
+    /// The integrity status (`msg::Integrity` index: 0 initializing, 1 fused, 2 degraded,
+    /// 3 lost), by stage (fusion's own, the propagator's of its base snapshot).
+    pub integrity: IntGaugeVec,
+    pub integrity_transitions: IntCounterVec,
 }
 
 /// When a key last logged, and how many lines it has held back since.
@@ -171,6 +175,23 @@ impl Telemetry {
                     &["stage"],
                 )
                 .expect("valid"),
+            ),
+            integrity: reg(
+                &r,
+                IntGaugeVec::new(
+                    Opts::new(
+                        "lins_nav_integrity",
+                        "Integrity status: 0 initializing, 1 fused, 2 degraded, 3 lost, by stage",
+                    ),
+                    &["stage"],
+                )
+                .expect("valid"),
+            ),
+            integrity_transitions: counter_vec(
+                &r,
+                "lins_nav_integrity_transitions_total",
+                "Changes of the integrity status, by stage and the status entered",
+                &["stage", "to"],
             ),
             http_unauthorized: counter(
                 &r,

@@ -111,7 +111,7 @@ gen_struct! {
     LidarReportMsg { t_ns, sensor, lines, uses, predictions }
     GnssMsg { t_ns, p_g_ant, sigma_h, sigma_v }
     OdomMsg { t_ns, speed_mps }
-    NavMsg { t_ns, p_g_i, v_g_i, q_g_i, sigma_p, sigma_v, sigma_att, base_t_ns, status }
+    NavMsg { t_ns, p_g_i, v_g_i, q_g_i, sigma_p, sigma_v, sigma_att, base_t_ns, status, integrity }
     ResumeMsg { state, imu }
     MapQuery { center_ne_m, radius_m }
     MapReply { version, tiles, planes }
@@ -133,6 +133,12 @@ impl Gen for NavStatus {
     }
 }
 
+impl Gen for Integrity {
+    fn gen(u: &mut Unstructured) -> Result<Self> {
+        Ok(*u.choose(&Integrity::ALL)?)
+    }
+}
+
 /// A fusion state near a valid one (unit quaternion, a positive diagonal covariance), with
 /// fields then perturbed, so that validation is exercised past its first check.
 impl Gen for FusionStateMsg {
@@ -151,9 +157,10 @@ impl Gen for FusionStateMsg {
             b_a: [0.0; 3],
             b_g: [0.0; 3],
             cov_upper,
+            integrity: Integrity::Fused,
         };
         for _ in 0..len(u, 4)? {
-            match u.int_in_range(0u8..=3)? {
+            match u.int_in_range(0u8..=4)? {
                 0 => m.q_g_i = Gen::gen(u)?,
                 1 => {
                     let k = u.int_in_range(0..=119)?;
@@ -163,6 +170,7 @@ impl Gen for FusionStateMsg {
                     }
                 }
                 2 => m.cov_upper.truncate(len(u, 130)?),
+                3 => m.integrity = Gen::gen(u)?,
                 _ => m.b_g = Gen::gen(u)?,
             }
         }
