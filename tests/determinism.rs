@@ -71,32 +71,18 @@ fn a_log_replays_to_the_same_trajectory() {
 fn late_and_reordered_inputs_inside_the_window_change_nothing() {
     let sc = scenario();
     let (h, recs) = simulate(&sc, 3, ScanPolicy::AidingOnly, 10.0).unwrap();
-    let mut ex: Vec<_> = h
-        .lidars
-        .iter()
-        .map(|l| lidar_ins::lidar::Extractor::new(l.extractor.clone()).unwrap())
-        .collect();
-    // pre-extract the lines, as the extractor stage would
-    enum In {
-        Imu(lidar_ins::ins::ImuSample),
-        Gnss(lidar_ins::fusion::GnssFix),
-        Lines(u8, i64, Vec<lidar_ins::lidar::ExtractedLine>),
-        Odom(lidar_ins::fusion::WheelSpeed),
-    }
-    let mut inputs = Vec::new();
-    let mut buf = Vec::new();
-    for r in &recs {
-        match r {
-            Record::Imu(s) => inputs.push(In::Imu(*s)),
-            Record::Gnss(g) => inputs.push(In::Gnss(*g)),
-            Record::Scan { sensor, scan } => {
-                ex[*sensor as usize].extract(scan, &mut buf);
-                inputs.push(In::Lines(*sensor, scan.t_ns, buf.clone()));
-            }
-            Record::Odom(w) => inputs.push(In::Odom(*w)),
-            Record::Truth(_) | Record::Header(_) => {}
-        }
-    }
+    use lidar_ins::fusion::sequencer::Input as In;
+    let inputs = extracted_inputs(&h, &recs);
+    let push = |e: &mut lidar_ins::fusion::engine::Engine, m: &In| match m {
+        In::Gnss(g) => e.push_gnss(*g),
+        In::Lines {
+            sensor,
+            t_ns,
+            lines,
+        } => e.push_lines(*sensor, *t_ns, lines.clone()),
+        In::Odometry(w) => e.push_odometry(*w),
+        In::Imu(_) => {}
+    };
     let states = |window_ns: i64, lag_imu: usize| {
         let mut e = engine_for(&h, window_ns);
         e.nhc_every_ns = 100_000_000;
@@ -110,12 +96,7 @@ fn late_and_reordered_inputs_inside_the_window_change_nothing() {
                     imu_seen += 1;
                     if imu_seen.is_multiple_of(lag_imu.max(1)) {
                         for m in held.drain(..).rev() {
-                            match m {
-                                In::Gnss(g) => e.push_gnss(*g),
-                                In::Lines(k, t, l) => e.push_lines(*k, *t, l.clone()),
-                                In::Odom(w) => e.push_odometry(*w),
-                                In::Imu(_) => {}
-                            }
+                            push(&mut e, m);
                         }
                     }
                     e.push_imu(*s, &mut out);
@@ -125,12 +106,7 @@ fn late_and_reordered_inputs_inside_the_window_change_nothing() {
             out.retain(|o| !matches!(o, Output::Step { .. }));
         }
         for m in held.drain(..).rev() {
-            match m {
-                In::Gnss(g) => e.push_gnss(*g),
-                In::Lines(k, t, l) => e.push_lines(*k, *t, l.clone()),
-                In::Odom(w) => e.push_odometry(*w),
-                In::Imu(_) => {}
-            }
+            push(&mut e, m);
         }
         e.flush(&mut out);
         (e.filter.x, e.filter.p, e.counts.clone())
@@ -194,4 +170,95 @@ fn repeated_or_backwards_imu_is_counted_and_harmless() {
         "{:?}",
         dirty.counts
     );
+}
+
+/// The same for the whole navigator behind its sequencer (`fusion::sequencer`): a drive
+/// without an initial state, its measurements held back and reordered inside the window, gives
+/// the offline run's alignment, integrity events and final state exactly — the standstill
+/// levelling and the GNSS heading see the data in one order whatever the arrival order.
+#[test]
+fn a_self_initializing_navigator_is_exact_under_reordering_inside_the_window() {
+    use lidar_ins::fusion::sequencer::{Input, Sequenced};
+    let mut sc = scenario();
+    sc.init.mode = lidar_ins::fusion::init::InitMode::SelfAlign;
+    let (h, recs) = simulate(&sc, 4, ScanPolicy::AidingOnly, 10.0).unwrap();
+    assert!(h.init_state.is_none());
+    let inputs = extracted_inputs(&h, &recs);
+    let run = |window_ns: i64, lag_imu: usize| {
+        let cfg = lidar_ins::fusion::navigator::NavigatorConfig::default();
+        let nav = lidar_ins::selfinit::navigator(&h, &cfg, Aiding::All, 100_000_000);
+        let mut seq = Sequenced::new(nav, Aiding::All, window_ns);
+        let mut out = Vec::new();
+        let mut held: Vec<Input> = Vec::new();
+        let mut imu_seen = 0usize;
+        for i in &inputs {
+            if let Input::Imu(_) = i {
+                imu_seen += 1;
+                if imu_seen.is_multiple_of(lag_imu) {
+                    for m in held.drain(..).rev() {
+                        seq.push(m, &mut out);
+                    }
+                }
+                seq.push(i.clone(), &mut out);
+            } else {
+                held.push(i.clone());
+            }
+            out.retain(|o| matches!(o, Output::Snapshot { .. }));
+        }
+        for m in held.drain(..).rev() {
+            seq.push(m, &mut out);
+        }
+        seq.flush(&mut out);
+        let f = &seq.nav.engine().expect("initialized").filter;
+        (f.x, f.p, seq.nav.events.clone(), seq.engine_counts())
+    };
+    let (x0, p0, ev0, c0) = run(0, 1);
+    let (x1, p1, ev1, c1) = run(200_000_000, 10); // 50 ms late, reordered
+    assert!(
+        !ev0.is_empty() && c0.gnss_applied > 0 && c0.lidar_applied > 0,
+        "{c0:?}"
+    );
+    assert_eq!(c1.late_dropped, 0, "{c1:?}");
+    assert_eq!(ev0, ev1, "the same alignment and integrity events");
+    assert_eq!((x0, p0), (x1, p1), "the same final state, bit for bit");
+    // and the offline run is this very run
+    let offline = run_offline(&h, &recs);
+    assert_eq!(offline.events, ev0);
+}
+
+fn run_offline(h: &lidar_ins::log::Header, recs: &[Record]) -> lidar_ins::replay::RunOutput {
+    let mut r = lidar_ins::replay::Runner::new(h, Aiding::All, 100_000_000).unwrap();
+    for x in recs {
+        r.push(x);
+    }
+    r.finish()
+}
+
+/// A log's records as the navigator's inputs, the lines pre-extracted as the extractor stage
+/// would.
+fn extracted_inputs(
+    h: &lidar_ins::log::Header,
+    recs: &[Record],
+) -> Vec<lidar_ins::fusion::sequencer::Input> {
+    use lidar_ins::fusion::sequencer::Input;
+    let mut ex = lidar_ins::replay::extractors_for(h).unwrap();
+    let mut inputs = Vec::new();
+    let mut buf = Vec::new();
+    for r in recs {
+        match r {
+            Record::Imu(s) => inputs.push(Input::Imu(*s)),
+            Record::Gnss(g) => inputs.push(Input::Gnss(*g)),
+            Record::Scan { sensor, scan } => {
+                ex[*sensor as usize].extract(scan, &mut buf);
+                inputs.push(Input::Lines {
+                    sensor: *sensor,
+                    t_ns: scan.t_ns,
+                    lines: buf.clone(),
+                });
+            }
+            Record::Odom(w) => inputs.push(Input::Odometry(*w)),
+            Record::Truth(_) | Record::Header(_) => {}
+        }
+    }
+    inputs
 }

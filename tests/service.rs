@@ -450,7 +450,6 @@ async fn a_wrong_map_block_turns_lost_live_and_recovers() {
     use lidar_ins::conventions::ns_to_s;
     use lidar_ins::fusion::navigator::status_at;
     use lidar_ins::msg::{decode, Integrity, NavMsg};
-    use lidar_ins::service::telemetry::HealthStatus;
     let (mut h, recs) = city(60.0);
     let moved = block(&h, &recs, 30.0, 70.0);
     assert!(moved.len() >= 4, "{} planes in the block", moved.len());
@@ -499,26 +498,32 @@ async fn a_wrong_map_block_turns_lost_live_and_recovers() {
         .await
         .unwrap();
     let tel = Telemetry::new();
-    // fusion's health as it changes (what `/health` serves)
+    let http = lidar_ins::service::telemetry::serve(
+        "127.0.0.1:0",
+        lidar_ins::service::telemetry::HttpAccess { token: None },
+        tel.clone(),
+        None,
+    )
+    .await
+    .unwrap();
+    // `/health` over HTTP as the drive goes: each distinct (code, fusion's entry)
+    let done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let watcher = {
-        let tel = tel.clone();
+        let done = done.clone();
         tokio::spawn(async move {
-            let mut seen: Vec<(HealthStatus, String)> = Vec::new();
-            for _ in 0..30_000 {
-                if let Some(f) = tel.health().get("fusion") {
-                    if seen.last() != Some(&(f.status, f.detail.clone())) {
-                        seen.push((f.status, f.detail.clone()));
-                    }
-                    if f.status == HealthStatus::Stopped {
-                        break;
-                    }
+            let mut seen: Vec<(u16, String)> = Vec::new();
+            while !done.load(std::sync::atomic::Ordering::Relaxed) {
+                let got = http_get(http, "/health").await;
+                if seen.last() != Some(&got) {
+                    seen.push(got);
                 }
-                tokio::time::sleep(std::time::Duration::from_millis(2)).await;
+                tokio::time::sleep(std::time::Duration::from_millis(1)).await;
             }
             seen
         })
     };
     let out = pipeline_within_300_s(&session, &tel, &vehicle, &h, &recs, &opts).await;
+    done.store(true, std::sync::atomic::Ordering::Relaxed);
     assert_same(&out.rows, &offline, "wrong block");
     let status: Vec<(f64, Integrity)> = out
         .rows
@@ -561,15 +566,61 @@ async fn a_wrong_map_block_turns_lost_live_and_recovers() {
     let seen = watcher.await.unwrap();
     assert!(
         seen.iter()
-            .any(|(s, d)| *s == HealthStatus::Degraded && d.contains("lost")),
+            .any(|(code, body)| *code == 503 && body.contains("integrity lost")),
         "{seen:?}"
+    );
+    assert!(
+        seen.iter()
+            .any(|(code, body)| *code == 200 && body.contains("integrity fused")),
+        "{seen:?}"
+    );
+    // the error against the truth once fused again (the map search re-initialized on the
+    // wrong façades; GNSS brings it back)
+    let run = lidar_ins::replay::RunOutput {
+        rows: out.rows.clone(),
+        ..Default::default()
+    };
+    let err = lidar_ins::eval::score(&h, &recs, &run);
+    let horizontal = |from: f64, to: f64| {
+        err.iter()
+            .filter(|e| (from..to).contains(&ns_to_s(e.t_ns)))
+            .map(|e| (e.lateral.powi(2) + e.along.powi(2)).sqrt())
+            .fold(0.0, f64::max)
+    };
+    let (in_block, last_10_s) = (horizontal(lost, fused_again + 5.0), horizontal(50.0, 61.0));
+    assert!(
+        last_10_s < 1.0,
+        "{last_10_s:.2} m at the end; events {:?}",
+        offline.events
     );
     let metrics = tel.render();
     assert!(metrics.contains("lins_nav_integrity_transitions_total{stage=\"fusion\",to=\"lost\"}"));
     eprintln!(
         "wrong block: LIDAR in it at {t_in:.1} s, lost at {lost:.1} s, fused again at \
-         {fused_again:.1} s; {nav_lost} NavMsg said lost; events {:?}",
+         {fused_again:.1} s; {nav_lost} NavMsg said lost; max horizontal error {in_block:.2} m \
+         from lost to 5 s after fused, {last_10_s:.2} m in the last 10 s; /health seen {}; \
+         GNSS rejected {}; events {:?}",
+        seen.len(),
+        offline.counts.gnss_rejected,
         offline.events
     );
     session.close().await.unwrap();
+}
+
+/// `GET path` over HTTP/1.1: the status code and the body.
+async fn http_get(addr: std::net::SocketAddr, path: &str) -> (u16, String) {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut c = tokio::net::TcpStream::connect(addr).await.unwrap();
+    let req = format!("GET {path} HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n\r\n");
+    c.write_all(req.as_bytes()).await.unwrap();
+    let mut buf = Vec::new();
+    c.read_to_end(&mut buf).await.unwrap();
+    let text = String::from_utf8_lossy(&buf).to_string();
+    let code = text
+        .split_whitespace()
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .unwrap_or(0);
+    let body = text.split("\r\n\r\n").nth(1).unwrap_or("").to_string();
+    (code, body)
 }

@@ -4,10 +4,13 @@
 //! - **Lost** when the LIDAR sees the map's walls but its lines stopped fitting them — at least
 //!   `lost_min_lines` lines extracted with planes predicted in view, and fewer than
 //!   `lost_assoc_fraction` of them associated — or `lost_gnss_rejections` GNSS fixes in a row
-//!   are rejected while the LIDAR does not vouch for the estimate, or the horizontal 1σ exceeds
+//!   are rejected while the LIDAR does not vouch for the estimate, or
+//!   `lost_gnss_rejections_vouched` in a row even while it does (the LIDAR fits a map that is
+//!   wrong where it looks, and the estimate with it), or the horizontal 1σ exceeds
 //!   `lost_sigma_h_m`.
 //! - **Degraded** when nothing was applied for `window_s`, when the mean NIS of the associated
-//!   lines is above the 99.9% χ² band of its count, or when the horizontal 1σ exceeds
+//!   lines is above the 99.9% χ² band of its count, when `lost_gnss_rejections` GNSS fixes in a
+//!   row are rejected (the two sensors disagree), or when the horizontal 1σ exceeds
 //!   `degraded_sigma_h_m`.
 //! - **Fused** otherwise. **Initializing** until the filter has a state.
 
@@ -48,6 +51,7 @@ pub struct IntegrityConfig {
     pub lost_min_lines: u32,
     pub lost_assoc_fraction: f64,
     pub lost_gnss_rejections: u32,
+    pub lost_gnss_rejections_vouched: u32,
     pub degraded_sigma_h_m: f64,
     pub lost_sigma_h_m: f64,
 }
@@ -59,6 +63,7 @@ impl Default for IntegrityConfig {
             lost_min_lines: 12,
             lost_assoc_fraction: 0.1,
             lost_gnss_rejections: 4,
+            lost_gnss_rejections_vouched: 8,
             degraded_sigma_h_m: 2.0,
             lost_sigma_h_m: 20.0,
         }
@@ -162,14 +167,16 @@ impl IntegrityMonitor {
         let lidar_lost = lines >= self.cfg.lost_min_lines
             && (assoc as f64) < self.cfg.lost_assoc_fraction * lines as f64;
         let lidar_vouches = assoc >= 3;
-        let gnss_lost =
-            self.gnss_rejected_in_row >= self.cfg.lost_gnss_rejections && !lidar_vouches;
+        let gnss_disagrees = self.gnss_rejected_in_row >= self.cfg.lost_gnss_rejections;
+        let gnss_lost = (gnss_disagrees && !lidar_vouches)
+            || self.gnss_rejected_in_row >= self.cfg.lost_gnss_rejections_vouched;
         let full_window = now - t0 >= s_to_ns(self.cfg.window_s);
         self.status = if !(sigma_h_m <= self.cfg.lost_sigma_h_m)
             || (full_window && (lidar_lost || gnss_lost))
         {
             NavStatus::Lost
         } else if !full_window
+            || gnss_disagrees
             || (assoc == 0 && self.gnss_applied.is_empty())
             || sigma_h_m > self.cfg.degraded_sigma_h_m
             || (assoc > 0 && nis / assoc as f64 > chi2_mean_band(2.0, assoc as usize, 0.999).1)
