@@ -1,7 +1,9 @@
 //! rosbag2 bags written by an independent implementation (Python's `rosbags`, with its own
 //! FRD/NED → FLU/ENU conversion and pymap3d's geodesy, `tests/python/write_rosbag.py`) from a
 //! simulated drive: importing them gives the drive's records, and replaying them gives the
-//! drive's trajectory, for MCAP and sqlite3 storage. Bad input is counted, never fatal.
+//! drive's trajectory, wheel speed included (`nav_msgs/Odometry` in the MCAP bag,
+//! `TwistWithCovarianceStamped` in the sqlite3 one), for both storages. Bad input is counted,
+//! never fatal.
 
 use lidar_ins::conventions::{TimeNs, NS_PER_S};
 use lidar_ins::log::{Header, Record};
@@ -156,13 +158,9 @@ fn assert_same_rows(bag: &[Row], native: &[Row], what: &str) {
 }
 
 /// The imported records are the drive's: IMU and scans exactly, GNSS through WGS84 to 1e-6 m,
-/// truth (pose via ENU/FLU) to 1e-9.
+/// truth (pose via ENU/FLU) to 1e-9, wheel speed (rotated out of the yawed rear-axle frame)
+/// to 1e-12 m/s.
 fn assert_same_records(bag: &[Record], native: &[Record]) {
-    // the bags carry no wheel speed yet (the import does not map odometry topics to records)
-    let native: Vec<&Record> = native
-        .iter()
-        .filter(|r| !matches!(r, Record::Odom(_)))
-        .collect();
     let off = STAMP_OFFSET_S * NS_PER_S;
     assert_eq!(bag.len(), native.len(), "record count");
     for (a, b) in bag.iter().zip(native) {
@@ -202,6 +200,10 @@ fn assert_same_records(bag: &[Record], native: &[Record]) {
                     (x.sigma_h - y.sigma_h).abs() < 1e-12 && (x.sigma_v - y.sigma_v).abs() < 1e-12
                 );
             }
+            (Record::Odom(x), Record::Odom(y)) => {
+                assert_eq!(x.t_ns - off, y.t_ns);
+                assert!((x.speed_mps - y.speed_mps).abs() < 1e-12, "{x:?} vs {y:?}");
+            }
             (Record::Truth(x), Record::Truth(y)) => {
                 assert_eq!(x.t_ns - off, y.t_ns);
                 assert!((x.p_g_i - y.p_g_i).norm() < 1e-9);
@@ -213,21 +215,31 @@ fn assert_same_records(bag: &[Record], native: &[Record]) {
     }
 }
 
+/// Every aid, wheel speed and NHC included, in the bag and native replays.
 #[test]
 fn rosbags_bags_replay_like_the_native_log_in_both_storages() {
     let dir = tmp("equal");
     let (h, recs) = drive(30.0);
     let log = write_native(&dir, &h, &recs);
-    let native = lidar_ins::replay::run(&h, &recs, Aiding::GnssLidar, ROW_EVERY_NS).unwrap();
+    let native = lidar_ins::replay::run(&h, &recs, Aiding::All, ROW_EVERY_NS).unwrap();
     let associated: usize = native.lidar.iter().map(|l| l.report.associated).sum();
     assert!(
         native.counts.lidar_applied > 50 && associated > 100,
         "the drive must be LIDAR-aided"
     );
-    let cfg = config(&dir, &h);
-    for storage in ["mcap", "sqlite3"] {
+    let n_odom = recs.iter().filter(|r| matches!(r, Record::Odom(_))).count();
+    assert!(n_odom > 1000, "the drive has wheel speed: {n_odom}");
+    assert!(native.counts.odometry_applied > 1000, "{:?}", native.counts);
+    let mut cfg = config(&dir, &h);
+    // /wheel/odom is mapped by its message type's default (wheel_odometry, wheel_speed)
+    cfg.topic.retain(|t| t.topic != "/wheel/odom");
+    let opts = ReplayOpts {
+        aiding: Aiding::All,
+        ..opts()
+    };
+    for (storage, wheel) in [("mcap", "odometry"), ("sqlite3", "twist")] {
         let bag = dir.join(format!("bag-{storage}"));
-        write_bag(&log, &bag, storage, &[]);
+        write_bag(&log, &bag, storage, &["--wheel", wheel]);
         let out_log = dir.join(format!("imported-{storage}.jsonl"));
         let cfg_path = dir.join("ros.toml");
         std::fs::write(&cfg_path, toml::to_string(&cfg).unwrap()).unwrap();
@@ -252,8 +264,15 @@ fn rosbags_bags_replay_like_the_native_log_in_both_storages() {
             );
         }
         assert!((ih.filter.gnss_lever_arm - h.filter.gnss_lever_arm).norm() < 1e-12);
-        let r = replay_with(&bag, cfg.clone(), opts(), &mut |_| {}).unwrap();
+        let rear_axle = ih.filter.odometry.rear_axle_m - h.filter.odometry.rear_axle_m;
+        assert!(rear_axle.norm() < 1e-12, "{rear_axle:?}");
+        let wheel_topic = s.topics.iter().find(|t| t.topic == "/wheel/odom").unwrap();
+        let role = [Role::WheelOdometry, Role::WheelSpeed][usize::from(wheel == "twist")];
+        assert_eq!(wheel_topic.role, Some(role), "{storage}");
+        assert_eq!(s.records["odom"], n_odom as u64, "{storage}");
+        let r = replay_with(&bag, cfg.clone(), opts, &mut |_| {}).unwrap();
         assert_eq!(r.run.counts, native.counts, "{storage}");
+        println!("{storage}: {:?}", r.run.counts);
         assert_same_rows(&shifted(&r.run.rows), &native.rows, storage);
     }
 }

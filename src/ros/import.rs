@@ -8,7 +8,7 @@
 //! Every message that cannot be used is counted by reason; none aborts the import.
 
 use crate::conventions::{ros as rc, s_to_ns, TimeNs, Vec3};
-use crate::fusion::{Extrinsics, GnssFix};
+use crate::fusion::{Extrinsics, GnssFix, WheelSpeed};
 use crate::geo::{Datum, Geodetic};
 use crate::ins::{ImuSample, NavState};
 use crate::lidar::Scan;
@@ -80,10 +80,10 @@ pub enum Drop {
     OutOfOrder,
     /// The same stamp as the previous record of the same sensor.
     RepeatedStamp,
-    /// Decoded but the log has no record for it yet (wheel odometry and speed).
-    NotUsedYet,
     /// A second IMU topic (one IMU drives the filter).
     ExtraImu,
+    /// A second wheel odometry or wheel speed topic (one drives the filter).
+    ExtraWheel,
     /// A bad `/tf_static` transform.
     BadTransform,
 }
@@ -174,9 +174,21 @@ struct Survey {
 
 #[derive(Clone)]
 enum FirstMessage {
-    Imu { frame: String, t_ns: TimeNs },
-    Lidar { frame: String, range_max: f64 },
-    Gnss { frame: String },
+    Imu {
+        frame: String,
+        t_ns: TimeNs,
+    },
+    Lidar {
+        frame: String,
+        range_max: f64,
+    },
+    Gnss {
+        frame: String,
+    },
+    /// The body frame of the wheel topic's velocity: the rear-axle centre.
+    Wheel {
+        frame: String,
+    },
     Truth(cdr::Odometry),
     Other,
 }
@@ -189,9 +201,11 @@ pub struct Importer {
     by_topic: HashMap<String, usize>,
     survey: Survey,
     imu_route: usize,
+    /// The wheel topic that drives the filter (`usize::MAX`: none).
+    wheel_route: usize,
     datum: Option<Datum>,
-    /// `I ← child` for truth child frames (FLU), by frame id.
-    child_to_imu: HashMap<String, Option<Rigid>>,
+    /// `a ← b` transforms (FLU) looked up per message (truth and wheel frames), by `(a, b)`.
+    between: HashMap<(String, String), Option<Rigid>>,
     imu_frame: String,
     summary: ImportSummary,
 }
@@ -201,6 +215,10 @@ impl Importer {
     pub fn open(bag_dir: &Path, cfg: RosConfig) -> Result<(Importer, Header), ImportError> {
         let bag = Bag::open(bag_dir)?;
         let routes = routes_for(&bag.topics, &cfg);
+        let wheel_route = routes
+            .iter()
+            .position(|r| r.cfg.role.is_wheel() && r.type_ok)
+            .unwrap_or(usize::MAX);
         let by_topic = routes
             .iter()
             .enumerate()
@@ -226,8 +244,9 @@ impl Importer {
             by_topic,
             survey: Survey::default(),
             imu_route: usize::MAX,
+            wheel_route,
             datum,
-            child_to_imu: HashMap::new(),
+            between: HashMap::new(),
             imu_frame: String::new(),
             summary,
         };
@@ -243,6 +262,7 @@ impl Importer {
     fn run_survey(&mut self) -> Result<(), ImportError> {
         let survey = &mut self.survey;
         let (routes, by_topic, cfg) = (&self.routes, &self.by_topic, &self.cfg);
+        let wheel_route = self.wheel_route;
         self.bag.for_each(|topic, _, data| {
             let Some(&i) = by_topic.get(&topic.name) else {
                 return ControlFlow::Continue(());
@@ -260,7 +280,7 @@ impl Importer {
                     e.insert(first);
                 }
             }
-            if survey_done(routes, survey, cfg) {
+            if survey_done(routes, wheel_route, survey, cfg) {
                 ControlFlow::Break(())
             } else {
                 ControlFlow::Continue(())
@@ -291,6 +311,10 @@ impl Importer {
                     }
                     let t = self.survey.frames.between(&base, &imu_frame, frame)?;
                     filter.gnss_lever_arm = rc::frd_from_flu(&t.t);
+                }
+                (_, Some(FirstMessage::Wheel { frame })) if i == self.wheel_route => {
+                    let t = self.survey.frames.between(&base, &imu_frame, frame)?;
+                    filter.odometry.rear_axle_m = rc::frd_from_flu(&t.t);
                 }
                 _ => {}
             }
@@ -422,14 +446,10 @@ impl Importer {
                 let o = cdr::odometry(data).map_err(|_| Drop::Decode)?;
                 Record::Truth(self.truth(&o, offset)?)
             }
-            Role::WheelOdometry => {
-                cdr::odometry(data).map_err(|_| Drop::Decode)?;
-                return Err(Drop::NotUsedYet);
+            Role::WheelOdometry | Role::WheelSpeed if i != self.wheel_route => {
+                return Err(Drop::ExtraWheel)
             }
-            Role::WheelSpeed => {
-                cdr::twist_with_covariance_stamped(data).map_err(|_| Drop::Decode)?;
-                return Err(Drop::NotUsedYet);
-            }
+            Role::WheelOdometry | Role::WheelSpeed => Record::Odom(self.wheel(i, data)?),
             Role::StaticTf => {
                 let ts = cdr::tf_message(data).map_err(|_| Drop::Decode)?;
                 let mut frames = Frames::default();
@@ -460,6 +480,21 @@ impl Importer {
         gnss_fix(&m, datum, cfg, self.routes[i].offset_ns)
     }
 
+    /// A wheel topic's body velocity (FLU, at its frame's origin: the rear-axle centre) → the
+    /// forward speed `^I v_R,x` the filter's wheel-speed model reads (`fusion::odometry`).
+    fn wheel(&mut self, i: usize, data: &[u8]) -> Result<WheelSpeed, Drop> {
+        let (stamp_ns, frame, v_flu) = wheel_velocity(self.routes[i].cfg.role, data)?;
+        if !v_flu.iter().all(|x| x.is_finite()) {
+            return Err(Drop::NonFinite);
+        }
+        let imu = self.imu_frame.clone();
+        let in_imu = self.between(&imu, &frame).ok_or(Drop::MissingFrame)?;
+        Ok(WheelSpeed {
+            t_ns: stamp_ns + self.routes[i].offset_ns,
+            speed_mps: rc::frd_from_flu(&(in_imu.q * v_flu)).x,
+        })
+    }
+
     /// A truth pose of `child_frame_id` in the ENU world → the IMU's state in NED/FRD.
     fn truth(&mut self, o: &cdr::Odometry, offset: TimeNs) -> Result<Truth, Drop> {
         let q_w_c = o.orientation.unit().ok_or(Drop::BadOrientation)?;
@@ -471,8 +506,9 @@ impl Importer {
         if !finite.clone().all(|x| x.is_finite()) {
             return Err(Drop::NonFinite);
         }
+        let imu = self.imu_frame.clone();
         let c_i = self
-            .child_to_imu(&o.child_frame_id)
+            .between(&o.child_frame_id, &imu)
             .ok_or(Drop::MissingFrame)?;
         let p_w_i = o.position + q_w_c * c_i.t;
         let v_w_i = q_w_c * (o.linear + o.angular.cross(&c_i.t));
@@ -484,26 +520,24 @@ impl Importer {
         })
     }
 
-    /// The IMU frame in a truth child frame (cached; `None` when tf lacks the frame).
-    fn child_to_imu(&mut self, child: &str) -> Option<Rigid> {
-        if let Some(r) = self.child_to_imu.get(child) {
+    /// Frame `b` in frame `a` through `base_frame` (cached; `None` when tf lacks a frame).
+    fn between(&mut self, a: &str, b: &str) -> Option<Rigid> {
+        let key = (a.to_string(), b.to_string());
+        if let Some(r) = self.between.get(&key) {
             return *r;
         }
-        let r = self
-            .survey
-            .frames
-            .between(&self.cfg.base_frame, child, &self.imu_frame)
-            .ok();
-        self.child_to_imu.insert(child.to_string(), r);
+        let r = self.survey.frames.between(&self.cfg.base_frame, a, b).ok();
+        self.between.insert(key, r);
         r
     }
 }
 
 /// Whether every sensor topic has sent its first message and its frame resolves.
-fn survey_done(routes: &[Route], survey: &Survey, cfg: &RosConfig) -> bool {
+fn survey_done(routes: &[Route], wheel_route: usize, survey: &Survey, cfg: &RosConfig) -> bool {
     routes.iter().enumerate().all(|(i, r)| {
         let wants = matches!(r.cfg.role, Role::Imu | Role::Lidar | Role::Gnss)
-            || (r.cfg.role == Role::Truth && cfg.init.explicit().is_none());
+            || (r.cfg.role == Role::Truth && cfg.init.explicit().is_none())
+            || i == wheel_route;
         if !wants || !r.type_ok {
             return true;
         }
@@ -512,7 +546,8 @@ fn survey_done(routes: &[Route], survey: &Survey, cfg: &RosConfig) -> bool {
             Some(
                 FirstMessage::Imu { frame, .. }
                 | FirstMessage::Lidar { frame, .. }
-                | FirstMessage::Gnss { frame },
+                | FirstMessage::Gnss { frame }
+                | FirstMessage::Wheel { frame },
             ) => survey.frames.resolve(&cfg.base_frame, frame).is_ok(),
             Some(_) => true,
         }
@@ -584,8 +619,23 @@ fn first_message(role: Role, data: &[u8], offset: TimeNs) -> Option<FirstMessage
             frame: cdr::nav_sat_fix(data).ok()?.header.frame_id,
         },
         Role::Truth => FirstMessage::Truth(cdr::odometry(data).ok()?),
+        Role::WheelOdometry | Role::WheelSpeed => FirstMessage::Wheel {
+            frame: wheel_velocity(role, data).ok()?.1,
+        },
         _ => FirstMessage::Other,
     })
+}
+
+/// A wheel topic's stamp, velocity frame and linear velocity (FLU): `Odometry`'s twist is in
+/// `child_frame_id`, a `TwistWithCovarianceStamped` in its header's frame (REP-105).
+fn wheel_velocity(role: Role, data: &[u8]) -> Result<(TimeNs, String, Vec3), Drop> {
+    if role == Role::WheelOdometry {
+        let o = cdr::odometry(data).map_err(|_| Drop::Decode)?;
+        Ok((o.header.stamp_ns, o.child_frame_id, o.linear))
+    } else {
+        let t = cdr::twist_with_covariance_stamped(data).map_err(|_| Drop::Decode)?;
+        Ok((t.header.stamp_ns, t.header.frame_id, t.linear))
+    }
 }
 
 /// A lidar's header entry: `q_i_l`, `p_i_l` from the FLU transform `imu ← laser`.

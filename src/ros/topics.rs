@@ -24,9 +24,9 @@ pub enum Role {
     Gnss,
     /// `nav_msgs/Odometry` of the true pose (scoring, and the initial state without `[init]`).
     Truth,
-    /// Wheel odometry (`nav_msgs/Odometry`): decoded and counted; the log has no record for it yet.
+    /// Wheel odometry (`nav_msgs/Odometry`, twist in `child_frame_id`): the log's `odom` record.
     WheelOdometry,
-    /// Wheel speed (`TwistWithCovarianceStamped`): decoded and counted, not used yet.
+    /// Wheel speed (`TwistWithCovarianceStamped`, twist in `header.frame_id`): the same.
     WheelSpeed,
     StaticTf,
     Ignore,
@@ -44,6 +44,11 @@ impl Role {
             Role::StaticTf => Some(TF_MESSAGE),
             Role::Ignore => None,
         }
+    }
+
+    /// Whether the role feeds the wheel-speed record (`Record::Odom`).
+    pub fn is_wheel(self) -> bool {
+        matches!(self, Role::WheelOdometry | Role::WheelSpeed)
     }
 
     /// The default role of a topic nobody mapped, by its type (and `/tf_static` by name).

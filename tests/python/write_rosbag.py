@@ -7,11 +7,15 @@ checked against code nobody here wrote the other half of.
 
 Frames written to /tf_static: base_link -> imu_link (a pure offset IMU_IN_BASE), imu_link ->
 laser_<name> for the first lidar and base_link -> laser_<name> (composed) for the others,
-base_link -> gnss_link (the GNSS lever arm). IMU in imu_link; truth as nav_msgs/Odometry of
-imu_link in the ENU world `map`, whose origin is the datum.
+base_link -> gnss_link (the GNSS lever arm), base_link -> rear_axle (the wheel odometry's
+rear-axle centre, yawed by WHEEL_YAW so the velocity must be rotated back). IMU in imu_link;
+truth as nav_msgs/Odometry of imu_link in the ENU world `map`, whose origin is the datum.
+Wheel speed (`--wheel`) on /wheel/odom as nav_msgs/Odometry (twist in child_frame_id) or
+geometry_msgs/TwistWithCovarianceStamped (twist in header.frame_id), in rear_axle.
 
   write_rosbag.py LOG.jsonl OUT_DIR --storage mcap|sqlite3 --datum LAT LON H
                   [--stamp-offset-s S] [--faults] [--drop-frame FRAME] [--zstd]
+                  [--wheel odometry|twist]
 """
 import argparse
 import itertools
@@ -29,6 +33,8 @@ T = TS.types
 IMU_IN_BASE = np.array([0.2, 0.0, 0.1])  # imu_link origin in base_link (FLU), m
 D = np.diag([1.0, -1.0, -1.0])  # FRD <-> FLU
 M = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # NED <-> ENU
+WHEEL_YAW = math.radians(30.0)  # rear_axle's x is yawed from imu_link's x (FLU, about z up)
+Q_WHEEL = np.array([0.0, 0.0, math.sin(WHEEL_YAW / 2), math.cos(WHEEL_YAW / 2)])
 
 
 def quat_to_mat(x, y, z, w):
@@ -132,6 +138,25 @@ def truth_msg(t_ns, tr):
             covariance=z36))
 
 
+def wheel_msg(t_ns, rec, kind):
+    # the log's speed is the rear-axle centre's velocity along I's x (FRD x = FLU x); in the
+    # yawed rear_axle frame that vector is R^T [speed, 0, 0]
+    v_flu = quat_to_mat(*Q_WHEEL).T @ np.array([rec['speed_mps'], 0.0, 0.0])
+    twist = T['geometry_msgs/msg/TwistWithCovariance'](
+        twist=T['geometry_msgs/msg/Twist'](linear=vec3(v_flu), angular=vec3([0, 0, 0])),
+        covariance=np.diag([0.02 ** 2] * 6).reshape(36))
+    if kind == 'twist':
+        return T['geometry_msgs/msg/TwistWithCovarianceStamped'](
+            header=header(t_ns, 'rear_axle'), twist=twist)
+    return T['nav_msgs/msg/Odometry'](
+        header=header(t_ns, 'odom'), child_frame_id='rear_axle',
+        pose=T['geometry_msgs/msg/PoseWithCovariance'](
+            pose=T['geometry_msgs/msg/Pose'](
+                position=T['geometry_msgs/msg/Point'](0.0, 0.0, 0.0), orientation=quat([0, 0, 0, 1])),
+            covariance=np.zeros(36)),
+        twist=twist)
+
+
 def static_tf(t_ns, hdr, drop):
     tfs = [transform(t_ns, 'base_link', 'imu_link', IMU_IN_BASE, [0, 0, 0, 1])]
     for k, l in enumerate(hdr['lidars']):
@@ -145,6 +170,8 @@ def static_tf(t_ns, hdr, drop):
                                  mat_to_quat(r_flu_l)))
     lever = D @ np.array(hdr['filter']['gnss_lever_arm'])
     tfs.append(transform(t_ns, 'base_link', 'gnss_link', IMU_IN_BASE + lever, [0, 0, 0, 1]))
+    rear = D @ np.array(hdr['filter'].get('odometry', {}).get('rear_axle_m', [0.0, 0.0, 0.0]))
+    tfs.append(transform(t_ns, 'base_link', 'rear_axle', IMU_IN_BASE + rear, Q_WHEEL))
     tfs = [t for t in tfs if t.child_frame_id != drop]
     return T['tf2_msgs/msg/TFMessage'](transforms=tfs)
 
@@ -159,6 +186,7 @@ def main():
     ap.add_argument('--faults', action='store_true')
     ap.add_argument('--drop-frame', default='')
     ap.add_argument('--zstd', action='store_true')
+    ap.add_argument('--wheel', choices=['odometry', 'twist'])
     a = ap.parse_args()
     off = a.stamp_offset_s * 10**9
     plugin = StoragePlugin.MCAP if a.storage == 'mcap' else StoragePlugin.SQLITE3
@@ -180,6 +208,9 @@ def main():
                  for l in hdr['lidars']]
         wheel = w.add_connection('/wheel/odom', 'geometry_msgs/msg/PoseStamped', typestore=TS) \
             if a.faults else None
+        wheel_type = {'odometry': 'nav_msgs/msg/Odometry',
+                      'twist': 'geometry_msgs/msg/TwistWithCovarianceStamped'}.get(a.wheel)
+        speed = w.add_connection('/wheel/odom', wheel_type, typestore=TS) if wheel_type else None
 
         def put(conn, msg, t_ns):
             w.write(conn, t_ns, TS.serialize_cdr(msg, conn.msgtype))
@@ -220,6 +251,8 @@ def main():
                 put(c['gnss'], fix_msg(t, r, a.datum, status), t)
             elif kind == 'truth':
                 put(c['truth'], truth_msg(t, r), t)
+            elif kind == 'odom' and speed is not None:
+                put(speed, wheel_msg(t, r, a.wheel), t)
 
 
 if __name__ == '__main__':
