@@ -48,6 +48,10 @@ pub struct Header {
     /// GNSS outage windows (s), for scoring.
     #[serde(default)]
     pub gnss_outages_s: Vec<[f64; 2]>,
+    /// The WGS84 origin of G when the drive is anchored on Earth (a bag's `[datum]` or its
+    /// map's): outputs then carry latitude, longitude and ellipsoidal height too.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub datum: Option<crate::geo::Datum>,
 }
 
 /// The true state, when known.
@@ -253,6 +257,7 @@ mod tests {
             init_sigma: [0.1; 15],
             init_prior: None,
             gnss_outages_s: Vec::new(),
+            datum: None,
         }
     }
 

@@ -5,6 +5,7 @@ use crate::conventions::{Mat3, Quat, TimeNs, Vec3};
 use crate::fusion::engine::{period_ns, Engine, EngineCounts, LidarUse, Output};
 use crate::fusion::odometry::nhc_period_ns;
 use crate::fusion::{AidKind, Filter, LidarReport};
+use crate::geo::Datum;
 use crate::ins::error_model::Mat15;
 use crate::ins::NavState;
 use crate::lidar::{ExtractedLine, Extractor, InvalidCounts};
@@ -333,17 +334,45 @@ pub fn collect(outs: &mut Vec<Output>, res: &mut RunOutput) {
     }
 }
 
-/// The trajectory CSV (documented in `schemas/trajectory.md`).
+/// The trajectory CSV (documented in `schemas/trajectory.md`), local NED only.
 pub fn write_csv(path: &std::path::Path, rows: &[Row]) -> std::io::Result<()> {
+    write_csv_geo(path, rows, None)
+}
+
+/// The trajectory CSV; with the datum of G, `lat_deg`, `lon_deg`, `h_m` (WGS84, ellipsoidal) of
+/// each position follow the NED columns (`geo::Datum::to_geodetic`, exact).
+pub fn write_csv_geo(
+    path: &std::path::Path,
+    rows: &[Row],
+    datum: Option<&Datum>,
+) -> std::io::Result<()> {
     use std::io::Write;
     let mut w = std::io::BufWriter::new(std::fs::File::create(path)?);
-    writeln!(w, "t_s,p_n_m,p_e_m,p_d_m,v_n_mps,v_e_mps,v_d_mps,q_w,q_x,q_y,q_z,sigma_p_n_m,sigma_p_e_m,sigma_p_d_m,sigma_v_n_mps,sigma_v_e_mps,sigma_v_d_mps,sigma_roll_rad,sigma_pitch_rad,sigma_yaw_rad")?;
+    let geo_cols = if datum.is_some() {
+        ",lat_deg,lon_deg,h_m"
+    } else {
+        ""
+    };
+    writeln!(w, "t_s,p_n_m,p_e_m,p_d_m,v_n_mps,v_e_mps,v_d_mps,q_w,q_x,q_y,q_z,sigma_p_n_m,sigma_p_e_m,sigma_p_d_m,sigma_v_n_mps,sigma_v_e_mps,sigma_v_d_mps,sigma_roll_rad,sigma_pitch_rad,sigma_yaw_rad{geo_cols}")?;
     for r in rows {
-        let q = r.q_g_i.quaternion();
-        let s = |m: &Mat3, i: usize| m[(i, i)].max(0.0).sqrt();
-        writeln!(
-            w,
-            "{:.9},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.9},{:.9},{:.9},{:.9},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.8},{:.8},{:.8}",
+        write_row(&mut w, r)?;
+        if let Some(d) = datum {
+            // 1e-10° is 11 µm on the ground
+            let g = d.to_geodetic(&r.p_g_i);
+            write!(w, ",{:.10},{:.10},{:.6}", g.lat_deg, g.lon_deg, g.h_m)?;
+        }
+        writeln!(w)?;
+    }
+    w.flush()
+}
+
+/// One row's NED columns (without the line end).
+fn write_row(w: &mut impl std::io::Write, r: &Row) -> std::io::Result<()> {
+    let q = r.q_g_i.quaternion();
+    let s = |m: &Mat3, i: usize| m[(i, i)].max(0.0).sqrt();
+    write!(
+        w,
+        "{:.9},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.9},{:.9},{:.9},{:.9},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.8},{:.8},{:.8}",
             crate::conventions::ns_to_s(r.t_ns),
             r.p_g_i.x,
             r.p_g_i.y,
@@ -363,10 +392,8 @@ pub fn write_csv(path: &std::path::Path, rows: &[Row]) -> std::io::Result<()> {
             s(&r.p_vel, 2),
             s(&r.p_att, 0),
             s(&r.p_att, 1),
-            s(&r.p_att, 2)
-        )?;
-    }
-    w.flush()
+        s(&r.p_att, 2)
+    )
 }
 
 /// A trajectory CSV that cannot be read, by line (1-based; the header is line 1).

@@ -66,23 +66,31 @@ fn write_native(dir: &Path, h: &Header, recs: &[Record]) -> PathBuf {
 }
 
 fn write_bag(log: &Path, out: &Path, storage: &str, extra: &[&str]) {
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/write_rosbag.py");
-    let st = Command::new(python())
+    let mut args: Vec<std::ffi::OsString> = vec![log.into(), out.into()];
+    args.extend(["--storage", storage, "--stamp-offset-s"].map(Into::into));
+    args.push(STAMP_OFFSET_S.to_string().into());
+    args.push("--datum".into());
+    args.extend(DATUM.map(|x| x.to_string().into()));
+    args.extend(extra.iter().map(Into::into));
+    run_script("write_rosbag.py", &args);
+}
+
+/// A script of `tests/python/` in the test venv; its stdout.
+fn run_script(name: &str, args: &[std::ffi::OsString]) -> Vec<u8> {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/python")
+        .join(name);
+    let out = Command::new(python())
         .arg(script)
-        .arg(log)
-        .arg(out)
-        .args(["--storage", storage, "--stamp-offset-s"])
-        .arg(STAMP_OFFSET_S.to_string())
-        .arg("--datum")
-        .args(DATUM.map(|x| x.to_string()))
-        .args(extra)
+        .args(args)
         .output()
         .unwrap();
     assert!(
-        st.status.success(),
-        "write_rosbag.py failed (missing packages? run tests/run): {}",
-        String::from_utf8_lossy(&st.stderr)
+        out.status.success(),
+        "{name} failed (missing packages? run tests/run): {}",
+        String::from_utf8_lossy(&out.stderr)
     );
+    out.stdout
 }
 
 /// The import configuration for the drive: its map, datum, filter, initial estimate and lidars.
@@ -438,4 +446,81 @@ fn the_shipped_example_config_loads() {
     let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("deploy/ros/example.toml");
     let cfg = RosConfig::load(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
     let _ = cfg;
+}
+
+/// pymap3d's distance (m) between each CSV row's NED position taken to WGS84 at `datum` and the
+/// row's own `lat_deg`, `lon_deg`, `h_m`: the worst over the rows, and the row count.
+fn wgs84_error_by_pymap3d(csv: &Path, datum: [f64; 3]) -> (usize, f64) {
+    let mut args = vec![csv.into()];
+    args.extend(datum.map(|x| x.to_string().into()));
+    let out = run_script("traj_wgs84_pymap3d.py", &args);
+    let v: serde_json::Value = serde_json::from_slice(&out).unwrap();
+    (
+        v["rows"].as_u64().unwrap() as usize,
+        v["max_error_m"].as_f64().unwrap(),
+    )
+}
+
+fn csv_header(csv: &Path) -> String {
+    let text = std::fs::read_to_string(csv).unwrap();
+    text.lines().next().unwrap().to_string()
+}
+
+/// `TRAJ.csv` gains WGS84 columns when the drive has a datum: from a log's header (at three
+/// latitudes) and from a bag's `[datum]`; pymap3d's conversion of the NED columns agrees to
+/// well under a millimetre. A log without a datum keeps the NED columns only.
+#[test]
+fn traj_csv_wgs84_columns_agree_with_pymap3d() {
+    let dir = tmp("wgs84");
+    let (mut h, recs) = drive(5.0);
+    let every_s = 0.1;
+    let plain = write_native(&dir, &h, &recs);
+    let out = dir.join("plain.csv");
+    lidar_ins::app::tools::replay(&plain, &out, Aiding::GnssLidar, every_s).unwrap();
+    assert!(
+        !csv_header(&out).contains("lat_deg"),
+        "{}",
+        csv_header(&out)
+    );
+    for datum in [DATUM, [69.6492, 18.9553, 12.0], [-33.8688, 151.2093, -20.0]] {
+        let g = lidar_ins::geo::Geodetic::new(datum[0], datum[1], datum[2]).unwrap();
+        h.datum = Some(lidar_ins::geo::Datum::new(g).unwrap());
+        let log = write_native(&dir, &h, &recs);
+        let out = dir.join("anchored.csv");
+        let s = lidar_ins::app::tools::replay(&log, &out, Aiding::GnssLidar, every_s).unwrap();
+        assert!(csv_header(&out).ends_with(",lat_deg,lon_deg,h_m"));
+        let (rows, err) = wgs84_error_by_pymap3d(&out, datum);
+        println!("log with datum {datum:?}: {rows} rows, worst WGS84 difference {err:.2e} m");
+        assert_eq!(rows, s.written.items);
+        assert!(err < 1e-4, "{datum:?}: {err} m");
+    }
+    let bag = dir.join("bag");
+    write_bag(&plain, &bag, "mcap", &[]);
+    let cfg_path = dir.join("ros.toml");
+    std::fs::write(&cfg_path, toml::to_string(&config(&dir, &h)).unwrap()).unwrap();
+    let out = dir.join("bag.csv");
+    let s = lidar_ins::app::tools::replay_bag(&bag, &cfg_path, &out, Aiding::GnssLidar, every_s)
+        .unwrap();
+    let (rows, err) = wgs84_error_by_pymap3d(&out, DATUM);
+    println!("bag: {rows} rows, worst WGS84 difference {err:.2e} m");
+    assert_eq!(rows, s.written.items);
+    assert!(rows > 40 && err < 1e-4, "{rows} rows, {err} m");
+    // a map anchored elsewhere than [datum] is refused, naming the map
+    let mut cfg = config(&dir, &h);
+    let elsewhere = dir.join("map-elsewhere.json");
+    let sydney = h.datum;
+    lidar_ins::map::store::MapStore::create_anchored(&elsewhere, h.map.clone(), sydney).unwrap();
+    cfg.map = Some(elsewhere.clone());
+    match replay_with(&bag, cfg, opts(), &mut |_| {}) {
+        Err(e @ ImportError::DatumMismatch { .. }) => {
+            assert!(
+                e.to_string().contains(&elsewhere.display().to_string()),
+                "{e}"
+            )
+        }
+        other => panic!(
+            "expected a datum mismatch, got {:?}",
+            other.map(|r| r.import)
+        ),
+    }
 }

@@ -6,7 +6,7 @@ use crate::conventions::{ms_to_ns, ns_to_s, s_to_ns};
 use crate::eval::{score, summarize, table, EPOCH_NS};
 use crate::log::{Header, Record};
 use crate::msg::{keys::Name, NavMsg, NavStatus};
-use crate::replay::{write_csv, Aiding, Row, RunOutput};
+use crate::replay::{write_csv_geo, Aiding, Row, RunOutput};
 use crate::service::{self as svc, Pace, PipelineOpts, ZenohOpts};
 use anyhow::{Context as _, Result};
 use std::path::PathBuf;
@@ -155,7 +155,8 @@ pub fn run(opts: &RunOpts) -> Result<RunSummary> {
     })?;
     let wall_s = t0.elapsed().as_secs_f64();
     if let Some(path) = &opts.out {
-        write_csv(path, &out.rows).with_context(|| path.display().to_string())?;
+        write_csv_geo(path, &out.rows, h.datum.as_ref())
+            .with_context(|| path.display().to_string())?;
     }
     Ok(summary(&h, &recs, out, opts.aiding, wall_s))
 }

@@ -95,7 +95,8 @@ pub fn replay(log: &Path, out: &Path, aiding: Aiding, every_s: f64) -> Result<Re
     let (h, recs) = load_log(log)?;
     let res = replay::run(&h, &recs, aiding, s_to_ns(every_s).max(1))
         .map_err(|e| anyhow::anyhow!("{}: {e}", log.display()))?;
-    replay::write_csv(out, &res.rows).with_context(|| out.display().to_string())?;
+    replay::write_csv_geo(out, &res.rows, h.datum.as_ref())
+        .with_context(|| out.display().to_string())?;
     Ok(ReplaySummary {
         written: Written {
             path: out.into(),
@@ -248,7 +249,8 @@ pub fn replay_bag(
     let r = crate::ros::replay::replay(bag, config, opts, &mut update)
         .with_context(|| format!("replay {} with {}", bag.display(), config.display()))?;
     bar.finish_and_clear();
-    replay::write_csv(out, &r.run.rows).with_context(|| out.display().to_string())?;
+    replay::write_csv_geo(out, &r.run.rows, r.header.datum.as_ref())
+        .with_context(|| out.display().to_string())?;
     Ok(ReplaySummary {
         written: Written {
             path: out.into(),

@@ -37,6 +37,13 @@ pub enum ImportError {
     NoInitialState,
     #[error("topic '{topic}' is a NavSatFix, but the config has no [datum] (the WGS84 origin of the local NED frame)")]
     NoDatum { topic: String },
+    #[error("[datum]: {0}")]
+    BadDatum(crate::geo::GeoError),
+    #[error("map {path}: its datum is not the config's [datum]: {why}")]
+    DatumMismatch {
+        path: PathBuf,
+        why: crate::geo::GeoError,
+    },
     #[error("map {path}: {source}")]
     Map {
         path: PathBuf,
@@ -320,18 +327,29 @@ impl Importer {
             }
         }
         let init_state = self.init_state(t0)?;
+        let (map, map_datum) = self.map()?;
         Ok(Header {
             format: FORMAT.into(),
             version: VERSION,
             source: format!("rosbag2 {}", self.bag.dir.display()),
             filter,
             lidars,
-            map: self.map()?,
+            map,
             init_state,
             init_prior: None,
             init_sigma: self.cfg.init.sigma,
             gnss_outages_s: Vec::new(),
+            datum: self.checked_datum()?.or(map_datum),
         })
+    }
+
+    /// `[datum]`, which must be the map's when both are given (GNSS and planes in one G).
+    fn checked_datum(&self) -> Result<Option<Datum>, ImportError> {
+        let Some(origin) = self.cfg.datum else {
+            return Ok(None);
+        };
+        let d = Datum::new(origin).map_err(ImportError::BadDatum)?;
+        Ok(Some(d))
     }
 
     fn first_imu(&self) -> Result<(usize, String, TimeNs), ImportError> {
@@ -347,15 +365,24 @@ impl Importer {
             .ok_or(ImportError::NoImu)
     }
 
-    fn map(&self) -> Result<Vec<crate::map::Plane>, ImportError> {
+    /// The map's planes and datum; a datum that differs from `[datum]` is an error.
+    fn map(&self) -> Result<(Vec<crate::map::Plane>, Option<Datum>), ImportError> {
         let Some(path) = &self.cfg.map else {
-            return Ok(Vec::new());
+            return Ok((Vec::new(), None));
         };
         let store = crate::map::store::MapStore::open(path).map_err(|source| ImportError::Map {
             path: path.clone(),
             source,
         })?;
-        Ok(store.planes().cloned().collect())
+        let map_datum = store.datum().copied();
+        if let (Some(m), Some(c)) = (&map_datum, self.checked_datum()?) {
+            m.ensure_same(&c)
+                .map_err(|why| ImportError::DatumMismatch {
+                    path: path.clone(),
+                    why,
+                })?;
+        }
+        Ok((store.planes().cloned().collect(), map_datum))
     }
 
     /// `[init]` when explicit, else the truth topic's first message.

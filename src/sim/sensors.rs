@@ -176,6 +176,7 @@ pub fn simulate(
             _ => None,
         },
         gnss_outages_s: sc.gnss.outages_s.clone(),
+        datum: None,
     };
     let mut recs: Vec<(TimeNs, u8, Record)> = Vec::new();
     // IMU: one sequential stream for white noise and bias random walks
