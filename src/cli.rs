@@ -159,6 +159,9 @@ pub enum Cmd {
         ros: Option<PathBuf>,
         #[arg(long)]
         out: PathBuf,
+        /// Also write a Foxglove MCAP recording (scans, lines, map, track, WGS84 fix).
+        #[arg(long)]
+        mcap: Option<PathBuf>,
         #[arg(long, default_value = "gnss+lidar")]
         aiding: Aiding,
         /// Row spacing of the CSV (s).

@@ -87,12 +87,13 @@ fn dispatch(cmd: Cmd) -> Result<()> {
             log,
             ros,
             out,
+            mcap,
             aiding,
             every_s,
         } => {
             eprintln!(
                 "{}",
-                tools::replay_any(&log, ros.as_deref(), &out, aiding, every_s)?
+                tools::replay_any(&log, ros.as_deref(), &out, mcap.as_deref(), aiding, every_s)?
             )
         }
         Cmd::Import { bag, ros, out } => print_json(&tools::import_bag(&bag, &ros, &out)?)?,

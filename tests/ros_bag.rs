@@ -12,6 +12,7 @@ use lidar_ins::ros::import::{Drop, InitSource};
 use lidar_ins::ros::replay::{replay_with, ReplayOpts};
 use lidar_ins::ros::topics::{InitConfig, Role, RosConfig, TopicConfig};
 use lidar_ins::ros::ImportError;
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -476,7 +477,7 @@ fn traj_csv_wgs84_columns_agree_with_pymap3d() {
     let every_s = 0.1;
     let plain = write_native(&dir, &h, &recs);
     let out = dir.join("plain.csv");
-    lidar_ins::app::tools::replay(&plain, &out, Aiding::GnssLidar, every_s).unwrap();
+    lidar_ins::app::tools::replay(&plain, &out, None, Aiding::GnssLidar, every_s).unwrap();
     assert!(
         !csv_header(&out).contains("lat_deg"),
         "{}",
@@ -487,7 +488,8 @@ fn traj_csv_wgs84_columns_agree_with_pymap3d() {
         h.datum = Some(lidar_ins::geo::Datum::new(g).unwrap());
         let log = write_native(&dir, &h, &recs);
         let out = dir.join("anchored.csv");
-        let s = lidar_ins::app::tools::replay(&log, &out, Aiding::GnssLidar, every_s).unwrap();
+        let s =
+            lidar_ins::app::tools::replay(&log, &out, None, Aiding::GnssLidar, every_s).unwrap();
         assert!(csv_header(&out).ends_with(",lat_deg,lon_deg,h_m"));
         let (rows, err) = wgs84_error_by_pymap3d(&out, datum);
         println!("log with datum {datum:?}: {rows} rows, worst WGS84 difference {err:.2e} m");
@@ -499,8 +501,9 @@ fn traj_csv_wgs84_columns_agree_with_pymap3d() {
     let cfg_path = dir.join("ros.toml");
     std::fs::write(&cfg_path, toml::to_string(&config(&dir, &h)).unwrap()).unwrap();
     let out = dir.join("bag.csv");
-    let s = lidar_ins::app::tools::replay_bag(&bag, &cfg_path, &out, Aiding::GnssLidar, every_s)
-        .unwrap();
+    let s =
+        lidar_ins::app::tools::replay_bag(&bag, &cfg_path, &out, None, Aiding::GnssLidar, every_s)
+            .unwrap();
     let (rows, err) = wgs84_error_by_pymap3d(&out, DATUM);
     println!("bag: {rows} rows, worst WGS84 difference {err:.2e} m");
     assert_eq!(rows, s.written.items);
@@ -523,4 +526,117 @@ fn traj_csv_wgs84_columns_agree_with_pymap3d() {
             other.map(|r| r.import)
         ),
     }
+}
+
+/// Foxglove's schema for each topic of a `--mcap` recording.
+fn foxglove_schema(topic: &str) -> &'static str {
+    match topic {
+        "/track" => "foxglove.PoseInFrame",
+        "/tf" => "foxglove.FrameTransform",
+        "/fix" => "foxglove.LocationFix",
+        "/map" | "/lines/extracted" | "/lines/predicted" => "foxglove.SceneUpdate",
+        t if t.starts_with("/scan/") => "foxglove.LaserScan",
+        t => panic!("unexpected topic {t}"),
+    }
+}
+
+/// The recording as Python's `mcap` reads it: every channel's schema and encodings as Foxglove
+/// expects, no message failing its schema, and the counts the writer reported.
+fn check_recording(mcap: &Path, written: &BTreeMap<String, u64>) -> serde_json::Value {
+    let v: serde_json::Value =
+        serde_json::from_slice(&run_script("read_mcap_foxglove.py", &[mcap.into()])).unwrap();
+    let topics = v.as_object().unwrap();
+    assert_eq!(
+        topics.keys().collect::<Vec<_>>(),
+        written.keys().collect::<Vec<_>>()
+    );
+    for (topic, c) in topics {
+        assert_eq!(c["schema"], foxglove_schema(topic), "{topic}");
+        assert_eq!(c["schema_encoding"], "jsonschema", "{topic}");
+        assert_eq!(c["message_encoding"], "json", "{topic}");
+        assert_eq!(c["count"].as_u64(), Some(written[topic]), "{topic}");
+        assert_eq!(c["invalid"], 0, "{topic}: {}", c["first_error"]);
+    }
+    v
+}
+
+/// `replay --mcap`: a log replay and a bag replay as Foxglove recordings, read back with
+/// Python's `mcap` package. Counts as recorded: a pose, a transform and a WGS84 fix per CSV row,
+/// the static frames (map → ned, one per LIDAR), one map update, every scan, and an extracted
+/// and a predicted line set per LIDAR step.
+#[test]
+fn mcap_recordings_read_back_with_foxglove_schemas() {
+    let dir = tmp("mcap");
+    let (mut h, recs) = drive(10.0);
+    let g = lidar_ins::geo::Geodetic::new(DATUM[0], DATUM[1], DATUM[2]).unwrap();
+    h.datum = Some(lidar_ins::geo::Datum::new(g).unwrap());
+    let log = write_native(&dir, &h, &recs);
+    let (csv, mcap) = (dir.join("t.csv"), dir.join("rec.mcap"));
+    let s = lidar_ins::app::tools::replay(&log, &csv, Some(&mcap), Aiding::GnssLidar, 0.1).unwrap();
+    let written = s.recording.unwrap();
+    let steps = lidar_ins::replay::run(&h, &recs, Aiding::GnssLidar, 100_000_000)
+        .unwrap()
+        .lidar
+        .len() as u64;
+    let rows = s.written.items as u64;
+    let scans = |k: u8| {
+        recs.iter()
+            .filter(|r| matches!(r, Record::Scan { sensor, .. } if *sensor == k))
+            .count() as u64
+    };
+    let mut expected = BTreeMap::from([
+        ("/track".to_string(), rows),
+        ("/fix".to_string(), rows),
+        ("/tf".to_string(), rows + 1 + h.lidars.len() as u64),
+        ("/map".to_string(), 1),
+        ("/lines/extracted".to_string(), steps),
+        ("/lines/predicted".to_string(), steps),
+    ]);
+    for (k, l) in h.lidars.iter().enumerate() {
+        expected.insert(format!("/scan/{}", l.name), scans(k as u8));
+    }
+    assert!(steps > 20 && rows > 90, "{steps} steps, {rows} rows");
+    assert_eq!(written, expected);
+    check_recording(&mcap, &written);
+    println!("log replay recording: {written:?}");
+    // the shipped Foxglove layout shows topics the recording has
+    let layout = Path::new(env!("CARGO_MANIFEST_DIR")).join("deploy/foxglove/lidar-ins.json");
+    let layout: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(layout).unwrap()).unwrap();
+    let shown = layout["configById"]["3D!lidarins"]["topics"]
+        .as_object()
+        .unwrap();
+    assert!(shown.len() >= 6);
+    for topic in shown.keys() {
+        assert!(
+            written.contains_key(topic),
+            "layout shows {topic}, not recorded"
+        );
+    }
+    assert!(written.contains_key(
+        layout["configById"]["map!lidarins"]["followTopic"]
+            .as_str()
+            .unwrap()
+    ));
+    // a bag replay streams the same channels
+    let bag = dir.join("bag");
+    write_bag(&log, &bag, "mcap", &[]);
+    let cfg_path = dir.join("ros.toml");
+    std::fs::write(&cfg_path, toml::to_string(&config(&dir, &h)).unwrap()).unwrap();
+    let bag_mcap = dir.join("bag.mcap");
+    let s = lidar_ins::app::tools::replay_bag(
+        &bag,
+        &cfg_path,
+        &csv,
+        Some(&bag_mcap),
+        Aiding::GnssLidar,
+        0.1,
+    )
+    .unwrap();
+    let bag_written = s.recording.unwrap();
+    assert_eq!(
+        bag_written, written,
+        "the bag's recording has the log's counts"
+    );
+    check_recording(&bag_mcap, &bag_written);
 }

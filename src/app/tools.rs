@@ -52,6 +52,8 @@ pub fn sim(name: &str, seed: Option<u64>, out: &Path) -> Result<Written> {
 pub struct ReplaySummary {
     pub written: Written,
     pub counts: crate::fusion::engine::EngineCounts,
+    /// `--mcap`: the Foxglove recording's messages by topic.
+    pub recording: Option<crate::ros::foxglove::Counts>,
 }
 
 impl std::fmt::Display for ReplaySummary {
@@ -65,7 +67,11 @@ impl std::fmt::Display for ReplaySummary {
             c.lidar_applied,
             c.late_dropped,
             c.imu_rejected + c.imu_not_increasing
-        )
+        )?;
+        if let Some(r) = &self.recording {
+            write!(f, "; MCAP {} messages", r.values().sum::<u64>())?;
+        }
+        Ok(())
     }
 }
 
@@ -91,13 +97,24 @@ pub fn load_log(path: &Path) -> Result<(Header, Vec<Record>)> {
 }
 
 /// `replay`: the filter over a log, the trajectory with its 1σ as CSV, a row every `every_s`.
-pub fn replay(log: &Path, out: &Path, aiding: Aiding, every_s: f64) -> Result<ReplaySummary> {
+/// With `mcap`, also the Foxglove recording.
+pub fn replay(
+    log: &Path,
+    out: &Path,
+    mcap: Option<&Path>,
+    aiding: Aiding,
+    every_s: f64,
+) -> Result<ReplaySummary> {
     let (h, recs) = load_log(log)?;
     let res = replay::run(&h, &recs, aiding, s_to_ns(every_s).max(1))
         .map_err(|e| anyhow::anyhow!("{}: {e}", log.display()))?;
     replay::write_csv_geo(out, &res.rows, h.datum.as_ref())
         .with_context(|| out.display().to_string())?;
+    let recording = mcap
+        .map(|m| crate::ros::foxglove::write(m, &h, &recs, &res))
+        .transpose()?;
     Ok(ReplaySummary {
+        recording,
         written: Written {
             path: out.into(),
             items: res.rows.len(),
@@ -237,6 +254,7 @@ pub fn replay_bag(
     bag: &Path,
     config: &Path,
     out: &Path,
+    mcap: Option<&Path>,
     aiding: Aiding,
     every_s: f64,
 ) -> Result<ReplaySummary> {
@@ -246,12 +264,24 @@ pub fn replay_bag(
         row_every_ns: s_to_ns(every_s).max(1),
         keep_lidar_steps: false,
     };
-    let r = crate::ros::replay::replay(bag, config, opts, &mut update)
-        .with_context(|| format!("replay {} with {}", bag.display(), config.display()))?;
+    let what = || format!("replay {} with {}", bag.display(), config.display());
+    let (r, recording) = match mcap {
+        None => (
+            crate::ros::replay::replay(bag, config, opts, &mut update).with_context(what)?,
+            None,
+        ),
+        Some(m) => {
+            let cfg = crate::ros::RosConfig::load(config).with_context(what)?;
+            let (r, c) = crate::ros::replay::replay_recorded(bag, cfg, opts, m, &mut update)
+                .with_context(what)?;
+            (r, Some(c))
+        }
+    };
     bar.finish_and_clear();
     replay::write_csv_geo(out, &r.run.rows, r.header.datum.as_ref())
         .with_context(|| out.display().to_string())?;
     Ok(ReplaySummary {
+        recording,
         written: Written {
             path: out.into(),
             items: r.run.rows.len(),
@@ -282,11 +312,12 @@ pub fn replay_any(
     input: &Path,
     ros: Option<&Path>,
     out: &Path,
+    mcap: Option<&Path>,
     aiding: Aiding,
     every_s: f64,
 ) -> Result<ReplaySummary> {
     match ros {
-        Some(cfg) => replay_bag(input, cfg, out, aiding, every_s),
-        None => replay(input, out, aiding, every_s),
+        Some(cfg) => replay_bag(input, cfg, out, mcap, aiding, every_s),
+        None => replay(input, out, mcap, aiding, every_s),
     }
 }

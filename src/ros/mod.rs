@@ -7,6 +7,7 @@
 
 pub mod bag;
 pub mod cdr;
+pub mod foxglove;
 pub mod frames;
 pub mod import;
 pub mod replay;
