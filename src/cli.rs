@@ -569,6 +569,9 @@ pub struct RunArgs {
     /// Write the trajectory CSV here.
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Also write a Foxglove MCAP recording (map, scans, track, WGS84 fix; no line channels).
+    #[arg(long)]
+    mcap: Option<PathBuf>,
     /// Leave the propagator out (its re-basing costs more than fusion in fast replays).
     #[arg(long)]
     no_propagator: bool,
@@ -599,6 +602,7 @@ impl From<RunArgs> for RunOpts {
             connect: a.connect,
             metrics: a.metrics,
             out: a.out,
+            mcap: a.mcap,
             propagator: !a.no_propagator,
             viz: !a.no_viz,
             aiding: a.aiding,

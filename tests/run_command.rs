@@ -31,6 +31,8 @@ async fn the_run_command_equals_offline() {
     let states = subscribe(&session, keys::fusion_state(&vehicle))
         .await
         .unwrap();
+    let dir = common::temp_dir("run-mcap");
+    let mcap = dir.path().join("run.mcap");
     let out = tokio::process::Command::new(env!("CARGO_BIN_EXE_lidar-ins"))
         .args([
             "run",
@@ -50,6 +52,7 @@ async fn the_run_command_equals_offline() {
             "--connect",
             &format!("tcp/127.0.0.1:{port}"),
         ])
+        .args(["--mcap".as_ref(), mcap.as_os_str()])
         .output();
     let out = tokio::time::timeout(Duration::from_secs(300), out)
         .await
@@ -67,6 +70,23 @@ async fn the_run_command_equals_offline() {
         rows.push(Row::of(&x, &p));
     }
     common::assert_same_trajectory(&rows, &offline.rows, "lidar-ins run");
+    // --mcap: a pose per fused state and every scan (the format is checked in tests/ros_bag.rs)
+    let bytes = std::fs::read(&mcap).unwrap();
+    let mut counts = std::collections::BTreeMap::<String, usize>::new();
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        *counts.entry(m.unwrap().channel.topic.clone()).or_default() += 1;
+    }
+    assert_eq!(counts["/track"], rows.len(), "{counts:?}");
+    let scans = recs
+        .iter()
+        .filter(|r| matches!(r, lidar_ins::log::Record::Scan { .. }))
+        .count();
+    let recorded: usize = h
+        .lidars
+        .iter()
+        .map(|l| counts[&format!("/scan/{}", l.name)])
+        .sum();
+    assert_eq!(recorded, scans, "{counts:?}");
     // the summary the newcomer sees
     let summary = String::from_utf8_lossy(&out.stdout);
     assert!(summary.contains("NEES position"), "{summary}");

@@ -29,6 +29,9 @@ pub struct RunOpts {
     /// Address of /metrics, /health and the live view (taken by another process: a free port).
     pub metrics: String,
     pub out: Option<PathBuf>,
+    /// Foxglove MCAP recording of the map, the scans and fusion's estimates (the pipeline keeps
+    /// no LIDAR steps, so no line channels).
+    pub mcap: Option<PathBuf>,
     pub propagator: bool,
     pub viz: bool,
     /// The aids fusion applies; the summary scores the same set offline.
@@ -157,6 +160,13 @@ pub fn run(opts: &RunOpts) -> Result<RunSummary> {
     if let Some(path) = &opts.out {
         write_csv_geo(path, &out.rows, h.datum.as_ref())
             .with_context(|| path.display().to_string())?;
+    }
+    if let Some(path) = &opts.mcap {
+        let run = RunOutput {
+            rows: out.rows.clone(),
+            ..Default::default()
+        };
+        crate::ros::foxglove::write(path, &h, &recs, &run)?;
     }
     Ok(summary(&h, &recs, out, opts.aiding, wall_s))
 }
