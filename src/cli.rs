@@ -159,6 +159,9 @@ pub enum Cmd {
         ros: Option<PathBuf>,
         #[arg(long)]
         out: PathBuf,
+        /// Also write a Foxglove MCAP recording (scans, lines, map, track, WGS84 fix).
+        #[arg(long)]
+        mcap: Option<PathBuf>,
         #[arg(long, default_value = "gnss+lidar")]
         aiding: Aiding,
         /// Row spacing of the CSV (s).
@@ -615,6 +618,9 @@ pub struct RunArgs {
     /// Write the trajectory CSV here.
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Also write a Foxglove MCAP recording (map, scans, track, WGS84 fix; no line channels).
+    #[arg(long)]
+    mcap: Option<PathBuf>,
     /// Leave the propagator out (its re-basing costs more than fusion in fast replays).
     #[arg(long)]
     no_propagator: bool,
@@ -645,6 +651,7 @@ impl From<RunArgs> for RunOpts {
             connect: a.connect,
             metrics: a.metrics,
             out: a.out,
+            mcap: a.mcap,
             propagator: !a.no_propagator,
             viz: !a.no_viz,
             aiding: a.aiding,

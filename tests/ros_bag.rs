@@ -1,7 +1,9 @@
 //! rosbag2 bags written by an independent implementation (Python's `rosbags`, with its own
 //! FRD/NED → FLU/ENU conversion and pymap3d's geodesy, `tests/python/write_rosbag.py`) from a
 //! simulated drive: importing them gives the drive's records, and replaying them gives the
-//! drive's trajectory, for MCAP and sqlite3 storage. Bad input is counted, never fatal.
+//! drive's trajectory, wheel speed included (`nav_msgs/Odometry` in the MCAP bag,
+//! `TwistWithCovarianceStamped` in the sqlite3 one), for both storages. Bad input is counted,
+//! never fatal.
 
 use lidar_ins::conventions::{TimeNs, NS_PER_S};
 use lidar_ins::log::{Header, Record};
@@ -10,6 +12,7 @@ use lidar_ins::ros::import::{Drop, InitSource};
 use lidar_ins::ros::replay::{replay_with, ReplayOpts};
 use lidar_ins::ros::topics::{InitConfig, Role, RosConfig, TopicConfig};
 use lidar_ins::ros::ImportError;
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -64,23 +67,31 @@ fn write_native(dir: &Path, h: &Header, recs: &[Record]) -> PathBuf {
 }
 
 fn write_bag(log: &Path, out: &Path, storage: &str, extra: &[&str]) {
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/write_rosbag.py");
-    let st = Command::new(python())
+    let mut args: Vec<std::ffi::OsString> = vec![log.into(), out.into()];
+    args.extend(["--storage", storage, "--stamp-offset-s"].map(Into::into));
+    args.push(STAMP_OFFSET_S.to_string().into());
+    args.push("--datum".into());
+    args.extend(DATUM.map(|x| x.to_string().into()));
+    args.extend(extra.iter().map(Into::into));
+    run_script("write_rosbag.py", &args);
+}
+
+/// A script of `tests/python/` in the test venv; its stdout.
+fn run_script(name: &str, args: &[std::ffi::OsString]) -> Vec<u8> {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/python")
+        .join(name);
+    let out = Command::new(python())
         .arg(script)
-        .arg(log)
-        .arg(out)
-        .args(["--storage", storage, "--stamp-offset-s"])
-        .arg(STAMP_OFFSET_S.to_string())
-        .arg("--datum")
-        .args(DATUM.map(|x| x.to_string()))
-        .args(extra)
+        .args(args)
         .output()
         .unwrap();
     assert!(
-        st.status.success(),
-        "write_rosbag.py failed (missing packages? run tests/run): {}",
-        String::from_utf8_lossy(&st.stderr)
+        out.status.success(),
+        "{name} failed (missing packages? run tests/run): {}",
+        String::from_utf8_lossy(&out.stderr)
     );
+    out.stdout
 }
 
 /// The import configuration for the drive: its map, datum, filter, initial estimate and lidars.
@@ -156,13 +167,9 @@ fn assert_same_rows(bag: &[Row], native: &[Row], what: &str) {
 }
 
 /// The imported records are the drive's: IMU and scans exactly, GNSS through WGS84 to 1e-6 m,
-/// truth (pose via ENU/FLU) to 1e-9.
+/// truth (pose via ENU/FLU) to 1e-9, wheel speed (rotated out of the yawed rear-axle frame)
+/// to 1e-12 m/s.
 fn assert_same_records(bag: &[Record], native: &[Record]) {
-    // the bags carry no wheel speed yet (the import does not map odometry topics to records)
-    let native: Vec<&Record> = native
-        .iter()
-        .filter(|r| !matches!(r, Record::Odom(_)))
-        .collect();
     let off = STAMP_OFFSET_S * NS_PER_S;
     assert_eq!(bag.len(), native.len(), "record count");
     for (a, b) in bag.iter().zip(native) {
@@ -202,6 +209,10 @@ fn assert_same_records(bag: &[Record], native: &[Record]) {
                     (x.sigma_h - y.sigma_h).abs() < 1e-12 && (x.sigma_v - y.sigma_v).abs() < 1e-12
                 );
             }
+            (Record::Odom(x), Record::Odom(y)) => {
+                assert_eq!(x.t_ns - off, y.t_ns);
+                assert!((x.speed_mps - y.speed_mps).abs() < 1e-12, "{x:?} vs {y:?}");
+            }
             (Record::Truth(x), Record::Truth(y)) => {
                 assert_eq!(x.t_ns - off, y.t_ns);
                 assert!((x.p_g_i - y.p_g_i).norm() < 1e-9);
@@ -213,21 +224,31 @@ fn assert_same_records(bag: &[Record], native: &[Record]) {
     }
 }
 
+/// Every aid, wheel speed and NHC included, in the bag and native replays.
 #[test]
 fn rosbags_bags_replay_like_the_native_log_in_both_storages() {
     let dir = tmp("equal");
     let (h, recs) = drive(30.0);
     let log = write_native(&dir, &h, &recs);
-    let native = lidar_ins::replay::run(&h, &recs, Aiding::GnssLidar, ROW_EVERY_NS).unwrap();
+    let native = lidar_ins::replay::run(&h, &recs, Aiding::All, ROW_EVERY_NS).unwrap();
     let associated: usize = native.lidar.iter().map(|l| l.report.associated).sum();
     assert!(
         native.counts.lidar_applied > 50 && associated > 100,
         "the drive must be LIDAR-aided"
     );
-    let cfg = config(&dir, &h);
-    for storage in ["mcap", "sqlite3"] {
+    let n_odom = recs.iter().filter(|r| matches!(r, Record::Odom(_))).count();
+    assert!(n_odom > 1000, "the drive has wheel speed: {n_odom}");
+    assert!(native.counts.odometry_applied > 1000, "{:?}", native.counts);
+    let mut cfg = config(&dir, &h);
+    // /wheel/odom is mapped by its message type's default (wheel_odometry, wheel_speed)
+    cfg.topic.retain(|t| t.topic != "/wheel/odom");
+    let opts = ReplayOpts {
+        aiding: Aiding::All,
+        ..opts()
+    };
+    for (storage, wheel) in [("mcap", "odometry"), ("sqlite3", "twist")] {
         let bag = dir.join(format!("bag-{storage}"));
-        write_bag(&log, &bag, storage, &[]);
+        write_bag(&log, &bag, storage, &["--wheel", wheel]);
         let out_log = dir.join(format!("imported-{storage}.jsonl"));
         let cfg_path = dir.join("ros.toml");
         std::fs::write(&cfg_path, toml::to_string(&cfg).unwrap()).unwrap();
@@ -252,8 +273,15 @@ fn rosbags_bags_replay_like_the_native_log_in_both_storages() {
             );
         }
         assert!((ih.filter.gnss_lever_arm - h.filter.gnss_lever_arm).norm() < 1e-12);
-        let r = replay_with(&bag, cfg.clone(), opts(), &mut |_| {}).unwrap();
+        let rear_axle = ih.filter.odometry.rear_axle_m - h.filter.odometry.rear_axle_m;
+        assert!(rear_axle.norm() < 1e-12, "{rear_axle:?}");
+        let wheel_topic = s.topics.iter().find(|t| t.topic == "/wheel/odom").unwrap();
+        let role = [Role::WheelOdometry, Role::WheelSpeed][usize::from(wheel == "twist")];
+        assert_eq!(wheel_topic.role, Some(role), "{storage}");
+        assert_eq!(s.records["odom"], n_odom as u64, "{storage}");
+        let r = replay_with(&bag, cfg.clone(), opts, &mut |_| {}).unwrap();
         assert_eq!(r.run.counts, native.counts, "{storage}");
+        println!("{storage}: {:?}", r.run.counts);
         assert_same_rows(&shifted(&r.run.rows), &native.rows, storage);
     }
 }
@@ -419,4 +447,196 @@ fn the_shipped_example_config_loads() {
     let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("deploy/ros/example.toml");
     let cfg = RosConfig::load(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
     let _ = cfg;
+}
+
+/// pymap3d's distance (m) between each CSV row's NED position taken to WGS84 at `datum` and the
+/// row's own `lat_deg`, `lon_deg`, `h_m`: the worst over the rows, and the row count.
+fn wgs84_error_by_pymap3d(csv: &Path, datum: [f64; 3]) -> (usize, f64) {
+    let mut args = vec![csv.into()];
+    args.extend(datum.map(|x| x.to_string().into()));
+    let out = run_script("traj_wgs84_pymap3d.py", &args);
+    let v: serde_json::Value = serde_json::from_slice(&out).unwrap();
+    (
+        v["rows"].as_u64().unwrap() as usize,
+        v["max_error_m"].as_f64().unwrap(),
+    )
+}
+
+fn csv_header(csv: &Path) -> String {
+    let text = std::fs::read_to_string(csv).unwrap();
+    text.lines().next().unwrap().to_string()
+}
+
+/// `TRAJ.csv` gains WGS84 columns when the drive has a datum: from a log's header (at three
+/// latitudes) and from a bag's `[datum]`; pymap3d's conversion of the NED columns agrees to
+/// well under a millimetre. A log without a datum keeps the NED columns only.
+#[test]
+fn traj_csv_wgs84_columns_agree_with_pymap3d() {
+    let dir = tmp("wgs84");
+    let (mut h, recs) = drive(5.0);
+    let every_s = 0.1;
+    let plain = write_native(&dir, &h, &recs);
+    let out = dir.join("plain.csv");
+    lidar_ins::app::tools::replay(&plain, &out, None, Aiding::GnssLidar, every_s).unwrap();
+    assert!(
+        !csv_header(&out).contains("lat_deg"),
+        "{}",
+        csv_header(&out)
+    );
+    for datum in [DATUM, [69.6492, 18.9553, 12.0], [-33.8688, 151.2093, -20.0]] {
+        let g = lidar_ins::geo::Geodetic::new(datum[0], datum[1], datum[2]).unwrap();
+        h.datum = Some(lidar_ins::geo::Datum::new(g).unwrap());
+        let log = write_native(&dir, &h, &recs);
+        let out = dir.join("anchored.csv");
+        let s =
+            lidar_ins::app::tools::replay(&log, &out, None, Aiding::GnssLidar, every_s).unwrap();
+        assert!(csv_header(&out).ends_with(",lat_deg,lon_deg,h_m"));
+        let (rows, err) = wgs84_error_by_pymap3d(&out, datum);
+        println!("log with datum {datum:?}: {rows} rows, worst WGS84 difference {err:.2e} m");
+        assert_eq!(rows, s.written.items);
+        assert!(err < 1e-4, "{datum:?}: {err} m");
+    }
+    let bag = dir.join("bag");
+    write_bag(&plain, &bag, "mcap", &[]);
+    let cfg_path = dir.join("ros.toml");
+    std::fs::write(&cfg_path, toml::to_string(&config(&dir, &h)).unwrap()).unwrap();
+    let out = dir.join("bag.csv");
+    let s =
+        lidar_ins::app::tools::replay_bag(&bag, &cfg_path, &out, None, Aiding::GnssLidar, every_s)
+            .unwrap();
+    let (rows, err) = wgs84_error_by_pymap3d(&out, DATUM);
+    println!("bag: {rows} rows, worst WGS84 difference {err:.2e} m");
+    assert_eq!(rows, s.written.items);
+    assert!(rows > 40 && err < 1e-4, "{rows} rows, {err} m");
+    // a map anchored elsewhere than [datum] is refused, naming the map
+    let mut cfg = config(&dir, &h);
+    let elsewhere = dir.join("map-elsewhere.json");
+    let sydney = h.datum;
+    lidar_ins::map::store::MapStore::create_anchored(&elsewhere, h.map.clone(), sydney).unwrap();
+    cfg.map = Some(elsewhere.clone());
+    match replay_with(&bag, cfg, opts(), &mut |_| {}) {
+        Err(e @ ImportError::DatumMismatch { .. }) => {
+            assert!(
+                e.to_string().contains(&elsewhere.display().to_string()),
+                "{e}"
+            )
+        }
+        other => panic!(
+            "expected a datum mismatch, got {:?}",
+            other.map(|r| r.import)
+        ),
+    }
+}
+
+/// Foxglove's schema for each topic of a `--mcap` recording.
+fn foxglove_schema(topic: &str) -> &'static str {
+    match topic {
+        "/track" => "foxglove.PoseInFrame",
+        "/tf" => "foxglove.FrameTransform",
+        "/fix" => "foxglove.LocationFix",
+        "/map" | "/lines/extracted" | "/lines/predicted" => "foxglove.SceneUpdate",
+        t if t.starts_with("/scan/") => "foxglove.LaserScan",
+        t => panic!("unexpected topic {t}"),
+    }
+}
+
+/// The recording as Python's `mcap` reads it: every channel's schema and encodings as Foxglove
+/// expects, no message failing its schema, and the counts the writer reported.
+fn check_recording(mcap: &Path, written: &BTreeMap<String, u64>) -> serde_json::Value {
+    let v: serde_json::Value =
+        serde_json::from_slice(&run_script("read_mcap_foxglove.py", &[mcap.into()])).unwrap();
+    let topics = v.as_object().unwrap();
+    assert_eq!(
+        topics.keys().collect::<Vec<_>>(),
+        written.keys().collect::<Vec<_>>()
+    );
+    for (topic, c) in topics {
+        assert_eq!(c["schema"], foxglove_schema(topic), "{topic}");
+        assert_eq!(c["schema_encoding"], "jsonschema", "{topic}");
+        assert_eq!(c["message_encoding"], "json", "{topic}");
+        assert_eq!(c["count"].as_u64(), Some(written[topic]), "{topic}");
+        assert_eq!(c["invalid"], 0, "{topic}: {}", c["first_error"]);
+    }
+    v
+}
+
+/// `replay --mcap`: a log replay and a bag replay as Foxglove recordings, read back with
+/// Python's `mcap` package. Counts as recorded: a pose, a transform and a WGS84 fix per CSV row,
+/// the static frames (map → ned, one per LIDAR), one map update, every scan, and an extracted
+/// and a predicted line set per LIDAR step.
+#[test]
+fn mcap_recordings_read_back_with_foxglove_schemas() {
+    let dir = tmp("mcap");
+    let (mut h, recs) = drive(10.0);
+    let g = lidar_ins::geo::Geodetic::new(DATUM[0], DATUM[1], DATUM[2]).unwrap();
+    h.datum = Some(lidar_ins::geo::Datum::new(g).unwrap());
+    let log = write_native(&dir, &h, &recs);
+    let (csv, mcap) = (dir.join("t.csv"), dir.join("rec.mcap"));
+    let s = lidar_ins::app::tools::replay(&log, &csv, Some(&mcap), Aiding::GnssLidar, 0.1).unwrap();
+    let written = s.recording.unwrap();
+    let steps = lidar_ins::replay::run(&h, &recs, Aiding::GnssLidar, 100_000_000)
+        .unwrap()
+        .lidar
+        .len() as u64;
+    let rows = s.written.items as u64;
+    let scans = |k: u8| {
+        recs.iter()
+            .filter(|r| matches!(r, Record::Scan { sensor, .. } if *sensor == k))
+            .count() as u64
+    };
+    let mut expected = BTreeMap::from([
+        ("/track".to_string(), rows),
+        ("/fix".to_string(), rows),
+        ("/tf".to_string(), rows + 1 + h.lidars.len() as u64),
+        ("/map".to_string(), 1),
+        ("/lines/extracted".to_string(), steps),
+        ("/lines/predicted".to_string(), steps),
+    ]);
+    for (k, l) in h.lidars.iter().enumerate() {
+        expected.insert(format!("/scan/{}", l.name), scans(k as u8));
+    }
+    assert!(steps > 20 && rows > 90, "{steps} steps, {rows} rows");
+    assert_eq!(written, expected);
+    check_recording(&mcap, &written);
+    println!("log replay recording: {written:?}");
+    // the shipped Foxglove layout shows topics the recording has
+    let layout = Path::new(env!("CARGO_MANIFEST_DIR")).join("deploy/foxglove/lidar-ins.json");
+    let layout: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(layout).unwrap()).unwrap();
+    let shown = layout["configById"]["3D!lidarins"]["topics"]
+        .as_object()
+        .unwrap();
+    assert!(shown.len() >= 6);
+    for topic in shown.keys() {
+        assert!(
+            written.contains_key(topic),
+            "layout shows {topic}, not recorded"
+        );
+    }
+    assert!(written.contains_key(
+        layout["configById"]["map!lidarins"]["followTopic"]
+            .as_str()
+            .unwrap()
+    ));
+    // a bag replay streams the same channels
+    let bag = dir.join("bag");
+    write_bag(&log, &bag, "mcap", &[]);
+    let cfg_path = dir.join("ros.toml");
+    std::fs::write(&cfg_path, toml::to_string(&config(&dir, &h)).unwrap()).unwrap();
+    let bag_mcap = dir.join("bag.mcap");
+    let s = lidar_ins::app::tools::replay_bag(
+        &bag,
+        &cfg_path,
+        &csv,
+        Some(&bag_mcap),
+        Aiding::GnssLidar,
+        0.1,
+    )
+    .unwrap();
+    let bag_written = s.recording.unwrap();
+    assert_eq!(
+        bag_written, written,
+        "the bag's recording has the log's counts"
+    );
+    check_recording(&bag_mcap, &bag_written);
 }
