@@ -137,6 +137,10 @@ pub enum Cmd {
     },
     /// Undo every map update after --to as one new update, sent through the map server.
     MapRevert(MapRevertArgs),
+    /// Change detection from a simulated fleet: a changed world (a wall moved, one demolished,
+    /// one new) driven by N vehicles against one map store; proposals, accuracy, false
+    /// proposals in the unchanged world (JSON).
+    EvalChanges(EvalChangesArgs),
     /// Simulate a scenario and write its data log (IMU, scans, GNSS, truth, map, sensor config).
     Sim {
         /// Built-in scenario name (paper-parking-lot, urban-canyon) or a TOML file.
@@ -369,6 +373,55 @@ impl MapBuildArgs {
             &self.out,
             Default::default(),
         )
+    }
+}
+
+#[derive(Args)]
+pub struct EvalChangesArgs {
+    #[arg(long, default_value = "urban-canyon")]
+    scenario: String,
+    /// Each pass is the scenario's drive truncated to this (s).
+    #[arg(long, default_value_t = 120.0)]
+    duration_s: f64,
+    #[arg(long, default_value_t = 3)]
+    vehicles: usize,
+    /// Rounds of the fleet in the changed world (each vehicle drives once a round).
+    #[arg(long, default_value_t = 3)]
+    rounds: usize,
+    /// Passes in the unchanged world (false proposals).
+    #[arg(long, default_value_t = 51)]
+    unchanged_passes: usize,
+    /// Fresh vehicles driving after the fleet with the stale, learned and correct maps.
+    #[arg(long, default_value_t = 3)]
+    later_vehicles: usize,
+    #[arg(long, default_value_t = 100)]
+    seed: u64,
+    /// Distinct vehicles that must agree (the rule's K).
+    #[arg(long, default_value_t = 3)]
+    min_vehicles: usize,
+    /// Accepted for symmetry with eval: the output is always JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+impl EvalChangesArgs {
+    pub fn run(&self) -> anyhow::Result<lidar_ins::app::change_eval::ChangeEvalReport> {
+        use lidar_ins::app::change_eval::{eval_changes, ChangeEvalArgs};
+        let d = ChangeEvalArgs::default();
+        eval_changes(&ChangeEvalArgs {
+            scenario: self.scenario.clone(),
+            duration_s: self.duration_s,
+            vehicles: self.vehicles,
+            rounds: self.rounds,
+            unchanged_passes: self.unchanged_passes,
+            later_vehicles: self.later_vehicles,
+            seed: self.seed,
+            rule: lidar_ins::map::change::ChangeRule {
+                min_vehicles: self.min_vehicles,
+                ..d.rule.clone()
+            },
+            ..d
+        })
     }
 }
 

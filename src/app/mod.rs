@@ -2,6 +2,7 @@
 //! binary prints. Timing, threads, processes and the tokio runtime live here, never in the core.
 
 pub mod bench;
+pub mod change_eval;
 pub mod eval;
 pub mod map_bench;
 pub mod map_build;

@@ -153,6 +153,18 @@ pub struct LidarReport {
     pub gated_out: usize,
     /// Predictions of every plane in view, for the GUI: (plane id, φ̂, ρ̂).
     pub predictions: Vec<(u32, f64, f64)>,
+    /// Where the scanner stood, as estimated before this scan's updates (what the residuals
+    /// were formed at): places the lines in G for change detection (`fusion::change`).
+    #[serde(default)]
+    pub pose: Option<ScanPose>,
+}
+
+/// The scanner's pose in G and the 3×3 covariance of its position, at a scan.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ScanPose {
+    pub p_g_l: Vec3,
+    pub q_g_l: crate::conventions::Quat,
+    pub p_pos: Mat3,
 }
 
 /// The 15-state error-state EKF of Sec. IV-D and V.
@@ -572,6 +584,11 @@ impl Filter {
                 .iter()
                 .map(|(k, pr)| (planes[*k].id, pr.phi, pr.rho))
                 .collect(),
+            pose: Some(ScanPose {
+                p_g_l: self.x.p_g_i + self.x.q_g_i * ext.p_i_l,
+                q_g_l: self.x.q_g_i * ext.q_i_l,
+                p_pos: self.p.fixed_view::<3, 3>(idx::P, idx::P).clone_owned(),
+            }),
             ..LidarReport::default()
         };
         // sequential updates, each re-linearized at the current estimate

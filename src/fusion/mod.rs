@@ -1,6 +1,7 @@
 //! The fusion EKF (Sec. V-B3, V-C, V-D): eqn 21 prediction, association, residuals, the Joseph
 //! update of eqn 61, GNSS aiding, and the time-ordered measurement engine.
 
+pub mod change;
 pub mod engine;
 pub mod filter;
 pub mod init;

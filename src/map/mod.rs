@@ -1,6 +1,7 @@
 //! The prior map of planes (Sec. V-A): `^G Π = {^G π_i, ^G d_i}` with bounded extents and 1σ.
 
 pub mod build;
+pub mod change;
 pub mod footprints;
 pub mod plane;
 pub mod region;

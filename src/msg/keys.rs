@@ -144,6 +144,11 @@ pub fn map_notices() -> String {
     format!("{ROOT}/fleet/map/updates")
 }
 
+/// `lins/fleet/map/evidence` — [`super::MapEvidenceMsg`], each vehicle's map evidence per pass.
+pub fn map_evidence() -> String {
+    format!("{ROOT}/fleet/map/evidence")
+}
+
 /// `lins/<vehicle>/health/<stage>` — liveliness token of a stage (the map server's under
 /// `lins/fleet/health/…`).
 pub fn health(vehicle: &Name, stage: &str) -> String {
@@ -200,6 +205,7 @@ mod tests {
         assert_eq!(map_query(), "lins/fleet/map/query");
         assert_eq!(map_update(), "lins/fleet/map/update");
         assert_eq!(map_notices(), "lins/fleet/map/updates");
+        assert_eq!(map_evidence(), "lins/fleet/map/evidence");
         assert_eq!(health(&v, "fusion"), "lins/car7/health/fusion");
         // vehicle data never lands in the fleet namespace
         assert!(Name::vehicle("fleet").is_err() && Name::new("fleet").is_ok());

@@ -567,3 +567,25 @@ impl FusionStateMsg {
         (x, p)
     }
 }
+
+/// One pass of one vehicle's map evidence (`map::change`), published by its fusion on
+/// `lins/fleet/map/evidence` at the end of a pass or periodically.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MapEvidenceMsg {
+    /// The sending vehicle's name (a key chunk; must be a fleet vehicle the server knows).
+    pub vehicle: String,
+    /// The vehicle's pass counter (with the vehicle, names the pass).
+    pub pass: u64,
+    /// The map version the pass was associated against.
+    pub map_version: u64,
+    pub evidence: crate::map::change::PassEvidence,
+}
+
+impl Validate for MapEvidenceMsg {
+    fn validate(&self) -> Result<(), &'static str> {
+        if super::keys::Name::vehicle(&self.vehicle).is_err() {
+            return Err("evidence: vehicle must be a valid vehicle name");
+        }
+        self.evidence.validate()
+    }
+}

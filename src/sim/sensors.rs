@@ -124,6 +124,21 @@ pub fn simulate(
     let tr: Trajectory = sc.trajectory()?;
     let world = sc.world(&tr);
     let map = sc.noisy_map(&world, seed);
+    simulate_world(sc, seed, policy, truth_rate_hz, &world, map)
+}
+
+/// [`simulate`] in a given true scene with a given map (a map that may differ from the scene:
+/// change detection's changed world).
+pub fn simulate_world(
+    sc: &Scenario,
+    seed: u64,
+    policy: ScanPolicy,
+    truth_rate_hz: f64,
+    world: &World,
+    map: Vec<crate::map::Plane>,
+) -> Result<(Header, Vec<Record>), ScenarioError> {
+    sc.validate()?;
+    let tr: Trajectory = sc.trajectory()?;
     let duration = sc.duration(&tr);
     let imu_dt = 1.0 / sc.imu.rate_hz;
     let n_imu = (duration / imu_dt).floor() as u64;
@@ -217,7 +232,7 @@ pub fn simulate(
         let kin = tr.at(t);
         // the canyon error runs on through outages (one sequential stream)
         let mp = multipath.as_mut().map_or(Vec3::zeros(), |m| {
-            m.error(&world, t, &kin.p_g_i, kin.heading, &mut mp_rng)
+            m.error(world, t, &kin.p_g_i, kin.heading, &mut mp_rng)
         });
         if sc.in_gnss_outage(t) {
             continue;
@@ -261,7 +276,7 @@ pub fn simulate(
             let t_ns = t_of(k, 1.0 / l.scan_rate_hz);
             let mut rng = stream(seed, 10 + si as u64, k);
             let scan = scan_at(
-                &world,
+                world,
                 &mut near,
                 l,
                 &tr.at(t),
