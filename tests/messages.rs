@@ -199,6 +199,35 @@ pub fn examples() -> Vec<(&'static str, Vec<u8>)> {
             }),
         ),
         ("ControlMsg", encode(&ControlMsg::EndOfLog)),
+        (
+            "MapEvidenceMsg",
+            encode(&lidar_ins::msg::MapEvidenceMsg {
+                vehicle: "v7".into(),
+                pass: 2,
+                map_version: 4,
+                evidence: lidar_ins::map::change::PassEvidence {
+                    planes: vec![lidar_ins::map::change::PlaneEvidence {
+                        plane_id: 1,
+                        in_view: 20,
+                        seen: 0,
+                        offset: Some(lidar_ins::map::change::Offset {
+                            m: 0.5,
+                            sigma_m: 0.03,
+                            scans: 12,
+                        }),
+                    }],
+                    new_walls: vec![lidar_ins::map::change::NewWall {
+                        a_ne: [10.0, 5.0],
+                        b_ne: [30.0, 5.0],
+                        down_top: -4.0,
+                        down_bottom: 1.5,
+                        sigma_d_m: 0.03,
+                        sigma_azimuth_rad: 0.005,
+                        scans: 30,
+                    }],
+                },
+            }),
+        ),
     ]
 }
 

@@ -8,7 +8,7 @@
 use crate::eval::{error_stats, score, ErrorStats, EPOCH_NS};
 use crate::fusion::change::{EvidenceCollector, EvidenceConfig};
 use crate::log::Header;
-use crate::map::change::{Aggregator, ChangeKind, ChangeRule, PassEvidence, Proposal};
+use crate::map::change::{Aggregator, ChangeKind, ChangeRule, PassEvidence};
 use crate::map::update::{Limits, UpdateAck};
 use crate::map::Plane;
 use crate::replay::{run, Aiding, RunOutput};
@@ -221,7 +221,12 @@ impl Fleet {
         let by_id: std::collections::BTreeMap<u32, Plane> =
             planes.into_iter().map(|p| (p.id, p)).collect();
         for p in self.agg.proposals(&|id| by_id.get(&id).copied()) {
-            let ack = apply_proposal(self.store.as_mut(), &p, &self.limits, self.passes as i64)?;
+            let ack = crate::store::apply_proposal(
+                self.store.as_mut(),
+                &p,
+                &self.limits,
+                self.passes as i64,
+            )?;
             if let UpdateAck::Applied { version, .. } = &ack {
                 self.agg.settle(&p, *version);
             }
@@ -238,29 +243,6 @@ impl Fleet {
         }
         Ok(())
     }
-}
-
-/// Apply a proposal expecting the current versions of the tiles around its plane.
-pub fn apply_proposal(
-    store: &mut dyn MapBackend,
-    p: &Proposal,
-    limits: &Limits,
-    time_ns: i64,
-) -> Result<UpdateAck> {
-    let center = match p.update.ops.first() {
-        Some(crate::map::MapOp::Add(pl) | crate::map::MapOp::Change(pl)) => pl.extent.center(),
-        _ => {
-            let f = store.export()?;
-            f.planes
-                .iter()
-                .find(|q| q.id == p.plane_id)
-                .map_or(crate::conventions::Vec3::zeros(), |q| q.extent.center())
-        }
-    };
-    let tiles = store
-        .region([center.x, center.y], crate::map::update::TILE_M)?
-        .tiles;
-    Ok(store.apply(&p.at_tiles(tiles), time_ns, limits)?)
 }
 
 /// Drive `rounds` of `vehicles` in `world`; every pass's evidence goes to the fleet in order.

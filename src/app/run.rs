@@ -116,6 +116,7 @@ pub fn seeded_store(dir: &std::path::Path, map_file: PathBuf) -> svc::map_server
         },
         seed: Some(map_file),
         limits: Default::default(),
+        changes: Default::default(),
     }
 }
 

@@ -102,6 +102,9 @@ pub struct FusionSection {
     /// when the car publishes it). Add `+nhc` once `filter.odometry.rear_axle_m` of the vehicle
     /// description is measured: the constraint holds at the rear axle only.
     pub aiding: crate::replay::Aiding,
+    /// Publish map evidence for the fleet's change detection: `off` (absent), or every this
+    /// many seconds of sensor time (0: at the end of each log only).
+    pub evidence_every_s: Option<f64>,
 }
 
 impl Default for FusionSection {
@@ -117,6 +120,7 @@ impl Default for FusionSection {
                 odo: true,
                 ..crate::replay::Aiding::GnssLidar
             },
+            evidence_every_s: None,
         }
     }
 }
@@ -141,6 +145,11 @@ impl FusionSection {
             map,
             resume: self.resume,
             aiding: self.aiding,
+            evidence_every_ns: match self.evidence_every_s {
+                Some(s) if s.is_finite() && s >= 0.0 => Some(crate::conventions::s_to_ns(s)),
+                Some(_) => return Err(anyhow::anyhow!("fusion: evidence_every_s must be >= 0")),
+                None => None,
+            },
         })
     }
 }
@@ -207,6 +216,14 @@ pub struct MapServerSection {
     pub max_ops: usize,
     pub max_bytes: usize,
     pub max_planes_per_tile: u64,
+    /// Change detection from the fleet's evidence: `apply`, `review` or `off`.
+    pub changes: super::map_server::ChangeMode,
+    /// The rule's thresholds (`[map_server.change_rule]`; see `map::change`).
+    pub change_rule: crate::map::change::ChangeRule,
+    /// The fleet's vehicle names; evidence from others is refused and counted.
+    pub fleet_vehicles: Vec<String>,
+    /// Where `review` queues proposals (JSON lines).
+    pub review_file: Option<PathBuf>,
 }
 
 impl Default for MapServerSection {
@@ -220,6 +237,10 @@ impl Default for MapServerSection {
             max_ops: l.max_ops,
             max_bytes: l.max_bytes,
             max_planes_per_tile: l.max_planes_per_tile,
+            changes: Default::default(),
+            change_rule: Default::default(),
+            fleet_vehicles: Vec::new(),
+            review_file: None,
         }
     }
 }
@@ -234,6 +255,12 @@ impl MapServerSection {
                 max_bytes: self.max_bytes,
                 max_planes_per_tile: self.max_planes_per_tile,
                 ..Default::default()
+            },
+            changes: super::map_server::ChangeServe {
+                mode: self.changes,
+                rule: self.change_rule.clone(),
+                vehicles: self.fleet_vehicles.clone(),
+                review_file: self.review_file.clone(),
             },
         }
     }

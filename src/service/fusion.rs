@@ -40,6 +40,9 @@ pub struct FusionOpts {
     /// The aids applied (the same set as `replay --aiding`); inputs of the others are counted
     /// and acknowledged but not applied.
     pub aiding: Aiding,
+    /// Publish map evidence (`fusion::change`) on `lins/fleet/map/evidence`: at the end of a
+    /// log, and every this many ns of sensor time when > 0; None: off.
+    pub evidence_every_ns: Option<TimeNs>,
 }
 
 #[derive(Debug, Default, Clone, PartialEq, Eq)]
@@ -168,6 +171,14 @@ struct Fusion {
     progress: ProgressMsg,
     counts: FusionCounts,
     outs: Vec<Output>,
+    evidence: Option<Evidence>,
+}
+
+/// The pass under way's map evidence.
+struct Evidence {
+    collector: crate::fusion::change::EvidenceCollector,
+    pass: u64,
+    next_ns: TimeNs,
 }
 
 /// Run fusion for the vehicle described by `header` until `stop` turns true or, after an
@@ -256,7 +267,6 @@ impl Fusion {
             vehicle: vehicle.clone(),
             tel: tel.clone(),
             m: FusionMetrics::register(tel),
-            opts,
             engine,
             region,
             guard: ShrinkGuard::default(),
@@ -272,6 +282,12 @@ impl Fusion {
             names,
             counts: FusionCounts::default(),
             outs: Vec::new(),
+            evidence: opts.evidence_every_ns.map(|_| Evidence {
+                collector: Default::default(),
+                pass: 0,
+                next_ns: TimeNs::MIN,
+            }),
+            opts,
         }
     }
 
@@ -494,6 +510,14 @@ impl Fusion {
                         self.tel.published(STAGE, "lidar_report");
                     }
                     self.observe_lidar(&r, lines.len());
+                    if let Some(ev) = &mut self.evidence {
+                        let range = self
+                            .engine
+                            .lidars
+                            .get(sensor as usize)
+                            .map_or(0.0, |l| l.range_max_m);
+                        ev.collector.add_scan(&r, &lines, &self.engine.map, range);
+                    }
                 }
                 Output::Gnss { nis, .. } => self.m.gnss_nis.observe(nis),
                 Output::GnssRejected { .. } => self.m.gnss_rejected.inc(),
@@ -502,6 +526,35 @@ impl Fusion {
         }
         let late = self.engine.counts.late_dropped;
         self.m.late_dropped.inc_by(late - self.m.late_dropped.get());
+        self.publish_evidence_if_due().await
+    }
+
+    /// The pass's evidence, at the end of the log or when the period is over (sensor time).
+    async fn publish_evidence_if_due(&mut self) -> anyhow::Result<()> {
+        let (Some(ev), Some(every)) = (&mut self.evidence, self.opts.evidence_every_ns) else {
+            return Ok(());
+        };
+        let now = self.engine.processed_until();
+        if ev.next_ns == TimeNs::MIN && every > 0 {
+            ev.next_ns = now.saturating_add(every);
+        }
+        let due = self.progress.done || (every > 0 && now >= ev.next_ns);
+        if !due || ev.collector.scans() == 0 {
+            return Ok(());
+        }
+        ev.next_ns = now.saturating_add(every);
+        ev.pass += 1;
+        let msg = crate::msg::MapEvidenceMsg {
+            vehicle: self.vehicle.to_string(),
+            pass: ev.pass,
+            map_version: self.counts.map_version,
+            evidence: ev.collector.finish(&self.engine.map),
+        };
+        self.session
+            .put(keys::map_evidence(), encode(&msg))
+            .await
+            .zenoh_context(|| "publish map evidence")?;
+        self.tel.published(STAGE, "map_evidence");
         Ok(())
     }
 

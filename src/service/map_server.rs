@@ -7,7 +7,9 @@
 use super::telemetry::{HealthStatus, MapMetrics, Telemetry};
 use super::Ctx;
 use crate::map::update::Limits;
-use crate::msg::{decode, encode, keys, MapNotice, MapQuery, MapReply, MapUpdate, MapUpdateAck};
+use crate::msg::{
+    decode, encode, keys, MapEvidenceMsg, MapNotice, MapQuery, MapReply, MapUpdate, MapUpdateAck,
+};
 use crate::store::{MapBackend, StoreConfig, StoreError, Summary};
 use anyhow::Context as _;
 use std::path::PathBuf;
@@ -23,6 +25,33 @@ pub struct MapServe {
     /// A `map_store/` JSON file loaded when the store is empty (its first start).
     pub seed: Option<PathBuf>,
     pub limits: Limits,
+    /// Change detection from the fleet's evidence (`[map_server] changes`).
+    pub changes: ChangeServe,
+}
+
+/// What the map server does with proposals from the fleet's evidence.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ChangeMode {
+    /// Apply each proposal as an update (audited in the history, sender `fleet-change-detection`).
+    Apply,
+    /// Queue each proposal in the review file (one JSON line each: the proposal with its
+    /// update, for `map-update` once a person agrees).
+    Review,
+    /// Do not listen to evidence.
+    #[default]
+    Off,
+}
+
+/// Change detection's settings.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct ChangeServe {
+    pub mode: ChangeMode,
+    pub rule: crate::map::change::ChangeRule,
+    /// The fleet's vehicle names: evidence from any other is refused (and counted).
+    pub vehicles: Vec<String>,
+    /// The review queue (mode `review`).
+    pub review_file: Option<PathBuf>,
 }
 
 type Job = Box<dyn FnOnce(&mut dyn MapBackend) + Send>;
@@ -142,6 +171,16 @@ pub async fn run(ctx: Ctx, serve: MapServe) -> anyhow::Result<()> {
         .congestion_control(CongestionControl::Block)
         .await
         .map_err(e)?;
+    let evidence = match serve.changes.mode {
+        ChangeMode::Off => None,
+        _ => Some(
+            session
+                .declare_subscriber(keys::map_evidence())
+                .await
+                .map_err(e)?,
+        ),
+    };
+    let mut changes = Changes::new(&serve.changes);
     tracing::info!(
         "map server: {} planes at version {} from {:?}",
         summary.planes,
@@ -157,8 +196,7 @@ pub async fn run(ctx: Ctx, serve: MapServe) -> anyhow::Result<()> {
             q = updates.recv_async() => {
                 let Ok(q) = q else { break };
                 let ack = take_update(&store, &tel, &serve.limits, &q).await;
-                let result = match &ack { MapUpdateAck::Applied { .. } => "applied", MapUpdateAck::Conflict { .. } => "conflict", MapUpdateAck::Rejected { .. } => "rejected" };
-                m.updates.with_label_values(&[result]).inc();
+                m.updates.with_label_values(&[ack_label(&ack)]).inc();
                 q.reply(q.key_expr().clone(), encode(&ack)).await.map_err(e)?;
                 if let MapUpdateAck::Applied { version, tiles } = ack {
                     notices.put(encode(&MapNotice { version, tiles })).await.map_err(e)?;
@@ -167,6 +205,19 @@ pub async fn run(ctx: Ctx, serve: MapServe) -> anyhow::Result<()> {
                         tracing::info!("map server: version {} ({} planes)", s.version, s.planes);
                         show(&s, &m, &tel);
                     }
+                }
+            }
+            s = async { evidence.as_ref().expect("guarded").recv_async().await }, if evidence.is_some() => {
+                let Ok(s) = s else { break };
+                let applied = changes.take(&store, &tel, &m, &serve.limits, &s.payload().to_bytes()).await?;
+                for ack in applied {
+                    if let MapUpdateAck::Applied { version, tiles } = ack {
+                        notices.put(encode(&MapNotice { version, tiles })).await.map_err(e)?;
+                        tel.published(STAGE, "map_notice");
+                    }
+                }
+                if let Ok(Ok(s)) = store.call(|s| s.summary()).await {
+                    show(&s, &m, &tel);
                 }
             }
             _ = stop.changed() => if *stop.borrow() { break },
@@ -263,6 +314,141 @@ fn store_failure(err: StoreError) -> MapUpdateAck {
     MapUpdateAck::Rejected {
         reason: format!("map store: {err} (not applied; retry with the same id)"),
     }
+}
+
+/// The fleet's evidence, aggregated, and what becomes of its proposals.
+struct Changes {
+    cfg: ChangeServe,
+    agg: crate::map::change::Aggregator,
+    /// Proposal ids already applied or queued (the aggregator proposes until settled).
+    done: std::collections::BTreeSet<String>,
+}
+
+impl Changes {
+    fn new(cfg: &ChangeServe) -> Changes {
+        Changes {
+            cfg: cfg.clone(),
+            agg: crate::map::change::Aggregator::new(cfg.rule.clone()),
+            done: Default::default(),
+        }
+    }
+
+    /// One evidence payload: refused (counted by reason) or aggregated; the acknowledgements of
+    /// the proposals it led to (mode `apply`).
+    async fn take(
+        &mut self,
+        store: &StoreWorker,
+        tel: &Telemetry,
+        m: &MapMetrics,
+        limits: &Limits,
+        bytes: &[u8],
+    ) -> anyhow::Result<Vec<MapUpdateAck>> {
+        let msg = match decode::<MapEvidenceMsg>(bytes) {
+            Ok(msg) => msg,
+            Err(err) => {
+                tel.rejected(STAGE, "map_evidence", &err);
+                m.evidence.with_label_values(&[err.reason()]).inc();
+                return Ok(Vec::new());
+            }
+        };
+        if !self.cfg.vehicles.contains(&msg.vehicle) {
+            m.evidence.with_label_values(&["unknown_vehicle"]).inc();
+            tracing::warn!(
+                "map server: evidence from unknown vehicle '{}' refused",
+                msg.vehicle
+            );
+            return Ok(Vec::new());
+        }
+        tel.received(STAGE, "map_evidence");
+        m.evidence.with_label_values(&["accepted"]).inc();
+        self.agg
+            .ingest(&msg.vehicle, msg.map_version, &msg.evidence);
+        let proposals = self.proposals(store).await?;
+        let mut acks = Vec::new();
+        for p in proposals {
+            if let Some(ack) = self.settle(store, limits, p).await? {
+                m.updates.with_label_values(&[ack_label(&ack)]).inc();
+                acks.push(ack);
+            }
+        }
+        Ok(acks)
+    }
+
+    /// The aggregator's proposals against the planes near the evidence (the whole store's
+    /// planes by id, as the proposals name them).
+    async fn proposals(
+        &self,
+        store: &StoreWorker,
+    ) -> anyhow::Result<Vec<crate::map::change::Proposal>> {
+        let agg = self.agg.clone();
+        let done = self.done.clone();
+        store
+            .call(move |s| {
+                let planes: std::collections::BTreeMap<u32, crate::map::Plane> =
+                    s.export()?.planes.into_iter().map(|p| (p.id, p)).collect();
+                let ps = agg.proposals(&|id| planes.get(&id).copied());
+                Ok::<_, StoreError>(
+                    ps.into_iter()
+                        .filter(|p| !done.contains(&p.update.id))
+                        .collect(),
+                )
+            })
+            .await?
+            .map_err(anyhow::Error::from)
+    }
+
+    /// Apply or queue one proposal; the store's answer when applied.
+    async fn settle(
+        &mut self,
+        store: &StoreWorker,
+        limits: &Limits,
+        p: crate::map::change::Proposal,
+    ) -> anyhow::Result<Option<MapUpdateAck>> {
+        self.done.insert(p.update.id.clone());
+        if self.cfg.mode == ChangeMode::Review {
+            queue_for_review(self.cfg.review_file.as_deref(), &p)?;
+            tracing::info!(
+                "map server: change proposal {} queued for review",
+                p.update.id
+            );
+            return Ok(None);
+        }
+        let limits = *limits;
+        let q = p.clone();
+        let ack = store
+            .call(move |s| crate::store::apply_proposal(s, &q, &limits, now_ns()))
+            .await??;
+        if let MapUpdateAck::Applied { version, .. } = &ack {
+            self.agg.settle(&p, *version);
+        }
+        tracing::info!("map server: change proposal {}: {ack:?}", p.update.id);
+        Ok(Some(ack))
+    }
+}
+
+fn ack_label(a: &MapUpdateAck) -> &'static str {
+    match a {
+        MapUpdateAck::Applied { .. } => "applied",
+        MapUpdateAck::Conflict { .. } => "conflict",
+        MapUpdateAck::Rejected { .. } => "rejected",
+    }
+}
+
+/// Append a proposal to the review file (one JSON line; created when missing).
+fn queue_for_review(
+    path: Option<&std::path::Path>,
+    p: &crate::map::change::Proposal,
+) -> anyhow::Result<()> {
+    use std::io::Write;
+    let path = path.ok_or_else(|| anyhow::anyhow!("changes = \"review\" needs review_file"))?;
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .with_context(|| format!("review file {}", path.display()))?;
+    writeln!(f, "{}", serde_json::to_string(p)?)?;
+    f.sync_data()?;
+    Ok(())
 }
 
 /// Send a map update and wait for the server's acknowledgement (up to `timeout`). Safe to

@@ -316,6 +316,7 @@ impl PipelineOpts {
                 map: map_client::MapSource::Description,
                 resume: false,
                 aiding: crate::replay::Aiding::GnssLidar,
+                evidence_every_ns: None,
             },
             map_server: None,
             propagator: false,

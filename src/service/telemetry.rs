@@ -402,6 +402,7 @@ pub struct MapMetrics {
     pub version: IntGauge,
     pub planes: IntGauge,
     pub updates: IntCounterVec,
+    pub evidence: IntCounterVec,
 }
 
 impl MapMetrics {
@@ -414,6 +415,12 @@ impl MapMetrics {
                 r,
                 "lins_map_updates_total",
                 "Map updates, by result (applied, conflict, rejected)",
+                &["result"],
+            ),
+            evidence: counter_vec(
+                r,
+                "lins_map_evidence_total",
+                "Fleet map evidence messages, by result (accepted, malformed, version, invalid, unknown_vehicle)",
                 &["result"],
             ),
         }

@@ -400,6 +400,32 @@ pub fn revert_update(history: &[HistoryEntry], version: u64, id: String) -> MapU
     }
 }
 
+/// Apply a change proposal (`map::change`), expecting the current versions of the tiles
+/// within a tile of its plane (a plane moved meanwhile conflicts; the same proposal again gets
+/// the first answer, its id being the change's).
+pub fn apply_proposal(
+    store: &mut dyn MapBackend,
+    p: &crate::map::change::Proposal,
+    limits: &Limits,
+    time_ns: i64,
+) -> Result<UpdateAck, StoreError> {
+    let center = match p.update.ops.first() {
+        Some(MapOp::Add(pl) | MapOp::Change(pl)) => pl.extent.center(),
+        _ => {
+            let f = store.export()?;
+            match f.planes.iter().find(|q| q.id == p.plane_id) {
+                Some(q) => q.extent.center(),
+                // gone: the store answers (the first answer if this proposal was applied)
+                None => return store.apply(&p.at_tiles(Vec::new()), time_ns, limits),
+            }
+        }
+    };
+    let tiles = store
+        .region([center.x, center.y], crate::map::update::TILE_M)?
+        .tiles;
+    store.apply(&p.at_tiles(tiles), time_ns, limits)
+}
+
 /// The footprint (north, east) of a plane's extent: `[min_n, max_n, min_e, max_e]`.
 pub fn footprint(p: &Plane) -> [f64; 4] {
     let mut f = [
