@@ -272,3 +272,55 @@ async fn the_map_server_applies_what_the_fleet_agrees_on() {
     assert_eq!(history[0].sender, "fleet-change-detection");
     assert_eq!(store.summary().unwrap().planes, 2);
 }
+
+/// Fusion publishes its pass's evidence at the end of a log, and it is the evidence the
+/// offline replay of the same log gives (the same reports, scan by scan).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn fusion_publishes_the_evidence_of_its_pass() {
+    use lidar_ins::msg::{decode, keys, MapEvidenceMsg};
+    use lidar_ins::replay::{run, Aiding};
+    use lidar_ins::service::telemetry::Telemetry;
+    use lidar_ins::service::{open_session, run_pipeline, PipelineOpts, ZenohOpts};
+    let (h, recs) = common::drive("urban-canyon", 12.0, 11);
+    let offline = run(&h, &recs, Aiding::GnssLidar, 100_000_000).unwrap();
+    let expected = lidar_ins::app::change_eval::pass_evidence(&h, &offline, Default::default());
+    assert!(!expected.planes.is_empty());
+    let vehicle = keys::Name::vehicle("evidence-car").unwrap();
+    let session = open_session(&ZenohOpts::loopback()).await.unwrap();
+    let sub = session
+        .declare_subscriber(keys::map_evidence())
+        .await
+        .unwrap();
+    let mut opts = PipelineOpts::paced(1, 300_000_000, 100_000_000);
+    opts.fusion.evidence_every_ns = Some(0);
+    let tel = Telemetry::new();
+    tokio::time::timeout(
+        std::time::Duration::from_secs(300),
+        run_pipeline(&session, &tel, &vehicle, &h, &recs, &opts),
+    )
+    .await
+    .expect("pipeline timed out")
+    .unwrap();
+    let s = tokio::time::timeout(std::time::Duration::from_secs(10), sub.recv_async())
+        .await
+        .expect("no evidence within 10 s")
+        .unwrap();
+    let msg: MapEvidenceMsg = decode(&s.payload().to_bytes()).unwrap();
+    assert_eq!((msg.vehicle.as_str(), msg.pass), ("evidence-car", 1));
+    let counts = |e: &PassEvidence| -> Vec<(u32, u32, u32)> {
+        e.planes
+            .iter()
+            .map(|p| (p.plane_id, p.in_view, p.seen))
+            .collect()
+    };
+    assert_eq!(counts(&msg.evidence), counts(&expected));
+    for (a, b) in msg.evidence.planes.iter().zip(&expected.planes) {
+        let (x, y) = (a.offset.map(|o| o.m), b.offset.map(|o| o.m));
+        assert!(
+            x.zip(y).is_none_or(|(x, y)| (x - y).abs() < 1e-6),
+            "{a:?} vs {b:?}"
+        );
+    }
+    assert_eq!(msg.evidence.new_walls.len(), expected.new_walls.len());
+    session.close().await.unwrap();
+}
