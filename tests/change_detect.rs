@@ -271,6 +271,55 @@ async fn the_map_server_applies_what_the_fleet_agrees_on() {
     assert!(history[0].changes[0].after.is_none());
     assert_eq!(history[0].sender, "fleet-change-detection");
     assert_eq!(store.summary().unwrap().planes, 2);
+    drop(store);
+
+    // review: the same store, proposals queued in the review file, the map unchanged
+    let review = dir.path().join("review.jsonl");
+    serve.changes.mode = ChangeMode::Review;
+    serve.changes.review_file = Some(review.clone());
+    let tel = Telemetry::new();
+    let (stop_tx, stop) = tokio::sync::watch::channel(false);
+    let ctx = lidar_ins::service::Ctx {
+        session: server_session.clone(),
+        vehicle: keys::fleet(),
+        telemetry: tel.clone(),
+        stop,
+    };
+    let server = tokio::spawn(lidar_ins::service::map_server::run(ctx, serve.clone()));
+    while tel
+        .health()
+        .get("map-server")
+        .is_none_or(|h| h.status != HealthStatus::Ok)
+    {
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    }
+    tokio::time::sleep(std::time::Duration::from_millis(500)).await;
+    for v in ["car-0", "car-1", "car-2"] {
+        let mut m = msg(v);
+        m.map_version = 1;
+        m.evidence = pass(vec![missing(3)], vec![]);
+        put(encode(&m)).await;
+    }
+    let t0 = std::time::Instant::now();
+    while std::fs::read_to_string(&review).map_or(true, |s| s.is_empty()) {
+        assert!(t0.elapsed().as_secs() < 10, "nothing queued for review");
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+    stop_tx.send(true).unwrap();
+    server.await.unwrap().unwrap();
+    let queued: Vec<lidar_ins::map::change::Proposal> = std::fs::read_to_string(&review)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(queued.len(), 1);
+    assert_eq!(
+        (queued[0].kind, queued[0].plane_id),
+        (ChangeKind::Removed, 3)
+    );
+    let mut store = serve.store.open().unwrap();
+    assert_eq!(store.history(0).unwrap().len(), 1, "review applies nothing");
+    assert_eq!(store.summary().unwrap().planes, 2);
 }
 
 /// Fusion publishes its pass's evidence at the end of a log, and it is the evidence the
