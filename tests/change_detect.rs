@@ -165,6 +165,29 @@ fn proposals_are_idempotent_and_settled_evidence_is_stale() {
     assert!(kinds(&agg).is_empty());
 }
 
+type Server = tokio::task::JoinHandle<anyhow::Result<()>>;
+
+/// A map server on `session` serving `serve`: its telemetry, its stop switch, its task.
+fn start_map_server(
+    session: &zenoh::Session,
+    serve: &lidar_ins::service::map_server::MapServe,
+) -> (
+    lidar_ins::service::telemetry::Telemetry,
+    tokio::sync::watch::Sender<bool>,
+    Server,
+) {
+    let tel = lidar_ins::service::telemetry::Telemetry::new();
+    let (stop_tx, stop) = tokio::sync::watch::channel(false);
+    let ctx = lidar_ins::service::Ctx {
+        session: session.clone(),
+        vehicle: lidar_ins::msg::keys::fleet(),
+        telemetry: tel.clone(),
+        stop,
+    };
+    let server = tokio::spawn(lidar_ins::service::map_server::run(ctx, serve.clone()));
+    (tel, stop_tx, server)
+}
+
 /// The map server with changes applied: malformed and unknown-vehicle evidence counted and
 /// ignored; three fleet vehicles reporting a plane missing retire it in one update, announced
 /// on the notices key; a repeated pass changes nothing more.
@@ -172,7 +195,7 @@ fn proposals_are_idempotent_and_settled_evidence_is_stale() {
 async fn the_map_server_applies_what_the_fleet_agrees_on() {
     use lidar_ins::msg::{decode, encode, keys, MapEvidenceMsg, MapNotice};
     use lidar_ins::service::map_server::{ChangeMode, ChangeServe};
-    use lidar_ins::service::telemetry::{HealthStatus, Telemetry};
+    use lidar_ins::service::telemetry::HealthStatus;
     use lidar_ins::service::{open_session, ZenohOpts};
     let dir = common::temp_dir("change-e2e");
     let seed = dir.path().join("map.json");
@@ -197,15 +220,7 @@ async fn the_map_server_applies_what_the_fleet_agrees_on() {
     })
     .await
     .unwrap();
-    let tel = Telemetry::new();
-    let (stop_tx, stop) = tokio::sync::watch::channel(false);
-    let ctx = lidar_ins::service::Ctx {
-        session: server_session.clone(),
-        vehicle: keys::fleet(),
-        telemetry: tel.clone(),
-        stop,
-    };
-    let server = tokio::spawn(lidar_ins::service::map_server::run(ctx, serve.clone()));
+    let (tel, stop_tx, server) = start_map_server(&server_session, &serve);
     let notices = vehicle_session
         .declare_subscriber(keys::map_notices())
         .await
@@ -277,15 +292,7 @@ async fn the_map_server_applies_what_the_fleet_agrees_on() {
     let review = dir.path().join("review.jsonl");
     serve.changes.mode = ChangeMode::Review;
     serve.changes.review_file = Some(review.clone());
-    let tel = Telemetry::new();
-    let (stop_tx, stop) = tokio::sync::watch::channel(false);
-    let ctx = lidar_ins::service::Ctx {
-        session: server_session.clone(),
-        vehicle: keys::fleet(),
-        telemetry: tel.clone(),
-        stop,
-    };
-    let server = tokio::spawn(lidar_ins::service::map_server::run(ctx, serve.clone()));
+    let (tel, stop_tx, server) = start_map_server(&server_session, &serve);
     while tel
         .health()
         .get("map-server")
