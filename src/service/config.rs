@@ -108,6 +108,9 @@ pub struct FusionSection {
     /// On integrity `lost`, re-initialize position and heading by a map search (off: only
     /// report it; the search can be wrong-but-confident, see `fusion::navigator`).
     pub reinit_on_lost: bool,
+    /// Publish map evidence for the fleet's change detection: `off` (absent), or every this
+    /// many seconds of sensor time (0: at the end of each log only).
+    pub evidence_every_s: Option<f64>,
 }
 
 impl Default for FusionSection {
@@ -125,6 +128,7 @@ impl Default for FusionSection {
             },
             self_init: false,
             reinit_on_lost: false,
+            evidence_every_s: None,
         }
     }
 }
@@ -153,6 +157,11 @@ impl FusionSection {
             navigator: crate::fusion::navigator::NavigatorConfig {
                 reinit_on_lost: self.reinit_on_lost,
                 ..Default::default()
+            },
+            evidence_every_ns: match self.evidence_every_s {
+                Some(s) if s.is_finite() && s >= 0.0 => Some(crate::conventions::s_to_ns(s)),
+                Some(_) => return Err(anyhow::anyhow!("fusion: evidence_every_s must be >= 0")),
+                None => None,
             },
         })
     }
@@ -220,6 +229,14 @@ pub struct MapServerSection {
     pub max_ops: usize,
     pub max_bytes: usize,
     pub max_planes_per_tile: u64,
+    /// Change detection from the fleet's evidence: `apply`, `review` or `off`.
+    pub changes: super::map_server::ChangeMode,
+    /// The rule's thresholds (`[map_server.change_rule]`; see `map::change`).
+    pub change_rule: crate::map::change::ChangeRule,
+    /// The fleet's vehicle names; evidence from others is refused and counted.
+    pub fleet_vehicles: Vec<String>,
+    /// Where `review` queues proposals (JSON lines).
+    pub review_file: Option<PathBuf>,
 }
 
 impl Default for MapServerSection {
@@ -233,6 +250,10 @@ impl Default for MapServerSection {
             max_ops: l.max_ops,
             max_bytes: l.max_bytes,
             max_planes_per_tile: l.max_planes_per_tile,
+            changes: Default::default(),
+            change_rule: Default::default(),
+            fleet_vehicles: Vec::new(),
+            review_file: None,
         }
     }
 }
@@ -247,6 +268,12 @@ impl MapServerSection {
                 max_bytes: self.max_bytes,
                 max_planes_per_tile: self.max_planes_per_tile,
                 ..Default::default()
+            },
+            changes: super::map_server::ChangeServe {
+                mode: self.changes,
+                rule: self.change_rule.clone(),
+                vehicles: self.fleet_vehicles.clone(),
+                review_file: self.review_file.clone(),
             },
         }
     }

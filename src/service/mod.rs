@@ -318,6 +318,7 @@ impl PipelineOpts {
                 aiding: crate::replay::Aiding::GnssLidar,
                 self_init: false,
                 navigator: Default::default(),
+                evidence_every_ns: None,
             },
             map_server: None,
             propagator: false,

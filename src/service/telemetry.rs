@@ -423,6 +423,7 @@ pub struct MapMetrics {
     pub version: IntGauge,
     pub planes: IntGauge,
     pub updates: IntCounterVec,
+    pub evidence: IntCounterVec,
 }
 
 impl MapMetrics {
@@ -435,6 +436,12 @@ impl MapMetrics {
                 r,
                 "lins_map_updates_total",
                 "Map updates, by result (applied, conflict, rejected)",
+                &["result"],
+            ),
+            evidence: counter_vec(
+                r,
+                "lins_map_evidence_total",
+                "Fleet map evidence messages, by result (accepted, malformed, version, invalid, unknown_vehicle)",
                 &["result"],
             ),
         }
