@@ -3,7 +3,9 @@
 //! vehicle, each started from its deploy/ config file with its addresses moved to loopback by
 //! flags. The same log gives the same trajectory as offline (every aid of the shipped fusion
 //! config, wheel speed and NHC included) with 1 and 3 extractor processes;
-//! killed stages come back; the map server keeps an acknowledged update across a kill.
+//! killed stages come back; the map server keeps an acknowledged update across a kill; a
+//! fleet partitioned off (its own network namespace, the veth cable pulled) leaves the vehicle
+//! navigating, and the update it missed arrives when the cable is back.
 
 mod common;
 
@@ -27,8 +29,21 @@ struct Proc {
 
 impl Proc {
     fn start(dir: &Path, name: &str, args: &[&str]) -> Proc {
+        Proc::start_in(None, dir, name, args)
+    }
+
+    /// In network namespace `netns` (`ip netns exec` execs the binary: the pid is the stage's).
+    fn start_in(netns: Option<&NetNs>, dir: &Path, name: &str, args: &[&str]) -> Proc {
         let log = std::fs::File::create(dir.join(format!("{name}.log"))).unwrap();
-        let child = Command::new(BIN)
+        let mut cmd = match netns {
+            Some(ns) => {
+                let mut c = Command::new("ip");
+                c.args(["netns", "exec", &ns.name, BIN]);
+                c
+            }
+            None => Command::new(BIN),
+        };
+        let child = cmd
             .args(args)
             .current_dir(ROOT)
             .env("RUST_LOG", "info,zenoh=warn,zenoh::net::routing::hat=error")
@@ -137,57 +152,62 @@ fn layout(tag: &str, duration_s: f64) -> Layout {
 
 impl Layout {
     fn routers(&self) -> Vec<Proc> {
-        let (f, v) = (tcp(self.fleet_port), tcp(self.vehicle_port));
-        let fleet = Proc::start(
-            &self.dir,
-            "router-fleet",
-            &[
-                "router",
-                "--config",
-                &cfg("fleet/router.toml"),
-                "--listen",
-                &f,
-                "--metrics",
-                "127.0.0.1:0",
-            ],
-        );
+        let f = tcp(self.fleet_port);
+        let fleet = self.fleet_router(None, &[&f]);
+        vec![fleet, self.vehicle_router(&f)]
+    }
+
+    /// The fleet's router (in `netns`, if given), listening on `listen`.
+    fn fleet_router(&self, netns: Option<&NetNs>, listen: &[&str]) -> Proc {
+        let file = cfg("fleet/router.toml");
+        let mut args = vec!["router", "--config", &file, "--metrics", "127.0.0.1:0"];
+        for ep in listen {
+            args.extend(["--listen", ep]);
+        }
+        let p = Proc::start_in(netns, &self.dir, "router-fleet", &args);
         std::thread::sleep(Duration::from_millis(300));
-        let vehicle = Proc::start(
+        p
+    }
+
+    /// The vehicle's router (computer B), on loopback, connected to the fleet at `fleet`.
+    fn vehicle_router(&self, fleet: &str) -> Proc {
+        let v = tcp(self.vehicle_port);
+        let file = cfg("vehicle/computer-b/router.toml");
+        let args = [
+            "router",
+            "--config",
+            &file,
+            "--listen",
+            &v,
+            "--connect",
+            fleet,
+        ];
+        Proc::start(
             &self.dir,
             "router-vehicle",
-            &[
-                "router",
-                "--config",
-                &cfg("vehicle/computer-b/router.toml"),
-                "--listen",
-                &v,
-                "--connect",
-                &f,
-                "--metrics",
-                "127.0.0.1:0",
-            ],
-        );
-        vec![fleet, vehicle]
+            &[&args[..], &["--metrics", "127.0.0.1:0"]].concat(),
+        )
     }
 
     fn map_server(&self) -> Proc {
-        let f = tcp(self.fleet_port);
+        self.map_server_in(None, &tcp(self.fleet_port))
+    }
+
+    /// The map server (in `netns`, if given) on the fleet router at `fleet`.
+    fn map_server_in(&self, netns: Option<&NetNs>, fleet: &str) -> Proc {
+        let file = cfg("fleet/map-server.toml");
         let map = self.map.to_str().unwrap();
-        Proc::start(
-            &self.dir,
+        let args = [
             "map-server",
-            &[
-                "map-server",
-                "--config",
-                &cfg("fleet/map-server.toml"),
-                "--connect",
-                &f,
-                "--file",
-                map,
-                "--metrics",
-                "127.0.0.1:0",
-            ],
-        )
+            "--config",
+            &file,
+            "--connect",
+            fleet,
+            "--file",
+            map,
+        ];
+        let args = [&args[..], &["--metrics", "127.0.0.1:0"]].concat();
+        Proc::start_in(netns, &self.dir, "map-server", &args)
     }
 
     /// A vehicle stage from its deploy/ file, on the vehicle router, described by the log.
@@ -210,9 +230,10 @@ impl Layout {
             log,
             "--vehicle",
             vehicle,
-            "--metrics",
-            "127.0.0.1:0",
         ];
+        if !extra.contains(&"--metrics") {
+            args.extend(["--metrics", "127.0.0.1:0"]);
+        }
         args.extend_from_slice(extra);
         Proc::start(&self.dir, name, &args)
     }
@@ -616,17 +637,10 @@ async fn a_retried_update_id_applies_once_across_client_and_server_kills() {
         assert!(t0.elapsed() < Duration::from_secs(30), "no map server");
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
-    let mut plane = l.header.map[0];
-    plane.id = 900_002;
-    let up = MapUpdate {
-        id: "retry-1".into(),
-        sender: "test".into(),
-        comment: "a new wall".into(),
-        expected_tiles: vec![],
-        ops: vec![MapOp::Add(plane)],
+    let (file, up) = new_wall_update(&l, 900_002, "retry-1");
+    let MapOp::Add(plane) = up.ops[0].clone() else {
+        unreachable!()
     };
-    let file = l.dir.join("update.json");
-    std::fs::write(&file, serde_json::to_string(&up).unwrap()).unwrap();
     // the client, killed as soon as the server has applied its update
     let mut first = Proc::start(
         &l.dir,
@@ -681,5 +695,215 @@ async fn a_retried_update_id_applies_once_across_client_and_server_kills() {
     let (ok, _, err) = map_update_cli(&l, &file, 2000);
     assert!(!ok && err.contains("conflict"), "{err}");
     assert_eq!(history(&l).len(), 1);
+    session.close().await.unwrap();
+}
+
+/// A map-update file adding a copy of the first mapped wall as plane `id`, update id `uid`.
+fn new_wall_update(l: &Layout, id: u32, uid: &str) -> (PathBuf, MapUpdate) {
+    let mut plane = l.header.map[0];
+    plane.id = id;
+    let up = MapUpdate {
+        id: uid.into(),
+        sender: "test".into(),
+        comment: "a new wall".into(),
+        expected_tiles: vec![],
+        ops: vec![MapOp::Add(plane)],
+    };
+    let file = l.dir.join(format!("{uid}.json"));
+    std::fs::write(&file, serde_json::to_string(&up).unwrap()).unwrap();
+    (file, up)
+}
+
+/// A network namespace joined to this one by a veth pair (`10.77.N.1` here, `10.77.N.2`
+/// there): a second machine whose cable the test can pull (`ip link set … down`).
+struct NetNs {
+    name: String,
+    here: String,
+    there_ip: String,
+}
+
+fn ip(args: &[&str]) {
+    let st = Command::new("ip")
+        .args(args)
+        .status()
+        .expect("iproute2's ip");
+    assert!(
+        st.success(),
+        "ip {}: {st} (the test runs as root)",
+        args.join(" ")
+    );
+}
+
+impl NetNs {
+    fn new(tag: &str) -> NetNs {
+        let n = std::process::id() % 250 + 1;
+        let name = format!("lins-{tag}-{n}");
+        let (here, there) = (format!("lv{tag}{n}a"), format!("lv{tag}{n}b"));
+        let _ = Command::new("ip")
+            .args(["netns", "del", &name])
+            .stderr(Stdio::null())
+            .status();
+        ip(&["netns", "add", &name]);
+        ip(&["link", "add", &here, "type", "veth", "peer", "name", &there]);
+        ip(&["link", "set", &there, "netns", &name]);
+        ip(&["addr", "add", &format!("10.77.{n}.1/30"), "dev", &here]);
+        ip(&[
+            "-n",
+            &name,
+            "addr",
+            "add",
+            &format!("10.77.{n}.2/30"),
+            "dev",
+            &there,
+        ]);
+        ip(&["-n", &name, "link", "set", "lo", "up"]);
+        let ns = NetNs {
+            name,
+            here,
+            there_ip: format!("10.77.{n}.2"),
+        };
+        ns.cable(true);
+        ip(&["-n", &ns.name, "link", "set", &there, "up"]);
+        ns
+    }
+
+    /// Plug (true) or pull (false) the cable: this side of the veth up or down.
+    fn cable(&self, plugged: bool) {
+        ip(&[
+            "link",
+            "set",
+            &self.here,
+            if plugged { "up" } else { "down" },
+        ]);
+    }
+}
+
+impl Drop for NetNs {
+    fn drop(&mut self) {
+        let _ = Command::new("ip")
+            .args(["netns", "del", &self.name])
+            .status();
+        let _ = Command::new("ip")
+            .args(["link", "del", &self.here])
+            .status();
+    }
+}
+
+/// One gauge of a Prometheus text page at `addr` (None: unreachable or absent).
+fn scrape(addr: &str, name: &str) -> Option<f64> {
+    use std::io::{Read, Write};
+    let mut c = std::net::TcpStream::connect(addr).ok()?;
+    c.set_read_timeout(Some(Duration::from_secs(2))).ok()?;
+    write!(c, "GET /metrics HTTP/1.0\r\nHost: {addr}\r\n\r\n").ok()?;
+    let mut text = String::new();
+    c.read_to_string(&mut text).ok()?;
+    text.lines()
+        .find_map(|l| l.strip_prefix(name)?.strip_prefix(' ')?.trim().parse().ok())
+}
+
+/// The fleet on its own machine (a network namespace): with the cable to the vehicle pulled
+/// for longer than Zenoh's lease, fusion goes on navigating on its cached map; a map update
+/// applied meanwhile (its notice lost with the link) reaches fusion after the cable is back.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_partitioned_fleet_leaves_the_vehicle_navigating_and_its_update_arrives_after() {
+    let l = layout("partition", 60.0);
+    let ns = NetNs::new("p");
+    let fleet_ep = format!("tcp/{}:{}", ns.there_ip, l.fleet_port);
+    let fleet_local = tcp(l.fleet_port);
+    let _fleet_router = l.fleet_router(Some(&ns), &[&fleet_ep, &fleet_local]);
+    let _vehicle_router = l.vehicle_router(&fleet_ep);
+    let _server = l.map_server_in(Some(&ns), &fleet_local);
+    let session = client(l.vehicle_port).await;
+    let name = "car-p";
+    let vehicle = Name::vehicle(name).unwrap();
+    let metrics = format!("127.0.0.1:{}", common::free_port());
+    let _fusion = l.stage(
+        "fusion",
+        &cfg("vehicle/computer-b/fusion.toml"),
+        name,
+        &["--metrics", &metrics],
+    );
+    let _ex = l.stage(
+        "extractor-0",
+        &cfg("vehicle/computer-a/extractor.toml"),
+        name,
+        &["--shards", "1"],
+    );
+    let states = subscribe(&session, keys::fusion_state(&vehicle))
+        .await
+        .unwrap();
+    wait_alive(
+        &session,
+        &vehicle,
+        &["fusion".into(), "extractor-0".into(), "map-server".into()],
+    )
+    .await;
+    let _sim = l.stage(
+        "vehicle-sim",
+        &cfg("vehicle/computer-a/vehicle-sim.toml"),
+        name,
+        &["--shards", "1"],
+    );
+    until(&states, "snapshots flow", |v: &Vec<FusionStateMsg>| {
+        v.len() > 20
+    })
+    .await;
+    assert_eq!(scrape(&metrics, "lins_fusion_map_version"), Some(0.0));
+
+    // pull the cable; apply an update on the fleet side meanwhile
+    ns.cable(false);
+    let t_cut = Instant::now();
+    let (file, _) = new_wall_update(&l, 900_003, "partition-1");
+    let mut sent = Proc::start_in(
+        Some(&ns),
+        &l.dir,
+        "map-update",
+        &[
+            "map-update",
+            "--connect",
+            &fleet_local,
+            file.to_str().unwrap(),
+        ],
+    );
+    assert!(
+        sent.wait(Duration::from_secs(20)),
+        "map-update did not finish"
+    );
+    // navigating on the cached map through the partition, longer than the 10 s lease
+    drain(&states);
+    let during = until(
+        &states,
+        "snapshots while cut off",
+        |_: &Vec<FusionStateMsg>| t_cut.elapsed() > Duration::from_secs(14),
+    )
+    .await;
+    assert!(
+        during.len() > 50,
+        "{} snapshots while cut off",
+        during.len()
+    );
+    let worst = during
+        .iter()
+        .map(|m| horizontal_error(&l.records, m))
+        .fold(0.0, f64::max);
+    assert!(worst < 1.0, "off the truth by {worst:.2} m while cut off");
+    assert_eq!(scrape(&metrics, "lins_fusion_map_version"), Some(0.0));
+
+    // plug it back: the missed update arrives
+    ns.cable(true);
+    let t_heal = Instant::now();
+    while scrape(&metrics, "lins_fusion_map_version") != Some(1.0) {
+        assert!(
+            t_heal.elapsed() < Duration::from_secs(30),
+            "fusion still on version {:?} 30 s after the partition healed",
+            scrape(&metrics, "lins_fusion_map_version")
+        );
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    println!(
+        "update in fusion's map {:.1} s after the cable was plugged back; refetches {:?}",
+        t_heal.elapsed().as_secs_f64(),
+        scrape(&metrics, "lins_fusion_map_refetches_total")
+    );
     session.close().await.unwrap();
 }

@@ -108,6 +108,9 @@ struct Inputs {
     lines: Sub,
     control: Sub,
     notices: Sub,
+    /// Liveliness of the fleet's stages: a map server that (re)appears — after a partition,
+    /// whose notices are lost with the link, or a restart — gets the region fetched again.
+    fleet_stages: Sub,
 }
 
 impl Inputs {
@@ -119,6 +122,12 @@ impl Inputs {
             lines: super::subscribe(session, keys::lines_all(vehicle)).await?,
             control: super::subscribe(session, keys::control(vehicle)).await?,
             notices: super::subscribe(session, keys::map_notices()).await?,
+            fleet_stages: session
+                .liveliness()
+                .declare_subscriber(keys::health_all(&keys::fleet()))
+                .with(zenoh::handlers::FifoChannel::new(64))
+                .await
+                .zenoh_context(|| "subscribe to the fleet's liveliness")?,
         })
     }
 
@@ -156,6 +165,7 @@ async fn next_event(
         s = inp.odom.recv_async() => sample("odom", s),
         s = inp.lines.recv_async() => sample("lines", s),
         s = inp.notices.recv_async() => sample("map_notices", s),
+        s = inp.fleet_stages.recv_async() => sample("fleet_stages", s),
         r = map_rx.recv() => r.map_or(Event::Stop, Event::Map),
         s = inp.control.recv_async() => sample("control", s),
         r = stop.changed() => if r.is_err() || *stop.borrow() { Event::Stop } else { Event::Nothing },
@@ -385,6 +395,13 @@ impl Fusion {
                 }
                 false
             }
+            "fleet_stages" => {
+                let stage = s.key_expr().as_str().rsplit('/').next().unwrap_or_default();
+                if s.kind() == zenoh::sample::SampleKind::Put && stage.starts_with("map-server") {
+                    self.on_map_server_seen(stage);
+                }
+                false
+            }
             "control" => match recv_msg::<ControlMsg>(&tel, STAGE, input, s) {
                 Some(ControlMsg::EndOfLog) => self.on_end_of_log(inp).await?,
                 _ => false,
@@ -435,6 +452,16 @@ impl Fusion {
             let radius = self.region.as_ref().map_or(0.0, |r| r.radius_m);
             refresh(&self.session, &self.map_tx, center, radius);
         }
+    }
+
+    /// A map server came (back): notices may have been missed meanwhile, so ask again.
+    fn on_map_server_seen(&mut self, stage: &str) {
+        let Some(r) = &self.region else {
+            return;
+        };
+        tracing::info!("fusion: {stage} appeared: fetching the map region again");
+        self.m.map_refetches.inc();
+        refresh(&self.session, &self.map_tx, r.center, r.radius_m);
     }
 
     fn on_map(&mut self, r: anyhow::Result<MapReply>) {

@@ -283,6 +283,7 @@ pub struct FusionMetrics {
     pub map_version: IntGauge,
     pub map_planes: IntGauge,
     pub map_replies_held: IntCounter,
+    pub map_refetches: IntCounter,
     pub measurement_age: Histogram,
 }
 
@@ -344,6 +345,11 @@ impl FusionMetrics {
                 r,
                 "lins_fusion_map_replies_held_total",
                 "Map replies that would empty or shrink the map by more than half, held until confirmed",
+            ),
+            map_refetches: counter(
+                r,
+                "lins_fusion_map_refetches_total",
+                "Map regions fetched again because a map server (re)appeared (a healed partition, a restart)",
             ),
             measurement_age: histogram(
                 r,
