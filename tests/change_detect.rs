@@ -246,7 +246,11 @@ async fn the_map_server_applies_what_the_fleet_agrees_on() {
         map_version: 0,
         evidence: pass(vec![missing(2)], vec![]),
     };
-    put(vec![0x04, 0xff, 0xff]).await; // schema 4, then a truncated string
+    // this schema's version, then a truncated string
+    let mut malformed = encode(&0u8);
+    malformed.truncate(1);
+    malformed.extend([0xff, 0xff]);
+    put(malformed).await;
     put(encode(&msg("intruder"))).await;
     let mut bad = msg("car-0");
     bad.evidence.planes[0].seen = 99; // seen more often than in view

@@ -887,6 +887,10 @@ async fn a_partitioned_fleet_leaves_the_vehicle_navigating_and_its_update_arrive
         .map(|m| horizontal_error(&l.records, m))
         .fold(0.0, f64::max);
     assert!(worst < 1.0, "off the truth by {worst:.2} m while cut off");
+    println!(
+        "cut off for 14 s: {} snapshots, worst horizontal error {worst:.3} m",
+        during.len()
+    );
     assert_eq!(scrape(&metrics, "lins_fusion_map_version"), Some(0.0));
 
     // plug it back: the missed update arrives

@@ -299,3 +299,120 @@ on_both_backends!(
     history_and_revert,
     concurrent_senders_on_distinct_tiles,
 );
+
+/// A small tmpfs mounted for the test (root), unmounted when dropped.
+struct SmallDisk {
+    dir: tempfile::TempDir,
+}
+
+impl SmallDisk {
+    fn mount(bytes: u64) -> SmallDisk {
+        let dir = common::temp_dir("small-disk");
+        Self::mount_cmd(
+            &["-t", "tmpfs", "-o", &format!("size={bytes}"), "tmpfs"],
+            &dir,
+        );
+        SmallDisk { dir }
+    }
+
+    fn mount_cmd(args: &[&str], dir: &tempfile::TempDir) {
+        let st = std::process::Command::new("mount")
+            .args(args)
+            .arg(dir.path())
+            .status()
+            .expect("mount");
+        assert!(st.success(), "mount {args:?}: {st} (the test runs as root)");
+    }
+
+    fn read_only(&self, ro: bool) {
+        let opt = if ro { "remount,ro" } else { "remount,rw" };
+        Self::mount_cmd(&["-o", opt], &self.dir);
+    }
+
+    /// Fill the disk with a file of zeros until it refuses more.
+    fn fill(&self) -> std::path::PathBuf {
+        use std::io::Write;
+        let path = self.dir.path().join("filler");
+        let mut f = std::fs::File::create(&path).unwrap();
+        let chunk = vec![0u8; 4096];
+        while f.write_all(&chunk).and_then(|_| f.sync_data()).is_ok() {}
+        path
+    }
+}
+
+impl Drop for SmallDisk {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("umount")
+            .arg(self.dir.path())
+            .status();
+    }
+}
+
+/// The map server's disk full, then read-only: each update is refused with that reason (the
+/// map server turns it into `Rejected`, "not applied; retry with the same id"), nothing
+/// acknowledged before is lost, no part of the refused update is kept, and the same update
+/// applies once there is room again.
+#[test]
+fn a_full_or_read_only_disk_refuses_updates_and_loses_nothing() {
+    let disk = SmallDisk::mount(4 << 20);
+    let cfg = StoreConfig::Sqlite {
+        path: disk.dir.path().join("map.db"),
+    };
+    let mut s = loaded(&cfg);
+    let first = update("before", &[], vec![MapOp::Add(wall(100, 12.0, 50.0))]);
+    let (_, tiles) = applied(&s.apply(&first, 10, &Limits::default()).unwrap());
+    let many: Vec<MapOp> = (0..1000)
+        .map(|k| {
+            MapOp::Add(wall(
+                1000 + k,
+                40.0 * (k / 40) as f64,
+                300.0 + 25.0 * (k % 40) as f64,
+            ))
+        })
+        .collect();
+    let big = update("while-full", &[], many);
+    let filler = disk.fill();
+    let err = s
+        .apply(&big, 20, &Limits::default())
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("full"), "{err}");
+    drop(s);
+    let mut s = cfg.open().unwrap(); // a restarted server
+    assert_eq!(
+        s.summary().unwrap().planes,
+        51,
+        "nothing of the refused update kept"
+    );
+    assert_eq!(
+        s.history(0).unwrap().len(),
+        1,
+        "the acknowledged update kept"
+    );
+    std::fs::remove_file(filler).unwrap();
+    applied(&s.apply(&big, 30, &Limits::default()).unwrap());
+    assert_eq!(s.summary().unwrap().planes, 1051);
+
+    // a read-only remount needs the files closed (Linux refuses it with writers open): the
+    // server restarted onto a read-only disk either cannot open the store or cannot write
+    drop(s);
+    disk.read_only(true);
+    let late = update("while-read-only", &tiles, vec![MapOp::Retire(100)]);
+    let err = match cfg.open() {
+        Err(e) => e.to_string(),
+        Ok(mut s) => s
+            .apply(&late, 40, &Limits::default())
+            .unwrap_err()
+            .to_string(),
+    };
+    println!("read-only disk: {err}");
+    assert!(
+        err.contains("Read-only file system") && err.contains("map.db"),
+        "{err}"
+    );
+    disk.read_only(false);
+    let mut s = cfg.open().unwrap();
+    assert_eq!(s.history(0).unwrap().len(), 2);
+    assert_eq!(s.summary().unwrap().planes, 1051);
+    applied(&s.apply(&late, 50, &Limits::default()).unwrap());
+}

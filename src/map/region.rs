@@ -17,6 +17,9 @@ pub struct CachedRegion {
     /// Versions of the region's tiles in use (absent: 0).
     tiles: BTreeMap<Tile, u64>,
     in_flight: bool,
+    /// The last fetch failed: the next position fetches again (a notice sent meanwhile may
+    /// have been lost with the map server).
+    retry: bool,
 }
 
 impl CachedRegion {
@@ -28,15 +31,17 @@ impl CachedRegion {
             version: 0,
             tiles: BTreeMap::new(),
             in_flight: false,
+            retry: false,
         }
     }
 
     /// The vehicle is at `p` (north, east): the centre to fetch around, when it is time.
     pub fn on_position(&mut self, p: [f64; 2]) -> Option<[f64; 2]> {
         let moved = (p[0] - self.center[0]).hypot(p[1] - self.center[1]);
-        (moved > self.refresh_m && !self.in_flight).then(|| {
+        ((moved > self.refresh_m || self.retry) && !self.in_flight).then(|| {
             self.center = p;
             self.in_flight = true;
+            self.retry = false;
             p
         })
     }
@@ -68,8 +73,14 @@ impl CachedRegion {
         newer
     }
 
-    /// A fetch failed: the next position or notice may try again.
+    /// A fetch failed (no map server answered): the next position fetches again.
     pub fn on_failure(&mut self) {
+        self.in_flight = false;
+        self.retry = true;
+    }
+
+    /// A reply was held back (see [`ShrinkGuard`]): the guard's confirmation fetches again.
+    pub fn on_held(&mut self) {
         self.in_flight = false;
     }
 }
@@ -176,6 +187,12 @@ mod tests {
         );
         r.on_failure();
         assert_eq!(r.on_position([5000.0, 0.0]), Some([5000.0, 0.0]));
+        // a failed fetch is retried at the next position, however near; a held one is not
+        r.on_failure();
+        assert_eq!(r.on_position([5000.0, 1.0]), Some([5000.0, 1.0]));
+        assert_eq!(r.on_position([5000.0, 2.0]), None, "in flight");
+        r.on_held();
+        assert_eq!(r.on_position([5000.0, 3.0]), None);
     }
 
     #[test]

@@ -490,7 +490,7 @@ impl Fusion {
                 100.0 * self.guard.max_shrink,
                 crate::conventions::ns_to_s(self.guard.confirm_after_ns)
             );
-            region.on_failure();
+            region.on_held();
             return;
         }
         if region.on_reply(r.version, &r.tiles) {

@@ -26,6 +26,8 @@ pub enum StoreError {
     Postgres(#[from] ::postgres::Error),
     #[error("map store content: {0}")]
     Corrupt(String),
+    #[error("{path}: cannot open the map store: {why}")]
+    Open { path: PathBuf, why: String },
     #[error("{0}")]
     Refused(String),
     /// A concurrent transaction changed what this one read; the backend tries again.

@@ -34,11 +34,15 @@ impl SqliteStore {
             std::fs::create_dir_all(dir)
                 .map_err(|e| StoreError::Refused(format!("{}: {e}", dir.display())))?;
         }
-        let conn = Connection::open(path)?;
-        conn.busy_timeout(std::time::Duration::from_secs(5))?;
-        conn.pragma_update(None, "journal_mode", "WAL")?;
-        conn.pragma_update(None, "synchronous", "FULL")?;
-        conn.execute_batch(SCHEMA)?;
+        let setup = || -> rusqlite::Result<Connection> {
+            let conn = Connection::open(path)?;
+            conn.busy_timeout(std::time::Duration::from_secs(5))?;
+            conn.pragma_update(None, "journal_mode", "WAL")?;
+            conn.pragma_update(None, "synchronous", "FULL")?;
+            conn.execute_batch(SCHEMA)?;
+            Ok(conn)
+        };
+        let conn = setup().map_err(|e| open_error(path, e))?;
         Ok(SqliteStore { conn })
     }
 
@@ -47,6 +51,19 @@ impl SqliteStore {
             .conn
             .query_row("SELECT value FROM meta WHERE key = ?1", [key], |r| r.get(0))
             .optional()?)
+    }
+}
+
+/// SQLite's "unable to open database file" says neither which file nor why: name the path and
+/// add what the file system says (a read-only disk, a missing permission).
+fn open_error(path: &Path, e: rusqlite::Error) -> StoreError {
+    let why = match std::fs::OpenOptions::new().append(true).open(path) {
+        Err(io) => format!("{e} ({io})"),
+        Ok(_) => e.to_string(),
+    };
+    StoreError::Open {
+        path: path.to_path_buf(),
+        why,
     }
 }
 
