@@ -95,10 +95,11 @@ impl Default for CarmenOptions {
 pub enum CarmenError {
     #[error("line {line}: {what}")]
     Parse { line: usize, what: ParseProblem },
-    #[error("{path}: {source}")]
+    /// The cause is in the message, not chained: printed once.
+    #[error("{path}: {error}")]
     Io {
         path: std::path::PathBuf,
-        source: std::io::Error,
+        error: std::io::Error,
     },
 }
 
@@ -235,9 +236,9 @@ fn no_return_threshold(opts: &CarmenOptions, scans: &[CarmenScan]) -> (f64, bool
 }
 
 fn open(path: &std::path::Path) -> Result<Box<dyn BufRead>, CarmenError> {
-    let io = |source| CarmenError::Io {
+    let io = |error| CarmenError::Io {
         path: path.to_path_buf(),
-        source,
+        error,
     };
     let file = std::fs::File::open(path).map_err(io)?;
     Ok(if path.extension().is_some_and(|e| e == "gz") {
@@ -278,9 +279,9 @@ pub fn read_log_with(
 ) -> Result<CarmenLog, CarmenError> {
     let mut scans = Vec::new();
     for line in BoundedLines::new(open(path)?, MAX_LINE_BYTES) {
-        let (number, line) = line.map_err(|source| CarmenError::Io {
+        let (number, line) = line.map_err(|error| CarmenError::Io {
             path: path.to_path_buf(),
-            source,
+            error,
         })?;
         if let Some(s) = parse_any(line, number, opts)? {
             scans.push(s);
