@@ -164,9 +164,7 @@ fn segments(lines: &[SearchLine], cfg: &SearchConfig) -> Vec<(Seg, [f64; 2])> {
     let mut out = Vec::new();
     for sl in lines {
         let (ext, l) = (&sl.ext, &sl.line);
-        let to_h = |e: [f64; 2]| {
-            sl.q_h_i * (ext.q_i_l * Vec3::new(e[0], e[1], 0.0) + ext.p_i_l) + sl.p_h_i
-        };
+        let to_h = |e: [f64; 2]| sl.q_h_i * ext.point_in_i(&Vec3::new(e[0], e[1], 0.0)) + sl.p_h_i;
         let (pa, pb) = (to_h(l.endpoints[0]), to_h(l.endpoints[1]));
         let o = sl.q_h_i * ext.p_i_l + sl.p_h_i;
         let (a, b) = ([pa.x, pa.y], [pb.x, pb.y]);

@@ -21,6 +21,13 @@ pub struct Extrinsics {
     pub p_i_l: Vec3,
 }
 
+impl Extrinsics {
+    /// A point of L in I: `^I p = ^I p_L + ^I_L R ^L p`.
+    pub fn point_in_i(&self, p_l: &Vec3) -> Vec3 {
+        self.p_i_l + self.q_i_l * p_l
+    }
+}
+
 /// Below this `√μ = √(a1² + a2²)` the scan plane is within ~0.06° of parallel to the plane.
 pub const MIN_SQRT_MU: f64 = 1e-3;
 /// Below this `|^L d|` (m) the sensor lies on the plane.

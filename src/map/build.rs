@@ -174,7 +174,7 @@ fn lift(line: &ExtractedLine, pose: &ReferencePose, ext: &Extrinsics, x: &[f64; 
     };
     let q_g_i = exp_so3(&Vec3::new(x[5], x[6], x[7])) * pose.q_g_i;
     let p_g_i = pose.p_g_i + Vec3::new(x[2], x[3], x[4]);
-    let to_g = |p_l: Vec3| p_g_i + q_g_i * (ext.p_i_l + ext.q_i_l * p_l);
+    let to_g = |p_l: Vec3| p_g_i + q_g_i * ext.point_in_i(&p_l);
     Lifted {
         a: to_g(foot + dir * s(line.endpoints[0])),
         b: to_g(foot + dir * s(line.endpoints[1])),

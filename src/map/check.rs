@@ -121,8 +121,7 @@ impl MapChecker {
     fn within_extent(&self, line: &ExtractedLine, scan: &SurveyScan, plane: &Plane) -> bool {
         let to_g = |e: [f64; 2]| {
             let p_l = Vec3::new(e[0], e[1], 0.0);
-            scan.pose.p_g_i
-                + scan.pose.q_g_i * (scan.extrinsics.p_i_l + scan.extrinsics.q_i_l * p_l)
+            scan.pose.p_g_i + scan.pose.q_g_i * scan.extrinsics.point_in_i(&p_l)
         };
         let ext = &plane.extent;
         let (s0, t0) = ext.coords(&to_g(line.endpoints[0]));
