@@ -137,6 +137,9 @@ pub enum Cmd {
     },
     /// Undo every map update after --to as one new update, sent through the map server.
     MapRevert(MapRevertArgs),
+    /// The fleet's change proposals queued for review (JSON); `--apply ID` approves one: its
+    /// update goes to the map server (a conflict if the map there changed since).
+    MapReview(MapReviewArgs),
     /// Change detection from a simulated fleet: a changed world (a wall moved, one demolished,
     /// one new) driven by N vehicles against one map store; proposals, accuracy, false
     /// proposals in the unchanged world (JSON).
@@ -247,6 +250,35 @@ pub struct MapUpdateArgs {
     /// How long to wait for the acknowledgement (ms); resending after a timeout is safe.
     #[arg(long, default_value_t = 5000)]
     timeout_ms: u64,
+}
+
+#[derive(Args)]
+pub struct MapReviewArgs {
+    #[command(flatten)]
+    session: SessionArgs,
+    /// The map server's `review_file`.
+    #[arg(long)]
+    file: PathBuf,
+    /// Approve this proposal (its update id), as the config's identity (the fleet tool).
+    #[arg(long)]
+    apply: Option<String>,
+    #[arg(long, default_value_t = 5000)]
+    timeout_ms: u64,
+}
+
+impl MapReviewArgs {
+    pub fn run(&self) -> anyhow::Result<serde_json::Value> {
+        use lidar_ins::app::stages::{review_apply, review_queue};
+        Ok(match &self.apply {
+            None => serde_json::to_value(review_queue(&self.file)?)?,
+            Some(id) => serde_json::to_value(review_apply(
+                &self.session.overrides(),
+                &self.file,
+                id,
+                self.timeout_ms,
+            )?)?,
+        })
+    }
 }
 
 #[derive(Args)]

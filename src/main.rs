@@ -78,6 +78,7 @@ fn dispatch(cmd: Cmd) -> Result<()> {
         Cmd::MapUpdate(a) => print_json(&a.run()?)?,
         Cmd::MapHistory { store, after } => print_json(&map_db::map_history(&store, after)?)?,
         Cmd::MapRevert(a) => print_json(&a.run()?)?,
+        Cmd::MapReview(a) => print_json(&a.run()?)?,
         Cmd::EvalChanges(a) => print_json(&a.run()?)?,
         Cmd::Sim {
             scenario,

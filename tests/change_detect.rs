@@ -236,10 +236,15 @@ async fn the_map_server_applies_what_the_fleet_agrees_on() {
     }
     // the subscriber's declaration reaches the other session
     tokio::time::sleep(std::time::Duration::from_millis(500)).await;
-    let put = |bytes: Vec<u8>| {
-        let s = vehicle_session.clone();
-        async move { s.put(keys::map_evidence(), bytes).await.unwrap() }
+    // each on the key of the vehicle it names, as the routers' access control admits it
+    let put_as = |vehicle: &str, bytes: Vec<u8>| {
+        let (s, key) = (
+            vehicle_session.clone(),
+            keys::map_evidence(&keys::Name::vehicle(vehicle).unwrap()),
+        );
+        async move { s.put(key, bytes).await.unwrap() }
     };
+    let put = |m: &MapEvidenceMsg| put_as(&m.vehicle, encode(m));
     let msg = |vehicle: &str| MapEvidenceMsg {
         vehicle: vehicle.into(),
         pass: 1,
@@ -250,13 +255,15 @@ async fn the_map_server_applies_what_the_fleet_agrees_on() {
     let mut malformed = encode(&0u8);
     malformed.truncate(1);
     malformed.extend([0xff, 0xff]);
-    put(malformed).await;
-    put(encode(&msg("intruder"))).await;
+    put_as("car-0", malformed).await;
+    put(&msg("intruder")).await;
     let mut bad = msg("car-0");
     bad.evidence.planes[0].seen = 99; // seen more often than in view
-    put(encode(&bad)).await;
+    put(&bad).await;
+    // a fleet vehicle's evidence on another's key: the key, not the body, names the sender
+    put_as("car-0", encode(&msg("car-1"))).await;
     for v in ["car-0", "car-1", "car-2"] {
-        put(encode(&msg(v))).await;
+        put(&msg(v)).await;
     }
     let n = tokio::time::timeout(std::time::Duration::from_secs(10), notices.recv_async())
         .await
@@ -265,7 +272,7 @@ async fn the_map_server_applies_what_the_fleet_agrees_on() {
     let notice: MapNotice = decode(&n.payload().to_bytes()).unwrap();
     assert_eq!(notice.version, 1);
     // the same pass again proposes nothing new
-    put(encode(&msg("car-2"))).await;
+    put(&msg("car-2")).await;
     tokio::time::sleep(std::time::Duration::from_millis(500)).await;
     let metrics = tel.render();
     let count = |result: &str| {
@@ -280,6 +287,7 @@ async fn the_map_server_applies_what_the_fleet_agrees_on() {
     assert_eq!(count("malformed"), 1, "{metrics}");
     assert_eq!(count("unknown_vehicle"), 1);
     assert_eq!(count("invalid"), 1);
+    assert_eq!(count("sender_mismatch"), 1);
     assert_eq!(count("accepted"), 4);
     stop_tx.send(true).unwrap();
     server.await.unwrap().unwrap();
@@ -309,20 +317,14 @@ async fn the_map_server_applies_what_the_fleet_agrees_on() {
         let mut m = msg(v);
         m.map_version = 1;
         m.evidence = pass(vec![missing(3)], vec![]);
-        put(encode(&m)).await;
+        put(&m).await;
     }
     let t0 = std::time::Instant::now();
     while std::fs::read_to_string(&review).map_or(true, |s| s.is_empty()) {
         assert!(t0.elapsed().as_secs() < 10, "nothing queued for review");
         tokio::time::sleep(std::time::Duration::from_millis(50)).await;
     }
-    stop_tx.send(true).unwrap();
-    server.await.unwrap().unwrap();
-    let queued: Vec<lidar_ins::map::change::Proposal> = std::fs::read_to_string(&review)
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
+    let queued = lidar_ins::app::stages::review_queue(&review).unwrap();
     assert_eq!(queued.len(), 1);
     assert_eq!(
         (queued[0].kind, queued[0].plane_id),
@@ -331,6 +333,51 @@ async fn the_map_server_applies_what_the_fleet_agrees_on() {
     let mut store = serve.store.open().unwrap();
     assert_eq!(store.history(0).unwrap().len(), 1, "review applies nothing");
     assert_eq!(store.summary().unwrap().planes, 2);
+    // queued at the tile versions it was proposed against: once the map there has changed, the
+    // approval conflicts instead of applying a change judged on another map
+    // (the changed tiles within a tile of plane 3: plane 2's, retired at version 1)
+    let tile = lidar_ins::map::update::tile_of(&planes()[1]);
+    assert_eq!(
+        queued[0].update.expected_tiles,
+        vec![lidar_ins::map::update::TileVersion { tile, version: 1 }]
+    );
+    let wait = std::time::Duration::from_secs(5);
+    use lidar_ins::service::map_server::send_update;
+    let meanwhile = lidar_ins::map::update::MapUpdate {
+        id: "meanwhile".into(),
+        sender: "test".into(),
+        comment: String::new(),
+        expected_tiles: queued[0].update.expected_tiles.clone(),
+        ops: vec![lidar_ins::map::update::MapOp::Change(Plane {
+            sigma_d: 0.05,
+            ..planes()[0]
+        })],
+    };
+    let ack = send_update(&vehicle_session, &meanwhile, wait)
+        .await
+        .unwrap();
+    assert!(
+        matches!(ack, UpdateAck::Applied { version: 2, .. }),
+        "{ack:?}"
+    );
+    let stale = send_update(&vehicle_session, &queued[0].update, wait)
+        .await
+        .unwrap();
+    assert!(matches!(stale, UpdateAck::Conflict { .. }), "{stale:?}");
+    // re-proposed at today's versions, the same change applies
+    let fresh = lidar_ins::store::proposal_at_current_tiles(store.as_mut(), &queued[0]).unwrap();
+    let fresh = lidar_ins::map::update::MapUpdate {
+        id: format!("{}-again", fresh.id),
+        ..fresh
+    };
+    let ack = send_update(&vehicle_session, &fresh, wait).await.unwrap();
+    assert!(
+        matches!(ack, UpdateAck::Applied { version: 3, .. }),
+        "{ack:?}"
+    );
+    stop_tx.send(true).unwrap();
+    server.await.unwrap().unwrap();
+    assert_eq!(store.summary().unwrap().planes, 1);
 }
 
 /// Fusion publishes its pass's evidence at the end of a log, and it is the evidence the
@@ -348,7 +395,7 @@ async fn fusion_publishes_the_evidence_of_its_pass() {
     let vehicle = keys::Name::vehicle("evidence-car").unwrap();
     let session = open_session(&ZenohOpts::loopback()).await.unwrap();
     let sub = session
-        .declare_subscriber(keys::map_evidence())
+        .declare_subscriber(keys::map_evidence(&vehicle))
         .await
         .unwrap();
     let mut opts = PipelineOpts::paced(1, 300_000_000, 100_000_000);

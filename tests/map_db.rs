@@ -280,6 +280,46 @@ fn postgres_config(tag: &str) -> Option<StoreConfig> {
     })
 }
 
+/// The server closes the store's connection, as a restart or a fail-over does (here
+/// `pg_terminate_backend`, a real server-side close): the next query and the next update go
+/// through on a new connection, and the update, sent again, is still applied once.
+#[test]
+fn postgres_a_connection_the_server_closed_is_opened_again() {
+    let Some(StoreConfig::Postgres { url }) = postgres_config("reconnect") else {
+        return;
+    };
+    let mut s = lidar_ins::store::postgres::PgStore::open(&url).unwrap();
+    s.load(&lidar_ins::store::map_file(0, None, city()))
+        .unwrap();
+    let before = ids(&mut s, [0.0, 0.0], 50.0);
+    assert!(!before.is_empty());
+    let terminate = || {
+        let mut admin = ::postgres::Client::connect(&url, ::postgres::NoTls).unwrap();
+        let n: i64 = admin
+            .query_one(
+                "SELECT count(pg_terminate_backend(pid)) FROM pg_stat_activity \
+                 WHERE datname = current_database() AND pid <> pg_backend_pid()",
+                &[],
+            )
+            .unwrap()
+            .get(0);
+        assert_eq!(n, 1, "the store's one connection");
+    };
+    terminate();
+    assert_eq!(ids(&mut s, [0.0, 0.0], 50.0), before);
+    assert_eq!(s.reconnects, 1);
+    terminate();
+    let up = update("reconnect-1", &[], vec![MapOp::Retire(before[0])]);
+    let (v, _) = applied(&s.apply(&up, 0, &Limits::default()).unwrap());
+    assert_eq!(s.reconnects, 2);
+    terminate();
+    let again = s.apply(&up, 0, &Limits::default()).unwrap();
+    assert_eq!(applied(&again).0, v, "the retry gets the first answer");
+    assert_eq!(s.history(0).unwrap().len(), 1, "applied once");
+    assert!(!ids(&mut s, [0.0, 0.0], 50.0).contains(&before[0]));
+    assert_eq!(s.reconnects, 3);
+}
+
 macro_rules! on_both_backends {
     ($($case:ident),* $(,)?) => {
         mod sqlite {

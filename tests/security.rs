@@ -420,6 +420,44 @@ async fn only_the_map_server_serves_and_only_the_fleet_tool_updates_the_map() {
     r.close(vec![fusion, tool, server_session]).await;
 }
 
+/// Map evidence: car1's fusion reaches the fleet (the map server) on car1's evidence key only;
+/// another of car1's processes on that key, or car1's fusion on another vehicle's key, goes
+/// nowhere. The key names the sender, so the map server's sender is the certificate's vehicle.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn only_a_vehicles_fusion_sends_its_map_evidence() {
+    let pki = Pki::issue();
+    let r = routers(&pki).await;
+    let server = pki.client("fleet.map-server", r.fleet_port).await;
+    let evidence = lidar_ins::service::subscribe(&server, keys::map_evidence_all())
+        .await
+        .unwrap();
+    let fusion = pki.client("car1.fusion", r.vehicle_port).await;
+    let extractor = pki.client("car1.extractor", r.vehicle_port).await;
+    settle().await;
+    let car2 = Name::vehicle("car2").unwrap();
+    fusion
+        .put(keys::map_evidence(&vehicle()), vec![1u8])
+        .await
+        .unwrap();
+    settle().await;
+    assert_eq!(count(&evidence), 1, "car1's fusion on car1's key");
+    extractor
+        .put(keys::map_evidence(&vehicle()), vec![2u8])
+        .await
+        .unwrap();
+    fusion
+        .put(keys::map_evidence(&car2), vec![3u8])
+        .await
+        .unwrap();
+    settle().await;
+    assert_eq!(
+        count(&evidence),
+        0,
+        "another process of car1, or car1 as car2, reached the fleet"
+    );
+    r.close(vec![server, fusion, extractor]).await;
+}
+
 /// Liveliness: a stage's token is visible; another identity's token for it is not.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_stage_cannot_fake_another_stages_liveliness() {

@@ -1,8 +1,8 @@
 //! `lidar-ins bench map --planes N`: the map stores at city scale. A grid of 60 m blocks on a
 //! 100 m pitch (4 façades each) is loaded into each backend; then measured in the store (no
-//! Zenoh): start to first answer (open + first region query), region queries of r = 100 m,
-//! 10-plane updates acknowledged durably, concurrent senders on distinct tiles, and this
-//! process's peak RSS.
+//! Zenoh): start to first answer (open + first region query), region queries of r = 100 m (also
+//! through Zenoh: a map server and a client on loopback), 10-plane updates acknowledged
+//! durably, concurrent senders on distinct tiles, and this process's peak RSS.
 
 use crate::map::update::{Limits, MapOp, MapUpdate, TileVersion, UpdateAck};
 use crate::map::Plane;
@@ -21,6 +21,10 @@ pub struct MapBench {
     pub region_r100_p50_us: f64,
     pub region_r100_p99_us: f64,
     pub region_r100_planes_mean: f64,
+    /// The same queries through Zenoh: a map server on the store, a client session on loopback
+    /// TCP (query, store, reply, decode).
+    pub zenoh_region_r100_p50_us: f64,
+    pub zenoh_region_r100_p99_us: f64,
     pub update_10_planes_p50_ms: f64,
     pub update_10_planes_p99_ms: f64,
     pub senders: usize,
@@ -93,6 +97,7 @@ pub fn bench_store(
     s.region([side_m / 2.0, side_m / 2.0], 100.0)?;
     let start_ms = t.elapsed().as_secs_f64() * 1e3;
     let (p50, p99, mean) = region_queries(s.as_mut(), side_m)?;
+    let (z50, z99) = zenoh_region_queries(cfg, side_m)?;
     let (u50, u99) = updates_of_10(s.as_mut(), &map)?;
     let (rate, all) = concurrent(cfg, &map, senders)?;
     Ok(MapBench {
@@ -103,6 +108,8 @@ pub fn bench_store(
         region_r100_p50_us: p50,
         region_r100_p99_us: p99,
         region_r100_planes_mean: mean,
+        zenoh_region_r100_p50_us: z50,
+        zenoh_region_r100_p99_us: z99,
         update_10_planes_p50_ms: u50,
         update_10_planes_p99_ms: u99,
         senders,
@@ -123,6 +130,67 @@ fn region_queries(s: &mut dyn MapBackend, side_m: f64) -> Result<(f64, f64, f64)
     }
     let mean = found as f64 / us.len() as f64;
     Ok((percentile(&mut us, 0.5), percentile(&mut us, 0.99), mean))
+}
+
+/// Region queries through Zenoh (p50, p99 in µs): a map server on the store and a client, two
+/// sessions of this process on loopback TCP.
+fn zenoh_region_queries(cfg: &StoreConfig, side_m: f64) -> Result<(f64, f64)> {
+    use crate::service::{map_client::fetch_map, map_server, open_session, Ctx, ZenohOpts};
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    rt.block_on(async {
+        let port = std::net::TcpListener::bind("127.0.0.1:0")?
+            .local_addr()?
+            .port();
+        let ep = format!("tcp/127.0.0.1:{port}");
+        let server = open_session(&ZenohOpts {
+            listen: vec![ep.clone()],
+            ..Default::default()
+        })
+        .await?;
+        let client = open_session(&ZenohOpts {
+            connect: vec![ep],
+            ..Default::default()
+        })
+        .await?;
+        let (stop_tx, stop) = tokio::sync::watch::channel(false);
+        let serve = map_server::MapServe {
+            store: cfg.clone(),
+            seed: None,
+            limits: Default::default(),
+            changes: Default::default(),
+        };
+        let ctx = Ctx {
+            session: server.clone(),
+            vehicle: crate::msg::keys::fleet(),
+            telemetry: Default::default(),
+            stop,
+        };
+        let task = tokio::spawn(map_server::run(ctx, serve));
+        let t0 = Instant::now();
+        while fetch_map(&client, [side_m / 2.0, side_m / 2.0], 100.0)
+            .await
+            .is_err()
+        {
+            anyhow::ensure!(t0.elapsed().as_secs() < 30, "the map server did not answer");
+            tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
+        let mut us = Vec::new();
+        for _ in 0..1000 {
+            let c = [rng.random_range(0.0..side_m), rng.random_range(0.0..side_m)];
+            let t = Instant::now();
+            fetch_map(&client, c, 100.0).await?;
+            us.push(t.elapsed().as_secs_f64() * 1e6);
+        }
+        let _ = stop_tx.send(true);
+        task.await??;
+        client.close().await.map_err(anyhow::Error::msg)?;
+        server.close().await.map_err(anyhow::Error::msg)?;
+        Ok((percentile(&mut us, 0.5), percentile(&mut us, 0.99)))
+    })
 }
 
 /// 50 updates changing the same 10 planes (of one tile) by a centimetre each time.

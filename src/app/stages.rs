@@ -295,6 +295,41 @@ pub fn map_update(args: &StageOverrides, file: &Path, timeout_ms: u64) -> Result
     send_checked(args, &up, timeout_ms).with_context(|| file.display().to_string())
 }
 
+/// The change proposals queued in a review file (`[map_server] changes = "review"`), oldest
+/// first, each id once (a restarted map server may queue a proposal again).
+pub fn review_queue(file: &Path) -> Result<Vec<crate::map::change::Proposal>> {
+    let text = std::fs::read_to_string(file).with_context(|| file.display().to_string())?;
+    let mut seen = std::collections::BTreeSet::new();
+    let mut out = Vec::new();
+    for (k, line) in text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+    {
+        let p: crate::map::change::Proposal = serde_json::from_str(line)
+            .with_context(|| format!("{} line {}: a change proposal", file.display(), k + 1))?;
+        if seen.insert(p.update.id.clone()) {
+            out.push(p);
+        }
+    }
+    Ok(out)
+}
+
+/// Approve the queued proposal `id`: send its update (at the tile versions it was proposed
+/// against, so a map changed there since answers `Conflict`) as this config's identity.
+pub fn review_apply(
+    args: &StageOverrides,
+    file: &Path,
+    id: &str,
+    timeout_ms: u64,
+) -> Result<MapUpdateAck> {
+    let p = review_queue(file)?
+        .into_iter()
+        .find(|p| p.update.id == id)
+        .ok_or_else(|| anyhow::anyhow!("{}: no proposal '{id}'", file.display()))?;
+    send_checked(args, &p.update, timeout_ms)
+}
+
 /// Send `up` over a client session; an error unless it was applied.
 pub fn send_checked(
     args: &StageOverrides,

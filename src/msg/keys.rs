@@ -144,9 +144,23 @@ pub fn map_notices() -> String {
     format!("{ROOT}/fleet/map/updates")
 }
 
-/// `lins/fleet/map/evidence` — [`super::MapEvidenceMsg`], each vehicle's map evidence per pass.
-pub fn map_evidence() -> String {
-    format!("{ROOT}/fleet/map/evidence")
+/// `lins/fleet/map/evidence/<vehicle>` — [`super::MapEvidenceMsg`], a vehicle's map evidence
+/// per pass. The sender's name is in the key so that the routers' access control, which
+/// allows each vehicle's certificate only its own key, binds the evidence to its sender.
+pub fn map_evidence(vehicle: &Name) -> String {
+    format!("{ROOT}/fleet/map/evidence/{vehicle}")
+}
+
+/// `lins/fleet/map/evidence/*` — every vehicle's evidence (the map server's subscription).
+pub fn map_evidence_all() -> String {
+    format!("{ROOT}/fleet/map/evidence/*")
+}
+
+/// The vehicle an evidence key names (`None` for any other key).
+pub fn evidence_sender(key: &str) -> Option<&str> {
+    key.strip_prefix(ROOT)?
+        .strip_prefix("/fleet/map/evidence/")
+        .filter(|v| !v.is_empty() && !v.contains('/'))
 }
 
 /// `lins/<vehicle>/health/<stage>` — liveliness token of a stage (the map server's under
@@ -205,7 +219,18 @@ mod tests {
         assert_eq!(map_query(), "lins/fleet/map/query");
         assert_eq!(map_update(), "lins/fleet/map/update");
         assert_eq!(map_notices(), "lins/fleet/map/updates");
-        assert_eq!(map_evidence(), "lins/fleet/map/evidence");
+        assert_eq!(
+            map_evidence(&Name::vehicle("car1").unwrap()),
+            "lins/fleet/map/evidence/car1"
+        );
+        assert_eq!(map_evidence_all(), "lins/fleet/map/evidence/*");
+        assert_eq!(
+            evidence_sender("lins/fleet/map/evidence/car1"),
+            Some("car1")
+        );
+        assert_eq!(evidence_sender("lins/fleet/map/evidence/car1/x"), None);
+        assert_eq!(evidence_sender("lins/fleet/map/evidence/"), None);
+        assert_eq!(evidence_sender("lins/fleet/map/query"), None);
         assert_eq!(health(&v, "fusion"), "lins/car7/health/fusion");
         // vehicle data never lands in the fleet namespace
         assert!(Name::vehicle("fleet").is_err() && Name::new("fleet").is_ok());

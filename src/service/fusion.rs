@@ -602,7 +602,7 @@ impl Fusion {
             evidence: ev.collector.finish(self.seq.nav.map()),
         };
         self.session
-            .put(keys::map_evidence(), encode(&msg))
+            .put(keys::map_evidence(&self.vehicle), encode(&msg))
             .await
             .zenoh_context(|| "publish map evidence")?;
         self.tel.published(STAGE, "map_evidence");

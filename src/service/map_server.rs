@@ -12,6 +12,7 @@ use crate::msg::{
 };
 use crate::store::{MapBackend, StoreConfig, StoreError, Summary};
 use anyhow::Context as _;
+use std::cell::RefCell;
 use std::path::PathBuf;
 use tokio::sync::{mpsc, oneshot};
 use zenoh::qos::CongestionControl;
@@ -175,7 +176,7 @@ pub async fn run(ctx: Ctx, serve: MapServe) -> anyhow::Result<()> {
         ChangeMode::Off => None,
         _ => Some(
             session
-                .declare_subscriber(keys::map_evidence())
+                .declare_subscriber(keys::map_evidence_all())
                 .await
                 .map_err(e)?,
         ),
@@ -209,7 +210,8 @@ pub async fn run(ctx: Ctx, serve: MapServe) -> anyhow::Result<()> {
             }
             s = async { evidence.as_ref().expect("guarded").recv_async().await }, if evidence.is_some() => {
                 let Ok(s) = s else { break };
-                let applied = changes.take(&store, &tel, &m, &serve.limits, &s.payload().to_bytes()).await?;
+                let sender = keys::evidence_sender(s.key_expr().as_str()).unwrap_or_default().to_string();
+                let applied = changes.take(&store, &tel, &m, &serve.limits, &sender, &s.payload().to_bytes()).await?;
                 for ack in applied {
                     if let MapUpdateAck::Applied { version, tiles } = ack {
                         notices.put(encode(&MapNotice { version, tiles })).await.map_err(e)?;
@@ -333,14 +335,16 @@ impl Changes {
         }
     }
 
-    /// One evidence payload: refused (counted by reason) or aggregated; the acknowledgements of
-    /// the proposals it led to (mode `apply`).
+    /// One evidence payload from the vehicle its key names (`sender`, bound to the vehicle's
+    /// certificate by the routers' access control): refused (counted by reason) or aggregated;
+    /// the acknowledgements of the proposals it led to (mode `apply`).
     async fn take(
         &mut self,
         store: &StoreWorker,
         tel: &Telemetry,
         m: &MapMetrics,
         limits: &Limits,
+        sender: &str,
         bytes: &[u8],
     ) -> anyhow::Result<Vec<MapUpdateAck>> {
         let msg = match decode::<MapEvidenceMsg>(bytes) {
@@ -351,11 +355,27 @@ impl Changes {
                 return Ok(Vec::new());
             }
         };
+        if msg.vehicle != sender {
+            m.evidence.with_label_values(&["sender_mismatch"]).inc();
+            tel.warn_limited(
+                STAGE,
+                "evidence_sender",
+                format!(
+                    "map server: evidence naming '{}' on the key of '{sender}' refused",
+                    msg.vehicle
+                ),
+            );
+            return Ok(Vec::new());
+        }
         if !self.cfg.vehicles.contains(&msg.vehicle) {
             m.evidence.with_label_values(&["unknown_vehicle"]).inc();
-            tracing::warn!(
-                "map server: evidence from unknown vehicle '{}' refused",
-                msg.vehicle
+            tel.warn_limited(
+                STAGE,
+                "evidence_vehicle",
+                format!(
+                    "map server: evidence from unknown vehicle '{}' refused",
+                    msg.vehicle
+                ),
             );
             return Ok(Vec::new());
         }
@@ -384,14 +404,23 @@ impl Changes {
         let done = self.done.clone();
         store
             .call(move |s| {
-                let planes: std::collections::BTreeMap<u32, crate::map::Plane> =
-                    s.export()?.planes.into_iter().map(|p| (p.id, p)).collect();
-                let ps = agg.proposals(&|id| planes.get(&id).copied());
-                Ok::<_, StoreError>(
-                    ps.into_iter()
-                        .filter(|p| !done.contains(&p.update.id))
-                        .collect(),
-                )
+                // plane by plane, not the whole store: a city map has a million planes
+                let (s, failed) = (RefCell::new(s), RefCell::new(None::<StoreError>));
+                let plane_of = |id| match s.borrow_mut().plane(id) {
+                    Ok(p) => p,
+                    Err(e) => {
+                        failed.borrow_mut().get_or_insert(e);
+                        None
+                    }
+                };
+                let ps = agg.proposals(&plane_of);
+                if let Some(e) = failed.into_inner() {
+                    return Err(e);
+                }
+                Ok(ps
+                    .into_iter()
+                    .filter(|p| !done.contains(&p.update.id))
+                    .collect())
             })
             .await?
             .map_err(anyhow::Error::from)
@@ -406,10 +435,17 @@ impl Changes {
     ) -> anyhow::Result<Option<MapUpdateAck>> {
         self.done.insert(p.update.id.clone());
         if self.cfg.mode == ChangeMode::Review {
-            queue_for_review(self.cfg.review_file.as_deref(), &p)?;
+            // queued as a `map-update` file at today's tile versions: approved later, it
+            // conflicts if the map there changed since (`lidar-ins map-review --apply`)
+            let q = p.clone();
+            let update = store
+                .call(move |s| crate::store::proposal_at_current_tiles(s, &q))
+                .await??;
+            let queued = crate::map::change::Proposal { update, ..p };
+            queue_for_review(self.cfg.review_file.as_deref(), &queued)?;
             tracing::info!(
                 "map server: change proposal {} queued for review",
-                p.update.id
+                queued.update.id
             );
             return Ok(None);
         }

@@ -227,6 +227,18 @@ impl Telemetry {
         }
     }
 
+    /// Log a refusal that is not a decoding error (counted by the caller), rate-limited per
+    /// stage and input like [`Telemetry::rejected`].
+    pub fn warn_limited(&self, stage: &str, input: &str, line: String) {
+        if let Some(suppressed) = self.refusal_log.admit(stage, input) {
+            let more = match suppressed {
+                0 => String::new(),
+                n => format!(" ({n} more refused on {input} in the last interval)"),
+            };
+            tracing::warn!("{line}{more}");
+        }
+    }
+
     pub fn published(&self, stage: &str, output: &str) {
         self.io.published.with_label_values(&[stage, output]).inc();
     }

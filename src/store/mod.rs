@@ -114,6 +114,8 @@ pub trait MapBackend: Send {
     fn summary(&mut self) -> Result<Summary, StoreError>;
     /// The planes whose footprint meets the square `center ± radius` (north, east, m).
     fn region(&mut self, center: [f64; 2], radius: f64) -> Result<Region, StoreError>;
+    /// One plane by id (`None` when the store has no such plane).
+    fn plane(&mut self, id: u32) -> Result<Option<Plane>, StoreError>;
     /// Apply `up` (see [`apply_in`]); `Applied` is returned only once durably committed.
     fn apply(
         &mut self,
@@ -402,30 +404,37 @@ pub fn revert_update(history: &[HistoryEntry], version: u64, id: String) -> MapU
     }
 }
 
-/// Apply a change proposal (`map::change`), expecting the current versions of the tiles
-/// within a tile of its plane (a plane moved meanwhile conflicts; the same proposal again gets
-/// the first answer, its id being the change's).
+/// A change proposal (`map::change`) as an update expecting the current versions of the tiles
+/// within a tile of its plane: applied now or later (a review), it conflicts if the map there
+/// changed meanwhile; a plane already gone expects nothing (the store answers the first answer
+/// if this proposal was applied).
+pub fn proposal_at_current_tiles(
+    store: &mut dyn MapBackend,
+    p: &crate::map::change::Proposal,
+) -> Result<MapUpdate, StoreError> {
+    let center = match p.update.ops.first() {
+        Some(MapOp::Add(pl) | MapOp::Change(pl)) => pl.extent.center(),
+        _ => match store.plane(p.plane_id)? {
+            Some(q) => q.extent.center(),
+            None => return Ok(p.at_tiles(Vec::new())),
+        },
+    };
+    let tiles = store
+        .region([center.x, center.y], crate::map::update::TILE_M)?
+        .tiles;
+    Ok(p.at_tiles(tiles))
+}
+
+/// Apply a change proposal at the current tile versions ([`proposal_at_current_tiles`]; the
+/// same proposal again gets the first answer, its id being the change's).
 pub fn apply_proposal(
     store: &mut dyn MapBackend,
     p: &crate::map::change::Proposal,
     limits: &Limits,
     time_ns: i64,
 ) -> Result<UpdateAck, StoreError> {
-    let center = match p.update.ops.first() {
-        Some(MapOp::Add(pl) | MapOp::Change(pl)) => pl.extent.center(),
-        _ => {
-            let f = store.export()?;
-            match f.planes.iter().find(|q| q.id == p.plane_id) {
-                Some(q) => q.extent.center(),
-                // gone: the store answers (the first answer if this proposal was applied)
-                None => return store.apply(&p.at_tiles(Vec::new()), time_ns, limits),
-            }
-        }
-    };
-    let tiles = store
-        .region([center.x, center.y], crate::map::update::TILE_M)?
-        .tiles;
-    store.apply(&p.at_tiles(tiles), time_ns, limits)
+    let up = proposal_at_current_tiles(store, p)?;
+    store.apply(&up, time_ns, limits)
 }
 
 /// The footprint (north, east) of a plane's extent: `[min_n, max_n, min_e, max_e]`.

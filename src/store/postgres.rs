@@ -13,7 +13,7 @@ use crate::map::store::MapFile;
 use crate::map::update::{tile_of_point, Limits, MapUpdate, Tile, TileVersion, UpdateAck};
 use crate::map::Plane;
 use ::postgres::error::SqlState;
-use ::postgres::{Client, IsolationLevel, NoTls, Transaction};
+use ::postgres::{Client, NoTls, Transaction};
 
 const SCHEMA: &str = "
 SELECT pg_advisory_xact_lock(744701);
@@ -29,11 +29,35 @@ CREATE TABLE IF NOT EXISTS acks (id TEXT PRIMARY KEY, request TEXT NOT NULL, ack
 CREATE SEQUENCE IF NOT EXISTS map_version;
 ";
 
-const VERSION: &str = "SELECT greatest((SELECT coalesce(max(version), 0) FROM history), \
-    (SELECT coalesce(max(value::bigint), 0) FROM meta WHERE key = 'base_version'))";
+/// The store's version: the newest applied update's, or the loaded map file's.
+macro_rules! version_sql {
+    () => {
+        "greatest((SELECT coalesce(max(version), 0) FROM history), \
+         (SELECT coalesce(max(value::bigint), 0) FROM meta WHERE key = 'base_version'))"
+    };
+}
+const VERSION: &str = concat!("SELECT ", version_sql!());
+
+/// A region's planes (by the GiST index on footprints), its changed tiles and the store's
+/// version, as arrays in one row.
+const REGION: &str = concat!(
+    "SELECT coalesce((SELECT array_agg(body ORDER BY id) FROM planes \
+      WHERE footprint && box(point($1, $2), point($3, $4))), '{}'), \
+    coalesce(t.n, '{}'), coalesce(t.e, '{}'), coalesce(t.v, '{}'), ",
+    version_sql!(),
+    " FROM (SELECT array_agg(tile_n ORDER BY tile_n, tile_e) AS n, \
+      array_agg(tile_e ORDER BY tile_n, tile_e) AS e, \
+      array_agg(version ORDER BY tile_n, tile_e) AS v FROM tiles \
+      WHERE tile_n BETWEEN $5 AND $6 AND tile_e BETWEEN $7 AND $8 AND version > 0) t"
+);
 
 pub struct PgStore {
+    url: String,
     client: Client,
+    /// Connections opened again after the server closed one.
+    pub reconnects: u64,
+    /// [`REGION`], prepared once (a region query is then one round trip).
+    region: Option<::postgres::Statement>,
 }
 
 impl PgStore {
@@ -44,7 +68,36 @@ impl PgStore {
         let mut tx = client.transaction()?;
         tx.batch_execute(SCHEMA)?;
         tx.commit()?;
-        Ok(PgStore { client })
+        Ok(PgStore {
+            url: url.to_string(),
+            client,
+            reconnects: 0,
+            region: None,
+        })
+    }
+
+    /// `op` on a live connection, once more on a new one if the server closed it meanwhile.
+    fn reconnecting<R>(
+        &mut self,
+        mut op: impl FnMut(&mut PgStore) -> Result<R, StoreError>,
+    ) -> Result<R, StoreError> {
+        if self.client.is_closed() {
+            self.reopen()?;
+        }
+        match op(self) {
+            Err(e) if self.client.is_closed() || connection_lost(&e) => {
+                self.reopen()?;
+                op(self)
+            }
+            r => r,
+        }
+    }
+
+    fn reopen(&mut self) -> Result<(), StoreError> {
+        self.client = Client::connect(&self.url, NoTls)?;
+        self.region = None; // prepared statements belong to the old connection
+        self.reconnects += 1;
+        Ok(())
     }
 }
 
@@ -137,6 +190,21 @@ impl Txn for PgTxn<'_> {
 
 /// A concurrent transaction won a race this one can retry (the same id or plane id inserted
 /// meanwhile, a deadlock, the planes moved between reading and locking).
+/// The server ended the session (shut down, terminated it) or the link broke.
+fn connection_lost(e: &StoreError) -> bool {
+    match e {
+        StoreError::Postgres(e) => {
+            e.is_closed()
+                || e.code().is_some_and(|c| {
+                    *c == SqlState::ADMIN_SHUTDOWN
+                        || *c == SqlState::CRASH_SHUTDOWN
+                        || *c == SqlState::CANNOT_CONNECT_NOW
+                })
+        }
+        _ => false,
+    }
+}
+
 fn retryable(e: &StoreError) -> bool {
     match e {
         StoreError::Retry(_) => true,
@@ -149,8 +217,9 @@ fn retryable(e: &StoreError) -> bool {
     }
 }
 
-impl MapBackend for PgStore {
-    fn summary(&mut self) -> Result<Summary, StoreError> {
+/// The store's operations, once each, on the connection as it is.
+impl PgStore {
+    fn summary_once(&mut self) -> Result<Summary, StoreError> {
         let v: i64 = self.client.query_one(VERSION, &[])?.get(0);
         let n: i64 = self
             .client
@@ -168,57 +237,60 @@ impl MapBackend for PgStore {
         })
     }
 
-    fn region(&mut self, center: [f64; 2], radius: f64) -> Result<Region, StoreError> {
+    fn region_once(&mut self, center: [f64; 2], radius: f64) -> Result<Region, StoreError> {
         let r = radius.max(0.0);
         let (lo, hi) = (
             tile_of_point([center[0] - r, center[1] - r]),
             tile_of_point([center[0] + r, center[1] + r]),
         );
-        let mut tx = self
-            .client
-            .build_transaction()
-            .isolation_level(IsolationLevel::RepeatableRead)
-            .read_only(true)
-            .start()?;
-        let rows = tx.query(
-            "SELECT body FROM planes WHERE footprint && box(point($1, $2), point($3, $4)) \
-             ORDER BY id",
+        let stmt = match &self.region {
+            Some(s) => s.clone(),
+            None => self.region.insert(self.client.prepare(REGION)?).clone(),
+        };
+        // one statement: one snapshot of planes, tiles and version, one round trip
+        let row = self.client.query_one(
+            &stmt,
             &[
                 &(center[0] - r),
                 &(center[1] - r),
                 &(center[0] + r),
                 &(center[1] + r),
+                &lo[0],
+                &hi[0],
+                &lo[1],
+                &hi[1],
             ],
         )?;
-        let mut planes = Vec::with_capacity(rows.len());
-        for row in rows {
-            let p = plane_from_bytes(row.get(0))?;
+        let bodies: Vec<&[u8]> = row.get(0);
+        let mut planes = Vec::with_capacity(bodies.len());
+        for b in bodies {
+            let p = plane_from_bytes(b)?;
             if meets(&footprint(&p), center, r) {
                 planes.push(p);
             }
         }
-        let tiles = tx
-            .query(
-                "SELECT tile_n, tile_e, version FROM tiles WHERE tile_n BETWEEN $1 AND $2 \
-                 AND tile_e BETWEEN $3 AND $4 AND version > 0 ORDER BY tile_n, tile_e",
-                &[&lo[0], &hi[0], &lo[1], &hi[1]],
-            )?
-            .iter()
-            .map(|r| TileVersion {
-                tile: [r.get(0), r.get(1)],
-                version: r.get::<_, i64>(2) as u64,
+        let (n, e, v): (Vec<i32>, Vec<i32>, Vec<i64>) = (row.get(1), row.get(2), row.get(3));
+        let tiles = (0..n.len().min(e.len()).min(v.len()))
+            .map(|k| TileVersion {
+                tile: [n[k], e[k]],
+                version: v[k] as u64,
             })
             .collect();
-        let version: i64 = tx.query_one(VERSION, &[])?.get(0);
-        tx.commit()?;
         Ok(Region {
-            version: version as u64,
+            version: row.get::<_, i64>(4) as u64,
             tiles,
             planes,
         })
     }
 
-    fn apply(
+    fn plane_once(&mut self, id: u32) -> Result<Option<Plane>, StoreError> {
+        let row = self
+            .client
+            .query_opt("SELECT body FROM planes WHERE id = $1", &[&(id as i64)])?;
+        row.map(|r| plane_from_bytes(r.get(0))).transpose()
+    }
+
+    fn apply_once(
         &mut self,
         up: &MapUpdate,
         time_ns: i64,
@@ -240,7 +312,7 @@ impl MapBackend for PgStore {
         }
     }
 
-    fn history(&mut self, after: u64) -> Result<Vec<HistoryEntry>, StoreError> {
+    fn history_once(&mut self, after: u64) -> Result<Vec<HistoryEntry>, StoreError> {
         self.client
             .query(
                 "SELECT entry FROM history WHERE version > $1 ORDER BY version",
@@ -251,7 +323,7 @@ impl MapBackend for PgStore {
             .collect()
     }
 
-    fn load(&mut self, file: &MapFile) -> Result<(), StoreError> {
+    fn load_once(&mut self, file: &MapFile) -> Result<(), StoreError> {
         let mut tx = self.client.transaction()?;
         tx.execute(
             "LOCK TABLE planes, history, meta, tiles IN EXCLUSIVE MODE",
@@ -296,7 +368,7 @@ impl MapBackend for PgStore {
         Ok(())
     }
 
-    fn export(&mut self) -> Result<MapFile, StoreError> {
+    fn export_once(&mut self) -> Result<MapFile, StoreError> {
         let s = self.summary()?;
         let planes = self
             .client
@@ -305,6 +377,45 @@ impl MapBackend for PgStore {
             .map(|r| plane_from_bytes(r.get(0)))
             .collect::<Result<Vec<_>, _>>()?;
         Ok(map_file(s.version, s.datum, planes))
+    }
+}
+
+/// Each operation on a live connection: a connection the server closed (a restart, a fail-over,
+/// an administrator's `pg_terminate_backend`) is opened again and the operation tried once more.
+/// Retrying `apply` is safe: an update that committed before the connection died answers the
+/// retry with its recorded acknowledgement (its id), and one that did not is applied once.
+impl MapBackend for PgStore {
+    fn summary(&mut self) -> Result<Summary, StoreError> {
+        self.reconnecting(|s| s.summary_once())
+    }
+
+    fn region(&mut self, center: [f64; 2], radius: f64) -> Result<Region, StoreError> {
+        self.reconnecting(|s| s.region_once(center, radius))
+    }
+
+    fn plane(&mut self, id: u32) -> Result<Option<Plane>, StoreError> {
+        self.reconnecting(|s| s.plane_once(id))
+    }
+
+    fn apply(
+        &mut self,
+        up: &MapUpdate,
+        time_ns: i64,
+        limits: &Limits,
+    ) -> Result<UpdateAck, StoreError> {
+        self.reconnecting(|s| s.apply_once(up, time_ns, limits))
+    }
+
+    fn history(&mut self, after: u64) -> Result<Vec<HistoryEntry>, StoreError> {
+        self.reconnecting(|s| s.history_once(after))
+    }
+
+    fn load(&mut self, file: &MapFile) -> Result<(), StoreError> {
+        self.reconnecting(|s| s.load_once(file))
+    }
+
+    fn export(&mut self) -> Result<MapFile, StoreError> {
+        self.reconnecting(|s| s.export_once())
     }
 }
 

@@ -23,6 +23,9 @@ CREATE TABLE IF NOT EXISTS history (version INTEGER PRIMARY KEY, id TEXT NOT NUL
 CREATE TABLE IF NOT EXISTS acks (id TEXT PRIMARY KEY, request TEXT NOT NULL, ack TEXT NOT NULL);
 ";
 
+/// The memory map's upper bound: the file's size up to this (a city of 1 M planes is ~0.4 GB).
+const MMAP_BYTES: i64 = 1 << 30;
+
 pub struct SqliteStore {
     conn: Connection,
 }
@@ -39,6 +42,9 @@ impl SqliteStore {
             conn.busy_timeout(std::time::Duration::from_secs(5))?;
             conn.pragma_update(None, "journal_mode", "WAL")?;
             conn.pragma_update(None, "synchronous", "FULL")?;
+            // reads from the page cache the kernel already holds, not through read(2) into a
+            // second copy (a region query touches a few scattered pages of a large file)
+            conn.pragma_update(None, "mmap_size", MMAP_BYTES)?;
             conn.execute_batch(SCHEMA)?;
             Ok(conn)
         };
@@ -214,6 +220,15 @@ impl MapBackend for SqliteStore {
             tiles,
             planes,
         })
+    }
+
+    fn plane(&mut self, id: u32) -> Result<Option<Plane>, StoreError> {
+        let b: Option<Vec<u8>> = self
+            .conn
+            .prepare_cached("SELECT body FROM planes WHERE id = ?1")?
+            .query_row([id], |r| r.get(0))
+            .optional()?;
+        b.map(|b| plane_from_bytes(&b)).transpose()
     }
 
     fn apply(
