@@ -106,6 +106,18 @@ pub enum Cmd {
         #[arg(long)]
         vehicle: Option<String>,
     },
+    /// A ROS 2 node over rmw_zenoh: the mapped sensor topics in (as the vehicle's raw data),
+    /// nav_msgs/Odometry, PoseWithCovarianceStamped, /tf and /diagnostics out
+    /// (--config deploy/ros/bridge.toml; schemas/ros.md).
+    RosBridge {
+        #[command(flatten)]
+        session: SessionArgs,
+        #[command(flatten)]
+        metrics: MetricsArgs,
+        /// Vehicle name (key expressions lins/<vehicle>/…).
+        #[arg(long)]
+        vehicle: Option<String>,
+    },
     /// A Zenoh router for stages on several computers (stands in for zenohd).
     Router {
         #[command(flatten)]

@@ -148,6 +148,26 @@ pub mod ros {
         quat_of(r_frd_flu() * q_flu_sensor.to_rotation_matrix().matrix())
     }
 
+    /// Back to ROS for outputs: a body vector from FRD to FLU.
+    pub fn flu_from_frd(v_frd: &Vec3) -> Vec3 {
+        r_frd_flu().transpose() * v_frd
+    }
+
+    /// Back to ROS for outputs: a world vector from NED to ENU.
+    pub fn enu_from_ned(v_ned: &Vec3) -> Vec3 {
+        r_ned_enu().transpose() * v_ned
+    }
+
+    /// Back to ROS for outputs: a world covariance from NED to ENU.
+    pub fn enu_cov_from_ned(c_ned: &Mat3) -> Mat3 {
+        r_ned_enu().transpose() * c_ned * r_ned_enu()
+    }
+
+    /// Back to ROS for outputs: a body covariance from FRD to FLU.
+    pub fn flu_cov_from_frd(c_frd: &Mat3) -> Mat3 {
+        r_frd_flu().transpose() * c_frd * r_frd_flu()
+    }
+
     /// Back to ROS for outputs: `q_enu_flu` from `q_g_i`.
     pub fn q_enu_flu(q_ned_frd: &Quat) -> Quat {
         quat_of(r_ned_enu() * q_ned_frd.to_rotation_matrix().matrix() * r_frd_flu())
@@ -243,5 +263,18 @@ mod tests {
         );
         let c = ned_cov_from_enu(&Mat3::from_diagonal(&Vec3::new(1.0, 4.0, 9.0)));
         assert_eq!(c, Mat3::from_diagonal(&Vec3::new(4.0, 1.0, 9.0)));
+        // and back, for outputs: NED north 2, east 1, down −3 → ENU 1, 2, 3; FRD right → FLU −y
+        assert_eq!(
+            enu_from_ned(&Vec3::new(2.0, 1.0, -3.0)),
+            Vec3::new(1.0, 2.0, 3.0)
+        );
+        assert_eq!(
+            flu_from_frd(&Vec3::new(1.0, 2.0, 3.0)),
+            Vec3::new(1.0, -2.0, -3.0)
+        );
+        let c = enu_cov_from_ned(&Mat3::new(4.0, 0.5, 0.0, 0.5, 1.0, 0.0, 0.0, 0.0, 9.0));
+        assert_eq!(c, Mat3::new(1.0, 0.5, 0.0, 0.5, 4.0, 0.0, 0.0, 0.0, 9.0));
+        let c = flu_cov_from_frd(&Mat3::new(1.0, 0.5, 0.0, 0.5, 4.0, 0.0, 0.0, 0.0, 9.0));
+        assert_eq!(c, Mat3::new(1.0, -0.5, 0.0, -0.5, 4.0, 0.0, 0.0, 0.0, 9.0));
     }
 }

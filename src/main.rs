@@ -73,6 +73,15 @@ fn dispatch(cmd: Cmd) -> Result<()> {
             o.vehicle = vehicle;
             stages::viz(&o)?
         }
+        Cmd::RosBridge {
+            session,
+            metrics,
+            vehicle,
+        } => {
+            let mut o = session.with_metrics(&metrics);
+            o.vehicle = vehicle;
+            stages::ros_bridge(&o)?
+        }
         Cmd::Router { session, metrics } => stages::router(&session.with_metrics(&metrics))?,
         Cmd::Pki { identities, out } => eprintln!("{}", pki::command(&identities, &out)?),
         Cmd::MapUpdate(a) => print_json(&a.run()?)?,

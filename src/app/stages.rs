@@ -1,5 +1,5 @@
 //! The service's stage commands: each stage alone (`extractor`, `map-server`, `propagator`,
-//! `fusion`, `vehicle-sim`, `viz`, `router`) and the `map-update` client. Each reads a TOML config (`--config`, see `deploy/`) whose values the flags
+//! `fusion`, `vehicle-sim`, `viz`, `router`, `ros-bridge`) and the `map-update` client. Each reads a TOML config (`--config`, see `deploy/`) whose values the flags
 //! override, opens one Zenoh session, serves `/metrics` and `/health`, and stops on Ctrl-C or
 //! SIGTERM.
 
@@ -355,4 +355,41 @@ pub fn describe(d: &Description, with_records: bool) -> Result<(Header, Vec<Reco
     let seed = d.seed.unwrap_or(sc.seed);
     crate::sim::sensors::simulate(&sc, seed, crate::sim::sensors::ScanPolicy::All, 10.0)
         .map_err(anyhow::Error::msg)
+}
+
+/// The ROS 2 bridge (`lidar-ins ros-bridge --config FILE.toml`): its own file
+/// (`deploy/ros/bridge.toml`: session, metrics, `[ros]`), the flags over it.
+pub fn ros_bridge(args: &StageOverrides) -> Result<()> {
+    let path = args
+        .config
+        .as_ref()
+        .context("ros-bridge needs --config FILE.toml (see deploy/ros/bridge.toml)")?;
+    let (file, opts) = svc::ros_bridge::load(path)?;
+    let mut cfg = StageConfig {
+        vehicle: file.vehicle,
+        zenoh: file.zenoh,
+        metrics: file.metrics,
+        metrics_token_file: file.metrics_token_file,
+        ..StageConfig::default()
+    };
+    if let Some(v) = &args.vehicle {
+        cfg.vehicle = v.clone();
+    }
+    if let Some(m) = args.mode {
+        cfg.zenoh.mode = m;
+    }
+    if !args.listen.is_empty() {
+        cfg.zenoh.listen = args.listen.clone();
+    }
+    if !args.connect.is_empty() {
+        cfg.zenoh.connect = args.connect.clone();
+    }
+    if let Some(m) = &args.metrics {
+        cfg.metrics = Some(m.clone());
+    }
+    runtime()?.block_on(with_stage(&cfg, "ros-bridge", |ctx| async move {
+        let c = svc::ros_bridge::run(ctx, opts).await?;
+        eprintln!("ros-bridge: {c:?}");
+        Ok(())
+    }))
 }

@@ -347,6 +347,214 @@ pub fn tf_message(payload: &[u8]) -> Result<Vec<Transform>, CdrError> {
     Ok(out)
 }
 
+/// A CDR_LE (XCDR1) payload being written: the encapsulation header `00 01 00 00`, then each
+/// primitive aligned to its size relative to the end of that header, as [`Reader`] reads it
+/// (and as rosbags and rmw_zenoh's Fast-CDR write it).
+pub struct Writer {
+    buf: Vec<u8>,
+}
+
+impl Default for Writer {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl Writer {
+    pub fn new() -> Writer {
+        Writer {
+            buf: vec![0, 1, 0, 0],
+        }
+    }
+
+    fn put<const N: usize>(&mut self, bytes: [u8; N]) {
+        let pos = self.buf.len() - 4;
+        let pad = pos.div_ceil(N) * N - pos;
+        self.buf.extend(std::iter::repeat_n(0u8, pad));
+        self.buf.extend(bytes);
+    }
+
+    pub fn u8(&mut self, v: u8) {
+        self.put([v]);
+    }
+    pub fn i8(&mut self, v: i8) {
+        self.put(v.to_le_bytes());
+    }
+    pub fn i32(&mut self, v: i32) {
+        self.put(v.to_le_bytes());
+    }
+    pub fn u32(&mut self, v: u32) {
+        self.put(v.to_le_bytes());
+    }
+    pub fn f64(&mut self, v: f64) {
+        self.put(v.to_le_bytes());
+    }
+
+    /// A string: its `u32` length counting the NUL, the bytes, the NUL.
+    pub fn string(&mut self, s: &str) {
+        self.u32(s.len() as u32 + 1);
+        self.buf.extend(s.as_bytes());
+        self.buf.push(0);
+    }
+
+    pub fn f64s(&mut self, v: &[f64]) {
+        for x in v {
+            self.f64(*x);
+        }
+    }
+
+    pub fn vec3(&mut self, v: &Vec3) {
+        self.f64s(v.as_slice());
+    }
+
+    /// `geometry_msgs/Quaternion` (x, y, z, w).
+    pub fn quat(&mut self, q: &RawQuat) {
+        self.f64s(&q.0);
+    }
+
+    pub fn header(&mut self, h: &Stamp, frame_id: &str) {
+        self.i32(h.sec);
+        self.u32(h.nanosec);
+        self.string(frame_id);
+    }
+
+    pub fn finish(self) -> Vec<u8> {
+        self.buf
+    }
+}
+
+/// `builtin_interfaces/Time`: whole seconds (floor) and the nanoseconds after them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Stamp {
+    pub sec: i32,
+    pub nanosec: u32,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("time {0} ns is outside builtin_interfaces/Time (i32 seconds)")]
+pub struct StampRange(pub TimeNs);
+
+impl Stamp {
+    pub fn of(t_ns: TimeNs) -> Result<Stamp, StampRange> {
+        let sec = i32::try_from(t_ns.div_euclid(NS_PER_S)).map_err(|_| StampRange(t_ns))?;
+        Ok(Stamp {
+            sec,
+            nanosec: t_ns.rem_euclid(NS_PER_S) as u32,
+        })
+    }
+}
+
+/// `geometry_msgs/PoseWithCovariance`: position, orientation, and the 6 × 6 row-major
+/// covariance of (x, y, z, rotation about x, y, z).
+#[derive(Debug, Clone, PartialEq)]
+pub struct PoseWithCovariance {
+    pub position: Vec3,
+    pub orientation: RawQuat,
+    pub covariance: [f64; 36],
+}
+
+impl PoseWithCovariance {
+    fn write(&self, w: &mut Writer) {
+        w.vec3(&self.position);
+        w.quat(&self.orientation);
+        w.f64s(&self.covariance);
+    }
+}
+
+/// `geometry_msgs/TwistWithCovariance`: linear, angular, 6 × 6 covariance.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TwistWithCovariance {
+    pub linear: Vec3,
+    pub angular: Vec3,
+    pub covariance: [f64; 36],
+}
+
+/// `nav_msgs/msg/Odometry` to write.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OdometryOut {
+    pub stamp: Stamp,
+    pub frame_id: String,
+    pub child_frame_id: String,
+    pub pose: PoseWithCovariance,
+    pub twist: TwistWithCovariance,
+}
+
+pub fn encode_odometry(o: &OdometryOut) -> Vec<u8> {
+    let mut w = Writer::new();
+    w.header(&o.stamp, &o.frame_id);
+    w.string(&o.child_frame_id);
+    o.pose.write(&mut w);
+    w.vec3(&o.twist.linear);
+    w.vec3(&o.twist.angular);
+    w.f64s(&o.twist.covariance);
+    w.finish()
+}
+
+/// `geometry_msgs/msg/PoseWithCovarianceStamped`.
+pub fn encode_pose_with_covariance_stamped(
+    stamp: &Stamp,
+    frame_id: &str,
+    pose: &PoseWithCovariance,
+) -> Vec<u8> {
+    let mut w = Writer::new();
+    w.header(stamp, frame_id);
+    pose.write(&mut w);
+    w.finish()
+}
+
+/// One `geometry_msgs/TransformStamped` to write: `child` in `parent`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TransformOut {
+    pub stamp: Stamp,
+    pub parent: String,
+    pub child: String,
+    pub translation: Vec3,
+    pub rotation: RawQuat,
+}
+
+/// `tf2_msgs/msg/TFMessage`.
+pub fn encode_tf_message(ts: &[TransformOut]) -> Vec<u8> {
+    let mut w = Writer::new();
+    w.u32(ts.len() as u32);
+    for t in ts {
+        w.header(&t.stamp, &t.parent);
+        w.string(&t.child);
+        w.vec3(&t.translation);
+        w.quat(&t.rotation);
+    }
+    w.finish()
+}
+
+/// `diagnostic_msgs/DiagnosticStatus`: level (0 OK, 1 WARN, 2 ERROR, 3 STALE), name, message,
+/// hardware id, key/value pairs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DiagnosticStatus {
+    pub level: u8,
+    pub name: String,
+    pub message: String,
+    pub hardware_id: String,
+    pub values: Vec<(String, String)>,
+}
+
+/// `diagnostic_msgs/msg/DiagnosticArray`.
+pub fn encode_diagnostic_array(stamp: &Stamp, frame_id: &str, st: &[DiagnosticStatus]) -> Vec<u8> {
+    let mut w = Writer::new();
+    w.header(stamp, frame_id);
+    w.u32(st.len() as u32);
+    for s in st {
+        w.u8(s.level);
+        w.string(&s.name);
+        w.string(&s.message);
+        w.string(&s.hardware_id);
+        w.u32(s.values.len() as u32);
+        for (k, v) in &s.values {
+            w.string(k);
+            w.string(v);
+        }
+    }
+    w.finish()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -382,5 +590,49 @@ mod tests {
             tf_message(&q),
             Err(CdrError::BadLength { n: u32::MAX, .. })
         ));
+    }
+
+    #[test]
+    fn written_messages_read_back() {
+        let stamp = Stamp::of(-1).unwrap();
+        assert_eq!(stamp, Stamp { sec: -1, nanosec: 999_999_999 });
+        assert!(Stamp::of(i64::MAX).is_err());
+        let stamp = Stamp::of(1_700_000_000_250_000_001).unwrap();
+        let mut cov = [0.0; 36];
+        cov[0] = 4.0;
+        cov[35] = 9.0;
+        let o = OdometryOut {
+            stamp,
+            frame_id: "map".into(),
+            child_frame_id: "base_link".into(),
+            pose: PoseWithCovariance {
+                position: Vec3::new(1.0, -2.0, 3.5),
+                orientation: RawQuat([0.0, 0.0, 0.6, 0.8]),
+                covariance: cov,
+            },
+            twist: TwistWithCovariance {
+                linear: Vec3::new(5.0, 0.25, -0.5),
+                angular: Vec3::zeros(),
+                covariance: cov,
+            },
+        };
+        let back = odometry(&encode_odometry(&o)).unwrap();
+        assert_eq!(back.header.stamp_ns, 1_700_000_000_250_000_001);
+        assert_eq!(back.header.frame_id, "map");
+        assert_eq!(back.child_frame_id, "base_link");
+        assert_eq!(back.position, o.pose.position);
+        assert_eq!(back.orientation, o.pose.orientation);
+        assert_eq!(back.linear, o.twist.linear);
+        let t = TransformOut {
+            stamp,
+            parent: "map".into(),
+            child: "imu".into(),
+            translation: Vec3::new(1.0, 2.0, 3.0),
+            rotation: RawQuat([0.0, 0.0, 0.0, 1.0]),
+        };
+        let back = tf_message(&encode_tf_message(&[t.clone(), t])).unwrap();
+        assert_eq!(back.len(), 2);
+        assert_eq!((back[1].parent.as_str(), back[1].child.as_str()), ("map", "imu"));
+        assert_eq!(back[1].translation, Vec3::new(1.0, 2.0, 3.0));
     }
 }

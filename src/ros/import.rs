@@ -689,7 +689,7 @@ fn lidar_config(
 }
 
 /// `sensor_msgs/Imu` (FLU) → ω_m, a_m in I (FRD).
-fn imu_sample(data: &[u8], offset: TimeNs) -> Result<ImuSample, Drop> {
+pub fn imu_sample(data: &[u8], offset: TimeNs) -> Result<ImuSample, Drop> {
     let m = cdr::imu(data).map_err(|_| Drop::Decode)?;
     let s = ImuSample {
         t_ns: m.header.stamp_ns + offset,
@@ -704,7 +704,7 @@ fn imu_sample(data: &[u8], offset: TimeNs) -> Result<ImuSample, Drop> {
 }
 
 /// A LaserScan as the log's scan, no-returns mapped as [`NoReturns`] says.
-fn scan_of(m: &cdr::LaserScan, name: String, offset: TimeNs, nr: &mut NoReturns) -> Scan {
+pub fn scan_of(m: &cdr::LaserScan, name: String, offset: TimeNs, nr: &mut NoReturns) -> Scan {
     let (lo, hi) = (m.range_min, m.range_max);
     let ranges = m
         .ranges
@@ -739,7 +739,7 @@ fn scan_of(m: &cdr::LaserScan, name: String, offset: TimeNs, nr: &mut NoReturns)
 }
 
 /// `NavSatFix` → the antenna in G through the datum; 1σ from the ENU covariance.
-fn gnss_fix(
+pub fn gnss_fix(
     m: &cdr::NavSatFix,
     datum: &Datum,
     cfg: &TopicConfig,

@@ -5,6 +5,7 @@
 //! - [`fusion`]: IMU, GNSS and lines in, the engine on a delayed horizon, snapshots and progress out.
 //! - [`propagator`]: IMU and fusion snapshots in, the navigation state at the IMU rate out.
 //! - [`map_server`]: the fleet map: region queries, compare-and-set updates, notices.
+//! - [`ros_bridge`]: a ROS 2 node over rmw_zenoh: sensor topics in, navigation out.
 //! - [`source`]: a vehicle's raw data: a log paced on fusion's progress, or live in real time.
 //! - [`telemetry`]: Prometheus metrics and health over HTTP.
 
@@ -15,6 +16,7 @@ pub mod latency;
 pub mod map_client;
 pub mod map_server;
 pub mod propagator;
+pub mod ros_bridge;
 pub mod source;
 pub mod telemetry;
 pub mod viz;

@@ -1,0 +1,641 @@
+//! The ROS 2 bridge stage (`lidar-ins ros-bridge`): a node on the vehicle's ROS 2 graph over
+//! rmw_zenoh (`ros::rmw_zenoh`; `schemas/ros.md`). The mapped sensor topics (IMU, LaserScan,
+//! NavSatFix) in — CDR with rmw_zenoh's attachment — the project's postcard messages out on
+//! `lins/<vehicle>/…`, as a vehicle source publishes them (`service::source`); and the
+//! propagator's `NavMsg` in, `nav_msgs/Odometry`, `PoseWithCovarianceStamped`, `/tf` and
+//! `/diagnostics` out. Liveliness tokens put the node and its topics in `ros2 node list` and
+//! `ros2 topic list`. Postcard stays the internal wire; ROS 2 is an edge. Wiring only: every
+//! conversion is `ros::live`'s.
+
+use super::telemetry::{HealthStatus, RateLimit, Telemetry};
+use super::{recv_msg, Ctx, ZenohContext, ZenohOpts};
+use crate::conventions::{ns_to_s, s_to_ns, TimeNs, Vec3};
+use crate::geo::Datum;
+use crate::msg::{encode, keys, quat_from_wire, GnssMsg, ImuMsg, NavMsg, ScanMsg, Validate};
+use crate::ros::cdr;
+use crate::ros::import::NoReturns;
+use crate::ros::live::{self, Converted, Input, NavIn, OutFrames, Refusal, Sequences};
+use crate::ros::rmw_zenoh::{self as rz, Attachment, EntityKind, MsgType, Node, Qos, TopicName};
+use crate::ros::topics::RosConfig;
+use anyhow::Context as _;
+use serde::Deserialize;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicI64, Ordering};
+use std::sync::{Arc, Mutex};
+use zenoh::qos::CongestionControl;
+use zenoh::Wait;
+
+pub const STAGE: &str = "ros-bridge";
+
+/// The bridge's TOML file (`deploy/ros/bridge.toml`): the stage's session and metrics, and the
+/// `[ros]` section.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BridgeFile {
+    pub vehicle: String,
+    pub zenoh: ZenohOpts,
+    pub metrics: Option<String>,
+    pub metrics_token_file: Option<PathBuf>,
+    pub ros: RosSection,
+}
+
+impl Default for BridgeFile {
+    fn default() -> Self {
+        BridgeFile {
+            vehicle: "car1".into(),
+            zenoh: ZenohOpts::default(),
+            metrics: None,
+            metrics_token_file: None,
+            ros: RosSection::default(),
+        }
+    }
+}
+
+/// `[ros]`: the ROS side of the bridge.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RosSection {
+    /// The topic mapping (`schemas/ros.md`, as for bags), relative to this file.
+    pub mapping: Option<PathBuf>,
+    /// `ROS_DOMAIN_ID`.
+    pub domain_id: u32,
+    pub node: String,
+    /// "" or `/ns`.
+    pub namespace: String,
+    pub enclave: String,
+    /// Extractor shards of the vehicle: scan k of a sensor goes to shard k mod shards.
+    pub shards: u32,
+    /// The world frame of the outputs (ENU).
+    pub map_frame: String,
+    /// The body frame of the outputs: the IMU's frame in FLU.
+    pub body_frame: String,
+    pub odometry_topic: String,
+    pub pose_topic: String,
+    /// Publish the body's transform on `/tf`.
+    pub tf: bool,
+    /// `diagnostic_msgs/DiagnosticArray` topic; "" for none.
+    pub diagnostics_topic: String,
+    /// Navigation time between two diagnostics (s).
+    pub diagnostics_period_s: f64,
+}
+
+impl Default for RosSection {
+    fn default() -> Self {
+        RosSection {
+            mapping: None,
+            domain_id: 0,
+            node: "lidar_ins".into(),
+            namespace: String::new(),
+            enclave: String::new(),
+            shards: 1,
+            map_frame: "map".into(),
+            body_frame: "base_link".into(),
+            odometry_topic: "/lidar_ins/odometry".into(),
+            pose_topic: "/lidar_ins/pose".into(),
+            tf: true,
+            diagnostics_topic: "/diagnostics".into(),
+            diagnostics_period_s: 1.0,
+        }
+    }
+}
+
+/// The bridge as it runs: inputs resolved, names checked.
+#[derive(Debug, Clone)]
+pub struct BridgeOpts {
+    pub inputs: Vec<Input>,
+    pub datum: Option<Datum>,
+    pub domain_id: u32,
+    pub node: String,
+    pub namespace: String,
+    pub enclave: String,
+    pub shards: u32,
+    pub frames: OutFrames,
+    pub odometry: TopicName,
+    pub pose: TopicName,
+    pub tf: bool,
+    pub diagnostics: Option<TopicName>,
+    pub diagnostics_period_ns: TimeNs,
+}
+
+impl BridgeOpts {
+    /// Resolve a `[ros]` section over its topic mapping.
+    pub fn new(r: &RosSection, mapping: &RosConfig) -> anyhow::Result<BridgeOpts> {
+        let (inputs, datum) = live::inputs(mapping)?;
+        for i in inputs.iter().filter(|i| i.role == crate::ros::topics::Role::Lidar) {
+            keys::Name::new(&i.cfg.lidar_name())
+                .with_context(|| format!("topic '{}': lidar name", i.cfg.topic))?;
+        }
+        anyhow::ensure!(r.shards >= 1, "[ros] shards must be at least 1");
+        let period = r.diagnostics_period_s;
+        anyhow::ensure!(
+            period > 0.0 && period.is_finite(),
+            "[ros] diagnostics_period_s must be > 0, got {period}"
+        );
+        let topic = |s: &str, key: &str| {
+            TopicName::new(s).with_context(|| format!("[ros] {key}"))
+        };
+        let opts = BridgeOpts {
+            inputs,
+            datum,
+            domain_id: r.domain_id,
+            node: r.node.clone(),
+            namespace: r.namespace.clone(),
+            enclave: r.enclave.clone(),
+            shards: r.shards,
+            frames: OutFrames {
+                map: r.map_frame.clone(),
+                body: r.body_frame.clone(),
+            },
+            odometry: topic(&r.odometry_topic, "odometry_topic")?,
+            pose: topic(&r.pose_topic, "pose_topic")?,
+            tf: r.tf,
+            diagnostics: match r.diagnostics_topic.as_str() {
+                "" => None,
+                s => Some(topic(s, "diagnostics_topic")?),
+            },
+            diagnostics_period_ns: s_to_ns(period),
+        };
+        opts.node_of("check").validate()?;
+        Ok(opts)
+    }
+
+    /// The graph node in session `session_id`.
+    fn node_of(&self, session_id: &str) -> Node {
+        Node {
+            domain_id: self.domain_id,
+            session_id: session_id.to_string(),
+            node_id: 0,
+            enclave: self.enclave.clone(),
+            namespace: self.namespace.clone(),
+            name: self.node.clone(),
+        }
+    }
+}
+
+/// Load the bridge's file and its mapping; the stage's session settings for `with_stage`.
+pub fn load(path: &Path) -> anyhow::Result<(BridgeFile, BridgeOpts)> {
+    let text = std::fs::read_to_string(path).with_context(|| path.display().to_string())?;
+    let file: BridgeFile = toml::from_str(&text).with_context(|| path.display().to_string())?;
+    let mapping = file
+        .ros
+        .mapping
+        .as_ref()
+        .with_context(|| format!("{}: [ros] mapping (the topic mapping file) is required", path.display()))?;
+    let mapping = path.parent().unwrap_or(Path::new(".")).join(mapping);
+    let cfg = RosConfig::load(&mapping)?;
+    let opts = BridgeOpts::new(&file.ros, &cfg).with_context(|| mapping.display().to_string())?;
+    Ok((file, opts))
+}
+
+/// What the bridge did, by topic (the metrics carry the same counts).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct BridgeCounts {
+    /// Samples converted and published, by ROS topic.
+    pub bridged: BTreeMap<String, u64>,
+    /// Samples refused, by ROS topic and reason.
+    pub refused: BTreeMap<(String, Refusal), u64>,
+    /// Sequence numbers skipped by the publishers of a topic.
+    pub sequence_gaps: BTreeMap<String, u64>,
+    /// Navigation states in, and ROS messages out by ROS topic.
+    pub nav: u64,
+    pub published: BTreeMap<String, u64>,
+}
+
+/// One ROS output: its Zenoh publisher and the attachment it puts on every sample.
+struct RosOut {
+    topic: TopicName,
+    publisher: zenoh::pubsub::Publisher<'static>,
+    seq: AtomicI64,
+    gid: [u8; rz::GID_LEN],
+}
+
+impl RosOut {
+    fn put(&self, payload: Vec<u8>, counts: &Mutex<BridgeCounts>, tel: &Telemetry) {
+        let attachment = Attachment {
+            sequence_number: self.seq.fetch_add(1, Ordering::Relaxed) + 1,
+            source_timestamp_ns: now_ns(),
+            gid: self.gid,
+        };
+        let sent = self
+            .publisher
+            .put(payload)
+            .attachment(attachment.encode().to_vec())
+            .wait();
+        match sent {
+            Ok(()) => {
+                tel.published(STAGE, self.topic.as_str());
+                let mut c = counts.lock().expect("bridge counts");
+                *c.published.entry(self.topic.to_string()).or_default() += 1;
+            }
+            Err(e) => tracing::warn!("{STAGE}: {} not sent: {e}", self.topic),
+        }
+    }
+}
+
+/// rmw_zenoh's source timestamp: the publisher's wall clock (ns since the UNIX epoch).
+fn now_ns() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as i64)
+        .unwrap_or(0)
+}
+
+/// The metrics the telemetry's I/O counters do not have.
+struct BridgeMetrics {
+    gaps: prometheus::IntCounterVec,
+}
+
+impl BridgeMetrics {
+    fn register(tel: &Telemetry) -> anyhow::Result<BridgeMetrics> {
+        let gaps = prometheus::IntCounterVec::new(
+            prometheus::Opts::new(
+                "lins_ros_bridge_sequence_gaps_total",
+                "rmw_zenoh sequence numbers skipped by a topic's publishers (samples lost)",
+            ),
+            &["topic"],
+        )?;
+        tel.registry.register(Box::new(gaps.clone()))?;
+        Ok(BridgeMetrics { gaps })
+    }
+}
+
+/// What every callback shares.
+struct Shared {
+    tel: Telemetry,
+    metrics: BridgeMetrics,
+    counts: Mutex<BridgeCounts>,
+    refusals: RateLimit,
+    opts: BridgeOpts,
+}
+
+impl Shared {
+    fn refuse(&self, topic: &str, why: Refusal, detail: &str) {
+        self.tel
+            .io
+            .rejected
+            .with_label_values(&[STAGE, topic, why.label()])
+            .inc();
+        let mut c = self.counts.lock().expect("bridge counts");
+        *c.refused.entry((topic.to_string(), why)).or_default() += 1;
+        drop(c);
+        if let Some(held) = self.refusals.admit(STAGE, topic) {
+            tracing::warn!(
+                "{STAGE}: refused a sample on {topic}: {} {detail} ({held} more refused on it in the last interval)",
+                why.label()
+            );
+        }
+    }
+}
+
+/// The project's publisher(s) of one input: IMU, GNSS, or a LIDAR's shards.
+enum LinsOut {
+    Imu(zenoh::pubsub::Publisher<'static>),
+    Gnss(zenoh::pubsub::Publisher<'static>),
+    Scan(Vec<zenoh::pubsub::Publisher<'static>>),
+}
+
+/// Per input topic: its route, its publishers' sequence numbers, its scan count.
+struct InputState {
+    input: Input,
+    out: LinsOut,
+    sequences: Sequences,
+    scans: u64,
+    no_returns: NoReturns,
+}
+
+/// Run the bridge until `ctx.stop`; the counts of what it did.
+pub async fn run(ctx: Ctx, opts: BridgeOpts) -> anyhow::Result<BridgeCounts> {
+    let Ctx {
+        session,
+        vehicle,
+        telemetry: tel,
+        mut stop,
+    } = ctx;
+    tel.set_health(STAGE, HealthStatus::Starting, "declaring topics");
+    let _alive = super::declare_alive(&session, &vehicle, STAGE).await?;
+    let shared = Arc::new(Shared {
+        metrics: BridgeMetrics::register(&tel)?,
+        tel: tel.clone(),
+        counts: Mutex::new(BridgeCounts::default()),
+        refusals: RateLimit::new(std::time::Duration::from_secs(5)),
+        opts: opts.clone(),
+    });
+    let node = opts.node_of(&session.zid().to_string());
+    let mut graph = Graph::new(&session, node.clone());
+    let mut subs = Vec::new();
+    for input in &opts.inputs {
+        let out = lins_publishers(&session, &vehicle, input, opts.shards).await?;
+        subs.push(subscribe_input(&session, &shared, input.clone(), out).await?);
+        graph.entity(EntityKind::Subscription, &input.topic, &input.ty);
+    }
+    let outs = ros_outputs(&session, &opts, &mut graph).await?;
+    let _nav = subscribe_nav(&session, &vehicle, &shared, outs).await?;
+    let _tokens = graph.declare().await?;
+    tel.set_health(
+        STAGE,
+        HealthStatus::Ok,
+        format!("node {} bridging {} topics", node.name, opts.inputs.len()),
+    );
+    while !*stop.borrow() {
+        if stop.changed().await.is_err() {
+            break;
+        }
+    }
+    tel.set_health(STAGE, HealthStatus::Stopped, "stopped");
+    drop(subs);
+    let counts = shared.counts.lock().expect("bridge counts").clone();
+    Ok(counts)
+}
+
+/// The node's graph entities, declared as liveliness tokens once every subscriber and
+/// publisher exists (a ROS tool that sees a topic can then use it).
+struct Graph<'a> {
+    session: &'a zenoh::Session,
+    node: Node,
+    keys: Vec<String>,
+}
+
+impl<'a> Graph<'a> {
+    fn new(session: &'a zenoh::Session, node: Node) -> Graph<'a> {
+        let keys = vec![node.token()];
+        Graph {
+            session,
+            node,
+            keys,
+        }
+    }
+
+    /// Add an entity; its id (rmw_zenoh numbers a node's entities after the node's own).
+    fn entity(&mut self, kind: EntityKind, topic: &TopicName, ty: &MsgType) -> u32 {
+        let id = self.keys.len() as u32;
+        let qos = Qos { depth: 10 };
+        self.keys
+            .push(self.node.entity_token(id, kind, topic, ty, &qos));
+        id
+    }
+
+    async fn declare(self) -> anyhow::Result<Vec<zenoh::liveliness::LivelinessToken>> {
+        let mut tokens = Vec::new();
+        for k in self.keys {
+            let t = self
+                .session
+                .liveliness()
+                .declare_token(k.clone())
+                .await
+                .zenoh_context(|| format!("liveliness token {k}"))?;
+            tokens.push(t);
+        }
+        Ok(tokens)
+    }
+}
+
+async fn publisher(
+    session: &zenoh::Session,
+    key: String,
+) -> anyhow::Result<zenoh::pubsub::Publisher<'static>> {
+    session
+        .declare_publisher(key.clone())
+        .congestion_control(CongestionControl::Block)
+        .await
+        .zenoh_context(|| format!("publisher {key}"))
+}
+
+async fn lins_publishers(
+    session: &zenoh::Session,
+    vehicle: &keys::Name,
+    input: &Input,
+    shards: u32,
+) -> anyhow::Result<LinsOut> {
+    use crate::ros::topics::Role;
+    Ok(match input.role {
+        Role::Imu => LinsOut::Imu(publisher(session, keys::imu(vehicle)).await?),
+        Role::Gnss => LinsOut::Gnss(publisher(session, keys::gnss(vehicle)).await?),
+        _ => {
+            let name = keys::Name::new(&input.cfg.lidar_name()).map_err(anyhow::Error::msg)?;
+            let mut v = Vec::new();
+            for shard in 0..shards {
+                v.push(publisher(session, keys::scan(vehicle, &name, shard)).await?);
+            }
+            LinsOut::Scan(v)
+        }
+    })
+}
+
+/// Subscribe to one input topic under any type and hash (a wrong one is counted, not missed).
+async fn subscribe_input(
+    session: &zenoh::Session,
+    shared: &Arc<Shared>,
+    input: Input,
+    out: LinsOut,
+) -> anyhow::Result<zenoh::pubsub::Subscriber<()>> {
+    let key = rz::topic_key_any_type(shared.opts.domain_id, &input.topic);
+    let state = Mutex::new(InputState {
+        input,
+        out,
+        sequences: Sequences::default(),
+        scans: 0,
+        no_returns: NoReturns::default(),
+    });
+    let sh = shared.clone();
+    session
+        .declare_subscriber(key.clone())
+        .callback(move |s| on_input(&sh, &mut state.lock().expect("input state"), &s))
+        .await
+        .zenoh_context(|| format!("subscriber {key}"))
+}
+
+/// One sample of an input topic: convert, validate, publish on `lins/<vehicle>/…`.
+fn on_input(sh: &Shared, st: &mut InputState, s: &zenoh::sample::Sample) {
+    let started = std::time::Instant::now();
+    let topic = st.input.topic.to_string();
+    let payload = s.payload().to_bytes();
+    let attachment = s.attachment().map(|a| a.to_bytes());
+    let converted = live::convert(
+        &st.input,
+        sh.opts.domain_id,
+        sh.opts.datum.as_ref(),
+        s.key_expr().as_str(),
+        &payload,
+        attachment.as_deref(),
+        &mut st.no_returns,
+    );
+    let (att, c) = match converted {
+        Ok(x) => x,
+        Err(why) => return sh.refuse(&topic, why, s.key_expr().as_str()),
+    };
+    let gaps = st.sequences.observe(&att);
+    if gaps > 0 {
+        sh.metrics.gaps.with_label_values(&[&topic]).inc_by(gaps);
+        let mut cnt = sh.counts.lock().expect("bridge counts");
+        *cnt.sequence_gaps.entry(topic.clone()).or_default() += gaps;
+    }
+    if let Err(why) = publish_lins(st, c) {
+        return sh.refuse(&topic, Refusal::Invalid, why);
+    }
+    sh.tel.received(STAGE, &topic);
+    *sh.counts
+        .lock()
+        .expect("bridge counts")
+        .bridged
+        .entry(topic)
+        .or_default() += 1;
+    sh.tel
+        .io
+        .processing
+        .with_label_values(&[STAGE])
+        .observe(started.elapsed().as_secs_f64());
+}
+
+/// The converted sample as the project's message, validated as a receiver would.
+fn publish_lins(st: &mut InputState, c: Converted) -> Result<(), &'static str> {
+    let (bytes, publisher) = match (c, &st.out) {
+        (Converted::Imu(s), LinsOut::Imu(p)) => {
+            let m = ImuMsg::from(&s);
+            m.validate()?;
+            (encode(&m), p)
+        }
+        (Converted::Gnss(g), LinsOut::Gnss(p)) => {
+            let m = GnssMsg::from(&g);
+            m.validate()?;
+            (encode(&m), p)
+        }
+        (Converted::Scan(scan), LinsOut::Scan(shards)) => {
+            let m = ScanMsg::from_scan(&scan, st.scans + 1);
+            m.validate()?;
+            st.scans += 1;
+            let shard = (m.seq % shards.len() as u64) as usize;
+            (encode(&m), &shards[shard])
+        }
+        _ => return Err("a sample of another role"),
+    };
+    publisher.put(bytes).wait().map_err(|e| {
+        tracing::warn!("{STAGE}: not sent: {e}");
+        "not sent"
+    })
+}
+
+/// The ROS outputs of the navigation state.
+struct NavOuts {
+    odometry: RosOut,
+    pose: RosOut,
+    tf: Option<RosOut>,
+    diagnostics: Option<RosOut>,
+    /// Navigation time of the last diagnostics sent.
+    last_diag: Mutex<Option<TimeNs>>,
+}
+
+async fn ros_outputs(
+    session: &zenoh::Session,
+    opts: &BridgeOpts,
+    graph: &mut Graph<'_>,
+) -> anyhow::Result<NavOuts> {
+    let tf_topic = TopicName::new("/tf")?;
+    let odometry = ros_out(session, opts, graph, &opts.odometry, &rz::ODOMETRY).await?;
+    let pose = ros_out(session, opts, graph, &opts.pose, &rz::POSE_WITH_COVARIANCE_STAMPED).await?;
+    let tf = match opts.tf {
+        true => Some(ros_out(session, opts, graph, &tf_topic, &rz::TF_MESSAGE).await?),
+        false => None,
+    };
+    let diagnostics = match &opts.diagnostics {
+        Some(t) => Some(ros_out(session, opts, graph, t, &rz::DIAGNOSTIC_ARRAY).await?),
+        None => None,
+    };
+    Ok(NavOuts {
+        odometry,
+        pose,
+        tf,
+        diagnostics,
+        last_diag: Mutex::new(None),
+    })
+}
+
+async fn ros_out(
+    session: &zenoh::Session,
+    opts: &BridgeOpts,
+    graph: &mut Graph<'_>,
+    topic: &TopicName,
+    ty: &MsgType,
+) -> anyhow::Result<RosOut> {
+    let key = rz::topic_key(opts.domain_id, topic, ty);
+    let id = graph.entity(EntityKind::Publisher, topic, ty);
+    Ok(RosOut {
+        topic: topic.clone(),
+        publisher: publisher(session, key).await?,
+        seq: AtomicI64::new(0),
+        gid: rz::gid(&session.zid().to_string(), id),
+    })
+}
+
+async fn subscribe_nav(
+    session: &zenoh::Session,
+    vehicle: &keys::Name,
+    shared: &Arc<Shared>,
+    outs: NavOuts,
+) -> anyhow::Result<zenoh::pubsub::Subscriber<()>> {
+    let key = keys::nav(vehicle);
+    let sh = shared.clone();
+    session
+        .declare_subscriber(key.clone())
+        .callback(move |s| {
+            if let Some(m) = recv_msg::<NavMsg>(&sh.tel, STAGE, "nav", &s) {
+                on_nav(&sh, &outs, &m);
+            }
+        })
+        .await
+        .zenoh_context(|| format!("subscriber {key}"))
+}
+
+/// One navigation state → Odometry, pose, `/tf`, and diagnostics once per period.
+fn on_nav(sh: &Shared, outs: &NavOuts, m: &NavMsg) {
+    let n = NavIn {
+        t_ns: m.t_ns,
+        p_g_i: Vec3::from(m.p_g_i),
+        v_g_i: Vec3::from(m.v_g_i),
+        q_g_i: quat_from_wire(&m.q_g_i),
+        sigma_p: Vec3::from(m.sigma_p),
+        sigma_v: Vec3::from(m.sigma_v),
+        sigma_att: Vec3::from(m.sigma_att),
+    };
+    let o = match live::nav_outputs(&n, &sh.opts.frames) {
+        Ok(o) => o,
+        Err(e) => {
+            let err = crate::msg::DecodeError::Invalid("time outside builtin_interfaces/Time");
+            tracing::debug!("{STAGE}: {e}");
+            return sh.tel.rejected(STAGE, "nav", &err);
+        }
+    };
+    sh.counts.lock().expect("bridge counts").nav += 1;
+    let (counts, tel, frames) = (&sh.counts, &sh.tel, &sh.opts.frames);
+    outs.odometry
+        .put(cdr::encode_odometry(&o.odometry), counts, tel);
+    let pose = cdr::encode_pose_with_covariance_stamped(&o.odometry.stamp, &frames.map, &o.pose);
+    outs.pose.put(pose, counts, tel);
+    if let Some(tf) = &outs.tf {
+        tf.put(cdr::encode_tf_message(&[o.transform]), counts, tel);
+    }
+    if let Some(d) = &outs.diagnostics {
+        if diagnostics_due(outs, m.t_ns, sh.opts.diagnostics_period_ns) {
+            let status = live::nav_diagnostic(
+                &format!("{}: navigation", sh.opts.node),
+                m.integrity.into(),
+                m.status == crate::msg::NavStatus::DeadReckoning,
+                &n.sigma_p,
+                ns_to_s(m.t_ns - m.base_t_ns),
+            );
+            let bytes = cdr::encode_diagnostic_array(&o.odometry.stamp, "", &[status]);
+            d.put(bytes, counts, tel);
+        }
+    }
+}
+
+/// Whether a period of navigation time has passed since the last diagnostics (or none yet, or
+/// time went back: a restarted source).
+fn diagnostics_due(outs: &NavOuts, t_ns: TimeNs, period_ns: TimeNs) -> bool {
+    let mut last = outs.last_diag.lock().expect("diagnostics time");
+    let due = last.is_none_or(|l| t_ns >= l + period_ns || t_ns < l);
+    if due {
+        *last = Some(t_ns);
+    }
+    due
+}
