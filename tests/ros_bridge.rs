@@ -11,7 +11,9 @@
 
 mod common;
 
-use lidar_ins::msg::{decode, encode, keys, GnssMsg, ImuMsg, Integrity, NavMsg, NavStatus, ScanMsg};
+use lidar_ins::msg::{
+    decode, encode, keys, GnssMsg, ImuMsg, Integrity, NavMsg, NavStatus, ScanMsg,
+};
 use lidar_ins::ros::live::Refusal;
 use lidar_ins::ros::rmw_zenoh as rz;
 use lidar_ins::ros::topics::{Role, RosConfig, TopicConfig};
@@ -147,9 +149,18 @@ fn run_bridge(shards: u32) -> Run {
         .unwrap();
         let vehicle = keys::Name::new("car1").unwrap();
         let (stop_tx, stop) = tokio::sync::watch::channel(false);
-        let imu = collect(subscribe(&lins, keys::imu(&vehicle)).await.unwrap(), stop.clone());
-        let scans = collect(subscribe(&lins, keys::scan_all(&vehicle)).await.unwrap(), stop.clone());
-        let gnss = collect(subscribe(&lins, keys::gnss(&vehicle)).await.unwrap(), stop.clone());
+        let imu = collect(
+            subscribe(&lins, keys::imu(&vehicle)).await.unwrap(),
+            stop.clone(),
+        );
+        let scans = collect(
+            subscribe(&lins, keys::scan_all(&vehicle)).await.unwrap(),
+            stop.clone(),
+        );
+        let gnss = collect(
+            subscribe(&lins, keys::gnss(&vehicle)).await.unwrap(),
+            stop.clone(),
+        );
         let section = RosSection {
             shards,
             ..RosSection::default()
@@ -165,7 +176,8 @@ fn run_bridge(shards: u32) -> Run {
         let bridge = tokio::spawn(ros_bridge::run(ctx, opts));
         let dir = common::temp_dir("ros-bridge");
         let out = dir.path().join("client.json");
-        let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/ros_bridge_client.py");
+        let script =
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/ros_bridge_client.py");
         let mut child = tokio::process::Command::new(python())
             .arg(script)
             .args(["--connect", &endpoint, "--out"])
@@ -239,16 +251,36 @@ fn check_tokens(r: &Value, zid: &str) {
         .iter()
         .map(|t| t.as_str().unwrap())
         .collect();
-    let has = |want: String| assert!(tokens.contains(&want.as_str()), "no token {want} in {tokens:?}");
+    let has = |want: String| {
+        assert!(
+            tokens.contains(&want.as_str()),
+            "no token {want} in {tokens:?}"
+        )
+    };
     let h = |t: &str| r["hashes"][t].as_str().unwrap().to_string();
     let pre = format!("@ros2_lv/0/{zid}/0");
     has(format!("{pre}/0/NN/%/%/lidar_ins"));
     let q = ":2:,10:,:,:,,";
-    has(format!("{pre}/1/MS/%/%/lidar_ins/%imu%data/sensor_msgs::msg::dds_::Imu_/{}/{q}", h("sensor_msgs/msg/Imu")));
-    has(format!("{pre}/2/MS/%/%/lidar_ins/%scan%front/sensor_msgs::msg::dds_::LaserScan_/{}/{q}", h("sensor_msgs/msg/LaserScan")));
-    has(format!("{pre}/3/MS/%/%/lidar_ins/%gnss%fix/sensor_msgs::msg::dds_::NavSatFix_/{}/{q}", h("sensor_msgs/msg/NavSatFix")));
-    has(format!("{pre}/4/MP/%/%/lidar_ins/%lidar_ins%odometry/nav_msgs::msg::dds_::Odometry_/{}/{q}", h("nav_msgs/msg/Odometry")));
-    has(format!("{pre}/6/MP/%/%/lidar_ins/%tf/tf2_msgs::msg::dds_::TFMessage_/{}/{q}", h("tf2_msgs/msg/TFMessage")));
+    has(format!(
+        "{pre}/1/MS/%/%/lidar_ins/%imu%data/sensor_msgs::msg::dds_::Imu_/{}/{q}",
+        h("sensor_msgs/msg/Imu")
+    ));
+    has(format!(
+        "{pre}/2/MS/%/%/lidar_ins/%scan%front/sensor_msgs::msg::dds_::LaserScan_/{}/{q}",
+        h("sensor_msgs/msg/LaserScan")
+    ));
+    has(format!(
+        "{pre}/3/MS/%/%/lidar_ins/%gnss%fix/sensor_msgs::msg::dds_::NavSatFix_/{}/{q}",
+        h("sensor_msgs/msg/NavSatFix")
+    ));
+    has(format!(
+        "{pre}/4/MP/%/%/lidar_ins/%lidar_ins%odometry/nav_msgs::msg::dds_::Odometry_/{}/{q}",
+        h("nav_msgs/msg/Odometry")
+    ));
+    has(format!(
+        "{pre}/6/MP/%/%/lidar_ins/%tf/tf2_msgs::msg::dds_::TFMessage_/{}/{q}",
+        h("tf2_msgs/msg/TFMessage")
+    ));
     let ours = tokens.iter().filter(|t| t.contains(zid)).count();
     assert_eq!(ours, 8, "node, 3 subscriptions, 4 publishers: {tokens:?}");
 }
@@ -257,7 +289,11 @@ fn check_tokens(r: &Value, zid: &str) {
 fn check_imu(r: &Value, got: &Samples) {
     let sent = r["sent"]["imu"].as_array().unwrap();
     let msgs: Vec<ImuMsg> = got.iter().map(|(_, b)| decode(b).unwrap()).collect();
-    assert_eq!(msgs.len(), sent.len(), "every good IMU sample arrives, no bad one");
+    assert_eq!(
+        msgs.len(),
+        sent.len(),
+        "every good IMU sample arrives, no bad one"
+    );
     for (m, s) in msgs.iter().zip(sent) {
         let (g, a) = (vec(&s["gyro"]), vec(&s["accel"]));
         assert_eq!(m.t_ns, s["t_ns"].as_i64().unwrap());
@@ -305,7 +341,11 @@ fn check_gnss(r: &Value, got: &Samples) {
         assert_eq!(m.t_ns, s["t_ns"].as_i64().unwrap());
         let ned = vec(&s["ned"]);
         for k in 0..3 {
-            assert!((m.p_g_ant[k] - ned[k]).abs() < 1e-6, "{:?} vs {ned:?}", m.p_g_ant);
+            assert!(
+                (m.p_g_ant[k] - ned[k]).abs() < 1e-6,
+                "{:?} vs {ned:?}",
+                m.p_g_ant
+            );
         }
         // ENU σ_E 1, σ_N 2, σ_U 3: horizontal √((4 + 1)/2), vertical 3
         assert!((m.sigma_h - 2.5f64.sqrt()).abs() < 1e-12 && (m.sigma_v - 3.0).abs() < 1e-12);
@@ -357,15 +397,26 @@ fn check_odometry(r: &Value) {
         let t = m["sec"].as_i64().unwrap() * 1_000_000_000 + m["nanosec"].as_i64().unwrap();
         let n = nav((t - NAV_T0_NS) / 10_000_000);
         assert_eq!(n.t_ns, t);
-        assert_eq!((m["frame_id"].as_str(), m["child_frame_id"].as_str()), (Some("map"), Some("base_link")));
+        assert_eq!(
+            (m["frame_id"].as_str(), m["child_frame_id"].as_str()),
+            (Some("map"), Some("base_link"))
+        );
         let p = n.p_g_i;
-        assert_eq!(vec(&m["position"]), vec![p[1], p[0], -p[2]], "ENU: east, north, up");
-        let r_gi = lidar_ins::msg::quat_from_wire(&n.q_g_i).to_rotation_matrix().into_inner();
+        assert_eq!(
+            vec(&m["position"]),
+            vec![p[1], p[0], -p[2]],
+            "ENU: east, north, up"
+        );
+        let r_gi = lidar_ins::msg::quat_from_wire(&n.q_g_i)
+            .to_rotation_matrix()
+            .into_inner();
         let r_want = p_enu_ned() * r_gi * f_flu_frd();
-        let r_got = unit(&vec(&m["orientation"])).to_rotation_matrix().into_inner();
+        let r_got = unit(&vec(&m["orientation"]))
+            .to_rotation_matrix()
+            .into_inner();
         assert!((r_got - r_want).norm() < 1e-12, "{r_got} vs {r_want}");
         let v_flu = f_flu_frd() * r_gi.transpose() * Vector3::from(n.v_g_i);
-        assert!((Vector3::from_vec(vec(&m["linear"])) - v_flu).norm() < 1e-12);
+        assert!((Vector3::from_column_slice(&vec(&m["linear"])) - v_flu).norm() < 1e-12);
         let c = vec(&m["pose_covariance"]);
         let (s, a) = (n.sigma_p, n.sigma_att);
         let diag: Vec<f64> = (0..6).map(|i| c[i * 7]).collect();
@@ -374,8 +425,14 @@ fn check_odometry(r: &Value) {
             assert!((g - w).abs() < 1e-15, "{diag:?} vs {want:?}");
         }
         let att = &o["attachment"];
-        assert_eq!((att["len"].as_u64(), att["gid_len"].as_u64()), (Some(33), Some(16)));
-        seqs.push((att["seq"].as_i64().unwrap(), att["gid"].as_str().unwrap().to_string()));
+        assert_eq!(
+            (att["len"].as_u64(), att["gid_len"].as_u64()),
+            (Some(33), Some(16))
+        );
+        seqs.push((
+            att["seq"].as_i64().unwrap(),
+            att["gid"].as_str().unwrap().to_string(),
+        ));
     }
     let gid = &seqs[0].1;
     for w in seqs.windows(2) {
@@ -390,20 +447,68 @@ fn check_pose_tf_and_diagnostics(r: &Value) {
         let m = &p["msg"];
         let t = m["sec"].as_i64().unwrap() * 1_000_000_000 + m["nanosec"].as_i64().unwrap();
         let n = nav((t - NAV_T0_NS) / 10_000_000);
-        assert_eq!(vec(&m["position"]), vec![n.p_g_i[1], n.p_g_i[0], -n.p_g_i[2]]);
+        assert_eq!(
+            vec(&m["position"]),
+            vec![n.p_g_i[1], n.p_g_i[0], -n.p_g_i[2]]
+        );
         assert_eq!(m["frame_id"], "map");
     }
     let odo_gid = &rec["odometry"][0]["attachment"]["gid"];
-    assert_ne!(&rec["pose"][0]["attachment"]["gid"], odo_gid, "a GID per publisher");
+    assert_ne!(
+        &rec["pose"][0]["attachment"]["gid"], odo_gid,
+        "a GID per publisher"
+    );
     for tf in rec["tf"].as_array().unwrap() {
         let t = &tf["msg"][0];
-        assert_eq!((t["parent"].as_str(), t["child"].as_str()), (Some("map"), Some("base_link")));
+        assert_eq!(
+            (t["parent"].as_str(), t["child"].as_str()),
+            (Some("map"), Some("base_link"))
+        );
         let ts = t["sec"].as_i64().unwrap() * 1_000_000_000 + t["nanosec"].as_i64().unwrap();
         let n = nav((ts - NAV_T0_NS) / 10_000_000);
-        assert_eq!(vec(&t["translation"]), vec![n.p_g_i[1], n.p_g_i[0], -n.p_g_i[2]]);
+        assert_eq!(
+            vec(&t["translation"]),
+            vec![n.p_g_i[1], n.p_g_i[0], -n.p_g_i[2]]
+        );
     }
     let d = &rec["diagnostics"][0]["msg"][0];
     assert_eq!(d["level"], 0, "fused and fresh: OK");
     assert_eq!(d["values"]["integrity"], "fused");
     assert_eq!(d["name"], "lidar_ins: navigation");
+}
+
+/// The shipped bridge file and its mapping load; a bad file is an error naming what is wrong.
+#[test]
+fn the_shipped_bridge_config_loads_and_bad_ones_are_named() {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("deploy/ros/bridge.toml");
+    let (file, opts) = ros_bridge::load(&p).unwrap_or_else(|e| panic!("{}: {e:#}", p.display()));
+    assert_eq!(file.ros.domain_id, 0);
+    let topics: Vec<&str> = opts.inputs.iter().map(|i| i.topic.as_str()).collect();
+    assert_eq!(
+        topics,
+        ["/imu/data", "/scan/right", "/scan/left", "/gnss/fix"]
+    );
+    let dir = common::temp_dir("ros-bridge-cfg");
+    let write = |name: &str, text: &str| {
+        let f = dir.path().join(name);
+        std::fs::write(&f, text).unwrap();
+        f
+    };
+    let no_mapping = write("a.toml", "[ros]\ndomain_id = 1\n");
+    let e = format!("{:#}", ros_bridge::load(&no_mapping).unwrap_err());
+    assert!(e.contains("mapping"), "{e}");
+    write("m.toml", "[[topic]]\ntopic = \"/fix\"\nrole = \"gnss\"\n[[topic]]\ntopic = \"/imu\"\nrole = \"imu\"\n");
+    let no_datum = write("b.toml", "[ros]\nmapping = \"m.toml\"\n");
+    let e = format!("{:#}", ros_bridge::load(&no_datum).unwrap_err());
+    assert!(e.contains("'/fix'") && e.contains("[datum]"), "{e}");
+    write("n.toml", "[[topic]]\ntopic = \"imu\"\nrole = \"imu\"\n");
+    let relative = write("c.toml", "[ros]\nmapping = \"n.toml\"\n");
+    let e = format!("{:#}", ros_bridge::load(&relative).unwrap_err());
+    assert!(e.contains("'imu'") && e.contains("fully qualified"), "{e}");
+    write("o.toml", "[[topic]]\ntopic = \"/imu\"\nrole = \"imu\"\n");
+    let good = write("d.toml", "[ros]\nmapping = \"o.toml\"\n");
+    assert!(ros_bridge::load(&good).is_ok());
+    let bad_node = write("e.toml", "[ros]\nmapping = \"o.toml\"\nnode = \"a-b\"\n");
+    let e = format!("{:#}", ros_bridge::load(&bad_node).unwrap_err());
+    assert!(e.contains("'a-b'"), "{e}");
 }

@@ -595,7 +595,13 @@ mod tests {
     #[test]
     fn written_messages_read_back() {
         let stamp = Stamp::of(-1).unwrap();
-        assert_eq!(stamp, Stamp { sec: -1, nanosec: 999_999_999 });
+        assert_eq!(
+            stamp,
+            Stamp {
+                sec: -1,
+                nanosec: 999_999_999
+            }
+        );
         assert!(Stamp::of(i64::MAX).is_err());
         let stamp = Stamp::of(1_700_000_000_250_000_001).unwrap();
         let mut cov = [0.0; 36];
@@ -632,7 +638,10 @@ mod tests {
         };
         let back = tf_message(&encode_tf_message(&[t.clone(), t])).unwrap();
         assert_eq!(back.len(), 2);
-        assert_eq!((back[1].parent.as_str(), back[1].child.as_str()), ("map", "imu"));
+        assert_eq!(
+            (back[1].parent.as_str(), back[1].child.as_str()),
+            ("map", "imu")
+        );
         assert_eq!(back[1].translation, Vec3::new(1.0, 2.0, 3.0));
     }
 }

@@ -392,7 +392,10 @@ mod tests {
         assert!((o.odometry.twist.linear - Vec3::new(10.0, 0.0, -1.0)).norm() < 1e-12);
         let c = &o.pose.covariance;
         assert_eq!([c[0], c[7], c[14]], [4.0, 1.0, 9.0]);
-        assert_eq!([c[21], c[28], c[35]], [0.02 * 0.02, 0.01 * 0.01, 0.03 * 0.03]);
+        assert_eq!(
+            [c[21], c[28], c[35]],
+            [0.02 * 0.02, 0.01 * 0.01, 0.03 * 0.03]
+        );
         let t = &o.odometry.twist.covariance;
         assert!((t[0] - 0.01).abs() < 1e-15 && (t[7] - 0.04).abs() < 1e-15);
         assert_eq!(t[21], -1.0);

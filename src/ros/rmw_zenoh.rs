@@ -87,9 +87,13 @@ pub fn msg_type(ros_name: &str) -> Option<MsgType> {
 pub enum NameError {
     #[error("ROS name '{0}': a fully qualified name starts with '/' and has non-empty tokens of A–Z a–z 0–9 _")]
     Topic(String),
-    #[error("ROS node name '{0}': use 1–64 characters of A–Z a–z 0–9 _, not starting with a digit")]
+    #[error(
+        "ROS node name '{0}': use 1–64 characters of A–Z a–z 0–9 _, not starting with a digit"
+    )]
     Node(String),
-    #[error("ROS namespace '{0}': empty, or '/' followed by tokens of A–Z a–z 0–9 _ separated by '/'")]
+    #[error(
+        "ROS namespace '{0}': empty, or '/' followed by tokens of A–Z a–z 0–9 _ separated by '/'"
+    )]
     Namespace(String),
 }
 

@@ -122,7 +122,10 @@ impl BridgeOpts {
     /// Resolve a `[ros]` section over its topic mapping.
     pub fn new(r: &RosSection, mapping: &RosConfig) -> anyhow::Result<BridgeOpts> {
         let (inputs, datum) = live::inputs(mapping)?;
-        for i in inputs.iter().filter(|i| i.role == crate::ros::topics::Role::Lidar) {
+        for i in inputs
+            .iter()
+            .filter(|i| i.role == crate::ros::topics::Role::Lidar)
+        {
             keys::Name::new(&i.cfg.lidar_name())
                 .with_context(|| format!("topic '{}': lidar name", i.cfg.topic))?;
         }
@@ -132,9 +135,7 @@ impl BridgeOpts {
             period > 0.0 && period.is_finite(),
             "[ros] diagnostics_period_s must be > 0, got {period}"
         );
-        let topic = |s: &str, key: &str| {
-            TopicName::new(s).with_context(|| format!("[ros] {key}"))
-        };
+        let topic = |s: &str, key: &str| TopicName::new(s).with_context(|| format!("[ros] {key}"));
         let opts = BridgeOpts {
             inputs,
             datum,
@@ -177,11 +178,12 @@ impl BridgeOpts {
 pub fn load(path: &Path) -> anyhow::Result<(BridgeFile, BridgeOpts)> {
     let text = std::fs::read_to_string(path).with_context(|| path.display().to_string())?;
     let file: BridgeFile = toml::from_str(&text).with_context(|| path.display().to_string())?;
-    let mapping = file
-        .ros
-        .mapping
-        .as_ref()
-        .with_context(|| format!("{}: [ros] mapping (the topic mapping file) is required", path.display()))?;
+    let mapping = file.ros.mapping.as_ref().with_context(|| {
+        format!(
+            "{}: [ros] mapping (the topic mapping file) is required",
+            path.display()
+        )
+    })?;
     let mapping = path.parent().unwrap_or(Path::new(".")).join(mapping);
     let cfg = RosConfig::load(&mapping)?;
     let opts = BridgeOpts::new(&file.ros, &cfg).with_context(|| mapping.display().to_string())?;
@@ -532,10 +534,18 @@ async fn ros_outputs(
 ) -> anyhow::Result<NavOuts> {
     let tf_topic = TopicName::new("/tf")?;
     let odometry = ros_out(session, opts, graph, &opts.odometry, &rz::ODOMETRY).await?;
-    let pose = ros_out(session, opts, graph, &opts.pose, &rz::POSE_WITH_COVARIANCE_STAMPED).await?;
-    let tf = match opts.tf {
-        true => Some(ros_out(session, opts, graph, &tf_topic, &rz::TF_MESSAGE).await?),
-        false => None,
+    let pose = ros_out(
+        session,
+        opts,
+        graph,
+        &opts.pose,
+        &rz::POSE_WITH_COVARIANCE_STAMPED,
+    )
+    .await?;
+    let tf = if opts.tf {
+        Some(ros_out(session, opts, graph, &tf_topic, &rz::TF_MESSAGE).await?)
+    } else {
+        None
     };
     let diagnostics = match &opts.diagnostics {
         Some(t) => Some(ros_out(session, opts, graph, t, &rz::DIAGNOSTIC_ARRAY).await?),
@@ -633,7 +643,7 @@ fn on_nav(sh: &Shared, outs: &NavOuts, m: &NavMsg) {
 /// time went back: a restarted source).
 fn diagnostics_due(outs: &NavOuts, t_ns: TimeNs, period_ns: TimeNs) -> bool {
     let mut last = outs.last_diag.lock().expect("diagnostics time");
-    let due = last.is_none_or(|l| t_ns >= l + period_ns || t_ns < l);
+    let due = last.is_none_or(|l| t_ns >= l.saturating_add(period_ns) || t_ns < l);
     if due {
         *last = Some(t_ns);
     }
