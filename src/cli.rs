@@ -4,6 +4,7 @@
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use lidar_ins::app::run::{RunInput, RunOpts};
 use lidar_ins::app::stages::StageOverrides;
+use lidar_ins::fusion::deskew::Deskew;
 use lidar_ins::fusion::init::InitMode;
 use lidar_ins::replay::Aiding;
 use lidar_ins::service::config::MapChoice;
@@ -208,6 +209,10 @@ pub enum Cmd {
         /// data alone); default: the scenario's `[init] mode`.
         #[arg(long)]
         init: Option<InitMode>,
+        /// Lines of sweeping scanners: `ins` (moved to the scan's time with the INS motion) or
+        /// `off` (taken as instantaneous); default: the log header's filter config (`ins`).
+        #[arg(long)]
+        deskew: Option<Deskew>,
         #[arg(long)]
         json: bool,
     },

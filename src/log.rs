@@ -296,6 +296,8 @@ mod tests {
                 range_max: 80.0,
                 ranges,
                 intensities: Some(vec![1.0, f32::NAN, 3.0]),
+                time_increment_ns: 0,
+                scan_time_ns: 0,
             },
         }
     }

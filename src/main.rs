@@ -105,6 +105,7 @@ fn dispatch(cmd: Cmd) -> Result<()> {
             runs,
             aiding,
             init,
+            deskew,
             json,
         } => {
             let rep = eval::eval(
@@ -114,6 +115,7 @@ fn dispatch(cmd: Cmd) -> Result<()> {
                 runs,
                 aiding,
                 init,
+                deskew,
             )?;
             match json {
                 true => print_json(&rep)?,

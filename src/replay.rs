@@ -2,6 +2,7 @@
 //! The service stages wire the same calls to messages.
 
 use crate::conventions::{s_to_ns, Mat3, Quat, TimeNs, Vec3};
+use crate::fusion::deskew::Sweep;
 use crate::fusion::engine::{period_ns, Engine, EngineCounts, LidarUse, Output};
 use crate::fusion::navigator::{NavEvent, Navigator, NavigatorConfig};
 use crate::fusion::sequencer::{Input, Sequenced};
@@ -328,6 +329,7 @@ impl Runner {
                     sensor: *sensor,
                     t_ns: scan.t_ns,
                     lines: self.lines.clone(),
+                    sweep: Sweep::of(scan),
                 };
                 self.seq.push(lines, &mut self.outs);
             }

@@ -79,7 +79,8 @@ fn late_and_reordered_inputs_inside_the_window_change_nothing() {
             sensor,
             t_ns,
             lines,
-        } => e.push_lines(*sensor, *t_ns, lines.clone()),
+            sweep,
+        } => e.push_swept_lines(*sensor, *t_ns, lines.clone(), *sweep),
         In::Odometry(w) => e.push_odometry(*w),
         In::Imu(_) => {}
     };
@@ -254,6 +255,7 @@ fn extracted_inputs(
                     sensor: *sensor,
                     t_ns: scan.t_ns,
                     lines: buf.clone(),
+                    sweep: lidar_ins::fusion::deskew::Sweep::of(scan),
                 });
             }
             Record::Odom(w) => inputs.push(Input::Odometry(*w)),

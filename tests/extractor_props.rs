@@ -41,7 +41,7 @@ proptest! {
     #![proptest_config(ProptestConfig { cases: 300, ..ProptestConfig::default() })]
     #[test]
     fn arbitrary_scans_are_safe(r in ranges(), amin in -4.0f64..1.0, inc in prop_oneof![Just(0.0f64), 1e-4f64..0.05, Just(f64::NAN), Just(-0.01)], rmin in 0.0f64..1.0, rmax in prop_oneof![Just(f64::INFINITY), 5.0f64..100.0]) {
-        let scan = Scan { t_ns: 1, sensor: "p".into(), angle_min: amin, angle_increment: inc, range_min: rmin, range_max: rmax, ranges: r, intensities: None };
+        let scan = Scan { t_ns: 1, sensor: "p".into(), angle_min: amin, angle_increment: inc, range_min: rmin, range_max: rmax, ranges: r, intensities: None, time_increment_ns: 0, scan_time_ns: 0 };
         let mut ex = Extractor::new(ExtractorConfig::default()).unwrap();
         let mut out = Vec::new();
         let oc = ex.extract(&scan, &mut out);
@@ -77,6 +77,8 @@ fn invalid_returns_are_counted_by_reason() {
         range_max: 30.0,
         ranges: r,
         intensities: None,
+        time_increment_ns: 0,
+        scan_time_ns: 0,
     };
     let mut ex = Extractor::new(ExtractorConfig::default()).unwrap();
     let mut out = Vec::new();

@@ -34,6 +34,8 @@ pub fn examples() -> Vec<(&'static str, Vec<u8>)> {
                 range_min: 0.3,
                 range_max: 30.0,
                 ranges: vec![4.0, f32::NAN, 30.0],
+                time_increment_ns: 138_889,
+                scan_time_ns: 50_000_000,
             }),
         ),
         (
@@ -52,6 +54,12 @@ pub fn examples() -> Vec<(&'static str, Vec<u8>)> {
                 }],
                 valid: 700,
                 invalid: 21,
+                sweep: lidar_ins::fusion::deskew::Sweep {
+                    angle_min: -1.5,
+                    angle_increment: 0.5,
+                    beams: 3,
+                    time_increment_ns: 138_889,
+                },
             }),
         ),
         (
@@ -422,6 +430,7 @@ fn bad_payloads_are_typed_errors() {
         }],
         valid: 3,
         invalid: 0,
+        sweep: Default::default(),
     };
     assert!(matches!(
         decode::<LinesMsg>(&encode(&bad_line)),

@@ -80,6 +80,29 @@ async fn pipeline_equals_offline_with_one_and_three_workers() {
     session.close().await.unwrap();
 }
 
+/// Sweeping scanners: the beam timing travels on `ScanMsg` and `LinesMsg.sweep`, and fusion's
+/// deskew gives the same trajectory through the pipeline as offline (not the one without it).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sweeping_scanners_deskewed_through_the_pipeline_equal_offline() {
+    let (h, recs) = common::drive("urban-canyon-sweep", 30.0, 11);
+    let offline = run(&h, &recs, Aiding::GnssLidar, 100_000_000).unwrap();
+    let mut h_off = h.clone();
+    h_off.filter.deskew = lidar_ins::fusion::deskew::Deskew::Off;
+    let off = run(&h_off, &recs, Aiding::GnssLidar, 100_000_000).unwrap();
+    let last = |o: &RunOutput| o.rows.last().unwrap().p_g_i;
+    assert!(
+        (last(&offline) - last(&off)).norm() > 1e-6,
+        "deskew changes nothing"
+    );
+    let vehicle = Name::vehicle("sweep-car").unwrap();
+    let session = open_session(&ZenohOpts::loopback()).await.unwrap();
+    let opts = PipelineOpts::paced(2, 300_000_000, 100_000_000);
+    let tel = Telemetry::new();
+    let out = pipeline_within_300_s(&session, &tel, &vehicle, &h, &recs, &opts).await;
+    assert_same(&out.rows, &offline, "sweeping scanners, 2 workers");
+    session.close().await.unwrap();
+}
+
 /// Wheel speed travels as `OdomMsg` and fusion applies it and the rear axle's NHC as the
 /// offline replay does with `gnss+lidar+odo+nhc`: the same trajectory through the pipeline.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

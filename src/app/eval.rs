@@ -2,6 +2,7 @@
 
 use crate::eval::init::init_stats;
 use crate::eval::{score, summarize, Report, Scored, EPOCH_NS};
+use crate::fusion::deskew::Deskew;
 use crate::fusion::navigator::{NavEvent, NavigatorConfig};
 use crate::log::{Header, Record};
 use crate::replay::{run, Aiding, RunOutput};
@@ -12,6 +13,17 @@ use anyhow::{anyhow, bail, Context as _, Result};
 
 /// K Monte Carlo runs (seeds `seed..seed+K`) on all cores.
 pub fn evaluate(sc: &Scenario, seed: u64, runs: usize, aiding: Aiding) -> Result<Report> {
+    evaluate_with(sc, seed, runs, aiding, None)
+}
+
+/// [`evaluate`], with the filter's deskew mode overridden when `deskew` is given.
+pub fn evaluate_with(
+    sc: &Scenario,
+    seed: u64,
+    runs: usize,
+    aiding: Aiding,
+    deskew: Option<Deskew>,
+) -> Result<Report> {
     let t0 = std::time::Instant::now();
     let runs = runs.max(1);
     let threads = std::thread::available_parallelism()
@@ -28,7 +40,7 @@ pub fn evaluate(sc: &Scenario, seed: u64, runs: usize, aiding: Aiding) -> Result
         for (slot, sd) in chunks {
             s.spawn(move || {
                 for (o, &seed) in slot.iter_mut().zip(sd) {
-                    *o = Some(one_run(sc, seed, aiding));
+                    *o = Some(one_run(sc, seed, aiding, deskew));
                 }
             });
         }
@@ -60,9 +72,11 @@ fn one_run(
     sc: &Scenario,
     seed: u64,
     aiding: Aiding,
+    deskew: Option<Deskew>,
 ) -> Result<(Header, Vec<Scored>, RunOutput, Vec<NavEvent>)> {
     let ctx = || format!("scenario '{}', seed {seed}", sc.name);
-    let (h, recs) = simulate(sc, seed, ScanPolicy::AidingOnly, 10.0).with_context(ctx)?;
+    let (mut h, recs) = simulate(sc, seed, ScanPolicy::AidingOnly, 10.0).with_context(ctx)?;
+    h.filter.deskew = deskew.unwrap_or(h.filter.deskew);
     let (out, events) = if h.init_state.is_none() {
         let r = run_self(
             &h,
@@ -108,6 +122,7 @@ pub fn eval(
     runs: usize,
     aiding: Aiding,
     init: Option<crate::fusion::init::InitMode>,
+    deskew: Option<Deskew>,
 ) -> Result<Report> {
     match (scenario, log) {
         (Some(name), _) => {
@@ -115,10 +130,11 @@ pub fn eval(
             if let Some(mode) = init {
                 sc.init.mode = mode;
             }
-            evaluate(&sc, seed.unwrap_or(sc.seed), runs, aiding)
+            evaluate_with(&sc, seed.unwrap_or(sc.seed), runs, aiding, deskew)
         }
         (None, Some(l)) => {
-            let (h, recs) = super::tools::load_log(l)?;
+            let (mut h, recs) = super::tools::load_log(l)?;
+            h.filter.deskew = deskew.unwrap_or(h.filter.deskew);
             evaluate_log(&h, &recs, aiding)
         }
         (None, None) => bail!("eval needs --scenario or --log"),

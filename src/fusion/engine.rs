@@ -9,6 +9,7 @@
 //!
 //! Scans are decimated to each sensor's aiding rate here, in time order, for the same reason.
 
+use super::deskew::{deskew, Motion, Sweep};
 use super::filter::{Filter, GnssFix, LidarReport};
 use super::odometry::{AidKind, WheelSpeed, ODOMETRY_KEY};
 use super::plane_line::Extrinsics;
@@ -35,6 +36,7 @@ enum Pending {
     Lines {
         sensor: u8,
         lines: Vec<ExtractedLine>,
+        sweep: Sweep,
     },
     Odometry(WheelSpeed),
 }
@@ -217,14 +219,34 @@ impl Engine {
         }
     }
 
+    /// The lines of an instantaneous scan.
     pub fn push_lines(&mut self, sensor: u8, t_ns: TimeNs, lines: Vec<ExtractedLine>) {
+        self.push_swept_lines(sensor, t_ns, lines, Sweep::default());
+    }
+
+    /// The lines of a scan stamped `t_ns` whose beams were measured over `sweep`: they are
+    /// moved to `t_ns` with the INS motion before the update (`fusion::deskew`).
+    pub fn push_swept_lines(
+        &mut self,
+        sensor: u8,
+        t_ns: TimeNs,
+        lines: Vec<ExtractedLine>,
+        sweep: Sweep,
+    ) {
         if sensor as usize >= self.lidars.len() {
             self.counts.unknown_sensor += 1;
         } else if self.is_late(t_ns) {
             self.counts.late_dropped += 1;
         } else if self
             .pending
-            .insert((t_ns, 1 + sensor), Pending::Lines { sensor, lines })
+            .insert(
+                (t_ns, 1 + sensor),
+                Pending::Lines {
+                    sensor,
+                    lines,
+                    sweep,
+                },
+            )
             .is_some()
         {
             self.counts.duplicate += 1;
@@ -383,7 +405,11 @@ impl Engine {
                     });
                 }
             },
-            Pending::Lines { sensor, lines } => {
+            Pending::Lines {
+                sensor,
+                lines,
+                sweep,
+            } => {
                 let t = self.filter.time();
                 let k = sensor as usize;
                 if t < self.next_aid[k] {
@@ -397,6 +423,7 @@ impl Engine {
                     .into_iter()
                     .map(|x| ExtractedLine { t_ns: t, ..x })
                     .collect();
+                let lines = self.deskewed(lines, &sweep, &l.extrinsics);
                 match self
                     .filter
                     .update_lidar(&lines, &l.extrinsics, &self.map, l.range_max_m)
@@ -418,6 +445,23 @@ impl Engine {
                 }
             }
         }
+    }
+}
+
+impl Engine {
+    /// `lines` moved to the filter's time (the scan's stamp) with the INS motion there: the
+    /// state's velocity and the bias-corrected gyro of the IMU sample the filter stands on.
+    fn deskewed(
+        &self,
+        lines: Vec<ExtractedLine>,
+        sweep: &Sweep,
+        ext: &Extrinsics,
+    ) -> Vec<ExtractedLine> {
+        let Some(imu) = self.filter.last_imu() else {
+            return lines;
+        };
+        let m = Motion::from_ins(&self.filter.x, imu);
+        deskew(lines, sweep, self.filter.cfg.deskew, &m, ext)
     }
 }
 

@@ -1,6 +1,7 @@
 //! The error-state EKF: covariance propagation (eqn 16), the Joseph-form update of eqn 61 with
 //! Schmidt consider states for map error, error-state injection and reset, GNSS and LIDAR aiding.
 
+use super::deskew::Deskew;
 use super::map_error::MapErrors;
 use super::odometry::{OdometryConfig, WheelScale};
 use super::plane_line::{jacobians, predict, Extrinsics, LinePrediction};
@@ -49,6 +50,10 @@ pub struct FilterConfig {
     pub along_track_constraint_deg: f64,
     /// Wheel speed, NHC and ZUPT models (used only when those aids are on).
     pub odometry: OdometryConfig,
+    /// Lines of sweeping scanners moved to the scan's time with the INS motion (`ins`, the
+    /// default; absent from headers that do not change it) or taken as instantaneous (`off`).
+    #[serde(skip_serializing_if = "Deskew::is_default")]
+    pub deskew: Deskew,
 }
 
 impl Default for FilterConfig {
@@ -66,6 +71,7 @@ impl Default for FilterConfig {
             max_imu_gap_s: 1.0,
             along_track_constraint_deg: 2.0,
             odometry: OdometryConfig::default(),
+            deskew: Deskew::Ins,
         }
     }
 }

@@ -2,6 +2,7 @@
 //! update of eqn 61, GNSS aiding, and the time-ordered measurement engine.
 
 pub mod change;
+pub mod deskew;
 pub mod engine;
 pub mod filter;
 pub mod init;

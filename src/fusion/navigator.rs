@@ -2,6 +2,7 @@
 //! (see [`super::map_search`]) gives the first state, the engine runs from it, the integrity
 //! monitor (see [`super::integrity`]) watches it, and on `Lost` the map search re-initializes.
 
+use super::deskew::Sweep;
 use super::engine::{Engine, LidarUse, Output};
 use super::init::{initial_cov, AlignConfig, AlignPriors, Aligned, Aligner, Level};
 use super::integrity::{IntegrityConfig, IntegrityMonitor, NavStatus};
@@ -274,7 +275,20 @@ impl Navigator {
         }
     }
 
+    /// The lines of an instantaneous scan.
     pub fn push_lines(&mut self, sensor: u8, t_ns: TimeNs, lines: Vec<ExtractedLine>) {
+        self.push_swept_lines(sensor, t_ns, lines, Sweep::default());
+    }
+
+    /// The lines of a scan whose beams were measured over `sweep` (the engine deskews them;
+    /// the map search takes them as they are).
+    pub fn push_swept_lines(
+        &mut self,
+        sensor: u8,
+        t_ns: TimeNs,
+        lines: Vec<ExtractedLine>,
+        sweep: Sweep,
+    ) {
         self.build_given();
         if (sensor as usize) < self.lidars.len() {
             let keep = s_to_ns(self.cfg.search_window_s + 0.5);
@@ -289,7 +303,7 @@ impl Navigator {
             });
         }
         if let Some(e) = &mut self.engine {
-            e.push_lines(sensor, t_ns, lines);
+            e.push_swept_lines(sensor, t_ns, lines, sweep);
         }
     }
 

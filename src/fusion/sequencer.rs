@@ -5,6 +5,7 @@
 //! measurements come before the IMU sample, in the engine's order (GNSS, LIDARs, wheel speed):
 //! the engine then applies them at that sample, as it would on a delayed horizon of its own.
 
+use super::deskew::Sweep;
 use super::engine::{EngineCounts, Output};
 use super::navigator::Navigator;
 use super::odometry::{WheelSpeed, ODOMETRY_KEY};
@@ -24,6 +25,8 @@ pub enum Input {
         sensor: u8,
         t_ns: TimeNs,
         lines: Vec<ExtractedLine>,
+        /// The scan's beam timing (default: instantaneous).
+        sweep: Sweep,
     },
     Odometry(WheelSpeed),
 }
@@ -131,7 +134,8 @@ impl Sequenced {
                     sensor,
                     t_ns,
                     lines,
-                } => self.nav.push_lines(sensor, t_ns, lines),
+                    sweep,
+                } => self.nav.push_swept_lines(sensor, t_ns, lines, sweep),
                 Input::Odometry(w) => self.nav.push_odometry(w),
             }
         }

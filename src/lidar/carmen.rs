@@ -173,6 +173,8 @@ pub fn parse_line(
         range_max,
         ranges,
         intensities: None,
+        time_increment_ns: 0,
+        scan_time_ns: 0,
     };
     Ok(Some(CarmenScan {
         scan,

@@ -48,7 +48,8 @@ mod nan_as_null {
 }
 
 /// One 2D scan as a scanner driver delivers it. Beam `k` is at `angle_min + k·angle_increment`
-/// (rad, from L's x axis towards y).
+/// (rad, from L's x axis towards y), measured at `t_ns + k·time_increment_ns` (a sweeping
+/// scanner; 0: all beams at `t_ns`, the paper's instantaneous scan).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Scan {
     pub t_ns: TimeNs,
@@ -64,7 +65,21 @@ pub struct Scan {
     pub ranges: Vec<f32>,
     #[serde(default, deserialize_with = "nan_as_null::intensities")]
     pub intensities: Option<Vec<f32>>,
+    /// Time between consecutive beams (ns; ROS `time_increment`); 0 (the default, and absent
+    /// in logs written before it) is an instantaneous scan. Negative: beam 0 is measured last.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub time_increment_ns: TimeNs,
+    /// Time between scans (ns; ROS `scan_time`); 0: not given. Informational only.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub scan_time_ns: TimeNs,
 }
+
+fn is_zero(t: &TimeNs) -> bool {
+    *t == 0
+}
+
+/// A sweep longer than this (first to last beam) is not a 2D scanner's.
+pub const MAX_SWEEP_NS: TimeNs = 1_000_000_000;
 
 impl Scan {
     /// Beam angle of index `k`.
@@ -95,7 +110,20 @@ impl Scan {
                 return Some("intensities and ranges differ in length");
             }
         }
+        if self
+            .sweep_ns()
+            .is_none_or(|t| t.unsigned_abs() > MAX_SWEEP_NS as u64)
+            || self.scan_time_ns < 0
+        {
+            return Some("beams span more than 1 s (time_increment_ns), or scan_time_ns < 0");
+        }
         None
+    }
+
+    /// Time from the first beam to the last (ns; negative when beam 0 is measured last);
+    /// `None` on overflow.
+    pub fn sweep_ns(&self) -> Option<TimeNs> {
+        (self.ranges.len().saturating_sub(1) as TimeNs).checked_mul(self.time_increment_ns)
     }
 }
 
@@ -274,6 +302,8 @@ mod tests {
             range_max: 40.0,
             ranges: vec![1.0; 1081],
             intensities: None,
+            time_increment_ns: 0,
+            scan_time_ns: 0,
         };
         let mut t = TrigTable::default();
         t.prepare(&scan);

@@ -137,6 +137,8 @@ pub fn render<R: Rng>(scene: &Scene2d, sc: &Scanner, rng: &mut R) -> (Scan, Vec<
         range_max: sc.range_max,
         ranges,
         intensities: None,
+        time_increment_ns: 0,
+        scan_time_ns: 0,
     };
     (scan, hits)
 }

@@ -9,7 +9,7 @@ pub mod types;
 pub use types::*;
 
 /// Schema version of every message; bumped whenever any wire type changes.
-pub const SCHEMA_VERSION: u16 = 5;
+pub const SCHEMA_VERSION: u16 = 6;
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum DecodeError {

@@ -2,6 +2,7 @@
 
 use super::Validate;
 use crate::conventions::{Quat, TimeNs, Vec3};
+use crate::fusion::deskew::Sweep;
 use crate::fusion::{GnssFix, WheelSpeed};
 use crate::ins::ImuSample;
 use crate::lidar::{ExtractedLine, Scan};
@@ -68,6 +69,10 @@ pub struct ScanMsg {
     pub range_max: f64,
     /// Ranges (m); invalid returns travel as they are and are counted by the extractor.
     pub ranges: Vec<f32>,
+    /// Time between beams (ns): beam `k` at `t_ns + k·time_increment_ns` (0: instantaneous).
+    pub time_increment_ns: TimeNs,
+    /// Time between scans (ns; 0: not given).
+    pub scan_time_ns: TimeNs,
 }
 
 impl Validate for ScanMsg {
@@ -90,6 +95,8 @@ impl ScanMsg {
             range_max: self.range_max,
             ranges: self.ranges.clone(),
             intensities: None,
+            time_increment_ns: self.time_increment_ns,
+            scan_time_ns: self.scan_time_ns,
         }
     }
 
@@ -103,6 +110,8 @@ impl ScanMsg {
             range_min: s.range_min,
             range_max: s.range_max,
             ranges: s.ranges.clone(),
+            time_increment_ns: s.time_increment_ns,
+            scan_time_ns: s.scan_time_ns,
         }
     }
 }
@@ -130,10 +139,16 @@ pub struct LinesMsg {
     /// Valid and invalid returns of the scan.
     pub valid: u32,
     pub invalid: u32,
+    /// The scan's beam timing, for fusion's deskew (`fusion::deskew`); the default is an
+    /// instantaneous scan.
+    pub sweep: Sweep,
 }
 
 impl Validate for LinesMsg {
     fn validate(&self) -> Result<(), &'static str> {
+        if let Some(why) = self.sweep.error() {
+            return Err(why);
+        }
         for l in &self.lines {
             let ok = finite(&[l.phi, l.rho, l.rms_m])
                 && finite(&l.cov)

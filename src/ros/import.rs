@@ -735,6 +735,18 @@ fn scan_of(m: &cdr::LaserScan, name: String, offset: TimeNs, nr: &mut NoReturns)
         range_max: hi as f64,
         ranges,
         intensities,
+        time_increment_ns: ns_or_bad(m.time_increment),
+        scan_time_ns: ns_or_bad(m.scan_time),
+    }
+}
+
+/// Seconds of a LaserScan timing field in ns; non-finite as `TimeNs::MIN`, which the scan's
+/// layout check refuses ([`Drop::BadScanLayout`]) rather than taking as "instantaneous".
+fn ns_or_bad(s: f32) -> TimeNs {
+    if s.is_finite() {
+        crate::conventions::s_to_ns(s as f64)
+    } else {
+        TimeNs::MIN
     }
 }
 

@@ -3,6 +3,7 @@
 use super::telemetry::ExtractorMetrics;
 use super::telemetry::HealthStatus;
 use super::{recv_msg, Ctx, Sub};
+use crate::fusion::deskew::Sweep;
 use crate::lidar::Extractor;
 use crate::log::LidarConfig;
 use crate::msg::{encode, keys, LineMsg, LinesMsg, ScanMsg};
@@ -85,11 +86,12 @@ pub async fn run(
                     tracing::warn!("{stage}: scan of unknown sensor {}", msg.sensor);
                     continue;
                 };
-                let oc = ex.extract(&msg.to_scan(), &mut lines);
+                let scan = msg.to_scan();
+                let oc = ex.extract(&scan, &mut lines);
                 counts.scans += 1;
                 metrics.lines.with_label_values(&[&stage]).inc_by(lines.len() as u64);
                 metrics.invalid_returns.with_label_values(&[&stage]).inc_by(oc.invalid.total() as u64);
-                let out = encode(&LinesMsg { t_ns: msg.t_ns, seq: msg.seq, sensor: msg.sensor.clone(), lines: lines.iter().map(LineMsg::from_line).collect(), valid: oc.valid, invalid: oc.invalid.total() });
+                let out = encode(&LinesMsg { t_ns: msg.t_ns, seq: msg.seq, sensor: msg.sensor.clone(), lines: lines.iter().map(LineMsg::from_line).collect(), valid: oc.valid, invalid: oc.invalid.total(), sweep: Sweep::of(&scan) });
                 tel.io.processing.with_label_values(&[&stage]).observe(started.elapsed().as_secs_f64());
                 if inject.max_delay_ms > 0 {
                     let delay = std::time::Duration::from_micros(rng.random_range(0..=inject.max_delay_ms * 1000));

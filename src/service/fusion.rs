@@ -438,6 +438,7 @@ impl Fusion {
                 sensor: k as u8,
                 t_ns: msg.t_ns,
                 lines: msg.lines.iter().map(|l| l.to_line(msg.t_ns)).collect(),
+                sweep: msg.sweep,
             };
             self.seq.push(lines, &mut self.outs);
         }

@@ -88,6 +88,11 @@ pub struct LidarSpec {
     pub position_m: [f64; 3],
     /// ^I_L R as yaw, pitch, roll (deg, ZYX). Right-pointing, scan plane level: [90, 0, 180].
     pub ypr_deg: [f64; 3],
+    /// Time from the first beam to the last (s): a sweeping scanner measures beam `k` at
+    /// `t + k·scan_time_s/(beams − 1)` from the pose it has then. 0 (the default): every beam
+    /// at the scan's time, the paper's instantaneous scan. At most the scan period.
+    #[serde(default)]
+    pub scan_time_s: f64,
 }
 
 impl LidarSpec {
@@ -105,6 +110,11 @@ impl LidarSpec {
 
     pub fn angle_increment(&self) -> f64 {
         self.fov_deg.to_radians() / (self.beams.max(2) - 1) as f64
+    }
+
+    /// Time between beams (ns), as the scans carry it (0: instantaneous).
+    pub fn time_increment_ns(&self) -> crate::conventions::TimeNs {
+        (self.scan_time_s * 1e9 / (self.beams.max(2) - 1) as f64).round() as i64
     }
 
     /// The scanner's geometry and noise within their domains.
@@ -129,6 +139,9 @@ impl LidarSpec {
             && (0.0..1.0).contains(&self.dropout_prob))
         {
             return bad("sigma_range_m > 0, sigma_angle_rad >= 0, 0 <= dropout_prob < 1");
+        }
+        if !(self.scan_time_s >= 0.0 && self.scan_time_s * self.scan_rate_hz <= 1.0) {
+            return bad("0 <= scan_time_s <= 1/scan_rate_hz (a sweep within the scan period)");
         }
         Ok(())
     }
@@ -235,7 +248,7 @@ fn default_gravity() -> f64 {
 }
 
 /// The scenarios shipped with the product, by name.
-pub const BUILTIN: [(&str, &str); 3] = [
+pub const BUILTIN: [(&str, &str); 4] = [
     (
         "paper-parking-lot",
         include_str!("../../deploy/scenarios/paper-parking-lot.toml"),
@@ -247,6 +260,10 @@ pub const BUILTIN: [(&str, &str); 3] = [
     (
         "urban-canyon-road",
         include_str!("../../deploy/scenarios/urban-canyon-road.toml"),
+    ),
+    (
+        "urban-canyon-sweep",
+        include_str!("../../deploy/scenarios/urban-canyon-sweep.toml"),
     ),
 ];
 

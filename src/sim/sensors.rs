@@ -42,7 +42,71 @@ pub enum ScanPolicy {
     AidingOnly,
 }
 
-/// One scan of `lidar` at the truth `kin`, ray cast against `world`.
+/// Where the scanner is for one beam: its attitude and origin in G, and the road plane.
+struct ScannerPose {
+    q_g_l: crate::conventions::Quat,
+    o: Vec3,
+    ground: Option<(Vec3, f64)>,
+}
+
+impl ScannerPose {
+    fn at(lidar: &LidarSpec, kin: &Kinematics, ground_below_imu: f64) -> ScannerPose {
+        let ext = lidar.extrinsics();
+        let (g, psi) = (kin.grade, kin.heading);
+        let n_road = Vec3::new(g.sin() * psi.cos(), g.sin() * psi.sin(), g.cos());
+        let road = kin.p_g_i + n_road * ground_below_imu;
+        ScannerPose {
+            q_g_l: kin.q_g_i * ext.q_i_l,
+            o: kin.p_g_i + kin.q_g_i * ext.p_i_l,
+            ground: Some((n_road, n_road.dot(&road))),
+        }
+    }
+}
+
+/// Beam `k` of `lidar` from `pose`: its noisy range (three draws from `rng`, in this order).
+fn cast_beam(
+    world: &World,
+    near: &Nearby,
+    lidar: &LidarSpec,
+    pose: &ScannerPose,
+    k: usize,
+    rng: &mut ChaCha8Rng,
+) -> f32 {
+    let jitter: f64 = StandardNormal.sample(rng);
+    let noise: f64 = StandardNormal.sample(rng);
+    let drop = rng.random_bool(lidar.dropout_prob);
+    let th =
+        lidar.angle_min() + k as f64 * lidar.angle_increment() + jitter * lidar.sigma_angle_rad;
+    let d = pose.q_g_l * Vec3::new(th.cos(), th.sin(), 0.0);
+    let r = match world.cast(near, &pose.o, &d, pose.ground) {
+        _ if drop => 0.0,
+        Some((t, _)) if t < lidar.range_max_m => (t + noise * lidar.sigma_range_m).max(0.0),
+        _ => lidar.range_max_m,
+    };
+    r as f32
+}
+
+/// A scan of `lidar` stamped `t_ns` with the given ranges and beam timing.
+fn scan_of(lidar: &LidarSpec, t_ns: TimeNs, ranges: Vec<f32>, time_increment_ns: TimeNs) -> Scan {
+    Scan {
+        t_ns,
+        sensor: lidar.name.clone(),
+        angle_min: lidar.angle_min(),
+        angle_increment: lidar.angle_increment(),
+        range_min: lidar.range_min_m,
+        range_max: lidar.range_max_m,
+        ranges,
+        intensities: None,
+        time_increment_ns,
+        scan_time_ns: if time_increment_ns == 0 {
+            0
+        } else {
+            s_to_ns(1.0 / lidar.scan_rate_hz)
+        },
+    }
+}
+
+/// One instantaneous scan of `lidar` at the truth `kin`, ray cast against `world`.
 pub fn scan_at(
     world: &World,
     near: &mut Nearby,
@@ -52,39 +116,40 @@ pub fn scan_at(
     t_ns: TimeNs,
     rng: &mut ChaCha8Rng,
 ) -> Scan {
-    let ext = lidar.extrinsics();
-    let q_g_l = kin.q_g_i * ext.q_i_l;
-    let o = kin.p_g_i + kin.q_g_i * ext.p_i_l;
-    world.gather(&o, lidar.range_max_m, near);
-    let (g, psi) = (kin.grade, kin.heading);
-    let n_road = Vec3::new(g.sin() * psi.cos(), g.sin() * psi.sin(), g.cos());
-    let road = kin.p_g_i + n_road * ground_below_imu;
-    let ground = Some((n_road, n_road.dot(&road)));
-    let (amin, inc) = (lidar.angle_min(), lidar.angle_increment());
-    let mut ranges = Vec::with_capacity(lidar.beams);
-    for k in 0..lidar.beams {
-        let jitter: f64 = StandardNormal.sample(rng);
-        let noise: f64 = StandardNormal.sample(rng);
-        let drop = rng.random_bool(lidar.dropout_prob);
-        let th = amin + k as f64 * inc + jitter * lidar.sigma_angle_rad;
-        let d = q_g_l * Vec3::new(th.cos(), th.sin(), 0.0);
-        let r = match world.cast(near, &o, &d, ground) {
-            _ if drop => 0.0,
-            Some((t, _)) if t < lidar.range_max_m => (t + noise * lidar.sigma_range_m).max(0.0),
-            _ => lidar.range_max_m,
-        };
-        ranges.push(r as f32);
-    }
-    Scan {
-        t_ns,
-        sensor: lidar.name.clone(),
-        angle_min: amin,
-        angle_increment: inc,
-        range_min: lidar.range_min_m,
-        range_max: lidar.range_max_m,
-        ranges,
-        intensities: None,
-    }
+    let pose = ScannerPose::at(lidar, kin, ground_below_imu);
+    world.gather(&pose.o, lidar.range_max_m, near);
+    let ranges = (0..lidar.beams)
+        .map(|k| cast_beam(world, near, lidar, &pose, k, rng))
+        .collect();
+    scan_of(lidar, t_ns, ranges, 0)
+}
+
+/// One sweeping scan of `lidar` stamped `t_ns` (its first beam): beam `k` ray cast from the
+/// true pose at `t_ns + k·time_increment_ns` ([`LidarSpec::scan_time_s`]; 0 gives the poses of
+/// [`scan_at`], though at `t_ns` rounded to ns rather than at the caller's exact time).
+pub fn sweep_at(
+    world: &World,
+    near: &mut Nearby,
+    lidar: &LidarSpec,
+    tr: &Trajectory,
+    ground_below_imu: f64,
+    t_ns: TimeNs,
+    rng: &mut ChaCha8Rng,
+) -> Scan {
+    let dt_ns = lidar.time_increment_ns();
+    let kin_at = |k: usize| tr.at(crate::conventions::ns_to_s(t_ns + k as TimeNs * dt_ns));
+    // everything within range of any pose of the sweep: the mid pose, plus half the travel
+    let (first, last) = (kin_at(0), kin_at(lidar.beams - 1));
+    let mid = ScannerPose::at(lidar, &kin_at(lidar.beams / 2), ground_below_imu);
+    let reach = lidar.range_max_m + (last.p_g_i - first.p_g_i).norm();
+    world.gather(&mid.o, reach, near);
+    let ranges = (0..lidar.beams)
+        .map(|k| {
+            let pose = ScannerPose::at(lidar, &kin_at(k), ground_below_imu);
+            cast_beam(world, near, lidar, &pose, k, rng)
+        })
+        .collect();
+    scan_of(lidar, t_ns, ranges, dt_ns)
 }
 
 /// A prior centre displaced uniformly within `radius_m` of the true start (its own stream).
@@ -276,15 +341,12 @@ pub fn simulate_world(
             let t = k as f64 / l.scan_rate_hz;
             let t_ns = t_of(k, 1.0 / l.scan_rate_hz);
             let mut rng = stream(seed, 10 + si as u64, k);
-            let scan = scan_at(
-                world,
-                &mut near,
-                l,
-                &tr.at(t),
-                sc.imu_height_m,
-                t_ns,
-                &mut rng,
-            );
+            let h = sc.imu_height_m;
+            let scan = if l.time_increment_ns() == 0 {
+                scan_at(world, &mut near, l, &tr.at(t), h, t_ns, &mut rng)
+            } else {
+                sweep_at(world, &mut near, l, &tr, h, t_ns, &mut rng)
+            };
             recs.push((
                 t_ns,
                 1 + si as u8,

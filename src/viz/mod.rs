@@ -352,6 +352,8 @@ mod tests {
                 range_min: 0.1,
                 range_max: 30.0,
                 ranges: vec![1.0 + k as f32, f32::NAN, 2.0],
+                time_increment_ns: 0,
+                scan_time_ns: 0,
             });
         }
         m.on_lines(&LinesMsg {
@@ -361,6 +363,7 @@ mod tests {
             lines: vec![line(0.3, 5.0)],
             valid: 2,
             invalid: 1,
+            sweep: Default::default(),
         });
         let f = m.frame();
         assert_eq!(f.lidar.len(), 1);

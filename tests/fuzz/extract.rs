@@ -133,6 +133,8 @@ fn scan(u: &mut Unstructured) -> Result<Scan> {
         range_max,
         ranges,
         intensities,
+        time_increment_ns: 0,
+        scan_time_ns: 0,
     })
 }
 

@@ -3,6 +3,7 @@
 
 use arbitrary::{Result, Unstructured};
 use lidar_ins::conventions::Vec3;
+use lidar_ins::fusion::deskew::Sweep;
 use lidar_ins::map::{Plane, Rect};
 use lidar_ins::msg::*;
 
@@ -104,9 +105,10 @@ macro_rules! gen_struct {
 }
 gen_struct! {
     ImuMsg { t_ns, gyro, accel }
-    ScanMsg { t_ns, seq, sensor, angle_min, angle_increment, range_min, range_max, ranges }
+    ScanMsg { t_ns, seq, sensor, angle_min, angle_increment, range_min, range_max, ranges, time_increment_ns, scan_time_ns }
+    Sweep { angle_min, angle_increment, beams, time_increment_ns }
     LineMsg { phi, rho, cov, n_points, endpoints, rms_m }
-    LinesMsg { t_ns, seq, sensor, lines, valid, invalid }
+    LinesMsg { t_ns, seq, sensor, lines, valid, invalid, sweep }
     LineUseMsg { plane_id, residual, s, nis }
     LidarReportMsg { t_ns, sensor, lines, uses, predictions }
     GnssMsg { t_ns, p_g_ant, sigma_h, sigma_v }

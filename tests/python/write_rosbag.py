@@ -105,7 +105,8 @@ def scan_msg(t_ns, s, frame):
     return T['sensor_msgs/msg/LaserScan'](
         header=header(t_ns, frame), angle_min=s['angle_min'],
         angle_max=s['angle_min'] + (n - 1) * s['angle_increment'],
-        angle_increment=s['angle_increment'], time_increment=0.0, scan_time=0.05,
+        angle_increment=s['angle_increment'], time_increment=s.get('time_increment_ns', 0) * 1e-9,
+        scan_time=(s.get('scan_time_ns') or 50_000_000) * 1e-9,
         range_min=s['range_min'], range_max=s['range_max'], ranges=out,
         intensities=np.zeros(0, dtype=np.float32))
 

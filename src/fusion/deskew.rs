@@ -1,0 +1,414 @@
+//! Deskew: a sweeping scanner's lines moved to the scan's reference time (issue 11 §3).
+//!
+//! The paper treats a scan as instantaneous (Sec. V-B: every `^L p_i` in one frame L). A real 2D
+//! scanner sweeps: beam `k` is measured at `t_0 + k·Δt` (ROS `time_increment`), from the frame
+//! L had then. At 15 m/s over a 50 ms sweep the scanner moves 0.75 m, and in a turn it turns by
+//! a degree or more, so the points of one wall lie on a skewed, shifted line.
+//!
+//! The correction is made here, in fusion, not before extraction: the extractor is a process of
+//! its own that does not know the INS, and the fused trajectory must be the same offline, in one
+//! process and across processes. Fusion has the INS state at the reference time `t_0` (the
+//! scan's stamp, where eqn 21's prediction and the EKF update are made), so it moves each
+//! extracted line's two end points from their beam times to `t_0` with the INS motion, and uses
+//! the line through the moved end points. With `Δt = 0` nothing is touched (an exact no-op).
+//!
+//! Motion model over the sweep (tens of ms): the INS velocity `v_g_i` and angular rate
+//! `^I ω = gyro − b_g` held constant from `t_0`, i.e. `p_g_i(τ) = p_g_i + v_g_i τ` and
+//! `R_g_i(τ) = R_g_i exp([ω τ]×)`. A point `^L p` measured at `τ` is, in `L(t_0)`,
+//! `^L p₀ = R_i_lᵀ (exp([ω τ]×) (p_i_l + R_i_l ^L p) + R_g_iᵀ v_g_i τ − p_i_l)`.
+//! Neglected: acceleration over the sweep (2 m/s² over 50 ms: 2.5 mm) and the velocity error's
+//! coupling into the corrected measurement (0.05 m/s over 50 ms: 2.5 mm).
+
+use super::plane_line::Extrinsics;
+use crate::conventions::{exp_so3, Quat, TimeNs, Vec3};
+use crate::ins::{ImuSample, NavState};
+use crate::lidar::scan::MAX_SWEEP_NS;
+use crate::lidar::{ExtractedLine, Scan};
+use nalgebra::Matrix2;
+use serde::{Deserialize, Serialize};
+use std::f64::consts::TAU;
+
+/// Whether fusion corrects lines for the scanner's sweep.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Deskew {
+    /// Move every line's end points to the scan's reference time with the INS motion.
+    #[default]
+    Ins,
+    /// Treat every scan as instantaneous (the paper's model).
+    Off,
+}
+
+impl Deskew {
+    pub fn is_default(&self) -> bool {
+        *self == Deskew::Ins
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+#[error("deskew '{0}': use ins or off")]
+pub struct UnknownDeskew(String);
+
+impl std::str::FromStr for Deskew {
+    type Err = UnknownDeskew;
+    fn from_str(s: &str) -> Result<Deskew, UnknownDeskew> {
+        match s {
+            "ins" => Ok(Deskew::Ins),
+            "off" => Ok(Deskew::Off),
+            _ => Err(UnknownDeskew(s.to_string())),
+        }
+    }
+}
+
+/// When each beam of a scan was measured: the beam at angle `angle_min + k·angle_increment`
+/// at the scan's `t_ns + k·time_increment_ns`. The default (`time_increment_ns = 0`) is an
+/// instantaneous scan.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Sweep {
+    pub angle_min: f64,
+    pub angle_increment: f64,
+    pub beams: u32,
+    /// Time between consecutive beams (ns); may be negative (a scanner turning the other way).
+    pub time_increment_ns: TimeNs,
+}
+
+impl Sweep {
+    /// The sweep of `scan`'s layout.
+    pub fn of(scan: &Scan) -> Sweep {
+        Sweep {
+            angle_min: scan.angle_min,
+            angle_increment: scan.angle_increment,
+            beams: scan.ranges.len() as u32,
+            time_increment_ns: scan.time_increment_ns,
+        }
+    }
+
+    /// Problems with a sweep from a stranger (a wire message): non-finite or non-positive
+    /// angle step, or beams spread over more than [`MAX_SWEEP_NS`].
+    pub fn error(&self) -> Option<&'static str> {
+        if self.is_instant() {
+            return None;
+        }
+        let span = (self.beams as i128 - 1) * self.time_increment_ns as i128;
+        if !(self.angle_min.is_finite() && self.angle_increment.is_finite())
+            || self.angle_increment <= 0.0
+            || span.unsigned_abs() > MAX_SWEEP_NS as u128
+        {
+            return Some(
+                "sweep: non-finite or non-positive angle step, or beams over more than 1 s",
+            );
+        }
+        None
+    }
+
+    /// All beams at the scan's time (nothing to correct).
+    pub fn is_instant(&self) -> bool {
+        self.time_increment_ns == 0 || self.beams < 2
+    }
+
+    /// Fractional beam index of the direction of `p_l` (in L), clamped to the scan's span: a
+    /// direction in the gap of a scan narrower than 360° is taken as the nearer end beam.
+    pub fn beam_of(&self, p_l: [f64; 2]) -> f64 {
+        let span = (self.beams.saturating_sub(1)) as f64 * self.angle_increment;
+        let rel = (p_l[1].atan2(p_l[0]) - self.angle_min).rem_euclid(TAU);
+        let rel = if rel <= span {
+            rel
+        } else if rel - span < TAU - rel {
+            span
+        } else {
+            0.0
+        };
+        rel / self.angle_increment
+    }
+
+    /// Time (s) after the scan's stamp at which the direction of `p_l` was measured.
+    pub fn offset_s(&self, p_l: [f64; 2]) -> f64 {
+        self.beam_of(p_l) * self.time_increment_ns as f64 * 1e-9
+    }
+}
+
+/// The vehicle's motion at the reference time as the INS knows it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Motion {
+    /// `R_g_iᵀ v_g_i`: I's velocity in I (m/s).
+    pub v_i: Vec3,
+    /// `^I ω_GI` (rad/s).
+    pub omega_i: Vec3,
+}
+
+impl Motion {
+    /// From the filter's state and the IMU sample at the same time (bias-corrected gyro).
+    pub fn from_ins(x: &NavState, imu: &ImuSample) -> Motion {
+        Motion {
+            v_i: x.q_g_i.inverse() * x.v_g_i,
+            omega_i: imu.gyro - x.b_g,
+        }
+    }
+
+    /// The pose of `I(τ)` in `I(t_0)`: rotation and position.
+    fn pose_at(&self, tau: f64) -> (Quat, Vec3) {
+        (exp_so3(&(self.omega_i * tau)), self.v_i * tau)
+    }
+}
+
+/// `^L p` measured `tau` s after the reference time, in `L(t_0)` (the module's equation).
+pub fn point_at_ref(p_l: &Vec3, tau: f64, m: &Motion, ext: &Extrinsics) -> Vec3 {
+    let (q_i0_i, p_i0_i) = m.pose_at(tau);
+    let p_i0 = q_i0_i * ext.point_in_i(p_l) + p_i0_i;
+    ext.q_i_l.inverse() * (p_i0 - ext.p_i_l)
+}
+
+/// `(φ, ρ)` of the line through `a` and `b` (ρ ≥ 0, φ the direction of the foot of the
+/// perpendicular from the origin, as the extractor reports them); `None` if `a = b`.
+pub fn line_through(a: [f64; 2], b: [f64; 2]) -> Option<(f64, f64)> {
+    let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+    let len = dx.hypot(dy);
+    if !(len > 0.0) {
+        return None;
+    }
+    let (mut nx, mut ny) = (-dy / len, dx / len);
+    let mut rho = nx * a[0] + ny * a[1];
+    if rho < 0.0 {
+        (nx, ny, rho) = (-nx, -ny, -rho);
+    }
+    Some((ny.atan2(nx), rho))
+}
+
+/// `l` with its end points moved from their beam times to the reference time, and `(φ, ρ)` the
+/// line through them. `P_χ` is carried through the frame change at the line's mid time:
+/// `ρ' = ρ + n(φ')·t` gives `J = [[1, 0], [n⊥(φ')·t, 1]]`, `P' = J P Jᵀ`.
+pub fn correct_line(
+    l: &ExtractedLine,
+    sweep: &Sweep,
+    m: &Motion,
+    ext: &Extrinsics,
+) -> ExtractedLine {
+    let moved = |e: [f64; 2]| {
+        let p = point_at_ref(&Vec3::new(e[0], e[1], 0.0), sweep.offset_s(e), m, ext);
+        [p.x, p.y]
+    };
+    let [a, b] = l.endpoints.map(moved);
+    let Some((phi, rho)) = line_through(a, b) else {
+        return l.clone();
+    };
+    let mid = |e: [[f64; 2]; 2]| [(e[0][0] + e[1][0]) / 2.0, (e[0][1] + e[1][1]) / 2.0];
+    let t_mid = point_at_ref(&Vec3::zeros(), sweep.offset_s(mid(l.endpoints)), m, ext);
+    let drho_dphi = -phi.sin() * t_mid.x + phi.cos() * t_mid.y;
+    let j = Matrix2::new(1.0, 0.0, drho_dphi, 1.0);
+    ExtractedLine {
+        phi,
+        rho,
+        cov: j * l.cov * j.transpose(),
+        endpoints: [a, b],
+        ..l.clone()
+    }
+}
+
+/// The lines of one scan for the EKF: unchanged when `mode` is off or the scan instantaneous,
+/// else each moved to the reference time ([`correct_line`]).
+pub fn deskew(
+    lines: Vec<ExtractedLine>,
+    sweep: &Sweep,
+    mode: Deskew,
+    m: &Motion,
+    ext: &Extrinsics,
+) -> Vec<ExtractedLine> {
+    if mode == Deskew::Off || sweep.is_instant() {
+        return lines;
+    }
+    lines
+        .iter()
+        .map(|l| correct_line(l, sweep, m, ext))
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::conventions::from_yaw_pitch_roll;
+
+    /// A right-looking scanner (the urban-canyon mounting, scan plane pitched `pitch_deg` up),
+    /// 361 beams over 180°, sweeping in 50 ms.
+    fn setup(pitch_deg: f64) -> (Extrinsics, Sweep) {
+        let ext = Extrinsics {
+            q_i_l: from_yaw_pitch_roll(
+                90f64.to_radians(),
+                pitch_deg.to_radians(),
+                180f64.to_radians(),
+            ),
+            p_i_l: Vec3::new(0.0, 0.8, -0.5),
+        };
+        let sweep = Sweep {
+            angle_min: -std::f64::consts::FRAC_PI_2,
+            angle_increment: std::f64::consts::PI / 360.0,
+            beams: 361,
+            time_increment_ns: 50_000_000 / 360,
+        };
+        (ext, sweep)
+    }
+
+    /// The vehicle at `τ`: position and attitude of I in G under the motion model (start at
+    /// the origin, heading 30°).
+    fn truth_at(m: &Motion, tau: f64) -> (Quat, Vec3) {
+        let q0 = from_yaw_pitch_roll(30f64.to_radians(), 0.0, 0.0);
+        let (dq, dp) = m.pose_at(tau);
+        (q0 * dq, q0 * dp)
+    }
+
+    /// Cast beam `k` of a sweep at the wall `n·x = d` (G); the hit in L at the beam's time.
+    fn hit(k: u32, sweep: &Sweep, ext: &Extrinsics, m: &Motion, n: &Vec3, d: f64) -> Option<Vec3> {
+        let tau = k as f64 * sweep.time_increment_ns as f64 * 1e-9;
+        let (q_g_i, p_g_i) = truth_at(m, tau);
+        let th = sweep.angle_min + k as f64 * sweep.angle_increment;
+        let dir_l = Vec3::new(th.cos(), th.sin(), 0.0);
+        let (o, dir) = (p_g_i + q_g_i * ext.p_i_l, q_g_i * (ext.q_i_l * dir_l));
+        let r = (d - n.dot(&o)) / n.dot(&dir);
+        (r > 0.0 && r < 40.0).then(|| dir_l * r)
+    }
+
+    /// The wall's true line in L at the reference time.
+    fn true_line(ext: &Extrinsics, m: &Motion, n: &Vec3, d: f64) -> (f64, f64) {
+        let (q_g_i, p_g_i) = truth_at(m, 0.0);
+        let q_g_l = q_g_i * ext.q_i_l;
+        let (n_l, o) = (q_g_l.inverse() * n, p_g_i + q_g_i * ext.p_i_l);
+        // points x = o + R_g_l p with n·x = d  →  (R_g_lᵀ n)·p = d − n·o, in the plane z_L = 0
+        let (nx, ny, c) = (n_l.x, n_l.y, d - n.dot(&o));
+        let s = nx.hypot(ny);
+        let (phi, rho) = (ny.atan2(nx), c / s);
+        if rho < 0.0 {
+            (phi + std::f64::consts::PI, -rho)
+        } else {
+            (phi, rho)
+        }
+    }
+
+    /// The line the extractor would report: through the first and last hits (exact points).
+    fn swept_line(sweep: &Sweep, ext: &Extrinsics, m: &Motion, n: &Vec3, d: f64) -> ExtractedLine {
+        let hits: Vec<Vec3> = (0..sweep.beams)
+            .filter_map(|k| hit(k, sweep, ext, m, n, d))
+            .filter(|p| p.norm() < 25.0)
+            .collect();
+        let (a, b) = (hits[0], hits[hits.len() - 1]);
+        let (phi, rho) = line_through([a.x, a.y], [b.x, b.y]).unwrap();
+        ExtractedLine {
+            t_ns: 0,
+            phi,
+            rho,
+            cov: Matrix2::new(1e-6, 0.0, 0.0, 1e-4),
+            n_points: hits.len() as u32,
+            endpoints: [[a.x, a.y], [b.x, b.y]],
+            rms_m: 0.0,
+            chi2_per_dof: 1.0,
+            iterations: 1,
+        }
+    }
+
+    fn angle_err(a: f64, b: f64) -> f64 {
+        (a - b + std::f64::consts::PI).rem_euclid(TAU) - std::f64::consts::PI
+    }
+
+    /// Corrected line minus the true one: (|Δφ| rad, |Δρ| m).
+    fn error(l: &ExtractedLine, truth: (f64, f64)) -> (f64, f64) {
+        (angle_err(l.phi, truth.0).abs(), (l.rho - truth.1).abs())
+    }
+
+    /// A wall ahead on the right, 8 m from the start, at 45° to the heading (30°): `n·x = d`.
+    /// Oblique, so that forward motion moves it in the scan as much as sideways motion does.
+    fn facade() -> (Vec3, f64) {
+        let a = 75f64.to_radians();
+        (Vec3::new(a.cos(), a.sin(), 0.0), 8.0)
+    }
+
+    /// Sweep, correct with `m` and with `m` of each sign flipped: the errors (Δφ, Δρ) of the raw
+    /// line, the corrected one, and the two wrongly corrected ones.
+    fn errors(pitch_deg: f64, m: &Motion) -> [(f64, f64); 4] {
+        let (ext, sweep) = setup(pitch_deg);
+        let (n, d) = facade();
+        let truth = true_line(&ext, m, &n, d);
+        let raw = swept_line(&sweep, &ext, m, &n, d);
+        let fix = |m: &Motion| error(&correct_line(&raw, &sweep, m, &ext), truth);
+        [
+            error(&raw, truth),
+            fix(m),
+            fix(&Motion { v_i: -m.v_i, ..*m }),
+            fix(&Motion {
+                omega_i: -m.omega_i,
+                ..*m
+            }),
+        ]
+    }
+
+    fn assert_wrong(e: (f64, f64), what: &str) {
+        assert!(e.0 > 1e-3 || e.1 > 0.05, "{what} passed: {e:?}");
+    }
+
+    #[test]
+    fn corrected_line_is_the_true_wall_and_a_flipped_sign_is_not() {
+        // level scan plane, planar motion: 15 m/s with sideslip, turning at 0.4 rad/s; exact
+        let m = Motion {
+            v_i: Vec3::new(15.0, 0.3, 0.0),
+            omega_i: Vec3::new(0.0, 0.0, 0.4),
+        };
+        let [raw, fixed, flip_v, flip_w] = errors(0.0, &m);
+        assert!(
+            raw.0 > 1e-2 || raw.1 > 0.1,
+            "the sweep must distort: {raw:?}"
+        );
+        assert!(fixed.0 < 1e-9 && fixed.1 < 1e-9, "corrected: {fixed:?}");
+        assert_wrong(flip_v, "v flipped");
+        assert_wrong(flip_w, "ω flipped");
+    }
+
+    #[test]
+    fn tilted_scanner_in_3d_motion_is_corrected_to_the_out_of_plane_approximation() {
+        // the urban-canyon scanner (pitched 2°), climbing, rolling and pitching: the moved end
+        // points are off L's scan plane by millimetres, dropped along z_L (the module's limit)
+        let m = Motion {
+            v_i: Vec3::new(15.0, 0.3, -0.2),
+            omega_i: Vec3::new(0.05, -0.02, 0.4),
+        };
+        let [raw, fixed, flip_v, flip_w] = errors(2.0, &m);
+        assert!(
+            raw.0 > 1e-2 || raw.1 > 0.1,
+            "the sweep must distort: {raw:?}"
+        );
+        assert!(fixed.0 < 1e-4 && fixed.1 < 1e-3, "corrected: {fixed:?}");
+        assert_wrong(flip_v, "v flipped");
+        assert_wrong(flip_w, "ω flipped");
+    }
+
+    #[test]
+    fn instantaneous_scan_or_off_is_an_exact_no_op() {
+        let (ext, mut sweep) = setup(2.0);
+        let m = Motion {
+            v_i: Vec3::new(15.0, 0.0, 0.0),
+            omega_i: Vec3::new(0.0, 0.0, 0.4),
+        };
+        let n = Vec3::new(0.0, 1.0, 0.0);
+        let raw = swept_line(&sweep, &ext, &m, &n, 8.0);
+        let off = deskew(vec![raw.clone()], &sweep, Deskew::Off, &m, &ext);
+        assert_eq!(off, vec![raw.clone()]);
+        sweep.time_increment_ns = 0;
+        let instant = deskew(vec![raw.clone()], &sweep, Deskew::Ins, &m, &ext);
+        assert_eq!(instant, vec![raw]);
+    }
+
+    #[test]
+    fn beam_of_wraps_and_clamps_to_the_span() {
+        let (_, sweep) = setup(0.0);
+        assert!((sweep.beam_of([0.0, -1.0]) - 0.0).abs() < 1e-9);
+        assert!((sweep.beam_of([1.0, 0.0]) - 180.0).abs() < 1e-9);
+        assert!((sweep.beam_of([0.0, 1.0]) - 360.0).abs() < 1e-9);
+        // just outside the first beam (a projected end point): the first beam, not the last
+        assert_eq!(sweep.beam_of([-1e-3, -1.0]), 0.0);
+        assert_eq!(sweep.beam_of([-1e-3, 1.0]), 360.0);
+        let full = Sweep {
+            angle_min: -std::f64::consts::PI,
+            angle_increment: TAU / 720.0,
+            beams: 720,
+            time_increment_ns: 1000,
+        };
+        assert!((full.beam_of([-1.0, -1e-12]) - 0.0).abs() < 1e-6);
+        assert!((full.beam_of([1.0, 0.0]) - 360.0).abs() < 1e-9);
+    }
+}

@@ -1,0 +1,101 @@
+//! Sweeping scanners (issue 11 §3): the simulator measures beam k at `t + k·Δt` from the pose
+//! then, scans carry `Δt` through the log, and fusion's deskew (`fusion::deskew`) brings a
+//! sweeping drive back to what instantaneous scans give; off, the sweep costs accuracy. The
+//! full figure is `lidar-ins eval --scenario urban-canyon-sweep --runs 20 --json` (README).
+
+mod common;
+
+use lidar_ins::app::eval::evaluate_with;
+use lidar_ins::eval::Report;
+use lidar_ins::fusion::deskew::Deskew;
+use lidar_ins::log::Record;
+use lidar_ins::replay::Aiding;
+use lidar_ins::sim::scenario::Scenario;
+
+fn scans(recs: &[Record]) -> impl Iterator<Item = &lidar_ins::lidar::Scan> {
+    recs.iter().filter_map(|r| match r {
+        Record::Scan { scan, .. } => Some(scan),
+        _ => None,
+    })
+}
+
+#[test]
+fn sweeping_scans_carry_their_beam_timing_through_the_log() {
+    let (h, recs) = common::drive("urban-canyon-sweep", 3.0, 5);
+    assert!(scans(&recs).count() > 100);
+    for s in scans(&recs) {
+        // 50 ms over 360 beam steps, in ns
+        assert_eq!((s.time_increment_ns, s.scan_time_ns), (138_889, 50_000_000));
+        assert_eq!(s.layout_error(), None);
+    }
+    let (_, instant) = common::drive("urban-canyon", 3.0, 5);
+    assert!(scans(&instant).all(|s| s.time_increment_ns == 0 && s.scan_time_ns == 0));
+    // through a log file and back
+    let dir = common::temp_dir("deskew-log");
+    let p = dir.path().join("sweep.jsonl");
+    common::write_log(&p, &h, &recs);
+    let back = lidar_ins::log::read_log(&p).unwrap().records;
+    let timing = |r: &[Record]| -> Vec<(i64, i64)> {
+        scans(r)
+            .map(|s| (s.time_increment_ns, s.scan_time_ns))
+            .collect()
+    };
+    assert_eq!(timing(&back), timing(&recs));
+    // a scan written before the fields existed reads as instantaneous, and is written back alike
+    let old = r#"{"type":"scan","sensor":0,"scan":{"t_ns":5,"sensor":"right","angle_min":-1.0,"angle_increment":0.01,"range_min":0.1,"range_max":80.0,"ranges":[1.0,2.0],"intensities":null}}"#;
+    let r: Record = serde_json::from_str(old).unwrap();
+    let Record::Scan { scan, .. } = &r else {
+        panic!("a scan")
+    };
+    assert_eq!((scan.time_increment_ns, scan.scan_time_ns), (0, 0));
+    assert_eq!(serde_json::to_string(&r).unwrap(), old);
+}
+
+/// `urban-canyon` or its sweeping variant, 150 s with a GNSS outage over the last 90 s (two
+/// turns and a stop in it), `runs` seeds, deskew as given.
+fn outage_eval(name: &str, deskew: Option<Deskew>, runs: usize) -> Report {
+    let mut sc = Scenario::load(name).unwrap();
+    sc.duration_s = Some(150.0);
+    sc.gnss.outages_s = vec![[60.0, 150.0]];
+    evaluate_with(&sc, sc.seed, runs, Aiding::GnssLidar, deskew).unwrap()
+}
+
+#[test]
+fn deskew_brings_a_sweeping_drive_back_to_the_instantaneous_one() {
+    let runs = 2;
+    let instant = outage_eval("urban-canyon", None, runs);
+    let on = outage_eval("urban-canyon-sweep", None, runs);
+    let off = outage_eval("urban-canyon-sweep", Some(Deskew::Off), runs);
+    // the paper's scans give the same figure with deskew on: an exact no-op there
+    let instant_off = outage_eval("urban-canyon", Some(Deskew::Off), runs);
+    let lat = |r: &Report| r.outage.rms_lateral_m;
+    for (what, r) in [("instant", &instant), ("on", &on), ("off", &off)] {
+        eprintln!(
+            "{what}: outage lateral RMS {:.4} m, max {:.3} m, along {:.3} m; NIS {:.3}; \
+             associated {}",
+            lat(r),
+            r.outage.max_lateral_m,
+            r.outage.rms_along_m,
+            r.lidar.nis_mean,
+            r.lidar.lines_associated
+        );
+    }
+    assert_eq!(lat(&instant).to_bits(), lat(&instant_off).to_bits());
+    assert_eq!(
+        instant.lidar.nis_mean.to_bits(),
+        instant_off.lidar.nis_mean.to_bits()
+    );
+    assert!(
+        lat(&on) <= 1.2 * lat(&instant),
+        "deskew on: {} vs {}",
+        lat(&on),
+        lat(&instant)
+    );
+    assert!(
+        lat(&off) > 1.5 * lat(&on),
+        "deskew off: {} vs on {}",
+        lat(&off),
+        lat(&on)
+    );
+    assert!(off.lidar.nis_mean > 1.5 * on.lidar.nis_mean);
+}
