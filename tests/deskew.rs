@@ -99,3 +99,72 @@ fn deskew_brings_a_sweeping_drive_back_to_the_instantaneous_one() {
     );
     assert!(off.lidar.nis_mean > 1.5 * on.lidar.nis_mean);
 }
+
+/// The lines of a sweeping scan, deskewed with the true motion, against the lines of the same
+/// instantaneous scan (same seed: the same noise, beam for beam): |Δφ|, |Δρ| of matched lines
+/// at the 50th and 95th percentiles, deskewed and raw.
+#[test]
+fn deskewed_lines_of_a_sweep_match_the_instantaneous_scan() {
+    use lidar_ins::fusion::deskew::{correct_line, Motion, Sweep};
+    use lidar_ins::lidar::Extractor;
+    use lidar_ins::sim::sensors::{simulate, ScanPolicy};
+    let secs = Some(60.0);
+    let (sc_i, sc_s) = (
+        common::scenario("urban-canyon", secs),
+        common::scenario("urban-canyon-sweep", secs),
+    );
+    let (h, ri) = simulate(&sc_i, 7, ScanPolicy::AidingOnly, 10.0).unwrap();
+    let (_, rs) = simulate(&sc_s, 7, ScanPolicy::AidingOnly, 10.0).unwrap();
+    let tr = sc_s.trajectory().unwrap();
+    let mut ex = lidar_ins::replay::extractors_for(&h).unwrap();
+    let (mut fixed, mut raw) = (Vec::new(), Vec::new());
+    let (mut li, mut ls) = (Vec::new(), Vec::new());
+    let sensors = |r: &[Record]| -> Vec<(u8, lidar_ins::lidar::Scan)> {
+        r.iter()
+            .filter_map(|r| match r {
+                Record::Scan { sensor, scan } => Some((*sensor, scan.clone())),
+                _ => None,
+            })
+            .collect()
+    };
+    for ((k, a), (_, b)) in sensors(&ri).into_iter().zip(sensors(&rs)) {
+        let e: &mut Extractor = &mut ex[k as usize];
+        e.extract(&a, &mut li);
+        e.extract(&b, &mut ls);
+        let kin = tr.at(lidar_ins::conventions::ns_to_s(b.t_ns));
+        let m = Motion {
+            v_i: kin.q_g_i.inverse() * kin.v_g_i,
+            omega_i: kin.omega_i,
+        };
+        let ext = &h.lidars[k as usize].extrinsics;
+        for l in &ls {
+            let c = correct_line(l, &Sweep::of(&b), &m, ext);
+            // the instantaneous line nearest in (φ, ρ)
+            let near = |x: &lidar_ins::lidar::ExtractedLine| {
+                li.iter()
+                    .map(|y| ((x.phi - y.phi).abs(), (x.rho - y.rho).abs()))
+                    .min_by(|p, q| (p.0 * 10.0 + p.1).total_cmp(&(q.0 * 10.0 + q.1)))
+            };
+            if let (Some(f), Some(r)) = (near(&c), near(l)) {
+                fixed.push(f);
+                raw.push(r);
+            }
+        }
+    }
+    let pct = |v: &[(f64, f64)], q: f64| {
+        let mut a: Vec<f64> = v.iter().map(|x| x.0).collect();
+        let mut b: Vec<f64> = v.iter().map(|x| x.1).collect();
+        a.sort_by(f64::total_cmp);
+        b.sort_by(f64::total_cmp);
+        let i = ((a.len() - 1) as f64 * q) as usize;
+        (a[i], b[i])
+    };
+    for (what, v) in [("deskewed", &fixed), ("raw", &raw)] {
+        eprintln!(
+            "{what}: {} lines, |Δφ|, |Δρ| p50 {:?}, p95 {:?}",
+            v.len(),
+            pct(v, 0.5),
+            pct(v, 0.95)
+        );
+    }
+}
