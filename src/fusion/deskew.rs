@@ -189,7 +189,7 @@ pub fn correct_line(
     };
     let [a, b] = l.endpoints.map(moved);
     let Some((phi, rho)) = line_through(a, b) else {
-        return l.clone();
+        return *l;
     };
     let mid = |e: [[f64; 2]; 2]| [(e[0][0] + e[1][0]) / 2.0, (e[0][1] + e[1][1]) / 2.0];
     let t_mid = point_at_ref(&Vec3::zeros(), sweep.offset_s(mid(l.endpoints)), m, ext);
@@ -200,7 +200,7 @@ pub fn correct_line(
         rho,
         cov: j * l.cov * j.transpose(),
         endpoints: [a, b],
-        ..l.clone()
+        ..*l
     }
 }
 
@@ -386,10 +386,10 @@ mod tests {
         };
         let n = Vec3::new(0.0, 1.0, 0.0);
         let raw = swept_line(&sweep, &ext, &m, &n, 8.0);
-        let off = deskew(vec![raw.clone()], &sweep, Deskew::Off, &m, &ext);
-        assert_eq!(off, vec![raw.clone()]);
+        let off = deskew(vec![raw], &sweep, Deskew::Off, &m, &ext);
+        assert_eq!(off, vec![raw]);
         sweep.time_increment_ns = 0;
-        let instant = deskew(vec![raw.clone()], &sweep, Deskew::Ins, &m, &ext);
+        let instant = deskew(vec![raw], &sweep, Deskew::Ins, &m, &ext);
         assert_eq!(instant, vec![raw]);
     }
 
