@@ -237,17 +237,16 @@ impl MapBackend for SqliteStore {
         time_ns: i64,
         limits: &Limits,
     ) -> Result<UpdateAck, StoreError> {
-        let base = self
-            .meta("base_version")?
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(0);
-        let tx = self
-            .conn
-            .transaction_with_behavior(TransactionBehavior::Immediate)?;
-        let mut t = SqliteTxn { tx, base };
-        let ack = apply_in(&mut t, up, time_ns, limits)?;
-        t.tx.commit()?;
-        Ok(ack)
+        // SQLite's busy handler is not fair: under many writers one can wait past the busy
+        // timeout while others keep taking the lock. A busy refusal changed nothing (the
+        // write lock is taken first), so it is tried again rather than lost.
+        let mut attempt = 0;
+        loop {
+            match self.apply_once(up, time_ns, limits) {
+                Err(StoreError::Sqlite(e)) if is_busy(&e) && attempt < BUSY_RETRIES => attempt += 1,
+                r => return r,
+            }
+        }
     }
 
     fn history(&mut self, after: u64) -> Result<Vec<HistoryEntry>, StoreError> {
@@ -305,7 +304,33 @@ impl MapBackend for SqliteStore {
     }
 }
 
+/// Busy refusals an update is tried again after (each after the 5 s busy timeout).
+const BUSY_RETRIES: u32 = 5;
+
+fn is_busy(e: &rusqlite::Error) -> bool {
+    e.sqlite_error_code() == Some(rusqlite::ErrorCode::DatabaseBusy)
+}
+
 impl SqliteStore {
+    fn apply_once(
+        &mut self,
+        up: &MapUpdate,
+        time_ns: i64,
+        limits: &Limits,
+    ) -> Result<UpdateAck, StoreError> {
+        let base = self
+            .meta("base_version")?
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(0);
+        let tx = self
+            .conn
+            .transaction_with_behavior(TransactionBehavior::Immediate)?;
+        let mut t = SqliteTxn { tx, base };
+        let ack = apply_in(&mut t, up, time_ns, limits)?;
+        t.tx.commit()?;
+        Ok(ack)
+    }
+
     fn version_in(c: &Connection) -> Result<u64, StoreError> {
         let base: Option<String> = c
             .query_row(
