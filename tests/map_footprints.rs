@@ -1,6 +1,8 @@
 //! Building footprints written by independent tools (shapely + pymap3d) become the scenario's
 //! walls again; `crate::geo` agrees with pymap3d to well below a millimetre.
 
+mod common;
+
 use lidar_ins::conventions::Vec3;
 use lidar_ins::geo::{Datum, Geodetic};
 use lidar_ins::map::footprints::{import, parse_datum, FootprintParams, ImportOpts, SkipReason};
@@ -10,27 +12,12 @@ use lidar_ins::sim::scenario::Scenario;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-/// The Python of `tests/run` (its venv holds pymap3d and shapely).
-fn python() -> PathBuf {
-    let p = std::env::var_os("LIDAR_INS_PYTHON").map_or_else(
-        || Path::new(env!("CARGO_MANIFEST_DIR")).join("target/pyenv/bin/python"),
-        PathBuf::from,
-    );
-    assert!(
-        p.exists(),
-        "Python for the independent tools not found at {}: run tests/run (it creates the venv \
-         and installs tests/python/requirements.txt), or set LIDAR_INS_PYTHON",
-        p.display()
-    );
-    p
-}
-
 fn run_python(script: &str, args: &[&Path], stdin: Option<&str>) -> String {
     use std::io::Write;
     let script = Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("tests/python")
         .join(script);
-    let mut child = Command::new(python())
+    let mut child = Command::new(common::python())
         .arg(&script)
         .args(args)
         .stdin(std::process::Stdio::piped())

@@ -5,6 +5,8 @@
 //! `TwistWithCovarianceStamped` in the sqlite3 one), for both storages. Bad input is counted,
 //! never fatal.
 
+mod common;
+
 use lidar_ins::conventions::{TimeNs, NS_PER_S};
 use lidar_ins::log::{Header, Record};
 use lidar_ins::replay::{Aiding, Row};
@@ -20,18 +22,6 @@ use std::process::Command;
 const STAMP_OFFSET_S: i64 = 1_700_000_000;
 const DATUM: [f64; 3] = [37.4275, -122.1697, 30.0];
 const ROW_EVERY_NS: TimeNs = 100_000_000;
-
-fn python() -> PathBuf {
-    let p = std::env::var_os("LIDAR_INS_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("target/pyenv/bin/python"));
-    assert!(
-        p.exists(),
-        "no Python interpreter at {} — run tests/run (it creates target/pyenv with tests/python/requirements.txt)",
-        p.display()
-    );
-    p
-}
 
 fn tmp(tag: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("lidar-ins-ros-{tag}-{}", std::process::id()));
@@ -81,7 +71,7 @@ fn run_script(name: &str, args: &[std::ffi::OsString]) -> Vec<u8> {
     let script = Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("tests/python")
         .join(name);
-    let out = Command::new(python())
+    let out = Command::new(common::python())
         .arg(script)
         .args(args)
         .output()

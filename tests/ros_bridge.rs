@@ -23,22 +23,10 @@ use lidar_ins::service::{open_session, subscribe, Ctx, ZenohOpts};
 use nalgebra::{Matrix3, Quaternion, UnitQuaternion, Vector3};
 use serde_json::Value;
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 const NAV_T0_NS: i64 = 1_700_000_100_000_000_000;
 const DATUM: [f64; 3] = [37.4275, -122.1697, 30.0];
-
-fn python() -> PathBuf {
-    let p = std::env::var_os("LIDAR_INS_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("target/pyenv/bin/python"));
-    assert!(
-        p.exists(),
-        "no Python interpreter at {} — run tests/run (it creates target/pyenv with tests/python/requirements.txt)",
-        p.display()
-    );
-    p
-}
 
 fn mapping() -> RosConfig {
     let topic = |t: &str, role: Role, name: Option<&str>| TopicConfig {
@@ -178,7 +166,7 @@ fn run_bridge(shards: u32) -> Run {
         let out = dir.path().join("client.json");
         let script =
             Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/ros_bridge_client.py");
-        let mut child = tokio::process::Command::new(python())
+        let mut child = tokio::process::Command::new(common::python())
             .arg(script)
             .args(["--connect", &endpoint, "--out"])
             .arg(&out)

@@ -70,3 +70,19 @@ pub fn free_port() -> u16 {
         .unwrap()
         .port()
 }
+
+/// The Python with the independent tools (tests/python/requirements.txt): `$LIDAR_INS_PYTHON`,
+/// else the venv tests/run makes in target/pyenv.
+pub fn python() -> std::path::PathBuf {
+    let p = std::env::var_os("LIDAR_INS_PYTHON").map_or_else(
+        || std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("target/pyenv/bin/python"),
+        std::path::PathBuf::from,
+    );
+    assert!(
+        p.exists(),
+        "Python for the independent tools not found at {}: run tests/run (it creates the venv \
+         and installs tests/python/requirements.txt), or set LIDAR_INS_PYTHON",
+        p.display()
+    );
+    p
+}
