@@ -533,6 +533,11 @@ pub struct BenchArgs {
     scenario: String,
     #[arg(long, default_value_t = 100)]
     trials: usize,
+    /// First seed of the `map-search` trials, and the seconds of scans each search gets.
+    #[arg(long, default_value_t = 5000)]
+    seed: u64,
+    #[arg(long, default_value_t = 2.0)]
+    window_s: f64,
     /// Planes of the city (for `map`).
     #[arg(long, default_value_t = 100_000)]
     planes: usize,
@@ -570,9 +575,9 @@ impl BenchArgs {
             BenchWhat::MapSearch => serde_json::to_value(map_search::bench_map_search(
                 &self.scenario,
                 self.trials,
-                5000,
+                self.seed,
                 30.0,
-                2.0,
+                self.window_s,
             )?)?,
             BenchWhat::Map => serde_json::to_value(lidar_ins::app::map_bench::bench_map(
                 self.planes,

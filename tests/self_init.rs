@@ -87,8 +87,9 @@ fn map_search_finds_the_pose_from_a_coarse_prior() {
     let (mut correct, mut wrong) = (0, 0);
     for seed in 0..n {
         let inp = map_search_trial_inputs(&sc, &tr, &world, 1000 + seed, 30.0, 2.0).unwrap();
-        let r = search(&inp.lines, &inp.map, &inp.prior, &SearchConfig::default()).unwrap();
-        let o = judge(&inp, &r);
+        let cfg = SearchConfig::default();
+        let r = search(&inp.lines, &inp.map, &inp.prior, &cfg).unwrap();
+        let o = judge(&inp, &r, &cfg);
         correct += o.correct as u32;
         wrong += (o.confident && !o.correct) as u32;
         println!("{}", serde_json::to_string(&o).unwrap());

@@ -26,7 +26,7 @@ pub fn bench_map_search(
         let t0 = Instant::now();
         let r = search(&inp.lines, &inp.map, &inp.prior, &cfg)?;
         ms.push(t0.elapsed().as_secs_f64() * 1e3);
-        outcomes.push(judge(&inp, &r));
+        outcomes.push(judge(&inp, &r, &cfg));
     }
     Ok(summarize_trials(outcomes, &mut ms, &cfg, radius_m))
 }

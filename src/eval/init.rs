@@ -3,7 +3,9 @@
 
 use super::Scored;
 use crate::conventions::{from_yaw_pitch_roll, ns_to_s, s_to_ns, wrap_angle, yaw_pitch_roll, Vec3};
-use crate::fusion::map_search::{Pose2, SearchConfig, SearchLine, SearchPrior, SearchResult};
+use crate::fusion::map_search::{
+    score_pose, Pose2, SearchConfig, SearchLine, SearchPrior, SearchResult,
+};
 use crate::fusion::navigator::{NavEvent, StartedBy};
 use crate::lidar::Extractor;
 use crate::map::Plane;
@@ -115,6 +117,13 @@ pub struct TrialOutcome {
     pub lines: usize,
     pub score_m: f64,
     pub runner_up_m: f64,
+    /// What the search scores the true pose (`score_pose`): below `score_m` on a wrong answer
+    /// means the scoring preferred it; at or above means the truth was never hypothesized.
+    pub truth_score_m: f64,
+    /// The runner-up's pose relative to the truth: along and across the true heading (m),
+    /// heading (deg).
+    pub runner_up_err: Option<[f64; 3]>,
+    pub scans: usize,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -196,7 +205,7 @@ pub fn map_search_trial_inputs(
 }
 
 /// Judge a search result against the trial's truth.
-pub fn judge(inp: &TrialInputs, r: &SearchResult) -> TrialOutcome {
+pub fn judge(inp: &TrialInputs, r: &SearchResult, cfg: &SearchConfig) -> TrialOutcome {
     let (pe, ye) = r.pose.map_or((f64::INFINITY, f64::INFINITY), |p| {
         (
             ((p.north_m - inp.truth.north_m).powi(2) + (p.east_m - inp.truth.east_m).powi(2))
@@ -215,7 +224,21 @@ pub fn judge(inp: &TrialInputs, r: &SearchResult) -> TrialOutcome {
         lines: inp.lines.len(),
         score_m: r.score_m,
         runner_up_m: r.runner_up_m,
+        truth_score_m: score_pose(&inp.truth, &inp.lines, &inp.map, &inp.prior, cfg),
+        runner_up_err: r.runner_up.map(|p| relative_to(&inp.truth, &p)),
+        scans: r.scans,
     }
+}
+
+/// `p` relative to `truth`: along and across `truth`'s heading (m), heading difference (deg).
+fn relative_to(truth: &Pose2, p: &Pose2) -> [f64; 3] {
+    let (dn, de) = (p.north_m - truth.north_m, p.east_m - truth.east_m);
+    let (s, c) = truth.yaw_rad.sin_cos();
+    [
+        c * dn + s * de,
+        -s * dn + c * de,
+        wrap_angle(p.yaw_rad - truth.yaw_rad).to_degrees(),
+    ]
 }
 
 /// Seeded trials summary (`lidar-ins bench map-search --json`).

@@ -42,6 +42,26 @@ pub struct SearchConfig {
     pub ambiguity_ratio: f64,
     pub distinct_m: f64,
     pub distinct_deg: f64,
+    /// Negative evidence, per metre of segment: running past the ends of the mapped walls it
+    /// lies on (a pose shifted along a street), and seen through a mapped wall.
+    pub overhang_weight: f64,
+    pub through_weight: f64,
+    /// A segment part within this of a mapped wall's line is not running past the map (m): a
+    /// line merged across façades set back by a few decimetres.
+    pub support_lateral_m: f64,
+    /// After refinement, shifts along the street (the best's main wall direction) up to this
+    /// far (m) are tried in `slide_step_m` steps: parallel façades leave that direction to the
+    /// façade ends, which the least squares do not see.
+    pub slide_m: f64,
+    pub slide_step_m: f64,
+    /// A ray sees through a wall only where it crosses at least this far inside the wall's
+    /// height (m), the prior's height being the car's.
+    pub height_tol_m: f64,
+    /// This many of the best distinct hypotheses are refined before the best is chosen.
+    pub refined: usize,
+    /// A rival (the runner-up) must put under this fraction of the best's on-wall segment
+    /// length on the same walls.
+    pub same_explanation: f64,
 }
 
 impl Default for SearchConfig {
@@ -58,6 +78,14 @@ impl Default for SearchConfig {
             ambiguity_ratio: 0.6,
             distinct_m: 2.0,
             distinct_deg: 3.0,
+            overhang_weight: 1.0,
+            through_weight: 1.0,
+            support_lateral_m: 1.0,
+            slide_m: 4.0,
+            slide_step_m: 0.25,
+            height_tol_m: 1.0,
+            refined: 8,
+            same_explanation: 0.5,
         }
     }
 }
@@ -108,8 +136,12 @@ pub struct SearchResult {
     /// Consistent segment length of the best and of the runner-up (m).
     pub score_m: f64,
     pub runner_up_m: f64,
+    /// The runner-up's pose (the best pose distinct from `pose`).
+    pub runner_up: Option<Pose2>,
     pub segments_used: usize,
     pub segments_consistent: usize,
+    /// Scans the lines came from (distinct scanner poses).
+    pub scans: usize,
     pub hypotheses: usize,
     pub confident: bool,
 }
@@ -129,6 +161,8 @@ struct Seg {
     b: [f64; 2],
     len: f64,
     dir: f64,
+    /// Down coordinates in G (the prior's height plus H's) of the ends and of the scanner.
+    down: [f64; 3],
 }
 
 /// A wall's ground trace in G.
@@ -140,6 +174,8 @@ struct Wall {
     /// Unit direction a → b.
     u: [f64; 2],
     dir: f64,
+    /// Its top and bottom (down, m).
+    down: [f64; 2],
 }
 
 fn rot(psi: f64, p: [f64; 2]) -> [f64; 2] {
@@ -159,8 +195,9 @@ fn dot(a: [f64; 2], b: [f64; 2]) -> f64 {
     a[0] * b[0] + a[1] * b[1]
 }
 
-/// Segments of the lines in H: ends in L → I (extrinsics) → H (the body pose at the scan).
-fn segments(lines: &[SearchLine], cfg: &SearchConfig) -> Vec<(Seg, [f64; 2])> {
+/// Segments of the lines in H: ends in L → I (extrinsics) → H (the body pose at the scan), their
+/// heights in G taken from the prior's.
+fn segments(lines: &[SearchLine], prior: &SearchPrior, cfg: &SearchConfig) -> Vec<(Seg, [f64; 2])> {
     let mut out = Vec::new();
     for sl in lines {
         let (ext, l) = (&sl.ext, &sl.line);
@@ -177,6 +214,7 @@ fn segments(lines: &[SearchLine], cfg: &SearchConfig) -> Vec<(Seg, [f64; 2])> {
                     b,
                     len,
                     dir: d[1].atan2(d[0]),
+                    down: [pa.z, pb.z, o.z].map(|z| z + prior.center.z),
                 },
                 [o.x, o.y],
             ));
@@ -208,31 +246,86 @@ fn walls(map: &[Plane], prior: &SearchPrior, cfg: &SearchConfig) -> Vec<Wall> {
         let near = [a[0] + u[0] * s, a[1] + u[1] * s];
         let dist = dot(sub(c, near), sub(c, near)).sqrt();
         if dist <= prior.radius_m + cfg.range_m {
+            let (z0, z1) = (e.origin.z, e.origin.z + e.u.z + e.v.z);
             out.push(Wall {
                 a,
                 b,
                 len,
                 u,
                 dir: d[1].atan2(d[0]),
+                down: [z0.min(z1), z0.max(z1)],
             });
         }
     }
     out
 }
 
-/// Whether segment ends `p, q` (in G) lie on wall `w`.
-fn on_wall(p: [f64; 2], q: [f64; 2], w: &Wall, cfg: &SearchConfig) -> bool {
-    let (dp, dq) = (sub(p, w.a), sub(q, w.a));
-    if cross(w.u, dp).abs() > cfg.lateral_tol_m || cross(w.u, dq).abs() > cfg.lateral_tol_m {
+/// Whether segment `p → q` (in G) lies on wall `w`: where it overlaps the wall's extent
+/// (± `along_tol_m`), both ends of the overlap within `lateral_tol_m` of the wall's line. The
+/// overlap, not the segment's ends, is tested: a segment the extractor merged across façades a
+/// few decimetres apart lies on each of them where it meets it.
+fn on_wall(p: [f64; 2], q: [f64; 2], w: &Wall, lateral_m: f64, cfg: &SearchConfig) -> bool {
+    let (sp, sq) = (dot(w.u, sub(p, w.a)), dot(w.u, sub(q, w.a)));
+    let t = cfg.along_tol_m;
+    let (lo, hi) = (sp.min(sq).max(-t), sp.max(sq).min(w.len + t));
+    if hi <= lo || (sq - sp).abs() < 1e-9 {
         return false;
     }
-    let (sp, sq) = (dot(w.u, dp), dot(w.u, dq));
-    let t = cfg.along_tol_m;
-    sp >= -t && sp <= w.len + t && sq >= -t && sq <= w.len + t
+    let at = |s: f64| {
+        let f = (s - sp) / (sq - sp);
+        [p[0] + f * (q[0] - p[0]), p[1] + f * (q[1] - p[1])]
+    };
+    [lo, hi]
+        .iter()
+        .all(|&s| cross(w.u, sub(at(s), w.a)).abs() <= lateral_m)
 }
 
-/// Whether the open segment `o → p` crosses wall `w` (short of `p` by the lateral tolerance).
-fn crosses(o: [f64; 2], p: [f64; 2], w: &Wall, margin: f64) -> bool {
+/// The part of a segment `p → q` (length `len`) that lies on the extents (± `along_tol_m`) of
+/// the walls `on` (all on its line): the length of the union of their intervals, and the wall
+/// covering most of it.
+fn coverage(
+    p: [f64; 2],
+    q: [f64; 2],
+    len: f64,
+    on: &[usize],
+    walls: &[Wall],
+    cfg: &SearchConfig,
+) -> (f64, usize) {
+    let d = [(q[0] - p[0]) / len, (q[1] - p[1]) / len];
+    let t = cfg.along_tol_m;
+    let mut spans: Vec<(f64, f64, usize)> = on
+        .iter()
+        .map(|&wi| {
+            let w = &walls[wi];
+            let (sa, sb) = (dot(sub(w.a, p), d), dot(sub(w.b, p), d));
+            ((sa.min(sb) - t).max(0.0), (sa.max(sb) + t).min(len), wi)
+        })
+        .filter(|s| s.1 > s.0)
+        .collect();
+    spans.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let (mut covered, mut reach, mut widest) = (0.0, 0.0f64, (0.0, usize::MAX));
+    for &(lo, hi, wi) in &spans {
+        covered += (hi - lo.max(reach)).max(0.0);
+        reach = reach.max(hi);
+        if hi - lo > widest.0 {
+            widest = (hi - lo, wi);
+        }
+    }
+    (covered, widest.1)
+}
+
+/// Whether the open ray `o → p` crosses wall `w` short of `p` by `margin`, at least
+/// `height_tol_m` inside the wall's height (rays under a wall that does not reach the road, or
+/// over a low one, see through nothing). `down_o`, `down_p`: the ray's ends' heights.
+fn crosses(
+    o: [f64; 2],
+    p: [f64; 2],
+    down_o: f64,
+    down_p: f64,
+    w: &Wall,
+    margin: f64,
+    height_tol_m: f64,
+) -> bool {
     let r = sub(p, o);
     let s = sub(w.b, w.a);
     let den = cross(r, s);
@@ -243,46 +336,94 @@ fn crosses(o: [f64; 2], p: [f64; 2], w: &Wall, margin: f64) -> bool {
     let t = cross(ao, s) / den;
     let u = cross(ao, r) / den;
     let rl = dot(r, r).sqrt().max(1e-9);
-    t > 0.0 && t < 1.0 - margin / rl && u > 0.0 && u < 1.0
+    let down = down_o + t * (down_p - down_o);
+    t > 0.0
+        && t < 1.0 - margin / rl
+        && u > 0.0
+        && u < 1.0
+        && down > w.down[0] + height_tol_m
+        && down < w.down[1] - height_tol_m
 }
 
-/// The consistent (segment, wall) pairs of a pose and their total length; a segment seen through
-/// a wall makes the pose impossible (score 0).
-fn score(
-    pose: &Pose2,
-    segs: &[(Seg, [f64; 2])],
-    walls: &[Wall],
-    cfg: &SearchConfig,
-) -> (f64, Vec<(usize, usize)>) {
+/// How a pose explains the segments.
+#[derive(Debug, Clone, Default)]
+struct Fit {
+    score: f64,
+    /// (segment, wall) for every segment on a mapped wall's line: the wall covering most of it.
+    pairs: Vec<(usize, usize)>,
+    /// Segments lying wholly on mapped walls.
+    whole: usize,
+}
+
+/// A pose's score (see the module doc): a segment on mapped walls ([`on_wall`]) adds its
+/// covered length and takes away, `overhang_weight` times, the length that runs where no
+/// mapped wall is within `support_lateral_m` (past a façade's end, across a gap); one seen through
+/// a wall takes away `through_weight` times its length. Segments off every mapped wall's line
+/// (trees, cars, unmapped walls) count nothing.
+fn score(pose: &Pose2, segs: &[(Seg, [f64; 2])], walls: &[Wall], cfg: &SearchConfig) -> Fit {
     let t = [pose.north_m, pose.east_m];
     let tol = cfg.angle_tol_deg.to_radians();
-    let mut total = 0.0;
-    let mut pairs = Vec::new();
+    let to_g = |p: [f64; 2]| {
+        let r = rot(pose.yaw_rad, p);
+        [r[0] + t[0], r[1] + t[1]]
+    };
+    let (mut fit, mut on, mut near) = (Fit::default(), Vec::new(), Vec::new());
     for (si, (s, o)) in segs.iter().enumerate() {
-        let to_g = |p: [f64; 2]| {
-            let r = rot(pose.yaw_rad, p);
-            [r[0] + t[0], r[1] + t[1]]
-        };
         let (p, q, og) = (to_g(s.a), to_g(s.b), to_g(*o));
         let dir = s.dir + pose.yaw_rad;
-        for (wi, w) in walls.iter().enumerate() {
-            let da = wrap_angle(2.0 * (dir - w.dir)).abs() * 0.5;
-            if da < tol && on_wall(p, q, w, cfg) {
-                total += s.len;
-                pairs.push((si, wi));
-                break;
+        near.clear();
+        near.extend((0..walls.len()).filter(|&wi| {
+            let w = &walls[wi];
+            wrap_angle(2.0 * (dir - w.dir)).abs() * 0.5 < tol
+                && on_wall(p, q, w, cfg.support_lateral_m, cfg)
+        }));
+        on.clear();
+        on.extend(
+            near.iter()
+                .copied()
+                .filter(|&wi| on_wall(p, q, &walls[wi], cfg.lateral_tol_m, cfg)),
+        );
+        if !near.is_empty() {
+            let (covered, wi) = coverage(p, q, s.len, &on, walls, cfg);
+            let (supported, _) = coverage(p, q, s.len, &near, walls, cfg);
+            let overhang = s.len - supported;
+            fit.score += covered - cfg.overhang_weight * overhang;
+            if wi != usize::MAX {
+                fit.pairs.push((si, wi));
+                fit.whole += (overhang <= 1e-9) as usize;
             }
         }
         let mid = [(p[0] + q[0]) * 0.5, (p[1] + q[1]) * 0.5];
-        let m = cfg.lateral_tol_m * 2.0;
+        let [da, db, dz] = s.down;
+        let rays = [(p, da), (q, db), (mid, 0.5 * (da + db))];
+        let (m, h) = (cfg.lateral_tol_m * 2.0, cfg.height_tol_m);
         if walls
             .iter()
-            .any(|w| crosses(og, mid, w, m) || crosses(og, p, w, m) || crosses(og, q, w, m))
+            .any(|w| rays.iter().any(|&(e, de)| crosses(og, e, dz, de, w, m, h)))
         {
-            return (0.0, Vec::new());
+            fit.score -= cfg.through_weight * s.len;
         }
     }
-    (total, pairs)
+    fit
+}
+
+/// Whether `other` explains the segments differently from `best`: under half of the segment
+/// length `best` puts on walls is on the same walls in `other`. A pose shifted a little along
+/// the same façades is the same explanation, less well fitted, not a rival.
+fn explains_differently(
+    best: &Fit,
+    other: &Fit,
+    segs: &[(Seg, [f64; 2])],
+    cfg: &SearchConfig,
+) -> bool {
+    let total: f64 = best.pairs.iter().map(|&(si, _)| segs[si].0.len).sum();
+    let shared: f64 = best
+        .pairs
+        .iter()
+        .filter(|p| other.pairs.binary_search(p).is_ok())
+        .map(|&(si, _)| segs[si].0.len)
+        .sum();
+    shared < cfg.same_explanation * total
 }
 
 /// Keep the pose (translation `t`, heading `psi`) when it lies inside the prior's circle.
@@ -394,6 +535,124 @@ fn refine(
     x
 }
 
+/// What the search scores one given pose (see [`score`]), for judging a search against a
+/// known pose.
+pub fn score_pose(
+    pose: &Pose2,
+    lines: &[SearchLine],
+    map: &[Plane],
+    prior: &SearchPrior,
+    cfg: &SearchConfig,
+) -> f64 {
+    score(
+        pose,
+        &segments(lines, prior, cfg),
+        &walls(map, prior, cfg),
+        cfg,
+    )
+    .score
+}
+
+/// The best `cfg.refined` mutually distinct hypotheses of `scored` (best first), each refined
+/// and kept refined when that scores at least as well, best first. Refining several, not only
+/// the best, finds the truth when the hypothesis nearest it was a little off and scored below a
+/// wrong one.
+fn refine_best(
+    scored: &[(f64, Pose2)],
+    segs: &[(Seg, [f64; 2])],
+    walls: &[Wall],
+    cfg: &SearchConfig,
+) -> Vec<(Fit, Pose2)> {
+    let (mut picked, mut out): (Vec<Pose2>, Vec<(Fit, Pose2)>) = (Vec::new(), Vec::new());
+    for &(_, h) in scored {
+        if picked.len() >= cfg.refined.max(1) {
+            break;
+        }
+        if picked.iter().any(|p| !distinct(p, &h, cfg)) {
+            continue;
+        }
+        picked.push(h);
+        let fit = score(&h, segs, walls, cfg);
+        let r = refine(&h, segs, walls, &fit.pairs);
+        let fit_r = score(&r, segs, walls, cfg);
+        let (fit_r, r) = slide((fit_r, r), segs, walls, cfg);
+        out.push(if fit_r.score >= fit.score {
+            (fit_r, r)
+        } else {
+            (fit, h)
+        });
+    }
+    out.sort_by(|a, b| b.0.score.total_cmp(&a.0.score));
+    out
+}
+
+/// The best of `start` shifted along its main wall direction (see `SearchConfig::slide_m`);
+/// `start` itself on a tie.
+fn slide(
+    start: (Fit, Pose2),
+    segs: &[(Seg, [f64; 2])],
+    walls: &[Wall],
+    cfg: &SearchConfig,
+) -> (Fit, Pose2) {
+    let (mut c2, mut s2) = (0.0, 0.0);
+    for &(si, wi) in &start.0.pairs {
+        let (s, c) = (2.0 * walls[wi].dir).sin_cos();
+        (c2, s2) = (c2 + c * segs[si].0.len, s2 + s * segs[si].0.len);
+    }
+    let dir = 0.5 * s2.atan2(c2);
+    let n = (cfg.slide_m / cfg.slide_step_m.max(1e-3)).floor() as i32;
+    let origin = start.1;
+    let mut best = start;
+    for k in (-n..=n).filter(|&k| k != 0) {
+        let d = k as f64 * cfg.slide_step_m;
+        let pose = Pose2 {
+            north_m: origin.north_m + d * dir.cos(),
+            east_m: origin.east_m + d * dir.sin(),
+            yaw_rad: origin.yaw_rad,
+        };
+        let fit = score(&pose, segs, walls, cfg);
+        if fit.score > best.0.score {
+            best = (fit, pose);
+        }
+    }
+    best
+}
+
+/// The best-scoring pose, among the refined candidates and the rest, that is away from `best`
+/// and explains the segments differently.
+fn rival(
+    best: &(Fit, Pose2),
+    cands: &[(Fit, Pose2)],
+    scored: &[(f64, Pose2)],
+    segs: &[(Seg, [f64; 2])],
+    walls: &[Wall],
+    cfg: &SearchConfig,
+) -> Option<(f64, Pose2)> {
+    let mut all: Vec<(f64, Pose2, Option<&Fit>)> = cands
+        .iter()
+        .map(|(f, p)| (f.score, *p, Some(f)))
+        .chain(scored.iter().map(|&(s, p)| (s, p, None)))
+        .filter(|(_, p, _)| distinct(p, &best.1, cfg))
+        .collect();
+    all.sort_by(|a, b| b.0.total_cmp(&a.0));
+    all.into_iter()
+        .find(|(_, p, f)| {
+            let other = f.cloned().unwrap_or_else(|| score(p, segs, walls, cfg));
+            explains_differently(&best.0, &other, segs, cfg)
+        })
+        .map(|(s, p, _)| (s, p))
+}
+
+/// The number of distinct scans among `lines` (lines of one scan share the scanner's pose).
+fn scans(lines: &[SearchLine]) -> usize {
+    let mut seen = std::collections::HashSet::new();
+    for l in lines {
+        let o = l.q_h_i * l.ext.p_i_l + l.p_h_i;
+        seen.insert([o.x, o.y, o.z].map(f64::to_bits));
+    }
+    seen.len()
+}
+
 fn distinct(a: &Pose2, b: &Pose2, cfg: &SearchConfig) -> bool {
     let d = ((a.north_m - b.north_m).powi(2) + (a.east_m - b.east_m).powi(2)).sqrt();
     d > cfg.distinct_m || wrap_angle(a.yaw_rad - b.yaw_rad).abs() > cfg.distinct_deg.to_radians()
@@ -422,7 +681,7 @@ pub fn search(
     }) {
         return Err(SearchError::NonFinite);
     }
-    let segs = segments(lines, cfg);
+    let segs = segments(lines, prior, cfg);
     let walls = walls(map, prior, cfg);
     let mut hyps = Vec::new();
     for (s, _) in &segs {
@@ -448,7 +707,7 @@ pub fn search(
     });
     let mut scored: Vec<(f64, Pose2)> = hyps
         .iter()
-        .map(|h| (score(h, &segs, &walls, cfg).0, *h))
+        .map(|h| (score(h, &segs, &walls, cfg).score, *h))
         .filter(|(s, _)| *s > 0.0)
         .collect();
     scored.sort_by(|a, b| b.0.total_cmp(&a.0));
@@ -456,26 +715,21 @@ pub fn search(
         pose: None,
         score_m: 0.0,
         runner_up_m: 0.0,
+        runner_up: None,
         segments_used: segs.len(),
         segments_consistent: 0,
+        scans: scans(lines),
         hypotheses: hyps.len(),
         confident: false,
     };
-    let Some(&(_, best)) = scored.first() else {
+    let cands = refine_best(&scored, &segs, &walls, cfg);
+    let Some(best) = cands.first() else {
         return Ok(res);
     };
-    let (_, pairs) = score(&best, &segs, &walls, cfg);
-    let refined = refine(&best, &segs, &walls, &pairs);
-    let (s_ref, pairs_ref) = score(&refined, &segs, &walls, cfg);
-    let (pose, s_best, n_best) = if s_ref >= scored[0].0 {
-        (refined, s_ref, pairs_ref.len())
-    } else {
-        (best, scored[0].0, pairs.len())
-    };
-    res.runner_up_m = scored
-        .iter()
-        .find(|(_, h)| distinct(h, &pose, cfg))
-        .map_or(0.0, |s| s.0);
+    let (pose, s_best, n_best) = (best.1, best.0.score, best.0.whole);
+    let runner_up = rival(best, &cands, &scored, &segs, &walls, cfg);
+    res.runner_up_m = runner_up.map_or(0.0, |r| r.0.max(0.0));
+    res.runner_up = runner_up.map(|r| r.1);
     res.pose = Some(pose);
     res.score_m = s_best;
     res.segments_consistent = n_best;
