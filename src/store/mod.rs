@@ -143,6 +143,17 @@ pub trait Txn {
     /// The request and acknowledgement recorded under an update id.
     fn prior_ack(&mut self, id: &str) -> Result<Option<(String, UpdateAck)>, StoreError>;
     fn plane(&mut self, id: u32) -> Result<Option<Plane>, StoreError>;
+    /// The planes of several ids (those the store has), by id: one statement where a round
+    /// trip to the database is the cost.
+    fn planes(&mut self, ids: &[u32]) -> Result<BTreeMap<u32, Plane>, StoreError> {
+        let mut out = BTreeMap::new();
+        for &id in ids {
+            if let Some(p) = self.plane(id)? {
+                out.insert(id, p);
+            }
+        }
+        Ok(out)
+    }
     /// Read a tile's row and hold it until the transaction ends (sorted order: no deadlock).
     fn lock_tiles(&mut self, tiles: &[Tile]) -> Result<Vec<TileRow>, StoreError>;
     fn next_version(&mut self) -> Result<u64, StoreError>;
@@ -159,13 +170,15 @@ type Resolved = BTreeMap<u32, (Option<Plane>, Option<Plane>)>;
 /// Replay the operations on the current planes; a reason naming the plane and rule if one
 /// does not apply.
 fn resolve(tx: &mut impl Txn, ops: &[MapOp]) -> Result<Result<Resolved, String>, StoreError> {
+    let ids: Vec<u32> = ops.iter().map(MapOp::plane_id).collect();
+    let stored = tx.planes(&ids)?;
     let mut out: Resolved = BTreeMap::new();
     for op in ops {
         let id = op.plane_id();
         let now = match out.get(&id) {
             Some((_, after)) => *after,
             None => {
-                let p = tx.plane(id)?;
+                let p = stored.get(&id).copied();
                 out.insert(id, (p, p));
                 p
             }
@@ -198,13 +211,11 @@ fn touched(r: &Resolved) -> Vec<Tile> {
 
 /// The tiles the operations name: each new plane's and each existing plane's, sorted.
 fn op_tiles(tx: &mut impl Txn, ops: &[MapOp]) -> Result<Vec<Tile>, StoreError> {
-    let mut set = BTreeSet::new();
+    let ids: Vec<u32> = ops.iter().map(MapOp::plane_id).collect();
+    let mut set: BTreeSet<Tile> = tx.planes(&ids)?.values().map(tile_of).collect();
     for op in ops {
         if let MapOp::Add(p) | MapOp::Change(p) = op {
             set.insert(tile_of(p));
-        }
-        if let Some(p) = tx.plane(op.plane_id())? {
-            set.insert(tile_of(&p));
         }
     }
     Ok(set.into_iter().collect())

@@ -13,7 +13,8 @@ use crate::map::store::MapFile;
 use crate::map::update::{tile_of_point, Limits, MapUpdate, Tile, TileVersion, UpdateAck};
 use crate::map::Plane;
 use ::postgres::error::SqlState;
-use ::postgres::{Client, NoTls, Transaction};
+use ::postgres::{Client, NoTls, Statement, Transaction};
+use std::collections::{BTreeMap, HashMap};
 
 const SCHEMA: &str = "
 SELECT pg_advisory_xact_lock(744701);
@@ -56,15 +57,46 @@ pub struct PgStore {
     client: Client,
     /// Connections opened again after the server closed one.
     pub reconnects: u64,
-    /// [`REGION`], prepared once (a region query is then one round trip).
-    region: Option<::postgres::Statement>,
+    /// Every statement, prepared once per connection: a statement given as text is prepared
+    /// again on each call (a round trip more, and a new plan).
+    statements: Statements,
+}
+
+/// Prepared statements by their text (all `&'static str`), of one connection.
+#[derive(Default)]
+struct Statements(HashMap<&'static str, Statement>);
+
+impl Statements {
+    /// `sql` prepared on `c` (the connection or a transaction of it), once.
+    fn get(
+        &mut self,
+        c: &mut impl ::postgres::GenericClient,
+        sql: &'static str,
+    ) -> Result<Statement, StoreError> {
+        if let Some(s) = self.0.get(sql) {
+            return Ok(s.clone());
+        }
+        let s = c.prepare(sql)?;
+        self.0.insert(sql, s.clone());
+        Ok(s)
+    }
+}
+
+/// Open a connection. Its prepared statements always use their generic plan: with PostgreSQL's
+/// default choice, [`REGION`] was planned again at every call (its generic plan's estimate is a
+/// little above the custom one's, so the custom plan always wins), 0.36 ms of planning for
+/// 0.1 ms of execution (`EXPLAIN ANALYZE` at 1 M planes); the generic plan is the same one.
+fn connect(url: &str) -> Result<Client, StoreError> {
+    let mut client = Client::connect(url, NoTls)?;
+    client.batch_execute("SET plan_cache_mode = force_generic_plan")?;
+    Ok(client)
 }
 
 impl PgStore {
     /// Connect to `url` and create the tables when missing (under an advisory lock: replicas
     /// starting together do not race).
     pub fn open(url: &str) -> Result<PgStore, StoreError> {
-        let mut client = Client::connect(url, NoTls)?;
+        let mut client = connect(url)?;
         let mut tx = client.transaction()?;
         tx.batch_execute(SCHEMA)?;
         tx.commit()?;
@@ -72,7 +104,7 @@ impl PgStore {
             url: url.to_string(),
             client,
             reconnects: 0,
-            region: None,
+            statements: Statements::default(),
         })
     }
 
@@ -94,8 +126,8 @@ impl PgStore {
     }
 
     fn reopen(&mut self) -> Result<(), StoreError> {
-        self.client = Client::connect(&self.url, NoTls)?;
-        self.region = None; // prepared statements belong to the old connection
+        self.client = connect(&self.url)?;
+        self.statements = Statements::default(); // they belong to the old connection
         self.reconnects += 1;
         Ok(())
     }
@@ -103,35 +135,47 @@ impl PgStore {
 
 struct PgTxn<'a> {
     tx: Transaction<'a>,
+    statements: &'a mut Statements,
+}
+
+impl PgTxn<'_> {
+    fn st(&mut self, sql: &'static str) -> Result<Statement, StoreError> {
+        self.statements.get(&mut self.tx, sql)
+    }
 }
 
 impl Txn for PgTxn<'_> {
     fn prior_ack(&mut self, id: &str) -> Result<Option<(String, UpdateAck)>, StoreError> {
-        let row = self
-            .tx
-            .query_opt("SELECT request, ack FROM acks WHERE id = $1", &[&id])?;
+        let st = self.st("SELECT request, ack FROM acks WHERE id = $1")?;
+        let row = self.tx.query_opt(&st, &[&id])?;
         row.map(|r| Ok((r.get(0), from_json("ack", r.get(1))?)))
             .transpose()
     }
 
     fn plane(&mut self, id: u32) -> Result<Option<Plane>, StoreError> {
-        let row = self
-            .tx
-            .query_opt("SELECT body FROM planes WHERE id = $1", &[&(id as i64)])?;
+        let st = self.st("SELECT body FROM planes WHERE id = $1")?;
+        let row = self.tx.query_opt(&st, &[&(id as i64)])?;
         row.map(|r| plane_from_bytes(r.get(0))).transpose()
     }
 
+    fn planes(&mut self, ids: &[u32]) -> Result<BTreeMap<u32, Plane>, StoreError> {
+        let st = self.st("SELECT id, body FROM planes WHERE id = ANY($1)")?;
+        let ids: Vec<i64> = ids.iter().map(|&i| i as i64).collect();
+        let mut out = BTreeMap::new();
+        for r in self.tx.query(&st, &[&ids])? {
+            out.insert(r.get::<_, i64>(0) as u32, plane_from_bytes(r.get(1))?);
+        }
+        Ok(out)
+    }
+
     fn lock_tiles(&mut self, tiles: &[Tile]) -> Result<Vec<TileRow>, StoreError> {
+        let insert = self.st("INSERT INTO tiles VALUES ($1, $2, 0, 0) ON CONFLICT DO NOTHING")?;
+        let select = self
+            .st("SELECT version, planes FROM tiles WHERE tile_n = $1 AND tile_e = $2 FOR UPDATE")?;
         let mut out = Vec::with_capacity(tiles.len());
         for t in tiles {
-            self.tx.execute(
-                "INSERT INTO tiles VALUES ($1, $2, 0, 0) ON CONFLICT DO NOTHING",
-                &[&t[0], &t[1]],
-            )?;
-            let r = self.tx.query_one(
-                "SELECT version, planes FROM tiles WHERE tile_n = $1 AND tile_e = $2 FOR UPDATE",
-                &[&t[0], &t[1]],
-            )?;
+            self.tx.execute(&insert, &[&t[0], &t[1]])?;
+            let r = self.tx.query_one(&select, &[&t[0], &t[1]])?;
             out.push(TileRow {
                 version: r.get::<_, i64>(0) as u64,
                 planes: r.get::<_, i64>(1) as u64,
@@ -141,26 +185,42 @@ impl Txn for PgTxn<'_> {
     }
 
     fn next_version(&mut self) -> Result<u64, StoreError> {
-        let r = self.tx.query_one("SELECT nextval('map_version')", &[])?;
+        let st = self.st("SELECT nextval('map_version')")?;
+        let r = self.tx.query_one(&st, &[])?;
         Ok(r.get::<_, i64>(0) as u64)
     }
 
+    /// A changed plane's row is updated in place (one statement, not a delete and an insert);
+    /// a new plane is inserted only when no row was updated, so a concurrent insert of the same
+    /// id still fails as a unique violation (retried, then refused as `Add` of a plane that
+    /// exists) rather than being overwritten, as `INSERT … ON CONFLICT DO UPDATE` would.
     fn write_plane(&mut self, id: u32, plane: Option<&Plane>) -> Result<(), StoreError> {
-        self.tx
-            .execute("DELETE FROM planes WHERE id = $1", &[&(id as i64)])?;
-        if let Some(p) = plane {
-            let f = footprint(p);
-            self.tx.execute(
-                "INSERT INTO planes VALUES ($1, box(point($2, $3), point($4, $5)), $6)",
-                &[&(id as i64), &f[0], &f[2], &f[1], &f[3], &plane_bytes(p)],
-            )?;
+        let Some(p) = plane else {
+            let st = self.st("DELETE FROM planes WHERE id = $1")?;
+            self.tx.execute(&st, &[&(id as i64)])?;
+            return Ok(());
+        };
+        let update = self.st(
+            "UPDATE planes SET footprint = box(point($2, $3), point($4, $5)), body = $6 \
+             WHERE id = $1",
+        )?;
+        let f = footprint(p);
+        let (id, body) = (id as i64, plane_bytes(p));
+        let args: [&(dyn ::postgres::types::ToSql + Sync); 6] =
+            [&id, &f[0], &f[2], &f[1], &f[3], &body];
+        if self.tx.execute(&update, &args)? == 0 {
+            let insert =
+                self.st("INSERT INTO planes VALUES ($1, box(point($2, $3), point($4, $5)), $6)")?;
+            self.tx.execute(&insert, &args)?;
         }
         Ok(())
     }
 
     fn write_tile(&mut self, tile: Tile, row: TileRow) -> Result<(), StoreError> {
+        let st = self
+            .st("UPDATE tiles SET version = $3, planes = $4 WHERE tile_n = $1 AND tile_e = $2")?;
         self.tx.execute(
-            "UPDATE tiles SET version = $3, planes = $4 WHERE tile_n = $1 AND tile_e = $2",
+            &st,
             &[
                 &tile[0],
                 &tile[1],
@@ -172,18 +232,15 @@ impl Txn for PgTxn<'_> {
     }
 
     fn record(&mut self, entry: &HistoryEntry) -> Result<(), StoreError> {
-        self.tx.execute(
-            "INSERT INTO history VALUES ($1, $2, $3)",
-            &[&(entry.version as i64), &entry.id, &to_json(entry)],
-        )?;
+        let st = self.st("INSERT INTO history VALUES ($1, $2, $3)")?;
+        self.tx
+            .execute(&st, &[&(entry.version as i64), &entry.id, &to_json(entry)])?;
         Ok(())
     }
 
     fn record_ack(&mut self, id: &str, request: &str, ack: &UpdateAck) -> Result<(), StoreError> {
-        self.tx.execute(
-            "INSERT INTO acks VALUES ($1, $2, $3)",
-            &[&id, &request, &to_json(ack)],
-        )?;
+        let st = self.st("INSERT INTO acks VALUES ($1, $2, $3)")?;
+        self.tx.execute(&st, &[&id, &request, &to_json(ack)])?;
         Ok(())
     }
 }
@@ -243,10 +300,7 @@ impl PgStore {
             tile_of_point([center[0] - r, center[1] - r]),
             tile_of_point([center[0] + r, center[1] + r]),
         );
-        let stmt = match &self.region {
-            Some(s) => s.clone(),
-            None => self.region.insert(self.client.prepare(REGION)?).clone(),
-        };
+        let stmt = self.statements.get(&mut self.client, REGION)?;
         // one statement: one snapshot of planes, tiles and version, one round trip
         let row = self.client.query_one(
             &stmt,
@@ -284,9 +338,10 @@ impl PgStore {
     }
 
     fn plane_once(&mut self, id: u32) -> Result<Option<Plane>, StoreError> {
-        let row = self
-            .client
-            .query_opt("SELECT body FROM planes WHERE id = $1", &[&(id as i64)])?;
+        let st = self
+            .statements
+            .get(&mut self.client, "SELECT body FROM planes WHERE id = $1")?;
+        let row = self.client.query_opt(&st, &[&(id as i64)])?;
         row.map(|r| plane_from_bytes(r.get(0))).transpose()
     }
 
@@ -300,6 +355,7 @@ impl PgStore {
         loop {
             let mut t = PgTxn {
                 tx: self.client.transaction()?,
+                statements: &mut self.statements,
             };
             match apply_in(&mut t, up, time_ns, limits) {
                 Ok(ack) => {

@@ -55,7 +55,8 @@ impl SqliteStore {
     fn meta(&self, key: &str) -> Result<Option<String>, StoreError> {
         Ok(self
             .conn
-            .query_row("SELECT value FROM meta WHERE key = ?1", [key], |r| r.get(0))
+            .prepare_cached("SELECT value FROM meta WHERE key = ?1")?
+            .query_row([key], |r| r.get(0))
             .optional()?)
     }
 }
@@ -82,9 +83,8 @@ impl Txn for SqliteTxn<'_> {
     fn prior_ack(&mut self, id: &str) -> Result<Option<(String, UpdateAck)>, StoreError> {
         let row: Option<(String, String)> = self
             .tx
-            .query_row("SELECT request, ack FROM acks WHERE id = ?1", [id], |r| {
-                Ok((r.get(0)?, r.get(1)?))
-            })
+            .prepare_cached("SELECT request, ack FROM acks WHERE id = ?1")?
+            .query_row([id], |r| Ok((r.get(0)?, r.get(1)?)))
             .optional()?;
         row.map(|(req, ack)| Ok((req, from_json("ack", &ack)?)))
             .transpose()
@@ -123,14 +123,18 @@ impl Txn for SqliteTxn<'_> {
     fn next_version(&mut self) -> Result<u64, StoreError> {
         let top: Option<i64> = self
             .tx
-            .query_row("SELECT max(version) FROM history", [], |r| r.get(0))?;
+            .prepare_cached("SELECT max(version) FROM history")?
+            .query_row([], |r| r.get(0))?;
         Ok(self.base.max(top.unwrap_or(0) as u64) + 1)
     }
 
     fn write_plane(&mut self, id: u32, plane: Option<&Plane>) -> Result<(), StoreError> {
-        self.tx.execute("DELETE FROM planes WHERE id = ?1", [id])?;
         self.tx
-            .execute("DELETE FROM plane_index WHERE id = ?1", [id])?;
+            .prepare_cached("DELETE FROM planes WHERE id = ?1")?
+            .execute([id])?;
+        self.tx
+            .prepare_cached("DELETE FROM plane_index WHERE id = ?1")?
+            .execute([id])?;
         if let Some(p) = plane {
             insert_plane(&self.tx, p)?;
         }
@@ -138,26 +142,31 @@ impl Txn for SqliteTxn<'_> {
     }
 
     fn write_tile(&mut self, tile: Tile, row: TileRow) -> Result<(), StoreError> {
-        self.tx.execute(
-            "INSERT OR REPLACE INTO tiles (tile_n, tile_e, version, planes) VALUES (?1, ?2, ?3, ?4)",
-            params![tile[0], tile[1], row.version as i64, row.planes as i64],
-        )?;
+        self.tx
+            .prepare_cached(
+                "INSERT OR REPLACE INTO tiles (tile_n, tile_e, version, planes) \
+                 VALUES (?1, ?2, ?3, ?4)",
+            )?
+            .execute(params![
+                tile[0],
+                tile[1],
+                row.version as i64,
+                row.planes as i64
+            ])?;
         Ok(())
     }
 
     fn record(&mut self, entry: &HistoryEntry) -> Result<(), StoreError> {
-        self.tx.execute(
-            "INSERT INTO history (version, id, entry) VALUES (?1, ?2, ?3)",
-            params![entry.version as i64, entry.id, to_json(entry)],
-        )?;
+        self.tx
+            .prepare_cached("INSERT INTO history (version, id, entry) VALUES (?1, ?2, ?3)")?
+            .execute(params![entry.version as i64, entry.id, to_json(entry)])?;
         Ok(())
     }
 
     fn record_ack(&mut self, id: &str, request: &str, ack: &UpdateAck) -> Result<(), StoreError> {
-        self.tx.execute(
-            "INSERT INTO acks (id, request, ack) VALUES (?1, ?2, ?3)",
-            params![id, request, to_json(ack)],
-        )?;
+        self.tx
+            .prepare_cached("INSERT INTO acks (id, request, ack) VALUES (?1, ?2, ?3)")?
+            .execute(params![id, request, to_json(ack)])?;
         Ok(())
     }
 }
@@ -190,28 +199,7 @@ impl MapBackend for SqliteStore {
     fn region(&mut self, center: [f64; 2], radius: f64) -> Result<Region, StoreError> {
         let r = radius.max(0.0);
         let tx = self.conn.transaction()?; // one snapshot for planes, tiles and version
-        let mut planes = Vec::new();
-        {
-            let mut q = tx.prepare_cached(
-                "SELECT p.body FROM plane_index i JOIN planes p ON p.id = i.id \
-                 WHERE i.max_n >= ?1 AND i.min_n <= ?2 AND i.max_e >= ?3 AND i.min_e <= ?4 \
-                 ORDER BY p.id",
-            )?;
-            let mut rows = q.query(params![
-                center[0] - r,
-                center[0] + r,
-                center[1] - r,
-                center[1] + r
-            ])?;
-            while let Some(row) = rows.next()? {
-                let p =
-                    plane_from_bytes(row.get_ref(0)?.as_blob().map_err(rusqlite::Error::from)?)?;
-                // the R*Tree keeps 32-bit bounds rounded outwards: the exact test here
-                if meets(&footprint(&p), center, r) {
-                    planes.push(p);
-                }
-            }
-        }
+        let planes = region_planes(&tx, center, r)?;
         let tiles = region_tiles(&tx, center, r)?;
         let s = SqliteStore::version_in(&tx)?;
         tx.finish()?;
@@ -331,33 +319,76 @@ impl SqliteStore {
         Ok(ack)
     }
 
+    /// The store's version in one cached statement (parsing a statement per call cost more
+    /// than running it).
     fn version_in(c: &Connection) -> Result<u64, StoreError> {
-        let base: Option<String> = c
-            .query_row(
-                "SELECT value FROM meta WHERE key = 'base_version'",
-                [],
-                |r| r.get(0),
-            )
-            .optional()?;
-        let top: Option<i64> = c.query_row("SELECT max(version) FROM history", [], |r| r.get(0))?;
-        let base: u64 = base.and_then(|v| v.parse().ok()).unwrap_or(0);
-        Ok(base.max(top.unwrap_or(0) as u64))
+        let v: i64 = c.prepare_cached(VERSION)?.query_row([], |r| r.get(0))?;
+        Ok(v.max(0) as u64)
     }
 }
 
-/// The changed tiles meeting the square `center ± r`.
+/// The newest applied update's version, or the loaded map file's (`base_version`).
+const VERSION: &str = "SELECT max(coalesce((SELECT max(version) FROM history), 0), \
+     coalesce((SELECT CAST(value AS INTEGER) FROM meta WHERE key = 'base_version'), 0))";
+
+/// The planes whose footprint meets the square `center ± r`, by id: the R*Tree's candidates,
+/// then the exact test (the R*Tree keeps 32-bit bounds rounded outwards). Sorted here, not by
+/// the statement (its temporary B-tree cost more than the sort).
+fn region_planes(c: &Connection, center: [f64; 2], r: f64) -> Result<Vec<Plane>, StoreError> {
+    let mut q = c.prepare_cached(
+        "SELECT p.body FROM plane_index i JOIN planes p ON p.id = i.id \
+         WHERE i.max_n >= ?1 AND i.min_n <= ?2 AND i.max_e >= ?3 AND i.min_e <= ?4",
+    )?;
+    let mut rows = q.query(params![
+        center[0] - r,
+        center[0] + r,
+        center[1] - r,
+        center[1] + r
+    ])?;
+    let mut planes = Vec::new();
+    while let Some(row) = rows.next()? {
+        let p = plane_from_bytes(row.get_ref(0)?.as_blob().map_err(rusqlite::Error::from)?)?;
+        if meets(&footprint(&p), center, r) {
+            planes.push(p);
+        }
+    }
+    planes.sort_by_key(|p| p.id);
+    Ok(planes)
+}
+
+/// Rows of tiles up to which a region's tiles are read one row of tiles (one `tile_n`) at a
+/// time; a larger region reads the whole range at once.
+const TILE_ROWS_SEEK: i64 = 64;
+
+/// The changed tiles meeting the square `center ± r`, by tile. The key is (tile_n, tile_e): a
+/// range on both columns seeks only on tile_n and walks every tile_e of those rows (200 rows of
+/// a 50 km city per row), so each row of tiles is read by its own seek on (tile_n, tile_e).
 fn region_tiles(c: &Connection, center: [f64; 2], r: f64) -> Result<Vec<TileVersion>, StoreError> {
     let lo = crate::map::update::tile_of_point([center[0] - r, center[1] - r]);
     let hi = crate::map::update::tile_of_point([center[0] + r, center[1] + r]);
-    let mut q = c.prepare_cached(
-        "SELECT tile_n, tile_e, version FROM tiles WHERE tile_n BETWEEN ?1 AND ?2 \
-         AND tile_e BETWEEN ?3 AND ?4 AND version > 0 ORDER BY tile_n, tile_e",
-    )?;
-    let rows = q.query_map(params![lo[0], hi[0], lo[1], hi[1]], |r| {
+    let row = |r: &rusqlite::Row| {
         Ok(TileVersion {
             tile: [r.get(0)?, r.get(1)?],
             version: r.get::<_, i64>(2)? as u64,
         })
-    })?;
-    Ok(rows.collect::<Result<_, _>>()?)
+    };
+    if hi[0] as i64 - lo[0] as i64 >= TILE_ROWS_SEEK {
+        let mut q = c.prepare_cached(
+            "SELECT tile_n, tile_e, version FROM tiles WHERE tile_n BETWEEN ?1 AND ?2 \
+             AND tile_e BETWEEN ?3 AND ?4 AND version > 0 ORDER BY tile_n, tile_e",
+        )?;
+        let rows = q.query_map(params![lo[0], hi[0], lo[1], hi[1]], row)?;
+        return Ok(rows.collect::<Result<_, _>>()?);
+    }
+    let mut q = c.prepare_cached(
+        "SELECT tile_n, tile_e, version FROM tiles WHERE tile_n = ?1 \
+         AND tile_e BETWEEN ?2 AND ?3 AND version > 0 ORDER BY tile_e",
+    )?;
+    let mut out = Vec::new();
+    for n in lo[0]..=hi[0] {
+        for t in q.query_map(params![n, lo[1], hi[1]], row)? {
+            out.push(t?);
+        }
+    }
+    Ok(out)
 }
