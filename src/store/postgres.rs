@@ -4,11 +4,6 @@
 //! does not need). Updates lock their tiles' rows (`SELECT … FOR UPDATE`, sorted) so updates
 //! of different tiles run concurrently; versions come from a sequence (increasing, with gaps
 //! where a transaction rolled back).
-//!
-//! The GiST index carries each plane's id and body (`INCLUDE`): a region query is an index-only
-//! scan, not a heap page per plane (1 M planes: 0.28 ms mean against 0.49 ms, pgbench, loaded
-//! machine). A database made before has its footprint-only index replaced at the first open
-//! (one index build: ~20 s at 1 M planes).
 
 use super::{
     apply_in, footprint, from_json, map_file, meets, plane_bytes, plane_from_bytes, tile_counts,
@@ -26,9 +21,7 @@ SELECT pg_advisory_xact_lock(744701);
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS planes (id BIGINT PRIMARY KEY, footprint BOX NOT NULL,
   body BYTEA NOT NULL);
-CREATE INDEX IF NOT EXISTS planes_footprint_body ON planes USING gist (footprint)
-  INCLUDE (id, body);
-DROP INDEX IF EXISTS planes_footprint;
+CREATE INDEX IF NOT EXISTS planes_footprint ON planes USING gist (footprint);
 CREATE TABLE IF NOT EXISTS tiles (tile_n INT NOT NULL, tile_e INT NOT NULL,
   version BIGINT NOT NULL, planes BIGINT NOT NULL, PRIMARY KEY (tile_n, tile_e));
 CREATE TABLE IF NOT EXISTS history (version BIGINT PRIMARY KEY, id TEXT NOT NULL,
@@ -428,12 +421,6 @@ impl PgStore {
             &[&(file.version as i64)],
         )?;
         tx.commit()?;
-        // the visibility map of the new rows, so region queries are index-only from the start,
-        // and the statistics of the new content. The load is committed: a failure here is only
-        // slower queries until autovacuum gets there (not an error, which would retry the load)
-        if let Err(e) = self.client.batch_execute("VACUUM (ANALYZE) planes, tiles") {
-            tracing::warn!("map store loaded; VACUUM after the load failed: {e}");
-        }
         Ok(())
     }
 
