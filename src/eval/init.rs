@@ -124,6 +124,7 @@ pub struct TrialOutcome {
     /// heading (deg).
     pub runner_up_err: Option<[f64; 3]>,
     pub scans: usize,
+    pub ridge_m: f64,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -227,6 +228,7 @@ pub fn judge(inp: &TrialInputs, r: &SearchResult, cfg: &SearchConfig) -> TrialOu
         truth_score_m: score_pose(&inp.truth, &inp.lines, &inp.map, &inp.prior, cfg),
         runner_up_err: r.runner_up.map(|p| relative_to(&inp.truth, &p)),
         scans: r.scans,
+        ridge_m: r.ridge_m,
     }
 }
 

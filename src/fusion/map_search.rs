@@ -54,6 +54,9 @@ pub struct SearchConfig {
     /// façade ends, which the least squares do not see.
     pub slide_m: f64,
     pub slide_step_m: f64,
+    /// Confident only if shifting the best along the street by `distinct_m` or more loses at
+    /// least this much score per scan (m): façade ends must say where along the street it is.
+    pub ridge_drop_per_scan_m: f64,
     /// A ray sees through a wall only where it crosses at least this far inside the wall's
     /// height (m), the prior's height being the car's.
     pub height_tol_m: f64,
@@ -79,10 +82,11 @@ impl Default for SearchConfig {
             distinct_m: 2.0,
             distinct_deg: 3.0,
             overhang_weight: 1.0,
-            through_weight: 1.0,
+            through_weight: 10.0,
             support_lateral_m: 1.0,
             slide_m: 4.0,
             slide_step_m: 0.25,
+            ridge_drop_per_scan_m: 0.5,
             height_tol_m: 1.0,
             refined: 8,
             same_explanation: 0.5,
@@ -138,6 +142,8 @@ pub struct SearchResult {
     pub runner_up_m: f64,
     /// The runner-up's pose (the best pose distinct from `pose`).
     pub runner_up: Option<Pose2>,
+    /// The best score of `pose` shifted along the street (see `ridge`).
+    pub ridge_m: f64,
     pub segments_used: usize,
     pub segments_consistent: usize,
     /// Scans the lines came from (distinct scanner poses).
@@ -586,6 +592,36 @@ fn refine_best(
     out
 }
 
+/// The length-weighted main direction of the walls a fit's segments lie on (rad, mod π).
+fn main_direction(fit: &Fit, segs: &[(Seg, [f64; 2])], walls: &[Wall]) -> f64 {
+    let (mut c2, mut s2) = (0.0, 0.0);
+    for &(si, wi) in &fit.pairs {
+        let (s, c) = (2.0 * walls[wi].dir).sin_cos();
+        (c2, s2) = (c2 + c * segs[si].0.len, s2 + s * segs[si].0.len);
+    }
+    0.5 * s2.atan2(c2)
+}
+
+/// The best score of `best` shifted along its main wall direction by 1, 2 and 4 times
+/// `distinct_m` either way: on a ridge (façades seen only in their middles, as from a car
+/// standing in a long street) it is as high as the best, though the shift is a wrong pose
+/// that explains the segments the same way.
+fn ridge(best: &(Fit, Pose2), segs: &[(Seg, [f64; 2])], walls: &[Wall], cfg: &SearchConfig) -> f64 {
+    let dir = main_direction(&best.0, segs, walls);
+    [-4.0, -2.0, -1.0, 1.0, 2.0, 4.0]
+        .iter()
+        .map(|k| {
+            let d = k * cfg.distinct_m;
+            let pose = Pose2 {
+                north_m: best.1.north_m + d * dir.cos(),
+                east_m: best.1.east_m + d * dir.sin(),
+                yaw_rad: best.1.yaw_rad,
+            };
+            score(&pose, segs, walls, cfg).score
+        })
+        .fold(f64::NEG_INFINITY, f64::max)
+}
+
 /// The best of `start` shifted along its main wall direction (see `SearchConfig::slide_m`);
 /// `start` itself on a tie.
 fn slide(
@@ -594,12 +630,7 @@ fn slide(
     walls: &[Wall],
     cfg: &SearchConfig,
 ) -> (Fit, Pose2) {
-    let (mut c2, mut s2) = (0.0, 0.0);
-    for &(si, wi) in &start.0.pairs {
-        let (s, c) = (2.0 * walls[wi].dir).sin_cos();
-        (c2, s2) = (c2 + c * segs[si].0.len, s2 + s * segs[si].0.len);
-    }
-    let dir = 0.5 * s2.atan2(c2);
+    let dir = main_direction(&start.0, segs, walls);
     let n = (cfg.slide_m / cfg.slide_step_m.max(1e-3)).floor() as i32;
     let origin = start.1;
     let mut best = start;
@@ -716,6 +747,7 @@ pub fn search(
         score_m: 0.0,
         runner_up_m: 0.0,
         runner_up: None,
+        ridge_m: 0.0,
         segments_used: segs.len(),
         segments_consistent: 0,
         scans: scans(lines),
@@ -733,8 +765,10 @@ pub fn search(
     res.pose = Some(pose);
     res.score_m = s_best;
     res.segments_consistent = n_best;
+    res.ridge_m = ridge(best, &segs, &walls, cfg);
     res.confident = s_best >= cfg.min_score_m
         && n_best >= cfg.min_segments
-        && res.runner_up_m <= cfg.ambiguity_ratio * s_best;
+        && res.runner_up_m <= cfg.ambiguity_ratio * s_best
+        && s_best - res.ridge_m >= cfg.ridge_drop_per_scan_m * res.scans as f64;
     Ok(res)
 }
