@@ -182,3 +182,92 @@ fn deskewed_lines_of_a_sweep_match_the_instantaneous_scan() {
     );
     assert!(f.0 < 2e-3 && f.1 < 0.04, "deskewed {f:?}");
 }
+
+#[test]
+#[ignore]
+fn experiment_deskew_diagnostics() {
+    use lidar_ins::fusion::deskew::{correct_line, end_points_moved, Motion, Sweep};
+    use lidar_ins::lidar::{ExtractedLine, Extractor};
+    use lidar_ins::sim::sensors::{simulate, ScanPolicy};
+    for noisefree in [false, true] {
+        let secs = Some(60.0);
+        let (mut sc_i, mut sc_s) = (
+            common::scenario("urban-canyon", secs),
+            common::scenario("urban-canyon-sweep", secs),
+        );
+        if noisefree {
+            for sc in [&mut sc_i, &mut sc_s] {
+                for l in &mut sc.lidar {
+                    l.sigma_range_m = 1e-5;
+                    l.sigma_angle_rad = 1e-7;
+                    l.dropout_prob = 0.0;
+                }
+            }
+        }
+        let (h, ri) = simulate(&sc_i, 7, ScanPolicy::AidingOnly, 10.0).unwrap();
+        let (_, rs) = simulate(&sc_s, 7, ScanPolicy::AidingOnly, 10.0).unwrap();
+        let tr = sc_s.trajectory().unwrap();
+        let mut ex = lidar_ins::replay::extractors_for(&h).unwrap();
+        let mut errs: Vec<[(f64, f64); 3]> = Vec::new();
+        let mut worst = Vec::new();
+        let (mut li, mut ls) = (Vec::new(), Vec::new());
+        let sensors = |r: &[Record]| -> Vec<(u8, lidar_ins::lidar::Scan)> {
+            r.iter()
+                .filter_map(|r| match r {
+                    Record::Scan { sensor, scan } => Some((*sensor, scan.clone())),
+                    _ => None,
+                })
+                .collect()
+        };
+        for ((k, a), (_, b)) in sensors(&ri).into_iter().zip(sensors(&rs)) {
+            let e: &mut Extractor = &mut ex[k as usize];
+            e.extract(&a, &mut li);
+            e.extract(&b, &mut ls);
+            let kin = tr.at(lidar_ins::conventions::ns_to_s(b.t_ns));
+            let m = Motion {
+                v_i: kin.q_g_i.inverse() * kin.v_g_i,
+                omega_i: kin.omega_i,
+            };
+            let ext = &h.lidars[k as usize].extrinsics;
+            for l in &ls {
+                let c = correct_line(l, &Sweep::of(&b), &m, ext);
+                let o = end_points_moved(l, &Sweep::of(&b), &m, ext);
+                let near = |x: &ExtractedLine| {
+                    li.iter()
+                        .map(|y| ((x.phi - y.phi).abs(), (x.rho - y.rho).abs(), *y))
+                        .min_by(|p, q| (p.0 * 10.0 + p.1).total_cmp(&(q.0 * 10.0 + q.1)))
+                };
+                if let (Some(f), Some(g), Some(r)) = (near(&c), near(&o), near(l)) {
+                    errs.push([(f.0, f.1), (g.0, g.1), (r.0, r.1)]);
+                    worst.push((f.1, *l, c, f.2, m.omega_i.z, m.v_i.x));
+                }
+            }
+        }
+        let pct = |j: usize, q: f64| {
+            let mut a: Vec<f64> = errs.iter().map(|x| x[j].0).collect();
+            let mut b: Vec<f64> = errs.iter().map(|x| x[j].1).collect();
+            a.sort_by(f64::total_cmp);
+            b.sort_by(f64::total_cmp);
+            let i = ((a.len() - 1) as f64 * q) as usize;
+            (a[i], b[i])
+        };
+        eprintln!("noisefree {noisefree}: {} lines", errs.len());
+        for (j, what) in [(0, "refit"), (1, "ends"), (2, "raw")] {
+            eprintln!(
+                "  {what}: p50 {:?} p90 {:?} p95 {:?} p99 {:?}",
+                pct(j, 0.5),
+                pct(j, 0.9),
+                pct(j, 0.95),
+                pct(j, 0.99)
+            );
+        }
+        worst.sort_by(|a, b| b.0.total_cmp(&a.0));
+        for w in worst.iter().take(12) {
+            eprintln!(
+                "  worst dρ {:.4}: raw φ {:.4} ρ {:.3} n {} ends {:?} | fixed φ {:.4} ρ {:.3} | inst φ {:.4} ρ {:.3} n {} ends {:?} | ωz {:.3} vx {:.2}",
+                w.0, w.1.phi, w.1.rho, w.1.n_points, w.1.endpoints, w.2.phi, w.2.rho, w.3.phi, w.3.rho,
+                w.3.n_points, w.3.endpoints, w.4, w.5
+            );
+        }
+    }
+}

@@ -20,11 +20,11 @@
 //! coupling into the corrected measurement (0.05 m/s over 50 ms: 2.5 mm).
 
 use super::plane_line::Extrinsics;
-use crate::conventions::{exp_so3, Quat, TimeNs, Vec3};
+use crate::conventions::{exp_so3, wrap_angle, Quat, TimeNs, Vec3};
 use crate::ins::{ImuSample, NavState};
 use crate::lidar::scan::MAX_SWEEP_NS;
 use crate::lidar::{ExtractedLine, Scan};
-use nalgebra::Matrix2;
+use nalgebra::{Matrix2, Vector2};
 use serde::{Deserialize, Serialize};
 use std::f64::consts::TAU;
 
@@ -175,9 +175,11 @@ pub fn line_through(a: [f64; 2], b: [f64; 2]) -> Option<(f64, f64)> {
 }
 
 /// `l` with its end points moved from their beam times to the reference time, and `(φ, ρ)` the
-/// line through them. `P_χ` is carried through the frame change at the line's mid time:
-/// `ρ' = ρ + n(φ')·t` gives `J = [[1, 0], [n⊥(φ')·t, 1]]`, `P' = J P Jᵀ`.
-pub fn correct_line(
+/// line through them (the first correction, kept to measure [`correct_line`] against). It
+/// takes the extractor's line for the chord of its end points, which it is not when the sweep
+/// has bent the wall's points. `P_χ` is carried through the frame change at the line's mid
+/// time: `ρ' = ρ + n(φ')·t` gives `J = [[1, 0], [n⊥(φ')·t, 1]]`, `P' = J P Jᵀ`.
+pub fn end_points_moved(
     l: &ExtractedLine,
     sweep: &Sweep,
     m: &Motion,
@@ -200,6 +202,151 @@ pub fn correct_line(
         rho,
         cov: j * l.cov * j.transpose(),
         endpoints: [a, b],
+        ..*l
+    }
+}
+
+/// At most this many beams of a line are moved (a line's every beam up to this many; more:
+/// this many spread evenly over its beams).
+pub const MAX_SAMPLES: usize = 64;
+
+/// One beam of a line: its direction in L and the map `^L p ↦ ^L p₀ = A p + b` (the module's
+/// equation restricted to the scan plane, `z_L` dropped) from its beam time to `t_0`.
+#[derive(Debug, Clone, Copy)]
+struct Beam {
+    u: [f64; 2],
+    a: Matrix2<f64>,
+    b: Vector2<f64>,
+}
+
+/// The beams at which the line between `ends` is sampled, with their motions: the `N` beams
+/// from one end point's to the other's, or [`MAX_SAMPLES`] at the centres of as many equal
+/// parts of them (so that equal weights stand for the `N` beams alike).
+fn beams_of(ends: &[[f64; 2]; 2], sweep: &Sweep, m: &Motion, ext: &Extrinsics) -> Vec<Beam> {
+    let (k0, k1) = (sweep.beam_of(ends[0]), sweep.beam_of(ends[1]));
+    let (lo, span) = (k0.min(k1), (k1 - k0).abs().round() + 1.0);
+    let n = (span as usize).clamp(2, MAX_SAMPLES);
+    let dt = sweep.time_increment_ns as f64 * 1e-9;
+    let q_l_i = ext.q_i_l.inverse();
+    (0..n)
+        .map(|j| {
+            let k = lo - 0.5 + (j as f64 + 0.5) * span / n as f64;
+            let th = sweep.angle_min + k * sweep.angle_increment;
+            let (q_i0_i, p_i0_i) = m.pose_at(k * dt);
+            let r = (q_l_i * q_i0_i * ext.q_i_l).to_rotation_matrix();
+            let t = q_l_i * (q_i0_i * ext.p_i_l + p_i0_i - ext.p_i_l);
+            Beam {
+                u: [th.cos(), th.sin()],
+                a: r.matrix().fixed_view::<2, 2>(0, 0).into_owned(),
+                b: Vector2::new(t.x, t.y),
+            }
+        })
+        .collect()
+}
+
+/// Weight of a point on the line of normal angle `phi` seen along `u` (the extractor's
+/// `1/P_rl` of eqn 25 up to a common factor, range noise dominant): `1/cos²(θ − φ)`, so that
+/// the refit weighs the beams as the extractor's fit did and cancels its residuals.
+fn weight(phi: f64, u: &[f64; 2]) -> f64 {
+    let c = phi.cos() * u[0] + phi.sin() * u[1];
+    1.0 / (c * c).max(1e-4)
+}
+
+/// The beams' points on the line `(phi, rho)`, each moved to `t_0`; `None` where a beam does
+/// not meet the line in front of the scanner.
+fn moved_points(phi: f64, rho: f64, beams: &[Beam]) -> Option<Vec<Vector2<f64>>> {
+    let (sp, cp) = phi.sin_cos();
+    beams
+        .iter()
+        .map(|bm| {
+            let c = cp * bm.u[0] + sp * bm.u[1];
+            (c > 1e-3).then(|| {
+                let r = rho / c;
+                bm.a * Vector2::new(r * bm.u[0], r * bm.u[1]) + bm.b
+            })
+        })
+        .collect()
+}
+
+/// Weighted total least squares: `(φ, ρ)` minimizing `Σ w (n(φ)·p − ρ)²` (the centroid and the
+/// scatter's minor axis), in the extractor's convention (ρ ≥ 0).
+fn tls(pts: &[Vector2<f64>], w: &[f64]) -> Option<(f64, f64)> {
+    let sw: f64 = w.iter().sum();
+    let c = pts.iter().zip(w).map(|(p, w)| p * *w).sum::<Vector2<f64>>() / sw;
+    let (mut sxx, mut sxy, mut syy) = (0.0, 0.0, 0.0);
+    for (p, w) in pts.iter().zip(w) {
+        let d = p - c;
+        (sxx, sxy, syy) = (sxx + w * d.x * d.x, sxy + w * d.x * d.y, syy + w * d.y * d.y);
+    }
+    // the major axis at ψ; the normal is perpendicular to it
+    let psi = 0.5 * (2.0 * sxy).atan2(sxx - syy);
+    let (mut nx, mut ny) = (-psi.sin(), psi.cos());
+    let mut rho = nx * c.x + ny * c.y;
+    if rho < 0.0 {
+        (nx, ny, rho) = (-nx, -ny, -rho);
+    }
+    (sw > 0.0 && rho.is_finite()).then(|| (ny.atan2(nx), rho))
+}
+
+/// The line `(phi, rho)` sampled at `beams`, moved to `t_0` and refitted with weights `w`.
+fn refit(phi: f64, rho: f64, beams: &[Beam], w: &[f64]) -> Option<(f64, f64)> {
+    tls(&moved_points(phi, rho, beams)?, w)
+}
+
+/// `J = ∂χ'/∂χ` of [`refit`] by forward differences (steps 10⁻⁷ rad, 10⁻⁷ m: truncation
+/// ~10⁻⁷ of J for a map this close to a rigid frame change, rounding ~10⁻⁸).
+fn refit_jacobian(
+    chi: (f64, f64),
+    out: (f64, f64),
+    beams: &[Beam],
+    w: &[f64],
+) -> Option<Matrix2<f64>> {
+    const H: f64 = 1e-7;
+    let dphi = refit(chi.0 + H, chi.1, beams, w)?;
+    let drho = refit(chi.0, chi.1 + H, beams, w)?;
+    let col = |d: (f64, f64)| [wrap_angle(d.0 - out.0) / H, (d.1 - out.1) / H];
+    let (a, b) = (col(dphi), col(drho));
+    Some(Matrix2::new(a[0], b[0], a[1], b[1]))
+}
+
+/// `p` projected on the line `(phi, rho)`.
+fn project(p: &Vector2<f64>, phi: f64, rho: f64) -> [f64; 2] {
+    let n = Vector2::new(phi.cos(), phi.sin());
+    let q = p - n * (n.dot(p) - rho);
+    [q.x, q.y]
+}
+
+/// `l` moved to the reference time: the fitted line's points at the beams it spans (each
+/// [`MAX_SAMPLES`] at most, with its own beam time) moved with the INS motion and refitted.
+///
+/// Why not its end points alone: a sweep bends a wall's points (the scanner's offset grows
+/// linearly in beam angle, the position along the wall as its tangent), so the extractor's
+/// line is the weighted fit to a curve, not its chord. Its residuals `r_k` are orthogonal
+/// (under its weights) to every affine function along the line; moving the fitted line's
+/// point at beam `k` instead of the measured one moves an error `r_k` that the refit with the
+/// same weights cancels to first order, leaving terms in `r_k·ωτ_k`. `P_χ' = J P_χ Jᵀ` with
+/// `J` the refit's own Jacobian ([`refit_jacobian`]). Falls back to [`end_points_moved`]
+/// when the line cannot be sampled (a beam misses it: only for a line seen end-on).
+pub fn correct_line(
+    l: &ExtractedLine,
+    sweep: &Sweep,
+    m: &Motion,
+    ext: &Extrinsics,
+) -> ExtractedLine {
+    let beams = beams_of(&l.endpoints, sweep, m, ext);
+    let w: Vec<f64> = beams.iter().map(|b| weight(l.phi, &b.u)).collect();
+    let fitted = refit(l.phi, l.rho, &beams, &w).and_then(|out| {
+        Some((out, refit_jacobian((l.phi, l.rho), out, &beams, &w)?))
+    });
+    let Some(((phi, rho), j)) = fitted else {
+        return end_points_moved(l, sweep, m, ext);
+    };
+    let ends = end_points_moved(l, sweep, m, ext).endpoints;
+    ExtractedLine {
+        phi,
+        rho,
+        cov: j * l.cov * j.transpose(),
+        endpoints: ends.map(|e| project(&Vector2::from(e), phi, rho)),
         ..*l
     }
 }
@@ -282,34 +429,52 @@ mod tests {
         }
     }
 
-    /// The line the extractor would report: through the first and last hits (exact points).
-    fn swept_line(sweep: &Sweep, ext: &Extrinsics, m: &Motion, n: &Vec3, d: f64) -> ExtractedLine {
-        let hits: Vec<Vec3> = (0..sweep.beams)
-            .filter_map(|k| hit(k, sweep, ext, m, n, d))
-            .filter(|p| p.norm() < 25.0)
+    /// The line the extractor reports from the sweep's hits (exact ranges, f32 as on the wire;
+    /// no return beyond 25 m): weighted fits to the swept points, not their chords. A sweep
+    /// this fast bends a wall enough for the extractor to break it in two.
+    fn swept_lines(
+        sweep: &Sweep,
+        ext: &Extrinsics,
+        m: &Motion,
+        n: &Vec3,
+        d: f64,
+    ) -> Vec<ExtractedLine> {
+        let ranges: Vec<f32> = (0..sweep.beams)
+            .map(|k| {
+                hit(k, sweep, ext, m, n, d)
+                    .filter(|p| p.norm() < 25.0)
+                    .map_or(0.0, |p| p.norm() as f32)
+            })
             .collect();
-        let (a, b) = (hits[0], hits[hits.len() - 1]);
-        let (phi, rho) = line_through([a.x, a.y], [b.x, b.y]).unwrap();
-        ExtractedLine {
+        let scan = Scan {
             t_ns: 0,
-            phi,
-            rho,
-            cov: Matrix2::new(1e-6, 0.0, 0.0, 1e-4),
-            n_points: hits.len() as u32,
-            endpoints: [[a.x, a.y], [b.x, b.y]],
-            rms_m: 0.0,
-            chi2_per_dof: 1.0,
-            iterations: 1,
-        }
+            sensor: "right".into(),
+            angle_min: sweep.angle_min,
+            angle_increment: sweep.angle_increment,
+            range_min: 0.3,
+            range_max: 40.0,
+            ranges,
+            intensities: None,
+            time_increment_ns: sweep.time_increment_ns,
+            scan_time_ns: 0,
+        };
+        let mut ex = crate::lidar::Extractor::new(Default::default()).unwrap();
+        let mut out = Vec::new();
+        ex.extract(&scan, &mut out);
+        assert!(!out.is_empty() && out.len() <= 2, "one wall: {out:?}");
+        out
     }
 
     fn angle_err(a: f64, b: f64) -> f64 {
         (a - b + std::f64::consts::PI).rem_euclid(TAU) - std::f64::consts::PI
     }
 
-    /// Corrected line minus the true one: (|Δφ| rad, |Δρ| m).
-    fn error(l: &ExtractedLine, truth: (f64, f64)) -> (f64, f64) {
-        (angle_err(l.phi, truth.0).abs(), (l.rho - truth.1).abs())
+    /// Corrected lines minus the true one: the largest (|Δφ| rad, |Δρ| m).
+    fn error(ls: &[ExtractedLine], truth: (f64, f64)) -> (f64, f64) {
+        ls.iter().fold((0.0, 0.0), |e, l| {
+            let (dphi, drho) = (angle_err(l.phi, truth.0).abs(), (l.rho - truth.1).abs());
+            (f64::max(e.0, dphi), f64::max(e.1, drho))
+        })
     }
 
     /// A wall ahead on the right, 8 m from the start, at 45° to the heading (30°): `n·x = d`.
@@ -320,16 +485,20 @@ mod tests {
     }
 
     /// Sweep, correct with `m` and with `m` of each sign flipped: the errors (Δφ, Δρ) of the raw
-    /// line, the corrected one, and the two wrongly corrected ones.
-    fn errors(pitch_deg: f64, m: &Motion) -> [(f64, f64); 4] {
+    /// line, the refitted one, the end points moved, and the two wrongly corrected ones.
+    fn errors(pitch_deg: f64, m: &Motion) -> [(f64, f64); 5] {
         let (ext, sweep) = setup(pitch_deg);
         let (n, d) = facade();
         let truth = true_line(&ext, m, &n, d);
-        let raw = swept_line(&sweep, &ext, m, &n, d);
-        let fix = |m: &Motion| error(&correct_line(&raw, &sweep, m, &ext), truth);
+        let raw = swept_lines(&sweep, &ext, m, &n, d);
+        let with = |f: &dyn Fn(&ExtractedLine) -> ExtractedLine| {
+            error(&raw.iter().map(f).collect::<Vec<_>>(), truth)
+        };
+        let fix = |m: &Motion| with(&|l| correct_line(l, &sweep, m, &ext));
         [
             error(&raw, truth),
             fix(m),
+            with(&|l| end_points_moved(l, &sweep, m, &ext)),
             fix(&Motion { v_i: -m.v_i, ..*m }),
             fix(&Motion {
                 omega_i: -m.omega_i,
@@ -343,38 +512,78 @@ mod tests {
     }
 
     #[test]
-    fn corrected_line_is_the_true_wall_and_a_flipped_sign_is_not() {
-        // level scan plane, planar motion: 15 m/s with sideslip, turning at 0.4 rad/s; exact
+    fn refit_line_is_the_true_wall_where_moving_the_end_points_is_not() {
+        // level scan plane, planar motion: 15 m/s with sideslip, turning at 0.4 rad/s; the
+        // wall's 25 m seen over the whole 50 ms sweep are bent by 0.4 m (and broken in two)
         let m = Motion {
             v_i: Vec3::new(15.0, 0.3, 0.0),
             omega_i: Vec3::new(0.0, 0.0, 0.4),
         };
-        let [raw, fixed, flip_v, flip_w] = errors(0.0, &m);
+        let [raw, fixed, ends, flip_v, flip_w] = errors(0.0, &m);
+        eprintln!("level: raw {raw:?}, refit {fixed:?}, end points {ends:?}");
         assert!(
             raw.0 > 1e-2 || raw.1 > 0.1,
             "the sweep must distort: {raw:?}"
         );
-        assert!(fixed.0 < 1e-9 && fixed.1 < 1e-9, "corrected: {fixed:?}");
+        // measured: refit 0.18 mrad / 2.2–2.4 mm, end points 1.5 mrad / 2.4–2.5 cm
+        assert!(fixed.0 < 3e-4 && fixed.1 < 4e-3, "refit: {fixed:?}");
+        assert!(
+            fixed.0 < 0.2 * ends.0 && fixed.1 < 0.2 * ends.1,
+            "refit {fixed:?} vs end points {ends:?}"
+        );
         assert_wrong(flip_v, "v flipped");
         assert_wrong(flip_w, "ω flipped");
     }
 
     #[test]
     fn tilted_scanner_in_3d_motion_is_corrected_to_the_out_of_plane_approximation() {
-        // the urban-canyon scanner (pitched 2°), climbing, rolling and pitching: the moved end
+        // the urban-canyon scanner (pitched 2°), climbing, rolling and pitching: the moved
         // points are off L's scan plane by millimetres, dropped along z_L (the module's limit)
         let m = Motion {
             v_i: Vec3::new(15.0, 0.3, -0.2),
             omega_i: Vec3::new(0.05, -0.02, 0.4),
         };
-        let [raw, fixed, flip_v, flip_w] = errors(2.0, &m);
+        let [raw, fixed, ends, flip_v, flip_w] = errors(2.0, &m);
+        eprintln!("tilted: raw {raw:?}, refit {fixed:?}, end points {ends:?}");
         assert!(
             raw.0 > 1e-2 || raw.1 > 0.1,
             "the sweep must distort: {raw:?}"
         );
-        assert!(fixed.0 < 1e-4 && fixed.1 < 1e-3, "corrected: {fixed:?}");
+        // measured: refit 0.18 mrad / 2.2–2.4 mm, end points 1.5 mrad / 2.4–2.5 cm
+        assert!(fixed.0 < 3e-4 && fixed.1 < 4e-3, "refit: {fixed:?}");
+        assert!(
+            fixed.0 < 0.2 * ends.0 && fixed.1 < 0.2 * ends.1,
+            "refit {fixed:?} vs end points {ends:?}"
+        );
         assert_wrong(flip_v, "v flipped");
         assert_wrong(flip_w, "ω flipped");
+    }
+
+    #[test]
+    fn refit_covariance_is_carried_by_the_refit_jacobian() {
+        // J of the map χ ↦ χ' predicts the corrected line of a perturbed input line (at the
+        // scale of a line's 1σ and beyond) and is near the rigid frame change at mid sweep
+        let (ext, sweep) = setup(2.0);
+        let m = Motion {
+            v_i: Vec3::new(15.0, 0.3, -0.2),
+            omega_i: Vec3::new(0.05, -0.02, 0.4),
+        };
+        let (n, d) = facade();
+        let raw = swept_lines(&sweep, &ext, &m, &n, d)[0];
+        let beams = beams_of(&raw.endpoints, &sweep, &m, &ext);
+        let w: Vec<f64> = beams.iter().map(|b| weight(raw.phi, &b.u)).collect();
+        let out = refit(raw.phi, raw.rho, &beams, &w).unwrap();
+        let j = refit_jacobian((raw.phi, raw.rho), out, &beams, &w).unwrap();
+        for dx in [Vector2::new(2e-3, 0.0), Vector2::new(0.0, 0.03), Vector2::new(-1e-3, 0.02)] {
+            let moved = refit(raw.phi + dx.x, raw.rho + dx.y, &beams, &w).unwrap();
+            let seen = Vector2::new(wrap_angle(moved.0 - out.0), moved.1 - out.1);
+            let lin = j * dx;
+            assert!((seen - lin).norm() < 0.01 * dx.norm(), "{seen} vs J δχ {lin}");
+        }
+        let rigid = end_points_moved(&raw, &sweep, &m, &ext).cov;
+        let fixed = correct_line(&raw, &sweep, &m, &ext).cov;
+        assert!((fixed - rigid).norm() < 0.05 * rigid.norm(), "{fixed} vs {rigid}");
+        assert!((j - Matrix2::identity()).norm() > 1e-3, "the motion must matter: {j}");
     }
 
     #[test]
@@ -385,7 +594,7 @@ mod tests {
             omega_i: Vec3::new(0.0, 0.0, 0.4),
         };
         let n = Vec3::new(0.0, 1.0, 0.0);
-        let raw = swept_line(&sweep, &ext, &m, &n, 8.0);
+        let raw = swept_lines(&sweep, &ext, &m, &n, 8.0)[0];
         let off = deskew(vec![raw], &sweep, Deskew::Off, &m, &ext);
         assert_eq!(off, vec![raw]);
         sweep.time_increment_ns = 0;
