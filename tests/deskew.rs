@@ -105,25 +105,35 @@ fn deskew_brings_a_sweeping_drive_back_to_the_instantaneous_one() {
     assert!(nis(&off) > 1.15 * nis(&on), "off: NIS {}", nis(&off));
 }
 
-/// The lines of a sweeping scan, deskewed with the true motion, against the lines of the same
-/// instantaneous scan (same seed: the same noise, beam for beam): |Δφ|, |Δρ| of matched lines
-/// at the 50th and 95th percentiles, deskewed and raw.
-#[test]
-fn deskewed_lines_of_a_sweep_match_the_instantaneous_scan() {
-    use lidar_ins::fusion::deskew::{correct_line, Motion, Sweep};
-    use lidar_ins::lidar::Extractor;
+/// Matched lines' (|Δφ|, |Δρ|): refitted, end points moved alone, raw.
+type LineErrors = [Vec<(f64, f64)>; 3];
+
+/// The lines of 60 s of a sweeping drive, deskewed with the true motion, against the lines of
+/// the same instantaneous scans (same seed: the same noise, beam for beam), each matched to
+/// the instantaneous line nearest in (φ, ρ); with `noise_free` ranges exact and no dropouts.
+/// Also the time per scan of the refit and of the end-point move (µs).
+fn line_errors(noise_free: bool) -> (LineErrors, f64, f64) {
+    use lidar_ins::fusion::deskew::{correct_line, end_points_moved, Motion, Sweep};
+    use lidar_ins::lidar::{ExtractedLine, Extractor};
     use lidar_ins::sim::sensors::{simulate, ScanPolicy};
     let secs = Some(60.0);
-    let (sc_i, sc_s) = (
+    let (mut sc_i, mut sc_s) = (
         common::scenario("urban-canyon", secs),
         common::scenario("urban-canyon-sweep", secs),
     );
+    if noise_free {
+        for l in sc_i.lidar.iter_mut().chain(sc_s.lidar.iter_mut()) {
+            (l.sigma_range_m, l.sigma_angle_rad, l.dropout_prob) = (1e-5, 1e-7, 0.0);
+        }
+    }
     let (h, ri) = simulate(&sc_i, 7, ScanPolicy::AidingOnly, 10.0).unwrap();
     let (_, rs) = simulate(&sc_s, 7, ScanPolicy::AidingOnly, 10.0).unwrap();
     let tr = sc_s.trajectory().unwrap();
     let mut ex = lidar_ins::replay::extractors_for(&h).unwrap();
-    let (mut fixed, mut raw) = (Vec::new(), Vec::new());
+    let mut errs: LineErrors = Default::default();
     let (mut li, mut ls) = (Vec::new(), Vec::new());
+    let mut times = [std::time::Duration::ZERO; 2];
+    let mut n_scans = 0u32;
     let sensors = |r: &[Record]| -> Vec<(u8, lidar_ins::lidar::Scan)> {
         r.iter()
             .filter_map(|r| match r {
@@ -141,133 +151,77 @@ fn deskewed_lines_of_a_sweep_match_the_instantaneous_scan() {
             v_i: kin.q_g_i.inverse() * kin.v_g_i,
             omega_i: kin.omega_i,
         };
-        let ext = &h.lidars[k as usize].extrinsics;
-        for l in &ls {
-            let c = correct_line(l, &Sweep::of(&b), &m, ext);
-            // the instantaneous line nearest in (φ, ρ)
-            let near = |x: &lidar_ins::lidar::ExtractedLine| {
-                li.iter()
-                    .map(|y| ((x.phi - y.phi).abs(), (x.rho - y.rho).abs()))
-                    .min_by(|p, q| (p.0 * 10.0 + p.1).total_cmp(&(q.0 * 10.0 + q.1)))
-            };
-            if let (Some(f), Some(r)) = (near(&c), near(l)) {
-                fixed.push(f);
-                raw.push(r);
+        let (ext, sweep) = (&h.lidars[k as usize].extrinsics, Sweep::of(&b));
+        let mut timed = |i: usize, f: &dyn Fn(&ExtractedLine) -> ExtractedLine| {
+            let t0 = std::time::Instant::now();
+            let v: Vec<ExtractedLine> = ls.iter().map(f).collect();
+            times[i] += t0.elapsed();
+            v
+        };
+        let refit = timed(0, &|l| correct_line(l, &sweep, &m, ext));
+        let moved = timed(1, &|l| end_points_moved(l, &sweep, &m, ext));
+        n_scans += 1;
+        let near = |x: &ExtractedLine| {
+            li.iter()
+                .map(|y| ((x.phi - y.phi).abs(), (x.rho - y.rho).abs()))
+                .min_by(|p, q| (p.0 * 10.0 + p.1).total_cmp(&(q.0 * 10.0 + q.1)))
+        };
+        for ((l, c), o) in ls.iter().zip(&refit).zip(&moved) {
+            if let (Some(f), Some(g), Some(r)) = (near(c), near(o), near(l)) {
+                errs[0].push(f);
+                errs[1].push(g);
+                errs[2].push(r);
             }
         }
     }
-    let pct = |v: &[(f64, f64)], q: f64| {
-        let mut a: Vec<f64> = v.iter().map(|x| x.0).collect();
-        let mut b: Vec<f64> = v.iter().map(|x| x.1).collect();
-        a.sort_by(f64::total_cmp);
-        b.sort_by(f64::total_cmp);
-        let i = ((a.len() - 1) as f64 * q) as usize;
-        (a[i], b[i])
-    };
-    for (what, v) in [("deskewed", &fixed), ("raw", &raw)] {
+    let per_scan = |t: std::time::Duration| t.as_secs_f64() * 1e6 / n_scans as f64;
+    (errs, per_scan(times[0]), per_scan(times[1]))
+}
+
+/// The `q` quantiles of |Δφ| and of |Δρ|.
+fn pct(v: &[(f64, f64)], q: f64) -> (f64, f64) {
+    let mut a: Vec<f64> = v.iter().map(|x| x.0).collect();
+    let mut b: Vec<f64> = v.iter().map(|x| x.1).collect();
+    a.sort_by(f64::total_cmp);
+    b.sort_by(f64::total_cmp);
+    let i = ((a.len() - 1) as f64 * q) as usize;
+    (a[i], b[i])
+}
+
+fn print_errors(what: &str, errs: &LineErrors) {
+    for (how, v) in ["refit", "end points", "raw"].iter().zip(errs) {
         eprintln!(
-            "{what}: {} lines, |Δφ|, |Δρ| p50 {:?}, p95 {:?}",
+            "{what}, {how}: {} lines, |Δφ|, |Δρ| p50 {:?}, p95 {:?}",
             v.len(),
             pct(v, 0.5),
             pct(v, 0.95)
         );
     }
-    // measured: deskewed p95 1.0 mrad / 2.2 cm, raw 20 mrad / 22 cm (the remainder: a line fit
-    // to a sweep's bent point set is not the chord of its end points)
-    assert!(fixed.len() > 500);
-    let (f, r) = (pct(&fixed, 0.95), pct(&raw, 0.95));
+}
+
+/// Deskewed with the true motion, a sweep's lines match the same instantaneous scans' to what
+/// the two scans' differences leave (measured, noisy: refit p95 1.0 mrad / 2.3 cm, the end
+/// points moved alone the same, raw 20 mrad / 22 cm). That remainder is not the sweep's bend
+/// (the refit removes nine tenths of it, unit tests in `fusion::deskew`): with noise-free
+/// scans it falls to a tenth. It is the same beam noise on other points of a wall, and walls
+/// broken into other pieces.
+#[test]
+fn deskewed_lines_of_a_sweep_match_the_instantaneous_scan() {
+    let (noisy, t_refit, t_ends) = line_errors(false);
+    let (exact, _, _) = line_errors(true);
+    print_errors("noisy", &noisy);
+    print_errors("noise-free", &exact);
+    eprintln!("µs per scan: refit {t_refit:.1}, end points {t_ends:.2}");
+    assert!(noisy[0].len() > 500 && exact[0].len() > 500);
+    let (f, r) = (pct(&noisy[0], 0.95), pct(&noisy[2], 0.95));
     assert!(
         f.0 < 0.1 * r.0 && f.1 < 0.2 * r.1,
         "deskewed {f:?} vs raw {r:?}"
     );
     assert!(f.0 < 2e-3 && f.1 < 0.04, "deskewed {f:?}");
-}
-
-#[test]
-#[ignore]
-fn experiment_deskew_diagnostics() {
-    use lidar_ins::fusion::deskew::{correct_line, end_points_moved, Motion, Sweep};
-    use lidar_ins::lidar::{ExtractedLine, Extractor};
-    use lidar_ins::sim::sensors::{simulate, ScanPolicy};
-    for noisefree in [false, true] {
-        let secs = Some(60.0);
-        let (mut sc_i, mut sc_s) = (
-            common::scenario("urban-canyon", secs),
-            common::scenario("urban-canyon-sweep", secs),
-        );
-        if noisefree {
-            for sc in [&mut sc_i, &mut sc_s] {
-                for l in &mut sc.lidar {
-                    l.sigma_range_m = 1e-5;
-                    l.sigma_angle_rad = 1e-7;
-                    l.dropout_prob = 0.0;
-                }
-            }
-        }
-        let (h, ri) = simulate(&sc_i, 7, ScanPolicy::AidingOnly, 10.0).unwrap();
-        let (_, rs) = simulate(&sc_s, 7, ScanPolicy::AidingOnly, 10.0).unwrap();
-        let tr = sc_s.trajectory().unwrap();
-        let mut ex = lidar_ins::replay::extractors_for(&h).unwrap();
-        let mut errs: Vec<[(f64, f64); 3]> = Vec::new();
-        let mut worst = Vec::new();
-        let (mut li, mut ls) = (Vec::new(), Vec::new());
-        let sensors = |r: &[Record]| -> Vec<(u8, lidar_ins::lidar::Scan)> {
-            r.iter()
-                .filter_map(|r| match r {
-                    Record::Scan { sensor, scan } => Some((*sensor, scan.clone())),
-                    _ => None,
-                })
-                .collect()
-        };
-        for ((k, a), (_, b)) in sensors(&ri).into_iter().zip(sensors(&rs)) {
-            let e: &mut Extractor = &mut ex[k as usize];
-            e.extract(&a, &mut li);
-            e.extract(&b, &mut ls);
-            let kin = tr.at(lidar_ins::conventions::ns_to_s(b.t_ns));
-            let m = Motion {
-                v_i: kin.q_g_i.inverse() * kin.v_g_i,
-                omega_i: kin.omega_i,
-            };
-            let ext = &h.lidars[k as usize].extrinsics;
-            for l in &ls {
-                let c = correct_line(l, &Sweep::of(&b), &m, ext);
-                let o = end_points_moved(l, &Sweep::of(&b), &m, ext);
-                let near = |x: &ExtractedLine| {
-                    li.iter()
-                        .map(|y| ((x.phi - y.phi).abs(), (x.rho - y.rho).abs(), *y))
-                        .min_by(|p, q| (p.0 * 10.0 + p.1).total_cmp(&(q.0 * 10.0 + q.1)))
-                };
-                if let (Some(f), Some(g), Some(r)) = (near(&c), near(&o), near(l)) {
-                    errs.push([(f.0, f.1), (g.0, g.1), (r.0, r.1)]);
-                    worst.push((f.1, *l, c, f.2, m.omega_i.z, m.v_i.x));
-                }
-            }
-        }
-        let pct = |j: usize, q: f64| {
-            let mut a: Vec<f64> = errs.iter().map(|x| x[j].0).collect();
-            let mut b: Vec<f64> = errs.iter().map(|x| x[j].1).collect();
-            a.sort_by(f64::total_cmp);
-            b.sort_by(f64::total_cmp);
-            let i = ((a.len() - 1) as f64 * q) as usize;
-            (a[i], b[i])
-        };
-        eprintln!("noisefree {noisefree}: {} lines", errs.len());
-        for (j, what) in [(0, "refit"), (1, "ends"), (2, "raw")] {
-            eprintln!(
-                "  {what}: p50 {:?} p90 {:?} p95 {:?} p99 {:?}",
-                pct(j, 0.5),
-                pct(j, 0.9),
-                pct(j, 0.95),
-                pct(j, 0.99)
-            );
-        }
-        worst.sort_by(|a, b| b.0.total_cmp(&a.0));
-        for w in worst.iter().take(12) {
-            eprintln!(
-                "  worst dρ {:.4}: raw φ {:.4} ρ {:.3} n {} ends {:?} | fixed φ {:.4} ρ {:.3} | inst φ {:.4} ρ {:.3} n {} ends {:?} | ωz {:.3} vx {:.2}",
-                w.0, w.1.phi, w.1.rho, w.1.n_points, w.1.endpoints, w.2.phi, w.2.rho, w.3.phi, w.3.rho,
-                w.3.n_points, w.3.endpoints, w.4, w.5
-            );
-        }
-    }
+    let e = pct(&exact[0], 0.95);
+    assert!(
+        e.0 < 0.2 * f.0 && e.1 < 0.1 * f.1,
+        "noise-free {e:?} vs noisy {f:?}"
+    );
 }

@@ -8,9 +8,11 @@
 //! The correction is made here, in fusion, not before extraction: the extractor is a process of
 //! its own that does not know the INS, and the fused trajectory must be the same offline, in one
 //! process and across processes. Fusion has the INS state at the reference time `t_0` (the
-//! scan's stamp, where eqn 21's prediction and the EKF update are made), so it moves each
-//! extracted line's two end points from their beam times to `t_0` with the INS motion, and uses
-//! the line through the moved end points. With `Δt = 0` nothing is touched (an exact no-op).
+//! scan's stamp, where eqn 21's prediction and the EKF update are made), so it takes each
+//! extracted line's points at the beams it spans, moves each from its beam time to `t_0` with
+//! the INS motion and refits a line through them ([`correct_line`]; moving the two end points
+//! alone leaves the sweep's bend, [`end_points_moved`]). With `Δt = 0` nothing is touched (an
+//! exact no-op).
 //!
 //! Motion model over the sweep (tens of ms): the INS velocity `v_g_i` and angular rate
 //! `^I ω = gyro − b_g` held constant from `t_0`, i.e. `p_g_i(τ) = p_g_i + v_g_i τ` and
@@ -32,7 +34,7 @@ use std::f64::consts::TAU;
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Deskew {
-    /// Move every line's end points to the scan's reference time with the INS motion.
+    /// Move every line to the scan's reference time with the INS motion ([`correct_line`]).
     #[default]
     Ins,
     /// Treat every scan as instantaneous (the paper's model).
@@ -276,7 +278,11 @@ fn tls(pts: &[Vector2<f64>], w: &[f64]) -> Option<(f64, f64)> {
     let (mut sxx, mut sxy, mut syy) = (0.0, 0.0, 0.0);
     for (p, w) in pts.iter().zip(w) {
         let d = p - c;
-        (sxx, sxy, syy) = (sxx + w * d.x * d.x, sxy + w * d.x * d.y, syy + w * d.y * d.y);
+        (sxx, sxy, syy) = (
+            sxx + w * d.x * d.x,
+            sxy + w * d.x * d.y,
+            syy + w * d.y * d.y,
+        );
     }
     // the major axis at ψ; the normal is perpendicular to it
     let psi = 0.5 * (2.0 * sxy).atan2(sxx - syy);
@@ -316,8 +322,9 @@ fn project(p: &Vector2<f64>, phi: f64, rho: f64) -> [f64; 2] {
     [q.x, q.y]
 }
 
-/// `l` moved to the reference time: the fitted line's points at the beams it spans (each
-/// [`MAX_SAMPLES`] at most, with its own beam time) moved with the INS motion and refitted.
+/// `l` moved to the reference time: the fitted line's points at the beams it spans (at most
+/// [`MAX_SAMPLES`], each with its own beam time) moved with the INS motion and refitted; its
+/// end points moved likewise and projected on the refitted line.
 ///
 /// Why not its end points alone: a sweep bends a wall's points (the scanner's offset grows
 /// linearly in beam angle, the position along the wall as its tangent), so the extractor's
@@ -326,7 +333,10 @@ fn project(p: &Vector2<f64>, phi: f64, rho: f64) -> [f64; 2] {
 /// point at beam `k` instead of the measured one moves an error `r_k` that the refit with the
 /// same weights cancels to first order, leaving terms in `r_k·ωτ_k`. `P_χ' = J P_χ Jᵀ` with
 /// `J` the refit's own Jacobian ([`refit_jacobian`]). Falls back to [`end_points_moved`]
-/// when the line cannot be sampled (a beam misses it: only for a line seen end-on).
+/// when the line cannot be sampled (a beam misses it: only for a line seen end-on). In the
+/// unit tests' fast sweep (15 m/s, 0.4 rad/s) the refit leaves 0.18 mrad / 2.2 mm of a 37 mrad
+/// / 0.41 m distortion, the end points moved alone 1.5 mrad / 2.5 cm; 9–13 µs per
+/// `urban-canyon-sweep` scan against 0.5–0.7 µs (`tests/deskew.rs`).
 pub fn correct_line(
     l: &ExtractedLine,
     sweep: &Sweep,
@@ -335,9 +345,8 @@ pub fn correct_line(
 ) -> ExtractedLine {
     let beams = beams_of(&l.endpoints, sweep, m, ext);
     let w: Vec<f64> = beams.iter().map(|b| weight(l.phi, &b.u)).collect();
-    let fitted = refit(l.phi, l.rho, &beams, &w).and_then(|out| {
-        Some((out, refit_jacobian((l.phi, l.rho), out, &beams, &w)?))
-    });
+    let fitted = refit(l.phi, l.rho, &beams, &w)
+        .and_then(|out| Some((out, refit_jacobian((l.phi, l.rho), out, &beams, &w)?)));
     let Some(((phi, rho), j)) = fitted else {
         return end_points_moved(l, sweep, m, ext);
     };
@@ -574,16 +583,29 @@ mod tests {
         let w: Vec<f64> = beams.iter().map(|b| weight(raw.phi, &b.u)).collect();
         let out = refit(raw.phi, raw.rho, &beams, &w).unwrap();
         let j = refit_jacobian((raw.phi, raw.rho), out, &beams, &w).unwrap();
-        for dx in [Vector2::new(2e-3, 0.0), Vector2::new(0.0, 0.03), Vector2::new(-1e-3, 0.02)] {
+        for dx in [
+            Vector2::new(2e-3, 0.0),
+            Vector2::new(0.0, 0.03),
+            Vector2::new(-1e-3, 0.02),
+        ] {
             let moved = refit(raw.phi + dx.x, raw.rho + dx.y, &beams, &w).unwrap();
             let seen = Vector2::new(wrap_angle(moved.0 - out.0), moved.1 - out.1);
             let lin = j * dx;
-            assert!((seen - lin).norm() < 0.01 * dx.norm(), "{seen} vs J δχ {lin}");
+            assert!(
+                (seen - lin).norm() < 0.01 * dx.norm(),
+                "{seen} vs J δχ {lin}"
+            );
         }
         let rigid = end_points_moved(&raw, &sweep, &m, &ext).cov;
         let fixed = correct_line(&raw, &sweep, &m, &ext).cov;
-        assert!((fixed - rigid).norm() < 0.05 * rigid.norm(), "{fixed} vs {rigid}");
-        assert!((j - Matrix2::identity()).norm() > 1e-3, "the motion must matter: {j}");
+        assert!(
+            (fixed - rigid).norm() < 0.05 * rigid.norm(),
+            "{fixed} vs {rigid}"
+        );
+        assert!(
+            (j - Matrix2::identity()).norm() > 1e-3,
+            "the motion must matter: {j}"
+        );
     }
 
     #[test]
