@@ -10,11 +10,14 @@
 //! Hypotheses come from pairing one segment with one wall: the wall's direction fixes ψ (up to
 //! the side the wall is seen from, two choices), and lining up one of the segment's ends with one
 //! of the wall's ends fixes the translation (façade ends are what say where along a street the
-//! car is). A hypothesis scores the total length of the segments that lie on some wall: direction
-//! within `angle_tol_deg`, both ends within `lateral_tol_m` of the wall's line and on its extent
-//! (± `along_tol_m`), and no segment seen through a mapped wall. The best hypothesis is refined by
-//! least squares on the consistent pairs; it is *confident* only if the runner-up (a pose at
-//! least `distinct_m` / `distinct_deg` away) scores clearly less.
+//! car is). A hypothesis scores the segments against the walls ([`score`]): the length lying on
+//! walls (direction within `angle_tol_deg`, within `lateral_tol_m` of a wall's line where it
+//! overlaps the wall's extent ± `along_tol_m`), minus negative evidence: length running where
+//! the map has no wall (past a façade's end, across a gap) and segments seen through a mapped
+//! wall at the ray's height. The best few hypotheses are refined by least squares on their
+//! pairs and slid along the street (the façade ends the least squares do not see). The best is
+//! *confident* only if every rival that explains the segments with other walls scores clearly
+//! less, and shifting it along the street loses score (façade ends fix where along it is).
 
 use super::plane_line::Extrinsics;
 use crate::conventions::{wrap_angle, Quat, Vec3};

@@ -49,8 +49,8 @@ impl Default for NavigatorConfig {
             search_sigma_pos_m: 0.5,
             search_sigma_yaw_deg: 0.5,
             search_sigma_vel_mps: 0.3,
-            // off by default: the map search is wrong-but-confident in 3 of 100 trials (see
-            // the report), and a wrong re-initialization is worse than a reported `lost`
+            // off by default: the map search is wrong-but-confident in 1 of 300 trials (1.9 m
+            // off; README), and a wrong re-initialization is worse than a reported `lost`
             reinit_on_lost: false,
         }
     }
