@@ -291,29 +291,29 @@ fn on_wall(p: [f64; 2], q: [f64; 2], w: &Wall, lateral_m: f64, cfg: &SearchConfi
 
 /// The part of a segment `p → q` (length `len`) that lies on the extents (± `along_tol_m`) of
 /// the walls `on` (all on its line): the length of the union of their intervals, and the wall
-/// covering most of it.
+/// covering most of it. `spans`: scratch space.
 fn coverage(
-    p: [f64; 2],
-    q: [f64; 2],
-    len: f64,
+    (p, q, len): ([f64; 2], [f64; 2], f64),
     on: &[usize],
     walls: &[Wall],
     cfg: &SearchConfig,
+    spans: &mut Vec<(f64, f64, usize)>,
 ) -> (f64, usize) {
     let d = [(q[0] - p[0]) / len, (q[1] - p[1]) / len];
     let t = cfg.along_tol_m;
-    let mut spans: Vec<(f64, f64, usize)> = on
-        .iter()
-        .map(|&wi| {
-            let w = &walls[wi];
-            let (sa, sb) = (dot(sub(w.a, p), d), dot(sub(w.b, p), d));
-            ((sa.min(sb) - t).max(0.0), (sa.max(sb) + t).min(len), wi)
-        })
-        .filter(|s| s.1 > s.0)
-        .collect();
+    spans.clear();
+    spans.extend(
+        on.iter()
+            .map(|&wi| {
+                let w = &walls[wi];
+                let (sa, sb) = (dot(sub(w.a, p), d), dot(sub(w.b, p), d));
+                ((sa.min(sb) - t).max(0.0), (sa.max(sb) + t).min(len), wi)
+            })
+            .filter(|s| s.1 > s.0),
+    );
     spans.sort_by(|a, b| a.0.total_cmp(&b.0));
     let (mut covered, mut reach, mut widest) = (0.0, 0.0f64, (0.0, usize::MAX));
-    for &(lo, hi, wi) in &spans {
+    for &(lo, hi, wi) in spans.iter() {
         covered += (hi - lo.max(reach)).max(0.0);
         reach = reach.max(hi);
         if hi - lo > widest.0 {
@@ -376,7 +376,8 @@ fn score(pose: &Pose2, segs: &[(Seg, [f64; 2])], walls: &[Wall], cfg: &SearchCon
         let r = rot(pose.yaw_rad, p);
         [r[0] + t[0], r[1] + t[1]]
     };
-    let (mut fit, mut on, mut near) = (Fit::default(), Vec::new(), Vec::new());
+    let (mut fit, mut on, mut near, mut spans) =
+        (Fit::default(), Vec::new(), Vec::new(), Vec::new());
     for (si, (s, o)) in segs.iter().enumerate() {
         let (p, q, og) = (to_g(s.a), to_g(s.b), to_g(*o));
         let dir = s.dir + pose.yaw_rad;
@@ -393,8 +394,9 @@ fn score(pose: &Pose2, segs: &[(Seg, [f64; 2])], walls: &[Wall], cfg: &SearchCon
                 .filter(|&wi| on_wall(p, q, &walls[wi], cfg.lateral_tol_m, cfg)),
         );
         if !near.is_empty() {
-            let (covered, wi) = coverage(p, q, s.len, &on, walls, cfg);
-            let (supported, _) = coverage(p, q, s.len, &near, walls, cfg);
+            let seg = (p, q, s.len);
+            let (covered, wi) = coverage(seg, &on, walls, cfg, &mut spans);
+            let (supported, _) = coverage(seg, &near, walls, cfg, &mut spans);
             let overhang = s.len - supported;
             fit.score += covered - cfg.overhang_weight * overhang;
             if wi != usize::MAX {
@@ -416,8 +418,8 @@ fn score(pose: &Pose2, segs: &[(Seg, [f64; 2])], walls: &[Wall], cfg: &SearchCon
     fit
 }
 
-/// Whether `other` explains the segments differently from `best`: under half of the segment
-/// length `best` puts on walls is on the same walls in `other`. A pose shifted a little along
+/// Whether `other` explains the segments differently from `best`: under `same_explanation` of
+/// the segment length `best` puts on walls is on the same walls in `other`. A pose shifted a little along
 /// the same façades is the same explanation, less well fitted, not a rival.
 fn explains_differently(
     best: &Fit,
@@ -567,28 +569,27 @@ pub fn score_pose(
 /// the best, finds the truth when the hypothesis nearest it was a little off and scored below a
 /// wrong one.
 fn refine_best(
-    scored: &[(f64, Pose2)],
+    scored: &[(Fit, Pose2)],
     segs: &[(Seg, [f64; 2])],
     walls: &[Wall],
     cfg: &SearchConfig,
 ) -> Vec<(Fit, Pose2)> {
     let (mut picked, mut out): (Vec<Pose2>, Vec<(Fit, Pose2)>) = (Vec::new(), Vec::new());
-    for &(_, h) in scored {
+    for (fit, h) in scored {
         if picked.len() >= cfg.refined.max(1) {
             break;
         }
-        if picked.iter().any(|p| !distinct(p, &h, cfg)) {
+        if picked.iter().any(|p| !distinct(p, h, cfg)) {
             continue;
         }
-        picked.push(h);
-        let fit = score(&h, segs, walls, cfg);
-        let r = refine(&h, segs, walls, &fit.pairs);
+        picked.push(*h);
+        let r = refine(h, segs, walls, &fit.pairs);
         let fit_r = score(&r, segs, walls, cfg);
         let (fit_r, r) = slide((fit_r, r), segs, walls, cfg);
         out.push(if fit_r.score >= fit.score {
             (fit_r, r)
         } else {
-            (fit, h)
+            (fit.clone(), *h)
         });
     }
     out.sort_by(|a, b| b.0.score.total_cmp(&a.0.score));
@@ -657,24 +658,19 @@ fn slide(
 fn rival(
     best: &(Fit, Pose2),
     cands: &[(Fit, Pose2)],
-    scored: &[(f64, Pose2)],
+    scored: &[(Fit, Pose2)],
     segs: &[(Seg, [f64; 2])],
-    walls: &[Wall],
     cfg: &SearchConfig,
 ) -> Option<(f64, Pose2)> {
-    let mut all: Vec<(f64, Pose2, Option<&Fit>)> = cands
+    let mut all: Vec<&(Fit, Pose2)> = cands
         .iter()
-        .map(|(f, p)| (f.score, *p, Some(f)))
-        .chain(scored.iter().map(|&(s, p)| (s, p, None)))
-        .filter(|(_, p, _)| distinct(p, &best.1, cfg))
+        .chain(scored)
+        .filter(|(_, p)| distinct(p, &best.1, cfg))
         .collect();
-    all.sort_by(|a, b| b.0.total_cmp(&a.0));
+    all.sort_by(|a, b| b.0.score.total_cmp(&a.0.score));
     all.into_iter()
-        .find(|(_, p, f)| {
-            let other = f.cloned().unwrap_or_else(|| score(p, segs, walls, cfg));
-            explains_differently(&best.0, &other, segs, cfg)
-        })
-        .map(|(s, p, _)| (s, p))
+        .find(|(f, _)| explains_differently(&best.0, f, segs, cfg))
+        .map(|(f, p)| (f.score, *p))
 }
 
 /// The number of distinct scans among `lines` (lines of one scan share the scanner's pose).
@@ -739,12 +735,12 @@ pub fn search(
             (h.yaw_rad.to_degrees() * 4.0).round() as i64,
         ))
     });
-    let mut scored: Vec<(f64, Pose2)> = hyps
+    let mut scored: Vec<(Fit, Pose2)> = hyps
         .iter()
-        .map(|h| (score(h, &segs, &walls, cfg).score, *h))
-        .filter(|(s, _)| *s > 0.0)
+        .map(|h| (score(h, &segs, &walls, cfg), *h))
+        .filter(|(f, _)| f.score > 0.0)
         .collect();
-    scored.sort_by(|a, b| b.0.total_cmp(&a.0));
+    scored.sort_by(|a, b| b.0.score.total_cmp(&a.0.score));
     let mut res = SearchResult {
         pose: None,
         score_m: 0.0,
@@ -762,7 +758,7 @@ pub fn search(
         return Ok(res);
     };
     let (pose, s_best, n_best) = (best.1, best.0.score, best.0.whole);
-    let runner_up = rival(best, &cands, &scored, &segs, &walls, cfg);
+    let runner_up = rival(best, &cands, &scored, &segs, cfg);
     res.runner_up_m = runner_up.map_or(0.0, |r| r.0.max(0.0));
     res.runner_up = runner_up.map(|r| r.1);
     res.pose = Some(pose);
