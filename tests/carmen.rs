@@ -232,7 +232,14 @@ fn binary_and_overlong_lines_are_named_not_fatal_to_memory() {
     let problem = |bytes: &[u8]| {
         std::fs::write(&path, bytes).unwrap();
         match read_log(&path) {
-            Err(CarmenError::Parse { line, what }) => (line, what),
+            Err(CarmenError::InFile {
+                path: p,
+                line,
+                what,
+            }) => {
+                assert_eq!(p, path, "the error names the file");
+                (line, what)
+            }
             other => panic!("expected a parse error, got {other:?}"),
         }
     };

@@ -95,6 +95,13 @@ impl Default for CarmenOptions {
 pub enum CarmenError {
     #[error("line {line}: {what}")]
     Parse { line: usize, what: ParseProblem },
+    /// A parse error of a log file: the file named (what [`read_log_with`] returns).
+    #[error("{path}: line {line}: {what}")]
+    InFile {
+        path: std::path::PathBuf,
+        line: usize,
+        what: ParseProblem,
+    },
     /// The cause is in the message, not chained: printed once.
     #[error("{path}: {error}")]
     Io {
@@ -285,9 +292,15 @@ pub fn read_log_with(
             path: path.to_path_buf(),
             error,
         })?;
-        if let Some(s) = parse_any(line, number, opts)? {
-            scans.push(s);
-        }
+        let parsed = parse_any(line, number, opts).map_err(|e| match e {
+            CarmenError::Parse { line, what } => CarmenError::InFile {
+                path: path.to_path_buf(),
+                line,
+                what,
+            },
+            other => other,
+        })?;
+        scans.extend(parsed);
     }
     let (threshold, saturation_detected) = no_return_threshold(opts, &scans);
     for s in &mut scans {
