@@ -454,6 +454,7 @@ impl Aligner {
             &pos_sigma,
             sigma_psi,
             self.cfg.velocity_sigma_floor_mps,
+            dt_s(self.moving_since, dr.t_ns),
         );
         Some(Aligned {
             state,
@@ -467,6 +468,11 @@ impl Aligner {
 /// `P₀ = J Σ Jᵀ` over the independent error sources (see the module doc): the accelerometer
 /// bias and the tilt it was levelled into, heading and the velocity it turns, position, the
 /// dead-reckoned velocity, the gyro bias averaged over the standstill.
+///
+/// `dead_reckoned_s` is how long the state was dead-reckoned from the standstill. Levelling
+/// absorbs the horizontal accelerometer bias into tilt (the two cancel in eqn 2), but not the
+/// component along gravity: it integrates into vertical velocity, `δv = −ẑẑᵀ R δb_a T`
+/// (eqn 15's `∂δv̇/∂δb_a = −R`), 0.2 m/s after 7 s at a 0.03 m/s² bias.
 pub fn initial_cov(
     pri: &AlignPriors,
     level: &Level,
@@ -474,6 +480,7 @@ pub fn initial_cov(
     pos_sigma: &Vec3,
     sigma_psi: f64,
     vel_sigma: f64,
+    dead_reckoned_s: f64,
 ) -> Mat15 {
     // sources: δb_a (3), δψ (1), GNSS position (3), DR velocity (3), δb_g (3)
     const NS: usize = 13;
@@ -491,8 +498,10 @@ pub fn initial_cov(
         .copy_from(&Mat3::identity());
     j.fixed_view_mut::<3, 3>(idx::TH, 0).copy_from(&tilt);
     // the dead reckoning turned its velocity by the same tilt: δv = δθ × v̂
+    let r_g_i = (q_g_h.to_rotation_matrix() * r_h_i).into_inner();
+    let vertical = Vec3::z() * Vec3::z().transpose();
     j.fixed_view_mut::<3, 3>(idx::V, 0)
-        .copy_from(&(-skew(&x.v_g_i) * tilt));
+        .copy_from(&(-skew(&x.v_g_i) * tilt - vertical * r_g_i * dead_reckoned_s));
     sig.fixed_rows_mut::<3>(0).fill(pri.accel_bias_sigma);
     // heading: attitude about down, and the velocity it turns (δv = δθ × v̂)
     let ez = Vec3::z();
@@ -537,6 +546,63 @@ mod tests {
         let (p, off, _) = procrustes(&pairs);
         assert!((p - psi).abs() < 1e-12);
         assert!((off[0] - 5.0).abs() < 1e-9 && (off[1] + 2.0).abs() < 1e-9);
+    }
+
+    /// A noise-free standstill, then 1 m/s² along a heading, with an accelerometer bias: the
+    /// velocity error the alignment leaves is what its covariance predicts from the bias
+    /// (`E[δv | δb_a] = P_v,ba P_ba,ba⁻¹ δb_a`) — the vertical part integrated over the
+    /// dead reckoning, the horizontal part turned by the tilt. A flipped sign fails this.
+    #[test]
+    fn the_accelerometer_bias_reaches_the_velocity_covariance() {
+        let g = 9.81;
+        let b_a = Vec3::new(0.02, -0.01, 0.05);
+        let q = from_yaw_pitch_roll(0.5, 0.02, -0.01);
+        let a_g = Vec3::new(0.5f64.cos(), 0.5f64.sin(), 0.0);
+        let pri = AlignPriors {
+            accel_bias_sigma: 0.03,
+            gyro_bias_sigma: 5e-4,
+            gyro_noise: 1e-4,
+            gnss_lever_arm: Vec3::zeros(),
+            gravity: g,
+        };
+        let mut al = Aligner::new(AlignConfig::default(), pri);
+        let (dt, t0) = (5_000_000, 3_000_000_000);
+        let mut aligned = None;
+        for k in 0..4000i64 {
+            let t = k * dt;
+            let moving = (t - t0).max(0) as f64 * 1e-9;
+            let acc = if t >= t0 { a_g } else { Vec3::zeros() };
+            al.push_imu(&ImuSample {
+                t_ns: t,
+                gyro: Vec3::zeros(),
+                accel: q.inverse() * (acc - Vec3::new(0.0, 0.0, g)) + b_a,
+            });
+            if k % 20 == 0 {
+                al.push_gnss(&GnssFix {
+                    t_ns: t,
+                    p_g_ant: a_g * 0.5 * moving * moving,
+                    sigma_h: 0.5,
+                    sigma_v: 1.0,
+                });
+            }
+            if let Some(a) = al.poll() {
+                aligned = Some((a, a_g * moving));
+                break;
+            }
+        }
+        let (a, v_true) = aligned.expect("aligned");
+        let t_dr = dt_s(a.moving_since_ns, a.state.t_ns);
+        assert!(t_dr > 3.0, "dead-reckoned {t_dr} s");
+        let p_v_ba = a.cov.fixed_view::<3, 3>(idx::V, idx::BA);
+        let p_ba = a.cov.fixed_view::<3, 3>(idx::BA, idx::BA);
+        let predicted = p_v_ba * p_ba.try_inverse().unwrap() * b_a;
+        let actual = v_true - a.state.v_g_i;
+        assert!(actual.z.abs() > 0.1, "vertical velocity error {actual}");
+        let miss = (predicted - actual).norm();
+        assert!(
+            miss < 0.05 * actual.norm() + 0.01,
+            "{predicted} vs {actual}"
+        );
     }
 
     #[test]

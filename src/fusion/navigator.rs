@@ -460,6 +460,7 @@ impl Navigator {
             &pos_sigma,
             self.cfg.search_sigma_yaw_deg.to_radians(),
             self.cfg.align.velocity_sigma_floor_mps,
+            0.0,
         );
         self.start_engine(x, p, s, StartedBy::MapSearch, None);
     }
