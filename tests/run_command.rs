@@ -73,10 +73,27 @@ async fn the_run_command_equals_offline() {
     // --mcap: a pose per fused state and every scan (the format is checked in tests/ros_bag.rs)
     let bytes = std::fs::read(&mcap).unwrap();
     let mut counts = std::collections::BTreeMap::<String, usize>::new();
+    let mut extracted_points = 0;
     for m in mcap::MessageStream::new(&bytes).unwrap() {
-        *counts.entry(m.unwrap().channel.topic.clone()).or_default() += 1;
+        let m = m.unwrap();
+        if m.channel.topic == "/lines/extracted" {
+            let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
+            extracted_points += v["entities"][0]["lines"][0]["points"]
+                .as_array()
+                .unwrap()
+                .len();
+        }
+        *counts.entry(m.channel.topic.clone()).or_default() += 1;
     }
     assert_eq!(counts["/track"], rows.len(), "{counts:?}");
+    // fusion's line reports as published: one extracted and one predicted set per aided scan,
+    // every line the offline filter had
+    let steps = offline.lidar.len();
+    assert!(steps > 100, "{steps} aided scans");
+    assert_eq!(counts["/lines/extracted"], steps, "{counts:?}");
+    assert_eq!(counts["/lines/predicted"], steps, "{counts:?}");
+    let offline_lines: usize = offline.lidar.iter().map(|s| s.lines.len()).sum();
+    assert_eq!(extracted_points, 2 * offline_lines);
     let scans = recs
         .iter()
         .filter(|r| matches!(r, lidar_ins::log::Record::Scan { .. }))

@@ -132,6 +132,7 @@ fn pipeline_opts(opts: &RunOpts, map: svc::map_server::MapServe) -> Result<Pipel
     };
     p.propagator = opts.propagator;
     p.fusion.aiding = opts.aiding;
+    p.record_reports = opts.mcap.is_some();
     if let Some(speed) = opts.speed {
         anyhow::ensure!(speed > 0.0 && speed.is_finite(), "--speed must be > 0");
         p.pace = Pace::Live { speed };
@@ -163,11 +164,7 @@ pub fn run(opts: &RunOpts) -> Result<RunSummary> {
             .with_context(|| path.display().to_string())?;
     }
     if let Some(path) = &opts.mcap {
-        let run = RunOutput {
-            rows: out.rows.clone(),
-            ..Default::default()
-        };
-        crate::ros::foxglove::write(path, &h, &recs, &run)?;
+        crate::ros::foxglove::write_run(path, &h, &recs, &out.reports, &out.rows)?;
     }
     Ok(summary(&h, &recs, out, opts.aiding, wall_s))
 }

@@ -10,8 +10,9 @@
 
 use crate::conventions::{ros as rc, Quat, TimeNs, Vec3};
 use crate::geo::Datum;
-use crate::lidar::{ExtractedLine, Scan};
+use crate::lidar::Scan;
 use crate::log::Header;
+use crate::msg::LidarReportMsg;
 use crate::replay::{LidarStep, Row};
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
@@ -206,16 +207,38 @@ impl Recording {
     /// A LIDAR step: its extracted lines (segments) and the map's predicted lines (to the
     /// LIDAR's range), each a `LINE_LIST` in the LIDAR frame that replaces the previous one.
     pub fn lidar_step(&mut self, st: &LidarStep) -> Result<(), RecordingError> {
-        let k = st.sensor as usize;
+        let ends: Vec<_> = st.lines.iter().map(|l| l.endpoints).collect();
+        self.line_sets(st.sensor as usize, st.t_ns, &ends, &st.report.predictions)
+    }
+
+    /// Fusion's report of a scan as published (`run`): the same two line sets as
+    /// [`Recording::lidar_step`]; a sensor the header does not list is skipped.
+    pub fn lidar_report(&mut self, m: &LidarReportMsg) -> Result<(), RecordingError> {
+        let frame = format!("lidar_{}", m.sensor);
+        let Some(k) = self.lidar_frames.iter().position(|f| *f == frame) else {
+            return Ok(());
+        };
+        let ends: Vec<_> = m.lines.iter().map(|l| l.endpoints).collect();
+        self.line_sets(k, m.t_ns, &ends, &m.predictions)
+    }
+
+    fn line_sets(
+        &mut self,
+        k: usize,
+        t_ns: TimeNs,
+        ends: &[[[f64; 2]; 2]],
+        predictions: &[(u32, f64, f64)],
+    ) -> Result<(), RecordingError> {
         let (Some(frame), Some(&range)) =
             (self.lidar_frames.get(k).cloned(), self.range_max.get(k))
         else {
             return Ok(());
         };
-        let extracted: Vec<Vec3> = st.lines.iter().flat_map(segment_of).collect();
-        let predicted: Vec<Vec3> = st
-            .report
-            .predictions
+        let extracted: Vec<Vec3> = ends
+            .iter()
+            .flat_map(|e| e.map(|[x, y]| Vec3::new(x, y, 0.0)))
+            .collect();
+        let predicted: Vec<Vec3> = predictions
             .iter()
             .flat_map(|&(_, phi, rho)| predicted_segment(phi, rho, range))
             .collect();
@@ -224,9 +247,9 @@ impl Recording {
             (EXTRACTED, extracted, [0.1, 0.9, 0.2, 1.0]),
             (PREDICTED, predicted, [1.0, 0.4, 0.1, 1.0]),
         ] {
-            let e = entity(st.t_ns, &frame, &id, vec![line_primitive(2, &pts, color)]);
+            let e = entity(t_ns, &frame, &id, vec![line_primitive(2, &pts, color)]);
             let msg = json!({ "deletions": [], "entities": [e] });
-            self.put(topic, "foxglove.SceneUpdate", st.t_ns, &msg)?;
+            self.put(topic, "foxglove.SceneUpdate", t_ns, &msg)?;
         }
         Ok(())
     }
@@ -260,6 +283,30 @@ pub fn write(
         rec.lidar_step(st)?;
     }
     for row in &out.rows {
+        rec.row(row, h.datum.as_ref())?;
+    }
+    rec.finish()
+}
+
+/// A `run` at once: its scans, fusion's reports as published, and its snapshots' rows.
+pub fn write_run(
+    path: &Path,
+    h: &Header,
+    records: &[crate::log::Record],
+    reports: &[LidarReportMsg],
+    rows: &[Row],
+) -> Result<Counts, RecordingError> {
+    let t0 = records.first().map_or(0, |r| r.t_ns());
+    let mut rec = Recording::create(path, h, t0)?;
+    for r in records {
+        if let crate::log::Record::Scan { sensor, scan } = r {
+            rec.scan(*sensor, scan)?;
+        }
+    }
+    for m in reports {
+        rec.lidar_report(m)?;
+    }
+    for row in rows {
         rec.row(row, h.datum.as_ref())?;
     }
     rec.finish()
@@ -322,10 +369,6 @@ fn entity(t: TimeNs, frame: &str, id: &str, lines: Vec<Value>) -> Value {
         "arrows": [], "cubes": [], "spheres": [], "cylinders": [], "lines": lines,
         "triangles": [], "texts": [], "models": [],
     })
-}
-
-fn segment_of(l: &ExtractedLine) -> [Vec3; 2] {
-    l.endpoints.map(|[x, y]| Vec3::new(x, y, 0.0))
 }
 
 /// The line `x cos φ + y sin φ = ρ` of L within `range` of L's origin (none if out of reach).

@@ -305,6 +305,8 @@ pub struct PipelineOpts {
     pub propagator: bool,
     pub pace: Pace,
     pub inject: extractor::InjectDelay,
+    /// Keep fusion's per-scan reports (`LidarReportMsg`: lines and predictions) for a recording.
+    pub record_reports: bool,
 }
 
 impl PipelineOpts {
@@ -326,6 +328,7 @@ impl PipelineOpts {
             propagator: false,
             pace: Pace::Paced,
             inject: Default::default(),
+            record_reports: false,
         }
     }
 }
@@ -338,6 +341,8 @@ pub struct PipelineOutput {
     /// The integrity each snapshot carried.
     pub integrity: Vec<crate::msg::Integrity>,
     pub fusion: fusion::FusionCounts,
+    /// Fusion's per-scan reports as published, when `record_reports` (else empty).
+    pub reports: Vec<crate::msg::LidarReportMsg>,
 }
 
 /// Everything in one process over one shared session: a map server (optional), fusion,
@@ -384,6 +389,10 @@ pub async fn run_pipeline(
             }
         }
     });
+    let reports = match opts.record_reports {
+        true => Some(record_reports(session, vehicle).await?),
+        false => None,
+    };
     let map_server = opts
         .map_server
         .as_ref()
@@ -457,9 +466,55 @@ pub async fn run_pipeline(
         .map_err(|_| anyhow::anyhow!("snapshots went missing"))?
         .map_err(anyhow::Error::msg)??;
     let (rows, integrity) = recorded.into_iter().unzip();
+    let reports = match reports {
+        Some((stop, task)) => {
+            let _ = stop.send(());
+            task.await.map_err(anyhow::Error::msg)?
+        }
+        None => Vec::new(),
+    };
     Ok(PipelineOutput {
         rows,
         integrity,
         fusion: fc,
+        reports,
     })
+}
+
+/// A task that keeps every `LidarReportMsg` fusion publishes until told to stop, then drains
+/// what is queued (fusion has stopped by then: everything it published is queued).
+async fn record_reports(
+    session: &zenoh::Session,
+    vehicle: &Name,
+) -> anyhow::Result<(
+    tokio::sync::oneshot::Sender<()>,
+    tokio::task::JoinHandle<Vec<crate::msg::LidarReportMsg>>,
+)> {
+    use crate::msg::{decode, keys, LidarReportMsg};
+    let sub = subscribe(session, keys::lidar_report_all(vehicle)).await?;
+    let (stop_tx, mut stop) = tokio::sync::oneshot::channel::<()>();
+    let keep =
+        |out: &mut Vec<LidarReportMsg>, s: &zenoh::sample::Sample| match decode::<LidarReportMsg>(
+            &s.payload().to_bytes(),
+        ) {
+            Ok(m) => out.push(m),
+            Err(e) => tracing::warn!("recorder: refused a LIDAR report: {e}"),
+        };
+    let task = tokio::spawn(async move {
+        let mut out = Vec::new();
+        loop {
+            tokio::select! {
+                s = sub.recv_async() => match s {
+                    Ok(s) => keep(&mut out, &s),
+                    Err(_) => return out,
+                },
+                _ = &mut stop => break,
+            }
+        }
+        while let Ok(Some(s)) = sub.try_recv() {
+            keep(&mut out, &s);
+        }
+        out
+    });
+    Ok((stop_tx, task))
 }
