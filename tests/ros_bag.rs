@@ -7,7 +7,7 @@
 
 mod common;
 
-use lidar_ins::conventions::{TimeNs, NS_PER_S};
+use lidar_ins::conventions::{TimeNs, Vec3, NS_PER_S};
 use lidar_ins::log::{Header, Record};
 use lidar_ins::replay::{Aiding, Row};
 use lidar_ins::ros::import::{Drop, InitSource};
@@ -518,20 +518,30 @@ fn traj_csv_wgs84_columns_agree_with_pymap3d() {
     }
 }
 
-/// Foxglove's schema for each topic of a `--mcap` recording.
-fn foxglove_schema(topic: &str) -> &'static str {
+/// The schema and its encoding, and the message encoding, of each topic of a `--mcap`
+/// recording: Foxglove's JSON schemas, and the ROS 2 outputs as CDR.
+fn foxglove_schema(topic: &str) -> (&'static str, &'static str, &'static str) {
+    let json = |s| (s, "jsonschema", "json");
     match topic {
-        "/track" => "foxglove.PoseInFrame",
-        "/tf" => "foxglove.FrameTransform",
-        "/fix" => "foxglove.LocationFix",
-        "/map" | "/lines/extracted" | "/lines/predicted" => "foxglove.SceneUpdate",
-        t if t.starts_with("/scan/") => "foxglove.LaserScan",
+        "/track" => json("foxglove.PoseInFrame"),
+        "/tf" => json("foxglove.FrameTransform"),
+        "/fix" => json("foxglove.LocationFix"),
+        "/map" | "/lines/extracted" | "/lines/predicted" => json("foxglove.SceneUpdate"),
+        t if t.starts_with("/scan/") => json("foxglove.LaserScan"),
+        "/odom" => ("nav_msgs/msg/Odometry", "ros2msg", "cdr"),
+        "/pose" => (
+            "geometry_msgs/msg/PoseWithCovarianceStamped",
+            "ros2msg",
+            "cdr",
+        ),
         t => panic!("unexpected topic {t}"),
     }
 }
 
 /// The recording as Python's `mcap` reads it: every channel's schema and encodings as Foxglove
-/// expects, no message failing its schema, and the counts the writer reported.
+/// expects, no message failing its schema, and the counts the writer reported; the CDR
+/// channels decoded by `rosbags` from the recording's own definitions, which hash (RIHS01) as
+/// ROS 2's own.
 fn check_recording(mcap: &Path, written: &BTreeMap<String, u64>) -> serde_json::Value {
     let v: serde_json::Value =
         serde_json::from_slice(&run_script("read_mcap_foxglove.py", &[mcap.into()])).unwrap();
@@ -541,13 +551,45 @@ fn check_recording(mcap: &Path, written: &BTreeMap<String, u64>) -> serde_json::
         written.keys().collect::<Vec<_>>()
     );
     for (topic, c) in topics {
-        assert_eq!(c["schema"], foxglove_schema(topic), "{topic}");
-        assert_eq!(c["schema_encoding"], "jsonschema", "{topic}");
-        assert_eq!(c["message_encoding"], "json", "{topic}");
+        let (schema, schema_encoding, message_encoding) = foxglove_schema(topic);
+        assert_eq!(c["schema"], schema, "{topic}");
+        assert_eq!(c["schema_encoding"], schema_encoding, "{topic}");
+        assert_eq!(c["message_encoding"], message_encoding, "{topic}");
         assert_eq!(c["count"].as_u64(), Some(written[topic]), "{topic}");
         assert_eq!(c["invalid"], 0, "{topic}: {}", c["first_error"]);
+        if message_encoding == "cdr" {
+            assert!(c["rihs01"].as_str().unwrap().starts_with("RIHS01_"));
+            assert_eq!(c["rihs01"], c["rihs01_stock"], "{topic}");
+        }
     }
     v
+}
+
+/// The ROS 2 poses as `rosbags` decoded them against the estimates: stamps, REP-105 frames,
+/// position in ENU, and the body's forward and left axes (FLU) in ENU — written out here from
+/// the NED/FRD estimate, independent of `conventions::ros`, so a flipped axis fails.
+fn check_ros_poses(c: &serde_json::Value, rows: &[Row], child: Option<&str>) {
+    let poses = c["poses"].as_array().unwrap();
+    assert_eq!(poses.len(), rows.len());
+    let enu = |v: Vec3| Vec3::new(v.y, v.x, -v.z);
+    for (p, r) in poses.iter().zip(rows) {
+        let f = |i: usize| p[i].as_f64().unwrap();
+        let t = p[0].as_i64().unwrap() * 1_000_000_000 + p[1].as_i64().unwrap();
+        assert_eq!(t, r.t_ns);
+        assert_eq!(p[2], "map");
+        assert_eq!(p[3].as_str(), child);
+        assert!((Vec3::new(f(4), f(5), f(6)) - enu(r.p_g_i)).norm() < 1e-9);
+        let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+            f(10),
+            f(7),
+            f(8),
+            f(9),
+        ));
+        let forward = enu(r.q_g_i * Vec3::x());
+        let left = -enu(r.q_g_i * Vec3::y());
+        assert!((q * Vec3::x() - forward).norm() < 1e-9, "forward at {t}");
+        assert!((q * Vec3::y() - left).norm() < 1e-9, "left at {t}");
+    }
 }
 
 /// `replay --mcap`: a log replay and a bag replay as Foxglove recordings, read back with
@@ -564,10 +606,8 @@ fn mcap_recordings_read_back_with_foxglove_schemas() {
     let (csv, mcap) = (dir.join("t.csv"), dir.join("rec.mcap"));
     let s = lidar_ins::app::tools::replay(&log, &csv, Some(&mcap), Aiding::GnssLidar, 0.1).unwrap();
     let written = s.recording.unwrap();
-    let steps = lidar_ins::replay::run(&h, &recs, Aiding::GnssLidar, 100_000_000)
-        .unwrap()
-        .lidar
-        .len() as u64;
+    let offline = lidar_ins::replay::run(&h, &recs, Aiding::GnssLidar, 100_000_000).unwrap();
+    let steps = offline.lidar.len() as u64;
     let rows = s.written.items as u64;
     let scans = |k: u8| {
         recs.iter()
@@ -581,13 +621,17 @@ fn mcap_recordings_read_back_with_foxglove_schemas() {
         ("/map".to_string(), 1),
         ("/lines/extracted".to_string(), steps),
         ("/lines/predicted".to_string(), steps),
+        ("/odom".to_string(), rows),
+        ("/pose".to_string(), rows),
     ]);
     for (k, l) in h.lidars.iter().enumerate() {
         expected.insert(format!("/scan/{}", l.name), scans(k as u8));
     }
     assert!(steps > 20 && rows > 90, "{steps} steps, {rows} rows");
     assert_eq!(written, expected);
-    check_recording(&mcap, &written);
+    let read = check_recording(&mcap, &written);
+    check_ros_poses(&read["/odom"], &offline.rows, Some("imu_flu"));
+    check_ros_poses(&read["/pose"], &offline.rows, None);
     println!("log replay recording: {written:?}");
     // the shipped Foxglove layout shows topics the recording has
     let layout = Path::new(env!("CARGO_MANIFEST_DIR")).join("deploy/foxglove/lidar-ins.json");

@@ -164,9 +164,34 @@ pub fn run(opts: &RunOpts) -> Result<RunSummary> {
             .with_context(|| path.display().to_string())?;
     }
     if let Some(path) = &opts.mcap {
-        crate::ros::foxglove::write_run(path, &h, &recs, &out.reports, &out.rows)?;
+        write_recording(path, &h, &recs, &out)?;
     }
     Ok(summary(&h, &recs, out, opts.aiding, wall_s))
+}
+
+/// The run as a Foxglove recording: its scans, fusion's reports as published, its snapshots.
+fn write_recording(
+    path: &std::path::Path,
+    h: &crate::log::Header,
+    recs: &[crate::log::Record],
+    out: &svc::PipelineOutput,
+) -> Result<()> {
+    let t0 = recs.first().map_or(0, |r| r.t_ns());
+    let mut rec = crate::ros::foxglove::Recording::create(path, h, t0)?;
+    for r in recs {
+        if let crate::log::Record::Scan { sensor, scan } = r {
+            rec.scan(*sensor, scan)?;
+        }
+    }
+    for m in &out.reports {
+        let ends: Vec<_> = m.lines.iter().map(|l| l.endpoints).collect();
+        rec.lidar_lines(&m.sensor, m.t_ns, &ends, &m.predictions)?;
+    }
+    for row in &out.rows {
+        rec.row(row, h.datum.as_ref())?;
+    }
+    rec.finish()?;
+    Ok(())
 }
 
 /// Telemetry and the live view on the metrics address, the pose stream, then the pipeline.

@@ -12,7 +12,6 @@ use crate::conventions::{ros as rc, Quat, TimeNs, Vec3};
 use crate::geo::Datum;
 use crate::lidar::Scan;
 use crate::log::Header;
-use crate::msg::LidarReportMsg;
 use crate::replay::{LidarStep, Row};
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
@@ -25,6 +24,12 @@ pub const FIX: &str = "/fix";
 pub const MAP: &str = "/map";
 pub const EXTRACTED: &str = "/lines/extracted";
 pub const PREDICTED: &str = "/lines/predicted";
+/// The ROS 2 outputs, as CDR under their `ros2msg` definitions (what `ros2 bag record` of the
+/// live bridge would hold): `nav_msgs/msg/Odometry` and `PoseWithCovarianceStamped`.
+pub const ODOM: &str = "/odom";
+pub const POSE: &str = "/pose";
+/// Their frames: REP-105's world (ENU) and the IMU body in FLU.
+pub const ROS_FRAMES: (&str, &str) = ("map", "imu_flu");
 
 #[derive(Debug, thiserror::Error)]
 pub enum RecordingError {
@@ -37,6 +42,11 @@ pub enum RecordingError {
     Mcap {
         path: PathBuf,
         source: mcap::McapError,
+    },
+    #[error("{path}: {source}")]
+    Stamp {
+        path: PathBuf,
+        source: crate::ros::cdr::StampRange,
     },
 }
 
@@ -98,8 +108,40 @@ impl Recording {
     ) -> Result<(), RecordingError> {
         let channel = match self.channels.get(topic) {
             Some(&c) => c,
-            None => self.channel(topic, schema)?,
+            None => {
+                let text = serde_json::to_vec(&schema_of(schema)).expect("JSON values serialize");
+                self.channel(topic, schema, ("jsonschema", &text), "json")?
+            }
         };
+        let data = serde_json::to_vec(msg).expect("JSON values serialize");
+        self.write(topic, channel, t_ns, &data)
+    }
+
+    /// One CDR message of ROS 2 type `ty` on `topic` at `t_ns`.
+    fn put_cdr(
+        &mut self,
+        topic: &str,
+        ty: &'static str,
+        t_ns: TimeNs,
+        data: &[u8],
+    ) -> Result<(), RecordingError> {
+        let channel = match self.channels.get(topic) {
+            Some(&c) => c,
+            None => {
+                let def = crate::ros::msgdefs::definition(ty).unwrap_or_default();
+                self.channel(topic, ty, ("ros2msg", def.as_bytes()), "cdr")?
+            }
+        };
+        self.write(topic, channel, t_ns, data)
+    }
+
+    fn write(
+        &mut self,
+        topic: &str,
+        channel: u16,
+        t_ns: TimeNs,
+        data: &[u8],
+    ) -> Result<(), RecordingError> {
         let n = self.counts.entry(topic.to_string()).or_default();
         let t = t_ns.max(0) as u64;
         let header = mcap::records::MessageHeader {
@@ -109,21 +151,26 @@ impl Recording {
             publish_time: t,
         };
         *n += 1;
-        let data = serde_json::to_vec(msg).expect("JSON values serialize");
         self.w
-            .write_to_known_channel(&header, &data)
+            .write_to_known_channel(&header, data)
             .map_err(|e| self.err(e))
     }
 
-    fn channel(&mut self, topic: &str, schema: &'static str) -> Result<u16, RecordingError> {
-        let text = serde_json::to_vec(&schema_of(schema)).expect("JSON values serialize");
+    /// A channel for `topic` under schema `name` given as `(encoding, text)`.
+    fn channel(
+        &mut self,
+        topic: &str,
+        name: &str,
+        (encoding, text): (&str, &[u8]),
+        message_encoding: &str,
+    ) -> Result<u16, RecordingError> {
         let s = self
             .w
-            .add_schema(schema, "jsonschema", &text)
+            .add_schema(name, encoding, text)
             .map_err(|e| self.err(e))?;
         let c = self
             .w
-            .add_channel(s, topic, "json", &BTreeMap::new())
+            .add_channel(s, topic, message_encoding, &BTreeMap::new())
             .map_err(|e| self.err(e))?;
         self.channels.insert(topic.to_string(), c);
         Ok(c)
@@ -168,7 +215,41 @@ impl Recording {
         if let Some(d) = datum {
             self.put(FIX, "foxglove.LocationFix", r.t_ns, &location_fix(r, d))?;
         }
-        Ok(())
+        self.ros_outputs(r)
+    }
+
+    /// The live bridge's outputs of one estimate (`ros::live::nav_outputs`, the one place
+    /// NED/FRD become ENU/FLU), CDR-encoded as the bridge publishes them.
+    fn ros_outputs(&mut self, r: &Row) -> Result<(), RecordingError> {
+        use crate::ros::{cdr, live};
+        let sigma = |m: &crate::conventions::Mat3| m.diagonal().map(|v| v.max(0.0).sqrt());
+        let n = live::NavIn {
+            t_ns: r.t_ns,
+            p_g_i: r.p_g_i,
+            v_g_i: r.v_g_i,
+            q_g_i: r.q_g_i,
+            sigma_p: sigma(&r.p_pos),
+            sigma_v: sigma(&r.p_vel),
+            sigma_att: sigma(&r.p_att),
+        };
+        let frames = live::OutFrames {
+            map: ROS_FRAMES.0.to_string(),
+            body: ROS_FRAMES.1.to_string(),
+        };
+        let out = live::nav_outputs(&n, &frames).map_err(|source| RecordingError::Stamp {
+            path: self.path.clone(),
+            source,
+        })?;
+        let odom = cdr::encode_odometry(&out.odometry);
+        self.put_cdr(ODOM, crate::ros::topics::ODOMETRY, r.t_ns, &odom)?;
+        let pose =
+            cdr::encode_pose_with_covariance_stamped(&out.odometry.stamp, &frames.map, &out.pose);
+        self.put_cdr(
+            POSE,
+            crate::ros::msgdefs::POSE_WITH_COVARIANCE_STAMPED,
+            r.t_ns,
+            &pose,
+        )
     }
 
     /// A scan of LIDAR `sensor`; invalid returns (no-returns, NaN, out of limits) written 0.
@@ -211,15 +292,20 @@ impl Recording {
         self.line_sets(st.sensor as usize, st.t_ns, &ends, &st.report.predictions)
     }
 
-    /// Fusion's report of a scan as published (`run`): the same two line sets as
-    /// [`Recording::lidar_step`]; a sensor the header does not list is skipped.
-    pub fn lidar_report(&mut self, m: &LidarReportMsg) -> Result<(), RecordingError> {
-        let frame = format!("lidar_{}", m.sensor);
-        let Some(k) = self.lidar_frames.iter().position(|f| *f == frame) else {
-            return Ok(());
-        };
-        let ends: Vec<_> = m.lines.iter().map(|l| l.endpoints).collect();
-        self.line_sets(k, m.t_ns, &ends, &m.predictions)
+    /// A scan's lines as fusion published them (`run`: its `LidarReportMsg`), by LIDAR name:
+    /// the same two line sets as [`Recording::lidar_step`]; a name the header lacks is skipped.
+    pub fn lidar_lines(
+        &mut self,
+        sensor: &str,
+        t_ns: TimeNs,
+        ends: &[[[f64; 2]; 2]],
+        predictions: &[(u32, f64, f64)],
+    ) -> Result<(), RecordingError> {
+        let frame = format!("lidar_{sensor}");
+        match self.lidar_frames.iter().position(|f| *f == frame) {
+            Some(k) => self.line_sets(k, t_ns, ends, predictions),
+            None => Ok(()),
+        }
     }
 
     fn line_sets(
@@ -283,30 +369,6 @@ pub fn write(
         rec.lidar_step(st)?;
     }
     for row in &out.rows {
-        rec.row(row, h.datum.as_ref())?;
-    }
-    rec.finish()
-}
-
-/// A `run` at once: its scans, fusion's reports as published, and its snapshots' rows.
-pub fn write_run(
-    path: &Path,
-    h: &Header,
-    records: &[crate::log::Record],
-    reports: &[LidarReportMsg],
-    rows: &[Row],
-) -> Result<Counts, RecordingError> {
-    let t0 = records.first().map_or(0, |r| r.t_ns());
-    let mut rec = Recording::create(path, h, t0)?;
-    for r in records {
-        if let crate::log::Record::Scan { sensor, scan } = r {
-            rec.scan(*sensor, scan)?;
-        }
-    }
-    for m in reports {
-        rec.lidar_report(m)?;
-    }
-    for row in rows {
         rec.row(row, h.datum.as_ref())?;
     }
     rec.finish()

@@ -13,6 +13,7 @@ pub mod foxglove;
 pub mod frames;
 pub mod import;
 pub mod live;
+pub mod msgdefs;
 pub mod replay;
 pub mod rmw_zenoh;
 pub mod topics;

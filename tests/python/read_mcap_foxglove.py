@@ -3,14 +3,61 @@
 channel: schema name and encoding, message encoding, message count, and how many messages fail
 their JSON schema (every `required` field present, JSON types as declared, recursively).
 
+CDR channels (`ros2msg` schemas) are decoded with `rosbags` from the recording's own schema
+text alone (an empty type store); the report adds each type's RIHS01 hash from that text and
+from rosbags' stock Jazzy store (equal when the definitions are ROS 2's), and every message's
+stamp, frames and pose.
+
   read_mcap_foxglove.py REC.mcap  ->  {"TOPIC": {"schema": ..., "schema_encoding": ...,
                                       "message_encoding": ..., "count": N, "invalid": K,
-                                      "first_error": "..."}}
+                                      "first_error": "...",
+                                      CDR only: "rihs01": ..., "rihs01_stock": ...,
+                                      "poses": [[sec, nanosec, frame_id, child_frame_id,
+                                                 x, y, z, qx, qy, qz, qw], ...]}}
 """
 import json
 import sys
 
 from mcap.reader import make_reader
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+SEPARATOR = "=" * 80
+
+
+def store_from_schema(name, text):
+    """A type store holding only the types the schema text defines."""
+    store = get_typestore(Stores.EMPTY)
+    sections = text.split(SEPARATOR + "\n")
+    types = get_types_from_msg(sections[0], name)
+    for section in sections[1:]:
+        head, _, body = section.partition("\n")
+        assert head.startswith("MSG: "), head
+        pkg, typ = head[5:].split("/")
+        types.update(get_types_from_msg(body, f"{pkg}/msg/{typ}"))
+    store.register(types)
+    return store
+
+
+def pose_row(msg):
+    """Stamp, frames and pose of an Odometry or PoseWithCovarianceStamped."""
+    p = msg.pose.pose
+    child = getattr(msg, "child_frame_id", None)
+    return [msg.header.stamp.sec, msg.header.stamp.nanosec, msg.header.frame_id, child,
+            p.position.x, p.position.y, p.position.z,
+            p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w]
+
+
+def cdr_message(c, schema, data, stores):
+    if schema.name not in stores:
+        stores[schema.name] = store_from_schema(schema.name, schema.data.decode())
+        c["rihs01"] = stores[schema.name].hash_rihs01(schema.name)
+        c["rihs01_stock"] = get_typestore(Stores.ROS2_JAZZY).hash_rihs01(schema.name)
+        c["poses"] = []
+    try:
+        c["poses"].append(pose_row(stores[schema.name].deserialize_cdr(data, schema.name)))
+    except Exception as e:  # noqa: BLE001 - any decoding failure is reported, not raised
+        c["invalid"] += 1
+        c["first_error"] = c["first_error"] or repr(e)
 
 TYPES = {"object": dict, "array": list, "string": str, "boolean": bool}
 
@@ -51,6 +98,7 @@ def check(value, schema, path):
 
 
 out = {}
+stores = {}
 with open(sys.argv[1], "rb") as f:
     for schema, channel, message in make_reader(f).iter_messages():
         c = out.setdefault(channel.topic, {
@@ -59,6 +107,9 @@ with open(sys.argv[1], "rb") as f:
             "first_error": None,
         })
         c["count"] += 1
+        if channel.message_encoding == "cdr":
+            cdr_message(c, schema, message.data, stores)
+            continue
         err = check(json.loads(message.data), json.loads(schema.data), "$")
         if err:
             c["invalid"] += 1
