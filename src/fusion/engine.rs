@@ -119,6 +119,9 @@ pub struct Engine {
     pending: BTreeMap<(TimeNs, u8), Pending>,
     next_aid: Vec<TimeNs>,
     pub counts: EngineCounts,
+    /// The IMU gap (s) the filter refused the newest sample for, beyond what it bridges: it
+    /// refuses every later sample too, until the engine is resumed from another state.
+    imu_gap_s: Option<f64>,
     /// Emit [`Output::Snapshot`] at IMU steps whose time is a multiple of this (0: never).
     pub snapshot_every_ns: TimeNs,
     /// Apply the NHC at IMU steps whose time is a multiple of this (0: off).
@@ -146,6 +149,7 @@ impl Engine {
             pending: BTreeMap::new(),
             next_aid: vec![TimeNs::MIN; n],
             counts: EngineCounts::default(),
+            imu_gap_s: None,
             snapshot_every_ns: 0,
             nhc_every_ns: 0,
         }
@@ -174,6 +178,11 @@ impl Engine {
         self.filter.map_err.retain(same);
         self.map = planes;
         true
+    }
+
+    /// The IMU gap (s) the newest sample was refused for, if it was (see the field).
+    pub fn imu_gap_s(&self) -> Option<f64> {
+        self.imu_gap_s
     }
 
     /// Continue after IMU sample `t_ns`, which the filter already stands on
@@ -314,7 +323,9 @@ impl Engine {
                 if t > self.filter.time() {
                     let prev = *self.filter.last_imu().expect("checked");
                     if let Err(e) = self.filter.propagate(&prev.interpolate(&s, t)) {
-                        tracing::warn!("propagation to a measurement failed: {e}");
+                        if self.imu_gap_s.is_none() {
+                            tracing::warn!("propagation to a measurement failed: {e}");
+                        }
                         self.counts.imu_rejected += 1;
                         continue;
                     }
@@ -323,10 +334,17 @@ impl Engine {
             }
             if s.t_ns > self.filter.time() {
                 if let Err(e) = self.filter.propagate(&s) {
-                    tracing::warn!("IMU sample refused: {e}");
+                    if self.imu_gap_s.is_none() {
+                        tracing::warn!("IMU sample refused: {e}");
+                    }
+                    self.imu_gap_s = match e {
+                        super::filter::FilterError::Gap(dt) => Some(dt),
+                        _ => None,
+                    };
                     self.counts.imu_rejected += 1;
                     continue;
                 }
+                self.imu_gap_s = None;
             }
             if self.nhc_every_ns > 0 && s.t_ns % self.nhc_every_ns == 0 {
                 self.apply_nhc(out);

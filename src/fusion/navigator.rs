@@ -197,7 +197,12 @@ impl Navigator {
         self.given = None;
         self.given_unstarted = false;
         self.first_imu_ns.get_or_insert(s.t_ns);
+        // a running engine's counters carry on (they feed monotone counters downstream)
+        let counts = self.engine.as_ref().map(|e| e.counts.clone());
         self.start_engine(x, p, s, StartedBy::Resumed, None);
+        if let (Some(e), Some(c)) = (&mut self.engine, counts) {
+            e.counts = c;
+        }
     }
 
     /// Replace the map (a refreshed region or a fleet update); see [`Engine::set_map`].

@@ -64,6 +64,8 @@ pub struct FusionCounts {
     pub snapshots: u64,
     pub map_version: u64,
     pub resumed: bool,
+    /// Resumptions from the propagator's state past an IMU gap.
+    pub resumed_after_gap: u64,
     pub engine: crate::fusion::engine::EngineCounts,
 }
 
@@ -192,6 +194,9 @@ struct Fusion {
     counts: FusionCounts,
     outs: Vec<Output>,
     evidence: Option<Evidence>,
+    /// When the propagator was last asked for a state to cross an IMU gap (at most once a
+    /// second: the query waits up to a second for an answer).
+    gap_asked: Option<std::time::Instant>,
 }
 
 /// The pass under way's map evidence.
@@ -314,6 +319,7 @@ impl Fusion {
                 pass: 0,
                 next_ns: TimeNs::MIN,
             }),
+            gap_asked: None,
             opts,
         }
     }
@@ -331,6 +337,42 @@ impl Fusion {
         self.counts.resumed = true;
         tracing::info!(
             "fusion: resumed from the propagator's state at {} ns",
+            x.t_ns
+        );
+    }
+
+    /// Past an IMU gap longer than the filter bridges (the IMU's computer cut off from this
+    /// one), the engine refuses every later sample: continue from the propagator's newest
+    /// state, which dead-reckoned through the gap when it sits on the IMU's side of the cut
+    /// (a propagator that lost the IMU too has no state and answers none).
+    async fn resume_after_gap(&mut self) {
+        let Some(gap_s) = self.seq.nav.engine().and_then(|e| e.imu_gap_s()) else {
+            return;
+        };
+        let recently = |t: std::time::Instant| t.elapsed() < Duration::from_secs(1);
+        if !self.opts.resume || self.gap_asked.is_some_and(recently) {
+            return;
+        }
+        self.gap_asked = Some(std::time::Instant::now());
+        let filter_t = self
+            .seq
+            .nav
+            .engine()
+            .map_or(TimeNs::MIN, |e| e.filter.time());
+        let Some(r) = ask_resume(&self.session, &self.vehicle).await else {
+            tracing::warn!(
+                "fusion: IMU gap of {gap_s:.1} s and no propagator state to resume from"
+            );
+            return;
+        };
+        let (x, p) = r.state.to_filter();
+        if x.t_ns <= filter_t {
+            return;
+        }
+        self.seq.nav.resume(x, p, &(&r.imu).into());
+        self.counts.resumed_after_gap += 1;
+        tracing::info!(
+            "fusion: IMU gap of {gap_s:.1} s: resumed from the propagator's state at {} ns",
             x.t_ns
         );
     }
@@ -379,11 +421,14 @@ impl Fusion {
     ) -> anyhow::Result<bool> {
         let tel = self.tel.clone();
         Ok(match input {
-            "imu" => recv_msg::<ImuMsg>(&tel, STAGE, input, s).is_some_and(|m| {
-                self.counts.imu += 1;
-                self.seq.push(Input::Imu((&m).into()), &mut self.outs);
+            "imu" => {
+                if let Some(m) = recv_msg::<ImuMsg>(&tel, STAGE, input, s) {
+                    self.counts.imu += 1;
+                    self.seq.push(Input::Imu((&m).into()), &mut self.outs);
+                    self.resume_after_gap().await;
+                }
                 false
-            }),
+            }
             "gnss" => recv_msg::<GnssMsg>(&tel, STAGE, input, s).is_some_and(|m| self.on_gnss(&m)),
             "odom" => recv_msg::<OdomMsg>(&tel, STAGE, input, s).is_some_and(|m| self.on_odom(&m)),
             "lines" => {
