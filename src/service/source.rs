@@ -104,28 +104,39 @@ struct Pubs {
     names: Vec<keys::Name>,
 }
 
+/// `live`: publishing on the records' own clock, as sensors do. A sensor cannot wait for a
+/// consumer, so its streams drop what a full queue cannot take (`CongestionControl::Drop`):
+/// with `Block`, a link whose peer had vanished (computer B cut off, before Zenoh's lease
+/// closes the link) held the router's whole link from the source, and the propagator beside
+/// it heard no IMU for 5 s (tests/deploy.rs, the A ↔ B partition). A paced replay, which
+/// must lose nothing, blocks.
 async fn publishers(
     session: &zenoh::Session,
     vehicle: &keys::Name,
     header: &Header,
     workers: u32,
-    express: bool,
+    live: bool,
 ) -> anyhow::Result<Pubs> {
     let e = |e: zenoh::Error| anyhow::anyhow!(e);
+    let cc = if live {
+        CongestionControl::Drop
+    } else {
+        CongestionControl::Block
+    };
     let imu = session
         .declare_publisher(keys::imu(vehicle))
-        .congestion_control(CongestionControl::Block)
-        .express(express)
+        .congestion_control(cc)
+        .express(live)
         .await
         .map_err(e)?;
     let gnss = session
         .declare_publisher(keys::gnss(vehicle))
-        .congestion_control(CongestionControl::Block)
+        .congestion_control(cc)
         .await
         .map_err(e)?;
     let odom = session
         .declare_publisher(keys::odom(vehicle))
-        .congestion_control(CongestionControl::Block)
+        .congestion_control(cc)
         .await
         .map_err(e)?;
     let names: Vec<keys::Name> = header
@@ -141,7 +152,7 @@ async fn publishers(
             shards.push(
                 session
                     .declare_publisher(keys::scan(vehicle, n, w))
-                    .congestion_control(CongestionControl::Block)
+                    .congestion_control(cc)
                     .await
                     .map_err(e)?,
             );
