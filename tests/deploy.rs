@@ -5,7 +5,9 @@
 //! config, wheel speed and NHC included) with 1 and 3 extractor processes;
 //! killed stages come back; the map server keeps an acknowledged update across a kill; a
 //! fleet partitioned off (its own network namespace, the veth cable pulled) leaves the vehicle
-//! navigating, and the update it missed arrives when the cable is back.
+//! navigating, and the update it missed arrives when the cable is back; the vehicle's computers
+//! A and B partitioned (B in a namespace) leave the propagator dead-reckoning and `degraded`,
+//! and fusion resumes after. The namespace tests need root and say so when skipped.
 
 mod common;
 
@@ -150,6 +152,23 @@ fn layout(tag: &str, duration_s: f64) -> Layout {
     }
 }
 
+/// With `LIDAR_INS_KEEP_LOGS=DIR`, the stages' logs are copied there when the layout ends
+/// (a failed run's evidence; the temporary directory itself is removed).
+impl Drop for Layout {
+    fn drop(&mut self) {
+        let Some(keep) = std::env::var_os("LIDAR_INS_KEEP_LOGS") else {
+            return;
+        };
+        let keep = Path::new(&keep);
+        let _ = std::fs::create_dir_all(keep);
+        for e in std::fs::read_dir(&self.dir).into_iter().flatten().flatten() {
+            if e.path().extension().is_some_and(|x| x == "log") {
+                let _ = std::fs::copy(e.path(), keep.join(e.file_name()));
+            }
+        }
+    }
+}
+
 impl Layout {
     fn routers(&self) -> Vec<Proc> {
         let f = tcp(self.fleet_port);
@@ -172,21 +191,19 @@ impl Layout {
     /// The vehicle's router (computer B), on loopback, connected to the fleet at `fleet`.
     fn vehicle_router(&self, fleet: &str) -> Proc {
         let v = tcp(self.vehicle_port);
+        self.router_in(None, "router-vehicle", &[&v], fleet)
+    }
+
+    /// A vehicle router from computer B's file (in `netns`, if given), listening on `listen`,
+    /// connected to `connect`.
+    fn router_in(&self, netns: Option<&NetNs>, name: &str, listen: &[&str], connect: &str) -> Proc {
         let file = cfg("vehicle/computer-b/router.toml");
-        let args = [
-            "router",
-            "--config",
-            &file,
-            "--listen",
-            &v,
-            "--connect",
-            fleet,
-        ];
-        Proc::start(
-            &self.dir,
-            "router-vehicle",
-            &[&args[..], &["--metrics", "127.0.0.1:0"]].concat(),
-        )
+        let mut args = vec!["router", "--config", &file, "--connect", connect];
+        for ep in listen {
+            args.extend(["--listen", ep]);
+        }
+        args.extend(["--metrics", "127.0.0.1:0"]);
+        Proc::start_in(netns, &self.dir, name, &args)
     }
 
     fn map_server(&self) -> Proc {
@@ -213,6 +230,20 @@ impl Layout {
     /// A vehicle stage from its deploy/ file, on the vehicle router, described by the log.
     fn stage(&self, name: &str, file: &str, vehicle: &str, extra: &[&str]) -> Proc {
         let v = tcp(self.vehicle_port);
+        self.stage_in(None, &v, name, file, vehicle, extra)
+    }
+
+    /// A vehicle stage (in `netns`, if given) on the router at `router`.
+    fn stage_in(
+        &self,
+        netns: Option<&NetNs>,
+        router: &str,
+        name: &str,
+        file: &str,
+        vehicle: &str,
+        extra: &[&str],
+    ) -> Proc {
+        let v = router;
         let log = self.log.to_str().unwrap();
         let stage = name.split('-').next().unwrap();
         let stage = if stage == "vehicle" {
@@ -225,7 +256,7 @@ impl Layout {
             "--config",
             file,
             "--connect",
-            &v,
+            v,
             "--log",
             log,
             "--vehicle",
@@ -235,15 +266,19 @@ impl Layout {
             args.extend(["--metrics", "127.0.0.1:0"]);
         }
         args.extend_from_slice(extra);
-        Proc::start(&self.dir, name, &args)
+        Proc::start_in(netns, &self.dir, name, &args)
     }
 }
 
 async fn client(port: u16) -> zenoh::Session {
+    client_at(&tcp(port)).await
+}
+
+async fn client_at(endpoint: &str) -> zenoh::Session {
     open_session(&ZenohOpts {
         mode: lidar_ins::service::Mode::Client,
         listen: vec![],
-        connect: vec![tcp(port)],
+        connect: vec![endpoint.into()],
         ..Default::default()
     })
     .await
@@ -417,18 +452,23 @@ async fn wait_gone(session: &zenoh::Session, vehicle: &Name, stage: &str) {
 
 /// Position error of a snapshot against the log's truth (m, horizontal).
 fn horizontal_error(records: &[Record], m: &FusionStateMsg) -> f64 {
+    error_at(records, m.t_ns, &m.p_g_i)
+}
+
+/// Horizontal distance of `p_g_i` at `t_ns` from the log's truth (m).
+fn error_at(records: &[Record], t_ns: i64, p_g_i: &[f64; 3]) -> f64 {
     let t = records
         .iter()
         .filter_map(|r| match r {
             Record::Truth(t) => Some(t),
             _ => None,
         })
-        .min_by_key(|t| (t.t_ns - m.t_ns).abs())
+        .min_by_key(|t| (t.t_ns - t_ns).abs())
         .unwrap();
-    assert!((t.t_ns - m.t_ns).abs() <= 50_000_000);
-    let dt = (m.t_ns - t.t_ns) as f64 * 1e-9;
+    assert!((t.t_ns - t_ns).abs() <= 50_000_000);
+    let dt = (t_ns - t.t_ns) as f64 * 1e-9;
     let p = t.p_g_i + t.v_g_i * dt;
-    (p.x - m.p_g_i[0]).hypot(p.y - m.p_g_i[1])
+    (p.x - p_g_i[0]).hypot(p.y - p_g_i[1])
 }
 
 /// Live, real time: an extractor, fusion and the propagator are each killed (SIGKILL) and
@@ -783,8 +823,10 @@ impl Drop for NetNs {
         let _ = Command::new("ip")
             .args(["netns", "del", &self.name])
             .status();
+        // gone with the namespace, usually
         let _ = Command::new("ip")
             .args(["link", "del", &self.here])
+            .stderr(Stdio::null())
             .status();
     }
 }
@@ -806,6 +848,9 @@ fn scrape(addr: &str, name: &str) -> Option<f64> {
 /// applied meanwhile (its notice lost with the link) reaches fusion after the cable is back.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_partitioned_fleet_leaves_the_vehicle_navigating_and_its_update_arrives_after() {
+    if !root_or_skip("a_partitioned_fleet_…") {
+        return;
+    }
     let l = layout("partition", 60.0);
     let ns = NetNs::new("p");
     let fleet_ep = format!("tcp/{}:{}", ns.there_ip, l.fleet_port);
@@ -908,6 +953,354 @@ async fn a_partitioned_fleet_leaves_the_vehicle_navigating_and_its_update_arrive
         "update in fusion's map {:.1} s after the cable was plugged back; refetches {:?}",
         t_heal.elapsed().as_secs_f64(),
         scrape(&metrics, "lins_fusion_map_refetches_total")
+    );
+    session.close().await.unwrap();
+}
+
+/// Whether this process may create network namespaces (root); if not, says that `test` is
+/// skipped and why.
+fn root_or_skip(test: &str) -> bool {
+    let uid = Command::new("id").arg("-u").output().ok();
+    let root = uid.is_some_and(|o| String::from_utf8_lossy(&o.stdout).trim() == "0");
+    if !root {
+        eprintln!("SKIPPED {test}: needs root (it creates network namespaces and veth pairs)");
+    }
+    root
+}
+
+/// An HTTP GET of `path` at `addr`: the status code and the body (None: unreachable).
+fn http_get(addr: &str, path: &str) -> Option<(u16, String)> {
+    use std::io::{Read, Write};
+    let mut c = std::net::TcpStream::connect(addr).ok()?;
+    c.set_read_timeout(Some(Duration::from_secs(2))).ok()?;
+    write!(c, "GET {path} HTTP/1.0\r\nHost: {addr}\r\n\r\n").ok()?;
+    let mut text = String::new();
+    c.read_to_string(&mut text).ok()?;
+    let code = text.split_whitespace().nth(1)?.parse().ok()?;
+    let body = text.split_once("\r\n\r\n")?.1.to_string();
+    Some((code, body))
+}
+
+/// The value of metric `name` with (at least) the labels `labels` in a Prometheus text page.
+fn metric(page: &str, name: &str, labels: &[(&str, &str)]) -> Option<f64> {
+    page.lines().filter(|l| !l.starts_with('#')).find_map(|l| {
+        let (series, value) = l.rsplit_once(' ')?;
+        let rest = series.strip_prefix(name)?;
+        if !(rest.is_empty() || rest.starts_with('{')) {
+            return None;
+        }
+        let all = labels
+            .iter()
+            .all(|(k, v)| rest.contains(&format!("{k}=\"{v}\"")));
+        all.then(|| value.parse().ok()).flatten()
+    })
+}
+
+/// What the propagator says about itself, over HTTP: `/health`'s code and its entry, and from
+/// `/metrics` the nav published so far, the silence and the snapshots applied.
+#[derive(Debug, Clone)]
+struct PropagatorLook {
+    code: u16,
+    status: String,
+    detail: String,
+    nav_published: f64,
+    since_fusion_s: f64,
+    dead_reckoning: f64,
+    applied: f64,
+}
+
+fn look_at_propagator(addr: &str) -> Option<PropagatorLook> {
+    let (code, body) = http_get(addr, "/health")?;
+    let h: serde_json::Value = serde_json::from_str(&body).ok()?;
+    let entry = &h["propagator"];
+    let (_, page) = http_get(addr, "/metrics")?;
+    let nav = [("stage", "propagator"), ("output", "nav")];
+    Some(PropagatorLook {
+        code,
+        status: entry["status"].as_str()?.into(),
+        detail: entry["detail"].as_str()?.into(),
+        nav_published: metric(&page, "lins_messages_published_total", &nav)?,
+        since_fusion_s: metric(&page, "lins_propagator_since_fusion_update_seconds", &[])?,
+        dead_reckoning: metric(&page, "lins_propagator_dead_reckoning", &[])?,
+        applied: metric(
+            &page,
+            "lins_propagator_rebases_total",
+            &[("outcome", "applied")],
+        )
+        .unwrap_or(0.0),
+    })
+}
+
+/// The silence a dead-reckoning detail states ("… fusion silent for 3.4 s"), in seconds.
+fn stated_silence(detail: &str) -> Option<f64> {
+    let s = detail.split("silent for ").nth(1)?;
+    s.trim_end_matches(" s").parse().ok()
+}
+
+/// Every stage process still running, and no log with a panic.
+fn assert_no_panic(dir: &Path, procs: &mut [&mut Proc]) {
+    for p in procs.iter_mut() {
+        assert!(p.child.try_wait().unwrap().is_none(), "{} exited", p.name);
+        let log = std::fs::read_to_string(dir.join(format!("{}.log", p.name))).unwrap();
+        assert!(!log.contains("panicked"), "{} panicked:\n{log}", p.name);
+    }
+}
+
+/// Horizontal errors of the navigation messages queued on `nav` (drained), against the truth,
+/// with their status.
+fn nav_errors(records: &[Record], nav: &lidar_ins::service::Sub) -> Vec<(i64, f64, NavMsg)> {
+    let mut out = Vec::new();
+    while let Ok(Some(s)) = nav.try_recv() {
+        if let Ok(m) = decode::<NavMsg>(&s.payload().to_bytes()) {
+            out.push((m.t_ns, error_at(records, m.t_ns, &m.p_g_i), m));
+        }
+    }
+    out
+}
+
+/// The vehicle's two computers on two machines: computer B (its router, fusion, and the
+/// fleet's router and map server behind it) in a network namespace, computer A (the
+/// sensors, the extractor, and the propagator beside the IMU, on a router of its own linked
+/// to B's over the veth) in this one. The propagator must sit on the IMU's side of the cut to
+/// navigate through it at all: in the shipped layout (propagator on B, the only router on B)
+/// a cut A ↔ B takes the IMU from fusion and propagator alike. With the cable pulled for
+/// longer than Zenoh's 10 s lease (so both routers drop the link, not just wait), fusion hears
+/// nothing; the propagator goes on publishing the navigation state by dead reckoning and says
+/// so on `/health` (HTTP 503, `degraded`, "fusion silent for … s" as its metric reads); once
+/// the cable is back fusion resumes, the propagator re-bases on its snapshots (`ok` again), and
+/// the position error returns to the accuracy it had before the cut.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn computers_a_and_b_partitioned_the_propagator_dead_reckons_and_fusion_resumes() {
+    if !root_or_skip("computers_a_and_b_partitioned_…") {
+        return;
+    }
+    let l = layout("ab", 75.0);
+    let ns = NetNs::new("ab");
+    // computer B: the fleet behind it, its router on the veth and on its own loopback, fusion
+    let fleet_b = tcp(l.fleet_port);
+    let mut fleet = l.fleet_router(Some(&ns), &[&fleet_b]);
+    let mut server = l.map_server_in(Some(&ns), &fleet_b);
+    let b_ep = format!("tcp/{}:{}", ns.there_ip, l.vehicle_port);
+    let b_local = tcp(l.vehicle_port);
+    let mut router_b = l.router_in(Some(&ns), "router-b", &[&b_ep, &b_local], &fleet_b);
+    let name = "car-ab";
+    let vehicle = Name::vehicle(name).unwrap();
+    let fusion_cfg = cfg("vehicle/computer-b/fusion.toml");
+    let mut fusion = l.stage_in(Some(&ns), &b_local, "fusion", &fusion_cfg, name, &[]);
+    // computer A: its router, linked to B's; the propagator, the extractor, the sensors
+    let a_local = tcp(common::free_port());
+    let mut router_a = l.router_in(None, "router-a", &[&a_local], &b_ep);
+    std::thread::sleep(Duration::from_millis(300));
+    let prop_http = format!("127.0.0.1:{}", common::free_port());
+    let prop_cfg = cfg("vehicle/computer-b/propagator.toml");
+    let prop_args = ["--metrics", &prop_http];
+    let mut prop = l.stage_in(None, &a_local, "propagator", &prop_cfg, name, &prop_args);
+    let ex_cfg = cfg("vehicle/computer-a/extractor.toml");
+    let ex_args = ["--shards", "1"];
+    let mut ex = l.stage_in(None, &a_local, "extractor-0", &ex_cfg, name, &ex_args);
+    let session = client_at(&a_local).await;
+    let states = subscribe(&session, keys::fusion_state(&vehicle))
+        .await
+        .unwrap();
+    let nav = subscribe(&session, keys::nav(&vehicle)).await.unwrap();
+    let stages = ["fusion", "propagator", "extractor-0", "map-server"];
+    wait_alive(&session, &vehicle, &stages.map(String::from)).await;
+    let sim_cfg = cfg("vehicle/computer-a/vehicle-sim.toml");
+    let mut sim = l.stage_in(None, &a_local, "vehicle-sim", &sim_cfg, name, &ex_args);
+
+    // fused: the propagator re-based on fusion's snapshots, `ok`
+    let before = until(&states, "snapshots flow", |v: &Vec<FusionStateMsg>| {
+        v.len() > 60
+    })
+    .await;
+    let ok = |l: &Option<PropagatorLook>| l.as_ref().is_some_and(|l| l.code == 200);
+    assert!(
+        ok(&look_at_propagator(&prop_http)),
+        "propagator not ok while fused"
+    );
+    let worst_before = before[20..]
+        .iter()
+        .map(|m| horizontal_error(&l.records, m))
+        .fold(0.0, f64::max);
+    let nav_before = nav_errors(&l.records, &nav);
+    assert!(nav_before
+        .iter()
+        .all(|n| n.2.status == lidar_ins::msg::NavStatus::Fused));
+
+    // pull the cable for longer than the lease
+    const CUT_S: f64 = 15.0;
+    ns.cable(false);
+    let t_cut = Instant::now();
+    let mut during: Vec<(f64, PropagatorLook)> = Vec::new();
+    let mut nav_during = Vec::new();
+    while t_cut.elapsed().as_secs_f64() < CUT_S {
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        let at = t_cut.elapsed().as_secs_f64();
+        during.push((
+            at,
+            look_at_propagator(&prop_http).expect("propagator's HTTP"),
+        ));
+        nav_during.extend(nav_errors(&l.records, &nav));
+    }
+    for (at, p) in during.iter().step_by(5) {
+        println!(
+            "  +{at:4.1} s: HTTP {} {:9} silence {:5.2} s, nav published {}",
+            p.code, p.status, p.since_fusion_s, p.nav_published
+        );
+    }
+    let (t_degraded, first_degraded) = during
+        .iter()
+        .find(|(_, p)| p.code == 503)
+        .cloned()
+        .expect("the propagator never said degraded while cut off");
+    let last = &during.last().unwrap().1;
+    // nav all through the cut (no stall), and `ok` only while fusion is fresh
+    let mut stall = (during[0].0, 0.0_f64);
+    for w in during.windows(2) {
+        if w[1].1.nav_published > w[0].1.nav_published {
+            stall.0 = w[1].0;
+        } else {
+            stall.1 = f64::max(stall.1, w[1].0 - stall.0);
+        }
+        let p = &w[1].1;
+        assert!(
+            p.code == 503 || p.since_fusion_s < 2.0,
+            "ok with a stale fusion: {p:?}"
+        );
+    }
+    assert!(
+        stall.1 < 1.0,
+        "no nav published for {:.1} s while cut off",
+        stall.1
+    );
+    assert!(
+        t_degraded < 3.0,
+        "degraded only {t_degraded:.1} s after the cut (stale after 2 s)"
+    );
+    for (at, p) in during.iter().filter(|(at, _)| *at >= t_degraded) {
+        assert_eq!(
+            (p.code, p.status.as_str()),
+            (503, "degraded"),
+            "at {at:.1} s"
+        );
+        assert!(
+            p.detail.contains("dead reckoning: fusion silent for"),
+            "{}",
+            p.detail
+        );
+        assert_eq!(p.dead_reckoning, 1.0);
+        // the detail states the silence the metric reads, to the tenth of a second
+        let stated = stated_silence(&p.detail).unwrap();
+        assert!(
+            (stated - p.since_fusion_s).abs() <= 0.11,
+            "{} vs {}",
+            p.detail,
+            p.since_fusion_s
+        );
+    }
+    // nav at the IMU rate all through the cut, dead reckoning
+    let rate = (last.nav_published - first_degraded.nav_published) / (CUT_S - t_degraded);
+    assert!(rate > 80.0, "{rate:.0} nav/s while cut off");
+    assert!(
+        last.since_fusion_s > CUT_S - 3.0,
+        "silence {} s",
+        last.since_fusion_s
+    );
+    let dr: Vec<_> = nav_during
+        .iter()
+        .filter(|n| n.2.status == lidar_ins::msg::NavStatus::DeadReckoning)
+        .collect();
+    assert!(
+        dr.len() as f64 > 80.0 * (CUT_S - t_degraded - 1.0),
+        "{} dead-reckoning nav",
+        dr.len()
+    );
+    let worst_dr = dr.iter().map(|n| n.1).fold(0.0, f64::max);
+    assert!(dr.iter().all(|n| n.1.is_finite()));
+    println!(
+        "cut: degraded at +{t_degraded:.1} s (\"{}\"), end of cut \"{}\" (metric {:.2} s); \
+         {rate:.0} nav/s, longest pause {:.2} s; {} dead-reckoning nav, worst horizontal error {worst_dr:.2} m \
+         (σ_h at the end {:.2} m)",
+        first_degraded.detail,
+        last.detail,
+        last.since_fusion_s,
+        stall.1,
+        dr.len(),
+        dr.last()
+            .map_or(0.0, |n| n.2.sigma_p[0].hypot(n.2.sigma_p[1])),
+    );
+
+    // plug it back: fusion resumes, the propagator re-bases on it, `ok` again
+    ns.cable(true);
+    let t_heal = Instant::now();
+    drain(&states);
+    let mut back = None;
+    while back.is_none() {
+        assert!(
+            t_heal.elapsed() < Duration::from_secs(40),
+            "propagator not ok 40 s after the cable is back: {:?}",
+            look_at_propagator(&prop_http)
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        let p = look_at_propagator(&prop_http).expect("propagator's HTTP");
+        if p.code == 200 {
+            back = Some((t_heal.elapsed().as_secs_f64(), p));
+        }
+    }
+    let (t_ok, ok_look) = back.unwrap();
+    assert_eq!(
+        (ok_look.status.as_str(), ok_look.detail.as_str()),
+        ("ok", "fused")
+    );
+    assert!(ok_look.applied > last.applied, "re-based on fusion again");
+    let _ = nav_errors(&l.records, &nav);
+    // the accuracy after recovery, over the next 8 s
+    let t_after = Instant::now();
+    let after = until(
+        &states,
+        "snapshots after the heal",
+        |_: &Vec<FusionStateMsg>| t_after.elapsed() > Duration::from_secs(8),
+    )
+    .await;
+    let nav_after = nav_errors(&l.records, &nav);
+    assert!(after.len() > 40, "{} snapshots after the heal", after.len());
+    let errs: Vec<f64> = after
+        .iter()
+        .map(|m| horizontal_error(&l.records, m))
+        .collect();
+    let worst_after = errs.iter().copied().fold(0.0, f64::max);
+    let worst_nav_after = nav_after.iter().map(|n| n.1).fold(0.0, f64::max);
+    println!(
+        "heal: propagator ok at +{t_ok:.1} s; fusion horizontal error before the cut \
+         ≤ {worst_before:.3} m, after the heal ≤ {worst_after:.3} m (first {:.3} m) over {} \
+         snapshots; nav after ≤ {worst_nav_after:.3} m over {} messages",
+        errs[0],
+        after.len(),
+        nav_after.len()
+    );
+    assert!(nav_after
+        .iter()
+        .all(|n| n.2.status == lidar_ins::msg::NavStatus::Fused));
+    assert!(
+        worst_after < 1.0,
+        "off the truth by {worst_after:.2} m after the heal"
+    );
+    assert!(
+        worst_nav_after < 1.0,
+        "nav off the truth by {worst_nav_after:.2} m after the heal"
+    );
+    assert_no_panic(
+        &l.dir,
+        &mut [
+            &mut fleet,
+            &mut server,
+            &mut router_b,
+            &mut fusion,
+            &mut router_a,
+            &mut prop,
+            &mut ex,
+            &mut sim,
+        ],
     );
     session.close().await.unwrap();
 }
