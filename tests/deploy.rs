@@ -1304,3 +1304,212 @@ async fn computers_a_and_b_partitioned_the_propagator_dead_reckons_and_fusion_re
     );
     session.close().await.unwrap();
 }
+
+/// The impairment between computers A and B, in user space: this kernel has no `sch_netem`
+/// (`tc qdisc add … netem` answers "Specified qdisc kind is unknown"), and the stages speak
+/// Zenoh over TCP (the crate is built without `transport_udp`). A TCP forwarder cannot lose
+/// bytes without breaking the stream, so it does to each direction of each connection what
+/// loss and jitter do to a TCP stream: every chunk read is held a random 0–`JITTER_MS` ms
+/// (seeded ChaCha8, order kept: a stream cannot reorder), and 1 % of chunks a further
+/// `RTO_MS` ms, as a lost segment waits for its retransmission (Linux's minimum RTO).
+mod impair {
+    use rand::{Rng, SeedableRng};
+    use std::sync::atomic::{AtomicU64, Ordering::Relaxed};
+    use std::sync::Arc;
+    use std::time::Duration;
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    use tokio::time::Instant;
+
+    pub const JITTER_MS: u64 = 50;
+    pub const LOSS: f64 = 0.01;
+    pub const RTO_MS: u64 = 200;
+
+    /// Chunks forwarded and chunks held as lost, over every connection.
+    #[derive(Default)]
+    pub struct Counts {
+        pub chunks: AtomicU64,
+        pub lost: AtomicU64,
+    }
+
+    /// Forward every connection to `listen` on to `upstream`, impaired; seeds from `seed`.
+    pub async fn proxy(listen: &str, upstream: String, seed: u64) -> Arc<Counts> {
+        let l = tokio::net::TcpListener::bind(listen).await.unwrap();
+        let counts = Arc::new(Counts::default());
+        let c = counts.clone();
+        tokio::spawn(async move {
+            let mut n = 0u64;
+            while let Ok((down, _)) = l.accept().await {
+                let Ok(up) = tokio::net::TcpStream::connect(&upstream).await else {
+                    continue;
+                };
+                let (dr, dw) = down.into_split();
+                let (ur, uw) = up.into_split();
+                tokio::spawn(direction(dr, uw, seed + 2 * n, c.clone()));
+                tokio::spawn(direction(ur, dw, seed + 2 * n + 1, c.clone()));
+                n += 1;
+            }
+        });
+        counts
+    }
+
+    /// One direction: chunks read, each due at max(previous due, read + delay), written when due.
+    async fn direction(
+        mut from: tokio::net::tcp::OwnedReadHalf,
+        mut to: tokio::net::tcp::OwnedWriteHalf,
+        seed: u64,
+        counts: Arc<Counts>,
+    ) {
+        let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<(Instant, Vec<u8>)>();
+        let writer = tokio::spawn(async move {
+            while let Some((due, chunk)) = rx.recv().await {
+                tokio::time::sleep_until(due).await;
+                if to.write_all(&chunk).await.is_err() {
+                    return;
+                }
+            }
+        });
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let mut last_due = Instant::now();
+        let mut buf = vec![0u8; 64 * 1024];
+        while let Ok(n) = from.read(&mut buf).await {
+            if n == 0 {
+                break;
+            }
+            let mut delay = Duration::from_micros(rng.random_range(0..=JITTER_MS * 1000));
+            counts.chunks.fetch_add(1, Relaxed);
+            if rng.random_bool(LOSS) {
+                counts.lost.fetch_add(1, Relaxed);
+                delay += Duration::from_millis(RTO_MS);
+            }
+            last_due = last_due.max(Instant::now() + delay);
+            if tx.send((last_due, buf[..n].to_vec())).is_err() {
+                break;
+            }
+        }
+        drop(tx);
+        let _ = writer.await;
+    }
+}
+
+/// Measurements (count) that arrived more than `age_s` behind the newest IMU sample, from
+/// fusion's `lins_fusion_measurement_age_seconds` histogram (`age_s` a bucket bound).
+fn arrived_older_than(page: &str, age_s: f64) -> f64 {
+    let total = metric(page, "lins_fusion_measurement_age_seconds_count", &[]).unwrap();
+    let le = format!("{age_s}");
+    let below = metric(
+        page,
+        "lins_fusion_measurement_age_seconds_bucket",
+        &[("le", &le)],
+    );
+    total - below.unwrap_or_else(|| panic!("no bucket le={le}"))
+}
+
+/// The vehicle's network between computers A (sensors, extractor) and B (routers, fusion,
+/// propagator) with 1 % loss and 0–50 ms jitter on the sensor path, both ways: every computer-A
+/// stage reaches B's router through `impair::proxy` (see there: netem is unavailable on this
+/// kernel, and over TCP a loss shows as a 200 ms retransmission wait). The IMU stream and the
+/// LIDAR path (scans to the extractor, lines back) are separate connections, jittered apart:
+/// lines arrive out of order with the IMU, and those later than fusion's 300 ms window are
+/// dropped and counted — as many as fusion's own arrival-age histogram says arrived that late.
+/// The estimate stays on the truth all along, finite, with no restart or resumption.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn loss_and_jitter_on_the_sensor_path_are_counted_late_and_the_state_stays_right() {
+    let l = layout("jitter", 45.0);
+    let _routers = l.routers();
+    let _map = l.map_server();
+    let b = tcp(l.vehicle_port);
+    let proxy_port = common::free_port();
+    let a_side = tcp(proxy_port);
+    let impaired = impair::proxy(
+        &format!("127.0.0.1:{proxy_port}"),
+        format!("127.0.0.1:{}", l.vehicle_port),
+        15,
+    )
+    .await;
+    let session = client(l.vehicle_port).await;
+    let name = "car-j";
+    let vehicle = Name::vehicle(name).unwrap();
+    let fusion_http = format!("127.0.0.1:{}", common::free_port());
+    let fusion_cfg = cfg("vehicle/computer-b/fusion.toml");
+    let fusion_args = ["--metrics", &fusion_http];
+    let mut fusion = l.stage_in(None, &b, "fusion", &fusion_cfg, name, &fusion_args);
+    let prop_cfg = cfg("vehicle/computer-b/propagator.toml");
+    let mut prop = l.stage_in(None, &b, "propagator", &prop_cfg, name, &[]);
+    let ex_cfg = cfg("vehicle/computer-a/extractor.toml");
+    let one = ["--shards", "1"];
+    let mut ex = l.stage_in(None, &a_side, "extractor-0", &ex_cfg, name, &one);
+    let states = subscribe(&session, keys::fusion_state(&vehicle))
+        .await
+        .unwrap();
+    let stages = ["fusion", "propagator", "extractor-0", "map-server"];
+    wait_alive(&session, &vehicle, &stages.map(String::from)).await;
+    let sim_cfg = cfg("vehicle/computer-a/vehicle-sim.toml");
+    let mut sim = l.stage_in(None, &a_side, "vehicle-sim", &sim_cfg, name, &one);
+
+    let t0 = Instant::now();
+    let got = until(&states, "30 s of snapshots", |_: &Vec<FusionStateMsg>| {
+        t0.elapsed() > Duration::from_secs(30)
+    })
+    .await;
+    let (_, page) = http_get(&fusion_http, "/metrics").expect("fusion's /metrics");
+    let late = metric(&page, "lins_fusion_late_measurements_dropped_total", &[]).unwrap();
+    let lines_in = metric(
+        &page,
+        "lins_messages_received_total",
+        &[("stage", "fusion"), ("input", "lines")],
+    )
+    .unwrap_or(0.0);
+    let surely_late = arrived_older_than(&page, 0.32768);
+    let maybe_late = arrived_older_than(&page, 0.16384);
+    let errs: Vec<f64> = got[20..]
+        .iter()
+        .map(|m| horizontal_error(&l.records, m))
+        .collect();
+    let worst = errs.iter().copied().fold(0.0, f64::max);
+    let rms = (errs.iter().map(|e| e * e).sum::<f64>() / errs.len() as f64).sqrt();
+    let chunks = impaired.chunks.load(std::sync::atomic::Ordering::Relaxed);
+    let lost = impaired.lost.load(std::sync::atomic::Ordering::Relaxed);
+    println!(
+        "impaired: {chunks} chunks through the proxy, {lost} held as lost; fusion: {lines_in} \
+         lines messages, {late} measurements dropped late (arrival age > 0.328 s: \
+         {surely_late}, > 0.164 s: {maybe_late}); {} snapshots, horizontal error after the \
+         first 2 s: RMS {rms:.3} m, worst {worst:.3} m",
+        got.len()
+    );
+    assert!(lost > 0 && chunks > 1000, "{lost} of {chunks} chunks held");
+    // every measurement that arrived past the window is counted, and only those
+    assert!(
+        late >= surely_late,
+        "{late} counted late, {surely_late} arrived > 0.328 s late"
+    );
+    assert!(
+        late <= maybe_late,
+        "{late} counted late, {maybe_late} arrived > 0.164 s late"
+    );
+    assert!(got.len() > 250, "{} snapshots in 30 s", got.len());
+    for m in &got {
+        let (x, p) = m.to_filter();
+        assert!(
+            x.is_finite() && p.iter().all(|v| v.is_finite()),
+            "non-finite at {}",
+            m.t_ns
+        );
+        assert_ne!(
+            m.integrity,
+            lidar_ins::msg::Integrity::Lost,
+            "lost at {}",
+            m.t_ns
+        );
+    }
+    assert!(
+        worst < 1.0,
+        "off the truth by {worst:.2} m with loss and jitter"
+    );
+    let log = std::fs::read_to_string(l.dir.join("fusion.log")).unwrap();
+    assert!(
+        !log.contains("resumed"),
+        "fusion restarted or resumed:\n{log}"
+    );
+    assert_no_panic(&l.dir, &mut [&mut fusion, &mut prop, &mut ex, &mut sim]);
+    session.close().await.unwrap();
+}
