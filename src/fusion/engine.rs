@@ -491,3 +491,52 @@ pub fn period_ns(rate_hz: f64) -> TimeNs {
         0
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::conventions::{Quat, Vec3};
+    use crate::fusion::filter::FilterConfig;
+
+    fn at_rest(t_ns: TimeNs) -> ImuSample {
+        ImuSample {
+            t_ns,
+            accel: Vec3::new(0.0, 0.0, -9.80665),
+            gyro: Vec3::zeros(),
+        }
+    }
+
+    /// A gap beyond `max_imu_gap_s` (computer A cut off) leaves the filter on its last sample
+    /// and refuses every later one; the engine reports the gap on each, so that its host can
+    /// resume it from another state (the propagator's, `service::fusion`).
+    #[test]
+    fn a_gap_beyond_the_limit_is_reported_on_every_later_sample() {
+        let x0 = NavState {
+            t_ns: 0,
+            p_g_i: Vec3::zeros(),
+            v_g_i: Vec3::zeros(),
+            q_g_i: Quat::identity(),
+            b_a: Vec3::zeros(),
+            b_g: Vec3::zeros(),
+        };
+        let cfg = FilterConfig::default();
+        let filter = Filter::new(x0, Mat15::identity() * 1e-2, cfg);
+        let mut e = Engine::new(filter, vec![], vec![], 0);
+        let mut out = Vec::new();
+        for k in 0..10 {
+            e.push_imu(at_rest(k * 10_000_000), &mut out);
+        }
+        assert_eq!(e.imu_gap_s(), None);
+        let after = 90_000_000 + 3_000_000_000;
+        for k in 0..5 {
+            e.push_imu(at_rest(after + k * 10_000_000), &mut out);
+            assert!(e.imu_gap_s().is_some_and(|g| g >= 2.9), "gap not reported");
+        }
+        assert_eq!(
+            e.filter.time(),
+            90_000_000,
+            "the filter stays on its last sample"
+        );
+        assert_eq!(e.counts.imu_rejected, 5);
+    }
+}
