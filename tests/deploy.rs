@@ -1162,11 +1162,10 @@ async fn computers_a_and_b_partitioned_the_propagator_dead_reckons_and_fusion_re
         } else {
             stall.1 = f64::max(stall.1, w[1].0 - stall.0);
         }
+        // (health and metrics are read one after the other: a few IMU steps of slack)
         let p = &w[1].1;
-        assert!(
-            p.code == 503 || p.since_fusion_s < 2.0,
-            "ok with a stale fusion: {p:?}"
-        );
+        let stale = p.since_fusion_s > 2.0 + 0.05;
+        assert!(p.code == 503 || !stale, "ok with a stale fusion: {p:?}");
     }
     assert!(
         stall.1 < 1.0,
