@@ -119,6 +119,9 @@ pub struct Engine {
     pending: BTreeMap<(TimeNs, u8), Pending>,
     next_aid: Vec<TimeNs>,
     pub counts: EngineCounts,
+    /// The IMU gap (s) the filter refused the newest sample for, beyond what it bridges: it
+    /// refuses every later sample too, until the engine is resumed from another state.
+    imu_gap_s: Option<f64>,
     /// Emit [`Output::Snapshot`] at IMU steps whose time is a multiple of this (0: never).
     pub snapshot_every_ns: TimeNs,
     /// Apply the NHC at IMU steps whose time is a multiple of this (0: off).
@@ -146,6 +149,7 @@ impl Engine {
             pending: BTreeMap::new(),
             next_aid: vec![TimeNs::MIN; n],
             counts: EngineCounts::default(),
+            imu_gap_s: None,
             snapshot_every_ns: 0,
             nhc_every_ns: 0,
         }
@@ -174,6 +178,11 @@ impl Engine {
         self.filter.map_err.retain(same);
         self.map = planes;
         true
+    }
+
+    /// The IMU gap (s) the newest sample was refused for, if it was (see the field).
+    pub fn imu_gap_s(&self) -> Option<f64> {
+        self.imu_gap_s
     }
 
     /// Continue after IMU sample `t_ns`, which the filter already stands on
@@ -314,7 +323,9 @@ impl Engine {
                 if t > self.filter.time() {
                     let prev = *self.filter.last_imu().expect("checked");
                     if let Err(e) = self.filter.propagate(&prev.interpolate(&s, t)) {
-                        tracing::warn!("propagation to a measurement failed: {e}");
+                        if self.imu_gap_s.is_none() {
+                            tracing::warn!("propagation to a measurement failed: {e}");
+                        }
                         self.counts.imu_rejected += 1;
                         continue;
                     }
@@ -323,10 +334,17 @@ impl Engine {
             }
             if s.t_ns > self.filter.time() {
                 if let Err(e) = self.filter.propagate(&s) {
-                    tracing::warn!("IMU sample refused: {e}");
+                    if self.imu_gap_s.is_none() {
+                        tracing::warn!("IMU sample refused: {e}");
+                    }
+                    self.imu_gap_s = match e {
+                        super::filter::FilterError::Gap(dt) => Some(dt),
+                        _ => None,
+                    };
                     self.counts.imu_rejected += 1;
                     continue;
                 }
+                self.imu_gap_s = None;
             }
             if self.nhc_every_ns > 0 && s.t_ns % self.nhc_every_ns == 0 {
                 self.apply_nhc(out);
@@ -471,5 +489,54 @@ pub fn period_ns(rate_hz: f64) -> TimeNs {
         s_to_ns(1.0 / rate_hz)
     } else {
         0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::conventions::{Quat, Vec3};
+    use crate::fusion::filter::FilterConfig;
+
+    fn at_rest(t_ns: TimeNs) -> ImuSample {
+        ImuSample {
+            t_ns,
+            accel: Vec3::new(0.0, 0.0, -9.80665),
+            gyro: Vec3::zeros(),
+        }
+    }
+
+    /// A gap beyond `max_imu_gap_s` (computer A cut off) leaves the filter on its last sample
+    /// and refuses every later one; the engine reports the gap on each, so that its host can
+    /// resume it from another state (the propagator's, `service::fusion`).
+    #[test]
+    fn a_gap_beyond_the_limit_is_reported_on_every_later_sample() {
+        let x0 = NavState {
+            t_ns: 0,
+            p_g_i: Vec3::zeros(),
+            v_g_i: Vec3::zeros(),
+            q_g_i: Quat::identity(),
+            b_a: Vec3::zeros(),
+            b_g: Vec3::zeros(),
+        };
+        let cfg = FilterConfig::default();
+        let filter = Filter::new(x0, Mat15::identity() * 1e-2, cfg);
+        let mut e = Engine::new(filter, vec![], vec![], 0);
+        let mut out = Vec::new();
+        for k in 0..10 {
+            e.push_imu(at_rest(k * 10_000_000), &mut out);
+        }
+        assert_eq!(e.imu_gap_s(), None);
+        let after = 90_000_000 + 3_000_000_000;
+        for k in 0..5 {
+            e.push_imu(at_rest(after + k * 10_000_000), &mut out);
+            assert!(e.imu_gap_s().is_some_and(|g| g >= 2.9), "gap not reported");
+        }
+        assert_eq!(
+            e.filter.time(),
+            90_000_000,
+            "the filter stays on its last sample"
+        );
+        assert_eq!(e.counts.imu_rejected, 5);
     }
 }
