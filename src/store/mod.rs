@@ -30,6 +30,17 @@ pub enum StoreError {
     Open { path: PathBuf, why: String },
     #[error("{0}")]
     Refused(String),
+    /// The PostgreSQL server has not got an extension the store needs (PostGIS): named with
+    /// the Debian package that provides it for the server's major version.
+    #[error(
+        "PostgreSQL {server_major} has no '{extension}' extension: install it on the \
+         database server (Debian: apt-get install {package})"
+    )]
+    MissingExtension {
+        extension: &'static str,
+        server_major: u32,
+        package: String,
+    },
     /// A concurrent transaction changed what this one read; the backend tries again.
     #[error("{0}")]
     Retry(String),

@@ -1,9 +1,29 @@
-//! The fleet's map store on PostgreSQL: several map-server replicas share one database. Plane
-//! footprints are PostgreSQL's built-in `box` under a GiST index (the map's frame G is a local
-//! NED plane, so a box overlap is the whole region test: PostGIS would add geodesy the frame
-//! does not need). Updates lock their tiles' rows (`SELECT … FOR UPDATE`, sorted) so updates
-//! of different tiles run concurrently; versions come from a sequence (increasing, with gaps
-//! where a transaction rolled back).
+//! The fleet's map store on PostgreSQL with PostGIS: several map-server replicas share one
+//! database. Each plane's footprint is a PostGIS `geometry` under a GiST index; region queries
+//! take the index's candidates with `&&` against `ST_MakeEnvelope`. Updates lock their tiles'
+//! rows (`SELECT … FOR UPDATE`, sorted) so updates of different tiles run concurrently;
+//! versions come from a sequence (increasing, with gaps where a transaction rolled back).
+//!
+//! # The geometries' frame (said here only)
+//! The map frame G is a local NED plane, not a geodetic reference system, so footprints carry
+//! [`SRID`] 0 — PostGIS's "no reference system": plain Cartesian coordinates, in metres, with
+//! `x` = north and `y` = east (the order of [`footprint`] and of `MapQuery::center_ne_m`), down
+//! dropped. PostGIS then measures (`ST_Length`, `ST_Area`, `ST_Distance`) in metres of G and
+//! never reprojects; a geodetic SRID such as 4326 would measure in degrees or on a spheroid,
+//! wrong for G. Because x is north, `ST_X` of a point is its north coordinate (mind this when
+//! viewing the table in a GIS, which draws x to the right).
+//!
+//! A footprint is the plane's horizontal trace: the convex hull of its rectangle's four
+//! corners projected on (north, east) — a `LINESTRING` for a vertical wall, a `POLYGON` for a
+//! tilted plane (a `POINT` if degenerate). Its bounding box is exactly [`footprint`]'s, the
+//! region test both backends share ([`super::MapBackend::region`]: footprints meeting the
+//! square `center ± r`); the index's boxes are single precision rounded outwards, so `&&`
+//! finds a superset and [`meets`] keeps exactly the planes the SQLite backend returns.
+//!
+//! # An older database
+//! A database whose `planes.footprint` is the built-in `box` of earlier versions is migrated in
+//! place when opened, in the schema transaction (all or nothing): the footprints are computed
+//! again from the stored planes and the GiST index rebuilt on the geometry.
 
 use super::{
     apply_in, footprint, from_json, map_file, meets, plane_bytes, plane_from_bytes, tile_counts,
@@ -13,15 +33,22 @@ use crate::map::store::MapFile;
 use crate::map::update::{tile_of_point, Limits, MapUpdate, Tile, TileVersion, UpdateAck};
 use crate::map::Plane;
 use ::postgres::error::SqlState;
+use ::postgres::types::ToSql;
 use ::postgres::{Client, NoTls, Statement, Transaction};
 use std::collections::{BTreeMap, HashMap};
 
-const SCHEMA: &str = "
-SELECT pg_advisory_xact_lock(744701);
+/// The spatial reference of every footprint: 0, local Cartesian metres of G (module doc).
+pub const SRID: i32 = 0;
+
+/// The Debian package of PostGIS for a server of this major version (Debian's naming).
+pub fn postgis_package(server_major: u32) -> String {
+    format!("postgresql-{server_major}-postgis-3")
+}
+
+const TABLES: &str = "
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
-CREATE TABLE IF NOT EXISTS planes (id BIGINT PRIMARY KEY, footprint BOX NOT NULL,
+CREATE TABLE IF NOT EXISTS planes (id BIGINT PRIMARY KEY, footprint geometry(Geometry, 0) NOT NULL,
   body BYTEA NOT NULL);
-CREATE INDEX IF NOT EXISTS planes_footprint ON planes USING gist (footprint);
 CREATE TABLE IF NOT EXISTS tiles (tile_n INT NOT NULL, tile_e INT NOT NULL,
   version BIGINT NOT NULL, planes BIGINT NOT NULL, PRIMARY KEY (tile_n, tile_e));
 CREATE TABLE IF NOT EXISTS history (version BIGINT PRIMARY KEY, id TEXT NOT NULL,
@@ -29,6 +56,45 @@ CREATE TABLE IF NOT EXISTS history (version BIGINT PRIMARY KEY, id TEXT NOT NULL
 CREATE TABLE IF NOT EXISTS acks (id TEXT PRIMARY KEY, request TEXT NOT NULL, ack TEXT NOT NULL);
 CREATE SEQUENCE IF NOT EXISTS map_version;
 ";
+
+const INDEXES: &str =
+    "CREATE INDEX IF NOT EXISTS planes_footprint ON planes USING gist (footprint);";
+
+/// A footprint from the four corners' (north, east), given as SQL expressions: the convex hull
+/// of the four points (SRID 0, `ST_MakePoint`'s default).
+macro_rules! trace_sql {
+    ($n0:literal, $e0:literal, $n1:literal, $e1:literal,
+     $n2:literal, $e2:literal, $n3:literal, $e3:literal) => {
+        concat!(
+            "ST_ConvexHull(ST_MakeLine(ARRAY[ST_MakePoint(",
+            $n0,
+            ", ",
+            $e0,
+            "), ST_MakePoint(",
+            $n1,
+            ", ",
+            $e1,
+            "), ST_MakePoint(",
+            $n2,
+            ", ",
+            $e2,
+            "), ST_MakePoint(",
+            $n3,
+            ", ",
+            $e3,
+            ")]))"
+        )
+    };
+}
+
+/// Rows of (id, the corners' coordinates, body) from arrays, for bulk writes.
+macro_rules! unnest_planes {
+    () => {
+        "unnest($1::bigint[], $2::float8[], $3::float8[], $4::float8[], $5::float8[], \
+         $6::float8[], $7::float8[], $8::float8[], $9::float8[], $10::bytea[]) \
+         AS t(i, n0, e0, n1, e1, n2, e2, n3, e3, x)"
+    };
+}
 
 /// The store's version: the newest applied update's, or the loaded map file's.
 macro_rules! version_sql {
@@ -39,11 +105,12 @@ macro_rules! version_sql {
 }
 const VERSION: &str = concat!("SELECT ", version_sql!());
 
-/// A region's planes (by the GiST index on footprints), its changed tiles and the store's
-/// version, as arrays in one row.
-const REGION: &str = concat!(
+/// A region's planes (the GiST index's candidates: footprints whose box overlaps the query
+/// square's), its changed tiles and the store's version, as arrays in one row. `$1..$4`: the
+/// square's min north, min east, max north, max east; `$5..$8`: its tiles' rows and columns.
+pub const REGION: &str = concat!(
     "SELECT coalesce((SELECT array_agg(body ORDER BY id) FROM planes \
-      WHERE footprint && box(point($1, $2), point($3, $4))), '{}'), \
+      WHERE footprint && ST_MakeEnvelope($1, $2, $3, $4, 0)), '{}'), \
     coalesce(t.n, '{}'), coalesce(t.e, '{}'), coalesce(t.v, '{}'), ",
     version_sql!(),
     " FROM (SELECT array_agg(tile_n ORDER BY tile_n, tile_e) AS n, \
@@ -92,13 +159,102 @@ fn connect(url: &str) -> Result<Client, StoreError> {
     Ok(client)
 }
 
+/// The schema, in one transaction under an advisory lock (replicas starting together do not
+/// race): PostGIS, the tables, an older `box` footprint column migrated, the indexes.
+fn create_schema(tx: &mut Transaction<'_>) -> Result<(), StoreError> {
+    tx.batch_execute("SELECT pg_advisory_xact_lock(744701)")?;
+    create_postgis(tx)?;
+    tx.batch_execute(TABLES)?;
+    if footprint_is_box(tx)? {
+        migrate_box_footprints(tx)?;
+    }
+    tx.batch_execute(INDEXES)?;
+    Ok(())
+}
+
+/// `CREATE EXTENSION IF NOT EXISTS postgis`; a server without it, or a role that may not
+/// create it, is named with the remedy rather than left as the server's bare error.
+fn create_postgis(tx: &mut Transaction<'_>) -> Result<(), StoreError> {
+    let available = tx
+        .query_opt(
+            "SELECT 1 FROM pg_available_extensions WHERE name = 'postgis'",
+            &[],
+        )?
+        .is_some();
+    if !available {
+        let num: String = tx.query_one("SHOW server_version_num", &[])?.get(0);
+        let server_major = num.parse::<u32>().map_or(0, |n| n / 10_000);
+        return Err(StoreError::MissingExtension {
+            extension: "postgis",
+            server_major,
+            package: postgis_package(server_major),
+        });
+    }
+    match tx.batch_execute("CREATE EXTENSION IF NOT EXISTS postgis") {
+        Err(e) if e.code() == Some(&SqlState::INSUFFICIENT_PRIVILEGE) => {
+            Err(StoreError::Refused(format!(
+                "PostgreSQL: this role may not create the extension 'postgis' ({e}): a \
+                 superuser runs `CREATE EXTENSION postgis` once in this database"
+            )))
+        }
+        r => Ok(r?),
+    }
+}
+
+/// Is `planes.footprint` the built-in `box` of the schema before PostGIS?
+fn footprint_is_box(tx: &mut Transaction<'_>) -> Result<bool, StoreError> {
+    let row = tx.query_one(
+        "SELECT EXISTS (SELECT 1 FROM pg_attribute WHERE attrelid = 'planes'::regclass \
+         AND attname = 'footprint' AND NOT attisdropped AND atttypid = 'box'::regtype)",
+        &[],
+    )?;
+    Ok(row.get(0))
+}
+
+/// Replace the `box` footprints by geometries computed again from the stored planes (a box
+/// keeps only the bounding box, not the trace), 10 000 planes per statement; the caller's
+/// transaction makes it all or nothing, and [`INDEXES`] then builds the GiST index anew.
+fn migrate_box_footprints(tx: &mut Transaction<'_>) -> Result<(), StoreError> {
+    tx.batch_execute(
+        "DROP INDEX IF EXISTS planes_footprint; \
+         ALTER TABLE planes DROP COLUMN footprint; \
+         ALTER TABLE planes ADD COLUMN footprint geometry(Geometry, 0);",
+    )?;
+    let mut after = 0i64;
+    loop {
+        let rows = tx.query(
+            "SELECT id, body FROM planes WHERE id > $1 ORDER BY id LIMIT 10000",
+            &[&after],
+        )?;
+        let Some(last) = rows.last() else { break };
+        after = last.get(0);
+        let planes = rows
+            .iter()
+            .map(|r| plane_from_bytes(r.get(1)))
+            .collect::<Result<Vec<_>, _>>()?;
+        write_planes(
+            tx,
+            &planes,
+            concat!(
+                "UPDATE planes p SET footprint = ",
+                trace_sql!("n0", "e0", "n1", "e1", "n2", "e2", "n3", "e3"),
+                " FROM ",
+                unnest_planes!(),
+                " WHERE p.id = t.i"
+            ),
+        )?;
+    }
+    tx.batch_execute("ALTER TABLE planes ALTER COLUMN footprint SET NOT NULL")?;
+    Ok(())
+}
+
 impl PgStore {
-    /// Connect to `url` and create the tables when missing (under an advisory lock: replicas
-    /// starting together do not race).
+    /// Connect to `url`, create PostGIS and the tables when missing and migrate an older
+    /// schema ([`create_schema`]).
     pub fn open(url: &str) -> Result<PgStore, StoreError> {
         let mut client = connect(url)?;
         let mut tx = client.transaction()?;
-        tx.batch_execute(SCHEMA)?;
+        create_schema(&mut tx)?;
         tx.commit()?;
         Ok(PgStore {
             url: url.to_string(),
@@ -200,17 +356,22 @@ impl Txn for PgTxn<'_> {
             self.tx.execute(&st, &[&(id as i64)])?;
             return Ok(());
         };
-        let update = self.st(
-            "UPDATE planes SET footprint = box(point($2, $3), point($4, $5)), body = $6 \
-             WHERE id = $1",
-        )?;
-        let f = footprint(p);
+        let update = self.st(concat!(
+            "UPDATE planes SET footprint = ",
+            trace_sql!("$2", "$3", "$4", "$5", "$6", "$7", "$8", "$9"),
+            ", body = $10 WHERE id = $1"
+        ))?;
+        let c = corners_ne(p);
         let (id, body) = (id as i64, plane_bytes(p));
-        let args: [&(dyn ::postgres::types::ToSql + Sync); 6] =
-            [&id, &f[0], &f[2], &f[1], &f[3], &body];
+        let args: [&(dyn ToSql + Sync); 10] = [
+            &id, &c[0], &c[1], &c[2], &c[3], &c[4], &c[5], &c[6], &c[7], &body,
+        ];
         if self.tx.execute(&update, &args)? == 0 {
-            let insert =
-                self.st("INSERT INTO planes VALUES ($1, box(point($2, $3), point($4, $5)), $6)")?;
+            let insert = self.st(concat!(
+                "INSERT INTO planes (id, footprint, body) VALUES ($1, ",
+                trace_sql!("$2", "$3", "$4", "$5", "$6", "$7", "$8", "$9"),
+                ", $10)"
+            ))?;
             self.tx.execute(&insert, &args)?;
         }
         Ok(())
@@ -477,15 +638,36 @@ impl MapBackend for PgStore {
 
 /// One batch of planes in one statement (arrays unnested server-side).
 fn insert_planes(tx: &mut Transaction<'_>, planes: &[Plane]) -> Result<(), StoreError> {
-    let f: Vec<[f64; 4]> = planes.iter().map(footprint).collect();
-    let col = |k: usize| f.iter().map(|x| x[k]).collect::<Vec<f64>>();
+    write_planes(
+        tx,
+        planes,
+        concat!(
+            "INSERT INTO planes (id, footprint, body) SELECT i, ",
+            trace_sql!("n0", "e0", "n1", "e1", "n2", "e2", "n3", "e3"),
+            ", x FROM ",
+            unnest_planes!()
+        ),
+    )
+}
+
+/// `sql` (over [`unnest_planes`]'s rows) with the planes' ids, corners and bodies as arrays.
+fn write_planes(tx: &mut Transaction<'_>, planes: &[Plane], sql: &str) -> Result<(), StoreError> {
+    let c: Vec<[f64; 8]> = planes.iter().map(corners_ne).collect();
+    let col = |k: usize| c.iter().map(|x| x[k]).collect::<Vec<f64>>();
+    let cols: [Vec<f64>; 8] = std::array::from_fn(col);
     let ids: Vec<i64> = planes.iter().map(|p| p.id as i64).collect();
     let bodies: Vec<Vec<u8>> = planes.iter().map(plane_bytes).collect();
-    tx.execute(
-        "INSERT INTO planes SELECT i, box(point(a, c), point(b, d)), x FROM \
-         unnest($1::bigint[], $2::float8[], $3::float8[], $4::float8[], $5::float8[], \
-         $6::bytea[]) AS t(i, a, b, c, d, x)",
-        &[&ids, &col(0), &col(1), &col(2), &col(3), &bodies],
-    )?;
+    let mut args: Vec<&(dyn ToSql + Sync)> = vec![&ids];
+    args.extend(cols.iter().map(|v| v as &(dyn ToSql + Sync)));
+    args.push(&bodies);
+    tx.execute(sql, &args)?;
     Ok(())
+}
+
+/// The (north, east) of the plane's four corners, in `Rect::corners`'s order: the points whose convex hull is the footprint ([`trace_sql`]).
+fn corners_ne(p: &Plane) -> [f64; 8] {
+    let k = p.extent.corners();
+    [
+        k[0].x, k[0].y, k[1].x, k[1].y, k[2].x, k[2].y, k[3].x, k[3].y,
+    ]
 }
