@@ -3,8 +3,9 @@
 //! its own database). Without `LIDAR_INS_PG` the PostgreSQL cases skip, unless
 //! `LIDAR_INS_REQUIRE_PG` is set (as `tests/run` does): then they fail.
 
+use lidar_ins::conventions::Vec3;
 use lidar_ins::map::update::{tile_of, Limits, MapOp, MapUpdate, TileVersion, UpdateAck};
-use lidar_ins::map::Plane;
+use lidar_ins::map::{Plane, Rect};
 use lidar_ins::store::{revert_update, MapBackend, StoreConfig};
 
 mod common;
@@ -339,6 +340,345 @@ on_both_backends!(
     history_and_revert,
     concurrent_senders_on_distinct_tiles,
 );
+
+/// A wall from `a` to `b` (north, east), 10 m high.
+fn wall_ab(id: u32, a: [f64; 2], b: [f64; 2]) -> Plane {
+    Plane {
+        sigma_d: 0.03,
+        sigma_normal: 0.0035,
+        ..Plane::vertical_wall(id, a, b, -10.0, 1.0)
+    }
+}
+
+/// A tilted roof: a `w × h` rectangle at `a` (north, east) turned by `theta` from north, rising
+/// 3 m across `h`; its horizontal trace is the `w × h` rectangle.
+fn roof(id: u32, a: [f64; 2], w: f64, h: f64, theta: f64) -> Plane {
+    let (c, s) = (theta.cos(), theta.sin());
+    let origin = Vec3::new(a[0], a[1], -10.0);
+    let u = Vec3::new(w * c, w * s, 0.0);
+    let v = Vec3::new(-h * s, h * c, -3.0);
+    let mut normal = u.cross(&v).normalize();
+    let mut d = normal.dot(&origin);
+    if d < 0.0 {
+        (normal, d) = (-normal, -d);
+    }
+    Plane {
+        id,
+        normal,
+        d,
+        extent: Rect { origin, u, v },
+        sigma_d: 0.05,
+        sigma_normal: 0.002,
+        vertical: false,
+    }
+}
+
+/// `n` planes over 2 km × 2 km: walls in every direction (a diagonal one's bounding box is
+/// wider than its trace), every fifth a tilted roof, every seventh an axis-aligned wall on
+/// whole metres (region squares whose edges fall exactly on it are tested).
+fn varied_map(n: u32, seed: u64) -> Vec<Plane> {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    (1..=n)
+        .map(|id| {
+            let a = [rng.random_range(0.0..2000.0), rng.random_range(0.0..2000.0)];
+            let theta = rng.random_range(0.0..std::f64::consts::TAU);
+            let len = rng.random_range(1.0..60.0);
+            if id % 5 == 0 {
+                roof(id, a, len, rng.random_range(2.0..30.0), theta)
+            } else if id % 7 == 0 {
+                let a = [a[0].round(), a[1].round()];
+                wall_ab(id, a, [a[0], a[1] + len.round()])
+            } else {
+                wall_ab(id, a, [a[0] + len * theta.cos(), a[1] + len * theta.sin()])
+            }
+        })
+        .collect()
+}
+
+/// The bounding box (min n, max n, min e, max e) of a plane's corners, computed here.
+fn corner_box(p: &Plane) -> [f64; 4] {
+    let k = p.extent.corners();
+    let (n, e) = (k.map(|c| c.x), k.map(|c| c.y));
+    let min = |v: [f64; 4]| v.into_iter().fold(f64::INFINITY, f64::min);
+    let max = |v: [f64; 4]| v.into_iter().fold(f64::NEG_INFINITY, f64::max);
+    [min(n), max(n), min(e), max(e)]
+}
+
+/// The trait's promise, by brute force over the whole map: the planes whose footprint (the
+/// corners' bounding box) meets the square `center ± r`, edges included, by id.
+fn brute_region(map: &[Plane], center: [f64; 2], r: f64) -> Vec<u32> {
+    let mut out: Vec<u32> = map
+        .iter()
+        .filter(|p| {
+            let b = corner_box(p);
+            b[1] >= center[0] - r
+                && b[0] <= center[0] + r
+                && b[3] >= center[1] - r
+                && b[2] <= center[1] + r
+        })
+        .map(|p| p.id)
+        .collect();
+    out.sort();
+    out
+}
+
+/// Random squares, and squares whose edge falls exactly on a footprint's edge.
+fn region_queries(map: &[Plane], seed: u64) -> Vec<([f64; 2], f64)> {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut q: Vec<([f64; 2], f64)> = (0..300)
+        .map(|_| {
+            let c = [
+                rng.random_range(-50.0..2050.0),
+                rng.random_range(-50.0..2050.0),
+            ];
+            (c, rng.random_range(0.5..150.0))
+        })
+        .collect();
+    for p in map.iter().filter(|p| p.id % 7 == 0).take(40) {
+        let b = corner_box(p);
+        q.push(([b[1] + 8.0, b[2]], 8.0)); // touches the north edge
+        q.push(([b[0], b[2] - 4.0], 4.0)); // touches the west (low east) end
+        q.push(([b[1] + 8.0, b[3] + 8.0], 8.0)); // touches a corner
+    }
+    q
+}
+
+/// Both backends answer every region with the same planes, and those are exactly the trait's
+/// promise (brute force above): PostGIS's `&&` on single-precision index boxes finds a
+/// superset, the exact test keeps the same set as SQLite's R*Tree path (the promise is about
+/// the footprint's box, so a diagonal wall whose box meets the square is in on both).
+#[test]
+fn both_backends_answer_the_same_regions_as_brute_force() {
+    let Some(pg) = postgres_config("same_regions") else {
+        return;
+    };
+    let (lite, _dir) = sqlite_config("same_regions");
+    let map = varied_map(2000, 3);
+    let file = lidar_ins::store::map_file(0, None, map.clone());
+    let (mut a, mut b) = (lite.open().unwrap(), pg.open().unwrap());
+    a.load(&file).unwrap();
+    b.load(&file).unwrap();
+    let (mut found, mut edges) = (0, 0);
+    for (c, r) in region_queries(&map, 4) {
+        let want = brute_region(&map, c, r);
+        assert_eq!(ids(a.as_mut(), c, r), want, "sqlite at {c:?} r {r}");
+        assert_eq!(ids(b.as_mut(), c, r), want, "postgres at {c:?} r {r}");
+        found += want.len();
+        edges += usize::from(r == 8.0 || r == 4.0) * want.len();
+    }
+    println!("{found} planes found over the queries, {edges} by edge-touching squares");
+    assert!(found > 1000 && edges >= 120, "{found} {edges}");
+}
+
+/// The PostgreSQL store really keeps PostGIS geometries: `geometry_columns` lists the
+/// footprint (SRID 0, 2-D), its index is GiST, the region statement's generic plan (the one the
+/// store runs) scans that index, and PostGIS's own functions on the stored geometries give back
+/// each plane's trace: a wall's endpoints and length, a roof's rectangle (area, perimeter),
+/// and the corners' bounding box; after updates too (a changed wall, an added one).
+#[test]
+fn postgres_footprints_are_postgis_geometries_under_gist() {
+    let Some(StoreConfig::Postgres { url }) = postgres_config("postgis") else {
+        return;
+    };
+    let mut map = varied_map(3000, 11);
+    let mut s = lidar_ins::store::postgres::PgStore::open(&url).unwrap();
+    s.load(&lidar_ins::store::map_file(0, None, map.clone()))
+        .unwrap();
+    let changed = wall_ab(1, [500.0, 500.0], [530.0, 540.0]);
+    let added = wall_ab(9001, [10.0, 20.0], [13.0, 24.0]);
+    let ops = vec![MapOp::Change(changed), MapOp::Add(added)];
+    applied(
+        &s.apply(&update("pg1", &[], ops), 1, &Limits::default())
+            .unwrap(),
+    );
+    map[0] = changed;
+    map.push(added);
+    let mut sql = ::postgres::Client::connect(&url, ::postgres::NoTls).unwrap();
+    assert_catalog(&mut sql);
+    assert_generic_plan_scans_the_index(&mut sql);
+    for p in &map {
+        assert_trace(&mut sql, p);
+    }
+}
+
+fn assert_catalog(sql: &mut ::postgres::Client) {
+    let r = sql
+        .query_one(
+            "SELECT type, srid, coord_dimension FROM geometry_columns \
+             WHERE f_table_name = 'planes' AND f_geometry_column = 'footprint'",
+            &[],
+        )
+        .unwrap();
+    let col: (String, i32, i32) = (r.get(0), r.get(1), r.get(2));
+    assert_eq!(col, ("GEOMETRY".into(), 0, 2));
+    let am: Vec<String> = sql
+        .query(
+            "SELECT am.amname::text FROM pg_index i JOIN pg_class c ON c.oid = i.indexrelid \
+             JOIN pg_am am ON am.oid = c.relam JOIN pg_attribute a ON a.attrelid = i.indrelid \
+             AND a.attnum = ANY (i.indkey) \
+             WHERE i.indrelid = 'planes'::regclass AND a.attname = 'footprint'",
+            &[],
+        )
+        .unwrap()
+        .iter()
+        .map(|r| r.get(0))
+        .collect();
+    assert_eq!(am, ["gist"]);
+}
+
+fn assert_generic_plan_scans_the_index(sql: &mut ::postgres::Client) {
+    sql.batch_execute("ANALYZE planes; SET plan_cache_mode = force_generic_plan")
+        .unwrap();
+    let region = lidar_ins::store::postgres::REGION;
+    sql.batch_execute(&format!("PREPARE region AS {region}"))
+        .unwrap();
+    let plan: Vec<String> = sql
+        .query(
+            "EXPLAIN EXECUTE region(900, 900, 1100, 1100, 3, 4, 3, 4)",
+            &[],
+        )
+        .unwrap()
+        .iter()
+        .map(|r| r.get(0))
+        .collect();
+    let plan = plan.join("\n");
+    println!("{plan}");
+    assert!(
+        plan.contains("Index Scan on planes_footprint")
+            || plan.contains("Index Scan using planes_footprint"),
+        "{plan}"
+    );
+}
+
+/// The stored geometry of `p`, read with PostGIS's functions, against its extent.
+fn assert_trace(sql: &mut ::postgres::Client, p: &Plane) {
+    let r = sql
+        .query_one(
+            "SELECT ST_GeometryType(footprint), ST_AsText(footprint), ST_Length(footprint), \
+             ST_Area(footprint), ST_Perimeter(footprint), ST_XMin(footprint), \
+             ST_XMax(footprint), ST_YMin(footprint), ST_YMax(footprint), ST_SRID(footprint) \
+             FROM planes WHERE id = $1",
+            &[&(p.id as i64)],
+        )
+        .unwrap();
+    let (kind, text): (String, String) = (r.get(0), r.get(1));
+    let f = |k: usize| r.get::<_, f64>(k);
+    let close = |a: f64, b: f64| (a - b).abs() <= 1e-9 * (1.0 + b.abs());
+    let bbox = corner_box(p);
+    let got = [f(5), f(6), f(7), f(8)];
+    assert!(
+        (0..4).all(|k| close(got[k], bbox[k])),
+        "plane {}: {got:?} vs {bbox:?}",
+        p.id
+    );
+    assert_eq!(r.get::<_, i32>(9), 0);
+    let (u, v) = (p.extent.u.xy(), p.extent.v.xy());
+    if v.norm() < 1e-12 {
+        assert_eq!(kind, "ST_LineString", "plane {}: {text}", p.id);
+        assert!(
+            close(f(2), u.norm()),
+            "plane {}: length {} vs {}",
+            p.id,
+            f(2),
+            u.norm()
+        );
+        let pts = points_of(&text);
+        let (a, b) = (p.extent.origin.xy(), p.extent.origin.xy() + u);
+        let near = |q: [f64; 2], c: nalgebra::Vector2<f64>| close(q[0], c.x) && close(q[1], c.y);
+        assert_eq!(pts.len(), 2, "{text}");
+        assert!(
+            (near(pts[0], a) && near(pts[1], b)) || (near(pts[0], b) && near(pts[1], a)),
+            "plane {}: {text} vs {a:?}–{b:?}",
+            p.id
+        );
+    } else {
+        assert_eq!(kind, "ST_Polygon", "plane {}: {text}", p.id);
+        let area = (u.x * v.y - u.y * v.x).abs();
+        assert!(close(f(3), area), "plane {}: area {} vs {area}", p.id, f(3));
+        assert!(close(f(4), 2.0 * (u.norm() + v.norm())), "plane {}", p.id);
+    }
+}
+
+/// The points of a WKT `LINESTRING(x y,x y)` or `POLYGON((…))`.
+fn points_of(wkt: &str) -> Vec<[f64; 2]> {
+    let inner = wkt.trim_start_matches(|c: char| c.is_ascii_alphabetic() || c == '(');
+    inner
+        .trim_end_matches(')')
+        .split(',')
+        .map(|pt| {
+            let xy: Vec<f64> = pt.split_whitespace().map(|x| x.parse().unwrap()).collect();
+            [xy[0], xy[1]]
+        })
+        .collect()
+}
+
+/// The schema before PostGIS (footprints as the built-in `box`), as that version created it.
+const BOX_SCHEMA: &str = "
+CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE planes (id BIGINT PRIMARY KEY, footprint BOX NOT NULL, body BYTEA NOT NULL);
+CREATE INDEX planes_footprint ON planes USING gist (footprint);
+CREATE TABLE tiles (tile_n INT NOT NULL, tile_e INT NOT NULL,
+  version BIGINT NOT NULL, planes BIGINT NOT NULL, PRIMARY KEY (tile_n, tile_e));
+CREATE TABLE history (version BIGINT PRIMARY KEY, id TEXT NOT NULL, entry TEXT NOT NULL);
+CREATE TABLE acks (id TEXT PRIMARY KEY, request TEXT NOT NULL, ack TEXT NOT NULL);
+CREATE SEQUENCE map_version;
+INSERT INTO meta VALUES ('base_version', '0');
+";
+
+/// A database of the `box` schema is migrated when opened: the footprint becomes a PostGIS
+/// geometry under GiST, every plane is kept and found by the same regions as on SQLite, and
+/// updates apply; a second open finds nothing to migrate.
+#[test]
+fn postgres_a_box_schema_is_migrated_to_postgis() {
+    let Some(StoreConfig::Postgres { url }) = postgres_config("migrate") else {
+        return;
+    };
+    let map = varied_map(500, 21);
+    let mut old = ::postgres::Client::connect(&url, ::postgres::NoTls).unwrap();
+    old.batch_execute(BOX_SCHEMA).unwrap();
+    for p in &map {
+        let b = corner_box(p);
+        old.execute(
+            "INSERT INTO planes VALUES ($1, box(point($2, $3), point($4, $5)), $6)",
+            &[
+                &(p.id as i64),
+                &b[0],
+                &b[2],
+                &b[1],
+                &b[3],
+                &lidar_ins::store::plane_bytes(p),
+            ],
+        )
+        .unwrap();
+    }
+    for (t, n) in lidar_ins::store::tile_counts(&map) {
+        old.execute(
+            "INSERT INTO tiles VALUES ($1, $2, 0, $3)",
+            &[&t[0], &t[1], &(n as i64)],
+        )
+        .unwrap();
+    }
+    let mut s = lidar_ins::store::postgres::PgStore::open(&url).unwrap();
+    assert_catalog(&mut old);
+    assert_eq!(s.export().unwrap().planes, map);
+    for (c, r) in region_queries(&map, 22) {
+        assert_eq!(
+            ids(&mut s, c, r),
+            brute_region(&map, c, r),
+            "at {c:?} r {r}"
+        );
+    }
+    let up = update("after-migration", &[], vec![MapOp::Retire(map[0].id)]);
+    applied(&s.apply(&up, 1, &Limits::default()).unwrap());
+    drop(s);
+    let mut s = lidar_ins::store::postgres::PgStore::open(&url).unwrap();
+    assert_eq!(s.summary().unwrap().planes, 499);
+    for p in &map[1..] {
+        assert_trace(&mut old, p);
+    }
+}
 
 /// A small tmpfs mounted for the test (root), unmounted when dropped.
 struct SmallDisk {
