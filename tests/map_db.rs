@@ -512,7 +512,8 @@ fn assert_catalog(sql: &mut ::postgres::Client) {
         )
         .unwrap();
     let col: (String, i32, i32) = (r.get(0), r.get(1), r.get(2));
-    assert_eq!(col, ("GEOMETRY".into(), 0, 2));
+    let srid = lidar_ins::store::postgres::SRID;
+    assert_eq!(col, ("GEOMETRY".into(), srid, 2));
     let am: Vec<String> = sql
         .query(
             "SELECT am.amname::text FROM pg_index i JOIN pg_class c ON c.oid = i.indexrelid \
@@ -573,7 +574,7 @@ fn assert_trace(sql: &mut ::postgres::Client, p: &Plane) {
         "plane {}: {got:?} vs {bbox:?}",
         p.id
     );
-    assert_eq!(r.get::<_, i32>(9), 0);
+    assert_eq!(r.get::<_, i32>(9), lidar_ins::store::postgres::SRID);
     let (u, v) = (p.extent.u.xy(), p.extent.v.xy());
     if v.norm() < 1e-12 {
         assert_eq!(kind, "ST_LineString", "plane {}: {text}", p.id);
@@ -612,6 +613,40 @@ fn points_of(wkt: &str) -> Vec<[f64; 2]> {
             [xy[0], xy[1]]
         })
         .collect()
+}
+
+/// PostGIS is not a trusted extension: a role that may not create it is told so with the
+/// remedy (a typed refusal, not the server's bare error), and once a superuser has created it in
+/// the database the same role opens the store (`IF NOT EXISTS` then asks for no privilege).
+#[test]
+fn postgres_a_role_that_may_not_create_postgis_is_told_the_remedy() {
+    let Some(StoreConfig::Postgres { url }) = postgres_config("role") else {
+        return;
+    };
+    let role = format!("plain_{}", std::process::id());
+    let mut admin = ::postgres::Client::connect(&url, ::postgres::NoTls).unwrap();
+    admin
+        .batch_execute(&format!(
+            "DROP ROLE IF EXISTS {role}; CREATE ROLE {role} LOGIN; \
+             GRANT ALL ON SCHEMA public TO {role}"
+        ))
+        .unwrap();
+    let as_role = format!("{url} user={role}"); // libpq: the last `user` wins
+    let err = match lidar_ins::store::postgres::PgStore::open(&as_role) {
+        Err(e) => e.to_string(),
+        Ok(_) => panic!("a plain role created PostGIS"),
+    };
+    println!("{err}");
+    assert!(
+        err.contains("may not create the extension 'postgis'")
+            && err.contains("a superuser runs `CREATE EXTENSION postgis` once"),
+        "{err}"
+    );
+    admin.batch_execute("CREATE EXTENSION postgis").unwrap();
+    let mut s = lidar_ins::store::postgres::PgStore::open(&as_role).unwrap();
+    s.load(&lidar_ins::store::map_file(0, None, city()))
+        .unwrap();
+    assert_eq!(ids(&mut s, [1005.0, 20.0], 60.0), vec![11]);
 }
 
 /// The schema before PostGIS (footprints as the built-in `box`), as that version created it.

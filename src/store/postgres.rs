@@ -15,7 +15,7 @@
 //!
 //! A footprint is the plane's horizontal trace: the convex hull of its rectangle's four
 //! corners projected on (north, east) — a `LINESTRING` for a vertical wall, a `POLYGON` for a
-//! tilted plane (a `POINT` if degenerate). Its bounding box is exactly [`footprint`]'s, the
+//! tilted plane (a `POINT` if degenerate), built by [`trace_wkb`]. Its bounding box is exactly [`footprint`]'s, the
 //! region test both backends share ([`super::MapBackend::region`]: footprints meeting the
 //! square `center ± r`); the index's boxes are single precision rounded outwards, so `&&`
 //! finds a superset and [`meets`] keeps exactly the planes the SQLite backend returns.
@@ -40,14 +40,25 @@ use std::collections::{BTreeMap, HashMap};
 /// The spatial reference of every footprint: 0, local Cartesian metres of G (module doc).
 pub const SRID: i32 = 0;
 
+/// [`SRID`] as SQL text, for the statements (`concat!` takes literals only); tests/map_db.rs
+/// checks the stored geometries' SRID against [`SRID`].
+macro_rules! srid_sql {
+    () => {
+        "0"
+    };
+}
+
 /// The Debian package of PostGIS for a server of this major version (Debian's naming).
 pub fn postgis_package(server_major: u32) -> String {
     format!("postgresql-{server_major}-postgis-3")
 }
 
-const TABLES: &str = "
+const TABLES: &str = concat!(
+    "
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
-CREATE TABLE IF NOT EXISTS planes (id BIGINT PRIMARY KEY, footprint geometry(Geometry, 0) NOT NULL,
+CREATE TABLE IF NOT EXISTS planes (id BIGINT PRIMARY KEY, footprint geometry(Geometry, ",
+    srid_sql!(),
+    ") NOT NULL,
   body BYTEA NOT NULL);
 CREATE TABLE IF NOT EXISTS tiles (tile_n INT NOT NULL, tile_e INT NOT NULL,
   version BIGINT NOT NULL, planes BIGINT NOT NULL, PRIMARY KEY (tile_n, tile_e));
@@ -55,44 +66,23 @@ CREATE TABLE IF NOT EXISTS history (version BIGINT PRIMARY KEY, id TEXT NOT NULL
   entry TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS acks (id TEXT PRIMARY KEY, request TEXT NOT NULL, ack TEXT NOT NULL);
 CREATE SEQUENCE IF NOT EXISTS map_version;
-";
+"
+);
 
 const INDEXES: &str =
     "CREATE INDEX IF NOT EXISTS planes_footprint ON planes USING gist (footprint);";
 
-/// A footprint from the four corners' (north, east), given as SQL expressions: the convex hull
-/// of the four points (SRID 0, `ST_MakePoint`'s default).
+/// A footprint from its WKB ([`trace_wkb`]) as SQL, in [`SRID`].
 macro_rules! trace_sql {
-    ($n0:literal, $e0:literal, $n1:literal, $e1:literal,
-     $n2:literal, $e2:literal, $n3:literal, $e3:literal) => {
-        concat!(
-            "ST_ConvexHull(ST_MakeLine(ARRAY[ST_MakePoint(",
-            $n0,
-            ", ",
-            $e0,
-            "), ST_MakePoint(",
-            $n1,
-            ", ",
-            $e1,
-            "), ST_MakePoint(",
-            $n2,
-            ", ",
-            $e2,
-            "), ST_MakePoint(",
-            $n3,
-            ", ",
-            $e3,
-            ")]))"
-        )
+    ($wkb:literal) => {
+        concat!("ST_GeomFromWKB(", $wkb, ", ", srid_sql!(), ")")
     };
 }
 
-/// Rows of (id, the corners' coordinates, body) from arrays, for bulk writes.
+/// Rows of (id, footprint WKB, body) from arrays, for bulk writes.
 macro_rules! unnest_planes {
     () => {
-        "unnest($1::bigint[], $2::float8[], $3::float8[], $4::float8[], $5::float8[], \
-         $6::float8[], $7::float8[], $8::float8[], $9::float8[], $10::bytea[]) \
-         AS t(i, n0, e0, n1, e1, n2, e2, n3, e3, x)"
+        "unnest($1::bigint[], $2::bytea[], $3::bytea[]) AS t(i, g, x)"
     };
 }
 
@@ -110,8 +100,9 @@ const VERSION: &str = concat!("SELECT ", version_sql!());
 /// square's min north, min east, max north, max east; `$5..$8`: its tiles' rows and columns.
 pub const REGION: &str = concat!(
     "SELECT coalesce((SELECT array_agg(body ORDER BY id) FROM planes \
-      WHERE footprint && ST_MakeEnvelope($1, $2, $3, $4, 0)), '{}'), \
-    coalesce(t.n, '{}'), coalesce(t.e, '{}'), coalesce(t.v, '{}'), ",
+      WHERE footprint && ST_MakeEnvelope($1, $2, $3, $4, ",
+    srid_sql!(),
+    ")), '{}'), coalesce(t.n, '{}'), coalesce(t.e, '{}'), coalesce(t.v, '{}'), ",
     version_sql!(),
     " FROM (SELECT array_agg(tile_n ORDER BY tile_n, tile_e) AS n, \
       array_agg(tile_e ORDER BY tile_n, tile_e) AS e, \
@@ -175,6 +166,12 @@ fn create_schema(tx: &mut Transaction<'_>) -> Result<(), StoreError> {
 /// `CREATE EXTENSION IF NOT EXISTS postgis`; a server without it, or a role that may not
 /// create it, is named with the remedy rather than left as the server's bare error.
 fn create_postgis(tx: &mut Transaction<'_>) -> Result<(), StoreError> {
+    // installed already (every open but the first): skip the scan of the server's extension
+    // folder that `pg_available_extensions` is (~4 ms)
+    let installed = "SELECT 1 FROM pg_extension WHERE extname = 'postgis'";
+    if tx.query_opt(installed, &[])?.is_some() {
+        return Ok(());
+    }
     let available = tx
         .query_opt(
             "SELECT 1 FROM pg_available_extensions WHERE name = 'postgis'",
@@ -192,13 +189,23 @@ fn create_postgis(tx: &mut Transaction<'_>) -> Result<(), StoreError> {
     }
     match tx.batch_execute("CREATE EXTENSION IF NOT EXISTS postgis") {
         Err(e) if e.code() == Some(&SqlState::INSUFFICIENT_PRIVILEGE) => {
+            let why = e.as_db_error().map_or(e.to_string(), |d| d.message().to_string());
             Err(StoreError::Refused(format!(
-                "PostgreSQL: this role may not create the extension 'postgis' ({e}): a \
+                "PostgreSQL: this role may not create the extension 'postgis' ({why}): a \
                  superuser runs `CREATE EXTENSION postgis` once in this database"
             )))
         }
         r => Ok(r?),
     }
+}
+
+/// Load PostGIS's library into the connection's server process now, as part of opening it: a
+/// process loads it at its first PostGIS call (20–30 ms here, `\timing` in psql), which would
+/// otherwise fall on the connection's first region query or update (100 senders' first
+/// updates: 1000 updates/s → 500 updates/s, `bench map`).
+fn load_postgis(client: &mut Client) -> Result<(), StoreError> {
+    client.batch_execute("SELECT postgis_lib_version()")?;
+    Ok(())
 }
 
 /// Is `planes.footprint` the built-in `box` of the schema before PostGIS?
@@ -215,11 +222,13 @@ fn footprint_is_box(tx: &mut Transaction<'_>) -> Result<bool, StoreError> {
 /// keeps only the bounding box, not the trace), 10 000 planes per statement; the caller's
 /// transaction makes it all or nothing, and [`INDEXES`] then builds the GiST index anew.
 fn migrate_box_footprints(tx: &mut Transaction<'_>) -> Result<(), StoreError> {
-    tx.batch_execute(
+    tx.batch_execute(concat!(
         "DROP INDEX IF EXISTS planes_footprint; \
          ALTER TABLE planes DROP COLUMN footprint; \
-         ALTER TABLE planes ADD COLUMN footprint geometry(Geometry, 0);",
-    )?;
+         ALTER TABLE planes ADD COLUMN footprint geometry(Geometry, ",
+        srid_sql!(),
+        ");"
+    ))?;
     let mut after = 0i64;
     loop {
         let rows = tx.query(
@@ -237,7 +246,7 @@ fn migrate_box_footprints(tx: &mut Transaction<'_>) -> Result<(), StoreError> {
             &planes,
             concat!(
                 "UPDATE planes p SET footprint = ",
-                trace_sql!("n0", "e0", "n1", "e1", "n2", "e2", "n3", "e3"),
+                trace_sql!("g"),
                 " FROM ",
                 unnest_planes!(),
                 " WHERE p.id = t.i"
@@ -256,6 +265,7 @@ impl PgStore {
         let mut tx = client.transaction()?;
         create_schema(&mut tx)?;
         tx.commit()?;
+        load_postgis(&mut client)?;
         Ok(PgStore {
             url: url.to_string(),
             client,
@@ -283,6 +293,7 @@ impl PgStore {
 
     fn reopen(&mut self) -> Result<(), StoreError> {
         self.client = connect(&self.url)?;
+        load_postgis(&mut self.client)?;
         self.statements = Statements::default(); // they belong to the old connection
         self.reconnects += 1;
         Ok(())
@@ -358,19 +369,16 @@ impl Txn for PgTxn<'_> {
         };
         let update = self.st(concat!(
             "UPDATE planes SET footprint = ",
-            trace_sql!("$2", "$3", "$4", "$5", "$6", "$7", "$8", "$9"),
-            ", body = $10 WHERE id = $1"
+            trace_sql!("$2"),
+            ", body = $3 WHERE id = $1"
         ))?;
-        let c = corners_ne(p);
-        let (id, body) = (id as i64, plane_bytes(p));
-        let args: [&(dyn ToSql + Sync); 10] = [
-            &id, &c[0], &c[1], &c[2], &c[3], &c[4], &c[5], &c[6], &c[7], &body,
-        ];
+        let (id, wkb, body) = (id as i64, trace_wkb(p), plane_bytes(p));
+        let args: [&(dyn ToSql + Sync); 3] = [&id, &wkb, &body];
         if self.tx.execute(&update, &args)? == 0 {
             let insert = self.st(concat!(
                 "INSERT INTO planes (id, footprint, body) VALUES ($1, ",
-                trace_sql!("$2", "$3", "$4", "$5", "$6", "$7", "$8", "$9"),
-                ", $10)"
+                trace_sql!("$2"),
+                ", $3)"
             ))?;
             self.tx.execute(&insert, &args)?;
         }
@@ -643,31 +651,61 @@ fn insert_planes(tx: &mut Transaction<'_>, planes: &[Plane]) -> Result<(), Store
         planes,
         concat!(
             "INSERT INTO planes (id, footprint, body) SELECT i, ",
-            trace_sql!("n0", "e0", "n1", "e1", "n2", "e2", "n3", "e3"),
+            trace_sql!("g"),
             ", x FROM ",
             unnest_planes!()
         ),
     )
 }
 
-/// `sql` (over [`unnest_planes`]'s rows) with the planes' ids, corners and bodies as arrays.
+/// `sql` (over [`unnest_planes`]'s rows) with the planes' ids, footprints and bodies as arrays.
 fn write_planes(tx: &mut Transaction<'_>, planes: &[Plane], sql: &str) -> Result<(), StoreError> {
-    let c: Vec<[f64; 8]> = planes.iter().map(corners_ne).collect();
-    let col = |k: usize| c.iter().map(|x| x[k]).collect::<Vec<f64>>();
-    let cols: [Vec<f64>; 8] = std::array::from_fn(col);
     let ids: Vec<i64> = planes.iter().map(|p| p.id as i64).collect();
+    let traces: Vec<Vec<u8>> = planes.iter().map(trace_wkb).collect();
     let bodies: Vec<Vec<u8>> = planes.iter().map(plane_bytes).collect();
-    let mut args: Vec<&(dyn ToSql + Sync)> = vec![&ids];
-    args.extend(cols.iter().map(|v| v as &(dyn ToSql + Sync)));
-    args.push(&bodies);
-    tx.execute(sql, &args)?;
+    tx.execute(sql, &[&ids, &traces, &bodies])?;
     Ok(())
 }
 
-/// The (north, east) of the plane's four corners, in `Rect::corners`'s order: the points whose convex hull is the footprint ([`trace_sql`]).
-fn corners_ne(p: &Plane) -> [f64; 8] {
-    let k = p.extent.corners();
-    [
-        k[0].x, k[0].y, k[1].x, k[1].y, k[2].x, k[2].y, k[3].x, k[3].y,
-    ]
+/// A plane's footprint as WKB (little-endian, 2-D; x north, y east): its rectangle projected on
+/// the horizontal, the parallelogram `o, o + u, o + u + v, o + v` — convex, so the four points'
+/// hull — as a `POLYGON`; when it has no area (a vertical wall), the `LINESTRING` between the
+/// two projected corners farthest apart (a `POINT` if they coincide). Its vertices are projected
+/// corners, so its bounding box is exactly [`footprint`]'s. Built here rather than by PostGIS
+/// (`ST_ConvexHull` through GEOS cost 5.5 µs a plane, +5 s on loading 1 M planes).
+pub fn trace_wkb(p: &Plane) -> Vec<u8> {
+    let (o, u, v) = (p.extent.origin.xy(), p.extent.u.xy(), p.extent.v.xy());
+    let k = [o, o + u, o + u + v, o + v];
+    let mut out = vec![1u8]; // little-endian
+    let put = |out: &mut Vec<u8>, pts: &[nalgebra::Vector2<f64>]| {
+        for q in pts {
+            out.extend(q.x.to_le_bytes());
+            out.extend(q.y.to_le_bytes());
+        }
+    };
+    if u.perp(&v) != 0.0 {
+        out.extend(3u32.to_le_bytes()); // POLYGON, one ring of 5 points (closed)
+        out.extend(1u32.to_le_bytes());
+        out.extend(5u32.to_le_bytes());
+        put(&mut out, &[k[0], k[1], k[2], k[3], k[0]]);
+        return out;
+    }
+    let pairs = [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)];
+    let far = pairs
+        .into_iter()
+        .max_by(|a, b| {
+            (k[a.0] - k[a.1])
+                .norm_squared()
+                .total_cmp(&(k[b.0] - k[b.1]).norm_squared())
+        })
+        .unwrap_or((0, 0));
+    if k[far.0] == k[far.1] {
+        out.extend(1u32.to_le_bytes()); // POINT
+        put(&mut out, &[k[0]]);
+    } else {
+        out.extend(2u32.to_le_bytes()); // LINESTRING of 2 points
+        out.extend(2u32.to_le_bytes());
+        put(&mut out, &[k[far.0], k[far.1]]);
+    }
+    out
 }
