@@ -189,7 +189,9 @@ fn create_postgis(tx: &mut Transaction<'_>) -> Result<(), StoreError> {
     }
     match tx.batch_execute("CREATE EXTENSION IF NOT EXISTS postgis") {
         Err(e) if e.code() == Some(&SqlState::INSUFFICIENT_PRIVILEGE) => {
-            let why = e.as_db_error().map_or(e.to_string(), |d| d.message().to_string());
+            let why = e
+                .as_db_error()
+                .map_or(e.to_string(), |d| d.message().to_string());
             Err(StoreError::Refused(format!(
                 "PostgreSQL: this role may not create the extension 'postgis' ({why}): a \
                  superuser runs `CREATE EXTENSION postgis` once in this database"
@@ -201,8 +203,8 @@ fn create_postgis(tx: &mut Transaction<'_>) -> Result<(), StoreError> {
 
 /// Load PostGIS's library into the connection's server process now, as part of opening it: a
 /// process loads it at its first PostGIS call (20–30 ms here, `\timing` in psql), which would
-/// otherwise fall on the connection's first region query or update (100 senders' first
-/// updates: 1000 updates/s → 500 updates/s, `bench map`).
+/// otherwise fall on the connection's first region query or update (`bench map` opens its 100
+/// senders' connections before its clock starts; their first updates then paid it).
 fn load_postgis(client: &mut Client) -> Result<(), StoreError> {
     client.batch_execute("SELECT postgis_lib_version()")?;
     Ok(())
