@@ -15,10 +15,11 @@
 //!
 //! A footprint is the plane's horizontal trace: the convex hull of its rectangle's four
 //! corners projected on (north, east) — a `LINESTRING` for a vertical wall, a `POLYGON` for a
-//! tilted plane (a `POINT` if degenerate), built by [`trace_wkb`]. Its bounding box is exactly [`footprint`]'s, the
-//! region test both backends share ([`super::MapBackend::region`]: footprints meeting the
-//! square `center ± r`); the index's boxes are single precision rounded outwards, so `&&`
-//! finds a superset and [`meets`] keeps exactly the planes the SQLite backend returns.
+//! tilted plane (a `POINT` if degenerate), built by [`trace_wkb`]. Its bounding box is exactly
+//! [`footprint`]'s, the region test both backends share ([`super::MapBackend::region`]:
+//! footprints meeting the square `center ± r`); the index's boxes are single precision rounded
+//! outwards, so `&&` finds a superset and [`meets`] keeps exactly the planes the SQLite
+//! backend returns.
 //!
 //! # An older database
 //! A database whose `planes.footprint` is the built-in `box` of earlier versions is migrated in
