@@ -80,6 +80,57 @@ async fn pipeline_equals_offline_with_one_and_three_workers() {
     session.close().await.unwrap();
 }
 
+/// An IMU gap longer than the filter bridges (the IMU's computer cut off from fusion's) with
+/// no state to resume from: fusion publishes nothing past the gap (offline stops there too),
+/// and its `/health` says degraded and why for as long as it is stuck, not its last status.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_imu_gap_fusion_cannot_cross_is_reported_in_its_health() {
+    use lidar_ins::service::telemetry::HealthStatus;
+    let (h, mut recs) = city(20.0);
+    let gap = 8_000_000_000..11_000_000_000;
+    // everything from the cut-off computer: IMU, scans, GNSS (measurements inside a gap would
+    // let the filter step across it on interpolated samples)
+    recs.retain(|r| matches!(r, Record::Truth(_)) || !gap.contains(&r.t_ns()));
+    let offline = run(&h, &recs, Aiding::GnssLidar, 100_000_000).unwrap();
+    let last = offline.rows.last().unwrap().t_ns;
+    assert!(last < gap.start, "offline stops at the gap: {last}");
+    let vehicle = Name::vehicle("gap-car").unwrap();
+    let session = open_session(&ZenohOpts::loopback()).await.unwrap();
+    let opts = PipelineOpts::paced(1, 300_000_000, 100_000_000);
+    let tel = Telemetry::new();
+    let (watch_tel, (stop_tx, mut stop)) = (tel.clone(), tokio::sync::oneshot::channel::<()>());
+    let watcher = tokio::spawn(async move {
+        let mut seen = Vec::<(HealthStatus, String)>::new();
+        while stop.try_recv().is_err() {
+            if let Some(f) = watch_tel.health().get("fusion") {
+                if seen.last() != Some(&(f.status, f.detail.clone())) {
+                    seen.push((f.status, f.detail.clone()));
+                }
+            }
+            tokio::time::sleep(std::time::Duration::from_millis(5)).await;
+        }
+        seen
+    });
+    let out = pipeline_within_300_s(&session, &tel, &vehicle, &h, &recs, &opts).await;
+    let _ = stop_tx.send(());
+    let seen = watcher.await.unwrap();
+    assert_same(&out.rows, &offline, "up to the gap");
+    let stuck: Vec<_> = seen
+        .iter()
+        .filter(|(st, d)| *st == HealthStatus::Degraded && d.starts_with("IMU gap of "))
+        .collect();
+    assert!(
+        stuck.iter().any(|(_, d)| d.contains("resume is off")),
+        "{seen:?}"
+    );
+    println!(
+        "fusion's health while stuck, first and last: {:?} … {:?}",
+        stuck.first(),
+        stuck.last()
+    );
+    session.close().await.unwrap();
+}
+
 /// Sweeping scanners: the beam timing travels on `ScanMsg` and `LinesMsg.sweep`, and fusion's
 /// deskew gives the same trajectory through the pipeline as offline (not the one without it).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

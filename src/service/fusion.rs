@@ -349,6 +349,7 @@ impl Fusion {
         let Some(gap_s) = self.seq.nav.engine().and_then(|e| e.imu_gap_s()) else {
             return;
         };
+        self.report_gap(gap_s);
         let recently = |t: std::time::Instant| t.elapsed() < Duration::from_secs(1);
         if !self.opts.resume || self.gap_asked.is_some_and(recently) {
             return;
@@ -371,10 +372,26 @@ impl Fusion {
         }
         self.seq.nav.resume(x, p, &(&r.imu).into());
         self.counts.resumed_after_gap += 1;
+        self.report_integrity();
         tracing::info!(
             "fusion: IMU gap of {gap_s:.1} s: resumed from the propagator's state at {} ns",
             x.t_ns
         );
+    }
+
+    /// `/health` while the engine is stuck on an IMU gap: degraded, saying what it waits for
+    /// (it publishes nothing until it resumes, so integrity alone would still read as before).
+    fn report_gap(&self, gap_s: f64) {
+        let waiting = if self.opts.resume {
+            "waiting for the propagator's state to resume from"
+        } else {
+            "resume is off: restart fusion (or turn resume on)"
+        };
+        let detail = format!(
+            "IMU gap of {gap_s:.1} s: the filter refuses every later IMU sample; {waiting}; map version {}",
+            self.counts.map_version
+        );
+        self.tel.set_health(STAGE, HealthStatus::Degraded, detail);
     }
 
     /// The map before any measurement, so every run with the same map processes alike.
