@@ -61,9 +61,15 @@ pub async fn run(
     let mut publishers = HashMap::new();
     for l in &lidars {
         let name = keys::Name::new(&l.name).map_err(anyhow::Error::msg)?;
+        // Lines must not be lost (Block), so they travel at their own priority: a blocked push
+        // holds its link's queue of that priority (up to Zenoh's `wait_before_close`, 5 s),
+        // and at `Data` it held up every sensor stream a router forwards over that link — the
+        // IMU to the propagator beside it stalled 4.9 s when fusion's computer was cut off
+        // (tests/deploy.rs, the A ↔ B partition).
         let p = session
             .declare_publisher(keys::lines(&vehicle, &name))
             .congestion_control(CongestionControl::Block)
+            .priority(zenoh::qos::Priority::DataLow)
             .await
             .map_err(e)?;
         publishers.insert(l.name.clone(), std::sync::Arc::new(p));
