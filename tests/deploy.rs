@@ -1,13 +1,13 @@
-//! The deploy/ layout run as separate processes on loopback: two Zenoh routers (fleet and
-//! vehicle), the map server, fusion, the propagator, extractor processes and the simulated
-//! vehicle, each started from its deploy/ config file with its addresses moved to loopback by
-//! flags. The same log gives the same trajectory as offline (every aid of the shipped fusion
+//! The deploy/ layout run as separate processes on loopback: three Zenoh routers (the fleet's
+//! and the vehicle's computers B and A, A's connected to B's), the map server, fusion (B), the
+//! propagator, extractor processes and the simulated vehicle (A), each started from its
+//! deploy/ config file with its addresses moved to loopback by flags. The same log gives the same trajectory as offline (every aid of the shipped fusion
 //! config, wheel speed and NHC included) with 1 and 3 extractor processes;
 //! killed stages come back; the map server keeps an acknowledged update across a kill; a
 //! fleet partitioned off (its own network namespace, the veth cable pulled) leaves the vehicle
 //! navigating, and the update it missed arrives when the cable is back; the vehicle's computers
-//! A and B partitioned (B in a namespace) leave the propagator dead-reckoning and `degraded`,
-//! and fusion resumes after. The namespace tests need root and say so when skipped.
+//! A and B partitioned (B in a namespace, A's router linked to it over the veth) leave the
+//! propagator dead-reckoning and `degraded`, and fusion resumes after. The namespace tests need root and say so when skipped.
 
 mod common;
 
@@ -99,11 +99,12 @@ fn cfg(rel: &str) -> String {
         for f in [
             "fleet/router.toml",
             "fleet/map-server.toml",
+            "vehicle/computer-a/router.toml",
             "vehicle/computer-a/extractor.toml",
             "vehicle/computer-a/vehicle-sim.toml",
+            "vehicle/computer-a/propagator.toml",
             "vehicle/computer-b/router.toml",
             "vehicle/computer-b/fusion.toml",
-            "vehicle/computer-b/propagator.toml",
         ] {
             let text = std::fs::read_to_string(format!("{ROOT}/deploy/{f}")).unwrap();
             let mut v: toml::Table = toml::from_str(&text).unwrap();
@@ -127,7 +128,10 @@ struct Layout {
     log: PathBuf,
     map: PathBuf,
     fleet_port: u16,
+    /// Computer B's router.
     vehicle_port: u16,
+    /// Computer A's router.
+    a_port: u16,
     header: Header,
     records: Vec<Record>,
 }
@@ -147,6 +151,7 @@ fn layout(tag: &str, duration_s: f64) -> Layout {
         map,
         fleet_port: common::free_port(),
         vehicle_port: common::free_port(),
+        a_port: common::free_port(),
         header,
         records,
     }
@@ -170,10 +175,12 @@ impl Drop for Layout {
 }
 
 impl Layout {
+    /// The fleet's router and the vehicle's two, on loopback.
     fn routers(&self) -> Vec<Proc> {
         let f = tcp(self.fleet_port);
         let fleet = self.fleet_router(None, &[&f]);
-        vec![fleet, self.vehicle_router(&f)]
+        let [b, a] = self.vehicle_routers(None, &f);
+        vec![fleet, b, a]
     }
 
     /// The fleet's router (in `netns`, if given), listening on `listen`.
@@ -188,22 +195,42 @@ impl Layout {
         p
     }
 
-    /// The vehicle's router (computer B), on loopback, connected to the fleet at `fleet`.
-    fn vehicle_router(&self, fleet: &str) -> Proc {
-        let v = tcp(self.vehicle_port);
-        self.router_in(None, "router-vehicle", &[&v], fleet)
+    /// The vehicle's routers: computer B's (in `b_netns` if given, there listening on the
+    /// veth's address too) connected to the fleet at `fleet`, and computer A's, here on
+    /// loopback, connected to B's (over the veth if B is in a namespace).
+    fn vehicle_routers(&self, b_netns: Option<&NetNs>, fleet: &str) -> [Proc; 2] {
+        let b_local = tcp(self.vehicle_port);
+        let b_ep = match b_netns {
+            Some(ns) => format!("tcp/{}:{}", ns.there_ip, self.vehicle_port),
+            None => b_local.clone(),
+        };
+        let mut listen = vec![b_local.as_str()];
+        if b_netns.is_some() {
+            listen.insert(0, &b_ep);
+        }
+        let b = self.router_in(b_netns, Computer::B, &listen, fleet);
+        std::thread::sleep(Duration::from_millis(300));
+        let a = self.router_in(None, Computer::A, &[&tcp(self.a_port)], &b_ep);
+        std::thread::sleep(Duration::from_millis(300));
+        [b, a]
     }
 
-    /// A vehicle router from computer B's file (in `netns`, if given), listening on `listen`,
-    /// connected to `connect`.
-    fn router_in(&self, netns: Option<&NetNs>, name: &str, listen: &[&str], connect: &str) -> Proc {
-        let file = cfg("vehicle/computer-b/router.toml");
+    /// A vehicle router from `computer`'s file (in `netns`, if given), listening on `listen`,
+    /// connected to `connect`; its log is `router-a.log` or `router-b.log`.
+    fn router_in(
+        &self,
+        netns: Option<&NetNs>,
+        computer: Computer,
+        listen: &[&str],
+        connect: &str,
+    ) -> Proc {
+        let file = cfg(&format!("vehicle/{}/router.toml", computer.dir()));
         let mut args = vec!["router", "--config", &file, "--connect", connect];
         for ep in listen {
             args.extend(["--listen", ep]);
         }
         args.extend(["--metrics", "127.0.0.1:0"]);
-        Proc::start_in(netns, &self.dir, name, &args)
+        Proc::start_in(netns, &self.dir, computer.router_name(), &args)
     }
 
     fn map_server(&self) -> Proc {
@@ -227,10 +254,14 @@ impl Layout {
         Proc::start_in(netns, &self.dir, "map-server", &args)
     }
 
-    /// A vehicle stage from its deploy/ file, on the vehicle router, described by the log.
+    /// A vehicle stage from its deploy/ file, on its computer's router (A's for the files of
+    /// deploy/vehicle/computer-a/, B's for the others), described by the log.
     fn stage(&self, name: &str, file: &str, vehicle: &str, extra: &[&str]) -> Proc {
-        let v = tcp(self.vehicle_port);
-        self.stage_in(None, &v, name, file, vehicle, extra)
+        let port = match Computer::of(file) {
+            Computer::A => self.a_port,
+            Computer::B => self.vehicle_port,
+        };
+        self.stage_in(None, &tcp(port), name, file, vehicle, extra)
     }
 
     /// A vehicle stage (in `netns`, if given) on the router at `router`.
@@ -267,6 +298,38 @@ impl Layout {
         }
         args.extend_from_slice(extra);
         Proc::start_in(netns, &self.dir, name, &args)
+    }
+}
+
+/// The vehicle's two computers, each with its router (deploy/vehicle/computer-a, computer-b).
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Computer {
+    A,
+    B,
+}
+
+impl Computer {
+    fn dir(self) -> &'static str {
+        match self {
+            Computer::A => "computer-a",
+            Computer::B => "computer-b",
+        }
+    }
+
+    fn router_name(self) -> &'static str {
+        match self {
+            Computer::A => "router-a",
+            Computer::B => "router-b",
+        }
+    }
+
+    /// The computer a deploy/vehicle/ config file is for.
+    fn of(file: &str) -> Computer {
+        if file.contains("/computer-a/") {
+            Computer::A
+        } else {
+            Computer::B
+        }
     }
 }
 
@@ -342,7 +405,7 @@ async fn deploy_layout_as_processes_equals_offline_with_one_and_three_extractors
         let mut fusion = l.stage("fusion", &cfg("vehicle/computer-b/fusion.toml"), &name, &[]);
         let _prop = l.stage(
             "propagator",
-            &cfg("vehicle/computer-b/propagator.toml"),
+            &cfg("vehicle/computer-a/propagator.toml"),
             &name,
             &[],
         );
@@ -484,7 +547,7 @@ async fn killed_stages_come_back() {
     let name = "car-k";
     let vehicle = Name::vehicle(name).unwrap();
     let fusion_cfg = cfg("vehicle/computer-b/fusion.toml");
-    let prop_cfg = cfg("vehicle/computer-b/propagator.toml");
+    let prop_cfg = cfg("vehicle/computer-a/propagator.toml");
     let ex_cfg = cfg("vehicle/computer-a/extractor.toml");
     let prop_args = ["--stale-after-ms", "1000"];
     let ex_args = ["--shards", "1"];
@@ -856,7 +919,7 @@ async fn a_partitioned_fleet_leaves_the_vehicle_navigating_and_its_update_arrive
     let fleet_ep = format!("tcp/{}:{}", ns.there_ip, l.fleet_port);
     let fleet_local = tcp(l.fleet_port);
     let _fleet_router = l.fleet_router(Some(&ns), &[&fleet_ep, &fleet_local]);
-    let _vehicle_router = l.vehicle_router(&fleet_ep);
+    let _vehicle_routers = l.vehicle_routers(None, &fleet_ep);
     let _server = l.map_server_in(Some(&ns), &fleet_local);
     let session = client(l.vehicle_port).await;
     let name = "car-p";
@@ -1058,12 +1121,12 @@ fn nav_errors(records: &[Record], nav: &lidar_ins::service::Sub) -> Vec<(i64, f6
     out
 }
 
-/// The vehicle's two computers on two machines: computer B (its router, fusion, and the
-/// fleet's router and map server behind it) in a network namespace, computer A (the
-/// sensors, the extractor, and the propagator beside the IMU, on a router of its own linked
-/// to B's over the veth) in this one. The propagator must sit on the IMU's side of the cut to
-/// navigate through it at all: in the shipped layout (propagator on B, the only router on B)
-/// a cut A ↔ B takes the IMU from fusion and propagator alike. With the cable pulled for
+/// The vehicle's two computers on two machines, as deploy/ ships them: computer B (its router,
+/// fusion, and the fleet's router and map server behind it) in a network namespace, computer A
+/// (its router linked to B's over the veth; the sensors, the extractor, and the propagator
+/// beside the IMU) in this one. The propagator sits on the IMU's side of the cut so that it
+/// navigates through it (on B, a cut A ↔ B would take the IMU from fusion and propagator
+/// alike). With the cable pulled for
 /// longer than Zenoh's 10 s lease (so both routers drop the link, not just wait), fusion hears
 /// nothing; the propagator goes on publishing the navigation state by dead reckoning and says
 /// so on `/health` (HTTP 503, `degraded`, "fusion silent for … s" as its metric reads); once
@@ -1080,25 +1143,19 @@ async fn computers_a_and_b_partitioned_the_propagator_dead_reckons_and_fusion_re
     let fleet_b = tcp(l.fleet_port);
     let mut fleet = l.fleet_router(Some(&ns), &[&fleet_b]);
     let mut server = l.map_server_in(Some(&ns), &fleet_b);
-    let b_ep = format!("tcp/{}:{}", ns.there_ip, l.vehicle_port);
-    let b_local = tcp(l.vehicle_port);
-    let mut router_b = l.router_in(Some(&ns), "router-b", &[&b_ep, &b_local], &fleet_b);
+    let [mut router_b, mut router_a] = l.vehicle_routers(Some(&ns), &fleet_b);
     let name = "car-ab";
     let vehicle = Name::vehicle(name).unwrap();
-    let fusion_cfg = cfg("vehicle/computer-b/fusion.toml");
+    let (fusion_cfg, b_local) = (cfg("vehicle/computer-b/fusion.toml"), tcp(l.vehicle_port));
     let mut fusion = l.stage_in(Some(&ns), &b_local, "fusion", &fusion_cfg, name, &[]);
-    // computer A: its router, linked to B's; the propagator, the extractor, the sensors
-    let a_local = tcp(common::free_port());
-    let mut router_a = l.router_in(None, "router-a", &[&a_local], &b_ep);
-    std::thread::sleep(Duration::from_millis(300));
+    // computer A: the propagator, the extractor, the sensors, on A's router
     let prop_http = format!("127.0.0.1:{}", common::free_port());
-    let prop_cfg = cfg("vehicle/computer-b/propagator.toml");
-    let prop_args = ["--metrics", &prop_http];
-    let mut prop = l.stage_in(None, &a_local, "propagator", &prop_cfg, name, &prop_args);
+    let prop_cfg = cfg("vehicle/computer-a/propagator.toml");
+    let mut prop = l.stage("propagator", &prop_cfg, name, &["--metrics", &prop_http]);
     let ex_cfg = cfg("vehicle/computer-a/extractor.toml");
     let ex_args = ["--shards", "1"];
-    let mut ex = l.stage_in(None, &a_local, "extractor-0", &ex_cfg, name, &ex_args);
-    let session = client_at(&a_local).await;
+    let mut ex = l.stage("extractor-0", &ex_cfg, name, &ex_args);
+    let session = client(l.a_port).await;
     let states = subscribe(&session, keys::fusion_state(&vehicle))
         .await
         .unwrap();
@@ -1106,7 +1163,7 @@ async fn computers_a_and_b_partitioned_the_propagator_dead_reckons_and_fusion_re
     let stages = ["fusion", "propagator", "extractor-0", "map-server"];
     wait_alive(&session, &vehicle, &stages.map(String::from)).await;
     let sim_cfg = cfg("vehicle/computer-a/vehicle-sim.toml");
-    let mut sim = l.stage_in(None, &a_local, "vehicle-sim", &sim_cfg, name, &ex_args);
+    let mut sim = l.stage("vehicle-sim", &sim_cfg, name, &ex_args);
 
     // fused: the propagator re-based on fusion's snapshots, `ok`
     let before = until(&states, "snapshots flow", |v: &Vec<FusionStateMsg>| {
@@ -1403,47 +1460,49 @@ fn arrived_older_than(page: &str, age_s: f64) -> f64 {
     total - below.unwrap_or_else(|| panic!("no bucket le={le}"))
 }
 
-/// The vehicle's network between computers A (sensors, extractor) and B (routers, fusion,
-/// propagator) with 1 % loss and 0–50 ms jitter on the sensor path, both ways: every computer-A
-/// stage reaches B's router through `impair::proxy` (see there: netem is unavailable on this
-/// kernel, and over TCP a loss shows as a 200 ms retransmission wait). The IMU stream and the
-/// LIDAR path (scans to the extractor, lines back) are separate connections, jittered apart:
-/// lines arrive out of order with the IMU, and those later than fusion's 300 ms window are
-/// dropped and counted — as many as fusion's own arrival-age histogram says arrived that late.
-/// The estimate stays on the truth all along, finite, with no restart or resumption.
+/// The vehicle's network between computers A (its router; sensors, extractor, propagator) and
+/// B (its router, fusion) with 1 % loss and 0–50 ms jitter on the sensor path, both ways: A's
+/// router reaches B's through `impair::proxy` (see there: netem is unavailable on this kernel,
+/// and over TCP a loss shows as a 200 ms retransmission wait). Everything fusion hears from A
+/// (IMU, GNSS, wheel speed, the extractor's lines) shares that one impaired router link, as
+/// in the shipped layout; measurements later than fusion's 300 ms window are dropped and
+/// counted — as many as fusion's own arrival-age histogram says arrived that late. The
+/// estimate stays on the truth all along, finite, with no restart or resumption.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn loss_and_jitter_on_the_sensor_path_are_counted_late_and_the_state_stays_right() {
     let l = layout("jitter", 45.0);
-    let _routers = l.routers();
+    let fleet = tcp(l.fleet_port);
+    let _fleet = l.fleet_router(None, &[&fleet]);
     let _map = l.map_server();
-    let b = tcp(l.vehicle_port);
     let proxy_port = common::free_port();
-    let a_side = tcp(proxy_port);
     let impaired = impair::proxy(
         &format!("127.0.0.1:{proxy_port}"),
         format!("127.0.0.1:{}", l.vehicle_port),
         15,
     )
     .await;
+    let _b = l.router_in(None, Computer::B, &[&tcp(l.vehicle_port)], &fleet);
+    std::thread::sleep(Duration::from_millis(300));
+    let _a = l.router_in(None, Computer::A, &[&tcp(l.a_port)], &tcp(proxy_port));
     let session = client(l.vehicle_port).await;
     let name = "car-j";
     let vehicle = Name::vehicle(name).unwrap();
     let fusion_http = format!("127.0.0.1:{}", common::free_port());
     let fusion_cfg = cfg("vehicle/computer-b/fusion.toml");
     let fusion_args = ["--metrics", &fusion_http];
-    let mut fusion = l.stage_in(None, &b, "fusion", &fusion_cfg, name, &fusion_args);
-    let prop_cfg = cfg("vehicle/computer-b/propagator.toml");
-    let mut prop = l.stage_in(None, &b, "propagator", &prop_cfg, name, &[]);
+    let mut fusion = l.stage("fusion", &fusion_cfg, name, &fusion_args);
+    let prop_cfg = cfg("vehicle/computer-a/propagator.toml");
+    let mut prop = l.stage("propagator", &prop_cfg, name, &[]);
     let ex_cfg = cfg("vehicle/computer-a/extractor.toml");
     let one = ["--shards", "1"];
-    let mut ex = l.stage_in(None, &a_side, "extractor-0", &ex_cfg, name, &one);
+    let mut ex = l.stage("extractor-0", &ex_cfg, name, &one);
     let states = subscribe(&session, keys::fusion_state(&vehicle))
         .await
         .unwrap();
     let stages = ["fusion", "propagator", "extractor-0", "map-server"];
     wait_alive(&session, &vehicle, &stages.map(String::from)).await;
     let sim_cfg = cfg("vehicle/computer-a/vehicle-sim.toml");
-    let mut sim = l.stage_in(None, &a_side, "vehicle-sim", &sim_cfg, name, &one);
+    let mut sim = l.stage("vehicle-sim", &sim_cfg, name, &one);
 
     let t0 = Instant::now();
     let got = until(&states, "30 s of snapshots", |_: &Vec<FusionStateMsg>| {

@@ -71,57 +71,72 @@ fn deploy_zenoh(rel: &str, pki: &Pki, listen: Vec<String>, connect: Vec<String>)
     z
 }
 
-/// The fleet router and car1's router (deploy/ configs), connected; `(fleet, vehicle)` ports.
+/// The fleet router, car1's computer-B router connected to it and car1's computer-A router
+/// connected to B's (deploy/ configs, as shipped but on loopback ports). Each router's own
+/// session observes what passes its ingress: `vehicle` is computer B's, `a` computer A's
+/// (identity `car1.router-a`, so what it publishes meets B's policy for A's router).
 struct Routers {
     fleet: zenoh::Session,
     vehicle: zenoh::Session,
+    a: zenoh::Session,
     fleet_port: u16,
     vehicle_port: u16,
+    a_port: u16,
 }
 
 impl Routers {
-    /// Close `sessions`, then both routers.
+    /// Close `sessions`, then the three routers.
     async fn close(self, sessions: Vec<zenoh::Session>) {
         for s in sessions {
             s.close().await.unwrap();
         }
+        self.a.close().await.unwrap();
         self.vehicle.close().await.unwrap();
         self.fleet.close().await.unwrap();
     }
 }
 
-/// The propagator's session and its subscription to fusion's snapshots.
+/// The propagator's session (on computer A's router) and its subscription to fusion's
+/// snapshots.
 async fn propagator_view(pki: &Pki, r: &Routers) -> (zenoh::Session, Sub) {
-    let prop = pki.client("car1.propagator", r.vehicle_port).await;
+    let prop = pki.client("car1.propagator", r.a_port).await;
     let states = lidar_ins::service::subscribe(&prop, keys::fusion_state(&vehicle()))
         .await
         .unwrap();
     (prop, states)
 }
 
+/// A router from its deploy/ file, listening on `port`, connected to `connect`.
+async fn router(rel: &str, pki: &Pki, port: u16, connect: Option<u16>) -> zenoh::Session {
+    let connect = connect.map(tls_ep).into_iter().collect();
+    open_session(&deploy_zenoh(rel, pki, vec![tls_ep(port)], connect))
+        .await
+        .unwrap()
+}
+
 async fn routers(pki: &Pki) -> Routers {
-    let (fleet_port, vehicle_port) = (common::free_port(), common::free_port());
-    let fleet = open_session(&deploy_zenoh(
-        "fleet/router.toml",
+    let (fleet_port, vehicle_port, a_port) = (
+        common::free_port(),
+        common::free_port(),
+        common::free_port(),
+    );
+    let fleet = router("fleet/router.toml", pki, fleet_port, None).await;
+    let b = "vehicle/computer-b/router.toml";
+    let vehicle = router(b, pki, vehicle_port, Some(fleet_port)).await;
+    let a = router(
+        "vehicle/computer-a/router.toml",
         pki,
-        vec![tls_ep(fleet_port)],
-        vec![],
-    ))
-    .await
-    .unwrap();
-    let vehicle = open_session(&deploy_zenoh(
-        "vehicle/computer-b/router.toml",
-        pki,
-        vec![tls_ep(vehicle_port)],
-        vec![tls_ep(fleet_port)],
-    ))
-    .await
-    .unwrap();
+        a_port,
+        Some(vehicle_port),
+    )
+    .await;
     Routers {
         fleet,
         vehicle,
+        a,
         fleet_port,
         vehicle_port,
+        a_port,
     }
 }
 
@@ -184,107 +199,161 @@ fn imu(t_ns: i64) -> Vec<u8> {
     })
 }
 
+/// Neither of car1's routers takes a client without a certificate, with another CA's
+/// certificate of a fleet identity, or over plain TCP; and computer B's router takes no
+/// computer-A router but one with the fleet CA's `car1.router-a` certificate.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn only_a_certificate_of_the_fleet_ca_connects() {
     let pki = Pki::issue();
     let r = routers(&pki).await;
-    let good = pki.client_opts("car1.fusion", r.vehicle_port);
-    assert!(connects(&good).await, "a fleet certificate connects");
-    // no certificate at all
-    let none = ZenohOpts::client(tls_ep(r.vehicle_port));
-    assert!(
-        !connects(&none).await,
-        "a client without a certificate connected"
-    );
-    let mut other_ca = good.clone();
-    let tls = other_ca.tls.as_mut().unwrap();
     let own = tempfile::tempdir().unwrap();
     let rogue = pki::Identities {
         validity_days: 1,
-        identities: vec![pki::Identity::new("car1.fusion", &[])],
+        identities: ["car1.fusion", "car1.propagator", "car1.router-a"]
+            .map(|n| pki::Identity::new(n, &["127.0.0.1"]))
+            .into(),
     };
     pki::issue(own.path(), &rogue).unwrap();
-    // a certificate of the same common name from another CA
-    tls.cert = own.path().join("car1.fusion.pem");
-    tls.key = own.path().join("car1.fusion.key");
-    assert!(
-        !connects(&other_ca).await,
-        "a certificate of another CA connected"
+    for (port, identity) in [
+        (r.vehicle_port, "car1.fusion"),
+        (r.a_port, "car1.propagator"),
+    ] {
+        let good = pki.client_opts(identity, port);
+        assert!(connects(&good).await, "{identity} connects on {port}");
+        assert!(
+            !connects(&ZenohOpts::client(tls_ep(port))).await,
+            "a client without a certificate connected on {port}"
+        );
+        assert!(
+            !connects(&with_cert_of(&good, own.path(), identity)).await,
+            "a certificate of another CA connected on {port}"
+        );
+        let plain = ZenohOpts::client(format!("tcp/127.0.0.1:{port}"));
+        assert!(!connects(&plain).await, "plain TCP connected on {port}");
+    }
+    let router_a = deploy_zenoh(
+        "vehicle/computer-a/router.toml",
+        &pki,
+        vec![tls_ep(common::free_port())],
+        vec![tls_ep(r.vehicle_port)],
     );
-    // plain TCP to the TLS port
+    assert!(connects(&router_a).await, "computer A's router reaches B's");
+    let rogue_a = with_cert_of(&router_a, own.path(), "car1.router-a");
     assert!(
-        !connects(&ZenohOpts::client(format!(
-            "tcp/127.0.0.1:{}",
-            r.vehicle_port
-        )))
-        .await
+        !connects(&rogue_a).await,
+        "a computer-A router of another CA reached B's"
     );
     r.close(vec![]).await;
 }
 
-/// What passes the vehicle router's ingress is what its own session sees: it observes every key.
+/// `opts` with `identity`'s certificate and key from `dir` (another CA's), the fleet's root.
+fn with_cert_of(opts: &ZenohOpts, dir: &Path, identity: &str) -> ZenohOpts {
+    let mut o = opts.clone();
+    let tls = o.tls.as_mut().unwrap();
+    tls.cert = dir.join(format!("{identity}.pem"));
+    tls.key = dir.join(format!("{identity}.key"));
+    o
+}
+
+/// A subscription of a router's own session (what passed its ingress) to `key`.
+async fn seen(router: &zenoh::Session, key: String) -> Sub {
+    lidar_ins::service::subscribe(router, key).await.unwrap()
+}
+
+/// What passes a router's ingress is what its own session sees: it observes every key. On
+/// computer A's router each of A's stages publishes only its own keys; B's router takes from
+/// A's router what A's stages may publish and nothing else (not fusion's state, not another
+/// vehicle's IMU, even from the router itself), and takes nothing from A's stages straight.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_vehicle_certificate_publishes_only_its_own_keys() {
     let pki = Pki::issue();
     let r = routers(&pki).await;
     let v = vehicle();
     let car2 = Name::vehicle("car2").unwrap();
-    let seen_imu = lidar_ins::service::subscribe(&r.vehicle, keys::imu(&v))
-        .await
-        .unwrap();
-    let seen_car2 = lidar_ins::service::subscribe(&r.vehicle, keys::imu(&car2))
-        .await
-        .unwrap();
-    let seen_state = lidar_ins::service::subscribe(&r.vehicle, keys::fusion_state(&v))
-        .await
-        .unwrap();
-    let seen_control = lidar_ins::service::subscribe(&r.vehicle, keys::control(&v))
-        .await
-        .unwrap();
-    let sensors = pki.client("car1.vehicle-sim", r.vehicle_port).await;
-    let extractor = pki.client("car1.extractor", r.vehicle_port).await;
+    let (mut imu_at, mut car2_at, mut state_at, mut control_at) = (vec![], vec![], vec![], vec![]);
+    for router in [&r.a, &r.vehicle] {
+        imu_at.push(seen(router, keys::imu(&v)).await);
+        car2_at.push(seen(router, keys::imu(&car2)).await);
+        state_at.push(seen(router, keys::fusion_state(&v)).await);
+        control_at.push(seen(router, keys::control(&v)).await);
+    }
+    let sensors = pki.client("car1.vehicle-sim", r.a_port).await;
+    let extractor = pki.client("car1.extractor", r.a_port).await;
+    // the source's certificate, straight to computer B's router instead of A's
+    let straight = pki.client("car1.vehicle-sim", r.vehicle_port).await;
     settle().await;
     for k in 0..5 {
         sensors.put(keys::imu(&v), imu(k)).await.unwrap();
+        sensors.put(keys::imu(&car2), imu(k)).await.unwrap();
+        sensors
+            .put(keys::fusion_state(&v), encode(&snapshot()))
+            .await
+            .unwrap();
         // another stage of the vehicle: not its keys
         extractor.put(keys::imu(&v), imu(100 + k)).await.unwrap();
         extractor.put(keys::imu(&car2), imu(k)).await.unwrap();
-        sensors.put(keys::imu(&car2), imu(k)).await.unwrap();
-        extractor
-            .put(keys::control(&v), encode(&ControlMsg::EndOfLog))
-            .await
-            .unwrap();
+        let eol = encode(&ControlMsg::EndOfLog);
+        extractor.put(keys::control(&v), eol).await.unwrap();
+        straight.put(keys::imu(&v), imu(200 + k)).await.unwrap();
     }
     settle().await;
-    let got: Vec<ImuMsg> = drained(&seen_imu);
-    assert_eq!(got.len(), 5, "the source's IMU passes");
-    assert!(
-        got.iter().all(|m| m.t_ns < 100),
-        "the extractor's IMU passed"
-    );
-    assert_eq!(
-        count(&seen_car2),
-        0,
-        "car1's certificates published car2's IMU"
-    );
-    assert_eq!(
-        count(&seen_control),
-        0,
-        "the extractor sent a control message"
-    );
-    // the source may send control (end of log)
+    let t_of = |sub: &Sub| {
+        drained::<ImuMsg>(sub)
+            .iter()
+            .map(|m| m.t_ns)
+            .collect::<Vec<_>>()
+    };
+    for (at, k) in [("A", 0), ("B", 1)] {
+        assert_eq!(
+            t_of(&imu_at[k]),
+            vec![0, 1, 2, 3, 4],
+            "at {at}: the source's IMU only"
+        );
+    }
+    for (at, k) in [("A", 0), ("B", 1)] {
+        assert_eq!(count(&car2_at[k]), 0, "car2's IMU passed {at}");
+        assert_eq!(count(&state_at[k]), 0, "a fusion state passed {at}");
+        assert_eq!(
+            count(&control_at[k]),
+            0,
+            "the extractor's control passed {at}"
+        );
+    }
+    // the source may send control (end of log), through both routers
     sensors
         .put(keys::control(&v), encode(&ControlMsg::EndOfLog))
         .await
         .unwrap();
     settle().await;
-    assert_eq!(count(&seen_control), 1);
-    assert_eq!(count(&seen_state), 0);
-    r.close(vec![sensors, extractor]).await;
+    assert_eq!((count(&control_at[0]), count(&control_at[1])), (1, 1));
+    // computer A's router itself (seen at B only: its own session sees its own puts)
+    for k in 0..5 {
+        r.a.put(keys::imu(&v), imu(300 + k)).await.unwrap();
+        r.a.put(keys::imu(&car2), imu(k)).await.unwrap();
+        r.a.put(keys::fusion_state(&v), encode(&snapshot()))
+            .await
+            .unwrap();
+    }
+    settle().await;
+    let from_a = t_of(&imu_at[1]);
+    assert_eq!(
+        from_a,
+        vec![300, 301, 302, 303, 304],
+        "A's router's IMU at B"
+    );
+    assert_eq!(count(&car2_at[1]), 0, "A's router forwarded car2's IMU");
+    assert_eq!(
+        count(&state_at[1]),
+        0,
+        "A's router forwarded a fusion state"
+    );
+    r.close(vec![sensors, extractor, straight]).await;
 }
 
-/// The issue's attack: a copy of fusion's snapshot shifted 100 m north, 50 ms ahead, from a
-/// process that is not fusion. Neither the router nor the propagator's input lets it through.
+/// The issue's attack: a copy of fusion's snapshot shifted 100 m north, 50 ms ahead, from
+/// processes that are not fusion (computer A's extractor and source, beside the propagator,
+/// and B's operator). Neither router nor the propagator's input lets it through; fusion's own
+/// snapshot reaches the propagator on A from B, through both routers.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_fake_fusion_snapshot_from_another_identity_goes_nowhere() {
     let pki = Pki::issue();
@@ -292,17 +361,23 @@ async fn a_fake_fusion_snapshot_from_another_identity_goes_nowhere() {
     let v = vehicle();
     let (prop, states) = propagator_view(&pki, &r).await;
     let fusion = pki.client("car1.fusion", r.vehicle_port).await;
-    let attacker = pki.client("car1.extractor", r.vehicle_port).await;
+    let attackers = vec![
+        pki.client("car1.extractor", r.a_port).await,
+        pki.client("car1.vehicle-sim", r.a_port).await,
+        pki.client("car1.operator", r.vehicle_port).await,
+    ];
     settle().await;
     let real = snapshot();
     let mut fake = real.clone();
     fake.p_g_i[0] += 100.0;
     fake.t_ns += 50_000_000;
-    for _ in 0..10 {
-        attacker
-            .put(keys::fusion_state(&v), encode(&fake))
-            .await
-            .unwrap();
+    for attacker in &attackers {
+        for _ in 0..10 {
+            attacker
+                .put(keys::fusion_state(&v), encode(&fake))
+                .await
+                .unwrap();
+        }
     }
     fusion
         .put(keys::fusion_state(&v), encode(&real))
@@ -315,12 +390,100 @@ async fn a_fake_fusion_snapshot_from_another_identity_goes_nowhere() {
         vec![real],
         "only fusion's own snapshot reaches the propagator"
     );
-    r.close(vec![prop, fusion, attacker]).await;
+    r.close([vec![prop, fusion], attackers].concat()).await;
 }
 
-/// The map: a vehicle's certificate answering map queries with version 999 and no planes,
-/// announcing version 999, or sending a map update — none of it reaches anyone; the fleet
-/// tool's update is applied and announced.
+/// IMU samples every 5 ms over `[from_ns, to_ns)`, from the source.
+async fn imu_over(source: &zenoh::Session, from_ns: i64, to_ns: i64) {
+    for t_ns in (from_ns..to_ns).step_by(5_000_000) {
+        source.put(keys::imu(&vehicle()), imu(t_ns)).await.unwrap();
+    }
+}
+
+/// The shipped split as a whole: the propagator stage on computer A (its own certificate, A's
+/// router) with the source's IMU beside it re-bases on fusion's snapshot from computer B,
+/// through both routers, while fusion's liveliness token (from B) says fusion is there; its
+/// navigation state reaches B; fusion's resume query from B is answered from A. A snapshot
+/// shifted 100 m from the source's certificate is never applied.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_propagator_on_a_re_bases_on_fusion_on_b_through_both_routers() {
+    use lidar_ins::msg::{NavMsg, NavStatus, ResumeMsg};
+    use lidar_ins::service::propagator;
+    let pki = Pki::issue();
+    let r = routers(&pki).await;
+    let v = vehicle();
+    let (h, _) = common::drive("urban-canyon", 0.2, 3);
+    let cfg = propagator::config_from(&h.filter, 300_000_000, 2_000_000_000);
+    let prop_session = pki.client("car1.propagator", r.a_port).await;
+    let (stop_tx, stop) = tokio::sync::watch::channel(false);
+    let ctx = lidar_ins::service::Ctx {
+        session: prop_session.clone(),
+        vehicle: v.clone(),
+        telemetry: Default::default(),
+        stop,
+    };
+    let stage = tokio::spawn(propagator::run(ctx, cfg));
+    let fusion = pki.client("car1.fusion", r.vehicle_port).await;
+    let _alive = fusion
+        .liveliness()
+        .declare_token(keys::health(&v, "fusion"))
+        .await
+        .unwrap();
+    let operator = pki.client("car1.operator", r.vehicle_port).await;
+    let nav = lidar_ins::service::subscribe(&operator, keys::nav(&v))
+        .await
+        .unwrap();
+    let source = pki.client("car1.vehicle-sim", r.a_port).await;
+    settle().await;
+    let mut real = snapshot();
+    real.t_ns = 1_000_000_000;
+    let mut fake = real.clone();
+    fake.p_g_i[0] += 100.0;
+    fake.t_ns += 50_000_000;
+    imu_over(&source, 500_000_000, 1_100_000_000).await;
+    settle().await;
+    fusion
+        .put(keys::fusion_state(&v), encode(&real))
+        .await
+        .unwrap();
+    source
+        .put(keys::fusion_state(&v), encode(&fake))
+        .await
+        .unwrap();
+    settle().await;
+    imu_over(&source, 1_100_000_000, 1_500_000_000).await;
+    settle().await;
+    let navs: Vec<NavMsg> = drained(&nav);
+    let newest = navs.last().expect("no nav reached computer B");
+    assert!(
+        navs.iter().all(|n| n.base_t_ns == real.t_ns),
+        "a nav on another base than fusion's snapshot"
+    );
+    assert_eq!(newest.status, NavStatus::Fused);
+    assert_eq!(
+        newest.t_ns, 1_495_000_000,
+        "nav up to the newest IMU sample"
+    );
+    let off = (newest.p_g_i[0] - real.p_g_i[0]).hypot(newest.p_g_i[1] - real.p_g_i[1]);
+    assert!(off < 5.0, "nav {off:.1} m from fusion's snapshot");
+    // fusion's resume query, from B, answered by the propagator on A
+    let replies = fusion.get(keys::nav_resume(&v)).await.unwrap();
+    let reply = replies.recv_async().await.expect("no resume reply");
+    let bytes = reply.result().expect("a resume error").payload().to_bytes();
+    let resume: ResumeMsg = decode(&bytes).unwrap();
+    assert_eq!(resume.imu.t_ns, newest.t_ns);
+    assert_eq!(resume.state.t_ns, newest.t_ns);
+    let _ = stop_tx.send(true);
+    let counts = stage.await.unwrap().unwrap();
+    assert_eq!(counts.rebased, 1, "{counts:?}");
+    assert_eq!(counts.nav as usize, navs.len(), "every nav reached B");
+    r.close(vec![prop_session, fusion, operator, source]).await;
+}
+
+/// The map: a vehicle's certificate (computer A's extractor) answering map queries with
+/// version 999 and no planes, announcing version 999 (as does computer A's router itself), or
+/// sending a map update — none of it reaches anyone; the fleet tool's update is applied and
+/// announced.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn only_the_map_server_serves_and_only_the_fleet_tool_updates_the_map() {
     let pki = Pki::issue();
@@ -347,7 +510,7 @@ async fn only_the_map_server_serves_and_only_the_fleet_tool_updates_the_map() {
         .await
         .unwrap();
     // the rogue: a vehicle process with a queryable on the map key
-    let rogue = pki.client("car1.extractor", r.vehicle_port).await;
+    let rogue = pki.client("car1.extractor", r.a_port).await;
     let rogue_q = rogue.declare_queryable(keys::map_query()).await.unwrap();
     let rogue_answers = tokio::spawn(async move {
         let mut n = 0u32;
@@ -370,16 +533,15 @@ async fn only_the_map_server_serves_and_only_the_fleet_tool_updates_the_map() {
         assert_eq!(reply.version, 0, "the rogue's version 999 won");
         assert_eq!(reply.planes.len(), region);
     }
-    rogue
-        .put(
-            keys::map_notices(),
-            encode(&MapNotice {
-                version: 999,
-                tiles: vec![],
-            }),
-        )
-        .await
-        .unwrap();
+    let rogue_notice = encode(&MapNotice {
+        version: 999,
+        tiles: vec![],
+    });
+    for from in [&rogue, &r.a] {
+        from.put(keys::map_notices(), rogue_notice.clone())
+            .await
+            .unwrap();
+    }
     let up = MapUpdate {
         id: "security-retire-1".into(),
         sender: String::new(),
@@ -421,8 +583,9 @@ async fn only_the_map_server_serves_and_only_the_fleet_tool_updates_the_map() {
 }
 
 /// Map evidence: car1's fusion reaches the fleet (the map server) on car1's evidence key only;
-/// another of car1's processes on that key, or car1's fusion on another vehicle's key, goes
-/// nowhere. The key names the sender, so the map server's sender is the certificate's vehicle.
+/// another of car1's processes on that key (computer A's extractor, or A's router itself), or
+/// car1's fusion on another vehicle's key, goes nowhere. The key names the sender, so the map
+/// server's sender is the certificate's vehicle.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn only_a_vehicles_fusion_sends_its_map_evidence() {
     let pki = Pki::issue();
@@ -432,7 +595,7 @@ async fn only_a_vehicles_fusion_sends_its_map_evidence() {
         .await
         .unwrap();
     let fusion = pki.client("car1.fusion", r.vehicle_port).await;
-    let extractor = pki.client("car1.extractor", r.vehicle_port).await;
+    let extractor = pki.client("car1.extractor", r.a_port).await;
     settle().await;
     let car2 = Name::vehicle("car2").unwrap();
     fusion
@@ -441,10 +604,12 @@ async fn only_a_vehicles_fusion_sends_its_map_evidence() {
         .unwrap();
     settle().await;
     assert_eq!(count(&evidence), 1, "car1's fusion on car1's key");
-    extractor
-        .put(keys::map_evidence(&vehicle()), vec![2u8])
-        .await
-        .unwrap();
+    for other in [&extractor, &r.a] {
+        other
+            .put(keys::map_evidence(&vehicle()), vec![2u8])
+            .await
+            .unwrap();
+    }
     fusion
         .put(keys::map_evidence(&car2), vec![3u8])
         .await
@@ -458,13 +623,14 @@ async fn only_a_vehicles_fusion_sends_its_map_evidence() {
     r.close(vec![server, fusion, extractor]).await;
 }
 
-/// Liveliness: a stage's token is visible; another identity's token for it is not.
+/// Liveliness: a stage's token (computer A's extractor) is visible on computer B, through
+/// both routers; another identity's token for another stage, or for the map server, is not.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_stage_cannot_fake_another_stages_liveliness() {
     let pki = Pki::issue();
     let r = routers(&pki).await;
     let v = vehicle();
-    let extractor = pki.client("car1.extractor", r.vehicle_port).await;
+    let extractor = pki.client("car1.extractor", r.a_port).await;
     let _own = extractor
         .liveliness()
         .declare_token(keys::health(&v, "extractor-0"))
@@ -558,8 +724,9 @@ fn deploy_configs() -> Vec<String> {
 
 /// deploy/ is secure as shipped: every stage config uses TLS endpoints with an identity of
 /// deploy/pki/identities.toml, routers enforce access control and listen on no wildcard
-/// address, HTTP endpoints off loopback want a token, and each zenohd.json5 holds the same
-/// policy as its router.toml.
+/// address, a vehicle's stages are clients of their own computer's router, HTTP endpoints off
+/// loopback want a token, and each zenohd.json5 holds the same policy and endpoints as its
+/// router.toml (computer A's, computer B's and the fleet's).
 #[test]
 fn deploy_is_secure_as_shipped() {
     let ids = pki::Identities::load(&Path::new(ROOT).join("deploy/pki/identities.toml")).unwrap();
@@ -571,10 +738,13 @@ fn deploy_is_secure_as_shipped() {
             .as_ref()
             .unwrap_or_else(|| panic!("{rel}: no TLS"));
         let id = tls.cert.file_stem().unwrap().to_str().unwrap();
-        assert!(
-            ids.identities.iter().any(|i| i.name == id),
-            "{rel}: identity {id}"
-        );
+        let identity = ids.identities.iter().find(|i| i.name == id);
+        let identity = identity.unwrap_or_else(|| panic!("{rel}: identity {id}"));
+        // a router's certificate names every address it listens on (checked on connect)
+        for ep in &c.zenoh.listen {
+            let host = ep.trim_start_matches("tls/").rsplit_once(':').unwrap().0;
+            assert!(identity.addresses.iter().any(|a| a == host), "{rel}: {ep}");
+        }
         for ep in c.zenoh.listen.iter().chain(&c.zenoh.connect) {
             assert!(ep.starts_with("tls/"), "{rel}: {ep}");
             assert!(
@@ -587,6 +757,9 @@ fn deploy_is_secure_as_shipped() {
                 c.zenoh.access_control.is_some(),
                 "{rel}: a router without ACL"
             );
+        } else if rel.starts_with("vehicle/") {
+            // a vehicle stage is a client of its own computer's router only
+            assert_eq!(c.zenoh.connect, ["tls/127.0.0.1:7447"], "{rel}");
         }
         if let Some(m) = &c.metrics {
             let loopback = m.starts_with("127.") || m.starts_with("localhost");
@@ -599,6 +772,10 @@ fn deploy_is_secure_as_shipped() {
     let pki = Pki::issue();
     for (router, zenohd) in [
         ("fleet/router.toml", "fleet/zenohd.json5"),
+        (
+            "vehicle/computer-a/router.toml",
+            "vehicle/computer-a/zenohd.json5",
+        ),
         (
             "vehicle/computer-b/router.toml",
             "vehicle/computer-b/zenohd.json5",
@@ -618,5 +795,14 @@ fn deploy_is_secure_as_shipped() {
         );
         assert_eq!(j(&theirs, "scouting/multicast/enabled"), false);
         assert_eq!(j(&theirs, "transport/link/tls/enable_mtls"), true);
+        for k in ["listen/endpoints", "connect/endpoints"] {
+            let file = StageConfig::load(&Path::new(ROOT).join("deploy").join(router)).unwrap();
+            let eps = if k.starts_with("listen") {
+                file.zenoh.listen
+            } else {
+                file.zenoh.connect
+            };
+            assert_eq!(j(&theirs, k), serde_json::json!(eps), "{zenohd}: {k}");
+        }
     }
 }

@@ -10,9 +10,9 @@ scrape_configs:
       type: Bearer
       credentials_file: /etc/prometheus/lidar-ins.token
     static_configs:
-      - targets: ["10.10.0.1:9101"]
+      - targets: ["10.10.0.1:9101", "10.10.0.1:9103"]   # extractor, propagator
         labels: { vehicle: car1, computer: a }
-      - targets: ["10.10.0.2:9102", "10.10.0.2:9103"]
+      - targets: ["10.10.0.2:9102"]                      # fusion
         labels: { vehicle: car1, computer: b }
   - job_name: lidar-ins-fleet
     authorization:
