@@ -1,13 +1,14 @@
 //! The deploy/ layout run as separate processes on loopback: three Zenoh routers (the fleet's
 //! and the vehicle's computers B and A, A's connected to B's), the map server, fusion (B), the
 //! propagator, extractor processes and the simulated vehicle (A), each started from its
-//! deploy/ config file with its addresses moved to loopback by flags. The same log gives the same trajectory as offline (every aid of the shipped fusion
-//! config, wheel speed and NHC included) with 1 and 3 extractor processes;
-//! killed stages come back; the map server keeps an acknowledged update across a kill; a
-//! fleet partitioned off (its own network namespace, the veth cable pulled) leaves the vehicle
-//! navigating, and the update it missed arrives when the cable is back; the vehicle's computers
-//! A and B partitioned (B in a namespace, A's router linked to it over the veth) leave the
-//! propagator dead-reckoning and `degraded`, and fusion resumes after. The namespace tests need root and say so when skipped.
+//! deploy/ config file with its addresses moved to loopback by flags. The same log gives the
+//! same trajectory as offline (every aid of the shipped fusion config, wheel speed and NHC
+//! included) with 1 and 3 extractor processes; killed stages come back; the map server keeps
+//! an acknowledged update across a kill; a fleet partitioned off (its own network namespace,
+//! the veth cable pulled) leaves the vehicle navigating, and the update it missed arrives when
+//! the cable is back; the vehicle's computers A and B partitioned (B in a namespace, A's
+//! router linked to it over the veth) leave the propagator dead-reckoning and `degraded`, and
+//! fusion resumes after. The namespace tests need root and say so when skipped.
 
 mod common;
 

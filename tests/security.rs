@@ -1,10 +1,12 @@
 //! The trust boundary of deploy/ with real Zenoh sessions on loopback (multi-thread runtime,
-//! scouting off): the routers run deploy/'s router configs (TLS with mutual authentication,
-//! the access control of deploy/*/acl.json5), every certificate issued in a temporary folder by
+//! scouting off): the three routers (the fleet's, car1's computer B connected to it, computer
+//! A connected to B's) run deploy/'s router configs (TLS with mutual authentication, the
+//! access control of their acl.json5), every certificate issued in a temporary folder by
 //! `lidar-ins pki` from deploy/pki/identities.toml. A client without a certificate of the fleet
 //! CA cannot connect; a vehicle's certificate cannot publish another vehicle's data or another
 //! stage's keys, answer map queries, publish map notices, send map updates, fake another
-//! stage's liveliness or stop fusion; the attacks are re-run and do no harm.
+//! stage's liveliness or stop fusion, at its own computer's router or through the link between
+//! the two; the attacks are re-run and do no harm.
 
 mod common;
 
