@@ -170,9 +170,12 @@ impl LogContents {
     }
 }
 
-/// Read a log. A bad or missing header is fatal; a bad record line is skipped and reported
-/// in [`LogContents::skipped`] with its line number.
-pub fn read_log(path: &std::path::Path) -> Result<LogContents, LogError> {
+/// A log's lines after its header, without blank lines.
+type RecordLines = Box<dyn Iterator<Item = std::io::Result<(usize, Line)>>>;
+
+/// Open a log (gzip by its `.gz` extension) and read its header: a bad or missing header is
+/// fatal. The record lines are left unread.
+fn open_log(path: &std::path::Path) -> Result<(Header, RecordLines), LogError> {
     let f = std::fs::File::open(path)?;
     let r: Box<dyn BufRead> = if path.extension().is_some_and(|e| e == "gz") {
         Box::new(std::io::BufReader::new(flate2::read::GzDecoder::new(f)))
@@ -187,8 +190,21 @@ pub fn read_log(path: &std::path::Path) -> Result<LogContents, LogError> {
         return Err(bad(0, "empty log"));
     };
     let (i, first) = first?;
+    Ok((read_header(i, first)?, Box::new(lines)))
+}
+
+/// A log's header only: a stage that needs the vehicle's description (sensors, map, filter)
+/// but not its records reads one line, whatever the log's length.
+pub fn read_log_header(path: &std::path::Path) -> Result<Header, LogError> {
+    Ok(open_log(path)?.0)
+}
+
+/// Read a log. A bad or missing header is fatal; a bad record line is skipped and reported
+/// in [`LogContents::skipped`] with its line number.
+pub fn read_log(path: &std::path::Path) -> Result<LogContents, LogError> {
+    let (header, lines) = open_log(path)?;
     let mut log = LogContents {
-        header: read_header(i, first)?,
+        header,
         records: Vec::new(),
         skipped: Vec::new(),
         skipped_total: 0,
@@ -361,6 +377,33 @@ mod tests {
         assert!(matches!(
             read_log(&path),
             Err(LogError::Bad { line: 0, .. })
+        ));
+    }
+
+    /// The header alone is read without the records: a log whose second line is a line over
+    /// the limit and never ends still gives its header, and a bad header is as fatal as in
+    /// [`read_log`].
+    #[test]
+    fn the_header_is_read_without_the_records() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("long.jsonl");
+        write_log(&path, &header(), &[]).unwrap();
+        let mut f = std::fs::OpenOptions::new()
+            .append(true)
+            .open(&path)
+            .unwrap();
+        let junk = vec![b'x'; MAX_LINE_BYTES + 10];
+        std::io::Write::write_all(&mut f, &junk).unwrap();
+        assert_eq!(read_log_header(&path).unwrap(), header());
+        assert_eq!(
+            read_log(&path).unwrap().skipped_total,
+            1,
+            "read_log reads on"
+        );
+        std::fs::write(&path, "{\"type\":\"imu\"}\n").unwrap();
+        assert!(matches!(
+            read_log_header(&path),
+            Err(LogError::Bad { line: 1, .. })
         ));
     }
 

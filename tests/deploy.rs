@@ -133,9 +133,14 @@ struct Layout {
 }
 
 fn layout(tag: &str, duration_s: f64) -> Layout {
+    layout_of(tag, common::drive("urban-canyon", duration_s, 11))
+}
+
+/// A layout over the drive `(header, records)`: its log and its map written to a temporary
+/// folder, free ports for the routers.
+fn layout_of(tag: &str, (header, records): (Header, Vec<Record>)) -> Layout {
     let tmp = common::temp_dir(&format!("deploy-{tag}"));
     let dir = tmp.path().to_path_buf();
-    let (header, records) = common::drive("urban-canyon", duration_s, 11);
     let log = dir.join("drive.jsonl");
     common::write_log(&log, &header, &records);
     let map = dir.join("map.json");
@@ -328,6 +333,7 @@ fn rows_of(samples: &[FusionStateMsg]) -> Vec<Row> {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn deploy_layout_as_processes_equals_offline_with_one_and_three_extractors() {
+    let _shared = SOAK.read().await;
     let l = layout("same", 30.0);
     let offline = run(&l.header, &l.records, Aiding::All, 100_000_000).unwrap();
     let _routers = l.routers();
@@ -477,6 +483,7 @@ fn error_at(records: &[Record], t_ns: i64, p_g_i: &[f64; 3]) -> f64 {
 /// on the truth); the restarted propagator re-bases on fusion's next snapshot.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn killed_stages_come_back() {
+    let _shared = SOAK.read().await;
     let l = layout("kill", 34.0);
     let _routers = l.routers();
     let _map = l.map_server();
@@ -588,6 +595,7 @@ async fn killed_stages_come_back() {
 /// acknowledgement, it serves the update after its restart.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_map_server_keeps_an_acknowledged_update_across_a_kill() {
+    let _shared = SOAK.read().await;
     let l = layout("map", 1.0);
     let _routers = l.routers();
     let session = client(l.fleet_port).await;
@@ -665,6 +673,7 @@ fn history(l: &Layout) -> Vec<lidar_ins::store::HistoryEntry> {
 /// A stale update (another id) conflicts and the client exits non-zero.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_retried_update_id_applies_once_across_client_and_server_kills() {
+    let _shared = SOAK.read().await;
     let l = layout("retry", 1.0);
     let _routers = l.routers();
     let session = client(l.fleet_port).await;
@@ -848,6 +857,7 @@ fn scrape(addr: &str, name: &str) -> Option<f64> {
 /// applied meanwhile (its notice lost with the link) reaches fusion after the cable is back.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_partitioned_fleet_leaves_the_vehicle_navigating_and_its_update_arrives_after() {
+    let _shared = SOAK.read().await;
     if !root_or_skip("a_partitioned_fleet_…") {
         return;
     }
@@ -1071,6 +1081,7 @@ fn nav_errors(records: &[Record], nav: &lidar_ins::service::Sub) -> Vec<(i64, f6
 /// the position error returns to the accuracy it had before the cut.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn computers_a_and_b_partitioned_the_propagator_dead_reckons_and_fusion_resumes() {
+    let _shared = SOAK.read().await;
     if !root_or_skip("computers_a_and_b_partitioned_…") {
         return;
     }
@@ -1413,6 +1424,7 @@ fn arrived_older_than(page: &str, age_s: f64) -> f64 {
 /// The estimate stays on the truth all along, finite, with no restart or resumption.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn loss_and_jitter_on_the_sensor_path_are_counted_late_and_the_state_stays_right() {
+    let _shared = SOAK.read().await;
     let l = layout("jitter", 45.0);
     let _routers = l.routers();
     let _map = l.map_server();
@@ -1511,4 +1523,340 @@ async fn loss_and_jitter_on_the_sensor_path_are_counted_late_and_the_state_stays
     );
     assert_no_panic(&l.dir, &mut [&mut fusion, &mut prop, &mut ex, &mut sim]);
     session.close().await.unwrap();
+}
+
+/// The soak's drive: urban-canyon's blocks driven again and again (the street pattern goes on
+/// as the city does, so the map grows with the distance), a 200 s GNSS outage in every 600 s.
+fn soak_drive(seconds: f64, seed: u64) -> (Header, Vec<Record>) {
+    let mut sc = common::scenario("urban-canyon", None);
+    let laps = (seconds / 600.0).ceil().max(1.0) as usize;
+    sc.drive.segments = (0..laps).flat_map(|_| sc.drive.segments.clone()).collect();
+    sc.gnss.outages_s = (0..laps)
+        .map(|k| [200.0 + 600.0 * k as f64, 400.0 + 600.0 * k as f64])
+        .collect();
+    sc.duration_s = Some(seconds);
+    let policy = lidar_ins::sim::sensors::ScanPolicy::All;
+    lidar_ins::sim::sensors::simulate(&sc, seed, policy, 10.0).unwrap()
+}
+
+/// Resident memory of a process (kB, from /proc; None once it has gone).
+fn rss_kb(pid: u32) -> Option<u64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmRSS:"))?;
+    line.split_whitespace().nth(1)?.parse().ok()
+}
+
+/// RSS samples of one process: (drive time s, kB).
+struct RssTrack {
+    name: String,
+    pid: u32,
+    samples: Vec<(f64, u64)>,
+}
+
+impl RssTrack {
+    /// The RSS once the warm-up is over, the largest after it, the last, and the growth from
+    /// the first to the last (a fraction).
+    fn after(&self, warm_s: f64) -> (u64, u64, u64, f64) {
+        let warm: Vec<u64> = self
+            .samples
+            .iter()
+            .filter(|(t, _)| *t >= warm_s)
+            .map(|s| s.1)
+            .collect();
+        let (first, last) = (warm[0], *warm.last().unwrap());
+        let max = warm.iter().copied().max().unwrap();
+        (first, max, last, last as f64 / first as f64 - 1.0)
+    }
+}
+
+/// The sum over every series of `name` with (at least) the labels `labels`.
+fn metric_sum(page: &str, name: &str, labels: &[(&str, &str)]) -> f64 {
+    page.lines()
+        .filter(|l| !l.starts_with('#'))
+        .filter_map(|l| {
+            let (series, value) = l.rsplit_once(' ')?;
+            let rest = series.strip_prefix(name)?;
+            let ours = rest.is_empty() || rest.starts_with('{');
+            let all = labels
+                .iter()
+                .all(|(k, v)| rest.contains(&format!("{k}=\"{v}\"")));
+            (ours && all).then(|| value.parse::<f64>().ok()).flatten()
+        })
+        .sum()
+}
+
+/// A count from fusion's closing line (`fusion: FusionCounts { imu: N, … }`).
+fn fusion_count(log: &str, field: &str) -> u64 {
+    let line = log
+        .lines()
+        .find(|l| l.starts_with("fusion: FusionCounts"))
+        .unwrap_or_else(|| panic!("fusion's counts not in its log:\n{log}"));
+    let at = line.find(&format!(" {field}: ")).unwrap() + field.len() + 3;
+    let digits: String = line[at..]
+        .chars()
+        .take_while(char::is_ascii_digit)
+        .collect();
+    digits.parse().unwrap()
+}
+
+/// What the log holds, by the key it travels on.
+struct LogCounts {
+    imu: u64,
+    gnss: u64,
+    odom: u64,
+    scans: u64,
+}
+
+fn log_counts(records: &[Record]) -> LogCounts {
+    let mut c = LogCounts {
+        imu: 0,
+        gnss: 0,
+        odom: 0,
+        scans: 0,
+    };
+    for r in records {
+        match r {
+            Record::Imu(_) => c.imu += 1,
+            Record::Gnss(_) => c.gnss += 1,
+            Record::Odom(_) => c.odom += 1,
+            Record::Scan { .. } => c.scans += 1,
+            _ => {}
+        }
+    }
+    c
+}
+
+/// Soak (issue 15 §3): a long drive at 10× real time through every process of the layout
+/// (both routers, the map server, fusion, the propagator, two extractor processes, the
+/// simulated vehicle). Every process's resident memory stays flat once the drive's first
+/// 5 minutes are over (growth to the end ≤ 5 %), none panics or exits early, and the counters
+/// agree along the path: each message of the log arrived once where it was sent (IMU at
+/// fusion and the propagator, scans at the extractors, GNSS and wheel speed at fusion), every
+/// extracted line reached fusion, every fusion snapshot reached the propagator, nothing was
+/// refused. `LIDAR_INS_SOAK_S` sets the drive (default 600 s: a minute at 10×; the closing
+/// note's hour: 3600), `LIDAR_INS_SOAK_SPEED` the multiple of real time (default 10).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_long_drive_at_ten_times_real_time_keeps_every_process_flat() {
+    let env = |k: &str, d: f64| std::env::var(k).map_or(d, |v| v.parse().unwrap());
+    let (drive_s, speed) = (
+        env("LIDAR_INS_SOAK_S", 600.0),
+        env("LIDAR_INS_SOAK_SPEED", 10.0),
+    );
+    let warm_s = f64::min(300.0, drive_s / 2.0);
+    let _alone = SOAK.write().await;
+    let t_sim = Instant::now();
+    let l = layout_of("soak", soak_drive(drive_s, 23));
+    println!(
+        "soak: {drive_s} s drive ({} records, {} map planes) simulated in {:.1} s",
+        l.records.len(),
+        l.header.map.len(),
+        t_sim.elapsed().as_secs_f64()
+    );
+    let mut procs = l.routers();
+    procs.push(l.map_server());
+    let name = "car-soak";
+    let vehicle = Name::vehicle(name).unwrap();
+    let http: Vec<String> = (0..4)
+        .map(|_| format!("127.0.0.1:{}", common::free_port()))
+        .collect();
+    let fusion_cfg = cfg("vehicle/computer-b/fusion.toml");
+    procs.push(l.stage("fusion", &fusion_cfg, name, &["--metrics", &http[0]]));
+    let prop_cfg = cfg("vehicle/computer-b/propagator.toml");
+    procs.push(l.stage("propagator", &prop_cfg, name, &["--metrics", &http[1]]));
+    let ex_cfg = cfg("vehicle/computer-a/extractor.toml");
+    for k in 0..2 {
+        let (ks, m) = (k.to_string(), &http[2 + k]);
+        let args = ["--shards", "2", "--serve", &ks, "--metrics", m];
+        procs.push(l.stage(&format!("extractor-{k}"), &ex_cfg, name, &args));
+    }
+    let session = client(l.vehicle_port).await;
+    let stages = [
+        "fusion",
+        "propagator",
+        "extractor-0",
+        "extractor-1",
+        "map-server",
+    ];
+    wait_alive(&session, &vehicle, &stages.map(String::from)).await;
+    let sim_cfg = cfg("vehicle/computer-a/vehicle-sim.toml");
+    let pace = speed.to_string();
+    let sim_args = ["--speed", &pace, "--shards", "2"];
+    procs.push(l.stage("vehicle-sim", &sim_cfg, name, &sim_args));
+
+    let imu_total = log_counts(&l.records).imu;
+    let clock = DriveClock {
+        metrics: http[1].clone(),
+        imu_total,
+        drive_s,
+    };
+    let tracks = soak_watch(&mut procs, &clock, drive_s / speed).await;
+    soak_report_memory(&tracks, warm_s);
+    soak_check_counters(&l, &http);
+    let (ended, mut running): (Vec<&mut Proc>, Vec<&mut Proc>) = procs
+        .iter_mut()
+        .partition(|p| ["vehicle-sim", "fusion"].contains(&&*p.name));
+    for p in ended {
+        let log = std::fs::read_to_string(l.dir.join(format!("{}.log", p.name))).unwrap();
+        assert!(!log.contains("panicked"), "{} panicked:\n{log}", p.name);
+    }
+    assert_no_panic(&l.dir, &mut running);
+    session.close().await.unwrap();
+}
+
+/// The soak runs alone: it loads both cores on purpose, and the other tests of this file time
+/// what they see (each holds the read side).
+static SOAK: tokio::sync::RwLock<()> = tokio::sync::RwLock::const_new(());
+
+/// Drive time as the propagator has heard it: its IMU samples so far, of the log's (wall
+/// time would count the source's loading and any stall as driving).
+struct DriveClock {
+    metrics: String,
+    imu_total: u64,
+    drive_s: f64,
+}
+
+impl DriveClock {
+    fn now_s(&self) -> Option<f64> {
+        let page = http_get(&self.metrics, "/metrics")?.1;
+        let imu = metric_sum(&page, "lins_messages_received_total", &[("input", "imu")]);
+        Some(imu / self.imu_total as f64 * self.drive_s)
+    }
+}
+
+/// Every process's RSS every 2 s of wall time until the simulated vehicle and fusion have
+/// finished (the drive, then its end-of-log), against drive time (`clock`); `wall_s`: the
+/// drive's length in wall time.
+async fn soak_watch(procs: &mut [Proc], clock: &DriveClock, wall_s: f64) -> Vec<RssTrack> {
+    let mut tracks: Vec<RssTrack> = procs
+        .iter()
+        .map(|p| RssTrack {
+            name: p.name.clone(),
+            pid: p.child.id(),
+            samples: Vec::new(),
+        })
+        .collect();
+    let t0 = Instant::now();
+    let limit = Duration::from_secs_f64(wall_s * 1.5 + 60.0);
+    let mut at = 0.0;
+    loop {
+        at = clock.now_s().unwrap_or(at);
+        for t in &mut tracks {
+            if let Some(kb) = rss_kb(t.pid) {
+                t.samples.push((at, kb));
+            }
+        }
+        let mut done = |n: &str| {
+            let p = procs.iter_mut().find(|p| p.name == n).unwrap();
+            p.child.try_wait().unwrap().is_some()
+        };
+        if done("vehicle-sim") && done("fusion") {
+            break;
+        }
+        assert!(t0.elapsed() < limit, "the soak's drive did not end");
+        tokio::time::sleep(Duration::from_secs(2)).await;
+    }
+    for p in procs
+        .iter_mut()
+        .filter(|p| ["vehicle-sim", "fusion"].contains(&&*p.name))
+    {
+        assert!(p.child.wait().unwrap().success(), "{} failed", p.name);
+    }
+    tracks
+}
+
+/// Each process's RSS after the warm-up (start, peak, end, growth), asserted flat.
+fn soak_report_memory(tracks: &[RssTrack], warm_s: f64) {
+    let mut flat = true;
+    for t in tracks {
+        let (first, max, last, growth) = t.after(warm_s);
+        println!(
+            "  {:14} RSS at {warm_s:.0} s {:7.1} MB, peak after {:7.1} MB, at the end {:7.1} MB: \
+             {:+.2} % ({} samples)",
+            t.name,
+            first as f64 / 1024.0,
+            max as f64 / 1024.0,
+            last as f64 / 1024.0,
+            growth * 100.0,
+            t.samples.len()
+        );
+        flat &= growth <= 0.05;
+    }
+    assert!(
+        flat,
+        "a process's RSS grew by more than 5 % after the warm-up"
+    );
+}
+
+/// The counters of the path, against the log and against each other (see the soak test).
+fn soak_check_counters(l: &Layout, http: &[String]) {
+    let sent = log_counts(&l.records);
+    let fusion_log = std::fs::read_to_string(l.dir.join("fusion.log")).unwrap();
+    let page = |a: &str| http_get(a, "/metrics").expect("a stage's /metrics").1;
+    let (prop, ex) = (page(&http[1]), [page(&http[2]), page(&http[3])]);
+    let ex_sum = |name: &str| -> u64 { ex.iter().map(|p| metric_sum(p, name, &[]) as u64).sum() };
+    let (recv, missing) = (
+        "lins_messages_received_total",
+        "lins_messages_missing_total",
+    );
+    let imu = [("input", "imu")];
+    let f = |k: &str| fusion_count(&fusion_log, k);
+    let arrived = [
+        ("IMU at fusion", f("imu"), f("imu_missing"), sent.imu),
+        (
+            "wheel speed at fusion",
+            f("odom"),
+            f("odom_missing"),
+            sent.odom,
+        ),
+        (
+            "IMU at the propagator",
+            metric_sum(&prop, recv, &imu) as u64,
+            metric_sum(&prop, missing, &imu) as u64,
+            sent.imu,
+        ),
+        (
+            "scans at the extractors",
+            ex_sum(recv),
+            ex_sum(missing),
+            sent.scans,
+        ),
+    ];
+    for (what, got, gaps, of) in arrived {
+        println!(
+            "  {what}: {got} of {of} arrived, {gaps} counted missing, {} lost at the end",
+            of as i64 - (got + gaps) as i64
+        );
+    }
+    let (lines_out, rebases) = (
+        ex_sum("lins_messages_published_total"),
+        metric_sum(&prop, "lins_propagator_rebases_total", &[]) as u64,
+    );
+    let refused = metric_sum(&prop, "lins_messages_rejected_total", &[]) as u64
+        + ex_sum("lins_messages_rejected_total");
+    println!(
+        "  GNSS at fusion: {} of {}; lines: {lines_out} out of the extractors, {} at fusion; \
+         snapshots: {} from fusion, {rebases} re-bases; refused: fusion {}, others {refused}",
+        f("gnss"),
+        sent.gnss,
+        f("lines"),
+        f("snapshots"),
+        f("rejected"),
+    );
+    // every sample arrived or was counted missing; only the last of a stream (one per scan
+    // shard) can go unnoticed, having no successor to show its gap
+    for (what, got, gaps, of) in arrived {
+        let accounted = got + gaps;
+        assert!(
+            accounted <= of && of - accounted <= 2,
+            "{what}: {got} arrived + {gaps} counted missing of {of} sent"
+        );
+    }
+    assert!(f("gnss") <= sent.gnss, "GNSS");
+    assert_eq!(
+        f("lines"),
+        lines_out,
+        "lines at fusion (they block: none lost)"
+    );
+    assert_eq!(rebases, f("snapshots"), "snapshots at the propagator");
+    assert_eq!((f("rejected"), refused), (0, 0), "refused");
 }

@@ -375,8 +375,11 @@ pub fn viz(args: &StageOverrides) -> Result<()> {
 /// The vehicle a stage serves: its header and, when `with_records`, its whole data (a source's).
 pub fn describe(d: &Description, with_records: bool) -> Result<(Header, Vec<Record>)> {
     if let Some(log) = &d.log {
-        let (h, r) = super::tools::load_log(log)?;
-        return Ok((h, if with_records { r } else { vec![] }));
+        if !with_records {
+            let h = crate::log::read_log_header(log).with_context(|| log.display().to_string());
+            return Ok((h?, vec![]));
+        }
+        return super::tools::load_log(log);
     }
     let name = d
         .scenario

@@ -17,6 +17,8 @@ pub struct ExtractorCounts {
     pub scans: u64,
     pub rejected: u64,
     pub unknown_sensor: u64,
+    /// Scans of this shard that never arrived (`service::gaps`).
+    pub missing: u64,
 }
 
 /// Fault injection for tests of delay tolerance: hold each output back by a random delay up to
@@ -78,6 +80,7 @@ pub async fn run(
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(inject.seed ^ shard as u64);
     let mut counts = ExtractorCounts::default();
     let mut lines = Vec::new();
+    let mut gaps: HashMap<String, super::gaps::StepGaps> = HashMap::new();
     loop {
         tokio::select! {
             s = sub.recv_async() => {
@@ -92,6 +95,10 @@ pub async fn run(
                     tracing::warn!("{stage}: scan of unknown sensor {}", msg.sensor);
                     continue;
                 };
+                let seq = i64::try_from(msg.seq).unwrap_or(i64::MAX);
+                let missing = gaps.entry(msg.sensor.clone()).or_default().observe(seq);
+                counts.missing += missing;
+                tel.missing(&stage, "scan", missing);
                 let scan = msg.to_scan();
                 let oc = ex.extract(&scan, &mut lines);
                 counts.scans += 1;

@@ -7,6 +7,7 @@
 //! the map server (refreshed as the vehicle moves and on every fleet update) or from the
 //! vehicle description.
 
+use super::gaps::StepGaps;
 use super::map_client::{fetch_map, MapSource};
 use super::telemetry::FusionMetrics;
 use super::telemetry::HealthStatus;
@@ -66,6 +67,9 @@ pub struct FusionCounts {
     pub resumed: bool,
     /// Resumptions from the propagator's state past an IMU gap.
     pub resumed_after_gap: u64,
+    /// IMU and wheel-speed samples that never arrived (`service::gaps`).
+    pub imu_missing: u64,
+    pub odom_missing: u64,
     pub engine: crate::fusion::engine::EngineCounts,
 }
 
@@ -192,6 +196,8 @@ struct Fusion {
     watermark: ScanWatermark,
     progress: ProgressMsg,
     counts: FusionCounts,
+    imu_gaps: StepGaps,
+    odom_gaps: StepGaps,
     outs: Vec<Output>,
     evidence: Option<Evidence>,
     /// When the propagator was last asked for a state to cross an IMU gap (at most once a
@@ -313,6 +319,8 @@ impl Fusion {
             },
             names,
             counts: FusionCounts::default(),
+            imu_gaps: StepGaps::default(),
+            odom_gaps: StepGaps::default(),
             outs: Vec::new(),
             evidence: opts.evidence_every_ns.map(|_| Evidence {
                 collector: Default::default(),
@@ -441,6 +449,9 @@ impl Fusion {
             "imu" => {
                 if let Some(m) = recv_msg::<ImuMsg>(&tel, STAGE, input, s) {
                     self.counts.imu += 1;
+                    let missing = self.imu_gaps.observe(m.t_ns);
+                    self.counts.imu_missing += missing;
+                    tel.missing(STAGE, input, missing);
                     self.seq.push(Input::Imu((&m).into()), &mut self.outs);
                     self.resume_after_gap().await;
                 }
@@ -482,6 +493,9 @@ impl Fusion {
 
     fn on_odom(&mut self, msg: &OdomMsg) -> bool {
         self.counts.odom += 1;
+        let missing = self.odom_gaps.observe(msg.t_ns);
+        self.counts.odom_missing += missing;
+        self.tel.missing(STAGE, "odom", missing);
         observe_age(&self.m, &self.seq, msg.t_ns);
         self.seq.push(Input::Odometry(msg.into()), &mut self.outs);
         self.progress.odom_t_ns = self.progress.odom_t_ns.max(msg.t_ns);

@@ -12,6 +12,7 @@
 pub mod config;
 pub mod extractor;
 pub mod fusion;
+pub mod gaps;
 pub mod latency;
 pub mod map_client;
 pub mod map_server;

@@ -19,12 +19,15 @@ pub struct PropagatorCounts {
     pub nav: u64,
     pub rebased: u64,
     pub refused_imu: u64,
+    /// IMU samples that never arrived (`service::gaps`).
+    pub imu_missing: u64,
 }
 
 /// The propagator and what the stage says about it, shared by the IMU callback and the task.
 struct Shared {
     prop: Propagator,
     counts: PropagatorCounts,
+    imu_gaps: super::gaps::StepGaps,
     status: HealthStatus,
     /// The silence the health detail states, to a tenth of a second (as the metric reads).
     silent_tenths: i64,
@@ -87,6 +90,7 @@ pub async fn run(ctx: Ctx, cfg: PropagatorConfig) -> anyhow::Result<PropagatorCo
     let shared = std::sync::Arc::new(std::sync::Mutex::new(Shared {
         prop: Propagator::new(cfg),
         counts: PropagatorCounts::default(),
+        imu_gaps: Default::default(),
         status: HealthStatus::Starting,
         silent_tenths: 0,
         integrity: Integrity::Initializing,
@@ -102,6 +106,9 @@ pub async fn run(ctx: Ctx, cfg: PropagatorConfig) -> anyhow::Result<PropagatorCo
             };
             let mut sh = shared.lock().expect("propagator lock");
             sh.counts.imu += 1;
+            let missing = sh.imu_gaps.observe(msg.t_ns);
+            sh.counts.imu_missing += missing;
+            tel.missing(STAGE, "imu", missing);
             match sh.prop.push_imu((&msg).into()) {
                 Ok(Some(out)) => {
                     if let Err(err) = nav_pub.put(encode(&nav_msg(&out, sh.integrity))).wait() {

@@ -54,6 +54,8 @@ fn histogram(r: &Registry, name: &str, help: &str, buckets: Vec<f64>) -> Histogr
 pub struct Io {
     pub received: IntCounterVec,
     pub rejected: IntCounterVec,
+    /// Messages that never arrived, by stage and input (`service::gaps`).
+    pub missing: IntCounterVec,
     pub published: IntCounterVec,
     pub processing: HistogramVec,
     pub up: GaugeVec,
@@ -150,6 +152,13 @@ impl Telemetry {
                 "Messages that failed to decode or validate, by stage, input and reason",
                 &["stage", "input", "reason"],
             ),
+            missing: counter_vec(
+                &r,
+                "lins_messages_missing_total",
+                "Messages that never arrived (gaps in a fixed-rate or numbered stream), by stage \
+                 and input",
+                &["stage", "input"],
+            ),
             published: counter_vec(
                 &r,
                 "lins_messages_published_total",
@@ -210,6 +219,23 @@ impl Telemetry {
     /// Count a received message.
     pub fn received(&self, stage: &str, input: &str) {
         self.io.received.with_label_values(&[stage, input]).inc();
+    }
+
+    /// Count `n` messages of an input that never arrived (none: nothing to do), logged
+    /// rate-limited like a refusal: a lossy link is worth a line, not a line per message.
+    pub fn missing(&self, stage: &str, input: &str, n: u64) {
+        if n == 0 {
+            return;
+        }
+        self.io.missing.with_label_values(&[stage, input]).inc_by(n);
+        let key = format!("{input} (missing)");
+        if let Some(held) = self.refusal_log.admit(stage, &key) {
+            let more = match held {
+                0 => String::new(),
+                k => format!(" ({k} more gaps in the last interval)"),
+            };
+            tracing::warn!("{stage}: {n} message(s) on {input} never arrived{more}");
+        }
     }
 
     /// Count and log a refused message; the stage goes on.
