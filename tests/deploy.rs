@@ -1687,7 +1687,7 @@ fn log_counts(records: &[Record]) -> LogCounts {
 }
 
 /// Soak (issue 15 §3): a long drive at 10× real time through every process of the layout
-/// (both routers, the map server, fusion, the propagator, two extractor processes, the
+/// (the three routers, the map server, fusion, the propagator, two extractor processes, the
 /// simulated vehicle). Every process's resident memory stays flat once the drive's first
 /// 5 minutes are over (growth to the end ≤ 5 %), none panics or exits early, and the counters
 /// agree along the path: each message of the log arrived once where it was sent (IMU at
@@ -1721,7 +1721,7 @@ async fn a_long_drive_at_ten_times_real_time_keeps_every_process_flat() {
         .collect();
     let fusion_cfg = cfg("vehicle/computer-b/fusion.toml");
     procs.push(l.stage("fusion", &fusion_cfg, name, &["--metrics", &http[0]]));
-    let prop_cfg = cfg("vehicle/computer-b/propagator.toml");
+    let prop_cfg = cfg("vehicle/computer-a/propagator.toml");
     procs.push(l.stage("propagator", &prop_cfg, name, &["--metrics", &http[1]]));
     let ex_cfg = cfg("vehicle/computer-a/extractor.toml");
     for k in 0..2 {
