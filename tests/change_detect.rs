@@ -165,6 +165,59 @@ fn proposals_are_idempotent_and_settled_evidence_is_stale() {
     assert!(kinds(&agg).is_empty());
 }
 
+/// The state is the same whether a change is settled before or after the passes formed
+/// against the new map (two replicas hearing them in another order), and for a replica that
+/// never took the passes the change made stale (a restart after they were pruned).
+#[test]
+fn settling_in_any_order_gives_the_same_proposals() {
+    let map = planes();
+    let plane_of = |id| map.iter().find(|p: &&Plane| p.id == id).copied();
+    let before: Vec<(&str, PassEvidence)> = ["a", "b", "c"]
+        .iter()
+        .zip([0.49, 0.52, 0.50])
+        .map(|(v, m)| (*v, pass(vec![offset(2, m)], vec![new_wall(0.0)])))
+        .collect();
+    let after: Vec<(&str, PassEvidence)> = ["d", "e", "f"]
+        .iter()
+        .map(|v| (*v, pass(vec![missing(2)], vec![new_wall(0.02), new_wall(30.0)])))
+        .collect();
+    let mut first = Aggregator::new(ChangeRule::default());
+    before.iter().for_each(|(v, e)| first.ingest(v, 0, e));
+    let ps = first.proposals(&plane_of);
+    assert_eq!(ps.len(), 2, "{ps:?}");
+    let added = match &ps[1].update.ops[0] {
+        lidar_ins::map::MapOp::Add(p) => *p,
+        op => panic!("{op:?}"),
+    };
+    let settle = |agg: &mut Aggregator| {
+        agg.settle_change(2, 1, None);
+        agg.settle_change(added.id, 2, Some(&added));
+    };
+    settle(&mut first);
+    after.iter().for_each(|(v, e)| first.ingest(v, 1, e));
+    let mut later = Aggregator::new(ChangeRule::default());
+    before.iter().chain(&after).enumerate().for_each(|(k, (v, e))| {
+        later.ingest(v, if k < 3 { 0 } else { 1 }, e)
+    });
+    settle(&mut later);
+    let mut fresh = Aggregator::new(ChangeRule::default());
+    settle(&mut fresh);
+    after.iter().for_each(|(v, e)| fresh.ingest(v, 1, e));
+    let expected = fresh.proposals(&plane_of);
+    // d–f formed their passes against version 1: plane 2 moved then (their "missing" counts),
+    // the wall at east 20 m added later (their reports of it are stale); the one at 50 m is new
+    assert_eq!(
+        expected.iter().map(|p| p.kind).collect::<Vec<_>>(),
+        vec![ChangeKind::Removed, ChangeKind::New],
+        "{expected:?}"
+    );
+    assert_eq!(first.proposals(&plane_of), expected);
+    assert_eq!(later.proposals(&plane_of), expected);
+    // settling the same change again changes nothing
+    settle(&mut later);
+    assert_eq!(later.proposals(&plane_of), expected);
+}
+
 type Server = tokio::task::JoinHandle<anyhow::Result<()>>;
 
 /// A map server on `session` serving `serve`: its telemetry, its stop switch, its task.
@@ -206,6 +259,7 @@ async fn the_map_server_applies_what_the_fleet_agrees_on() {
         rule: ChangeRule::default(),
         vehicles: vec!["car-0".into(), "car-1".into(), "car-2".into()],
         review_file: None,
+        ..Default::default()
     };
     let port = common::free_port();
     let server_session = open_session(&ZenohOpts {
@@ -288,7 +342,9 @@ async fn the_map_server_applies_what_the_fleet_agrees_on() {
     assert_eq!(count("unknown_vehicle"), 1);
     assert_eq!(count("invalid"), 1);
     assert_eq!(count("sender_mismatch"), 1);
-    assert_eq!(count("accepted"), 4);
+    // the repeated pass is stored once and counted once
+    assert_eq!(count("accepted"), 3);
+    assert_eq!(count("duplicate"), 1);
     stop_tx.send(true).unwrap();
     server.await.unwrap().unwrap();
     let mut store = serve.store.open().unwrap();

@@ -17,6 +17,13 @@
 //! Evidence a pass formed against an older map than a plane's last change is ignored for that
 //! plane. A proposal is a [`MapUpdate`] whose id depends only on what it changes, so the same
 //! proposal made twice (a repeated evaluation, two replicas) is applied at most once.
+//!
+//! The aggregator's state is a function of the passes it took, in the order it took them, and
+//! of the changes it was told of ([`Aggregator::settle_change`]), in any order relative to the
+//! passes: a change at version `V` drops exactly the evidence formed against a map older than
+//! `V` for what it changed, whether that evidence came before or after it. So map-server
+//! replicas that take the same stored passes in the store's order, and settle the store's
+//! history, reach the same proposals whenever each of them hears of a change.
 
 use super::update::{MapOp, MapUpdate, TileVersion};
 use super::Plane;
@@ -224,15 +231,40 @@ struct WallCluster {
     members: BTreeMap<String, Vec<NewWall>>,
 }
 
+impl Tally {
+    /// Add `other`'s evidence (the same plane, passes formed against another map version).
+    fn merge(&mut self, other: &Tally) {
+        self.missing.extend(other.missing.iter().cloned());
+        self.seen.extend(other.seen.iter().cloned());
+        for (v, (w, wm)) in &other.offsets {
+            let s = self.offsets.entry(v.clone()).or_default();
+            s.0 += w;
+            s.1 += wm;
+        }
+    }
+}
+
+/// A new-wall report as taken: its vehicle and the map version its pass was formed against.
+#[derive(Debug, Clone)]
+struct WallReport {
+    vehicle: String,
+    map_version: u64,
+    wall: NewWall,
+}
+
 /// The fleet's evidence, per plane and per place of a new wall.
 #[derive(Debug, Clone, Default)]
 pub struct Aggregator {
     pub rule: ChangeRule,
-    tallies: BTreeMap<u32, Tally>,
+    /// Per plane, per map version the passes were formed against: a change at version `V`
+    /// drops the tallies of versions below `V` and keeps the rest.
+    tallies: BTreeMap<u32, BTreeMap<u64, Tally>>,
     /// The map version at which each plane last changed (evidence formed earlier is stale).
     changed_at: BTreeMap<u32, u64>,
+    /// The new-wall reports not stale, in the order taken; `clusters` is made from them.
+    walls: Vec<WallReport>,
     clusters: Vec<WallCluster>,
-    /// Walls added by proposals and the map version they were added at.
+    /// Walls added to the map and the map version they were added at.
     added: Vec<(NewWall, u64)>,
     pub passes: u64,
 }
@@ -256,7 +288,7 @@ impl Aggregator {
             {
                 continue;
             }
-            self.tally_plane(vehicle, p);
+            self.tally_plane(vehicle, map_version, p);
         }
         for w in &ev.new_walls {
             let stale = self
@@ -264,14 +296,24 @@ impl Aggregator {
                 .iter()
                 .any(|(a, v)| map_version < *v && self.same_line(a, w));
             if !stale && w.length() >= self.rule.min_new_length_m {
+                self.walls.push(WallReport {
+                    vehicle: vehicle.to_string(),
+                    map_version,
+                    wall: *w,
+                });
                 self.cluster_wall(vehicle, *w);
             }
         }
     }
 
-    fn tally_plane(&mut self, vehicle: &str, p: &PlaneEvidence) {
+    fn tally_plane(&mut self, vehicle: &str, map_version: u64, p: &PlaneEvidence) {
         let r = &self.rule;
-        let t = self.tallies.entry(p.plane_id).or_default();
+        let t = self
+            .tallies
+            .entry(p.plane_id)
+            .or_default()
+            .entry(map_version)
+            .or_default();
         if p.in_view >= r.min_in_view {
             let frac = p.seen as f64 / p.in_view as f64;
             if frac <= r.missing_seen_frac && p.offset.is_none() {
@@ -310,11 +352,13 @@ impl Aggregator {
     /// The changes the evidence so far supports, against the current planes (`plane_of`).
     pub fn proposals(&self, plane_of: &dyn Fn(u32) -> Option<Plane>) -> Vec<Proposal> {
         let mut out = Vec::new();
-        for (id, t) in &self.tallies {
+        for (id, by_version) in &self.tallies {
             let Some(plane) = plane_of(*id) else { continue };
-            if let Some(p) = self.moved(&plane, t) {
+            let mut t = Tally::default();
+            by_version.values().for_each(|v| t.merge(v));
+            if let Some(p) = self.moved(&plane, &t) {
                 out.push(p);
-            } else if let Some(p) = self.removed(&plane, t) {
+            } else if let Some(p) = self.removed(&plane, &t) {
                 out.push(p);
             }
         }
@@ -436,17 +480,65 @@ impl Aggregator {
     /// A proposal was applied at map `version`: forget the evidence it used (it described the
     /// map before the change).
     pub fn settle(&mut self, p: &Proposal, version: u64) {
-        self.tallies.remove(&p.plane_id);
-        self.changed_at.insert(p.plane_id, version);
-        if p.kind == ChangeKind::New {
-            if let Some(MapOp::Add(pl)) = p.update.ops.first() {
-                let w = plane_wall(pl);
-                let rule = &self.rule;
-                self.clusters.retain(|c| !same_line(rule, &c.first, &w));
-                self.added.push((w, version));
+        let added = match (p.kind, p.update.ops.first()) {
+            (ChangeKind::New, Some(MapOp::Add(pl))) => Some(pl),
+            _ => None,
+        };
+        self.settle_change(p.plane_id, version, added);
+    }
+
+    /// Plane `plane_id` changed at map `version` (by a proposal or any other update; `added`:
+    /// the plane, when the change added it): evidence formed against an older map no longer
+    /// counts for it, nor, for an added wall, the new-wall reports on its line. Taking the
+    /// same change twice, or changes in any order, gives the same state.
+    pub fn settle_change(&mut self, plane_id: u32, version: u64, added: Option<&Plane>) {
+        let at = self.changed_at.entry(plane_id).or_default();
+        *at = (*at).max(version);
+        if let Some(t) = self.tallies.get_mut(&plane_id) {
+            t.retain(|formed_at, _| *formed_at >= version);
+            if t.is_empty() {
+                self.tallies.remove(&plane_id);
             }
         }
+        let Some(pl) = added else { return };
+        let w = plane_wall(pl);
+        if self.added.contains(&(w, version)) {
+            return;
+        }
+        let rule = self.rule.clone();
+        self.walls
+            .retain(|r| r.map_version >= version || !same_line(&rule, &w, &r.wall));
+        self.added.push((w, version));
+        self.recluster();
     }
+
+    /// Forget every pass taken (the store pruned its old passes: the state is made again from
+    /// those it keeps); the changes settled stay.
+    pub fn forget_passes(&mut self) {
+        self.tallies.clear();
+        self.walls.clear();
+        self.clusters.clear();
+        self.passes = 0;
+    }
+
+    /// The clusters made again from the wall reports kept, in the order they were taken (the
+    /// order a replica that never took the dropped reports clusters them in).
+    fn recluster(&mut self) {
+        self.clusters.clear();
+        for r in std::mem::take(&mut self.walls) {
+            self.cluster_wall(&r.vehicle, r.wall);
+            self.walls.push(r);
+        }
+    }
+}
+
+/// A pass's identity: its vehicle, the vehicle's pass counter and a hash of its content (the
+/// counter starts again when the vehicle's fusion restarts; the hash tells those passes apart,
+/// and the same pass delivered twice has the same identity).
+pub fn pass_id(vehicle: &str, pass: u64, map_version: u64, ev: &PassEvidence) -> String {
+    let bytes = postcard::to_stdvec(&(map_version, ev))
+        .expect("in-memory serialization of plain data does not fail");
+    format!("{vehicle}/{pass}/{:016x}", fnv1a(&bytes))
 }
 
 /// Do two wall reports lie on one line (azimuth and offset within the cluster limits) and

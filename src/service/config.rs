@@ -237,6 +237,8 @@ pub struct MapServerSection {
     pub fleet_vehicles: Vec<String>,
     /// Where `review` queues proposals (JSON lines).
     pub review_file: Option<PathBuf>,
+    /// How long a stored pass of evidence counts (s); older passes are pruned from the store.
+    pub evidence_keep_s: u64,
 }
 
 impl Default for MapServerSection {
@@ -254,6 +256,7 @@ impl Default for MapServerSection {
             change_rule: Default::default(),
             fleet_vehicles: Vec::new(),
             review_file: None,
+            evidence_keep_s: super::map_server::DEFAULT_KEEP_S,
         }
     }
 }
@@ -274,6 +277,8 @@ impl MapServerSection {
                 rule: self.change_rule.clone(),
                 vehicles: self.fleet_vehicles.clone(),
                 review_file: self.review_file.clone(),
+                keep_ns: (self.evidence_keep_s.min(i64::MAX as u64 / 1_000_000_000) * 1_000_000_000)
+                    as i64,
             },
         }
     }

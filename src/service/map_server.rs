@@ -45,7 +45,7 @@ pub enum ChangeMode {
 }
 
 /// Change detection's settings.
-#[derive(Debug, Clone, PartialEq, Default)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct ChangeServe {
     pub mode: ChangeMode,
     pub rule: crate::map::change::ChangeRule,
@@ -53,6 +53,24 @@ pub struct ChangeServe {
     pub vehicles: Vec<String>,
     /// The review queue (mode `review`).
     pub review_file: Option<PathBuf>,
+    /// How long stored passes count (ns; `[map_server] evidence_keep_s`): older ones are
+    /// pruned from the store, which bounds it to the passes of that time.
+    pub keep_ns: i64,
+}
+
+/// Passes count for 30 days by default.
+pub const DEFAULT_KEEP_S: u64 = 30 * 86_400;
+
+impl Default for ChangeServe {
+    fn default() -> Self {
+        ChangeServe {
+            mode: ChangeMode::default(),
+            rule: Default::default(),
+            vehicles: Vec::new(),
+            review_file: None,
+            keep_ns: DEFAULT_KEEP_S as i64 * 1_000_000_000,
+        }
+    }
 }
 
 type Job = Box<dyn FnOnce(&mut dyn MapBackend) + Send>;
@@ -181,7 +199,16 @@ pub async fn run(ctx: Ctx, serve: MapServe) -> anyhow::Result<()> {
                 .map_err(e)?,
         ),
     };
-    let mut changes = Changes::new(&serve.changes);
+    let mut changes = match serve.changes.mode {
+        ChangeMode::Off => None,
+        _ => Some(Changes::start(&serve.changes, &store).await?),
+    };
+    if let Some(c) = changes.as_mut() {
+        // a server that stopped between storing a pass and applying what it supports
+        for ack in c.evaluate(&store, &m, &serve.limits).await? {
+            announce(&notices, &tel, ack).await?;
+        }
+    }
     tracing::info!(
         "map server: {} planes at version {} from {:?}",
         summary.planes,
@@ -211,11 +238,14 @@ pub async fn run(ctx: Ctx, serve: MapServe) -> anyhow::Result<()> {
             s = async { evidence.as_ref().expect("guarded").recv_async().await }, if evidence.is_some() => {
                 let Ok(s) = s else { break };
                 let sender = keys::evidence_sender(s.key_expr().as_str()).unwrap_or_default().to_string();
-                let applied = changes.take(&store, &tel, &m, &serve.limits, &sender, &s.payload().to_bytes()).await?;
-                for ack in applied {
-                    if let MapUpdateAck::Applied { version, tiles } = ack {
-                        notices.put(encode(&MapNotice { version, tiles })).await.map_err(e)?;
-                        tel.published(STAGE, "map_notice");
+                let c = changes.as_mut().expect("evidence is heard only with changes on");
+                match c.take(&store, &tel, &m, &serve.limits, &sender, &s.payload().to_bytes()).await {
+                    Ok(applied) => for ack in applied {
+                        announce(&notices, &tel, ack).await?;
+                    },
+                    Err(err) => {
+                        m.evidence.with_label_values(&["store_failed"]).inc();
+                        tel.warn_limited(STAGE, "evidence_store", format!("map server: evidence not taken: {err:#}"));
                     }
                 }
                 if let Ok(Ok(s)) = store.call(|s| s.summary()).await {
@@ -226,6 +256,22 @@ pub async fn run(ctx: Ctx, serve: MapServe) -> anyhow::Result<()> {
         }
     }
     tel.set_health(STAGE, HealthStatus::Stopped, "");
+    Ok(())
+}
+
+/// Announce an applied update on the notices key (every vehicle's fusion refreshes).
+async fn announce(
+    notices: &zenoh::pubsub::Publisher<'_>,
+    tel: &Telemetry,
+    ack: MapUpdateAck,
+) -> anyhow::Result<()> {
+    if let MapUpdateAck::Applied { version, tiles } = ack {
+        notices
+            .put(encode(&MapNotice { version, tiles }))
+            .await
+            .map_err(|e| anyhow::anyhow!(e))?;
+        tel.published(STAGE, "map_notice");
+    }
     Ok(())
 }
 
@@ -318,26 +364,70 @@ fn store_failure(err: StoreError) -> MapUpdateAck {
     }
 }
 
-/// The fleet's evidence, aggregated, and what becomes of its proposals.
+/// The fleet's evidence, aggregated, and what becomes of its proposals. The aggregator's
+/// state is the store's: every accepted pass is stored first (once, by its identity), then
+/// taken back from the store in the store's order with the history's changes, so a restarted
+/// server, or another replica over the same database, holds the same evidence.
 struct Changes {
     cfg: ChangeServe,
     agg: crate::map::change::Aggregator,
-    /// Proposal ids already applied or queued (the aggregator proposes until settled).
+    /// Proposal ids already applied, refused or queued (the aggregator proposes until settled;
+    /// in mode `review`, those in the review file when the server started, too).
     done: std::collections::BTreeSet<String>,
+    /// What the aggregator has taken from the store.
+    caught_up: CaughtUp,
+    /// When this server last pruned the stored passes (ns, its clock).
+    pruned_ns: i64,
+}
+
+/// How far the aggregator has read the store.
+#[derive(Debug, Clone, Copy, Default)]
+struct CaughtUp {
+    /// The newest stored pass taken.
+    seq: u64,
+    /// The pruning horizon those passes were read under.
+    horizon: u64,
+    /// The newest history version settled.
+    version: u64,
+}
+
+/// Passes read from the store per job.
+const PASS_PAGE: usize = 500;
+
+/// How often a server prunes passes older than `[map_server] evidence_keep_s`.
+const PRUNE_EVERY_NS: i64 = 3_600_000_000_000;
+
+/// What became of one evidence message (the label of `lins_map_evidence_total`).
+fn evidence_label(new: Option<u64>) -> &'static str {
+    match new {
+        Some(_) => "accepted",
+        None => "duplicate",
+    }
 }
 
 impl Changes {
-    fn new(cfg: &ChangeServe) -> Changes {
-        Changes {
+    /// The aggregator as the store has it: its passes and history taken.
+    async fn start(cfg: &ChangeServe, store: &StoreWorker) -> anyhow::Result<Changes> {
+        let mut c = Changes {
             cfg: cfg.clone(),
             agg: crate::map::change::Aggregator::new(cfg.rule.clone()),
-            done: Default::default(),
-        }
+            done: queued_ids(cfg)?,
+            caught_up: CaughtUp::default(),
+            pruned_ns: i64::MIN,
+        };
+        c.catch_up(store).await?;
+        tracing::info!(
+            "map server: change detection holds {} stored passes (to #{}, history to version {})",
+            c.agg.passes,
+            c.caught_up.seq,
+            c.caught_up.version
+        );
+        Ok(c)
     }
 
     /// One evidence payload from the vehicle its key names (`sender`, bound to the vehicle's
-    /// certificate by the routers' access control): refused (counted by reason) or aggregated;
-    /// the acknowledgements of the proposals it led to (mode `apply`).
+    /// certificate by the routers' access control): refused (counted by reason) or stored and
+    /// aggregated; the acknowledgements of the proposals it led to (mode `apply`).
     async fn take(
         &mut self,
         store: &StoreWorker,
@@ -347,42 +437,81 @@ impl Changes {
         sender: &str,
         bytes: &[u8],
     ) -> anyhow::Result<Vec<MapUpdateAck>> {
+        let Some(msg) = self.admit(tel, m, sender, bytes) else {
+            return Ok(Vec::new());
+        };
+        let pass = crate::store::Pass {
+            id: crate::map::change::pass_id(
+                &msg.vehicle,
+                msg.pass,
+                msg.map_version,
+                &msg.evidence,
+            ),
+            vehicle: msg.vehicle,
+            map_version: msg.map_version,
+            time_ns: now_ns(),
+            evidence: msg.evidence,
+        };
+        let new = store.call(move |s| s.add_pass(&pass)).await??;
+        tel.received(STAGE, "map_evidence");
+        m.evidence.with_label_values(&[evidence_label(new)]).inc();
+        // a pass stored already (another replica heard it too) is no news to the store, but
+        // may be to this server: it catches up and evaluates all the same
+        self.evaluate(store, m, limits).await
+    }
+
+    /// The message if it is well formed and from the fleet vehicle whose key it came on;
+    /// otherwise `None`, counted by reason.
+    fn admit(
+        &self,
+        tel: &Telemetry,
+        m: &MapMetrics,
+        sender: &str,
+        bytes: &[u8],
+    ) -> Option<MapEvidenceMsg> {
         let msg = match decode::<MapEvidenceMsg>(bytes) {
             Ok(msg) => msg,
             Err(err) => {
                 tel.rejected(STAGE, "map_evidence", &err);
                 m.evidence.with_label_values(&[err.reason()]).inc();
-                return Ok(Vec::new());
+                return None;
             }
         };
+        let refuse = |reason: &str, text: String| {
+            m.evidence.with_label_values(&[reason]).inc();
+            tel.warn_limited(STAGE, reason, text);
+            None
+        };
         if msg.vehicle != sender {
-            m.evidence.with_label_values(&["sender_mismatch"]).inc();
-            tel.warn_limited(
-                STAGE,
-                "evidence_sender",
+            return refuse(
+                "sender_mismatch",
                 format!(
                     "map server: evidence naming '{}' on the key of '{sender}' refused",
                     msg.vehicle
                 ),
             );
-            return Ok(Vec::new());
         }
         if !self.cfg.vehicles.contains(&msg.vehicle) {
-            m.evidence.with_label_values(&["unknown_vehicle"]).inc();
-            tel.warn_limited(
-                STAGE,
-                "evidence_vehicle",
+            return refuse(
+                "unknown_vehicle",
                 format!(
                     "map server: evidence from unknown vehicle '{}' refused",
                     msg.vehicle
                 ),
             );
-            return Ok(Vec::new());
         }
-        tel.received(STAGE, "map_evidence");
-        m.evidence.with_label_values(&["accepted"]).inc();
-        self.agg
-            .ingest(&msg.vehicle, msg.map_version, &msg.evidence);
+        Some(msg)
+    }
+
+    /// Catch up with the store, then apply or queue what the evidence supports; caught up
+    /// again after applying (the history then holds what was applied: settled).
+    async fn evaluate(
+        &mut self,
+        store: &StoreWorker,
+        m: &MapMetrics,
+        limits: &Limits,
+    ) -> anyhow::Result<Vec<MapUpdateAck>> {
+        self.catch_up(store).await?;
         let proposals = self.proposals(store).await?;
         let mut acks = Vec::new();
         for p in proposals {
@@ -391,7 +520,59 @@ impl Changes {
                 acks.push(ack);
             }
         }
+        if !acks.is_empty() {
+            self.catch_up(store).await?;
+        }
         Ok(acks)
+    }
+
+    /// Take the stored passes after the last one taken (all again, from a fresh state, if the
+    /// store pruned passes since), then settle the history's changes after the last version
+    /// settled; prune the store's old passes first when due.
+    async fn catch_up(&mut self, store: &StoreWorker) -> anyhow::Result<()> {
+        self.prune_if_due(store).await?;
+        loop {
+            let after = self.caught_up.seq;
+            let page = store.call(move |s| s.passes(after, PASS_PAGE)).await??;
+            if page.horizon != self.caught_up.horizon {
+                self.agg.forget_passes();
+                self.caught_up.horizon = page.horizon;
+                self.caught_up.seq = page.horizon;
+                continue;
+            }
+            let Some((last, _)) = page.passes.last() else { break };
+            self.caught_up.seq = *last;
+            for (_, p) in &page.passes {
+                self.agg.ingest(&p.vehicle, p.map_version, &p.evidence);
+            }
+        }
+        let after = self.caught_up.version;
+        for e in store.call(move |s| s.history(after)).await?? {
+            self.settle_entry(&e);
+        }
+        Ok(())
+    }
+
+    /// Every plane an applied update changed makes older evidence of it stale.
+    fn settle_entry(&mut self, e: &crate::store::HistoryEntry) {
+        for c in &e.changes {
+            let added = c.after.as_ref().filter(|_| c.before.is_none());
+            self.agg.settle_change(c.id, e.version, added);
+        }
+        self.caught_up.version = self.caught_up.version.max(e.version);
+    }
+
+    /// Delete stored passes older than the keep time, at most once per [`PRUNE_EVERY_NS`].
+    async fn prune_if_due(&mut self, store: &StoreWorker) -> anyhow::Result<()> {
+        let now = now_ns();
+        if now.saturating_sub(self.pruned_ns) < PRUNE_EVERY_NS {
+            return Ok(());
+        }
+        self.pruned_ns = now;
+        let before = now.saturating_sub(self.cfg.keep_ns);
+        let horizon = store.call(move |s| s.prune_passes(before)).await??;
+        tracing::debug!("map server: stored passes pruned up to #{horizon}");
+        Ok(())
     }
 
     /// The aggregator's proposals against the planes near the evidence (the whole store's
@@ -426,21 +607,30 @@ impl Changes {
             .map_err(anyhow::Error::from)
     }
 
-    /// Apply or queue one proposal; the store's answer when applied.
+    /// Apply or queue one proposal, at the tile versions of the map this server has caught up
+    /// with (a tile changed since by another replica: not now, the next evaluation decides);
+    /// the store's answer when applied.
     async fn settle(
         &mut self,
         store: &StoreWorker,
         limits: &Limits,
         p: crate::map::change::Proposal,
     ) -> anyhow::Result<Option<MapUpdateAck>> {
+        let (q, known) = (p.clone(), self.caught_up.version);
+        let Some(update) = store
+            .call(move |s| crate::store::proposal_if_unchanged_since(s, &q, known))
+            .await??
+        else {
+            tracing::info!(
+                "map server: change proposal {} waits: the map there changed since version {known}",
+                p.update.id
+            );
+            return Ok(None);
+        };
         self.done.insert(p.update.id.clone());
         if self.cfg.mode == ChangeMode::Review {
             // queued as a `map-update` file at today's tile versions: approved later, it
             // conflicts if the map there changed since (`lidar-ins map-review --apply`)
-            let q = p.clone();
-            let update = store
-                .call(move |s| crate::store::proposal_at_current_tiles(s, &q))
-                .await??;
             let queued = crate::map::change::Proposal { update, ..p };
             queue_for_review(self.cfg.review_file.as_deref(), &queued)?;
             tracing::info!(
@@ -449,17 +639,35 @@ impl Changes {
             );
             return Ok(None);
         }
-        let limits = *limits;
-        let q = p.clone();
+        let (limits, time_ns) = (*limits, now_ns());
         let ack = store
-            .call(move |s| crate::store::apply_proposal(s, &q, &limits, now_ns()))
+            .call(move |s| s.apply(&update, time_ns, &limits))
             .await??;
-        if let MapUpdateAck::Applied { version, .. } = &ack {
-            self.agg.settle(&p, *version);
-        }
         tracing::info!("map server: change proposal {}: {ack:?}", p.update.id);
         Ok(Some(ack))
     }
+}
+
+/// The proposal ids already in the review file (mode `review`): a restarted server, taking
+/// the stored passes again, does not queue them twice.
+fn queued_ids(cfg: &ChangeServe) -> anyhow::Result<std::collections::BTreeSet<String>> {
+    let Some(path) = cfg.review_file.as_deref() else {
+        return Ok(Default::default());
+    };
+    if cfg.mode != ChangeMode::Review || !path.exists() {
+        return Ok(Default::default());
+    }
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("review file {}", path.display()))?;
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(k, l)| {
+            serde_json::from_str::<crate::map::change::Proposal>(l)
+                .map(|p| p.update.id)
+                .with_context(|| format!("review file {} line {}", path.display(), k + 1))
+        })
+        .collect()
 }
 
 fn ack_label(a: &MapUpdateAck) -> &'static str {

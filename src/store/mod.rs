@@ -4,6 +4,10 @@
 //! same rules: per-tile compare-and-set, ids chosen by the sender (a repeated id gets the first
 //! acknowledgement), limits, and an audit entry for every applied update.
 //!
+//! The store also keeps the fleet's change-detection evidence ([`Pass`]): each accepted pass
+//! appended once (by its identity) under a sequence number that orders every replica's
+//! reading of it the same way, and pruned by age ([`MapBackend::prune_passes`]).
+//!
 //! Synchronous like the core (the map server calls it off its async workers); the clock is the
 //! caller's (`time_ns`).
 
@@ -120,6 +124,28 @@ pub struct HistoryEntry {
     pub changes: Vec<PlaneChange>,
 }
 
+/// One accepted pass of a vehicle's change-detection evidence, as the store keeps it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Pass {
+    /// The pass's identity ([`crate::map::change::pass_id`]): stored once, whoever sends it.
+    pub id: String,
+    pub vehicle: String,
+    /// The map version the pass was formed against.
+    pub map_version: u64,
+    /// When a map server received it (ns since the Unix epoch, that server's clock).
+    pub time_ns: i64,
+    pub evidence: crate::map::change::PassEvidence,
+}
+
+/// Stored passes after a sequence number, read in one snapshot with the pruning horizon.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PassPage {
+    /// Every pass numbered up to this was pruned (0: none ever was).
+    pub horizon: u64,
+    /// (sequence number, pass), in sequence order: the order every reader takes them in.
+    pub passes: Vec<(u64, Pass)>,
+}
+
 /// A map store.
 pub trait MapBackend: Send {
     fn summary(&mut self) -> Result<Summary, StoreError>;
@@ -140,6 +166,14 @@ pub trait MapBackend: Send {
     fn load(&mut self, file: &MapFile) -> Result<(), StoreError>;
     /// Every plane, as a map file.
     fn export(&mut self) -> Result<MapFile, StoreError>;
+    /// Append a pass unless one of its id is stored: its sequence number, or `None` for a
+    /// pass stored already. Numbers increase in commit order (a reader that has seen number
+    /// `n` never later finds a pass below `n` it had not seen).
+    fn add_pass(&mut self, pass: &Pass) -> Result<Option<u64>, StoreError>;
+    /// The passes numbered above `after`, oldest first, at most `limit`.
+    fn passes(&mut self, after: u64, limit: usize) -> Result<PassPage, StoreError>;
+    /// Delete the passes up to the newest one received before `before_ns`: the horizon after.
+    fn prune_passes(&mut self, before_ns: i64) -> Result<u64, StoreError>;
 }
 
 /// One tile's row: the version of the last update that changed it, and its plane count.
@@ -445,6 +479,32 @@ pub fn proposal_at_current_tiles(
         .region([center.x, center.y], crate::map::update::TILE_M)?
         .tiles;
     Ok(p.at_tiles(tiles))
+}
+
+/// A change proposal as an update ([`proposal_at_current_tiles`]) if the map about its plane
+/// has not changed since version `known` (the newest the proposer has settled): `None` when a
+/// tile there is newer, so a proposal made before another replica's change is not applied on
+/// top of it (it is made again, or not, once the proposer has caught up).
+pub fn proposal_if_unchanged_since(
+    store: &mut dyn MapBackend,
+    p: &crate::map::change::Proposal,
+    known: u64,
+) -> Result<Option<MapUpdate>, StoreError> {
+    let up = proposal_at_current_tiles(store, p)?;
+    Ok(up
+        .expected_tiles
+        .iter()
+        .all(|t| t.version <= known)
+        .then_some(up))
+}
+
+/// A pass's evidence as stored (postcard).
+pub fn evidence_bytes(ev: &crate::map::change::PassEvidence) -> Vec<u8> {
+    postcard::to_stdvec(ev).expect("in-memory serialization of plain data does not fail")
+}
+
+pub fn evidence_from_bytes(b: &[u8]) -> Result<crate::map::change::PassEvidence, StoreError> {
+    postcard::from_bytes(b).map_err(|e| StoreError::Corrupt(format!("pass row: {e}")))
 }
 
 /// Apply a change proposal at the current tile versions ([`proposal_at_current_tiles`]; the

@@ -27,8 +27,9 @@
 //! again from the stored planes and the GiST index rebuilt on the geometry.
 
 use super::{
-    apply_in, footprint, from_json, map_file, meets, plane_bytes, plane_from_bytes, tile_counts,
-    to_json, HistoryEntry, MapBackend, Region, StoreError, Summary, TileRow, Txn,
+    apply_in, evidence_bytes, evidence_from_bytes, footprint, from_json, map_file, meets,
+    plane_bytes, plane_from_bytes, tile_counts, to_json, HistoryEntry, MapBackend, Pass, PassPage,
+    Region, StoreError, Summary, TileRow, Txn,
 };
 use crate::map::store::MapFile;
 use crate::map::update::{tile_of_point, Limits, MapUpdate, Tile, TileVersion, UpdateAck};
@@ -67,7 +68,32 @@ CREATE TABLE IF NOT EXISTS history (version BIGINT PRIMARY KEY, id TEXT NOT NULL
   entry TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS acks (id TEXT PRIMARY KEY, request TEXT NOT NULL, ack TEXT NOT NULL);
 CREATE SEQUENCE IF NOT EXISTS map_version;
+CREATE TABLE IF NOT EXISTS passes (seq BIGINT PRIMARY KEY, id TEXT NOT NULL UNIQUE,
+  vehicle TEXT NOT NULL, map_version BIGINT NOT NULL, time_ns BIGINT NOT NULL,
+  evidence BYTEA NOT NULL);
+CREATE TABLE IF NOT EXISTS pass_horizon (one INT PRIMARY KEY CHECK (one = 0), seq BIGINT NOT NULL);
 "
+);
+
+/// Takes the `passes` table for one writer at a time (readers go on): a pass's number is the
+/// newest plus one, taken and committed under it, so numbers become visible in order — a
+/// sequence's would not (a later number can commit first, and a reader that saw it would
+/// never look below it again).
+const LOCK_PASSES: &str = "LOCK TABLE passes IN SHARE ROW EXCLUSIVE MODE";
+
+/// The newest pass number ever given: the newest row's, or the horizon when all were pruned.
+macro_rules! last_pass_sql {
+    () => {
+        "greatest((SELECT coalesce(max(seq), 0) FROM passes), \
+         (SELECT coalesce(max(seq), 0) FROM pass_horizon))"
+    };
+}
+
+const ADD_PASS: &str = concat!(
+    "INSERT INTO passes (seq, id, vehicle, map_version, time_ns, evidence) SELECT ",
+    last_pass_sql!(),
+    " + 1, $1::text, $2::text, $3::bigint, $4::bigint, $5::bytea \
+     ON CONFLICT (id) DO NOTHING RETURNING seq"
 );
 
 const INDEXES: &str =
@@ -596,6 +622,80 @@ impl PgStore {
         Ok(())
     }
 
+    fn add_pass_once(&mut self, pass: &Pass) -> Result<Option<u64>, StoreError> {
+        let mut tx = self.client.transaction()?;
+        tx.batch_execute(LOCK_PASSES)?;
+        let st = self.statements.get(&mut tx, ADD_PASS)?;
+        let row = tx.query_opt(
+            &st,
+            &[
+                &pass.id,
+                &pass.vehicle,
+                &(pass.map_version as i64),
+                &pass.time_ns,
+                &evidence_bytes(&pass.evidence),
+            ],
+        )?;
+        tx.commit()?;
+        Ok(row.map(|r| r.get::<_, i64>(0) as u64))
+    }
+
+    fn passes_once(&mut self, after: u64, limit: usize) -> Result<PassPage, StoreError> {
+        // one snapshot for the rows and the horizon
+        let mut tx = self
+            .client
+            .build_transaction()
+            .isolation_level(::postgres::IsolationLevel::RepeatableRead)
+            .read_only(true)
+            .start()?;
+        let st = self.statements.get(
+            &mut tx,
+            "SELECT seq, id, vehicle, map_version, time_ns, evidence FROM passes \
+             WHERE seq > $1 ORDER BY seq LIMIT $2",
+        )?;
+        let rows = tx.query(&st, &[&(after as i64), &(limit as i64)])?;
+        let mut passes = Vec::with_capacity(rows.len());
+        for r in rows {
+            let pass = Pass {
+                id: r.get(1),
+                vehicle: r.get(2),
+                map_version: r.get::<_, i64>(3) as u64,
+                time_ns: r.get(4),
+                evidence: evidence_from_bytes(r.get(5))?,
+            };
+            passes.push((r.get::<_, i64>(0) as u64, pass));
+        }
+        let h: i64 = tx
+            .query_one("SELECT coalesce(max(seq), 0) FROM pass_horizon", &[])?
+            .get(0);
+        tx.commit()?;
+        Ok(PassPage {
+            horizon: h.max(0) as u64,
+            passes,
+        })
+    }
+
+    fn prune_passes_once(&mut self, before_ns: i64) -> Result<u64, StoreError> {
+        let mut tx = self.client.transaction()?;
+        tx.batch_execute(LOCK_PASSES)?;
+        let row = tx.query_one(
+            "SELECT (SELECT coalesce(max(seq), 0) FROM pass_horizon), \
+             (SELECT max(seq) FROM passes WHERE time_ns < $1)",
+            &[&before_ns],
+        )?;
+        let (horizon, newest): (i64, Option<i64>) = (row.get(0), row.get(1));
+        let Some(h) = newest.filter(|h| *h > horizon) else {
+            return Ok(horizon.max(0) as u64);
+        };
+        tx.execute("DELETE FROM passes WHERE seq <= $1", &[&h])?;
+        tx.execute(
+            "INSERT INTO pass_horizon VALUES (0, $1) ON CONFLICT (one) DO UPDATE SET seq = $1",
+            &[&h],
+        )?;
+        tx.commit()?;
+        Ok(h as u64)
+    }
+
     fn export_once(&mut self) -> Result<MapFile, StoreError> {
         let s = self.summary()?;
         let planes = self
@@ -644,6 +744,19 @@ impl MapBackend for PgStore {
 
     fn export(&mut self) -> Result<MapFile, StoreError> {
         self.reconnecting(|s| s.export_once())
+    }
+
+    /// Retrying is safe: a pass that committed before the connection died is found by its id.
+    fn add_pass(&mut self, pass: &Pass) -> Result<Option<u64>, StoreError> {
+        self.reconnecting(|s| s.add_pass_once(pass))
+    }
+
+    fn passes(&mut self, after: u64, limit: usize) -> Result<PassPage, StoreError> {
+        self.reconnecting(|s| s.passes_once(after, limit))
+    }
+
+    fn prune_passes(&mut self, before_ns: i64) -> Result<u64, StoreError> {
+        self.reconnecting(|s| s.prune_passes_once(before_ns))
     }
 }
 

@@ -3,8 +3,9 @@
 //! R*Tree module for region queries, one writer at a time (`BEGIN IMMEDIATE`).
 
 use super::{
-    apply_in, footprint, from_json, map_file, meets, plane_bytes, plane_from_bytes, tile_counts,
-    to_json, HistoryEntry, MapBackend, Region, StoreError, Summary, TileRow, Txn,
+    apply_in, evidence_bytes, evidence_from_bytes, footprint, from_json, map_file, meets,
+    plane_bytes, plane_from_bytes, tile_counts, to_json, HistoryEntry, MapBackend, Pass, PassPage,
+    Region, StoreError, Summary, TileRow, Txn,
 };
 use crate::map::store::MapFile;
 use crate::map::update::{Limits, MapUpdate, Tile, TileVersion, UpdateAck};
@@ -21,6 +22,11 @@ CREATE TABLE IF NOT EXISTS tiles (tile_n INTEGER NOT NULL, tile_e INTEGER NOT NU
 CREATE TABLE IF NOT EXISTS history (version INTEGER PRIMARY KEY, id TEXT NOT NULL,
   entry TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS acks (id TEXT PRIMARY KEY, request TEXT NOT NULL, ack TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS passes (seq INTEGER PRIMARY KEY, id TEXT NOT NULL UNIQUE,
+  vehicle TEXT NOT NULL, map_version INTEGER NOT NULL, time_ns INTEGER NOT NULL,
+  evidence BLOB NOT NULL);
+CREATE TABLE IF NOT EXISTS pass_horizon (one INTEGER PRIMARY KEY CHECK (one = 0),
+  seq INTEGER NOT NULL);
 ";
 
 /// The memory map's upper bound: the file's size up to this (a city of 1 M planes is ~0.4 GB).
@@ -290,6 +296,94 @@ impl MapBackend for SqliteStore {
             .collect::<Result<Vec<_>, _>>()?;
         Ok(map_file(s.version, s.datum, planes))
     }
+
+    fn add_pass(&mut self, pass: &Pass) -> Result<Option<u64>, StoreError> {
+        // the write lock first: numbers are taken and committed one writer at a time
+        let tx = self
+            .conn
+            .transaction_with_behavior(TransactionBehavior::Immediate)?;
+        let next = last_pass_number(&tx)? + 1;
+        let n = tx
+            .prepare_cached(
+                "INSERT OR IGNORE INTO passes (seq, id, vehicle, map_version, time_ns, evidence) \
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
+            )?
+            .execute(params![
+                next as i64,
+                pass.id,
+                pass.vehicle,
+                pass.map_version as i64,
+                pass.time_ns,
+                evidence_bytes(&pass.evidence)
+            ])?;
+        tx.commit()?;
+        Ok((n == 1).then_some(next))
+    }
+
+    fn passes(&mut self, after: u64, limit: usize) -> Result<PassPage, StoreError> {
+        let tx = self.conn.transaction()?; // one snapshot for the rows and the horizon
+        let mut q = tx.prepare_cached(
+            "SELECT seq, id, vehicle, map_version, time_ns, evidence FROM passes \
+             WHERE seq > ?1 ORDER BY seq LIMIT ?2",
+        )?;
+        let mut rows = q.query(params![after as i64, limit as i64])?;
+        let mut passes = Vec::new();
+        while let Some(r) = rows.next()? {
+            let evidence = evidence_from_bytes(r.get_ref(5)?.as_blob().map_err(rusqlite::Error::from)?)?;
+            let pass = Pass {
+                id: r.get(1)?,
+                vehicle: r.get(2)?,
+                map_version: r.get::<_, i64>(3)? as u64,
+                time_ns: r.get(4)?,
+                evidence,
+            };
+            passes.push((r.get::<_, i64>(0)? as u64, pass));
+        }
+        drop(rows);
+        drop(q);
+        let horizon = pass_horizon(&tx)?;
+        tx.finish()?;
+        Ok(PassPage { horizon, passes })
+    }
+
+    fn prune_passes(&mut self, before_ns: i64) -> Result<u64, StoreError> {
+        let tx = self
+            .conn
+            .transaction_with_behavior(TransactionBehavior::Immediate)?;
+        let horizon = pass_horizon(&tx)?;
+        let newest: Option<i64> = tx.query_row(
+            "SELECT max(seq) FROM passes WHERE time_ns < ?1",
+            [before_ns],
+            |r| r.get(0),
+        )?;
+        let Some(h) = newest.map(|h| h as u64).filter(|h| *h > horizon) else {
+            return Ok(horizon);
+        };
+        tx.execute("DELETE FROM passes WHERE seq <= ?1", [h as i64])?;
+        tx.execute(
+            "INSERT OR REPLACE INTO pass_horizon (one, seq) VALUES (0, ?1)",
+            [h as i64],
+        )?;
+        tx.commit()?;
+        Ok(h)
+    }
+}
+
+/// Every pass numbered up to this was pruned.
+fn pass_horizon(c: &Connection) -> Result<u64, StoreError> {
+    let h: Option<i64> = c
+        .prepare_cached("SELECT seq FROM pass_horizon WHERE one = 0")?
+        .query_row([], |r| r.get(0))
+        .optional()?;
+    Ok(h.unwrap_or(0).max(0) as u64)
+}
+
+/// The newest pass number ever given: the newest row's, or the horizon when all were pruned.
+fn last_pass_number(c: &Connection) -> Result<u64, StoreError> {
+    let top: Option<i64> = c
+        .prepare_cached("SELECT max(seq) FROM passes")?
+        .query_row([], |r| r.get(0))?;
+    Ok((top.unwrap_or(0).max(0) as u64).max(pass_horizon(c)?))
 }
 
 /// Busy refusals an update is tried again after (each after the 5 s busy timeout).
