@@ -179,7 +179,12 @@ fn settling_in_any_order_gives_the_same_proposals() {
         .collect();
     let after: Vec<(&str, PassEvidence)> = ["d", "e", "f"]
         .iter()
-        .map(|v| (*v, pass(vec![missing(2)], vec![new_wall(0.02), new_wall(30.0)])))
+        .map(|v| {
+            (
+                *v,
+                pass(vec![missing(2)], vec![new_wall(0.02), new_wall(30.0)]),
+            )
+        })
         .collect();
     let mut first = Aggregator::new(ChangeRule::default());
     before.iter().for_each(|(v, e)| first.ingest(v, 0, e));
@@ -196,9 +201,11 @@ fn settling_in_any_order_gives_the_same_proposals() {
     settle(&mut first);
     after.iter().for_each(|(v, e)| first.ingest(v, 1, e));
     let mut later = Aggregator::new(ChangeRule::default());
-    before.iter().chain(&after).enumerate().for_each(|(k, (v, e))| {
-        later.ingest(v, if k < 3 { 0 } else { 1 }, e)
-    });
+    before
+        .iter()
+        .chain(&after)
+        .enumerate()
+        .for_each(|(k, (v, e))| later.ingest(v, if k < 3 { 0 } else { 1 }, e));
     settle(&mut later);
     let mut fresh = Aggregator::new(ChangeRule::default());
     settle(&mut fresh);

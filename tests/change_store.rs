@@ -78,7 +78,11 @@ fn passes_are_stored_once_in_order(cfg: &StoreConfig) {
     assert_ne!(a.id, c.id, "the vehicle's next pass is another pass");
     assert_eq!(s.add_pass(&a).unwrap(), Some(1));
     assert_eq!(s.add_pass(&b).unwrap(), Some(2));
-    assert_eq!(s.add_pass(&a).unwrap(), None, "a pass delivered twice is stored once");
+    assert_eq!(
+        s.add_pass(&a).unwrap(),
+        None,
+        "a pass delivered twice is stored once"
+    );
     assert_eq!(s.add_pass(&c).unwrap(), Some(3));
     // a vehicle whose fusion restarted counts its passes from 1 again: other content, other id
     let restarted = stored("car-0", 1, 0, missing(3), 40);
@@ -116,7 +120,11 @@ fn pruning_bounds_the_passes(cfg: &StoreConfig) {
         page.passes.iter().map(|(n, _)| *n).collect::<Vec<_>>(),
         vec![3]
     );
-    assert_eq!(s.prune_passes(250).unwrap(), 2, "pruning again changes nothing");
+    assert_eq!(
+        s.prune_passes(250).unwrap(),
+        2,
+        "pruning again changes nothing"
+    );
     // every pass pruned: numbers still go on from the newest ever given
     assert_eq!(s.prune_passes(1000).unwrap(), 3);
     assert!(s.passes(0, 1000).unwrap().passes.is_empty());
@@ -147,7 +155,13 @@ fn concurrent_replicas_store_each_pass_once(cfg: &StoreConfig) {
             let mut s = cfg.open().unwrap();
             let t0 = Instant::now();
             while t0.elapsed() < Duration::from_secs(60) {
-                let n: Vec<u64> = s.passes(0, 1000).unwrap().passes.iter().map(|p| p.0).collect();
+                let n: Vec<u64> = s
+                    .passes(0, 1000)
+                    .unwrap()
+                    .passes
+                    .iter()
+                    .map(|p| p.0)
+                    .collect();
                 assert_eq!(n, (1..=n.len() as u64).collect::<Vec<_>>(), "a prefix");
                 if n.len() as u64 == N {
                     return;
@@ -161,14 +175,21 @@ fn concurrent_replicas_store_each_pass_once(cfg: &StoreConfig) {
     reader.join().unwrap();
     assert_eq!(stored_by as u64, N, "each pass stored by one writer");
     let mut s = cfg.open().unwrap();
-    let n: Vec<u64> = s.passes(0, 1000).unwrap().passes.iter().map(|p| p.0).collect();
+    let n: Vec<u64> = s
+        .passes(0, 1000)
+        .unwrap()
+        .passes
+        .iter()
+        .map(|p| p.0)
+        .collect();
     assert_eq!(n, (1..=N).collect::<Vec<_>>());
 }
 
 /// A store made before passes were kept (no `passes` tables) gains them when opened.
 fn an_older_store_gains_the_passes_tables(cfg: &StoreConfig) {
     let mut s = cfg.open().unwrap();
-    s.load(&lidar_ins::store::map_file(0, None, planes())).unwrap();
+    s.load(&lidar_ins::store::map_file(0, None, planes()))
+        .unwrap();
     drop(s);
     let drop_tables = "DROP TABLE passes; DROP TABLE pass_horizon;";
     match cfg {
@@ -193,9 +214,22 @@ fn cost_of_storing_a_pass(cfg: &StoreConfig) {
     let mut s = cfg.open().unwrap();
     for (planes, n) in [(1u32, 200u64), (200, 200)] {
         let passes: Vec<Pass> = (0..n)
-            .map(|k| stored("car-0", 1_000 * planes as u64 + k, 0, street_pass(planes), 0))
+            .map(|k| {
+                stored(
+                    "car-0",
+                    1_000 * planes as u64 + k,
+                    0,
+                    street_pass(planes),
+                    0,
+                )
+            })
             .collect();
-        let after = s.passes(0, 100_000).unwrap().passes.last().map_or(0, |p| p.0);
+        let after = s
+            .passes(0, 100_000)
+            .unwrap()
+            .passes
+            .last()
+            .map_or(0, |p| p.0);
         let t0 = Instant::now();
         for p in &passes {
             assert!(s.add_pass(p).unwrap().is_some());
@@ -430,7 +464,11 @@ async fn killed_and_restarted(cfg: &StoreConfig) {
         }
     }
     eprintln!("passes needed after the restart: {needed:?} (k = 2 of N = 3 heard before)");
-    assert_eq!(needed, Some(1), "the restarted server kept the 2 passes it heard");
+    assert_eq!(
+        needed,
+        Some(1),
+        "the restarted server kept the 2 passes it heard"
+    );
     // the same pass again: a duplicate, nothing more applied
     let before = evidence_count(&metrics, "duplicate");
     put(&session, &evidence_msg("car-2", 1)).await;
@@ -533,12 +571,19 @@ async fn two_replicas_over_one_postgres_apply_a_proposal_once() {
     let heard = move |n: u64| move || seen(ta) >= n && seen(tb) >= n;
     for (k, v) in FLEET.iter().enumerate() {
         put(&vehicles, &evidence_msg(v, 1)).await;
-        assert!(eventually(10, heard(k as u64 + 1)).await, "{v}'s pass not heard by both");
+        assert!(
+            eventually(10, heard(k as u64 + 1)).await,
+            "{v}'s pass not heard by both"
+        );
     }
     assert!(eventually(10, || history_len(&store) == 1).await);
     let accepted = |t: &Tel| count(t, "lins_map_evidence_total", "accepted");
     let duplicate = |t: &Tel| count(t, "lins_map_evidence_total", "duplicate");
-    assert_eq!(accepted(&tel_a) + accepted(&tel_b), 3, "each pass stored once");
+    assert_eq!(
+        accepted(&tel_a) + accepted(&tel_b),
+        3,
+        "each pass stored once"
+    );
     assert_eq!(duplicate(&tel_a) + duplicate(&tel_b), 3);
     // a second change seen against the new map (version 1): plane 3 missing
     for (k, v) in FLEET.iter().enumerate() {

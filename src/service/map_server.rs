@@ -441,12 +441,7 @@ impl Changes {
             return Ok(Vec::new());
         };
         let pass = crate::store::Pass {
-            id: crate::map::change::pass_id(
-                &msg.vehicle,
-                msg.pass,
-                msg.map_version,
-                &msg.evidence,
-            ),
+            id: crate::map::change::pass_id(&msg.vehicle, msg.pass, msg.map_version, &msg.evidence),
             vehicle: msg.vehicle,
             map_version: msg.map_version,
             time_ns: now_ns(),
@@ -540,7 +535,9 @@ impl Changes {
                 self.caught_up.seq = page.horizon;
                 continue;
             }
-            let Some((last, _)) = page.passes.last() else { break };
+            let Some((last, _)) = page.passes.last() else {
+                break;
+            };
             self.caught_up.seq = *last;
             for (_, p) in &page.passes {
                 self.agg.ingest(&p.vehicle, p.map_version, &p.evidence);

@@ -329,7 +329,8 @@ impl MapBackend for SqliteStore {
         let mut rows = q.query(params![after as i64, limit as i64])?;
         let mut passes = Vec::new();
         while let Some(r) = rows.next()? {
-            let evidence = evidence_from_bytes(r.get_ref(5)?.as_blob().map_err(rusqlite::Error::from)?)?;
+            let evidence =
+                evidence_from_bytes(r.get_ref(5)?.as_blob().map_err(rusqlite::Error::from)?)?;
             let pass = Pass {
                 id: r.get(1)?,
                 vehicle: r.get(2)?,
