@@ -325,7 +325,13 @@ async fn put(session: &zenoh::Session, m: &lidar_ins::msg::MapEvidenceMsg) {
 }
 
 fn history_len(cfg: &StoreConfig) -> usize {
-    cfg.open().unwrap().history(0).unwrap().len()
+    blocking(|| cfg.open().unwrap().history(0).unwrap().len())
+}
+
+/// Run a synchronous store call from an async test (the PostgreSQL client blocks on a runtime
+/// of its own, which tokio allows only off its workers).
+fn blocking<T>(f: impl FnOnce() -> T) -> T {
+    tokio::task::block_in_place(f)
 }
 
 /// Wait until `f` holds (polled every 50 ms), at most `secs`; whether it did.
@@ -473,11 +479,13 @@ async fn killed_and_restarted(cfg: &StoreConfig) {
     let before = evidence_count(&metrics, "duplicate");
     put(&session, &evidence_msg("car-2", 1)).await;
     assert!(eventually(10, || evidence_count(&metrics, "duplicate") > before).await);
-    let mut store = cfg.open().unwrap();
-    let h = store.history(0).unwrap();
-    assert_eq!(h.len(), 1, "{h:?}");
-    assert_eq!((h[0].changes[0].id, h[0].changes[0].after), (2, None));
-    assert_eq!(store.passes(0, 100).unwrap().passes.len(), 3);
+    blocking(|| {
+        let mut store = cfg.open().unwrap();
+        let h = store.history(0).unwrap();
+        assert_eq!(h.len(), 1, "{h:?}");
+        assert_eq!((h[0].changes[0].id, h[0].changes[0].after), (2, None));
+        assert_eq!(store.passes(0, 100).unwrap().passes.len(), 3);
+    });
     session.close().await.unwrap();
 }
 
@@ -527,7 +535,8 @@ async fn two_replicas_over_one_postgres_apply_a_proposal_once() {
     use lidar_ins::service::map_server::{ChangeMode, ChangeServe, MapServe};
     use lidar_ins::service::telemetry::HealthStatus;
     use lidar_ins::service::{open_session, ZenohOpts};
-    let Some(store) = postgres_config("replicas") else {
+    // the store's client is synchronous: off the async workers (`blocking`)
+    let Some(store) = blocking(|| postgres_config("replicas")) else {
         return;
     };
     let dir = common::temp_dir("evidence-replicas");
@@ -595,15 +604,17 @@ async fn two_replicas_over_one_postgres_apply_a_proposal_once() {
     assert!(eventually(10, || history_len(&store) == 2).await);
     tokio::time::sleep(Duration::from_millis(1000)).await;
     let applied = |t: &Tel| count(t, "lins_map_updates_total", "applied");
-    let mut s = store.open().unwrap();
-    let h = s.history(0).unwrap();
-    assert_eq!(h.len(), 2, "each change applied once: {h:?}");
-    assert_eq!(
-        h.iter().map(|e| e.changes[0].id).collect::<Vec<_>>(),
-        vec![2, 3]
-    );
-    assert_eq!(s.summary().unwrap().planes, 1);
-    assert_eq!(s.passes(0, 100).unwrap().passes.len(), 6);
+    blocking(|| {
+        let mut s = store.open().unwrap();
+        let h = s.history(0).unwrap();
+        assert_eq!(h.len(), 2, "each change applied once: {h:?}");
+        assert_eq!(
+            h.iter().map(|e| e.changes[0].id).collect::<Vec<_>>(),
+            vec![2, 3]
+        );
+        assert_eq!(s.summary().unwrap().planes, 1);
+        assert_eq!(s.passes(0, 100).unwrap().passes.len(), 6);
+    });
     eprintln!(
         "replica a: {} stored, {} duplicates, {} applied acks; replica b: {} stored, {} \
          duplicates, {} applied acks",
