@@ -1752,6 +1752,7 @@ async fn a_long_drive_at_ten_times_real_time_keeps_every_process_flat() {
     let tracks = soak_watch(&mut procs, &clock, drive_s / speed).await;
     soak_report_memory(&tracks, warm_s);
     soak_check_counters(&l, &http);
+    soak_report_router_drops(&l);
     let (ended, mut running): (Vec<&mut Proc>, Vec<&mut Proc>) = procs
         .iter_mut()
         .partition(|p| ["vehicle-sim", "fusion"].contains(&&*p.name));
@@ -1845,6 +1846,31 @@ fn soak_report_memory(tracks: &[RssTrack], warm_s: f64) {
         flat,
         "a process's RSS grew by more than 5 % after the warm-up"
     );
+}
+
+/// What each router says it dropped (`lins_router_dropped_messages_total`), printed: the
+/// sensor messages lost on their way are dropped here or in the sending process's own queue.
+fn soak_report_router_drops(l: &Layout) {
+    for name in ["router-fleet", "router-b", "router-a"] {
+        let log = std::fs::read_to_string(l.dir.join(format!("{name}.log"))).unwrap();
+        let addr = log
+            .split("metrics on http://")
+            .nth(1)
+            .and_then(|r| r.split('/').next())
+            .unwrap_or_else(|| panic!("{name} names no metrics address:\n{log}"));
+        let page = http_get(addr, "/metrics").expect("a router's /metrics").1;
+        let dropped = "lins_router_dropped_messages_total";
+        println!(
+            "  {name}: dropped {} messages by congestion ({} of them puts), {} by access control",
+            metric_sum(&page, dropped, &[("reason", "congestion")]),
+            metric_sum(
+                &page,
+                dropped,
+                &[("reason", "congestion"), ("message", "put")]
+            ),
+            metric_sum(&page, dropped, &[("reason", "access-control")]),
+        );
+    }
 }
 
 /// The counters of the path, against the log and against each other (see the soak test).

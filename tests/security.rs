@@ -17,7 +17,7 @@ use lidar_ins::msg::{
     MapUpdateAck,
 };
 use lidar_ins::service::config::StageConfig;
-use lidar_ins::service::{open_session, Mode, Sub, TlsOpts, ZenohOpts};
+use lidar_ins::service::{open_session, router_stats, Mode, Sub, TlsOpts, ZenohOpts};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
@@ -155,6 +155,20 @@ async fn connects(opts: &ZenohOpts) -> bool {
         }
         _ => false,
     }
+}
+
+/// The puts a router's access control refused (received, then dropped), as the router
+/// counts them (`lins_router_dropped_messages_total`).
+async fn denied_puts(router: &zenoh::Session) -> u64 {
+    let drops = router_stats::read_drops(router).await.unwrap();
+    let refused = |k: &router_stats::DropKey| {
+        (k.direction, &*k.reason, &*k.message) == ("ingress", "access-control", "put")
+    };
+    drops
+        .iter()
+        .filter(|(k, _)| refused(k))
+        .map(|(_, n)| n)
+        .sum()
 }
 
 fn vehicle() -> Name {
@@ -299,6 +313,20 @@ async fn a_vehicle_certificate_publishes_only_its_own_keys() {
         straight.put(keys::imu(&v), imu(200 + k)).await.unwrap();
     }
     settle().await;
+    // each refusal counted by the router that refused it (Zenoh counts them per router, not
+    // per sender): at A the source's 10 and the extractor's 15, at B the source's 5
+    let (at_a, at_b) = (denied_puts(&r.a).await, denied_puts(&r.vehicle).await);
+    assert_eq!((at_a, at_b), (25, 5), "puts refused at A, at B");
+    // the admin space those counts come from answers the router's own session only
+    for (who, router) in [(&sensors, &r.a), (&straight, &r.vehicle)] {
+        let selector = router_stats::metrics_selector(&router.zid().to_string());
+        let replies = who.get(selector.as_str()).await.unwrap();
+        let mut answered = 0;
+        while let Ok(reply) = replies.recv_async().await {
+            answered += reply.result().is_ok() as usize;
+        }
+        assert_eq!(answered, 0, "a stage read a router's admin space");
+    }
     let t_of = |sub: &Sub| {
         drained::<ImuMsg>(sub)
             .iter()
@@ -454,8 +482,14 @@ async fn the_propagator_on_a_re_bases_on_fusion_on_b_through_both_routers() {
         .unwrap();
     settle().await;
     imu_over(&source, 1_100_000_000, 1_500_000_000).await;
-    settle().await;
-    let navs: Vec<NavMsg> = drained(&nav);
+    // the navigation state as it arrives at B (two routers away: a loaded machine takes longer
+    // than a settle), up to the newest IMU sample's
+    let mut navs: Vec<NavMsg> = Vec::new();
+    let t0 = std::time::Instant::now();
+    while navs.last().is_none_or(|n| n.t_ns < 1_495_000_000) && t0.elapsed().as_secs() < 10 {
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        navs.extend(drained::<NavMsg>(&nav));
+    }
     let newest = navs.last().expect("no nav reached computer B");
     assert!(
         navs.iter().all(|n| n.base_t_ns == real.t_ns),

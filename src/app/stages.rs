@@ -8,7 +8,7 @@ use crate::log::{Header, Record};
 use crate::msg::{MapUpdate, MapUpdateAck};
 use crate::service::config::{Description, StageConfig};
 use crate::service::telemetry::{serve, Telemetry};
-use crate::service::{self as svc, open_session, Ctx, Mode};
+use crate::service::{self as svc, open_session, router_stats, Ctx, Mode};
 use anyhow::{Context as _, Result};
 use std::path::{Path, PathBuf};
 
@@ -275,9 +275,15 @@ pub fn router(args: &StageOverrides) -> Result<()> {
     let mut cfg = args.config()?;
     cfg.zenoh.mode = Mode::Router;
     runtime()?.block_on(with_stage(&cfg, "router", |mut ctx| async move {
+        let mut drops = router_stats::RouterDrops::new(ctx.telemetry.io.router_dropped.clone());
+        let mut every = tokio::time::interval(std::time::Duration::from_secs(1));
         while !*ctx.stop.borrow() {
-            if ctx.stop.changed().await.is_err() {
-                break;
+            tokio::select! {
+                changed = ctx.stop.changed() => if changed.is_err() { break },
+                _ = every.tick() => match router_stats::read_drops(&ctx.session).await {
+                    Ok(now) => drops.update(now),
+                    Err(e) => ctx.telemetry.warn_limited("router", "stats", format!("router: {e:#}")),
+                },
             }
         }
         Ok(())

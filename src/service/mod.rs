@@ -18,6 +18,7 @@ pub mod map_client;
 pub mod map_server;
 pub mod propagator;
 pub mod ros_bridge;
+pub mod router_stats;
 pub mod source;
 pub mod telemetry;
 pub mod viz;
@@ -252,6 +253,11 @@ impl ZenohOpts {
             },
             "scouting": { "multicast": { "enabled": false }, "gossip": { "enabled": false } },
         });
+        if self.mode == Mode::Router {
+            // read by the router itself (`router_stats`: what it dropped); remote queries of
+            // `@/**` fall under its access control, which allows none
+            cfg["adminspace"] = serde_json::json!({ "enabled": true, "permissions": { "read": true, "write": false } });
+        }
         if let Some(tls) = &self.tls {
             cfg["transport"] = serde_json::json!({ "link": { "tls": tls.zenoh_section()? } });
         }

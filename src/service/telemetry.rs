@@ -56,6 +56,8 @@ pub struct Io {
     pub rejected: IntCounterVec,
     /// Messages that never arrived, by stage and input (`service::gaps`).
     pub missing: IntCounterVec,
+    /// What a router dropped, by direction, reason and message (`service::router_stats`).
+    pub router_dropped: IntCounterVec,
     pub published: IntCounterVec,
     pub processing: HistogramVec,
     pub up: GaugeVec,
@@ -158,6 +160,13 @@ impl Telemetry {
                 "Messages that never arrived (gaps in a fixed-rate or numbered stream), by stage \
                  and input",
                 &["stage", "input"],
+            ),
+            router_dropped: counter_vec(
+                &r,
+                "lins_router_dropped_messages_total",
+                "Network messages a router dropped (Zenoh's statistics: access control, \
+                 congestion, …), by direction, reason and message kind",
+                &["direction", "reason", "message"],
             ),
             published: counter_vec(
                 &r,
