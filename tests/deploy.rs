@@ -1629,6 +1629,18 @@ impl RssTrack {
     }
 }
 
+impl RssTrack {
+    /// About `n` samples spread over the drive, "time s: MB" (how a growth came about).
+    fn series(&self, n: usize) -> String {
+        let step = (self.samples.len() / n).max(1);
+        let picked = self.samples.iter().step_by(step).chain(self.samples.last());
+        let text: Vec<String> = picked
+            .map(|(t, kb)| format!("{t:.0} s: {:.1}", *kb as f64 / 1024.0))
+            .collect();
+        text.join(", ")
+    }
+}
+
 /// The sum over every series of `name` with (at least) the labels `labels`.
 fn metric_sum(page: &str, name: &str, labels: &[(&str, &str)]) -> f64 {
     page.lines()
@@ -1784,8 +1796,8 @@ impl DriveClock {
     }
 }
 
-/// Every process's RSS every 2 s of wall time until the simulated vehicle and fusion have
-/// finished (the drive, then its end-of-log), against drive time (`clock`); `wall_s`: the
+/// Every process's RSS every 2 s of wall time while the simulated vehicle drives, against
+/// drive time (`clock`); then waits for fusion to finish (its end-of-log). `wall_s`: the
 /// drive's length in wall time.
 async fn soak_watch(procs: &mut [Proc], clock: &DriveClock, wall_s: f64) -> Vec<RssTrack> {
     let mut tracks: Vec<RssTrack> = procs
@@ -1800,18 +1812,23 @@ async fn soak_watch(procs: &mut [Proc], clock: &DriveClock, wall_s: f64) -> Vec<
     let limit = Duration::from_secs_f64(wall_s * 1.5 + 60.0);
     let mut at = 0.0;
     loop {
-        at = clock.now_s().unwrap_or(at);
-        for t in &mut tracks {
-            if let Some(kb) = rss_kb(t.pid) {
-                t.samples.push((at, kb));
-            }
-        }
         let mut done = |n: &str| {
             let p = procs.iter_mut().find(|p| p.name == n).unwrap();
             p.child.try_wait().unwrap().is_some()
         };
-        if done("vehicle-sim") && done("fusion") {
+        let (driving, fused) = (!done("vehicle-sim"), done("fusion"));
+        if !driving && fused {
             break;
+        }
+        // the drive's memory: once the source has gone, the others tear their links down
+        // (router A gained 0.8 MB in that last moment of a 600 s drive, flat for 480 s before)
+        if driving {
+            at = clock.now_s().unwrap_or(at);
+            for t in &mut tracks {
+                if let Some(kb) = rss_kb(t.pid) {
+                    t.samples.push((at, kb));
+                }
+            }
         }
         assert!(t0.elapsed() < limit, "the soak's drive did not end");
         tokio::time::sleep(Duration::from_secs(2)).await;
@@ -1841,6 +1858,9 @@ fn soak_report_memory(tracks: &[RssTrack], warm_s: f64) {
             t.samples.len()
         );
         flat &= growth <= 0.05;
+        if growth > 0.02 {
+            println!("    {}", t.series(10));
+        }
     }
     assert!(
         flat,
@@ -1859,16 +1879,14 @@ fn soak_report_router_drops(l: &Layout) {
             .and_then(|r| r.split('/').next())
             .unwrap_or_else(|| panic!("{name} names no metrics address:\n{log}"));
         let page = http_get(addr, "/metrics").expect("a router's /metrics").1;
-        let dropped = "lins_router_dropped_messages_total";
+        let n = |labels: &[(&str, &str)]| {
+            metric_sum(&page, "lins_router_dropped_messages_total", labels) as u64
+        };
         println!(
             "  {name}: dropped {} messages by congestion ({} of them puts), {} by access control",
-            metric_sum(&page, dropped, &[("reason", "congestion")]),
-            metric_sum(
-                &page,
-                dropped,
-                &[("reason", "congestion"), ("message", "put")]
-            ),
-            metric_sum(&page, dropped, &[("reason", "access-control")]),
+            n(&[("reason", "congestion")]),
+            n(&[("reason", "congestion"), ("message", "put")]),
+            n(&[("reason", "access-control")]),
         );
     }
 }
