@@ -423,10 +423,18 @@ async fn a_fake_fusion_snapshot_from_another_identity_goes_nowhere() {
     r.close([vec![prop, fusion], attackers].concat()).await;
 }
 
-/// IMU samples every 5 ms over `[from_ns, to_ns)`, from the source.
+/// IMU samples every 5 ms of sensor time over `[from_ns, to_ns)` from the source, sent blocking and 1 ms apart:
+/// live sensor streams travel with `Drop`, and a burst sent at once on a loaded machine lost
+/// its tail (the newest nav at B was 80 ms short of the newest sample); this test is about
+/// who may re-base the propagator, not about congestion.
 async fn imu_over(source: &zenoh::Session, from_ns: i64, to_ns: i64) {
     for t_ns in (from_ns..to_ns).step_by(5_000_000) {
-        source.put(keys::imu(&vehicle()), imu(t_ns)).await.unwrap();
+        source
+            .put(keys::imu(&vehicle()), imu(t_ns))
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .await
+            .unwrap();
+        tokio::time::sleep(Duration::from_millis(1)).await;
     }
 }
 
