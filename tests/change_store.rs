@@ -5,6 +5,7 @@
 //! proposal needs, and two replicas over one PostgreSQL database.
 
 mod common;
+use common::{postgres_config, sqlite_config};
 
 use lidar_ins::map::change::{pass_id, Offset, PassEvidence, PlaneEvidence};
 use lidar_ins::map::Plane;
@@ -250,38 +251,6 @@ fn cost_of_storing_a_pass(cfg: &StoreConfig) {
             read.as_secs_f64() * 1e6
         );
     }
-}
-
-fn sqlite_config(tag: &str) -> (StoreConfig, tempfile::TempDir) {
-    let dir = common::temp_dir(&format!("evidence-{tag}"));
-    let path = dir.path().join("map.db");
-    (StoreConfig::Sqlite { path }, dir)
-}
-
-/// A fresh database on the test server, or None (skip) when none is configured and none is
-/// required.
-fn postgres_config(tag: &str) -> Option<StoreConfig> {
-    let Ok(base) = std::env::var("LIDAR_INS_PG") else {
-        assert!(
-            std::env::var_os("LIDAR_INS_REQUIRE_PG").is_none(),
-            "LIDAR_INS_REQUIRE_PG is set but LIDAR_INS_PG is not: no PostgreSQL to test on"
-        );
-        eprintln!("skipped: set LIDAR_INS_PG (tests/services.sh) to test the PostgreSQL store");
-        return None;
-    };
-    let db = format!("e_{tag}_{}", std::process::id());
-    let mut admin =
-        ::postgres::Client::connect(&format!("{base} dbname=postgres"), ::postgres::NoTls)
-            .unwrap_or_else(|e| panic!("PostgreSQL at '{base}': {e}"));
-    admin
-        .batch_execute(&format!("DROP DATABASE IF EXISTS {db}"))
-        .unwrap();
-    admin
-        .batch_execute(&format!("CREATE DATABASE {db}"))
-        .unwrap();
-    Some(StoreConfig::Postgres {
-        url: format!("{base} dbname={db}"),
-    })
 }
 
 macro_rules! on_both_backends {

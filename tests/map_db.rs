@@ -9,6 +9,7 @@ use lidar_ins::map::{Plane, Rect};
 use lidar_ins::store::{revert_update, MapBackend, StoreConfig};
 
 mod common;
+use common::{postgres_config, sqlite_config};
 
 /// A wall of 20 m along east at `north`, starting at `east`.
 fn wall(id: u32, north: f64, east: f64) -> Plane {
@@ -247,38 +248,6 @@ fn concurrent_senders_on_distinct_tiles(cfg: &StoreConfig) {
     let h = s.history(0).unwrap();
     assert_eq!(h.len(), (senders * per) as usize);
     assert_eq!(s.summary().unwrap().planes, 50 + (senders * per) as u64);
-}
-
-fn sqlite_config(tag: &str) -> (StoreConfig, tempfile::TempDir) {
-    let dir = common::temp_dir(&format!("db-{tag}"));
-    let path = dir.path().join("map.db");
-    (StoreConfig::Sqlite { path }, dir)
-}
-
-/// A fresh database on the test server, or None (skip) when none is configured and none is
-/// required.
-fn postgres_config(tag: &str) -> Option<StoreConfig> {
-    let Ok(base) = std::env::var("LIDAR_INS_PG") else {
-        assert!(
-            std::env::var_os("LIDAR_INS_REQUIRE_PG").is_none(),
-            "LIDAR_INS_REQUIRE_PG is set but LIDAR_INS_PG is not: no PostgreSQL to test on"
-        );
-        eprintln!("skipped: set LIDAR_INS_PG (tests/services.sh) to test the PostgreSQL store");
-        return None;
-    };
-    let db = format!("t_{tag}_{}", std::process::id());
-    let mut admin =
-        ::postgres::Client::connect(&format!("{base} dbname=postgres"), ::postgres::NoTls)
-            .unwrap_or_else(|e| panic!("PostgreSQL at '{base}': {e}"));
-    admin
-        .batch_execute(&format!("DROP DATABASE IF EXISTS {db}"))
-        .unwrap();
-    admin
-        .batch_execute(&format!("CREATE DATABASE {db}"))
-        .unwrap();
-    Some(StoreConfig::Postgres {
-        url: format!("{base} dbname={db}"),
-    })
 }
 
 /// The server closes the store's connection, as a restart or a fail-over does (here

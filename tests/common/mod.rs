@@ -86,3 +86,36 @@ pub fn python() -> std::path::PathBuf {
     );
     p
 }
+
+/// A map store in a fresh SQLite file, in the folder returned with it.
+pub fn sqlite_config(tag: &str) -> (lidar_ins::store::StoreConfig, tempfile::TempDir) {
+    let dir = temp_dir(&format!("db-{tag}"));
+    let path = dir.path().join("map.db");
+    (lidar_ins::store::StoreConfig::Sqlite { path }, dir)
+}
+
+/// A fresh database on the test server (`tests/services.sh`), or None (skip) when none is
+/// configured and none is required.
+pub fn postgres_config(tag: &str) -> Option<lidar_ins::store::StoreConfig> {
+    let Ok(base) = std::env::var("LIDAR_INS_PG") else {
+        assert!(
+            std::env::var_os("LIDAR_INS_REQUIRE_PG").is_none(),
+            "LIDAR_INS_REQUIRE_PG is set but LIDAR_INS_PG is not: no PostgreSQL to test on"
+        );
+        eprintln!("skipped: set LIDAR_INS_PG (tests/services.sh) to test the PostgreSQL store");
+        return None;
+    };
+    let db = format!("t_{tag}_{}", std::process::id());
+    let mut admin =
+        ::postgres::Client::connect(&format!("{base} dbname=postgres"), ::postgres::NoTls)
+            .unwrap_or_else(|e| panic!("PostgreSQL at '{base}': {e}"));
+    admin
+        .batch_execute(&format!("DROP DATABASE IF EXISTS {db}"))
+        .unwrap();
+    admin
+        .batch_execute(&format!("CREATE DATABASE {db}"))
+        .unwrap();
+    Some(lidar_ins::store::StoreConfig::Postgres {
+        url: format!("{base} dbname={db}"),
+    })
+}
