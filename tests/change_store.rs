@@ -4,6 +4,7 @@
 //! Zenoh sessions (loopback, scouting off): one killed with SIGKILL midway through the passes a
 //! proposal needs, and two replicas over one PostgreSQL database.
 
+#[macro_use]
 mod common;
 use common::{postgres_config, sqlite_config};
 
@@ -64,6 +65,16 @@ fn stored(vehicle: &str, pass: u64, map_version: u64, ev: PassEvidence, time_ns:
         time_ns,
         evidence: ev,
     }
+}
+
+/// The numbers of the stored passes, in order.
+fn numbers(s: &mut dyn MapBackend) -> Vec<u64> {
+    s.passes(0, 1000)
+        .unwrap()
+        .passes
+        .iter()
+        .map(|p| p.0)
+        .collect()
 }
 
 fn ids_of(s: &mut dyn MapBackend, after: u64) -> Vec<(u64, String)> {
@@ -156,13 +167,7 @@ fn concurrent_replicas_store_each_pass_once(cfg: &StoreConfig) {
             let mut s = cfg.open().unwrap();
             let t0 = Instant::now();
             while t0.elapsed() < Duration::from_secs(60) {
-                let n: Vec<u64> = s
-                    .passes(0, 1000)
-                    .unwrap()
-                    .passes
-                    .iter()
-                    .map(|p| p.0)
-                    .collect();
+                let n = numbers(&mut *s);
                 assert_eq!(n, (1..=n.len() as u64).collect::<Vec<_>>(), "a prefix");
                 if n.len() as u64 == N {
                     return;
@@ -175,15 +180,10 @@ fn concurrent_replicas_store_each_pass_once(cfg: &StoreConfig) {
     let stored_by = a.join().unwrap() + b.join().unwrap();
     reader.join().unwrap();
     assert_eq!(stored_by as u64, N, "each pass stored by one writer");
-    let mut s = cfg.open().unwrap();
-    let n: Vec<u64> = s
-        .passes(0, 1000)
-        .unwrap()
-        .passes
-        .iter()
-        .map(|p| p.0)
-        .collect();
-    assert_eq!(n, (1..=N).collect::<Vec<_>>());
+    assert_eq!(
+        numbers(&mut *cfg.open().unwrap()),
+        (1..=N).collect::<Vec<_>>()
+    );
 }
 
 /// A store made before passes were kept (no `passes` tables) gains them when opened.
@@ -251,17 +251,6 @@ fn cost_of_storing_a_pass(cfg: &StoreConfig) {
             read.as_secs_f64() * 1e6
         );
     }
-}
-
-macro_rules! on_both_backends {
-    ($($case:ident),* $(,)?) => {
-        mod sqlite {
-            $(#[test] fn $case() { let (c, _d) = super::sqlite_config(stringify!($case)); super::$case(&c); })*
-        }
-        mod postgres {
-            $(#[test] fn $case() { if let Some(c) = super::postgres_config(stringify!($case)) { super::$case(&c); } })*
-        }
-    };
 }
 
 on_both_backends!(

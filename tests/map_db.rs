@@ -8,6 +8,7 @@ use lidar_ins::map::update::{tile_of, Limits, MapOp, MapUpdate, TileVersion, Upd
 use lidar_ins::map::{Plane, Rect};
 use lidar_ins::store::{revert_update, MapBackend, StoreConfig};
 
+#[macro_use]
 mod common;
 use common::{postgres_config, sqlite_config};
 
@@ -288,17 +289,6 @@ fn postgres_a_connection_the_server_closed_is_opened_again() {
     assert_eq!(s.history(0).unwrap().len(), 1, "applied once");
     assert!(!ids(&mut s, [0.0, 0.0], 50.0).contains(&before[0]));
     assert_eq!(s.reconnects, 3);
-}
-
-macro_rules! on_both_backends {
-    ($($case:ident),* $(,)?) => {
-        mod sqlite {
-            $(#[test] fn $case() { let (c, _d) = super::sqlite_config(stringify!($case)); super::$case(&c); })*
-        }
-        mod postgres {
-            $(#[test] fn $case() { if let Some(c) = super::postgres_config(stringify!($case)) { super::$case(&c); } })*
-        }
-    };
 }
 
 on_both_backends!(

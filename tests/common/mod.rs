@@ -1,11 +1,25 @@
 //! Shared by the integration tests: simulated drives, temporary folders, trajectory equality.
 // each test binary uses its own subset of these
-#![allow(dead_code)]
+#![allow(dead_code, unused_macros)]
 
 use lidar_ins::log::{Header, Record};
 use lidar_ins::replay::Row;
 use lidar_ins::sim::scenario::Scenario;
 use lidar_ins::sim::sensors::{simulate, ScanPolicy};
+
+/// Each store test case `f(&StoreConfig)` as two tests, `sqlite::f` and `postgres::f` (skipped
+/// without a PostgreSQL, see [`postgres_config`]); the calling file imports `sqlite_config`
+/// and `postgres_config`.
+macro_rules! on_both_backends {
+    ($($case:ident),* $(,)?) => {
+        mod sqlite {
+            $(#[test] fn $case() { let (c, _d) = super::sqlite_config(stringify!($case)); super::$case(&c); })*
+        }
+        mod postgres {
+            $(#[test] fn $case() { if let Some(c) = super::postgres_config(stringify!($case)) { super::$case(&c); } })*
+        }
+    };
+}
 
 /// A built-in scenario (or TOML file) shortened to `seconds` (`None`: the whole drive).
 pub fn scenario(name: &str, seconds: Option<f64>) -> Scenario {
