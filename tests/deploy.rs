@@ -1599,18 +1599,22 @@ fn soak_drive(seconds: f64, seed: u64) -> (Header, Vec<Record>) {
     lidar_ins::sim::sensors::simulate(&sc, seed, policy, 10.0).unwrap()
 }
 
-/// Resident memory of a process (kB, from /proc; None once it has gone).
-fn rss_kb(pid: u32) -> Option<u64> {
+/// Resident memory of a process and its anonymous part (kB, from /proc; None once it has
+/// gone). The rest is file-backed: the binary's pages as its code paths are first run.
+fn rss_kb(pid: u32) -> Option<(u64, u64)> {
     let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
-    let line = status.lines().find(|l| l.starts_with("VmRSS:"))?;
-    line.split_whitespace().nth(1)?.parse().ok()
+    let field = |name: &str| -> Option<u64> {
+        let line = status.lines().find(|l| l.starts_with(name))?;
+        line.split_whitespace().nth(1)?.parse().ok()
+    };
+    Some((field("VmRSS:")?, field("RssAnon:")?))
 }
 
-/// RSS samples of one process: (drive time s, kB).
+/// RSS samples of one process: (drive time s, RSS kB, anonymous kB).
 struct RssTrack {
     name: String,
     pid: u32,
-    samples: Vec<(f64, u64)>,
+    samples: Vec<(f64, u64, u64)>,
 }
 
 impl RssTrack {
@@ -1620,12 +1624,19 @@ impl RssTrack {
         let warm: Vec<u64> = self
             .samples
             .iter()
-            .filter(|(t, _)| *t >= warm_s)
+            .filter(|(t, _, _)| *t >= warm_s)
             .map(|s| s.1)
             .collect();
         let (first, last) = (warm[0], *warm.last().unwrap());
         let max = warm.iter().copied().max().unwrap();
         (first, max, last, last as f64 / first as f64 - 1.0)
+    }
+
+    /// The anonymous memory (heap, stacks) once the warm-up is over and at the end.
+    fn anon_after(&self, warm_s: f64) -> (u64, u64) {
+        let mut warm = self.samples.iter().filter(|(t, _, _)| *t >= warm_s);
+        let first = warm.next().map_or(0, |s| s.2);
+        (first, warm.next_back().map_or(first, |s| s.2))
     }
 }
 
@@ -1634,8 +1645,9 @@ impl RssTrack {
     fn series(&self, n: usize) -> String {
         let step = (self.samples.len() / n).max(1);
         let picked = self.samples.iter().step_by(step).chain(self.samples.last());
+        let mb = |kb: u64| kb as f64 / 1024.0;
         let text: Vec<String> = picked
-            .map(|(t, kb)| format!("{t:.0} s: {:.1}", *kb as f64 / 1024.0))
+            .map(|(t, kb, anon)| format!("{t:.0} s: {:.1} (anon {:.1})", mb(*kb), mb(*anon)))
             .collect();
         text.join(", ")
     }
@@ -1825,8 +1837,8 @@ async fn soak_watch(procs: &mut [Proc], clock: &DriveClock, wall_s: f64) -> Vec<
         if driving {
             at = clock.now_s().unwrap_or(at);
             for t in &mut tracks {
-                if let Some(kb) = rss_kb(t.pid) {
-                    t.samples.push((at, kb));
+                if let Some((kb, anon)) = rss_kb(t.pid) {
+                    t.samples.push((at, kb, anon));
                 }
             }
         }
@@ -1847,15 +1859,19 @@ fn soak_report_memory(tracks: &[RssTrack], warm_s: f64) {
     let mut flat = true;
     for t in tracks {
         let (first, max, last, growth) = t.after(warm_s);
+        let (anon0, anon1) = t.anon_after(warm_s);
+        let mb = |kb: u64| kb as f64 / 1024.0;
         println!(
             "  {:14} RSS at {warm_s:.0} s {:7.1} MB, peak after {:7.1} MB, at the end {:7.1} MB: \
-             {:+.2} % ({} samples)",
+             {:+.2} % ({} samples); anonymous {:.1} → {:.1} MB",
             t.name,
-            first as f64 / 1024.0,
-            max as f64 / 1024.0,
-            last as f64 / 1024.0,
+            mb(first),
+            mb(max),
+            mb(last),
             growth * 100.0,
-            t.samples.len()
+            t.samples.len(),
+            mb(anon0),
+            mb(anon1)
         );
         flat &= growth <= 0.05;
         if growth > 0.02 {

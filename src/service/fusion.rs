@@ -672,6 +672,16 @@ impl Fusion {
         }
         ev.next_ns = now.saturating_add(every);
         ev.pass += 1;
+        let dropped = ev.collector.dropped_lines();
+        if dropped > 0 {
+            tracing::warn!(
+                "fusion: map evidence pass {}: {dropped} unmatched lines not clustered \
+                 ({} clusters open at most)",
+                ev.pass,
+                crate::fusion::change::MAX_CLUSTERS
+            );
+        }
+        self.m.evidence_lines_dropped.inc_by(dropped);
         let msg = crate::msg::MapEvidenceMsg {
             vehicle: self.vehicle.to_string(),
             pass: ev.pass,

@@ -332,6 +332,7 @@ pub struct FusionMetrics {
     pub map_replies_held: IntCounter,
     pub map_refetches: IntCounter,
     pub measurement_age: Histogram,
+    pub evidence_lines_dropped: IntCounter,
 }
 
 impl FusionMetrics {
@@ -403,6 +404,11 @@ impl FusionMetrics {
                 "lins_fusion_measurement_age_seconds",
                 "Sensor time of a measurement behind the newest IMU time, at arrival",
                 latency_buckets(),
+            ),
+            evidence_lines_dropped: counter(
+                r,
+                "lins_fusion_evidence_lines_dropped_total",
+                "Unmatched lines left out of a pass's map evidence: its open clusters were at their bound",
             ),
         }
     }
