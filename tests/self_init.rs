@@ -98,6 +98,23 @@ fn map_search_finds_the_pose_from_a_coarse_prior() {
     assert!(correct as f64 >= 0.8 * n as f64, "{correct} of {n}");
 }
 
+/// Bench seed 7046: a line the extractor merged across a nearer façade (its points on the far
+/// façade either side of it) has no point in its middle; taking the middle's ray as seen
+/// through the nearer façade made the search confident at a pose 1.9 m along the street.
+#[test]
+fn a_line_merged_across_a_nearer_facade_is_not_seen_through() {
+    let sc = Scenario::load("urban-canyon").unwrap();
+    let tr = sc.trajectory().unwrap();
+    let world = sc.world(&tr);
+    let inp = map_search_trial_inputs(&sc, &tr, &world, 7046, 30.0, 2.0).unwrap();
+    let cfg = SearchConfig::default();
+    let r = search(&inp.lines, &inp.map, &inp.prior, &cfg).unwrap();
+    let o = judge(&inp, &r, &cfg);
+    println!("{}", serde_json::to_string(&o).unwrap());
+    assert!(o.correct, "{o:?}");
+    assert!(o.truth_score_m >= o.score_m - 1.0, "{o:?}");
+}
+
 /// The figures of the report: 100 map-search trials, and `eval` from data only (20 runs).
 /// `cargo test --release --test self_init figures -- --ignored --nocapture`
 #[test]

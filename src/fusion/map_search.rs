@@ -369,6 +369,13 @@ struct Fit {
 /// mapped wall is within `support_lateral_m` (past a façade's end, across a gap); one seen through
 /// a wall takes away `through_weight` times its length. Segments off every mapped wall's line
 /// (trees, cars, unmapped walls) count nothing.
+///
+/// Seen through: the ray from the scanner to either end of the segment crosses a mapped wall.
+/// The ends are measured points (projected on the line); the middle need not be: the extractor
+/// merges collinear pieces of one façade on either side of a nearer one into one line, whose
+/// middle lies behind the nearer façade with no point there. Testing the middle's ray too cost
+/// the truth of bench seed 7046 (`lidar-ins bench map-search --seed 7000`) 735 m of score for
+/// one such 75 m line, and a pose 1.9 m along the street, missing it, was taken confidently.
 fn score(pose: &Pose2, segs: &[(Seg, [f64; 2])], walls: &[Wall], cfg: &SearchConfig) -> Fit {
     let t = [pose.north_m, pose.east_m];
     let tol = cfg.angle_tol_deg.to_radians();
@@ -404,9 +411,8 @@ fn score(pose: &Pose2, segs: &[(Seg, [f64; 2])], walls: &[Wall], cfg: &SearchCon
                 fit.whole += (overhang <= 1e-9) as usize;
             }
         }
-        let mid = [(p[0] + q[0]) * 0.5, (p[1] + q[1]) * 0.5];
         let [da, db, dz] = s.down;
-        let rays = [(p, da), (q, db), (mid, 0.5 * (da + db))];
+        let rays = [(p, da), (q, db)]; // not the middle: see above
         let (m, h) = (cfg.lateral_tol_m * 2.0, cfg.height_tol_m);
         if walls
             .iter()
