@@ -538,6 +538,15 @@ pub struct BenchArgs {
     seed: u64,
     #[arg(long, default_value_t = 2.0)]
     window_s: f64,
+    /// `map-search`: keep driving and searching this long while the searches decline (s; 0:
+    /// one search per trial), each next window 1 s longer up to `--window-max-s` (the
+    /// navigator's schedule: `search_retry_s`, `search_window_max_s`).
+    #[arg(long, default_value_t = 0.0)]
+    drive_s: f64,
+    #[arg(long)]
+    window_max_s: Option<f64>,
+    #[arg(long)]
+    retry_s: Option<f64>,
     /// Planes of the city (for `map`).
     #[arg(long, default_value_t = 100_000)]
     planes: usize,
@@ -559,6 +568,17 @@ impl BenchArgs {
         }
     }
 
+    /// The navigator's map-search schedule with this bench's overrides.
+    fn search_schedule(&self) -> lidar_ins::fusion::navigator::NavigatorConfig {
+        let mut nav = lidar_ins::fusion::navigator::NavigatorConfig {
+            search_window_s: self.window_s,
+            ..Default::default()
+        };
+        nav.search_window_max_s = self.window_max_s.unwrap_or(nav.search_window_max_s);
+        nav.search_retry_s = self.retry_s.unwrap_or(nav.search_retry_s);
+        nav
+    }
+
     /// The benchmark's report as JSON.
     pub fn run(&self) -> anyhow::Result<serde_json::Value> {
         use lidar_ins::app::{bench, map_search};
@@ -577,7 +597,8 @@ impl BenchArgs {
                 self.trials,
                 self.seed,
                 30.0,
-                self.window_s,
+                &self.search_schedule(),
+                self.drive_s,
             )?)?,
             BenchWhat::Map => serde_json::to_value(lidar_ins::app::map_bench::bench_map(
                 self.planes,

@@ -2,6 +2,7 @@
 //! on the shipped drives, the honesty of the initial covariance, and the map search from a
 //! coarse prior with unknown heading.
 
+use lidar_ins::app::map_search::bench_map_search;
 use lidar_ins::eval::init::{init_stats, judge, map_search_trial_inputs};
 use lidar_ins::eval::{score, EPOCH_NS};
 use lidar_ins::fusion::init::InitMode;
@@ -77,7 +78,7 @@ fn paper_parking_lot_aligns_from_data() {
 
 /// Seeded trials of the map search from a 30 m prior with unknown heading (the bench runs 100),
 /// each with the scans of the last 2 s: never wrong while confident, and right in at least 80%
-/// (the target is 95%; see the report for the measured rate).
+/// (one search alone: the 95% is met by the navigator's searches while driving, next).
 #[test]
 fn map_search_finds_the_pose_from_a_coarse_prior() {
     let sc = Scenario::load("urban-canyon").unwrap();
@@ -96,6 +97,32 @@ fn map_search_finds_the_pose_from_a_coarse_prior() {
     }
     assert_eq!(wrong, 0, "confident but wrong");
     assert!(correct as f64 >= 0.8 * n as f64, "{correct} of {n}");
+}
+
+/// The search as the navigator runs it while the car drives: a declined search is tried again
+/// `search_retry_s` later over a window that much longer (2 s, 3 s, … up to 6 s), the prior
+/// carried along. 25 trials of up to 10 s of driving each: never wrong while confident, right
+/// in at least 24 (the 95%; the bench's 100 per seed set: README). The compute of each
+/// trial (all its searches) is printed, not asserted: the test machine's load is not the car's.
+#[test]
+fn map_search_while_driving_finds_the_pose() {
+    let nav = NavigatorConfig::default();
+    assert_eq!(nav.search_window_after(0), nav.search_window_s);
+    assert_eq!(
+        nav.search_window_after(1),
+        nav.search_window_s + nav.search_retry_s
+    );
+    assert_eq!(nav.search_window_after(100), nav.search_window_max_s);
+    let b = bench_map_search("urban-canyon", 25, 1000, 30.0, &nav, 10.0).unwrap();
+    for o in &b.outcomes {
+        println!("{}", serde_json::to_string(o).unwrap());
+    }
+    println!(
+        "correct {} wrong {} compute median {:.0} ms max {:.0} ms",
+        b.correct, b.wrong_confident, b.compute_ms_median, b.compute_ms_max
+    );
+    assert_eq!(b.wrong_confident, 0, "confident but wrong");
+    assert!(b.correct >= 24, "{} of 25", b.correct);
 }
 
 /// Bench seed 7046: a line the extractor merged across a nearer façade (its points on the far
@@ -120,11 +147,13 @@ fn a_line_merged_across_a_nearer_facade_is_not_seen_through() {
 #[test]
 #[ignore]
 fn figures() {
-    let b =
-        lidar_ins::app::map_search::bench_map_search("urban-canyon", 100, 5000, 30.0, 2.0).unwrap();
-    let mut short = b.clone();
-    short.outcomes.clear();
-    println!("map search: {}", serde_json::to_string(&short).unwrap());
+    let nav = NavigatorConfig::default();
+    for drive_s in [0.0, 10.0] {
+        let b = bench_map_search("urban-canyon", 100, 5000, 30.0, &nav, drive_s).unwrap();
+        let mut short = b.clone();
+        short.outcomes.clear();
+        println!("map search: {}", serde_json::to_string(&short).unwrap());
+    }
     for name in ["urban-canyon", "paper-parking-lot"] {
         let mut sc = Scenario::load(name).unwrap();
         sc.init.mode = InitMode::SelfAlign;

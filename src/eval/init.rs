@@ -2,7 +2,9 @@
 //! moves, NEES over the first minute, and seeded trials of the map search.
 
 use super::Scored;
-use crate::conventions::{from_yaw_pitch_roll, ns_to_s, s_to_ns, wrap_angle, yaw_pitch_roll, Vec3};
+use crate::conventions::{
+    from_yaw_pitch_roll, ns_to_s, s_to_ns, wrap_angle, yaw_pitch_roll, Quat, Vec3,
+};
 use crate::fusion::map_search::{
     score_pose, Pose2, SearchConfig, SearchLine, SearchPrior, SearchResult,
 };
@@ -102,6 +104,10 @@ pub struct TrialInputs {
     pub prior: SearchPrior,
     pub truth: Pose2,
     pub t_s: f64,
+    /// The levelling error and the prior centre's offset from the truth: a later search of
+    /// the same trial ([`map_search_retry_inputs`]) keeps both (the INS carries them along).
+    pub level_err: Quat,
+    pub prior_offset: Vec3,
 }
 
 /// One trial's verdict: correct within 1 m and 1°.
@@ -125,6 +131,10 @@ pub struct TrialOutcome {
     pub runner_up_err: Option<[f64; 3]>,
     pub scans: usize,
     pub ridge_m: f64,
+    /// Searches of the trial up to this one's answer (1: the first), and the driving between
+    /// the first and this one (s).
+    pub searches: usize,
+    pub after_s: f64,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -157,26 +167,52 @@ pub fn map_search_trial_inputs(
         StandardNormal.sample(&mut rng),
     );
     let level_err = from_yaw_pitch_roll(0.0, dp * tilt, dr * tilt);
+    let lines = window_lines(sc, tr, world, t_s, window_s, &level_err, &mut rng)?;
+    let (u, a): (f64, f64) = (rng.random(), rng.random());
+    let (r, th) = (radius_m * u.sqrt(), a * std::f64::consts::TAU);
+    let prior_offset = Vec3::new(r * th.cos(), r * th.sin(), 0.0);
+    Ok(TrialInputs {
+        lines,
+        map: sc.noisy_map(world, seed),
+        prior: SearchPrior {
+            center: kin.p_g_i + prior_offset,
+            radius_m,
+        },
+        truth: Pose2 {
+            north_m: kin.p_g_i.x,
+            east_m: kin.p_g_i.y,
+            yaw_rad: yaw,
+        },
+        t_s,
+        level_err,
+        prior_offset,
+    })
+}
+
+/// The lines of every LIDAR's aiding scans over the `window_s` up to `t_s`, each placed in H of
+/// `t_s` by the true relative motion, tilted by the levelling error `level_err`.
+fn window_lines(
+    sc: &Scenario,
+    tr: &Trajectory,
+    world: &World,
+    t_s: f64,
+    window_s: f64,
+    level_err: &Quat,
+    rng: &mut ChaCha8Rng,
+) -> Result<Vec<SearchLine>, TrialError> {
+    let kin = tr.at(t_s);
+    let (yaw, _, _) = yaw_pitch_roll(&kin.q_g_i);
     let q_h_g = crate::conventions::exp_so3(&Vec3::new(0.0, 0.0, -yaw));
-    let mut near = Nearby::default();
-    let mut lines = Vec::new();
+    let (mut near, mut lines) = (Nearby::default(), Vec::new());
     for l in &sc.lidar {
         let mut ex = Extractor::new(l.extractor_config(&sc.extractor))
             .map_err(|e| TrialError::Extractor(l.name.clone(), e))?;
         let every = 1.0 / l.aiding_rate_hz.max(1e-3);
-        let n = (window_s / every).floor() as usize;
+        let n = (window_s / every + 1e-9).floor() as usize;
         for k in 0..=n {
             let tk = t_s - k as f64 * every;
             let kk = tr.at(tk);
-            let scan = scan_at(
-                world,
-                &mut near,
-                l,
-                &kk,
-                sc.imu_height_m,
-                s_to_ns(tk),
-                &mut rng,
-            );
+            let scan = scan_at(world, &mut near, l, &kk, sc.imu_height_m, s_to_ns(tk), rng);
             let mut out = Vec::new();
             ex.extract(&scan, &mut out);
             lines.extend(out.into_iter().map(|x| SearchLine {
@@ -187,14 +223,37 @@ pub fn map_search_trial_inputs(
             }));
         }
     }
-    let (u, a): (f64, f64) = (rng.random(), rng.random());
-    let (r, th) = (radius_m * u.sqrt(), a * std::f64::consts::TAU);
-    Ok(TrialInputs {
+    Ok(lines)
+}
+
+/// A later search of trial `first` (seed `seed`), `after_s` of driving after its first: the
+/// scans of the `window_s` up to then (fresh scanner noise), the same levelling error, the
+/// prior centre carried along by the INS with the same offset from the truth, as the
+/// navigator's searches after a decline see them. `None` past the end of the drive.
+pub fn map_search_retry_inputs(
+    sc: &Scenario,
+    tr: &Trajectory,
+    world: &World,
+    seed: u64,
+    first: &TrialInputs,
+    after_s: f64,
+    window_s: f64,
+) -> Result<Option<TrialInputs>, TrialError> {
+    let t_s = first.t_s + after_s;
+    if t_s > sc.duration(tr) || after_s <= 0.0 {
+        return Ok(None);
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5EA_2C4);
+    rng.set_stream(1 + (after_s * 1e3).round() as u64);
+    let lines = window_lines(sc, tr, world, t_s, window_s, &first.level_err, &mut rng)?;
+    let kin = tr.at(t_s);
+    let (yaw, _, _) = yaw_pitch_roll(&kin.q_g_i);
+    Ok(Some(TrialInputs {
         lines,
-        map: sc.noisy_map(world, seed),
+        map: first.map.clone(),
         prior: SearchPrior {
-            center: kin.p_g_i + Vec3::new(r * th.cos(), r * th.sin(), 0.0),
-            radius_m,
+            center: kin.p_g_i + first.prior_offset,
+            radius_m: first.prior.radius_m,
         },
         truth: Pose2 {
             north_m: kin.p_g_i.x,
@@ -202,7 +261,9 @@ pub fn map_search_trial_inputs(
             yaw_rad: yaw,
         },
         t_s,
-    })
+        level_err: first.level_err,
+        prior_offset: first.prior_offset,
+    }))
 }
 
 /// Judge a search result against the trial's truth.
@@ -229,6 +290,8 @@ pub fn judge(inp: &TrialInputs, r: &SearchResult, cfg: &SearchConfig) -> TrialOu
         runner_up_err: r.runner_up.map(|p| relative_to(&inp.truth, &p)),
         scans: r.scans,
         ridge_m: r.ridge_m,
+        searches: 1,
+        after_s: 0.0,
     }
 }
 
@@ -252,11 +315,30 @@ pub struct MapSearchTrials {
     pub not_confident: usize,
     pub pos_err_rms_m: f64,
     pub yaw_err_rms_deg: f64,
+    /// Compute of each trial: all its searches (ms).
     pub compute_ms_median: f64,
     pub compute_ms_max: f64,
+    /// Trials whose first search was confident and correct (the single-search figure).
+    pub correct_at_first_search: usize,
+    /// The most searches, and the most driving to the answer, of a correct trial (s).
+    pub searches_max: usize,
+    pub after_s_max: f64,
+    /// The schedule: a declined search is tried again `retry_s` later with a window
+    /// `retry_s` longer (from `window_s` up to `window_max_s`), for up to `drive_s`.
+    pub schedule: Schedule,
     pub config: SearchConfig,
     pub prior_radius_m: f64,
     pub outcomes: Vec<TrialOutcome>,
+}
+
+/// When a trial's searches run: the navigator's schedule (`NavigatorConfig::search_window_s`,
+/// `search_window_max_s`, `search_retry_s`) and how long the bench keeps driving (s).
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct Schedule {
+    pub window_s: f64,
+    pub window_max_s: f64,
+    pub retry_s: f64,
+    pub drive_s: f64,
 }
 
 /// Summarize trial outcomes and their compute times (ms, measured by the caller).
@@ -265,6 +347,7 @@ pub fn summarize_trials(
     ms: &mut [f64],
     cfg: &SearchConfig,
     radius_m: f64,
+    schedule: Schedule,
 ) -> MapSearchTrials {
     ms.sort_by(f64::total_cmp);
     let ok: Vec<_> = outcomes.iter().filter(|o| o.correct).collect();
@@ -281,6 +364,10 @@ pub fn summarize_trials(
         yaw_err_rms_deg: (ok.iter().map(|o| o.yaw_err_deg.powi(2)).sum::<f64>() / n).sqrt(),
         compute_ms_median: ms.get(ms.len() / 2).copied().unwrap_or(0.0),
         compute_ms_max: ms.last().copied().unwrap_or(0.0),
+        correct_at_first_search: ok.iter().filter(|o| o.searches == 1).count(),
+        searches_max: ok.iter().map(|o| o.searches).max().unwrap_or(0),
+        after_s_max: ok.iter().map(|o| o.after_s).fold(0.0, f64::max),
+        schedule,
         config: cfg.clone(),
         prior_radius_m: radius_m,
         outcomes,

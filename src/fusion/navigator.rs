@@ -26,8 +26,13 @@ pub struct NavigatorConfig {
     pub reinit_radius_m: f64,
     /// Search the map at rest when no GNSS fix came for this long (s).
     pub search_without_gnss_s: f64,
-    /// A search while moving uses the scans of this many seconds (s).
+    /// A search while moving uses the scans of this many seconds (s); each search that
+    /// declines makes the next one's window `search_retry_s` longer, up to
+    /// `search_window_max_s` (see [`NavigatorConfig::search_window_after`]).
     pub search_window_s: f64,
+    pub search_window_max_s: f64,
+    /// A declined search is tried again this long after (s), with the scans driven since.
+    pub search_retry_s: f64,
     /// 1σ the filter starts with after a map search: horizontal position (m), yaw (deg),
     /// velocity (m/s) when moving.
     pub search_sigma_pos_m: f64,
@@ -46,13 +51,29 @@ impl Default for NavigatorConfig {
             reinit_radius_m: 30.0,
             search_without_gnss_s: 2.0,
             search_window_s: 2.0,
+            search_window_max_s: 6.0,
+            search_retry_s: 1.0,
             search_sigma_pos_m: 0.5,
             search_sigma_yaw_deg: 0.5,
             search_sigma_vel_mps: 0.3,
-            // off by default: the map search is wrong-but-confident in 1 of 300 trials (1.9 m
-            // off; README), and a wrong re-initialization is worse than a reported `lost`
+            // off by default: a wrong re-initialization is worse than a reported `lost`, and
+            // the bench's trials are simulated (0 wrong-but-confident in 600 trials with this
+            // schedule, README) with the INS's relative motion exact over the window
             reinit_on_lost: false,
         }
+    }
+}
+
+impl NavigatorConfig {
+    /// The window of scans (s) of a search after `declines` searches in a row declined: the
+    /// scans of the street driven meanwhile are scored jointly with the earlier ones (their
+    /// relative placement is the INS's, right to centimetres over seconds), so a mirror image
+    /// of the street or a façade pattern repeated along it that one window cannot tell from the
+    /// truth meets the corner or the asymmetric stretch that can. Capped: INS drift grows with
+    /// the window, and the search's time with its lines (`lidar-ins bench map-search`).
+    pub fn search_window_after(&self, declines: u32) -> f64 {
+        (self.search_window_s + declines as f64 * self.search_retry_s)
+            .min(self.search_window_max_s.max(self.search_window_s))
     }
 }
 
@@ -141,6 +162,8 @@ pub struct Navigator {
     last_imu: Option<ImuSample>,
     first_imu_ns: Option<TimeNs>,
     last_search_ns: Option<TimeNs>,
+    /// Searches in a row that declined (they lengthen the next one's window).
+    declines: u32,
     /// A given initial state, started at the first IMU sample.
     given: Option<(NavState, Mat15)>,
     given_unstarted: bool,
@@ -177,6 +200,7 @@ impl Navigator {
             last_imu: None,
             first_imu_ns: None,
             last_search_ns: None,
+            declines: 0,
             given: None,
             given_unstarted: false,
             snapshot_every_ns: 0,
@@ -296,7 +320,7 @@ impl Navigator {
     ) {
         self.build_given();
         if (sensor as usize) < self.lidars.len() {
-            let keep = s_to_ns(self.cfg.search_window_s + 0.5);
+            let keep = s_to_ns(self.cfg.search_window_after(u32::MAX) + 0.5);
             while self.recent.front().is_some_and(|r| r.t_ns < t_ns - keep) {
                 self.recent.pop_front();
             }
@@ -393,13 +417,13 @@ impl Navigator {
         Some((t, lines))
     }
 
-    /// Moving: the lines of the last `search_window_s`, placed by the filter's relative motion
+    /// Moving: the lines of the last `window_s`, placed by the filter's relative motion
     /// (right over seconds even when its absolute pose is lost), in H of the newest one.
-    fn lines_moving(&self) -> Option<(TimeNs, Vec<SearchLine>)> {
+    fn lines_moving(&self, window_s: f64) -> Option<(TimeNs, Vec<SearchLine>)> {
         let newest = self.recent.iter().rev().find_map(|r| r.x)?;
         let (yaw, _, _) = yaw_pitch_roll(&newest.q_g_i);
         let q_h_g = exp_so3(&Vec3::new(0.0, 0.0, -yaw));
-        let from = newest.t_ns - s_to_ns(self.cfg.search_window_s);
+        let from = newest.t_ns - s_to_ns(window_s);
         let lines = self
             .recent
             .iter()
@@ -424,18 +448,24 @@ impl Navigator {
         prior: &SearchPrior,
         now: TimeNs,
     ) -> Option<(TimeNs, SearchResult)> {
-        if self.last_search_ns.is_some_and(|t| now - t < s_to_ns(1.0)) {
+        let retry = s_to_ns(self.cfg.search_retry_s);
+        if self.last_search_ns.is_some_and(|t| now - t < retry) {
             return None;
+        }
+        if self.last_search_ns.is_none_or(|t| now - t > 2 * retry) {
+            // a new episode: the declines of an earlier one say nothing about this street
+            self.declines = 0;
         }
         let (t, lines) = match at_rest {
             Some(q) => self.lines_at_rest(q)?,
-            None => self.lines_moving()?,
+            None => self.lines_moving(self.cfg.search_window_after(self.declines))?,
         };
         if now - t > s_to_ns(0.25) {
             return None;
         }
         self.last_search_ns = Some(now);
         let r = search(&lines, &self.map, prior, &self.cfg.search).ok()?;
+        self.declines = if r.confident { 0 } else { self.declines + 1 };
         Some((t, r))
     }
 
