@@ -540,13 +540,17 @@ pub struct BenchArgs {
     window_s: f64,
     /// `map-search`: keep driving and searching this long while the searches decline (s; 0:
     /// one search per trial), each next window 1 s longer up to `--window-max-s` (the
-    /// navigator's schedule: `search_retry_s`, `search_window_max_s`).
+    /// navigator's schedule: `search_retry_s` 1 s, `search_window_max_s` 6 s).
     #[arg(long, default_value_t = 0.0)]
     drive_s: f64,
     #[arg(long)]
     window_max_s: Option<f64>,
     #[arg(long)]
     retry_s: Option<f64>,
+    /// `map-search`: the windows' relative motion off by this velocity error (m/s, 1σ per
+    /// horizontal axis, one per trial): what a real INS's window is worth.
+    #[arg(long, default_value_t = 0.0)]
+    vel_err_mps: f64,
     /// Planes of the city (for `map`).
     #[arg(long, default_value_t = 100_000)]
     planes: usize,
@@ -592,13 +596,14 @@ impl BenchArgs {
             BenchWhat::Ros => {
                 serde_json::to_value(bench::ros(self.bag.as_deref(), self.ros.as_deref())?)?
             }
-            BenchWhat::MapSearch => serde_json::to_value(map_search::bench_map_search(
+            BenchWhat::MapSearch => serde_json::to_value(map_search::bench_map_search_vel_err(
                 &self.scenario,
                 self.trials,
                 self.seed,
                 30.0,
                 &self.search_schedule(),
                 self.drive_s,
+                self.vel_err_mps,
             )?)?,
             BenchWhat::Map => serde_json::to_value(lidar_ins::app::map_bench::bench_map(
                 self.planes,

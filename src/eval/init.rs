@@ -266,6 +266,17 @@ pub fn map_search_retry_inputs(
     }))
 }
 
+/// The lines of `inp` placed as by an INS whose velocity is off by `dv_h` (m/s, in H,
+/// constant over the window): each line moves by `dv_h` times its time before the reference.
+/// What a window of scans is worth when the relative motion is not exact.
+pub fn with_velocity_error(inp: &mut TrialInputs, dv_h: [f64; 2]) {
+    let t_ref = s_to_ns(inp.t_s);
+    for l in &mut inp.lines {
+        let dt = ns_to_s(l.line.t_ns - t_ref);
+        l.p_h_i += Vec3::new(dv_h[0] * dt, dv_h[1] * dt, 0.0);
+    }
+}
+
 /// Judge a search result against the trial's truth.
 pub fn judge(inp: &TrialInputs, r: &SearchResult, cfg: &SearchConfig) -> TrialOutcome {
     let (pe, ye) = r.pose.map_or((f64::INFINITY, f64::INFINITY), |p| {
@@ -326,6 +337,9 @@ pub struct MapSearchTrials {
     /// The schedule: a declined search is tried again `retry_s` later with a window
     /// `retry_s` longer (from `window_s` up to `window_max_s`), for up to `drive_s`.
     pub schedule: Schedule,
+    /// The windows' relative motion was off by a velocity error of this 1σ per horizontal axis
+    /// (m/s; set by the caller).
+    pub vel_err_mps: f64,
     pub config: SearchConfig,
     pub prior_radius_m: f64,
     pub outcomes: Vec<TrialOutcome>,
@@ -368,6 +382,7 @@ pub fn summarize_trials(
         searches_max: ok.iter().map(|o| o.searches).max().unwrap_or(0),
         after_s_max: ok.iter().map(|o| o.after_s).fold(0.0, f64::max),
         schedule,
+        vel_err_mps: 0.0,
         config: cfg.clone(),
         prior_radius_m: radius_m,
         outcomes,

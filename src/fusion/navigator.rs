@@ -51,14 +51,18 @@ impl Default for NavigatorConfig {
             reinit_radius_m: 30.0,
             search_without_gnss_s: 2.0,
             search_window_s: 2.0,
+            // the windows' relative motion is the INS's: with a velocity error of 0.05 m/s (1σ)
+            // the oldest scans are misplaced enough for wrong answers, 8 in 300 trials with 6 s,
+            // 2 with 3 s (`bench map-search --drive-s 10 --vel-err-mps 0.05`); 3 s did not
+            // recover from the mis-mapped block of tests/service.rs a_wrong_map, 6 s does
             search_window_max_s: 6.0,
             search_retry_s: 1.0,
             search_sigma_pos_m: 0.5,
             search_sigma_yaw_deg: 0.5,
             search_sigma_vel_mps: 0.3,
-            // off by default: a wrong re-initialization is worse than a reported `lost`, and
-            // the bench's trials are simulated (0 wrong-but-confident in 600 trials with this
-            // schedule, README) with the INS's relative motion exact over the window
+            // off by default: a wrong re-initialization is worse than a reported `lost`; the
+            // bench's trials (README) are 0 wrong-but-confident in 300 with the relative motion
+            // exact or off by 0.02 m/s, but 8 in 300 at 0.05 m/s
             reinit_on_lost: false,
         }
     }
