@@ -538,6 +538,19 @@ pub struct BenchArgs {
     seed: u64,
     #[arg(long, default_value_t = 2.0)]
     window_s: f64,
+    /// `map-search`: keep driving and searching this long while the searches decline (s; 0:
+    /// one search per trial), each next window 1 s longer up to `--window-max-s` (the
+    /// navigator's schedule: `search_retry_s` 1 s, `search_window_max_s` 6 s).
+    #[arg(long, default_value_t = 0.0)]
+    drive_s: f64,
+    #[arg(long)]
+    window_max_s: Option<f64>,
+    #[arg(long)]
+    retry_s: Option<f64>,
+    /// `map-search`: the windows' relative motion off by this velocity error (m/s, 1σ per
+    /// horizontal axis, one per trial): what a real INS's window is worth.
+    #[arg(long, default_value_t = 0.0)]
+    vel_err_mps: f64,
     /// Planes of the city (for `map`).
     #[arg(long, default_value_t = 100_000)]
     planes: usize,
@@ -559,6 +572,17 @@ impl BenchArgs {
         }
     }
 
+    /// The navigator's map-search schedule with this bench's overrides.
+    fn search_schedule(&self) -> lidar_ins::fusion::navigator::NavigatorConfig {
+        let mut nav = lidar_ins::fusion::navigator::NavigatorConfig {
+            search_window_s: self.window_s,
+            ..Default::default()
+        };
+        nav.search_window_max_s = self.window_max_s.unwrap_or(nav.search_window_max_s);
+        nav.search_retry_s = self.retry_s.unwrap_or(nav.search_retry_s);
+        nav
+    }
+
     /// The benchmark's report as JSON.
     pub fn run(&self) -> anyhow::Result<serde_json::Value> {
         use lidar_ins::app::{bench, map_search};
@@ -572,12 +596,14 @@ impl BenchArgs {
             BenchWhat::Ros => {
                 serde_json::to_value(bench::ros(self.bag.as_deref(), self.ros.as_deref())?)?
             }
-            BenchWhat::MapSearch => serde_json::to_value(map_search::bench_map_search(
+            BenchWhat::MapSearch => serde_json::to_value(map_search::bench_map_search_vel_err(
                 &self.scenario,
                 self.trials,
                 self.seed,
                 30.0,
-                self.window_s,
+                &self.search_schedule(),
+                self.drive_s,
+                self.vel_err_mps,
             )?)?,
             BenchWhat::Map => serde_json::to_value(lidar_ins::app::map_bench::bench_map(
                 self.planes,
