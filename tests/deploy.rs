@@ -1832,10 +1832,14 @@ async fn soak_watch(procs: &mut [Proc], clock: &DriveClock, wall_s: f64) -> Vec<
         if !driving && fused {
             break;
         }
-        // the drive's memory: once the source has gone, the others tear their links down
-        // (router A gained 0.8 MB in that last moment of a 600 s drive, flat for 480 s before)
+        // the drive's memory, up to 5 s of drive before its end: as the source goes the others
+        // tear their links down, and the routers page in their link-closing code then (router A
+        // +0.8 MB at the end of a 600 s drive, router B +0.7 MB file-backed at the end of an
+        // hour, each flat before)
         if driving {
             at = clock.now_s().unwrap_or(at);
+        }
+        if driving && at < clock.drive_s - 5.0 {
             for t in &mut tracks {
                 if let Some((kb, anon)) = rss_kb(t.pid) {
                     t.samples.push((at, kb, anon));

@@ -69,6 +69,22 @@ pub fn runtime() -> Result<tokio::runtime::Runtime> {
         .map_err(anyhow::Error::msg)
 }
 
+/// A long-running stage's runtime, its allocator bounded to two arenas first.
+///
+/// glibc gives a thread that meets contention an arena of its own (up to 8 per core), and each
+/// arena keeps what was freed in it: in the 1-hour soak fusion's live heap stayed at
+/// 1.4–1.6 MB (heaptrack) while its anonymous memory grew 1.5 MB across 8 arenas (+5.9 % RSS);
+/// with two arenas it grew 0.4 MB (+1.7 %). A stage allocates little per message.
+pub fn stage_runtime() -> Result<tokio::runtime::Runtime> {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets a tuning parameter of glibc's allocator; M_ARENA_MAX is read
+    // when a thread next needs an arena, so calling it with threads running is sound too.
+    unsafe {
+        libc::mallopt(libc::M_ARENA_MAX, 2);
+    }
+    runtime()
+}
+
 /// Open the session, serve telemetry, wire Ctrl-C/SIGTERM to the stop signal, run `body`.
 pub async fn with_stage<F, Fut>(cfg: &StageConfig, name: &str, body: F) -> Result<()>
 where
@@ -132,7 +148,7 @@ pub fn extractor(args: &StageOverrides, shards: Option<u32>, serve_: Vec<u32>) -
         max_delay_ms: cfg.extractor.inject_delay_ms,
         seed: 1,
     };
-    runtime()?.block_on(with_stage(&cfg, "extractor", |ctx| async move {
+    stage_runtime()?.block_on(with_stage(&cfg, "extractor", |ctx| async move {
         let metrics =
             std::sync::Arc::new(svc::telemetry::ExtractorMetrics::register(&ctx.telemetry));
         let mut tasks = Vec::new();
@@ -167,7 +183,7 @@ pub fn map_server(args: &StageOverrides, file: Option<PathBuf>, store: Option<&s
         cfg.map_server.store = crate::store::StoreConfig::parse(s).map_err(anyhow::Error::msg)?;
     }
     let serve = cfg.map_server.serve();
-    runtime()?.block_on(with_stage(&cfg, "map-server", |ctx| {
+    stage_runtime()?.block_on(with_stage(&cfg, "map-server", |ctx| {
         svc::map_server::run(ctx, serve)
     }))
 }
@@ -183,7 +199,7 @@ pub fn propagator(args: &StageOverrides, stale_after_ms: Option<u64>) -> Result<
         ms_to_ns(cfg.fusion.window_ms),
         ms_to_ns(cfg.propagator.stale_after_ms),
     );
-    runtime()?.block_on(with_stage(&cfg, "propagator", |ctx| async move {
+    stage_runtime()?.block_on(with_stage(&cfg, "propagator", |ctx| async move {
         let c = svc::propagator::run(ctx, pc).await?;
         eprintln!("propagator: {c:?}");
         Ok(())
@@ -208,7 +224,7 @@ pub fn fusion(
     }
     let opts = cfg.fusion.opts()?;
     let (header, _) = describe(&cfg.description, false)?;
-    runtime()?.block_on(with_stage(&cfg, "fusion", |ctx| async move {
+    stage_runtime()?.block_on(with_stage(&cfg, "fusion", |ctx| async move {
         let c = svc::fusion::run(ctx, header, opts).await?;
         eprintln!("fusion: {c:?}");
         Ok(())
@@ -239,7 +255,7 @@ pub fn vehicle_sim(
     }
     let window_ns = ms_to_ns(cfg.fusion.window_ms);
     let (header, records) = describe(&cfg.description, true)?;
-    runtime()?.block_on(with_stage(&cfg, "vehicle-sim", |ctx| async move {
+    stage_runtime()?.block_on(with_stage(&cfg, "vehicle-sim", |ctx| async move {
         // let the other stages' subscriptions reach this session first
         tokio::time::sleep(std::time::Duration::from_millis(500)).await;
         if vs.paced {
@@ -274,7 +290,7 @@ pub fn vehicle_sim(
 pub fn router(args: &StageOverrides) -> Result<()> {
     let mut cfg = args.config()?;
     cfg.zenoh.mode = Mode::Router;
-    runtime()?.block_on(with_stage(&cfg, "router", |mut ctx| async move {
+    stage_runtime()?.block_on(with_stage(&cfg, "router", |mut ctx| async move {
         let mut drops = router_stats::RouterDrops::new(ctx.telemetry.io.router_dropped.clone());
         let mut every = tokio::time::interval(std::time::Duration::from_secs(1));
         while !*ctx.stop.borrow() {
@@ -370,7 +386,7 @@ pub fn viz(args: &StageOverrides) -> Result<()> {
     let mut cfg = args.config()?;
     let addr = cfg.metrics.take().unwrap_or("127.0.0.1:9180".into());
     let access = cfg.http_access()?;
-    runtime()?.block_on(with_stage(&cfg, "viz", |ctx| async move {
+    stage_runtime()?.block_on(with_stage(&cfg, "viz", |ctx| async move {
         let hub = svc::viz::VizHub::new();
         let a = serve(&addr, access, ctx.telemetry.clone(), Some(hub.router())).await?;
         eprintln!("viz: live view on http://{a}/");
@@ -431,7 +447,7 @@ pub fn ros_bridge(args: &StageOverrides) -> Result<()> {
     if let Some(m) = &args.metrics {
         cfg.metrics = Some(m.clone());
     }
-    runtime()?.block_on(with_stage(&cfg, "ros-bridge", |ctx| async move {
+    stage_runtime()?.block_on(with_stage(&cfg, "ros-bridge", |ctx| async move {
         let c = svc::ros_bridge::run(ctx, opts).await?;
         eprintln!("ros-bridge: {c:?}");
         Ok(())
