@@ -110,7 +110,6 @@ struct Cluster {
     r: Seg,
     /// The members' span along `r` (m from `r.a`).
     span: [f64; 2],
-    pts: f64,
     sum: [f64; 2],
     /// Σx², Σxy, Σy² of the end points relative to `r.a`.
     sum_sq: [f64; 3],
@@ -129,7 +128,6 @@ impl Cluster {
         let mut c = Cluster {
             r: s,
             span: [0.0, len],
-            pts: 0.0,
             sum: [0.0; 2],
             sum_sq: [0.0; 3],
             lo: s.a,
@@ -149,7 +147,6 @@ impl Cluster {
         self.span = [self.span[0].min(s0), self.span[1].max(s1)];
         for p in [s.a, s.b] {
             let (x, y) = (p[0] - self.r.a[0], p[1] - self.r.a[1]);
-            self.pts += 1.0;
             self.sum[0] += x;
             self.sum[1] += y;
             self.sum_sq[0] += x * x;
@@ -491,10 +488,11 @@ struct Fit {
 /// Total least squares through the cluster's end points (from its moments); the extent is the
 /// span of its extreme points on the fitted line.
 fn fit_line(c: &Cluster) -> Option<Fit> {
-    if c.pts < 4.0 {
+    // two end points per line
+    let n_pts = 2.0 * c.segs as f64;
+    if n_pts < 4.0 {
         return None;
     }
-    let n_pts = c.pts;
     let m = [c.sum[0] / n_pts, c.sum[1] / n_pts];
     let sxx = c.sum_sq[0] - n_pts * m[0] * m[0];
     let sxy = c.sum_sq[1] - n_pts * m[0] * m[1];
