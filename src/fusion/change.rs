@@ -589,6 +589,7 @@ mod tests {
             }],
             associated: 0,
             gated_out: 0,
+            ambiguous: 0,
             predictions: vec![],
             pose: Some(pose),
         };

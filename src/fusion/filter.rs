@@ -31,6 +31,9 @@ pub struct FilterConfig {
     pub gnss_gate_prob: f64,
     /// Association gate δ_a of Sec. V-B3 as a χ²(2) probability.
     pub lidar_gate_prob: f64,
+    /// A line is not used when a second, distinct plane's d² is within this of the best's
+    /// (0: off; see `drop_ambiguous`).
+    pub ambiguity_margin: f64,
     /// Carry map error as augmented states (see `map_error`); off: the map is taken as exact.
     pub map_error_states: bool,
     /// Planes with map states at once; the least recently used is marginalized beyond this.
@@ -64,6 +67,7 @@ impl Default for FilterConfig {
             gnss_lever_arm: Vec3::zeros(),
             gnss_gate_prob: 0.9999,
             lidar_gate_prob: 0.999,
+            ambiguity_margin: 9.0,
             map_error_states: true,
             max_map_planes: 24,
             map_error_consider_only: true,
@@ -130,6 +134,39 @@ impl LineReport {
     }
 }
 
+/// Drop every candidate of a line that two distinct planes explain about equally well: within
+/// `margin` of d² of each other (a likelihood ratio under `exp(margin / 2)`) while predicting
+/// lines that differ by more than `distinct_rho_m` or `distinct_phi_rad`. Collinear façades
+/// predict the same line and are not rivals (the extent decides between them). After a GNSS
+/// outage the along-track σ can span the spacing of parallel cross walls; the nearest in d²
+/// is then a coin toss, and a wrong one collapses σ at an error of its spacing (urban-canyon
+/// seed 5: a cross wall 9 m off taken at 269 s, 19 m of error at σ 0.08 m). Returns how many
+/// lines were dropped.
+fn drop_ambiguous(
+    cands: &mut Vec<(usize, usize, f64)>,
+    preds: &[(usize, LinePrediction)],
+    margin: f64,
+    distinct_rho_m: f64,
+    distinct_phi_rad: f64,
+) -> usize {
+    let mut ambiguous = std::collections::BTreeSet::new();
+    for (i, a) in cands.iter().enumerate() {
+        for b in &cands[i + 1..] {
+            if a.0 != b.0 || (a.2 - b.2).abs() >= margin {
+                continue;
+            }
+            let (pa, pb) = (&preds[a.1].1, &preds[b.1].1);
+            if (pa.rho - pb.rho).abs() > distinct_rho_m
+                || wrap_angle(pa.phi - pb.phi).abs() > distinct_phi_rad
+            {
+                ambiguous.insert(a.0);
+            }
+        }
+    }
+    cands.retain(|c| !ambiguous.contains(&c.0));
+    ambiguous.len()
+}
+
 /// Each line to at most one plane and each plane to at most one line, greedily by d² (the
 /// nearest pairs first); pairs returned in line order.
 fn pair_greedily(
@@ -157,6 +194,8 @@ pub struct LidarReport {
     pub lines: Vec<LineReport>,
     pub associated: usize,
     pub gated_out: usize,
+    /// Lines two distinct planes explained about equally well (not used, see `drop_ambiguous`).
+    pub ambiguous: usize,
     /// Predictions of every plane in view, for the GUI: (plane id, φ̂, ρ̂).
     pub predictions: Vec<(u32, f64, f64)>,
     /// Where the scanner stood, as estimated before this scan's updates (what the residuals
@@ -583,8 +622,16 @@ impl Filter {
         }
         self.map_err.sync();
         let preds = self.predict_in_view(planes, ext, range_max);
-        let cands = self.gated_candidates(lines, planes, &preds, ext);
+        let mut cands = self.gated_candidates(lines, planes, &preds, ext);
+        let ambiguous = drop_ambiguous(
+            &mut cands,
+            &preds,
+            self.cfg.ambiguity_margin,
+            0.5,
+            2f64.to_radians(),
+        );
         let mut rep = LidarReport {
+            ambiguous,
             lines: (0..lines.len()).map(LineReport::unassociated).collect(),
             predictions: preds
                 .iter()
@@ -734,5 +781,44 @@ impl Filter {
         };
         tracing::trace!(t = self.x.t_ns, plane = pl.id, resid = ?resid, e = ?e, sigma_e = ?se,
             "σn {sigma_n_before:.3} -> {:.3}", self.p[(0, 0)].sqrt());
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pred(phi: f64, rho: f64) -> LinePrediction {
+        LinePrediction {
+            phi,
+            rho,
+            d_l: rho,
+            a_l: Vec3::x(),
+        }
+    }
+
+    /// Two distinct walls explaining a line about equally drop it; the same line predicted by
+    /// collinear façades, or a rival far behind in d², do not.
+    #[test]
+    fn a_line_two_distinct_walls_explain_equally_is_dropped() {
+        let preds = vec![
+            (0, pred(0.0, 10.0)),
+            (1, pred(0.0, 19.0)),
+            (2, pred(0.0, 10.1)),
+            (3, pred(0.3, 10.0)),
+        ];
+        let drop = |c: &[(usize, usize, f64)]| {
+            let mut c = c.to_vec();
+            let n = drop_ambiguous(&mut c, &preds, 9.0, 0.5, 2f64.to_radians());
+            (n, c.len())
+        };
+        // line 0: walls 0 and 1 (9 m apart) within 2 of d²: ambiguous; line 1 keeps its one
+        assert_eq!(drop(&[(0, 0, 1.0), (0, 1, 3.0), (1, 1, 0.5)]), (1, 1));
+        // collinear façades (10 cm apart) are the same line, not rivals
+        assert_eq!(drop(&[(0, 0, 1.0), (0, 2, 1.5)]), (0, 2));
+        // a rival 9 or more behind in d² is a likelihood ratio of 90 or more: kept
+        assert_eq!(drop(&[(0, 0, 1.0), (0, 1, 10.0)]), (0, 2));
+        // a wall at another angle is distinct even at the same range
+        assert_eq!(drop(&[(0, 0, 1.0), (0, 3, 2.0)]), (1, 0));
     }
 }

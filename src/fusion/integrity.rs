@@ -142,6 +142,12 @@ impl IntegrityMonitor {
         }
     }
 
+    /// At least `lost_gnss_rejections` GNSS fixes in a row were refused: the estimate and
+    /// GNSS disagree.
+    pub fn gnss_disagrees(&self) -> bool {
+        self.gnss_rejected_in_row >= self.cfg.lost_gnss_rejections
+    }
+
     fn trim(&mut self, now: TimeNs) {
         let from = now - s_to_ns(self.cfg.window_s);
         while self.lidar.front().is_some_and(|e| e.t_ns < from) {
@@ -167,7 +173,7 @@ impl IntegrityMonitor {
         let lidar_lost = lines >= self.cfg.lost_min_lines
             && (assoc as f64) < self.cfg.lost_assoc_fraction * lines as f64;
         let lidar_vouches = assoc >= 3;
-        let gnss_disagrees = self.gnss_rejected_in_row >= self.cfg.lost_gnss_rejections;
+        let gnss_disagrees = self.gnss_disagrees();
         let gnss_lost = (gnss_disagrees && !lidar_vouches)
             || self.gnss_rejected_in_row >= self.cfg.lost_gnss_rejections_vouched;
         let full_window = now - t0 >= s_to_ns(self.cfg.window_s);

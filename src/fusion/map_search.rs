@@ -561,13 +561,55 @@ pub fn score_pose(
     prior: &SearchPrior,
     cfg: &SearchConfig,
 ) -> f64 {
-    score(
-        pose,
-        &segments(lines, prior, cfg),
-        &walls(map, prior, cfg),
-        cfg,
-    )
-    .score
+    Scorer::new(lines, map, prior, cfg).score(pose)
+}
+
+/// The search's score of given poses, the segments and walls prepared once.
+pub struct Scorer<'a> {
+    segs: Vec<(Seg, [f64; 2])>,
+    walls: Vec<Wall>,
+    cfg: &'a SearchConfig,
+}
+
+impl<'a> Scorer<'a> {
+    pub fn new(
+        lines: &[SearchLine],
+        map: &[Plane],
+        prior: &SearchPrior,
+        cfg: &'a SearchConfig,
+    ) -> Self {
+        Scorer {
+            segs: segments(lines, prior, cfg),
+            walls: walls(map, prior, cfg),
+            cfg,
+        }
+    }
+
+    pub fn score(&self, pose: &Pose2) -> f64 {
+        score(pose, &self.segs, &self.walls, self.cfg).score
+    }
+
+    /// The best score of `pose` shifted north and east by up to `half_m` in `step_m` steps
+    /// (heading kept), and that pose: a position known to a few decimetres (a GNSS fix) scored
+    /// at its best, as the search's refined hypotheses are, not at the fix's own error.
+    pub fn best_near(&self, pose: &Pose2, half_m: f64, step_m: f64) -> (f64, Pose2) {
+        let n = (half_m / step_m).floor().max(0.0) as i32;
+        let mut best = (self.score(pose), *pose);
+        for i in -n..=n {
+            for j in -n..=n {
+                let p = Pose2 {
+                    north_m: pose.north_m + i as f64 * step_m,
+                    east_m: pose.east_m + j as f64 * step_m,
+                    yaw_rad: pose.yaw_rad,
+                };
+                let s = self.score(&p);
+                if s > best.0 {
+                    best = (s, p);
+                }
+            }
+        }
+        best
+    }
 }
 
 /// The best `cfg.refined` mutually distinct hypotheses of `scored` (best first), each refined

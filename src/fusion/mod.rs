@@ -12,6 +12,7 @@ pub mod map_search;
 pub mod navigator;
 pub mod odometry;
 pub mod plane_line;
+pub mod reanchor;
 pub mod sequencer;
 pub mod watermark;
 

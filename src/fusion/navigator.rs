@@ -6,7 +6,10 @@ use super::deskew::Sweep;
 use super::engine::{Engine, LidarUse, Output};
 use super::init::{initial_cov, AlignConfig, AlignPriors, Aligned, Aligner, Level};
 use super::integrity::{IntegrityConfig, IntegrityMonitor, NavStatus};
-use super::map_search::{search, SearchConfig, SearchLine, SearchPrior, SearchResult};
+use super::map_search::{
+    search, Pose2, Scorer, SearchConfig, SearchLine, SearchPrior, SearchResult,
+};
+use super::reanchor::{judge, ReanchorConfig};
 use super::{Filter, FilterConfig, GnssFix};
 use crate::conventions::{exp_so3, idx, s_to_ns, yaw_pitch_roll, Quat, TimeNs, Vec3};
 use crate::ins::error_model::Mat15;
@@ -22,6 +25,9 @@ pub struct NavigatorConfig {
     pub align: AlignConfig,
     pub search: SearchConfig,
     pub integrity: IntegrityConfig,
+    /// On `Lost` with GNSS refused, take the fix when the LIDAR fits there (see
+    /// [`super::reanchor`]); tried before a map search.
+    pub reanchor: ReanchorConfig,
     /// Radius of the map search around the last GNSS fix or the estimate when lost (m).
     pub reinit_radius_m: f64,
     /// Search the map at rest when no GNSS fix came for this long (s).
@@ -48,6 +54,7 @@ impl Default for NavigatorConfig {
             align: AlignConfig::default(),
             search: SearchConfig::default(),
             integrity: IntegrityConfig::default(),
+            reanchor: ReanchorConfig::default(),
             reinit_radius_m: 30.0,
             search_without_gnss_s: 2.0,
             search_window_s: 2.0,
@@ -112,6 +119,18 @@ pub enum NavEvent {
         score_m: f64,
         runner_up_m: f64,
     },
+    /// A refused GNSS fix judged by the LIDAR when lost (see [`super::reanchor`]): the
+    /// horizontal distance from the estimate to the fix, the LIDAR's score at each, whether
+    /// the estimate was moved to the fix.
+    Reanchor {
+        t_ns: TimeNs,
+        applied: bool,
+        offset_m: f64,
+        score_estimate_m: f64,
+        score_fix_m: f64,
+        /// The velocity correction taken with it (see `Navigator::velocity_error`; m/s).
+        velocity_mps: f64,
+    },
 }
 
 impl NavEvent {
@@ -119,7 +138,8 @@ impl NavEvent {
         match self {
             NavEvent::Started { t_ns, .. }
             | NavEvent::Status { t_ns, .. }
-            | NavEvent::Reinit { t_ns, .. } => *t_ns,
+            | NavEvent::Reinit { t_ns, .. }
+            | NavEvent::Reanchor { t_ns, .. } => *t_ns,
         }
     }
 
@@ -129,7 +149,7 @@ impl NavEvent {
         match self {
             NavEvent::Started { .. } => NavStatus::Degraded,
             NavEvent::Status { status, .. } => *status,
-            NavEvent::Reinit { .. } => before,
+            NavEvent::Reinit { .. } | NavEvent::Reanchor { .. } => before,
         }
     }
 }
@@ -140,6 +160,14 @@ pub fn status_at(events: &[NavEvent], t_ns: TimeNs) -> NavStatus {
         .iter()
         .take_while(|e| e.t_ns() <= t_ns)
         .fold(NavStatus::Initializing, |s, e| e.status_after(s))
+}
+
+/// A refused GNSS fix, its offset from the estimate and the velocity error it shows.
+#[derive(Debug, Clone, Copy)]
+struct Refusal {
+    fix: GnssFix,
+    delta: Vec3,
+    dv: Option<Vec3>,
 }
 
 #[derive(Debug, Clone)]
@@ -163,6 +191,9 @@ pub struct Navigator {
     /// Recent scans' lines, with the filter's state at their time once it processed them.
     recent: VecDeque<Recent>,
     last_fix: Option<GnssFix>,
+    /// The last refused fix judged for a re-anchor: its time and its offset from the estimate
+    /// (the change of that offset between fixes is the estimate's velocity error).
+    last_refused: Option<(TimeNs, Vec3)>,
     last_imu: Option<ImuSample>,
     first_imu_ns: Option<TimeNs>,
     last_search_ns: Option<TimeNs>,
@@ -201,6 +232,7 @@ impl Navigator {
             prior,
             engine: None,
             last_fix: None,
+            last_refused: None,
             last_imu: None,
             first_imu_ns: None,
             last_search_ns: None,
@@ -506,7 +538,7 @@ impl Navigator {
 
     /// Feed the monitor with the engine's outputs; on `Lost`, search the map.
     fn watch(&mut self, outs: &[Output], s: &ImuSample) {
-        let mut changed = false;
+        let (mut changed, mut refused) = (false, false);
         for o in outs {
             match o {
                 Output::Lidar {
@@ -545,7 +577,7 @@ impl Navigator {
                 }
                 Output::GnssRejected { t_ns, .. } => {
                     self.monitor.on_gnss(*t_ns, false);
-                    changed = true;
+                    (changed, refused) = (true, true);
                 }
                 _ => {}
             }
@@ -565,9 +597,114 @@ impl Navigator {
                 status: now,
             });
         }
-        if now == NavStatus::Lost && self.cfg.reinit_on_lost {
+        let refusal = if refused { self.refusal() } else { None };
+        if now != NavStatus::Lost {
+            return;
+        }
+        let anchored = refusal.is_some_and(|r| {
+            self.cfg.reanchor.enabled && self.monitor.gnss_disagrees() && self.reanchor(s, r)
+        });
+        if !anchored && self.cfg.reinit_on_lost {
             self.reinit(s);
         }
+    }
+
+    /// The newest fix, just refused: its offset from the estimate (of I, at the fix time) and
+    /// the estimate's velocity error if the fix before it was refused too.
+    fn refusal(&mut self) -> Option<Refusal> {
+        let (e, fix) = (self.engine.as_ref()?, self.last_fix?);
+        let x = e.filter.x;
+        if (x.t_ns - fix.t_ns).abs() > s_to_ns(0.5) {
+            return None;
+        }
+        let p_fix = fix.p_g_ant - x.q_g_i * e.filter.cfg.gnss_lever_arm;
+        let delta = p_fix - (x.p_g_i + x.v_g_i * crate::conventions::dt_s(x.t_ns, fix.t_ns));
+        let dv = self.velocity_error(fix.t_ns, delta);
+        Some(Refusal { fix, delta, dv })
+    }
+
+    /// Judge a refused fix by the LIDAR's fit there and at the estimate, and move the estimate
+    /// to it when the LIDAR does not object (see [`super::reanchor`]).
+    fn reanchor(&mut self, s: &ImuSample, r: Refusal) -> bool {
+        let Some(e) = &self.engine else { return false };
+        let x = e.filter.x;
+        let Refusal { fix, delta, dv } = r;
+        let p_fix = fix.p_g_ant - x.q_g_i * e.filter.cfg.gnss_lever_arm;
+        let newest = self.recent.iter().rev().find_map(|r| r.x).unwrap_or(x);
+        // the newest scans only: a lost estimate's velocity can be metres per second off, and
+        // a window placed by it would be misplaced by as much
+        let (_, lines) = self.lines_moving(0.0).unwrap_or((x.t_ns, Vec::new()));
+        let est = Pose2 {
+            north_m: newest.p_g_i.x,
+            east_m: newest.p_g_i.y,
+            yaw_rad: yaw_pitch_roll(&newest.q_g_i).0,
+        };
+        let offset = [delta.x, delta.y];
+        let half_gap = 0.5 * offset[0].hypot(offset[1]);
+        let prior = SearchPrior {
+            center: Vec3::new(est.north_m, est.east_m, p_fix.z)
+                + 0.5 * Vec3::new(delta.x, delta.y, 0.0),
+            radius_m: half_gap + self.cfg.search.range_m,
+        };
+        let scorer = Scorer::new(&lines, &self.map, &prior, &self.cfg.search);
+        let v = judge(&scorer, &est, offset, fix.sigma_h, &self.cfg.reanchor);
+        self.events.push(NavEvent::Reanchor {
+            t_ns: s.t_ns,
+            applied: v.take,
+            offset_m: 2.0 * half_gap,
+            score_estimate_m: v.score_estimate_m,
+            score_fix_m: v.score_fix_m,
+            velocity_mps: dv.map_or(0.0, |d| d.norm()),
+        });
+        if v.take {
+            self.anchor_at_fix(delta, dv, &fix, s.t_ns);
+        }
+        v.take
+    }
+
+    /// The estimate's velocity error from two refused fixes in a row (0.5–2 s apart): the
+    /// change of their offsets from the estimate, the INS's own accelerations cancelled.
+    fn velocity_error(&mut self, t_ns: TimeNs, delta: Vec3) -> Option<Vec3> {
+        let prev = self.last_refused.replace((t_ns, delta));
+        let (t0, d0) = prev?;
+        let dt = crate::conventions::dt_s(t0, t_ns);
+        (0.5..=2.0).contains(&dt).then(|| (delta - d0) / dt)
+    }
+
+    /// Move the estimate by `delta` onto `fix` and its velocity by `dv`: position known to the
+    /// fix's σ, velocity to at least `reanchor.sigma_vel_mps`, their correlations and the map-error states forgotten;
+    /// attitude and biases keep what they knew. The recent scans' states move along, so a
+    /// later search window does not straddle the jump.
+    fn anchor_at_fix(&mut self, delta: Vec3, dv: Option<Vec3>, fix: &GnssFix, now: TimeNs) {
+        let sv = self.cfg.reanchor.sigma_vel_mps;
+        self.last_refused = None;
+        let Some(e) = &mut self.engine else { return };
+        let f = &mut e.filter;
+        f.x.p_g_i += delta;
+        f.x.v_g_i += dv.unwrap_or_default();
+        let var_v: Vec<f64> = (0..3).map(|i| f.p[(idx::V + i, idx::V + i)]).collect();
+        for i in idx::P..idx::P + 6 {
+            for j in 0..15 {
+                f.p[(i, j)] = 0.0;
+                f.p[(j, i)] = 0.0;
+            }
+        }
+        let var_p = [fix.sigma_h, fix.sigma_h, fix.sigma_v].map(|v| v * v);
+        for i in 0..3 {
+            f.p[(idx::P + i, idx::P + i)] = var_p[i];
+            f.p[(idx::V + i, idx::V + i)] = var_v[i].max(sv * sv);
+        }
+        f.map_err.clear();
+        for r in &mut self.recent {
+            if let Some(x) = &mut r.x {
+                x.p_g_i += delta;
+            }
+        }
+        self.monitor.restart(now);
+        self.events.push(NavEvent::Status {
+            t_ns: now,
+            status: NavStatus::Degraded,
+        });
     }
 
     /// Re-initialize position and heading by a map search around the last GNSS fix (if recent)

@@ -108,6 +108,9 @@ pub struct FusionSection {
     /// On integrity `lost`, re-initialize position and heading by a map search (off: only
     /// report it; the search can be wrong-but-confident, see `fusion::navigator`).
     pub reinit_on_lost: bool,
+    /// On integrity `lost` with GNSS refused, move to the fix when the LIDAR fits the map
+    /// there no worse than at the estimate (`fusion::reanchor`; on by default).
+    pub reanchor_on_gnss: bool,
     /// Publish map evidence for the fleet's change detection: `off` (absent), or every this
     /// many seconds of sensor time (0: at the end of each log only).
     pub evidence_every_s: Option<f64>,
@@ -128,6 +131,7 @@ impl Default for FusionSection {
             },
             self_init: false,
             reinit_on_lost: false,
+            reanchor_on_gnss: true,
             evidence_every_s: None,
         }
     }
@@ -156,6 +160,10 @@ impl FusionSection {
             self_init: self.self_init,
             navigator: crate::fusion::navigator::NavigatorConfig {
                 reinit_on_lost: self.reinit_on_lost,
+                reanchor: crate::fusion::reanchor::ReanchorConfig {
+                    enabled: self.reanchor_on_gnss,
+                    ..Default::default()
+                },
                 ..Default::default()
             },
             evidence_every_ns: match self.evidence_every_s {

@@ -16,7 +16,7 @@ use super::{recv_msg, Ctx, Sub};
 use crate::conventions::TimeNs;
 use crate::fusion::engine::Output;
 use crate::fusion::integrity::NavStatus;
-use crate::fusion::navigator::NavigatorConfig;
+use crate::fusion::navigator::{NavEvent, NavigatorConfig};
 use crate::fusion::sequencer::{Input, Sequenced};
 use crate::fusion::watermark::ScanWatermark;
 use crate::log::Header;
@@ -708,6 +708,7 @@ impl Fusion {
             .count();
         let before = self.status;
         for e in self.seq.nav.events.drain(..n) {
+            count_recovery(&self.m, &e);
             let now = e.status_after(self.status);
             if now != self.status {
                 self.status = now;
@@ -768,6 +769,7 @@ impl Fusion {
         self.m.lines_extracted.inc_by(extracted as u64);
         self.m.lines_associated.inc_by(r.associated as u64);
         self.m.lines_gated_out.inc_by(r.gated_out as u64);
+        self.m.lines_ambiguous.inc_by(r.ambiguous as u64);
         for nis in r.lines.iter().filter_map(|l| l.nis) {
             self.m.lidar_nis.observe(nis);
         }
@@ -858,4 +860,19 @@ async fn ask_resume(session: &zenoh::Session, vehicle: &keys::Name) -> Option<Re
         }
     }
     None
+}
+
+/// Count a recovery event, and log the applied ones (at most one a second: GNSS rate).
+fn count_recovery(m: &FusionMetrics, e: &NavEvent) {
+    let (kind, applied) = match e {
+        NavEvent::Reanchor { applied, .. } => ("reanchor", *applied),
+        NavEvent::Reinit { applied, .. } => ("map_search", *applied),
+        _ => return,
+    };
+    m.recoveries
+        .with_label_values(&[kind, if applied { "true" } else { "false" }])
+        .inc();
+    if applied {
+        tracing::warn!("fusion: lost, recovered by {kind}: {e:?}");
+    }
 }

@@ -322,6 +322,10 @@ pub struct FusionMetrics {
     pub lines_extracted: IntCounter,
     pub lines_associated: IntCounter,
     pub lines_gated_out: IntCounter,
+    pub lines_ambiguous: IntCounter,
+    /// Recoveries tried when lost: `kind` reanchor (a refused GNSS fix the LIDAR judged) or
+    /// map_search; `applied` true or false.
+    pub recoveries: IntCounterVec,
     pub lidar_nis: Histogram,
     pub gnss_nis: Histogram,
     pub gnss_rejected: IntCounter,
@@ -359,6 +363,17 @@ impl FusionMetrics {
                 r,
                 "lins_fusion_lines_rejected_total",
                 "Lines near a plane's prediction but outside the Mahalanobis gate",
+            ),
+            lines_ambiguous: counter(
+                r,
+                "lins_fusion_lines_ambiguous_total",
+                "Lines two distinct mapped planes explained about equally well (not used)",
+            ),
+            recoveries: counter_vec(
+                r,
+                "lins_fusion_recoveries_total",
+                "Recoveries tried while lost, by kind (reanchor, map_search) and whether applied",
+                &["kind", "applied"],
             ),
             lidar_nis: histogram(
                 r,
