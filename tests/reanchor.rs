@@ -135,3 +135,54 @@ fn a_drive_lost_in_the_outage_comes_back_on_gnss() {
         "{worst_after:.2} m off over the last 100 s"
     );
 }
+
+/// A kidnapped vehicle while GNSS is available: the estimate jumps 25 m along the street and
+/// its covariance still claims it is right. The LIDAR keeps fitting the parallel façades, so
+/// only GNSS disagrees: after 8 refused fixes the status is `lost`, the LIDAR finds the fix no
+/// worse than the estimate, and the estimate moves there (no map search: `reinit_on_lost` is
+/// off) and stays within a metre.
+#[test]
+fn a_kidnapped_vehicle_with_gnss_is_re_anchored() {
+    use lidar_ins::eval::EPOCH_NS;
+    use lidar_ins::fusion::init::InitMode;
+    use lidar_ins::fusion::navigator::NavigatorConfig;
+    use lidar_ins::selfinit::{run_self, Kidnap};
+    use lidar_ins::sim::sensors::{simulate, ScanPolicy};
+    let mut sc = Scenario::load("urban-canyon").unwrap();
+    sc.duration_s = Some(150.0);
+    sc.init.mode = InitMode::SelfAlign;
+    sc.gnss.outages_s.clear();
+    let at_s = 80.0;
+    for seed in [21u64, 22] {
+        let (h, recs) = simulate(&sc, seed, ScanPolicy::AidingOnly, 10.0).unwrap();
+        let kid = Kidnap {
+            at_s,
+            dp_m: [25.0, 0.0, 0.0],
+            dyaw_deg: 0.0,
+        };
+        let nav = NavigatorConfig::default();
+        assert!(!nav.reinit_on_lost && nav.reanchor.enabled);
+        let r = run_self(&h, &recs, Aiding::GnssLidar, EPOCH_NS, &nav, Some(kid)).unwrap();
+        let applied = r.events.iter().find_map(|e| match e {
+            NavEvent::Reanchor {
+                t_ns,
+                applied: true,
+                ..
+            } => Some(ns_to_s(*t_ns)),
+            _ => None,
+        });
+        let re = applied.expect("never re-anchored");
+        let rows = score(&h, &recs, &r.out);
+        let worst = rows
+            .iter()
+            .filter(|s| s.t_ns >= s_to_ns(re + 10.0))
+            .map(|s| s.lateral.hypot(s.along))
+            .fold(0.0, f64::max);
+        println!("seed {seed}: kidnapped at {at_s} s, re-anchored at {re:.1} s, worst {worst:.2} m after 10 s more");
+        assert!(re > at_s && re < at_s + 15.0, "re-anchored at {re} s");
+        assert!(
+            worst < 1.0,
+            "seed {seed}: {worst:.2} m off after the re-anchor"
+        );
+    }
+}
