@@ -43,6 +43,11 @@ pub struct LidarStats {
     pub lines_associated: u64,
     pub residuals_within_3sigma: f64,
     pub nis_mean: f64,
+    /// Lines not used because two distinct mapped planes explained them about equally well.
+    pub lines_ambiguous: u64,
+    /// Refused GNSS fixes the LIDAR judged while lost, and those taken (`fusion::reanchor`).
+    pub reanchors_judged: u64,
+    pub reanchors_applied: u64,
 }
 
 #[derive(Debug, Clone, Default, Serialize)]
@@ -259,8 +264,15 @@ pub fn summarize(
     let (mut inside, mut assoc, mut nis) = (0u64, 0u64, 0.0);
     for (_, o) in runs {
         lidar.scans += o.lidar.len() as u64;
+        for e in &o.events {
+            if let crate::fusion::navigator::NavEvent::Reanchor { applied, .. } = e {
+                lidar.reanchors_judged += 1;
+                lidar.reanchors_applied += *applied as u64;
+            }
+        }
         for st in &o.lidar {
             lidar.lines_extracted += st.lines.len() as u64;
+            lidar.lines_ambiguous += st.report.ambiguous as u64;
             for l in &st.report.lines {
                 if let (Some(r), Some(s)) = (l.residual, l.s) {
                     assoc += 1;
