@@ -632,7 +632,6 @@ impl Navigator {
         let Some(e) = &self.engine else { return false };
         let x = e.filter.x;
         let Refusal { fix, delta, dv } = r;
-        let p_fix = fix.p_g_ant - x.q_g_i * e.filter.cfg.gnss_lever_arm;
         let newest = self.recent.iter().rev().find_map(|r| r.x).unwrap_or(x);
         // the newest scans only: a lost estimate's velocity can be metres per second off, and
         // a window placed by it would be misplaced by as much
@@ -645,7 +644,7 @@ impl Navigator {
         let offset = [delta.x, delta.y];
         let half_gap = 0.5 * offset[0].hypot(offset[1]);
         let prior = SearchPrior {
-            center: Vec3::new(est.north_m, est.east_m, p_fix.z)
+            center: Vec3::new(est.north_m, est.east_m, x.p_g_i.z + delta.z)
                 + 0.5 * Vec3::new(delta.x, delta.y, 0.0),
             radius_m: half_gap + self.cfg.search.range_m,
         };
