@@ -615,7 +615,9 @@ impl Navigator {
         let (e, fix) = (self.engine.as_ref()?, self.last_fix?);
         let x = e.filter.x;
         let finite = fix.p_g_ant.iter().all(|v| v.is_finite())
-            && [fix.sigma_h, fix.sigma_v].iter().all(|s| s.is_finite() && *s > 0.0);
+            && [fix.sigma_h, fix.sigma_v]
+                .iter()
+                .all(|s| s.is_finite() && *s > 0.0);
         // a malformed fix is refused by the filter too, but says nothing about the estimate
         if !finite || (x.t_ns - fix.t_ns).abs() > s_to_ns(0.5) {
             return None;
