@@ -191,8 +191,8 @@ pub struct Navigator {
     /// Recent scans' lines, with the filter's state at their time once it processed them.
     recent: VecDeque<Recent>,
     last_fix: Option<GnssFix>,
-    /// The last refused fix judged for a re-anchor: its time and its offset from the estimate
-    /// (the change of that offset between fixes is the estimate's velocity error).
+    /// The last refused fix: its time and its offset from the estimate (the change of that
+    /// offset between fixes is the estimate's velocity error, see `velocity_error`).
     last_refused: Option<(TimeNs, Vec3)>,
     last_imu: Option<ImuSample>,
     first_imu_ns: Option<TimeNs>,
@@ -536,7 +536,8 @@ impl Navigator {
         self.start_engine(x, p, s, StartedBy::MapSearch, None);
     }
 
-    /// Feed the monitor with the engine's outputs; on `Lost`, search the map.
+    /// Feed the monitor with the engine's outputs; on `Lost`, judge a refused fix for a
+    /// re-anchor, else (with `reinit_on_lost`) search the map.
     fn watch(&mut self, outs: &[Output], s: &ImuSample) {
         let (mut changed, mut refused) = (false, false);
         for o in outs {
