@@ -134,6 +134,10 @@ impl LineReport {
     }
 }
 
+/// Predicted lines closer than this are one hypothesis (collinear façades), not rivals.
+const DISTINCT_RHO_M: f64 = 0.5;
+const DISTINCT_PHI_DEG: f64 = 2.0;
+
 /// Drop every candidate of a line that two distinct planes explain about equally well: within
 /// `margin` of d² of each other (a likelihood ratio under `exp(margin / 2)`) while predicting
 /// lines that differ by more than `distinct_rho_m` or `distinct_phi_rad`. Collinear façades
@@ -627,8 +631,8 @@ impl Filter {
             &mut cands,
             &preds,
             self.cfg.ambiguity_margin,
-            0.5,
-            2f64.to_radians(),
+            DISTINCT_RHO_M,
+            DISTINCT_PHI_DEG.to_radians(),
         );
         let mut rep = LidarReport {
             ambiguous,

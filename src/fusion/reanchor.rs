@@ -4,11 +4,11 @@
 //! the spacing of the cross streets; the filter then takes a wrong block's cross walls, its σ
 //! collapses, and the estimate fits the map where it wrongly is. From then on the LIDAR vouches
 //! for it while every GNSS fix is refused by the χ² gate, and it never comes back
-//! (`urban-canyon` seed 5: 3.7 km off by the end of the drive). The fixes are the only absolute
-//! evidence; the LIDAR decides whether to believe them. The lines of the last seconds, placed
-//! by the INS's relative motion, are scored against the map (the map search's score, see
-//! [`super::map_search::Scorer`]) at the estimate and around the fix: the fix is taken when the
-//! LIDAR fits there no worse. A non-line-of-sight fix metres across a street puts the façades
+//! (`urban-canyon` seed 27: 3.9 km off by the end of the drive). The fixes are the only absolute
+//! evidence; the LIDAR decides whether to believe them. The newest scans (one per LIDAR: a lost
+//! estimate's velocity can be metres per second off, so a window placed by it would be too)
+//! are scored against the map (the map search's score, see [`super::map_search::Scorer`]) at
+//! the estimate and around the fix: the fix is taken when the LIDAR fits there no worse. A non-line-of-sight fix metres across a street puts the façades
 //! where the map has none and is refused; a wrong map block (the estimate right, the map off)
 //! fits worse at the fix than where the filter holds the car, and is refused too.
 
