@@ -217,6 +217,127 @@ fn quality(built: &[Plane], world: &World, seen: &Seen) -> Quality {
     }
 }
 
+/// What a survey missed and where its σ errs, printed when `MAP_BUILD_DIAG` is set: each
+/// visible façade not recovered with the built planes along it, and the matched planes with
+/// the largest NEES terms (offset and azimuth parts apart).
+fn diagnose(built: &[Plane], world: &World, seen: &Seen, pieces: &[(String, [f64; 2], [f64; 2])]) {
+    if std::env::var_os("MAP_BUILD_DIAG").is_none() {
+        return;
+    }
+    if std::env::var_os("MAP_BUILD_WALLS").is_some() {
+        for w in &world.walls {
+            let e = &w.extent;
+            println!(
+                "  wall {} {:?} → {:?} seen {:?}",
+                w.id,
+                e.origin.xy().as_slice(),
+                (e.origin + e.u).xy().as_slice(),
+                seen.get(&w.id)
+            );
+        }
+    }
+    for b in built {
+        if world.walls.iter().all(|w| error_against(b, w).is_none()) {
+            let e = &b.extent;
+            println!(
+                "  phantom plane {} from {:?} to {:?} σ_d {:.3}",
+                b.id,
+                e.origin.xy(),
+                (e.origin + e.u).xy(),
+                b.sigma_d
+            );
+            for w in &world.walls {
+                let sg = w.normal.dot(&b.normal).signum();
+                let az = (w.normal * sg).cross(&b.normal).z.asin();
+                let (u, _) = w.extent.coords(&e.center());
+                let off = (w.normal * sg).dot(&b.pivot()) - w.d * sg;
+                if off.abs() < 3.0 && (-0.5..1.5).contains(&u) && az.abs() < 0.2 {
+                    println!(
+                        "    wall {} az {:.2}° off {:.3} u {:.2} len {:.1}",
+                        w.id,
+                        az.to_degrees(),
+                        off,
+                        u,
+                        w.extent.u.norm()
+                    );
+                }
+            }
+        }
+    }
+    for w in &world.walls {
+        let Some(s) = seen.get(&w.id).filter(|s| s[1] - s[0] >= 10.0) else {
+            continue;
+        };
+        if built.iter().any(|b| covers(b, w, s)) {
+            continue;
+        }
+        let len = w.extent.u.norm();
+        println!(
+            "  missed wall {} (len {len:.1}, seen {:.1}..{:.1}):",
+            w.id, s[0], s[1]
+        );
+        for (what, a, c) in pieces {
+            let pa = Vec3::new(a[0], a[1], w.extent.origin.z);
+            let pc = Vec3::new(c[0], c[1], w.extent.origin.z);
+            let (ua, uc) = (w.extent.coords(&pa).0, w.extent.coords(&pc).0);
+            let (oa, oc) = (w.normal.dot(&pa) - w.d, w.normal.dot(&pc) - w.d);
+            if oa.abs().min(oc.abs()) < 1.5 && ua.max(uc) > -0.3 && ua.min(uc) < 1.3 {
+                println!("    piece u {ua:.2}..{uc:.2} off {oa:.2}/{oc:.2}: {what}");
+            }
+        }
+        for b in built {
+            let sg = w.normal.dot(&b.normal).signum();
+            let az = (w.normal * sg).cross(&b.normal).z.asin();
+            let e = &b.extent;
+            let (a, c) = (e.origin, e.origin + e.u);
+            let (sa, sc) = (w.extent.coords(&a).0 * len, w.extent.coords(&c).0 * len);
+            let off = |p: Vec3| (w.normal * sg).dot(&p) - w.d * sg;
+            if az.abs() < 5f64.to_radians() && sa.max(sc) > -20.0 && sa.min(sc) < len + 20.0 {
+                if off(a).abs() < 2.0 || off(c).abs() < 2.0 {
+                    println!(
+                        "    plane {} span {:.1}..{:.1} off {:.3}/{:.3} az {:.3}°",
+                        b.id,
+                        sa.min(sc),
+                        sa.max(sc),
+                        off(a),
+                        off(c),
+                        az.to_degrees()
+                    );
+                }
+            }
+        }
+    }
+    let mut terms: Vec<(f64, f64, f64, &Plane, u32)> = Vec::new();
+    for b in built {
+        if let Some((w, (off, az))) = world
+            .walls
+            .iter()
+            .find_map(|w| error_against(b, w).map(|e| (w.id, e)))
+        {
+            terms.push((
+                (off / b.sigma_d).powi(2),
+                (az / b.sigma_normal).powi(2),
+                off,
+                b,
+                w,
+            ));
+        }
+    }
+    let n = terms.len().max(1) as f64;
+    let (sd, sn): (f64, f64) = terms.iter().fold((0.0, 0.0), |a, t| (a.0 + t.0, a.1 + t.1));
+    println!("  NEES parts: offset {:.2}, azimuth {:.2}", sd / n, sn / n);
+    terms.sort_by(|a, b| (b.0 + b.1).total_cmp(&(a.0 + a.1)));
+    for (td, tn, off, b, w) in terms.iter().take(8) {
+        println!(
+            "    plane {} (wall {w}, len {:.1}): off {off:.4} σ_d {:.4} ({td:.1}), σ_n {:.5} ({tn:.1})",
+            b.id,
+            b.extent.u.norm(),
+            b.sigma_d,
+            b.sigma_normal
+        );
+    }
+}
+
 /// One survey of `passes` passes (seeds from `seed`): the built map's quality and km driven.
 fn survey(passes: u32, duration_s: f64, seed: u64) -> (Quality, f64, Vec<Plane>) {
     let sc = Scenario::load("urban-canyon").unwrap();
@@ -240,6 +361,7 @@ fn survey(passes: u32, duration_s: f64, seed: u64) -> (Quality, f64, Vec<Plane>)
     let (built, summary) = b.planes();
     let km = (tr.at(duration_s).sigma - tr.at(0.0).sigma) / 1000.0;
     let q = quality(&built, &world, &seen);
+    diagnose(&built, &world, &seen, &b.debug_pieces());
     println!(
         "{passes} pass(es) over {km:.2} km, seed {seed}: {} visible façades ≥ 10 m, {} recovered \
          ({:.1}%); {} planes, {} matched, NEES {:.2}, {} phantoms; {summary:?}",

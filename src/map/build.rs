@@ -61,6 +61,13 @@ pub struct BuildParams {
     /// Vertical margin added above and below the observed band (m).
     pub extent_pad_m: f64,
     pub first_id: u32,
+    /// Correlation time (s) of the reference trajectory's error, if its provider states one
+    /// (first-order Gauss–Markov: `ρ(Δt) = exp(−|Δt|/τ)`). With it a pass's pose error is
+    /// propagated exactly through the fit, lines near in time sharing their error and lines far
+    /// apart not; without it (None) each line's pose covariance is averaged over the pass, a
+    /// bound that assumes neither cancellation nor averaging (conservative: NEES below 2).
+    #[serde(default)]
+    pub pose_error_tau_s: Option<f64>,
 }
 
 impl Default for BuildParams {
@@ -74,6 +81,7 @@ impl Default for BuildParams {
             max_chi2_per_dof: 6.0,
             extent_pad_m: 0.5,
             first_id: 1,
+            pose_error_tau_s: None,
         }
     }
 }
@@ -123,13 +131,26 @@ struct PassInfo {
     lines: usize,
 }
 
+/// An existing map's plane as evidence: its estimate and covariance in the cluster's local
+/// parameters, and the span along the trace it was observed over (m from `p0`).
+#[derive(Debug, Clone, Copy)]
+struct Prior {
+    x: Vec2,
+    cov: Mat2,
+    span: [f64; 2],
+}
+
 /// One line's contribution to a cluster.
 #[derive(Debug, Clone, Copy)]
 struct Obs {
     pass: u32,
+    /// Time of its scan (s): how far its pose error is from the other lines' (τ).
+    t_s: f64,
     z: Vec2,
     meas: Mat2,
     pose: Mat2,
+    /// `W J_pose D` (D: the pose's 1σ per axis): its share of the pass mean's pose error.
+    wjd: Mat26,
     /// Its interval along the reference direction from `p0`, and its down band (m).
     s: [f64; 2],
     down: [f64; 2],
@@ -144,7 +165,9 @@ struct Cluster {
     p0: Vec2,
     passes: BTreeMap<u32, PassInfo>,
     /// Prior (an existing map's plane): its estimate and covariance in the local parameters.
-    prior: Option<(Vec2, Mat2)>,
+    prior: Option<Prior>,
+    /// `BuildParams::pose_error_tau_s`.
+    tau_s: Option<f64>,
     /// Extent along the trace direction from `p0` (m), and the observed down band.
     s_range: [f64; 2],
     down_range: [f64; 2],
@@ -212,24 +235,25 @@ fn measure(
     (f(&[0.0; 8]), j)
 }
 
-/// Measurement and pose covariances of a line's `(δα, o)`.
+/// A line's `(δα, o)`: its measurement covariance, and `J_pose D` (D the pose's 1σ per axis),
+/// the map from the pose error in units of its σ.
 fn covariances(
     line: &ExtractedLine,
     pose: &ReferencePose,
     j: &SMatrix<f64, 2, 8>,
-) -> (Mat2, Mat26, Mat6) {
+) -> (Mat2, Mat26) {
     let jc = j.fixed_view::<2, 2>(0, 0);
     let meas = jc * line.cov * jc.transpose();
-    let mut pose_var = Mat6::zeros();
+    let mut d = Mat6::zeros();
     for k in 0..3 {
-        pose_var[(k, k)] = pose.sigma_p_m[k].powi(2);
-        pose_var[(k + 3, k + 3)] = pose.sigma_theta_rad[k].powi(2);
+        d[(k, k)] = pose.sigma_p_m[k];
+        d[(k + 3, k + 3)] = pose.sigma_theta_rad[k];
     }
-    (meas, j.fixed_view::<2, 6>(0, 2).into_owned(), pose_var)
+    (meas, j.fixed_view::<2, 6>(0, 2) * d)
 }
 
 impl Cluster {
-    fn new(l: &Lifted) -> Cluster {
+    fn new(l: &Lifted, tau_s: Option<f64>) -> Cluster {
         let (a, b) = (l.a.xy(), l.b.xy());
         let u = (b - a).normalize();
         let n = Vec2::new(-u.y, u.x);
@@ -240,6 +264,7 @@ impl Cluster {
             p0: (a + b) * 0.5,
             passes: BTreeMap::new(),
             prior: None,
+            tau_s,
             s_range: [f64::INFINITY, f64::NEG_INFINITY],
             down_range: [f64::INFINITY, f64::NEG_INFINITY],
             z: Vec::new(),
@@ -249,8 +274,21 @@ impl Cluster {
     }
 
     /// The combined estimate of `(δα, o)` and its covariance (passes independent, lines within
-    /// a pass sharing their pose error), or None before any information.
+    /// a pass sharing their pose error as `pose_error_tau_s` says), or None before any
+    /// information.
     fn estimate(&self) -> Option<(Vec2, Mat2)> {
+        self.combine(|k, pass, p_meas| self.pass_pose_cov(k, pass, p_meas))
+    }
+
+    /// The estimate with every pass's pose covariance bounded by its lines' mean: cheap, for
+    /// the trace that gates the next line (the final fit is [`Self::estimate`]).
+    fn rough_estimate(&self) -> Option<(Vec2, Mat2)> {
+        self.combine(|_, pass, _| pass.pose_cov_sum / pass.lines as f64)
+    }
+
+    /// The passes' means combined with the prior by information, each pass's covariance its
+    /// measurement part plus `pose_cov(pass, info, Λ⁻¹)`.
+    fn combine(&self, pose_cov: impl Fn(u32, &PassInfo, &Mat2) -> Mat2) -> Option<(Vec2, Mat2)> {
         let mut info = Mat2::zeros();
         let mut eta = Vec2::zeros();
         let mut add = |x: Vec2, p: Mat2| {
@@ -259,23 +297,45 @@ impl Cluster {
                 eta += w * x;
             }
         };
-        for pass in self.passes.values() {
+        for (k, pass) in &self.passes {
             let Some(p_meas) = pass.info.try_inverse() else {
                 continue;
             };
             let x = p_meas * pass.eta;
-            add(x, p_meas + pass.pose_cov_sum / pass.lines as f64);
+            add(x, p_meas + pose_cov(*k, pass, &p_meas));
         }
-        if let Some((x, p)) = self.prior {
-            add(x, p);
+        if let Some(p) = self.prior {
+            add(p.x, p.cov);
         }
         let p = info.try_inverse()?;
         Some((p * eta, p))
     }
 
+    /// The pose error's covariance in a pass's mean `Λ⁻¹ Σ W_k z_k`: with τ,
+    /// `Λ⁻¹ (Σ_k Σ_l A_k ρ(t_k − t_l) A_lᵀ) Λ⁻¹` (`A_k = W_k J_k D_k`), summed in time order by
+    /// the exponential's recursion `B_k = ρ(t_k − t_{k−1}) (B_{k−1} + A_{k−1})`; without τ, the
+    /// mean of the lines' own (see `BuildParams::pose_error_tau_s`).
+    fn pass_pose_cov(&self, pass: u32, info: &PassInfo, p_meas: &Mat2) -> Mat2 {
+        let Some(tau) = self.tau_s else {
+            return info.pose_cov_sum / info.lines as f64;
+        };
+        let mut obs: Vec<&Obs> = self.obs.iter().filter(|o| o.pass == pass).collect();
+        obs.sort_by(|a, b| a.t_s.total_cmp(&b.t_s));
+        let (mut s, mut b) = (Mat2::zeros(), Mat26::zeros());
+        for (k, o) in obs.iter().enumerate() {
+            if k > 0 {
+                let prev = obs[k - 1];
+                b = (b + prev.wjd) * (-(o.t_s - prev.t_s).abs() / tau).exp();
+            }
+            let a = o.wjd;
+            s += a * a.transpose() + a * b.transpose() + b * a.transpose();
+        }
+        p_meas * s * p_meas
+    }
+
     /// The trace's normal and a point on it, from the current estimate (or the reference).
     fn refresh_trace(&mut self) {
-        let x = self.estimate().map_or(Vec2::zeros(), |e| e.0);
+        let x = self.rough_estimate().map_or(Vec2::zeros(), |e| e.0);
         let n = normal_of(self.alpha0 + x[0]);
         self.trace = (n, self.p0 + n * x[1]);
     }
@@ -300,8 +360,7 @@ impl Cluster {
 
     fn add(&mut self, line: &ExtractedLine, scan: &SurveyScan, l: &Lifted) {
         let (z, j) = measure(line, scan, self.alpha0, &self.p0);
-        let (meas, j_pose, pose_var) = covariances(line, &scan.pose, &j);
-        let pose = j_pose * pose_var * j_pose.transpose();
+        let (meas, jd) = covariances(line, &scan.pose, &j);
         let Some(w) = meas.try_inverse() else {
             return;
         };
@@ -309,9 +368,11 @@ impl Cluster {
         let (sa, sb) = (t.dot(&(l.a.xy() - self.p0)), t.dot(&(l.b.xy() - self.p0)));
         let obs = Obs {
             pass: scan.pass,
+            t_s: crate::conventions::ns_to_s(line.t_ns),
             z,
             meas,
-            pose,
+            pose: jd * jd.transpose(),
+            wjd: w * jd,
             s: [sa.min(sb), sa.max(sb)],
             down: [l.a.z.min(l.b.z), l.a.z.max(l.b.z)],
         };
@@ -334,43 +395,66 @@ impl Cluster {
         self.obs.push(o);
     }
 
-    /// The cluster cut where its observed support has a gap wider than `gap` (an alley
-    /// between two façades in line): each piece with only its own lines (and the prior).
+    /// The cluster cut where its support is weak over more than `gap` between well supported
+    /// stretches (an alley between two façades in line: bridged by no line, or only by the few
+    /// lines the extractor merged across it behind a tree — measured 3–5 of 90 on
+    /// `urban-canyon`'s façades 1022/1023, 7 cm apart across 9.5 m). Each piece keeps its own
+    /// lines; the lines that bridge a cut, fitted to both façades, go to neither. A prior's
+    /// span is strong support (the survey that mapped it saw it there): it is never cut, and
+    /// its evidence goes to the one piece holding it.
     fn pieces(&self, gap: f64) -> Vec<Cluster> {
-        let mut order: Vec<usize> = (0..self.obs.len()).collect();
-        order.sort_by(|a, b| self.obs[*a].s[0].total_cmp(&self.obs[*b].s[0]));
-        let mut groups: Vec<Vec<usize>> = Vec::new();
-        let mut reach = f64::NEG_INFINITY;
-        for k in order {
-            let o = &self.obs[k];
-            if groups.is_empty() || o.s[0] > reach + gap {
-                groups.push(Vec::new());
-            }
-            reach = reach.max(o.s[1]);
-            groups.last_mut().unwrap().push(k);
-        }
-        if groups.len() <= 1 {
+        let spans = self.spans();
+        let cuts = weak_runs(&coverage(&spans), gap);
+        if cuts.is_empty() {
             return vec![self.clone()];
+        }
+        let mut groups = vec![Vec::new(); cuts.len() + 1];
+        for (k, s) in spans {
+            if let Some(p) = piece_of(s, &cuts) {
+                groups[p].push(k);
+            }
         }
         groups
             .iter()
-            .map(|g| {
-                let mut c = Cluster {
-                    obs: Vec::new(),
-                    passes: BTreeMap::new(),
-                    z: Vec::new(),
-                    s_range: [f64::INFINITY, f64::NEG_INFINITY],
-                    down_range: [f64::INFINITY, f64::NEG_INFINITY],
-                    ..self.clone()
-                };
-                for &k in g {
-                    if let Some(w) = self.obs[k].meas.try_inverse() {
-                        c.push(self.obs[k], w);
-                    }
-                }
-                c
-            })
+            .filter(|g| !g.is_empty())
+            .map(|g| self.piece(g))
             .collect()
+    }
+
+    /// The lines' spans along the trace (None: the prior's).
+    fn spans(&self) -> Vec<(Option<usize>, [f64; 2])> {
+        let mut spans: Vec<(Option<usize>, [f64; 2])> = self
+            .obs
+            .iter()
+            .enumerate()
+            .map(|(k, o)| (Some(k), o.s))
+            .collect();
+        spans.extend(self.prior.map(|p| (None, p.span)));
+        spans
+    }
+
+    /// A cluster of the given lines (and of the prior, if the group holds it).
+    fn piece(&self, group: &[Option<usize>]) -> Cluster {
+        let has_prior = group.contains(&None);
+        let mut c = Cluster {
+            obs: Vec::new(),
+            passes: BTreeMap::new(),
+            z: Vec::new(),
+            prior: self.prior.filter(|_| has_prior),
+            vertical_extent: self.vertical_extent.filter(|_| has_prior),
+            s_range: match self.prior.filter(|_| has_prior) {
+                Some(p) => p.span,
+                None => [f64::INFINITY, f64::NEG_INFINITY],
+            },
+            down_range: [f64::INFINITY, f64::NEG_INFINITY],
+            ..self.clone()
+        };
+        for &k in group.iter().flatten() {
+            if let Some(w) = self.obs[k].meas.try_inverse() {
+                c.push(self.obs[k], w);
+            }
+        }
+        c
     }
 
     /// The centre of the observed support along the reference direction (m from `p0`).
@@ -430,7 +514,7 @@ impl MapBuilder {
     pub fn from_planes(params: BuildParams, planes: &[Plane]) -> MapBuilder {
         let mut b = MapBuilder::new(params);
         for p in planes.iter().filter(|p| p.vertical) {
-            b.clusters.push(prior_cluster(p));
+            b.clusters.push(prior_cluster(p, params.pose_error_tau_s));
             b.next_id = b.next_id.max(p.id + 1);
         }
         b
@@ -453,7 +537,8 @@ impl MapBuilder {
             {
                 Some(k) => k,
                 None => {
-                    self.clusters.push(Cluster::new(&l));
+                    self.clusters
+                        .push(Cluster::new(&l, self.params.pose_error_tau_s));
                     self.clusters.len() - 1
                 }
             };
@@ -504,6 +589,34 @@ impl MapBuilder {
         (out, summary)
     }
 
+    /// TEMP diagnostics: every piece with its verdict.
+    pub fn debug_pieces(&self) -> Vec<(String, [f64; 2], [f64; 2])> {
+        let mut out = Vec::new();
+        for c in &self.clusters {
+            for piece in c.pieces(self.params.gate_gap_m) {
+                let t0 = Vec2::new(-piece.alpha0.sin(), piece.alpha0.cos());
+                let x = piece.estimate().map_or(Vec2::zeros(), |e| e.0);
+                let n = normal_of(piece.alpha0 + x[0]);
+                let on = piece.p0 + n * x[1];
+                let a = on + t0 * piece.s_range[0];
+                let b = on + t0 * piece.s_range[1];
+                out.push((
+                    format!(
+                        "{:?} lines {} passes {} len {:.1} chi2 {:.2}",
+                        self.judge(&piece),
+                        piece.lines(),
+                        piece.passes.len(),
+                        piece.s_range[1] - piece.s_range[0],
+                        piece.chi2_per_dof()
+                    ),
+                    [a.x, a.y],
+                    [b.x, b.y],
+                ));
+            }
+        }
+        out
+    }
+
     /// A piece keeps the id of the piece it was before (an earlier id whose position lies in
     /// its support), else gets a new one.
     fn piece_id(&mut self, k: usize, piece: &Cluster) -> u32 {
@@ -539,8 +652,76 @@ impl MapBuilder {
     }
 }
 
+/// Support below this fraction of the best supported stretch on *each* side is weak (a
+/// façade's own lines cover it many times over, scan after scan; an alley only the few lines
+/// that bridge it: 2 against the 9 and 43 on either side, measured on `urban-canyon`).
+const WEAK_SUPPORT: f64 = 1.0 / 3.0;
+
+/// A stretch of a cluster's trace covered by a constant number of lines (and the prior or not).
+#[derive(Debug, Clone, Copy)]
+struct Stretch {
+    s: [f64; 2],
+    lines: usize,
+    prior: bool,
+}
+
+/// The coverage of the trace by the spans, stretch by stretch in order.
+fn coverage(spans: &[(Option<usize>, [f64; 2])]) -> Vec<Stretch> {
+    let mut ev: Vec<(f64, i64, bool)> = spans
+        .iter()
+        .flat_map(|(k, s)| [(s[0], 1, k.is_none()), (s[1], -1, k.is_none())])
+        .collect();
+    ev.sort_by(|x, y| x.0.total_cmp(&y.0));
+    let (mut lines, mut prior, mut out) = (0i64, 0i64, Vec::new());
+    for (w, &(s, d, is_prior)) in ev.iter().enumerate() {
+        *(if is_prior { &mut prior } else { &mut lines }) += d;
+        if let Some(&(next, _, _)) = ev.get(w + 1).filter(|e| e.0 > s) {
+            out.push(Stretch {
+                s: [s, next],
+                lines: lines.max(0) as usize,
+                prior: prior > 0,
+            });
+        }
+    }
+    out
+}
+
+/// The runs longer than `gap` of stretches whose support is weak against the best supported
+/// stretch on either side (so a cluster's ends, a façade's edge seen by fewer scans, are never
+/// runs: nothing lies beyond them).
+fn weak_runs(st: &[Stretch], gap: f64) -> Vec<[f64; 2]> {
+    let n = st.len();
+    let (mut left, mut right) = (vec![0usize; n], vec![0usize; n]);
+    for k in 1..n {
+        left[k] = left[k - 1].max(st[k - 1].lines);
+        right[n - 1 - k] = right[n - k].max(st[n - k].lines);
+    }
+    let weak: Vec<bool> = (0..n)
+        .map(|k| !st[k].prior && (st[k].lines as f64) < WEAK_SUPPORT * left[k].min(right[k]) as f64)
+        .collect();
+    let mut out = Vec::new();
+    let mut k = 0;
+    while k < n {
+        let start = k;
+        while k < n && weak[k] {
+            k += 1;
+        }
+        if k > start && st[k - 1].s[1] - st[start].s[0] > gap {
+            out.push([st[start].s[0], st[k - 1].s[1]]);
+        }
+        k += 1;
+    }
+    out
+}
+
+/// The piece (between the cuts) holding the span, or None for a span that bridges a cut.
+fn piece_of(s: [f64; 2], cuts: &[[f64; 2]]) -> Option<usize> {
+    (0..=cuts.len())
+        .find(|&k| (k == 0 || s[0] >= cuts[k - 1][0]) && (k == cuts.len() || s[1] <= cuts[k][1]))
+}
+
 /// An existing plane as a cluster: reference = the plane at its pivot, prior = its 1σ.
-fn prior_cluster(p: &Plane) -> Cluster {
+fn prior_cluster(p: &Plane, tau_s: Option<f64>) -> Cluster {
     let pivot = p.pivot();
     let n = p.normal.xy().normalize();
     let t = Vec2::new(-n.y, n.x);
@@ -553,15 +734,17 @@ fn prior_cluster(p: &Plane) -> Cluster {
         alpha0: n.y.atan2(n.x),
         p0: pivot.xy(),
         passes: BTreeMap::new(),
-        prior: Some((
-            Vec2::zeros(),
-            Mat2::new(
+        prior: Some(Prior {
+            x: Vec2::zeros(),
+            cov: Mat2::new(
                 p.sigma_normal.powi(2).max(1e-12),
                 0.0,
                 0.0,
                 p.sigma_d.powi(2).max(1e-12),
             ),
-        )),
+            span: [ends[0].min(ends[1]), ends[0].max(ends[1])],
+        }),
+        tau_s,
         s_range: [ends[0].min(ends[1]), ends[0].max(ends[1])],
         down_range: [downs[0].min(downs[1]), downs[0].max(downs[1])],
         z: Vec::new(),
