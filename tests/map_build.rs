@@ -21,6 +21,15 @@ const SIGMA_THETA_DEG: f64 = 0.05;
 const POSE_TAU_S: f64 = 30.0;
 const SCAN_HZ: f64 = 5.0;
 
+/// The builder told what the survey's reference is: its error a Gauss–Markov process of
+/// correlation time `POSE_TAU_S` (as a trajectory provider states its 1σ, it states this).
+fn survey_params() -> BuildParams {
+    BuildParams {
+        pose_error_tau_s: Some(POSE_TAU_S),
+        ..BuildParams::default()
+    }
+}
+
 /// First-order Gauss–Markov error of the reference, stationary with 1σ `sigma`.
 struct GaussMarkov {
     x: [f64; 6],
@@ -323,6 +332,12 @@ fn diagnose(built: &[Plane], world: &World, seen: &Seen, pieces: &[(String, [f64
             ));
         }
     }
+    for (td, tn, off, b, w) in &terms {
+        let az = error_against(b, world.walls.iter().find(|x| x.id == *w).unwrap())
+            .unwrap()
+            .1;
+        println!("ALL wall {w} td {td:.2} tn {tn:.2} off {off:.4} sd {:.4} sn {:.5} len {:.1} absaz {az:.5}", b.sigma_d, b.sigma_normal, b.extent.u.norm());
+    }
     let n = terms.len().max(1) as f64;
     let (sd, sn): (f64, f64) = terms.iter().fold((0.0, 0.0), |a, t| (a.0 + t.0, a.1 + t.1));
     println!("  NEES parts: offset {:.2}, azimuth {:.2}", sd / n, sn / n);
@@ -343,7 +358,7 @@ fn survey(passes: u32, duration_s: f64, seed: u64) -> (Quality, f64, Vec<Plane>)
     let sc = Scenario::load("urban-canyon").unwrap();
     let tr = sc.trajectory().unwrap();
     let world = sc.world(&tr);
-    let mut b = MapBuilder::new(BuildParams::default());
+    let mut b = MapBuilder::new(survey_params());
     let mut seen = Seen::new();
     for pass in 0..passes {
         for (id, s) in survey_pass(
@@ -654,4 +669,12 @@ fn held_out_residuals_are_in_units_of_their_sigma() {
     assert!(r.within_95 >= 0.85, "{r:?}");
     assert!((0.55..=0.8).contains(&r.median_rho_sigmas), "{r:?}");
     assert!(w.median_normalized > 3.0, "{w:?}");
+}
+
+#[test]
+#[ignore]
+fn tmp_measure() {
+    for passes in [1, 3] {
+        monte_carlo(passes, 60.0, 6);
+    }
 }

@@ -652,10 +652,15 @@ impl MapBuilder {
     }
 }
 
-/// Support below this fraction of the best supported stretch on *each* side is weak (a
-/// façade's own lines cover it many times over, scan after scan; an alley only the few lines
-/// that bridge it: 2 against the 9 and 43 on either side, measured on `urban-canyon`).
-const WEAK_SUPPORT: f64 = 1.0 / 3.0;
+/// An alley's support is weak against the façades' edges beside it: below this fraction of
+/// the coverage within `EDGE_M` outside it on each side. A façade's own lines cover it scan
+/// after scan and end together at its edge; an alley is covered only by the lines the
+/// extractor bridged across it (measured on `urban-canyon`: 2 against 45 and 11 at façades
+/// 1022/1023, 10 against 22 and 21 at 1013/1014, 4 cm apart across 6.8 m).
+const WEAK_SUPPORT: f64 = 0.6;
+/// How sharp an edge is (m): the lines ending at a façade's edge scatter by their end points'
+/// beam spacing at grazing incidence.
+const EDGE_M: f64 = 1.0;
 
 /// A stretch of a cluster's trace covered by a constant number of lines (and the prior or not).
 #[derive(Debug, Clone, Copy)]
@@ -686,30 +691,55 @@ fn coverage(spans: &[(Option<usize>, [f64; 2])]) -> Vec<Stretch> {
     out
 }
 
-/// The runs longer than `gap` of stretches whose support is weak against the best supported
-/// stretch on either side (so a cluster's ends, a façade's edge seen by fewer scans, are never
-/// runs: nothing lies beyond them).
+/// The runs longer than `gap`, inside the cluster, whose support is weak against the edges on
+/// both sides (see `WEAK_SUPPORT`): for every coverage level, the runs at or below it.
 fn weak_runs(st: &[Stretch], gap: f64) -> Vec<[f64; 2]> {
-    let n = st.len();
-    let (mut left, mut right) = (vec![0usize; n], vec![0usize; n]);
-    for k in 1..n {
-        left[k] = left[k - 1].max(st[k - 1].lines);
-        right[n - 1 - k] = right[n - k].max(st[n - k].lines);
-    }
-    let weak: Vec<bool> = (0..n)
-        .map(|k| !st[k].prior && (st[k].lines as f64) < WEAK_SUPPORT * left[k].min(right[k]) as f64)
-        .collect();
-    let mut out = Vec::new();
-    let mut k = 0;
-    while k < n {
-        let start = k;
-        while k < n && weak[k] {
+    let mut levels: Vec<usize> = st.iter().map(|s| s.lines).collect();
+    levels.sort_unstable();
+    levels.dedup();
+    let mut cuts: Vec<[f64; 2]> = Vec::new();
+    for level in levels {
+        let mut k = 0;
+        while k < st.len() {
+            let start = k;
+            while k < st.len() && !st[k].prior && st[k].lines <= level {
+                k += 1;
+            }
+            if k > start && start > 0 && k < st.len() {
+                let run = [st[start].s[0], st[k - 1].s[1]];
+                if run[1] - run[0] > gap && is_alley(st, run, level) {
+                    cuts.push(run);
+                }
+            }
             k += 1;
         }
-        if k > start && st[k - 1].s[1] - st[start].s[0] > gap {
-            out.push([st[start].s[0], st[k - 1].s[1]]);
+    }
+    union_of(cuts)
+}
+
+/// Is a run covered by at most `level` lines an alley: both its edges far better supported?
+fn is_alley(st: &[Stretch], run: [f64; 2], level: usize) -> bool {
+    let edge = |lo: f64, hi: f64| {
+        st.iter()
+            .filter(|s| s.s[1] > lo && s.s[0] < hi)
+            .map(|s| s.lines)
+            .max()
+            .unwrap_or(0)
+    };
+    let before = edge(run[0] - EDGE_M, run[0]);
+    let after = edge(run[1], run[1] + EDGE_M);
+    (level as f64) < WEAK_SUPPORT * before.min(after) as f64
+}
+
+/// Overlapping intervals merged, in order.
+fn union_of(mut v: Vec<[f64; 2]>) -> Vec<[f64; 2]> {
+    v.sort_by(|a, b| a[0].total_cmp(&b[0]));
+    let mut out: Vec<[f64; 2]> = Vec::new();
+    for r in v {
+        match out.last_mut() {
+            Some(last) if r[0] <= last[1] => last[1] = last[1].max(r[1]),
+            _ => out.push(r),
         }
-        k += 1;
     }
     out
 }
