@@ -114,6 +114,11 @@ fn normal_of(alpha: f64) -> Vec2 {
     Vec2::new(alpha.cos(), alpha.sin())
 }
 
+/// The trace direction of the normal `α` (the `s` axis of a cluster's spans).
+fn tangent(alpha: f64) -> Vec2 {
+    Vec2::new(-alpha.sin(), alpha.cos())
+}
+
 type Mat26 = SMatrix<f64, 2, 6>;
 type Mat6 = SMatrix<f64, 6, 6>;
 
@@ -151,6 +156,9 @@ struct Obs {
     pose: Mat2,
     /// `W J_pose D` (D: the pose's 1σ per axis): its share of the pass mean's pose error.
     wjd: Mat26,
+    /// The line and the pose it was lifted with: to measure it again in another cluster's
+    /// parameters when two clusters turn out to be one surface.
+    src: (ExtractedLine, ReferencePose, Extrinsics),
     /// Its interval along the reference direction from `p0`, and its down band (m).
     s: [f64; 2],
     down: [f64; 2],
@@ -342,20 +350,47 @@ impl Cluster {
 
     /// Does the lifted line belong to this cluster's surface?
     fn accepts(&self, l: &Lifted, p: &BuildParams) -> bool {
-        let (n, q) = self.trace;
+        if !self.in_line(l, p) {
+            return false;
+        }
+        let (n, _) = self.trace;
         let (a, b) = (l.a.xy(), l.b.xy());
-        let u = (b - a).normalize();
-        if u.dot(&n).abs() > p.gate_azimuth_rad.sin() {
-            return false;
-        }
-        if n.dot(&(a - q)).abs() > p.gate_offset_m || n.dot(&(b - q)).abs() > p.gate_offset_m {
-            return false;
-        }
         let t = Vec2::new(-n.y, n.x);
         let (sa, sb) = (t.dot(&(a - self.p0)), t.dot(&(b - self.p0)));
         let (lo, hi) = (sa.min(sb), sa.max(sb));
         self.s_range[0].is_infinite()
             || (lo <= self.s_range[1] + p.gate_gap_m && hi >= self.s_range[0] - p.gate_gap_m)
+    }
+
+    /// Does the segment lie on this cluster's trace (azimuth and offset gates), wherever along
+    /// it?
+    fn in_line(&self, l: &Lifted, p: &BuildParams) -> bool {
+        let (n, q) = self.trace;
+        let (a, b) = (l.a.xy(), l.b.xy());
+        let u = (b - a).normalize();
+        u.dot(&n).abs() <= p.gate_azimuth_rad.sin()
+            && n.dot(&(a - q)).abs() <= p.gate_offset_m
+            && n.dot(&(b - q)).abs() <= p.gate_offset_m
+    }
+
+    /// The prior's span as a segment in G, if the cluster holds one.
+    fn prior_segment(&self) -> Option<Lifted> {
+        let t = tangent(self.alpha0);
+        let end = |s: f64| {
+            let q = self.p0 + t * s;
+            Vec3::new(q.x, q.y, 0.0)
+        };
+        self.prior.map(|p| Lifted {
+            a: end(p.span[0]),
+            b: end(p.span[1]),
+        })
+    }
+
+    /// A segment's span along this cluster's reference direction (m from `p0`).
+    fn span_of(&self, l: &Lifted) -> [f64; 2] {
+        let t = tangent(self.alpha0);
+        let (sa, sb) = (t.dot(&(l.a.xy() - self.p0)), t.dot(&(l.b.xy() - self.p0)));
+        [sa.min(sb), sa.max(sb)]
     }
 
     fn add(&mut self, line: &ExtractedLine, scan: &SurveyScan, l: &Lifted) {
@@ -373,11 +408,58 @@ impl Cluster {
             meas,
             pose: jd * jd.transpose(),
             wjd: w * jd,
+            src: (*line, scan.pose, scan.extrinsics),
             s: [sa.min(sb), sa.max(sb)],
             down: [l.a.z.min(l.b.z), l.a.z.max(l.b.z)],
         };
         self.push(obs, w);
         self.refresh_trace();
+    }
+
+    /// Take another cluster's lines (measured again in this one's parameters) and its ids.
+    fn absorb(&mut self, other: Cluster) {
+        for o in &other.obs {
+            let (line, pose, extrinsics) = o.src;
+            let scan = SurveyScan {
+                pass: o.pass,
+                pose,
+                extrinsics,
+                range_max_m: 0.0,
+                lines: &[],
+            };
+            self.add(&line, &scan, &lift(&line, &pose, &extrinsics, &[0.0; 8]));
+        }
+        let (t_self, t_other) = (tangent(self.alpha0), tangent(other.alpha0));
+        for (s, id) in other.ids {
+            let q = other.p0 + t_other * s;
+            self.ids.push((t_self.dot(&(q - self.p0)), id));
+        }
+        if self.prior.is_none() {
+            self.prior = other.prior;
+            self.vertical_extent = other.vertical_extent;
+        }
+    }
+
+    /// The observed support's ends on the current trace, as a lifted segment.
+    fn support_segment(&self) -> Lifted {
+        let (n, q) = self.trace;
+        let t = Vec2::new(-n.y, n.x);
+        let along = t.dot(&(self.p0 - q));
+        let end = |s: f64| {
+            let p = q + t * (along + s);
+            Vec3::new(p.x, p.y, 0.0)
+        };
+        Lifted {
+            a: end(self.s_range[0]),
+            b: end(self.s_range[1]),
+        }
+    }
+
+    /// The mean distance of the line's ends from the trace (m): which of several clusters
+    /// that accept a line it lies on.
+    fn residual(&self, l: &Lifted) -> f64 {
+        let (n, q) = self.trace;
+        0.5 * (n.dot(&(l.a.xy() - q)).abs() + n.dot(&(l.b.xy() - q)).abs())
     }
 
     fn push(&mut self, o: Obs, w: Mat2) {
@@ -402,9 +484,11 @@ impl Cluster {
     /// lines; the lines that bridge a cut, fitted to both façades, go to neither. A prior's
     /// span is strong support (the survey that mapped it saw it there): it is never cut, and
     /// its evidence goes to the one piece holding it.
-    fn pieces(&self, gap: f64) -> Vec<Cluster> {
+    fn pieces(&self, gap: f64, in_line_priors: &[[f64; 2]]) -> Vec<Cluster> {
         let spans = self.spans();
-        let cuts = weak_runs(&coverage(&spans), gap);
+        let mut support = spans.clone();
+        support.extend(in_line_priors.iter().map(|s| (None, *s)));
+        let cuts = weak_runs(&coverage(&support), gap);
         if cuts.is_empty() {
             return vec![self.clone()];
         }
@@ -533,7 +617,10 @@ impl MapBuilder {
             let k = match self
                 .clusters
                 .iter()
-                .position(|c| c.accepts(&l, &self.params))
+                .enumerate()
+                .filter(|(_, c)| c.accepts(&l, &self.params))
+                .min_by(|a, b| a.1.residual(&l).total_cmp(&b.1.residual(&l)))
+                .map(|(k, _)| k)
             {
                 Some(k) => k,
                 None => {
@@ -567,52 +654,42 @@ impl MapBuilder {
         let mut summary = BuildSummary {
             scans: self.scans,
             lines: self.lines,
-            clusters: self.clusters.len(),
             ..BuildSummary::default()
         };
         let mut out = Vec::new();
-        for k in 0..self.clusters.len() {
-            for piece in self.clusters[k].pieces(self.params.gate_gap_m) {
-                if let Err(why) = self.judge(&piece) {
-                    *summary.rejected.entry(why).or_default() += 1;
-                    continue;
-                }
-                let id = self.piece_id(k, &piece);
-                if let Some(p) = to_plane(&piece, id, &self.params) {
-                    summary.facade_length_m += p.extent.u.norm();
-                    out.push(p);
-                }
+        for (k, piece) in merge_coincident(self.all_pieces(), &self.params) {
+            if let Err(why) = self.judge(&piece) {
+                *summary.rejected.entry(why).or_default() += 1;
+                continue;
+            }
+            let id = self.piece_id(k, &piece);
+            if let Some(p) = to_plane(&piece, id, &self.params) {
+                summary.facade_length_m += p.extent.u.norm();
+                out.push(p);
             }
         }
         out.sort_by_key(|p| p.id);
+        summary.clusters = self.clusters.len();
         summary.planes = out.len();
         (out, summary)
     }
 
-    /// TEMP diagnostics: every piece with its verdict.
-    pub fn debug_pieces(&self) -> Vec<(String, [f64; 2], [f64; 2])> {
+    /// Every cluster's pieces, with the cluster each came from.
+    /// The other clusters' priors in line with a cluster's trace are support too: a mapped
+    /// façade beyond an alley is an edge the alley is weak against, even where this cluster
+    /// holds only the lines that bridged to it.
+    fn all_pieces(&self) -> Vec<(usize, Cluster)> {
+        let gap = self.params.gate_gap_m;
+        let priors: Vec<(usize, Lifted)> = (self.clusters.iter().enumerate())
+            .filter_map(|(k, c)| c.prior_segment().map(|s| (k, s)))
+            .collect();
         let mut out = Vec::new();
-        for c in &self.clusters {
-            for piece in c.pieces(self.params.gate_gap_m) {
-                let t0 = Vec2::new(-piece.alpha0.sin(), piece.alpha0.cos());
-                let x = piece.estimate().map_or(Vec2::zeros(), |e| e.0);
-                let n = normal_of(piece.alpha0 + x[0]);
-                let on = piece.p0 + n * x[1];
-                let a = on + t0 * piece.s_range[0];
-                let b = on + t0 * piece.s_range[1];
-                out.push((
-                    format!(
-                        "{:?} lines {} passes {} len {:.1} chi2 {:.2}",
-                        self.judge(&piece),
-                        piece.lines(),
-                        piece.passes.len(),
-                        piece.s_range[1] - piece.s_range[0],
-                        piece.chi2_per_dof()
-                    ),
-                    [a.x, a.y],
-                    [b.x, b.y],
-                ));
-            }
+        for (k, c) in self.clusters.iter().enumerate() {
+            let in_line: Vec<[f64; 2]> = (priors.iter())
+                .filter(|(j, s)| *j != k && c.in_line(s, &self.params))
+                .map(|(_, s)| c.span_of(s))
+                .collect();
+            out.extend(c.pieces(gap, &in_line).into_iter().map(|p| (k, p)));
         }
         out
     }
@@ -620,20 +697,24 @@ impl MapBuilder {
     /// A piece keeps the id of the piece it was before (an earlier id whose position lies in
     /// its support), else gets a new one.
     fn piece_id(&mut self, k: usize, piece: &Cluster) -> u32 {
-        let c = &mut self.clusters[k];
         let [lo, hi] = piece.s_range;
-        if let Some((_, id)) = c.ids.iter().find(|(s, _)| (lo..=hi).contains(s)) {
+        if let Some((_, id)) = piece.ids.iter().find(|(s, _)| (lo..=hi).contains(s)) {
             return *id;
         }
         let id = self.next_id;
         self.next_id += 1;
-        c.ids.push((piece.s_mid(), id));
+        self.clusters[k].ids.push((piece.s_mid(), id));
         id
     }
 
     fn judge(&self, c: &Cluster) -> Result<(), ClusterRejection> {
-        if c.prior.is_some() && c.z.is_empty() {
-            return Ok(());
+        if c.prior.is_some() {
+            // a mapped plane is evidence itself: kept with however few new lines, unless they
+            // contradict it
+            return match c.chi2_per_dof() > self.params.max_chi2_per_dof && !c.z.is_empty() {
+                true => Err(ClusterRejection::Inconsistent),
+                false => Ok(()),
+            };
         }
         if c.lines() < self.params.min_lines {
             return Err(ClusterRejection::FewLines);
@@ -645,11 +726,59 @@ impl MapBuilder {
             return Err(ClusterRejection::Inconsistent);
         }
         let centre = c.p0 + Vec2::new(-c.alpha0.sin(), c.alpha0.cos()) * c.s_mid();
-        if c.prior.is_none() && c.passes.len() == 1 && self.passes_near(&centre) >= 2 {
+        if c.passes.len() == 1 && self.passes_near(&centre) >= 2 {
             return Err(ClusterRejection::OnePassOfSeveral);
         }
         Ok(())
     }
+}
+
+/// Pieces that are one surface merged (each accepts the other's support): a cluster started
+/// by a line its neighbour's trace did not yet gate in, grown alongside it, or the part of a
+/// façade a neighbour in line took through a bridging line, would map one façade twice. Two
+/// existing map planes are never merged (both ids stay); a merge keeps the prior's piece. A
+/// merged piece is cut again: a piece that held only the bridging lines on one side of an
+/// alley was not cut alone, but it is weak against the façade it merged with. A merge whose
+/// cut would only give back the two pieces is refused (every accepted merge removes a piece
+/// or a bridging line, so this ends).
+fn merge_coincident(mut v: Vec<(usize, Cluster)>, p: &BuildParams) -> Vec<(usize, Cluster)> {
+    let mut k = 0;
+    while k < v.len() {
+        let c = &v[k];
+        let found = v[k + 1..].iter().enumerate().find_map(|(j, o)| {
+            let coincident = !(c.1.prior.is_some() && o.1.prior.is_some())
+                && c.1.accepts(&o.1.support_segment(), p)
+                && o.1.accepts(&c.1.support_segment(), p);
+            coincident
+                .then(|| merged(c, o, p))
+                .flatten()
+                .map(|m| (j, m))
+        });
+        match found {
+            Some((j, (origin, mut parts))) => {
+                v.remove(k + 1 + j);
+                v[k] = (origin, parts.remove(0));
+                v.extend(parts.into_iter().map(|c| (origin, c)));
+            }
+            None => k += 1,
+        }
+    }
+    v
+}
+
+/// Two pieces as one (kept in the prior's, if either has one) and cut again, or None if the
+/// cut gives back two pieces of all their lines.
+fn merged(
+    a: &(usize, Cluster),
+    b: &(usize, Cluster),
+    p: &BuildParams,
+) -> Option<(usize, Vec<Cluster>)> {
+    let (keep, other) = if b.1.prior.is_some() { (b, a) } else { (a, b) };
+    let mut m = keep.1.clone();
+    m.absorb(other.1.clone());
+    let parts = m.pieces(p.gate_gap_m, &[]);
+    let kept: usize = parts.iter().map(|c| c.obs.len()).sum();
+    (parts.len() == 1 || kept < m.obs.len()).then_some((keep.0, parts))
 }
 
 /// An alley's support is weak against the façades' edges beside it: below this fraction of
@@ -719,16 +848,22 @@ fn weak_runs(st: &[Stretch], gap: f64) -> Vec<[f64; 2]> {
 
 /// Is a run covered by at most `level` lines an alley: both its edges far better supported?
 fn is_alley(st: &[Stretch], run: [f64; 2], level: usize) -> bool {
+    // a mapped plane's edge is as strong as any
     let edge = |lo: f64, hi: f64| {
         st.iter()
             .filter(|s| s.s[1] > lo && s.s[0] < hi)
-            .map(|s| s.lines)
-            .max()
-            .unwrap_or(0)
+            .map(|s| {
+                if s.prior {
+                    f64::INFINITY
+                } else {
+                    s.lines as f64
+                }
+            })
+            .fold(0.0, f64::max)
     };
     let before = edge(run[0] - EDGE_M, run[0]);
     let after = edge(run[1], run[1] + EDGE_M);
-    (level as f64) < WEAK_SUPPORT * before.min(after) as f64
+    (level as f64) < WEAK_SUPPORT * before.min(after)
 }
 
 /// Overlapping intervals merged, in order.
