@@ -226,9 +226,9 @@ fn quality(built: &[Plane], world: &World, seen: &Seen) -> Quality {
     }
 }
 
-/// What a survey missed and where its σ errs, printed when `MAP_BUILD_DIAG` is set: each
-/// visible façade not recovered with the built planes along it, and the matched planes with
-/// the largest NEES terms (offset and azimuth parts apart).
+/// What a survey missed and where its σ errs, printed when `MAP_BUILD_DIAG` is set: the
+/// phantom planes, each visible façade not recovered with the built planes along it, and the
+/// NEES's offset and azimuth parts with the planes of the largest terms.
 fn diagnose(built: &[Plane], world: &World, seen: &Seen) {
     if std::env::var_os("MAP_BUILD_DIAG").is_none() {
         return;
@@ -236,83 +236,64 @@ fn diagnose(built: &[Plane], world: &World, seen: &Seen) {
     for b in built {
         if world.walls.iter().all(|w| error_against(b, w).is_none()) {
             let e = &b.extent;
+            let (a, c) = (e.origin.xy(), (e.origin + e.u).xy());
             println!(
-                "  phantom plane {} from {:?} to {:?} σ_d {:.3}",
-                b.id,
-                e.origin.xy(),
-                (e.origin + e.u).xy(),
-                b.sigma_d
+                "  phantom plane {}: ({:.1}, {:.1}) → ({:.1}, {:.1})",
+                b.id, a.x, a.y, c.x, c.y
             );
-            for w in &world.walls {
-                let sg = w.normal.dot(&b.normal).signum();
-                let az = (w.normal * sg).cross(&b.normal).z.asin();
-                let (u, _) = w.extent.coords(&e.center());
-                let off = (w.normal * sg).dot(&b.pivot()) - w.d * sg;
-                if off.abs() < 3.0 && (-0.5..1.5).contains(&u) && az.abs() < 0.2 {
-                    println!(
-                        "    wall {} az {:.2}° off {:.3} u {:.2} len {:.1}",
-                        w.id,
-                        az.to_degrees(),
-                        off,
-                        u,
-                        w.extent.u.norm()
-                    );
-                }
-            }
         }
     }
     for w in &world.walls {
         let Some(s) = seen.get(&w.id).filter(|s| s[1] - s[0] >= 10.0) else {
             continue;
         };
-        if built.iter().any(|b| covers(b, w, s)) {
-            continue;
+        if !built.iter().any(|b| covers(b, w, s)) {
+            let len = w.extent.u.norm();
+            println!(
+                "  missed wall {} (len {len:.1}, seen {:.1}..{:.1})",
+                w.id, s[0], s[1]
+            );
+            built.iter().for_each(|b| print_near(b, w));
         }
-        let len = w.extent.u.norm();
+    }
+    print_nees_terms(built, world);
+}
+
+/// A built plane within 5° and 2 m of a true wall's trace and 20 m of its extent.
+fn print_near(b: &Plane, w: &Plane) {
+    let len = w.extent.u.norm();
+    let sg = w.normal.dot(&b.normal).signum();
+    let az = (w.normal * sg).cross(&b.normal).z.asin();
+    let (a, c) = (b.extent.origin, b.extent.origin + b.extent.u);
+    let (sa, sc) = (w.extent.coords(&a).0 * len, w.extent.coords(&c).0 * len);
+    let off = |p: Vec3| (w.normal * sg).dot(&p) - w.d * sg;
+    let along = sa.max(sc) > -20.0 && sa.min(sc) < len + 20.0;
+    if az.abs() < 5f64.to_radians() && along && (off(a).abs() < 2.0 || off(c).abs() < 2.0) {
         println!(
-            "  missed wall {} (len {len:.1}, seen {:.1}..{:.1}):",
-            w.id, s[0], s[1]
+            "    plane {} span {:.1}..{:.1} off {:.3}/{:.3} az {:.3}°",
+            b.id,
+            sa.min(sc),
+            sa.max(sc),
+            off(a),
+            off(c),
+            az.to_degrees()
         );
-        for b in built {
-            let sg = w.normal.dot(&b.normal).signum();
-            let az = (w.normal * sg).cross(&b.normal).z.asin();
-            let e = &b.extent;
-            let (a, c) = (e.origin, e.origin + e.u);
-            let (sa, sc) = (w.extent.coords(&a).0 * len, w.extent.coords(&c).0 * len);
-            let off = |p: Vec3| (w.normal * sg).dot(&p) - w.d * sg;
-            if az.abs() < 5f64.to_radians() && sa.max(sc) > -20.0 && sa.min(sc) < len + 20.0 {
-                if off(a).abs() < 2.0 || off(c).abs() < 2.0 {
-                    println!(
-                        "    plane {} span {:.1}..{:.1} off {:.3}/{:.3} az {:.3}°",
-                        b.id,
-                        sa.min(sc),
-                        sa.max(sc),
-                        off(a),
-                        off(c),
-                        az.to_degrees()
-                    );
-                }
-            }
-        }
     }
-    let mut terms: Vec<(f64, f64, f64, &Plane, u32)> = Vec::new();
-    for b in built {
-        if let Some((w, (off, az))) = world
-            .walls
-            .iter()
-            .find_map(|w| error_against(b, w).map(|e| (w.id, e)))
-        {
-            terms.push((
-                (off / b.sigma_d).powi(2),
-                (az / b.sigma_normal).powi(2),
-                off,
-                b,
-                w,
-            ));
-        }
-    }
+}
+
+/// The NEES's offset and azimuth parts, and the 8 planes with the largest terms.
+fn print_nees_terms(built: &[Plane], world: &World) {
+    let mut terms: Vec<(f64, f64, f64, &Plane, u32)> = built
+        .iter()
+        .filter_map(|b| {
+            let (w, (off, az)) =
+                (world.walls.iter()).find_map(|w| error_against(b, w).map(|e| (w.id, e)))?;
+            let (td, tn) = ((off / b.sigma_d).powi(2), (az / b.sigma_normal).powi(2));
+            Some((td, tn, off, b, w))
+        })
+        .collect();
     let n = terms.len().max(1) as f64;
-    let (sd, sn): (f64, f64) = terms.iter().fold((0.0, 0.0), |a, t| (a.0 + t.0, a.1 + t.1));
+    let (sd, sn) = terms.iter().fold((0.0, 0.0), |a, t| (a.0 + t.0, a.1 + t.1));
     println!("  NEES parts: offset {:.2}, azimuth {:.2}", sd / n, sn / n);
     terms.sort_by(|a, b| (b.0 + b.1).total_cmp(&(a.0 + a.1)));
     for (td, tn, off, b, w) in terms.iter().take(8) {
