@@ -389,11 +389,15 @@ fn survey_builds_valid_planes_without_phantoms() {
 #[test]
 #[ignore = "completeness not reached: 92.0% for 1 and 3 passes (NEES 2.00 and 1.89 in band, no phantoms); façades 1009 and 1031, seen only at the survey's ends at grazing incidence or the range limit, give the extractor 0 and 1 line"]
 fn survey_meets_completeness_and_nees_targets() {
-    for passes in [1, 3] {
-        let (c, n, band, p) = monte_carlo(passes, 60.0, 6);
-        assert!(p <= 1.0, "phantoms {p}/km");
-        assert!(c >= 0.95, "completeness {c}");
-        assert!(n >= band.0 && n <= band.1, "NEES {n} outside {band:?}");
+    // both surveys measured (and printed) before any target is judged
+    let results = [1, 3].map(|passes| (passes, monte_carlo(passes, 60.0, 6)));
+    for (passes, (c, n, band, p)) in results {
+        assert!(p <= 1.0, "{passes} pass(es): phantoms {p}/km");
+        assert!(c >= 0.95, "{passes} pass(es): completeness {c}");
+        assert!(
+            n >= band.0 && n <= band.1,
+            "{passes} pass(es): NEES {n} outside {band:?}"
+        );
     }
 }
 
