@@ -10,7 +10,15 @@
 //! scan to scan) and `J_pose Σ_pose J_poseᵀ` (the reference pose's error: treated as common to
 //! every line of one pass, since a post-processed trajectory errs slowly — averaging it over the
 //! scans of one pass would make the map overconfident). Per pass the lines are averaged by
-//! information; the passes (independent pose errors) are then combined by information.
+//! information; the passes (independent pose errors) are then combined by information. When the
+//! reference's error correlation time is stated (`BuildParams::pose_error_tau_s`) the pose
+//! error is propagated through each pass's mean exactly; without it a conservative bound is used.
+//!
+//! Surfaces: a line joins the accepting cluster it lies closest to; at the end clusters are cut
+//! at alleys (support weak against the façade edges on both sides; the few lines the extractor
+//! bridged across go to neither side) and pieces that are one surface are merged, so a façade
+//! is one plane and two façades in line across an alley are two. A refined map's planes are
+//! clusters with their 1σ as prior information and their span as support; they keep their ids.
 //!
 //! Transients: a cluster becomes a plane only if it holds ≥ `min_lines` lines over ≥
 //! `min_length_m` (trees' arcs, people, a car's short sides fail), its lines agree with its fit
