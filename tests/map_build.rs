@@ -602,20 +602,23 @@ fn map_check_command_scores_a_built_map_on_another_drive() {
     assert!(wrong.check.median_normalized > 3.0, "{wrong:?}");
 }
 
-/// The held-out check (`map::check`): a map built from one survey pass, checked on another pass
+/// The held-out check (`map::check`): a map built from one 120 s survey pass, checked on another pass
 /// with independent scan noise and reference error, gives offset residuals in units of their σ
 /// (median |r_ρ|/σ_ρ of a unit normal: 0.674), the joint `√(rᵀS⁻¹r)` at or below a χ with 2 dof
 /// (median 1.18: the builder's σ are conservative, not optimistic), and it flags the same map
 /// with every plane moved by 0.15 m.
 #[test]
-#[ignore = "regressed by the alley cut (measured): with façades no longer merged across alleys the default builder's conservative σ (τ unknown) give a median of 0.794 (< 0.8; 0.843 before); with the reference's τ stated the median is 1.03 and within_95 0.994, but median |r_ρ|/σ 0.96 (> 0.8): one 40 s pass's lines share one pose error, so these medians are few independent draws"]
 fn held_out_residuals_are_in_units_of_their_sigma() {
     use lidar_ins::map::check::{CheckParams, MapChecker};
     let sc = Scenario::load("urban-canyon").unwrap();
     let tr = sc.trajectory().unwrap();
     let world = sc.world(&tr);
+    // 120 s: the reference error's correlation time is 30 s, so a pass's residuals carry only
+    // a few independent pose errors; over 40 s their median was one draw (0.794 at 40 s,
+    // 0.963 at 120 s, 1.10 at 200 s)
+    let secs = 120.0;
     let mut b = MapBuilder::new(BuildParams::default());
-    survey_pass(&sc, &world, 40.0, 7, 0, &mut |s| b.add_scan(s));
+    survey_pass(&sc, &world, secs, 7, 0, &mut |s| b.add_scan(s));
     let (built, _) = b.planes();
     let moved: Vec<Plane> = built
         .iter()
@@ -626,7 +629,7 @@ fn held_out_residuals_are_in_units_of_their_sigma() {
         .collect();
     let mut right = MapChecker::new(&built, CheckParams::default());
     let mut wrong = MapChecker::new(&moved, CheckParams::default());
-    survey_pass(&sc, &world, 40.0, 8, 1, &mut |s| {
+    survey_pass(&sc, &world, secs, 8, 1, &mut |s| {
         right.add_scan(s);
         wrong.add_scan(s);
     });
