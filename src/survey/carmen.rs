@@ -56,9 +56,13 @@ pub struct Holdout {
 pub const SIGMA_GRID_M: [f64; 5] = [0.005, 0.01, 0.02, 0.04, 0.08];
 pub const SIGMA_GRID_DEG: [f64; 6] = [0.05, 0.1, 0.2, 0.4, 0.8, 1.6];
 
+/// How far a trial's held-out median may sit from the χ₂ median (as a fraction of it) and
+/// still count as honest.
+pub const HONEST_MEDIAN_TOLERANCE: f64 = 0.1;
+
 /// Extract every scan in order (the learned noise carries on); calibrate the pose 1σ by
-/// building on the first quarter and checking on the second; build from the first half with
-/// it and check on the second half, which the calibration never saw.
+/// building on the first quarter and checking on the second ([`calibrate`]); build from the
+/// first half with it and check on the second half, which the calibration never saw.
 pub fn holdout(
     scans: &[CarmenScan],
     extractor: &ExtractorConfig,
@@ -67,21 +71,21 @@ pub fn holdout(
 ) -> Result<Holdout, ConfigError> {
     let lines = extract_all(scans, extractor)?;
     let (quarter, half) = (scans.len() / 4, scans.len() / 2);
-    let trial = |sigma: &PoseSigma| {
-        let (_, _, r) = build_and_check(
-            scans,
-            &lines,
-            0..quarter,
-            quarter..half,
-            sigma,
-            build,
-            check,
-        );
-        (r.median_normalized - CHI2_MEDIAN).abs()
-    };
-    let calibrated_sigma = grid()
-        .min_by(|a, b| trial(a).total_cmp(&trial(b)))
-        .expect("a non-empty grid");
+    let trials: Vec<(PoseSigma, CheckReport)> = grid()
+        .map(|sigma| {
+            let (_, _, r) = build_and_check(
+                scans,
+                &lines,
+                0..quarter,
+                quarter..half,
+                &sigma,
+                build,
+                check,
+            );
+            (sigma, r)
+        })
+        .collect();
+    let calibrated_sigma = calibrate(&trials);
     let (planes, summary, report) = build_and_check(
         scans,
         &lines,
@@ -98,6 +102,29 @@ pub fn holdout(
         check: report,
         planes,
     })
+}
+
+/// The pose 1σ of the trial whose map explains the most held-out lines among those whose
+/// median normalized residual is honest (within [`HONEST_MEDIAN_TOLERANCE`] of χ₂'s); the
+/// closest median when none is. Closest alone is biased small: a σ too small for the surfaces'
+/// own scatter rejects them as inconsistent, and the median only sees the planes kept
+/// (freiburg-079: 5 mm / 0.8° kept 24 planes at median 1.15, 2 cm / 0.8° 44 planes at 1.07).
+pub fn calibrate(trials: &[(PoseSigma, CheckReport)]) -> PoseSigma {
+    let miss = |r: &CheckReport| (r.median_normalized - CHI2_MEDIAN).abs();
+    let honest = |r: &CheckReport| miss(r) <= HONEST_MEDIAN_TOLERANCE * CHI2_MEDIAN;
+    let most_paired = trials
+        .iter()
+        .filter(|(_, r)| honest(r))
+        .max_by(|(_, a), (_, b)| a.paired.cmp(&b.paired).then(miss(b).total_cmp(&miss(a))));
+    let closest = || {
+        trials
+            .iter()
+            .min_by(|(_, a), (_, b)| miss(a).total_cmp(&miss(b)))
+    };
+    most_paired
+        .or_else(closest)
+        .map(|(sigma, _)| *sigma)
+        .expect("a non-empty grid")
 }
 
 /// The median of a χ with 2 dof: `√(2 ln 2)`.
@@ -168,6 +195,36 @@ fn survey_scan<'a>(
 mod tests {
     use super::*;
     use crate::fusion::plane_line::predict;
+
+    fn trial(position_m: f64, paired: usize, median_normalized: f64) -> (PoseSigma, CheckReport) {
+        let sigma = PoseSigma {
+            position_m,
+            yaw_rad: 0.01,
+        };
+        let report = CheckReport {
+            paired,
+            median_normalized,
+            ..Default::default()
+        };
+        (sigma, report)
+    }
+
+    /// Among honest medians the map that explains most held-out lines wins, not the median
+    /// closest to χ₂'s (which a σ that discards surfaces can reach); with none honest, the
+    /// closest.
+    #[test]
+    fn calibration_prefers_the_honest_map_that_explains_most() {
+        let trials = [
+            trial(0.005, 750, 1.15),
+            trial(0.02, 1600, 1.07),
+            trial(0.08, 1700, 0.60),
+        ];
+        assert_eq!(calibrate(&trials).position_m, 0.02);
+        let none_honest = [trial(0.005, 10, 3.0), trial(0.02, 900, 0.5)];
+        assert_eq!(calibrate(&none_honest).position_m, 0.02);
+        let none_honest = [trial(0.005, 10, 1.6), trial(0.02, 900, 0.5)];
+        assert_eq!(calibrate(&none_honest).position_m, 0.005);
+    }
 
     /// A frame check that fails on a flipped sign: the robot at (2, 1) facing +y (θ = 90°)
     /// sees the wall x = 5 on its right, at 3 m, perpendicular direction φ = −90° in the
