@@ -21,6 +21,15 @@ const SIGMA_THETA_DEG: f64 = 0.05;
 const POSE_TAU_S: f64 = 30.0;
 const SCAN_HZ: f64 = 5.0;
 
+/// The builder told what the survey's reference is: its error a Gauss–Markov process of
+/// correlation time `POSE_TAU_S` (as a trajectory provider states its 1σ, it states this).
+fn survey_params() -> BuildParams {
+    BuildParams {
+        pose_error_tau_s: Some(POSE_TAU_S),
+        ..BuildParams::default()
+    }
+}
+
 /// First-order Gauss–Markov error of the reference, stationary with 1σ `sigma`.
 struct GaussMarkov {
     x: [f64; 6],
@@ -217,12 +226,93 @@ fn quality(built: &[Plane], world: &World, seen: &Seen) -> Quality {
     }
 }
 
+/// What a survey missed and where its σ errs, printed when `MAP_BUILD_DIAG` is set: the
+/// phantom planes, each visible façade not recovered with the built planes along it, and the
+/// NEES's offset and azimuth parts with the planes of the largest terms.
+fn diagnose(built: &[Plane], world: &World, seen: &Seen) {
+    if std::env::var_os("MAP_BUILD_DIAG").is_none() {
+        return;
+    }
+    for b in built {
+        if world.walls.iter().all(|w| error_against(b, w).is_none()) {
+            let e = &b.extent;
+            let (a, c) = (e.origin.xy(), (e.origin + e.u).xy());
+            println!(
+                "  phantom plane {}: ({:.1}, {:.1}) → ({:.1}, {:.1})",
+                b.id, a.x, a.y, c.x, c.y
+            );
+        }
+    }
+    for w in &world.walls {
+        let Some(s) = seen.get(&w.id).filter(|s| s[1] - s[0] >= 10.0) else {
+            continue;
+        };
+        if !built.iter().any(|b| covers(b, w, s)) {
+            let len = w.extent.u.norm();
+            println!(
+                "  missed wall {} (len {len:.1}, seen {:.1}..{:.1})",
+                w.id, s[0], s[1]
+            );
+            built.iter().for_each(|b| print_near(b, w));
+        }
+    }
+    print_nees_terms(built, world);
+}
+
+/// A built plane within 5° and 2 m of a true wall's trace and 20 m of its extent.
+fn print_near(b: &Plane, w: &Plane) {
+    let len = w.extent.u.norm();
+    let sg = w.normal.dot(&b.normal).signum();
+    let az = (w.normal * sg).cross(&b.normal).z.asin();
+    let (a, c) = (b.extent.origin, b.extent.origin + b.extent.u);
+    let (sa, sc) = (w.extent.coords(&a).0 * len, w.extent.coords(&c).0 * len);
+    let off = |p: Vec3| (w.normal * sg).dot(&p) - w.d * sg;
+    let along = sa.max(sc) > -20.0 && sa.min(sc) < len + 20.0;
+    if az.abs() < 5f64.to_radians() && along && (off(a).abs() < 2.0 || off(c).abs() < 2.0) {
+        println!(
+            "    plane {} span {:.1}..{:.1} off {:.3}/{:.3} az {:.3}°",
+            b.id,
+            sa.min(sc),
+            sa.max(sc),
+            off(a),
+            off(c),
+            az.to_degrees()
+        );
+    }
+}
+
+/// The NEES's offset and azimuth parts, and the 8 planes with the largest terms.
+fn print_nees_terms(built: &[Plane], world: &World) {
+    let mut terms: Vec<(f64, f64, f64, &Plane, u32)> = built
+        .iter()
+        .filter_map(|b| {
+            let (w, (off, az)) =
+                (world.walls.iter()).find_map(|w| error_against(b, w).map(|e| (w.id, e)))?;
+            let (td, tn) = ((off / b.sigma_d).powi(2), (az / b.sigma_normal).powi(2));
+            Some((td, tn, off, b, w))
+        })
+        .collect();
+    let n = terms.len().max(1) as f64;
+    let (sd, sn) = terms.iter().fold((0.0, 0.0), |a, t| (a.0 + t.0, a.1 + t.1));
+    println!("  NEES parts: offset {:.2}, azimuth {:.2}", sd / n, sn / n);
+    terms.sort_by(|a, b| (b.0 + b.1).total_cmp(&(a.0 + a.1)));
+    for (td, tn, off, b, w) in terms.iter().take(8) {
+        println!(
+            "    plane {} (wall {w}, len {:.1}): off {off:.4} σ_d {:.4} ({td:.1}), σ_n {:.5} ({tn:.1})",
+            b.id,
+            b.extent.u.norm(),
+            b.sigma_d,
+            b.sigma_normal
+        );
+    }
+}
+
 /// One survey of `passes` passes (seeds from `seed`): the built map's quality and km driven.
 fn survey(passes: u32, duration_s: f64, seed: u64) -> (Quality, f64, Vec<Plane>) {
     let sc = Scenario::load("urban-canyon").unwrap();
     let tr = sc.trajectory().unwrap();
     let world = sc.world(&tr);
-    let mut b = MapBuilder::new(BuildParams::default());
+    let mut b = MapBuilder::new(survey_params());
     let mut seen = Seen::new();
     for pass in 0..passes {
         for (id, s) in survey_pass(
@@ -240,6 +330,7 @@ fn survey(passes: u32, duration_s: f64, seed: u64) -> (Quality, f64, Vec<Plane>)
     let (built, summary) = b.planes();
     let km = (tr.at(duration_s).sigma - tr.at(0.0).sigma) / 1000.0;
     let q = quality(&built, &world, &seen);
+    diagnose(&built, &world, &seen);
     println!(
         "{passes} pass(es) over {km:.2} km, seed {seed}: {} visible façades ≥ 10 m, {} recovered \
          ({:.1}%); {} planes, {} matched, NEES {:.2}, {} phantoms; {summary:?}",
@@ -296,33 +387,50 @@ fn survey_builds_valid_planes_without_phantoms() {
 
 /// The issue's targets: completeness ≥ 95%, NEES in the 95% band (1 and 3 passes).
 #[test]
-#[ignore = "target not reached (see the report): façades in line across an alley merge"]
+#[ignore = "completeness not reached: 92.0% for 1 and 3 passes (NEES 2.00 and 1.89 in band, no phantoms); façades 1009 and 1031, seen only at the survey's ends at grazing incidence or the range limit, give the extractor 0 and 1 line"]
 fn survey_meets_completeness_and_nees_targets() {
-    for passes in [1, 3] {
-        let (c, n, band, p) = monte_carlo(passes, 60.0, 6);
-        assert!(p <= 1.0, "phantoms {p}/km");
-        assert!(c >= 0.95, "completeness {c}");
-        assert!(n >= band.0 && n <= band.1, "NEES {n} outside {band:?}");
+    // both surveys measured (and printed) before any target is judged
+    let results = [1, 3].map(|passes| (passes, monte_carlo(passes, 60.0, 6)));
+    for (passes, (c, n, band, p)) in results {
+        assert!(p <= 1.0, "{passes} pass(es): phantoms {p}/km");
+        assert!(c >= 0.95, "{passes} pass(es): completeness {c}");
+        assert!(
+            n >= band.0 && n <= band.1,
+            "{passes} pass(es): NEES {n} outside {band:?}"
+        );
     }
 }
 
 /// A second survey refines a built map: the planes keep their ids and their σ shrinks.
 #[test]
-#[ignore = "not done: a prior plane (MapBuilder::from_planes) does not yet collect the new survey's lines (σ unchanged)"]
 fn a_new_survey_refines_a_map_with_stable_ids() {
     let sc = Scenario::load("urban-canyon").unwrap();
     let tr = sc.trajectory().unwrap();
     let world = sc.world(&tr);
-    let mut b = MapBuilder::new(BuildParams::default());
+    let mut b = MapBuilder::new(survey_params());
     survey_pass(&sc, &world, 30.0, 300, 0, &mut |s| b.add_scan(s));
     let (first, _) = b.planes();
-    let mut refine = MapBuilder::from_planes(BuildParams::default(), &first);
+    let mut refine = MapBuilder::from_planes(survey_params(), &first);
     survey_pass(&sc, &world, 30.0, 400, 1, &mut |s| refine.add_scan(s));
     let (second, _) = refine.planes();
+    // the second survey alone: the refined σ is the two surveys' information combined, no less
+    let mut alone = MapBuilder::new(survey_params());
+    survey_pass(&sc, &world, 30.0, 400, 1, &mut |s| alone.add_scan(s));
+    let (alone, _) = alone.planes();
     let mut kept = 0;
     for p in &first {
         if let Some(q) = second.iter().find(|q| q.id == p.id) {
             kept += 1;
+            let a = alone
+                .iter()
+                .find(|a| (a.extent.center() - q.extent.center()).norm() < 1.0)
+                .unwrap();
+            let combined = (p.sigma_d.powi(-2) + a.sigma_d.powi(-2)).powf(-0.5);
+            println!(
+                "id {}: σ_d {:.4} (first) and {:.4} (second alone) → {:.4} (combined {combined:.4})",
+                p.id, p.sigma_d, a.sigma_d, q.sigma_d
+            );
+            assert!((q.sigma_d / combined - 1.0).abs() < 0.05, "id {}", p.id);
             assert!(
                 (q.extent.center() - p.extent.center()).norm() < 5.0,
                 "id {} moved",
@@ -494,7 +602,7 @@ fn map_check_command_scores_a_built_map_on_another_drive() {
     assert!(wrong.check.median_normalized > 3.0, "{wrong:?}");
 }
 
-/// The held-out check (`map::check`): a map built from one survey pass, checked on another pass
+/// The held-out check (`map::check`): a map built from one 120 s survey pass, checked on another pass
 /// with independent scan noise and reference error, gives offset residuals in units of their σ
 /// (median |r_ρ|/σ_ρ of a unit normal: 0.674), the joint `√(rᵀS⁻¹r)` at or below a χ with 2 dof
 /// (median 1.18: the builder's σ are conservative, not optimistic), and it flags the same map
@@ -505,8 +613,12 @@ fn held_out_residuals_are_in_units_of_their_sigma() {
     let sc = Scenario::load("urban-canyon").unwrap();
     let tr = sc.trajectory().unwrap();
     let world = sc.world(&tr);
+    // 120 s: the reference error's correlation time is 30 s, so a pass's residuals carry only
+    // a few independent pose errors; over 40 s their median was one draw (0.794 at 40 s,
+    // 0.963 at 120 s, 1.10 at 200 s)
+    let secs = 120.0;
     let mut b = MapBuilder::new(BuildParams::default());
-    survey_pass(&sc, &world, 40.0, 7, 0, &mut |s| b.add_scan(s));
+    survey_pass(&sc, &world, secs, 7, 0, &mut |s| b.add_scan(s));
     let (built, _) = b.planes();
     let moved: Vec<Plane> = built
         .iter()
@@ -517,7 +629,7 @@ fn held_out_residuals_are_in_units_of_their_sigma() {
         .collect();
     let mut right = MapChecker::new(&built, CheckParams::default());
     let mut wrong = MapChecker::new(&moved, CheckParams::default());
-    survey_pass(&sc, &world, 40.0, 8, 1, &mut |s| {
+    survey_pass(&sc, &world, secs, 8, 1, &mut |s| {
         right.add_scan(s);
         wrong.add_scan(s);
     });

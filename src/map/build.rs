@@ -10,7 +10,15 @@
 //! scan to scan) and `J_pose Σ_pose J_poseᵀ` (the reference pose's error: treated as common to
 //! every line of one pass, since a post-processed trajectory errs slowly — averaging it over the
 //! scans of one pass would make the map overconfident). Per pass the lines are averaged by
-//! information; the passes (independent pose errors) are then combined by information.
+//! information; the passes (independent pose errors) are then combined by information. When the
+//! reference's error correlation time is stated (`BuildParams::pose_error_tau_s`) the pose
+//! error is propagated through each pass's mean exactly; without it a conservative bound is used.
+//!
+//! Surfaces: a line joins the accepting cluster it lies closest to; at the end clusters are cut
+//! at alleys (support weak against the façade edges on both sides; the few lines the extractor
+//! bridged across go to neither side) and pieces that are one surface are merged, so a façade
+//! is one plane and two façades in line across an alley are two. A refined map's planes are
+//! clusters with their 1σ as prior information and their span as support; they keep their ids.
 //!
 //! Transients: a cluster becomes a plane only if it holds ≥ `min_lines` lines over ≥
 //! `min_length_m` (trees' arcs, people, a car's short sides fail), its lines agree with its fit
@@ -61,6 +69,13 @@ pub struct BuildParams {
     /// Vertical margin added above and below the observed band (m).
     pub extent_pad_m: f64,
     pub first_id: u32,
+    /// Correlation time (s) of the reference trajectory's error, if its provider states one
+    /// (first-order Gauss–Markov: `ρ(Δt) = exp(−|Δt|/τ)`). With it a pass's pose error is
+    /// propagated exactly through the fit, lines near in time sharing their error and lines far
+    /// apart not; without it (None) each line's pose covariance is averaged over the pass, a
+    /// bound that assumes neither cancellation nor averaging (conservative: NEES below 2).
+    #[serde(default)]
+    pub pose_error_tau_s: Option<f64>,
 }
 
 impl Default for BuildParams {
@@ -74,6 +89,7 @@ impl Default for BuildParams {
             max_chi2_per_dof: 6.0,
             extent_pad_m: 0.5,
             first_id: 1,
+            pose_error_tau_s: None,
         }
     }
 }
@@ -106,6 +122,11 @@ fn normal_of(alpha: f64) -> Vec2 {
     Vec2::new(alpha.cos(), alpha.sin())
 }
 
+/// The trace direction of the normal `α` (the `s` axis of a cluster's spans).
+fn tangent(alpha: f64) -> Vec2 {
+    Vec2::new(-alpha.sin(), alpha.cos())
+}
+
 type Mat26 = SMatrix<f64, 2, 6>;
 type Mat6 = SMatrix<f64, 6, 6>;
 
@@ -123,13 +144,29 @@ struct PassInfo {
     lines: usize,
 }
 
+/// An existing map's plane as evidence: its estimate and covariance in the cluster's local
+/// parameters, and the span along the trace it was observed over (m from `p0`).
+#[derive(Debug, Clone, Copy)]
+struct Prior {
+    x: Vec2,
+    cov: Mat2,
+    span: [f64; 2],
+}
+
 /// One line's contribution to a cluster.
 #[derive(Debug, Clone, Copy)]
 struct Obs {
     pass: u32,
+    /// Time of its scan (s): how far its pose error is from the other lines' (τ).
+    t_s: f64,
     z: Vec2,
     meas: Mat2,
     pose: Mat2,
+    /// `W J_pose D` (D: the pose's 1σ per axis): its share of the pass mean's pose error.
+    wjd: Mat26,
+    /// The line and the pose it was lifted with: to measure it again in another cluster's
+    /// parameters when two clusters turn out to be one surface.
+    src: (ExtractedLine, ReferencePose, Extrinsics),
     /// Its interval along the reference direction from `p0`, and its down band (m).
     s: [f64; 2],
     down: [f64; 2],
@@ -144,7 +181,9 @@ struct Cluster {
     p0: Vec2,
     passes: BTreeMap<u32, PassInfo>,
     /// Prior (an existing map's plane): its estimate and covariance in the local parameters.
-    prior: Option<(Vec2, Mat2)>,
+    prior: Option<Prior>,
+    /// `BuildParams::pose_error_tau_s`.
+    tau_s: Option<f64>,
     /// Extent along the trace direction from `p0` (m), and the observed down band.
     s_range: [f64; 2],
     down_range: [f64; 2],
@@ -212,24 +251,25 @@ fn measure(
     (f(&[0.0; 8]), j)
 }
 
-/// Measurement and pose covariances of a line's `(δα, o)`.
+/// A line's `(δα, o)`: its measurement covariance, and `J_pose D` (D the pose's 1σ per axis),
+/// the map from the pose error in units of its σ.
 fn covariances(
     line: &ExtractedLine,
     pose: &ReferencePose,
     j: &SMatrix<f64, 2, 8>,
-) -> (Mat2, Mat26, Mat6) {
+) -> (Mat2, Mat26) {
     let jc = j.fixed_view::<2, 2>(0, 0);
     let meas = jc * line.cov * jc.transpose();
-    let mut pose_var = Mat6::zeros();
+    let mut d = Mat6::zeros();
     for k in 0..3 {
-        pose_var[(k, k)] = pose.sigma_p_m[k].powi(2);
-        pose_var[(k + 3, k + 3)] = pose.sigma_theta_rad[k].powi(2);
+        d[(k, k)] = pose.sigma_p_m[k];
+        d[(k + 3, k + 3)] = pose.sigma_theta_rad[k];
     }
-    (meas, j.fixed_view::<2, 6>(0, 2).into_owned(), pose_var)
+    (meas, j.fixed_view::<2, 6>(0, 2) * d)
 }
 
 impl Cluster {
-    fn new(l: &Lifted) -> Cluster {
+    fn new(l: &Lifted, tau_s: Option<f64>) -> Cluster {
         let (a, b) = (l.a.xy(), l.b.xy());
         let u = (b - a).normalize();
         let n = Vec2::new(-u.y, u.x);
@@ -240,6 +280,7 @@ impl Cluster {
             p0: (a + b) * 0.5,
             passes: BTreeMap::new(),
             prior: None,
+            tau_s,
             s_range: [f64::INFINITY, f64::NEG_INFINITY],
             down_range: [f64::INFINITY, f64::NEG_INFINITY],
             z: Vec::new(),
@@ -249,8 +290,21 @@ impl Cluster {
     }
 
     /// The combined estimate of `(δα, o)` and its covariance (passes independent, lines within
-    /// a pass sharing their pose error), or None before any information.
+    /// a pass sharing their pose error as `pose_error_tau_s` says), or None before any
+    /// information.
     fn estimate(&self) -> Option<(Vec2, Mat2)> {
+        self.combine(|k, pass, p_meas| self.pass_pose_cov(k, pass, p_meas))
+    }
+
+    /// The estimate with every pass's pose covariance bounded by its lines' mean: cheap, for
+    /// the trace that gates the next line (the final fit is [`Self::estimate`]).
+    fn rough_estimate(&self) -> Option<(Vec2, Mat2)> {
+        self.combine(|_, pass, _| pass.pose_cov_sum / pass.lines as f64)
+    }
+
+    /// The passes' means combined with the prior by information, each pass's covariance its
+    /// measurement part plus `pose_cov(pass, info, Λ⁻¹)`.
+    fn combine(&self, pose_cov: impl Fn(u32, &PassInfo, &Mat2) -> Mat2) -> Option<(Vec2, Mat2)> {
         let mut info = Mat2::zeros();
         let mut eta = Vec2::zeros();
         let mut add = |x: Vec2, p: Mat2| {
@@ -259,38 +313,56 @@ impl Cluster {
                 eta += w * x;
             }
         };
-        for pass in self.passes.values() {
+        for (k, pass) in &self.passes {
             let Some(p_meas) = pass.info.try_inverse() else {
                 continue;
             };
             let x = p_meas * pass.eta;
-            add(x, p_meas + pass.pose_cov_sum / pass.lines as f64);
+            add(x, p_meas + pose_cov(*k, pass, &p_meas));
         }
-        if let Some((x, p)) = self.prior {
-            add(x, p);
+        if let Some(p) = self.prior {
+            add(p.x, p.cov);
         }
         let p = info.try_inverse()?;
         Some((p * eta, p))
     }
 
+    /// The pose error's covariance in a pass's mean `Λ⁻¹ Σ W_k z_k`: with τ,
+    /// `Λ⁻¹ (Σ_k Σ_l A_k ρ(t_k − t_l) A_lᵀ) Λ⁻¹` (`A_k = W_k J_k D_k`), summed in time order by
+    /// the exponential's recursion `B_k = ρ(t_k − t_{k−1}) (B_{k−1} + A_{k−1})`; without τ, the
+    /// mean of the lines' own (see `BuildParams::pose_error_tau_s`).
+    fn pass_pose_cov(&self, pass: u32, info: &PassInfo, p_meas: &Mat2) -> Mat2 {
+        let Some(tau) = self.tau_s else {
+            return info.pose_cov_sum / info.lines as f64;
+        };
+        let mut obs: Vec<&Obs> = self.obs.iter().filter(|o| o.pass == pass).collect();
+        obs.sort_by(|a, b| a.t_s.total_cmp(&b.t_s));
+        let (mut s, mut b) = (Mat2::zeros(), Mat26::zeros());
+        for (k, o) in obs.iter().enumerate() {
+            if k > 0 {
+                let prev = obs[k - 1];
+                b = (b + prev.wjd) * (-(o.t_s - prev.t_s).abs() / tau).exp();
+            }
+            let a = o.wjd;
+            s += a * a.transpose() + a * b.transpose() + b * a.transpose();
+        }
+        p_meas * s * p_meas
+    }
+
     /// The trace's normal and a point on it, from the current estimate (or the reference).
     fn refresh_trace(&mut self) {
-        let x = self.estimate().map_or(Vec2::zeros(), |e| e.0);
+        let x = self.rough_estimate().map_or(Vec2::zeros(), |e| e.0);
         let n = normal_of(self.alpha0 + x[0]);
         self.trace = (n, self.p0 + n * x[1]);
     }
 
     /// Does the lifted line belong to this cluster's surface?
     fn accepts(&self, l: &Lifted, p: &BuildParams) -> bool {
-        let (n, q) = self.trace;
+        if !self.in_line(l, p) {
+            return false;
+        }
+        let (n, _) = self.trace;
         let (a, b) = (l.a.xy(), l.b.xy());
-        let u = (b - a).normalize();
-        if u.dot(&n).abs() > p.gate_azimuth_rad.sin() {
-            return false;
-        }
-        if n.dot(&(a - q)).abs() > p.gate_offset_m || n.dot(&(b - q)).abs() > p.gate_offset_m {
-            return false;
-        }
         let t = Vec2::new(-n.y, n.x);
         let (sa, sb) = (t.dot(&(a - self.p0)), t.dot(&(b - self.p0)));
         let (lo, hi) = (sa.min(sb), sa.max(sb));
@@ -298,10 +370,40 @@ impl Cluster {
             || (lo <= self.s_range[1] + p.gate_gap_m && hi >= self.s_range[0] - p.gate_gap_m)
     }
 
+    /// Does the segment lie on this cluster's trace (azimuth and offset gates), wherever along
+    /// it?
+    fn in_line(&self, l: &Lifted, p: &BuildParams) -> bool {
+        let (n, q) = self.trace;
+        let (a, b) = (l.a.xy(), l.b.xy());
+        let u = (b - a).normalize();
+        u.dot(&n).abs() <= p.gate_azimuth_rad.sin()
+            && n.dot(&(a - q)).abs() <= p.gate_offset_m
+            && n.dot(&(b - q)).abs() <= p.gate_offset_m
+    }
+
+    /// The prior's span as a segment in G, if the cluster holds one.
+    fn prior_segment(&self) -> Option<Lifted> {
+        let t = tangent(self.alpha0);
+        let end = |s: f64| {
+            let q = self.p0 + t * s;
+            Vec3::new(q.x, q.y, 0.0)
+        };
+        self.prior.map(|p| Lifted {
+            a: end(p.span[0]),
+            b: end(p.span[1]),
+        })
+    }
+
+    /// A segment's span along this cluster's reference direction (m from `p0`).
+    fn span_of(&self, l: &Lifted) -> [f64; 2] {
+        let t = tangent(self.alpha0);
+        let (sa, sb) = (t.dot(&(l.a.xy() - self.p0)), t.dot(&(l.b.xy() - self.p0)));
+        [sa.min(sb), sa.max(sb)]
+    }
+
     fn add(&mut self, line: &ExtractedLine, scan: &SurveyScan, l: &Lifted) {
         let (z, j) = measure(line, scan, self.alpha0, &self.p0);
-        let (meas, j_pose, pose_var) = covariances(line, &scan.pose, &j);
-        let pose = j_pose * pose_var * j_pose.transpose();
+        let (meas, jd) = covariances(line, &scan.pose, &j);
         let Some(w) = meas.try_inverse() else {
             return;
         };
@@ -309,14 +411,63 @@ impl Cluster {
         let (sa, sb) = (t.dot(&(l.a.xy() - self.p0)), t.dot(&(l.b.xy() - self.p0)));
         let obs = Obs {
             pass: scan.pass,
+            t_s: crate::conventions::ns_to_s(line.t_ns),
             z,
             meas,
-            pose,
+            pose: jd * jd.transpose(),
+            wjd: w * jd,
+            src: (*line, scan.pose, scan.extrinsics),
             s: [sa.min(sb), sa.max(sb)],
             down: [l.a.z.min(l.b.z), l.a.z.max(l.b.z)],
         };
         self.push(obs, w);
         self.refresh_trace();
+    }
+
+    /// Take another cluster's lines (measured again in this one's parameters) and its ids.
+    fn absorb(&mut self, other: Cluster) {
+        for o in &other.obs {
+            let (line, pose, extrinsics) = o.src;
+            let scan = SurveyScan {
+                pass: o.pass,
+                pose,
+                extrinsics,
+                range_max_m: 0.0,
+                lines: &[],
+            };
+            self.add(&line, &scan, &lift(&line, &pose, &extrinsics, &[0.0; 8]));
+        }
+        let (t_self, t_other) = (tangent(self.alpha0), tangent(other.alpha0));
+        for (s, id) in other.ids {
+            let q = other.p0 + t_other * s;
+            self.ids.push((t_self.dot(&(q - self.p0)), id));
+        }
+        if self.prior.is_none() {
+            self.prior = other.prior;
+            self.vertical_extent = other.vertical_extent;
+        }
+    }
+
+    /// The observed support's ends on the current trace, as a lifted segment.
+    fn support_segment(&self) -> Lifted {
+        let (n, q) = self.trace;
+        let t = Vec2::new(-n.y, n.x);
+        let along = t.dot(&(self.p0 - q));
+        let end = |s: f64| {
+            let p = q + t * (along + s);
+            Vec3::new(p.x, p.y, 0.0)
+        };
+        Lifted {
+            a: end(self.s_range[0]),
+            b: end(self.s_range[1]),
+        }
+    }
+
+    /// The mean distance of the line's ends from the trace (m): which of several clusters
+    /// that accept a line it lies on.
+    fn residual(&self, l: &Lifted) -> f64 {
+        let (n, q) = self.trace;
+        0.5 * (n.dot(&(l.a.xy() - q)).abs() + n.dot(&(l.b.xy() - q)).abs())
     }
 
     fn push(&mut self, o: Obs, w: Mat2) {
@@ -334,43 +485,68 @@ impl Cluster {
         self.obs.push(o);
     }
 
-    /// The cluster cut where its observed support has a gap wider than `gap` (an alley
-    /// between two façades in line): each piece with only its own lines (and the prior).
-    fn pieces(&self, gap: f64) -> Vec<Cluster> {
-        let mut order: Vec<usize> = (0..self.obs.len()).collect();
-        order.sort_by(|a, b| self.obs[*a].s[0].total_cmp(&self.obs[*b].s[0]));
-        let mut groups: Vec<Vec<usize>> = Vec::new();
-        let mut reach = f64::NEG_INFINITY;
-        for k in order {
-            let o = &self.obs[k];
-            if groups.is_empty() || o.s[0] > reach + gap {
-                groups.push(Vec::new());
-            }
-            reach = reach.max(o.s[1]);
-            groups.last_mut().unwrap().push(k);
-        }
-        if groups.len() <= 1 {
+    /// The cluster cut where its support is weak over more than `gap` between well supported
+    /// stretches (an alley between two façades in line: bridged by no line, or only by the few
+    /// lines the extractor merged across it behind a tree — measured 3–5 of 90 on
+    /// `urban-canyon`'s façades 1022/1023, 7 cm apart across 9.5 m). Each piece keeps its own
+    /// lines; the lines that bridge a cut, fitted to both façades, go to neither. A prior's
+    /// span is strong support (the survey that mapped it saw it there): it is never cut, and
+    /// its evidence goes to the one piece holding it.
+    fn pieces(&self, gap: f64, in_line_priors: &[[f64; 2]]) -> Vec<Cluster> {
+        let spans = self.spans();
+        let mut support = spans.clone();
+        support.extend(in_line_priors.iter().map(|s| (None, *s)));
+        let cuts = weak_runs(&coverage(&support), gap);
+        if cuts.is_empty() {
             return vec![self.clone()];
+        }
+        let mut groups = vec![Vec::new(); cuts.len() + 1];
+        for (k, s) in spans {
+            if let Some(p) = piece_of(s, &cuts) {
+                groups[p].push(k);
+            }
         }
         groups
             .iter()
-            .map(|g| {
-                let mut c = Cluster {
-                    obs: Vec::new(),
-                    passes: BTreeMap::new(),
-                    z: Vec::new(),
-                    s_range: [f64::INFINITY, f64::NEG_INFINITY],
-                    down_range: [f64::INFINITY, f64::NEG_INFINITY],
-                    ..self.clone()
-                };
-                for &k in g {
-                    if let Some(w) = self.obs[k].meas.try_inverse() {
-                        c.push(self.obs[k], w);
-                    }
-                }
-                c
-            })
+            .filter(|g| !g.is_empty())
+            .map(|g| self.piece(g))
             .collect()
+    }
+
+    /// The lines' spans along the trace (None: the prior's).
+    fn spans(&self) -> Vec<(Option<usize>, [f64; 2])> {
+        let mut spans: Vec<(Option<usize>, [f64; 2])> = self
+            .obs
+            .iter()
+            .enumerate()
+            .map(|(k, o)| (Some(k), o.s))
+            .collect();
+        spans.extend(self.prior.map(|p| (None, p.span)));
+        spans
+    }
+
+    /// A cluster of the given lines (and of the prior, if the group holds it).
+    fn piece(&self, group: &[Option<usize>]) -> Cluster {
+        let has_prior = group.contains(&None);
+        let mut c = Cluster {
+            obs: Vec::new(),
+            passes: BTreeMap::new(),
+            z: Vec::new(),
+            prior: self.prior.filter(|_| has_prior),
+            vertical_extent: self.vertical_extent.filter(|_| has_prior),
+            s_range: match self.prior.filter(|_| has_prior) {
+                Some(p) => p.span,
+                None => [f64::INFINITY, f64::NEG_INFINITY],
+            },
+            down_range: [f64::INFINITY, f64::NEG_INFINITY],
+            ..self.clone()
+        };
+        for &k in group.iter().flatten() {
+            if let Some(w) = self.obs[k].meas.try_inverse() {
+                c.push(self.obs[k], w);
+            }
+        }
+        c
     }
 
     /// The centre of the observed support along the reference direction (m from `p0`).
@@ -430,7 +606,7 @@ impl MapBuilder {
     pub fn from_planes(params: BuildParams, planes: &[Plane]) -> MapBuilder {
         let mut b = MapBuilder::new(params);
         for p in planes.iter().filter(|p| p.vertical) {
-            b.clusters.push(prior_cluster(p));
+            b.clusters.push(prior_cluster(p, params.pose_error_tau_s));
             b.next_id = b.next_id.max(p.id + 1);
         }
         b
@@ -449,11 +625,15 @@ impl MapBuilder {
             let k = match self
                 .clusters
                 .iter()
-                .position(|c| c.accepts(&l, &self.params))
+                .enumerate()
+                .filter(|(_, c)| c.accepts(&l, &self.params))
+                .min_by(|a, b| a.1.residual(&l).total_cmp(&b.1.residual(&l)))
+                .map(|(k, _)| k)
             {
                 Some(k) => k,
                 None => {
-                    self.clusters.push(Cluster::new(&l));
+                    self.clusters
+                        .push(Cluster::new(&l, self.params.pose_error_tau_s));
                     self.clusters.len() - 1
                 }
             };
@@ -482,45 +662,67 @@ impl MapBuilder {
         let mut summary = BuildSummary {
             scans: self.scans,
             lines: self.lines,
-            clusters: self.clusters.len(),
             ..BuildSummary::default()
         };
         let mut out = Vec::new();
-        for k in 0..self.clusters.len() {
-            for piece in self.clusters[k].pieces(self.params.gate_gap_m) {
-                if let Err(why) = self.judge(&piece) {
-                    *summary.rejected.entry(why).or_default() += 1;
-                    continue;
-                }
-                let id = self.piece_id(k, &piece);
-                if let Some(p) = to_plane(&piece, id, &self.params) {
-                    summary.facade_length_m += p.extent.u.norm();
-                    out.push(p);
-                }
+        for (k, piece) in merge_coincident(self.all_pieces(), &self.params) {
+            if let Err(why) = self.judge(&piece) {
+                *summary.rejected.entry(why).or_default() += 1;
+                continue;
+            }
+            let id = self.piece_id(k, &piece);
+            if let Some(p) = to_plane(&piece, id, &self.params) {
+                summary.facade_length_m += p.extent.u.norm();
+                out.push(p);
             }
         }
         out.sort_by_key(|p| p.id);
+        summary.clusters = self.clusters.len();
         summary.planes = out.len();
         (out, summary)
+    }
+
+    /// Every cluster's pieces, with the cluster each came from.
+    /// The other clusters' priors in line with a cluster's trace are support too: a mapped
+    /// façade beyond an alley is an edge the alley is weak against, even where this cluster
+    /// holds only the lines that bridged to it.
+    fn all_pieces(&self) -> Vec<(usize, Cluster)> {
+        let gap = self.params.gate_gap_m;
+        let priors: Vec<(usize, Lifted)> = (self.clusters.iter().enumerate())
+            .filter_map(|(k, c)| c.prior_segment().map(|s| (k, s)))
+            .collect();
+        let mut out = Vec::new();
+        for (k, c) in self.clusters.iter().enumerate() {
+            let in_line: Vec<[f64; 2]> = (priors.iter())
+                .filter(|(j, s)| *j != k && c.in_line(s, &self.params))
+                .map(|(_, s)| c.span_of(s))
+                .collect();
+            out.extend(c.pieces(gap, &in_line).into_iter().map(|p| (k, p)));
+        }
+        out
     }
 
     /// A piece keeps the id of the piece it was before (an earlier id whose position lies in
     /// its support), else gets a new one.
     fn piece_id(&mut self, k: usize, piece: &Cluster) -> u32 {
-        let c = &mut self.clusters[k];
         let [lo, hi] = piece.s_range;
-        if let Some((_, id)) = c.ids.iter().find(|(s, _)| (lo..=hi).contains(s)) {
+        if let Some((_, id)) = piece.ids.iter().find(|(s, _)| (lo..=hi).contains(s)) {
             return *id;
         }
         let id = self.next_id;
         self.next_id += 1;
-        c.ids.push((piece.s_mid(), id));
+        self.clusters[k].ids.push((piece.s_mid(), id));
         id
     }
 
     fn judge(&self, c: &Cluster) -> Result<(), ClusterRejection> {
-        if c.prior.is_some() && c.z.is_empty() {
-            return Ok(());
+        if c.prior.is_some() {
+            // a mapped plane is evidence itself: kept with however few new lines, unless they
+            // contradict it
+            return match c.chi2_per_dof() > self.params.max_chi2_per_dof && !c.z.is_empty() {
+                true => Err(ClusterRejection::Inconsistent),
+                false => Ok(()),
+            };
         }
         if c.lines() < self.params.min_lines {
             return Err(ClusterRejection::FewLines);
@@ -532,15 +734,167 @@ impl MapBuilder {
             return Err(ClusterRejection::Inconsistent);
         }
         let centre = c.p0 + Vec2::new(-c.alpha0.sin(), c.alpha0.cos()) * c.s_mid();
-        if c.prior.is_none() && c.passes.len() == 1 && self.passes_near(&centre) >= 2 {
+        if c.passes.len() == 1 && self.passes_near(&centre) >= 2 {
             return Err(ClusterRejection::OnePassOfSeveral);
         }
         Ok(())
     }
 }
 
+/// Pieces that are one surface merged (each accepts the other's support): a cluster started
+/// by a line its neighbour's trace did not yet gate in, grown alongside it, or the part of a
+/// façade a neighbour in line took through a bridging line, would map one façade twice. Two
+/// existing map planes are never merged (both ids stay); a merge keeps the prior's piece. A
+/// merged piece is cut again: a piece that held only the bridging lines on one side of an
+/// alley was not cut alone, but it is weak against the façade it merged with. A merge whose
+/// cut would only give back the two pieces is refused (every accepted merge removes a piece
+/// or a bridging line, so this ends).
+fn merge_coincident(mut v: Vec<(usize, Cluster)>, p: &BuildParams) -> Vec<(usize, Cluster)> {
+    let mut k = 0;
+    while k < v.len() {
+        let c = &v[k];
+        let found = v[k + 1..].iter().enumerate().find_map(|(j, o)| {
+            let coincident = !(c.1.prior.is_some() && o.1.prior.is_some())
+                && c.1.accepts(&o.1.support_segment(), p)
+                && o.1.accepts(&c.1.support_segment(), p);
+            coincident
+                .then(|| merged(c, o, p))
+                .flatten()
+                .map(|m| (j, m))
+        });
+        match found {
+            Some((j, (origin, mut parts))) => {
+                v.remove(k + 1 + j);
+                v[k] = (origin, parts.remove(0));
+                v.extend(parts.into_iter().map(|c| (origin, c)));
+            }
+            None => k += 1,
+        }
+    }
+    v
+}
+
+/// Two pieces as one (kept in the prior's, if either has one) and cut again, or None if the
+/// cut gives back two pieces of all their lines.
+fn merged(
+    a: &(usize, Cluster),
+    b: &(usize, Cluster),
+    p: &BuildParams,
+) -> Option<(usize, Vec<Cluster>)> {
+    let (keep, other) = if b.1.prior.is_some() { (b, a) } else { (a, b) };
+    let mut m = keep.1.clone();
+    m.absorb(other.1.clone());
+    let parts = m.pieces(p.gate_gap_m, &[]);
+    let kept: usize = parts.iter().map(|c| c.obs.len()).sum();
+    (parts.len() == 1 || kept < m.obs.len()).then_some((keep.0, parts))
+}
+
+/// An alley's support is weak against the façades' edges beside it: below this fraction of
+/// the coverage within `EDGE_M` outside it on each side. A façade's own lines cover it scan
+/// after scan and end together at its edge; an alley is covered only by the lines the
+/// extractor bridged across it (measured on `urban-canyon`: 2 against 45 and 11 at façades
+/// 1022/1023, 10 against 22 and 21 at 1013/1014, 4 cm apart across 6.8 m).
+const WEAK_SUPPORT: f64 = 0.6;
+/// How sharp an edge is (m): the lines ending at a façade's edge scatter by their end points'
+/// beam spacing at grazing incidence.
+const EDGE_M: f64 = 1.0;
+
+/// A stretch of a cluster's trace covered by a constant number of lines (and the prior or not).
+#[derive(Debug, Clone, Copy)]
+struct Stretch {
+    s: [f64; 2],
+    lines: usize,
+    prior: bool,
+}
+
+/// The coverage of the trace by the spans, stretch by stretch in order.
+fn coverage(spans: &[(Option<usize>, [f64; 2])]) -> Vec<Stretch> {
+    let mut ev: Vec<(f64, i64, bool)> = spans
+        .iter()
+        .flat_map(|(k, s)| [(s[0], 1, k.is_none()), (s[1], -1, k.is_none())])
+        .collect();
+    ev.sort_by(|x, y| x.0.total_cmp(&y.0));
+    let (mut lines, mut prior, mut out) = (0i64, 0i64, Vec::new());
+    for (w, &(s, d, is_prior)) in ev.iter().enumerate() {
+        *(if is_prior { &mut prior } else { &mut lines }) += d;
+        if let Some(&(next, _, _)) = ev.get(w + 1).filter(|e| e.0 > s) {
+            out.push(Stretch {
+                s: [s, next],
+                lines: lines.max(0) as usize,
+                prior: prior > 0,
+            });
+        }
+    }
+    out
+}
+
+/// The runs longer than `gap`, inside the cluster, whose support is weak against the edges on
+/// both sides (see `WEAK_SUPPORT`): for every coverage level, the runs at or below it.
+fn weak_runs(st: &[Stretch], gap: f64) -> Vec<[f64; 2]> {
+    let mut levels: Vec<usize> = st.iter().map(|s| s.lines).collect();
+    levels.sort_unstable();
+    levels.dedup();
+    let mut cuts: Vec<[f64; 2]> = Vec::new();
+    for level in levels {
+        let mut k = 0;
+        while k < st.len() {
+            let start = k;
+            while k < st.len() && !st[k].prior && st[k].lines <= level {
+                k += 1;
+            }
+            if k > start && start > 0 && k < st.len() {
+                let run = [st[start].s[0], st[k - 1].s[1]];
+                if run[1] - run[0] > gap && is_alley(st, run, level) {
+                    cuts.push(run);
+                }
+            }
+            k += 1;
+        }
+    }
+    union_of(cuts)
+}
+
+/// Is a run covered by at most `level` lines an alley: both its edges far better supported?
+fn is_alley(st: &[Stretch], run: [f64; 2], level: usize) -> bool {
+    // a mapped plane's edge is as strong as any
+    let edge = |lo: f64, hi: f64| {
+        st.iter()
+            .filter(|s| s.s[1] > lo && s.s[0] < hi)
+            .map(|s| {
+                if s.prior {
+                    f64::INFINITY
+                } else {
+                    s.lines as f64
+                }
+            })
+            .fold(0.0, f64::max)
+    };
+    let before = edge(run[0] - EDGE_M, run[0]);
+    let after = edge(run[1], run[1] + EDGE_M);
+    (level as f64) < WEAK_SUPPORT * before.min(after)
+}
+
+/// Overlapping intervals merged, in order.
+fn union_of(mut v: Vec<[f64; 2]>) -> Vec<[f64; 2]> {
+    v.sort_by(|a, b| a[0].total_cmp(&b[0]));
+    let mut out: Vec<[f64; 2]> = Vec::new();
+    for r in v {
+        match out.last_mut() {
+            Some(last) if r[0] <= last[1] => last[1] = last[1].max(r[1]),
+            _ => out.push(r),
+        }
+    }
+    out
+}
+
+/// The piece (between the cuts) holding the span, or None for a span that bridges a cut.
+fn piece_of(s: [f64; 2], cuts: &[[f64; 2]]) -> Option<usize> {
+    (0..=cuts.len())
+        .find(|&k| (k == 0 || s[0] >= cuts[k - 1][0]) && (k == cuts.len() || s[1] <= cuts[k][1]))
+}
+
 /// An existing plane as a cluster: reference = the plane at its pivot, prior = its 1σ.
-fn prior_cluster(p: &Plane) -> Cluster {
+fn prior_cluster(p: &Plane, tau_s: Option<f64>) -> Cluster {
     let pivot = p.pivot();
     let n = p.normal.xy().normalize();
     let t = Vec2::new(-n.y, n.x);
@@ -553,15 +907,17 @@ fn prior_cluster(p: &Plane) -> Cluster {
         alpha0: n.y.atan2(n.x),
         p0: pivot.xy(),
         passes: BTreeMap::new(),
-        prior: Some((
-            Vec2::zeros(),
-            Mat2::new(
+        prior: Some(Prior {
+            x: Vec2::zeros(),
+            cov: Mat2::new(
                 p.sigma_normal.powi(2).max(1e-12),
                 0.0,
                 0.0,
                 p.sigma_d.powi(2).max(1e-12),
             ),
-        )),
+            span: [ends[0].min(ends[1]), ends[0].max(ends[1])],
+        }),
+        tau_s,
         s_range: [ends[0].min(ends[1]), ends[0].max(ends[1])],
         down_range: [downs[0].min(downs[1]), downs[0].max(downs[1])],
         z: Vec::new(),
