@@ -352,10 +352,11 @@ impl Filter {
     }
 
     /// Eqn 61 on the covariance augmented with the wheel scale state (when carried) and the map
-    /// states, in Joseph form `P⁺ = (I − KH) P (I − KH)ᵀ + K R Kᵀ` (evaluated as
-    /// `P₁ = P − K (P Hᵀ)ᵀ`, `P⁺ = P₁ − (P₁ Hᵀ) Kᵀ + K R Kᵀ`, the same products ordered to use the
-    /// low rank of KH), then injection of the correction into the nominal state, the scale and
-    /// the map estimates, and reset. State order: 15 INS, `na` scale, `3m` map.
+    /// states, in Joseph form `P⁺ = (I − KH) P (I − KH)ᵀ + K R Kᵀ` (evaluated through the few
+    /// columns `H` measures and as rank-M corrections: [`joseph_low_rank`]), then injection of
+    /// the correction into the nominal state, the scale and the map estimates, and reset. State
+    /// order: 15 INS, `na` scale, `3m` map. Map states considered (the default):
+    /// [`Self::update_schmidt`].
     pub(super) fn update<const M: usize>(
         &mut self,
         h: &SMatrix<f64, M, 15>,
@@ -364,54 +365,87 @@ impl Filter {
         resid: &SMatrix<f64, M, 1>,
         r: &SMatrix<f64, M, M>,
     ) -> Result<(), FilterError> {
-        let p = self.augmented_covariance();
-        let (na, m3) = (self.wheel.is_some() as usize, 3 * self.map_err.len());
-        let n = p.nrows();
-        let mut hd = DMatrix::<f64>::zeros(M, n);
-        hd.view_mut((0, 0), (M, 15)).copy_from(h);
+        if self.cfg.map_error_consider_only {
+            return self.update_schmidt(h, ha, hc, resid, r);
+        }
+        let mut p = self.augmented_covariance();
+        let na = self.wheel.is_some() as usize;
+        let mut h_cols = MeasuredColumns::default();
+        h_cols.push_block(0, h.columns(0, 15));
         if let (Some(ha), 1) = (ha, na) {
-            hd.view_mut((0, 15), (M, 1)).copy_from(ha);
+            h_cols.push_block(15, ha.columns(0, 1));
         }
         if let Some((slot, hc)) = hc {
-            hd.view_mut((0, 15 + na + 3 * slot), (M, 3)).copy_from(hc);
+            h_cols.push_block(15 + na + 3 * slot, hc.columns(0, 3));
         }
-        let rd = DMatrix::from_column_slice(M, M, r.as_slice());
-        let pht = &p * hd.transpose();
-        let s = &hd * &pht + &rd;
+        let pht = h_cols.p_ht::<M>(&p);
+        let s = h_cols.h_p_ht::<M>(&pht) + DMatrix::from_column_slice(M, M, r.as_slice());
         let s = (&s + s.transpose()) * 0.5;
-        let s_inv = s.cholesky().ok_or(FilterError::Singular)?.inverse();
-        let mut k = &pht * s_inv;
-        if self.cfg.map_error_consider_only && m3 > 0 {
-            // Schmidt: the map states are considered, never estimated (zero gain rows)
-            k.rows_mut(15 + na, m3).fill(0.0);
-        }
-        let p1 = &p - &k * pht.transpose();
-        let p_new = &p1 - (&p1 * hd.transpose()) * k.transpose() + &k * &rd * k.transpose();
-        let p_new = (&p_new + p_new.transpose()) * 0.5;
+        let s_inv = s.clone().cholesky().ok_or(FilterError::Singular)?.inverse();
+        let k = &pht * s_inv;
+        joseph_low_rank(&mut p, &k, &pht, &s);
         let dx: DVector<f64> = &k * DVector::from_column_slice(resid.as_slice());
-        if !(dx.iter().all(|v| v.is_finite()) && p_new.iter().all(|v| v.is_finite())) {
+        if !(dx.iter().all(|v| v.is_finite()) && p.iter().all(|v| v.is_finite())) {
             return Err(FilterError::NonFinite);
         }
-        self.store_augmented(&p_new, &dx);
+        self.store_augmented(&p, &dx);
         Ok(())
     }
 
-    /// [`Self::update`] for a measurement of the INS and scale states only, when the map states
-    /// are considered (zero gain rows): exactly the same Joseph form, but without the map
-    /// blocks' products — `P⁺_xx = (I − K H) P_xx (I − K H)ᵀ + K R Kᵀ`, `P⁺_xc = (I − K H) P_xc`,
-    /// `P_cc` unchanged. The motion aids run at 50 Hz, so this is most of their cost.
-    pub(super) fn update_nav<const M: usize>(
+    /// [`Self::update`] when the map states are considered (Schmidt: zero gain rows), exactly
+    /// the same Joseph form without the blocks it leaves alone: with `K_c = 0`,
+    /// `P⁺_xx = P_xx − K_x (PHᵀ)_xᵀ + (K_x S − (PHᵀ)_x) K_xᵀ`, `P⁺_xc = P_xc − K_x (PHᵀ)_cᵀ`,
+    /// `P_cc` unchanged: `O(n_x·n·M)` instead of `O(n²·M)` over every map state.
+    fn update_schmidt<const M: usize>(
         &mut self,
         h: &SMatrix<f64, M, 15>,
         ha: Option<&SMatrix<f64, M, 1>>,
+        hc: Option<(usize, &SMatrix<f64, M, 3>)>,
         resid: &SMatrix<f64, M, 1>,
         r: &SMatrix<f64, M, M>,
     ) -> Result<(), FilterError> {
-        if !self.cfg.map_error_consider_only {
-            return self.update(h, ha, None, resid, r);
+        let mut pxx = self.nav_covariance();
+        let nx = pxx.nrows();
+        let mut hx = DMatrix::<f64>::zeros(M, nx);
+        hx.view_mut((0, 0), (M, 15)).copy_from(h);
+        if let (Some(ha), 16) = (ha, nx) {
+            hx.view_mut((0, 15), (M, 1)).copy_from(ha);
         }
-        let na = self.wheel.is_some() as usize;
-        let nx = 15 + na;
+        let (mut pht_x, mut pht_c) = (
+            &pxx * hx.transpose(),
+            self.map_err.pxc.tr_mul(&hx.transpose()),
+        );
+        let mut hc_pht_c = DMatrix::<f64>::zeros(M, M);
+        if let Some((slot, hc)) = hc {
+            let hc = DMatrix::from_column_slice(M, 3, hc.as_slice());
+            pht_x += self.map_err.pxc.columns(3 * slot, 3) * hc.transpose();
+            pht_c += self.map_err.pcc.columns(3 * slot, 3) * hc.transpose();
+            hc_pht_c = &hc * pht_c.rows(3 * slot, 3);
+        }
+        let s = &hx * &pht_x + hc_pht_c + DMatrix::from_column_slice(M, M, r.as_slice());
+        let s = (&s + s.transpose()) * 0.5;
+        let k = &pht_x * s.clone().cholesky().ok_or(FilterError::Singular)?.inverse();
+        joseph_low_rank(&mut pxx, &k, &pht_x, &s);
+        let dx: DVector<f64> = &k * DVector::from_column_slice(resid.as_slice());
+        if !(dx.iter().all(|v| v.is_finite()) && pxx.iter().all(|v| v.is_finite())) {
+            return Err(FilterError::NonFinite);
+        }
+        if !self.map_err.is_empty() {
+            self.map_err.pxc.gemm(-1.0, &k, &pht_c.transpose(), 1.0);
+        }
+        self.p.copy_from(&pxx.view((0, 0), (15, 15)));
+        if let Some(w) = &mut self.wheel {
+            w.p_xs.copy_from(&pxx.view((0, 15), (15, 1)));
+            w.p_ss = pxx[(15, 15)];
+            w.s_hat += dx[15];
+        }
+        self.inject(&Vec15::from_column_slice(&dx.as_slice()[..15]));
+        Ok(())
+    }
+
+    /// `P` of the INS states and the scale state (when carried).
+    fn nav_covariance(&self) -> DMatrix<f64> {
+        let nx = 15 + self.wheel.is_some() as usize;
         let mut pxx = DMatrix::<f64>::zeros(nx, nx);
         pxx.view_mut((0, 0), (15, 15)).copy_from(&self.p);
         if let Some(w) = &self.wheel {
@@ -420,34 +454,7 @@ impl Filter {
                 .copy_from(&w.p_xs.transpose());
             pxx[(15, 15)] = w.p_ss;
         }
-        let mut hd = DMatrix::<f64>::zeros(M, nx);
-        hd.view_mut((0, 0), (M, 15)).copy_from(h);
-        if let (Some(ha), 1) = (ha, na) {
-            hd.view_mut((0, 15), (M, 1)).copy_from(ha);
-        }
-        let rd = DMatrix::from_column_slice(M, M, r.as_slice());
-        let pht = &pxx * hd.transpose();
-        let s = &hd * &pht + &rd;
-        let s = (&s + s.transpose()) * 0.5;
-        let k = &pht * s.cholesky().ok_or(FilterError::Singular)?.inverse();
-        let a = DMatrix::<f64>::identity(nx, nx) - &k * &hd;
-        let pxx_new = &a * &pxx * a.transpose() + &k * &rd * k.transpose();
-        let pxx_new = (&pxx_new + pxx_new.transpose()) * 0.5;
-        let dx: DVector<f64> = &k * DVector::from_column_slice(resid.as_slice());
-        if !(dx.iter().all(|v| v.is_finite()) && pxx_new.iter().all(|v| v.is_finite())) {
-            return Err(FilterError::NonFinite);
-        }
-        if !self.map_err.is_empty() {
-            self.map_err.pxc = &a * &self.map_err.pxc;
-        }
-        self.p.copy_from(&pxx_new.view((0, 0), (15, 15)));
-        if let Some(w) = &mut self.wheel {
-            w.p_xs.copy_from(&pxx_new.view((0, 15), (15, 1)));
-            w.p_ss = pxx_new[(15, 15)];
-            w.s_hat += dx[15];
-        }
-        self.inject(&Vec15::from_column_slice(&dx.as_slice()[..15]));
-        Ok(())
+        pxx
     }
 
     /// `P` of the INS states, the scale state and the map states as one matrix.
@@ -788,6 +795,73 @@ impl Filter {
     }
 }
 
+/// The columns of the augmented state a measurement reads (INS, scale, one plane's map states)
+/// with `H`'s entries there: `P Hᵀ` and `H P Hᵀ` from those columns alone, `O(n·q·M)` instead
+/// of `O(n²·M)` for a dense `H` over every map state.
+#[derive(Default)]
+struct MeasuredColumns {
+    cols: Vec<usize>,
+    /// `H`'s column for each of `cols`, as `M` entries each.
+    h: Vec<f64>,
+}
+
+impl MeasuredColumns {
+    fn push_block<const M: usize, S>(
+        &mut self,
+        first: usize,
+        block: nalgebra::Matrix<f64, nalgebra::Const<M>, nalgebra::Dyn, S>,
+    ) where
+        S: nalgebra::storage::Storage<f64, nalgebra::Const<M>, nalgebra::Dyn>,
+    {
+        for (c, col) in block.column_iter().enumerate() {
+            self.cols.push(first + c);
+            self.h.extend(col.iter());
+        }
+    }
+
+    fn h_col<const M: usize>(&self, c: usize) -> &[f64] {
+        &self.h[c * M..(c + 1) * M]
+    }
+
+    /// `P Hᵀ` (n × M).
+    fn p_ht<const M: usize>(&self, p: &DMatrix<f64>) -> DMatrix<f64> {
+        let mut pht = DMatrix::<f64>::zeros(p.nrows(), M);
+        for (c, &col) in self.cols.iter().enumerate() {
+            for (j, &h_jc) in self.h_col::<M>(c).iter().enumerate() {
+                if h_jc != 0.0 {
+                    pht.column_mut(j).axpy(h_jc, &p.column(col), 1.0);
+                }
+            }
+        }
+        pht
+    }
+
+    /// `H (P Hᵀ)` (M × M).
+    fn h_p_ht<const M: usize>(&self, pht: &DMatrix<f64>) -> DMatrix<f64> {
+        let mut s = DMatrix::<f64>::zeros(M, M);
+        for (c, &col) in self.cols.iter().enumerate() {
+            for (j, &h_jc) in self.h_col::<M>(c).iter().enumerate() {
+                for i in 0..M {
+                    s[(j, i)] += h_jc * pht[(col, i)];
+                }
+            }
+        }
+        s
+    }
+}
+
+/// Joseph form through `P Hᵀ` and `S = H P Hᵀ + R`, exact for any gain (the Schmidt rows
+/// too): `(I − KH) P (I − KH)ᵀ + K R Kᵀ = P − K (PHᵀ)ᵀ + (K S − PHᵀ) Kᵀ`, 2·M rank-one
+/// corrections to the lower triangle (their sum is symmetric), mirrored to the upper.
+fn joseph_low_rank(p: &mut DMatrix<f64>, k: &DMatrix<f64>, pht: &DMatrix<f64>, s: &DMatrix<f64>) {
+    let g = k * s - pht;
+    for j in 0..k.ncols() {
+        p.syger(-1.0, &k.column(j), &pht.column(j), 1.0);
+        p.syger(1.0, &g.column(j), &k.column(j), 1.0);
+    }
+    p.fill_upper_triangle_with_lower_triangle();
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -798,6 +872,82 @@ mod tests {
             rho,
             d_l: rho,
             a_l: Vec3::x(),
+        }
+    }
+
+    /// A filter with three planes' map states and a random positive-definite augmented
+    /// covariance (n = 24).
+    fn filter_with_map_states(consider_only: bool, seed: u64) -> Filter {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        let x0 = NavState {
+            t_ns: 0,
+            p_g_i: Vec3::zeros(),
+            v_g_i: Vec3::zeros(),
+            q_g_i: crate::conventions::Quat::identity(),
+            b_a: Vec3::zeros(),
+            b_g: Vec3::zeros(),
+        };
+        let cfg = FilterConfig {
+            map_error_consider_only: consider_only,
+            ..FilterConfig::default()
+        };
+        let mut f = Filter::new(x0, Mat15::identity(), cfg);
+        for id in 1..=3 {
+            let wall = Plane {
+                sigma_d: 0.05,
+                sigma_normal: 0.005,
+                ..Plane::vertical_wall(
+                    id,
+                    [0.0, 10.0 * id as f64],
+                    [5.0, 10.0 * id as f64],
+                    -1.0,
+                    0.0,
+                )
+            };
+            f.map_err.slot_for(&wall, 0).expect("a slot");
+        }
+        let l = DMatrix::<f64>::from_fn(24, 24, |_, _| rng.random_range(-1.0..1.0));
+        let p = &l * l.transpose() + DMatrix::<f64>::identity(24, 24) * 0.1;
+        f.p.copy_from(&p.view((0, 0), (15, 15)));
+        f.map_err.pxc.copy_from(&p.view((0, 15), (15, 9)));
+        f.map_err.pcc.copy_from(&p.view((15, 15), (9, 9)));
+        f
+    }
+
+    /// Both update paths (Schmidt when the map states are considered, the general one when
+    /// they are estimated) equal the dense Joseph form `(I − KH) P (I − KH)ᵀ + K R Kᵀ` on the
+    /// whole augmented covariance, with the map rows of `K` zeroed for Schmidt.
+    #[test]
+    fn updates_equal_the_dense_joseph_form() {
+        for consider_only in [true, false] {
+            let mut f = filter_with_map_states(consider_only, 7);
+            let p = f.augmented_covariance();
+            let h = SMatrix::<f64, 2, 15>::from_fn(|r, c| ((r * 15 + c) as f64 * 0.37).sin());
+            let hc = SMatrix::<f64, 2, 3>::new(0.3, -1.0, 0.2, 0.7, 0.1, -0.4);
+            let r = SMatrix::<f64, 2, 2>::new(0.02, 0.001, 0.001, 0.03);
+            let mut hd = DMatrix::<f64>::zeros(2, 24);
+            hd.view_mut((0, 0), (2, 15)).copy_from(&h);
+            hd.view_mut((0, 15 + 3), (2, 3)).copy_from(&hc);
+            let rd = DMatrix::from_column_slice(2, 2, r.as_slice());
+            let s = &hd * &p * hd.transpose() + &rd;
+            let mut k = &p * hd.transpose() * s.try_inverse().unwrap();
+            if consider_only {
+                k.rows_mut(15, 9).fill(0.0);
+            }
+            let a = DMatrix::<f64>::identity(24, 24) - &k * &hd;
+            let want = &a * &p * a.transpose() + &k * &rd * k.transpose();
+            let resid = SMatrix::<f64, 2, 1>::new(0.01, -0.02);
+            f.update(&h, None, Some((1, &hc)), &resid, &r).unwrap();
+            let got = f.augmented_covariance();
+            let err = (&got - &want).abs().max();
+            assert!(
+                err < 1e-12 * want.abs().max(),
+                "consider_only {consider_only}: {err:e}"
+            );
+            if consider_only {
+                assert_eq!(got.view((15, 15), (9, 9)), p.view((15, 15), (9, 9)));
+            }
         }
     }
 

@@ -88,6 +88,9 @@ pub struct IntegrityMonitor {
     gnss_rejected_in_row: u32,
     started_ns: Option<TimeNs>,
     status: NavStatus,
+    /// `nis_bounds[n]`: the 99.9% bound of the mean of `n` χ²(2) NIS, memoized (a bisection
+    /// each evaluation was 6% of a bag replay's time).
+    nis_bounds: Vec<f64>,
 }
 
 impl IntegrityMonitor {
@@ -99,6 +102,7 @@ impl IntegrityMonitor {
             gnss_rejected_in_row: 0,
             started_ns: None,
             status: NavStatus::Initializing,
+            nis_bounds: Vec::new(),
         }
     }
 
@@ -158,6 +162,16 @@ impl IntegrityMonitor {
         }
     }
 
+    fn nis_mean_bound(&mut self, n: usize) -> f64 {
+        if self.nis_bounds.len() <= n {
+            self.nis_bounds.resize(n + 1, f64::NAN);
+        }
+        if self.nis_bounds[n].is_nan() {
+            self.nis_bounds[n] = chi2_mean_band(2.0, n, 0.999).1;
+        }
+        self.nis_bounds[n]
+    }
+
     /// The status at `now` with horizontal 1σ `sigma_h_m`.
     pub fn evaluate(&mut self, now: TimeNs, sigma_h_m: f64) -> NavStatus {
         let Some(t0) = self.started_ns else {
@@ -177,6 +191,7 @@ impl IntegrityMonitor {
         let gnss_lost = (gnss_disagrees && !lidar_vouches)
             || self.gnss_rejected_in_row >= self.cfg.lost_gnss_rejections_vouched;
         let full_window = now - t0 >= s_to_ns(self.cfg.window_s);
+        let nis_high = assoc > 0 && nis / assoc as f64 > self.nis_mean_bound(assoc as usize);
         self.status = if !(sigma_h_m <= self.cfg.lost_sigma_h_m)
             || (full_window && (lidar_lost || gnss_lost))
         {
@@ -185,7 +200,7 @@ impl IntegrityMonitor {
             || gnss_disagrees
             || (assoc == 0 && self.gnss_applied.is_empty())
             || sigma_h_m > self.cfg.degraded_sigma_h_m
-            || (assoc > 0 && nis / assoc as f64 > chi2_mean_band(2.0, assoc as usize, 0.999).1)
+            || nis_high
         {
             NavStatus::Degraded
         } else {

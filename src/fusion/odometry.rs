@@ -257,7 +257,7 @@ impl Filter {
         if nis > self.aid_gates[M - 1] {
             return Err(OdometryError::Outlier { what, nis });
         }
-        self.update_nav(h, ha, resid, r)?;
+        self.update(h, ha, None, resid, r)?;
         Ok(nis)
     }
 }
