@@ -2,17 +2,19 @@
 //! with rosbags' CDR and type hashes (`tests/python/ros_bridge_client.py`, written from
 //! rmw_zenoh's design document), over a real Zenoh session on loopback (scouting off).
 //!
-//! The client publishes IMU samples, scans and fixes on rmw_zenoh keys with attachments, and a
-//! faulty sample of each kind; the bridge must turn every good one into the project's message
-//! with the frames converted exactly (FLU → FRD flips y and z: the expected values below are
-//! written out, so a flipped sign fails), count every bad one by reason, and turn the
+//! The client publishes IMU samples, scans, fixes and wheel Odometry on rmw_zenoh keys with
+//! attachments, serves `/tf_static` from a publication cache, and a faulty sample of each kind;
+//! the bridge must turn every good one into the project's message with the frames converted
+//! exactly (FLU → FRD flips y and z, the wheel velocity is rotated from the yawed rear-axle
+//! frame: the expected values below are written out, so a flipped sign fails), learn
+//! `/tf_static` by asking the cache, count every bad one by reason, and turn the
 //! propagator's `NavMsg`s into Odometry, pose, `/tf` and diagnostics that rosbags decodes to
 //! the same state in ENU/FLU.
 
 mod common;
 
 use lidar_ins::msg::{
-    decode, encode, keys, GnssMsg, ImuMsg, Integrity, NavMsg, NavStatus, ScanMsg,
+    decode, encode, keys, GnssMsg, ImuMsg, Integrity, NavMsg, NavStatus, OdomMsg, ScanMsg,
 };
 use lidar_ins::ros::live::Refusal;
 use lidar_ins::ros::rmw_zenoh as rz;
@@ -40,6 +42,8 @@ fn mapping() -> RosConfig {
         topic("/scan/front", Role::Lidar, Some("front")),
         topic("/gnss/fix", Role::Gnss, None),
         topic("/ground_truth", Role::Truth, None),
+        topic("/wheel/odom", Role::WheelOdometry, None),
+        topic("/tf_static", Role::StaticTf, None),
     ];
     cfg
 }
@@ -112,6 +116,7 @@ struct Run {
     imu: Samples,
     scans: Samples,
     gnss: Samples,
+    odom: Samples,
 }
 
 /// Bridge + lins-side session + the Python client; NavMsgs at 100 Hz until the client is done.
@@ -147,6 +152,10 @@ fn run_bridge(shards: u32) -> Run {
         );
         let gnss = collect(
             subscribe(&lins, keys::gnss(&vehicle)).await.unwrap(),
+            stop.clone(),
+        );
+        let odom = collect(
+            subscribe(&lins, keys::odom(&vehicle)).await.unwrap(),
             stop.clone(),
         );
         let section = RosSection {
@@ -202,6 +211,7 @@ fn run_bridge(shards: u32) -> Run {
             imu: imu.await.unwrap(),
             scans: scans.await.unwrap(),
             gnss: gnss.await.unwrap(),
+            odom: odom.await.unwrap(),
         };
         lins.close().await.unwrap();
         bridge_session.close().await.unwrap();
@@ -218,6 +228,7 @@ fn the_bridge_speaks_rmw_zenoh_both_ways() {
     check_imu(r, &run.imu);
     check_scans(r, &run.scans, 2);
     check_gnss(r, &run.gnss);
+    check_wheel(r, &run.odom, &run.counts);
     check_refusals(r, &run.counts, &run.metrics);
     check_odometry(r);
     check_pose_tf_and_diagnostics(r);
@@ -262,15 +273,23 @@ fn check_tokens(r: &Value, zid: &str) {
         h("sensor_msgs/msg/NavSatFix")
     ));
     has(format!(
-        "{pre}/4/MP/%/%/lidar_ins/%lidar_ins%odometry/nav_msgs::msg::dds_::Odometry_/{}/{q}",
+        "{pre}/4/MS/%/%/lidar_ins/%wheel%odom/nav_msgs::msg::dds_::Odometry_/{}/{q}",
         h("nav_msgs/msg/Odometry")
     ));
     has(format!(
-        "{pre}/6/MP/%/%/lidar_ins/%tf/tf2_msgs::msg::dds_::TFMessage_/{}/{q}",
+        "{pre}/5/MS/%/%/lidar_ins/%tf_static/tf2_msgs::msg::dds_::TFMessage_/{}/{q}",
+        h("tf2_msgs/msg/TFMessage")
+    ));
+    has(format!(
+        "{pre}/6/MP/%/%/lidar_ins/%lidar_ins%odometry/nav_msgs::msg::dds_::Odometry_/{}/{q}",
+        h("nav_msgs/msg/Odometry")
+    ));
+    has(format!(
+        "{pre}/8/MP/%/%/lidar_ins/%tf/tf2_msgs::msg::dds_::TFMessage_/{}/{q}",
         h("tf2_msgs/msg/TFMessage")
     ));
     let ours = tokens.iter().filter(|t| t.contains(zid)).count();
-    assert_eq!(ours, 8, "node, 3 subscriptions, 4 publishers: {tokens:?}");
+    assert_eq!(ours, 10, "node, 5 subscriptions, 4 publishers: {tokens:?}");
 }
 
 /// Every IMU sample, FLU → FRD exactly (y and z negated), stamps to the nanosecond.
@@ -338,6 +357,50 @@ fn check_gnss(r: &Value, got: &Samples) {
         // ENU σ_E 1, σ_N 2, σ_U 3: horizontal √((4 + 1)/2), vertical 3
         assert!((m.sigma_h - 2.5f64.sqrt()).abs() < 1e-12 && (m.sigma_v - 3.0).abs() < 1e-12);
     }
+}
+
+/// Every wheel Odometry after `/tf_static` came from the cache, as `lins/<vehicle>/odom`: the
+/// stamp exact, the speed the rear-axle frame's velocity rotated by its yaw ψ into base_link
+/// (the IMU frame), FLU x = FRD x: `cos ψ v_x − sin ψ v_y`, written out here and as the client
+/// computed it from the quaternion (1e-12); the opposite rotation is told apart.
+fn check_wheel(r: &Value, got: &Samples, counts: &ros_bridge::BridgeCounts) {
+    let sent = r["sent"]["wheel"].as_array().unwrap();
+    let yaw = r["static_tf"]["rear_axle_yaw"].as_f64().unwrap();
+    let msgs: Vec<OdomMsg> = got.iter().map(|(_, b)| decode(b).unwrap()).collect();
+    assert_eq!(
+        msgs.len(),
+        sent.len(),
+        "every good wheel sample, no bad one"
+    );
+    assert!(got.iter().all(|(k, _)| k == "lins/car1/odom"));
+    let mut told_apart = 0.0f64;
+    for (m, s) in msgs.iter().zip(sent) {
+        let v = vec(&s["v_flu"]);
+        let want = yaw.cos() * v[0] - yaw.sin() * v[1];
+        assert_eq!(m.t_ns, s["t_ns"].as_i64().unwrap());
+        assert!(
+            (m.speed_mps - want).abs() < 1e-12,
+            "{} vs {want}",
+            m.speed_mps
+        );
+        assert!((m.speed_mps - s["speed_mps"].as_f64().unwrap()).abs() < 1e-12);
+        told_apart = told_apart.max((want - (yaw.cos() * v[0] + yaw.sin() * v[1])).abs());
+    }
+    assert!(
+        told_apart > 0.2,
+        "the samples tell a flipped rotation apart"
+    );
+    assert!(
+        msgs.iter().any(|m| m.speed_mps < 0.0),
+        "reversing keeps its sign"
+    );
+    let queries = r["static_tf"]["queries"].as_u64().unwrap();
+    assert_eq!(queries, 1, "one query, after the frame was missing");
+    assert_eq!(counts.bridged.get("/tf_static"), Some(&queries));
+    assert_eq!(
+        counts.bridged.get("/wheel/odom"),
+        Some(&(sent.len() as u64))
+    );
 }
 
 /// Each faulty sample counted once under its reason, in the counts and the metrics; the one
@@ -474,7 +537,14 @@ fn the_shipped_bridge_config_loads_and_bad_ones_are_named() {
     let topics: Vec<&str> = opts.inputs.iter().map(|i| i.topic.as_str()).collect();
     assert_eq!(
         topics,
-        ["/imu/data", "/scan/right", "/scan/left", "/gnss/fix"]
+        [
+            "/imu/data",
+            "/scan/right",
+            "/scan/left",
+            "/gnss/fix",
+            "/wheel/odom",
+            "/tf_static"
+        ]
     );
     let dir = common::temp_dir("ros-bridge-cfg");
     let write = |name: &str, text: &str| {

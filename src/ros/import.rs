@@ -7,7 +7,7 @@
 //! (GNSS, scans by sensor, IMU, truth), so a bag of a drive replays exactly like the drive's log.
 //! Every message that cannot be used is counted by reason; none aborts the import.
 
-use crate::conventions::{ros as rc, s_to_ns, TimeNs, Vec3};
+use crate::conventions::{ros as rc, s_to_ns, Quat, TimeNs, Vec3};
 use crate::fusion::{Extrinsics, GnssFix, WheelSpeed};
 use crate::geo::{Datum, Geodetic};
 use crate::ins::{ImuSample, NavState};
@@ -507,18 +507,13 @@ impl Importer {
         gnss_fix(&m, datum, cfg, self.routes[i].offset_ns)
     }
 
-    /// A wheel topic's body velocity (FLU, at its frame's origin: the rear-axle centre) → the
-    /// forward speed `^I v_R,x` the filter's wheel-speed model reads (`fusion::odometry`).
+    /// A wheel topic's message → the filter's wheel speed, its frame related to the IMU's
+    /// through `/tf_static`.
     fn wheel(&mut self, i: usize, data: &[u8]) -> Result<WheelSpeed, Drop> {
-        let (stamp_ns, frame, v_flu) = wheel_velocity(self.routes[i].cfg.role, data)?;
-        if !v_flu.iter().all(|x| x.is_finite()) {
-            return Err(Drop::NonFinite);
-        }
+        let (role, offset) = (self.routes[i].cfg.role, self.routes[i].offset_ns);
         let imu = self.imu_frame.clone();
-        let in_imu = self.between(&imu, &frame).ok_or(Drop::MissingFrame)?;
-        Ok(WheelSpeed {
-            t_ns: stamp_ns + self.routes[i].offset_ns,
-            speed_mps: rc::frd_from_flu(&(in_imu.q * v_flu)).x,
+        wheel_speed(role, data, offset, |frame| {
+            self.between(&imu, frame).map(|r| r.q)
         })
     }
 
@@ -653,6 +648,27 @@ fn first_message(role: Role, data: &[u8], offset: TimeNs) -> Option<FirstMessage
     })
 }
 
+/// A wheel topic's body velocity (FLU, at its frame's origin: the rear-axle centre) → the
+/// forward speed `^I v_R,x` the filter's wheel-speed model reads (`fusion::odometry`).
+/// `q_imu_of(frame)` is the rotation of the velocity's frame in the IMU frame (FLU; `None`: tf
+/// does not relate them). Shared by a bag's import and the live bridge (`ros::live`).
+pub fn wheel_speed(
+    role: Role,
+    data: &[u8],
+    offset: TimeNs,
+    q_imu_of: impl FnOnce(&str) -> Option<Quat>,
+) -> Result<WheelSpeed, Drop> {
+    let (stamp_ns, frame, v_flu) = wheel_velocity(role, data)?;
+    if !v_flu.iter().all(|x| x.is_finite()) {
+        return Err(Drop::NonFinite);
+    }
+    let q_imu_frame = q_imu_of(&frame).ok_or(Drop::MissingFrame)?;
+    Ok(WheelSpeed {
+        t_ns: stamp_ns + offset,
+        speed_mps: rc::frd_from_flu(&(q_imu_frame * v_flu)).x,
+    })
+}
+
 /// A wheel topic's stamp, velocity frame and linear velocity (FLU): `Odometry`'s twist is in
 /// `child_frame_id`, a `TwistWithCovarianceStamped` in its header's frame (REP-105).
 fn wheel_velocity(role: Role, data: &[u8]) -> Result<(TimeNs, String, Vec3), Drop> {
@@ -678,14 +694,20 @@ fn lidar_config(
     })?;
     Ok(LidarConfig {
         name: cfg.lidar_name(),
-        extrinsics: Extrinsics {
-            q_i_l: rc::q_frd_sensor(&imu_l.q),
-            p_i_l: rc::frd_from_flu(&imu_l.t),
-        },
+        extrinsics: extrinsics_in_imu(imu_l),
         range_max_m: cfg.range_max_m.unwrap_or(range_max),
         aiding_rate_hz: cfg.aiding_rate_hz,
         extractor,
     })
+}
+
+/// A sensor's extrinsics in I (FRD) from the FLU transform `imu ← sensor`:
+/// `q_i_l = q_frd_sensor(q)`, `p_i_l = frd_from_flu(t)`.
+pub fn extrinsics_in_imu(imu_sensor: &Rigid) -> Extrinsics {
+    Extrinsics {
+        q_i_l: rc::q_frd_sensor(&imu_sensor.q),
+        p_i_l: rc::frd_from_flu(&imu_sensor.t),
+    }
 }
 
 /// `sensor_msgs/Imu` (FLU) → ω_m, a_m in I (FRD).

@@ -1,18 +1,21 @@
 //! The live ROS 2 bridge's conversions, pure (the session and its tasks are
 //! `service::ros_bridge`'s): rmw_zenoh samples of the mapped sensor topics → the filter's inputs,
 //! with the same conversions as a bag's import (`ros::import`: FLU → FRD, REP-117 no-returns,
-//! WGS84 → NED through the datum); and the propagator's navigation state → `nav_msgs/Odometry`,
+//! WGS84 → NED through the datum, wheel velocity into the IMU frame through `/tf_static`); and the propagator's navigation state → `nav_msgs/Odometry`,
 //! `geometry_msgs/PoseWithCovarianceStamped`, `/tf` and `diagnostic_msgs/DiagnosticArray`
 //! (FRD/NED → FLU/ENU through [`crate::conventions::ros`] only). Every refusal has a reason.
 
 use crate::conventions::{ros as rc, Mat3, Quat, TimeNs, Vec3};
 use crate::fusion::integrity::NavStatus;
-use crate::fusion::GnssFix;
+use crate::fusion::{Extrinsics, GnssFix, WheelSpeed};
 use crate::geo::Datum;
 use crate::ins::ImuSample;
 use crate::lidar::Scan;
-use crate::ros::cdr::{self, RawQuat, Stamp, StampRange};
-use crate::ros::import::{gnss_fix, imu_sample, scan_of, Drop, NoReturns};
+use crate::ros::cdr::{self, RawQuat, Stamp, StampRange, Transform};
+use crate::ros::frames::{FrameError, Frames};
+use crate::ros::import::{
+    extrinsics_in_imu, gnss_fix, imu_sample, scan_of, wheel_speed, Drop, NoReturns,
+};
 use crate::ros::rmw_zenoh::{self as rz, Attachment, KeyMatch, MsgType, NameError, TopicName};
 use crate::ros::topics::{Role, RosConfig, TopicConfig};
 use std::collections::HashMap;
@@ -38,10 +41,14 @@ pub enum Refusal {
     Attachment,
     /// The converted message fails the project's wire validation (`msg::Validate`).
     Invalid,
+    /// A wheel velocity's frame that `/tf_static` (so far) does not relate to the IMU frame.
+    MissingFrame,
+    /// A `/tf_static` transform that is not finite or not a unit rotation.
+    BadTransform,
 }
 
 impl Refusal {
-    pub const ALL: [Refusal; 9] = [
+    pub const ALL: [Refusal; 11] = [
         Refusal::Decode,
         Refusal::NonFinite,
         Refusal::NoFix,
@@ -51,6 +58,8 @@ impl Refusal {
         Refusal::TypeHash,
         Refusal::Attachment,
         Refusal::Invalid,
+        Refusal::MissingFrame,
+        Refusal::BadTransform,
     ];
 
     pub fn label(self) -> &'static str {
@@ -64,6 +73,8 @@ impl Refusal {
             Refusal::TypeHash => "type_hash",
             Refusal::Attachment => "attachment",
             Refusal::Invalid => "invalid",
+            Refusal::MissingFrame => "missing_frame",
+            Refusal::BadTransform => "bad_transform",
         }
     }
 }
@@ -76,6 +87,8 @@ impl From<Drop> for Refusal {
             Drop::BadCoordinates => Refusal::BadCoordinates,
             Drop::BadScanLayout => Refusal::BadScanLayout,
             Drop::UnknownType => Refusal::UnknownType,
+            Drop::MissingFrame => Refusal::MissingFrame,
+            Drop::BadTransform => Refusal::BadTransform,
             _ => Refusal::Decode,
         }
     }
@@ -93,6 +106,8 @@ pub enum InputError {
     NoImu,
     #[error("topic '{topic}': a second IMU topic ('{first}' drives the filter)")]
     ExtraImu { topic: String, first: String },
+    #[error("topic '{topic}': a second wheel topic ('{first}' drives the filter)")]
+    ExtraWheel { topic: String, first: String },
     #[error("lidar name '{name}' of topic '{topic}' is used twice")]
     DuplicateLidar { topic: String, name: String },
 }
@@ -106,8 +121,8 @@ pub struct Input {
     pub cfg: TopicConfig,
 }
 
-/// The mapping's IMU, LIDAR and GNSS topics (in file order; other roles are a bag's only), and
-/// the datum when a GNSS topic needs it.
+/// The mapping's IMU, LIDAR, GNSS, wheel and `/tf_static` topics (in file order; `truth` is a
+/// bag's only), and the datum when a GNSS topic needs it.
 pub fn inputs(cfg: &RosConfig) -> Result<(Vec<Input>, Option<Datum>), InputError> {
     let mut out: Vec<Input> = Vec::new();
     for t in &cfg.topic {
@@ -115,7 +130,10 @@ pub fn inputs(cfg: &RosConfig) -> Result<(Vec<Input>, Option<Datum>), InputError
             Role::Imu => rz::IMU,
             Role::Lidar => rz::LASER_SCAN,
             Role::Gnss => rz::NAV_SAT_FIX,
-            _ => continue,
+            Role::WheelOdometry => rz::ODOMETRY,
+            Role::WheelSpeed => rz::TWIST_WITH_COVARIANCE_STAMPED,
+            Role::StaticTf => rz::TF_MESSAGE,
+            Role::Truth | Role::Ignore => continue,
         };
         let topic = TopicName::new(&t.topic).map_err(|why| InputError::Name {
             topic: t.topic.clone(),
@@ -145,15 +163,25 @@ pub fn inputs(cfg: &RosConfig) -> Result<(Vec<Input>, Option<Datum>), InputError
     Ok((out, datum))
 }
 
-/// One IMU drives the filter; LIDAR names key the scans (`lins/<vehicle>/lidar/<name>/…`).
+/// One IMU and one wheel topic drive the filter; LIDAR names key the scans
+/// (`lins/<vehicle>/lidar/<name>/…`).
 fn check_unique(seen: &[Input], t: &TopicConfig) -> Result<(), InputError> {
-    if t.role == Role::Imu {
-        if let Some(first) = seen.iter().find(|i| i.role == Role::Imu) {
-            return Err(InputError::ExtraImu {
-                topic: t.topic.clone(),
-                first: first.cfg.topic.clone(),
-            });
-        }
+    let first_of = |wheel: bool| {
+        seen.iter()
+            .find(|i| i.role.is_wheel() == wheel && (wheel || i.role == Role::Imu))
+            .map(|i| i.cfg.topic.clone())
+    };
+    if let (Role::Imu, Some(first)) = (t.role, first_of(false)) {
+        return Err(InputError::ExtraImu {
+            topic: t.topic.clone(),
+            first,
+        });
+    }
+    if let (true, Some(first)) = (t.role.is_wheel(), first_of(true)) {
+        return Err(InputError::ExtraWheel {
+            topic: t.topic.clone(),
+            first,
+        });
     }
     if t.role == Role::Lidar {
         let name = t.lidar_name();
@@ -176,20 +204,31 @@ pub enum Converted {
     Imu(ImuSample),
     Scan(Scan),
     Gnss(GnssFix),
+    Wheel(WheelSpeed),
+    /// `/tf_static` transforms (FLU), each checked: for the [`StaticTree`].
+    StaticTf(Vec<Transform>),
+}
+
+/// What a conversion needs besides the sample: the graph's domain, the datum of NavSatFix, and
+/// the `/tf_static` tree learned so far (wheel frames).
+#[derive(Debug, Clone, Copy)]
+pub struct Env<'a> {
+    pub domain_id: u32,
+    pub datum: Option<&'a Datum>,
+    pub tree: &'a StaticTree,
 }
 
 /// One sample of an input topic → its attachment and the filter's input. Checked in order: the
 /// key's type and hash, the attachment, then the CDR payload and its values.
 pub fn convert(
     input: &Input,
-    domain_id: u32,
-    datum: Option<&Datum>,
+    env: &Env,
     key: &str,
     payload: &[u8],
     attachment: Option<&[u8]>,
     no_returns: &mut NoReturns,
 ) -> Result<(Attachment, Converted), Refusal> {
-    match rz::match_key(key, domain_id, &input.topic, &input.ty) {
+    match rz::match_key(key, env.domain_id, &input.topic, &input.ty) {
         KeyMatch::Exact => {}
         KeyMatch::OtherHash(_) => return Err(Refusal::TypeHash),
         KeyMatch::OtherType(_) | KeyMatch::NotThisTopic => return Err(Refusal::UnknownType),
@@ -208,12 +247,69 @@ pub fn convert(
         }
         Role::Gnss => {
             let m = cdr::nav_sat_fix(payload).map_err(|_| Refusal::Decode)?;
-            let d = datum.ok_or(Refusal::BadCoordinates)?;
+            let d = env.datum.ok_or(Refusal::BadCoordinates)?;
             Converted::Gnss(gnss_fix(&m, d, &input.cfg, offset)?)
         }
-        _ => return Err(Refusal::UnknownType),
+        Role::WheelOdometry | Role::WheelSpeed => {
+            Converted::Wheel(wheel_speed(input.role, payload, offset, |frame| {
+                env.tree.q_imu(frame)
+            })?)
+        }
+        Role::StaticTf => Converted::StaticTf(static_transforms(payload)?),
+        Role::Truth | Role::Ignore => return Err(Refusal::UnknownType),
     };
     Ok((att, converted))
+}
+
+/// A `TFMessage`'s transforms, every one finite with a unit rotation (else none is taken).
+fn static_transforms(payload: &[u8]) -> Result<Vec<Transform>, Refusal> {
+    let ts = cdr::tf_message(payload).map_err(|_| Refusal::Decode)?;
+    let mut check = Frames::default();
+    if ts.iter().any(|t| check.add(t).is_err()) {
+        return Err(Refusal::BadTransform);
+    }
+    Ok(ts)
+}
+
+/// What the bridge learned from `/tf_static` (FLU, as ROS sends it), resolved through the
+/// vehicle frame `base`; `imu` is the IMU's frame (the outputs' body frame), which is I.
+#[derive(Debug, Clone)]
+pub struct StaticTree {
+    frames: Frames,
+    base: String,
+    imu: String,
+}
+
+impl StaticTree {
+    pub fn new(base: &str, imu: &str) -> StaticTree {
+        StaticTree {
+            frames: Frames::default(),
+            base: base.to_string(),
+            imu: imu.to_string(),
+        }
+    }
+
+    /// Take checked transforms (`Converted::StaticTf`); a later one of a child replaces it.
+    pub fn add(&mut self, ts: &[Transform]) {
+        for t in ts {
+            let _ = self.frames.add(t);
+        }
+    }
+
+    /// The rotation of `frame` in the IMU frame (FLU); the IMU's own frame needs no tf.
+    pub fn q_imu(&self, frame: &str) -> Option<Quat> {
+        if frame == self.imu {
+            return Some(Quat::identity());
+        }
+        let r = self.frames.between(&self.base, &self.imu, frame).ok()?;
+        Some(r.q)
+    }
+
+    /// A sensor frame's extrinsics in I (FRD), as a bag's import puts them in a log header.
+    pub fn extrinsics(&self, frame: &str) -> Result<Extrinsics, FrameError> {
+        let r = self.frames.between(&self.base, &self.imu, frame)?;
+        Ok(extrinsics_in_imu(&r))
+    }
 }
 
 /// Sequence numbers per publisher GID: samples the network lost (or a publisher skipped) show
@@ -401,6 +497,71 @@ mod tests {
         assert_eq!(t[21], -1.0);
         assert_eq!(o.transform.translation, o.pose.position);
         assert_eq!(o.odometry.stamp.nanosec, 500_000_000);
+    }
+
+    /// A `TwistWithCovarianceStamped` of `frame`, as rmw_zenoh carries it on `/wheel/twist`.
+    fn wheel_twist(frame: &str, v_flu: Vec3) -> (Input, String, Vec<u8>) {
+        let mut w = cdr::Writer::new();
+        w.header(&Stamp::of(1_700_000_000_250_000_000).unwrap(), frame);
+        w.vec3(&v_flu);
+        w.vec3(&Vec3::zeros());
+        w.f64s(&[0.0; 36]);
+        let input = Input {
+            topic: TopicName::new("/wheel/twist").unwrap(),
+            role: Role::WheelSpeed,
+            ty: rz::TWIST_WITH_COVARIANCE_STAMPED,
+            cfg: TopicConfig::default_for("/wheel/twist", Role::WheelSpeed),
+        };
+        let key = rz::topic_key(0, &input.topic, &input.ty);
+        (input, key, w.finish())
+    }
+
+    #[test]
+    fn wheel_speed_is_the_velocity_in_the_imu_frame_once_tf_static_relates_them() {
+        // the IMU is yawed 90° left in base_link: base_link's x is the IMU's −y (FLU)
+        let q = Quat::from_euler_angles(0.0, 0.0, std::f64::consts::FRAC_PI_2);
+        let mut tree = StaticTree::new("base_link", "imu_link");
+        let att = Attachment {
+            sequence_number: 1,
+            source_timestamp_ns: 0,
+            gid: [7; 16],
+        }
+        .encode();
+        let convert_in = |tree: &StaticTree, frame: &str| {
+            let (input, key, payload) = wheel_twist(frame, Vec3::new(2.0, 0.5, 0.0));
+            let env = Env {
+                domain_id: 0,
+                datum: None,
+                tree,
+            };
+            let mut nr = NoReturns::default();
+            convert(&input, &env, &key, &payload, Some(&att), &mut nr).map(|(_, c)| c)
+        };
+        assert_eq!(convert_in(&tree, "base_link"), Err(Refusal::MissingFrame));
+        tree.add(&[Transform {
+            parent: "base_link".into(),
+            child: "imu_link".into(),
+            translation: Vec3::new(0.5, 0.0, 0.2),
+            rotation: RawQuat([q.i, q.j, q.k, q.w]),
+        }]);
+        // (2, 0.5) in base_link is (0.5, −2) in the IMU's FLU axes: forward 0.5 m/s
+        let Ok(Converted::Wheel(w)) = convert_in(&tree, "base_link") else {
+            panic!("not converted")
+        };
+        assert_eq!(w.t_ns, 1_700_000_000_250_000_000);
+        assert!((w.speed_mps - 0.5).abs() < 1e-12, "{}", w.speed_mps);
+        let Ok(Converted::Wheel(w)) = convert_in(&tree, "imu_link") else {
+            panic!("the IMU's own frame needs no tf")
+        };
+        assert!((w.speed_mps - 2.0).abs() < 1e-12);
+        assert_eq!(convert_in(&tree, "odom_link"), Err(Refusal::MissingFrame));
+        // base_link's origin in the IMU frame: (0, 0.5, −0.2) in FLU, (0, −0.5, 0.2) in FRD
+        let e = tree.extrinsics("base_link").unwrap();
+        assert!(
+            (e.p_i_l - Vec3::new(0.0, -0.5, 0.2)).norm() < 1e-12,
+            "{}",
+            e.p_i_l
+        );
     }
 
     #[test]

@@ -51,6 +51,11 @@ pub const ODOMETRY: MsgType = MsgType {
     dds_name: "nav_msgs::msg::dds_::Odometry_",
     hash: "RIHS01_3cc97dc7fb7502f8714462c526d369e35b603cfc34d946e3f2eda2766dfec6e0",
 };
+pub const TWIST_WITH_COVARIANCE_STAMPED: MsgType = MsgType {
+    ros_name: "geometry_msgs/msg/TwistWithCovarianceStamped",
+    dds_name: "geometry_msgs::msg::dds_::TwistWithCovarianceStamped_",
+    hash: "RIHS01_77b67434531e6529b7a0091357b186b6ebdb17fd9ffd3e0c7ce9d3fb11a44563",
+};
 pub const POSE_WITH_COVARIANCE_STAMPED: MsgType = MsgType {
     ros_name: "geometry_msgs/msg/PoseWithCovarianceStamped",
     dds_name: "geometry_msgs::msg::dds_::PoseWithCovarianceStamped_",
@@ -68,11 +73,12 @@ pub const DIAGNOSTIC_ARRAY: MsgType = MsgType {
 };
 
 /// Every type of the table.
-pub const TYPES: [MsgType; 7] = [
+pub const TYPES: [MsgType; 8] = [
     IMU,
     LASER_SCAN,
     NAV_SAT_FIX,
     ODOMETRY,
+    TWIST_WITH_COVARIANCE_STAMPED,
     POSE_WITH_COVARIANCE_STAMPED,
     TF_MESSAGE,
     DIAGNOSTIC_ARRAY,

@@ -1,7 +1,8 @@
 //! The ROS 2 bridge stage (`lidar-ins ros-bridge`): a node on the vehicle's ROS 2 graph over
 //! rmw_zenoh (`ros::rmw_zenoh`; `schemas/ros.md`). The mapped sensor topics (IMU, LaserScan,
-//! NavSatFix) in — CDR with rmw_zenoh's attachment — the project's postcard messages out on
-//! `lins/<vehicle>/…`, as a vehicle source publishes them (`service::source`); and the
+//! NavSatFix, wheel Odometry or TwistWithCovarianceStamped) in — CDR with rmw_zenoh's
+//! attachment — the project's postcard messages out on `lins/<vehicle>/…`, as a vehicle source
+//! publishes them (`service::source`); `/tf_static` in, for the wheel frame; and the
 //! propagator's `NavMsg` in, `nav_msgs/Odometry`, `PoseWithCovarianceStamped`, `/tf` and
 //! `/diagnostics` out. Liveliness tokens put the node and its topics in `ros2 node list` and
 //! `ros2 topic list`. Postcard stays the internal wire; ROS 2 is an edge. Wiring only: every
@@ -11,17 +12,21 @@ use super::telemetry::{HealthStatus, RateLimit, Telemetry};
 use super::{recv_msg, Ctx, ZenohContext, ZenohOpts};
 use crate::conventions::{ns_to_s, s_to_ns, TimeNs, Vec3};
 use crate::geo::Datum;
-use crate::msg::{encode, keys, quat_from_wire, GnssMsg, ImuMsg, NavMsg, ScanMsg, Validate};
+use crate::msg::{
+    encode, keys, quat_from_wire, GnssMsg, ImuMsg, NavMsg, OdomMsg, ScanMsg, Validate,
+};
 use crate::ros::cdr;
 use crate::ros::import::NoReturns;
-use crate::ros::live::{self, Converted, Input, NavIn, OutFrames, Refusal, Sequences};
+use crate::ros::live::{
+    self, Converted, Env, Input, NavIn, OutFrames, Refusal, Sequences, StaticTree,
+};
 use crate::ros::rmw_zenoh::{self as rz, Attachment, EntityKind, MsgType, Node, Qos, TopicName};
-use crate::ros::topics::RosConfig;
+use crate::ros::topics::{Role, RosConfig};
 use anyhow::Context as _;
 use serde::Deserialize;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicI64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicI64, Ordering};
 use std::sync::{Arc, Mutex};
 use zenoh::qos::CongestionControl;
 use zenoh::Wait;
@@ -105,6 +110,8 @@ impl Default for RosSection {
 pub struct BridgeOpts {
     pub inputs: Vec<Input>,
     pub datum: Option<Datum>,
+    /// The mapping's `base_frame`: `/tf_static` is resolved through it.
+    pub base_frame: String,
     pub domain_id: u32,
     pub node: String,
     pub namespace: String,
@@ -122,10 +129,7 @@ impl BridgeOpts {
     /// Resolve a `[ros]` section over its topic mapping.
     pub fn new(r: &RosSection, mapping: &RosConfig) -> anyhow::Result<BridgeOpts> {
         let (inputs, datum) = live::inputs(mapping)?;
-        for i in inputs
-            .iter()
-            .filter(|i| i.role == crate::ros::topics::Role::Lidar)
-        {
+        for i in inputs.iter().filter(|i| i.role == Role::Lidar) {
             keys::Name::new(&i.cfg.lidar_name())
                 .with_context(|| format!("topic '{}': lidar name", i.cfg.topic))?;
         }
@@ -139,6 +143,7 @@ impl BridgeOpts {
         let opts = BridgeOpts {
             inputs,
             datum,
+            base_frame: mapping.base_frame.clone(),
             domain_id: r.domain_id,
             node: r.node.clone(),
             namespace: r.namespace.clone(),
@@ -269,6 +274,10 @@ struct Shared {
     counts: Mutex<BridgeCounts>,
     refusals: RateLimit,
     opts: BridgeOpts,
+    /// `/tf_static` as learned so far.
+    tree: Mutex<StaticTree>,
+    /// A wheel sample's frame was missing: ask the `/tf_static` publishers' caches again.
+    want_static_tf: AtomicBool,
 }
 
 impl Shared {
@@ -290,11 +299,14 @@ impl Shared {
     }
 }
 
-/// The project's publisher(s) of one input: IMU, GNSS, or a LIDAR's shards.
+/// The project's publisher(s) of one input: IMU, GNSS, wheel speed, a LIDAR's shards; or
+/// none (`/tf_static` feeds the bridge's own tree).
 enum LinsOut {
     Imu(zenoh::pubsub::Publisher<'static>),
     Gnss(zenoh::pubsub::Publisher<'static>),
+    Odom(zenoh::pubsub::Publisher<'static>),
     Scan(Vec<zenoh::pubsub::Publisher<'static>>),
+    StaticTf,
 }
 
 /// Per input topic: its route, its publishers' sequence numbers, its scan count.
@@ -322,13 +334,19 @@ pub async fn run(ctx: Ctx, opts: BridgeOpts) -> anyhow::Result<BridgeCounts> {
         counts: Mutex::new(BridgeCounts::default()),
         refusals: RateLimit::new(std::time::Duration::from_secs(5)),
         opts: opts.clone(),
+        tree: Mutex::new(StaticTree::new(&opts.base_frame, &opts.frames.body)),
+        want_static_tf: AtomicBool::new(true),
     });
     let node = opts.node_of(&session.zid().to_string());
     let mut graph = Graph::new(&session, node.clone());
-    let mut subs = Vec::new();
+    let (mut subs, mut static_tf) = (Vec::new(), Vec::new());
     for input in &opts.inputs {
         let out = lins_publishers(&session, &vehicle, input, opts.shards).await?;
-        subs.push(subscribe_input(&session, &shared, input.clone(), out).await?);
+        let (sub, state) = subscribe_input(&session, &shared, input.clone(), out).await?;
+        if input.role == Role::StaticTf {
+            static_tf.push(state);
+        }
+        subs.push(sub);
         graph.entity(EntityKind::Subscription, &input.topic, &input.ty);
     }
     let outs = ros_outputs(&session, &opts, &mut graph).await?;
@@ -339,9 +357,15 @@ pub async fn run(ctx: Ctx, opts: BridgeOpts) -> anyhow::Result<BridgeCounts> {
         HealthStatus::Ok,
         format!("node {} bridging {} topics", node.name, opts.inputs.len()),
     );
+    let mut tick = tokio::time::interval(std::time::Duration::from_secs(1));
     while !*stop.borrow() {
-        if stop.changed().await.is_err() {
-            break;
+        tokio::select! {
+            changed = stop.changed() => if changed.is_err() { break },
+            _ = tick.tick() => {
+                if shared.want_static_tf.swap(false, Ordering::Relaxed) {
+                    query_static_tf(&session, &shared, &static_tf).await;
+                }
+            }
         }
     }
     tel.set_health(STAGE, HealthStatus::Stopped, "stopped");
@@ -409,11 +433,15 @@ async fn lins_publishers(
     input: &Input,
     shards: u32,
 ) -> anyhow::Result<LinsOut> {
-    use crate::ros::topics::Role;
     Ok(match input.role {
         Role::Imu => LinsOut::Imu(publisher(session, keys::imu(vehicle)).await?),
         Role::Gnss => LinsOut::Gnss(publisher(session, keys::gnss(vehicle)).await?),
-        _ => {
+        Role::WheelOdometry | Role::WheelSpeed => {
+            LinsOut::Odom(publisher(session, keys::odom(vehicle)).await?)
+        }
+        Role::StaticTf => LinsOut::StaticTf,
+        Role::Truth | Role::Ignore => anyhow::bail!("topic '{}' is not bridged", input.topic),
+        Role::Lidar => {
             let name = keys::Name::new(&input.cfg.lidar_name()).map_err(anyhow::Error::msg)?;
             let mut v = Vec::new();
             for shard in 0..shards {
@@ -424,27 +452,52 @@ async fn lins_publishers(
     })
 }
 
+type SharedInput = Arc<Mutex<InputState>>;
+
 /// Subscribe to one input topic under any type and hash (a wrong one is counted, not missed).
 async fn subscribe_input(
     session: &zenoh::Session,
     shared: &Arc<Shared>,
     input: Input,
     out: LinsOut,
-) -> anyhow::Result<zenoh::pubsub::Subscriber<()>> {
+) -> anyhow::Result<(zenoh::pubsub::Subscriber<()>, SharedInput)> {
     let key = rz::topic_key_any_type(shared.opts.domain_id, &input.topic);
-    let state = Mutex::new(InputState {
+    let state = Arc::new(Mutex::new(InputState {
         input,
         out,
         sequences: Sequences::default(),
         scans: 0,
         no_returns: NoReturns::default(),
-    });
-    let sh = shared.clone();
-    session
+    }));
+    let (sh, st) = (shared.clone(), state.clone());
+    let sub = session
         .declare_subscriber(key.clone())
-        .callback(move |s| on_input(&sh, &mut state.lock().expect("input state"), &s))
+        .callback(move |s| on_input(&sh, &mut st.lock().expect("input state"), &s))
         .await
-        .zenoh_context(|| format!("subscriber {key}"))
+        .zenoh_context(|| format!("subscriber {key}"))?;
+    Ok((sub, state))
+}
+
+/// rmw_zenoh's `TRANSIENT_LOCAL` for a late joiner (design.md: a querying subscriber, answered
+/// by each publisher's publication cache): ask for what the `/tf_static` publishers hold; the
+/// replies go where the topic's samples go.
+async fn query_static_tf(session: &zenoh::Session, shared: &Arc<Shared>, inputs: &[SharedInput]) {
+    for state in inputs {
+        let topic = state.lock().expect("input state").input.topic.clone();
+        let key = rz::topic_key_any_type(shared.opts.domain_id, &topic);
+        let (sh, st) = (shared.clone(), state.clone());
+        let sent = session
+            .get(key.clone())
+            .callback(move |reply| {
+                if let Ok(s) = reply.result() {
+                    on_input(&sh, &mut st.lock().expect("input state"), s);
+                }
+            })
+            .await;
+        if let Err(e) = sent {
+            tracing::warn!("{STAGE}: query {key}: {e}");
+        }
+    }
 }
 
 /// One sample of an input topic: convert, validate, publish on `lins/<vehicle>/…`.
@@ -453,18 +506,29 @@ fn on_input(sh: &Shared, st: &mut InputState, s: &zenoh::sample::Sample) {
     let topic = st.input.topic.to_string();
     let payload = s.payload().to_bytes();
     let attachment = s.attachment().map(|a| a.to_bytes());
+    let tree = sh.tree.lock().expect("static tf");
+    let env = Env {
+        domain_id: sh.opts.domain_id,
+        datum: sh.opts.datum.as_ref(),
+        tree: &tree,
+    };
     let converted = live::convert(
         &st.input,
-        sh.opts.domain_id,
-        sh.opts.datum.as_ref(),
+        &env,
         s.key_expr().as_str(),
         &payload,
         attachment.as_deref(),
         &mut st.no_returns,
     );
+    drop(tree);
     let (att, c) = match converted {
         Ok(x) => x,
-        Err(why) => return sh.refuse(&topic, why, s.key_expr().as_str()),
+        Err(why) => {
+            if why == Refusal::MissingFrame {
+                sh.want_static_tf.store(true, Ordering::Relaxed);
+            }
+            return sh.refuse(&topic, why, s.key_expr().as_str());
+        }
     };
     let gaps = st.sequences.observe(&att);
     if gaps > 0 {
@@ -472,7 +536,7 @@ fn on_input(sh: &Shared, st: &mut InputState, s: &zenoh::sample::Sample) {
         let mut cnt = sh.counts.lock().expect("bridge counts");
         *cnt.sequence_gaps.entry(topic.clone()).or_default() += gaps;
     }
-    if let Err(why) = publish_lins(st, c) {
+    if let Err(why) = publish_lins(sh, st, c) {
         return sh.refuse(&topic, Refusal::Invalid, why);
     }
     sh.tel.received(STAGE, &topic);
@@ -489,8 +553,9 @@ fn on_input(sh: &Shared, st: &mut InputState, s: &zenoh::sample::Sample) {
         .observe(started.elapsed().as_secs_f64());
 }
 
-/// The converted sample as the project's message, validated as a receiver would.
-fn publish_lins(st: &mut InputState, c: Converted) -> Result<(), &'static str> {
+/// The converted sample as the project's message, validated as a receiver would (`/tf_static`:
+/// into the tree).
+fn publish_lins(sh: &Shared, st: &mut InputState, c: Converted) -> Result<(), &'static str> {
     let (bytes, publisher) = match (c, &st.out) {
         (Converted::Imu(s), LinsOut::Imu(p)) => {
             let m = ImuMsg::from(&s);
@@ -501,6 +566,15 @@ fn publish_lins(st: &mut InputState, c: Converted) -> Result<(), &'static str> {
             let m = GnssMsg::from(&g);
             m.validate()?;
             (encode(&m), p)
+        }
+        (Converted::Wheel(w), LinsOut::Odom(p)) => {
+            let m = OdomMsg::from(&w);
+            m.validate()?;
+            (encode(&m), p)
+        }
+        (Converted::StaticTf(ts), LinsOut::StaticTf) => {
+            sh.tree.lock().expect("static tf").add(&ts);
+            return Ok(());
         }
         (Converted::Scan(scan), LinsOut::Scan(shards)) => {
             let m = ScanMsg::from_scan(&scan, st.scans + 1);

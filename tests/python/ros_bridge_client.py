@@ -8,6 +8,11 @@ rmw_zenoh's 33-byte attachment (seq i64 LE, source timestamp i64 LE, GID length 
 1. waits until the bridge's liveliness tokens show its subscriptions (`@ros2_lv/<domain>/**`);
 2. publishes IMU samples, scans and fixes (the values written to --out), and faulty samples of
    each kind the bridge must refuse;
+2b. serves /tf_static (base_link → a yawed rear_axle) only from a publication cache (a
+   queryable on its key: design.md's TRANSIENT_LOCAL publisher), publishes one wheel Odometry
+   before the bridge has asked for it (refused missing_frame), waits for the bridge's query,
+   then publishes wheel Odometry in rear_axle, with the forward speed of the IMU frame (base_link)
+   computed here from the quaternion, and faulty wheel samples;
 3. takes the bridge's Odometry, PoseWithCovarianceStamped, /tf and DiagnosticArray, decoded by
    rosbags, with their attachments;
 4. writes everything as JSON to --out: the values sent (with pymap3d's NED of each fix), the
@@ -31,7 +36,8 @@ T = TS.types
 T0_S = 1_700_000_000
 DATUM = (37.4275, -122.1697, 30.0)
 TYPES = ['sensor_msgs/msg/Imu', 'sensor_msgs/msg/LaserScan', 'sensor_msgs/msg/NavSatFix',
-         'nav_msgs/msg/Odometry', 'geometry_msgs/msg/PoseWithCovarianceStamped',
+         'nav_msgs/msg/Odometry', 'geometry_msgs/msg/TwistWithCovarianceStamped',
+         'geometry_msgs/msg/PoseWithCovarianceStamped',
          'tf2_msgs/msg/TFMessage', 'diagnostic_msgs/msg/DiagnosticArray']
 
 
@@ -98,6 +104,93 @@ def fix(t_ns, lat, lon, alt, status=0):
         latitude=lat, longitude=lon, altitude=alt, position_covariance=cov,
         position_covariance_type=2)
     return bytes(TS.serialize_cdr(m, 'sensor_msgs/msg/NavSatFix'))
+
+
+def odometry(t_ns, child, v):
+    z36 = np.zeros(36)
+    pose = T['geometry_msgs/msg/Pose'](
+        position=T['geometry_msgs/msg/Point'](x=0.0, y=0.0, z=0.0),
+        orientation=T['geometry_msgs/msg/Quaternion'](x=0.0, y=0.0, z=0.0, w=1.0))
+    twist = T['geometry_msgs/msg/Twist'](linear=vec3(v), angular=vec3([0.0, 0.0, 0.1]))
+    m = T['nav_msgs/msg/Odometry'](
+        header=header(t_ns, 'odom'), child_frame_id=child,
+        pose=T['geometry_msgs/msg/PoseWithCovariance'](pose=pose, covariance=z36),
+        twist=T['geometry_msgs/msg/TwistWithCovariance'](twist=twist, covariance=z36))
+    return bytes(TS.serialize_cdr(m, 'nav_msgs/msg/Odometry'))
+
+
+def tf_message(parent, child, t, q):
+    tr = T['geometry_msgs/msg/Transform'](
+        translation=vec3(t),
+        rotation=T['geometry_msgs/msg/Quaternion'](x=q[0], y=q[1], z=q[2], w=q[3]))
+    ts = T['geometry_msgs/msg/TransformStamped'](
+        header=header(0, parent), child_frame_id=child, transform=tr)
+    return bytes(TS.serialize_cdr(T['tf2_msgs/msg/TFMessage'](transforms=[ts]),
+                                  'tf2_msgs/msg/TFMessage'))
+
+
+def rotation(q):
+    """The rotation matrix of a unit quaternion [x, y, z, w] (p_parent = R p_child)."""
+    x, y, z, w = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+REAR_AXLE_YAW = 0.3  # rad, rear_axle about base_link's z (FLU)
+REAR_AXLE_Q = [0.0, 0.0, math.sin(REAR_AXLE_YAW / 2), math.cos(REAR_AXLE_YAW / 2)]
+
+
+class StaticTfCache:
+    """A TRANSIENT_LOCAL /tf_static publisher as design.md has it: its publication cache, a
+    queryable on the topic's key answering with the sample it holds (attachment included)."""
+
+    def __init__(self, session, d):
+        self.key = key(d, '/tf_static', 'tf2_msgs/msg/TFMessage')
+        self.payload = tf_message('base_link', 'rear_axle', [-1.2, 0.1, 0.3], REAR_AXLE_Q)
+        self.att = attachment(1, bytes(range(100, 116)))
+        self.queries = 0
+        self.queryable = session.declare_queryable(self.key, self.on_query)
+
+    def on_query(self, q):
+        self.queries += 1
+        q.reply(self.key, self.payload, attachment=self.att)
+
+
+def publish_wheel(session, d, cache):
+    """One Odometry before /tf_static is known (missing_frame), then, once the bridge asked the
+    cache, 8 in rear_axle, slowing through zero to reversing, sideways 0.4–0.75 m/s."""
+    k_odo = key(d, '/wheel/odom', 'nav_msgs/msg/Odometry')
+    gid = bytes(range(32, 48))
+    t0 = T0_S * 10**9 + 3
+    session.put(k_odo, odometry(t0, 'rear_axle', [1.0, 0.0, 0.0]), attachment=attachment(1, gid))
+    deadline = time.time() + 10.0
+    while cache.queries == 0 and time.time() < deadline:
+        time.sleep(0.05)
+    if cache.queries == 0:
+        sys.exit('the bridge never asked the /tf_static cache')
+    time.sleep(0.5)  # the reply reaches the bridge
+    r = rotation(REAR_AXLE_Q)
+    sent = []
+    for k in range(8):
+        t_ns = t0 + (k + 1) * 20_000_000
+        v = [3.0 - 0.8 * k, 0.4 + 0.05 * k, 0.05]
+        session.put(k_odo, odometry(t_ns, 'rear_axle', v), attachment=attachment(k + 2, gid))
+        sent.append({'t_ns': t_ns, 'v_flu': v, 'speed_mps': float((r @ np.array(v))[0])})
+    t = t0 + 10**9
+    session.put(k_odo, odometry(t, 'rear_axle', [float('nan'), 0.0, 0.0]),
+                attachment=attachment(20, gid))  # non_finite
+    session.put(k_odo, odometry(t, 'rear_axle', [150.0, 0.0, 0.0]),
+                attachment=attachment(21, gid))  # invalid: beyond 100 m/s
+    session.put(k_odo, odometry(t, 'rear_axle', [1.0, 0.0, 0.0])[:60],
+                attachment=attachment(22, gid))  # decode
+    session.put(key(d, '/tf_static', 'tf2_msgs/msg/TFMessage'),
+                tf_message('base_link', 'rear_axle', [0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]),
+                attachment=attachment(2, bytes(range(100, 116))))  # bad_transform
+    bad = {('/wheel/odom', 'missing_frame'): 1, ('/wheel/odom', 'non_finite'): 1,
+           ('/wheel/odom', 'invalid'): 1, ('/wheel/odom', 'decode'): 1,
+           ('/tf_static', 'bad_transform'): 1}
+    return sent, bad
 
 
 def open_session(endpoint):
@@ -244,13 +337,17 @@ def main():
             'tf': ('/tf', 'tf2_msgs/msg/TFMessage'),
             'diagnostics': ('/diagnostics', 'diagnostic_msgs/msg/DiagnosticArray')}
     cols = {n: Collector(session, key(d, t, ty), ty) for n, (t, ty) in outs.items()}
-    want = {('MS', t) for t in ('/imu/data', '/scan/front', '/gnss/fix')}
+    want = {('MS', t) for t in ('/imu/data', '/scan/front', '/gnss/fix', '/wheel/odom',
+                                '/tf_static')}
     want |= {('MP', t) for t, _ in outs.values()}
     tokens = wait_for_tokens(session, d, want)
     time.sleep(0.3)
     rng = np.random.default_rng(11)
     sent = publish_good(session, d, rng)
     bad = publish_bad(session, d)
+    cache = StaticTfCache(session, d)
+    sent['wheel'], bad_wheel = publish_wheel(session, d, cache)
+    bad.update(bad_wheel)
     deadline = time.time() + 20.0
     while time.time() < deadline and (min(len(cols[n].items) for n in ('odometry', 'pose', 'tf'))
                                       < a.count or not cols['diagnostics'].items):
@@ -261,6 +358,7 @@ def main():
     # let the bridge take the last samples before the test stops it
     time.sleep(0.5)
     out = {'hashes': {t: TS.hash_rihs01(t) for t in TYPES}, 'tokens': tokens, 'sent': sent,
+           'static_tf': {'queries': cache.queries, 'rear_axle_yaw': REAR_AXLE_YAW},
            'bad': [[t, r, c] for (t, r), c in bad.items()], 'received': received}
     with open(a.out, 'w') as f:
         json.dump(out, f)
