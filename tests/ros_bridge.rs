@@ -108,7 +108,30 @@ fn collect(
     })
 }
 
+/// What the vehicle's fusion is configured with, in I = base_link in FRD, written out: the
+/// rear axle as the client's `/tf_static` has it (origin (−1.2, 0.1, 0.3) FLU, yawed 0.3 rad:
+/// `q_i_l` = `F R_z(0.3)`, F the 180° turn about x: a sensor keeps its ROS axes), the GNSS
+/// antenna 5 cm off what `/tf_static` says ((0.5, 0, 1.5) FLU, axes as base_link's: F), and a
+/// laser `/tf_static` never mentions.
+fn configured_extrinsics() -> BTreeMap<String, ros_bridge::FrameExtrinsics> {
+    let f = Matrix3::from_diagonal(&Vector3::new(1.0, -1.0, -1.0));
+    let (c, s) = (0.3f64.cos(), 0.3f64.sin());
+    let r_z = Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0);
+    let q = UnitQuaternion::from_matrix(&(f * r_z));
+    let e = |p: [f64; 3], q: &UnitQuaternion<f64>| ros_bridge::FrameExtrinsics {
+        p_i_l: p,
+        q_i_l: [q.i, q.j, q.k, q.w],
+    };
+    let q_f = UnitQuaternion::from_matrix(&f);
+    BTreeMap::from([
+        ("rear_axle".to_string(), e([-1.2, -0.1, -0.3], &q)),
+        ("gnss_link".to_string(), e([0.5, 0.0, -1.45], &q_f)),
+        ("laser_front".to_string(), e([1.0, 0.0, -0.2], &q_f)),
+    ])
+}
+
 struct Run {
+    health: lidar_ins::service::telemetry::StageHealth,
     result: Value,
     counts: ros_bridge::BridgeCounts,
     metrics: String,
@@ -160,6 +183,7 @@ fn run_bridge(shards: u32) -> Run {
         );
         let section = RosSection {
             shards,
+            extrinsics: configured_extrinsics(),
             ..RosSection::default()
         };
         let opts = BridgeOpts::new(&section, &mapping()).unwrap();
@@ -200,10 +224,12 @@ fn run_bridge(shards: u32) -> Run {
             String::from_utf8_lossy(&stderr)
         );
         tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+        let health = telemetry.health()[ros_bridge::STAGE].clone();
         stop_tx.send(true).unwrap();
         let counts = bridge.await.unwrap().unwrap();
         let result: Value = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
         let run = Run {
+            health,
             result,
             counts,
             metrics: telemetry.render(),
@@ -229,6 +255,7 @@ fn the_bridge_speaks_rmw_zenoh_both_ways() {
     check_scans(r, &run.scans, 2);
     check_gnss(r, &run.gnss);
     check_wheel(r, &run.odom, &run.counts);
+    check_extrinsics(&run.counts, &run.health, &run.metrics);
     check_refusals(r, &run.counts, &run.metrics);
     check_odometry(r);
     check_pose_tf_and_diagnostics(r);
@@ -403,6 +430,49 @@ fn check_wheel(r: &Value, got: &Samples, counts: &ros_bridge::BridgeCounts) {
     );
 }
 
+/// The frames `/tf_static` gave, against the configuration: the rear axle agrees to 1e-9 (its
+/// origin with y and z negated, its rotation `F R_z`: the origin not converted is 0.63 m off, the yaw reversed 34°), the
+/// GNSS antenna is 5 cm off — counted once (one `/tf_static` sample), in the metrics, and
+/// named in `/health` — and the laser `/tf_static` lacks is named as missing.
+fn check_extrinsics(
+    counts: &ros_bridge::BridgeCounts,
+    health: &lidar_ins::service::telemetry::StageHealth,
+    metrics: &str,
+) {
+    use lidar_ins::ros::live::FrameCheck;
+    let learned = |f: &str| match &counts.extrinsics[f] {
+        FrameCheck::Learned {
+            dp_m,
+            dtheta_rad,
+            agrees,
+            ..
+        } => (*dp_m, *dtheta_rad, *agrees),
+        FrameCheck::Missing => panic!("{f} not learned"),
+    };
+    let (dp, dth, agrees) = learned("rear_axle");
+    assert!(
+        dp < 1e-9 && dth < 1e-9 && agrees,
+        "rear axle {dp} m {dth} rad"
+    );
+    let (dp, dth, agrees) = learned("gnss_link");
+    assert!(
+        (dp - 0.05).abs() < 1e-9 && dth < 1e-9 && !agrees,
+        "gnss {dp} m {dth} rad"
+    );
+    assert_eq!(counts.extrinsics["laser_front"], FrameCheck::Missing);
+    let mismatches = BTreeMap::from([("gnss_link".to_string(), 1)]);
+    assert_eq!(counts.extrinsics_mismatches, mismatches);
+    assert!(metrics.contains("lins_ros_bridge_extrinsics_mismatch_total{frame=\"gnss_link\"} 1"));
+    assert_eq!(
+        health.status,
+        lidar_ins::service::telemetry::HealthStatus::Degraded
+    );
+    let d = &health.detail;
+    assert!(d.contains("not in /tf_static: laser_front"), "{d}");
+    assert!(d.contains("gnss_link (0.050 m"), "{d}");
+    assert!(!d.contains("rear_axle"), "{d}");
+}
+
 /// Each faulty sample counted once under its reason, in the counts and the metrics; the one
 /// skipped IMU sequence number counted as a gap.
 fn check_refusals(r: &Value, counts: &ros_bridge::BridgeCounts, metrics: &str) {
@@ -569,4 +639,13 @@ fn the_shipped_bridge_config_loads_and_bad_ones_are_named() {
     let bad_node = write("e.toml", "[ros]\nmapping = \"o.toml\"\nnode = \"a-b\"\n");
     let e = format!("{:#}", ros_bridge::load(&bad_node).unwrap_err());
     assert!(e.contains("'a-b'"), "{e}");
+    let bad_extrinsics = write(
+        "f.toml",
+        "[ros]\nmapping = \"o.toml\"\n[ros.extrinsics.laser]\np_i_l = [0.0, 0.0, 0.0]\nq_i_l = [0.0, 0.0, 0.0, 2.0]\n",
+    );
+    let e = format!("{:#}", ros_bridge::load(&bad_extrinsics).unwrap_err());
+    assert!(
+        e.contains("[ros.extrinsics.laser]") && e.contains("q_i_l"),
+        "{e}"
+    );
 }

@@ -18,7 +18,7 @@ use crate::ros::import::{
 };
 use crate::ros::rmw_zenoh::{self as rz, Attachment, KeyMatch, MsgType, NameError, TopicName};
 use crate::ros::topics::{Role, RosConfig, TopicConfig};
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 
 /// Why the bridge refused a sample (the `reason` label of its refusal counter).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -310,6 +310,90 @@ impl StaticTree {
         let r = self.frames.between(&self.base, &self.imu, frame)?;
         Ok(extrinsics_in_imu(&r))
     }
+}
+
+/// How far `/tf_static`'s extrinsics of a sensor frame may be from the configured ones.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Tolerance {
+    pub p_m: f64,
+    pub theta_rad: f64,
+}
+
+/// A configured sensor frame against `/tf_static`.
+#[derive(Debug, Clone, PartialEq)]
+pub enum FrameCheck {
+    /// `/tf_static` does not (yet) chain the frame to the IMU's through the base frame.
+    Missing,
+    /// Learned: its extrinsics in I, the distance between the two origins and the angle of
+    /// the rotation between the two mountings.
+    Learned {
+        learned: Extrinsics,
+        dp_m: f64,
+        dtheta_rad: f64,
+        agrees: bool,
+    },
+}
+
+/// Every configured frame's extrinsics (in I, FRD) against what the tree has learned.
+pub fn check_extrinsics(
+    tree: &StaticTree,
+    configured: &BTreeMap<String, Extrinsics>,
+    tol: &Tolerance,
+) -> BTreeMap<String, FrameCheck> {
+    let check = |frame: &str, want: &Extrinsics| match tree.extrinsics(frame) {
+        Err(_) => FrameCheck::Missing,
+        Ok(learned) => {
+            let dp_m = (learned.p_i_l - want.p_i_l).norm();
+            let dtheta_rad = learned.q_i_l.angle_to(&want.q_i_l);
+            FrameCheck::Learned {
+                learned,
+                dp_m,
+                dtheta_rad,
+                agrees: dp_m <= tol.p_m && dtheta_rad <= tol.theta_rad,
+            }
+        }
+    };
+    configured
+        .iter()
+        .map(|(frame, want)| (frame.clone(), check(frame, want)))
+        .collect()
+}
+
+/// `/health`'s words for the checks (`None`: every frame learned and agreeing): the frames
+/// `/tf_static` lacks and those that disagree, by name.
+pub fn extrinsics_detail(checks: &BTreeMap<String, FrameCheck>) -> Option<String> {
+    let missing: Vec<&str> = checks
+        .iter()
+        .filter(|(_, c)| **c == FrameCheck::Missing)
+        .map(|(f, _)| f.as_str())
+        .collect();
+    let disagree: Vec<String> = checks
+        .iter()
+        .filter_map(|(f, c)| match c {
+            FrameCheck::Learned {
+                dp_m,
+                dtheta_rad,
+                agrees: false,
+                ..
+            } => Some(format!(
+                "{f} ({:.3} m, {:.2}°)",
+                dp_m,
+                dtheta_rad.to_degrees()
+            )),
+            _ => None,
+        })
+        .collect();
+    let mut parts = Vec::new();
+    if !missing.is_empty() {
+        parts.push(format!("not in /tf_static: {}", missing.join(", ")));
+    }
+    if !disagree.is_empty() {
+        let list = disagree.join(", ");
+        parts.push(format!(
+            "/tf_static disagrees with the configured extrinsics: {list}"
+        ));
+    }
+    (!parts.is_empty()).then(|| parts.join("; "))
 }
 
 /// Sequence numbers per publisher GID: samples the network lost (or a publisher skipped) show

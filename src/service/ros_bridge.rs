@@ -18,7 +18,8 @@ use crate::msg::{
 use crate::ros::cdr;
 use crate::ros::import::NoReturns;
 use crate::ros::live::{
-    self, Converted, Env, Input, NavIn, OutFrames, Refusal, Sequences, StaticTree,
+    self, Converted, Env, FrameCheck, Input, NavIn, OutFrames, Refusal, Sequences, StaticTree,
+    Tolerance,
 };
 use crate::ros::rmw_zenoh::{self as rz, Attachment, EntityKind, MsgType, Node, Qos, TopicName};
 use crate::ros::topics::{Role, RosConfig};
@@ -83,6 +84,37 @@ pub struct RosSection {
     pub diagnostics_topic: String,
     /// Navigation time between two diagnostics (s).
     pub diagnostics_period_s: f64,
+    /// The extrinsics the vehicle's fusion is configured with, by sensor frame id: compared
+    /// with what `/tf_static` says (a mismatch is counted, logged and named in `/health`).
+    pub extrinsics: BTreeMap<String, FrameExtrinsics>,
+    pub extrinsics_tolerance_m: f64,
+    pub extrinsics_tolerance_deg: f64,
+}
+
+/// `[ros.extrinsics.<frame>]`: a sensor frame in I as a log header has it.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FrameExtrinsics {
+    /// The frame's origin in I (FRD, m).
+    pub p_i_l: [f64; 3],
+    /// `[x, y, z, w]`, the frame's axes in I.
+    pub q_i_l: [f64; 4],
+}
+
+impl FrameExtrinsics {
+    fn checked(&self, frame: &str) -> anyhow::Result<crate::fusion::Extrinsics> {
+        let [x, y, z, w] = self.q_i_l;
+        let q = nalgebra::Quaternion::new(w, x, y, z);
+        let finite = self.q_i_l.iter().chain(&self.p_i_l).all(|v| v.is_finite());
+        anyhow::ensure!(
+            finite && (q.norm() - 1.0).abs() < 1e-6,
+            "[ros.extrinsics.{frame}]: p_i_l must be finite and q_i_l a unit quaternion [x, y, z, w]"
+        );
+        Ok(crate::fusion::Extrinsics {
+            q_i_l: crate::conventions::Quat::new_normalize(q),
+            p_i_l: Vec3::from(self.p_i_l),
+        })
+    }
 }
 
 impl Default for RosSection {
@@ -101,6 +133,9 @@ impl Default for RosSection {
             tf: true,
             diagnostics_topic: "/diagnostics".into(),
             diagnostics_period_s: 1.0,
+            extrinsics: BTreeMap::new(),
+            extrinsics_tolerance_m: 0.01,
+            extrinsics_tolerance_deg: 0.5,
         }
     }
 }
@@ -123,6 +158,9 @@ pub struct BridgeOpts {
     pub tf: bool,
     pub diagnostics: Option<TopicName>,
     pub diagnostics_period_ns: TimeNs,
+    /// Configured extrinsics in I by sensor frame, and how far `/tf_static` may differ.
+    pub extrinsics: BTreeMap<String, crate::fusion::Extrinsics>,
+    pub extrinsics_tolerance: Tolerance,
 }
 
 impl BridgeOpts {
@@ -139,6 +177,16 @@ impl BridgeOpts {
             period > 0.0 && period.is_finite(),
             "[ros] diagnostics_period_s must be > 0, got {period}"
         );
+        let (tol_m, tol_deg) = (r.extrinsics_tolerance_m, r.extrinsics_tolerance_deg);
+        anyhow::ensure!(
+            tol_m > 0.0 && tol_m.is_finite() && tol_deg > 0.0 && tol_deg.is_finite(),
+            "[ros] extrinsics_tolerance_m and extrinsics_tolerance_deg must be > 0, got {tol_m}, {tol_deg}"
+        );
+        let extrinsics = r
+            .extrinsics
+            .iter()
+            .map(|(f, e)| Ok((f.clone(), e.checked(f)?)))
+            .collect::<anyhow::Result<_>>()?;
         let topic = |s: &str, key: &str| TopicName::new(s).with_context(|| format!("[ros] {key}"));
         let opts = BridgeOpts {
             inputs,
@@ -161,6 +209,11 @@ impl BridgeOpts {
                 s => Some(topic(s, "diagnostics_topic")?),
             },
             diagnostics_period_ns: s_to_ns(period),
+            extrinsics,
+            extrinsics_tolerance: Tolerance {
+                p_m: tol_m,
+                theta_rad: tol_deg.to_radians(),
+            },
         };
         opts.node_of("check").validate()?;
         Ok(opts)
@@ -196,7 +249,7 @@ pub fn load(path: &Path) -> anyhow::Result<(BridgeFile, BridgeOpts)> {
 }
 
 /// What the bridge did, by topic (the metrics carry the same counts).
-#[derive(Debug, Clone, Default, PartialEq, Eq)]
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct BridgeCounts {
     /// Samples converted and published, by ROS topic.
     pub bridged: BTreeMap<String, u64>,
@@ -207,6 +260,10 @@ pub struct BridgeCounts {
     /// Navigation states in, and ROS messages out by ROS topic.
     pub nav: u64,
     pub published: BTreeMap<String, u64>,
+    /// The configured frames against the latest `/tf_static`, and how many `/tf_static`
+    /// samples disagreed with each.
+    pub extrinsics: BTreeMap<String, FrameCheck>,
+    pub extrinsics_mismatches: BTreeMap<String, u64>,
 }
 
 /// One ROS output: its Zenoh publisher and the attachment it puts on every sample.
@@ -251,19 +308,28 @@ fn now_ns() -> i64 {
 /// The metrics the telemetry's I/O counters do not have.
 struct BridgeMetrics {
     gaps: prometheus::IntCounterVec,
+    extrinsics_mismatch: prometheus::IntCounterVec,
 }
 
 impl BridgeMetrics {
     fn register(tel: &Telemetry) -> anyhow::Result<BridgeMetrics> {
-        let gaps = prometheus::IntCounterVec::new(
-            prometheus::Opts::new(
+        let counter = |name: &str, help: &str, label: &str| {
+            let c = prometheus::IntCounterVec::new(prometheus::Opts::new(name, help), &[label])?;
+            tel.registry.register(Box::new(c.clone()))?;
+            anyhow::Ok(c)
+        };
+        Ok(BridgeMetrics {
+            gaps: counter(
                 "lins_ros_bridge_sequence_gaps_total",
                 "rmw_zenoh sequence numbers skipped by a topic's publishers (samples lost)",
-            ),
-            &["topic"],
-        )?;
-        tel.registry.register(Box::new(gaps.clone()))?;
-        Ok(BridgeMetrics { gaps })
+                "topic",
+            )?,
+            extrinsics_mismatch: counter(
+                "lins_ros_bridge_extrinsics_mismatch_total",
+                "/tf_static samples whose extrinsics of a configured sensor frame disagree",
+                "frame",
+            )?,
+        })
     }
 }
 
@@ -352,11 +418,7 @@ pub async fn run(ctx: Ctx, opts: BridgeOpts) -> anyhow::Result<BridgeCounts> {
     let outs = ros_outputs(&session, &opts, &mut graph).await?;
     let _nav = subscribe_nav(&session, &vehicle, &shared, outs).await?;
     let _tokens = graph.declare().await?;
-    tel.set_health(
-        STAGE,
-        HealthStatus::Ok,
-        format!("node {} bridging {} topics", node.name, opts.inputs.len()),
-    );
+    on_static_tf(&shared);
     let mut tick = tokio::time::interval(std::time::Duration::from_secs(1));
     while !*stop.borrow() {
         tokio::select! {
@@ -574,6 +636,7 @@ fn publish_lins(sh: &Shared, st: &mut InputState, c: Converted) -> Result<(), &'
         }
         (Converted::StaticTf(ts), LinsOut::StaticTf) => {
             sh.tree.lock().expect("static tf").add(&ts);
+            on_static_tf(sh);
             return Ok(());
         }
         (Converted::Scan(scan), LinsOut::Scan(shards)) => {
@@ -589,6 +652,61 @@ fn publish_lins(sh: &Shared, st: &mut InputState, c: Converted) -> Result<(), &'
         tracing::warn!("{STAGE}: not sent: {e}");
         "not sent"
     })
+}
+
+/// `/tf_static` changed (or the bridge started): the configured frames against it — each
+/// disagreement counted and logged (rate-limited), missing and disagreeing frames in `/health`.
+fn on_static_tf(sh: &Shared) {
+    let checks = live::check_extrinsics(
+        &sh.tree.lock().expect("static tf"),
+        &sh.opts.extrinsics,
+        &sh.opts.extrinsics_tolerance,
+    );
+    for (frame, check) in &checks {
+        if let FrameCheck::Learned {
+            learned,
+            dp_m,
+            dtheta_rad,
+            agrees: false,
+        } = check
+        {
+            sh.metrics
+                .extrinsics_mismatch
+                .with_label_values(&[frame])
+                .inc();
+            let mut c = sh.counts.lock().expect("bridge counts");
+            *c.extrinsics_mismatches.entry(frame.clone()).or_default() += 1;
+            let line = format!(
+                "{STAGE}: /tf_static puts {frame} {dp_m:.3} m and {:.2}° from its configured extrinsics (learned p_i_l {:?})",
+                dtheta_rad.to_degrees(),
+                learned.p_i_l.as_slice()
+            );
+            sh.tel.warn_limited(STAGE, frame, line);
+        }
+    }
+    report_health(sh, &checks);
+    sh.counts.lock().expect("bridge counts").extrinsics = checks;
+}
+
+/// `ok` naming the frames `/tf_static` lacks so far; `degraded` when one disagrees.
+fn report_health(sh: &Shared, checks: &BTreeMap<String, FrameCheck>) {
+    let base = format!(
+        "node {} bridging {} topics",
+        sh.opts.node,
+        sh.opts.inputs.len()
+    );
+    let disagrees = checks
+        .values()
+        .any(|c| matches!(c, FrameCheck::Learned { agrees: false, .. }));
+    let status = if disagrees {
+        HealthStatus::Degraded
+    } else {
+        HealthStatus::Ok
+    };
+    match live::extrinsics_detail(checks) {
+        None => sh.tel.set_health(STAGE, status, base),
+        Some(d) => sh.tel.set_health(STAGE, status, format!("{base}; {d}")),
+    }
 }
 
 /// The ROS outputs of the navigation state.

@@ -119,13 +119,16 @@ def odometry(t_ns, child, v):
     return bytes(TS.serialize_cdr(m, 'nav_msgs/msg/Odometry'))
 
 
-def tf_message(parent, child, t, q):
-    tr = T['geometry_msgs/msg/Transform'](
-        translation=vec3(t),
-        rotation=T['geometry_msgs/msg/Quaternion'](x=q[0], y=q[1], z=q[2], w=q[3]))
-    ts = T['geometry_msgs/msg/TransformStamped'](
-        header=header(0, parent), child_frame_id=child, transform=tr)
-    return bytes(TS.serialize_cdr(T['tf2_msgs/msg/TFMessage'](transforms=[ts]),
+def tf_message(transforms):
+    """A TFMessage of (parent, child, translation, quaternion [x, y, z, w]) tuples."""
+    out = []
+    for parent, child, t, q in transforms:
+        tr = T['geometry_msgs/msg/Transform'](
+            translation=vec3(t),
+            rotation=T['geometry_msgs/msg/Quaternion'](x=q[0], y=q[1], z=q[2], w=q[3]))
+        out.append(T['geometry_msgs/msg/TransformStamped'](
+            header=header(0, parent), child_frame_id=child, transform=tr))
+    return bytes(TS.serialize_cdr(T['tf2_msgs/msg/TFMessage'](transforms=out),
                                   'tf2_msgs/msg/TFMessage'))
 
 
@@ -139,6 +142,8 @@ def rotation(q):
 
 REAR_AXLE_YAW = 0.3  # rad, rear_axle about base_link's z (FLU)
 REAR_AXLE_Q = [0.0, 0.0, math.sin(REAR_AXLE_YAW / 2), math.cos(REAR_AXLE_YAW / 2)]
+REAR_AXLE_T = [-1.2, 0.1, 0.3]  # m, FLU in base_link
+GNSS_T = [0.5, 0.0, 1.5]
 
 
 class StaticTfCache:
@@ -147,7 +152,8 @@ class StaticTfCache:
 
     def __init__(self, session, d):
         self.key = key(d, '/tf_static', 'tf2_msgs/msg/TFMessage')
-        self.payload = tf_message('base_link', 'rear_axle', [-1.2, 0.1, 0.3], REAR_AXLE_Q)
+        self.payload = tf_message([('base_link', 'rear_axle', REAR_AXLE_T, REAR_AXLE_Q),
+                                   ('base_link', 'gnss_link', GNSS_T, [0.0, 0.0, 0.0, 1.0])])
         self.att = attachment(1, bytes(range(100, 116)))
         self.queries = 0
         self.queryable = session.declare_queryable(self.key, self.on_query)
@@ -185,7 +191,7 @@ def publish_wheel(session, d, cache):
     session.put(k_odo, odometry(t, 'rear_axle', [1.0, 0.0, 0.0])[:60],
                 attachment=attachment(22, gid))  # decode
     session.put(key(d, '/tf_static', 'tf2_msgs/msg/TFMessage'),
-                tf_message('base_link', 'rear_axle', [0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]),
+                tf_message([('base_link', 'rear_axle', [0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0])]),
                 attachment=attachment(2, bytes(range(100, 116))))  # bad_transform
     bad = {('/wheel/odom', 'missing_frame'): 1, ('/wheel/odom', 'non_finite'): 1,
            ('/wheel/odom', 'invalid'): 1, ('/wheel/odom', 'decode'): 1,
@@ -358,7 +364,8 @@ def main():
     # let the bridge take the last samples before the test stops it
     time.sleep(0.5)
     out = {'hashes': {t: TS.hash_rihs01(t) for t in TYPES}, 'tokens': tokens, 'sent': sent,
-           'static_tf': {'queries': cache.queries, 'rear_axle_yaw': REAR_AXLE_YAW},
+           'static_tf': {'queries': cache.queries, 'rear_axle_yaw': REAR_AXLE_YAW,
+                         'rear_axle_t': REAR_AXLE_T, 'gnss_t': GNSS_T},
            'bad': [[t, r, c] for (t, r), c in bad.items()], 'received': received}
     with open(a.out, 'w') as f:
         json.dump(out, f)
