@@ -2,17 +2,19 @@
 //! with rosbags' CDR and type hashes (`tests/python/ros_bridge_client.py`, written from
 //! rmw_zenoh's design document), over a real Zenoh session on loopback (scouting off).
 //!
-//! The client publishes IMU samples, scans and fixes on rmw_zenoh keys with attachments, and a
-//! faulty sample of each kind; the bridge must turn every good one into the project's message
-//! with the frames converted exactly (FLU → FRD flips y and z: the expected values below are
-//! written out, so a flipped sign fails), count every bad one by reason, and turn the
+//! The client publishes IMU samples, scans, fixes and wheel Odometry on rmw_zenoh keys with
+//! attachments, serves `/tf_static` from a publication cache, and a faulty sample of each kind;
+//! the bridge must turn every good one into the project's message with the frames converted
+//! exactly (FLU → FRD flips y and z, the wheel velocity is rotated from the yawed rear-axle
+//! frame: the expected values below are written out, so a flipped sign fails), learn
+//! `/tf_static` by asking the cache, count every bad one by reason, and turn the
 //! propagator's `NavMsg`s into Odometry, pose, `/tf` and diagnostics that rosbags decodes to
 //! the same state in ENU/FLU.
 
 mod common;
 
 use lidar_ins::msg::{
-    decode, encode, keys, GnssMsg, ImuMsg, Integrity, NavMsg, NavStatus, ScanMsg,
+    decode, encode, keys, GnssMsg, ImuMsg, Integrity, NavMsg, NavStatus, OdomMsg, ScanMsg,
 };
 use lidar_ins::ros::live::Refusal;
 use lidar_ins::ros::rmw_zenoh as rz;
@@ -40,6 +42,8 @@ fn mapping() -> RosConfig {
         topic("/scan/front", Role::Lidar, Some("front")),
         topic("/gnss/fix", Role::Gnss, None),
         topic("/ground_truth", Role::Truth, None),
+        topic("/wheel/odom", Role::WheelOdometry, None),
+        topic("/tf_static", Role::StaticTf, None),
     ];
     cfg
 }
@@ -104,7 +108,30 @@ fn collect(
     })
 }
 
+/// What the vehicle's fusion is configured with, in I = base_link in FRD, written out: the
+/// rear axle as the client's `/tf_static` has it (origin (−1.2, 0.1, 0.3) FLU, yawed 0.3 rad:
+/// `q_i_l` = `F R_z(0.3)`, F the 180° turn about x: a sensor keeps its ROS axes), the GNSS
+/// antenna 5 cm off what `/tf_static` says ((0.5, 0, 1.5) FLU, axes as base_link's: F), and a
+/// laser `/tf_static` never mentions.
+fn configured_extrinsics() -> BTreeMap<String, ros_bridge::FrameExtrinsics> {
+    let f = Matrix3::from_diagonal(&Vector3::new(1.0, -1.0, -1.0));
+    let (c, s) = (0.3f64.cos(), 0.3f64.sin());
+    let r_z = Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0);
+    let q = UnitQuaternion::from_matrix(&(f * r_z));
+    let e = |p: [f64; 3], q: &UnitQuaternion<f64>| ros_bridge::FrameExtrinsics {
+        p_i_l: p,
+        q_i_l: [q.i, q.j, q.k, q.w],
+    };
+    let q_f = UnitQuaternion::from_matrix(&f);
+    BTreeMap::from([
+        ("rear_axle".to_string(), e([-1.2, -0.1, -0.3], &q)),
+        ("gnss_link".to_string(), e([0.5, 0.0, -1.45], &q_f)),
+        ("laser_front".to_string(), e([1.0, 0.0, -0.2], &q_f)),
+    ])
+}
+
 struct Run {
+    health: lidar_ins::service::telemetry::StageHealth,
     result: Value,
     counts: ros_bridge::BridgeCounts,
     metrics: String,
@@ -112,6 +139,7 @@ struct Run {
     imu: Samples,
     scans: Samples,
     gnss: Samples,
+    odom: Samples,
 }
 
 /// Bridge + lins-side session + the Python client; NavMsgs at 100 Hz until the client is done.
@@ -149,8 +177,13 @@ fn run_bridge(shards: u32) -> Run {
             subscribe(&lins, keys::gnss(&vehicle)).await.unwrap(),
             stop.clone(),
         );
+        let odom = collect(
+            subscribe(&lins, keys::odom(&vehicle)).await.unwrap(),
+            stop.clone(),
+        );
         let section = RosSection {
             shards,
+            extrinsics: configured_extrinsics(),
             ..RosSection::default()
         };
         let opts = BridgeOpts::new(&section, &mapping()).unwrap();
@@ -191,10 +224,12 @@ fn run_bridge(shards: u32) -> Run {
             String::from_utf8_lossy(&stderr)
         );
         tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+        let health = telemetry.health()[ros_bridge::STAGE].clone();
         stop_tx.send(true).unwrap();
         let counts = bridge.await.unwrap().unwrap();
         let result: Value = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
         let run = Run {
+            health,
             result,
             counts,
             metrics: telemetry.render(),
@@ -202,6 +237,7 @@ fn run_bridge(shards: u32) -> Run {
             imu: imu.await.unwrap(),
             scans: scans.await.unwrap(),
             gnss: gnss.await.unwrap(),
+            odom: odom.await.unwrap(),
         };
         lins.close().await.unwrap();
         bridge_session.close().await.unwrap();
@@ -218,6 +254,8 @@ fn the_bridge_speaks_rmw_zenoh_both_ways() {
     check_imu(r, &run.imu);
     check_scans(r, &run.scans, 2);
     check_gnss(r, &run.gnss);
+    check_wheel(r, &run.odom, &run.counts);
+    check_extrinsics(&run.counts, &run.health, &run.metrics);
     check_refusals(r, &run.counts, &run.metrics);
     check_odometry(r);
     check_pose_tf_and_diagnostics(r);
@@ -262,15 +300,23 @@ fn check_tokens(r: &Value, zid: &str) {
         h("sensor_msgs/msg/NavSatFix")
     ));
     has(format!(
-        "{pre}/4/MP/%/%/lidar_ins/%lidar_ins%odometry/nav_msgs::msg::dds_::Odometry_/{}/{q}",
+        "{pre}/4/MS/%/%/lidar_ins/%wheel%odom/nav_msgs::msg::dds_::Odometry_/{}/{q}",
         h("nav_msgs/msg/Odometry")
     ));
     has(format!(
-        "{pre}/6/MP/%/%/lidar_ins/%tf/tf2_msgs::msg::dds_::TFMessage_/{}/{q}",
+        "{pre}/5/MS/%/%/lidar_ins/%tf_static/tf2_msgs::msg::dds_::TFMessage_/{}/{q}",
+        h("tf2_msgs/msg/TFMessage")
+    ));
+    has(format!(
+        "{pre}/6/MP/%/%/lidar_ins/%lidar_ins%odometry/nav_msgs::msg::dds_::Odometry_/{}/{q}",
+        h("nav_msgs/msg/Odometry")
+    ));
+    has(format!(
+        "{pre}/8/MP/%/%/lidar_ins/%tf/tf2_msgs::msg::dds_::TFMessage_/{}/{q}",
         h("tf2_msgs/msg/TFMessage")
     ));
     let ours = tokens.iter().filter(|t| t.contains(zid)).count();
-    assert_eq!(ours, 8, "node, 3 subscriptions, 4 publishers: {tokens:?}");
+    assert_eq!(ours, 10, "node, 5 subscriptions, 4 publishers: {tokens:?}");
 }
 
 /// Every IMU sample, FLU → FRD exactly (y and z negated), stamps to the nanosecond.
@@ -338,6 +384,93 @@ fn check_gnss(r: &Value, got: &Samples) {
         // ENU σ_E 1, σ_N 2, σ_U 3: horizontal √((4 + 1)/2), vertical 3
         assert!((m.sigma_h - 2.5f64.sqrt()).abs() < 1e-12 && (m.sigma_v - 3.0).abs() < 1e-12);
     }
+}
+
+/// Every wheel Odometry after `/tf_static` came from the cache, as `lins/<vehicle>/odom`: the
+/// stamp exact, the speed the rear-axle frame's velocity rotated by its yaw ψ into base_link
+/// (the IMU frame), FLU x = FRD x: `cos ψ v_x − sin ψ v_y`, written out here and as the client
+/// computed it from the quaternion (1e-12); the opposite rotation is told apart.
+fn check_wheel(r: &Value, got: &Samples, counts: &ros_bridge::BridgeCounts) {
+    let sent = r["sent"]["wheel"].as_array().unwrap();
+    let yaw = r["static_tf"]["rear_axle_yaw"].as_f64().unwrap();
+    let msgs: Vec<OdomMsg> = got.iter().map(|(_, b)| decode(b).unwrap()).collect();
+    assert_eq!(
+        msgs.len(),
+        sent.len(),
+        "every good wheel sample, no bad one"
+    );
+    assert!(got.iter().all(|(k, _)| k == "lins/car1/odom"));
+    let mut told_apart = 0.0f64;
+    for (m, s) in msgs.iter().zip(sent) {
+        let v = vec(&s["v_flu"]);
+        let want = yaw.cos() * v[0] - yaw.sin() * v[1];
+        assert_eq!(m.t_ns, s["t_ns"].as_i64().unwrap());
+        assert!(
+            (m.speed_mps - want).abs() < 1e-12,
+            "{} vs {want}",
+            m.speed_mps
+        );
+        assert!((m.speed_mps - s["speed_mps"].as_f64().unwrap()).abs() < 1e-12);
+        told_apart = told_apart.max((want - (yaw.cos() * v[0] + yaw.sin() * v[1])).abs());
+    }
+    assert!(
+        told_apart > 0.2,
+        "the samples tell a flipped rotation apart"
+    );
+    assert!(
+        msgs.iter().any(|m| m.speed_mps < 0.0),
+        "reversing keeps its sign"
+    );
+    let queries = r["static_tf"]["queries"].as_u64().unwrap();
+    assert_eq!(queries, 1, "one query, after the frame was missing");
+    assert_eq!(counts.bridged.get("/tf_static"), Some(&queries));
+    assert_eq!(
+        counts.bridged.get("/wheel/odom"),
+        Some(&(sent.len() as u64))
+    );
+}
+
+/// The frames `/tf_static` gave, against the configuration: the rear axle agrees to 1e-9 (its
+/// origin with y and z negated, its rotation `F R_z`: the origin not converted is 0.63 m off, the yaw reversed 34°), the
+/// GNSS antenna is 5 cm off — counted once (one `/tf_static` sample), in the metrics, and
+/// named in `/health` — and the laser `/tf_static` lacks is named as missing.
+fn check_extrinsics(
+    counts: &ros_bridge::BridgeCounts,
+    health: &lidar_ins::service::telemetry::StageHealth,
+    metrics: &str,
+) {
+    use lidar_ins::ros::live::FrameCheck;
+    let learned = |f: &str| match &counts.extrinsics[f] {
+        FrameCheck::Learned {
+            dp_m,
+            dtheta_rad,
+            agrees,
+            ..
+        } => (*dp_m, *dtheta_rad, *agrees),
+        FrameCheck::Missing => panic!("{f} not learned"),
+    };
+    let (dp, dth, agrees) = learned("rear_axle");
+    assert!(
+        dp < 1e-9 && dth < 1e-9 && agrees,
+        "rear axle {dp} m {dth} rad"
+    );
+    let (dp, dth, agrees) = learned("gnss_link");
+    assert!(
+        (dp - 0.05).abs() < 1e-9 && dth < 1e-9 && !agrees,
+        "gnss {dp} m {dth} rad"
+    );
+    assert_eq!(counts.extrinsics["laser_front"], FrameCheck::Missing);
+    let mismatches = BTreeMap::from([("gnss_link".to_string(), 1)]);
+    assert_eq!(counts.extrinsics_mismatches, mismatches);
+    assert!(metrics.contains("lins_ros_bridge_extrinsics_mismatch_total{frame=\"gnss_link\"} 1"));
+    assert_eq!(
+        health.status,
+        lidar_ins::service::telemetry::HealthStatus::Degraded
+    );
+    let d = &health.detail;
+    assert!(d.contains("not in /tf_static: laser_front"), "{d}");
+    assert!(d.contains("gnss_link (0.050 m"), "{d}");
+    assert!(!d.contains("rear_axle"), "{d}");
 }
 
 /// Each faulty sample counted once under its reason, in the counts and the metrics; the one
@@ -474,7 +607,14 @@ fn the_shipped_bridge_config_loads_and_bad_ones_are_named() {
     let topics: Vec<&str> = opts.inputs.iter().map(|i| i.topic.as_str()).collect();
     assert_eq!(
         topics,
-        ["/imu/data", "/scan/right", "/scan/left", "/gnss/fix"]
+        [
+            "/imu/data",
+            "/scan/right",
+            "/scan/left",
+            "/gnss/fix",
+            "/wheel/odom",
+            "/tf_static"
+        ]
     );
     let dir = common::temp_dir("ros-bridge-cfg");
     let write = |name: &str, text: &str| {
@@ -499,4 +639,13 @@ fn the_shipped_bridge_config_loads_and_bad_ones_are_named() {
     let bad_node = write("e.toml", "[ros]\nmapping = \"o.toml\"\nnode = \"a-b\"\n");
     let e = format!("{:#}", ros_bridge::load(&bad_node).unwrap_err());
     assert!(e.contains("'a-b'"), "{e}");
+    let bad_extrinsics = write(
+        "f.toml",
+        "[ros]\nmapping = \"o.toml\"\n[ros.extrinsics.laser]\np_i_l = [0.0, 0.0, 0.0]\nq_i_l = [0.0, 0.0, 0.0, 2.0]\n",
+    );
+    let e = format!("{:#}", ros_bridge::load(&bad_extrinsics).unwrap_err());
+    assert!(
+        e.contains("[ros.extrinsics.laser]") && e.contains("q_i_l"),
+        "{e}"
+    );
 }

@@ -1,7 +1,8 @@
 //! The ROS 2 bridge stage (`lidar-ins ros-bridge`): a node on the vehicle's ROS 2 graph over
 //! rmw_zenoh (`ros::rmw_zenoh`; `schemas/ros.md`). The mapped sensor topics (IMU, LaserScan,
-//! NavSatFix) in — CDR with rmw_zenoh's attachment — the project's postcard messages out on
-//! `lins/<vehicle>/…`, as a vehicle source publishes them (`service::source`); and the
+//! NavSatFix, wheel Odometry or TwistWithCovarianceStamped) in — CDR with rmw_zenoh's
+//! attachment — the project's postcard messages out on `lins/<vehicle>/…`, as a vehicle source
+//! publishes them (`service::source`); `/tf_static` in, for the wheel frame; and the
 //! propagator's `NavMsg` in, `nav_msgs/Odometry`, `PoseWithCovarianceStamped`, `/tf` and
 //! `/diagnostics` out. Liveliness tokens put the node and its topics in `ros2 node list` and
 //! `ros2 topic list`. Postcard stays the internal wire; ROS 2 is an edge. Wiring only: every
@@ -11,17 +12,22 @@ use super::telemetry::{HealthStatus, RateLimit, Telemetry};
 use super::{recv_msg, Ctx, ZenohContext, ZenohOpts};
 use crate::conventions::{ns_to_s, s_to_ns, TimeNs, Vec3};
 use crate::geo::Datum;
-use crate::msg::{encode, keys, quat_from_wire, GnssMsg, ImuMsg, NavMsg, ScanMsg, Validate};
+use crate::msg::{
+    encode, keys, quat_from_wire, GnssMsg, ImuMsg, NavMsg, OdomMsg, ScanMsg, Validate,
+};
 use crate::ros::cdr;
 use crate::ros::import::NoReturns;
-use crate::ros::live::{self, Converted, Input, NavIn, OutFrames, Refusal, Sequences};
+use crate::ros::live::{
+    self, Converted, Env, FrameCheck, Input, NavIn, OutFrames, Refusal, Sequences, StaticTree,
+    Tolerance,
+};
 use crate::ros::rmw_zenoh::{self as rz, Attachment, EntityKind, MsgType, Node, Qos, TopicName};
-use crate::ros::topics::RosConfig;
+use crate::ros::topics::{Role, RosConfig};
 use anyhow::Context as _;
 use serde::Deserialize;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicI64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicI64, Ordering};
 use std::sync::{Arc, Mutex};
 use zenoh::qos::CongestionControl;
 use zenoh::Wait;
@@ -78,6 +84,37 @@ pub struct RosSection {
     pub diagnostics_topic: String,
     /// Navigation time between two diagnostics (s).
     pub diagnostics_period_s: f64,
+    /// The extrinsics the vehicle's fusion is configured with, by sensor frame id: compared
+    /// with what `/tf_static` says (a mismatch is counted, logged and named in `/health`).
+    pub extrinsics: BTreeMap<String, FrameExtrinsics>,
+    pub extrinsics_tolerance_m: f64,
+    pub extrinsics_tolerance_deg: f64,
+}
+
+/// `[ros.extrinsics.<frame>]`: a sensor frame in I as a log header has it.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FrameExtrinsics {
+    /// The frame's origin in I (FRD, m).
+    pub p_i_l: [f64; 3],
+    /// `[x, y, z, w]`, the frame's axes in I.
+    pub q_i_l: [f64; 4],
+}
+
+impl FrameExtrinsics {
+    fn checked(&self, frame: &str) -> anyhow::Result<crate::fusion::Extrinsics> {
+        let [x, y, z, w] = self.q_i_l;
+        let q = nalgebra::Quaternion::new(w, x, y, z);
+        let finite = self.q_i_l.iter().chain(&self.p_i_l).all(|v| v.is_finite());
+        anyhow::ensure!(
+            finite && (q.norm() - 1.0).abs() < 1e-6,
+            "[ros.extrinsics.{frame}]: p_i_l must be finite and q_i_l a unit quaternion [x, y, z, w]"
+        );
+        Ok(crate::fusion::Extrinsics {
+            q_i_l: crate::conventions::Quat::new_normalize(q),
+            p_i_l: Vec3::from(self.p_i_l),
+        })
+    }
 }
 
 impl Default for RosSection {
@@ -96,6 +133,9 @@ impl Default for RosSection {
             tf: true,
             diagnostics_topic: "/diagnostics".into(),
             diagnostics_period_s: 1.0,
+            extrinsics: BTreeMap::new(),
+            extrinsics_tolerance_m: 0.01,
+            extrinsics_tolerance_deg: 0.5,
         }
     }
 }
@@ -105,6 +145,8 @@ impl Default for RosSection {
 pub struct BridgeOpts {
     pub inputs: Vec<Input>,
     pub datum: Option<Datum>,
+    /// The mapping's `base_frame`: `/tf_static` is resolved through it.
+    pub base_frame: String,
     pub domain_id: u32,
     pub node: String,
     pub namespace: String,
@@ -116,16 +158,16 @@ pub struct BridgeOpts {
     pub tf: bool,
     pub diagnostics: Option<TopicName>,
     pub diagnostics_period_ns: TimeNs,
+    /// Configured extrinsics in I by sensor frame, and how far `/tf_static` may differ.
+    pub extrinsics: BTreeMap<String, crate::fusion::Extrinsics>,
+    pub extrinsics_tolerance: Tolerance,
 }
 
 impl BridgeOpts {
     /// Resolve a `[ros]` section over its topic mapping.
     pub fn new(r: &RosSection, mapping: &RosConfig) -> anyhow::Result<BridgeOpts> {
         let (inputs, datum) = live::inputs(mapping)?;
-        for i in inputs
-            .iter()
-            .filter(|i| i.role == crate::ros::topics::Role::Lidar)
-        {
+        for i in inputs.iter().filter(|i| i.role == Role::Lidar) {
             keys::Name::new(&i.cfg.lidar_name())
                 .with_context(|| format!("topic '{}': lidar name", i.cfg.topic))?;
         }
@@ -135,10 +177,21 @@ impl BridgeOpts {
             period > 0.0 && period.is_finite(),
             "[ros] diagnostics_period_s must be > 0, got {period}"
         );
+        let (tol_m, tol_deg) = (r.extrinsics_tolerance_m, r.extrinsics_tolerance_deg);
+        anyhow::ensure!(
+            tol_m > 0.0 && tol_m.is_finite() && tol_deg > 0.0 && tol_deg.is_finite(),
+            "[ros] extrinsics_tolerance_m and extrinsics_tolerance_deg must be > 0, got {tol_m}, {tol_deg}"
+        );
+        let extrinsics = r
+            .extrinsics
+            .iter()
+            .map(|(f, e)| Ok((f.clone(), e.checked(f)?)))
+            .collect::<anyhow::Result<_>>()?;
         let topic = |s: &str, key: &str| TopicName::new(s).with_context(|| format!("[ros] {key}"));
         let opts = BridgeOpts {
             inputs,
             datum,
+            base_frame: mapping.base_frame.clone(),
             domain_id: r.domain_id,
             node: r.node.clone(),
             namespace: r.namespace.clone(),
@@ -156,6 +209,11 @@ impl BridgeOpts {
                 s => Some(topic(s, "diagnostics_topic")?),
             },
             diagnostics_period_ns: s_to_ns(period),
+            extrinsics,
+            extrinsics_tolerance: Tolerance {
+                p_m: tol_m,
+                theta_rad: tol_deg.to_radians(),
+            },
         };
         opts.node_of("check").validate()?;
         Ok(opts)
@@ -191,7 +249,7 @@ pub fn load(path: &Path) -> anyhow::Result<(BridgeFile, BridgeOpts)> {
 }
 
 /// What the bridge did, by topic (the metrics carry the same counts).
-#[derive(Debug, Clone, Default, PartialEq, Eq)]
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct BridgeCounts {
     /// Samples converted and published, by ROS topic.
     pub bridged: BTreeMap<String, u64>,
@@ -202,6 +260,10 @@ pub struct BridgeCounts {
     /// Navigation states in, and ROS messages out by ROS topic.
     pub nav: u64,
     pub published: BTreeMap<String, u64>,
+    /// The configured frames against the latest `/tf_static`, and how many `/tf_static`
+    /// samples disagreed with each.
+    pub extrinsics: BTreeMap<String, FrameCheck>,
+    pub extrinsics_mismatches: BTreeMap<String, u64>,
 }
 
 /// One ROS output: its Zenoh publisher and the attachment it puts on every sample.
@@ -246,19 +308,28 @@ fn now_ns() -> i64 {
 /// The metrics the telemetry's I/O counters do not have.
 struct BridgeMetrics {
     gaps: prometheus::IntCounterVec,
+    extrinsics_mismatch: prometheus::IntCounterVec,
 }
 
 impl BridgeMetrics {
     fn register(tel: &Telemetry) -> anyhow::Result<BridgeMetrics> {
-        let gaps = prometheus::IntCounterVec::new(
-            prometheus::Opts::new(
+        let counter = |name: &str, help: &str, label: &str| {
+            let c = prometheus::IntCounterVec::new(prometheus::Opts::new(name, help), &[label])?;
+            tel.registry.register(Box::new(c.clone()))?;
+            anyhow::Ok(c)
+        };
+        Ok(BridgeMetrics {
+            gaps: counter(
                 "lins_ros_bridge_sequence_gaps_total",
                 "rmw_zenoh sequence numbers skipped by a topic's publishers (samples lost)",
-            ),
-            &["topic"],
-        )?;
-        tel.registry.register(Box::new(gaps.clone()))?;
-        Ok(BridgeMetrics { gaps })
+                "topic",
+            )?,
+            extrinsics_mismatch: counter(
+                "lins_ros_bridge_extrinsics_mismatch_total",
+                "/tf_static samples whose extrinsics of a configured sensor frame disagree",
+                "frame",
+            )?,
+        })
     }
 }
 
@@ -269,6 +340,10 @@ struct Shared {
     counts: Mutex<BridgeCounts>,
     refusals: RateLimit,
     opts: BridgeOpts,
+    /// `/tf_static` as learned so far.
+    tree: Mutex<StaticTree>,
+    /// A wheel sample's frame was missing: ask the `/tf_static` publishers' caches again.
+    want_static_tf: AtomicBool,
 }
 
 impl Shared {
@@ -290,11 +365,14 @@ impl Shared {
     }
 }
 
-/// The project's publisher(s) of one input: IMU, GNSS, or a LIDAR's shards.
+/// The project's publisher(s) of one input: IMU, GNSS, wheel speed, a LIDAR's shards; or
+/// none (`/tf_static` feeds the bridge's own tree).
 enum LinsOut {
     Imu(zenoh::pubsub::Publisher<'static>),
     Gnss(zenoh::pubsub::Publisher<'static>),
+    Odom(zenoh::pubsub::Publisher<'static>),
     Scan(Vec<zenoh::pubsub::Publisher<'static>>),
+    StaticTf,
 }
 
 /// Per input topic: its route, its publishers' sequence numbers, its scan count.
@@ -322,26 +400,34 @@ pub async fn run(ctx: Ctx, opts: BridgeOpts) -> anyhow::Result<BridgeCounts> {
         counts: Mutex::new(BridgeCounts::default()),
         refusals: RateLimit::new(std::time::Duration::from_secs(5)),
         opts: opts.clone(),
+        tree: Mutex::new(StaticTree::new(&opts.base_frame, &opts.frames.body)),
+        want_static_tf: AtomicBool::new(true),
     });
     let node = opts.node_of(&session.zid().to_string());
     let mut graph = Graph::new(&session, node.clone());
-    let mut subs = Vec::new();
+    let (mut subs, mut static_tf) = (Vec::new(), Vec::new());
     for input in &opts.inputs {
         let out = lins_publishers(&session, &vehicle, input, opts.shards).await?;
-        subs.push(subscribe_input(&session, &shared, input.clone(), out).await?);
+        let (sub, state) = subscribe_input(&session, &shared, input.clone(), out).await?;
+        if input.role == Role::StaticTf {
+            static_tf.push(state);
+        }
+        subs.push(sub);
         graph.entity(EntityKind::Subscription, &input.topic, &input.ty);
     }
     let outs = ros_outputs(&session, &opts, &mut graph).await?;
     let _nav = subscribe_nav(&session, &vehicle, &shared, outs).await?;
     let _tokens = graph.declare().await?;
-    tel.set_health(
-        STAGE,
-        HealthStatus::Ok,
-        format!("node {} bridging {} topics", node.name, opts.inputs.len()),
-    );
+    on_static_tf(&shared);
+    let mut tick = tokio::time::interval(std::time::Duration::from_secs(1));
     while !*stop.borrow() {
-        if stop.changed().await.is_err() {
-            break;
+        tokio::select! {
+            changed = stop.changed() => if changed.is_err() { break },
+            _ = tick.tick() => {
+                if shared.want_static_tf.swap(false, Ordering::Relaxed) {
+                    query_static_tf(&session, &shared, &static_tf).await;
+                }
+            }
         }
     }
     tel.set_health(STAGE, HealthStatus::Stopped, "stopped");
@@ -409,11 +495,15 @@ async fn lins_publishers(
     input: &Input,
     shards: u32,
 ) -> anyhow::Result<LinsOut> {
-    use crate::ros::topics::Role;
     Ok(match input.role {
         Role::Imu => LinsOut::Imu(publisher(session, keys::imu(vehicle)).await?),
         Role::Gnss => LinsOut::Gnss(publisher(session, keys::gnss(vehicle)).await?),
-        _ => {
+        Role::WheelOdometry | Role::WheelSpeed => {
+            LinsOut::Odom(publisher(session, keys::odom(vehicle)).await?)
+        }
+        Role::StaticTf => LinsOut::StaticTf,
+        Role::Truth | Role::Ignore => anyhow::bail!("topic '{}' is not bridged", input.topic),
+        Role::Lidar => {
             let name = keys::Name::new(&input.cfg.lidar_name()).map_err(anyhow::Error::msg)?;
             let mut v = Vec::new();
             for shard in 0..shards {
@@ -424,27 +514,52 @@ async fn lins_publishers(
     })
 }
 
+type SharedInput = Arc<Mutex<InputState>>;
+
 /// Subscribe to one input topic under any type and hash (a wrong one is counted, not missed).
 async fn subscribe_input(
     session: &zenoh::Session,
     shared: &Arc<Shared>,
     input: Input,
     out: LinsOut,
-) -> anyhow::Result<zenoh::pubsub::Subscriber<()>> {
+) -> anyhow::Result<(zenoh::pubsub::Subscriber<()>, SharedInput)> {
     let key = rz::topic_key_any_type(shared.opts.domain_id, &input.topic);
-    let state = Mutex::new(InputState {
+    let state = Arc::new(Mutex::new(InputState {
         input,
         out,
         sequences: Sequences::default(),
         scans: 0,
         no_returns: NoReturns::default(),
-    });
-    let sh = shared.clone();
-    session
+    }));
+    let (sh, st) = (shared.clone(), state.clone());
+    let sub = session
         .declare_subscriber(key.clone())
-        .callback(move |s| on_input(&sh, &mut state.lock().expect("input state"), &s))
+        .callback(move |s| on_input(&sh, &mut st.lock().expect("input state"), &s))
         .await
-        .zenoh_context(|| format!("subscriber {key}"))
+        .zenoh_context(|| format!("subscriber {key}"))?;
+    Ok((sub, state))
+}
+
+/// rmw_zenoh's `TRANSIENT_LOCAL` for a late joiner (design.md: a querying subscriber, answered
+/// by each publisher's publication cache): ask for what the `/tf_static` publishers hold; the
+/// replies go where the topic's samples go.
+async fn query_static_tf(session: &zenoh::Session, shared: &Arc<Shared>, inputs: &[SharedInput]) {
+    for state in inputs {
+        let topic = state.lock().expect("input state").input.topic.clone();
+        let key = rz::topic_key_any_type(shared.opts.domain_id, &topic);
+        let (sh, st) = (shared.clone(), state.clone());
+        let sent = session
+            .get(key.clone())
+            .callback(move |reply| {
+                if let Ok(s) = reply.result() {
+                    on_input(&sh, &mut st.lock().expect("input state"), s);
+                }
+            })
+            .await;
+        if let Err(e) = sent {
+            tracing::warn!("{STAGE}: query {key}: {e}");
+        }
+    }
 }
 
 /// One sample of an input topic: convert, validate, publish on `lins/<vehicle>/…`.
@@ -453,18 +568,29 @@ fn on_input(sh: &Shared, st: &mut InputState, s: &zenoh::sample::Sample) {
     let topic = st.input.topic.to_string();
     let payload = s.payload().to_bytes();
     let attachment = s.attachment().map(|a| a.to_bytes());
+    let tree = sh.tree.lock().expect("static tf");
+    let env = Env {
+        domain_id: sh.opts.domain_id,
+        datum: sh.opts.datum.as_ref(),
+        tree: &tree,
+    };
     let converted = live::convert(
         &st.input,
-        sh.opts.domain_id,
-        sh.opts.datum.as_ref(),
+        &env,
         s.key_expr().as_str(),
         &payload,
         attachment.as_deref(),
         &mut st.no_returns,
     );
+    drop(tree);
     let (att, c) = match converted {
         Ok(x) => x,
-        Err(why) => return sh.refuse(&topic, why, s.key_expr().as_str()),
+        Err(why) => {
+            if why == Refusal::MissingFrame {
+                sh.want_static_tf.store(true, Ordering::Relaxed);
+            }
+            return sh.refuse(&topic, why, s.key_expr().as_str());
+        }
     };
     let gaps = st.sequences.observe(&att);
     if gaps > 0 {
@@ -472,7 +598,7 @@ fn on_input(sh: &Shared, st: &mut InputState, s: &zenoh::sample::Sample) {
         let mut cnt = sh.counts.lock().expect("bridge counts");
         *cnt.sequence_gaps.entry(topic.clone()).or_default() += gaps;
     }
-    if let Err(why) = publish_lins(st, c) {
+    if let Err(why) = publish_lins(sh, st, c) {
         return sh.refuse(&topic, Refusal::Invalid, why);
     }
     sh.tel.received(STAGE, &topic);
@@ -489,8 +615,9 @@ fn on_input(sh: &Shared, st: &mut InputState, s: &zenoh::sample::Sample) {
         .observe(started.elapsed().as_secs_f64());
 }
 
-/// The converted sample as the project's message, validated as a receiver would.
-fn publish_lins(st: &mut InputState, c: Converted) -> Result<(), &'static str> {
+/// The converted sample as the project's message, validated as a receiver would (`/tf_static`:
+/// into the tree).
+fn publish_lins(sh: &Shared, st: &mut InputState, c: Converted) -> Result<(), &'static str> {
     let (bytes, publisher) = match (c, &st.out) {
         (Converted::Imu(s), LinsOut::Imu(p)) => {
             let m = ImuMsg::from(&s);
@@ -501,6 +628,16 @@ fn publish_lins(st: &mut InputState, c: Converted) -> Result<(), &'static str> {
             let m = GnssMsg::from(&g);
             m.validate()?;
             (encode(&m), p)
+        }
+        (Converted::Wheel(w), LinsOut::Odom(p)) => {
+            let m = OdomMsg::from(&w);
+            m.validate()?;
+            (encode(&m), p)
+        }
+        (Converted::StaticTf(ts), LinsOut::StaticTf) => {
+            sh.tree.lock().expect("static tf").add(&ts);
+            on_static_tf(sh);
+            return Ok(());
         }
         (Converted::Scan(scan), LinsOut::Scan(shards)) => {
             let m = ScanMsg::from_scan(&scan, st.scans + 1);
@@ -515,6 +652,61 @@ fn publish_lins(st: &mut InputState, c: Converted) -> Result<(), &'static str> {
         tracing::warn!("{STAGE}: not sent: {e}");
         "not sent"
     })
+}
+
+/// `/tf_static` changed (or the bridge started): the configured frames against it — each
+/// disagreement counted and logged (rate-limited), missing and disagreeing frames in `/health`.
+fn on_static_tf(sh: &Shared) {
+    let checks = live::check_extrinsics(
+        &sh.tree.lock().expect("static tf"),
+        &sh.opts.extrinsics,
+        &sh.opts.extrinsics_tolerance,
+    );
+    for (frame, check) in &checks {
+        if let FrameCheck::Learned {
+            learned,
+            dp_m,
+            dtheta_rad,
+            agrees: false,
+        } = check
+        {
+            sh.metrics
+                .extrinsics_mismatch
+                .with_label_values(&[frame])
+                .inc();
+            let mut c = sh.counts.lock().expect("bridge counts");
+            *c.extrinsics_mismatches.entry(frame.clone()).or_default() += 1;
+            let line = format!(
+                "{STAGE}: /tf_static puts {frame} {dp_m:.3} m and {:.2}° from its configured extrinsics (learned p_i_l {:?})",
+                dtheta_rad.to_degrees(),
+                learned.p_i_l.as_slice()
+            );
+            sh.tel.warn_limited(STAGE, frame, line);
+        }
+    }
+    report_health(sh, &checks);
+    sh.counts.lock().expect("bridge counts").extrinsics = checks;
+}
+
+/// `ok` naming the frames `/tf_static` lacks so far; `degraded` when one disagrees.
+fn report_health(sh: &Shared, checks: &BTreeMap<String, FrameCheck>) {
+    let base = format!(
+        "node {} bridging {} topics",
+        sh.opts.node,
+        sh.opts.inputs.len()
+    );
+    let disagrees = checks
+        .values()
+        .any(|c| matches!(c, FrameCheck::Learned { agrees: false, .. }));
+    let status = if disagrees {
+        HealthStatus::Degraded
+    } else {
+        HealthStatus::Ok
+    };
+    match live::extrinsics_detail(checks) {
+        None => sh.tel.set_health(STAGE, status, base),
+        Some(d) => sh.tel.set_health(STAGE, status, format!("{base}; {d}")),
+    }
 }
 
 /// The ROS outputs of the navigation state.
