@@ -645,3 +645,42 @@ fn held_out_residuals_are_in_units_of_their_sigma() {
     assert!((0.55..=0.8).contains(&r.median_rho_sigmas), "{r:?}");
     assert!(w.median_normalized > 3.0, "{w:?}");
 }
+
+/// Issue 13's end-to-end figure: drives of other seeds localized on a map built from one
+/// survey of the whole route (reference 2 cm / 0.05°, its error correlated over 30 s), against
+/// the same drives on the scenario's true walls: GNSS-outage lateral RMS (pooled over the
+/// drives) within 1.5×.
+#[test]
+#[ignore = "not met: 1.98× over 6 drives (built map 0.202 m, true walls 0.102 m; the shipped map with its 3 cm / 0.2° errors 0.273 m)"]
+fn drives_localize_on_their_built_map() {
+    use lidar_ins::app::eval::evaluate_log;
+    use lidar_ins::replay::Aiding;
+    use lidar_ins::sim::sensors::{simulate, ScanPolicy};
+    let sc = Scenario::load("urban-canyon").unwrap();
+    let duration_s = sc.duration_s.unwrap_or(600.0);
+    let (_, _, built) = survey(1, duration_s, 100);
+    let tr = sc.trajectory().unwrap();
+    let truth = sc.world(&tr).walls;
+    let drives: u64 = std::env::var("LIDAR_INS_LOC_DRIVES").map_or(6, |s| s.parse().unwrap());
+    let mut sq = [0.0; 3];
+    for seed in 11..11 + drives {
+        let (h, recs) = simulate(&sc, seed, ScanPolicy::AidingOnly, 10.0).unwrap();
+        let lateral = |map: &[Plane]| {
+            let mut h = h.clone();
+            h.map = map.to_vec();
+            let o = evaluate_log(&h, &recs, Aiding::GnssLidar).unwrap().outage;
+            (o.rms_lateral_m, o.max_lateral_m, o.rms_along_m)
+        };
+        let r = [lateral(&truth), lateral(&built), lateral(&h.map)];
+        println!("seed {seed}: outage lateral RMS / max / along RMS (m): true walls {:?}, built map ({} planes) {:?}, shipped map {:?}", r[0], built.len(), r[1], r[2]);
+        for k in 0..3 {
+            sq[k] += r[k].0.powi(2) / drives as f64;
+        }
+    }
+    let [on_truth, on_built, on_shipped] = sq.map(f64::sqrt);
+    println!("{drives} drives, pooled outage lateral RMS: true walls {on_truth:.3} m, built map {on_built:.3} m ({:.2}×), shipped map {on_shipped:.3} m", on_built / on_truth);
+    assert!(
+        on_built <= 1.5 * on_truth,
+        "lateral RMS {on_built:.3} m on the built map, {on_truth:.3} m on the true walls"
+    );
+}
