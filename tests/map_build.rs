@@ -649,7 +649,8 @@ fn held_out_residuals_are_in_units_of_their_sigma() {
 /// Issue 13's end-to-end figure: drives of other seeds localized on a map built from one
 /// survey of the whole route (reference 2 cm / 0.05°, its error correlated over 30 s), against
 /// the same drives on the scenario's true walls: GNSS-outage lateral RMS (pooled over the
-/// drives) within 1.5×.
+/// drives) within 1.5×. `LIDAR_INS_LOC_PASSES` and `LIDAR_INS_LOC_DRIVES` set the survey's
+/// passes (1) and the drives (6).
 #[test]
 #[ignore = "not met: 1.98× over 6 drives (built map 0.202 m, true walls 0.102 m; the shipped map with its 3 cm / 0.2° errors 0.273 m)"]
 fn drives_localize_on_their_built_map() {
@@ -658,7 +659,8 @@ fn drives_localize_on_their_built_map() {
     use lidar_ins::sim::sensors::{simulate, ScanPolicy};
     let sc = Scenario::load("urban-canyon").unwrap();
     let duration_s = sc.duration_s.unwrap_or(600.0);
-    let (_, _, built) = survey(1, duration_s, 100);
+    let passes: u32 = std::env::var("LIDAR_INS_LOC_PASSES").map_or(1, |s| s.parse().unwrap());
+    let (_, _, built) = survey(passes, duration_s, 100);
     let tr = sc.trajectory().unwrap();
     let truth = sc.world(&tr).walls;
     let drives: u64 = std::env::var("LIDAR_INS_LOC_DRIVES").map_or(6, |s| s.parse().unwrap());
