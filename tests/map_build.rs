@@ -401,6 +401,36 @@ fn survey_meets_completeness_and_nees_targets() {
     }
 }
 
+/// Surveys of `urban-canyon`'s whole route (5.1 km; one and three passes) meet the map
+/// targets: completeness ≥ 95%, NEES in its 95% band, ≤ 1 phantom per km. Three passes is
+/// what the builder's point-spacing rule is for: lines that bridged two alleys made one plane of
+/// three façades 0.32 m off at σ_d 12 mm (NEES 5.11 before the rule).
+#[test]
+fn whole_route_surveys_meet_the_map_targets() {
+    let sc = Scenario::load("urban-canyon").unwrap();
+    let duration_s = sc.duration_s.unwrap_or(600.0);
+    for passes in [1, 3] {
+        let (q, km, _) = survey(passes, duration_s, 100);
+        let band = lidar_ins::stats::chi2_mean_band(2.0, q.matched, 0.95);
+        let completeness = q.recovered as f64 / q.visible as f64;
+        println!("{passes} pass(es): completeness {completeness:.3}, NEES {:.2} in {band:?}, {:.2} phantoms/km", q.nees, q.phantoms as f64 / km);
+        assert!(
+            completeness >= 0.95,
+            "{passes} pass(es): completeness {completeness}"
+        );
+        assert!(
+            q.nees >= band.0 && q.nees <= band.1,
+            "{passes} pass(es): NEES {} outside {band:?}",
+            q.nees
+        );
+        assert!(
+            q.phantoms as f64 <= km,
+            "{passes} pass(es): {} phantoms in {km:.1} km",
+            q.phantoms
+        );
+    }
+}
+
 /// A second survey refines a built map: the planes keep their ids and their σ shrinks.
 #[test]
 fn a_new_survey_refines_a_map_with_stable_ids() {

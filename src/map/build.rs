@@ -76,6 +76,26 @@ pub struct BuildParams {
     /// bound that assumes neither cancellation nor averaging (conservative: NEES below 2).
     #[serde(default)]
     pub pose_error_tau_s: Option<f64>,
+    /// A line whose points lie farther apart than this on average (m) is not used: it grazes
+    /// the surface or bridges a gap (the extractor joins a façade's pieces across an alley or
+    /// an occlusion, which navigation wants and a map does not: on `urban-canyon`'s whole
+    /// route such lines made one plane of three façades 0.2–0.3 m apart in depth across two
+    /// 9 m alleys, 0.32 m off at σ_d 12 mm).
+    #[serde(default = "default_max_point_spacing_m")]
+    pub max_point_spacing_m: f64,
+}
+
+/// 1.5 m: on `urban-canyon`'s whole route, 3 passes, 146 of 36 962 lines, and the survey's NEES
+/// 5.11 → 2.19; 1.0 m also dropped a façade seen only at grazing incidence, 2.0 m left NEES 2.47.
+fn default_max_point_spacing_m() -> f64 {
+    1.5
+}
+
+/// The mean distance between a line's consecutive points (m).
+fn point_spacing(line: &ExtractedLine) -> f64 {
+    let [a, b] = line.endpoints;
+    let length = ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)).sqrt();
+    length / (line.n_points.max(2) - 1) as f64
 }
 
 impl Default for BuildParams {
@@ -90,6 +110,7 @@ impl Default for BuildParams {
             extent_pad_m: 0.5,
             first_id: 1,
             pose_error_tau_s: None,
+            max_point_spacing_m: default_max_point_spacing_m(),
         }
     }
 }
@@ -109,6 +130,9 @@ pub enum ClusterRejection {
 pub struct BuildSummary {
     pub scans: usize,
     pub lines: usize,
+    /// Lines not used: their points too far apart (`max_point_spacing_m`).
+    #[serde(default)]
+    pub sparse_lines: usize,
     pub clusters: usize,
     pub planes: usize,
     pub facade_length_m: f64,
@@ -587,6 +611,7 @@ pub struct MapBuilder {
     next_id: u32,
     scans: usize,
     lines: usize,
+    sparse_lines: usize,
 }
 
 impl MapBuilder {
@@ -598,6 +623,7 @@ impl MapBuilder {
             next_id: params.first_id,
             scans: 0,
             lines: 0,
+            sparse_lines: 0,
         }
     }
 
@@ -619,6 +645,10 @@ impl MapBuilder {
         for line in scan.lines {
             let l = lift(line, &scan.pose, &scan.extrinsics, &[0.0; 8]);
             if (l.b.xy() - l.a.xy()).norm() < 1e-3 {
+                continue;
+            }
+            if point_spacing(line) > self.params.max_point_spacing_m {
+                self.sparse_lines += 1;
                 continue;
             }
             self.lines += 1;
@@ -662,6 +692,7 @@ impl MapBuilder {
         let mut summary = BuildSummary {
             scans: self.scans,
             lines: self.lines,
+            sparse_lines: self.sparse_lines,
             ..BuildSummary::default()
         };
         let mut out = Vec::new();
