@@ -15,11 +15,23 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use std::collections::BTreeMap;
 
-const SIGMA_P_M: f64 = 0.02;
-const SIGMA_THETA_DEG: f64 = 0.05;
+/// The reference trajectory's 1σ (scaled by `LIDAR_INS_REF_SCALE` for the localization test's
+/// sensitivity runs; 1 in every asserted test).
+fn ref_scale() -> f64 {
+    std::env::var("LIDAR_INS_REF_SCALE").map_or(1.0, |s| s.parse().unwrap())
+}
+fn sigma_p_m() -> f64 {
+    0.02 * ref_scale()
+}
+fn sigma_theta_deg() -> f64 {
+    0.05 * ref_scale()
+}
 /// Correlation time of the reference trajectory's error (s): post-processed GNSS/INS errs slowly.
 const POSE_TAU_S: f64 = 30.0;
-const SCAN_HZ: f64 = 5.0;
+/// Scans per second per scanner the survey uses (`LIDAR_INS_SURVEY_HZ`; the scanners run at 20).
+fn scan_hz() -> f64 {
+    std::env::var("LIDAR_INS_SURVEY_HZ").map_or(5.0, |s| s.parse().unwrap())
+}
 
 /// The builder told what the survey's reference is: its error a Gauss–Markov process of
 /// correlation time `POSE_TAU_S` (as a trajectory provider states its 1σ, it states this).
@@ -55,9 +67,9 @@ impl GaussMarkov {
         }
         let s = |k: usize| {
             if k < 3 {
-                SIGMA_P_M
+                sigma_p_m()
             } else {
-                SIGMA_THETA_DEG.to_radians()
+                sigma_theta_deg().to_radians()
             }
         };
         (
@@ -90,11 +102,11 @@ fn survey_pass(
         .iter()
         .map(|l| Extractor::new(l.extractor_config(&sc.extractor)).unwrap())
         .collect();
-    let n = (duration_s * SCAN_HZ) as u64;
+    let n = (duration_s * scan_hz()) as u64;
     for k in 0..n {
-        let t = k as f64 / SCAN_HZ;
+        let t = k as f64 / scan_hz();
         let kin = tr.at(t);
-        let (err, sig) = gm.step(1.0 / SCAN_HZ);
+        let (err, sig) = gm.step(1.0 / scan_hz());
         let pose = ReferencePose {
             p_g_i: kin.p_g_i + Vec3::new(err[0], err[1], err[2]),
             q_g_i: lidar_ins::conventions::exp_so3(&Vec3::new(err[3], err[4], err[5])) * kin.q_g_i,
@@ -578,8 +590,8 @@ fn survey_files(
     let (h, recs) = common::drive("urban-canyon", 40.0, seed);
     let log = dir.join(format!("survey-{seed}.jsonl"));
     common::write_log(&log, &h, &recs);
-    let sp = SIGMA_P_M * SIGMA_P_M;
-    let st = SIGMA_THETA_DEG.to_radians().powi(2);
+    let sp = sigma_p_m() * sigma_p_m();
+    let st = sigma_theta_deg().to_radians().powi(2);
     let rows: Vec<lidar_ins::replay::Row> = recs
         .iter()
         .filter_map(|r| match r {
@@ -676,43 +688,80 @@ fn held_out_residuals_are_in_units_of_their_sigma() {
     assert!(w.median_normalized > 3.0, "{w:?}");
 }
 
-/// Issue 13's end-to-end figure: drives of other seeds localized on a map built from one
-/// survey of the whole route (reference 2 cm / 0.05°, its error correlated over 30 s), against
-/// the same drives on the scenario's true walls: GNSS-outage lateral RMS (pooled over the
-/// drives) within 1.5×. `LIDAR_INS_LOC_PASSES` and `LIDAR_INS_LOC_DRIVES` set the survey's
-/// passes (1) and the drives (6).
+/// Issue 13's end-to-end figure: drives of other seeds localized on a map built from a survey
+/// of the whole route (3 passes; reference 2 cm / 0.05°, its error correlated over 30 s),
+/// against the same drives on the scenario's true walls: GNSS-outage lateral RMS (pooled over
+/// the drives) within 1.5×, with GNSS and LIDAR alone and with wheel speed and NHC too.
+/// Knobs for the figures of other surveys: `LIDAR_INS_LOC_PASSES` (3), `LIDAR_INS_LOC_DRIVES`
+/// (6), `LIDAR_INS_LOC_FIRST` (first drive seed, 11), `LIDAR_INS_LOC_AIDING` (both),
+/// `LIDAR_INS_REF_SCALE` (the reference's 1σ scaled), `LIDAR_INS_SURVEY_HZ` (5),
+/// `LIDAR_INS_LOC_DUMP` (a folder: each drive's log with the built and the true map, to replay).
 #[test]
-#[ignore = "not met: 1.98× over 6 drives (built map 0.202 m, true walls 0.102 m; the shipped map with its 3 cm / 0.2° errors 0.273 m)"]
 fn drives_localize_on_their_built_map() {
-    use lidar_ins::app::eval::evaluate_log;
     use lidar_ins::replay::Aiding;
-    use lidar_ins::sim::sensors::{simulate, ScanPolicy};
+    let env = |k: &str| std::env::var(k).ok();
+    let passes: u32 = env("LIDAR_INS_LOC_PASSES").map_or(3, |s| s.parse().unwrap());
+    let drives: u64 = env("LIDAR_INS_LOC_DRIVES").map_or(6, |s| s.parse().unwrap());
+    let first: u64 = env("LIDAR_INS_LOC_FIRST").map_or(11, |s| s.parse().unwrap());
+    let aidings: Vec<Aiding> = env("LIDAR_INS_LOC_AIDING")
+        .map_or(vec![Aiding::GnssLidar, Aiding::All], |s| {
+            vec![s.parse().unwrap()]
+        });
+    let dump = env("LIDAR_INS_LOC_DUMP").map(std::path::PathBuf::from);
     let sc = Scenario::load("urban-canyon").unwrap();
-    let duration_s = sc.duration_s.unwrap_or(600.0);
-    let passes: u32 = std::env::var("LIDAR_INS_LOC_PASSES").map_or(1, |s| s.parse().unwrap());
-    let (_, _, built) = survey(passes, duration_s, 100);
-    let tr = sc.trajectory().unwrap();
-    let truth = sc.world(&tr).walls;
-    let drives: u64 = std::env::var("LIDAR_INS_LOC_DRIVES").map_or(6, |s| s.parse().unwrap());
-    let mut sq = [0.0; 3];
-    for seed in 11..11 + drives {
-        let (h, recs) = simulate(&sc, seed, ScanPolicy::AidingOnly, 10.0).unwrap();
-        let lateral = |map: &[Plane]| {
-            let mut h = h.clone();
-            h.map = map.to_vec();
-            let o = evaluate_log(&h, &recs, Aiding::GnssLidar).unwrap().outage;
-            (o.rms_lateral_m, o.max_lateral_m, o.rms_along_m)
-        };
-        let r = [lateral(&truth), lateral(&built), lateral(&h.map)];
-        println!("seed {seed}: outage lateral RMS / max / along RMS (m): true walls {:?}, built map ({} planes) {:?}, shipped map {:?}", r[0], built.len(), r[1], r[2]);
-        for k in 0..3 {
-            sq[k] += r[k].0.powi(2) / drives as f64;
+    let (_, _, built) = survey(passes, sc.duration_s.unwrap_or(600.0), 100);
+    let truth = sc.world(&sc.trajectory().unwrap()).walls;
+    let mut failed = Vec::new();
+    for aiding in aidings {
+        let pooled = localize_drives(&sc, [&truth, &built], first..first + drives, aiding, &dump);
+        let [on_truth, on_built, on_shipped] = pooled;
+        let ratio = on_built / on_truth;
+        println!("{}, {drives} drives, pooled outage lateral RMS: true walls {on_truth:.3} m, built map ({passes} passes, {} planes) {on_built:.3} m ({ratio:.2}×), shipped map {on_shipped:.3} m", aiding.name(), built.len());
+        if ratio > 1.5 {
+            failed.push(format!("{}: {ratio:.2}×", aiding.name()));
         }
     }
-    let [on_truth, on_built, on_shipped] = sq.map(f64::sqrt);
-    println!("{drives} drives, pooled outage lateral RMS: true walls {on_truth:.3} m, built map {on_built:.3} m ({:.2}×), shipped map {on_shipped:.3} m", on_built / on_truth);
     assert!(
-        on_built <= 1.5 * on_truth,
-        "lateral RMS {on_built:.3} m on the built map, {on_truth:.3} m on the true walls"
+        failed.is_empty(),
+        "built map beyond 1.5× the true walls: {failed:?}"
     );
+}
+
+/// Each drive's outage lateral RMS on the true walls, the built map and the shipped map, pooled
+/// over the drives (RMS of the RMS).
+fn localize_drives(
+    sc: &Scenario,
+    [truth, built]: [&[Plane]; 2],
+    seeds: std::ops::Range<u64>,
+    aiding: lidar_ins::replay::Aiding,
+    dump: &Option<std::path::PathBuf>,
+) -> [f64; 3] {
+    use lidar_ins::app::eval::evaluate_log;
+    use lidar_ins::sim::sensors::{simulate, ScanPolicy};
+    let n = seeds.clone().count().max(1) as f64;
+    let mut sq = [0.0; 3];
+    for seed in seeds {
+        let (h, recs) = simulate(sc, seed, ScanPolicy::AidingOnly, 10.0).unwrap();
+        let with_map = |map: &[Plane]| {
+            let mut h = h.clone();
+            h.map = map.to_vec();
+            h
+        };
+        if let Some(dir) = dump {
+            for (name, map) in [("built", built), ("true", truth)] {
+                let path = dir.join(format!("drive{seed}_{name}.jsonl"));
+                lidar_ins::log::write_log(&path, &with_map(map), &recs).unwrap();
+            }
+        }
+        let lateral = |map: &[Plane]| {
+            let o = evaluate_log(&with_map(map), &recs, aiding).unwrap().outage;
+            (o.rms_lateral_m, o.max_lateral_m, o.rms_along_m)
+        };
+        let r = [lateral(truth), lateral(built), lateral(&h.map)];
+        println!("{} seed {seed}: outage lateral RMS / max / along RMS (m): true walls {:?}, built map {:?}, shipped map {:?}", aiding.name(), r[0], r[1], r[2]);
+        for k in 0..3 {
+            sq[k] += r[k].0.powi(2) / n;
+        }
+    }
+    sq.map(f64::sqrt)
 }

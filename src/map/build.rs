@@ -20,7 +20,8 @@
 //! is one plane and two façades in line across an alley are two. A refined map's planes are
 //! clusters with their 1σ as prior information and their span as support; they keep their ids.
 //!
-//! Transients: a cluster becomes a plane only if it holds ≥ `min_lines` lines over ≥
+//! Transients: a cluster becomes a plane only if it holds ≥ `min_lines` lines (or
+//! `min_lines_per_pass` in each of two passes: a surface there every time) over ≥
 //! `min_length_m` (trees' arcs, people, a car's short sides fail), its lines agree with its fit
 //! (χ² per dof ≤ `max_chi2_per_dof`: a curved surface fails), and — when another pass drove
 //! within range of it — it was seen by at least two passes (a car parked during one pass only).
@@ -64,6 +65,9 @@ pub struct BuildParams {
     /// … and whose extent it overlaps or approaches within this gap (m).
     pub gate_gap_m: f64,
     pub min_lines: usize,
+    /// … or, seen by at least two passes, at least this many lines in each of two of them.
+    #[serde(default = "default_min_lines_per_pass")]
+    pub min_lines_per_pass: usize,
     pub min_length_m: f64,
     pub max_chi2_per_dof: f64,
     /// Vertical margin added above and below the observed band (m).
@@ -91,6 +95,13 @@ fn default_max_point_spacing_m() -> f64 {
     1.5
 }
 
+/// 2: on `urban-canyon`'s whole route the cross wall at a street's end, seen from the corner
+/// in two scans per pass (5 Hz), is the one that fixes the along-track error before the turn;
+/// each of 3 passes gave it 2 lines (6 of `min_lines` 8), consistent (χ²/dof 0.64).
+fn default_min_lines_per_pass() -> usize {
+    2
+}
+
 /// The mean distance between a line's consecutive points (m).
 fn point_spacing(line: &ExtractedLine) -> f64 {
     let [a, b] = line.endpoints;
@@ -105,6 +116,7 @@ impl Default for BuildParams {
             gate_offset_m: 0.3,
             gate_gap_m: 1.5,
             min_lines: 8,
+            min_lines_per_pass: default_min_lines_per_pass(),
             min_length_m: 5.0,
             max_chi2_per_dof: 6.0,
             extent_pad_m: 0.5,
@@ -746,6 +758,13 @@ impl MapBuilder {
         id
     }
 
+    /// Seen again: two passes gave it `min_lines_per_pass` lines each. A surface that was there
+    /// every time is not a transient, however briefly each pass saw it.
+    fn seen_again(&self, c: &Cluster) -> bool {
+        let min = self.params.min_lines_per_pass;
+        c.passes.values().filter(|p| p.lines >= min).count() >= 2
+    }
+
     fn judge(&self, c: &Cluster) -> Result<(), ClusterRejection> {
         if c.prior.is_some() {
             // a mapped plane is evidence itself: kept with however few new lines, unless they
@@ -755,7 +774,7 @@ impl MapBuilder {
                 false => Ok(()),
             };
         }
-        if c.lines() < self.params.min_lines {
+        if c.lines() < self.params.min_lines && !self.seen_again(c) {
             return Err(ClusterRejection::FewLines);
         }
         if c.s_range[1] - c.s_range[0] < self.params.min_length_m {
@@ -992,4 +1011,67 @@ fn to_plane(c: &Cluster, id: u32, p: &BuildParams) -> Option<Plane> {
         ..wall
     };
     plane.validate().ok().map(|_| plane)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::lidar::ExtractedLine;
+    use nalgebra::Matrix2;
+
+    /// The line of the wall `x = 10` (north), `y ∈ [−8, 8]`, seen by a level scanner at G's origin.
+    fn wall_line() -> ExtractedLine {
+        ExtractedLine {
+            t_ns: 0,
+            phi: 0.0,
+            rho: 10.0,
+            cov: Matrix2::new(1e-6, 0.0, 0.0, 1e-4),
+            n_points: 60,
+            endpoints: [[10.0, -8.0], [10.0, 8.0]],
+            rms_m: 0.01,
+            chi2_per_dof: 1.0,
+            iterations: 1,
+        }
+    }
+
+    /// Planes from `scans_per_pass[k]` scans of pass `k`, each holding the wall's line.
+    fn planes_from(scans_per_pass: &[usize]) -> (Vec<Plane>, BuildSummary) {
+        let lines = [wall_line()];
+        let mut b = MapBuilder::new(BuildParams::default());
+        for (pass, &n) in scans_per_pass.iter().enumerate() {
+            for _ in 0..n {
+                b.add_scan(&SurveyScan {
+                    pass: pass as u32,
+                    pose: ReferencePose {
+                        p_g_i: Vec3::zeros(),
+                        q_g_i: Quat::identity(),
+                        sigma_p_m: Vec3::repeat(0.01),
+                        sigma_theta_rad: Vec3::repeat(1e-3),
+                    },
+                    extrinsics: Extrinsics {
+                        q_i_l: Quat::identity(),
+                        p_i_l: Vec3::zeros(),
+                    },
+                    range_max_m: 40.0,
+                    lines: &lines,
+                });
+            }
+        }
+        b.planes()
+    }
+
+    #[test]
+    fn a_surface_seen_briefly_by_two_passes_is_kept() {
+        let (planes, _) = planes_from(&[2, 2]);
+        assert_eq!(planes.len(), 1);
+        assert!((planes[0].normal.x.abs() - 1.0).abs() < 1e-9);
+        assert!((planes[0].d.abs() - 10.0).abs() < 1e-6);
+        // one pass alone, or two passes of a line each, is below `min_lines`: a transient
+        for seen in [&[2][..], &[1, 1], &[2, 1], &[7]] {
+            let (planes, summary) = planes_from(seen);
+            assert!(planes.is_empty(), "{seen:?}");
+            assert_eq!(summary.rejected[&ClusterRejection::FewLines], 1, "{seen:?}");
+        }
+        assert_eq!(planes_from(&[8]).0.len(), 1);
+    }
 }
