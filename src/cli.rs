@@ -194,6 +194,10 @@ pub enum Cmd {
     /// A map file against drives it was not built from (logs with scans and their reference
     /// trajectories): each line's residual in units of its predicted σ.
     MapCheck(MapCheckArgs),
+    /// A map's quality: planes, façade length, 1σ histograms, coverage of a driven route (where
+    /// two non-parallel walls are in view), errors and NEES against a truth map; report.json and
+    /// map.svg (coloured by σ) in --out.
+    MapReport(MapReportArgs),
     /// Building footprints (GeoJSON, RFC 7946) → a map of vertical planes anchored at a WGS84
     /// datum (schemas/map_store.md); or, with --map, a map file into an empty store.
     MapImport(MapImportArgs),
@@ -454,6 +458,31 @@ pub struct MapCheckArgs {
 impl MapCheckArgs {
     pub fn run(&self) -> anyhow::Result<lidar_ins::app::map_build::MapCheckSummary> {
         lidar_ins::app::map_build::map_check(&self.map, &self.drives.passes()?)
+    }
+}
+
+#[derive(Args)]
+pub struct MapReportArgs {
+    /// The map file to report on.
+    map: PathBuf,
+    /// A truth map in the same frame (errors, NEES, completeness).
+    #[arg(long)]
+    truth: Option<PathBuf>,
+    /// A driven route (trajectory CSV, schemas/trajectory.md) for the coverage.
+    #[arg(long)]
+    route: Option<PathBuf>,
+    #[arg(long)]
+    out: PathBuf,
+}
+
+impl MapReportArgs {
+    pub fn run(&self) -> anyhow::Result<lidar_ins::app::map_build::MapReportSummary> {
+        lidar_ins::app::map_build::map_report(
+            &self.map,
+            self.truth.as_deref(),
+            self.route.as_deref(),
+            &self.out,
+        )
     }
 }
 

@@ -134,6 +134,7 @@ fn dispatch(cmd: Cmd) -> Result<()> {
         }
         Cmd::MapBuild(a) => print_json(&a.run()?)?,
         Cmd::MapCheck(a) => print_json(&a.run()?)?,
+        Cmd::MapReport(a) => print_json(&a.run()?)?,
         Cmd::MapImport(a) => a.run()?.iter().try_for_each(print_json)?,
         Cmd::Report {
             scenario,

@@ -107,3 +107,50 @@ pub fn map_check(map: &Path, passes: &[SurveyPass]) -> Result<MapCheckSummary> {
         check: checker.report(),
     })
 }
+
+/// What `map-report` wrote.
+#[derive(Debug, Clone, Serialize)]
+pub struct MapReportSummary {
+    pub report: crate::map::report::MapReport,
+    pub files: Vec<PathBuf>,
+}
+
+/// `map-report`: the map's quality (`map::report`) as `report.json` and a plan coloured by σ
+/// (`map.svg`) in `out`; coverage along `route` (a trajectory CSV) and errors against `truth`
+/// when given. The truth must be in the map's frame (the same datum, or both local).
+pub fn map_report(
+    map: &Path,
+    truth: Option<&Path>,
+    route: Option<&Path>,
+    out: &Path,
+) -> Result<MapReportSummary> {
+    use crate::map::report::{report, svg, ReportParams};
+    use crate::map::store::ensure_same_datum;
+    let f = read_map_file(map).with_context(|| map.display().to_string())?;
+    let t =
+        (truth.map(|p| read_map_file(p).with_context(|| p.display().to_string()))).transpose()?;
+    if let (Some(t), Some(p)) = (&t, truth) {
+        ensure_same_datum(f.datum.as_ref(), t.datum.as_ref())
+            .with_context(|| format!("{} against {}", map.display(), p.display()))?;
+    }
+    let route: Vec<crate::conventions::Vec3> = match route {
+        Some(p) => crate::replay::read_csv(p)
+            .with_context(|| p.display().to_string())?
+            .iter()
+            .map(|r| r.p_g_i)
+            .collect(),
+        None => Vec::new(),
+    };
+    let truth_planes = t.as_ref().map(|t| t.planes.as_slice());
+    let (r, views) = report(&f.planes, &route, truth_planes, &ReportParams::default());
+    std::fs::create_dir_all(out).with_context(|| out.display().to_string())?;
+    let files = [out.join("report.json"), out.join("map.svg")];
+    let json = serde_json::to_string_pretty(&r)?;
+    std::fs::write(&files[0], json).with_context(|| files[0].display().to_string())?;
+    std::fs::write(&files[1], svg(&f.planes, truth_planes, &views))
+        .with_context(|| files[1].display().to_string())?;
+    Ok(MapReportSummary {
+        report: r,
+        files: files.to_vec(),
+    })
+}

@@ -6,6 +6,7 @@ pub mod check;
 pub mod footprints;
 pub mod plane;
 pub mod region;
+pub mod report;
 pub mod store;
 pub mod update;
 
