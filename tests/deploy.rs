@@ -1714,8 +1714,9 @@ fn log_counts(records: &[Record]) -> LogCounts {
 /// (the three routers, the map server, fusion, the propagator, two extractor processes, the
 /// simulated vehicle). Every process's resident memory stays flat once the drive's first
 /// 5 minutes are over (growth to the end ≤ 5 %), none panics or exits early, and the counters
-/// agree along the path: each message of the log arrived once where it was sent (IMU at
-/// fusion and the propagator, scans at the extractors, GNSS and wheel speed at fusion), every
+/// agree along the path: each message of the log arrived where it was sent or was counted
+/// missing there (IMU at fusion and the propagator, scans at the extractors, GNSS — by its
+/// `seq`, so the outages count nothing — and wheel speed at fusion), every
 /// extracted line reached fusion, every fusion snapshot reached the propagator, nothing was
 /// refused. `LIDAR_INS_SOAK_S` sets the drive (default 600 s: a minute at 10×; the closing
 /// note's hour: 3600), `LIDAR_INS_SOAK_SPEED` the multiple of real time (default 10).
@@ -1932,6 +1933,7 @@ fn soak_check_counters(l: &Layout, http: &[String]) {
             f("odom_missing"),
             sent.odom,
         ),
+        ("GNSS at fusion", f("gnss"), f("gnss_missing"), sent.gnss),
         (
             "IMU at the propagator",
             metric_sum(&prop, recv, &imu) as u64,
@@ -1958,10 +1960,8 @@ fn soak_check_counters(l: &Layout, http: &[String]) {
     let refused = metric_sum(&prop, "lins_messages_rejected_total", &[]) as u64
         + ex_sum("lins_messages_rejected_total");
     println!(
-        "  GNSS at fusion: {} of {}; lines: {lines_out} out of the extractors, {} at fusion; \
+        "  lines: {lines_out} out of the extractors, {} at fusion; \
          snapshots: {} from fusion, {rebases} re-bases; refused: fusion {}, others {refused}",
-        f("gnss"),
-        sent.gnss,
         f("lines"),
         f("snapshots"),
         f("rejected"),
@@ -1975,7 +1975,6 @@ fn soak_check_counters(l: &Layout, http: &[String]) {
             "{what}: {got} arrived + {gaps} counted missing of {of} sent"
         );
     }
-    assert!(f("gnss") <= sent.gnss, "GNSS");
     assert_eq!(
         f("lines"),
         lines_out,

@@ -66,6 +66,7 @@ pub fn examples() -> Vec<(&'static str, Vec<u8>)> {
             "GnssMsg",
             encode(&GnssMsg {
                 t_ns: 1_000_000_000,
+                seq: 300,
                 p_g_ant: [2700.0, -15.0, -0.3],
                 sigma_h: 0.05,
                 sigma_v: 0.1,
@@ -377,6 +378,7 @@ fn messages_round_trip() {
 fn bad_payloads_are_typed_errors() {
     let good = encode(&GnssMsg {
         t_ns: 1,
+        seq: 1,
         p_g_ant: [1.0, 2.0, 3.0],
         sigma_h: 1.0,
         sigma_v: 1.0,
@@ -399,6 +401,7 @@ fn bad_payloads_are_typed_errors() {
     ));
     let nan = encode(&GnssMsg {
         t_ns: 1,
+        seq: 2,
         p_g_ant: [f64::NAN, 2.0, 3.0],
         sigma_h: 1.0,
         sigma_v: 1.0,

@@ -366,13 +366,15 @@ fn check_scans(r: &Value, got: &Samples, shards: u64) {
     }
 }
 
-/// Every fix at pymap3d's NED of its WGS84 position (1 µm), 1σ from the ENU covariance.
+/// Every fix at pymap3d's NED of its WGS84 position (1 µm), 1σ from the ENU covariance,
+/// numbered 1, 2, … as published (fusion counts the fixes lost by these numbers).
 fn check_gnss(r: &Value, got: &Samples) {
     let sent = r["sent"]["fixes"].as_array().unwrap();
     assert_eq!(got.len(), sent.len(), "the no-fix sample is not among them");
-    for ((_, b), s) in got.iter().zip(sent) {
+    for (k, ((_, b), s)) in got.iter().zip(sent).enumerate() {
         let m: GnssMsg = decode(b).unwrap();
         assert_eq!(m.t_ns, s["t_ns"].as_i64().unwrap());
+        assert_eq!(m.seq, k as u64 + 1, "consecutive from 1");
         let ned = vec(&s["ned"]);
         for k in 0..3 {
             assert!(

@@ -2,7 +2,7 @@
 //! same log gives the same trajectory offline and through the pipeline, with one and with three
 //! extractor workers, with the map from the map server; injected delay and reordering within
 //! the window change nothing; malformed payloads on every input are survived and counted; a
-//! map update reaches fusion within a second.
+//! map update reaches fusion within a second; GNSS fixes lost on the way are counted.
 
 mod common;
 
@@ -73,6 +73,12 @@ async fn pipeline_equals_offline_with_one_and_three_workers() {
         let out = pipeline_within_300_s(&session, &tel, &vehicle, &h, &recs, &opts).await;
         assert_same(&out.rows, &offline, &format!("{workers} workers"));
         assert_eq!(out.fusion.engine.late_dropped, 0);
+        // the source numbers its fixes 1, 2, …: all arrive, none counted missing
+        let fixes = recs.iter().filter(|r| matches!(r, Record::Gnss(_))).count();
+        assert_eq!(
+            (out.fusion.gnss, out.fusion.gnss_missing),
+            (fixes as u64, 0)
+        );
         assert!(tel
             .render()
             .contains("lins_propagator_rebases_total{outcome=\"applied\"}"));
@@ -242,6 +248,7 @@ async fn malformed_payloads_on_every_input_are_counted_and_change_nothing() {
         }),
         encode(&GnssMsg {
             t_ns: 1,
+            seq: 1,
             p_g_ant: [f64::INFINITY, 0.0, 0.0],
             sigma_h: -1.0,
             sigma_v: 1.0,
@@ -697,4 +704,83 @@ async fn http_get(addr: std::net::SocketAddr, path: &str) -> (u16, String) {
         .unwrap_or(0);
     let body = text.split("\r\n\r\n").nth(1).unwrap_or("").to_string();
     (code, body)
+}
+
+/// GNSS fixes lost on the way are counted at fusion by their `seq` (issue 15: every message
+/// accounted for): fixes numbered as the source numbers them, over a 10 s outage (no fix
+/// published, so no number skipped), four of them dropped before fusion, one repeated and one
+/// sent again late: 4 counted missing, in `FusionCounts` and the metric, none for the rest.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn lost_gnss_fixes_are_counted_and_an_outage_is_not() {
+    use lidar_ins::msg::{encode, ControlMsg, GnssMsg, ImuMsg};
+    let (h, mut recs) = city(30.0);
+    let outage = 10_000_000_000..20_000_000_000;
+    recs.retain(|r| !(matches!(r, Record::Gnss(_)) && outage.contains(&r.t_ns())));
+    let vehicle = Name::vehicle("lossy-gnss-car").unwrap();
+    let session = open_session(&ZenohOpts::loopback()).await.unwrap();
+    let tel = Telemetry::new();
+    let (stop_tx, stop) = tokio::sync::watch::channel(false);
+    let ctx = lidar_ins::service::Ctx {
+        session: session.clone(),
+        vehicle: vehicle.clone(),
+        telemetry: tel.clone(),
+        stop,
+    };
+    let opts = PipelineOpts::paced(1, 300_000_000, 100_000_000).fusion;
+    let fusion = tokio::spawn(lidar_ins::service::fusion::run(ctx, h.clone(), opts));
+    tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+    let put = |key: String, bytes: Vec<u8>| {
+        let session = session.clone();
+        async move { session.put(key, bytes).await.unwrap() }
+    };
+    // fix 1 must arrive (none before the first is counted), the last too (nor after the last)
+    let lost = [2u64, 5, 6, 15];
+    let mut fixes: Vec<GnssMsg> = Vec::new();
+    for r in &recs {
+        match r {
+            Record::Imu(s) => put(keys::imu(&vehicle), encode(&ImuMsg::from(s))).await,
+            Record::Gnss(g) => {
+                let m = GnssMsg::from_fix(g, fixes.len() as u64 + 1);
+                fixes.push(m);
+                if !lost.contains(&m.seq) {
+                    put(keys::gnss(&vehicle), encode(&m)).await;
+                }
+                if m.seq == 8 {
+                    put(keys::gnss(&vehicle), encode(&m)).await;
+                    put(keys::gnss(&vehicle), encode(&fixes[3])).await;
+                }
+            }
+            _ => {}
+        }
+    }
+    let across = |w: &[GnssMsg]| w[0].t_ns < outage.start && w[1].t_ns >= outage.end;
+    assert!(
+        fixes.len() > 16 && fixes.windows(2).any(across),
+        "{} fixes, the outage between two consecutive numbers",
+        fixes.len()
+    );
+    put(keys::control(&vehicle), encode(&ControlMsg::EndOfLog)).await;
+    let counts = tokio::time::timeout(std::time::Duration::from_secs(120), fusion)
+        .await
+        .expect("fusion finishes within 120 s")
+        .unwrap()
+        .unwrap();
+    let _ = stop_tx.send(true);
+    let sent = (fixes.len() - lost.len()) as u64;
+    assert_eq!(
+        counts.gnss,
+        sent + 2,
+        "arrived: the sent, the repeated, the late"
+    );
+    assert_eq!(counts.gnss_missing, lost.len() as u64, "{counts:?}");
+    let metric = tel.io.missing.with_label_values(&["fusion", "gnss"]).get();
+    assert_eq!(metric, lost.len() as u64, "lins_messages_missing_total");
+    println!(
+        "GNSS: {} numbered over the outage, {sent} sent (+ 1 repeated, 1 late), {} arrived, \
+         {} counted missing",
+        fixes.len(),
+        counts.gnss,
+        counts.gnss_missing
+    );
+    session.close().await.unwrap();
 }

@@ -9,7 +9,7 @@ pub mod types;
 pub use types::*;
 
 /// Schema version of every message; bumped whenever any wire type changes.
-pub const SCHEMA_VERSION: u16 = 6;
+pub const SCHEMA_VERSION: u16 = 7;
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum DecodeError {

@@ -236,6 +236,9 @@ impl Validate for LidarReportMsg {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct GnssMsg {
     pub t_ns: TimeNs,
+    /// Fix number of this receiver, consecutive over the fixes published (an outage without
+    /// a fix skips none), so the receiver can count the fixes lost on the way.
+    pub seq: u64,
     pub p_g_ant: [f64; 3],
     pub sigma_h: f64,
     pub sigma_v: f64,
@@ -255,10 +258,12 @@ impl Validate for GnssMsg {
     }
 }
 
-impl From<&GnssFix> for GnssMsg {
-    fn from(g: &GnssFix) -> Self {
+impl GnssMsg {
+    /// Fix `g` as the `seq`-th fix its publisher sends.
+    pub fn from_fix(g: &GnssFix, seq: u64) -> Self {
         GnssMsg {
             t_ns: g.t_ns,
+            seq,
             p_g_ant: g.p_g_ant.into(),
             sigma_h: g.sigma_h,
             sigma_v: g.sigma_v,

@@ -95,8 +95,7 @@ pub async fn run(
                     tracing::warn!("{stage}: scan of unknown sensor {}", msg.sensor);
                     continue;
                 };
-                let seq = i64::try_from(msg.seq).unwrap_or(i64::MAX);
-                let missing = gaps.entry(msg.sensor.clone()).or_default().observe(seq);
+                let missing = gaps.entry(msg.sensor.clone()).or_default().observe_seq(msg.seq);
                 counts.missing += missing;
                 tel.missing(&stage, "scan", missing);
                 let scan = msg.to_scan();

@@ -67,9 +67,10 @@ pub struct FusionCounts {
     pub resumed: bool,
     /// Resumptions from the propagator's state past an IMU gap.
     pub resumed_after_gap: u64,
-    /// IMU and wheel-speed samples that never arrived (`service::gaps`).
+    /// IMU and wheel-speed samples and GNSS fixes that never arrived (`service::gaps`).
     pub imu_missing: u64,
     pub odom_missing: u64,
+    pub gnss_missing: u64,
     pub engine: crate::fusion::engine::EngineCounts,
 }
 
@@ -198,6 +199,8 @@ struct Fusion {
     counts: FusionCounts,
     imu_gaps: StepGaps,
     odom_gaps: StepGaps,
+    /// By the fixes' `seq` (step 1), not their stamps, which pause in an outage.
+    gnss_gaps: StepGaps,
     outs: Vec<Output>,
     evidence: Option<Evidence>,
     /// When the propagator was last asked for a state to cross an IMU gap (at most once a
@@ -321,6 +324,7 @@ impl Fusion {
             counts: FusionCounts::default(),
             imu_gaps: StepGaps::default(),
             odom_gaps: StepGaps::default(),
+            gnss_gaps: StepGaps::of_step(1),
             outs: Vec::new(),
             evidence: opts.evidence_every_ns.map(|_| Evidence {
                 collector: Default::default(),
@@ -485,6 +489,9 @@ impl Fusion {
 
     fn on_gnss(&mut self, msg: &GnssMsg) -> bool {
         self.counts.gnss += 1;
+        let missing = self.gnss_gaps.observe_seq(msg.seq);
+        self.counts.gnss_missing += missing;
+        self.tel.missing(STAGE, "gnss", missing);
         observe_age(&self.m, &self.seq, msg.t_ns);
         self.seq.push(Input::Gnss(msg.into()), &mut self.outs);
         self.progress.gnss_t_ns = self.progress.gnss_t_ns.max(msg.t_ns);

@@ -2,13 +2,15 @@
 //! `CongestionControl::Drop` (a blocked sensor publisher would stall every stream its router
 //! forwards: tests/deploy.rs, the A ↔ B partition), so a loaded computer or link loses some,
 //! and only the receiver can tell. A stream qualifies when its values advance by a fixed step:
-//! the stamps of a fixed-rate stream (IMU, wheel speed: they never pause), or the numbers a
-//! scan shard receives (`seq` consecutive per sensor, every `shards`-th to one shard). A step
-//! of k steps means k − 1 messages missing; the step is the smallest seen so far (a stream
-//! whose first steps all lost a message is counted from its first normal step on).
+//! the stamps of a fixed-rate stream (IMU, wheel speed: they never pause), the numbers a scan
+//! shard receives (`seq` consecutive per sensor, every `shards`-th to one shard), or GNSS
+//! fixes' `seq` (consecutive over the fixes published, step 1: its stamps pause in an outage
+//! without a fix, its numbers do not). A step of k steps means k − 1 messages missing; an
+//! unknown step is the smallest seen so far (a stream whose first steps all lost a message is
+//! counted from its first normal step on).
 //!
-//! A message lost at the very end of a stream leaves no gap behind it and is not counted. GNSS
-//! does not qualify: it pauses when the receiver has no fix, so its gaps are outages.
+//! A message lost at the very end of a stream leaves no gap behind it and is not counted, nor
+//! are those lost before the first one received (a restarted receiver starts anywhere).
 
 /// Gaps of one stream of evenly stepped values.
 #[derive(Debug, Clone, Default)]
@@ -18,6 +20,20 @@ pub struct StepGaps {
 }
 
 impl StepGaps {
+    /// A stream whose values advance by `step` (a consecutive `seq`: 1), counted from its
+    /// second message on rather than from its first normal step.
+    pub fn of_step(step: i64) -> Self {
+        StepGaps {
+            step: Some(step.max(1)),
+            last: None,
+        }
+    }
+
+    /// [`Self::observe`] for a sequence number (u64 on the wire; beyond `i64::MAX` held there).
+    pub fn observe_seq(&mut self, seq: u64) -> u64 {
+        self.observe(i64::try_from(seq).unwrap_or(i64::MAX))
+    }
+
     /// The messages missing between the latest value so far and `value` (0 for one out of
     /// order or repeated, which does not move the stream on).
     pub fn observe(&mut self, value: i64) -> u64 {
@@ -69,6 +85,24 @@ mod tests {
         let mut g = StepGaps::default();
         assert_eq!(g.observe(0) + g.observe(20) + g.observe(30), 0);
         assert_eq!(g.observe(60), 2);
+    }
+
+    /// GNSS fixes 1–10 with 4, 5 and 9 lost: 3 missing, counted from the first gap on (the
+    /// step is known); a repeated or late fix counts nothing, and an outage (stamps pausing,
+    /// numbers going on) counts nothing either: only the numbers are looked at.
+    #[test]
+    fn consecutive_numbers_count_the_ones_skipped() {
+        let mut g = StepGaps::of_step(1);
+        let missing: u64 = [1u64, 2, 3, 6, 7, 8, 10]
+            .iter()
+            .map(|&s| g.observe_seq(s))
+            .sum();
+        assert_eq!(missing, 3);
+        assert_eq!(g.observe_seq(10) + g.observe_seq(9), 0, "repeated, late");
+        assert_eq!(g.observe_seq(11), 0, "after the outage");
+        let mut first = StepGaps::of_step(1);
+        assert_eq!(first.observe_seq(5) + first.observe_seq(7), 1, "first step");
+        assert_eq!(first.observe_seq(u64::MAX), (i64::MAX - 8) as u64);
     }
 
     /// Shard 1 of 3 receives seq 1, 4, 7, …: 10 after 4 is one missing (7), 13 none.

@@ -27,7 +27,7 @@ use anyhow::Context as _;
 use serde::Deserialize;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, AtomicI64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicI64, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use zenoh::qos::CongestionControl;
 use zenoh::Wait;
@@ -344,6 +344,9 @@ struct Shared {
     tree: Mutex<StaticTree>,
     /// A wheel sample's frame was missing: ask the `/tf_static` publishers' caches again.
     want_static_tf: AtomicBool,
+    /// GNSS fixes published: every GNSS topic goes to the one `lins/<vehicle>/gnss`, whose
+    /// `seq` must be consecutive for fusion to count the fixes lost on the way.
+    gnss_fixes: AtomicU64,
 }
 
 impl Shared {
@@ -402,6 +405,7 @@ pub async fn run(ctx: Ctx, opts: BridgeOpts) -> anyhow::Result<BridgeCounts> {
         opts: opts.clone(),
         tree: Mutex::new(StaticTree::new(&opts.base_frame, &opts.frames.body)),
         want_static_tf: AtomicBool::new(true),
+        gnss_fixes: AtomicU64::new(0),
     });
     let node = opts.node_of(&session.zid().to_string());
     let mut graph = Graph::new(&session, node.clone());
@@ -625,8 +629,9 @@ fn publish_lins(sh: &Shared, st: &mut InputState, c: Converted) -> Result<(), &'
             (encode(&m), p)
         }
         (Converted::Gnss(g), LinsOut::Gnss(p)) => {
-            let m = GnssMsg::from(&g);
+            let mut m = GnssMsg::from_fix(&g, 0);
             m.validate()?;
+            m.seq = sh.gnss_fixes.fetch_add(1, Ordering::Relaxed) + 1;
             (encode(&m), p)
         }
         (Converted::Wheel(w), LinsOut::Odom(p)) => {

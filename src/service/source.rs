@@ -38,6 +38,7 @@ pub async fn replay(
         names,
     } = publishers(session, vehicle, header, workers, false).await?;
     let mut seq = vec![0u64; names.len()];
+    let mut gnss_seq = 0u64;
     let mut latest: Option<ProgressMsg> = None;
     // What fusion must have received before IMU may run past its time plus half the window:
     // then fusion's horizon (newest IMU − window) never passes a measurement still in flight,
@@ -59,7 +60,9 @@ pub async fn replay(
             }
             Record::Truth(t) => truth_pub.put(encode(&truth_msg(t))).await.map_err(e)?,
             Record::Gnss(g) => {
-                gnss_pub.put(encode(&GnssMsg::from(g))).await.map_err(e)?;
+                gnss_seq += 1;
+                let m = GnssMsg::from_fix(g, gnss_seq);
+                gnss_pub.put(encode(&m)).await.map_err(e)?;
                 outstanding.push_back((g.t_ns, Awaited::Gnss(g.t_ns)));
             }
             Record::Odom(w) => {
@@ -193,6 +196,7 @@ pub async fn live(
     let t0 = records.iter().find_map(record_time).unwrap_or(0);
     let start = tokio::time::Instant::now();
     let mut seq = vec![0u64; pubs.names.len()];
+    let mut gnss_seq = 0u64;
     let mut sent = 0u64;
     for r in records {
         let Some(t) = record_time(r) else { continue };
@@ -206,7 +210,11 @@ pub async fn live(
         }
         match r {
             Record::Imu(s) => pubs.imu.put(encode(&ImuMsg::from(s))).await.map_err(e)?,
-            Record::Gnss(g) => pubs.gnss.put(encode(&GnssMsg::from(g))).await.map_err(e)?,
+            Record::Gnss(g) => {
+                gnss_seq += 1;
+                let m = GnssMsg::from_fix(g, gnss_seq);
+                pubs.gnss.put(encode(&m)).await.map_err(e)?
+            }
             Record::Odom(w) => pubs.odom.put(encode(&OdomMsg::from(w))).await.map_err(e)?,
             Record::Truth(t) => pubs.truth.put(encode(&truth_msg(t))).await.map_err(e)?,
             Record::Scan { sensor, scan } => {

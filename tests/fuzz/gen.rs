@@ -111,7 +111,7 @@ gen_struct! {
     LinesMsg { t_ns, seq, sensor, lines, valid, invalid, sweep }
     LineUseMsg { plane_id, residual, s, nis }
     LidarReportMsg { t_ns, sensor, lines, uses, predictions }
-    GnssMsg { t_ns, p_g_ant, sigma_h, sigma_v }
+    GnssMsg { t_ns, seq, p_g_ant, sigma_h, sigma_v }
     OdomMsg { t_ns, speed_mps }
     NavMsg { t_ns, p_g_i, v_g_i, q_g_i, sigma_p, sigma_v, sigma_att, base_t_ns, status, integrity }
     ResumeMsg { state, imu }

@@ -95,6 +95,9 @@ impl Use for ResumeMsg {
 impl Use for GnssMsg {
     fn use_it(&self) {
         let _ = lidar_ins::fusion::GnssFix::from(self);
+        // fusion counts the fixes lost by `seq`: any number, after any other, must not panic
+        let mut gaps = lidar_ins::service::gaps::StepGaps::of_step(1);
+        let _ = gaps.observe_seq(self.seq.wrapping_sub(1)) + gaps.observe_seq(self.seq);
     }
 }
 impl Use for OdomMsg {
