@@ -1,5 +1,7 @@
 //! Wire messages: round trips, malformed payloads, and the schema document kept in step.
 
+mod common;
+
 use lidar_ins::map::Plane;
 use lidar_ins::msg::*;
 use proptest::prelude::*;
@@ -348,6 +350,41 @@ fn schema_document_matches_the_wire() {
         "schemas/messages.md is out of date (bump SCHEMA_VERSION when a type changes):\n{}",
         missing.join("\n")
     );
+}
+
+/// The flat messages' documented examples, decoded by an independent decoder written from
+/// `schemas/messages.md` alone (`tests/python/decode_messages.py`: its layout rules, field
+/// tables and examples), give every field the Rust decoder gives: a field missing from a
+/// table, or out of place, shows here (the byte test above only sees the example's bytes).
+#[test]
+fn an_independent_decoder_reads_the_documented_examples() {
+    fn ours<T: serde::de::DeserializeOwned + Validate + serde::Serialize>(
+        b: &[u8],
+    ) -> serde_json::Value {
+        serde_json::to_value(decode::<T>(b).unwrap()).unwrap()
+    }
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let names = ["ImuMsg", "ScanMsg", "GnssMsg", "OdomMsg"];
+    let out = std::process::Command::new(common::python())
+        .arg(root.join("tests/python/decode_messages.py"))
+        .arg(root.join("schemas/messages.md"))
+        .args(names)
+        .output()
+        .expect("run the Python decoder");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "decode_messages.py: {stderr}");
+    let theirs: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(theirs["schema"], SCHEMA_VERSION);
+    for (name, bytes) in examples().iter().filter(|(n, _)| names.contains(n)) {
+        let want = match *name {
+            "ImuMsg" => ours::<ImuMsg>(bytes),
+            "ScanMsg" => ours::<ScanMsg>(bytes),
+            "GnssMsg" => ours::<GnssMsg>(bytes),
+            _ => ours::<OdomMsg>(bytes),
+        };
+        assert_eq!(theirs[name], want, "{name}");
+    }
+    assert_eq!(theirs["GnssMsg"]["seq"], 300, "the fix number");
 }
 
 #[test]
