@@ -236,7 +236,7 @@ impl Validate for LidarReportMsg {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct GnssMsg {
     pub t_ns: TimeNs,
-    /// Fix number of this receiver, consecutive over the fixes published (an outage without
+    /// Fix number of its publisher, consecutive over the fixes published (an outage without
     /// a fix skips none), so the receiver can count the fixes lost on the way.
     pub seq: u64,
     pub p_g_ant: [f64; 3],

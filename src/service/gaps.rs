@@ -10,7 +10,9 @@
 //! counted from its first normal step on).
 //!
 //! A message lost at the very end of a stream leaves no gap behind it and is not counted, nor
-//! are those lost before the first one received (a restarted receiver starts anywhere).
+//! are those lost before the first one received (a restarted receiver starts anywhere), nor
+//! those of a restarted publisher whose numbers start again at 1 until they pass the last seen
+//! (taken as late meanwhile: an undercount, never a false loss).
 
 /// Gaps of one stream of evenly stepped values.
 #[derive(Debug, Clone, Default)]
