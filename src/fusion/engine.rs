@@ -15,6 +15,7 @@ use super::odometry::{AidKind, WheelSpeed, ODOMETRY_KEY};
 use super::plane_line::Extrinsics;
 use crate::conventions::{s_to_ns, TimeNs};
 use crate::ins::error_model::Mat15;
+use crate::ins::gap::ImuGaps;
 use crate::ins::{ImuSample, NavState};
 use crate::lidar::ExtractedLine;
 use crate::map::Plane;
@@ -107,6 +108,9 @@ pub struct EngineCounts {
     /// Motion-aid updates refused (outlier NIS, non-finite input).
     #[serde(default)]
     pub aid_rejected: u64,
+    /// IMU steps that spanned lost samples, their integration error added (`ins::gap`).
+    #[serde(default)]
+    pub imu_gap_steps: u64,
 }
 
 pub struct Engine {
@@ -122,6 +126,8 @@ pub struct Engine {
     /// The IMU gap (s) the filter refused the newest sample for, beyond what it bridges: it
     /// refuses every later sample too, until the engine is resumed from another state.
     imu_gap_s: Option<f64>,
+    /// The IMU's period and last samples: a step over lost samples adds its error.
+    gaps: ImuGaps,
     /// Emit [`Output::Snapshot`] at IMU steps whose time is a multiple of this (0: never).
     pub snapshot_every_ns: TimeNs,
     /// Apply the NHC at IMU steps whose time is a multiple of this (0: off).
@@ -150,6 +156,7 @@ impl Engine {
             next_aid: vec![TimeNs::MIN; n],
             counts: EngineCounts::default(),
             imu_gap_s: None,
+            gaps: ImuGaps::default(),
             snapshot_every_ns: 0,
             nhc_every_ns: 0,
         }
@@ -302,6 +309,10 @@ impl Engine {
                 break;
             }
             self.imu.pop_front();
+            if let Some(gap) = self.gaps.step(&s) {
+                self.filter.add_gap_noise(&gap);
+                self.counts.imu_gap_steps += 1;
+            }
             if self.filter.last_imu().is_none() {
                 // the first sample starts the filter at its time
                 if let Err(e) = self.filter.propagate(&s) {

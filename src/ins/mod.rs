@@ -2,6 +2,7 @@
 //! linearized error model with its discretization (eqns 10–16).
 
 pub mod error_model;
+pub mod gap;
 pub mod mechanization;
 pub mod noise;
 pub mod propagator;
