@@ -83,7 +83,16 @@ pub fn attitude_error(q_g_i_true: &Quat, q_g_i_hat: &Quat) -> Vec3 {
 /// Wrap an angle to `[−π, π]` (used for the φ residual, eqn 40).
 pub fn wrap_angle(a: f64) -> f64 {
     let two_pi = std::f64::consts::TAU;
-    let mut r = a.rem_euclid(two_pi);
+    // |a| < 2π: `a % 2π` is `a` exactly, so `rem_euclid` is `a` or `a + 2π`; skip the fmod
+    let mut r = if a.abs() < two_pi {
+        if a < 0.0 {
+            a + two_pi
+        } else {
+            a
+        }
+    } else {
+        a.rem_euclid(two_pi)
+    };
     if r > std::f64::consts::PI {
         r -= two_pi;
     }
@@ -177,6 +186,30 @@ pub mod ros {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The fmod-free path of `wrap_angle` gives the bits `rem_euclid` gives.
+    #[test]
+    fn wrap_angle_matches_rem_euclid() {
+        let reference = |a: f64| {
+            let mut r = a.rem_euclid(std::f64::consts::TAU);
+            if r > std::f64::consts::PI {
+                r -= std::f64::consts::TAU;
+            }
+            r
+        };
+        let tau = std::f64::consts::TAU;
+        let mut cases = vec![0.0, -0.0, 1e-300, -1e-300, tau, -tau, 3.0 * tau, f64::NAN];
+        for k in -2000..=2000 {
+            let a = k as f64 * 0.0071 + 1e-9 * k as f64;
+            cases.extend([a, a * 1e-7, tau.next_down() * k.signum() as f64]);
+        }
+        for pi in [std::f64::consts::PI, -std::f64::consts::PI] {
+            cases.extend([pi, pi.next_up(), pi.next_down()]);
+        }
+        for a in cases {
+            assert_eq!(wrap_angle(a).to_bits(), reference(a).to_bits(), "{a:e}");
+        }
+    }
 
     #[test]
     fn skew_is_cross_product() {

@@ -270,7 +270,7 @@ impl Extractor {
         init: Option<(f64, f64)>,
         plain: Option<Sums>,
     ) -> Result<LineFit, FitError> {
-        fit_line(&self.pts, ranges, &self.noise, &self.fit_cfg, init, plain)
+        fit_line(&self.pts, ranges, &self.fit_cfg, init, plain)
     }
 
     fn endpoints(&self, c: &Candidate) -> [[f64; 2]; 2] {
@@ -298,6 +298,7 @@ impl Extractor {
         // 1. returns to points
         oc.invalid = to_points(scan, &mut self.trig, &mut self.pts);
         oc.valid = self.pts.len() as u32;
+        self.noise.apply(&mut self.pts);
         if self.pts.len() < self.cfg.min_points {
             oc.reason = Some(NoLinesReason::TooFewValidReturns);
             return oc;
@@ -320,7 +321,6 @@ impl Extractor {
             angle_increment,
             lambda,
             self.cfg.breakpoint_sigma,
-            &self.noise,
             &mut self.runs,
         );
         self.pieces.clear();
@@ -329,7 +329,6 @@ impl Extractor {
             split(
                 &self.pts,
                 run,
-                &self.noise,
                 self.cfg.split_sigma,
                 self.cfg.min_piece_points,
                 &mut self.stack,
@@ -507,6 +506,9 @@ impl Extractor {
             let p = [self.pts.x[i], self.pts.y[i]];
             let q = [self.pts.x[j], self.pts.y[j]];
             let gap = along_gap([p, p], [q, q], phi);
+            if gap <= self.cfg.merge_max_gap_m {
+                continue; // a short gap merges whatever its beams saw: skip their classification
+            }
             let view = gap_view(
                 scan,
                 self.trig.cos(),

@@ -42,6 +42,30 @@ impl BeamNoise {
             + self.sigma_angle * self.sigma_angle * r * r * across * across
             + 1e-12
     }
+
+    /// Store each point's two variance terms of eqn 22 (`σ_R²(R)` and `σ_θ² R²`) in `pts`, once
+    /// per scan: every pass over the points (breakpoints, splitting, each weighted solve of
+    /// eqn 29) then evaluates eqn 25 by [`point_distance_variance`] without the octave lookup.
+    /// The products are formed in the order [`Self::distance_variance`] forms them, so both
+    /// give the same bits.
+    pub fn apply(&self, pts: &mut Points) {
+        let n = pts.len();
+        let sa2 = self.sigma_angle * self.sigma_angle;
+        let terms = pts.var_range[..n].iter_mut().zip(&mut pts.var_bearing[..n]);
+        for ((vr, vb), &r) in terms.zip(&pts.r[..n]) {
+            *vr = self.range_var[super::noise::bin_of(r)];
+            *vb = sa2 * r * r;
+        }
+    }
+}
+
+/// [`BeamNoise::distance_variance`] (eqn 25) of a point from its stored terms (`var_range`,
+/// `var_bearing` of [`Points`], set by [`BeamNoise::apply`]), bit for bit.
+#[inline]
+pub fn point_distance_variance(cphi: f64, sphi: f64, c: f64, s: f64, vr: f64, vb: f64) -> f64 {
+    let along = cphi * c + sphi * s; // N·u
+    let across = -cphi * s + sphi * c; // N·u⊥
+    vr * along * along + vb * across * across + 1e-12
 }
 
 /// A fitted line χ = [φ ρ]ᵀ with its covariance P_χ (eqn 32).
@@ -138,54 +162,87 @@ impl Weighting {
         }
     }
 
+    /// The weight of point `i`.
     #[inline]
-    fn weight(&self, noise: &BeamNoise, c: f64, s: f64, r: f64) -> f64 {
+    fn weight(&self, pts: &Points, i: usize) -> f64 {
         match self.line {
-            Some((sp, cp, rho2)) => rho2 / noise.distance_variance(cp, sp, c, s, r),
+            Some(line) => line_weight(
+                line,
+                pts.cos[i],
+                pts.sin[i],
+                pts.var_range[i],
+                pts.var_bearing[i],
+            ),
             None => 1.0,
         }
     }
 }
 
-/// One pass over the points: the weighted sums. Four interleaved accumulators per sum keep the
-/// pass throughput-bound rather than bound by the latency of one chain of additions.
-fn weighted_sums(pts: &Points, ranges: &[(u32, u32)], wt: &Weighting, noise: &BeamNoise) -> Sums {
-    const L: usize = 4;
-    let mut acc = [[0.0f64; L]; 6];
+/// `ρ² / P_rl` (eqns 24–25) for the line `(sin φ, cos φ, ρ²)`.
+#[inline(always)]
+fn line_weight((sp, cp, rho2): (f64, f64, f64), c: f64, s: f64, vr: f64, vb: f64) -> f64 {
+    rho2 / point_distance_variance(cp, sp, c, s, vr, vb)
+}
+
+/// Lanes of [`weighted_sums`]: interleaved accumulators keep the pass throughput-bound rather
+/// than bound by the latency of one chain of additions.
+const LANES: usize = 4;
+
+/// Accumulators of [`weighted_sums`]: `[sw, sx, sy, sxx, sxy, syy]`, one per lane.
+type Lanes = [[f64; LANES]; 6];
+
+/// Add point `(x, y)` with weight `w` to `acc`'s lane `l`.
+#[inline(always)]
+fn accumulate(acc: &mut Lanes, l: usize, w: f64, x: f64, y: f64) {
+    acc[0][l] += w;
+    acc[1][l] += w * x;
+    acc[2][l] += w * y;
+    acc[3][l] += w * x * x;
+    acc[4][l] += w * x * y;
+    acc[5][l] += w * y * y;
+}
+
+/// The same sums in one chain, for the points after the last whole group of [`LANES`].
+#[inline(always)]
+fn accumulate_tail(t: &mut Sums, w: f64, x: f64, y: f64) {
+    t.sw += w;
+    t.sx += w * x;
+    t.sy += w * y;
+    t.sxx += w * x * x;
+    t.sxy += w * x * y;
+    t.syy += w * y * y;
+}
+
+/// One pass over the points: the weighted sums (Gram matrix of eqn 29). Point `k·LANES + l` of
+/// each range goes to lane `l`, the remainder of each range to one tail chain; the lanes are
+/// added up at the end. `weight(c, s, var_range, var_bearing)` gives a point's weight. The
+/// point arrays are walked in fixed groups of [`LANES`], so the loop carries no index checks.
+fn weighted_sums<'p, W>(pts: &'p Points, ranges: &[(u32, u32)], weight: W) -> Sums
+where
+    W: Fn(f64, f64, f64, f64) -> f64,
+{
+    let mut acc: Lanes = [[0.0; LANES]; 6];
     let mut tail = Sums::default();
     for &(a, b) in ranges {
         let (a, b) = (a as usize, b as usize);
-        let (x, y, c, s, r) = (
-            &pts.x[a..b],
-            &pts.y[a..b],
-            &pts.cos[a..b],
-            &pts.sin[a..b],
-            &pts.r[a..b],
+        let whole = a + (b - a) / LANES * LANES;
+        let groups = |v: &'p [f64]| v[a..whole].chunks_exact(LANES);
+        let (gx, gy, gc, gs) = (
+            groups(&pts.x),
+            groups(&pts.y),
+            groups(&pts.cos),
+            groups(&pts.sin),
         );
-        let chunks = x.len() / L;
-        for k in 0..chunks {
-            #[allow(clippy::needless_range_loop)] // the lane index keeps the accumulators apart
-            for l in 0..L {
-                let i = k * L + l;
-                let w = wt.weight(noise, c[i], s[i], r[i]);
-                let (xi, yi) = (x[i], y[i]);
-                acc[0][l] += w;
-                acc[1][l] += w * xi;
-                acc[2][l] += w * yi;
-                acc[3][l] += w * xi * xi;
-                acc[4][l] += w * xi * yi;
-                acc[5][l] += w * yi * yi;
+        let (gr, gb) = (groups(&pts.var_range), groups(&pts.var_bearing));
+        for (((((x, y), c), s), vr), vb) in gx.zip(gy).zip(gc).zip(gs).zip(gr).zip(gb) {
+            for l in 0..LANES {
+                let w = weight(c[l], s[l], vr[l], vb[l]);
+                accumulate(&mut acc, l, w, x[l], y[l]);
             }
         }
-        for i in chunks * L..x.len() {
-            let w = wt.weight(noise, c[i], s[i], r[i]);
-            let (xi, yi) = (x[i], y[i]);
-            tail.sw += w;
-            tail.sx += w * xi;
-            tail.sy += w * yi;
-            tail.sxx += w * xi * xi;
-            tail.sxy += w * xi * yi;
-            tail.syy += w * yi * yi;
+        for i in whole..b {
+            let w = weight(pts.cos[i], pts.sin[i], pts.var_range[i], pts.var_bearing[i]);
+            accumulate_tail(&mut tail, w, pts.x[i], pts.y[i]);
         }
     }
     let sum = |k: usize| acc[k].iter().sum::<f64>();
@@ -196,6 +253,14 @@ fn weighted_sums(pts: &Points, ranges: &[(u32, u32)], wt: &Weighting, noise: &Be
         sxx: sum(3) + tail.sxx,
         sxy: sum(4) + tail.sxy,
         syy: sum(5) + tail.syy,
+    }
+}
+
+/// [`weighted_sums`] with the weights of `wt`: a division-free pass for unit weights.
+fn sums_for(pts: &Points, ranges: &[(u32, u32)], wt: &Weighting) -> Sums {
+    match wt.line {
+        Some(line) => weighted_sums(pts, ranges, |c, s, vr, vb| line_weight(line, c, s, vr, vb)),
+        None => weighted_sums(pts, ranges, |_, _, _, _| 1.0),
     }
 }
 
@@ -251,13 +316,7 @@ fn solve_core(s: &Sums, refine: Option<&dyn Fn(bool, f64, f64) -> (f64, f64)>) -
 }
 
 /// [`solve_core`] with the point-wise refinement over `ranges` weighted by `wt`.
-fn solve(
-    pts: &Points,
-    ranges: &[(u32, u32)],
-    s: &Sums,
-    wt: &Weighting,
-    noise: &BeamNoise,
-) -> Option<Solve> {
+fn solve(pts: &Points, ranges: &[(u32, u32)], s: &Sums, wt: &Weighting) -> Option<Solve> {
     let refine = |swap: bool, kx: f64, cb: f64| {
         let (c1, c2): (&[f64], &[f64]) = if swap {
             (&pts.y, &pts.x)
@@ -267,7 +326,7 @@ fn solve(
         let (mut q, mut z) = (0.0, 0.0);
         for &(a, b) in ranges {
             for i in a as usize..b as usize {
-                let w = wt.weight(noise, pts.cos[i], pts.sin[i], pts.r[i]);
+                let w = wt.weight(pts, i);
                 let u = c2[i] - kx * c1[i];
                 q += w * u * u;
                 z += w * u * (1.0 - cb * c1[i]);
@@ -289,11 +348,11 @@ fn h(eta: &Vector2<f64>) -> (f64, f64) {
 }
 
 /// Fit a line to the points in `ranges` (eqns 28–33), starting from OLS (the paper's
-/// initialization) or, when refitting merged pieces, from a known nearby line `init`.
+/// initialization) or, when refitting merged pieces, from a known nearby line `init`. The
+/// noise of eqn 22 is the one [`BeamNoise::apply`] stored in `pts`.
 pub fn fit_line(
     pts: &Points,
     ranges: &[(u32, u32)],
-    noise: &BeamNoise,
     cfg: &FitConfig,
     init: Option<(f64, f64)>,
     plain: Option<Sums>,
@@ -305,10 +364,10 @@ pub fn fit_line(
     // Initialization: P_nL = I, ordinary least squares (AᵀA) η⁰ = Aᵀ b. Its unweighted sums also
     // give the RMS distance at the end.
     let unit = Weighting::new(None);
-    let plain = plain.unwrap_or_else(|| weighted_sums(pts, ranges, &unit, noise));
+    let plain = plain.unwrap_or_else(|| sums_for(pts, ranges, &unit));
     let (mut phi, mut rho) = match init {
         Some(c) => c,
-        None => h(&solve(pts, ranges, &plain, &unit, noise)
+        None => h(&solve(pts, ranges, &plain, &unit)
             .ok_or(FitError::NearOrigin)?
             .eta),
     };
@@ -318,8 +377,8 @@ pub fn fit_line(
     while iterations < cfg.max_iterations {
         // Step 1: P_nL from χ^{k−1}, then re-solve eqn 29
         let wt = Weighting::new(Some((phi, rho)));
-        let s = weighted_sums(pts, ranges, &wt, noise);
-        let sol = solve(pts, ranges, &s, &wt, noise).ok_or(FitError::NearOrigin)?;
+        let s = sums_for(pts, ranges, &wt);
+        let sol = solve(pts, ranges, &s, &wt).ok_or(FitError::NearOrigin)?;
         // Step 2
         let (phi_k, rho_k) = h(&sol.eta);
         iterations += 1;
@@ -404,4 +463,32 @@ pub fn combine(a: &LineFit, b: &LineFit, cfg: &FitConfig) -> Option<LineFit> {
         p_eta: sol.p_eta / (rho * rho),
     };
     finish(&sol, &info, a.plain.add(&b.plain), a.n + b.n, 0, cfg).ok()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The per-point terms stored by `BeamNoise::apply` give eqn 25 bit for bit, in every octave.
+    #[test]
+    fn stored_terms_give_the_same_variance() {
+        let mut noise = BeamNoise::uniform(0.02, 2e-4);
+        for (b, v) in noise.range_var.iter_mut().enumerate() {
+            *v *= 1.0 + 0.37 * b as f64;
+        }
+        let mut pts = Points::default();
+        let ranges: Vec<f64> = (0..500).map(|k| 0.05 + 0.13 * k as f64).collect();
+        pts.set_polar_for_test(&ranges, 0.0123);
+        noise.apply(&mut pts);
+        for phi in [0.0, 0.4, -1.3, 2.9] {
+            let (sp, cp) = f64::sin_cos(phi);
+            for i in 0..pts.len() {
+                let (c, s, r) = (pts.cos[i], pts.sin[i], pts.r[i]);
+                let want = noise.distance_variance(cp, sp, c, s, r);
+                let got =
+                    point_distance_variance(cp, sp, c, s, pts.var_range[i], pts.var_bearing[i]);
+                assert_eq!(got.to_bits(), want.to_bits(), "point {i}, φ {phi}");
+            }
+        }
+    }
 }

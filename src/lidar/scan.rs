@@ -182,6 +182,10 @@ pub struct Points {
     pub sin: Vec<f64>,
     /// Beam index of each valid point in the scan.
     pub beam: Vec<u32>,
+    /// σ_R² of the point's range octave (eqn 22), set by [`super::fit::BeamNoise::apply`].
+    pub var_range: Vec<f64>,
+    /// σ_θ² R² (eqn 22), set by [`super::fit::BeamNoise::apply`].
+    pub var_bearing: Vec<f64>,
     n: usize,
 }
 
@@ -198,6 +202,18 @@ impl Points {
         self.n = 0;
     }
 
+    /// Points at ranges `r` on beams `k · step` (tests of the modules using points).
+    #[cfg(test)]
+    pub(crate) fn set_polar_for_test(&mut self, r: &[f64], step: f64) {
+        self.ensure(r.len());
+        for (k, &rk) in r.iter().enumerate() {
+            let (s, c) = (k as f64 * step).sin_cos();
+            (self.x[k], self.y[k], self.r[k]) = (rk * c, rk * s, rk);
+            (self.cos[k], self.sin[k], self.beam[k]) = (c, s, k as u32);
+        }
+        self.n = r.len();
+    }
+
     /// Make room for `n` points (grows the arrays once; later scans reuse them).
     fn ensure(&mut self, n: usize) {
         if self.x.len() < n {
@@ -207,6 +223,8 @@ impl Points {
                 &mut self.r,
                 &mut self.cos,
                 &mut self.sin,
+                &mut self.var_range,
+                &mut self.var_bearing,
             ] {
                 v.resize(n, 0.0);
             }
@@ -266,22 +284,29 @@ impl TrigTable {
 }
 
 /// Polar to Cartesian for the valid returns of `scan`, counting the invalid ones by reason.
+/// The common case, a return inside the limits, is one range test; only invalid returns go
+/// through [`InvalidCounts::classify`] to find their reason.
 pub fn to_points(scan: &Scan, trig: &mut TrigTable, out: &mut Points) -> InvalidCounts {
     trig.prepare(scan);
     out.ensure(scan.ranges.len());
     let mut bad = InvalidCounts::default();
+    let (lo, hi) = (scan.range_min, scan.range_max);
     let mut m = 0;
-    for (k, &r) in scan.ranges.iter().enumerate() {
-        if bad.classify(r, scan.range_min, scan.range_max) {
-            let (r, c, s) = (r as f64, trig.cos[k], trig.sin[k]);
-            out.x[m] = r * c;
-            out.y[m] = r * s;
-            out.r[m] = r;
-            out.cos[m] = c;
-            out.sin[m] = s;
-            out.beam[m] = k as u32;
-            m += 1;
+    for (k, ((&r, &c), &s)) in scan.ranges.iter().zip(&trig.cos).zip(&trig.sin).enumerate() {
+        let rf = r as f64;
+        // NaN fails every comparison and ±inf one of them (`hi` is finite), as in `classify`
+        let valid = rf > 0.0 && rf >= lo && rf < hi;
+        if !valid {
+            bad.classify(r, lo, hi);
+            continue;
         }
+        out.x[m] = rf * c;
+        out.y[m] = rf * s;
+        out.r[m] = rf;
+        out.cos[m] = c;
+        out.sin[m] = s;
+        out.beam[m] = k as u32;
+        m += 1;
     }
     out.n = m;
     bad
@@ -290,6 +315,52 @@ pub fn to_points(scan: &Scan, trig: &mut TrigTable, out: &mut Points) -> Invalid
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The one-test fast path of `to_points` keeps exactly the returns `classify` accepts and
+    /// counts the others by the same reasons.
+    #[test]
+    fn to_points_agrees_with_classify() {
+        let special = [
+            f32::NAN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            0.0,
+            -0.0,
+            -1.0,
+            0.0999,
+            0.1,
+            39.999,
+            40.0,
+            41.0,
+            f32::MIN_POSITIVE,
+            f32::MAX,
+        ];
+        let ranges: Vec<f32> = (0..1081)
+            .map(|k| special.get(k % 29).copied().unwrap_or(0.05 * k as f32))
+            .collect();
+        let scan = Scan {
+            t_ns: 0,
+            sensor: "t".into(),
+            angle_min: -2.356_194_490_192_345,
+            angle_increment: 0.004_363_323_129_985_824,
+            range_min: 0.1,
+            range_max: 40.0,
+            ranges,
+            intensities: None,
+            time_increment_ns: 0,
+            scan_time_ns: 0,
+        };
+        let (mut trig, mut pts) = (TrigTable::default(), Points::default());
+        let bad = to_points(&scan, &mut trig, &mut pts);
+        let mut want = InvalidCounts::default();
+        let kept: Vec<u32> = (0..scan.ranges.len() as u32)
+            .filter(|&k| want.classify(scan.ranges[k as usize], 0.1, 40.0))
+            .collect();
+        assert_eq!(bad, want);
+        assert_eq!(&pts.beam[..pts.len()], &kept[..]);
+        assert!(bad.nan > 0 && bad.infinite > 0 && bad.non_positive > 0);
+        assert!(bad.below_min > 0 && bad.beyond_max > 0);
+    }
 
     #[test]
     fn trig_table_matches_sin_cos() {

@@ -1,20 +1,19 @@
 //! Segmentation of a scan into candidate line segments (the set of points of Sec. V-B that is
 //! "assumed to be associated with a line"): adaptive breakpoints, then split-and-merge [8].
 
-use super::fit::BeamNoise;
+use super::fit::point_distance_variance;
 use super::scan::Points;
 
 /// Breakpoints by the adaptive detector of Borges & Aldon (2004): consecutive returns `p_{i−1}`,
 /// `p_i` at angular separation Δφ are split when
 /// `‖p_i − p_{i−1}‖ > r_{i−1} sin Δφ / sin(λ − Δφ) + k σ_R`, a threshold that grows with range and
 /// with the angular step (missing beams widen Δφ). Runs of valid points go to `runs` as
-/// half-open index ranges into `pts`.
+/// half-open index ranges into `pts`. σ_R is the one [`super::fit::BeamNoise::apply`] stored.
 pub fn breakpoints(
     pts: &Points,
     angle_increment: f64,
     lambda: f64,
     k_sigma: f64,
-    noise: &BeamNoise,
     runs: &mut Vec<(u32, u32)>,
 ) {
     runs.clear();
@@ -44,7 +43,7 @@ pub fn breakpoints(
             } else {
                 dphi.sin() / (lambda - dphi).sin()
             };
-            let dmax = pts.r[i - 1] * f + k_sigma * noise.sigma_range_at(pts.r[i - 1]);
+            let dmax = pts.r[i - 1] * f + k_sigma * pts.var_range[i - 1].sqrt();
             let (dx, dy) = (pts.x[i] - pts.x[i - 1], pts.y[i] - pts.y[i - 1]);
             dx * dx + dy * dy > dmax * dmax
         };
@@ -58,7 +57,7 @@ pub fn breakpoints(
 
 /// Whether every point of `[s, e)` lies within `k` noise σ (eqn 25) of the range's
 /// total-least-squares line.
-fn all_within_tls(pts: &Points, s: usize, e: usize, noise: &BeamNoise, k: f64) -> bool {
+fn all_within_tls(pts: &Points, s: usize, e: usize, k: f64) -> bool {
     let m = (e - s) as f64;
     // one pass of raw moments about the first point (keeps the centred moments accurate)
     let (ox, oy) = (pts.x[s], pts.y[s]);
@@ -94,13 +93,18 @@ fn all_within_tls(pts: &Points, s: usize, e: usize, noise: &BeamNoise, k: f64) -
     };
     let c = nx * mx + ny * my;
     let k2 = k * k;
-    for i in s..e {
-        let d = nx * pts.x[i] + ny * pts.y[i] - c;
-        if d * d > k2 * noise.distance_variance(nx, ny, pts.cos[i], pts.sin[i], pts.r[i]) {
-            return false;
-        }
-    }
-    true
+    let (cs, vv) = (
+        pts.cos[s..e].iter().zip(&pts.sin[s..e]),
+        pts.var_range[s..e].iter().zip(&pts.var_bearing[s..e]),
+    );
+    let xy = pts.x[s..e].iter().zip(&pts.y[s..e]);
+    xy.zip(cs)
+        .zip(vv)
+        .all(|(((&x, &y), (&co, &si)), (&vr, &vb))| {
+            let d = nx * x + ny * y - c;
+            // `!(>)`, not `<=`: a NaN distance passes, as it always has
+            !(d * d > k2 * point_distance_variance(nx, ny, co, si, vr, vb))
+        })
 }
 
 /// Index of the point of `(s, e)` farthest from the chord joining the end points.
@@ -125,7 +129,6 @@ fn farthest_from_chord(pts: &Points, s: usize, e: usize) -> usize {
 pub fn split(
     pts: &Points,
     run: (u32, u32),
-    noise: &BeamNoise,
     split_sigma: f64,
     min_points: usize,
     stack: &mut Vec<(u32, u32)>,
@@ -138,7 +141,7 @@ pub fn split(
         if e - s < min_points.max(3) {
             continue;
         }
-        if all_within_tls(pts, s, e, noise, split_sigma) {
+        if all_within_tls(pts, s, e, split_sigma) {
             out.push((s as u32, e as u32));
             continue;
         }
