@@ -296,9 +296,8 @@ impl Extractor {
             return oc;
         }
         // 1. returns to points
-        oc.invalid = to_points(scan, &mut self.trig, &mut self.pts);
+        oc.invalid = to_points(scan, &mut self.trig, &self.noise, &mut self.pts);
         oc.valid = self.pts.len() as u32;
-        self.noise.apply(&mut self.pts);
         if self.pts.len() < self.cfg.min_points {
             oc.reason = Some(NoLinesReason::TooFewValidReturns);
             return oc;

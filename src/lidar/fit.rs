@@ -6,6 +6,7 @@
 //! orthogonalized against the first point by point, so nothing cancels as in the normal equations.
 //! `P_η = (RᵀR)⁻¹` (eqns 33–36) falls out of the triangular factor.
 
+use super::pair::F2;
 use super::scan::Points;
 use crate::conventions::wrap_angle;
 use nalgebra::{Matrix2, Vector2};
@@ -43,24 +44,20 @@ impl BeamNoise {
             + 1e-12
     }
 
-    /// Store each point's two variance terms of eqn 22 (`σ_R²(R)` and `σ_θ² R²`) in `pts`, once
-    /// per scan: every pass over the points (breakpoints, splitting, each weighted solve of
-    /// eqn 29) then evaluates eqn 25 by [`point_distance_variance`] without the octave lookup.
-    /// The products are formed in the order [`Self::distance_variance`] forms them, so both
-    /// give the same bits.
-    pub fn apply(&self, pts: &mut Points) {
-        let n = pts.len();
-        let sa2 = self.sigma_angle * self.sigma_angle;
-        let terms = pts.var_range[..n].iter_mut().zip(&mut pts.var_bearing[..n]);
-        for ((vr, vb), &r) in terms.zip(&pts.r[..n]) {
-            *vr = self.range_var[super::noise::bin_of(r)];
-            *vb = sa2 * r * r;
-        }
+    /// A point's two variance terms of eqn 22, `σ_R²(R)` and `σ_θ² R²`, stored per point by
+    /// [`super::scan::to_points`] once per scan: every pass over the points (breakpoints,
+    /// splitting, each weighted solve of eqn 29) then evaluates eqn 25 by
+    /// [`point_distance_variance`] without the octave lookup. The products are formed in the
+    /// order [`Self::distance_variance`] forms them, so both give the same bits.
+    #[inline]
+    pub fn terms(&self, r: f64) -> (f64, f64) {
+        let vr = self.range_var[super::noise::bin_of(r)];
+        (vr, self.sigma_angle * self.sigma_angle * r * r)
     }
 }
 
 /// [`BeamNoise::distance_variance`] (eqn 25) of a point from its stored terms (`var_range`,
-/// `var_bearing` of [`Points`], set by [`BeamNoise::apply`]), bit for bit.
+/// `var_bearing` of [`Points`], from [`BeamNoise::terms`]), bit for bit.
 #[inline]
 pub fn point_distance_variance(cphi: f64, sphi: f64, c: f64, s: f64, vr: f64, vb: f64) -> f64 {
     let along = cphi * c + sphi * s; // N·u
@@ -149,7 +146,7 @@ impl Sums {
 /// weights (`None`) for the initialization.
 #[derive(Debug, Clone, Copy)]
 struct Weighting {
-    line: Option<(f64, f64, f64)>,
+    line: Option<LineWeight>,
 }
 
 impl Weighting {
@@ -157,7 +154,11 @@ impl Weighting {
         Self {
             line: line.map(|(phi, rho)| {
                 let (sp, cp) = phi.sin_cos();
-                (sp, cp, rho * rho)
+                LineWeight {
+                    sp,
+                    cp,
+                    rho2: rho * rho,
+                }
             }),
         }
     }
@@ -165,41 +166,73 @@ impl Weighting {
     /// The weight of point `i`.
     #[inline]
     fn weight(&self, pts: &Points, i: usize) -> f64 {
-        match self.line {
-            Some(line) => line_weight(
-                line,
-                pts.cos[i],
-                pts.sin[i],
-                pts.var_range[i],
-                pts.var_bearing[i],
-            ),
-            None => 1.0,
-        }
+        let (c, s, vr, vb) = (pts.cos[i], pts.sin[i], pts.var_range[i], pts.var_bearing[i]);
+        self.line.map_or(1.0, |l| l.one(c, s, vr, vb))
     }
 }
 
-/// `ρ² / P_rl` (eqns 24–25) for the line `(sin φ, cos φ, ρ²)`.
-#[inline(always)]
-fn line_weight((sp, cp, rho2): (f64, f64, f64), c: f64, s: f64, vr: f64, vb: f64) -> f64 {
-    rho2 / point_distance_variance(cp, sp, c, s, vr, vb)
+/// A point's weight in [`weighted_sums`], one point or two lanes at a time.
+trait PointWeight {
+    fn one(&self, c: f64, s: f64, vr: f64, vb: f64) -> f64;
+    fn pair(&self, c: F2, s: F2, vr: F2, vb: F2) -> F2;
+}
+
+/// The unit weights of the initialization (ordinary least squares).
+struct UnitWeight;
+
+impl PointWeight for UnitWeight {
+    #[inline(always)]
+    fn one(&self, _: f64, _: f64, _: f64, _: f64) -> f64 {
+        1.0
+    }
+    #[inline(always)]
+    fn pair(&self, _: F2, _: F2, _: F2, _: F2) -> F2 {
+        F2::splat(1.0)
+    }
+}
+
+/// `ρ² / P_rl` (eqns 24–25) from the line `(φ, ρ)` as `sin φ`, `cos φ`, `ρ²`.
+#[derive(Debug, Clone, Copy)]
+struct LineWeight {
+    sp: f64,
+    cp: f64,
+    rho2: f64,
+}
+
+impl PointWeight for LineWeight {
+    #[inline(always)]
+    fn one(&self, c: f64, s: f64, vr: f64, vb: f64) -> f64 {
+        self.rho2 / point_distance_variance(self.cp, self.sp, c, s, vr, vb)
+    }
+
+    /// [`Self::one`] on two lanes: the same operations in the same order.
+    #[inline(always)]
+    fn pair(&self, c: F2, s: F2, vr: F2, vb: F2) -> F2 {
+        let (cp, sp) = (F2::splat(self.cp), F2::splat(self.sp));
+        let along = cp * c + sp * s; // N·u
+        let across = F2::splat(-self.cp) * s + sp * c; // N·u⊥
+        let var = vr * along * along + vb * across * across + F2::splat(1e-12);
+        F2::splat(self.rho2) / var
+    }
 }
 
 /// Lanes of [`weighted_sums`]: interleaved accumulators keep the pass throughput-bound rather
-/// than bound by the latency of one chain of additions.
+/// than bound by the latency of one chain of additions. Two pairs of lanes.
 const LANES: usize = 4;
 
-/// Accumulators of [`weighted_sums`]: `[sw, sx, sy, sxx, sxy, syy]`, one per lane.
-type Lanes = [[f64; LANES]; 6];
+/// Accumulators of [`weighted_sums`]: `[sw, sx, sy, sxx, sxy, syy]`, lanes `2h, 2h + 1` in `[h]`.
+type Lanes = [[F2; 2]; 6];
 
-/// Add point `(x, y)` with weight `w` to `acc`'s lane `l`.
+/// Add points `(x, y)` with weights `w` to the lane pair `h` of `acc`.
 #[inline(always)]
-fn accumulate(acc: &mut Lanes, l: usize, w: f64, x: f64, y: f64) {
-    acc[0][l] += w;
-    acc[1][l] += w * x;
-    acc[2][l] += w * y;
-    acc[3][l] += w * x * x;
-    acc[4][l] += w * x * y;
-    acc[5][l] += w * y * y;
+fn accumulate(acc: &mut Lanes, h: usize, w: F2, x: F2, y: F2) {
+    let (wx, wy) = (w * x, w * y);
+    acc[0][h] += w;
+    acc[1][h] += wx;
+    acc[2][h] += wy;
+    acc[3][h] += wx * x;
+    acc[4][h] += wx * y;
+    acc[5][h] += wy * y;
 }
 
 /// The same sums in one chain, for the points after the last whole group of [`LANES`].
@@ -215,13 +248,10 @@ fn accumulate_tail(t: &mut Sums, w: f64, x: f64, y: f64) {
 
 /// One pass over the points: the weighted sums (Gram matrix of eqn 29). Point `k·LANES + l` of
 /// each range goes to lane `l`, the remainder of each range to one tail chain; the lanes are
-/// added up at the end. `weight(c, s, var_range, var_bearing)` gives a point's weight. The
-/// point arrays are walked in fixed groups of [`LANES`], so the loop carries no index checks.
-fn weighted_sums<'p, W>(pts: &'p Points, ranges: &[(u32, u32)], weight: W) -> Sums
-where
-    W: Fn(f64, f64, f64, f64) -> f64,
-{
-    let mut acc: Lanes = [[0.0; LANES]; 6];
+/// added up at the end. The point arrays are walked in fixed groups of [`LANES`], so the loop
+/// carries no index checks and each pair of lanes is one packed operation.
+fn weighted_sums<'p>(pts: &'p Points, ranges: &[(u32, u32)], wt: &impl PointWeight) -> Sums {
+    let mut acc: Lanes = [[F2::default(); 2]; 6];
     let mut tail = Sums::default();
     for &(a, b) in ranges {
         let (a, b) = (a as usize, b as usize);
@@ -235,17 +265,20 @@ where
         );
         let (gr, gb) = (groups(&pts.var_range), groups(&pts.var_bearing));
         for (((((x, y), c), s), vr), vb) in gx.zip(gy).zip(gc).zip(gs).zip(gr).zip(gb) {
-            for l in 0..LANES {
-                let w = weight(c[l], s[l], vr[l], vb[l]);
-                accumulate(&mut acc, l, w, x[l], y[l]);
+            for h in 0..2 {
+                let w = wt.pair(F2::at(c, h), F2::at(s, h), F2::at(vr, h), F2::at(vb, h));
+                accumulate(&mut acc, h, w, F2::at(x, h), F2::at(y, h));
             }
         }
         for i in whole..b {
-            let w = weight(pts.cos[i], pts.sin[i], pts.var_range[i], pts.var_bearing[i]);
+            let w = wt.one(pts.cos[i], pts.sin[i], pts.var_range[i], pts.var_bearing[i]);
             accumulate_tail(&mut tail, w, pts.x[i], pts.y[i]);
         }
     }
-    let sum = |k: usize| acc[k].iter().sum::<f64>();
+    let sum = |k: usize| {
+        let [[l0, l1], [l2, l3]] = acc[k].map(F2::lanes);
+        [l0, l1, l2, l3].iter().sum::<f64>()
+    };
     Sums {
         sw: sum(0) + tail.sw,
         sx: sum(1) + tail.sx,
@@ -258,9 +291,9 @@ where
 
 /// [`weighted_sums`] with the weights of `wt`: a division-free pass for unit weights.
 fn sums_for(pts: &Points, ranges: &[(u32, u32)], wt: &Weighting) -> Sums {
-    match wt.line {
-        Some(line) => weighted_sums(pts, ranges, |c, s, vr, vb| line_weight(line, c, s, vr, vb)),
-        None => weighted_sums(pts, ranges, |_, _, _, _| 1.0),
+    match &wt.line {
+        Some(line) => weighted_sums(pts, ranges, line),
+        None => weighted_sums(pts, ranges, &UnitWeight),
     }
 }
 
@@ -349,7 +382,7 @@ fn h(eta: &Vector2<f64>) -> (f64, f64) {
 
 /// Fit a line to the points in `ranges` (eqns 28–33), starting from OLS (the paper's
 /// initialization) or, when refitting merged pieces, from a known nearby line `init`. The
-/// noise of eqn 22 is the one [`BeamNoise::apply`] stored in `pts`.
+/// noise of eqn 22 is the one [`BeamNoise::terms`] stored in `pts`.
 pub fn fit_line(
     pts: &Points,
     ranges: &[(u32, u32)],
@@ -469,7 +502,7 @@ pub fn combine(a: &LineFit, b: &LineFit, cfg: &FitConfig) -> Option<LineFit> {
 mod tests {
     use super::*;
 
-    /// The per-point terms stored by `BeamNoise::apply` give eqn 25 bit for bit, in every octave.
+    /// The per-point terms of `BeamNoise::terms` give eqn 25 bit for bit, in every octave.
     #[test]
     fn stored_terms_give_the_same_variance() {
         let mut noise = BeamNoise::uniform(0.02, 2e-4);
@@ -478,8 +511,7 @@ mod tests {
         }
         let mut pts = Points::default();
         let ranges: Vec<f64> = (0..500).map(|k| 0.05 + 0.13 * k as f64).collect();
-        pts.set_polar_for_test(&ranges, 0.0123);
-        noise.apply(&mut pts);
+        pts.set_polar_for_test(&ranges, 0.0123, &noise);
         for phi in [0.0, 0.4, -1.3, 2.9] {
             let (sp, cp) = f64::sin_cos(phi);
             for i in 0..pts.len() {

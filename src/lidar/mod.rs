@@ -12,6 +12,7 @@ pub mod fit;
 pub mod gate;
 pub mod merge;
 pub mod noise;
+mod pair;
 pub mod scan;
 pub mod segment;
 pub mod synth;

@@ -1,5 +1,6 @@
 //! The raw scan and its conversion to points in L (`^L p_i = R_i [cos θ_i, sin θ_i]ᵀ`, Sec. V-B).
 
+use super::fit::BeamNoise;
 use crate::conventions::TimeNs;
 use serde::{Deserialize, Serialize};
 
@@ -182,9 +183,9 @@ pub struct Points {
     pub sin: Vec<f64>,
     /// Beam index of each valid point in the scan.
     pub beam: Vec<u32>,
-    /// σ_R² of the point's range octave (eqn 22), set by [`super::fit::BeamNoise::apply`].
+    /// σ_R² of the point's range octave (eqn 22), set by [`to_points`].
     pub var_range: Vec<f64>,
-    /// σ_θ² R² (eqn 22), set by [`super::fit::BeamNoise::apply`].
+    /// σ_θ² R² (eqn 22), set by [`to_points`].
     pub var_bearing: Vec<f64>,
     n: usize,
 }
@@ -204,12 +205,13 @@ impl Points {
 
     /// Points at ranges `r` on beams `k · step` (tests of the modules using points).
     #[cfg(test)]
-    pub(crate) fn set_polar_for_test(&mut self, r: &[f64], step: f64) {
+    pub(crate) fn set_polar_for_test(&mut self, r: &[f64], step: f64, noise: &BeamNoise) {
         self.ensure(r.len());
         for (k, &rk) in r.iter().enumerate() {
             let (s, c) = (k as f64 * step).sin_cos();
             (self.x[k], self.y[k], self.r[k]) = (rk * c, rk * s, rk);
             (self.cos[k], self.sin[k], self.beam[k]) = (c, s, k as u32);
+            (self.var_range[k], self.var_bearing[k]) = noise.terms(rk);
         }
         self.n = r.len();
     }
@@ -283,14 +285,30 @@ impl TrigTable {
     }
 }
 
-/// Polar to Cartesian for the valid returns of `scan`, counting the invalid ones by reason.
-/// The common case, a return inside the limits, is one range test; only invalid returns go
-/// through [`InvalidCounts::classify`] to find their reason.
-pub fn to_points(scan: &Scan, trig: &mut TrigTable, out: &mut Points) -> InvalidCounts {
+/// Polar to Cartesian for the valid returns of `scan`, counting the invalid ones by reason, with
+/// each point's noise terms of eqn 22 from `noise` ([`BeamNoise::terms`]). The common case, a
+/// return inside the limits, is one range test; only invalid returns go through
+/// [`InvalidCounts::classify`] to find their reason.
+pub fn to_points(
+    scan: &Scan,
+    trig: &mut TrigTable,
+    noise: &BeamNoise,
+    out: &mut Points,
+) -> InvalidCounts {
     trig.prepare(scan);
-    out.ensure(scan.ranges.len());
+    let n = scan.ranges.len();
+    out.ensure(n);
     let mut bad = InvalidCounts::default();
     let (lo, hi) = (scan.range_min, scan.range_max);
+    // every column cut to `n`: one index check (`m < n`) covers all eight stores
+    let (x, y, r_out, beam) = (
+        &mut out.x[..n],
+        &mut out.y[..n],
+        &mut out.r[..n],
+        &mut out.beam[..n],
+    );
+    let (cos, sin) = (&mut out.cos[..n], &mut out.sin[..n]);
+    let (vr, vb) = (&mut out.var_range[..n], &mut out.var_bearing[..n]);
     let mut m = 0;
     for (k, ((&r, &c), &s)) in scan.ranges.iter().zip(&trig.cos).zip(&trig.sin).enumerate() {
         let rf = r as f64;
@@ -300,12 +318,9 @@ pub fn to_points(scan: &Scan, trig: &mut TrigTable, out: &mut Points) -> Invalid
             bad.classify(r, lo, hi);
             continue;
         }
-        out.x[m] = rf * c;
-        out.y[m] = rf * s;
-        out.r[m] = rf;
-        out.cos[m] = c;
-        out.sin[m] = s;
-        out.beam[m] = k as u32;
+        (x[m], y[m], r_out[m], beam[m]) = (rf * c, rf * s, rf, k as u32);
+        (cos[m], sin[m]) = (c, s);
+        (vr[m], vb[m]) = noise.terms(rf);
         m += 1;
     }
     out.n = m;
@@ -351,7 +366,8 @@ mod tests {
             scan_time_ns: 0,
         };
         let (mut trig, mut pts) = (TrigTable::default(), Points::default());
-        let bad = to_points(&scan, &mut trig, &mut pts);
+        let noise = BeamNoise::uniform(0.02, 2e-4);
+        let bad = to_points(&scan, &mut trig, &noise, &mut pts);
         let mut want = InvalidCounts::default();
         let kept: Vec<u32> = (0..scan.ranges.len() as u32)
             .filter(|&k| want.classify(scan.ranges[k as usize], 0.1, 40.0))

@@ -8,7 +8,7 @@ use super::scan::Points;
 /// `p_i` at angular separation Δφ are split when
 /// `‖p_i − p_{i−1}‖ > r_{i−1} sin Δφ / sin(λ − Δφ) + k σ_R`, a threshold that grows with range and
 /// with the angular step (missing beams widen Δφ). Runs of valid points go to `runs` as
-/// half-open index ranges into `pts`. σ_R is the one [`super::fit::BeamNoise::apply`] stored.
+/// half-open index ranges into `pts`. σ_R is the one [`super::scan::to_points`] stored.
 pub fn breakpoints(
     pts: &Points,
     angle_increment: f64,
@@ -31,20 +31,27 @@ pub fn breakpoints(
             f64::INFINITY
         };
     }
+    // the columns cut to `n`, so that indexing by `i < n` needs no checks
+    let (x, y, r, vr, beam) = (
+        &pts.x[..n],
+        &pts.y[..n],
+        &pts.r[..n],
+        &pts.var_range[..n],
+        &pts.beam[..n],
+    );
     let mut start = 0usize;
     for i in 1..n {
-        let gap = (pts.beam[i] - pts.beam[i - 1]) as usize;
+        let gap = (beam[i] - beam[i - 1]) as usize;
         let dphi = gap as f64 * angle_increment;
         let brk = if dphi >= lambda {
             true
         } else {
-            let f = if gap < factor.len() {
-                factor[gap]
-            } else {
-                dphi.sin() / (lambda - dphi).sin()
+            let f = match factor.get(gap) {
+                Some(&f) => f,
+                None => dphi.sin() / (lambda - dphi).sin(),
             };
-            let dmax = pts.r[i - 1] * f + k_sigma * pts.var_range[i - 1].sqrt();
-            let (dx, dy) = (pts.x[i] - pts.x[i - 1], pts.y[i] - pts.y[i - 1]);
+            let dmax = r[i - 1] * f + k_sigma * vr[i - 1].sqrt();
+            let (dx, dy) = (x[i] - x[i - 1], y[i] - y[i - 1]);
             dx * dx + dy * dy > dmax * dmax
         };
         if brk {
@@ -109,12 +116,14 @@ fn all_within_tls(pts: &Points, s: usize, e: usize, k: f64) -> bool {
 
 /// Index of the point of `(s, e)` farthest from the chord joining the end points.
 fn farthest_from_chord(pts: &Points, s: usize, e: usize) -> usize {
-    let (x0, y0, x1, y1) = (pts.x[s], pts.y[s], pts.x[e - 1], pts.y[e - 1]);
+    let (x, y) = (&pts.x[s..e], &pts.y[s..e]);
+    let (x0, y0, x1, y1) = (x[0], y[0], x[x.len() - 1], y[y.len() - 1]);
     let (dx, dy) = (x1 - x0, y1 - y0);
     let mut best = (s + e) / 2;
     let mut best_d = -1.0;
-    for i in s + 1..e - 1 {
-        let d = (dx * (pts.y[i] - y0) - dy * (pts.x[i] - x0)).abs();
+    let inner = x[1..x.len() - 1].iter().zip(&y[1..y.len() - 1]);
+    for (i, (&xi, &yi)) in (s + 1..).zip(inner) {
+        let d = (dx * (yi - y0) - dy * (xi - x0)).abs();
         if d > best_d {
             best_d = d;
             best = i;
