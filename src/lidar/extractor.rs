@@ -199,6 +199,8 @@ pub struct Extractor {
     stack: Vec<(u32, u32)>,
     cands: Vec<Candidate>,
     rejected_pairs: Vec<(usize, usize)>,
+    /// The gap rule's verdict on candidate pairs `(i, j)` of this scan, kept across merges.
+    gap_memo: Vec<((usize, usize), bool)>,
     out_cands: Vec<Candidate>,
 }
 
@@ -227,6 +229,7 @@ impl Extractor {
             stack: Vec::new(),
             cands: Vec::new(),
             rejected_pairs: Vec::new(),
+            gap_memo: Vec::with_capacity(64),
             out_cands: Vec::new(),
             cfg,
         })
@@ -416,6 +419,7 @@ impl Extractor {
 
     fn merge_all(&mut self, scan: &Scan) -> u32 {
         self.rejected_pairs.clear();
+        self.gap_memo.clear();
         let mut merges = 0;
         let margin = (4.0 * self.cfg.sigma_range_m).max(0.1);
         loop {
@@ -434,7 +438,7 @@ impl Extractor {
                     if a.n_pieces + b.n_pieces > MAX_PIECES {
                         continue;
                     }
-                    if self.gaps_allow_merge(scan, a, b, margin) {
+                    if self.gaps_allow_merge_memo(scan, i, j, margin) {
                         best = Some((i, j, d2));
                     }
                 }
@@ -474,12 +478,38 @@ impl Extractor {
                     self.cands.remove(j);
                     // indices shifted: forget earlier rejections
                     self.rejected_pairs.clear();
+                    self.renumber_gap_memo(i, j);
                     merges += 1;
                 }
                 _ => self.rejected_pairs.push((i, j)),
             }
         }
         merges
+    }
+
+    /// [`Self::gaps_allow_merge`] for candidates `i < j`, remembered: the verdict depends only on
+    /// the two candidates (their pieces, and `i`'s line), and a pair that fails the gap rule
+    /// would otherwise be classified again in every round of merging (eqn 37's best pair is
+    /// searched anew after each merge).
+    fn gaps_allow_merge_memo(&mut self, scan: &Scan, i: usize, j: usize, margin: f64) -> bool {
+        if let Some(&(_, ok)) = self.gap_memo.iter().find(|e| e.0 == (i, j)) {
+            return ok;
+        }
+        let ok = self.gaps_allow_merge(scan, &self.cands[i], &self.cands[j], margin);
+        self.gap_memo.push(((i, j), ok));
+        ok
+    }
+
+    /// After `j` merged into `i` (`i < j`, `j` removed): drop the verdicts on pairs with either,
+    /// and renumber the candidates after `j`, which moved down by one.
+    fn renumber_gap_memo(&mut self, i: usize, j: usize) {
+        let involved = |k: usize| k == i || k == j;
+        self.gap_memo
+            .retain(|e| !involved(e.0 .0) && !involved(e.0 .1));
+        let shift = |k: usize| if k > j { k - 1 } else { k };
+        for e in &mut self.gap_memo {
+            e.0 = (shift(e.0 .0), shift(e.0 .1));
+        }
     }
 
     /// Every gap between neighbouring pieces of `a` and `b` (in beam order) must be short, or

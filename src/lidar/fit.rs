@@ -6,7 +6,7 @@
 //! orthogonalized against the first point by point, so nothing cancels as in the normal equations.
 //! `P_η = (RᵀR)⁻¹` (eqns 33–36) falls out of the triangular factor.
 
-use super::pair::F2;
+pub(super) use super::pair::F2;
 use super::scan::Points;
 use crate::conventions::wrap_angle;
 use nalgebra::{Matrix2, Vector2};
@@ -44,20 +44,63 @@ impl BeamNoise {
             + 1e-12
     }
 
-    /// A point's two variance terms of eqn 22, `σ_R²(R)` and `σ_θ² R²`, stored per point by
-    /// [`super::scan::to_points`] once per scan: every pass over the points (breakpoints,
-    /// splitting, each weighted solve of eqn 29) then evaluates eqn 25 by
-    /// [`point_distance_variance`] without the octave lookup. The products are formed in the
-    /// order [`Self::distance_variance`] forms them, so both give the same bits.
-    #[inline]
-    pub fn terms(&self, r: f64) -> (f64, f64) {
-        let vr = self.range_var[super::noise::bin_of(r)];
-        (vr, self.sigma_angle * self.sigma_angle * r * r)
+    /// The table [`super::scan::to_points`] stores each point's noise terms from, once per
+    /// scan (the noise may be learned between scans).
+    pub fn point_terms(&self) -> NoiseTerms {
+        NoiseTerms {
+            var: self.range_var,
+            sigma: self.range_var.map(f64::sqrt),
+            sa2: self.sigma_angle * self.sigma_angle,
+        }
     }
 }
 
+/// A point's terms of eqn 22 by range octave: with them stored per point, every pass over the
+/// points (breakpoints, splitting, each weighted solve of eqn 29) evaluates eqn 25 by
+/// [`point_distance_variance`] without the octave lookup, and the breakpoints without a square
+/// root. The products are formed in the order of [`BeamNoise::distance_variance`] and
+/// [`BeamNoise::sigma_range_at`], so both give the same bits.
+#[derive(Debug, Clone, Copy)]
+pub struct NoiseTerms {
+    var: [f64; super::noise::BINS],
+    sigma: [f64; super::noise::BINS],
+    sa2: f64,
+}
+
+/// One point's [`NoiseTerms`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PointTerms {
+    /// σ_R²(R).
+    pub var_range: f64,
+    /// σ_R(R).
+    pub sigma_range: f64,
+    /// σ_θ² R².
+    pub var_bearing: f64,
+}
+
+impl NoiseTerms {
+    #[inline]
+    pub fn at(&self, r: f64) -> PointTerms {
+        let b = super::noise::bin_of(r);
+        PointTerms {
+            var_range: self.var[b],
+            sigma_range: self.sigma[b],
+            var_bearing: self.sa2 * r * r,
+        }
+    }
+}
+
+/// [`point_distance_variance`] of two points at once: the same operations in the same order.
+#[inline(always)]
+pub(super) fn pair_distance_variance(cphi: f64, sphi: f64, c: F2, s: F2, vr: F2, vb: F2) -> F2 {
+    let (cp, sp) = (F2::splat(cphi), F2::splat(sphi));
+    let along = cp * c + sp * s; // N·u
+    let across = F2::splat(-cphi) * s + sp * c; // N·u⊥
+    vr * along * along + vb * across * across + F2::splat(1e-12)
+}
+
 /// [`BeamNoise::distance_variance`] (eqn 25) of a point from its stored terms (`var_range`,
-/// `var_bearing` of [`Points`], from [`BeamNoise::terms`]), bit for bit.
+/// `var_bearing` of [`Points`], from [`NoiseTerms`]), bit for bit.
 #[inline]
 pub fn point_distance_variance(cphi: f64, sphi: f64, c: f64, s: f64, vr: f64, vb: f64) -> f64 {
     let along = cphi * c + sphi * s; // N·u
@@ -205,14 +248,9 @@ impl PointWeight for LineWeight {
         self.rho2 / point_distance_variance(self.cp, self.sp, c, s, vr, vb)
     }
 
-    /// [`Self::one`] on two lanes: the same operations in the same order.
     #[inline(always)]
     fn pair(&self, c: F2, s: F2, vr: F2, vb: F2) -> F2 {
-        let (cp, sp) = (F2::splat(self.cp), F2::splat(self.sp));
-        let along = cp * c + sp * s; // N·u
-        let across = F2::splat(-self.cp) * s + sp * c; // N·u⊥
-        let var = vr * along * along + vb * across * across + F2::splat(1e-12);
-        F2::splat(self.rho2) / var
+        F2::splat(self.rho2) / pair_distance_variance(self.cp, self.sp, c, s, vr, vb)
     }
 }
 
@@ -382,7 +420,7 @@ fn h(eta: &Vector2<f64>) -> (f64, f64) {
 
 /// Fit a line to the points in `ranges` (eqns 28–33), starting from OLS (the paper's
 /// initialization) or, when refitting merged pieces, from a known nearby line `init`. The
-/// noise of eqn 22 is the one [`BeamNoise::terms`] stored in `pts`.
+/// noise of eqn 22 is the one [`NoiseTerms`] stored in `pts`.
 pub fn fit_line(
     pts: &Points,
     ranges: &[(u32, u32)],
@@ -502,7 +540,7 @@ pub fn combine(a: &LineFit, b: &LineFit, cfg: &FitConfig) -> Option<LineFit> {
 mod tests {
     use super::*;
 
-    /// The per-point terms of `BeamNoise::terms` give eqn 25 bit for bit, in every octave.
+    /// The per-point terms of `NoiseTerms` give eqn 25 and σ_R bit for bit, in every octave.
     #[test]
     fn stored_terms_give_the_same_variance() {
         let mut noise = BeamNoise::uniform(0.02, 2e-4);
@@ -520,6 +558,8 @@ mod tests {
                 let got =
                     point_distance_variance(cp, sp, c, s, pts.var_range[i], pts.var_bearing[i]);
                 assert_eq!(got.to_bits(), want.to_bits(), "point {i}, φ {phi}");
+                let sd = noise.sigma_range_at(r);
+                assert_eq!(pts.sigma_range[i].to_bits(), sd.to_bits(), "point {i}");
             }
         }
     }

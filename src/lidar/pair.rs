@@ -46,6 +46,11 @@ mod imp {
         pub fn div(self, o: Self) -> Self {
             Self(unsafe { _mm_div_pd(self.0, o.0) })
         }
+        /// Ordered `>` (false with a NaN), as the scalar `>`.
+        #[inline(always)]
+        pub fn gt_any(self, o: Self) -> bool {
+            unsafe { _mm_movemask_pd(_mm_cmpgt_pd(self.0, o.0)) != 0 }
+        }
     }
 }
 
@@ -79,6 +84,10 @@ mod imp {
         pub fn div(self, o: Self) -> Self {
             Self([self.0[0] / o.0[0], self.0[1] / o.0[1]])
         }
+        #[inline(always)]
+        pub fn gt_any(self, o: Self) -> bool {
+            self.0[0] > o.0[0] || self.0[1] > o.0[1]
+        }
     }
 }
 
@@ -101,6 +110,12 @@ impl F2 {
     #[inline(always)]
     pub fn lanes(self) -> [f64; 2] {
         self.0.lanes()
+    }
+
+    /// Whether `self > o` in some lane (a NaN lane compares false, as with scalars).
+    #[inline(always)]
+    pub fn gt_any(self, o: F2) -> bool {
+        self.0.gt_any(o.0)
     }
 }
 
@@ -147,5 +162,10 @@ mod tests {
         assert_eq!((a / b).lanes(), [0.1 / 7.3, -3.7 / 1e-300]);
         assert_eq!(F2::at(&[1.0, 2.0, 3.0, 4.0], 1).lanes(), [3.0, 4.0]);
         assert_eq!(F2::splat(f64::NAN).lanes().map(f64::is_nan), [true, true]);
+        let pair = |a: f64, b: f64| F2::at(&[a, b], 0);
+        assert!(pair(1.0, 0.0).gt_any(pair(0.0, 0.0)) && pair(0.0, 1.0).gt_any(pair(0.0, 0.0)));
+        assert!(!pair(0.0, 0.0).gt_any(pair(0.0, 0.0)));
+        assert!(!pair(f64::NAN, f64::NAN).gt_any(pair(0.0, 0.0)));
+        assert!(!pair(0.0, 0.0).gt_any(pair(f64::NAN, f64::NAN)));
     }
 }

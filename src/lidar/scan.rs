@@ -187,6 +187,8 @@ pub struct Points {
     pub var_range: Vec<f64>,
     /// σ_θ² R² (eqn 22), set by [`to_points`].
     pub var_bearing: Vec<f64>,
+    /// σ_R of the point's range octave, set by [`to_points`].
+    pub sigma_range: Vec<f64>,
     n: usize,
 }
 
@@ -211,9 +213,16 @@ impl Points {
             let (s, c) = (k as f64 * step).sin_cos();
             (self.x[k], self.y[k], self.r[k]) = (rk * c, rk * s, rk);
             (self.cos[k], self.sin[k], self.beam[k]) = (c, s, k as u32);
-            (self.var_range[k], self.var_bearing[k]) = noise.terms(rk);
+            self.set_terms(k, noise.point_terms().at(rk));
         }
         self.n = r.len();
+    }
+
+    #[cfg(test)]
+    fn set_terms(&mut self, m: usize, t: super::fit::PointTerms) {
+        self.var_range[m] = t.var_range;
+        self.sigma_range[m] = t.sigma_range;
+        self.var_bearing[m] = t.var_bearing;
     }
 
     /// Make room for `n` points (grows the arrays once; later scans reuse them).
@@ -227,6 +236,7 @@ impl Points {
                 &mut self.sin,
                 &mut self.var_range,
                 &mut self.var_bearing,
+                &mut self.sigma_range,
             ] {
                 v.resize(n, 0.0);
             }
@@ -286,7 +296,7 @@ impl TrigTable {
 }
 
 /// Polar to Cartesian for the valid returns of `scan`, counting the invalid ones by reason, with
-/// each point's noise terms of eqn 22 from `noise` ([`BeamNoise::terms`]). The common case, a
+/// each point's noise terms of eqn 22 from `noise` ([`super::fit::NoiseTerms`]). The common case, a
 /// return inside the limits, is one range test; only invalid returns go through
 /// [`InvalidCounts::classify`] to find their reason.
 pub fn to_points(
@@ -300,7 +310,8 @@ pub fn to_points(
     out.ensure(n);
     let mut bad = InvalidCounts::default();
     let (lo, hi) = (scan.range_min, scan.range_max);
-    // every column cut to `n`: one index check (`m < n`) covers all eight stores
+    let terms = noise.point_terms();
+    // every column cut to `n`: one index check (`m < n`) covers all nine stores
     let (x, y, r_out, beam) = (
         &mut out.x[..n],
         &mut out.y[..n],
@@ -308,7 +319,11 @@ pub fn to_points(
         &mut out.beam[..n],
     );
     let (cos, sin) = (&mut out.cos[..n], &mut out.sin[..n]);
-    let (vr, vb) = (&mut out.var_range[..n], &mut out.var_bearing[..n]);
+    let (vr, sd, vb) = (
+        &mut out.var_range[..n],
+        &mut out.sigma_range[..n],
+        &mut out.var_bearing[..n],
+    );
     let mut m = 0;
     for (k, ((&r, &c), &s)) in scan.ranges.iter().zip(&trig.cos).zip(&trig.sin).enumerate() {
         let rf = r as f64;
@@ -320,7 +335,8 @@ pub fn to_points(
         }
         (x[m], y[m], r_out[m], beam[m]) = (rf * c, rf * s, rf, k as u32);
         (cos[m], sin[m]) = (c, s);
-        (vr[m], vb[m]) = noise.terms(rf);
+        let t = terms.at(rf);
+        (vr[m], sd[m], vb[m]) = (t.var_range, t.sigma_range, t.var_bearing);
         m += 1;
     }
     out.n = m;

@@ -1,7 +1,7 @@
 //! Segmentation of a scan into candidate line segments (the set of points of Sec. V-B that is
 //! "assumed to be associated with a line"): adaptive breakpoints, then split-and-merge [8].
 
-use super::fit::point_distance_variance;
+use super::fit::{pair_distance_variance, point_distance_variance, F2};
 use super::scan::Points;
 
 /// Breakpoints by the adaptive detector of Borges & Aldon (2004): consecutive returns `p_{i−1}`,
@@ -32,11 +32,11 @@ pub fn breakpoints(
         };
     }
     // the columns cut to `n`, so that indexing by `i < n` needs no checks
-    let (x, y, r, vr, beam) = (
+    let (x, y, r, sd, beam) = (
         &pts.x[..n],
         &pts.y[..n],
         &pts.r[..n],
-        &pts.var_range[..n],
+        &pts.sigma_range[..n],
         &pts.beam[..n],
     );
     let mut start = 0usize;
@@ -50,7 +50,7 @@ pub fn breakpoints(
                 Some(&f) => f,
                 None => dphi.sin() / (lambda - dphi).sin(),
             };
-            let dmax = r[i - 1] * f + k_sigma * vr[i - 1].sqrt();
+            let dmax = r[i - 1] * f + k_sigma * sd[i - 1];
             let (dx, dy) = (x[i] - x[i - 1], y[i] - y[i - 1]);
             dx * dx + dy * dy > dmax * dmax
         };
@@ -99,19 +99,42 @@ fn all_within_tls(pts: &Points, s: usize, e: usize, k: f64) -> bool {
         (0.0, 1.0)
     };
     let c = nx * mx + ny * my;
-    let k2 = k * k;
-    let (cs, vv) = (
-        pts.cos[s..e].iter().zip(&pts.sin[s..e]),
-        pts.var_range[s..e].iter().zip(&pts.var_bearing[s..e]),
+    !any_beyond(pts, s, e, (nx, ny, c), k * k)
+}
+
+/// Whether some point of `[s, e)` is farther than `√k2` noise σ (eqn 25) from the line
+/// `nx x + ny y = c`, two points at a time (the test is per point, so the pairing changes
+/// nothing but the speed). A NaN distance is not "farther".
+fn any_beyond<'p>(
+    pts: &'p Points,
+    s: usize,
+    e: usize,
+    (nx, ny, c): (f64, f64, f64),
+    k2: f64,
+) -> bool {
+    let paired = s + (e - s) / 2 * 2;
+    let pairs = |v: &'p [f64]| v[s..paired].chunks_exact(2);
+    let (gx, gy, gc, gs) = (
+        pairs(&pts.x),
+        pairs(&pts.y),
+        pairs(&pts.cos),
+        pairs(&pts.sin),
     );
-    let xy = pts.x[s..e].iter().zip(&pts.y[s..e]);
-    xy.zip(cs)
-        .zip(vv)
-        .all(|(((&x, &y), (&co, &si)), (&vr, &vb))| {
-            let d = nx * x + ny * y - c;
-            // `!(>)`, not `<=`: a NaN distance passes, as it always has
-            !(d * d > k2 * point_distance_variance(nx, ny, co, si, vr, vb))
-        })
+    let (gr, gb) = (pairs(&pts.var_range), pairs(&pts.var_bearing));
+    let (fnx, fny, fc, fk2) = (F2::splat(nx), F2::splat(ny), F2::splat(c), F2::splat(k2));
+    for (((((x, y), co), si), vr), vb) in gx.zip(gy).zip(gc).zip(gs).zip(gr).zip(gb) {
+        let at = |v: &[f64]| F2::at(v, 0);
+        let d = fnx * at(x) + fny * at(y) - fc;
+        let var = pair_distance_variance(nx, ny, at(co), at(si), at(vr), at(vb));
+        if (d * d).gt_any(fk2 * var) {
+            return true;
+        }
+    }
+    (paired..e).any(|i| {
+        let d = nx * pts.x[i] + ny * pts.y[i] - c;
+        let (co, si) = (pts.cos[i], pts.sin[i]);
+        d * d > k2 * point_distance_variance(nx, ny, co, si, pts.var_range[i], pts.var_bearing[i])
+    })
 }
 
 /// Index of the point of `(s, e)` farthest from the chord joining the end points.
