@@ -199,7 +199,7 @@ mod tests {
         };
         let tau = std::f64::consts::TAU;
         let mut cases = vec![0.0, -0.0, 1e-300, -1e-300, tau, -tau, 3.0 * tau, f64::NAN];
-        for k in -2000..=2000 {
+        for k in -2000i32..=2000 {
             let a = k as f64 * 0.0071 + 1e-9 * k as f64;
             cases.extend([a, a * 1e-7, tau.next_down() * k.signum() as f64]);
         }
