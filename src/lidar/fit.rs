@@ -6,6 +6,7 @@
 //! orthogonalized against the first point by point, so nothing cancels as in the normal equations.
 //! `P_η = (RᵀR)⁻¹` (eqns 33–36) falls out of the triangular factor.
 
+pub(super) use super::pair::F2;
 use super::scan::Points;
 use crate::conventions::wrap_angle;
 use nalgebra::{Matrix2, Vector2};
@@ -42,6 +43,69 @@ impl BeamNoise {
             + self.sigma_angle * self.sigma_angle * r * r * across * across
             + 1e-12
     }
+
+    /// The table [`super::scan::to_points`] stores each point's noise terms from, once per
+    /// scan (the noise may be learned between scans).
+    pub fn point_terms(&self) -> NoiseTerms {
+        NoiseTerms {
+            var: self.range_var,
+            sigma: self.range_var.map(f64::sqrt),
+            sa2: self.sigma_angle * self.sigma_angle,
+        }
+    }
+}
+
+/// A point's terms of eqn 22 by range octave: with them stored per point, every pass over the
+/// points (breakpoints, splitting, each weighted solve of eqn 29) evaluates eqn 25 by
+/// [`point_distance_variance`] without the octave lookup, and the breakpoints without a square
+/// root. The products are formed in the order of [`BeamNoise::distance_variance`] and
+/// [`BeamNoise::sigma_range_at`], so both give the same bits.
+#[derive(Debug, Clone, Copy)]
+pub struct NoiseTerms {
+    var: [f64; super::noise::BINS],
+    sigma: [f64; super::noise::BINS],
+    sa2: f64,
+}
+
+/// One point's [`NoiseTerms`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PointTerms {
+    /// σ_R²(R).
+    pub var_range: f64,
+    /// σ_R(R).
+    pub sigma_range: f64,
+    /// σ_θ² R².
+    pub var_bearing: f64,
+}
+
+impl NoiseTerms {
+    #[inline]
+    pub fn at(&self, r: f64) -> PointTerms {
+        let b = super::noise::bin_of(r);
+        PointTerms {
+            var_range: self.var[b],
+            sigma_range: self.sigma[b],
+            var_bearing: self.sa2 * r * r,
+        }
+    }
+}
+
+/// [`point_distance_variance`] of two points at once: the same operations in the same order.
+#[inline(always)]
+pub(super) fn pair_distance_variance(cphi: f64, sphi: f64, c: F2, s: F2, vr: F2, vb: F2) -> F2 {
+    let (cp, sp) = (F2::splat(cphi), F2::splat(sphi));
+    let along = cp * c + sp * s; // N·u
+    let across = F2::splat(-cphi) * s + sp * c; // N·u⊥
+    vr * along * along + vb * across * across + F2::splat(1e-12)
+}
+
+/// [`BeamNoise::distance_variance`] (eqn 25) of a point from its stored terms (`var_range`,
+/// `var_bearing` of [`Points`], from [`NoiseTerms`]), bit for bit.
+#[inline]
+pub fn point_distance_variance(cphi: f64, sphi: f64, c: f64, s: f64, vr: f64, vb: f64) -> f64 {
+    let along = cphi * c + sphi * s; // N·u
+    let across = -cphi * s + sphi * c; // N·u⊥
+    vr * along * along + vb * across * across + 1e-12
 }
 
 /// A fitted line χ = [φ ρ]ᵀ with its covariance P_χ (eqn 32).
@@ -125,7 +189,7 @@ impl Sums {
 /// weights (`None`) for the initialization.
 #[derive(Debug, Clone, Copy)]
 struct Weighting {
-    line: Option<(f64, f64, f64)>,
+    line: Option<LineWeight>,
 }
 
 impl Weighting {
@@ -133,62 +197,126 @@ impl Weighting {
         Self {
             line: line.map(|(phi, rho)| {
                 let (sp, cp) = phi.sin_cos();
-                (sp, cp, rho * rho)
+                LineWeight {
+                    sp,
+                    cp,
+                    rho2: rho * rho,
+                }
             }),
         }
     }
 
+    /// The weight of point `i`.
     #[inline]
-    fn weight(&self, noise: &BeamNoise, c: f64, s: f64, r: f64) -> f64 {
-        match self.line {
-            Some((sp, cp, rho2)) => rho2 / noise.distance_variance(cp, sp, c, s, r),
-            None => 1.0,
-        }
+    fn weight(&self, pts: &Points, i: usize) -> f64 {
+        let (c, s, vr, vb) = (pts.cos[i], pts.sin[i], pts.var_range[i], pts.var_bearing[i]);
+        self.line.map_or(1.0, |l| l.one(c, s, vr, vb))
     }
 }
 
-/// One pass over the points: the weighted sums. Four interleaved accumulators per sum keep the
-/// pass throughput-bound rather than bound by the latency of one chain of additions.
-fn weighted_sums(pts: &Points, ranges: &[(u32, u32)], wt: &Weighting, noise: &BeamNoise) -> Sums {
-    const L: usize = 4;
-    let mut acc = [[0.0f64; L]; 6];
+/// A point's weight in [`weighted_sums`], one point or two lanes at a time.
+trait PointWeight {
+    fn one(&self, c: f64, s: f64, vr: f64, vb: f64) -> f64;
+    fn pair(&self, c: F2, s: F2, vr: F2, vb: F2) -> F2;
+}
+
+/// The unit weights of the initialization (ordinary least squares).
+struct UnitWeight;
+
+impl PointWeight for UnitWeight {
+    #[inline(always)]
+    fn one(&self, _: f64, _: f64, _: f64, _: f64) -> f64 {
+        1.0
+    }
+    #[inline(always)]
+    fn pair(&self, _: F2, _: F2, _: F2, _: F2) -> F2 {
+        F2::splat(1.0)
+    }
+}
+
+/// `ρ² / P_rl` (eqns 24–25) from the line `(φ, ρ)` as `sin φ`, `cos φ`, `ρ²`.
+#[derive(Debug, Clone, Copy)]
+struct LineWeight {
+    sp: f64,
+    cp: f64,
+    rho2: f64,
+}
+
+impl PointWeight for LineWeight {
+    #[inline(always)]
+    fn one(&self, c: f64, s: f64, vr: f64, vb: f64) -> f64 {
+        self.rho2 / point_distance_variance(self.cp, self.sp, c, s, vr, vb)
+    }
+
+    #[inline(always)]
+    fn pair(&self, c: F2, s: F2, vr: F2, vb: F2) -> F2 {
+        F2::splat(self.rho2) / pair_distance_variance(self.cp, self.sp, c, s, vr, vb)
+    }
+}
+
+/// Lanes of [`weighted_sums`]: interleaved accumulators keep the pass throughput-bound rather
+/// than bound by the latency of one chain of additions. Two pairs of lanes.
+const LANES: usize = 4;
+
+/// Accumulators of [`weighted_sums`]: `[sw, sx, sy, sxx, sxy, syy]`, lanes `2h, 2h + 1` in `[h]`.
+type Lanes = [[F2; 2]; 6];
+
+/// Add points `(x, y)` with weights `w` to the lane pair `h` of `acc`.
+#[inline(always)]
+fn accumulate(acc: &mut Lanes, h: usize, w: F2, x: F2, y: F2) {
+    let (wx, wy) = (w * x, w * y);
+    acc[0][h] += w;
+    acc[1][h] += wx;
+    acc[2][h] += wy;
+    acc[3][h] += wx * x;
+    acc[4][h] += wx * y;
+    acc[5][h] += wy * y;
+}
+
+/// The same sums in one chain, for the points after the last whole group of [`LANES`].
+#[inline(always)]
+fn accumulate_tail(t: &mut Sums, w: f64, x: f64, y: f64) {
+    t.sw += w;
+    t.sx += w * x;
+    t.sy += w * y;
+    t.sxx += w * x * x;
+    t.sxy += w * x * y;
+    t.syy += w * y * y;
+}
+
+/// One pass over the points: the weighted sums (Gram matrix of eqn 29). Point `k·LANES + l` of
+/// each range goes to lane `l`, the remainder of each range to one tail chain; the lanes are
+/// added up at the end. The point arrays are walked in fixed groups of [`LANES`], so the loop
+/// carries no index checks and each pair of lanes is one packed operation.
+fn weighted_sums<'p>(pts: &'p Points, ranges: &[(u32, u32)], wt: &impl PointWeight) -> Sums {
+    let mut acc: Lanes = [[F2::default(); 2]; 6];
     let mut tail = Sums::default();
     for &(a, b) in ranges {
         let (a, b) = (a as usize, b as usize);
-        let (x, y, c, s, r) = (
-            &pts.x[a..b],
-            &pts.y[a..b],
-            &pts.cos[a..b],
-            &pts.sin[a..b],
-            &pts.r[a..b],
+        let whole = a + (b - a) / LANES * LANES;
+        let groups = |v: &'p [f64]| v[a..whole].chunks_exact(LANES);
+        let (gx, gy, gc, gs) = (
+            groups(&pts.x),
+            groups(&pts.y),
+            groups(&pts.cos),
+            groups(&pts.sin),
         );
-        let chunks = x.len() / L;
-        for k in 0..chunks {
-            #[allow(clippy::needless_range_loop)] // the lane index keeps the accumulators apart
-            for l in 0..L {
-                let i = k * L + l;
-                let w = wt.weight(noise, c[i], s[i], r[i]);
-                let (xi, yi) = (x[i], y[i]);
-                acc[0][l] += w;
-                acc[1][l] += w * xi;
-                acc[2][l] += w * yi;
-                acc[3][l] += w * xi * xi;
-                acc[4][l] += w * xi * yi;
-                acc[5][l] += w * yi * yi;
+        let (gr, gb) = (groups(&pts.var_range), groups(&pts.var_bearing));
+        for (((((x, y), c), s), vr), vb) in gx.zip(gy).zip(gc).zip(gs).zip(gr).zip(gb) {
+            for h in 0..2 {
+                let w = wt.pair(F2::at(c, h), F2::at(s, h), F2::at(vr, h), F2::at(vb, h));
+                accumulate(&mut acc, h, w, F2::at(x, h), F2::at(y, h));
             }
         }
-        for i in chunks * L..x.len() {
-            let w = wt.weight(noise, c[i], s[i], r[i]);
-            let (xi, yi) = (x[i], y[i]);
-            tail.sw += w;
-            tail.sx += w * xi;
-            tail.sy += w * yi;
-            tail.sxx += w * xi * xi;
-            tail.sxy += w * xi * yi;
-            tail.syy += w * yi * yi;
+        for i in whole..b {
+            let w = wt.one(pts.cos[i], pts.sin[i], pts.var_range[i], pts.var_bearing[i]);
+            accumulate_tail(&mut tail, w, pts.x[i], pts.y[i]);
         }
     }
-    let sum = |k: usize| acc[k].iter().sum::<f64>();
+    let sum = |k: usize| {
+        let [[l0, l1], [l2, l3]] = acc[k].map(F2::lanes);
+        [l0, l1, l2, l3].iter().sum::<f64>()
+    };
     Sums {
         sw: sum(0) + tail.sw,
         sx: sum(1) + tail.sx,
@@ -196,6 +324,14 @@ fn weighted_sums(pts: &Points, ranges: &[(u32, u32)], wt: &Weighting, noise: &Be
         sxx: sum(3) + tail.sxx,
         sxy: sum(4) + tail.sxy,
         syy: sum(5) + tail.syy,
+    }
+}
+
+/// [`weighted_sums`] with the weights of `wt`: a division-free pass for unit weights.
+fn sums_for(pts: &Points, ranges: &[(u32, u32)], wt: &Weighting) -> Sums {
+    match &wt.line {
+        Some(line) => weighted_sums(pts, ranges, line),
+        None => weighted_sums(pts, ranges, &UnitWeight),
     }
 }
 
@@ -251,13 +387,7 @@ fn solve_core(s: &Sums, refine: Option<&dyn Fn(bool, f64, f64) -> (f64, f64)>) -
 }
 
 /// [`solve_core`] with the point-wise refinement over `ranges` weighted by `wt`.
-fn solve(
-    pts: &Points,
-    ranges: &[(u32, u32)],
-    s: &Sums,
-    wt: &Weighting,
-    noise: &BeamNoise,
-) -> Option<Solve> {
+fn solve(pts: &Points, ranges: &[(u32, u32)], s: &Sums, wt: &Weighting) -> Option<Solve> {
     let refine = |swap: bool, kx: f64, cb: f64| {
         let (c1, c2): (&[f64], &[f64]) = if swap {
             (&pts.y, &pts.x)
@@ -267,7 +397,7 @@ fn solve(
         let (mut q, mut z) = (0.0, 0.0);
         for &(a, b) in ranges {
             for i in a as usize..b as usize {
-                let w = wt.weight(noise, pts.cos[i], pts.sin[i], pts.r[i]);
+                let w = wt.weight(pts, i);
                 let u = c2[i] - kx * c1[i];
                 q += w * u * u;
                 z += w * u * (1.0 - cb * c1[i]);
@@ -289,11 +419,11 @@ fn h(eta: &Vector2<f64>) -> (f64, f64) {
 }
 
 /// Fit a line to the points in `ranges` (eqns 28–33), starting from OLS (the paper's
-/// initialization) or, when refitting merged pieces, from a known nearby line `init`.
+/// initialization) or, when refitting merged pieces, from a known nearby line `init`. The
+/// noise of eqn 22 is the one [`NoiseTerms`] stored in `pts`.
 pub fn fit_line(
     pts: &Points,
     ranges: &[(u32, u32)],
-    noise: &BeamNoise,
     cfg: &FitConfig,
     init: Option<(f64, f64)>,
     plain: Option<Sums>,
@@ -305,10 +435,10 @@ pub fn fit_line(
     // Initialization: P_nL = I, ordinary least squares (AᵀA) η⁰ = Aᵀ b. Its unweighted sums also
     // give the RMS distance at the end.
     let unit = Weighting::new(None);
-    let plain = plain.unwrap_or_else(|| weighted_sums(pts, ranges, &unit, noise));
+    let plain = plain.unwrap_or_else(|| sums_for(pts, ranges, &unit));
     let (mut phi, mut rho) = match init {
         Some(c) => c,
-        None => h(&solve(pts, ranges, &plain, &unit, noise)
+        None => h(&solve(pts, ranges, &plain, &unit)
             .ok_or(FitError::NearOrigin)?
             .eta),
     };
@@ -318,8 +448,8 @@ pub fn fit_line(
     while iterations < cfg.max_iterations {
         // Step 1: P_nL from χ^{k−1}, then re-solve eqn 29
         let wt = Weighting::new(Some((phi, rho)));
-        let s = weighted_sums(pts, ranges, &wt, noise);
-        let sol = solve(pts, ranges, &s, &wt, noise).ok_or(FitError::NearOrigin)?;
+        let s = sums_for(pts, ranges, &wt);
+        let sol = solve(pts, ranges, &s, &wt).ok_or(FitError::NearOrigin)?;
         // Step 2
         let (phi_k, rho_k) = h(&sol.eta);
         iterations += 1;
@@ -404,4 +534,33 @@ pub fn combine(a: &LineFit, b: &LineFit, cfg: &FitConfig) -> Option<LineFit> {
         p_eta: sol.p_eta / (rho * rho),
     };
     finish(&sol, &info, a.plain.add(&b.plain), a.n + b.n, 0, cfg).ok()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The per-point terms of `NoiseTerms` give eqn 25 and σ_R bit for bit, in every octave.
+    #[test]
+    fn stored_terms_give_the_same_variance() {
+        let mut noise = BeamNoise::uniform(0.02, 2e-4);
+        for (b, v) in noise.range_var.iter_mut().enumerate() {
+            *v *= 1.0 + 0.37 * b as f64;
+        }
+        let mut pts = Points::default();
+        let ranges: Vec<f64> = (0..500).map(|k| 0.05 + 0.13 * k as f64).collect();
+        pts.set_polar_for_test(&ranges, 0.0123, &noise);
+        for phi in [0.0, 0.4, -1.3, 2.9] {
+            let (sp, cp) = f64::sin_cos(phi);
+            for i in 0..pts.len() {
+                let (c, s, r) = (pts.cos[i], pts.sin[i], pts.r[i]);
+                let want = noise.distance_variance(cp, sp, c, s, r);
+                let got =
+                    point_distance_variance(cp, sp, c, s, pts.var_range[i], pts.var_bearing[i]);
+                assert_eq!(got.to_bits(), want.to_bits(), "point {i}, φ {phi}");
+                let sd = noise.sigma_range_at(r);
+                assert_eq!(pts.sigma_range[i].to_bits(), sd.to_bits(), "point {i}");
+            }
+        }
+    }
 }

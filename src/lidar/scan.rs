@@ -1,5 +1,6 @@
 //! The raw scan and its conversion to points in L (`^L p_i = R_i [cos θ_i, sin θ_i]ᵀ`, Sec. V-B).
 
+use super::fit::BeamNoise;
 use crate::conventions::TimeNs;
 use serde::{Deserialize, Serialize};
 
@@ -182,6 +183,12 @@ pub struct Points {
     pub sin: Vec<f64>,
     /// Beam index of each valid point in the scan.
     pub beam: Vec<u32>,
+    /// σ_R² of the point's range octave (eqn 22), set by [`to_points`].
+    pub var_range: Vec<f64>,
+    /// σ_θ² R² (eqn 22), set by [`to_points`].
+    pub var_bearing: Vec<f64>,
+    /// σ_R of the point's range octave, set by [`to_points`].
+    pub sigma_range: Vec<f64>,
     n: usize,
 }
 
@@ -198,6 +205,26 @@ impl Points {
         self.n = 0;
     }
 
+    /// Points at ranges `r` on beams `k · step` (tests of the modules using points).
+    #[cfg(test)]
+    pub(crate) fn set_polar_for_test(&mut self, r: &[f64], step: f64, noise: &BeamNoise) {
+        self.ensure(r.len());
+        for (k, &rk) in r.iter().enumerate() {
+            let (s, c) = (k as f64 * step).sin_cos();
+            (self.x[k], self.y[k], self.r[k]) = (rk * c, rk * s, rk);
+            (self.cos[k], self.sin[k], self.beam[k]) = (c, s, k as u32);
+            self.set_terms(k, noise.point_terms().at(rk));
+        }
+        self.n = r.len();
+    }
+
+    #[cfg(test)]
+    fn set_terms(&mut self, m: usize, t: super::fit::PointTerms) {
+        self.var_range[m] = t.var_range;
+        self.sigma_range[m] = t.sigma_range;
+        self.var_bearing[m] = t.var_bearing;
+    }
+
     /// Make room for `n` points (grows the arrays once; later scans reuse them).
     fn ensure(&mut self, n: usize) {
         if self.x.len() < n {
@@ -207,6 +234,9 @@ impl Points {
                 &mut self.r,
                 &mut self.cos,
                 &mut self.sin,
+                &mut self.var_range,
+                &mut self.var_bearing,
+                &mut self.sigma_range,
             ] {
                 v.resize(n, 0.0);
             }
@@ -265,23 +295,49 @@ impl TrigTable {
     }
 }
 
-/// Polar to Cartesian for the valid returns of `scan`, counting the invalid ones by reason.
-pub fn to_points(scan: &Scan, trig: &mut TrigTable, out: &mut Points) -> InvalidCounts {
+/// Polar to Cartesian for the valid returns of `scan`, counting the invalid ones by reason, with
+/// each point's noise terms of eqn 22 from `noise` ([`super::fit::NoiseTerms`]). The common case, a
+/// return inside the limits, is one range test; only invalid returns go through
+/// [`InvalidCounts::classify`] to find their reason.
+pub fn to_points(
+    scan: &Scan,
+    trig: &mut TrigTable,
+    noise: &BeamNoise,
+    out: &mut Points,
+) -> InvalidCounts {
     trig.prepare(scan);
-    out.ensure(scan.ranges.len());
+    let n = scan.ranges.len();
+    out.ensure(n);
     let mut bad = InvalidCounts::default();
+    let (lo, hi) = (scan.range_min, scan.range_max);
+    let terms = noise.point_terms();
+    // every column cut to `n`: one index check (`m < n`) covers all nine stores
+    let (x, y, r_out, beam) = (
+        &mut out.x[..n],
+        &mut out.y[..n],
+        &mut out.r[..n],
+        &mut out.beam[..n],
+    );
+    let (cos, sin) = (&mut out.cos[..n], &mut out.sin[..n]);
+    let (vr, sd, vb) = (
+        &mut out.var_range[..n],
+        &mut out.sigma_range[..n],
+        &mut out.var_bearing[..n],
+    );
     let mut m = 0;
-    for (k, &r) in scan.ranges.iter().enumerate() {
-        if bad.classify(r, scan.range_min, scan.range_max) {
-            let (r, c, s) = (r as f64, trig.cos[k], trig.sin[k]);
-            out.x[m] = r * c;
-            out.y[m] = r * s;
-            out.r[m] = r;
-            out.cos[m] = c;
-            out.sin[m] = s;
-            out.beam[m] = k as u32;
-            m += 1;
+    for (k, ((&r, &c), &s)) in scan.ranges.iter().zip(&trig.cos).zip(&trig.sin).enumerate() {
+        let rf = r as f64;
+        // NaN fails every comparison and ±inf one of them (`hi` is finite), as in `classify`
+        let valid = rf > 0.0 && rf >= lo && rf < hi;
+        if !valid {
+            bad.classify(r, lo, hi);
+            continue;
         }
+        (x[m], y[m], r_out[m], beam[m]) = (rf * c, rf * s, rf, k as u32);
+        (cos[m], sin[m]) = (c, s);
+        let t = terms.at(rf);
+        (vr[m], sd[m], vb[m]) = (t.var_range, t.sigma_range, t.var_bearing);
+        m += 1;
     }
     out.n = m;
     bad
@@ -290,6 +346,53 @@ pub fn to_points(scan: &Scan, trig: &mut TrigTable, out: &mut Points) -> Invalid
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The one-test fast path of `to_points` keeps exactly the returns `classify` accepts and
+    /// counts the others by the same reasons.
+    #[test]
+    fn to_points_agrees_with_classify() {
+        let special = [
+            f32::NAN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            0.0,
+            -0.0,
+            -1.0,
+            0.0999,
+            0.1,
+            39.999,
+            40.0,
+            41.0,
+            f32::MIN_POSITIVE,
+            f32::MAX,
+        ];
+        let ranges: Vec<f32> = (0..1081)
+            .map(|k| special.get(k % 29).copied().unwrap_or(0.05 * k as f32))
+            .collect();
+        let scan = Scan {
+            t_ns: 0,
+            sensor: "t".into(),
+            angle_min: -2.356_194_490_192_345,
+            angle_increment: 0.004_363_323_129_985_824,
+            range_min: 0.1,
+            range_max: 40.0,
+            ranges,
+            intensities: None,
+            time_increment_ns: 0,
+            scan_time_ns: 0,
+        };
+        let (mut trig, mut pts) = (TrigTable::default(), Points::default());
+        let noise = BeamNoise::uniform(0.02, 2e-4);
+        let bad = to_points(&scan, &mut trig, &noise, &mut pts);
+        let mut want = InvalidCounts::default();
+        let kept: Vec<u32> = (0..scan.ranges.len() as u32)
+            .filter(|&k| want.classify(scan.ranges[k as usize], 0.1, 40.0))
+            .collect();
+        assert_eq!(bad, want);
+        assert_eq!(&pts.beam[..pts.len()], &kept[..]);
+        assert!(bad.nan > 0 && bad.infinite > 0 && bad.non_positive > 0);
+        assert!(bad.below_min > 0 && bad.beyond_max > 0);
+    }
 
     #[test]
     fn trig_table_matches_sin_cos() {
