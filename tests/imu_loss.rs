@@ -45,9 +45,9 @@ fn with_imu_bursts_lost(recs: &[Record], p: f64, mean: f64, seed: u64) -> (Vec<R
 /// its time (s), gap steps, the status at the end.
 fn run(h: &lidar_ins::log::Header, recs: &[Record]) -> (usize, usize, f64, f64, u64, String) {
     let aiding = Aiding::All;
-    let nav = lidar_ins::selfinit::navigator(&h, &NavigatorConfig::default(), aiding, 100_000_000);
+    let nav = lidar_ins::selfinit::navigator(h, &NavigatorConfig::default(), aiding, 100_000_000);
     let mut seq = Sequenced::new(nav, aiding, 0);
-    let mut ex = extractors_for(&h).unwrap();
+    let mut ex = extractors_for(h).unwrap();
     let (mut outs, mut lines) = (Vec::new(), Vec::new());
     let (mut snapshots, mut invalid, mut worst_m, mut worst_t) = (0, 0, 0.0f64, 0.0);
     for r in recs {
