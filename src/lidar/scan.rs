@@ -369,18 +369,7 @@ mod tests {
         let ranges: Vec<f32> = (0..1081)
             .map(|k| special.get(k % 29).copied().unwrap_or(0.05 * k as f32))
             .collect();
-        let scan = Scan {
-            t_ns: 0,
-            sensor: "t".into(),
-            angle_min: -2.356_194_490_192_345,
-            angle_increment: 0.004_363_323_129_985_824,
-            range_min: 0.1,
-            range_max: 40.0,
-            ranges,
-            intensities: None,
-            time_increment_ns: 0,
-            scan_time_ns: 0,
-        };
+        let scan = scan_270(ranges);
         let (mut trig, mut pts) = (TrigTable::default(), Points::default());
         let noise = BeamNoise::uniform(0.02, 2e-4);
         let bad = to_points(&scan, &mut trig, &noise, &mut pts);
@@ -394,20 +383,25 @@ mod tests {
         assert!(bad.below_min > 0 && bad.beyond_max > 0);
     }
 
-    #[test]
-    fn trig_table_matches_sin_cos() {
-        let scan = Scan {
+    /// A 270° scan of 1081 beams, 0.1–40 m.
+    fn scan_270(ranges: Vec<f32>) -> Scan {
+        Scan {
             t_ns: 0,
             sensor: "t".into(),
             angle_min: -2.356_194_490_192_345,
             angle_increment: 0.004_363_323_129_985_824,
             range_min: 0.1,
             range_max: 40.0,
-            ranges: vec![1.0; 1081],
+            ranges,
             intensities: None,
             time_increment_ns: 0,
             scan_time_ns: 0,
-        };
+        }
+    }
+
+    #[test]
+    fn trig_table_matches_sin_cos() {
+        let scan = scan_270(vec![1.0; 1081]);
         let mut t = TrigTable::default();
         t.prepare(&scan);
         for k in 0..1081 {
