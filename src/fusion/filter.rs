@@ -319,12 +319,7 @@ impl Filter {
     /// The integration error of a step over lost IMU samples (`ins::gap`), as attitude and
     /// velocity variance of every axis, and the position it moves over the step.
     pub fn add_gap_noise(&mut self, g: &crate::ins::gap::GapNoise) {
-        let var_p = g.var_v * (0.5 * g.dt_s).powi(2);
-        for i in 0..3 {
-            self.p[(idx::TH + i, idx::TH + i)] += g.var_theta;
-            self.p[(idx::V + i, idx::V + i)] += g.var_v;
-            self.p[(idx::P + i, idx::P + i)] += var_p;
-        }
+        g.add_to(&mut self.p);
     }
 
     /// Inject an error-state correction into the nominal state (eqn 14 for attitude) and reset it.

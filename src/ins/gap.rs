@@ -7,8 +7,9 @@
 //! `T²/6 · |ω̇₀ − (ω₁ − ω₀)/T|`, and likewise for the specific force; its square is added to the
 //! attitude and velocity variance of each axis. A step of the usual length adds nothing.
 
+use super::error_model::Mat15;
 use super::mechanization::ImuSample;
-use crate::conventions::dt_s;
+use crate::conventions::{dt_s, idx};
 
 /// A step longer than this many usual periods spans lost samples.
 const GAP_PERIODS: f64 = 1.5;
@@ -20,6 +21,19 @@ pub struct GapNoise {
     pub var_v: f64,
     /// The step's length (s).
     pub dt_s: f64,
+}
+
+impl GapNoise {
+    /// Added to a covariance in eqn 16's order: attitude and velocity variance on every axis,
+    /// and the position the velocity error moves over the step.
+    pub fn add_to(&self, p: &mut Mat15) {
+        let var_p = self.var_v * (0.5 * self.dt_s).powi(2);
+        for i in 0..3 {
+            p[(idx::TH + i, idx::TH + i)] += self.var_theta;
+            p[(idx::V + i, idx::V + i)] += self.var_v;
+            p[(idx::P + i, idx::P + i)] += var_p;
+        }
+    }
 }
 
 /// The IMU's usual period and its last two samples.
@@ -43,8 +57,26 @@ impl ImuGaps {
             self.period_s = Some(period + 0.01 * (dt - period));
             return None;
         }
+        self.noise_between(before.as_ref(), &prev, s)
+    }
+
+    /// The noise of the step `prev → s` at the usual period known so far (`before`: the
+    /// sample before `prev`), without taking the samples in: for re-propagating a history.
+    pub fn noise_between(
+        &self,
+        before: Option<&ImuSample>,
+        prev: &ImuSample,
+        s: &ImuSample,
+    ) -> Option<GapNoise> {
+        let dt = dt_s(prev.t_ns, s.t_ns);
+        if dt <= GAP_PERIODS * self.period_s? {
+            return None;
+        }
         let before = before?;
         let slope_dt = dt_s(before.t_ns, prev.t_ns);
+        if !(slope_dt > 0.0) {
+            return None;
+        }
         let err = |a0: f64, a_before: f64, a1: f64| {
             let slope0 = (a0 - a_before) / slope_dt;
             dt * dt / 6.0 * (slope0 - (a1 - a0) / dt)

@@ -5,6 +5,7 @@
 //! a lost snapshot costs only freshness, a repeated or older one is ignored.
 
 use super::error_model::Mat15;
+use super::gap::ImuGaps;
 use super::mechanization::{ImuSample, NavState};
 use super::noise::ImuNoise;
 use super::step::step_with_cov;
@@ -64,6 +65,8 @@ pub struct Propagator {
     held: Option<(NavState, Mat15)>,
     /// The state and covariance at the newest IMU sample, once a base is known.
     cur: Option<(NavState, Mat15)>,
+    /// The IMU's period: a step over lost samples adds its error (`ins::gap`), as in fusion.
+    gaps: ImuGaps,
 }
 
 impl Propagator {
@@ -74,6 +77,7 @@ impl Propagator {
             base_t_ns: TimeNs::MIN,
             held: None,
             cur: None,
+            gaps: ImuGaps::default(),
         }
     }
 
@@ -111,12 +115,21 @@ impl Propagator {
                 self.imu.clear();
                 self.imu.push_back(s);
                 self.cur = None;
+                self.gaps = ImuGaps::default();
+                self.gaps.step(&s);
                 return Err(ImuRefusal::Gap);
             }
+            let gap = self.gaps.step(&s);
             if let Some((x, p)) = &self.cur {
-                let (x, p, _) = step_with_cov(x, p, &prev, &s, &self.cfg.noise, self.cfg.gravity);
+                let (x, mut p, _) =
+                    step_with_cov(x, p, &prev, &s, &self.cfg.noise, self.cfg.gravity);
+                if let Some(g) = gap {
+                    g.add_to(&mut p);
+                }
                 self.cur = Some((x, p));
             }
+        } else {
+            self.gaps.step(&s);
         }
         self.imu.push_back(s);
         while self
@@ -161,9 +174,14 @@ impl Propagator {
             self.imu[k - 1].interpolate(&self.imu[k], x.t_ns)
         };
         let (mut xs, mut ps) = (x, p);
+        let mut before = k.checked_sub(1).map(|j| self.imu[j]);
         for s in self.imu.iter().skip(k) {
             if s.t_ns > prev.t_ns {
                 (xs, ps, _) = step_with_cov(&xs, &ps, &prev, s, &self.cfg.noise, self.cfg.gravity);
+                if let Some(g) = self.gaps.noise_between(before.as_ref(), &prev, s) {
+                    g.add_to(&mut ps);
+                }
+                before = Some(prev);
                 prev = *s;
             }
         }
@@ -237,6 +255,43 @@ mod tests {
             assert!((c.p - filt.p).norm() < 1e-15);
             assert!(!c.dead_reckoning);
         }
+    }
+
+    /// A bump's pitch rate: what a gap of lost samples hides.
+    fn bumpy(k: i64) -> ImuSample {
+        let t = k as f64 * 0.01;
+        ImuSample {
+            gyro: Vec3::new(0.0, 0.3 * (15.0 * t).sin(), 0.05),
+            ..imu(k)
+        }
+    }
+
+    /// Over lost samples the propagator adds the integration error fusion adds (`ins::gap`),
+    /// forward and when re-basing through its history alike; the state is untouched.
+    #[test]
+    fn lost_samples_add_their_error_forward_and_on_rebase() {
+        let (x0, p0) = start();
+        let kept = |k: &i64| !(21..30).contains(k);
+        let mut fwd = Propagator::new(cfg());
+        fwd.push_imu(bumpy(0)).unwrap();
+        assert_eq!(fwd.rebase(x0, p0), Rebase::Applied);
+        let mut filt = Filter::new(x0, p0, FilterConfig::default());
+        filt.propagate(&bumpy(0)).unwrap();
+        for k in (1..=60).filter(kept) {
+            fwd.push_imu(bumpy(k)).unwrap();
+            filt.propagate(&bumpy(k)).unwrap();
+        }
+        let mut late = Propagator::new(cfg());
+        for k in (0..=60).filter(kept) {
+            late.push_imu(bumpy(k)).unwrap();
+        }
+        assert_eq!(late.rebase(x0, p0), Rebase::Applied);
+        let (a, b) = (fwd.current().unwrap(), late.current().unwrap());
+        assert!((a.p - b.p).norm() < 1e-15, "{}", (a.p - b.p).norm());
+        assert!((a.x.p_g_i - filt.x.p_g_i).norm() < 1e-12);
+        let th = crate::conventions::idx::TH;
+        let added = a.p[(th + 1, th + 1)] - filt.p[(th + 1, th + 1)];
+        assert!(added > 1e-6, "attitude variance added {added}");
     }
 
     /// Repeated and reordered snapshots change nothing; a newer one wins.
