@@ -10,9 +10,13 @@
 //! counted from its first normal step on).
 //!
 //! A message lost at the very end of a stream leaves no gap behind it and is not counted, nor
-//! are those lost before the first one received (a restarted receiver starts anywhere), nor
-//! those of a restarted publisher whose numbers start again at 1 until they pass the last seen
-//! (taken as late meanwhile: an undercount, never a false loss).
+//! are those lost before the first one received (a restarted receiver starts anywhere). A
+//! value more than `RESTART_STEPS` steps behind the latest is a restarted publisher (numbers
+//! from 1 again, a clock set back), not a late message: the stream is counted on from it.
+
+/// Steps behind the latest beyond which a value starts the stream again (a late message is
+/// a few steps behind: the windows that reorder them hold well under a second).
+pub const RESTART_STEPS: i64 = 1000;
 
 /// Gaps of one stream of evenly stepped values.
 #[derive(Debug, Clone, Default)]
@@ -45,6 +49,12 @@ impl StepGaps {
         };
         let advance = value.saturating_sub(last);
         if advance <= 0 {
+            let restarted = self
+                .step
+                .is_some_and(|step| advance < -RESTART_STEPS.saturating_mul(step));
+            if restarted {
+                self.last = Some(value);
+            }
             return 0;
         }
         self.last = Some(value);
@@ -82,6 +92,24 @@ mod tests {
 
     /// A stream whose first step already lost a message learns the step at its first normal
     /// one; the loss before is not counted (the module doc says so).
+    /// A publisher restarted (numbers from 1 again after 5000) is counted on from its new
+    /// numbers; a message a few steps late is not a restart.
+    #[test]
+    fn a_restarted_publisher_is_counted_on() {
+        let mut g = StepGaps::of_step(1);
+        let mut missing = 0;
+        for seq in (1..=5000u64).filter(|k| *k != 4000) {
+            missing += g.observe_seq(seq);
+        }
+        assert_eq!(missing, 1);
+        assert_eq!(g.observe_seq(4000), 0, "late");
+        assert_eq!(g.observe_seq(4990), 0, "late");
+        for seq in (1..=100u64).filter(|k| ![10, 11].contains(k)) {
+            missing += g.observe_seq(seq);
+        }
+        assert_eq!(missing, 3);
+    }
+
     #[test]
     fn the_step_is_the_smallest_seen() {
         let mut g = StepGaps::default();
@@ -115,7 +143,8 @@ mod tests {
         assert_eq!(g.observe(10), 1);
         assert_eq!(g.observe(13), 0);
         assert_eq!(g.observe(13) + g.observe(2), 0);
+        // far behind: a restart, counted on from there; no overflow either way
         assert_eq!(g.observe(i64::MIN), 0, "no overflow");
-        assert_eq!(g.observe(i64::MAX), (i64::MAX - 13) as u64 / 3 - 1);
+        assert_eq!(g.observe(i64::MAX), (i64::MAX / 3 - 1) as u64);
     }
 }
