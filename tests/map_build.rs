@@ -102,11 +102,12 @@ fn survey_pass(
         .iter()
         .map(|l| Extractor::new(l.extractor_config(&sc.extractor)).unwrap())
         .collect();
-    let n = (duration_s * scan_hz()) as u64;
+    let hz = scan_hz();
+    let n = (duration_s * hz) as u64;
     for k in 0..n {
-        let t = k as f64 / scan_hz();
+        let t = k as f64 / hz;
         let kin = tr.at(t);
-        let (err, sig) = gm.step(1.0 / scan_hz());
+        let (err, sig) = gm.step(1.0 / hz);
         let pose = ReferencePose {
             p_g_i: kin.p_g_i + Vec3::new(err[0], err[1], err[2]),
             q_g_i: lidar_ins::conventions::exp_so3(&Vec3::new(err[3], err[4], err[5])) * kin.q_g_i,

@@ -310,7 +310,7 @@ impl Engine {
             }
             self.imu.pop_front();
             if let Some(gap) = self.gaps.step(&s) {
-                self.filter.add_gap_noise(&gap);
+                gap.add_to(&mut self.filter.p);
                 self.counts.imu_gap_steps += 1;
             }
             if self.filter.last_imu().is_none() {

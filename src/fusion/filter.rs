@@ -316,12 +316,6 @@ impl Filter {
         Ok(())
     }
 
-    /// The integration error of a step over lost IMU samples (`ins::gap`), as attitude and
-    /// velocity variance of every axis, and the position it moves over the step.
-    pub fn add_gap_noise(&mut self, g: &crate::ins::gap::GapNoise) {
-        g.add_to(&mut self.p);
-    }
-
     /// Inject an error-state correction into the nominal state (eqn 14 for attitude) and reset it.
     fn inject(&mut self, dx: &Vec15) {
         self.x.p_g_i += dx.fixed_rows::<3>(idx::P);
