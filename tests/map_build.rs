@@ -325,22 +325,7 @@ fn survey(passes: u32, duration_s: f64, seed: u64) -> (Quality, f64, Vec<Plane>)
     let sc = Scenario::load("urban-canyon").unwrap();
     let tr = sc.trajectory().unwrap();
     let world = sc.world(&tr);
-    let mut b = MapBuilder::new(survey_params());
-    let mut seen = Seen::new();
-    for pass in 0..passes {
-        for (id, s) in survey_pass(
-            &sc,
-            &world,
-            duration_s,
-            seed + pass as u64,
-            pass,
-            &mut |s| b.add_scan(s),
-        ) {
-            let e = seen.entry(id).or_insert(s);
-            *e = [e[0].min(s[0]), e[1].max(s[1])];
-        }
-    }
-    let (built, summary) = b.planes();
+    let (built, summary, seen) = build_from_survey(&sc, &world, passes, duration_s, seed);
     let km = (tr.at(duration_s).sigma - tr.at(0.0).sigma) / 1000.0;
     let q = quality(&built, &world, &seen);
     diagnose(&built, &world, &seen);
@@ -356,6 +341,29 @@ fn survey(passes: u32, duration_s: f64, seed: u64) -> (Quality, f64, Vec<Plane>)
         q.phantoms,
     );
     (q, km, built)
+}
+
+/// `passes` survey passes of the scenario (seeds from `seed`) through one builder: its planes,
+/// its counts and the true walls' seen spans.
+fn build_from_survey(
+    sc: &Scenario,
+    world: &World,
+    passes: u32,
+    duration_s: f64,
+    seed: u64,
+) -> (Vec<Plane>, lidar_ins::map::build::BuildSummary, Seen) {
+    let mut b = MapBuilder::new(survey_params());
+    let mut seen = Seen::new();
+    for pass in 0..passes {
+        for (id, s) in survey_pass(sc, world, duration_s, seed + pass as u64, pass, &mut |s| {
+            b.add_scan(s)
+        }) {
+            let e = seen.entry(id).or_insert(s);
+            *e = [e[0].min(s[0]), e[1].max(s[1])];
+        }
+    }
+    let (built, summary) = b.planes();
+    (built, summary, seen)
 }
 
 /// Monte Carlo over `runs` surveys: pooled completeness, NEES (with its band) and phantoms/km.
@@ -697,6 +705,237 @@ fn held_out_residuals_are_in_units_of_their_sigma() {
 /// (6), `LIDAR_INS_LOC_FIRST` (first drive seed, 11), `LIDAR_INS_LOC_AIDING` (both),
 /// `LIDAR_INS_REF_SCALE` (the reference's 1σ scaled), `LIDAR_INS_SURVEY_HZ` (5),
 /// `LIDAR_INS_LOC_DUMP` (a folder: each drive's log with the built and the true map, to replay).
+/// Built road planes against the true road tiles: the height error at each plane's pivot and
+/// its slope error in units of the plane's own 1σ, phantoms (no true road under the pivot, or
+/// 0.3 m off), and the share of the driven road (the point under the IMU, every metre) that a
+/// built road plane covers.
+struct RoadQuality {
+    planes: usize,
+    nees_height: f64,
+    nees_slope: f64,
+    rms_height_m: f64,
+    phantoms: usize,
+    covered: f64,
+}
+
+fn road_quality(built: &[Plane], world: &World, sc: &Scenario, duration_s: f64) -> RoadQuality {
+    use lidar_ins::sim::world::ROAD_FIRST_ID;
+    let tiles: Vec<&Plane> = (world.walls.iter())
+        .filter(|w| w.id >= ROAD_FIRST_ID)
+        .collect();
+    let road: Vec<&Plane> = built.iter().filter(|p| !p.vertical).collect();
+    let inside = |p: &Plane, q: &Vec3| {
+        let (s, t) = p.extent.coords(q);
+        let tol = 0.01 / p.extent.u.norm().min(p.extent.v.norm());
+        (-tol..=1.0 + tol).contains(&s) && (-tol..=1.0 + tol).contains(&t)
+    };
+    let down_on = |p: &Plane, n: f64, e: f64| (p.d - p.normal.x * n - p.normal.y * e) / p.normal.z;
+    let slope = |p: &Plane| Vec3::new(-p.normal.x / p.normal.z, -p.normal.y / p.normal.z, 0.0);
+    let (mut nh, mut ng, mut sq, mut matched, mut phantoms) = (0.0, 0.0, 0.0, 0, 0);
+    let tr = sc.trajectory().unwrap();
+    let (s0, s1) = (tr.at(0.0).sigma, tr.at(duration_s).sigma);
+    let mut near = Nearby::default();
+    // the true surface at a point: the road tile a ray straight down from 3 m above meets, or
+    // where no tile is (the inside of a turn, behind the start) the simulator's ground under
+    // the nearest point of the drive
+    let mut truth_under = |c: &Vec3| {
+        let o = c - Vec3::z() * 3.0;
+        world.gather(&o, 5.0, &mut near);
+        if let Some((_, Hit::Wall(id))) = world.cast(&near, &o, &Vec3::z(), None) {
+            return tiles.iter().find(|t| t.id == id).map(|t| **t);
+        }
+        let k = (0..=((s1 - s0) * 2.0) as usize)
+            .map(|k| s0 + k as f64 * 0.5)
+            .min_by(|a, b| {
+                let d = |s: f64| (tr.position_at_sigma(s) - c).xy().norm();
+                d(*a).total_cmp(&d(*b))
+            })?;
+        let p = tr.position_at_sigma(k);
+        if (p - c).xy().norm() > 15.0 {
+            return None;
+        }
+        let t = (tr.position_at_sigma(k + 0.01) - tr.position_at_sigma((k - 0.01).max(0.0)))
+            .normalize();
+        let n = Vec3::new(-t.z * t.x, -t.z * t.y, t.x * t.x + t.y * t.y).normalize();
+        let on = p + n * sc.imu_height_m;
+        Some(Plane {
+            normal: n,
+            d: n.dot(&on),
+            ..Plane::vertical_wall(0, [0.0, 0.0], [1.0, 0.0], -1.0, 0.0)
+        })
+    };
+    for b in &road {
+        let c = b.pivot();
+        let Some(t) = truth_under(&c) else {
+            phantoms += 1;
+            if std::env::var_os("MAP_BUILD_DIAG").is_some() {
+                println!(
+                    "  road phantom {} at ({:.1}, {:.1}): no road under it",
+                    b.id, c.x, c.y
+                );
+            }
+            continue;
+        };
+        let t = &t;
+        let dh = c.z - down_on(t, c.x, c.y);
+        if dh.abs() > 0.3 {
+            phantoms += 1;
+            if std::env::var_os("MAP_BUILD_DIAG").is_some() {
+                println!(
+                    "  road phantom {} at ({:.1}, {:.1}): {dh:.2} m off",
+                    b.id, c.x, c.y
+                );
+            }
+            continue;
+        }
+        matched += 1;
+        if std::env::var_os("MAP_BUILD_DIAG").is_some() {
+            let dg = slope(b) - slope(t);
+            if ((slope(b) - slope(t)).norm() / b.sigma_normal).powi(2) > 9.0 {
+                println!(
+                "  road {} at ({:.1}, {:.1}): dh {:.4} σ_h {:.4}, slope err ({:.5}, {:.5}) σ_n {:.5}, size {:.1}×{:.1}; tile {} slope ({:.4}, {:.4})",
+                b.id, c.x, c.y, dh, b.sigma_d / b.normal.z, dg.x, dg.y, b.sigma_normal,
+                b.extent.u.norm(), b.extent.v.norm(), t.id, slope(t).x, slope(t).y
+            );
+            }
+        }
+        sq += dh * dh;
+        nh += (dh * b.normal.z / b.sigma_d).powi(2);
+        ng += ((slope(b) - slope(t)).norm() / b.sigma_normal).powi(2);
+    }
+    let steps = (s1 - s0).floor() as usize;
+    let under = |k: usize| {
+        let p = tr.position_at_sigma(s0 + k as f64);
+        road.iter().any(|b| {
+            let q = Vec3::new(p.x, p.y, down_on(b, p.x, p.y));
+            inside(b, &q)
+        })
+    };
+    let covered = (0..steps).filter(|&k| under(k)).count() as f64 / steps.max(1) as f64;
+    if std::env::var_os("MAP_BUILD_DIAG").is_some() {
+        for k in (0..steps).filter(|&k| !under(k)).step_by(10) {
+            let p = tr.position_at_sigma(s0 + k as f64);
+            println!("  road not covered at ({:.1}, {:.1})", p.x, p.y);
+        }
+    }
+    let m = matched.max(1) as f64;
+    RoadQuality {
+        planes: road.len(),
+        nees_height: nh / m,
+        nees_slope: ng / m,
+        rms_height_m: (sq / m).sqrt(),
+        phantoms,
+        covered,
+    }
+}
+
+/// Road surfaces from `urban-canyon-road`'s rear scanner (pitched 20° down across the road):
+/// with 1 and 3 passes the built road planes cover the driven road, their heights' errors are
+/// in units of their own 1σ (NEES in the χ²₁ 95% band) and their slopes' within their 1σ
+/// (σ_normal is the larger slope axis's, so the slope NEES lies below 2), no phantom road, and
+/// the façades are built as before (no vertical phantom from road lines at the stop).
+///
+/// The reference's error is correlated over 30 s, so one survey's planes share nearly one
+/// height error: the runs (independent surveys) are the samples, and the band is χ²'s for one
+/// sample per run (conservative: a minute holds more than one).
+#[test]
+fn road_surfaces_are_built_with_an_honest_sigma() {
+    let sc = Scenario::load("urban-canyon-road").unwrap();
+    let world = sc.world(&sc.trajectory().unwrap());
+    let secs = 60.0;
+    for (passes, runs) in [(1, 16), (3, 8)] {
+        let (mut nh, mut ng, mut cov, mut sq, mut planes, mut phantoms, mut vphantoms) =
+            (0.0, 0.0, 0.0, 0.0, 0, 0, 0);
+        for r in 0..runs {
+            let (built, summary, seen) = build_from_survey(&sc, &world, passes, secs, 500 + 10 * r);
+            assert!(built.iter().all(|p| p.validate().is_ok()));
+            let q = road_quality(&built, &world, &sc, secs);
+            let facades: Vec<Plane> = built.iter().filter(|p| p.vertical).cloned().collect();
+            vphantoms += quality(&facades, &world, &seen).phantoms;
+            println!("  run {r}: {} road planes, covered {:.1}%, height RMS {:.4} m, NEES height {:.2}, slope {:.2}, {} phantoms; {:?}",
+                q.planes, 100.0 * q.covered, q.rms_height_m, q.nees_height, q.nees_slope, q.phantoms, summary.road);
+            let n = runs as f64;
+            (nh, ng, cov, sq) = (
+                nh + q.nees_height / n,
+                ng + q.nees_slope / n,
+                cov + q.covered / n,
+                sq + q.rms_height_m.powi(2) / n,
+            );
+            planes += q.planes;
+            phantoms += q.phantoms;
+        }
+        let band = lidar_ins::stats::chi2_mean_band(1.0, runs as usize, 0.95);
+        let slope_band = lidar_ins::stats::chi2_mean_band(2.0, runs as usize, 0.95);
+        println!(
+            "{passes} pass(es) × {runs} surveys of {secs} s: {planes} road planes, covered {:.1}% \
+             of the road driven, height RMS {:.4} m, NEES height {nh:.2} (band {:.2}–{:.2}), \
+             slope {ng:.2} (≤ {:.2}), {phantoms} road phantoms, {vphantoms} vertical phantoms",
+            100.0 * cov,
+            sq.sqrt(),
+            band.0,
+            band.1,
+            slope_band.1,
+        );
+        assert_eq!(phantoms, 0);
+        assert!(cov >= 0.85, "road covered {cov}");
+        assert!(
+            (band.0..=band.1).contains(&nh),
+            "height NEES {nh} outside {band:?}"
+        );
+        assert!(ng <= slope_band.1, "slope NEES {ng}");
+        assert_eq!(vphantoms, 0, "a vertical phantom");
+    }
+}
+
+/// Height from built road planes: a whole-route survey of `urban-canyon-road` (1 pass, 5 scans
+/// per second per scanner), then drives of other seeds localized on the true map, on the built
+/// map, and on the built map without its road planes: the outage down RMS on the built road
+/// within issue 10's 0.30 m with GNSS + LIDAR and with every aid, and with GNSS + LIDAR the
+/// road planes are what gives it (façades say nothing about height).
+#[test]
+fn drives_hold_their_height_on_built_road_planes() {
+    use lidar_ins::app::eval::evaluate_log;
+    use lidar_ins::replay::Aiding;
+    use lidar_ins::sim::sensors::{simulate, ScanPolicy};
+    let sc = Scenario::load("urban-canyon-road").unwrap();
+    let world = sc.world(&sc.trajectory().unwrap());
+    let secs = sc.duration_s.unwrap_or(600.0);
+    let (built, summary, _) = build_from_survey(&sc, &world, 1, secs, 100);
+    let facades: Vec<Plane> = built.iter().filter(|p| p.vertical).cloned().collect();
+    println!(
+        "built: {} planes, {} of them road; {:?}",
+        built.len(),
+        built.len() - facades.len(),
+        summary.road
+    );
+    for seed in [11, 12] {
+        let (h, recs) = simulate(&sc, seed, ScanPolicy::AidingOnly, 10.0).unwrap();
+        for aiding in [Aiding::GnssLidar, Aiding::All] {
+            let outage = |map: &[Plane]| {
+                let mut h = h.clone();
+                h.map = map.to_vec();
+                let o = evaluate_log(&h, &recs, aiding).unwrap().outage;
+                (o.rms_down_m, o.rms_lateral_m)
+            };
+            let [truth, on_built, no_road] =
+                [outage(&world.walls), outage(&built), outage(&facades)];
+            println!(
+                "seed {seed}, {}: outage down / lateral RMS (m): true map {truth:.4?}, built map \
+                 {on_built:.4?}, built façades alone {no_road:.4?}",
+                aiding.name()
+            );
+            assert!(
+                on_built.0 <= 0.30,
+                "down RMS {} on the built road",
+                on_built.0
+            );
+            if aiding == Aiding::GnssLidar {
+                assert!(on_built.0 < no_road.0, "the road planes gave no height");
+            }
+        }
+    }
+}
+
 #[test]
 fn drives_localize_on_their_built_map() {
     use lidar_ins::replay::Aiding;

@@ -29,6 +29,7 @@
 use crate::conventions::{exp_so3, Quat, Vec3};
 use crate::fusion::plane_line::Extrinsics;
 use crate::lidar::ExtractedLine;
+use crate::map::road::{RoadBuilder, RoadParams, RoadSummary};
 use crate::map::Plane;
 use nalgebra::{Matrix2, SMatrix, Vector2};
 use serde::{Deserialize, Serialize};
@@ -87,6 +88,9 @@ pub struct BuildParams {
     /// 9 m alleys, 0.32 m off at σ_d 12 mm).
     #[serde(default = "default_max_point_spacing_m")]
     pub max_point_spacing_m: f64,
+    /// Road surfaces from a down-looking scanner ([`crate::map::road`]).
+    #[serde(default)]
+    pub road: RoadParams,
 }
 
 /// 1.5 m: on `urban-canyon`'s whole route, 3 passes, 146 of 36 962 lines, and the survey's NEES
@@ -123,6 +127,7 @@ impl Default for BuildParams {
             first_id: 1,
             pose_error_tau_s: None,
             max_point_spacing_m: default_max_point_spacing_m(),
+            road: RoadParams::default(),
         }
     }
 }
@@ -149,10 +154,13 @@ pub struct BuildSummary {
     pub planes: usize,
     pub facade_length_m: f64,
     pub rejected: BTreeMap<ClusterRejection, usize>,
+    /// Road surfaces (their planes are in `planes`).
+    #[serde(default)]
+    pub road: RoadSummary,
 }
 
-type Mat2 = Matrix2<f64>;
-type Vec2 = Vector2<f64>;
+pub(crate) type Mat2 = Matrix2<f64>;
+pub(crate) type Vec2 = Vector2<f64>;
 
 fn normal_of(alpha: f64) -> Vec2 {
     Vec2::new(alpha.cos(), alpha.sin())
@@ -163,7 +171,7 @@ fn tangent(alpha: f64) -> Vec2 {
     Vec2::new(-alpha.sin(), alpha.cos())
 }
 
-type Mat26 = SMatrix<f64, 2, 6>;
+pub(crate) type Mat26 = SMatrix<f64, 2, 6>;
 type Mat6 = SMatrix<f64, 6, 6>;
 
 /// One pass's information about a cluster: measurement information `Λ = Σ W_k`, `η = Σ W_k z_k`,
@@ -238,22 +246,36 @@ struct Lifted {
     b: Vec3,
 }
 
-/// The end points of `line` in G with the pose perturbed by `x = [δφ, δρ, δp(3), δθ(3)]`.
-fn lift(line: &ExtractedLine, pose: &ReferencePose, ext: &Extrinsics, x: &[f64; 8]) -> Lifted {
+/// Where the line's end points lie along its direction `(−sin φ, cos φ)` in L (m).
+pub(crate) fn along_line(line: &ExtractedLine) -> [f64; 2] {
+    let d0 = Vec2::new(-line.phi.sin(), line.phi.cos());
+    line.endpoints.map(|e| Vec2::new(e[0], e[1]).dot(&d0))
+}
+
+/// The points of `line` at `s` along it (as [`along_line`]) in G, with the line and the pose
+/// perturbed by `x = [δφ, δρ, δp(3), δθ(3)]`.
+pub(crate) fn lift_at(
+    line: &ExtractedLine,
+    pose: &ReferencePose,
+    ext: &Extrinsics,
+    x: &[f64; 8],
+    s: [f64; 2],
+) -> [Vec3; 2] {
     let (phi, rho) = (line.phi + x[0], line.rho + x[1]);
     let foot = Vec3::new(phi.cos(), phi.sin(), 0.0) * rho;
     let dir = Vec3::new(-phi.sin(), phi.cos(), 0.0);
-    let s = |e: [f64; 2]| {
-        let d0 = Vec3::new(-line.phi.sin(), line.phi.cos(), 0.0);
-        Vec3::new(e[0], e[1], 0.0).dot(&d0)
-    };
     let q_g_i = exp_so3(&Vec3::new(x[5], x[6], x[7])) * pose.q_g_i;
     let p_g_i = pose.p_g_i + Vec3::new(x[2], x[3], x[4]);
-    let to_g = |p_l: Vec3| p_g_i + q_g_i * ext.point_in_i(&p_l);
-    Lifted {
-        a: to_g(foot + dir * s(line.endpoints[0])),
-        b: to_g(foot + dir * s(line.endpoints[1])),
-    }
+    s.map(|s| p_g_i + q_g_i * ext.point_in_i(&(foot + dir * s)))
+}
+
+/// Central-difference steps over `x` of [`lift_at`].
+pub(crate) const LIFT_STEPS: [f64; 8] = [1e-6, 1e-5, 1e-5, 1e-5, 1e-5, 1e-7, 1e-7, 1e-7];
+
+/// The end points of `line` in G with the pose perturbed by `x = [δφ, δρ, δp(3), δθ(3)]`.
+fn lift(line: &ExtractedLine, pose: &ReferencePose, ext: &Extrinsics, x: &[f64; 8]) -> Lifted {
+    let [a, b] = lift_at(line, pose, ext, x, along_line(line));
+    Lifted { a, b }
 }
 
 /// A lifted line in a cluster's local parameters `(δα, o)`.
@@ -276,20 +298,24 @@ fn measure(
     p0: &Vec2,
 ) -> (Vec2, SMatrix<f64, 2, 8>) {
     let f = |x: &[f64; 8]| local(&lift(line, &scan.pose, &scan.extrinsics, x), alpha0, p0);
-    let steps = [1e-6, 1e-5, 1e-5, 1e-5, 1e-5, 1e-7, 1e-7, 1e-7];
+    (f(&[0.0; 8]), jacobian(f))
+}
+
+/// `∂f/∂x` of a function of [`lift_at`]'s perturbation, by central differences.
+pub(crate) fn jacobian(f: impl Fn(&[f64; 8]) -> Vec2) -> SMatrix<f64, 2, 8> {
     let mut j = SMatrix::<f64, 2, 8>::zeros();
-    for k in 0..8 {
+    for (k, h) in LIFT_STEPS.iter().enumerate() {
         let (mut xp, mut xm) = ([0.0; 8], [0.0; 8]);
-        xp[k] = steps[k];
-        xm[k] = -steps[k];
-        j.set_column(k, &((f(&xp) - f(&xm)) / (2.0 * steps[k])));
+        xp[k] = *h;
+        xm[k] = -*h;
+        j.set_column(k, &((f(&xp) - f(&xm)) / (2.0 * h)));
     }
-    (f(&[0.0; 8]), j)
+    j
 }
 
 /// A line's `(δα, o)`: its measurement covariance, and `J_pose D` (D the pose's 1σ per axis),
 /// the map from the pose error in units of its σ.
-fn covariances(
+pub(crate) fn covariances(
     line: &ExtractedLine,
     pose: &ReferencePose,
     j: &SMatrix<f64, 2, 8>,
@@ -618,6 +644,7 @@ impl Cluster {
 pub struct MapBuilder {
     params: BuildParams,
     clusters: Vec<Cluster>,
+    road: RoadBuilder,
     /// Each pass's scanner positions (north, east) and range, decimated, for the transient rule.
     tracks: BTreeMap<u32, Vec<(Vec2, f64)>>,
     next_id: u32,
@@ -631,6 +658,7 @@ impl MapBuilder {
         MapBuilder {
             params,
             clusters: Vec::new(),
+            road: RoadBuilder::new(params.road, params.pose_error_tau_s),
             tracks: BTreeMap::new(),
             next_id: params.first_id,
             scans: 0,
@@ -639,12 +667,16 @@ impl MapBuilder {
         }
     }
 
-    /// Refine an existing map: its vertical planes become clusters with their 1σ as a prior and
-    /// keep their ids; new surfaces get ids above the largest.
+    /// Refine an existing map: its vertical planes become clusters, its other planes road
+    /// cells, with their 1σ as a prior, and keep their ids; new surfaces get ids above the
+    /// largest.
     pub fn from_planes(params: BuildParams, planes: &[Plane]) -> MapBuilder {
         let mut b = MapBuilder::new(params);
-        for p in planes.iter().filter(|p| p.vertical) {
-            b.clusters.push(prior_cluster(p, params.pose_error_tau_s));
+        for p in planes {
+            match p.vertical {
+                true => b.clusters.push(prior_cluster(p, params.pose_error_tau_s)),
+                false => b.road.add_prior(p),
+            }
             b.next_id = b.next_id.max(p.id + 1);
         }
         b
@@ -661,6 +693,9 @@ impl MapBuilder {
             }
             if point_spacing(line) > self.params.max_point_spacing_m {
                 self.sparse_lines += 1;
+                continue;
+            }
+            if self.road.take(line, scan) {
                 continue;
             }
             self.lines += 1;
@@ -719,6 +754,9 @@ impl MapBuilder {
                 out.push(p);
             }
         }
+        let (road, road_summary) = self.road.planes(&mut self.next_id);
+        out.extend(road);
+        summary.road = road_summary;
         out.sort_by_key(|p| p.id);
         summary.clusters = self.clusters.len();
         summary.planes = out.len();

@@ -7,6 +7,7 @@ pub mod footprints;
 pub mod plane;
 pub mod region;
 pub mod report;
+pub mod road;
 pub mod store;
 pub mod update;
 
