@@ -77,59 +77,44 @@ fn the_lidar_takes_a_right_fix_and_refuses_a_wrong_one() {
     );
 }
 
-/// Urban-canyon seed 27 (gnss+lidar): the along-track error outgrows its σ at the stop in the
-/// 200 s outage, the filter takes a cross wall 18 m off (no rival in the gate, so not an
-/// ambiguous line) and drifts away confidently. After the outage the fixes are refused; the
-/// status turns `lost`, the LIDAR finds the fix no worse than the estimate, and the estimate
-/// moves there: the last 100 s of the drive are within a metre of the truth. (Before, it was
-/// 3.9 km off at the end; seeds 5 and 30, which diverged the same way, no longer do: the
-/// cross wall they took had a rival in the gate.)
+/// Urban-canyon seed 27 (gnss+lidar), the run that used to be lost in the 200 s outage: the
+/// along-track constraint removed the heading of the moment, so a yaw correction when the car
+/// pulled away from the stop (259 s) triangulated along-track position from façade map error,
+/// σ collapsed at 3.7σ of error, and at 269 s a cross wall 18 m off was taken; only the
+/// re-anchor 3 s after the outage brought it back (594 m). With the constraint's direction
+/// held on a street (`fusion/filter.rs`, `hold_along_ref`) the along-track error stays within
+/// its σ (13.7 m at σ 6.2 m at 270 s), the right cross wall is taken at 271 s, no fix is
+/// refused and nothing needs re-anchoring. (Re-anchoring itself: the kidnapped vehicle below.)
 #[test]
-fn a_drive_lost_in_the_outage_comes_back_on_gnss() {
+fn the_drive_once_lost_in_the_outage_stays_on_the_map() {
     let sc = Scenario::load("urban-canyon").unwrap();
     let (h, recs, out) = simulate_and_run(&sc, 27, Aiding::GnssLidar).unwrap();
-    let end = h.gnss_outages_s[0][1];
     let rows = score(&h, &recs, &out);
-    let worst_in = rows
+    let worst_lateral = rows
         .iter()
         .filter(|r| r.in_outage)
-        .map(|r| r.lateral.hypot(r.along))
+        .map(|r| r.lateral.abs())
         .fold(0.0, f64::max);
-    let anchors: Vec<(f64, bool, f64)> = out
+    let applied = out
         .events
         .iter()
-        .filter_map(|e| match e {
-            NavEvent::Reanchor {
-                t_ns,
-                applied,
-                offset_m,
-                ..
-            } => {
-                println!("{}", serde_json::to_string(e).unwrap());
-                Some((ns_to_s(*t_ns), *applied, *offset_m))
-            }
-            _ => None,
-        })
-        .collect();
-    println!(
-        "worst horizontal error in the outage {worst_in:.1} m; {} re-anchor verdicts",
-        anchors.len()
-    );
-    assert!(
-        worst_in > 10.0,
-        "seed 27 no longer diverges ({worst_in:.1} m): pick a run that does"
-    );
-    assert!(
-        anchors.iter().any(|a| a.1 && a.0 > end),
-        "never re-anchored after the outage"
-    );
+        .filter(|e| matches!(e, NavEvent::Reanchor { applied: true, .. }))
+        .count();
     let last = out.rows.last().map_or(0, |r| r.t_ns);
     let worst_after = rows
         .iter()
         .filter(|r| r.t_ns >= last - s_to_ns(100.0))
         .map(|r| r.lateral.hypot(r.along))
         .fold(0.0, f64::max);
-    println!("worst horizontal error over the last 100 s: {worst_after:.2} m");
+    println!(
+        "worst lateral error in the outage {worst_lateral:.2} m; {applied} re-anchors; \
+         worst horizontal error over the last 100 s {worst_after:.2} m"
+    );
+    assert!(
+        worst_lateral < 5.0,
+        "lost in the outage: {worst_lateral:.1} m lateral"
+    );
+    assert_eq!(applied, 0, "re-anchored: it was lost");
     assert!(
         worst_after < 1.0,
         "{worst_after:.2} m off over the last 100 s"

@@ -134,6 +134,11 @@ impl LineReport {
     }
 }
 
+/// The along-track direction of [`Filter::constrain_along_track`] stays where it is until the
+/// heading turns more than this away from it (deg): above the heading's wander on a straight
+/// street (a yaw correction is a few mrad), well below a turn.
+const ALONG_REF_TURN_DEG: f64 = 0.5;
+
 /// Predicted lines closer than this are one hypothesis (collinear façades), not rivals.
 const DISTINCT_RHO_M: f64 = 0.5;
 const DISTINCT_PHI_DEG: f64 = 2.0;
@@ -230,6 +235,10 @@ pub struct Filter {
     gnss_gate: f64,
     /// Motion-aid gates: the χ²(1), χ²(2), χ²(3) quantiles of `odometry.gate_prob`.
     pub(super) aid_gates: [f64; 3],
+    /// The along-track direction (horizontal unit vector in G) parallel walls are kept from
+    /// informing: the heading, held while it stays within [`ALONG_REF_TURN_DEG`] (see
+    /// [`Self::constrain_along_track`]); `None` before the first scan.
+    along_ref: Option<Vec3>,
 }
 
 impl Filter {
@@ -252,6 +261,7 @@ impl Filter {
             lidar_gate,
             gnss_gate,
             aid_gates: [1.0, 2.0, 3.0].map(|k| chi2_quantile(k, cfg_gate)),
+            along_ref: None,
         }
     }
 
@@ -542,6 +552,26 @@ impl Filter {
         ph.symmetric_eigen().eigenvalues.max().max(0.0).sqrt()
     }
 
+    /// The horizontal heading (unit, in G), `None` when the vehicle points (nearly) vertically.
+    fn horizontal_heading(&self) -> Option<Vec3> {
+        // the travel direction: the vehicle's heading (cars do not slip sideways; defined at rest)
+        let fwd = self.x.q_g_i * Vec3::x();
+        let v = Vec3::new(fwd.x, fwd.y, 0.0);
+        (v.norm() >= 0.5).then(|| v.normalize())
+    }
+
+    /// Move the along-track direction to the heading once the heading has turned more than
+    /// [`ALONG_REF_TURN_DEG`] from it; on a straight street it stays put (once per scan).
+    fn hold_along_ref(&mut self) {
+        let Some(vh) = self.horizontal_heading() else {
+            return;
+        };
+        match self.along_ref {
+            Some(r) if r.dot(&vh) > ALONG_REF_TURN_DEG.to_radians().cos() => {}
+            _ => self.along_ref = Some(vh),
+        }
+    }
+
     /// Observability constraint for walls (nearly) parallel to the direction of travel.
     ///
     /// The position row of `H` is `−sgn(d) π̂ᵀ/√μ`. For a wall within a few degrees of the travel
@@ -553,14 +583,23 @@ impl Filter {
     /// removed from their position row (the observability-constrained EKF idea, Huang et al.
     /// 2010); the real information given up is at most `sin(angle)` per metre. Walls at a real
     /// angle to the street (cross streets) keep theirs.
+    ///
+    /// The removed direction must be the same for every update on a street, as the OC-EKF's
+    /// unobservable subspace is (a translation is its own propagation): `v̂` is held
+    /// ([`Self::hold_along_ref`]), not the heading of the moment. Rows orthogonal to a heading
+    /// that wanders by `Δψ` (a yaw correction when the car pulls away, a bump) triangulate the
+    /// along-track position: the gain on it is `σ²_along·sin Δψ / S`, which with σ_along 3.4 m,
+    /// Δψ 1 mrad and a 3 cm line is ≈ 17 — a few centimetres of façade map error became metres
+    /// of along-track correction and σ_along collapsed (`urban-canyon` seed 27, 259.4–260 s:
+    /// corrections of +1.2, −1.0, −1.5, +2.0, −1.3, +1.5 m, σ_N 3.47 → 2.84 m while the error
+    /// grew 6.9 → 8.8 m; at 269 s a cross wall 18 m off was taken at 14.5 m error, σ 3.9 m).
     fn constrain_along_track(&self, h: &mut SMatrix<f64, 2, 15>, pl: &Plane) {
-        // the travel direction: the vehicle's heading (cars do not slip sideways; defined at rest)
-        let fwd = self.x.q_g_i * Vec3::x();
-        let v = Vec3::new(fwd.x, fwd.y, 0.0);
-        if v.norm() < 0.5 || pl.sigma_normal == 0.0 || self.cfg.along_track_constraint_deg <= 0.0 {
+        let Some(vh) = self.along_ref.or_else(|| self.horizontal_heading()) else {
+            return;
+        };
+        if pl.sigma_normal == 0.0 || self.cfg.along_track_constraint_deg <= 0.0 {
             return;
         }
-        let vh = v.normalize();
         let row: Vec3 = h.fixed_view::<1, 3>(1, idx::P).transpose().into_owned();
         let n = row.norm();
         if n == 0.0 {
@@ -632,6 +671,7 @@ impl Filter {
             });
         }
         self.map_err.sync();
+        self.hold_along_ref();
         let preds = self.predict_in_view(planes, ext, range_max);
         let mut cands = self.gated_candidates(lines, planes, &preds, ext);
         let ambiguous = drop_ambiguous(
@@ -949,6 +989,85 @@ mod tests {
                 assert_eq!(got.view((15, 15), (9, 9)), p.view((15, 15), (9, 9)));
             }
         }
+    }
+
+    /// Scans of a façade along a straight street while the estimated heading wanders by ±0.2°
+    /// (yaw corrections, well inside [`ALONG_REF_TURN_DEG`]) leave the along-track σ alone: the
+    /// constraint removes one held direction. Removing the heading of the moment instead (the
+    /// old behaviour, `along_ref` cleared before each scan) triangulates along-track position
+    /// from the wander and collapses σ_N from 5 m to under 0.5 m.
+    #[test]
+    fn a_wandering_heading_does_not_make_parallel_walls_inform_along_track() {
+        let run = |hold: bool| {
+            let x0 = NavState {
+                t_ns: 0,
+                p_g_i: Vec3::zeros(),
+                v_g_i: Vec3::new(10.0, 0.0, 0.0),
+                q_g_i: crate::conventions::Quat::identity(),
+                b_a: Vec3::zeros(),
+                b_g: Vec3::zeros(),
+            };
+            let mut p0 = Vec15::repeat(1e-8);
+            p0.fixed_rows_mut::<3>(idx::P)
+                .copy_from(&Vec3::new(25.0, 4e-4, 1e-2));
+            p0.fixed_rows_mut::<3>(idx::V).fill(1e-2);
+            let cfg = FilterConfig {
+                map_error_states: false,
+                ..FilterConfig::default()
+            };
+            let mut f = Filter::new(x0, Mat15::from_diagonal(&p0), cfg);
+            // a façade 5 m to the right, mapped 0.2° off the street (its map error)
+            let wall = Plane {
+                sigma_d: 0.03,
+                sigma_normal: 0.2f64.to_radians(),
+                ..Plane::vertical_wall(1, [-100.0, 5.0], [100.0, 5.7], -10.0, 2.0)
+            };
+            let ext = Extrinsics {
+                q_i_l: crate::conventions::Quat::from_matrix(&Matrix3::new(
+                    0.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, -1.0,
+                )),
+                p_i_l: Vec3::new(0.0, 0.8, -0.5),
+            };
+            for k in 0..40 {
+                // the along-track σ built up heading north; then the estimate's yaw wanders
+                let yaw: f64 = [0.0, 0.2, -0.2][k % 3];
+                f.x.q_g_i = crate::conventions::from_yaw_pitch_roll(yaw.to_radians(), 0.0, 0.0);
+                if !hold {
+                    f.along_ref = None;
+                }
+                f.hold_along_ref();
+                let pr = predict(&wall.normal, wall.d, &f.x.p_g_i, &f.x.q_g_i, &ext).unwrap();
+                let line = ExtractedLine {
+                    t_ns: 0,
+                    phi: pr.phi,
+                    rho: pr.rho,
+                    cov: nalgebra::Matrix2::new(1e-8, 0.0, 0.0, 4e-6),
+                    n_points: 100,
+                    endpoints: [[pr.rho, -5.0], [pr.rho, 5.0]],
+                    rms_m: 0.02,
+                    chi2_per_dof: 1.0,
+                    iterations: 1,
+                };
+                f.update_pair(0, &line, &wall, &ext)
+                    .unwrap()
+                    .expect("an update");
+            }
+            (f.p[(0, 0)].sqrt(), f.p[(1, 1)].sqrt())
+        };
+        let (sigma_n, sigma_e) = run(true);
+        assert!(
+            sigma_n > 4.9,
+            "σ_N {sigma_n} m: parallel walls informed along-track"
+        );
+        assert!(
+            sigma_e < 0.005,
+            "σ_E {sigma_e} m: the wall still fixes lateral"
+        );
+        let (sigma_n_old, _) = run(false);
+        assert!(
+            sigma_n_old < 0.5,
+            "the heading of the moment: σ_N {sigma_n_old} m"
+        );
     }
 
     /// Two distinct walls explaining a line about equally drop it; the same line predicted by
