@@ -513,7 +513,8 @@ impl Extractor {
     }
 
     /// Every gap between neighbouring pieces of `a` and `b` (in beam order) must be short, or
-    /// explained by an occluder in front of the line.
+    /// explained by an occluder in front of the line; a gap next to a fragment (fewer than
+    /// `min_points`) must in any case not see through the line.
     fn gaps_allow_merge(&self, scan: &Scan, a: &Candidate, b: &Candidate, margin: f64) -> bool {
         let mut all = [((0u32, 0u32), false); 2 * MAX_PIECES];
         let n = a.n_pieces + b.n_pieces;
@@ -525,6 +526,9 @@ impl Extractor {
         }
         all[..n].sort_unstable_by_key(|e| e.0);
         let (phi, rho) = (a.fit.phi, a.fit.rho);
+        // a piece too small to be a line on its own: eqn 37 has little power on its P_χ, so its
+        // gap must show the wall (nothing seen through it) however short
+        let fragment = a.fit.n.min(b.fit.n) < self.cfg.min_points;
         for w in all[..n].windows(2) {
             let ((_, e0), owner0) = w[0];
             let ((s1, _), owner1) = w[1];
@@ -535,8 +539,8 @@ impl Extractor {
             let p = [self.pts.x[i], self.pts.y[i]];
             let q = [self.pts.x[j], self.pts.y[j]];
             let gap = along_gap([p, p], [q, q], phi);
-            if gap <= self.cfg.merge_max_gap_m {
-                continue; // a short gap merges whatever its beams saw: skip their classification
+            if gap <= self.cfg.merge_max_gap_m && !fragment {
+                continue; // a short gap between lines merges whatever its beams saw (a doorway)
             }
             let view = gap_view(
                 scan,
@@ -548,7 +552,7 @@ impl Extractor {
                 rho,
                 margin,
             );
-            if !gap_allows_merge(gap, &view, self.cfg.merge_max_gap_m) {
+            if !gap_allows_merge(gap, &view, self.cfg.merge_max_gap_m, fragment) {
                 return false;
             }
         }

@@ -107,11 +107,14 @@ pub fn along_gap(a_ends: [[f64; 2]; 2], b_ends: [[f64; 2]; 2], phi: f64) -> f64 
     (a0.max(b0) - a1.min(b1)).max(0.0)
 }
 
-/// The gap rule: short gaps always merge; longer ones only where an occluder explains them
-/// (nothing seen behind the line, few no-returns).
-pub fn gap_allows_merge(gap_m: f64, view: &GapView, max_gap_m: f64) -> bool {
-    if gap_m <= max_gap_m {
+/// The gap rule: short gaps between lines always merge; a short gap next to a fragment (a piece
+/// too small to be a line alone) merges when nothing is seen behind the line there and few beams
+/// have no return (the wall may be occluded, not absent); longer gaps only where an occluder
+/// explains them (the same, and something in front).
+pub fn gap_allows_merge(gap_m: f64, view: &GapView, max_gap_m: f64, fragment: bool) -> bool {
+    if gap_m <= max_gap_m && !fragment {
         return true;
     }
-    view.behind == 0 && view.no_return * 4 <= view.beams && view.in_front > 0
+    let wall_not_absent = view.behind == 0 && view.no_return * 4 <= view.beams;
+    wall_not_absent && (gap_m <= max_gap_m || view.in_front > 0)
 }
