@@ -118,3 +118,32 @@ pub fn gap_allows_merge(gap_m: f64, view: &GapView, max_gap_m: f64, fragment: bo
     let wall_not_absent = view.behind == 0 && view.no_return * 4 <= view.beams;
     wall_not_absent && (gap_m <= max_gap_m || view.in_front > 0)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn view(in_front: u32, behind: u32, no_return: u32) -> GapView {
+        GapView {
+            beams: 8,
+            in_front,
+            on_line: 8 - in_front - behind - no_return,
+            behind,
+            no_return,
+        }
+    }
+
+    /// A short gap between lines merges whatever its beams saw (a doorway); next to a fragment
+    /// it merges only where the wall is not seen to be absent (two tree trunks' arcs do not
+    /// join across the gap between them); a long gap needs an occluder as well.
+    #[test]
+    fn a_fragment_merges_across_a_gap_only_where_the_wall_is_not_absent() {
+        let max = 1.5;
+        assert!(gap_allows_merge(1.0, &view(0, 5, 0), max, false));
+        assert!(!gap_allows_merge(1.0, &view(0, 5, 0), max, true));
+        assert!(!gap_allows_merge(1.0, &view(0, 0, 4), max, true));
+        assert!(gap_allows_merge(1.0, &view(0, 0, 1), max, true));
+        assert!(!gap_allows_merge(3.0, &view(0, 0, 0), max, false));
+        assert!(gap_allows_merge(3.0, &view(2, 0, 0), max, true));
+    }
+}
