@@ -718,105 +718,64 @@ struct RoadQuality {
     covered: f64,
 }
 
-fn road_quality(built: &[Plane], world: &World, sc: &Scenario, duration_s: f64) -> RoadQuality {
+/// A plane as `(π, d)`: its height `D` at `(n, e)` and its slopes `(∂D/∂n, ∂D/∂e)`.
+fn down_on((p, d): (Vec3, f64), n: f64, e: f64) -> f64 {
+    (d - p.x * n - p.y * e) / p.z
+}
+fn slope_of((p, _): (Vec3, f64)) -> Vec3 {
+    Vec3::new(-p.x / p.z, -p.y / p.z, 0.0)
+}
+
+/// The true road surface at a point: the road tile a ray straight down from 3 m above meets,
+/// or where no tile is (the inside of a turn, behind the start) the simulator's ground under
+/// the nearest point of the drive (within 15 m).
+fn true_road_under(c: &Vec3, world: &World, sc: &Scenario, sigma: [f64; 2]) -> Option<(Vec3, f64)> {
     use lidar_ins::sim::world::ROAD_FIRST_ID;
-    let tiles: Vec<&Plane> = (world.walls.iter())
-        .filter(|w| w.id >= ROAD_FIRST_ID)
-        .collect();
-    let road: Vec<&Plane> = built.iter().filter(|p| !p.vertical).collect();
-    let inside = |p: &Plane, q: &Vec3| {
-        let (s, t) = p.extent.coords(q);
-        let tol = 0.01 / p.extent.u.norm().min(p.extent.v.norm());
-        (-tol..=1.0 + tol).contains(&s) && (-tol..=1.0 + tol).contains(&t)
-    };
-    let down_on = |p: &Plane, n: f64, e: f64| (p.d - p.normal.x * n - p.normal.y * e) / p.normal.z;
-    let slope = |p: &Plane| Vec3::new(-p.normal.x / p.normal.z, -p.normal.y / p.normal.z, 0.0);
-    let (mut nh, mut ng, mut sq, mut matched, mut phantoms) = (0.0, 0.0, 0.0, 0, 0);
-    let tr = sc.trajectory().unwrap();
-    let (s0, s1) = (tr.at(0.0).sigma, tr.at(duration_s).sigma);
     let mut near = Nearby::default();
-    // the true surface at a point: the road tile a ray straight down from 3 m above meets, or
-    // where no tile is (the inside of a turn, behind the start) the simulator's ground under
-    // the nearest point of the drive
-    let mut truth_under = |c: &Vec3| {
-        let o = c - Vec3::z() * 3.0;
-        world.gather(&o, 5.0, &mut near);
-        if let Some((_, Hit::Wall(id))) = world.cast(&near, &o, &Vec3::z(), None) {
-            return tiles.iter().find(|t| t.id == id).map(|t| **t);
-        }
-        let k = (0..=((s1 - s0) * 2.0) as usize)
-            .map(|k| s0 + k as f64 * 0.5)
-            .min_by(|a, b| {
-                let d = |s: f64| (tr.position_at_sigma(s) - c).xy().norm();
-                d(*a).total_cmp(&d(*b))
-            })?;
-        let p = tr.position_at_sigma(k);
-        if (p - c).xy().norm() > 15.0 {
-            return None;
-        }
-        let t = (tr.position_at_sigma(k + 0.01) - tr.position_at_sigma((k - 0.01).max(0.0)))
-            .normalize();
-        let n = Vec3::new(-t.z * t.x, -t.z * t.y, t.x * t.x + t.y * t.y).normalize();
-        let on = p + n * sc.imu_height_m;
-        Some(Plane {
-            normal: n,
-            d: n.dot(&on),
-            ..Plane::vertical_wall(0, [0.0, 0.0], [1.0, 0.0], -1.0, 0.0)
-        })
-    };
+    let o = c - Vec3::z() * 3.0;
+    world.gather(&o, 5.0, &mut near);
+    if let Some((_, Hit::Wall(id))) = world.cast(&near, &o, &Vec3::z(), None) {
+        let t = world
+            .walls
+            .iter()
+            .find(|t| t.id == id && id >= ROAD_FIRST_ID)?;
+        return Some((t.normal, t.d));
+    }
+    let tr = sc.trajectory().unwrap();
+    let dist = |s: f64| (tr.position_at_sigma(s) - c).xy().norm();
+    let k = (0..=((sigma[1] - sigma[0]) * 2.0) as usize)
+        .map(|k| sigma[0] + k as f64 * 0.5)
+        .min_by(|a, b| dist(*a).total_cmp(&dist(*b)))?;
+    if dist(k) > 15.0 {
+        return None;
+    }
+    let t =
+        (tr.position_at_sigma(k + 0.01) - tr.position_at_sigma((k - 0.01).max(0.0))).normalize();
+    let n = Vec3::new(-t.z * t.x, -t.z * t.y, t.x * t.x + t.y * t.y).normalize();
+    Some((n, n.dot(&(tr.position_at_sigma(k) + n * sc.imu_height_m))))
+}
+
+fn road_quality(built: &[Plane], world: &World, sc: &Scenario, duration_s: f64) -> RoadQuality {
+    let road: Vec<&Plane> = built.iter().filter(|p| !p.vertical).collect();
+    let tr = sc.trajectory().unwrap();
+    let sigma = [tr.at(0.0).sigma, tr.at(duration_s).sigma];
+    let (mut nh, mut ng, mut sq, mut matched, mut phantoms) = (0.0, 0.0, 0.0, 0, 0);
     for b in &road {
         let c = b.pivot();
-        let Some(t) = truth_under(&c) else {
+        let truth = true_road_under(&c, world, sc, sigma);
+        let dh = truth.map(|t| c.z - down_on(t, c.x, c.y));
+        let (Some(t), Some(dh)) = (truth, dh.filter(|dh| dh.abs() <= 0.3)) else {
             phantoms += 1;
-            if std::env::var_os("MAP_BUILD_DIAG").is_some() {
-                println!(
-                    "  road phantom {} at ({:.1}, {:.1}): no road under it",
-                    b.id, c.x, c.y
-                );
-            }
+            println!(
+                "  road phantom {} at ({:.1}, {:.1}): {dh:?} m off",
+                b.id, c.x, c.y
+            );
             continue;
         };
-        let t = &t;
-        let dh = c.z - down_on(t, c.x, c.y);
-        if dh.abs() > 0.3 {
-            phantoms += 1;
-            if std::env::var_os("MAP_BUILD_DIAG").is_some() {
-                println!(
-                    "  road phantom {} at ({:.1}, {:.1}): {dh:.2} m off",
-                    b.id, c.x, c.y
-                );
-            }
-            continue;
-        }
         matched += 1;
-        if std::env::var_os("MAP_BUILD_DIAG").is_some() {
-            let dg = slope(b) - slope(t);
-            if ((slope(b) - slope(t)).norm() / b.sigma_normal).powi(2) > 9.0 {
-                println!(
-                "  road {} at ({:.1}, {:.1}): dh {:.4} σ_h {:.4}, slope err ({:.5}, {:.5}) σ_n {:.5}, size {:.1}×{:.1}; tile {} slope ({:.4}, {:.4})",
-                b.id, c.x, c.y, dh, b.sigma_d / b.normal.z, dg.x, dg.y, b.sigma_normal,
-                b.extent.u.norm(), b.extent.v.norm(), t.id, slope(t).x, slope(t).y
-            );
-            }
-        }
         sq += dh * dh;
         nh += (dh * b.normal.z / b.sigma_d).powi(2);
-        ng += ((slope(b) - slope(t)).norm() / b.sigma_normal).powi(2);
-    }
-    let steps = (s1 - s0).floor() as usize;
-    let under = |k: usize| {
-        let p = tr.position_at_sigma(s0 + k as f64);
-        road.iter().any(|b| {
-            let q = Vec3::new(p.x, p.y, down_on(b, p.x, p.y));
-            inside(b, &q)
-        })
-    };
-    let covered = (0..steps).filter(|&k| under(k)).count() as f64 / steps.max(1) as f64;
-    if std::env::var_os("MAP_BUILD_DIAG").is_some() {
-        for k in (0..steps).filter(|&k| !under(k)).step_by(10) {
-            let p = tr.position_at_sigma(s0 + k as f64);
-            println!("  road not covered at ({:.1}, {:.1})", p.x, p.y);
-        }
+        ng += ((slope_of((b.normal, b.d)) - slope_of(t)).norm() / b.sigma_normal).powi(2);
     }
     let m = matched.max(1) as f64;
     RoadQuality {
@@ -825,8 +784,27 @@ fn road_quality(built: &[Plane], world: &World, sc: &Scenario, duration_s: f64) 
         nees_slope: ng / m,
         rms_height_m: (sq / m).sqrt(),
         phantoms,
-        covered,
+        covered: road_covered(&road, sc, sigma),
     }
+}
+
+/// The share of the driven road (the point under the IMU, every metre) under a built road plane.
+fn road_covered(road: &[&Plane], sc: &Scenario, sigma: [f64; 2]) -> f64 {
+    let tr = sc.trajectory().unwrap();
+    let inside = |p: &Plane, q: &Vec3| {
+        let (s, t) = p.extent.coords(q);
+        let tol = 0.01 / p.extent.u.norm().min(p.extent.v.norm());
+        (-tol..=1.0 + tol).contains(&s) && (-tol..=1.0 + tol).contains(&t)
+    };
+    let steps = (sigma[1] - sigma[0]).floor() as usize;
+    let under = |k: usize| {
+        let p = tr.position_at_sigma(sigma[0] + k as f64);
+        road.iter().any(|b| {
+            let q = Vec3::new(p.x, p.y, down_on((b.normal, b.d), p.x, p.y));
+            inside(b, &q)
+        })
+    };
+    (0..steps).filter(|&k| under(k)).count() as f64 / steps.max(1) as f64
 }
 
 /// Road surfaces from `urban-canyon-road`'s rear scanner (pitched 20° down across the road):

@@ -108,17 +108,16 @@ pub struct RoadSummary {
 type Mat23 = SMatrix<f64, 2, 3>;
 type Mat36 = SMatrix<f64, 3, 6>;
 
-/// One line's piece in a cell: its ends' down coordinates `z ≈ H x`, their information `W`
-/// (P_χ), and `J`, their change per pose error in units of its 1σ.
+/// One line's piece in a cell: its ends' down coordinates `z ≈ H x`, their covariance `R`
+/// (P_χ) and information `W = R⁻¹`, and `J`, their change per pose error in units of its 1σ.
 #[derive(Debug, Clone, Copy)]
 struct Piece {
     pass: u32,
     h: Mat23,
     z: Vec2,
+    r: Mat2,
     w: Mat2,
     j: Mat26,
-    /// `R + J Jᵀ`: the ends' covariance, measurement and pose.
-    r_total: Mat2,
     /// Time of its scan (s): how far its pose error is from the other pieces'.
     t_s: f64,
     ends: [Vec2; 2],
@@ -143,6 +142,14 @@ struct Fit {
     chi2: f64,
     dof: usize,
     worst: Option<(usize, f64)>,
+}
+
+impl Fit {
+    /// 1σ of the normal: the larger slope axis's (a map plane carries one σ for both).
+    fn sigma_normal(&self) -> f64 {
+        let slope = self.cov.fixed_view::<2, 2>(1, 1).into_owned();
+        slope.symmetric_eigenvalues().max().max(0.0).sqrt()
+    }
 }
 
 /// The road cells of a survey.
@@ -239,16 +246,15 @@ impl RoadBuilder {
         let row = |p: &Vec3| [1.0, p.x - centre.x, p.y - centre.y];
         let (r0, r1) = (row(&ends[0]), row(&ends[1]));
         // 0.1 mm added to each end: P_χ through two nearly dependent ends can be singular
-        let w = (meas + Mat2::identity() * 1e-8)
-            .try_inverse()
-            .unwrap_or_else(Mat2::zeros);
+        let r = meas + Mat2::identity() * 1e-8;
+        let w = r.try_inverse().unwrap_or_else(Mat2::zeros);
         Piece {
             pass: scan.pass,
             h: Mat23::new(r0[0], r0[1], r0[2], r1[0], r1[1], r1[2]),
             z: Vec2::new(ends[0].z, ends[1].z),
+            r,
             w,
             j: jpose,
-            r_total: meas + jpose * jpose.transpose(),
             t_s: line.t_ns as f64 * 1e-9,
             ends: [ends[0].xy(), ends[1].xy()],
             used: true,
@@ -261,7 +267,7 @@ impl RoadBuilder {
     }
 
     fn centre_of(&self, key: (i64, i64)) -> Vec2 {
-        (Vec2::new(key.0 as f64, key.1 as f64) + Vec2::repeat(0.5)) * self.params.cell_m
+        cell_centre(key, self.params.cell_m)
     }
 
     /// The accepted road planes; a cell keeps the id it was first given (`next_id` counts on).
@@ -275,7 +281,7 @@ impl RoadBuilder {
         let (params, cell_m, tau_s) = (self.params, self.params.cell_m, self.tau_s);
         for (key, cell) in self.cells.iter_mut() {
             summary.pieces += cell.pieces.len();
-            let centre = (Vec2::new(key.0 as f64, key.1 as f64) + Vec2::repeat(0.5)) * cell_m;
+            let centre = cell_centre(*key, cell_m);
             let fit = match robust_fit(cell, &params, tau_s) {
                 Ok(f) => f,
                 Err(why) => {
@@ -300,6 +306,10 @@ impl RoadBuilder {
         summary.planes = out.len();
         (out, summary)
     }
+}
+
+fn cell_centre(key: (i64, i64), cell_m: f64) -> Vec2 {
+    (Vec2::new(key.0 as f64, key.1 as f64) + Vec2::repeat(0.5)) * cell_m
 }
 
 /// The fraction `[t₀, t₁]` of `a → b` inside the box `[lo, hi]` (Liang–Barsky), if any.
@@ -337,9 +347,7 @@ fn robust_fit(cell: &mut Cell, p: &RoadParams, tau_s: Option<f64>) -> Result<Fit
 }
 
 fn judge(f: Fit, p: &RoadParams) -> Result<Fit, RoadRejection> {
-    let slope = f.cov.fixed_view::<2, 2>(1, 1).into_owned();
-    let sigma_normal = slope.symmetric_eigenvalues().max().max(0.0).sqrt();
-    if !(sigma_normal <= p.max_sigma_normal_rad) {
+    if !(f.sigma_normal() <= p.max_sigma_normal_rad) {
         return Err(RoadRejection::Undetermined);
     }
     if f.x[1].hypot(f.x[2]) > p.max_tilt_rad.tan() {
@@ -397,7 +405,7 @@ fn stacked(qs: &[&Piece], tau_s: Option<f64>) -> (DMatrix<f64>, DVector<f64>, DM
             let rho = tau_s.map_or(1.0, |tau| (-(qa.t_s - qb.t_s).abs() / tau).exp());
             let mut block = qa.j * qb.j.transpose() * rho;
             if a == b {
-                block += qa.w.try_inverse().unwrap_or_else(Mat2::zeros);
+                block += qa.r;
             }
             s.fixed_view_mut::<2, 2>(2 * a, 2 * b).copy_from(&block);
         }
@@ -437,7 +445,7 @@ fn fit(cell: &Cell, tau_s: Option<f64>) -> Option<Fit> {
     let mut worst = None;
     for (k, q) in &used {
         let r = q.z - q.h * x;
-        let s = q.r_total + q.h * cov * q.h.transpose();
+        let s = q.r + q.j * q.j.transpose() + q.h * cov * q.h.transpose();
         let c = (r.transpose() * s.try_inverse()? * r)[0];
         if worst.is_none_or(|(_, w)| c > w) {
             worst = Some((*k, c));
@@ -549,14 +557,13 @@ fn to_plane(
     let mid = (lo + hi) * 0.5;
     let j = Vec3::new(1.0, mid.x - centre.x, mid.y - centre.y);
     let var_h = (j.transpose() * f.cov * j)[0].max(0.0);
-    let slope = f.cov.fixed_view::<2, 2>(1, 1).into_owned();
     let plane = Plane {
         id,
         normal,
         d,
         extent: Rect { origin, u, v },
         sigma_d: var_h.sqrt() * normal.z.abs(),
-        sigma_normal: slope.symmetric_eigenvalues().max().max(0.0).sqrt(),
+        sigma_normal: f.sigma_normal(),
         vertical: false,
     };
     plane.validate().ok().map(|_| plane)
