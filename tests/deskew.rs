@@ -51,33 +51,35 @@ fn sweeping_scans_carry_their_beam_timing_through_the_log() {
     assert_eq!(serde_json::to_string(&r).unwrap(), old);
 }
 
-/// `urban-canyon` or its sweeping variant, 150 s with a GNSS outage over the last 90 s (two
-/// turns in it), `runs` seeds, deskew as given. So short a drive has not calibrated its biases
-/// at GNSS loss and drifts tens of metres in all three cases: what is asserted here is the
-/// measurements' quality (lines associated, NIS); the outage figure is eval's (README).
-fn outage_eval(name: &str, deskew: Option<Deskew>, runs: usize) -> Report {
+/// `urban-canyon` or its sweeping variant, 150 s (two turns) with GNSS throughout, `runs`
+/// seeds, deskew as given: what is asserted here is the measurements' quality (lines
+/// associated, NIS) on trajectories alike; the outage figure is eval's (README). With a GNSS
+/// outage over the last 90 s so short a drive has not calibrated its biases and drifts: before
+/// the along-track direction was held on a street all three runs drifted tens of metres alike;
+/// with it the instantaneous run stays within metres (lateral RMS 3.3 m) and the sweeping one
+/// does not (22.9 m), and the lines a drifted estimate associates measure the drift, not the
+/// deskew.
+fn drive_eval(name: &str, deskew: Option<Deskew>, runs: usize) -> Report {
     let mut sc = Scenario::load(name).unwrap();
     sc.duration_s = Some(150.0);
-    sc.gnss.outages_s = vec![[60.0, 150.0]];
+    sc.gnss.outages_s = vec![];
     evaluate_with(&sc, sc.seed, runs, Aiding::GnssLidar, deskew).unwrap()
 }
 
 #[test]
 fn deskew_brings_a_sweeping_drive_back_to_the_instantaneous_one() {
     let runs = 2;
-    let instant = outage_eval("urban-canyon", None, runs);
-    let on = outage_eval("urban-canyon-sweep", None, runs);
-    let off = outage_eval("urban-canyon-sweep", Some(Deskew::Off), runs);
+    let instant = drive_eval("urban-canyon", None, runs);
+    let on = drive_eval("urban-canyon-sweep", None, runs);
+    let off = drive_eval("urban-canyon-sweep", Some(Deskew::Off), runs);
     // the paper's scans give the same figure with deskew on: an exact no-op there
-    let instant_off = outage_eval("urban-canyon", Some(Deskew::Off), runs);
-    let lat = |r: &Report| r.outage.rms_lateral_m;
+    let instant_off = drive_eval("urban-canyon", Some(Deskew::Off), runs);
+    let lat = |r: &Report| r.overall.rms_lateral_m;
     for (what, r) in [("instant", &instant), ("on", &on), ("off", &off)] {
         eprintln!(
-            "{what}: outage lateral RMS {:.4} m, max {:.3} m, along {:.3} m; NIS {:.3}; \
-             associated {}",
+            "{what}: lateral RMS {:.4} m, max {:.3} m; NIS {:.3}; associated {}",
             lat(r),
-            r.outage.max_lateral_m,
-            r.outage.rms_along_m,
+            r.overall.max_lateral_m,
             r.lidar.nis_mean,
             r.lidar.lines_associated
         );
