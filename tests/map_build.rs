@@ -9,6 +9,7 @@ use lidar_ins::map::build::{BuildParams, MapBuilder, ReferencePose, SurveyScan};
 use lidar_ins::map::Plane;
 use lidar_ins::sim::scenario::Scenario;
 use lidar_ins::sim::sensors::scan_at;
+use lidar_ins::sim::trajectory::Trajectory;
 use lidar_ins::sim::world::{Hit, Nearby, World};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -729,7 +730,13 @@ fn slope_of((p, _): (Vec3, f64)) -> Vec3 {
 /// The true road surface at a point: the road tile a ray straight down from 3 m above meets,
 /// or where no tile is (the inside of a turn, behind the start) the simulator's ground under
 /// the nearest point of the drive (within 15 m).
-fn true_road_under(c: &Vec3, world: &World, sc: &Scenario, sigma: [f64; 2]) -> Option<(Vec3, f64)> {
+fn true_road_under(
+    c: &Vec3,
+    world: &World,
+    tr: &Trajectory,
+    imu_height_m: f64,
+    sigma: [f64; 2],
+) -> Option<(Vec3, f64)> {
     use lidar_ins::sim::world::ROAD_FIRST_ID;
     let mut near = Nearby::default();
     let o = c - Vec3::z() * 3.0;
@@ -741,7 +748,6 @@ fn true_road_under(c: &Vec3, world: &World, sc: &Scenario, sigma: [f64; 2]) -> O
             .find(|t| t.id == id && id >= ROAD_FIRST_ID)?;
         return Some((t.normal, t.d));
     }
-    let tr = sc.trajectory().unwrap();
     let dist = |s: f64| (tr.position_at_sigma(s) - c).xy().norm();
     let k = (0..=((sigma[1] - sigma[0]) * 2.0) as usize)
         .map(|k| sigma[0] + k as f64 * 0.5)
@@ -752,7 +758,7 @@ fn true_road_under(c: &Vec3, world: &World, sc: &Scenario, sigma: [f64; 2]) -> O
     let t =
         (tr.position_at_sigma(k + 0.01) - tr.position_at_sigma((k - 0.01).max(0.0))).normalize();
     let n = Vec3::new(-t.z * t.x, -t.z * t.y, t.x * t.x + t.y * t.y).normalize();
-    Some((n, n.dot(&(tr.position_at_sigma(k) + n * sc.imu_height_m))))
+    Some((n, n.dot(&(tr.position_at_sigma(k) + n * imu_height_m))))
 }
 
 fn road_quality(built: &[Plane], world: &World, sc: &Scenario, duration_s: f64) -> RoadQuality {
@@ -762,7 +768,7 @@ fn road_quality(built: &[Plane], world: &World, sc: &Scenario, duration_s: f64) 
     let (mut nh, mut ng, mut sq, mut matched, mut phantoms) = (0.0, 0.0, 0.0, 0, 0);
     for b in &road {
         let c = b.pivot();
-        let truth = true_road_under(&c, world, sc, sigma);
+        let truth = true_road_under(&c, world, &tr, sc.imu_height_m, sigma);
         let dh = truth.map(|t| c.z - down_on(t, c.x, c.y));
         let (Some(t), Some(dh)) = (truth, dh.filter(|dh| dh.abs() <= 0.3)) else {
             phantoms += 1;
@@ -784,13 +790,12 @@ fn road_quality(built: &[Plane], world: &World, sc: &Scenario, duration_s: f64) 
         nees_slope: ng / m,
         rms_height_m: (sq / m).sqrt(),
         phantoms,
-        covered: road_covered(&road, sc, sigma),
+        covered: road_covered(&road, &tr, sigma),
     }
 }
 
 /// The share of the driven road (the point under the IMU, every metre) under a built road plane.
-fn road_covered(road: &[&Plane], sc: &Scenario, sigma: [f64; 2]) -> f64 {
-    let tr = sc.trajectory().unwrap();
+fn road_covered(road: &[&Plane], tr: &Trajectory, sigma: [f64; 2]) -> f64 {
     let inside = |p: &Plane, q: &Vec3| {
         let (s, t) = p.extent.coords(q);
         let tol = 0.01 / p.extent.u.norm().min(p.extent.v.norm());

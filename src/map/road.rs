@@ -369,11 +369,8 @@ fn planarity_chi2(
     tau_s: Option<f64>,
     prior: Option<(Vec3, Mat3)>,
 ) -> Option<f64> {
-    let mut by_pass: BTreeMap<u32, Vec<&Piece>> = BTreeMap::new();
-    used.iter()
-        .for_each(|(_, q)| by_pass.entry(q.pass).or_default().push(q));
     let (mut lam, mut eta, mut zz) = (Mat3::zeros(), Vec3::zeros(), 0.0);
-    for qs in by_pass.values() {
+    for qs in by_pass(used).values() {
         let (h, z, s) = stacked(qs, tau_s);
         let si = s.cholesky()?.inverse();
         let hs = h.transpose() * &si;
@@ -402,8 +399,7 @@ fn stacked(qs: &[&Piece], tau_s: Option<f64>) -> (DMatrix<f64>, DVector<f64>, DM
         h.fixed_view_mut::<2, 3>(2 * a, 0).copy_from(&qa.h);
         z.fixed_rows_mut::<2>(2 * a).copy_from(&qa.z);
         for (b, qb) in qs.iter().enumerate() {
-            let rho = tau_s.map_or(1.0, |tau| (-(qa.t_s - qb.t_s).abs() / tau).exp());
-            let mut block = qa.j * qb.j.transpose() * rho;
+            let mut block = qa.j * qb.j.transpose() * pose_correlation(tau_s, qa, qb);
             if a == b {
                 block += qa.r;
             }
@@ -465,28 +461,37 @@ fn fit(cell: &Cell, tau_s: Option<f64>) -> Option<Fit> {
 /// `T = Σ_pass Σ_kl ρ(t_k − t_l) B_k B_lᵀ`: a pass's pieces share their pose error, as the
 /// reference states its correlation time (`ρ = exp(−|Δt|/τ)`), or wholly when it states none.
 fn pose_term(used: &[(usize, &Piece)], tau_s: Option<f64>) -> Mat3 {
-    let mut by_pass: BTreeMap<u32, Vec<(f64, Mat36)>> = BTreeMap::new();
-    for (_, q) in used {
-        let b = q.h.transpose() * q.w * q.j;
-        by_pass.entry(q.pass).or_default().push((q.t_s, b));
-    }
     let mut t = Mat3::zeros();
-    for bs in by_pass.values() {
+    for qs in by_pass(used).values() {
+        let bs: Vec<Mat36> = qs.iter().map(|q| q.h.transpose() * q.w * q.j).collect();
         match tau_s {
             None => {
-                let sum: Mat36 = bs.iter().map(|(_, b)| b).sum();
+                let sum: Mat36 = bs.iter().sum();
                 t += sum * sum.transpose();
             }
-            Some(tau) => {
-                for (ta, ba) in bs {
-                    for (tb, bb) in bs {
-                        t += ba * bb.transpose() * (-(ta - tb).abs() / tau).exp();
+            Some(_) => {
+                for (qa, ba) in qs.iter().zip(&bs) {
+                    for (qb, bb) in qs.iter().zip(&bs) {
+                        t += ba * bb.transpose() * pose_correlation(tau_s, qa, qb);
                     }
                 }
             }
         }
     }
     t
+}
+
+/// The used pieces by pass (passes' pose errors are independent).
+fn by_pass<'a>(used: &[(usize, &'a Piece)]) -> BTreeMap<u32, Vec<&'a Piece>> {
+    let mut out: BTreeMap<u32, Vec<&Piece>> = BTreeMap::new();
+    used.iter()
+        .for_each(|(_, q)| out.entry(q.pass).or_default().push(q));
+    out
+}
+
+/// The correlation of two pieces' pose errors (one pass): `exp(−|Δt|/τ)`, or 1 with no τ.
+fn pose_correlation(tau_s: Option<f64>, a: &Piece, b: &Piece) -> f64 {
+    tau_s.map_or(1.0, |tau| (-(a.t_s - b.t_s).abs() / tau).exp())
 }
 
 /// An existing plane's `(h, g_n, g_e)` at `centre` and their covariance (σ_d along the normal
