@@ -230,3 +230,104 @@ fn covariance_stays_spd_and_bad_fixes_change_nothing() {
     assert_eq!((f.x, f.p), before);
     let _ = idx::P;
 }
+
+/// A road plane first seen with the height decimetres off (σ_D 0.4 m) and pitch 6 mrad uncertain,
+/// from the rear scanner of `urban-canyon-road` (20° down), exact map, three scans at rest:
+/// one scanner geometry observes one combination of height and pitch, so the pitch σ must stay
+/// near its prior and the (D, roll, pitch) NEES inside its χ² band. A single EKF step per line
+/// linearizes the first at the wrong height; the next line's `∂ρ/∂θ` differs and the pair
+/// "observes" pitch: with one linearization (`fusion::iterated::MAX_LINEARIZATIONS = 1`) these
+/// runs gave NEES 127.6 and σ_pitch 1.11 mrad; iterated, 2.81 and 4.39 mrad.
+#[test]
+fn a_road_plane_seen_far_off_in_height_leaves_pitch_honest() {
+    use lidar_ins::fusion::plane_line::predict;
+    use lidar_ins::lidar::ExtractedLine;
+    use lidar_ins::map::{Plane, Rect};
+    use nalgebra::{Matrix2, Matrix3, SMatrix, Vector3};
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, StandardNormal};
+    let ext = Scenario::load("urban-canyon-road").unwrap().lidar[2].extrinsics();
+    let road = Plane {
+        normal: Vec3::z(),
+        d: 1.5,
+        extent: Rect {
+            origin: Vec3::new(-50.0, -50.0, 1.5),
+            u: Vec3::new(100.0, 0.0, 0.0),
+            v: Vec3::new(0.0, 100.0, 0.0),
+        },
+        sigma_d: 0.0,
+        sigma_normal: 0.0,
+        vertical: false,
+        ..lidar_ins::map::Plane::vertical_wall(1, [0.0, 0.0], [1.0, 0.0], -1.0, 1.0)
+    };
+    let sigma = [
+        0.3, 0.3, 0.4, 0.1, 0.1, 0.1, 2e-3, 6e-3, 1e-3, 0.01, 0.01, 0.01, 1e-4, 1e-4, 1e-4,
+    ];
+    let p0 = Mat15::from_diagonal(&SMatrix::<f64, 15, 1>::from_column_slice(
+        &sigma.map(|s| s * s),
+    ));
+    let r = Matrix2::new(4.3e-4f64.powi(2), 0.0, 0.0, 1.3e-3f64.powi(2));
+    let truth = NavState {
+        t_ns: 0,
+        p_g_i: Vec3::zeros(),
+        v_g_i: Vec3::zeros(),
+        q_g_i: from_yaw_pitch_roll(0.3, 0.0, 0.0),
+        b_a: Vec3::zeros(),
+        b_g: Vec3::zeros(),
+    };
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    let mut gauss = || -> f64 { StandardNormal.sample(&mut rng) };
+    let runs = 200;
+    let (mut nees, mut sigma_pitch, mut gated) = (0.0, 0.0, 0);
+    for _ in 0..runs {
+        let dx = SMatrix::<f64, 15, 1>::from_fn(|i, _| sigma[i] * gauss());
+        let mut f = Filter::new(truth.corrected(&dx), p0, FilterConfig::default());
+        for _ in 0..3 {
+            let pr = predict(&road.normal, road.d, &truth.p_g_i, &truth.q_g_i, &ext).unwrap();
+            let (phi, rho) = (
+                pr.phi + r[(0, 0)].sqrt() * gauss(),
+                pr.rho + r[(1, 1)].sqrt() * gauss(),
+            );
+            let (c, s) = (phi.cos(), phi.sin());
+            let line = ExtractedLine {
+                t_ns: 0,
+                phi,
+                rho,
+                cov: r,
+                n_points: 180,
+                endpoints: [
+                    [rho * c + 5.0 * s, rho * s - 5.0 * c],
+                    [rho * c - 5.0 * s, rho * s + 5.0 * c],
+                ],
+                rms_m: 0.02,
+                chi2_per_dof: 1.0,
+                iterations: 1,
+            };
+            let rep = f
+                .update_lidar(&[line], &ext, std::slice::from_ref(&road), 30.0)
+                .unwrap();
+            gated += 1 - rep.associated;
+        }
+        let q_err = truth.q_g_i * f.x.q_g_i.inverse();
+        let th = q_err.scaled_axis();
+        let e = Vector3::new(truth.p_g_i.z - f.x.p_g_i.z, th.x, th.y);
+        let ix = [idx::P + 2, idx::TH, idx::TH + 1];
+        let p = Matrix3::from_fn(|i, j| f.p[(ix[i], ix[j])]);
+        nees += (e.transpose() * p.try_inverse().unwrap() * e)[0] / runs as f64;
+        sigma_pitch += f.p[(idx::TH + 1, idx::TH + 1)].sqrt() / runs as f64;
+    }
+    let (lo, hi) = chi2_mean_band(3.0, runs, 0.99);
+    println!(
+        "(D, roll, pitch) NEES {nees:.2} (99% band {lo:.2}–{hi:.2}), mean σ_pitch {:.2} mrad, \
+         {gated} lines gated out",
+        sigma_pitch * 1e3
+    );
+    assert!(
+        nees > lo && nees < hi,
+        "NEES {nees:.2} outside [{lo:.2}, {hi:.2}]"
+    );
+    assert!(
+        sigma_pitch > 4e-3,
+        "σ_pitch {sigma_pitch}: one geometry observed pitch"
+    );
+}

@@ -912,6 +912,12 @@ fn drives_hold_their_height_on_built_road_planes() {
                 "down RMS {} on the built road",
                 on_built.0
             );
+            // an exact map: seed 12 lost height and lateral (24 m, 32 m) before the update was
+            // iterated (fusion::iterated), from the first road line seen with σ_D ≈ 0.4 m
+            assert!(
+                truth.0 <= 0.01 && truth.1 <= 0.05,
+                "down / lateral RMS {truth:?} on the true map"
+            );
             if aiding == Aiding::GnssLidar {
                 assert!(on_built.0 < no_road.0, "the road planes gave no height");
             }

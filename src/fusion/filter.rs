@@ -2,18 +2,17 @@
 //! Schmidt consider states for map error, error-state injection and reset, GNSS and LIDAR aiding.
 
 use super::deskew::Deskew;
+use super::iterated::{relinearize, Linearization};
 use super::map_error::MapErrors;
 use super::odometry::{OdometryConfig, WheelScale};
 use super::plane_line::{jacobians, predict, Extrinsics, LinePrediction};
-use crate::conventions::{
-    correct_attitude, dt_s, idx, skew, wrap_angle, Mat3, TimeNs, Vec3, STANDARD_GRAVITY,
-};
+use crate::conventions::{dt_s, idx, skew, wrap_angle, Mat3, TimeNs, Vec3, STANDARD_GRAVITY};
 use crate::ins::error_model::Mat15;
 use crate::ins::{step_with_cov, ImuNoise, ImuSample, NavState};
 use crate::lidar::ExtractedLine;
 use crate::map::Plane;
 use crate::stats::chi2_quantile;
-use nalgebra::{DMatrix, DVector, Matrix3, SMatrix, Vector2};
+use nalgebra::{DMatrix, DVector, Matrix2, Matrix3, SMatrix, Vector2};
 use serde::{Deserialize, Serialize};
 
 pub type Vec15 = SMatrix<f64, 15, 1>;
@@ -328,11 +327,7 @@ impl Filter {
 
     /// Inject an error-state correction into the nominal state (eqn 14 for attitude) and reset it.
     fn inject(&mut self, dx: &Vec15) {
-        self.x.p_g_i += dx.fixed_rows::<3>(idx::P);
-        self.x.v_g_i += dx.fixed_rows::<3>(idx::V);
-        self.x.q_g_i = correct_attitude(&self.x.q_g_i, &dx.fixed_rows::<3>(idx::TH).into());
-        self.x.b_a += dx.fixed_rows::<3>(idx::BA);
-        self.x.b_g += dx.fixed_rows::<3>(idx::BG);
+        self.x = self.x.corrected(dx);
     }
 
     /// Innovation covariance `S = H P Hᵀ + H P_xc H_cᵀ + H_c P_cx Hᵀ + H_c P_cc H_cᵀ + R`, with
@@ -787,23 +782,23 @@ impl Filter {
             None
         };
         let pe = self.map_err.effective(pl);
-        let Some(pr) = predict(&pe.normal, pe.d, &self.x.p_g_i, &self.x.q_g_i, ext) else {
+        let Some(m0) = self.line_model(l, &pe, pl, &self.x, ext) else {
             return Ok(None);
         };
-        let (mut h, hc) = jacobians(
-            &pe,
-            &pl.error_frame(),
-            &pr,
-            &self.x.p_g_i,
-            &self.x.q_g_i,
-            ext,
-        );
-        self.constrain_along_track(&mut h, pl);
-        let resid = Vector2::new(wrap_angle(l.phi - pr.phi), l.rho - pr.rho);
-        let s = self.innovation(&h, slot.map(|s| (Some(s), &hc)), &l.cov);
+        let (pr, resid) = (m0.pred, m0.resid);
+        let s = self.innovation(&m0.h, slot.map(|s| (Some(s), &m0.hc)), &l.cov);
         let nis = (resid.transpose() * s.try_inverse().ok_or(FilterError::Singular)? * resid)[0];
+        let r_inv = l.cov.try_inverse().ok_or(FilterError::Singular)?;
+        let (m, about_prior) = relinearize(
+            &self.x,
+            m0,
+            &self.p,
+            &r_inv,
+            |x| self.line_model(l, &pe, pl, x, ext),
+            |m| self.nav_gain(m, slot, &l.cov),
+        );
         let sigma_n_before = self.p[(0, 0)].sqrt();
-        self.update(&h, None, slot.map(|s| (s, &hc)), &resid, &l.cov)?;
+        self.update(&m.h, None, slot.map(|s| (s, &m.hc)), &about_prior, &l.cov)?;
         if tracing::enabled!(tracing::Level::TRACE) {
             self.trace_update(pl, slot.is_some(), &resid, sigma_n_before);
         }
@@ -815,6 +810,39 @@ impl Filter {
             s: Some([s[(0, 0)], s[(0, 1)], s[(1, 0)], s[(1, 1)]]),
             nis: Some(nis),
         }))
+    }
+
+    /// Eqn 21, its Jacobians and the residual of line `l` on plane `pl` (its map-corrected
+    /// `pe`) at state `x`: one linearization of the iterated update.
+    fn line_model(
+        &self,
+        l: &ExtractedLine,
+        pe: &Plane,
+        pl: &Plane,
+        x: &NavState,
+        ext: &Extrinsics,
+    ) -> Option<LineModel> {
+        let pred = predict(&pe.normal, pe.d, &x.p_g_i, &x.q_g_i, ext)?;
+        let (mut h, hc) = jacobians(pe, &pl.error_frame(), &pred, &x.p_g_i, &x.q_g_i, ext);
+        self.constrain_along_track(&mut h, pl);
+        let resid = Vector2::new(wrap_angle(l.phi - pred.phi), l.rho - pred.rho);
+        Some(LineModel { pred, h, hc, resid })
+    }
+
+    /// The navigation rows of `K = P Hᵀ S⁻¹` for a line's linearization, with the plane's map
+    /// states when it has a slot (the prior `P`: the iterated update's gain).
+    fn nav_gain(
+        &self,
+        m: &LineModel,
+        slot: Option<usize>,
+        r: &Matrix2<f64>,
+    ) -> Option<SMatrix<f64, 15, 2>> {
+        let s = self.innovation(&m.h, slot.map(|s| (Some(s), &m.hc)), r);
+        let mut pht = self.p * m.h.transpose();
+        if let Some(slot) = slot {
+            pht += self.map_err.pxc.fixed_view::<15, 3>(0, 3 * slot) * m.hc.transpose();
+        }
+        Some(pht * s.try_inverse()?)
     }
 
     /// One TRACE line per LIDAR update: the plane, residual, its map error and σ_N's change.
@@ -832,6 +860,23 @@ impl Filter {
         };
         tracing::trace!(t = self.x.t_ns, plane = pl.id, resid = ?resid, e = ?e, sigma_e = ?se,
             "σn {sigma_n_before:.3} -> {:.3}", self.p[(0, 0)].sqrt());
+    }
+}
+
+/// One line's linearization at one state (eqn 21 and its Jacobians, eqns 46–57).
+struct LineModel {
+    pred: LinePrediction,
+    h: SMatrix<f64, 2, 15>,
+    hc: SMatrix<f64, 2, 3>,
+    resid: Vector2<f64>,
+}
+
+impl Linearization for LineModel {
+    fn residual(&self) -> Vector2<f64> {
+        self.resid
+    }
+    fn h(&self) -> &SMatrix<f64, 2, 15> {
+        &self.h
     }
 }
 

@@ -7,6 +7,7 @@ pub mod engine;
 pub mod filter;
 pub mod init;
 pub mod integrity;
+pub mod iterated;
 pub mod map_error;
 pub mod map_search;
 pub mod navigator;

@@ -270,7 +270,7 @@ pub fn nhc_period_ns(cfg: &OdometryConfig) -> TimeNs {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::conventions::{correct_attitude, from_yaw_pitch_roll};
+    use crate::conventions::from_yaw_pitch_roll;
 
     fn state() -> NavState {
         NavState {
@@ -285,14 +285,7 @@ mod tests {
 
     /// The truth for error state `dx`: `x = x̂ + x̃`, attitude by eqn 12.
     fn perturbed(x: &NavState, dx: &Vec15) -> NavState {
-        NavState {
-            p_g_i: x.p_g_i + dx.fixed_rows::<3>(idx::P),
-            v_g_i: x.v_g_i + dx.fixed_rows::<3>(idx::V),
-            q_g_i: correct_attitude(&x.q_g_i, &dx.fixed_rows::<3>(idx::TH).into()),
-            b_a: x.b_a + dx.fixed_rows::<3>(idx::BA),
-            b_g: x.b_g + dx.fixed_rows::<3>(idx::BG),
-            ..*x
-        }
+        x.corrected(dx)
     }
 
     /// Every column of the rear-axle velocity Jacobian against central differences.

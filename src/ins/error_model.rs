@@ -135,9 +135,7 @@ pub fn discretize(f: &Mat15, qc: &Mat15, dt: f64) -> Discrete {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::conventions::{
-        attitude_error, correct_attitude, from_yaw_pitch_roll, STANDARD_GRAVITY,
-    };
+    use crate::conventions::{attitude_error, from_yaw_pitch_roll, STANDARD_GRAVITY};
     use crate::ins::mechanization::{propagate, ImuSample, NavState};
     use nalgebra::DMatrix;
 
@@ -174,14 +172,7 @@ mod tests {
     }
 
     fn inject(x: &NavState, dx: &SMatrix<f64, 15, 1>) -> NavState {
-        NavState {
-            t_ns: x.t_ns,
-            p_g_i: x.p_g_i + dx.fixed_rows::<3>(idx::P),
-            v_g_i: x.v_g_i + dx.fixed_rows::<3>(idx::V),
-            q_g_i: correct_attitude(&x.q_g_i, &dx.fixed_rows::<3>(idx::TH).into()),
-            b_a: x.b_a + dx.fixed_rows::<3>(idx::BA),
-            b_g: x.b_g + dx.fixed_rows::<3>(idx::BG),
-        }
+        x.corrected(dx)
     }
 
     fn difference(truth: &NavState, est: &NavState) -> SMatrix<f64, 15, 1> {

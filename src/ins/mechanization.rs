@@ -5,7 +5,7 @@
 //! the exact double integral of a linearly varying acceleration. All are second order or better in
 //! the step, which keeps the integration error far below MEMS sensor error at 100–400 Hz.
 
-use crate::conventions::{dt_s, exp_so3, gravity_g, Quat, TimeNs, Vec3};
+use crate::conventions::{correct_attitude, dt_s, exp_so3, gravity_g, idx, Quat, TimeNs, Vec3};
 use serde::{Deserialize, Serialize};
 
 /// One IMU sample: instantaneous angular rate ω_m (eqn 1) and specific force a_m (eqn 2) in I.
@@ -66,6 +66,18 @@ impl NavState {
             .chain(self.b_g.iter())
             .all(|v| v.is_finite())
             && q.coords.iter().all(|v| v.is_finite())
+    }
+
+    /// `x̂` corrected by the error state `δx` (order of [`idx`]; attitude by eqn 14).
+    pub fn corrected(&self, dx: &nalgebra::SMatrix<f64, 15, 1>) -> NavState {
+        NavState {
+            t_ns: self.t_ns,
+            p_g_i: self.p_g_i + dx.fixed_rows::<3>(idx::P),
+            v_g_i: self.v_g_i + dx.fixed_rows::<3>(idx::V),
+            q_g_i: correct_attitude(&self.q_g_i, &dx.fixed_rows::<3>(idx::TH).into()),
+            b_a: self.b_a + dx.fixed_rows::<3>(idx::BA),
+            b_g: self.b_g + dx.fixed_rows::<3>(idx::BG),
+        }
     }
 }
 
