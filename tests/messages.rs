@@ -505,3 +505,45 @@ fn print_examples() {
         println!("`{name}` example: `{}`", hex(&bytes));
     }
 }
+
+/// The snapshot check's Cholesky test of `corr − 1e-9·I` agrees with the smallest eigenvalue
+/// (what it replaced) on correlation-like matrices whose smallest eigenvalue lies on either
+/// side of the floor, from 1e-12 to 1e-3 (cases within 1e-3 of the floor, relative, skipped).
+#[test]
+fn the_positive_definite_check_agrees_with_the_eigenvalues() {
+    use lidar_ins::ins::error_model::Mat15;
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+    let floor = MIN_CORRELATION_EIGENVALUE;
+    let (mut above, mut below) = (0, 0);
+    for _ in 0..2000 {
+        let a = Mat15::from_fn(|_, _| rng.random_range(-1.0..1.0));
+        let q = a.qr().q();
+        let lambda_min = 10f64.powf(rng.random_range(-12.0..-3.0));
+        let mut d = nalgebra::SVector::<f64, 15>::from_fn(|_, _| rng.random_range(0.1..3.0));
+        d[rng.random_range(0..15)] = lambda_min;
+        let m = q * Mat15::from_diagonal(&d) * q.transpose();
+        let m = (m + m.transpose()) * 0.5;
+        let eig = m.symmetric_eigenvalues().min();
+        if (eig / floor - 1.0).abs() < 1e-3 {
+            continue;
+        }
+        let expected = eig > floor;
+        assert_eq!(
+            smallest_eigenvalue_above(m, floor),
+            expected,
+            "λ_min {eig:e}"
+        );
+        if expected {
+            above += 1;
+        } else {
+            below += 1;
+        }
+    }
+    assert!(above > 300 && below > 300, "{above} above, {below} below");
+    // and not positive-definite at all
+    let mut m = Mat15::identity();
+    m[(0, 1)] = 1.5;
+    m[(1, 0)] = 1.5;
+    assert!(!smallest_eigenvalue_above(m, floor));
+}

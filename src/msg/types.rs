@@ -488,11 +488,22 @@ impl Validate for FusionStateMsg {
         }
         let s = d.map(|v| 1.0 / v.sqrt());
         let corr = crate::ins::error_model::Mat15::from_fn(|i, j| p[(i, j)] * s[i] * s[j]);
-        if corr.symmetric_eigenvalues().min() < 1e-9 {
+        if !smallest_eigenvalue_above(corr, MIN_CORRELATION_EIGENVALUE) {
             return Err("covariance is not positive-definite");
         }
         Ok(())
     }
+}
+
+/// A snapshot's correlation matrix must have every eigenvalue above this (scale-free).
+pub const MIN_CORRELATION_EIGENVALUE: f64 = 1e-9;
+
+/// Whether the symmetric `m`'s smallest eigenvalue exceeds `floor`: `m − floor·I` has a
+/// Cholesky factor exactly then. Every subscriber of fusion's snapshots (recorder, propagator,
+/// live view) validates each one, and the eigenvalues this replaced cost 15–20 times as much.
+pub fn smallest_eigenvalue_above(m: crate::ins::error_model::Mat15, floor: f64) -> bool {
+    let shifted = m - crate::ins::error_model::Mat15::identity() * floor;
+    shifted.cholesky().is_some()
 }
 
 /// The propagator's newest full state and the IMU sample it stands on, for a restarted fusion

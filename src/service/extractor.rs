@@ -50,7 +50,6 @@ pub async fn run(
     } = ctx;
     let stage = stage_name(shard);
     let e = |e: zenoh::Error| anyhow::anyhow!(e);
-    let _token = super::declare_alive(&session, &vehicle, &stage).await?;
     let sub: Sub =
         super::subscribe(&session, keys::scan_shard_all_sensors(&vehicle, shard)).await?;
     let mut extractors: HashMap<String, Extractor> = HashMap::new();
@@ -76,6 +75,8 @@ pub async fn run(
             .map_err(e)?;
         publishers.insert(l.name.clone(), std::sync::Arc::new(p));
     }
+    // alive once subscribed and publishing: a source waiting for the token loses no scan
+    let _token = super::declare_alive(&session, &vehicle, &stage).await?;
     tel.set_health(&stage, HealthStatus::Ok, format!("shard {shard}"));
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(inject.seed ^ shard as u64);
     let mut counts = ExtractorCounts::default();

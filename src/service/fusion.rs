@@ -225,9 +225,10 @@ pub async fn run(ctx: Ctx, header: Header, opts: FusionOpts) -> anyhow::Result<F
         mut stop,
     } = ctx;
     tel.set_health(STAGE, HealthStatus::Starting, "");
-    let _token = super::declare_alive(&session, &vehicle, STAGE).await?;
     let inp = Inputs::declare(&session, &vehicle).await?;
     let out = declare_outputs(&session, &vehicle, &header).await?;
+    // alive once it hears every input: a source waiting for the token loses nothing
+    let _token = super::declare_alive(&session, &vehicle, STAGE).await?;
     let (map_tx, mut map_rx) = tokio::sync::mpsc::channel(4);
     let mut f = Fusion::new(&session, &vehicle, &tel, &header, opts, map_tx);
     f.resume_if_asked().await;

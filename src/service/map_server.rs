@@ -176,7 +176,6 @@ pub async fn run(ctx: Ctx, serve: MapServe) -> anyhow::Result<()> {
     let store = StoreWorker::start(&serve).await?;
     let summary = store.call(|s| s.summary()).await??;
     show(&summary, &m, &tel);
-    let _token = super::declare_alive(&session, &keys::fleet(), STAGE).await?;
     let queries = session
         .declare_queryable(keys::map_query())
         .await
@@ -199,6 +198,8 @@ pub async fn run(ctx: Ctx, serve: MapServe) -> anyhow::Result<()> {
                 .map_err(e)?,
         ),
     };
+    // alive once it answers: fusion started after the token gets its map at the first query
+    let _token = super::declare_alive(&session, &keys::fleet(), STAGE).await?;
     let mut changes = match serve.changes.mode {
         ChangeMode::Off => None,
         _ => Some(Changes::start(&serve.changes, &store).await?),

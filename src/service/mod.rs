@@ -400,10 +400,16 @@ pub async fn run_pipeline(
         true => Some(record_reports(session, vehicle).await?),
         false => None,
     };
+    let fleet_up = Alive::watch(session, &keys::fleet()).await?;
+    let vehicle_up = Alive::watch(session, vehicle).await?;
     let map_server = opts
         .map_server
         .as_ref()
         .map(|serve| tokio::spawn(map_server::run(ctx.clone(), serve.clone())));
+    if map_server.is_some() {
+        // fusion asks for its map as it starts: with the server answering, it gets it at once
+        fleet_up.until(&[map_server::STAGE.to_string()]).await?;
+    }
     let propagator = opts.propagator.then(|| {
         let cfg = propagator::config_from(&header.filter, opts.fusion.window_ns, 2_000_000_000);
         tokio::spawn(propagator::run(ctx.clone(), cfg))
@@ -424,8 +430,7 @@ pub async fn run_pipeline(
             opts.inject,
         )));
     }
-    // let every subscriber come up before the first message
-    tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+    vehicle_up.until(&stages_started(opts)).await?;
     let sent = match opts.pace {
         Pace::Paced => {
             source::replay(
@@ -486,6 +491,63 @@ pub async fn run_pipeline(
         fusion: fc,
         reports,
     })
+}
+
+/// The vehicle stages `run_pipeline` starts, by the names of their liveliness tokens.
+fn stages_started(opts: &PipelineOpts) -> Vec<String> {
+    let mut names = vec![fusion::STAGE.to_string()];
+    names.extend((0..opts.workers.max(1)).map(extractor::stage_name));
+    if opts.propagator {
+        names.push(propagator::STAGE.to_string());
+    }
+    names
+}
+
+/// The liveliness tokens of a namespace's stages (`lins/<ns>/health/<stage>`) as they appear.
+/// A stage declares its token once its subscriptions and queryables exist, so a source that
+/// waits for the tokens of the stages it feeds loses nothing, and starts as soon as they are
+/// up (it slept a fixed 200 ms before: a tenth of a 600 s paced replay at 300× real time).
+struct Alive {
+    sub: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    seen: std::collections::BTreeSet<String>,
+}
+
+impl Alive {
+    /// Watch from now on (with the tokens already declared): declare before starting stages.
+    async fn watch(session: &zenoh::Session, ns: &Name) -> anyhow::Result<Alive> {
+        let sub = session
+            .liveliness()
+            .declare_subscriber(crate::msg::keys::health_all(ns))
+            .history(true)
+            .with(zenoh::handlers::FifoChannel::new(256))
+            .await
+            .zenoh_context(|| format!("watch the liveliness of {ns}'s stages"))?;
+        Ok(Alive {
+            sub,
+            seen: Default::default(),
+        })
+    }
+
+    /// Until every stage of `stages` is alive; an error after [`PROGRESS_TIMEOUT_NS`].
+    async fn until(mut self, stages: &[String]) -> anyhow::Result<()> {
+        let timeout = std::time::Duration::from_nanos(PROGRESS_TIMEOUT_NS as u64);
+        let deadline = tokio::time::Instant::now() + timeout;
+        loop {
+            let missing: Vec<&String> = stages.iter().filter(|s| !self.seen.contains(*s)).collect();
+            if missing.is_empty() {
+                return Ok(());
+            }
+            let s = tokio::time::timeout_at(deadline, self.sub.recv_async())
+                .await
+                .map_err(|_| anyhow::anyhow!("stages {missing:?} not alive after {timeout:?}"))?
+                .map_err(anyhow::Error::msg)?;
+            let stage = s.key_expr().as_str().rsplit('/').next().unwrap_or_default();
+            match s.kind() {
+                zenoh::sample::SampleKind::Put => self.seen.insert(stage.to_string()),
+                zenoh::sample::SampleKind::Delete => self.seen.remove(stage),
+            };
+        }
+    }
 }
 
 /// A task that keeps every `LidarReportMsg` fusion publishes until told to stop, then drains

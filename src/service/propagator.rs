@@ -80,7 +80,6 @@ pub async fn run(ctx: Ctx, cfg: PropagatorConfig) -> anyhow::Result<PropagatorCo
         HealthStatus::Starting,
         "waiting for a fusion snapshot",
     );
-    let _token = super::declare_alive(&session, &vehicle, STAGE).await?;
     let nav_pub = session
         .declare_publisher(keys::nav(&vehicle))
         .congestion_control(CongestionControl::Drop)
@@ -148,6 +147,8 @@ pub async fn run(ctx: Ctx, cfg: PropagatorConfig) -> anyhow::Result<PropagatorCo
         .declare_queryable(keys::nav_resume(&vehicle))
         .await
         .map_err(e)?;
+    // alive once it hears the IMU and the snapshots and answers resume queries
+    let _token = super::declare_alive(&session, &vehicle, STAGE).await?;
     loop {
         tokio::select! {
             s = states.recv_async() => {
