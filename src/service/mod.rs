@@ -408,7 +408,10 @@ pub async fn run_pipeline(
         .map(|serve| tokio::spawn(map_server::run(ctx.clone(), serve.clone())));
     if map_server.is_some() {
         // fusion asks for its map as it starts: with the server answering, it gets it at once
-        fleet_up.until(&[map_server::STAGE.to_string()]).await?;
+        if let Err(e) = fleet_up.until(&[map_server::STAGE.to_string()]).await {
+            let _ = stop_tx.send(true);
+            return Err(e);
+        }
     }
     let propagator = opts.propagator.then(|| {
         let cfg = propagator::config_from(&header.filter, opts.fusion.window_ns, 2_000_000_000);
@@ -430,8 +433,10 @@ pub async fn run_pipeline(
             opts.inject,
         )));
     }
-    vehicle_up.until(&stages_started(opts)).await?;
+    // a stage that never comes up stops the others, as a failed source does
+    let up = vehicle_up.until(&stages_started(opts)).await;
     let sent = match opts.pace {
+        _ if up.is_err() => up,
         Pace::Paced => {
             source::replay(
                 session,
