@@ -251,6 +251,87 @@ fn concurrent_senders_on_distinct_tiles(cfg: &StoreConfig) {
     assert_eq!(s.summary().unwrap().planes, 50 + (senders * per) as u64);
 }
 
+/// One burst at once, each sender on its own connection (SQLite group-commits what arrives
+/// together): senders on distinct tiles, racers changing one plane of one tile who all saw it
+/// at version 0, and senders of one update under one id. Every distinct sender is applied,
+/// exactly one racer wins and the others get `Conflict` with the winner's version, the repeated
+/// id is applied once and each of its senders gets that one answer; and after a restart every
+/// acknowledged update is in the history with its planes.
+fn a_burst_of_senders_is_answered_each_and_every_ack_kept(cfg: &StoreConfig) {
+    drop(loaded(cfg));
+    let (distinct, racers, repeats) = (24u32, 6u32, 4u32);
+    let t0 = tile_of(&wall(1, 5.0, 10.0));
+    let mut burst: Vec<MapUpdate> = (0..distinct)
+        .map(|k| {
+            let p = wall(2000 + k, 30.0, 2000.0 * (k + 1) as f64);
+            update(&format!("d{k}"), &[], vec![MapOp::Add(p)])
+        })
+        .collect();
+    // wall 1 moved north by a different amount by each racer (staying in tile [0, 0])
+    burst.extend((0..racers).map(|r| {
+        let p = wall(1, 5.0 + 0.1 * (r + 1) as f64, 10.0);
+        update(&format!("race{r}"), &[], vec![MapOp::Change(p)])
+    }));
+    let twice = update("twice", &[], vec![MapOp::Add(wall(3000, 30.0, -2000.0))]);
+    burst.extend((0..repeats).map(|_| twice.clone()));
+    let barrier = std::sync::Barrier::new(burst.len());
+    let acks: Vec<UpdateAck> = std::thread::scope(|sc| {
+        let handles: Vec<_> = burst
+            .iter()
+            .map(|up| {
+                let (mut s, barrier) = (cfg.open().unwrap(), &barrier);
+                sc.spawn(move || {
+                    barrier.wait();
+                    s.apply(up, 1, &Limits::default()).unwrap()
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    let d = distinct as usize;
+    let (race, rep) = acks[d..].split_at(racers as usize);
+    acks[..d].iter().for_each(|a| drop(applied(a)));
+    let winners: Vec<usize> = (0..race.len())
+        .filter(|&r| matches!(race[r], UpdateAck::Applied { .. }))
+        .collect();
+    assert_eq!(winners.len(), 1, "one racer wins: {race:?}");
+    let (v_win, _) = applied(&race[winners[0]]);
+    let lost = UpdateAck::Conflict {
+        tiles: vec![TileVersion {
+            tile: t0,
+            version: v_win,
+        }],
+    };
+    for (r, a) in race.iter().enumerate().filter(|(r, _)| *r != winners[0]) {
+        assert_eq!(*a, lost, "racer {r}");
+    }
+    applied(&rep[0]);
+    assert!(
+        rep.iter().all(|a| *a == rep[0]),
+        "one answer for one id: {rep:?}"
+    );
+
+    let mut s = cfg.open().unwrap(); // a restarted server
+    let h = s.history(0).unwrap();
+    assert_eq!(h.len(), d + 2, "each applied update once");
+    for (up, a) in burst.iter().zip(&acks) {
+        let UpdateAck::Applied { version, .. } = a else {
+            continue;
+        };
+        let e = h
+            .iter()
+            .find(|e| e.version == *version)
+            .expect("in the history");
+        assert_eq!(e.id, up.id);
+        for op in &up.ops {
+            let (MapOp::Add(p) | MapOp::Change(p)) = op else {
+                unreachable!()
+            };
+            assert_eq!(s.plane(p.id).unwrap().as_ref(), Some(p), "update {}", up.id);
+        }
+    }
+}
+
 /// The server closes the store's connection, as a restart or a fail-over does (here
 /// `pg_terminate_backend`, a real server-side close): the next query and the next update go
 /// through on a new connection, and the update, sent again, is still applied once.
@@ -298,6 +379,7 @@ on_both_backends!(
     a_repeated_id_gets_the_first_answer_and_applies_once,
     history_and_revert,
     concurrent_senders_on_distinct_tiles,
+    a_burst_of_senders_is_answered_each_and_every_ack_kept,
 );
 
 /// A wall from `a` to `b` (north, east), 10 m high.

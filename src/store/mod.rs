@@ -48,6 +48,15 @@ pub enum StoreError {
     /// A concurrent transaction changed what this one read; the backend tries again.
     #[error("{0}")]
     Retry(String),
+    /// The failure of a whole group commit (SQLite: several senders' updates in one
+    /// transaction), one shared error for each of them: none was acknowledged (the transaction
+    /// was not committed), and sending one again with the same id is safe.
+    #[error("{0}")]
+    Batch(std::sync::Arc<StoreError>),
+    /// The caller whose thread was applying this update's group commit panicked before it
+    /// answered: the outcome is unknown, and sending the update again with the same id is safe.
+    #[error("the map store's writer stopped before answering: send the update again (same id)")]
+    WriterLost,
 }
 
 /// Which database holds the map (the map server's `[map_server.store]`).

@@ -1,6 +1,10 @@
 //! The embedded map store: one SQLite file in WAL mode (readers never wait for the writer;
 //! `synchronous=FULL` so an acknowledged update survives a power cut), planes indexed by the
-//! R*Tree module for region queries, one writer at a time (`BEGIN IMMEDIATE`).
+//! R*Tree module for region queries, one writer at a time (`BEGIN IMMEDIATE`). Updates given at
+//! the same time through any of this process's handles of one file are group-committed
+//! ([`group`]): several in one transaction, each in a savepoint of its own, one durable commit.
+
+mod group;
 
 use super::{
     apply_in, evidence_bytes, evidence_from_bytes, footprint, from_json, map_file, meets,
@@ -10,8 +14,10 @@ use super::{
 use crate::map::store::MapFile;
 use crate::map::update::{Limits, MapUpdate, Tile, TileVersion, UpdateAck};
 use crate::map::Plane;
-use rusqlite::{params, Connection, OptionalExtension, Transaction, TransactionBehavior};
+use group::{Answer, Request, WriteQueue};
+use rusqlite::{params, Connection, OptionalExtension, TransactionBehavior};
 use std::path::Path;
+use std::sync::Arc;
 
 const SCHEMA: &str = "
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -34,6 +40,8 @@ const MMAP_BYTES: i64 = 1 << 30;
 
 pub struct SqliteStore {
     conn: Connection,
+    /// The updates of every handle of this file in this process, group-committed.
+    writes: Arc<WriteQueue>,
 }
 
 impl SqliteStore {
@@ -55,16 +63,17 @@ impl SqliteStore {
             Ok(conn)
         };
         let conn = setup().map_err(|e| open_error(path, e))?;
-        Ok(SqliteStore { conn })
+        Ok(SqliteStore {
+            conn,
+            writes: WriteQueue::of(path),
+        })
     }
+}
 
-    fn meta(&self, key: &str) -> Result<Option<String>, StoreError> {
-        Ok(self
-            .conn
-            .prepare_cached("SELECT value FROM meta WHERE key = ?1")?
-            .query_row([key], |r| r.get(0))
-            .optional()?)
-    }
+fn meta(c: &Connection, key: &str) -> Result<Option<String>, StoreError> {
+    Ok(c.prepare_cached("SELECT value FROM meta WHERE key = ?1")?
+        .query_row([key], |r| r.get(0))
+        .optional()?)
 }
 
 /// SQLite's "unable to open database file" says neither which file nor why: name the path and
@@ -80,8 +89,9 @@ fn open_error(path: &Path, e: rusqlite::Error) -> StoreError {
     }
 }
 
+/// One update's reads and writes, in the batch's transaction on `tx`.
 struct SqliteTxn<'a> {
-    tx: Transaction<'a>,
+    tx: &'a Connection,
     base: u64,
 }
 
@@ -142,7 +152,7 @@ impl Txn for SqliteTxn<'_> {
             .prepare_cached("DELETE FROM plane_index WHERE id = ?1")?
             .execute([id])?;
         if let Some(p) = plane {
-            insert_plane(&self.tx, p)?;
+            insert_plane(self.tx, p)?;
         }
         Ok(())
     }
@@ -191,8 +201,7 @@ impl MapBackend for SqliteStore {
         let planes: i64 = self
             .conn
             .query_row("SELECT count(*) FROM planes", [], |r| r.get(0))?;
-        let datum = self
-            .meta("datum")?
+        let datum = meta(&self.conn, "datum")?
             .map(|d| from_json("datum", &d))
             .transpose()?;
         Ok(Summary {
@@ -231,16 +240,13 @@ impl MapBackend for SqliteStore {
         time_ns: i64,
         limits: &Limits,
     ) -> Result<UpdateAck, StoreError> {
-        // SQLite's busy handler is not fair: under many writers one can wait past the busy
-        // timeout while others keep taking the lock. A busy refusal changed nothing (the
-        // write lock is taken first), so it is tried again rather than lost.
-        let mut attempt = 0;
-        loop {
-            match self.apply_once(up, time_ns, limits) {
-                Err(StoreError::Sqlite(e)) if is_busy(&e) && attempt < BUSY_RETRIES => attempt += 1,
-                r => return r,
-            }
-        }
+        let req = Request {
+            up: up.clone(),
+            time_ns,
+            limits: *limits,
+        };
+        let conn = &self.conn;
+        self.writes.submit(req, |batch| apply_batch(conn, batch))
     }
 
     fn history(&mut self, after: u64) -> Result<Vec<HistoryEntry>, StoreError> {
@@ -387,33 +393,139 @@ fn last_pass_number(c: &Connection) -> Result<u64, StoreError> {
     Ok((top.unwrap_or(0).max(0) as u64).max(pass_horizon(c)?))
 }
 
-/// Busy refusals an update is tried again after (each after the 5 s busy timeout).
+/// Busy refusals a batch's `BEGIN IMMEDIATE` is tried again after (each after the 5 s busy
+/// timeout): SQLite's busy handler is not fair, so under writers of other processes one can
+/// wait past the timeout while others keep taking the lock; a refusal changed nothing.
 const BUSY_RETRIES: u32 = 5;
 
 fn is_busy(e: &rusqlite::Error) -> bool {
     e.sqlite_error_code() == Some(rusqlite::ErrorCode::DatabaseBusy)
 }
 
-impl SqliteStore {
-    fn apply_once(
-        &mut self,
-        up: &MapUpdate,
-        time_ns: i64,
-        limits: &Limits,
-    ) -> Result<UpdateAck, StoreError> {
-        let base = self
-            .meta("base_version")?
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(0);
-        let tx = self
-            .conn
-            .transaction_with_behavior(TransactionBehavior::Immediate)?;
-        let mut t = SqliteTxn { tx, base };
-        let ack = apply_in(&mut t, up, time_ns, limits)?;
-        t.tx.commit()?;
-        Ok(ack)
+/// A batch's transaction on the write lock (`BEGIN IMMEDIATE`), rolled back when dropped
+/// uncommitted. Statements run on the connection itself (a savepoint per update inside).
+struct WriteTxn<'c> {
+    c: &'c Connection,
+}
+
+impl<'c> WriteTxn<'c> {
+    fn begin(c: &'c Connection) -> Result<WriteTxn<'c>, StoreError> {
+        let mut attempt = 0;
+        loop {
+            match c.execute_batch("BEGIN IMMEDIATE") {
+                Err(e) if is_busy(&e) && attempt < BUSY_RETRIES => attempt += 1,
+                r => return Ok(r.map(|()| WriteTxn { c })?),
+            }
+        }
     }
 
+    /// `COMMIT`: returns once the commit is durable (WAL, `synchronous=FULL`: fsync'd).
+    fn commit(self) -> Result<(), StoreError> {
+        Ok(self.c.execute_batch("COMMIT")?)
+    }
+}
+
+impl Drop for WriteTxn<'_> {
+    fn drop(&mut self) {
+        if !self.c.is_autocommit() {
+            // nothing to do about a failed rollback: SQLite undoes the transaction anyway
+            // when the connection closes or the next one begins on a hot journal
+            let _ = self.c.execute_batch("ROLLBACK");
+        }
+    }
+}
+
+/// Apply a batch in as few transactions as it takes, each committed durably before any of its
+/// updates is answered. One update's rejection, conflict or error touches only that update
+/// (its savepoint is rolled back); an error that ends the whole transaction (SQLite rolls back
+/// on a full disk, for one) fails that update, and the others are applied in a new one.
+fn apply_batch(c: &Connection, batch: &[Request]) -> Vec<Answer> {
+    let mut answers: Vec<Option<Answer>> = batch.iter().map(|_| None).collect();
+    loop {
+        let open: Vec<usize> = (0..batch.len()).filter(|&i| answers[i].is_none()).collect();
+        if open.is_empty() {
+            break;
+        }
+        for (i, a) in one_transaction(c, batch, &open) {
+            answers[i] = Some(a);
+        }
+    }
+    answers
+        .into_iter()
+        .map(|a| a.expect("the loop ends when every update is answered"))
+        .collect()
+}
+
+/// One transaction over the `open` updates of `batch`: the answers it settles — all of them,
+/// or, when an update's error ended the transaction, that update's and the errors before it
+/// (the others, rolled back unanswered, go into the next transaction).
+fn one_transaction(c: &Connection, batch: &[Request], open: &[usize]) -> Vec<(usize, Answer)> {
+    let tx = match WriteTxn::begin(c) {
+        Ok(tx) => tx,
+        Err(e) => return share(e, open),
+    };
+    let base = match base_version(c) {
+        Ok(b) => b,
+        Err(e) => return share(e, open),
+    };
+    let (mut settled, mut acks) = (Vec::new(), Vec::new());
+    for &i in open {
+        match in_savepoint(c, base, &batch[i]) {
+            Ok(Ok(ack)) => acks.push((i, ack)),
+            Ok(Err(e)) => settled.push((i, Err(e))),
+            Err(e) => {
+                settled.push((i, Err(e)));
+                return settled;
+            }
+        }
+    }
+    let committed: Vec<usize> = acks.iter().map(|(i, _)| *i).collect();
+    match tx.commit() {
+        Ok(()) => settled.extend(acks.into_iter().map(|(i, a)| (i, Ok(a)))),
+        Err(e) => settled.extend(share(e, &committed)),
+    }
+    settled
+}
+
+/// One update in a savepoint of its own: released when it is answered, rolled back (no trace
+/// left for the batch's others) when it fails. `Err`: the batch's transaction is gone or in
+/// an unknown state, the update failed with that error.
+fn in_savepoint(c: &Connection, base: u64, r: &Request) -> Result<Answer, StoreError> {
+    c.prepare_cached("SAVEPOINT an_update")?.execute([])?;
+    let mut t = SqliteTxn { tx: c, base };
+    let answer = apply_in(&mut t, &r.up, r.time_ns, &r.limits).and_then(|ack| {
+        c.prepare_cached("RELEASE an_update")?.execute([])?;
+        Ok(ack)
+    });
+    match answer {
+        Ok(ack) => Ok(Ok(ack)),
+        Err(e) if c.is_autocommit() => Err(e),
+        Err(e) => match c.execute_batch("ROLLBACK TO an_update; RELEASE an_update") {
+            Ok(()) => Ok(Err(e)),
+            Err(_) => Err(e),
+        },
+    }
+}
+
+/// The same failure for each of the `open` updates (the error itself for a batch of one).
+fn share(e: StoreError, open: &[usize]) -> Vec<(usize, Answer)> {
+    if let [i] = open {
+        return vec![(*i, Err(e))];
+    }
+    let e = Arc::new(e);
+    open.iter()
+        .map(|&i| (i, Err(StoreError::Batch(e.clone()))))
+        .collect()
+}
+
+/// The loaded map file's version (the first update's is one above it).
+fn base_version(c: &Connection) -> Result<u64, StoreError> {
+    Ok(meta(c, "base_version")?
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0))
+}
+
+impl SqliteStore {
     /// The store's version in one cached statement (parsing a statement per call cost more
     /// than running it).
     fn version_in(c: &Connection) -> Result<u64, StoreError> {
@@ -486,4 +598,155 @@ fn region_tiles(c: &Connection, center: [f64; 2], r: f64) -> Result<Vec<TileVers
         }
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::map::update::{tile_of, MapOp};
+
+    /// A wall of 20 m along east at (north, east): walls 1..=3 are 100 m apart in tile [0, 0].
+    fn wall(id: u32, north: f64, east: f64) -> Plane {
+        Plane::vertical_wall(id, [north, east], [north, east + 20.0], -10.0, 1.0)
+    }
+
+    fn store() -> (SqliteStore, tempfile::TempDir) {
+        let dir = tempfile::tempdir().unwrap();
+        let mut s = SqliteStore::open(&dir.path().join("map.db")).unwrap();
+        let walls = (0..3).map(|k| wall(k + 1, 5.0 + 100.0 * k as f64, 10.0));
+        s.load(&map_file(0, None, walls.collect())).unwrap();
+        (s, dir)
+    }
+
+    fn req(id: &str, expected: &[TileVersion], ops: Vec<MapOp>) -> Request {
+        Request {
+            up: MapUpdate {
+                id: id.into(),
+                sender: "test".into(),
+                comment: String::new(),
+                expected_tiles: expected.to_vec(),
+                ops,
+            },
+            time_ns: 1,
+            limits: Limits::default(),
+        }
+    }
+
+    fn history_ids(s: &mut SqliteStore) -> Vec<String> {
+        s.history(0).unwrap().into_iter().map(|e| e.id).collect()
+    }
+
+    /// Neighbours in the same far tile east (tiles of 250 m): never in each other's way.
+    fn far(id: u32, k: u32) -> MapOp {
+        MapOp::Add(wall(id, 30.0, 1000.0 * k as f64))
+    }
+
+    /// In one batch: applied, rejected (an Add of a plane that exists), applied, a conflict
+    /// (tile [0, 0] changed by the first), the first again (its own answer), applied: each
+    /// answered for itself, and the rejected one left no trace.
+    #[test]
+    fn a_rejected_update_in_a_batch_leaves_its_neighbours_applied() {
+        let (mut s, _dir) = store();
+        let t0 = tile_of(&wall(1, 5.0, 10.0));
+        let v1 = TileVersion {
+            tile: t0,
+            version: 1,
+        };
+        let first = req("first", &[], vec![MapOp::Change(wall(1, 6.0, 10.0))]);
+        let batch = [
+            first.clone(),
+            req(
+                "dup",
+                &[v1],
+                vec![far(50, 1), MapOp::Add(wall(2, 9.0, 0.0))],
+            ),
+            req("next", &[], vec![far(60, 2)]),
+            req("late", &[], vec![MapOp::Retire(3)]),
+            first,
+            req("last", &[], vec![far(70, 3)]),
+        ];
+        let a: Vec<UpdateAck> = apply_batch(&s.conn, &batch)
+            .into_iter()
+            .map(Result::unwrap)
+            .collect();
+        assert_eq!(
+            a[0],
+            UpdateAck::Applied {
+                version: 1,
+                tiles: vec![v1]
+            }
+        );
+        let UpdateAck::Rejected { reason } = &a[1] else {
+            panic!("{:?}", a[1])
+        };
+        assert_eq!(reason, "plane 2: Add of a plane that exists");
+        assert!(
+            matches!(a[2], UpdateAck::Applied { version: 2, .. }),
+            "{:?}",
+            a[2]
+        );
+        assert_eq!(a[3], UpdateAck::Conflict { tiles: vec![v1] });
+        assert_eq!(a[4], a[0], "a repeated id in the batch: the first answer");
+        assert!(
+            matches!(a[5], UpdateAck::Applied { version: 3, .. }),
+            "{:?}",
+            a[5]
+        );
+        assert_eq!(history_ids(&mut s), ["first", "next", "last"]);
+        assert_eq!(s.plane(50).unwrap(), None, "nothing of the rejected update");
+        assert!(s.plane(60).unwrap().is_some() && s.plane(70).unwrap().is_some());
+    }
+
+    /// An update whose statement fails (a trigger refuses plane 666 after plane 665 was
+    /// written) fails alone, its savepoint rolled back; one whose failure ends the whole
+    /// transaction (the trigger's ROLLBACK for plane 667) fails alone too: the others, rolled
+    /// back with it, are applied again in the next transaction.
+    #[test]
+    fn an_update_failing_in_a_batch_fails_alone_even_when_it_ends_the_transaction() {
+        let (mut s, _dir) = store();
+        s.conn
+            .execute_batch(
+                "CREATE TEMP TRIGGER refuse BEFORE INSERT ON planes \
+                 WHEN NEW.id = 666 BEGIN SELECT RAISE(ABORT, 'refused by the test'); END; \
+                 CREATE TEMP TRIGGER end_all BEFORE INSERT ON planes \
+                 WHEN NEW.id = 667 BEGIN SELECT RAISE(ROLLBACK, 'ended by the test'); END;",
+            )
+            .unwrap();
+        let batch = [
+            req("a", &[], vec![far(10, 1)]),
+            req("fails", &[], vec![far(665, 2), far(666, 2)]),
+            req("b", &[], vec![far(20, 3)]),
+            req("ends", &[], vec![far(667, 4)]),
+            req("c", &[], vec![far(30, 5)]),
+        ];
+        let a = apply_batch(&s.conn, &batch);
+        let err = |k: usize| a[k].as_ref().unwrap_err().to_string();
+        assert!(err(1).contains("refused by the test"), "{}", err(1));
+        assert!(err(3).contains("ended by the test"), "{}", err(3));
+        for k in [0, 2, 4] {
+            assert!(
+                matches!(a[k], Ok(UpdateAck::Applied { .. })),
+                "{k}: {:?}",
+                a[k]
+            );
+        }
+        assert_eq!(history_ids(&mut s), ["a", "b", "c"]);
+        assert_eq!(
+            s.plane(665).unwrap(),
+            None,
+            "the failed update's first write undone"
+        );
+        let known: i64 = s
+            .conn
+            .query_row(
+                "SELECT count(*) FROM acks WHERE id IN ('fails', 'ends')",
+                [],
+                |r| r.get(0),
+            )
+            .unwrap();
+        assert_eq!(
+            known, 0,
+            "a failed update is not recorded: sent again, it is applied"
+        );
+    }
 }
