@@ -259,21 +259,8 @@ fn concurrent_senders_on_distinct_tiles(cfg: &StoreConfig) {
 /// acknowledged update is in the history with its planes.
 fn a_burst_of_senders_is_answered_each_and_every_ack_kept(cfg: &StoreConfig) {
     drop(loaded(cfg));
-    let (distinct, racers, repeats) = (24u32, 6u32, 4u32);
-    let t0 = tile_of(&wall(1, 5.0, 10.0));
-    let mut burst: Vec<MapUpdate> = (0..distinct)
-        .map(|k| {
-            let p = wall(2000 + k, 30.0, 2000.0 * (k + 1) as f64);
-            update(&format!("d{k}"), &[], vec![MapOp::Add(p)])
-        })
-        .collect();
-    // wall 1 moved north by a different amount by each racer (staying in tile [0, 0])
-    burst.extend((0..racers).map(|r| {
-        let p = wall(1, 5.0 + 0.1 * (r + 1) as f64, 10.0);
-        update(&format!("race{r}"), &[], vec![MapOp::Change(p)])
-    }));
-    let twice = update("twice", &[], vec![MapOp::Add(wall(3000, 30.0, -2000.0))]);
-    burst.extend((0..repeats).map(|_| twice.clone()));
+    let (distinct, racers) = (24, 6);
+    let burst = burst_of("", distinct, racers, 4);
     let barrier = std::sync::Barrier::new(burst.len());
     let acks: Vec<UpdateAck> = std::thread::scope(|sc| {
         let handles: Vec<_> = burst
@@ -288,9 +275,40 @@ fn a_burst_of_senders_is_answered_each_and_every_ack_kept(cfg: &StoreConfig) {
             .collect();
         handles.into_iter().map(|h| h.join().unwrap()).collect()
     });
-    let d = distinct as usize;
-    let (race, rep) = acks[d..].split_at(racers as usize);
-    acks[..d].iter().for_each(|a| drop(applied(a)));
+    burst_answered(&acks, distinct, racers);
+    burst_kept(cfg, &burst, &acks, distinct + 2);
+}
+
+/// A burst of senders: `distinct` adding a wall each in a tile of its own, `racers` moving
+/// wall 1 north by a different amount each (staying in tile [0, 0]) who all saw its tile at
+/// version 0, and last `repeats` senders of one update under one id; ids begin with `tag`.
+fn burst_of(tag: &str, distinct: usize, racers: usize, repeats: usize) -> Vec<MapUpdate> {
+    let mut burst: Vec<MapUpdate> = (0..distinct as u32)
+        .map(|k| {
+            let p = wall(2000 + k, 30.0, 2000.0 * (k + 1) as f64);
+            update(&format!("{tag}d{k}"), &[], vec![MapOp::Add(p)])
+        })
+        .collect();
+    burst.extend((0..racers).map(|r| {
+        let p = wall(1, 5.0 + 0.1 * (r + 1) as f64, 10.0);
+        update(&format!("{tag}race{r}"), &[], vec![MapOp::Change(p)])
+    }));
+    let twice = update(
+        &format!("{tag}twice"),
+        &[],
+        vec![MapOp::Add(wall(3000, 30.0, -2000.0))],
+    );
+    burst.extend((0..repeats).map(|_| twice.clone()));
+    burst
+}
+
+/// A burst's answers ([`burst_of`]): every distinct sender applied, exactly one racer wins and
+/// the others get `Conflict` with the winner's version, the repeated id one answer, applied.
+/// The versions applied, in order.
+fn burst_answered(acks: &[UpdateAck], distinct: usize, racers: usize) -> Vec<u64> {
+    let t0 = tile_of(&wall(1, 5.0, 10.0));
+    let (race, rep) = acks[distinct..].split_at(racers);
+    let mut versions: Vec<u64> = acks[..distinct].iter().map(|a| applied(a).0).collect();
     let winners: Vec<usize> = (0..race.len())
         .filter(|&r| matches!(race[r], UpdateAck::Applied { .. }))
         .collect();
@@ -305,16 +323,22 @@ fn a_burst_of_senders_is_answered_each_and_every_ack_kept(cfg: &StoreConfig) {
     for (r, a) in race.iter().enumerate().filter(|(r, _)| *r != winners[0]) {
         assert_eq!(*a, lost, "racer {r}");
     }
-    applied(&rep[0]);
     assert!(
         rep.iter().all(|a| *a == rep[0]),
         "one answer for one id: {rep:?}"
     );
+    versions.extend([v_win, applied(&rep[0]).0]);
+    versions.sort();
+    versions
+}
 
-    let mut s = cfg.open().unwrap(); // a restarted server
+/// After a restart: `entries` in the history, each acknowledged update of the burst among
+/// them under its id, and its planes in the store.
+fn burst_kept(cfg: &StoreConfig, burst: &[MapUpdate], acks: &[UpdateAck], entries: usize) {
+    let mut s = cfg.open().unwrap();
     let h = s.history(0).unwrap();
-    assert_eq!(h.len(), d + 2, "each applied update once");
-    for (up, a) in burst.iter().zip(&acks) {
+    assert_eq!(h.len(), entries, "each applied update once");
+    for (up, a) in burst.iter().zip(acks) {
         let UpdateAck::Applied { version, .. } = a else {
             continue;
         };
@@ -380,7 +404,153 @@ on_both_backends!(
     history_and_revert,
     concurrent_senders_on_distinct_tiles,
     a_burst_of_senders_is_answered_each_and_every_ack_kept,
+    a_burst_through_the_map_server_over_zenoh_is_answered_and_kept,
 );
+
+/// A map server on `cfg` over its own session listening on `port`: its stop and its task.
+async fn map_server(
+    cfg: &StoreConfig,
+    port: u16,
+) -> (
+    tokio::sync::watch::Sender<bool>,
+    tokio::task::JoinHandle<anyhow::Result<()>>,
+) {
+    use lidar_ins::service::{map_server, open_session, Ctx, ZenohOpts};
+    let session = open_session(&ZenohOpts {
+        listen: vec![format!("tcp/127.0.0.1:{port}")],
+        ..Default::default()
+    })
+    .await
+    .unwrap();
+    let (stop_tx, stop) = tokio::sync::watch::channel(false);
+    let ctx = Ctx {
+        session,
+        vehicle: lidar_ins::msg::keys::fleet(),
+        telemetry: Default::default(),
+        stop,
+    };
+    let serve = map_server::MapServe {
+        store: cfg.clone(),
+        seed: None,
+        limits: Default::default(),
+        changes: Default::default(),
+    };
+    (stop_tx, tokio::spawn(map_server::run(ctx, serve)))
+}
+
+/// A client session of the server on `port`, once it answers region queries.
+async fn client_of(port: u16) -> zenoh::Session {
+    use lidar_ins::service::{map_client::fetch_map, open_session, ZenohOpts};
+    let s = open_session(&ZenohOpts {
+        connect: vec![format!("tcp/127.0.0.1:{port}")],
+        ..Default::default()
+    })
+    .await
+    .unwrap();
+    let t0 = std::time::Instant::now();
+    while fetch_map(&s, [0.0, 0.0], 1.0).await.is_err() {
+        assert!(t0.elapsed().as_secs() < 30, "the map server did not answer");
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+    s
+}
+
+/// [`a_burst_of_senders_is_answered_each_and_every_ack_kept`] as the fleet sends: every sender
+/// a Zenoh session of its own (loopback, scouting off), all through one running map server at
+/// once. Every distinct sender is applied, one racer wins and the others get `Conflict` with
+/// its version, the repeated id gets one answer; each applied update is announced once, the
+/// notices in version order; after a restart of the server every acknowledged update is in
+/// the history with its planes, and the repeated id is answered the same again.
+fn a_burst_through_the_map_server_over_zenoh_is_answered_and_kept(cfg: &StoreConfig) {
+    use lidar_ins::msg::{decode, keys, MapNotice};
+    use lidar_ins::service::map_server::send_update;
+    drop(loaded(cfg));
+    let (distinct, racers) = (40, 6);
+    let burst = burst_of("z", distinct, racers, 4);
+    let twice = burst.last().unwrap().clone();
+    let wait = std::time::Duration::from_secs(30);
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let port = common::free_port();
+    let (acks, notices) = rt.block_on(async {
+        let (stop, server) = map_server(cfg, port).await;
+        let listener = client_of(port).await;
+        let heard = listener
+            .declare_subscriber(keys::map_notices())
+            .await
+            .unwrap();
+        let mut clients = Vec::new();
+        for _ in &burst {
+            clients.push(client_of(port).await);
+        }
+        let go = std::sync::Arc::new(tokio::sync::Barrier::new(burst.len()));
+        let sent: Vec<_> = burst
+            .iter()
+            .zip(&clients)
+            .map(|(up, s)| {
+                let (up, s, go) = (up.clone(), s.clone(), go.clone());
+                tokio::spawn(async move {
+                    go.wait().await;
+                    send_update(&s, &up, wait).await.unwrap()
+                })
+            })
+            .collect();
+        let mut acks = Vec::new();
+        for h in sent {
+            acks.push(h.await.unwrap());
+        }
+        // the notices of the applied (one each), and a moment more for any other
+        let (mut notices, t) = (Vec::new(), std::time::Instant::now());
+        let mut more = true;
+        while more || t.elapsed().as_millis() < 300 {
+            match heard.try_recv() {
+                Ok(Some(n)) => notices.push(decode::<MapNotice>(&n.payload().to_bytes()).unwrap()),
+                _ => tokio::time::sleep(std::time::Duration::from_millis(20)).await,
+            }
+            more = notices.len() < distinct + 2 && t.elapsed().as_secs() < 10;
+        }
+        stop.send(true).unwrap();
+        server.await.unwrap().unwrap();
+        for s in clients.into_iter().chain([listener]) {
+            s.close().await.unwrap();
+        }
+        (acks, notices)
+    });
+    let versions = burst_answered(&acks, distinct, racers);
+    let noticed: Vec<u64> = notices.iter().map(|n| n.version).collect();
+    assert_eq!(
+        noticed, versions,
+        "each applied update noticed once, in order"
+    );
+    for (up, a) in burst.iter().zip(&acks) {
+        if let UpdateAck::Applied { version, tiles } = a {
+            let n = notices.iter().find(|n| n.version == *version).unwrap();
+            assert_eq!(&n.tiles, tiles, "the notice of {} names its tiles", up.id);
+        }
+    }
+
+    // a restarted server: every acknowledged update in the history, the repeat answered again
+    let again = rt.block_on(async {
+        let port = common::free_port();
+        let (stop, server) = map_server(cfg, port).await;
+        let s = client_of(port).await;
+        let a = send_update(&s, &twice, wait).await.unwrap();
+        stop.send(true).unwrap();
+        server.await.unwrap().unwrap();
+        s.close().await.unwrap();
+        a
+    });
+    assert_eq!(
+        again,
+        acks[acks.len() - 1],
+        "the repeated id's answer after a restart"
+    );
+    drop(rt);
+    burst_kept(cfg, &burst, &acks, distinct + 2);
+}
 
 /// A wall from `a` to `b` (north, east), 10 m high.
 fn wall_ab(id: u32, a: [f64; 2], b: [f64; 2]) -> Plane {

@@ -2,7 +2,8 @@
 //! 100 m pitch (4 façades each) is loaded into each backend; then measured in the store (no
 //! Zenoh): start to first answer (open + first region query), region queries of r = 100 m (also
 //! through Zenoh: a map server and a client on loopback), 10-plane updates acknowledged
-//! durably, concurrent senders on distinct tiles, and this process's peak RSS.
+//! durably, concurrent senders on distinct tiles (in the store, and through Zenoh: each sender a
+//! client session of its own, the map server applying for all), and this process's peak RSS.
 
 use crate::map::update::{Limits, MapOp, MapUpdate, TileVersion, UpdateAck};
 use crate::map::Plane;
@@ -30,6 +31,10 @@ pub struct MapBench {
     pub senders: usize,
     pub concurrent_updates_per_s: f64,
     pub concurrent_all_applied: bool,
+    /// The same senders (on other tiles) through Zenoh: a session each, a map server on the
+    /// store (query, store, durable commit, reply), as a deployed fleet sends.
+    pub zenoh_concurrent_updates_per_s: f64,
+    pub zenoh_concurrent_all_applied: bool,
     /// Peak resident memory of this process (the embedded store's; a PostgreSQL server's own
     /// memory is not in it), MB.
     pub peak_rss_mb: f64,
@@ -97,9 +102,11 @@ pub fn bench_store(
     s.region([side_m / 2.0, side_m / 2.0], 100.0)?;
     let start_ms = t.elapsed().as_secs_f64() * 1e3;
     let (p50, p99, mean) = region_queries(s.as_mut(), side_m)?;
-    let (z50, z99) = zenoh_region_queries(cfg, side_m)?;
+    let z = zenoh_bench(cfg, side_m, &map, 1000, 0)?;
     let (u50, u99) = updates_of_10(s.as_mut(), &map)?;
     let (rate, all) = concurrent(cfg, &map, senders)?;
+    // last: its thousand updates would stand in the way of the figures above
+    let zs = zenoh_bench(cfg, side_m, &map, 0, senders)?;
     Ok(MapBench {
         backend: backend.into(),
         planes: map.len(),
@@ -108,13 +115,15 @@ pub fn bench_store(
         region_r100_p50_us: p50,
         region_r100_p99_us: p99,
         region_r100_planes_mean: mean,
-        zenoh_region_r100_p50_us: z50,
-        zenoh_region_r100_p99_us: z99,
+        zenoh_region_r100_p50_us: z.region_p50_us,
+        zenoh_region_r100_p99_us: z.region_p99_us,
         update_10_planes_p50_ms: u50,
         update_10_planes_p99_ms: u99,
         senders,
         concurrent_updates_per_s: rate,
         concurrent_all_applied: all,
+        zenoh_concurrent_updates_per_s: zs.updates_per_s,
+        zenoh_concurrent_all_applied: zs.all_applied,
         peak_rss_mb: peak_rss_mb(),
     })
 }
@@ -132,10 +141,28 @@ fn region_queries(s: &mut dyn MapBackend, side_m: f64) -> Result<(f64, f64, f64)
     Ok((percentile(&mut us, 0.5), percentile(&mut us, 0.99), mean))
 }
 
-/// Region queries through Zenoh (p50, p99 in µs): a map server on the store and a client, two
-/// sessions of this process on loopback TCP.
-fn zenoh_region_queries(cfg: &StoreConfig, side_m: f64) -> Result<(f64, f64)> {
+/// What the bench measures through Zenoh.
+struct ZenohFigures {
+    region_p50_us: f64,
+    region_p99_us: f64,
+    updates_per_s: f64,
+    all_applied: bool,
+}
+
+/// Through Zenoh, sessions of this process on loopback TCP (scouting off) with a map server on
+/// the store: `queries` region queries from one client (p50, p99 in µs; NaN for none), then
+/// `senders` clients of a session each sending 10 one-plane updates to their own tile (tiles
+/// the in-store senders do not use), all at once: updates per second over all, and whether
+/// every one was applied.
+fn zenoh_bench(
+    cfg: &StoreConfig,
+    side_m: f64,
+    map: &[Plane],
+    queries: usize,
+    senders: usize,
+) -> Result<ZenohFigures> {
     use crate::service::{map_client::fetch_map, map_server, open_session, Ctx, ZenohOpts};
+    let mine = tiles_of_senders(map, senders, senders)?;
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -150,11 +177,11 @@ fn zenoh_region_queries(cfg: &StoreConfig, side_m: f64) -> Result<(f64, f64)> {
             ..Default::default()
         })
         .await?;
-        let client = open_session(&ZenohOpts {
+        let client_opts = ZenohOpts {
             connect: vec![ep],
             ..Default::default()
-        })
-        .await?;
+        };
+        let client = open_session(&client_opts).await?;
         let (stop_tx, stop) = tokio::sync::watch::channel(false);
         let serve = map_server::MapServe {
             store: cfg.clone(),
@@ -179,18 +206,62 @@ fn zenoh_region_queries(cfg: &StoreConfig, side_m: f64) -> Result<(f64, f64)> {
         }
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
         let mut us = Vec::new();
-        for _ in 0..1000 {
+        for _ in 0..queries {
             let c = [rng.random_range(0.0..side_m), rng.random_range(0.0..side_m)];
             let t = Instant::now();
             fetch_map(&client, c, 100.0).await?;
             us.push(t.elapsed().as_secs_f64() * 1e6);
         }
+        let mut sessions = Vec::new();
+        for _ in 0..senders {
+            sessions.push(open_session(&client_opts).await?);
+        }
+        // each session's route to the server's queryable is in place before the clock starts
+        for s in &sessions {
+            fetch_map(s, [side_m / 2.0, side_m / 2.0], 1.0).await?;
+        }
+        let t = Instant::now();
+        let sent = sessions.iter().zip(&mine).enumerate().map(|(k, (s, p))| {
+            let s = s.clone();
+            let p = *p;
+            tokio::spawn(async move { send_ten_zenoh(&s, k, &p).await })
+        });
+        let sent: Vec<_> = sent.collect();
+        let mut all_applied = true;
+        for h in sent {
+            all_applied &= matches!(h.await, Ok(Ok(())));
+        }
+        let updates_per_s = (senders * 10) as f64 / t.elapsed().as_secs_f64();
+        let (region_p50_us, region_p99_us) = match us.is_empty() {
+            true => (f64::NAN, f64::NAN),
+            false => (percentile(&mut us, 0.5), percentile(&mut us, 0.99)),
+        };
+        for s in sessions {
+            s.close().await.map_err(anyhow::Error::msg)?;
+        }
         let _ = stop_tx.send(true);
         task.await??;
         client.close().await.map_err(anyhow::Error::msg)?;
         server.close().await.map_err(anyhow::Error::msg)?;
-        Ok((percentile(&mut us, 0.5), percentile(&mut us, 0.99)))
+        Ok(ZenohFigures {
+            region_p50_us,
+            region_p99_us,
+            updates_per_s,
+            all_applied,
+        })
     })
+}
+
+/// One plane in each of `n` tiles of the city, after the first tile and the next `skip`
+/// (the first is the 10-plane updates' tile).
+fn tiles_of_senders(map: &[Plane], skip: usize, n: usize) -> Result<Vec<Plane>> {
+    let mut by_tile: std::collections::BTreeMap<_, Plane> = Default::default();
+    for p in map {
+        by_tile.entry(crate::map::update::tile_of(p)).or_insert(*p);
+    }
+    let mine: Vec<Plane> = by_tile.values().skip(1 + skip).take(n).copied().collect();
+    anyhow::ensure!(mine.len() == n, "the city has fewer tiles than senders");
+    Ok(mine)
 }
 
 /// 50 updates changing the same 10 planes (of one tile) by a centimetre each time.
@@ -231,15 +302,7 @@ fn updates_of_10(s: &mut dyn MapBackend, map: &[Plane]) -> Result<(f64, f64)> {
 /// `senders` threads, each with its own connection and its own tile, 10 one-plane updates
 /// each: updates per second over all, and whether every one was applied.
 fn concurrent(cfg: &StoreConfig, map: &[Plane], senders: usize) -> Result<(f64, bool)> {
-    let mut by_tile: std::collections::BTreeMap<_, Plane> = Default::default();
-    for p in map {
-        by_tile.entry(crate::map::update::tile_of(p)).or_insert(*p);
-    }
-    let mine: Vec<Plane> = by_tile.values().skip(1).take(senders).copied().collect();
-    anyhow::ensure!(
-        mine.len() == senders,
-        "the city has fewer tiles than senders"
-    );
+    let mine = tiles_of_senders(map, 0, senders)?;
     let stores = mine
         .iter()
         .map(|_| cfg.open())
@@ -264,20 +327,39 @@ fn concurrent(cfg: &StoreConfig, map: &[Plane], senders: usize) -> Result<(f64, 
     Ok((rate, results.iter().all(|r| r.is_ok())))
 }
 
+/// Sender `k`'s `j`-th update of its plane `p` (a millimetre more of `sigma_d` each time), at
+/// the tile versions `seen`.
+fn nth_update(k: usize, j: usize, p: &Plane, seen: Vec<TileVersion>) -> MapUpdate {
+    MapUpdate {
+        id: format!("bench-c-{k}-{j}"),
+        sender: format!("sender-{k}"),
+        comment: String::new(),
+        expected_tiles: seen,
+        ops: vec![MapOp::Change(Plane {
+            sigma_d: p.sigma_d + 0.001 * (j + 1) as f64,
+            ..*p
+        })],
+    }
+}
+
 fn send_ten(s: &mut dyn MapBackend, k: usize, p: &Plane) -> Result<()> {
     let mut seen = Vec::new();
     for j in 0..10 {
+        seen = applied(s.apply(&nth_update(k, j, p, seen), 0, &Limits::default())?)?;
+    }
+    Ok(())
+}
+
+/// [`send_ten`] through a map server (ids of their own: `bench-z-`).
+async fn send_ten_zenoh(s: &zenoh::Session, k: usize, p: &Plane) -> Result<()> {
+    let mut seen = Vec::new();
+    for j in 0..10 {
         let up = MapUpdate {
-            id: format!("bench-c-{k}-{j}"),
-            sender: format!("sender-{k}"),
-            comment: String::new(),
-            expected_tiles: seen,
-            ops: vec![MapOp::Change(Plane {
-                sigma_d: p.sigma_d + 0.001 * (j + 1) as f64,
-                ..*p
-            })],
+            id: format!("bench-z-{k}-{j}"),
+            ..nth_update(k, j, p, seen)
         };
-        seen = applied(s.apply(&up, 0, &Limits::default())?)?;
+        let wait = std::time::Duration::from_secs(30);
+        seen = applied(crate::service::map_server::send_update(s, &up, wait).await?)?;
     }
     Ok(())
 }

@@ -10,11 +10,12 @@ use crate::map::update::Limits;
 use crate::msg::{
     decode, encode, keys, MapEvidenceMsg, MapNotice, MapQuery, MapReply, MapUpdate, MapUpdateAck,
 };
-use crate::store::{MapBackend, StoreConfig, StoreError, Summary};
+use crate::store::{MapBackend, Request, StoreConfig, StoreError, Summary};
 use anyhow::Context as _;
 use std::cell::RefCell;
 use std::path::PathBuf;
 use tokio::sync::{mpsc, oneshot};
+use tokio::task::JoinSet;
 use zenoh::qos::CongestionControl;
 
 pub const STAGE: &str = "map-server";
@@ -75,21 +76,40 @@ impl Default for ChangeServe {
 
 type Job = Box<dyn FnOnce(&mut dyn MapBackend) + Send>;
 
-/// The store on a thread of its own: database clients block (and PostgreSQL's runs its own
-/// runtime), so the async workers only send it jobs.
+/// An update for the writer, answered once durably committed (or failed).
+struct Write {
+    req: Request,
+    answer: oneshot::Sender<Result<MapUpdateAck, StoreError>>,
+}
+
+/// Updates the writer gives the store at once at most (SQLite commits up to 64 in one
+/// transaction): bounds how long the first of them waits for its answer.
+const WRITE_BATCH: usize = 64;
+
+/// The store on threads of its own: database clients block (and PostgreSQL's runs its own
+/// runtime), so the async workers only send them work. Two handles of one store: the jobs'
+/// (region queries, change detection's reads and passes) and the writer's, which applies
+/// every update of this server: each time all that are waiting (up to [`WRITE_BATCH`]) in one
+/// [`MapBackend::apply_batch`], so concurrent senders share a durable commit, and a region
+/// query never waits behind a batch.
 #[derive(Clone)]
 pub struct StoreWorker {
     jobs: mpsc::Sender<Job>,
+    writes: mpsc::Sender<Write>,
 }
 
+/// The notices of the updates the writer applied, in the order it applied them.
+pub type Notices = mpsc::UnboundedReceiver<MapNotice>;
+
 impl StoreWorker {
-    /// Open the store (and seed it when empty) on its thread.
-    pub async fn start(serve: &MapServe) -> anyhow::Result<StoreWorker> {
+    /// Open the store (and seed it when empty) on its threads; the applied updates' notices
+    /// come out of the receiver, in version order.
+    pub async fn start(serve: &MapServe) -> anyhow::Result<(StoreWorker, Notices)> {
         let (jobs, mut rx) = mpsc::channel::<Job>(64);
         let (ready_tx, ready) = oneshot::channel::<anyhow::Result<()>>();
-        let serve = serve.clone();
+        let s = serve.clone();
         std::thread::spawn(move || {
-            let mut store = match open_seeded(&serve) {
+            let mut store = match open_seeded(&s) {
                 Ok(s) => {
                     let _ = ready_tx.send(Ok(()));
                     s
@@ -104,7 +124,22 @@ impl StoreWorker {
             }
         });
         ready.await.context("the map store's thread ended")??;
-        Ok(StoreWorker { jobs })
+        // opened after the seeding: the writer's first answer is against the seeded map
+        let (writes, rx) = mpsc::channel::<Write>(4 * WRITE_BATCH);
+        let (notices, out) = mpsc::unbounded_channel();
+        let (ready_tx, ready) = oneshot::channel::<anyhow::Result<()>>();
+        let cfg = serve.store.clone();
+        std::thread::spawn(move || match cfg.open() {
+            Ok(store) => {
+                let _ = ready_tx.send(Ok(()));
+                write_loop(store, rx, notices);
+            }
+            Err(e) => {
+                let _ = ready_tx.send(Err(anyhow::Error::from(e).context(format!("{cfg:?}"))));
+            }
+        });
+        ready.await.context("the map store's writer ended")??;
+        Ok((StoreWorker { jobs, writes }, out))
     }
 
     /// Run `f` on the store.
@@ -121,6 +156,65 @@ impl StoreWorker {
             .await
             .map_err(|_| anyhow::anyhow!("the map store's thread ended"))?;
         rx.await.context("the map store's thread ended")
+    }
+
+    /// Apply `up` through the writer (with the updates of other senders waiting then): its
+    /// answer once durably committed; its notice, when applied, goes out with the others'.
+    pub async fn apply(
+        &self,
+        up: MapUpdate,
+        time_ns: i64,
+        limits: Limits,
+    ) -> anyhow::Result<Result<MapUpdateAck, StoreError>> {
+        let (answer, rx) = oneshot::channel();
+        let req = Request {
+            up,
+            time_ns,
+            limits,
+        };
+        self.writes
+            .send(Write { req, answer })
+            .await
+            .map_err(|_| anyhow::anyhow!("the map store's writer ended"))?;
+        rx.await.context("the map store's writer ended")
+    }
+}
+
+/// The writer's thread: every waiting update (up to [`WRITE_BATCH`]) in one batch; the
+/// notices of those applied queued in the order applied, then the answers sent. A repeated
+/// update id's first answer is noticed again only if no newer version was (a server's notices
+/// never go back in version: each tile's arrive in version order).
+fn write_loop(
+    mut store: Box<dyn MapBackend>,
+    mut rx: mpsc::Receiver<Write>,
+    notices: mpsc::UnboundedSender<MapNotice>,
+) {
+    let mut noticed = 0u64;
+    while let Some(first) = rx.blocking_recv() {
+        let mut writes = vec![first];
+        while writes.len() < WRITE_BATCH {
+            match rx.try_recv() {
+                Ok(w) => writes.push(w),
+                Err(_) => break,
+            }
+        }
+        let (reqs, answers): (Vec<Request>, Vec<_>) =
+            writes.into_iter().map(|w| (w.req, w.answer)).unzip();
+        let acks = store.apply_batch(&reqs);
+        for ack in acks.iter().flatten() {
+            if let MapUpdateAck::Applied { version, tiles } = ack {
+                if *version > noticed {
+                    noticed = *version;
+                    let _ = notices.send(MapNotice {
+                        version: *version,
+                        tiles: tiles.clone(),
+                    });
+                }
+            }
+        }
+        for (answer, ack) in answers.into_iter().zip(acks) {
+            let _ = answer.send(ack);
+        }
     }
 }
 
@@ -173,7 +267,7 @@ pub async fn run(ctx: Ctx, serve: MapServe) -> anyhow::Result<()> {
     } = ctx;
     let e = |e: zenoh::Error| anyhow::anyhow!(e);
     let m = MapMetrics::register(&tel);
-    let store = StoreWorker::start(&serve).await?;
+    let (store, mut applied) = StoreWorker::start(&serve).await?;
     let summary = store.call(|s| s.summary()).await??;
     show(&summary, &m, &tel);
     let _token = super::declare_alive(&session, &keys::fleet(), STAGE).await?;
@@ -204,10 +298,9 @@ pub async fn run(ctx: Ctx, serve: MapServe) -> anyhow::Result<()> {
         _ => Some(Changes::start(&serve.changes, &store).await?),
     };
     if let Some(c) = changes.as_mut() {
-        // a server that stopped between storing a pass and applying what it supports
-        for ack in c.evaluate(&store, &m, &serve.limits).await? {
-            announce(&notices, &tel, ack).await?;
-        }
+        // a server that stopped between storing a pass and applying what it supports (what it
+        // applies is announced with every applied update, from `applied`)
+        c.evaluate(&store, &m, &serve.limits).await?;
     }
     tracing::info!(
         "map server: {} planes at version {} from {:?}",
@@ -215,6 +308,10 @@ pub async fn run(ctx: Ctx, serve: MapServe) -> anyhow::Result<()> {
         summary.version,
         serve.store
     );
+    // each update in a task of its own until answered: the writer takes all that wait at once
+    let mut pending: JoinSet<(&'static str, anyhow::Result<()>)> = JoinSet::new();
+    // when to show the summary of what was applied (a plane count reads the whole store)
+    let mut show_due = None;
     loop {
         tokio::select! {
             q = queries.recv_async() => {
@@ -223,30 +320,35 @@ pub async fn run(ctx: Ctx, serve: MapServe) -> anyhow::Result<()> {
             }
             q = updates.recv_async() => {
                 let Ok(q) = q else { break };
-                let ack = take_update(&store, &tel, &serve.limits, &q).await;
-                m.updates.with_label_values(&[ack_label(&ack)]).inc();
-                q.reply(q.key_expr().clone(), encode(&ack)).await.map_err(e)?;
-                if let MapUpdateAck::Applied { version, tiles } = ack {
-                    notices.put(encode(&MapNotice { version, tiles })).await.map_err(e)?;
-                    tel.published(STAGE, "map_notice");
-                    if let Ok(Ok(s)) = store.call(|s| s.summary()).await {
-                        tracing::info!("map server: version {} ({} planes)", s.version, s.planes);
-                        show(&s, &m, &tel);
-                    }
+                let (store, tel, limits) = (store.clone(), tel.clone(), serve.limits);
+                pending.spawn(async move {
+                    let ack = take_update(&store, &tel, &limits, &q).await;
+                    let sent = q.reply(q.key_expr().clone(), encode(&ack)).await;
+                    (ack_label(&ack), sent.map_err(anyhow::Error::msg))
+                });
+            }
+            Some(done) = pending.join_next(), if !pending.is_empty() => {
+                answered(&m, done)?;
+            }
+            n = applied.recv() => {
+                let n = n.ok_or_else(|| anyhow::anyhow!("the map store's writer ended"))?;
+                publish(&notices, &tel, n, &mut applied).await?;
+                show_due.get_or_insert_with(|| tokio::time::Instant::now() + SHOW_AFTER);
+            }
+            _ = tokio::time::sleep_until(show_due.unwrap_or_else(tokio::time::Instant::now)), if show_due.is_some() => {
+                show_due = None;
+                if let Ok(Ok(s)) = store.call(|s| s.summary()).await {
+                    tracing::info!("map server: version {} ({} planes)", s.version, s.planes);
+                    show(&s, &m, &tel);
                 }
             }
             s = async { evidence.as_ref().expect("guarded").recv_async().await }, if evidence.is_some() => {
                 let Ok(s) = s else { break };
                 let sender = keys::evidence_sender(s.key_expr().as_str()).unwrap_or_default().to_string();
                 let c = changes.as_mut().expect("evidence is heard only with changes on");
-                match c.take(&store, &tel, &m, &serve.limits, &sender, &s.payload().to_bytes()).await {
-                    Ok(applied) => for ack in applied {
-                        announce(&notices, &tel, ack).await?;
-                    },
-                    Err(err) => {
-                        m.evidence.with_label_values(&["store_failed"]).inc();
-                        tel.warn_limited(STAGE, "evidence_store", format!("map server: evidence not taken: {err:#}"));
-                    }
+                if let Err(err) = c.take(&store, &tel, &m, &serve.limits, &sender, &s.payload().to_bytes()).await {
+                    m.evidence.with_label_values(&["store_failed"]).inc();
+                    tel.warn_limited(STAGE, "evidence_store", format!("map server: evidence not taken: {err:#}"));
                 }
                 if let Ok(Ok(s)) = store.call(|s| s.summary()).await {
                     show(&s, &m, &tel);
@@ -255,22 +357,49 @@ pub async fn run(ctx: Ctx, serve: MapServe) -> anyhow::Result<()> {
             _ = stop.changed() => if *stop.borrow() { break },
         }
     }
+    // the updates taken are answered, and what they applied announced, before the stop
+    while let Some(done) = pending.join_next().await {
+        answered(&m, done)?;
+    }
+    if let Ok(n) = applied.try_recv() {
+        publish(&notices, &tel, n, &mut applied).await?;
+    }
     tel.set_health(STAGE, HealthStatus::Stopped, "");
     Ok(())
 }
 
-/// Announce an applied update on the notices key (every vehicle's fusion refreshes).
-async fn announce(
+/// An update's task ended: counted by its answer (a reply the sender did not take is logged;
+/// it sends again, under the same id).
+fn answered(
+    m: &MapMetrics,
+    done: Result<(&'static str, anyhow::Result<()>), tokio::task::JoinError>,
+) -> anyhow::Result<()> {
+    let (label, sent) = done.context("a map update's task")?;
+    m.updates.with_label_values(&[label]).inc();
+    if let Err(err) = sent {
+        tracing::warn!("map server: an update's answer was not sent: {err:#}");
+    }
+    Ok(())
+}
+
+/// The summary is shown this long after an update is applied, once for all applied meanwhile.
+const SHOW_AFTER: std::time::Duration = std::time::Duration::from_secs(1);
+
+/// Announce `first` and every other applied update's notice waiting (in the writer's order).
+async fn publish(
     notices: &zenoh::pubsub::Publisher<'_>,
     tel: &Telemetry,
-    ack: MapUpdateAck,
+    first: MapNotice,
+    more: &mut Notices,
 ) -> anyhow::Result<()> {
-    if let MapUpdateAck::Applied { version, tiles } = ack {
+    let mut next = Some(first);
+    while let Some(n) = next {
         notices
-            .put(encode(&MapNotice { version, tiles }))
+            .put(encode(&n))
             .await
             .map_err(|e| anyhow::anyhow!(e))?;
         tel.published(STAGE, "map_notice");
+        next = more.try_recv().ok();
     }
     Ok(())
 }
@@ -346,8 +475,7 @@ async fn take_update(
         }
     };
     tel.received(STAGE, "map_update");
-    let limits = *limits;
-    let res = store.call(move |s| s.apply(&up, now_ns(), &limits)).await;
+    let res = store.apply(up, now_ns(), *limits).await;
     match res {
         Ok(Ok(ack)) => ack,
         Ok(Err(err)) => store_failure(err),
@@ -636,10 +764,7 @@ impl Changes {
             );
             return Ok(None);
         }
-        let (limits, time_ns) = (*limits, now_ns());
-        let ack = store
-            .call(move |s| s.apply(&update, time_ns, &limits))
-            .await??;
+        let ack = store.apply(update, now_ns(), *limits).await??;
         tracing::info!("map server: change proposal {}: {ack:?}", p.update.id);
         Ok(Some(ack))
     }

@@ -155,6 +155,15 @@ pub struct PassPage {
     pub passes: Vec<(u64, Pass)>,
 }
 
+/// One update with what [`MapBackend::apply`] takes besides it (an element of
+/// [`MapBackend::apply_batch`]).
+#[derive(Debug, Clone)]
+pub struct Request {
+    pub up: MapUpdate,
+    pub time_ns: i64,
+    pub limits: Limits,
+}
+
 /// A map store.
 pub trait MapBackend: Send {
     fn summary(&mut self) -> Result<Summary, StoreError>;
@@ -169,6 +178,15 @@ pub trait MapBackend: Send {
         time_ns: i64,
         limits: &Limits,
     ) -> Result<UpdateAck, StoreError>;
+    /// Apply several updates in order, each answered as [`MapBackend::apply`] answers it
+    /// (every `Applied` durably committed before this returns): a backend that can commits
+    /// them together (SQLite: group commit), the others one at a time (this default).
+    fn apply_batch(&mut self, batch: &[Request]) -> Vec<Result<UpdateAck, StoreError>> {
+        batch
+            .iter()
+            .map(|r| self.apply(&r.up, r.time_ns, &r.limits))
+            .collect()
+    }
     /// Applied updates with a version above `after`, oldest first.
     fn history(&mut self, after: u64) -> Result<Vec<HistoryEntry>, StoreError>;
     /// Load a map file into an empty store (its version becomes the store's base version).

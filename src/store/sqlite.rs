@@ -9,12 +9,12 @@ mod group;
 use super::{
     apply_in, evidence_bytes, evidence_from_bytes, footprint, from_json, map_file, meets,
     plane_bytes, plane_from_bytes, tile_counts, to_json, HistoryEntry, MapBackend, Pass, PassPage,
-    Region, StoreError, Summary, TileRow, Txn,
+    Region, Request, StoreError, Summary, TileRow, Txn,
 };
 use crate::map::store::MapFile;
 use crate::map::update::{Limits, MapUpdate, Tile, TileVersion, UpdateAck};
 use crate::map::Plane;
-use group::{Answer, Request, WriteQueue};
+use group::{Answer, WriteQueue};
 use rusqlite::{params, Connection, OptionalExtension, TransactionBehavior};
 use std::path::Path;
 use std::sync::Arc;
@@ -247,6 +247,14 @@ impl MapBackend for SqliteStore {
         };
         let conn = &self.conn;
         self.writes.submit(req, |batch| apply_batch(conn, batch))
+    }
+
+    /// The whole batch into the file's queue at once: committed with as few fsyncs as the
+    /// queue's bounds allow (one per 64 updates), also when one thread gives them all.
+    fn apply_batch(&mut self, batch: &[Request]) -> Vec<Answer> {
+        let conn = &self.conn;
+        self.writes
+            .submit_all(batch.to_vec(), |b| apply_batch(conn, b))
     }
 
     fn history(&mut self, after: u64) -> Result<Vec<HistoryEntry>, StoreError> {

@@ -6,19 +6,12 @@
 //! leader is whichever waiting caller finds no batch running, and it hands the role on when its
 //! batch is answered. A caller alone finds the queue empty and applies its update at once.
 
-use crate::map::update::{Limits, MapUpdate, UpdateAck};
+use crate::map::update::UpdateAck;
+pub use crate::store::Request;
 use crate::store::StoreError;
 use std::collections::{HashMap, VecDeque};
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard, OnceLock, Weak};
-
-/// One update as given to [`crate::store::MapBackend::apply`].
-#[derive(Debug, Clone)]
-pub struct Request {
-    pub up: MapUpdate,
-    pub time_ns: i64,
-    pub limits: Limits,
-}
 
 /// What a request is answered (`Applied` only once durably committed).
 pub type Answer = Result<UpdateAck, StoreError>;
@@ -96,14 +89,39 @@ impl WriteQueue {
     /// Queue `req` and return its answer: a batch that another caller leads answers it, or
     /// this caller leads the next batch, applying it with `run` (one answer per request, in
     /// order, given only after the batch's commit).
-    pub fn submit(&self, req: Request, mut run: impl FnMut(&[Request]) -> Vec<Answer>) -> Answer {
+    pub fn submit(&self, req: Request, run: impl FnMut(&[Request]) -> Vec<Answer>) -> Answer {
+        let mut a = self.submit_all(vec![req], run);
+        a.pop().expect("one answer per request")
+    }
+
+    /// Queue `reqs` one after another (no other caller's in between) and return their answers
+    /// in order, as [`WriteQueue::submit`] does for one.
+    pub fn submit_all(
+        &self,
+        reqs: Vec<Request>,
+        mut run: impl FnMut(&[Request]) -> Vec<Answer>,
+    ) -> Vec<Answer> {
         let mut st = self.lock();
-        let ticket = st.next_ticket;
-        st.next_ticket += 1;
-        st.waiting.push_back((ticket, req));
+        let first = st.next_ticket;
+        let mut out: Vec<Option<Answer>> = reqs.iter().map(|_| None).collect();
+        for r in reqs {
+            let t = st.next_ticket;
+            st.next_ticket += 1;
+            st.waiting.push_back((t, r));
+        }
+        let mut left = out.len();
         loop {
-            if let Some(a) = st.answers.remove(&ticket) {
-                return a;
+            for (k, slot) in out.iter_mut().enumerate().filter(|(_, a)| a.is_none()) {
+                if let Some(a) = st.answers.remove(&(first + k as u64)) {
+                    *slot = Some(a);
+                    left -= 1;
+                }
+            }
+            if left == 0 {
+                return out
+                    .into_iter()
+                    .map(|a| a.expect("every ticket answered"))
+                    .collect();
             }
             if st.leading {
                 st = self.answered.wait(st).unwrap_or_else(|e| e.into_inner());
@@ -149,6 +167,7 @@ impl Drop for Leading<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::map::update::{Limits, MapUpdate};
 
     fn req(id: &str, ops: usize) -> Request {
         Request {
