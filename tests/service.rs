@@ -217,7 +217,9 @@ async fn delay_and_reordering_within_the_window_change_nothing() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn malformed_payloads_on_every_input_are_counted_and_change_nothing() {
     use lidar_ins::msg::{encode, GnssMsg, ImuMsg, MapUpdateAck};
-    let (h, recs) = city(40.0);
+    // long enough that the spray overlaps the stages: the source starts as soon as they are
+    // alive (no fixed wait), and a 40 s drive was over before the first round
+    let (h, recs) = city(120.0);
     let offline = run(&h, &recs, Aiding::GnssLidar, 100_000_000).unwrap();
     let vehicle = Name::vehicle("fuzzed-car").unwrap();
     let session = open_session(&ZenohOpts::loopback()).await.unwrap();
@@ -270,7 +272,7 @@ async fn malformed_payloads_on_every_input_are_counted_and_change_nothing() {
     let spray = {
         let (session, garbage, done) = (session.clone(), garbage.clone(), done.clone());
         tokio::spawn(async move {
-            tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+            tokio::time::sleep(std::time::Duration::from_millis(20)).await;
             let mut acks = Vec::new();
             while !done.load(std::sync::atomic::Ordering::Relaxed) {
                 for k in &inputs {
