@@ -94,9 +94,12 @@ fn tcp(port: u16) -> String {
 /// plain loopback TCP (the flags move every endpoint there); tests/security.rs runs the same
 /// files' security with certificates it issues.
 fn cfg(rel: &str) -> String {
-    static PLAIN: std::sync::OnceLock<tempfile::TempDir> = std::sync::OnceLock::new();
+    // Under cargo's per-target scratch folder, not the system's: a static is never dropped,
+    // so a temporary folder would outlive every run.
+    static PLAIN: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
     let dir = PLAIN.get_or_init(|| {
-        let d = common::temp_dir("deploy-plain");
+        let d = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("deploy-plain");
+        let _ = std::fs::remove_dir_all(&d);
         for f in [
             "fleet/router.toml",
             "fleet/map-server.toml",
@@ -114,13 +117,13 @@ fn cfg(rel: &str) -> String {
                 z.remove("tls");
                 z.remove("access_control");
             }
-            let out = d.path().join(f);
+            let out = d.join(f);
             std::fs::create_dir_all(out.parent().unwrap()).unwrap();
             std::fs::write(out, toml::to_string(&v).unwrap()).unwrap();
         }
         d
     });
-    dir.path().join(rel).display().to_string()
+    dir.join(rel).display().to_string()
 }
 
 struct Layout {

@@ -2,16 +2,22 @@
 
 use lidar_ins::conventions::wrap_angle;
 use lidar_ins::lidar::synth::{render, Circle, Scanner, Scene2d, Wall};
-use lidar_ins::lidar::{ExtractedLine, Extractor, ExtractorConfig};
+use lidar_ins::lidar::{ExtractedLine, Extractor, ExtractorConfig, NoiseMode};
 use lidar_ins::stats::chi2_mean_band;
 use nalgebra::Vector2;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+/// The extractor with the scanner's true noise as its fixed model: these tests check the fit,
+/// the segmentation and their covariances (eqns 22–37) given the noise, an oracle no user has.
+/// The default's own σ_R per scan is tested against wrong configurations in
+/// `tests/extractor_noise.rs` (its ±5% per scan moves the decisions these scenes sit on the edge
+/// of, e.g. a corner's wall at χ²/dof 1.28 against the 0.999 gate's 1.28).
 fn extractor_for(sc: &Scanner) -> Extractor {
     Extractor::new(ExtractorConfig {
         sigma_range_m: sc.sigma_range,
         sigma_angle_rad: sc.sigma_angle,
+        noise: NoiseMode::Configured,
         ..Default::default()
     })
     .unwrap()

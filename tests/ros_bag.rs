@@ -23,13 +23,6 @@ const STAMP_OFFSET_S: i64 = 1_700_000_000;
 const DATUM: [f64; 3] = [37.4275, -122.1697, 30.0];
 const ROW_EVERY_NS: TimeNs = 100_000_000;
 
-fn tmp(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("lidar-ins-ros-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
 /// A drive as a ROS driver would record it: scan angles and limits are `float32` in a
 /// LaserScan, so the drive's own log carries them rounded to `f32` too.
 fn drive(duration_s: f64) -> (Header, Vec<Record>) {
@@ -217,7 +210,8 @@ fn assert_same_records(bag: &[Record], native: &[Record]) {
 /// Every aid, wheel speed and NHC included, in the bag and native replays.
 #[test]
 fn rosbags_bags_replay_like_the_native_log_in_both_storages() {
-    let dir = tmp("equal");
+    let tmp = common::temp_dir("ros-equal");
+    let dir = tmp.path().to_path_buf();
     let (h, recs) = drive(30.0);
     let log = write_native(&dir, &h, &recs);
     let native = lidar_ins::replay::run(&h, &recs, Aiding::All, ROW_EVERY_NS).unwrap();
@@ -281,7 +275,8 @@ fn rosbags_bags_replay_like_the_native_log_in_both_storages() {
 /// wrong type once per message), and the replay runs to the end of the drive.
 #[test]
 fn bad_messages_are_counted_and_the_replay_goes_on() {
-    let dir = tmp("faults");
+    let tmp = common::temp_dir("ros-faults");
+    let dir = tmp.path().to_path_buf();
     let (h, recs) = drive(20.0);
     let log = write_native(&dir, &h, &recs);
     let bag = dir.join("bag");
@@ -320,7 +315,8 @@ fn bad_messages_are_counted_and_the_replay_goes_on() {
 /// A LaserScan frame `/tf_static` does not know is an error naming that frame.
 #[test]
 fn a_missing_frame_is_named() {
-    let dir = tmp("frame");
+    let tmp = common::temp_dir("ros-frame");
+    let dir = tmp.path().to_path_buf();
     let (h, recs) = drive(5.0);
     let log = write_native(&dir, &h, &recs);
     let bag = dir.join("bag");
@@ -358,7 +354,8 @@ fn chunk_offsets(b: &[u8]) -> Vec<usize> {
 /// and counted; the chunks after it are read, and the replay finishes.
 #[test]
 fn a_corrupt_chunk_is_skipped_and_counted() {
-    let dir = tmp("chunk");
+    let tmp = common::temp_dir("ros-chunk");
+    let dir = tmp.path().to_path_buf();
     let (h, recs) = drive(20.0);
     let log = write_native(&dir, &h, &recs);
     let bag = dir.join("bag");
@@ -462,7 +459,8 @@ fn csv_header(csv: &Path) -> String {
 /// well under a millimetre. A log without a datum keeps the NED columns only.
 #[test]
 fn traj_csv_wgs84_columns_agree_with_pymap3d() {
-    let dir = tmp("wgs84");
+    let tmp = common::temp_dir("ros-wgs84");
+    let dir = tmp.path().to_path_buf();
     let (mut h, recs) = drive(5.0);
     let every_s = 0.1;
     let plain = write_native(&dir, &h, &recs);
@@ -598,7 +596,8 @@ fn check_ros_poses(c: &serde_json::Value, rows: &[Row], child: Option<&str>) {
 /// and a predicted line set per LIDAR step.
 #[test]
 fn mcap_recordings_read_back_with_foxglove_schemas() {
-    let dir = tmp("mcap");
+    let tmp = common::temp_dir("ros-mcap");
+    let dir = tmp.path().to_path_buf();
     let (mut h, recs) = drive(10.0);
     let g = lidar_ins::geo::Geodetic::new(DATUM[0], DATUM[1], DATUM[2]).unwrap();
     h.datum = Some(lidar_ins::geo::Datum::new(g).unwrap());

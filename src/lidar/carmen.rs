@@ -333,13 +333,15 @@ fn facts(scans: &[CarmenScan], threshold: f64, saturation_detected: bool) -> Log
     }
 }
 
-/// Extractor settings for these SICK-class logs (1° beams, centimetre ranges); σ_R is learned,
-/// 2 cm its prior.
+/// Extractor settings for these SICK-class logs (1° beams, centimetre ranges); σ_R is learned
+/// across the log from the fits ([`super::NoiseMode::Learned`]), 2 cm its prior. (A scan's own
+/// estimate, [`super::NoiseMode::PerScan`], sees only the beam-to-beam part of these scanners'
+/// errors: 5 mm on intel against the fits' 7.4 mm, and fewer lines.)
 pub fn default_config() -> ExtractorConfig {
     ExtractorConfig {
         sigma_range_m: 0.02,
         sigma_angle_rad: 1e-3,
-        learn_noise: true,
+        noise: super::NoiseMode::Learned,
         ..ExtractorConfig::default()
     }
 }
@@ -362,8 +364,8 @@ pub struct LogReport {
     /// Lines of scan k with a line of scan k+1 within [`REDETECT_GATE`] (world frame).
     pub redetected_fraction: f64,
     pub non_finite_or_non_spd: usize,
-    /// The range-noise model the extractor used by the end of the log (learned when
-    /// `learn_noise`).
+    /// The range-noise model the extractor used by the end of the log (its last scan's, or
+    /// learned across the log: [`super::NoiseMode`]).
     pub sigma_range: super::noise::RangeNoiseReport,
 }
 

@@ -1,9 +1,10 @@
 //! The scan-to-lines pipeline of Sec. V-B, owning every buffer it needs.
 
+use super::fit::RangeSigma;
 use super::fit::{combine, fit_line, BeamNoise, FitConfig, FitError, LineFit, Sums};
 use super::gate::Chi2Gate;
 use super::merge::{along_gap, gap_allows_merge, gap_view, mahalanobis2, Candidate, MAX_PIECES};
-use super::noise::{PieceEvidence, RangeNoise, RangeNoiseReport};
+use super::noise::{scan_variances, PieceEvidence, RangeNoise, RangeNoiseReport, ScanNoiseScratch};
 use super::scan::{to_points, InvalidCounts, Points, Scan, TrigTable};
 use super::segment::{breakpoints, split};
 use crate::conventions::TimeNs;
@@ -42,9 +43,29 @@ pub struct ExtractorConfig {
     pub merge_prob: f64,
     /// Pieces farther apart than this along the line merge only across an occluder (m).
     pub merge_max_gap_m: f64,
-    /// Learn σ_R(r) from the fits (`sigma_range_m` is then the prior). Off keeps every scan
-    /// independent of the ones before (sharded workers give identical lines).
-    pub learn_noise: bool,
+    /// Where σ_R(r) comes from; `sigma_range_m` is its prior unless `configured`.
+    pub noise: NoiseMode,
+}
+
+/// Where the extractor's range noise σ_R(r) comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum NoiseMode {
+    /// `sigma_range_m` at every range, as configured.
+    #[default]
+    Configured,
+    /// Each scan's own σ_R(r) = c + m r from the triples of its consecutive returns
+    /// ([`super::noise::scan_variances`]), `sigma_range_m` a prior worth 10 triples: a wrong
+    /// `sigma_range_m` costs nothing once a scan has a few hundred returns on surfaces, and scans
+    /// stay independent (sharded workers give identical lines). For scanners whose errors are
+    /// white from beam to beam (the simulator's); real scanners' errors correlate between
+    /// neighbouring beams, which the triples do not see but the fits do (CARMEN intel: 5 mm
+    /// against 7.4 mm). Not the default: that, and it costs about as much as the rest of the
+    /// extraction (`bench extract`).
+    PerScan,
+    /// Learned across scans from the fitted pieces' χ² ([`RangeNoise`]); scans then depend on
+    /// the ones before, so sharded workers differ.
+    Learned,
 }
 
 impl Default for ExtractorConfig {
@@ -64,7 +85,7 @@ impl Default for ExtractorConfig {
             line_quality_prob: 0.999,
             merge_prob: 0.999,
             merge_max_gap_m: 1.5,
-            learn_noise: false,
+            noise: NoiseMode::default(),
         }
     }
 }
@@ -188,6 +209,7 @@ pub struct Extractor {
     noise: BeamNoise,
     range_noise: RangeNoise,
     evidence: Vec<PieceEvidence>,
+    scan_noise: ScanNoiseScratch,
     fit_cfg: FitConfig,
     merge_gate: f64,
     /// χ²(n − 2) quantiles of the line-quality test.
@@ -208,7 +230,7 @@ impl Extractor {
     pub fn new(cfg: ExtractorConfig) -> Result<Self, ConfigError> {
         cfg.validate()?;
         let noise = BeamNoise::uniform(cfg.sigma_range_m, cfg.sigma_angle_rad);
-        let range_noise = RangeNoise::new(cfg.sigma_range_m, cfg.learn_noise);
+        let range_noise = RangeNoise::new(cfg.sigma_range_m, cfg.noise == NoiseMode::Learned);
         let fit_cfg = FitConfig {
             tolerance: cfg.fit_tolerance,
             max_iterations: cfg.max_iterations,
@@ -219,6 +241,7 @@ impl Extractor {
             noise,
             range_noise,
             evidence: Vec::new(),
+            scan_noise: ScanNoiseScratch::default(),
             fit_cfg,
             merge_gate,
             quality_gate: Chi2Gate::new(cfg.line_quality_prob),
@@ -239,16 +262,44 @@ impl Extractor {
         &self.cfg
     }
 
-    /// The range-noise model in use (learned when `learn_noise`, else the configured σ_R).
+    /// The range-noise model: learned across scans when [`NoiseMode::Learned`], the last
+    /// scan's own when [`NoiseMode::PerScan`], else the configured σ_R.
     pub fn range_noise(&self) -> RangeNoiseReport {
-        self.range_noise.report()
+        let mut r = self.range_noise.report();
+        if self.cfg.noise == NoiseMode::PerScan {
+            r.sigma_m = std::array::from_fn(|b| {
+                let (lo, hi) = super::noise::bin_range(b);
+                self.noise.range.at(0.5 * (lo + hi.min(2.0 * lo + 1.0)))
+            });
+        }
+        r
+    }
+
+    /// σ_R at range `r` as the last scan was extracted with.
+    pub fn sigma_range_at(&self, r: f64) -> f64 {
+        self.noise.sigma_range_at(r)
+    }
+
+    /// Step 1b ([`NoiseMode::PerScan`]): this scan's σ_R(r) from its own returns, into every
+    /// point's noise terms.
+    fn estimate_scan_noise(&mut self, angle_increment: f64) {
+        let n = self.pts.len();
+        self.noise.range = scan_variances(
+            &self.pts.r[..n],
+            &self.pts.beam[..n],
+            angle_increment,
+            self.cfg.sigma_angle_rad,
+            self.cfg.sigma_range_m * self.cfg.sigma_range_m,
+            &mut self.scan_noise,
+        );
+        self.pts.assign_noise(&self.noise);
     }
 
     /// Fold this scan's piece fits into the learned noise and use it from the next scan on.
     fn learn_noise(&mut self) {
-        if self.cfg.learn_noise {
+        if self.cfg.noise == NoiseMode::Learned {
             self.range_noise.update(&mut self.evidence);
-            self.noise.range_var = self.range_noise.variances();
+            self.noise.range = RangeSigma::steps(self.range_noise.variances().map(f64::sqrt));
         }
     }
 
@@ -304,6 +355,9 @@ impl Extractor {
         if self.pts.len() < self.cfg.min_points {
             oc.reason = Some(NoLinesReason::TooFewValidReturns);
             return oc;
+        }
+        if self.cfg.noise == NoiseMode::PerScan {
+            self.estimate_scan_noise(scan.angle_increment);
         }
         self.segment(scan.angle_increment);
         oc.rejected_fit += self.fit_pieces();
@@ -557,5 +611,29 @@ impl Extractor {
             }
         }
         true
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The noise mode is spelled in configs as `schemas/extractor.md` documents it; a
+    /// misspelling is refused with the field's name.
+    #[test]
+    fn noise_modes_parse_as_documented() {
+        for (text, want) in [
+            ("configured", NoiseMode::Configured),
+            ("learned", NoiseMode::Learned),
+            ("per-scan", NoiseMode::PerScan),
+        ] {
+            let c: ExtractorConfig = toml::from_str(&format!("noise = \"{text}\"")).unwrap();
+            assert_eq!(c.noise, want);
+        }
+        assert_eq!(ExtractorConfig::default().noise, NoiseMode::Configured);
+        let e = toml::from_str::<ExtractorConfig>("noise = \"perscan\"").unwrap_err();
+        assert!(e.to_string().contains("noise"), "{e}");
+        let old = toml::from_str::<ExtractorConfig>("learn_noise = true").unwrap_err();
+        assert!(old.to_string().contains("learn_noise"), "{old}");
     }
 }

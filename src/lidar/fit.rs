@@ -11,10 +11,10 @@ use super::scan::Points;
 use crate::conventions::wrap_angle;
 use nalgebra::{Matrix2, Vector2};
 
-/// The range/bearing noise of eqn 22: σ_R² per range octave ([`super::noise::bin_of`]), σ_θ.
+/// The range/bearing noise of eqn 22: σ_R(r) ([`RangeSigma`]), σ_θ.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BeamNoise {
-    pub range_var: [f64; super::noise::BINS],
+    pub range: RangeSigma,
     pub sigma_angle: f64,
 }
 
@@ -22,7 +22,7 @@ impl BeamNoise {
     /// The same σ_R at every range.
     pub fn uniform(sigma_range: f64, sigma_angle: f64) -> Self {
         Self {
-            range_var: [sigma_range * sigma_range; super::noise::BINS],
+            range: RangeSigma::steps([sigma_range; super::noise::BINS]),
             sigma_angle,
         }
     }
@@ -30,7 +30,7 @@ impl BeamNoise {
     /// σ_R at range `r`.
     #[inline]
     pub fn sigma_range_at(&self, r: f64) -> f64 {
-        self.range_var[super::noise::bin_of(r)].sqrt()
+        self.range.at(r)
     }
 
     /// Variance of a point's distance to a line of unit normal at angle `phi` (eqn 25):
@@ -39,7 +39,8 @@ impl BeamNoise {
     pub fn distance_variance(&self, cphi: f64, sphi: f64, c: f64, s: f64, r: f64) -> f64 {
         let along = cphi * c + sphi * s; // N·u
         let across = -cphi * s + sphi * c; // N·u⊥
-        self.range_var[super::noise::bin_of(r)] * along * along
+        let sr = self.range.at(r);
+        sr * sr * along * along
             + self.sigma_angle * self.sigma_angle * r * r * across * across
             + 1e-12
     }
@@ -48,10 +49,45 @@ impl BeamNoise {
     /// scan (the noise may be learned between scans).
     pub fn point_terms(&self) -> NoiseTerms {
         NoiseTerms {
-            var: self.range_var,
-            sigma: self.range_var.map(f64::sqrt),
+            range: self.range,
             sa2: self.sigma_angle * self.sigma_angle,
         }
+    }
+}
+
+/// σ_R(r) = c + m r, `(c, m)` per range octave ([`super::noise::bin_of`]): a step per octave
+/// (learned across scans) or one line (a scan's own).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RangeSigma {
+    piece: [(f64, f64); super::noise::BINS],
+}
+
+impl RangeSigma {
+    /// Smallest σ_R: keeps every weight of eqn 29 finite.
+    const FLOOR: f64 = 1e-6;
+
+    /// σ_R constant within each octave.
+    pub fn steps(sigma: [f64; super::noise::BINS]) -> Self {
+        Self {
+            piece: sigma.map(|s| (s, 0.0)),
+        }
+    }
+
+    /// σ_R = c + m r at every range.
+    pub fn linear(c: f64, m: f64) -> Self {
+        Self::pieces([(c, m); super::noise::BINS])
+    }
+
+    /// σ_R = c + m r with `(c, m)` of each octave.
+    pub fn pieces(piece: [(f64, f64); super::noise::BINS]) -> Self {
+        Self { piece }
+    }
+
+    /// σ_R at range `r`.
+    #[inline]
+    pub fn at(&self, r: f64) -> f64 {
+        let (c, m) = self.piece[super::noise::bin_of(r)];
+        (c + m * r).max(Self::FLOOR)
     }
 }
 
@@ -62,8 +98,7 @@ impl BeamNoise {
 /// [`BeamNoise::sigma_range_at`], so both give the same bits.
 #[derive(Debug, Clone, Copy)]
 pub struct NoiseTerms {
-    var: [f64; super::noise::BINS],
-    sigma: [f64; super::noise::BINS],
+    range: RangeSigma,
     sa2: f64,
 }
 
@@ -81,10 +116,10 @@ pub struct PointTerms {
 impl NoiseTerms {
     #[inline]
     pub fn at(&self, r: f64) -> PointTerms {
-        let b = super::noise::bin_of(r);
+        let sigma_range = self.range.at(r);
         PointTerms {
-            var_range: self.var[b],
-            sigma_range: self.sigma[b],
+            var_range: sigma_range * sigma_range,
+            sigma_range,
             var_bearing: self.sa2 * r * r,
         }
     }
@@ -543,10 +578,19 @@ mod tests {
     /// The per-point terms of `NoiseTerms` give eqn 25 and σ_R bit for bit, in every octave.
     #[test]
     fn stored_terms_give_the_same_variance() {
-        let mut noise = BeamNoise::uniform(0.02, 2e-4);
-        for (b, v) in noise.range_var.iter_mut().enumerate() {
+        let mut sigma = [0.02; super::super::noise::BINS];
+        for (b, v) in sigma.iter_mut().enumerate() {
             *v *= 1.0 + 0.37 * b as f64;
         }
+        for range in [RangeSigma::steps(sigma), RangeSigma::linear(0.01, 0.0013)] {
+            check_stored_terms(BeamNoise {
+                range,
+                sigma_angle: 2e-4,
+            });
+        }
+    }
+
+    fn check_stored_terms(noise: BeamNoise) {
         let mut pts = Points::default();
         let ranges: Vec<f64> = (0..500).map(|k| 0.05 + 0.13 * k as f64).collect();
         pts.set_polar_for_test(&ranges, 0.0123, &noise);

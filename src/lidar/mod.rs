@@ -17,5 +17,7 @@ pub mod scan;
 pub mod segment;
 pub mod synth;
 
-pub use extractor::{ConfigError, ExtractedLine, Extractor, ExtractorConfig, ScanOutcome};
+pub use extractor::{
+    ConfigError, ExtractedLine, Extractor, ExtractorConfig, NoiseMode, ScanOutcome,
+};
 pub use scan::{InvalidCounts, Scan};

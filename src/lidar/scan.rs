@@ -225,6 +225,23 @@ impl Points {
         self.var_bearing[m] = t.var_bearing;
     }
 
+    /// Every point's noise terms of eqn 22 from `noise` again (its σ_R(r) was estimated from
+    /// these points).
+    pub fn assign_noise(&mut self, noise: &BeamNoise) {
+        let terms = noise.point_terms();
+        let n = self.n;
+        let (r, vr, sd, vb) = (
+            &self.r[..n],
+            &mut self.var_range[..n],
+            &mut self.sigma_range[..n],
+            &mut self.var_bearing[..n],
+        );
+        for m in 0..n {
+            let t = terms.at(r[m]);
+            (vr[m], sd[m], vb[m]) = (t.var_range, t.sigma_range, t.var_bearing);
+        }
+    }
+
     /// Make room for `n` points (grows the arrays once; later scans reuse them).
     fn ensure(&mut self, n: usize) {
         if self.x.len() < n {

@@ -267,15 +267,14 @@ mod tests {
     use super::*;
     use crate::geo::Geodetic;
 
-    /// A map path in a fresh temporary folder (kept for the test's process; the OS cleans
-    /// its temp space).
-    fn tmp(tag: &str) -> PathBuf {
+    /// A map path in a fresh temporary folder, removed with the guard.
+    fn tmp(tag: &str) -> (tempfile::TempDir, PathBuf) {
         let d = tempfile::Builder::new()
             .prefix(&format!("lidar-ins-datum-{tag}-"))
             .tempdir()
-            .unwrap()
-            .keep();
-        d.join("map.json")
+            .unwrap();
+        let p = d.path().join("map.json");
+        (d, p)
     }
 
     fn datum(lat: f64) -> Datum {
@@ -284,7 +283,7 @@ mod tests {
 
     #[test]
     fn a_file_without_datum_is_a_local_map() {
-        let p = tmp("old");
+        let (_dir, p) = tmp("old");
         let wall = Plane::vertical_wall(1, [10.0, 0.0], [10.0, 20.0], -8.0, 1.0);
         let old = serde_json::json!({"format": FORMAT, "version": 3, "planes": [wall]});
         std::fs::write(&p, old.to_string()).unwrap();
@@ -299,7 +298,7 @@ mod tests {
 
     #[test]
     fn the_datum_survives_writes_and_other_datums_are_refused() {
-        let p = tmp("anchored");
+        let (_dir, p) = tmp("anchored");
         let wall = Plane::vertical_wall(1, [10.0, 0.0], [10.0, 20.0], -8.0, 1.0);
         MapStore::create_anchored(&p, vec![wall], Some(datum(47.0))).unwrap();
         let back = read_map_file(&p).unwrap();
@@ -319,7 +318,7 @@ mod tests {
 
     #[test]
     fn an_invalid_datum_in_a_file_is_refused() {
-        let p = tmp("bad");
+        let (_dir, p) = tmp("bad");
         let bad = serde_json::json!({"format": FORMAT, "version": 0,
             "datum": {"origin": {"lat_deg": 95.0, "lon_deg": 0.0, "h_m": 0.0}}, "planes": []});
         std::fs::write(&p, bad.to_string()).unwrap();

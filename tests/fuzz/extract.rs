@@ -7,7 +7,7 @@ use super::engine::Target;
 use super::gen::{len, real};
 use super::seeds;
 use arbitrary::{Result, Unstructured};
-use lidar_ins::lidar::{ExtractedLine, Extractor, ExtractorConfig, Scan};
+use lidar_ins::lidar::{ExtractedLine, Extractor, ExtractorConfig, NoiseMode, Scan};
 use lidar_ins::log::Record;
 
 pub fn target() -> Target {
@@ -163,7 +163,11 @@ fn config(u: &mut Unstructured) -> Result<ExtractorConfig> {
     } else {
         lidar_ins::lidar::carmen::default_config()
     };
-    c.learn_noise = u.ratio(1u8, 16)?;
+    c.noise = match u.int_in_range(0u8..=15)? {
+        0 => NoiseMode::Learned,
+        1 => NoiseMode::Configured,
+        _ => NoiseMode::PerScan,
+    };
     if u.ratio(1u8, 32)? {
         match u.int_in_range(0u8..=7)? {
             0 => c.sigma_range_m = real(u)?,
@@ -211,7 +215,7 @@ pub struct Extractors {
 impl Extractors {
     fn extract_twice(&mut self, cfg: ExtractorConfig, scans: &[Scan]) {
         let mut fresh;
-        let ex = if cfg.learn_noise {
+        let ex = if cfg.noise == NoiseMode::Learned {
             let Ok(e) = Extractor::new(cfg) else { return };
             fresh = e;
             &mut fresh
