@@ -6,7 +6,8 @@
 use lidar_ins::conventions::Vec3;
 use lidar_ins::map::update::{tile_of, Limits, MapOp, MapUpdate, TileVersion, UpdateAck};
 use lidar_ins::map::{Plane, Rect};
-use lidar_ins::store::{revert_update, MapBackend, StoreConfig};
+use lidar_ins::store::postgres::PgStore;
+use lidar_ins::store::{revert_update, MapBackend, Request, StoreConfig, StoreError};
 
 #[macro_use]
 mod common;
@@ -356,6 +357,293 @@ fn burst_kept(cfg: &StoreConfig, burst: &[MapUpdate], acks: &[UpdateAck], entrie
     }
 }
 
+/// A batch with refused updates in the middle: applied, a conflict (its tile changed by the
+/// first), an invalid plane, an `Add` of a plane that exists, applied, the first again (its
+/// answer), the first's id for another update, applied at the first's version, applied.
+fn mixed_batch() -> Vec<Request> {
+    let t0 = TileVersion {
+        tile: tile_of(&wall(1, 5.0, 10.0)),
+        version: 1,
+    };
+    let bad = Plane {
+        sigma_d: -1.0,
+        ..wall(300, 30.0, 4000.0)
+    };
+    let first = update("m-first", &[], vec![MapOp::Change(wall(1, 6.0, 10.0))]);
+    let ups = [
+        first.clone(),
+        update("m-conflict", &[], vec![MapOp::Retire(2)]),
+        update("m-invalid", &[], vec![MapOp::Add(bad)]),
+        update("m-exists", &[], vec![MapOp::Add(wall(20, 30.0, 8000.0))]),
+        update("m-north", &[], vec![MapOp::Retire(50)]),
+        first,
+        update("m-first", &[], vec![MapOp::Retire(4)]),
+        update("m-after", &[t0], vec![MapOp::Retire(2)]),
+        update("m-east", &[], vec![MapOp::Add(wall(400, 30.0, 6000.0))]),
+    ];
+    ups.into_iter()
+        .enumerate()
+        .map(|(k, up)| Request {
+            up,
+            time_ns: 100 + k as i64,
+            limits: Limits::default(),
+        })
+        .collect()
+}
+
+/// A second empty store of `cfg`'s backend (its folder, for SQLite), the city loaded.
+fn twin(cfg: &StoreConfig, tag: &str) -> (Box<dyn MapBackend>, Option<tempfile::TempDir>) {
+    let (c, dir) = match cfg {
+        StoreConfig::Sqlite { .. } => {
+            let (c, d) = sqlite_config(tag);
+            (c, Some(d))
+        }
+        StoreConfig::Postgres { .. } => (postgres_config(tag).unwrap(), None),
+    };
+    (loaded(&c), dir)
+}
+
+/// [`mixed_batch`] as one batch: each refused update answered for itself, the others applied,
+/// and the answers, history, planes and tiles exactly those of the same updates applied one by
+/// one on another store; the batch given again is answered the same and changes nothing.
+fn a_batch_answers_each_refusal_alone_as_one_by_one(cfg: &StoreConfig) {
+    let batch = mixed_batch();
+    let mut s = loaded(cfg);
+    let acks: Vec<UpdateAck> = s
+        .apply_batch(&batch)
+        .into_iter()
+        .map(Result::unwrap)
+        .collect();
+    let (v1, t1) = applied(&acks[0]);
+    assert_eq!(v1, 1);
+    assert_eq!(acks[1], UpdateAck::Conflict { tiles: t1 });
+    assert!(
+        rejected(acks[2].clone()).starts_with("plane 300: "),
+        "{:?}",
+        acks[2]
+    );
+    assert_eq!(
+        rejected(acks[3].clone()),
+        "plane 20: Add of a plane that exists"
+    );
+    assert_eq!(applied(&acks[4]).0, 2);
+    assert_eq!(
+        acks[5], acks[0],
+        "a repeated id in the batch: the first answer"
+    );
+    let why = rejected(acks[6].clone());
+    assert_eq!(why, "update id 'm-first' was used for another update");
+    assert_eq!((applied(&acks[7]).0, applied(&acks[8]).0), (3, 4));
+
+    let (mut one, _dir) = twin(cfg, "batch_twin");
+    let singly: Vec<UpdateAck> = batch
+        .iter()
+        .map(|r| one.apply(&r.up, r.time_ns, &r.limits).unwrap())
+        .collect();
+    assert_eq!(acks, singly, "the answers of one by one");
+    let whole = |s: &mut dyn MapBackend| (s.history(0).unwrap(), s.export().unwrap().planes);
+    let tiles = |s: &mut dyn MapBackend| s.region([2500.0, 3000.0], 4000.0).unwrap().tiles;
+    assert_eq!(whole(s.as_mut()), whole(one.as_mut()), "history and planes");
+    assert_eq!(tiles(s.as_mut()), tiles(one.as_mut()), "tile versions");
+    let before = whole(s.as_mut());
+    let again: Vec<UpdateAck> = s
+        .apply_batch(&batch)
+        .into_iter()
+        .map(Result::unwrap)
+        .collect();
+    assert_eq!(again, acks, "each id's first answer");
+    assert_eq!(whole(s.as_mut()), before, "nothing applied twice");
+}
+
+/// A PostgreSQL store on its own database, the city loaded and then `setup` run (triggers),
+/// with a client of the same database (for locks) and its connection string.
+fn pg_loaded(tag: &str, setup: &str) -> Option<(PgStore, ::postgres::Client, String)> {
+    let Some(StoreConfig::Postgres { url }) = postgres_config(tag) else {
+        return None;
+    };
+    let mut s = PgStore::open(&url).unwrap();
+    s.load(&lidar_ins::store::map_file(0, None, city()))
+        .unwrap();
+    let mut sql = ::postgres::Client::connect(&url, ::postgres::NoTls).unwrap();
+    sql.batch_execute(setup).unwrap();
+    Some((s, sql, url))
+}
+
+/// The ids of the store's history, oldest first.
+fn history_ids(s: &mut dyn MapBackend) -> Vec<String> {
+    s.history(0).unwrap().into_iter().map(|e| e.id).collect()
+}
+
+fn req(id: &str, ops: Vec<MapOp>) -> Request {
+    Request {
+        up: update(id, &[], ops),
+        time_ns: 1,
+        limits: Limits::default(),
+    }
+}
+
+/// A new wall `id` (above the city's 1..=50) far east, `k` km: each `k` in a tile of its own.
+fn far(id: u32, k: u32) -> MapOp {
+    MapOp::Add(wall(id, 30.0, 1000.0 * k as f64))
+}
+
+/// A statement failing in a batch (a trigger refusing plane 666 after the update wrote plane
+/// 665) fails that update alone, rolled back to its savepoint: PostgreSQL's aborted transaction
+/// goes on, the others are applied and nothing of the failed one is kept, not even its id.
+#[test]
+fn postgres_a_failing_statement_in_a_batch_fails_that_update_alone() {
+    let Some((mut s, mut sql, _)) = pg_loaded(
+        "batch_statement",
+        "CREATE FUNCTION refuse() RETURNS trigger LANGUAGE plpgsql AS $$ BEGIN \
+         IF NEW.id = 666 THEN RAISE EXCEPTION 'refused by the test'; END IF; RETURN NEW; END $$; \
+         CREATE TRIGGER refuse BEFORE INSERT ON planes FOR EACH ROW EXECUTE FUNCTION refuse();",
+    ) else {
+        return;
+    };
+    let batch = [
+        req("a", vec![far(110, 1)]),
+        req("fails", vec![far(665, 2), far(666, 2)]),
+        req("b", vec![far(120, 3)]),
+    ];
+    let a = s.apply_batch(&batch);
+    let why = format!("{:?}", a[1].as_ref().unwrap_err());
+    assert!(why.contains("refused by the test"), "{why}");
+    // the failed update had taken version 2 from the sequence: a gap, as when applied alone
+    assert_eq!(applied(a[0].as_ref().unwrap()).0, 1);
+    assert_eq!(applied(a[2].as_ref().unwrap()).0, 3);
+    assert_eq!(history_ids(&mut s), ["a", "b"]);
+    assert_eq!(
+        s.plane(665).unwrap(),
+        None,
+        "the failed update's first write undone"
+    );
+    let n: i64 = sql
+        .query_one("SELECT count(*) FROM acks WHERE id = 'fails'", &[])
+        .unwrap()
+        .get(0);
+    assert_eq!(
+        n, 0,
+        "a failed update is not recorded: sent again, it is applied"
+    );
+}
+
+/// A batch whose COMMIT fails (a deferred trigger refuses one update's history row at commit)
+/// answers every update with that error and keeps none of them; the same updates without the
+/// refused one are then applied (no id was recorded).
+#[test]
+fn postgres_a_batch_whose_commit_fails_acknowledges_none() {
+    let Some((mut s, _, _)) = pg_loaded(
+        "batch_commit",
+        "CREATE FUNCTION poison() RETURNS trigger LANGUAGE plpgsql AS $$ BEGIN \
+         IF NEW.id = 'poison' THEN RAISE EXCEPTION 'refused at commit by the test'; END IF; \
+         RETURN NULL; END $$; \
+         CREATE CONSTRAINT TRIGGER at_commit AFTER INSERT ON history \
+         DEFERRABLE INITIALLY DEFERRED FOR EACH ROW EXECUTE FUNCTION poison();",
+    ) else {
+        return;
+    };
+    let (a, b) = (req("a", vec![far(110, 1)]), req("b", vec![far(120, 3)]));
+    let poison = req("poison", vec![far(130, 2)]);
+    let answers = s.apply_batch(&[a.clone(), poison, b.clone()]);
+    for r in &answers {
+        // the server's message is in the error's Debug (its Display says only "db error")
+        let e = r.as_ref().unwrap_err();
+        assert!(matches!(e, StoreError::Batch(_)), "one shared error: {e:?}");
+        assert!(
+            format!("{e:?}").contains("refused at commit by the test"),
+            "{e:?}"
+        );
+    }
+    assert!(s.history(0).unwrap().is_empty(), "none kept");
+    assert_eq!(s.plane(110).unwrap(), None);
+    let answers = s.apply_batch(&[a, b]);
+    assert!(answers
+        .iter()
+        .all(|r| matches!(r, Ok(UpdateAck::Applied { .. }))));
+}
+
+/// Another transaction holds tile [3, 0] and then waits for tile [0, 0], which the batch's
+/// first update holds while its second waits for [3, 0]: PostgreSQL breaks the deadlock by
+/// failing the batch's wait, and the batch commits its first update there (the other goes on,
+/// no error of its own) and applies its second in a new transaction, after the other's.
+#[test]
+fn postgres_a_batch_in_a_deadlock_commits_what_it_did_and_goes_on() {
+    let Some((mut s, mut sql, url)) = pg_loaded("batch_deadlock", "") else {
+        return;
+    };
+    let lock = |n: i32| format!("SELECT 1 FROM tiles WHERE tile_n = {n} AND tile_e = 0 FOR UPDATE");
+    let mut other = sql.transaction().unwrap();
+    other.batch_execute(&lock(3)).unwrap();
+    let batch = [
+        req("south", vec![MapOp::Change(wall(1, 6.0, 10.0))]),
+        req("north", vec![MapOp::Change(wall(10, 906.0, 10.0))]),
+    ];
+    let mut watch = ::postgres::Client::connect(&url, ::postgres::NoTls).unwrap();
+    let answers = std::thread::scope(|sc| {
+        let batcher = sc.spawn(|| s.apply_batch(&batch));
+        let t0 = std::time::Instant::now();
+        while !waits_for_a_lock(&mut watch) {
+            assert!(
+                t0.elapsed().as_secs() < 10,
+                "the batch never waited for [3, 0]"
+            );
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
+        other.batch_execute(&lock(0)).expect("the batch gave way");
+        other.commit().unwrap();
+        batcher.join().unwrap()
+    });
+    let versions: Vec<u64> = answers
+        .iter()
+        .map(|a| applied(a.as_ref().unwrap()).0)
+        .collect();
+    assert_eq!(versions, [1, 2]);
+    assert_eq!(history_ids(&mut s), ["south", "north"]);
+}
+
+/// A batch on a connection the server closed (`pg_terminate_backend`) goes through on a new
+/// one, each update applied once.
+#[test]
+fn postgres_a_batch_on_a_closed_connection_is_applied_on_a_new_one() {
+    let Some((mut s, mut sql, _)) = pg_loaded("batch_reconnect", "") else {
+        return;
+    };
+    terminate_others(&mut sql);
+    let answers = s.apply_batch(&[req("a", vec![far(110, 1)]), req("b", vec![far(120, 3)])]);
+    let versions: Vec<u64> = answers
+        .iter()
+        .map(|a| applied(a.as_ref().unwrap()).0)
+        .collect();
+    assert_eq!((versions, s.reconnects), (vec![1, 2], 1));
+    assert_eq!(history_ids(&mut s), ["a", "b"]);
+}
+
+/// Close, from the server, the one other session of `sql`'s database: the store's.
+fn terminate_others(sql: &mut ::postgres::Client) {
+    let n: i64 = sql
+        .query_one(
+            "SELECT count(pg_terminate_backend(pid)) FROM pg_stat_activity \
+             WHERE datname = current_database() AND pid <> pg_backend_pid()",
+            &[],
+        )
+        .unwrap()
+        .get(0);
+    assert_eq!(n, 1, "the store's one connection");
+}
+
+/// Is a session of this database (other than `watch`'s) waiting for a row lock?
+fn waits_for_a_lock(watch: &mut ::postgres::Client) -> bool {
+    watch
+        .query_one(
+            "SELECT count(*) FROM pg_stat_activity WHERE datname = current_database() \
+             AND pid <> pg_backend_pid() AND wait_event_type = 'Lock'",
+            &[],
+        )
+        .unwrap()
+        .get::<_, i64>(0)
+        > 0
+}
+
 /// The server closes the store's connection, as a restart or a fail-over does (here
 /// `pg_terminate_backend`, a real server-side close): the next query and the next update go
 /// through on a new connection, and the update, sent again, is still applied once.
@@ -369,18 +657,8 @@ fn postgres_a_connection_the_server_closed_is_opened_again() {
         .unwrap();
     let before = ids(&mut s, [0.0, 0.0], 50.0);
     assert!(!before.is_empty());
-    let terminate = || {
-        let mut admin = ::postgres::Client::connect(&url, ::postgres::NoTls).unwrap();
-        let n: i64 = admin
-            .query_one(
-                "SELECT count(pg_terminate_backend(pid)) FROM pg_stat_activity \
-                 WHERE datname = current_database() AND pid <> pg_backend_pid()",
-                &[],
-            )
-            .unwrap()
-            .get(0);
-        assert_eq!(n, 1, "the store's one connection");
-    };
+    let terminate =
+        || terminate_others(&mut ::postgres::Client::connect(&url, ::postgres::NoTls).unwrap());
     terminate();
     assert_eq!(ids(&mut s, [0.0, 0.0], 50.0), before);
     assert_eq!(s.reconnects, 1);
@@ -405,6 +683,7 @@ on_both_backends!(
     concurrent_senders_on_distinct_tiles,
     a_burst_of_senders_is_answered_each_and_every_ack_kept,
     a_burst_through_the_map_server_over_zenoh_is_answered_and_kept,
+    a_batch_answers_each_refusal_alone_as_one_by_one,
 );
 
 /// A map server on `cfg` over its own session listening on `port`: its stop and its task.

@@ -87,7 +87,7 @@ struct Write {
 /// server's memory without bound, as the loop that applied one at a time could not.
 const MAX_PENDING_UPDATES: usize = 4 * WRITE_BATCH;
 
-/// Updates the writer gives the store at once at most (SQLite commits up to 64 in one
+/// Updates the writer gives the store at once at most (both backends commit up to 64 in one
 /// transaction): bounds how long the first of them waits for its answer.
 const WRITE_BATCH: usize = 64;
 

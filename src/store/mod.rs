@@ -48,9 +48,9 @@ pub enum StoreError {
     /// A concurrent transaction changed what this one read; the backend tries again.
     #[error("{0}")]
     Retry(String),
-    /// The failure of a whole group commit (SQLite: several senders' updates in one
-    /// transaction), one shared error for each of them: none was acknowledged (the transaction
-    /// was not committed), and sending one again with the same id is safe.
+    /// The failure of a whole group commit (several senders' updates in one transaction:
+    /// [`MapBackend::apply_batch`]), one shared error for each of them: none was acknowledged
+    /// (the transaction was not committed), and sending one again with the same id is safe.
     #[error("{0}")]
     Batch(std::sync::Arc<StoreError>),
     /// The caller whose thread was applying this update's group commit panicked before it
@@ -180,7 +180,8 @@ pub trait MapBackend: Send {
     ) -> Result<UpdateAck, StoreError>;
     /// Apply several updates in order, each answered as [`MapBackend::apply`] answers it
     /// (every `Applied` durably committed before this returns): a backend that can commits
-    /// them together (SQLite: group commit), the others one at a time (this default).
+    /// them together (SQLite and PostgreSQL: group commit, a savepoint per update), the others
+    /// one at a time (this default).
     fn apply_batch(&mut self, batch: &[Request]) -> Vec<Result<UpdateAck, StoreError>> {
         batch
             .iter()
@@ -201,6 +202,46 @@ pub trait MapBackend: Send {
     fn passes(&mut self, after: u64, limit: usize) -> Result<PassPage, StoreError>;
     /// Delete the passes up to the newest one received before `before_ns`: the horizon after.
     fn prune_passes(&mut self, before_ns: i64) -> Result<u64, StoreError>;
+}
+
+/// Answers of a batch's updates, by their index in the batch.
+pub(crate) type Settled = Vec<(usize, Result<UpdateAck, StoreError>)>;
+
+/// A batch's answers by index, settled by `step` transaction after transaction: `step` is
+/// given the indices still unanswered, in order, and returns the answers its transaction
+/// settled (those it leaves go into the next one). A step must settle at least one answer,
+/// except a step that only opened a lost connection again (the backend allows one per batch):
+/// so the loop ends.
+pub(crate) fn settle_batch(
+    n: usize,
+    mut step: impl FnMut(&[usize]) -> Settled,
+) -> Vec<Result<UpdateAck, StoreError>> {
+    let mut answers: Vec<Option<Result<UpdateAck, StoreError>>> = (0..n).map(|_| None).collect();
+    loop {
+        let open: Vec<usize> = (0..n).filter(|&i| answers[i].is_none()).collect();
+        if open.is_empty() {
+            break;
+        }
+        for (i, a) in step(&open) {
+            answers[i] = Some(a);
+        }
+    }
+    answers
+        .into_iter()
+        .map(|a| a.expect("the loop ends when every update is answered"))
+        .collect()
+}
+
+/// The same failure for each of the `open` updates of a batch (the error itself for a batch of
+/// one): none of them was acknowledged, and each may be sent again under its id.
+pub(crate) fn share(e: StoreError, open: &[usize]) -> Settled {
+    if let [i] = open {
+        return vec![(*i, Err(e))];
+    }
+    let e = std::sync::Arc::new(e);
+    open.iter()
+        .map(|&i| (i, Err(StoreError::Batch(e.clone()))))
+        .collect()
 }
 
 /// One tile's row: the version of the last update that changed it, and its plane count.

@@ -4,6 +4,16 @@
 //! rows (`SELECT … FOR UPDATE`, sorted) so updates of different tiles run concurrently;
 //! versions come from a sequence (increasing, with gaps where a transaction rolled back).
 //!
+//! The map server's waiting updates are group-committed ([`MapBackend::apply_batch`]): one
+//! transaction, a savepoint per update (a refused or failed update is rolled back alone), one
+//! commit — one WAL flush for the batch, not one per update — and every answer only after it.
+//! A batch holds its tiles' locks until that commit, in its updates' order rather than sorted,
+//! so two replicas' batches can deadlock: PostgreSQL fails one wait, and that batch commits
+//! what it did and goes on in a new transaction (`PgStore::one_transaction`). Every update
+//! writes (its ack at least), so each savepoint is a subtransaction: the map server's 64 per
+//! batch fit the 64 a session keeps in shared memory (past it, other sessions' snapshots look
+//! them up in `pg_subtrans`).
+//!
 //! # The geometries' frame (said here only)
 //! The map frame G is a local NED plane, not a geodetic reference system, so footprints carry
 //! [`SRID`] 0 — PostGIS's "no reference system": plain Cartesian coordinates, in metres, with
@@ -28,8 +38,8 @@
 
 use super::{
     apply_in, evidence_bytes, evidence_from_bytes, footprint, from_json, map_file, meets,
-    plane_bytes, plane_from_bytes, tile_counts, to_json, HistoryEntry, MapBackend, Pass, PassPage,
-    Region, StoreError, Summary, TileRow, Txn,
+    plane_bytes, plane_from_bytes, settle_batch, share, tile_counts, to_json, HistoryEntry,
+    MapBackend, Pass, PassPage, Region, Request, Settled, StoreError, Summary, TileRow, Txn,
 };
 use crate::map::store::MapFile;
 use crate::map::update::{tile_of_point, Limits, MapUpdate, Tile, TileVersion, UpdateAck};
@@ -329,18 +339,19 @@ impl PgStore {
     }
 }
 
-struct PgTxn<'a> {
-    tx: Transaction<'a>,
+/// One update's reads and writes, in its own transaction or in a batch's (in a savepoint).
+struct PgTxn<'a, 'c> {
+    tx: &'a mut Transaction<'c>,
     statements: &'a mut Statements,
 }
 
-impl PgTxn<'_> {
+impl PgTxn<'_, '_> {
     fn st(&mut self, sql: &'static str) -> Result<Statement, StoreError> {
-        self.statements.get(&mut self.tx, sql)
+        self.statements.get(&mut *self.tx, sql)
     }
 }
 
-impl Txn for PgTxn<'_> {
+impl Txn for PgTxn<'_, '_> {
     fn prior_ack(&mut self, id: &str) -> Result<Option<(String, UpdateAck)>, StoreError> {
         let st = self.st("SELECT request, ack FROM acks WHERE id = $1")?;
         let row = self.tx.query_opt(&st, &[&id])?;
@@ -460,6 +471,10 @@ fn connection_lost(e: &StoreError) -> bool {
     }
 }
 
+/// Times an update that lost a race ([`retryable`]) is tried again before its error is the
+/// answer.
+const RETRIES: u32 = 5;
+
 fn retryable(e: &StoreError) -> bool {
     match e {
         StoreError::Retry(_) => true,
@@ -551,16 +566,17 @@ impl PgStore {
     ) -> Result<UpdateAck, StoreError> {
         let mut attempt = 0;
         loop {
+            let mut tx = self.client.transaction()?;
             let mut t = PgTxn {
-                tx: self.client.transaction()?,
+                tx: &mut tx,
                 statements: &mut self.statements,
             };
             match apply_in(&mut t, up, time_ns, limits) {
                 Ok(ack) => {
-                    t.tx.commit()?;
+                    tx.commit()?;
                     return Ok(ack);
                 }
-                Err(e) if retryable(&e) && attempt < 5 => attempt += 1,
+                Err(e) if retryable(&e) && attempt < RETRIES => attempt += 1,
                 Err(e) => return Err(e),
             }
         }
@@ -708,6 +724,130 @@ impl PgStore {
     }
 }
 
+/// What a batch has tried so far: each update's retries after a lost race, and whether the
+/// connection was opened again (once per batch, as [`PgStore::reconnecting`] does per call).
+struct Tries {
+    attempts: Vec<u32>,
+    reconnected: bool,
+}
+
+/// One update's outcome in a batch's transaction ([`in_savepoint`]).
+enum Step {
+    /// Its answer, or its own failure (its savepoint rolled back: no trace of it).
+    Done(Result<UpdateAck, StoreError>),
+    /// It lost a race to another transaction ([`retryable`]); its savepoint was rolled back.
+    Again(StoreError),
+    /// The transaction is unusable (the connection lost, a rollback refused).
+    Broken(StoreError),
+}
+
+/// A savepoint for the batch's first update; each next one releases the previous (kept until
+/// then: one round trip per update, not two) and opens its own.
+const FIRST_SAVEPOINT: &str = "SAVEPOINT an_update";
+const NEXT_SAVEPOINT: &str = "RELEASE an_update; SAVEPOINT an_update";
+
+/// One update of a batch in a savepoint of its own (`begin` opens it): an answered update keeps
+/// its writes and its tiles' locks until the batch commits; a failed one is rolled back to the
+/// savepoint, which also clears the aborted state PostgreSQL leaves after a failed statement,
+/// so the batch's others go on.
+fn in_savepoint(
+    tx: &mut Transaction<'_>,
+    statements: &mut Statements,
+    r: &Request,
+    begin: &str,
+) -> Step {
+    if let Err(e) = tx.batch_execute(begin) {
+        return Step::Broken(e.into());
+    }
+    let mut t = PgTxn {
+        tx: &mut *tx,
+        statements,
+    };
+    let e = match apply_in(&mut t, &r.up, r.time_ns, &r.limits) {
+        Ok(ack) => return Step::Done(Ok(ack)),
+        Err(e) => e,
+    };
+    match tx.batch_execute("ROLLBACK TO an_update") {
+        Err(_) => Step::Broken(e),
+        Ok(()) if retryable(&e) => Step::Again(e),
+        Ok(()) => Step::Done(Err(e)),
+    }
+}
+
+/// The batch's transactions, each on a live connection (a lost one opened again once per
+/// batch, the transaction then done again: nothing of it was acknowledged, and an update that
+/// did commit answers again with its recorded acknowledgement).
+impl PgStore {
+    /// One transaction over the `open` updates of `batch` ([`PgStore::one_transaction`]): the
+    /// answers it settles; when it failed as a whole (the commit, the connection), the same
+    /// error for each of them — none was acknowledged.
+    fn batch_step(&mut self, batch: &[Request], open: &[usize], tries: &mut Tries) -> Settled {
+        if self.client.is_closed() {
+            if let Err(e) = self.reopen() {
+                return share(e, open);
+            }
+        }
+        match self.one_transaction(batch, open, &mut tries.attempts) {
+            Ok(settled) => settled,
+            Err(e) if connection_lost(&e) && !tries.reconnected => {
+                tries.reconnected = true;
+                match self.reopen() {
+                    Ok(()) => Vec::new(),
+                    Err(e) => share(e, open),
+                }
+            }
+            Err(e) => share(e, open),
+        }
+    }
+
+    /// The `open` updates in order, each in its savepoint, then one commit; every answer is
+    /// given only once that commit succeeded. An update that lost a race to another replica's
+    /// transaction is tried again in place if it is the transaction's first answered one; after
+    /// others it ends the transaction there (those are committed, it and the rest go into the
+    /// next): its wait may be a deadlock on their locks, which trying again here would repeat.
+    fn one_transaction(
+        &mut self,
+        batch: &[Request],
+        open: &[usize],
+        attempts: &mut [u32],
+    ) -> Result<Settled, StoreError> {
+        let mut tx = self.client.transaction()?;
+        let (mut settled, mut acks) = (Vec::new(), Vec::new());
+        let mut begin = FIRST_SAVEPOINT;
+        for &i in open {
+            loop {
+                let step = in_savepoint(&mut tx, &mut self.statements, &batch[i], begin);
+                begin = NEXT_SAVEPOINT;
+                match step {
+                    Step::Done(Ok(ack)) => acks.push((i, ack)),
+                    Step::Done(Err(e)) => settled.push((i, Err(e))),
+                    Step::Again(_) if !acks.is_empty() => return commit(tx, settled, acks),
+                    Step::Again(_) if attempts[i] < RETRIES => {
+                        attempts[i] += 1;
+                        continue;
+                    }
+                    Step::Again(e) => settled.push((i, Err(e))),
+                    Step::Broken(e) => return Err(e),
+                }
+                break;
+            }
+        }
+        commit(tx, settled, acks)
+    }
+}
+
+/// Commit a batch's transaction, then its answers: the failures settled before, and the
+/// acknowledgements, which only a successful commit makes true.
+fn commit(
+    tx: Transaction<'_>,
+    mut settled: Settled,
+    acks: Vec<(usize, UpdateAck)>,
+) -> Result<Settled, StoreError> {
+    tx.commit()?;
+    settled.extend(acks.into_iter().map(|(i, a)| (i, Ok(a))));
+    Ok(settled)
+}
+
 /// Each operation on a live connection: a connection the server closed (a restart, a fail-over,
 /// an administrator's `pg_terminate_backend`) is opened again and the operation tried once more.
 /// Retrying `apply` is safe: an update that committed before the connection died answers the
@@ -732,6 +872,16 @@ impl MapBackend for PgStore {
         limits: &Limits,
     ) -> Result<UpdateAck, StoreError> {
         self.reconnecting(|s| s.apply_once(up, time_ns, limits))
+    }
+
+    /// The whole batch in one transaction ([`PgStore::batch_step`]): one commit (one WAL
+    /// flush) for the map server's waiting updates instead of one each.
+    fn apply_batch(&mut self, batch: &[Request]) -> Vec<Result<UpdateAck, StoreError>> {
+        let mut tries = Tries {
+            attempts: vec![0; batch.len()],
+            reconnected: false,
+        };
+        settle_batch(batch.len(), |open| self.batch_step(batch, open, &mut tries))
     }
 
     fn history(&mut self, after: u64) -> Result<Vec<HistoryEntry>, StoreError> {

@@ -8,8 +8,8 @@ mod group;
 
 use super::{
     apply_in, evidence_bytes, evidence_from_bytes, footprint, from_json, map_file, meets,
-    plane_bytes, plane_from_bytes, tile_counts, to_json, HistoryEntry, MapBackend, Pass, PassPage,
-    Region, Request, StoreError, Summary, TileRow, Txn,
+    plane_bytes, plane_from_bytes, settle_batch, share, tile_counts, to_json, HistoryEntry,
+    MapBackend, Pass, PassPage, Region, Request, StoreError, Summary, TileRow, Txn,
 };
 use crate::map::store::MapFile;
 use crate::map::update::{Limits, MapUpdate, Tile, TileVersion, UpdateAck};
@@ -448,20 +448,7 @@ impl Drop for WriteTxn<'_> {
 /// (its savepoint is rolled back); an error that ends the whole transaction (SQLite rolls back
 /// on a full disk, for one) fails that update, and the others are applied in a new one.
 fn apply_batch(c: &Connection, batch: &[Request]) -> Vec<Answer> {
-    let mut answers: Vec<Option<Answer>> = batch.iter().map(|_| None).collect();
-    loop {
-        let open: Vec<usize> = (0..batch.len()).filter(|&i| answers[i].is_none()).collect();
-        if open.is_empty() {
-            break;
-        }
-        for (i, a) in one_transaction(c, batch, &open) {
-            answers[i] = Some(a);
-        }
-    }
-    answers
-        .into_iter()
-        .map(|a| a.expect("the loop ends when every update is answered"))
-        .collect()
+    settle_batch(batch.len(), |open| one_transaction(c, batch, open))
 }
 
 /// One transaction over the `open` updates of `batch`: the answers it settles — all of them,
@@ -513,17 +500,6 @@ fn in_savepoint(c: &Connection, base: u64, r: &Request) -> Result<Answer, StoreE
             Err(_) => Err(e),
         },
     }
-}
-
-/// The same failure for each of the `open` updates (the error itself for a batch of one).
-fn share(e: StoreError, open: &[usize]) -> Vec<(usize, Answer)> {
-    if let [i] = open {
-        return vec![(*i, Err(e))];
-    }
-    let e = Arc::new(e);
-    open.iter()
-        .map(|&i| (i, Err(StoreError::Batch(e.clone()))))
-        .collect()
 }
 
 /// The loaded map file's version (the first update's is one above it).
