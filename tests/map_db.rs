@@ -506,7 +506,7 @@ fn postgres_a_failing_statement_in_a_batch_fails_that_update_alone() {
         req("b", vec![far(120, 3)]),
     ];
     let a = s.apply_batch(&batch);
-    let why = format!("{:?}", a[1].as_ref().unwrap_err());
+    let why = a[1].as_ref().unwrap_err().to_string();
     assert!(why.contains("refused by the test"), "{why}");
     // the failed update had taken version 2 from the sequence: a gap, as when applied alone
     assert_eq!(applied(a[0].as_ref().unwrap()).0, 1);
@@ -546,12 +546,12 @@ fn postgres_a_batch_whose_commit_fails_acknowledges_none() {
     let poison = req("poison", vec![far(130, 2)]);
     let answers = s.apply_batch(&[a.clone(), poison, b.clone()]);
     for r in &answers {
-        // the server's message is in the error's Debug (its Display says only "db error")
+        // the server's message is in the error's text, as a user reads it
         let e = r.as_ref().unwrap_err();
         assert!(matches!(e, StoreError::Batch(_)), "one shared error: {e:?}");
         assert!(
-            format!("{e:?}").contains("refused at commit by the test"),
-            "{e:?}"
+            e.to_string().contains("refused at commit by the test"),
+            "{e}"
         );
     }
     assert!(s.history(0).unwrap().is_empty(), "none kept");

@@ -275,11 +275,6 @@ impl Extractor {
         r
     }
 
-    /// σ_R at range `r` as the last scan was extracted with.
-    pub fn sigma_range_at(&self, r: f64) -> f64 {
-        self.noise.sigma_range_at(r)
-    }
-
     /// Step 1b ([`NoiseMode::PerScan`]): this scan's σ_R(r) from its own returns, into every
     /// point's noise terms.
     fn estimate_scan_noise(&mut self, angle_increment: f64) {

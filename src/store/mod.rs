@@ -26,7 +26,7 @@ use std::path::PathBuf;
 pub enum StoreError {
     #[error("sqlite: {0}")]
     Sqlite(#[from] rusqlite::Error),
-    #[error("postgres: {0}")]
+    #[error("postgres: {}", postgres_message(.0))]
     Postgres(#[from] ::postgres::Error),
     #[error("map store content: {0}")]
     Corrupt(String),
@@ -242,6 +242,21 @@ pub(crate) fn share(e: StoreError, open: &[usize]) -> Settled {
     open.iter()
         .map(|&i| (i, Err(StoreError::Batch(e.clone()))))
         .collect()
+}
+
+/// A PostgreSQL error as its server said it (the client's own Display of a server error is
+/// only "db error"): severity, message, SQLSTATE, and the detail and hint when given.
+fn postgres_message(e: &::postgres::Error) -> String {
+    let Some(db) = e.as_db_error() else {
+        return e.to_string();
+    };
+    let mut m = format!("{} {}: {}", db.severity(), db.code().code(), db.message());
+    for (label, part) in [("detail", db.detail()), ("hint", db.hint())] {
+        if let Some(p) = part {
+            m.push_str(&format!(" ({label}: {p})"));
+        }
+    }
+    m
 }
 
 /// One tile's row: the version of the last update that changed it, and its plane count.
