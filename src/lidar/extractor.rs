@@ -4,7 +4,9 @@ use super::fit::RangeSigma;
 use super::fit::{combine, fit_line, BeamNoise, FitConfig, FitError, LineFit, Sums};
 use super::gate::Chi2Gate;
 use super::merge::{along_gap, gap_allows_merge, gap_view, mahalanobis2, Candidate, MAX_PIECES};
-use super::noise::{scan_variances, PieceEvidence, RangeNoise, RangeNoiseReport, ScanNoiseScratch};
+use super::noise::{
+    scan_range_sigma, PieceEvidence, RangeNoise, RangeNoiseReport, ScanNoiseScratch,
+};
 use super::scan::{to_points, InvalidCounts, Points, Scan, TrigTable};
 use super::segment::{breakpoints, split};
 use crate::conventions::TimeNs;
@@ -55,7 +57,7 @@ pub enum NoiseMode {
     #[default]
     Configured,
     /// Each scan's own σ_R(r) = c + m r from the triples of its consecutive returns
-    /// ([`super::noise::scan_variances`]), `sigma_range_m` a prior worth 10 triples: a wrong
+    /// ([`super::noise::scan_range_sigma`]), `sigma_range_m` a prior worth 10 triples: a wrong
     /// `sigma_range_m` costs nothing once a scan has a few hundred returns on surfaces, and scans
     /// stay independent (sharded workers give identical lines). For scanners whose errors are
     /// white from beam to beam (the simulator's); real scanners' errors correlate between
@@ -279,7 +281,7 @@ impl Extractor {
     /// point's noise terms.
     fn estimate_scan_noise(&mut self, angle_increment: f64) {
         let n = self.pts.len();
-        self.noise.range = scan_variances(
+        self.noise.range = scan_range_sigma(
             &self.pts.r[..n],
             &self.pts.beam[..n],
             angle_increment,

@@ -181,7 +181,7 @@ const KNOT_TRIPLES: usize = 10;
 /// difference is wall geometry, not noise.
 const MAX_TAN_INCIDENCE: f64 = 3.0;
 
-/// Buffers of [`scan_variances`], kept between scans.
+/// Buffers of [`scan_range_sigma`], kept between scans.
 #[derive(Debug, Default, Clone)]
 pub struct ScanNoiseScratch {
     /// Per octave: `(q, b)` of each triple ([`triple`]), and the sum of their ranges.
@@ -197,9 +197,9 @@ pub struct ScanNoiseScratch {
 /// `b = (∂r/∂θ)² σ_θ²`. Curved surfaces (trees, poles) and corners add to a few triples only.
 /// Each octave's triples are reduced robustly (median, then means trimmed at 9σ); a line
 /// σ_R = c + m r through the octaves' estimates ([`line_through_octaves`]), scaled towards the
-/// prior by [`PRIOR_TRIPLES`], is the scan's model. A function of the scan only: sharded workers give identical
-/// lines.
-pub fn scan_variances(
+/// prior by [`PRIOR_TRIPLES`], is the scan's model. A function of the scan only: sharded
+/// workers give identical lines.
+pub fn scan_range_sigma(
     r: &[f64],
     beam: &[u32],
     angle_increment: f64,
@@ -421,7 +421,7 @@ mod tests {
             for (seed, truth) in [(1, 0.01), (2, 0.03), (3, 0.05)] {
                 let (r, beam) = wall(d, step, |_| truth, seed);
                 for prior in [0.5 * truth, truth, 2.0 * truth] {
-                    let v = scan_variances(&r, &beam, step, 0.0, prior * prior, &mut scratch);
+                    let v = scan_range_sigma(&r, &beam, step, 0.0, prior * prior, &mut scratch);
                     let s = v.at(d * 1.2);
                     assert!(
                         (s / truth - 1.0).abs() < tolerance,
@@ -446,7 +446,7 @@ mod tests {
         for k in (0..r.len()).step_by(40) {
             r[k] = if k < half { far[k] } else { near[k] };
         }
-        let v = scan_variances(&r, &beam, step, 0.0, 0.02 * 0.02, &mut scratch);
+        let v = scan_range_sigma(&r, &beam, step, 0.0, 0.02 * 0.02, &mut scratch);
         for (d, k) in [(2.2, half / 2), (17.0, half + half / 2)] {
             let b = bin_of(r[k]);
             let want = sigma(d / (-60f64.to_radians() + k as f64 * step).cos());
@@ -484,10 +484,10 @@ mod tests {
                     d / t.cos() + 0.01 * h
                 })
                 .collect();
-            with += scan_variances(&r, &beam, step, sa, 1e-4, &mut scratch)
+            with += scan_range_sigma(&r, &beam, step, sa, 1e-4, &mut scratch)
                 .at(d)
                 .powi(2);
-            without += scan_variances(&r, &beam, step, 0.0, 1e-4, &mut scratch)
+            without += scan_range_sigma(&r, &beam, step, 0.0, 1e-4, &mut scratch)
                 .at(d)
                 .powi(2);
         }
