@@ -156,7 +156,8 @@ fn real_scan_with(ranges: &[u8]) -> Scan {
 }
 
 /// The default configuration or the CARMEN one, now and then learning its noise (a fresh
-/// extractor per input, so that inputs stay independent) or with a field at or past its bound.
+/// extractor per input, so that inputs stay independent) or estimating it per scan, or with a
+/// field at or past its bound.
 fn config(u: &mut Unstructured) -> Result<ExtractorConfig> {
     let mut c = if u.arbitrary()? {
         ExtractorConfig::default()
@@ -165,8 +166,8 @@ fn config(u: &mut Unstructured) -> Result<ExtractorConfig> {
     };
     c.noise = match u.int_in_range(0u8..=15)? {
         0 => NoiseMode::Learned,
-        1 => NoiseMode::Configured,
-        _ => NoiseMode::PerScan,
+        1 | 2 => NoiseMode::PerScan,
+        _ => NoiseMode::Configured,
     };
     if u.ratio(1u8, 32)? {
         match u.int_in_range(0u8..=7)? {
