@@ -137,10 +137,7 @@ impl RangeNoise {
     }
 
     pub fn report(&self) -> RangeNoiseReport {
-        let mut lower = [0.0; BINS];
-        for (b, l) in lower.iter_mut().enumerate().skip(1) {
-            *l = (1u64 << (b - 1)) as f64;
-        }
+        let lower = std::array::from_fn(|b| bin_range(b).0);
         RangeNoiseReport {
             prior_sigma_m: self.prior_sigma,
             bin_lower_m: lower,
