@@ -99,6 +99,7 @@ pub fn bench_store(
     let load_s = t.elapsed().as_secs_f64();
     let t = Instant::now();
     let mut s = cfg.open()?;
+    s.warm_index()?;
     s.region([side_m / 2.0, side_m / 2.0], 100.0)?;
     let start_ms = t.elapsed().as_secs_f64() * 1e3;
     let (p50, p99, mean) = region_queries(s.as_mut(), side_m)?;

@@ -114,7 +114,12 @@ impl StoreWorker {
         let (ready_tx, ready) = oneshot::channel::<anyhow::Result<()>>();
         let s = serve.clone();
         std::thread::spawn(move || {
-            let mut store = match open_seeded(&s) {
+            // the reader's index warmed before the first answer (`MapBackend::warm_index`)
+            let opened = open_seeded(&s).and_then(|mut store| {
+                store.warm_index()?;
+                Ok(store)
+            });
+            let mut store = match opened {
                 Ok(s) => {
                     let _ = ready_tx.send(Ok(()));
                     s

@@ -169,6 +169,12 @@ pub trait MapBackend: Send {
     fn summary(&mut self) -> Result<Summary, StoreError>;
     /// The planes whose footprint meets the square `center ± radius` (north, east, m).
     fn region(&mut self, center: [f64; 2], radius: f64) -> Result<Region, StoreError>;
+    /// Ready this handle for region queries before it serves them: a backend whose index is
+    /// read through a memory map (SQLite) touches its pages once here, so that the first
+    /// queries of a new process do not each fault them in. The default does nothing.
+    fn warm_index(&mut self) -> Result<(), StoreError> {
+        Ok(())
+    }
     /// One plane by id (`None` when the store has no such plane).
     fn plane(&mut self, id: u32) -> Result<Option<Plane>, StoreError>;
     /// Apply `up` (see [`apply_in`]); `Applied` is returned only once durably committed.

@@ -225,6 +225,18 @@ impl MapBackend for SqliteStore {
         })
     }
 
+    /// Every page of the R*Tree's nodes, once (1 M planes: 66 MB, about 20 ms): a region
+    /// query walks several nodes, and in a new process each first touch of a page of the
+    /// memory map is a page fault, which made the p99 of its first 2000 queries 2–5× the
+    /// steady one. `count(*)` reads each node's page without decoding it.
+    fn warm_index(&mut self) -> Result<(), StoreError> {
+        self.conn
+            .query_row("SELECT count(*) FROM plane_index_node", [], |r| {
+                r.get::<_, i64>(0)
+            })?;
+        Ok(())
+    }
+
     fn plane(&mut self, id: u32) -> Result<Option<Plane>, StoreError> {
         let b: Option<Vec<u8>> = self
             .conn
@@ -628,6 +640,18 @@ mod tests {
     /// In one batch: applied, rejected (an Add of a plane that exists), applied, a conflict
     /// (tile [0, 0] changed by the first), the first again (its own answer), applied: each
     /// answered for itself, and the rejected one left no trace.
+    #[test]
+    fn warming_the_index_reads_it_and_changes_no_answer() {
+        let (mut s, _dir) = store();
+        let before = s.region([105.0, 20.0], 10.0).unwrap();
+        s.warm_index().unwrap();
+        assert_eq!(s.region([105.0, 20.0], 10.0).unwrap(), before);
+        assert_eq!(before.planes.len(), 1);
+        let empty_dir = tempfile::tempdir().unwrap();
+        let mut empty = SqliteStore::open(&empty_dir.path().join("map.db")).unwrap();
+        empty.warm_index().unwrap();
+    }
+
     #[test]
     fn a_rejected_update_in_a_batch_leaves_its_neighbours_applied() {
         let (mut s, _dir) = store();
