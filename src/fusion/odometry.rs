@@ -15,7 +15,7 @@
 //! (finite-difference checked in the tests).
 
 use super::filter::{Filter, Vec15};
-use crate::conventions::{idx, skew, Mat3, TimeNs, Vec3};
+use crate::conventions::{gravity_g, idx, ns_to_s, skew, Mat3, TimeNs, Vec3};
 use crate::ins::error_model::Mat15;
 use crate::ins::NavState;
 use nalgebra::{SMatrix, Vector2, Vector3};
@@ -30,10 +30,15 @@ pub const ODOMETRY_KEY: u8 = 250;
 pub struct OdometryConfig {
     /// `^I p_R`: the rear-axle centre (the point that does not slide) in I (m).
     pub rear_axle_m: Vec3,
-    /// White noise of one wheel-speed report (m/s), slip included.
+    /// White noise of one wheel-speed report (m/s), slip not included.
     pub sigma_speed_mps: f64,
     /// Quantization step of the reported speed (m/s): adds `q²/12` of variance.
     pub quantum_mps: f64,
+    /// Tyre slip: the fraction of the speed the wheels may misread per m/s² of horizontal
+    /// acceleration (braking and turning; longitudinal plus lateral).
+    pub slip_per_mps2: f64,
+    /// How long a slip lasts (s): a braking or a turn, not one report.
+    pub slip_tau_s: f64,
     /// Initial 1σ of the scale-factor error (fraction).
     pub scale_sigma: f64,
     /// Random walk of the scale-factor error (1/√s).
@@ -57,6 +62,8 @@ impl Default for OdometryConfig {
             rear_axle_m: Vec3::zeros(),
             sigma_speed_mps: 0.03,
             quantum_mps: 0.02,
+            slip_per_mps2: 1.5e-3,
+            slip_tau_s: 1.0,
             scale_sigma: 0.01,
             scale_walk_per_sqrt_s: 1.0e-5,
             nhc_sigma_lateral_mps: 0.05,
@@ -121,6 +128,8 @@ pub struct WheelScale {
     pub s_hat: f64,
     pub p_ss: f64,
     pub p_xs: Vec15,
+    /// The last wheel-speed report's time: the interval its slip share is spread over.
+    pub last_report_ns: Option<TimeNs>,
 }
 
 impl WheelScale {
@@ -129,6 +138,7 @@ impl WheelScale {
             s_hat: 0.0,
             p_ss: sigma * sigma,
             p_xs: Vec15::zeros(),
+            last_report_ns: None,
         }
     }
 
@@ -164,6 +174,23 @@ pub fn wheel_speed_model(
         hv.fixed_rows::<1>(0) * (1.0 + s_hat),
         v.x,
     )
+}
+
+/// The acceleration of I in I from a specific force `f` (`f - b_a + Rᵀ g`, NED: g down).
+pub fn acceleration_i(x: &NavState, f_i: &Vec3, gravity: f64) -> Vec3 {
+    f_i - x.b_a + x.q_g_i.inverse() * gravity_g(gravity)
+}
+
+/// Variance of one wheel-speed report: the sensor's white noise, its quantization (`q²/12`) and
+/// tyre slip. Slip is not white: it lasts as long as the braking or the turn (τ), so over
+/// reports `dt` apart a slip of `σ_slip = k (|a_x| + |a_y|) v` is covered by a white variance
+/// `σ_slip² τ / dt`. Proportional to the acceleration the IMU measures, it vanishes when the
+/// car cruises, where one constant σ sized for the hardest braking made each report about 10×
+/// less certain than it is (wheel-speed NIS 0.008 per update).
+pub fn wheel_speed_variance(c: &OdometryConfig, accel_i: &Vec3, speed_mps: f64, dt_s: f64) -> f64 {
+    let dt = dt_s.clamp(1e-3, c.slip_tau_s.max(1e-3));
+    let slip = c.slip_per_mps2 * (accel_i.x.abs() + accel_i.y.abs()) * speed_mps.abs();
+    c.sigma_speed_mps.powi(2) + c.quantum_mps.powi(2) / 12.0 + slip * slip * c.slip_tau_s / dt
 }
 
 /// NHC: the predicted lateral and vertical rear-axle velocity and their `H`.
@@ -206,11 +233,31 @@ impl Filter {
         let c = self.cfg.odometry.clone();
         let s_hat = self.wheel.as_ref().map_or(0.0, |s| s.s_hat);
         let (z_hat, h, hs) = wheel_speed_model(&self.x, &gyro, &c.rear_axle_m, s_hat);
-        let r = SMatrix::<f64, 1, 1>::new(c.sigma_speed_mps.powi(2) + c.quantum_mps.powi(2) / 12.0);
+        let dt_s = self.wheel_report_interval_s(w.t_ns);
+        let r = SMatrix::<f64, 1, 1>::new(wheel_speed_variance(&c, &self.accel_i(), hs, dt_s));
         let resid = SMatrix::<f64, 1, 1>::new(w.speed_mps - z_hat);
         let ha = SMatrix::<f64, 1, 1>::new(hs);
         self.gated_update(AidKind::WheelSpeed, &h, Some(&ha), &resid, &r)
             .map(|nis| (AidKind::WheelSpeed, nis))
+    }
+
+    /// Seconds since the previous wheel-speed report (the slip's time constant for the first),
+    /// and this report's time kept for the next.
+    fn wheel_report_interval_s(&mut self, t_ns: TimeNs) -> f64 {
+        let tau = self.cfg.odometry.slip_tau_s;
+        let Some(w) = self.wheel.as_mut() else {
+            return tau;
+        };
+        let dt = w.last_report_ns.map_or(tau, |t| ns_to_s(t_ns - t));
+        w.last_report_ns = Some(t_ns);
+        dt
+    }
+
+    /// The IMU's acceleration in I now, zero before the first sample.
+    fn accel_i(&self) -> Vec3 {
+        self.last_imu().map_or(Vec3::zeros(), |s| {
+            acceleration_i(&self.x, &s.accel, self.cfg.gravity)
+        })
     }
 
     /// NHC pseudo-measurement at the filter time: zero lateral and vertical rear-axle velocity.
@@ -362,5 +409,45 @@ mod tests {
         let (v, _) = rear_axle_velocity(&x, &Vec3::zeros(), &Vec3::zeros());
         // facing east, moving north: north is to the car's left (−y)
         assert!((v - Vec3::new(0.0, -10.0, 0.0)).norm() < 1e-9, "{v:?}");
+    }
+
+    /// At rest the accelerometer reads −g (up) and the acceleration is zero; braking (−x),
+    /// it is −x: a flipped gravity or bias sign fails.
+    #[test]
+    fn acceleration_signs() {
+        let x = NavState {
+            q_g_i: from_yaw_pitch_roll(1.1, 0.0, 0.0),
+            ..state()
+        };
+        let g = 9.8;
+        let rest = x.b_a + Vec3::new(0.0, 0.0, -g);
+        assert!(acceleration_i(&x, &rest, g).norm() < 1e-12);
+        let braking = rest + Vec3::new(-2.0, 0.0, 0.0);
+        let a = acceleration_i(&x, &braking, g);
+        assert!((a - Vec3::new(-2.0, 0.0, 0.0)).norm() < 1e-12, "{a:?}");
+    }
+
+    /// Cruising, a report is as certain as the sensor; a slip's share is spread over τ, so
+    /// the reports of one τ together weigh like one observation of the slip, at any rate.
+    #[test]
+    fn wheel_speed_variance_is_the_sensor_cruising_and_one_slip_per_tau() {
+        let c = OdometryConfig::default();
+        let sensor = c.sigma_speed_mps.powi(2) + c.quantum_mps.powi(2) / 12.0;
+        let cruise = wheel_speed_variance(&c, &Vec3::new(0.0, 0.0, 0.3), 12.0, 0.02);
+        assert!((cruise - sensor).abs() < 1e-15);
+        let braking = Vec3::new(-2.0, 0.5, 0.0);
+        let slip = c.slip_per_mps2 * 2.5 * 12.0;
+        for rate_hz in [20.0, 50.0, 100.0] {
+            let dt = 1.0 / rate_hz;
+            let share = wheel_speed_variance(&c, &braking, 12.0, dt) - sensor;
+            let weight_over_tau = (c.slip_tau_s / dt) / share;
+            assert!(
+                (weight_over_tau * slip * slip - 1.0).abs() < 1e-9,
+                "{rate_hz} Hz"
+            );
+        }
+        // a report after a gap longer than τ is one observation of the slip
+        let late = wheel_speed_variance(&c, &braking, 12.0, 30.0) - sensor;
+        assert!((late - slip * slip).abs() < 1e-12);
     }
 }

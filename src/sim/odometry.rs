@@ -90,17 +90,16 @@ impl OdometrySpec {
         Ok(())
     }
 
-    /// The filter's model of this sensor. Slip is not white: it lasts as long as the braking
-    /// or the turn (seconds), so at `rate_hz` reports per second a slip of `σ_slip` is covered
-    /// by a white σ of `σ_slip √(rate · τ)` with τ = 1 s; `σ_slip` is the slip at 2 m/s² and
-    /// 12 m/s (the shipped drives' largest braking and speed).
+    /// The filter's model of this sensor: its white noise, and slip as the filter models it
+    /// (`fusion::odometry::wheel_speed_variance`: proportional to the acceleration, lasting
+    /// τ = 1 s), bounding the braking and turn slip together.
     pub fn filter_config(&self) -> OdometryConfig {
         let d = OdometryConfig::default();
-        let slip = (self.brake_slip_per_mps2 + self.turn_slip_per_mps2) * 2.0 * 12.0;
-        let slip_white = slip * self.rate_hz.sqrt();
         OdometryConfig {
             rear_axle_m: Vec3::from(self.rear_axle_m),
-            sigma_speed_mps: self.sigma_speed_mps.hypot(slip_white).max(1e-3),
+            sigma_speed_mps: self.sigma_speed_mps.max(1e-3),
+            slip_per_mps2: self.brake_slip_per_mps2 + self.turn_slip_per_mps2,
+            slip_tau_s: 1.0,
             quantum_mps: self.quantum_mps,
             scale_sigma: self.scale_error_sigma.max(1e-4),
             scale_walk_per_sqrt_s: self.scale_walk_per_sqrt_s.max(1e-6),
