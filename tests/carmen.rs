@@ -198,6 +198,36 @@ fn real_scans_give_sane_lines() {
     }
 }
 
+/// Re-detection in the sensor frame does not depend on where the world origin is; in the world
+/// frame it does (ρ there carries φ's error times the distance from the origin along the line).
+#[test]
+fn sensor_frame_redetection_ignores_the_world_origin() {
+    let (path, _) = path_of(KNOWN[0].name);
+    let mut log = read_log(&path).unwrap();
+    log.scans.truncate(400);
+    let base = report("base", &log.scans, &default_config()).unwrap();
+    let (a, t) = (0.7f64, [500.0, -300.0]);
+    for s in &mut log.scans {
+        let [x, y, th] = s.pose;
+        s.pose = [
+            a.cos() * x - a.sin() * y + t[0],
+            a.sin() * x + a.cos() * y + t[1],
+            th + a,
+        ];
+    }
+    let moved = report("moved", &log.scans, &default_config()).unwrap();
+    eprintln!(
+        "sensor {} -> {}, world {} -> {}",
+        base.redetected_fraction_sensor,
+        moved.redetected_fraction_sensor,
+        base.redetected_fraction,
+        moved.redetected_fraction
+    );
+    assert!((base.redetected_fraction_sensor - moved.redetected_fraction_sensor).abs() < 2e-3);
+    assert!(base.redetected_fraction_sensor > 0.5);
+    assert!((base.redetected_fraction - moved.redetected_fraction).abs() > 0.02);
+}
+
 #[test]
 fn malformed_lines_are_errors_not_panics() {
     let o = CarmenOptions::default();

@@ -363,6 +363,10 @@ pub struct LogReport {
     pub median_mahalanobis_sq: f64,
     /// Lines of scan k with a line of scan k+1 within [`REDETECT_GATE`] (world frame).
     pub redetected_fraction: f64,
+    /// The same in the sensor frame of scan k+1 (scan k's lines moved there by the poses): the
+    /// world frame's ρ carries a line's φ error times the sensor's distance from the world
+    /// origin along the line, so that figure depends on where the origin is; this one does not.
+    pub redetected_fraction_sensor: f64,
     pub non_finite_or_non_spd: usize,
     /// The range-noise model the extractor used by the end of the log (its last scan's, or
     /// learned across the log: [`super::NoiseMode`]).
@@ -414,6 +418,18 @@ fn matched_d2(cur: &WorldLines, prev: &WorldLines, out: &mut Vec<f64>) {
     }
 }
 
+/// A world line in the sensor frame at `pose` (the inverse of [`to_world`]'s line), ρ ≥ 0.
+fn to_sensor(w: &Vector2<f64>, pose: [f64; 3]) -> Vector2<f64> {
+    let (s, c) = w.x.sin_cos();
+    let rho = w.y - (pose[0] * c + pose[1] * s);
+    let phi = w.x - pose[2];
+    if rho < 0.0 {
+        Vector2::new(wrap_angle(phi + std::f64::consts::PI), -rho)
+    } else {
+        Vector2::new(wrap_angle(phi), rho)
+    }
+}
+
 /// Lines of `prev` that have a counterpart in `cur` within [`REDETECT_GATE`].
 fn redetected(prev: &WorldLines, cur: &WorldLines) -> usize {
     let (dphi, drho) = REDETECT_GATE;
@@ -421,6 +437,19 @@ fn redetected(prev: &WorldLines, cur: &WorldLines) -> usize {
         .filter(|(p, _)| {
             cur.iter()
                 .any(|(c, _)| close(c, p, dphi.to_radians(), drho))
+        })
+        .count()
+}
+
+/// [`redetected`] in the sensor frame of the scan of `cur` (at `pose`).
+fn redetected_in_sensor(prev: &WorldLines, cur: &[ExtractedLine], pose: [f64; 3]) -> usize {
+    let (dphi, drho) = REDETECT_GATE;
+    prev.iter()
+        .filter(|(p, _)| {
+            let p = to_sensor(p, pose);
+            cur.iter().any(|l| {
+                finite_spd(l) && close(&Vector2::new(l.phi, l.rho), &p, dphi.to_radians(), drho)
+            })
         })
         .count()
 }
@@ -447,7 +476,7 @@ pub fn report(
     let mut prev: WorldLines = Vec::new();
     let (mut n_lines, mut valid, mut assigned, mut chi2, mut dof, mut bad) =
         (0usize, 0u64, 0u64, 0.0, 0.0, 0usize);
-    let (mut redetect_base, mut redetect_hit) = (0usize, 0usize);
+    let (mut redetect_base, mut redetect_hit, mut sensor_hit) = (0usize, 0usize, 0usize);
     let mut d2s = Vec::new();
     for s in scans {
         let oc = ex.extract(&s.scan, &mut lines);
@@ -467,6 +496,7 @@ pub fn report(
         matched_d2(&cur, &prev, &mut d2s);
         redetect_base += prev.len();
         redetect_hit += redetected(&prev, &cur);
+        sensor_hit += redetected_in_sensor(&prev, &lines, s.pose);
         prev = cur;
     }
     d2s.sort_by(|a, b| a.total_cmp(b));
@@ -481,6 +511,7 @@ pub fn report(
         median_mahalanobis: med.sqrt(),
         median_mahalanobis_sq: med,
         redetected_fraction: redetect_hit as f64 / redetect_base.max(1) as f64,
+        redetected_fraction_sensor: sensor_hit as f64 / redetect_base.max(1) as f64,
         non_finite_or_non_spd: bad,
         sigma_range: ex.range_noise(),
     })
