@@ -16,10 +16,17 @@ fn short(name: &str) -> Scenario {
 }
 
 fn monte_carlo(sc: &Scenario, aiding: Aiding, k: u64) -> Report {
+    monte_carlo_with_slip(sc, aiding, k, 1.0)
+}
+
+/// [`monte_carlo`] with the filter's tyre-slip coefficient scaled by `slip_scale` (the
+/// simulated car's unchanged): a user's value off by that factor.
+fn monte_carlo_with_slip(sc: &Scenario, aiding: Aiding, k: u64, slip_scale: f64) -> Report {
     let mut runs = Vec::new();
     let mut header = None;
     for seed in 0..k {
-        let (h, recs) = simulate(sc, 40 + seed, ScanPolicy::AidingOnly, 10.0).unwrap();
+        let (mut h, recs) = simulate(sc, 40 + seed, ScanPolicy::AidingOnly, 10.0).unwrap();
+        h.filter.odometry.slip_per_mps2 *= slip_scale;
         let out = run(&h, &recs, aiding, EPOCH_NS).unwrap();
         runs.push((score(&h, &recs, &out), out));
         header = Some(h);
@@ -29,12 +36,36 @@ fn monte_carlo(sc: &Scenario, aiding: Aiding, k: u64) -> Report {
 
 /// With GNSS, LIDAR, wheel speed and NHC on, position and attitude NEES lie in the 99% band of
 /// χ²(3K)/K, and no aid's NIS exceeds its χ² 95% quantile more often than 5% (+ slack): the
-/// wheel-speed σ is deliberately conservative (it covers slip that lasts seconds).
+/// wheel speed's slip share spreads a slip over the reports of τ (it lasts seconds).
 #[test]
 fn nees_and_nis_are_consistent_with_every_aid() {
+    assert_consistent_with_every_aid(1.0);
+}
+
+/// The same with the filter's tyre-slip coefficient 30% off either way (the simulated car's
+/// unchanged): the filter stays consistent and the outage figures stay within the targets.
+#[test]
+fn a_slip_coefficient_off_by_30_percent_keeps_every_aid_consistent() {
+    for scale in [0.7, 1.3] {
+        assert_consistent_with_every_aid(scale);
+    }
+}
+
+fn assert_consistent_with_every_aid(slip_scale: f64) {
     let sc = short("urban-canyon");
     let k = 4;
-    let rep = monte_carlo(&sc, Aiding::All, k);
+    let rep = monte_carlo_with_slip(&sc, Aiding::All, k, slip_scale);
+    eprintln!(
+        "slip x{slip_scale}: NEES {:.2} / {:.2}, outage lateral {:.4} m, along {:.4} m, aids {:?}",
+        rep.nees_pos_mean,
+        rep.nees_att_mean,
+        rep.outage.rms_lateral_m,
+        rep.outage.rms_along_m,
+        rep.aids
+            .iter()
+            .map(|a| (a.nis_mean_per_dof, a.nis_within_95))
+            .collect::<Vec<_>>()
+    );
     let (lo, hi) = chi2_mean_band(3.0, k as usize, 0.99);
     for (what, v) in [
         ("position", rep.nees_pos_mean),
@@ -42,7 +73,7 @@ fn nees_and_nis_are_consistent_with_every_aid() {
     ] {
         assert!(
             v > lo && v < hi,
-            "{what} NEES {v:.2} outside [{lo:.2}, {hi:.2}]"
+            "slip x{slip_scale}: {what} NEES {v:.2} outside [{lo:.2}, {hi:.2}]"
         );
     }
     let kinds: Vec<&str> = rep.aids.iter().map(|a| a.kind.as_str()).collect();
