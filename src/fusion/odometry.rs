@@ -188,9 +188,11 @@ pub fn acceleration_i(x: &NavState, f_i: &Vec3, gravity: f64) -> Vec3 {
 /// car cruises, where one constant σ sized for the hardest braking made each report about 10×
 /// less certain than it is (wheel-speed NIS 0.008 per update).
 pub fn wheel_speed_variance(c: &OdometryConfig, accel_i: &Vec3, speed_mps: f64, dt_s: f64) -> f64 {
-    let dt = dt_s.clamp(1e-3, c.slip_tau_s.max(1e-3));
+    // a negative or NaN τ would subtract variance: no slip share then
+    let tau = c.slip_tau_s.max(0.0);
+    let dt = dt_s.clamp(1e-3, tau.max(1e-3));
     let slip = c.slip_per_mps2 * (accel_i.x.abs() + accel_i.y.abs()) * speed_mps.abs();
-    c.sigma_speed_mps.powi(2) + c.quantum_mps.powi(2) / 12.0 + slip * slip * c.slip_tau_s / dt
+    c.sigma_speed_mps.powi(2) + c.quantum_mps.powi(2) / 12.0 + slip * slip * tau / dt
 }
 
 /// NHC: the predicted lateral and vertical rear-axle velocity and their `H`.
@@ -299,6 +301,10 @@ impl Filter {
             s += cross + cross.transpose() + ha * ha.transpose() * w.p_ss;
         }
         let s = (s + s.transpose()) * 0.5;
+        // a configured σ that is NaN or makes S indefinite is refused, not used
+        if s.cholesky().is_none() {
+            return Err(OdometryError::Singular);
+        }
         let si = s.try_inverse().ok_or(OdometryError::Singular)?;
         let nis = (resid.transpose() * si * resid)[0];
         if nis > self.aid_gates[M - 1] {
@@ -449,5 +455,13 @@ mod tests {
         // a report after a gap longer than τ is one observation of the slip
         let late = wheel_speed_variance(&c, &braking, 12.0, 30.0) - sensor;
         assert!((late - slip * slip).abs() < 1e-12);
+        // a τ configured negative or NaN adds no slip share and never subtracts variance
+        for tau in [-1.0, f64::NAN] {
+            let bad = OdometryConfig {
+                slip_tau_s: tau,
+                ..c.clone()
+            };
+            assert_eq!(wheel_speed_variance(&bad, &braking, 12.0, 0.02), sensor);
+        }
     }
 }
