@@ -441,15 +441,13 @@ fn redetected(prev: &WorldLines, cur: &WorldLines) -> usize {
         .count()
 }
 
-/// [`redetected`] in the sensor frame of the scan of `cur` (at `pose`).
-fn redetected_in_sensor(prev: &WorldLines, cur: &[ExtractedLine], pose: [f64; 3]) -> usize {
+/// [`redetected`] in the sensor frame of the scan at `pose`, whose lines are `cur` (φ, ρ).
+fn redetected_in_sensor(prev: &WorldLines, cur: &[Vector2<f64>], pose: [f64; 3]) -> usize {
     let (dphi, drho) = REDETECT_GATE;
     prev.iter()
         .filter(|(p, _)| {
             let p = to_sensor(p, pose);
-            cur.iter().any(|l| {
-                finite_spd(l) && close(&Vector2::new(l.phi, l.rho), &p, dphi.to_radians(), drho)
-            })
+            cur.iter().any(|c| close(c, &p, dphi.to_radians(), drho))
         })
         .count()
 }
@@ -484,6 +482,7 @@ pub fn report(
         valid += oc.valid as u64;
         assigned += oc.assigned_points as u64;
         let mut cur = Vec::with_capacity(lines.len());
+        let mut cur_sensor = Vec::with_capacity(lines.len());
         for l in &lines {
             if !finite_spd(l) {
                 bad += 1;
@@ -492,11 +491,12 @@ pub fn report(
             chi2 += l.chi2_per_dof * (l.n_points as f64 - 2.0);
             dof += l.n_points as f64 - 2.0;
             cur.push(to_world(l, s.pose));
+            cur_sensor.push(Vector2::new(l.phi, l.rho));
         }
         matched_d2(&cur, &prev, &mut d2s);
         redetect_base += prev.len();
         redetect_hit += redetected(&prev, &cur);
-        sensor_hit += redetected_in_sensor(&prev, &lines, s.pose);
+        sensor_hit += redetected_in_sensor(&prev, &cur_sensor, s.pose);
         prev = cur;
     }
     d2s.sort_by(|a, b| a.total_cmp(b));

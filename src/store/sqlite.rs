@@ -227,7 +227,7 @@ impl MapBackend for SqliteStore {
 
     /// Every page of the R*Tree's nodes, once (1 M planes: 66 MB, about 20 ms): a region
     /// query walks several nodes, and in a new process each first touch of a page of the
-    /// memory map is a page fault, which made the p99 of its first 2000 queries 2–5× the
+    /// memory map is a page fault, which made the p99 of its first 2000 queries up to 5× the
     /// steady one. `count(*)` reads each node's page without decoding it.
     fn warm_index(&mut self) -> Result<(), StoreError> {
         self.conn
