@@ -10,6 +10,10 @@
 //! Levelling at rest (eqn 2 with `a = 0`) makes `R̂ (f + b_a) = −g`: a horizontal accelerometer
 //! bias is indistinguishable from tilt. The initial covariance carries exactly that coupling:
 //! `δθ_x = (R̂ δb_a)_y / g`, `δθ_y = −(R̂ δb_a)_x / g`, so the filter can separate the two later.
+//! The gyro then turns the levelled attitude for the seconds of dead reckoning before the start:
+//! its bias error (`δθ̇ = −R δb_g`, eqn 15) and its white noise add tilt that no accelerometer
+//! bias explains. Without them `g δθ + R δb_a` would start exactly known, a direction of zero
+//! variance that the first walls (or a bump seen by them) turn into a confident wrong pitch.
 
 use crate::conventions::{
     dt_s, exp_so3, from_yaw_pitch_roll, idx, skew, yaw_pitch_roll, Mat3, Quat, TimeNs, Vec3,
@@ -472,7 +476,9 @@ impl Aligner {
 /// `dead_reckoned_s` is how long the state was dead-reckoned from the standstill. Levelling
 /// absorbs the horizontal accelerometer bias into tilt (the two cancel in eqn 2), but not the
 /// component along gravity: it integrates into vertical velocity, `δv = −ẑẑᵀ R δb_a T`
-/// (eqn 15's `∂δv̇/∂δb_a = −R`), 0.2 m/s after 7 s at a 0.03 m/s² bias.
+/// (eqn 15's `∂δv̇/∂δb_a = −R`), 0.2 m/s after 7 s at a 0.03 m/s² bias. Over the same `T` the
+/// gyro tilts the attitude, `δθ = −R δb_g T` plus a random walk of `σ_g √T`, and gravity
+/// turns that tilt into velocity, `δv̇ = g ẑ × δθ` (≈ 0.3 mrad and 1 cm/s after 7 s).
 pub fn initial_cov(
     pri: &AlignPriors,
     level: &Level,
@@ -482,8 +488,8 @@ pub fn initial_cov(
     vel_sigma: f64,
     dead_reckoned_s: f64,
 ) -> Mat15 {
-    // sources: δb_a (3), δψ (1), GNSS position (3), DR velocity (3), δb_g (3)
-    const NS: usize = 13;
+    // sources: δb_a (3), δψ (1), GNSS position (3), DR velocity (3), δb_g (3), gyro walk (3)
+    const NS: usize = 16;
     let mut j = SMatrix::<f64, 15, NS>::zeros();
     let mut sig = SMatrix::<f64, NS, 1>::zeros();
     // accelerometer bias and the tilt it was levelled into, rotated from H into G
@@ -521,14 +527,40 @@ pub fn initial_cov(
         .copy_from(&Mat3::identity());
     let sbg = (pri.gyro_noise / level.duration_s.max(1e-3).sqrt()).min(pri.gyro_bias_sigma);
     sig.fixed_rows_mut::<3>(10).fill(sbg);
+    add_gyro_tilt(&mut j, &mut sig, &r_g_i, g, pri.gyro_noise, dead_reckoned_s);
     let js = j * SMatrix::<f64, NS, NS>::from_diagonal(&sig.component_mul(&sig));
     let p = js * j.transpose();
     (p + p.transpose()) * 0.5
 }
 
+/// The gyro's share of the tilt after `t` s of dead reckoning (see [`initial_cov`]): the bias
+/// error (source columns 10–12) and the white-noise walk (13–15), each with the velocity that
+/// gravity gives it (`∫ g ẑ × δθ dt`: `T²/2` for the bias ramp, `T/2` for the walk).
+fn add_gyro_tilt<const NS: usize>(
+    j: &mut SMatrix<f64, 15, NS>,
+    sig: &mut SMatrix<f64, NS, 1>,
+    r_g_i: &Mat3,
+    g: f64,
+    gyro_noise: f64,
+    t: f64,
+) {
+    let t = t.max(0.0);
+    let g_z = skew(&Vec3::z()) * g;
+    j.fixed_view_mut::<3, 3>(idx::TH, 10)
+        .copy_from(&(-r_g_i * t));
+    j.fixed_view_mut::<3, 3>(idx::V, 10)
+        .copy_from(&(-g_z * r_g_i * (0.5 * t * t)));
+    j.fixed_view_mut::<3, 3>(idx::TH, 13)
+        .copy_from(&Mat3::identity());
+    j.fixed_view_mut::<3, 3>(idx::V, 13)
+        .copy_from(&(g_z * (0.5 * t)));
+    sig.fixed_rows_mut::<3>(13).fill(gyro_noise * t.sqrt());
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::conventions::attitude_error;
 
     #[test]
     fn procrustes_recovers_a_rotation() {
@@ -603,6 +635,77 @@ mod tests {
             miss < 0.05 * actual.norm() + 0.01,
             "{predicted} vs {actual}"
         );
+    }
+
+    /// One alignment with gyro white noise `gyro_noise` (rad/√s) and accelerometer bias `b_a`:
+    /// the aligned state and covariance and the true attitude at its time.
+    fn align_noisy(seed: u64, b_a: Vec3, gyro_noise: f64) -> (Aligned, Quat) {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, StandardNormal};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let mut n3 = || Vec3::from_fn(|_, _| StandardNormal.sample(&mut rng));
+        let (g, dt, t0) = (9.81, 5_000_000i64, 3_000_000_000i64);
+        let pri = AlignPriors {
+            accel_bias_sigma: 0.03,
+            gyro_bias_sigma: 5e-4,
+            gyro_noise,
+            gnss_lever_arm: Vec3::zeros(),
+            gravity: g,
+        };
+        let q = from_yaw_pitch_roll(0.5, 0.02, -0.01);
+        let a_g = Vec3::new(0.5f64.cos(), 0.5f64.sin(), 0.0);
+        let mut al = Aligner::new(AlignConfig::default(), pri);
+        for k in 0..4000i64 {
+            let t = k * dt;
+            let moving = (t - t0).max(0) as f64 * 1e-9;
+            let acc = if t >= t0 { a_g } else { Vec3::zeros() };
+            al.push_imu(&ImuSample {
+                t_ns: t,
+                gyro: n3() * (gyro_noise / 0.005f64.sqrt()),
+                accel: q.inverse() * (acc - Vec3::new(0.0, 0.0, g)) + b_a,
+            });
+            if k % 20 == 0 {
+                al.push_gnss(&GnssFix {
+                    t_ns: t,
+                    p_g_ant: a_g * 0.5 * moving * moving,
+                    sigma_h: 0.5,
+                    sigma_v: 1.0,
+                });
+            }
+            if let Some(a) = al.poll() {
+                return (a, q);
+            }
+        }
+        panic!("seed {seed}: no alignment");
+    }
+
+    /// Monte Carlo of the tilt that no accelerometer bias explains: the gyro's noise over the
+    /// standstill (its bias estimate) and over the dead reckoning. Given `δb_a`, the tilt error
+    /// must be distributed as `P_θθ − P_θb P_bb⁻¹ P_bθ` says (mean NEES 2 for the two tilt axes);
+    /// leaving the gyro out of `P₀` makes that conditional covariance singular, and this fails.
+    #[test]
+    fn the_gyro_tilt_beyond_the_accelerometer_bias_is_in_the_covariance() {
+        let (runs, gyro_noise) = (1000, 1e-4);
+        let mut nees = 0.0;
+        for seed in 0..runs {
+            let b_a = Vec3::new(0.02, -0.01, 0.03);
+            let (a, q) = align_noisy(seed, b_a, gyro_noise);
+            let dth = attitude_error(&q, &a.state.q_g_i);
+            let p = &a.cov;
+            let p_tt = p.fixed_view::<2, 2>(idx::TH, idx::TH);
+            let p_tb = p.fixed_view::<2, 3>(idx::TH, idx::BA);
+            let p_bb = p.fixed_view::<3, 3>(idx::BA, idx::BA).clone_owned();
+            let gain = p_tb * p_bb.try_inverse().unwrap();
+            let mean = gain * b_a;
+            let cov = p_tt - gain * p_tb.transpose();
+            let z = dth.fixed_rows::<2>(0) - mean;
+            let cov_inv = cov
+                .try_inverse()
+                .expect("no tilt variance beyond the accelerometer bias: the gyro's is missing");
+            nees += (z.transpose() * cov_inv * z)[0] / runs as f64;
+        }
+        // 1000 runs of χ²(2): the mean's 99.9% interval is about [1.79, 2.21]
+        assert!((1.79..2.21).contains(&nees), "tilt NEES given δb_a: {nees}");
     }
 
     #[test]
