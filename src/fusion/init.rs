@@ -586,43 +586,8 @@ mod tests {
     /// dead reckoning, the horizontal part turned by the tilt. A flipped sign fails this.
     #[test]
     fn the_accelerometer_bias_reaches_the_velocity_covariance() {
-        let g = 9.81;
         let b_a = Vec3::new(0.02, -0.01, 0.05);
-        let q = from_yaw_pitch_roll(0.5, 0.02, -0.01);
-        let a_g = Vec3::new(0.5f64.cos(), 0.5f64.sin(), 0.0);
-        let pri = AlignPriors {
-            accel_bias_sigma: 0.03,
-            gyro_bias_sigma: 5e-4,
-            gyro_noise: 1e-4,
-            gnss_lever_arm: Vec3::zeros(),
-            gravity: g,
-        };
-        let mut al = Aligner::new(AlignConfig::default(), pri);
-        let (dt, t0) = (5_000_000, 3_000_000_000);
-        let mut aligned = None;
-        for k in 0..4000i64 {
-            let t = k * dt;
-            let moving = (t - t0).max(0) as f64 * 1e-9;
-            let acc = if t >= t0 { a_g } else { Vec3::zeros() };
-            al.push_imu(&ImuSample {
-                t_ns: t,
-                gyro: Vec3::zeros(),
-                accel: q.inverse() * (acc - Vec3::new(0.0, 0.0, g)) + b_a,
-            });
-            if k % 20 == 0 {
-                al.push_gnss(&GnssFix {
-                    t_ns: t,
-                    p_g_ant: a_g * 0.5 * moving * moving,
-                    sigma_h: 0.5,
-                    sigma_v: 1.0,
-                });
-            }
-            if let Some(a) = al.poll() {
-                aligned = Some((a, a_g * moving));
-                break;
-            }
-        }
-        let (a, v_true) = aligned.expect("aligned");
+        let (a, _, v_true) = align_run(0, b_a, 1e-4, 0.0);
         let t_dr = dt_s(a.moving_since_ns, a.state.t_ns);
         assert!(t_dr > 3.0, "dead-reckoned {t_dr} s");
         let p_v_ba = a.cov.fixed_view::<3, 3>(idx::V, idx::BA);
@@ -637,9 +602,10 @@ mod tests {
         );
     }
 
-    /// One alignment with gyro white noise `gyro_noise` (rad/√s) and accelerometer bias `b_a`:
-    /// the aligned state and covariance and the true attitude at its time.
-    fn align_noisy(seed: u64, b_a: Vec3, gyro_noise: f64) -> (Aligned, Quat) {
+    /// One alignment: a 3 s standstill, then 1 m/s² along a heading, GNSS at 10 Hz, with
+    /// accelerometer bias `b_a` and gyro white noise `noise` (rad/√s; the prior says
+    /// `gyro_noise`): the aligned state and covariance, the true attitude and velocity.
+    fn align_run(seed: u64, b_a: Vec3, gyro_noise: f64, noise: f64) -> (Aligned, Quat, Vec3) {
         use rand::SeedableRng;
         use rand_distr::{Distribution, StandardNormal};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
@@ -661,7 +627,7 @@ mod tests {
             let acc = if t >= t0 { a_g } else { Vec3::zeros() };
             al.push_imu(&ImuSample {
                 t_ns: t,
-                gyro: n3() * (gyro_noise / 0.005f64.sqrt()),
+                gyro: n3() * (noise / 0.005f64.sqrt()),
                 accel: q.inverse() * (acc - Vec3::new(0.0, 0.0, g)) + b_a,
             });
             if k % 20 == 0 {
@@ -673,7 +639,7 @@ mod tests {
                 });
             }
             if let Some(a) = al.poll() {
-                return (a, q);
+                return (a, q, a_g * moving);
             }
         }
         panic!("seed {seed}: no alignment");
@@ -689,7 +655,7 @@ mod tests {
         let mut nees = 0.0;
         for seed in 0..runs {
             let b_a = Vec3::new(0.02, -0.01, 0.03);
-            let (a, q) = align_noisy(seed, b_a, gyro_noise);
+            let (a, q, _) = align_run(seed, b_a, gyro_noise, gyro_noise);
             let dth = attitude_error(&q, &a.state.q_g_i);
             let p = &a.cov;
             let p_tt = p.fixed_view::<2, 2>(idx::TH, idx::TH);
