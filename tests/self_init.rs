@@ -2,14 +2,15 @@
 //! on the shipped drives, the honesty of the initial covariance, and the map search from a
 //! coarse prior with unknown heading.
 
+mod common;
+
 use lidar_ins::app::map_search::bench_map_search;
 use lidar_ins::eval::init::{init_stats, judge, map_search_trial_inputs};
-use lidar_ins::eval::{score, EPOCH_NS};
+use lidar_ins::eval::score;
 use lidar_ins::fusion::init::InitMode;
 use lidar_ins::fusion::map_search::{search, SearchConfig};
 use lidar_ins::fusion::navigator::{NavEvent, NavigatorConfig, StartedBy};
 use lidar_ins::replay::Aiding;
-use lidar_ins::selfinit::run_self;
 use lidar_ins::sim::scenario::Scenario;
 use lidar_ins::sim::sensors::{simulate, ScanPolicy};
 
@@ -31,15 +32,7 @@ fn check_alignment(name: &str, k: u64, seconds: f64) {
             h.init_state.is_none(),
             "a self-init log carries no initial state"
         );
-        let r = run_self(
-            &h,
-            &recs,
-            Aiding::GnssLidar,
-            EPOCH_NS,
-            &NavigatorConfig::default(),
-            None,
-        )
-        .unwrap();
+        let r = common::run_from_data(&h, &recs, &NavigatorConfig::default(), None);
         assert!(
             matches!(
                 r.events.first(),

@@ -13,6 +13,12 @@
 //!   row are rejected (the two sensors disagree), or when the horizontal 1σ exceeds
 //!   `degraded_sigma_h_m`.
 //! - **Fused** otherwise. **Initializing** until the filter has a state.
+//!
+//! **Lost** holds until evidence from outside the LIDAR says the estimate is right again: a GNSS
+//! fix applied since, or a restart (a map search, a re-anchor). Once lost, a wrong estimate can
+//! fit the walls of the wrong block or street as well as the right one: on `urban-canyon` seed
+//! 163 with GNSS + LIDAR only, 64–100 m off in the outage, the windowed rules said `fused` for
+//! seconds at a time.
 
 use crate::conventions::{s_to_ns, TimeNs};
 use crate::stats::chi2_mean_band;
@@ -88,6 +94,8 @@ pub struct IntegrityMonitor {
     gnss_rejected_in_row: u32,
     started_ns: Option<TimeNs>,
     status: NavStatus,
+    /// Lost, and no GNSS fix applied since (see the module doc).
+    lost_latched: bool,
     /// `nis_bounds[n]`: the 99.9% bound of the mean of `n` χ²(2) NIS, memoized (a bisection
     /// each evaluation was 6% of a bag replay's time).
     nis_bounds: Vec<f64>,
@@ -102,6 +110,7 @@ impl IntegrityMonitor {
             gnss_rejected_in_row: 0,
             started_ns: None,
             status: NavStatus::Initializing,
+            lost_latched: false,
             nis_bounds: Vec::new(),
         }
     }
@@ -117,6 +126,7 @@ impl IntegrityMonitor {
         self.gnss_rejected_in_row = 0;
         self.started_ns = Some(t_ns);
         self.status = NavStatus::Degraded;
+        self.lost_latched = false;
     }
 
     /// One LIDAR update: lines extracted, associated, their NIS sum, whether planes were in view.
@@ -141,6 +151,7 @@ impl IntegrityMonitor {
         if accepted {
             self.gnss_applied.push_back(t_ns);
             self.gnss_rejected_in_row = 0;
+            self.lost_latched = false;
         } else {
             self.gnss_rejected_in_row += 1;
         }
@@ -192,7 +203,7 @@ impl IntegrityMonitor {
             || self.gnss_rejected_in_row >= self.cfg.lost_gnss_rejections_vouched;
         let full_window = now - t0 >= s_to_ns(self.cfg.window_s);
         let nis_high = assoc > 0 && nis / assoc as f64 > self.nis_mean_bound(assoc as usize);
-        self.status = if !(sigma_h_m <= self.cfg.lost_sigma_h_m)
+        let windowed = if !(sigma_h_m <= self.cfg.lost_sigma_h_m)
             || (full_window && (lidar_lost || gnss_lost))
         {
             NavStatus::Lost
@@ -206,6 +217,61 @@ impl IntegrityMonitor {
         } else {
             NavStatus::Fused
         };
+        self.lost_latched |= windowed == NavStatus::Lost;
+        self.status = if self.lost_latched {
+            NavStatus::Lost
+        } else {
+            windowed
+        };
         self.status
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const S: TimeNs = 1_000_000_000;
+
+    /// Feed `secs` of 5 Hz LIDAR epochs of 10 lines each, `assoc` of them associated at NIS 2.
+    fn lidar(m: &mut IntegrityMonitor, from_s: i64, secs: i64, assoc: u32) -> NavStatus {
+        let mut st = m.status();
+        for k in 0..secs * 5 {
+            let t = from_s * S + k * S / 5;
+            m.on_lidar(t, 10, assoc, 2.0 * assoc as f64, true);
+            st = m.evaluate(t, 0.5);
+        }
+        st
+    }
+
+    #[test]
+    fn lost_holds_until_a_gnss_fix_is_applied() {
+        let mut m = IntegrityMonitor::new(IntegrityConfig::default());
+        m.restart(0);
+        assert_eq!(lidar(&mut m, 0, 5, 10), NavStatus::Fused);
+        assert_eq!(
+            lidar(&mut m, 5, 5, 0),
+            NavStatus::Lost,
+            "lines stopped fitting"
+        );
+        // the lines fit again: a wrong estimate can fit a wrong street as well
+        assert_eq!(lidar(&mut m, 10, 10, 10), NavStatus::Lost, "latched");
+        m.on_gnss(20 * S, false);
+        assert_eq!(
+            m.evaluate(20 * S, 0.5),
+            NavStatus::Lost,
+            "a refused fix vouches for nothing"
+        );
+        m.on_gnss(21 * S, true);
+        assert_eq!(m.evaluate(21 * S, 0.5), NavStatus::Fused);
+    }
+
+    #[test]
+    fn a_restart_clears_lost() {
+        let mut m = IntegrityMonitor::new(IntegrityConfig::default());
+        m.restart(0);
+        assert_eq!(lidar(&mut m, 0, 5, 0), NavStatus::Lost);
+        m.restart(5 * S);
+        assert_eq!(lidar(&mut m, 5, 5, 10), NavStatus::Fused);
     }
 }

@@ -133,3 +133,21 @@ pub fn postgres_config(tag: &str) -> Option<lidar_ins::store::StoreConfig> {
         url: format!("{base} dbname={db}"),
     })
 }
+
+/// `log` replayed with GNSS + LIDAR from data only (no initial state), on the 10 Hz grid.
+pub fn run_from_data(
+    h: &Header,
+    recs: &[Record],
+    cfg: &lidar_ins::fusion::navigator::NavigatorConfig,
+    kidnap: Option<lidar_ins::selfinit::Kidnap>,
+) -> lidar_ins::selfinit::SelfRun {
+    lidar_ins::selfinit::run_self(
+        h,
+        recs,
+        lidar_ins::replay::Aiding::GnssLidar,
+        lidar_ins::eval::EPOCH_NS,
+        cfg,
+        kidnap,
+    )
+    .unwrap()
+}
