@@ -89,6 +89,14 @@ impl RangeSigma {
         let (c, m) = self.piece[super::noise::bin_of(r)];
         (c + m * r).max(Self::FLOOR)
     }
+
+    /// The σ_R of every finite range when it is one constant (a configured σ_R): then
+    /// `c + m r` is `c + 0` = `c` at any finite `r`, and [`Self::at`] gives these bits.
+    fn constant(&self) -> Option<f64> {
+        let (c, _) = self.piece[0];
+        let same = self.piece.iter().all(|&p| p == (c, 0.0));
+        same.then(|| c.max(Self::FLOOR))
+    }
 }
 
 /// A point's terms of eqn 22 by range octave: with them stored per point, every pass over the
@@ -121,6 +129,29 @@ impl NoiseTerms {
             var_range: sigma_range * sigma_range,
             sigma_range,
             var_bearing: self.sa2 * r * r,
+        }
+    }
+
+    /// [`Self::at`] of every (finite) range of `r`, column by column: each column is one
+    /// simple loop, and a constant σ_R (the configured one) is no per-point lookup at all.
+    pub fn fill(
+        &self,
+        r: &[f64],
+        var_range: &mut [f64],
+        sigma_range: &mut [f64],
+        var_bearing: &mut [f64],
+    ) {
+        for (vb, &r) in var_bearing.iter_mut().zip(r) {
+            *vb = self.sa2 * r * r;
+        }
+        if let Some(sigma) = self.range.constant() {
+            sigma_range[..r.len()].fill(sigma);
+            var_range[..r.len()].fill(sigma * sigma);
+            return;
+        }
+        for ((vr, sd), &r) in var_range.iter_mut().zip(sigma_range.iter_mut()).zip(r) {
+            *sd = self.range.at(r);
+            *vr = *sd * *sd;
         }
     }
 }

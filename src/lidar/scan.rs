@@ -228,17 +228,34 @@ impl Points {
     /// Every point's noise terms of eqn 22 from `noise` again (its σ_R(r) was estimated from
     /// these points).
     pub fn assign_noise(&mut self, noise: &BeamNoise) {
-        let terms = noise.point_terms();
         let n = self.n;
-        let (r, vr, sd, vb) = (
+        noise.point_terms().fill(
             &self.r[..n],
             &mut self.var_range[..n],
             &mut self.sigma_range[..n],
             &mut self.var_bearing[..n],
         );
-        for m in 0..n {
-            let t = terms.at(r[m]);
-            (vr[m], sd[m], vb[m]) = (t.var_range, t.sigma_range, t.var_bearing);
+    }
+
+    /// Store the valid returns `ranges` of beams `k..` as points `m..`, column by column (a
+    /// run of consecutive valid beams: every column a plain loop without index checks).
+    fn store_run(&mut self, m: usize, k: usize, ranges: &[f32], trig: &TrigTable) {
+        let (e, len) = (m + ranges.len(), ranges.len());
+        let (cos, sin) = (&trig.cos[k..k + len], &trig.sin[k..k + len]);
+        for (r, &v) in self.r[m..e].iter_mut().zip(ranges) {
+            *r = v as f64;
+        }
+        let r = &self.r[m..e];
+        for ((x, &r), &c) in self.x[m..e].iter_mut().zip(r).zip(cos) {
+            *x = r * c;
+        }
+        for ((y, &r), &s) in self.y[m..e].iter_mut().zip(r).zip(sin) {
+            *y = r * s;
+        }
+        self.cos[m..e].copy_from_slice(cos);
+        self.sin[m..e].copy_from_slice(sin);
+        for (b, k) in self.beam[m..e].iter_mut().zip(k as u32..) {
+            *b = k;
         }
     }
 
@@ -314,8 +331,8 @@ impl TrigTable {
 
 /// Polar to Cartesian for the valid returns of `scan`, counting the invalid ones by reason, with
 /// each point's noise terms of eqn 22 from `noise` ([`super::fit::NoiseTerms`]). The common case, a
-/// return inside the limits, is one range test; only invalid returns go through
-/// [`InvalidCounts::classify`] to find their reason.
+/// return inside the limits, is one range test; valid returns are stored a run of consecutive
+/// beams at a time, and only invalid ones go through [`InvalidCounts::classify`] for their reason.
 pub fn to_points(
     scan: &Scan,
     trig: &mut TrigTable,
@@ -325,38 +342,26 @@ pub fn to_points(
     trig.prepare(scan);
     let n = scan.ranges.len();
     out.ensure(n);
-    let mut bad = InvalidCounts::default();
     let (lo, hi) = (scan.range_min, scan.range_max);
-    let terms = noise.point_terms();
-    // every column cut to `n`: one index check (`m < n`) covers all nine stores
-    let (x, y, r_out, beam) = (
-        &mut out.x[..n],
-        &mut out.y[..n],
-        &mut out.r[..n],
-        &mut out.beam[..n],
-    );
-    let (cos, sin) = (&mut out.cos[..n], &mut out.sin[..n]);
-    let (vr, sd, vb) = (
-        &mut out.var_range[..n],
-        &mut out.sigma_range[..n],
-        &mut out.var_bearing[..n],
-    );
-    let mut m = 0;
-    for (k, ((&r, &c), &s)) in scan.ranges.iter().zip(&trig.cos).zip(&trig.sin).enumerate() {
-        let rf = r as f64;
-        // NaN fails every comparison and ±inf one of them (`hi` is finite), as in `classify`
-        let valid = rf > 0.0 && rf >= lo && rf < hi;
-        if !valid {
-            bad.classify(r, lo, hi);
-            continue;
+    // NaN fails every comparison and ±inf one of them (`hi` is finite), as in `classify`
+    let invalid = |r: &f32| {
+        let rf = *r as f64;
+        !(rf > 0.0 && rf >= lo && rf < hi)
+    };
+    let mut bad = InvalidCounts::default();
+    let (mut k, mut m) = (0, 0);
+    while k < n {
+        let run = &scan.ranges[k..];
+        let len = run.iter().position(invalid).unwrap_or(run.len());
+        out.store_run(m, k, &run[..len], trig);
+        (k, m) = (k + len, m + len);
+        if k < n {
+            bad.classify(scan.ranges[k], lo, hi);
+            k += 1;
         }
-        (x[m], y[m], r_out[m], beam[m]) = (rf * c, rf * s, rf, k as u32);
-        (cos[m], sin[m]) = (c, s);
-        let t = terms.at(rf);
-        (vr[m], sd[m], vb[m]) = (t.var_range, t.sigma_range, t.var_bearing);
-        m += 1;
     }
     out.n = m;
+    out.assign_noise(noise);
     bad
 }
 
@@ -398,6 +403,46 @@ mod tests {
         assert_eq!(&pts.beam[..pts.len()], &kept[..]);
         assert!(bad.nan > 0 && bad.infinite > 0 && bad.non_positive > 0);
         assert!(bad.below_min > 0 && bad.beyond_max > 0);
+    }
+
+    /// Points stored a run at a time carry the bits `NoiseTerms::at` gives point by point, for
+    /// a constant σ_R (the filled fast path), one per octave and one linear in range.
+    #[test]
+    fn run_stored_points_match_point_by_point_terms() {
+        use super::super::fit::RangeSigma;
+        let ranges: Vec<f32> = (0..1081)
+            .map(|k| {
+                if k % 13 == 0 {
+                    f32::NAN
+                } else {
+                    0.11 + 0.037 * k as f32
+                }
+            })
+            .collect();
+        let scan = scan_270(ranges);
+        let steps = std::array::from_fn(|b| 0.01 * (1.0 + b as f64));
+        for range in [
+            RangeSigma::steps([0.02; super::super::noise::BINS]),
+            RangeSigma::steps(steps),
+            RangeSigma::linear(0.004, 0.0017),
+        ] {
+            let noise = BeamNoise {
+                range,
+                sigma_angle: 3e-4,
+            };
+            let (mut trig, mut pts) = (TrigTable::default(), Points::default());
+            to_points(&scan, &mut trig, &noise, &mut pts);
+            for i in 0..pts.len() {
+                let k = pts.beam[i] as usize;
+                let r = scan.ranges[k] as f64;
+                let t = noise.point_terms().at(r);
+                let want = [r, r * trig.cos()[k], r * trig.sin()[k], t.var_range];
+                let got = [pts.r[i], pts.x[i], pts.y[i], pts.var_range[i]];
+                assert_eq!(got.map(f64::to_bits), want.map(f64::to_bits), "point {i}");
+                assert_eq!(pts.sigma_range[i].to_bits(), t.sigma_range.to_bits());
+                assert_eq!(pts.var_bearing[i].to_bits(), t.var_bearing.to_bits());
+            }
+        }
     }
 
     /// A 270° scan of 1081 beams, 0.1–40 m.
