@@ -21,16 +21,8 @@ pub fn breakpoints(
     if n == 0 {
         return;
     }
-    // sin Δφ / sin(λ − Δφ) for the common small beam gaps
-    let mut factor = [0.0f64; 8];
-    for (g, f) in factor.iter_mut().enumerate() {
-        let dphi = g as f64 * angle_increment;
-        *f = if dphi < lambda {
-            dphi.sin() / (lambda - dphi).sin()
-        } else {
-            f64::INFINITY
-        };
-    }
+    // the common small beam gaps, tabled
+    let factor: [Option<f64>; 8] = std::array::from_fn(|g| gap_factor(g, angle_increment, lambda));
     // the columns cut to `n`, so that indexing by `i < n` needs no checks
     let (x, y, r, sd, beam) = (
         &pts.x[..n],
@@ -42,24 +34,28 @@ pub fn breakpoints(
     let mut start = 0usize;
     for i in 1..n {
         let gap = (beam[i] - beam[i - 1]) as usize;
-        let dphi = gap as f64 * angle_increment;
-        let brk = if dphi >= lambda {
-            true
-        } else {
-            let f = match factor.get(gap) {
-                Some(&f) => f,
-                None => dphi.sin() / (lambda - dphi).sin(),
-            };
+        let f = match factor.get(gap) {
+            Some(&f) => f,
+            None => gap_factor(gap, angle_increment, lambda),
+        };
+        let brk = f.is_none_or(|f| {
             let dmax = r[i - 1] * f + k_sigma * sd[i - 1];
             let (dx, dy) = (x[i] - x[i - 1], y[i] - y[i - 1]);
             dx * dx + dy * dy > dmax * dmax
-        };
+        });
         if brk {
             runs.push((start as u32, i as u32));
             start = i;
         }
     }
     runs.push((start as u32, n as u32));
+}
+
+/// `sin Δφ / sin(λ − Δφ)` of [`breakpoints`] for a gap of `gap` beams; `None` when `Δφ ≥ λ`
+/// (always a break).
+fn gap_factor(gap: usize, angle_increment: f64, lambda: f64) -> Option<f64> {
+    let dphi = gap as f64 * angle_increment;
+    (dphi < lambda).then(|| dphi.sin() / (lambda - dphi).sin())
 }
 
 /// Whether every point of `[s, e)` lies within `k` noise σ (eqn 25) of the range's
