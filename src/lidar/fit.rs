@@ -301,11 +301,32 @@ impl PointWeight for UnitWeight {
 }
 
 /// `ρ² / P_rl` (eqns 24–25) from the line `(φ, ρ)` as `sin φ`, `cos φ`, `ρ²`.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Default, Clone, Copy)]
 struct LineWeight {
     sp: f64,
     cp: f64,
     rho2: f64,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl LineWeight {
+    /// [`PointWeight::pair`] of four points: the same operations in the same order.
+    #[inline]
+    #[target_feature(enable = "avx")]
+    fn quad(
+        &self,
+        c: super::quad::F4,
+        s: super::quad::F4,
+        vr: super::quad::F4,
+        vb: super::quad::F4,
+    ) -> super::quad::F4 {
+        use super::quad::F4;
+        let (cp, sp) = (F4::splat(self.cp), F4::splat(self.sp));
+        let along = cp.mul(c).add(sp.mul(s)); // N·u
+        let across = F4::splat(-self.cp).mul(s).add(sp.mul(c)); // N·u⊥
+        let var = vr.mul(along).mul(along).add(vb.mul(across).mul(across));
+        F4::splat(self.rho2).div(var.add(F4::splat(1e-12)))
+    }
 }
 
 impl PointWeight for LineWeight {
@@ -354,6 +375,7 @@ fn accumulate_tail(t: &mut Sums, w: f64, x: f64, y: f64) {
 /// each range goes to lane `l`, the remainder of each range to one tail chain; the lanes are
 /// added up at the end. The point arrays are walked in fixed groups of [`LANES`], so the loop
 /// carries no index checks and each pair of lanes is one packed operation.
+#[inline(always)]
 fn weighted_sums<'p>(pts: &'p Points, ranges: &[(u32, u32)], wt: &impl PointWeight) -> Sums {
     let mut acc: Lanes = [[F2::default(); 2]; 6];
     let mut tail = Sums::default();
@@ -383,22 +405,95 @@ fn weighted_sums<'p>(pts: &'p Points, ranges: &[(u32, u32)], wt: &impl PointWeig
         let [[l0, l1], [l2, l3]] = acc[k].map(F2::lanes);
         [l0, l1, l2, l3].iter().sum::<f64>()
     };
+    lanes_plus_tail(sum, &tail)
+}
+
+/// The sums `[sw, sx, sy, sxx, sxy, syy]` of the lanes (`lane_sum(k)`, each added up in lane
+/// order), plus the tail's.
+#[inline(always)]
+fn lanes_plus_tail(lane_sum: impl Fn(usize) -> f64, tail: &Sums) -> Sums {
     Sums {
-        sw: sum(0) + tail.sw,
-        sx: sum(1) + tail.sx,
-        sy: sum(2) + tail.sy,
-        sxx: sum(3) + tail.sxx,
-        sxy: sum(4) + tail.sxy,
-        syy: sum(5) + tail.syy,
+        sw: lane_sum(0) + tail.sw,
+        sx: lane_sum(1) + tail.sx,
+        sy: lane_sum(2) + tail.sy,
+        sxx: lane_sum(3) + tail.sxx,
+        sxy: lane_sum(4) + tail.sxy,
+        syy: lane_sum(5) + tail.syy,
     }
 }
 
-/// [`weighted_sums`] with the weights of `wt`: a division-free pass for unit weights.
+/// [`weighted_sums`] with the weights of `wt`: a division-free pass for unit weights, and the
+/// four lanes in one register ([`weighted_sums_quad`]) where the CPU has AVX (same bits).
 fn sums_for(pts: &Points, ranges: &[(u32, u32)], wt: &Weighting) -> Sums {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx") {
+        // SAFETY: the CPU has AVX, just detected
+        return unsafe { sums_for_avx(pts, ranges, wt) };
+    }
+    sums_for_baseline(pts, ranges, wt)
+}
+
+/// [`weighted_sums`] with the weights of `wt`, on the baseline target.
+fn sums_for_baseline(pts: &Points, ranges: &[(u32, u32)], wt: &Weighting) -> Sums {
     match &wt.line {
         Some(line) => weighted_sums(pts, ranges, line),
         None => weighted_sums(pts, ranges, &UnitWeight),
     }
+}
+
+/// [`sums_for`] on AVX: [`weighted_sums_quad`] with unit weights or those of the line.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+fn sums_for_avx(pts: &Points, ranges: &[(u32, u32)], wt: &Weighting) -> Sums {
+    match &wt.line {
+        Some(line) => weighted_sums_quad::<false>(pts, ranges, line),
+        None => weighted_sums_quad::<true>(pts, ranges, &LineWeight::default()),
+    }
+}
+
+/// [`weighted_sums`] with its four lanes in one AVX register ([`super::quad::F4`]): the same
+/// operations on the same lanes, summed in the same order, so the same bits. `UNIT`: the unit
+/// weights of the initialization, else those of `line`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+fn weighted_sums_quad<'p, const UNIT: bool>(
+    pts: &'p Points,
+    ranges: &[(u32, u32)],
+    line: &LineWeight,
+) -> Sums {
+    use super::quad::F4;
+    let mut acc = [F4::splat(0.0); 6];
+    let mut tail = Sums::default();
+    for &(a, b) in ranges {
+        let (a, b) = (a as usize, b as usize);
+        let whole = a + (b - a) / LANES * LANES;
+        let g = |v: &'p [f64]| v[a..whole].as_chunks::<LANES>().0.iter();
+        let columns = g(&pts.x)
+            .zip(g(&pts.y))
+            .zip(g(&pts.cos))
+            .zip(g(&pts.sin))
+            .zip(g(&pts.var_range))
+            .zip(g(&pts.var_bearing));
+        for (((((x, y), c), s), vr), vb) in columns {
+            let [x, y, c, s, vr, vb] = [x, y, c, s, vr, vb].map(|v| F4::load(v));
+            let w = if UNIT {
+                F4::splat(1.0)
+            } else {
+                line.quad(c, s, vr, vb)
+            };
+            let (wx, wy) = (w.mul(x), w.mul(y));
+            let terms = [w, wx, wy, wx.mul(x), wx.mul(y), wy.mul(y)];
+            for (a, t) in acc.iter_mut().zip(terms) {
+                *a = a.add(t);
+            }
+        }
+        for i in whole..b {
+            let (c, s, vr, vb) = (pts.cos[i], pts.sin[i], pts.var_range[i], pts.var_bearing[i]);
+            let w = if UNIT { 1.0 } else { line.one(c, s, vr, vb) };
+            accumulate_tail(&mut tail, w, pts.x[i], pts.y[i]);
+        }
+    }
+    lanes_plus_tail(|k| acc[k].lanes().iter().sum::<f64>(), &tail)
 }
 
 /// The triangular factor R of the QR factorization of `W^{1/2} A` (column-pivoted), and η.
@@ -618,6 +713,37 @@ mod tests {
                 range,
                 sigma_angle: 2e-4,
             });
+        }
+    }
+
+    /// The AVX weighted sums are the baseline's bit for bit: unit weights and line weights, on
+    /// ranges of every length modulo the four lanes, one range or several.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn avx_sums_are_the_baseline_sums() {
+        use rand::{Rng, SeedableRng};
+        if !std::arch::is_x86_feature_detected!("avx") {
+            eprintln!("no AVX here: nothing to compare");
+            return;
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let mut pts = Points::default();
+        let ranges: Vec<f64> = (0..700).map(|_| rng.random_range(0.2..40.0)).collect();
+        let noise = BeamNoise::uniform(0.02, 2e-4);
+        pts.set_polar_for_test(&ranges, 0.0061, &noise);
+        for trial in 0..200 {
+            let a = rng.random_range(0..600u32);
+            let pieces = [(a, a + 3 + trial % 37), (a + 50, a + 51 + trial % 11)];
+            let line = (rng.random_range(-3.1..3.1), rng.random_range(0.1..30.0));
+            for wt in [Weighting::new(None), Weighting::new(Some(line))] {
+                for r in [&pieces[..1], &pieces[..]] {
+                    let base = sums_for_baseline(&pts, r, &wt);
+                    // SAFETY: AVX detected above
+                    let avx = unsafe { sums_for_avx(&pts, r, &wt) };
+                    let bits = |s: Sums| [s.sw, s.sx, s.sy, s.sxx, s.sxy, s.syy].map(f64::to_bits);
+                    assert_eq!(bits(avx), bits(base), "ranges {r:?}, line {line:?}");
+                }
+            }
         }
     }
 

@@ -13,6 +13,8 @@ pub mod gate;
 pub mod merge;
 pub mod noise;
 mod pair;
+#[cfg(target_arch = "x86_64")]
+mod quad;
 pub mod scan;
 pub mod segment;
 pub mod synth;

@@ -1,0 +1,54 @@
+//! Four `f64` lanes on AVX (x86_64, chosen at run time: the baseline target has only SSE2), for
+//! the weighted sums of eqn 29 ([`super::fit`]): the four interleaved accumulators that
+//! [`super::pair::F2`] holds as two pairs are one register here, so a group of four points is
+//! one packed division and half the instructions, with no accumulator spilled. Each lane is an
+//! ordinary IEEE operation (no fused multiply-add), so the sums are those of the two-pair code,
+//! bit for bit (tested in `fit`).
+
+use std::arch::x86_64::*;
+
+/// Lanes `[0]` to `[3]`. Every method needs AVX: call them only from code compiled with it.
+#[derive(Debug, Clone, Copy)]
+pub struct F4(__m256d);
+
+impl F4 {
+    #[inline]
+    #[target_feature(enable = "avx")]
+    pub fn load(v: &[f64; 4]) -> Self {
+        // SAFETY: `v` is four readable f64; AVX is enabled for this function
+        Self(unsafe { _mm256_loadu_pd(v.as_ptr()) })
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx")]
+    pub fn splat(v: f64) -> Self {
+        Self(_mm256_set1_pd(v))
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx")]
+    pub fn lanes(self) -> [f64; 4] {
+        let mut out = [0.0; 4];
+        // SAFETY: `out` is four writable f64; AVX is enabled for this function
+        unsafe { _mm256_storeu_pd(out.as_mut_ptr(), self.0) };
+        out
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx")]
+    pub fn add(self, o: Self) -> Self {
+        Self(_mm256_add_pd(self.0, o.0))
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx")]
+    pub fn mul(self, o: Self) -> Self {
+        Self(_mm256_mul_pd(self.0, o.0))
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx")]
+    pub fn div(self, o: Self) -> Self {
+        Self(_mm256_div_pd(self.0, o.0))
+    }
+}
