@@ -42,6 +42,12 @@ impl F4 {
 
     #[inline]
     #[target_feature(enable = "avx")]
+    pub fn sub(self, o: Self) -> Self {
+        Self(_mm256_sub_pd(self.0, o.0))
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx")]
     pub fn mul(self, o: Self) -> Self {
         Self(_mm256_mul_pd(self.0, o.0))
     }
@@ -50,5 +56,12 @@ impl F4 {
     #[target_feature(enable = "avx")]
     pub fn div(self, o: Self) -> Self {
         Self(_mm256_div_pd(self.0, o.0))
+    }
+
+    /// Whether `self > o` in some lane (ordered: a NaN lane compares false, as with scalars).
+    #[inline]
+    #[target_feature(enable = "avx")]
+    pub fn gt_any(self, o: Self) -> bool {
+        _mm256_movemask_pd(_mm256_cmp_pd::<_CMP_GT_OQ>(self.0, o.0)) != 0
     }
 }

@@ -21,34 +21,108 @@ pub fn breakpoints(
     if n == 0 {
         return;
     }
-    // the common small beam gaps, tabled
-    let factor: [Option<f64>; 8] = std::array::from_fn(|g| gap_factor(g, angle_increment, lambda));
-    // the columns cut to `n`, so that indexing by `i < n` needs no checks
-    let (x, y, r, sd, beam) = (
-        &pts.x[..n],
-        &pts.y[..n],
-        &pts.r[..n],
-        &pts.sigma_range[..n],
-        &pts.beam[..n],
-    );
-    let mut start = 0usize;
-    for i in 1..n {
+    let rule = BreakRule {
+        // the columns cut to `n`, so that indexing by `i < n` needs no checks
+        x: &pts.x[..n],
+        y: &pts.y[..n],
+        r: &pts.r[..n],
+        sd: &pts.sigma_range[..n],
+        beam: &pts.beam[..n],
+        // the common small beam gaps, tabled
+        factor: std::array::from_fn(|g| gap_factor(g, angle_increment, lambda)),
+        angle_increment,
+        lambda,
+        k_sigma,
+    };
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx") {
+        // SAFETY: the CPU has AVX, just detected
+        return unsafe { cut_runs_avx(&rule, runs) };
+    }
+    cut_runs(&rule, runs, |_| false);
+}
+
+/// The threshold of [`breakpoints`] over one scan's points.
+struct BreakRule<'p> {
+    x: &'p [f64],
+    y: &'p [f64],
+    r: &'p [f64],
+    sd: &'p [f64],
+    beam: &'p [u32],
+    /// [`gap_factor`] of gaps 0–7.
+    factor: [Option<f64>; 8],
+    angle_increment: f64,
+    lambda: f64,
+    k_sigma: f64,
+}
+
+impl BreakRule<'_> {
+    /// Whether points `i − 1` and `i` are split.
+    #[inline(always)]
+    fn breaks_at(&self, i: usize) -> bool {
+        let (x, y, r, sd, beam) = (self.x, self.y, self.r, self.sd, self.beam);
         let gap = (beam[i] - beam[i - 1]) as usize;
-        let f = match factor.get(gap) {
+        let f = match self.factor.get(gap) {
             Some(&f) => f,
-            None => gap_factor(gap, angle_increment, lambda),
+            None => gap_factor(gap, self.angle_increment, self.lambda),
         };
-        let brk = f.is_none_or(|f| {
-            let dmax = r[i - 1] * f + k_sigma * sd[i - 1];
+        f.is_none_or(|f| {
+            let dmax = r[i - 1] * f + self.k_sigma * sd[i - 1];
             let (dx, dy) = (x[i] - x[i - 1], y[i] - y[i - 1]);
             dx * dx + dy * dy > dmax * dmax
-        });
-        if brk {
+        })
+    }
+
+    /// Whether none of points `i..i + 4` breaks from its predecessor, all four one beam on:
+    /// [`Self::breaks_at`] four lanes at a time (the same operations, so the same verdicts).
+    /// `false` also when that cannot be told this way (fewer than four points left, a gap).
+    #[cfg(target_arch = "x86_64")]
+    #[inline]
+    #[target_feature(enable = "avx")]
+    fn quad_is_smooth(&self, i: usize) -> bool {
+        use super::quad::F4;
+        let Some(f) = self.factor[1] else {
+            return false;
+        };
+        if i + 4 > self.x.len() || self.beam[i + 3] - self.beam[i - 1] != 4 {
+            return false;
+        }
+        let at = |v: &[f64], k: usize| F4::load(v[k..k + 4].try_into().expect("four lanes"));
+        let dmax = at(self.r, i - 1)
+            .mul(F4::splat(f))
+            .add(F4::splat(self.k_sigma).mul(at(self.sd, i - 1)));
+        let dx = at(self.x, i).sub(at(self.x, i - 1));
+        let dy = at(self.y, i).sub(at(self.y, i - 1));
+        let d2 = dx.mul(dx).add(dy.mul(dy));
+        !d2.gt_any(dmax.mul(dmax))
+    }
+}
+
+/// Cut the points into runs at every break of `rule`, skipping the groups of four that
+/// `smooth_quad` clears at once.
+#[inline(always)]
+fn cut_runs(rule: &BreakRule, runs: &mut Vec<(u32, u32)>, smooth_quad: impl Fn(usize) -> bool) {
+    let n = rule.x.len();
+    let (mut start, mut i) = (0usize, 1usize);
+    while i < n {
+        if smooth_quad(i) {
+            i += 4;
+            continue;
+        }
+        if rule.breaks_at(i) {
             runs.push((start as u32, i as u32));
             start = i;
         }
+        i += 1;
     }
     runs.push((start as u32, n as u32));
+}
+
+/// [`cut_runs`] with [`BreakRule::quad_is_smooth`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+fn cut_runs_avx(rule: &BreakRule, runs: &mut Vec<(u32, u32)>) {
+    cut_runs(rule, runs, |i| rule.quad_is_smooth(i));
 }
 
 /// `sin Δφ / sin(λ − Δφ)` of [`breakpoints`] for a gap of `gap` beams; `None` when `Δφ ≥ λ`
@@ -177,5 +251,64 @@ pub fn split(
         // right part first on the stack so segments come out in beam order
         stack.push(((k + 1) as u32, e as u32));
         stack.push((s as u32, (k + 1) as u32));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::lidar::fit::BeamNoise;
+
+    /// The four-lane breakpoint scan cuts the runs the point-by-point one does: walls with range
+    /// jumps, noise near the threshold, and missing beams.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn avx_breakpoints_are_the_scalar_ones() {
+        use rand::{Rng, SeedableRng};
+        if !std::arch::is_x86_feature_detected!("avx") {
+            eprintln!("no AVX here: nothing to compare");
+            return;
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let step = 0.25f64.to_radians();
+        let noise = BeamNoise::uniform(0.02, 2e-4);
+        for _ in 0..50 {
+            let mut r = 5.0;
+            let ranges: Vec<f64> = (0..1000)
+                .map(|_| {
+                    if rng.random_bool(0.02) {
+                        r = rng.random_range(0.5..30.0);
+                    }
+                    r + rng.random_range(-0.08..0.08)
+                })
+                .collect();
+            let mut pts = Points::default();
+            pts.set_polar_for_test(&ranges, step, &noise);
+            let mut beam = 0;
+            for b in &mut pts.beam[..ranges.len()] {
+                beam += if rng.random_bool(0.03) {
+                    rng.random_range(2..12)
+                } else {
+                    1
+                };
+                *b = beam;
+            }
+            let (mut scalar, mut avx) = (Vec::new(), Vec::new());
+            breakpoints(&pts, step, 10f64.to_radians(), 3.0, &mut avx);
+            let rule = BreakRule {
+                x: &pts.x[..pts.len()],
+                y: &pts.y[..pts.len()],
+                r: &pts.r[..pts.len()],
+                sd: &pts.sigma_range[..pts.len()],
+                beam: &pts.beam[..pts.len()],
+                factor: std::array::from_fn(|g| gap_factor(g, step, 10f64.to_radians())),
+                angle_increment: step,
+                lambda: 10f64.to_radians(),
+                k_sigma: 3.0,
+            };
+            cut_runs(&rule, &mut scalar, |_| false);
+            assert!(scalar.len() > 10, "{}", scalar.len());
+            assert_eq!(avx, scalar);
+        }
     }
 }
