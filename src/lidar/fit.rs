@@ -320,13 +320,29 @@ impl LineWeight {
         vr: super::quad::F4,
         vb: super::quad::F4,
     ) -> super::quad::F4 {
-        use super::quad::F4;
-        let (cp, sp) = (F4::splat(self.cp), F4::splat(self.sp));
-        let along = cp.mul(c).add(sp.mul(s)); // N·u
-        let across = F4::splat(-self.cp).mul(s).add(sp.mul(c)); // N·u⊥
-        let var = vr.mul(along).mul(along).add(vb.mul(across).mul(across));
-        F4::splat(self.rho2).div(var.add(F4::splat(1e-12)))
+        let var = quad_distance_variance(self.cp, self.sp, c, s, vr, vb);
+        super::quad::F4::splat(self.rho2).div(var)
     }
+}
+
+/// [`point_distance_variance`] of four points at once: the same operations in the same order.
+#[cfg(target_arch = "x86_64")]
+#[inline]
+#[target_feature(enable = "avx")]
+pub(super) fn quad_distance_variance(
+    cphi: f64,
+    sphi: f64,
+    c: super::quad::F4,
+    s: super::quad::F4,
+    vr: super::quad::F4,
+    vb: super::quad::F4,
+) -> super::quad::F4 {
+    use super::quad::F4;
+    let (cp, sp) = (F4::splat(cphi), F4::splat(sphi));
+    let along = cp.mul(c).add(sp.mul(s)); // N·u
+    let across = F4::splat(-cphi).mul(s).add(sp.mul(c)); // N·u⊥
+    let var = vr.mul(along).mul(along).add(vb.mul(across).mul(across));
+    var.add(F4::splat(1e-12))
 }
 
 impl PointWeight for LineWeight {
@@ -721,12 +737,10 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn avx_sums_are_the_baseline_sums() {
-        use rand::{Rng, SeedableRng};
-        if !std::arch::is_x86_feature_detected!("avx") {
-            eprintln!("no AVX here: nothing to compare");
+        use rand::Rng;
+        let Some(mut rng) = crate::lidar::quad::rng_if_avx(9) else {
             return;
-        }
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        };
         let mut pts = Points::default();
         let ranges: Vec<f64> = (0..700).map(|_| rng.random_range(0.2..40.0)).collect();
         let noise = BeamNoise::uniform(0.02, 2e-4);

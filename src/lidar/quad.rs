@@ -65,3 +65,15 @@ impl F4 {
         _mm256_movemask_pd(_mm256_cmp_pd::<_CMP_GT_OQ>(self.0, o.0)) != 0
     }
 }
+
+/// A seeded generator for the tests comparing AVX code with the baseline's, `None` (with a
+/// note) on a CPU without AVX.
+#[cfg(test)]
+pub fn rng_if_avx(seed: u64) -> Option<rand_chacha::ChaCha8Rng> {
+    use rand::SeedableRng;
+    if !std::arch::is_x86_feature_detected!("avx") {
+        eprintln!("no AVX here: nothing to compare");
+        return None;
+    }
+    Some(rand_chacha::ChaCha8Rng::seed_from_u64(seed))
+}

@@ -173,9 +173,47 @@ fn all_within_tls(pts: &Points, s: usize, e: usize, k: f64) -> bool {
 }
 
 /// Whether some point of `[s, e)` is farther than `√k2` noise σ (eqn 25) from the line
-/// `nx x + ny y = c`, two points at a time (the test is per point, so the pairing changes
-/// nothing but the speed). A NaN distance is not "farther".
-fn any_beyond<'p>(
+/// `nx x + ny y = c`, four points at a time where the CPU has AVX, else two (the test is per
+/// point, so the grouping changes nothing but the speed). A NaN distance is not "farther".
+fn any_beyond(pts: &Points, s: usize, e: usize, line: (f64, f64, f64), k2: f64) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx") {
+        // SAFETY: the CPU has AVX, just detected
+        return unsafe { any_beyond_quads(pts, s, e, line, k2) };
+    }
+    any_beyond_pairs(pts, s, e, line, k2)
+}
+
+/// [`any_beyond`] four points at a time, the last few by [`any_beyond_pairs`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+fn any_beyond_quads<'p>(
+    pts: &'p Points,
+    s: usize,
+    e: usize,
+    line: (f64, f64, f64),
+    k2: f64,
+) -> bool {
+    use super::fit::quad_distance_variance;
+    use super::quad::F4;
+    let (nx, ny, c) = line;
+    let whole = s + (e - s) / 4 * 4;
+    let (fnx, fny, fc, fk2) = (F4::splat(nx), F4::splat(ny), F4::splat(c), F4::splat(k2));
+    for q in (s..whole).step_by(4) {
+        let at = |v: &'p [f64]| F4::load(v[q..q + 4].try_into().expect("four lanes"));
+        let (x, y, co, si) = (at(&pts.x), at(&pts.y), at(&pts.cos), at(&pts.sin));
+        let (vr, vb) = (at(&pts.var_range), at(&pts.var_bearing));
+        let d = fnx.mul(x).add(fny.mul(y)).sub(fc);
+        let var = quad_distance_variance(nx, ny, co, si, vr, vb);
+        if d.mul(d).gt_any(fk2.mul(var)) {
+            return true;
+        }
+    }
+    any_beyond_pairs(pts, whole, e, line, k2)
+}
+
+/// [`any_beyond`] two points at a time.
+fn any_beyond_pairs<'p>(
     pts: &'p Points,
     s: usize,
     e: usize,
@@ -259,17 +297,49 @@ mod tests {
     use super::*;
     use crate::lidar::fit::BeamNoise;
 
+    /// The four-lane distance test finds a point beyond the line exactly when the two-lane one
+    /// does, on every span length and thresholds around the points' own distances.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn avx_distance_test_is_the_pairwise_one() {
+        use rand::Rng;
+        let Some(mut rng) = crate::lidar::quad::rng_if_avx(5) else {
+            return;
+        };
+        // a wall 6 m off, its normal at 0.8 rad
+        let ranges: Vec<f64> = (0..400)
+            .map(|k| 6.0 / (k as f64 * 0.004 - 0.8).cos() + rng.random_range(-0.02..0.02))
+            .collect();
+        let mut pts = Points::default();
+        pts.set_polar_for_test(&ranges, 0.004, &BeamNoise::uniform(0.02, 2e-4));
+        let (mut hits, mut misses) = (0, 0);
+        for _ in 0..2000 {
+            let s = rng.random_range(0..390);
+            let e = s + rng.random_range(1..=(400 - s).min(40));
+            let phi: f64 = 0.8 + rng.random_range(-0.001..0.001);
+            let line = (phi.cos(), phi.sin(), rng.random_range(5.99..6.01));
+            let k2 = rng.random_range(0.2..4.0);
+            // SAFETY: AVX detected above
+            let quads = unsafe { any_beyond_quads(&pts, s, e, line, k2) };
+            assert_eq!(quads, any_beyond_pairs(&pts, s, e, line, k2), "{s}..{e}");
+            (hits, misses) = if quads {
+                (hits + 1, misses)
+            } else {
+                (hits, misses + 1)
+            };
+        }
+        assert!(hits > 100 && misses > 100, "{hits} / {misses}");
+    }
+
     /// The four-lane breakpoint scan cuts the runs the point-by-point one does: walls with range
     /// jumps, noise near the threshold, and missing beams.
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn avx_breakpoints_are_the_scalar_ones() {
-        use rand::{Rng, SeedableRng};
-        if !std::arch::is_x86_feature_detected!("avx") {
-            eprintln!("no AVX here: nothing to compare");
+        use rand::Rng;
+        let Some(mut rng) = crate::lidar::quad::rng_if_avx(3) else {
             return;
-        }
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        };
         let step = 0.25f64.to_radians();
         let noise = BeamNoise::uniform(0.02, 2e-4);
         for _ in 0..50 {
