@@ -21,45 +21,115 @@ pub fn breakpoints(
     if n == 0 {
         return;
     }
-    // sin Δφ / sin(λ − Δφ) for the common small beam gaps
-    let mut factor = [0.0f64; 8];
-    for (g, f) in factor.iter_mut().enumerate() {
-        let dphi = g as f64 * angle_increment;
-        *f = if dphi < lambda {
-            dphi.sin() / (lambda - dphi).sin()
-        } else {
-            f64::INFINITY
-        };
+    let rule = BreakRule {
+        // the columns cut to `n`, so that indexing by `i < n` needs no checks
+        x: &pts.x[..n],
+        y: &pts.y[..n],
+        r: &pts.r[..n],
+        sd: &pts.sigma_range[..n],
+        beam: &pts.beam[..n],
+        // the common small beam gaps, tabled
+        factor: std::array::from_fn(|g| gap_factor(g, angle_increment, lambda)),
+        angle_increment,
+        lambda,
+        k_sigma,
+    };
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx") {
+        // SAFETY: the CPU has AVX, just detected
+        return unsafe { cut_runs_avx(&rule, runs) };
     }
-    // the columns cut to `n`, so that indexing by `i < n` needs no checks
-    let (x, y, r, sd, beam) = (
-        &pts.x[..n],
-        &pts.y[..n],
-        &pts.r[..n],
-        &pts.sigma_range[..n],
-        &pts.beam[..n],
-    );
-    let mut start = 0usize;
-    for i in 1..n {
+    cut_runs(&rule, runs, |_| false);
+}
+
+/// The threshold of [`breakpoints`] over one scan's points.
+struct BreakRule<'p> {
+    x: &'p [f64],
+    y: &'p [f64],
+    r: &'p [f64],
+    sd: &'p [f64],
+    beam: &'p [u32],
+    /// [`gap_factor`] of gaps 0–7.
+    factor: [Option<f64>; 8],
+    angle_increment: f64,
+    lambda: f64,
+    k_sigma: f64,
+}
+
+impl BreakRule<'_> {
+    /// Whether points `i − 1` and `i` are split.
+    #[inline(always)]
+    fn breaks_at(&self, i: usize) -> bool {
+        let (x, y, r, sd, beam) = (self.x, self.y, self.r, self.sd, self.beam);
         let gap = (beam[i] - beam[i - 1]) as usize;
-        let dphi = gap as f64 * angle_increment;
-        let brk = if dphi >= lambda {
-            true
-        } else {
-            let f = match factor.get(gap) {
-                Some(&f) => f,
-                None => dphi.sin() / (lambda - dphi).sin(),
-            };
-            let dmax = r[i - 1] * f + k_sigma * sd[i - 1];
+        let f = match self.factor.get(gap) {
+            Some(&f) => f,
+            None => gap_factor(gap, self.angle_increment, self.lambda),
+        };
+        f.is_none_or(|f| {
+            let dmax = r[i - 1] * f + self.k_sigma * sd[i - 1];
             let (dx, dy) = (x[i] - x[i - 1], y[i] - y[i - 1]);
             dx * dx + dy * dy > dmax * dmax
+        })
+    }
+
+    /// Whether none of points `i..i + 4` breaks from its predecessor, all four one beam on:
+    /// [`Self::breaks_at`] four lanes at a time (the same operations, so the same verdicts).
+    /// `false` also when that cannot be told this way (fewer than four points left, a gap).
+    #[cfg(target_arch = "x86_64")]
+    #[inline]
+    #[target_feature(enable = "avx")]
+    fn quad_is_smooth(&self, i: usize) -> bool {
+        use super::quad::F4;
+        let Some(f) = self.factor[1] else {
+            return false;
         };
-        if brk {
+        if i + 4 > self.x.len() || self.beam[i + 3] - self.beam[i - 1] != 4 {
+            return false;
+        }
+        let at = |v: &[f64], k: usize| F4::load(v[k..k + 4].try_into().expect("four lanes"));
+        let dmax = at(self.r, i - 1)
+            .mul(F4::splat(f))
+            .add(F4::splat(self.k_sigma).mul(at(self.sd, i - 1)));
+        let dx = at(self.x, i).sub(at(self.x, i - 1));
+        let dy = at(self.y, i).sub(at(self.y, i - 1));
+        let d2 = dx.mul(dx).add(dy.mul(dy));
+        !d2.gt_any(dmax.mul(dmax))
+    }
+}
+
+/// Cut the points into runs at every break of `rule`, skipping the groups of four that
+/// `smooth_quad` clears at once.
+#[inline(always)]
+fn cut_runs(rule: &BreakRule, runs: &mut Vec<(u32, u32)>, smooth_quad: impl Fn(usize) -> bool) {
+    let n = rule.x.len();
+    let (mut start, mut i) = (0usize, 1usize);
+    while i < n {
+        if smooth_quad(i) {
+            i += 4;
+            continue;
+        }
+        if rule.breaks_at(i) {
             runs.push((start as u32, i as u32));
             start = i;
         }
+        i += 1;
     }
     runs.push((start as u32, n as u32));
+}
+
+/// [`cut_runs`] with [`BreakRule::quad_is_smooth`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+fn cut_runs_avx(rule: &BreakRule, runs: &mut Vec<(u32, u32)>) {
+    cut_runs(rule, runs, |i| rule.quad_is_smooth(i));
+}
+
+/// `sin Δφ / sin(λ − Δφ)` of [`breakpoints`] for a gap of `gap` beams; `None` when `Δφ ≥ λ`
+/// (always a break).
+fn gap_factor(gap: usize, angle_increment: f64, lambda: f64) -> Option<f64> {
+    let dphi = gap as f64 * angle_increment;
+    (dphi < lambda).then(|| dphi.sin() / (lambda - dphi).sin())
 }
 
 /// Whether every point of `[s, e)` lies within `k` noise σ (eqn 25) of the range's
@@ -103,9 +173,47 @@ fn all_within_tls(pts: &Points, s: usize, e: usize, k: f64) -> bool {
 }
 
 /// Whether some point of `[s, e)` is farther than `√k2` noise σ (eqn 25) from the line
-/// `nx x + ny y = c`, two points at a time (the test is per point, so the pairing changes
-/// nothing but the speed). A NaN distance is not "farther".
-fn any_beyond<'p>(
+/// `nx x + ny y = c`, four points at a time where the CPU has AVX, else two (the test is per
+/// point, so the grouping changes nothing but the speed). A NaN distance is not "farther".
+fn any_beyond(pts: &Points, s: usize, e: usize, line: (f64, f64, f64), k2: f64) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx") {
+        // SAFETY: the CPU has AVX, just detected
+        return unsafe { any_beyond_quads(pts, s, e, line, k2) };
+    }
+    any_beyond_pairs(pts, s, e, line, k2)
+}
+
+/// [`any_beyond`] four points at a time, the last few by [`any_beyond_pairs`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+fn any_beyond_quads<'p>(
+    pts: &'p Points,
+    s: usize,
+    e: usize,
+    line: (f64, f64, f64),
+    k2: f64,
+) -> bool {
+    use super::fit::quad_distance_variance;
+    use super::quad::F4;
+    let (nx, ny, c) = line;
+    let whole = s + (e - s) / 4 * 4;
+    let (fnx, fny, fc, fk2) = (F4::splat(nx), F4::splat(ny), F4::splat(c), F4::splat(k2));
+    for q in (s..whole).step_by(4) {
+        let at = |v: &'p [f64]| F4::load(v[q..q + 4].try_into().expect("four lanes"));
+        let (x, y, co, si) = (at(&pts.x), at(&pts.y), at(&pts.cos), at(&pts.sin));
+        let (vr, vb) = (at(&pts.var_range), at(&pts.var_bearing));
+        let d = fnx.mul(x).add(fny.mul(y)).sub(fc);
+        let var = quad_distance_variance(nx, ny, co, si, vr, vb);
+        if d.mul(d).gt_any(fk2.mul(var)) {
+            return true;
+        }
+    }
+    any_beyond_pairs(pts, whole, e, line, k2)
+}
+
+/// [`any_beyond`] two points at a time.
+fn any_beyond_pairs<'p>(
     pts: &'p Points,
     s: usize,
     e: usize,
@@ -181,5 +289,96 @@ pub fn split(
         // right part first on the stack so segments come out in beam order
         stack.push(((k + 1) as u32, e as u32));
         stack.push((s as u32, (k + 1) as u32));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::lidar::fit::BeamNoise;
+
+    /// The four-lane distance test finds a point beyond the line exactly when the two-lane one
+    /// does, on every span length and thresholds around the points' own distances.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn avx_distance_test_is_the_pairwise_one() {
+        use rand::Rng;
+        let Some(mut rng) = crate::lidar::quad::rng_if_avx(5) else {
+            return;
+        };
+        // a wall 6 m off, its normal at 0.8 rad
+        let ranges: Vec<f64> = (0..400)
+            .map(|k| 6.0 / (k as f64 * 0.004 - 0.8).cos() + rng.random_range(-0.02..0.02))
+            .collect();
+        let mut pts = Points::default();
+        pts.set_polar_for_test(&ranges, 0.004, &BeamNoise::uniform(0.02, 2e-4));
+        let (mut hits, mut misses) = (0, 0);
+        for _ in 0..2000 {
+            let s = rng.random_range(0..390);
+            let e = s + rng.random_range(1..=(400 - s).min(40));
+            let phi: f64 = 0.8 + rng.random_range(-0.001..0.001);
+            let line = (phi.cos(), phi.sin(), rng.random_range(5.99..6.01));
+            let k2 = rng.random_range(0.2..4.0);
+            // SAFETY: AVX detected above
+            let quads = unsafe { any_beyond_quads(&pts, s, e, line, k2) };
+            assert_eq!(quads, any_beyond_pairs(&pts, s, e, line, k2), "{s}..{e}");
+            (hits, misses) = if quads {
+                (hits + 1, misses)
+            } else {
+                (hits, misses + 1)
+            };
+        }
+        assert!(hits > 100 && misses > 100, "{hits} / {misses}");
+    }
+
+    /// The four-lane breakpoint scan cuts the runs the point-by-point one does: walls with range
+    /// jumps, noise near the threshold, and missing beams.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn avx_breakpoints_are_the_scalar_ones() {
+        use rand::Rng;
+        let Some(mut rng) = crate::lidar::quad::rng_if_avx(3) else {
+            return;
+        };
+        let step = 0.25f64.to_radians();
+        let noise = BeamNoise::uniform(0.02, 2e-4);
+        for _ in 0..50 {
+            let mut r = 5.0;
+            let ranges: Vec<f64> = (0..1000)
+                .map(|_| {
+                    if rng.random_bool(0.02) {
+                        r = rng.random_range(0.5..30.0);
+                    }
+                    r + rng.random_range(-0.08..0.08)
+                })
+                .collect();
+            let mut pts = Points::default();
+            pts.set_polar_for_test(&ranges, step, &noise);
+            let mut beam = 0;
+            for b in &mut pts.beam[..ranges.len()] {
+                beam += if rng.random_bool(0.03) {
+                    rng.random_range(2..12)
+                } else {
+                    1
+                };
+                *b = beam;
+            }
+            let (mut scalar, mut avx) = (Vec::new(), Vec::new());
+            breakpoints(&pts, step, 10f64.to_radians(), 3.0, &mut avx);
+            let rule = BreakRule {
+                x: &pts.x[..pts.len()],
+                y: &pts.y[..pts.len()],
+                r: &pts.r[..pts.len()],
+                sd: &pts.sigma_range[..pts.len()],
+                beam: &pts.beam[..pts.len()],
+                factor: std::array::from_fn(|g| gap_factor(g, step, 10f64.to_radians())),
+                angle_increment: step,
+                lambda: 10f64.to_radians(),
+                k_sigma: 3.0,
+            };
+            cut_runs(&rule, &mut scalar, |_| false);
+            assert!(scalar.len() > 10, "{}", scalar.len());
+            assert_eq!(avx, scalar);
+        }
     }
 }
