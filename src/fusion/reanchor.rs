@@ -3,8 +3,10 @@
 //! After a long GNSS outage the along-track error of a drive down parallel façades can exceed
 //! the spacing of the cross streets; the filter then takes a wrong block's cross walls, its σ
 //! collapses, and the estimate fits the map where it wrongly is. From then on the LIDAR vouches
-//! for it while every GNSS fix is refused by the χ² gate, and it never comes back
-//! (`urban-canyon` seed 27: 3.9 km off by the end of the drive). The fixes are the only absolute
+//! for it while every GNSS fix is refused by the χ² gate, until its σ has grown enough for one
+//! to pass (`urban-canyon` seed 163 from data only, GNSS + LIDAR: without re-anchoring 1.6 km off
+//! at worst after GNSS is back; with it, 421 m off when the first fix after the outage is taken,
+//! 0.01 m at the end either way). The fixes are the only absolute
 //! evidence; the LIDAR decides whether to believe them. The newest scans (one per LIDAR: a lost
 //! estimate's velocity can be metres per second off, so a window placed by it would be too)
 //! are scored against the map (the map search's score, see [`super::map_search::Scorer`]) at
