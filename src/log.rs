@@ -3,9 +3,10 @@
 //! recordings; documented in `schemas/log.md`. A `.gz` suffix means gzip.
 
 use crate::conventions::{Quat, TimeNs, Vec3};
+use crate::fusion::validate::{ParamError, Rules};
 use crate::fusion::{Extrinsics, FilterConfig, GnssFix, WheelSpeed};
 use crate::ins::{ImuSample, NavState};
-use crate::lidar::{ExtractorConfig, Scan};
+use crate::lidar::{ConfigError, ExtractorConfig, Scan};
 use crate::lines::{BoundedLines, Line};
 use crate::map::Plane;
 use serde::{Deserialize, Serialize};
@@ -53,6 +54,76 @@ pub struct Header {
     /// map's): outputs then carry latitude, longitude and ellipsoidal height too.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub datum: Option<crate::geo::Datum>,
+}
+
+impl Header {
+    /// The filter's parameters, each lidar's and the initial state within their domains; the
+    /// error names the first field that is not (`filter.gravity`, `lidars[1].range_max_m`).
+    pub fn validate(&self) -> Result<(), ParamError> {
+        self.filter.validate()?;
+        for (i, l) in self.lidars.iter().enumerate() {
+            l.validate(&format!("lidars[{i}]."))?;
+        }
+        let r = Rules { prefix: "" };
+        for (i, s) in self.init_sigma.iter().enumerate() {
+            r.non_negative(&format!("init_sigma[{i}]"), *s)?;
+        }
+        match &self.init_state {
+            Some(x) if !x.is_finite() || !is_unit(&x.q_g_i) => Err(ParamError {
+                field: "init_state".into(),
+                value: format!("{x:?}"),
+                rule: "finite, with a unit quaternion",
+            }),
+            _ => Ok(()),
+        }
+    }
+}
+
+impl LidarConfig {
+    fn validate(&self, prefix: &str) -> Result<(), ParamError> {
+        let r = Rules { prefix };
+        r.lever_arm("extrinsics.p_i_l", &self.extrinsics.p_i_l)?;
+        let q = &self.extrinsics.q_i_l;
+        r.check(
+            "extrinsics.q_i_l",
+            q.norm(),
+            is_unit(q),
+            "a unit quaternion",
+        )?;
+        r.positive("range_max_m", self.range_max_m)?;
+        r.non_negative("aiding_rate_hz", self.aiding_rate_hz)?;
+        self.extractor
+            .validate()
+            .map_err(|e| extractor_error(prefix, e))
+    }
+}
+
+/// The extractor's own error, under the lidar's path.
+fn extractor_error(prefix: &str, e: ConfigError) -> ParamError {
+    let (field, value, rule) = match e {
+        ConfigError::NotPositive { field, value } => (field, value, "must be finite and > 0"),
+        ConfigError::NotProbability { field, value } => (field, value, "in (0, 1)"),
+        ConfigError::OutOfRange { field, value } => {
+            (field, value, "outside its domain (schemas/extractor.md)")
+        }
+        ConfigError::PointCounts {
+            min_piece_points, ..
+        } => (
+            "min_piece_points",
+            min_piece_points as f64,
+            "3 ≤ min_piece_points ≤ min_points",
+        ),
+    };
+    ParamError {
+        field: format!("{prefix}extractor.{field}"),
+        value: value.to_string(),
+        rule,
+    }
+}
+
+/// A quaternion read from a file is unit only if it was written so (serde does not normalize).
+fn is_unit(q: &Quat) -> bool {
+    (q.norm() - 1.0).abs() < 1e-6
 }
 
 /// The true state, when known.
@@ -245,7 +316,11 @@ fn bad(line: usize, why: impl Into<String>) -> LogError {
 fn read_header(line: usize, text: Line) -> Result<Header, LogError> {
     let text = text_of(text).map_err(|why| bad(line, format!("header: {why}")))?;
     match serde_json::from_str::<Record>(&text) {
-        Ok(Record::Header(h)) if h.format == FORMAT && h.version == VERSION => Ok(*h),
+        Ok(Record::Header(h)) if h.format == FORMAT && h.version == VERSION => {
+            h.validate()
+                .map_err(|e| bad(line, format!("header: {e}")))?;
+            Ok(*h)
+        }
         Ok(Record::Header(h)) => Err(bad(
             line,
             format!("unsupported format {} v{}", h.format, h.version),
@@ -274,6 +349,9 @@ fn record_of(line: Line, h: &Header) -> Result<Record, SkipReason> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// One edit of a valid value, for tables of cases.
+    type Edit<T> = fn(&mut T);
 
     fn header() -> Header {
         Header {
@@ -378,6 +456,40 @@ mod tests {
             read_log(&path),
             Err(LogError::Bad { line: 0, .. })
         ));
+    }
+
+    /// A header whose parameters are outside their domains is refused on line 1 with the
+    /// field's path and value (a probability of 1.5 used to panic in the χ² quantile; a gravity
+    /// of −9.8 or a non-unit quaternion used to give a wrong trajectory without a word).
+    #[test]
+    fn a_header_outside_its_domains_names_the_field() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("bad.jsonl");
+        let cases: [(&str, Edit<Header>); 5] = [
+            ("filter.gravity = -9.8", |h| h.filter.gravity = -9.8),
+            ("filter.odometry.gate_prob = 1.5", |h| {
+                h.filter.odometry.gate_prob = 1.5
+            }),
+            ("lidars[0].extrinsics.q_i_l = 2", |h| {
+                h.lidars[0].extrinsics.q_i_l =
+                    Quat::new_unchecked(nalgebra::Quaternion::new(2.0, 0.0, 0.0, 0.0))
+            }),
+            ("lidars[0].extractor.sigma_range_m = -0.02", |h| {
+                h.lidars[0].extractor.sigma_range_m = -0.02
+            }),
+            ("init_sigma[3] = -1", |h| h.init_sigma[3] = -1.0),
+        ];
+        for (want, edit) in cases {
+            let mut h = header();
+            edit(&mut h);
+            write_log(&path, &h, &[scan(0, vec![1.0, 2.0])]).unwrap();
+            match read_log(&path) {
+                Err(LogError::Bad { line: 1, why }) => assert!(why.contains(want), "{why}"),
+                other => panic!("{want}: {other:?}"),
+            }
+        }
+        write_log(&path, &header(), &[]).unwrap();
+        read_log(&path).expect("the test header itself is valid");
     }
 
     /// The header alone is read without the records: a log whose second line is a line over

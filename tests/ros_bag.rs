@@ -436,6 +436,24 @@ fn the_shipped_example_config_loads() {
     let _ = cfg;
 }
 
+/// A `[filter]` value outside its domain is refused at load, naming the file and the field
+/// (a gate probability of 1.5 used to panic in the first update).
+#[test]
+fn a_bad_filter_value_names_the_file_and_the_field() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("deploy/ros/example.toml");
+    let text = std::fs::read_to_string(&p).unwrap();
+    let bad = dir.path().join("bad.toml");
+    let edited = text.replacen("[filter]\n", "[filter]\ngnss_gate_prob = 1.5\n", 1);
+    assert_ne!(edited, text, "the example has a [filter] table");
+    std::fs::write(&bad, edited).unwrap();
+    let e = RosConfig::load(&bad).expect_err("refused").to_string();
+    assert!(
+        e.contains("bad.toml") && e.contains("filter.gnss_gate_prob = 1.5"),
+        "{e}"
+    );
+}
+
 /// pymap3d's distance (m) between each CSV row's NED position taken to WGS84 at `datum` and the
 /// row's own `lat_deg`, `lon_deg`, `h_m`: the worst over the rows, and the row count.
 fn wgs84_error_by_pymap3d(csv: &Path, datum: [f64; 3]) -> (usize, f64) {

@@ -15,8 +15,10 @@ pub mod odometry;
 pub mod plane_line;
 pub mod reanchor;
 pub mod sequencer;
+pub mod validate;
 pub mod watermark;
 
 pub use filter::{Filter, FilterConfig, FilterError, GnssFix, LidarReport, LineReport};
 pub use odometry::{AidKind, OdometryConfig, WheelSpeed};
 pub use plane_line::{Extrinsics, LinePrediction};
+pub use validate::ParamError;

@@ -31,6 +31,8 @@ pub enum ImportError {
     Config(#[from] ConfigError),
     #[error(transparent)]
     Frame(#[from] FrameError),
+    #[error("the configuration with the bag's /tf_static: {0}")]
+    Header(crate::fusion::ParamError),
     #[error("no sensor_msgs/msg/Imu topic is mapped (or none sent a message)")]
     NoImu,
     #[error("no initial state: give position, velocity and attitude in [init], or map a truth topic that sends a valid message")]
@@ -328,7 +330,7 @@ impl Importer {
         }
         let init_state = self.init_state(t0)?;
         let (map, map_datum) = self.map()?;
-        Ok(Header {
+        let h = Header {
             format: FORMAT.into(),
             version: VERSION,
             source: format!("rosbag2 {}", self.bag.dir.display()),
@@ -340,7 +342,9 @@ impl Importer {
             init_sigma: self.cfg.init.sigma,
             gnss_outages_s: Vec::new(),
             datum: self.checked_datum()?.or(map_datum),
-        })
+        };
+        h.validate().map_err(ImportError::Header)?;
+        Ok(h)
     }
 
     /// `[datum]`, which must be the map's when both are given (GNSS and planes in one G).

@@ -221,6 +221,11 @@ pub enum ConfigError {
     Duplicate { path: PathBuf, topic: String },
     #[error("{path}: reorder_window_s must be finite and ≥ 0, got {value}")]
     Reorder { path: PathBuf, value: f64 },
+    #[error("{path}: {source}")]
+    Filter {
+        path: PathBuf,
+        source: crate::fusion::ParamError,
+    },
 }
 
 impl RosConfig {
@@ -247,6 +252,12 @@ impl RosConfig {
                 value: self.reorder_window_s,
             });
         }
+        self.filter
+            .validate()
+            .map_err(|source| ConfigError::Filter {
+                path: path.to_path_buf(),
+                source,
+            })?;
         for (i, t) in self.topic.iter().enumerate() {
             if self.topic[..i].iter().any(|o| o.topic == t.topic) {
                 return Err(ConfigError::Duplicate {

@@ -64,6 +64,8 @@ pub enum ScenarioError {
     Odometry(#[from] OdometrySpecError),
     #[error(transparent)]
     Extractor(#[from] ConfigError),
+    #[error("the filter this scenario implies: {0}")]
+    Filter(#[from] crate::fusion::ParamError),
     #[error(transparent)]
     Drive(#[from] DriveError),
 }
@@ -300,6 +302,7 @@ impl Scenario {
         if let Some(o) = &self.odometry {
             o.validate()?;
         }
+        super::sensors::filter_config(self).validate()?;
         Ok(self.extractor.validate()?)
     }
 
