@@ -109,3 +109,62 @@ async fn the_run_command_equals_offline() {
     assert!(summary.contains("NEES position"), "{summary}");
     session.close().await.unwrap();
 }
+
+/// A live `run` in its own temporary folder `tmp` (TMPDIR), and its scratch folder once made.
+#[allow(clippy::zombie_processes)] // the caller waits for it
+fn live_run(tmp: &std::path::Path) -> (std::process::Child, std::path::PathBuf) {
+    let child = std::process::Command::new(env!("CARGO_BIN_EXE_lidar-ins"))
+        .args(["run", "--scenario", "urban-canyon", "--duration-s", "120"])
+        .args(["--speed", "1", "--no-viz", "--metrics", "127.0.0.1:0"])
+        .args(["--listen", "tcp/127.0.0.1:0"])
+        .env("TMPDIR", tmp)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t0 = std::time::Instant::now();
+    loop {
+        let owned = std::fs::read_dir(tmp)
+            .unwrap()
+            .flatten()
+            .map(|e| e.path())
+            .find(|p| p.join("owner.pid").exists());
+        if let Some(dir) = owned {
+            return (child, dir);
+        }
+        assert!(t0.elapsed() < Duration::from_secs(120), "no scratch folder");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// `run` removes its scratch folder (its map copy and SQLite store) when stopped by SIGTERM,
+/// and says so; the folder of a run killed outright is removed by the next run, while a folder
+/// that is not a run's (no owner file) is left alone.
+#[test]
+fn stopped_and_killed_runs_leave_no_scratch_folders() {
+    let tmp = common::temp_dir("run-scratch");
+    let (child, dir) = live_run(tmp.path());
+    std::thread::sleep(Duration::from_secs(2));
+    let pid = child.id().to_string();
+    let term = std::process::Command::new("kill")
+        .args(["-TERM", &pid])
+        .status();
+    assert!(term.unwrap().success());
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "an interrupted run is not a success");
+    assert!(stderr.contains("interrupted"), "{stderr}");
+    assert!(!dir.exists(), "SIGTERM: {} left behind", dir.display());
+
+    let (mut child, killed) = live_run(tmp.path());
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert!(killed.exists(), "SIGKILL cannot clean up");
+    let foreign = tmp.path().join("lidar-ins-run-foreign");
+    std::fs::create_dir(&foreign).unwrap();
+    let next = lidar_ins::app::run::scratch_dir(tmp.path()).unwrap();
+    assert!(!killed.exists(), "the killed run's folder is swept");
+    assert!(foreign.exists(), "a folder without an owner is not ours");
+    let owner = std::fs::read_to_string(next.path().join("owner.pid")).unwrap();
+    assert_eq!(owner, std::process::id().to_string());
+}

@@ -9,7 +9,7 @@ use crate::msg::{keys::Name, NavMsg, NavStatus};
 use crate::replay::{write_csv_geo, Aiding, Row, RunOutput};
 use crate::service::{self as svc, Pace, PipelineOpts, ZenohOpts};
 use anyhow::{Context as _, Result};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// What to run and how.
 #[derive(Debug, Clone)]
@@ -98,10 +98,7 @@ pub fn load_input(input: &RunInput) -> Result<(Header, Vec<Record>)> {
 /// The map file the in-process map server is seeded with (`--map`, else the description's,
 /// written to a temporary folder), and that folder, which also holds the server's SQLite store.
 fn map_file(opts: &RunOpts, h: &Header) -> Result<(PathBuf, tempfile::TempDir)> {
-    let dir = tempfile::Builder::new()
-        .prefix("lidar-ins-run-")
-        .tempdir()
-        .context("a temporary folder for the run's map")?;
+    let dir = scratch_dir(&std::env::temp_dir())?;
     if let Some(p) = &opts.map {
         return Ok((p.clone(), dir));
     }
@@ -109,6 +106,59 @@ fn map_file(opts: &RunOpts, h: &Header) -> Result<(PathBuf, tempfile::TempDir)> 
     crate::map::store::MapStore::create(&p, h.map.clone())
         .with_context(|| p.display().to_string())?;
     Ok((p, dir))
+}
+
+const SCRATCH_PREFIX: &str = "lidar-ins-run-";
+/// In each scratch folder: the id of the process that made it.
+const OWNER_FILE: &str = "owner.pid";
+
+/// A run's scratch folder in `tmp`, marked with this process's id. A run stopped by a signal
+/// removes its own (see [`run`]); one killed outright (SIGKILL, a crash) cannot, so each new run
+/// first removes the folders whose owner is gone: a city map's SQLite copy is hundreds of MB.
+pub fn scratch_dir(tmp: &Path) -> Result<tempfile::TempDir> {
+    let swept = sweep_orphans(tmp);
+    if swept > 0 {
+        tracing::info!(
+            "removed {swept} scratch folder(s) of killed runs in {}",
+            tmp.display()
+        );
+    }
+    let dir = tempfile::Builder::new()
+        .prefix(SCRATCH_PREFIX)
+        .tempdir_in(tmp)
+        .with_context(|| format!("a scratch folder for the run's map in {}", tmp.display()))?;
+    let owner = dir.path().join(OWNER_FILE);
+    std::fs::write(&owner, std::process::id().to_string())
+        .with_context(|| owner.display().to_string())?;
+    Ok(dir)
+}
+
+/// Removes the scratch folders in `tmp` whose owner process no longer exists; folders without
+/// an owner file (not ours, or older versions) are left alone. Returns how many were removed.
+fn sweep_orphans(tmp: &Path) -> usize {
+    let Ok(entries) = std::fs::read_dir(tmp) else {
+        return 0;
+    };
+    let orphan = |dir: &Path| {
+        let pid = std::fs::read_to_string(dir.join(OWNER_FILE)).ok()?;
+        let pid: u32 = pid.trim().parse().ok()?;
+        (!process_exists(pid)).then_some(())
+    };
+    entries
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().starts_with(SCRATCH_PREFIX))
+        .filter(|e| orphan(&e.path()).is_some())
+        .filter(|e| std::fs::remove_dir_all(e.path()).is_ok())
+        .count()
+}
+
+/// Whether process `pid` exists (a zombie counts). Where that cannot be told, it does.
+fn process_exists(pid: u32) -> bool {
+    if cfg!(target_os = "linux") {
+        Path::new("/proc").join(pid.to_string()).exists()
+    } else {
+        true
+    }
 }
 
 /// An SQLite store in `dir` seeded with the map file.
@@ -154,7 +204,10 @@ pub fn run(opts: &RunOpts) -> Result<RunSummary> {
     let t0 = std::time::Instant::now();
     let out = runtime()?.block_on(async {
         let session = svc::open_session(&zopts).await?;
-        let out = serve_and_run(opts, &session, &vehicle, &h, &recs, &popts, &map_path).await;
+        let out = tokio::select! {
+            out = serve_and_run(opts, &session, &vehicle, &h, &recs, &popts, &map_path) => out,
+            _ = super::stages::shutdown_signal() => Err(anyhow::anyhow!("interrupted (SIGINT or SIGTERM): nothing written")),
+        };
         session.close().await.map_err(anyhow::Error::msg)?;
         out
     })?;

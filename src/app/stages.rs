@@ -117,7 +117,8 @@ where
     r
 }
 
-async fn shutdown_signal() {
+/// SIGINT or SIGTERM, whichever comes first.
+pub(crate) async fn shutdown_signal() {
     #[cfg(unix)]
     {
         use tokio::signal::unix::{signal, SignalKind};
