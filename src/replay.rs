@@ -173,6 +173,8 @@ pub struct RunOutput {
     pub invalid_returns: InvalidCounts,
     /// How the navigator started and its integrity status changes.
     pub events: Vec<NavEvent>,
+    /// Per lidar of the header, with a configured σ_R: what the fits say of it.
+    pub noise_checks: Vec<Option<crate::lidar::noise_check::NoiseCheckReport>>,
 }
 
 /// The initial covariance a log's header gives (`init_sigma`, each state's 1σ).
@@ -343,6 +345,11 @@ impl Runner {
         collect(&mut self.outs, &mut self.res);
         self.res.counts = self.seq.engine_counts();
         self.res.events = std::mem::take(&mut self.seq.nav.events);
+        self.res.noise_checks = self
+            .extractors
+            .iter()
+            .map(|e| e.noise_check().map(|c| c.report()))
+            .collect();
         self.res
     }
 }

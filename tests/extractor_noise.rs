@@ -166,3 +166,46 @@ fn each_scans_own_noise_growing_with_range() {
 fn noise_learned_across_scans_settles() {
     check(NoiseMode::Learned, false, &[0.5, 1.0, 2.0]);
 }
+
+/// A configured σ_R is checked against the fits: off by ×0.5, ×0.7, ×1.4 or ×2 it is reported
+/// as too low or too high, with the fitted σ_R within 10% of the truth in every octave with
+/// evidence (here all ranges together: these scenes' walls spread over the octaves, few
+/// with the 3 pieces an octave needs in one scan); right, it is consistent.
+#[test]
+fn a_wrong_configured_sigma_is_reported() {
+    use lidar_ins::lidar::noise_check::{NoiseVerdict, CHECK_EVERY, MIN_SAMPLES};
+    let scans = (CHECK_EVERY * MIN_SAMPLES as u64) as usize + 20;
+    let sc = scanner(false);
+    for (j, factor) in [0.5, 0.7, 1.0, 1.4, 2.0].into_iter().enumerate() {
+        let (_, ex) = run(
+            NoiseMode::Configured,
+            &sc,
+            factor * TRUE_SIGMA,
+            900 + j as u64,
+            scans,
+        );
+        let check = ex.noise_check().expect("configured σ_R is checked");
+        let v = check.verdict();
+        let mut fitted: Vec<f64> = check.fitted_sigma().into_iter().flatten().collect();
+        fitted.extend(check.fitted_sigma_all());
+        eprintln!("configured ×{factor}: {v:?}, fitted σ_R {fitted:?}");
+        assert!(!fitted.is_empty(), "×{factor}: no octave settled");
+        for s in &fitted {
+            assert!((s / TRUE_SIGMA - 1.0).abs() < 0.10, "×{factor}: fitted {s}");
+        }
+        match factor {
+            f if f < 0.8 => assert!(matches!(v, NoiseVerdict::ConfiguredTooLow { .. }), "{v:?}"),
+            f if f > 1.25 => assert!(matches!(v, NoiseVerdict::ConfiguredTooHigh { .. }), "{v:?}"),
+            _ => assert!(matches!(v, NoiseVerdict::Consistent { .. }), "{v:?}"),
+        }
+    }
+    let learned = Extractor::new(ExtractorConfig {
+        noise: NoiseMode::Learned,
+        ..Default::default()
+    })
+    .unwrap();
+    assert!(
+        learned.noise_check().is_none(),
+        "a learned model is the fits' own"
+    );
+}

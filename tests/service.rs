@@ -342,6 +342,36 @@ async fn malformed_payloads_on_every_input_are_counted_and_change_nothing() {
     }
     session.close().await.unwrap();
 }
+/// A σ_R configured at half the scanners' (2 cm) is reported in `/metrics` by the extractor
+/// stage: the model in use (the configured 1 cm), the fits' σ_R and their ratio beyond 1.25.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_wrong_configured_range_noise_shows_in_the_metrics() {
+    let (mut h, recs) = city(30.0);
+    for l in &mut h.lidars {
+        l.extractor.sigma_range_m = 0.01;
+    }
+    let vehicle = Name::vehicle("noise-car").unwrap();
+    let session = open_session(&ZenohOpts::loopback()).await.unwrap();
+    let opts = PipelineOpts::paced(1, 300_000_000, 100_000_000);
+    let tel = Telemetry::new();
+    pipeline_within_300_s(&session, &tel, &vehicle, &h, &recs, &opts).await;
+    let text = tel.render();
+    let value = |prefix: &str| -> f64 {
+        let line = text.lines().find(|l| l.starts_with(prefix));
+        let line = line.unwrap_or_else(|| panic!("no {prefix} in\n{text}"));
+        line.rsplit(' ').next().unwrap().parse().unwrap()
+    };
+    let sel = r#"{sensor="right",stage="extractor-0"}"#;
+    let used =
+        value(r#"lins_extractor_sigma_range_m{octave_m="0",sensor="right",stage="extractor-0"}"#);
+    let fitted = value(&format!("lins_extractor_sigma_range_fitted_m{sel}"));
+    let ratio = value(&format!("lins_extractor_noise_mismatch{sel}"));
+    assert!((used - 0.01).abs() < 1e-12, "in use {used}");
+    assert!((fitted / 0.02 - 1.0).abs() < 0.15, "fitted {fitted}");
+    assert!(ratio > 1.25, "fitted over configured {ratio}");
+    session.close().await.unwrap();
+}
+
 fn gauge(tel: &Telemetry, name: &str) -> Option<f64> {
     tel.render().lines().find_map(|l| {
         l.strip_prefix(&format!("{name} "))

@@ -54,6 +54,8 @@ pub struct ReplaySummary {
     pub counts: crate::fusion::engine::EngineCounts,
     /// `--mcap`: the Foxglove recording's messages by topic.
     pub recording: Option<crate::ros::foxglove::Counts>,
+    /// Lidars whose configured σ_R the fits disagree with (name, what the check says).
+    pub noise_mismatches: Vec<(String, crate::lidar::noise_check::NoiseCheckReport)>,
 }
 
 impl std::fmt::Display for ReplaySummary {
@@ -70,6 +72,9 @@ impl std::fmt::Display for ReplaySummary {
         )?;
         if let Some(r) = &self.recording {
             write!(f, "; MCAP {} messages", r.values().sum::<u64>())?;
+        }
+        for (name, r) in &self.noise_mismatches {
+            write!(f, "\nwarning: lidar '{name}': {r}")?;
         }
         Ok(())
     }
@@ -120,8 +125,22 @@ pub fn replay(
             items: res.rows.len(),
             what: "rows",
         },
+        noise_mismatches: noise_mismatches(&h, &res),
         counts: res.counts,
     })
+}
+
+/// The lidars whose configured σ_R the fits disagree with.
+fn noise_mismatches(
+    h: &Header,
+    res: &replay::RunOutput,
+) -> Vec<(String, crate::lidar::noise_check::NoiseCheckReport)> {
+    h.lidars
+        .iter()
+        .zip(&res.noise_checks)
+        .filter_map(|(l, c)| c.clone().map(|c| (l.name.clone(), c)))
+        .filter(|(_, c)| c.verdict.is_mismatch())
+        .collect()
 }
 
 /// `report`: simulate, run and draw Fig. 4, Fig. 5 and the errors as SVG files in `out`.
@@ -287,6 +306,7 @@ pub fn replay_bag(
             items: r.run.rows.len(),
             what: "rows",
         },
+        noise_mismatches: noise_mismatches(&r.header, &r.run),
         counts: r.run.counts,
     })
 }

@@ -7,6 +7,7 @@ use super::merge::{along_gap, gap_allows_merge, gap_view, mahalanobis2, Candidat
 use super::noise::{
     scan_range_sigma, PieceEvidence, RangeNoise, RangeNoiseReport, ScanNoiseScratch,
 };
+use super::noise_check::NoiseCheck;
 use super::scan::{to_points, InvalidCounts, Points, Scan, TrigTable};
 use super::segment::{breakpoints, split};
 use crate::conventions::TimeNs;
@@ -210,6 +211,8 @@ pub struct Extractor {
     cfg: ExtractorConfig,
     noise: BeamNoise,
     range_noise: RangeNoise,
+    /// With a configured σ_R: whether the fits agree with it (a diagnostic; lines unaffected).
+    noise_check: Option<NoiseCheck>,
     evidence: Vec<PieceEvidence>,
     scan_noise: ScanNoiseScratch,
     fit_cfg: FitConfig,
@@ -242,6 +245,8 @@ impl Extractor {
         Ok(Self {
             noise,
             range_noise,
+            noise_check: (cfg.noise == NoiseMode::Configured)
+                .then(|| NoiseCheck::new(cfg.sigma_range_m)),
             evidence: Vec::new(),
             scan_noise: ScanNoiseScratch::default(),
             fit_cfg,
@@ -292,8 +297,18 @@ impl Extractor {
         self.pts.assign_noise(&self.noise);
     }
 
-    /// Fold this scan's piece fits into the learned noise and use it from the next scan on.
+    /// With a configured σ_R, what the fits say of it ([`NoiseCheck`]); `None` when learned or
+    /// estimated per scan (then [`Self::range_noise`] is the fits' own).
+    pub fn noise_check(&self) -> Option<&NoiseCheck> {
+        self.noise_check.as_ref()
+    }
+
+    /// Fold this scan's piece fits into the learned noise and use it from the next scan on
+    /// (or, with a configured σ_R, into its check).
     fn learn_noise(&mut self) {
+        if let Some(check) = &mut self.noise_check {
+            check.observe(&mut self.evidence);
+        }
         if self.cfg.noise == NoiseMode::Learned {
             self.range_noise.update(&mut self.evidence);
             self.noise.range = RangeSigma::steps(self.range_noise.variances().map(f64::sqrt));

@@ -12,6 +12,7 @@ pub mod fit;
 pub mod gate;
 pub mod merge;
 pub mod noise;
+pub mod noise_check;
 mod pair;
 #[cfg(target_arch = "x86_64")]
 mod quad;

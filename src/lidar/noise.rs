@@ -16,8 +16,8 @@ pub const BINS: usize = 7;
 
 /// Pieces and degrees of freedom per scan and bin needed to update the bin from its own pieces
 /// (else the scan's median over all pieces updates it): a few clutter arcs must not move it.
-const MIN_PIECES_PER_BIN: usize = 3;
-const MIN_DOF_PER_BIN: f64 = 150.0;
+pub(super) const MIN_PIECES_PER_BIN: usize = 3;
+pub(super) const MIN_DOF_PER_BIN: f64 = 150.0;
 /// Prior weight, in pieces, of the configured σ_R.
 const PRIOR_PIECES: f64 = 4.0;
 /// The gain never falls below this (the model forgets over about 1/GAIN_FLOOR pieces).
@@ -364,7 +364,7 @@ fn robust_variance(z: &mut [(f64, f64)], floor: f64) -> f64 {
 }
 
 /// The dof-weighted median of the ratios.
-fn median_ratio(p: &mut [PieceEvidence]) -> f64 {
+pub(super) fn median_ratio(p: &mut [PieceEvidence]) -> f64 {
     p.sort_unstable_by(|a, b| a.ratio.total_cmp(&b.ratio));
     let half = 0.5 * p.iter().map(|e| e.dof).sum::<f64>();
     let mut acc = 0.0;

@@ -4,6 +4,7 @@ use super::telemetry::ExtractorMetrics;
 use super::telemetry::HealthStatus;
 use super::{recv_msg, Ctx, Sub};
 use crate::fusion::deskew::Sweep;
+use crate::lidar::noise_check::CHECK_EVERY;
 use crate::lidar::Extractor;
 use crate::log::LidarConfig;
 use crate::msg::{encode, keys, LineMsg, LinesMsg, ScanMsg};
@@ -82,6 +83,7 @@ pub async fn run(
     let mut counts = ExtractorCounts::default();
     let mut lines = Vec::new();
     let mut gaps: HashMap<String, super::gaps::StepGaps> = HashMap::new();
+    let mut noise_warned: HashMap<String, bool> = HashMap::new();
     loop {
         tokio::select! {
             s = sub.recv_async() => {
@@ -102,6 +104,10 @@ pub async fn run(
                 let scan = msg.to_scan();
                 let oc = ex.extract(&scan, &mut lines);
                 counts.scans += 1;
+                if counts.scans % CHECK_EVERY == 1 {
+                    let warned = noise_warned.entry(msg.sensor.clone()).or_default();
+                    report_noise(&metrics, &stage, &msg.sensor, ex, warned);
+                }
                 metrics.lines.with_label_values(&[&stage]).inc_by(lines.len() as u64);
                 metrics.invalid_returns.with_label_values(&[&stage]).inc_by(oc.invalid.total() as u64);
                 let out = encode(&LinesMsg { t_ns: msg.t_ns, seq: msg.seq, sensor: msg.sensor.clone(), lines: lines.iter().map(LineMsg::from_line).collect(), valid: oc.valid, invalid: oc.invalid.total(), sweep: Sweep::of(&scan) });
@@ -125,4 +131,39 @@ pub async fn run(
     }
     tel.set_health(&stage, HealthStatus::Stopped, "");
     Ok(counts)
+}
+
+/// The noise model in `/metrics`; a warning when a configured σ_R turns out wrong (once until
+/// it is right again: the check moves slowly, so the log is not flooded).
+fn report_noise(
+    metrics: &ExtractorMetrics,
+    stage: &str,
+    sensor: &str,
+    ex: &Extractor,
+    warned: &mut bool,
+) {
+    let model = ex.range_noise();
+    for (lo, s) in model.bin_lower_m.iter().zip(model.sigma_m) {
+        let octave = format!("{lo}");
+        metrics
+            .sigma_range
+            .with_label_values(&[stage, sensor, &octave])
+            .set(s);
+    }
+    let Some(check) = ex.noise_check().map(|c| c.report()) else {
+        return;
+    };
+    let labels = [stage, sensor];
+    metrics
+        .noise_mismatch
+        .with_label_values(&labels)
+        .set(check.verdict.factor());
+    if let Some(s) = check.fitted_sigma_m {
+        metrics.sigma_range_fitted.with_label_values(&labels).set(s);
+    }
+    let mismatch = check.verdict.is_mismatch();
+    if mismatch && !*warned {
+        tracing::warn!("{stage}: lidar '{sensor}': {check}");
+    }
+    *warned = mismatch;
 }

@@ -24,6 +24,13 @@ fn reg<T: prometheus::core::Collector + Clone + 'static>(r: &Registry, m: T) -> 
     m
 }
 
+fn gauge_vec(r: &Registry, name: &str, help: &str, labels: &[&str]) -> GaugeVec {
+    reg(
+        r,
+        GaugeVec::new(Opts::new(name, help), labels).expect("valid"),
+    )
+}
+
 fn counter_vec(r: &Registry, name: &str, help: &str, labels: &[&str]) -> IntCounterVec {
     reg(
         r,
@@ -470,6 +477,12 @@ impl PropagatorMetrics {
 pub struct ExtractorMetrics {
     pub lines: IntCounterVec,
     pub invalid_returns: IntCounterVec,
+    /// The range-noise model in use (configured, learned or the last scan's), per octave.
+    pub sigma_range: GaugeVec,
+    /// With a configured σ_R: the fits' σ_R over all ranges, and the worst octave's ratio of
+    /// fitted to configured (1 while settling; [`crate::lidar::noise_check`]).
+    pub sigma_range_fitted: GaugeVec,
+    pub noise_mismatch: GaugeVec,
 }
 
 impl ExtractorMetrics {
@@ -487,6 +500,24 @@ impl ExtractorMetrics {
                 "lins_extractor_invalid_returns_total",
                 "Returns refused (NaN, inf, out of range) before extraction, by worker",
                 &["stage"],
+            ),
+            sigma_range: gauge_vec(
+                r,
+                "lins_extractor_sigma_range_m",
+                "Range noise sigma the extractor uses, by worker, sensor and range octave (lower edge, m)",
+                &["stage", "sensor", "octave_m"],
+            ),
+            sigma_range_fitted: gauge_vec(
+                r,
+                "lins_extractor_sigma_range_fitted_m",
+                "With a configured sigma_range_m: the fits' range noise over all ranges, by worker and sensor",
+                &["stage", "sensor"],
+            ),
+            noise_mismatch: gauge_vec(
+                r,
+                "lins_extractor_noise_mismatch",
+                "With a configured sigma_range_m: fitted over configured in the worst octave (1: settling; beyond 1.25 either way a warning)",
+                &["stage", "sensor"],
             ),
         }
     }
