@@ -3,7 +3,7 @@
 use super::fit::RangeSigma;
 use super::fit::{combine, fit_line, BeamNoise, FitConfig, FitError, LineFit, Sums};
 use super::gate::Chi2Gate;
-use super::merge::{along_gap, gap_allows_merge, gap_view, mahalanobis2, Candidate, MAX_PIECES};
+use super::merge::{along_gap, gap_allows_merge, gap_view, Candidate, MergePairs, MAX_PIECES};
 use super::noise::{
     scan_range_sigma, PieceEvidence, RangeNoise, RangeNoiseReport, ScanNoiseScratch,
 };
@@ -222,9 +222,8 @@ pub struct Extractor {
     pieces: Vec<(u32, u32)>,
     stack: Vec<(u32, u32)>,
     cands: Vec<Candidate>,
-    rejected_pairs: Vec<(usize, usize)>,
-    /// The gap rule's verdict on candidate pairs `(i, j)` of this scan, kept across merges.
-    gap_memo: Vec<((usize, usize), bool)>,
+    /// The candidate pairs inside eqn 37's gate, kept across merges with what is known of them.
+    merge_pairs: MergePairs,
     out_cands: Vec<Candidate>,
 }
 
@@ -253,8 +252,7 @@ impl Extractor {
             pieces: Vec::new(),
             stack: Vec::new(),
             cands: Vec::new(),
-            rejected_pairs: Vec::new(),
-            gap_memo: Vec::with_capacity(64),
+            merge_pairs: MergePairs::default(),
             out_cands: Vec::new(),
             cfg,
         })
@@ -468,56 +466,20 @@ impl Extractor {
         }
     }
 
+    /// Step 4: merge the closest eligible pair of candidates (eqn 37) until no pair passes.
     fn merge_all(&mut self, scan: &Scan) -> u32 {
-        self.rejected_pairs.clear();
-        self.gap_memo.clear();
+        self.merge_pairs.reset(&self.cands, self.merge_gate);
         let mut merges = 0;
         let margin = (4.0 * self.cfg.sigma_range_m).max(0.1);
-        loop {
-            // best eligible pair by eqn 37
-            let mut best: Option<(usize, usize, f64)> = None;
-            for i in 0..self.cands.len() {
-                for j in i + 1..self.cands.len() {
-                    let d2 = mahalanobis2(&self.cands[i].fit, &self.cands[j].fit);
-                    if d2 >= self.merge_gate
-                        || best.is_some_and(|b| b.2 <= d2)
-                        || self.rejected_pairs.contains(&(i, j))
-                    {
-                        continue;
-                    }
-                    let (a, b) = (&self.cands[i], &self.cands[j]);
-                    if a.n_pieces + b.n_pieces > MAX_PIECES {
-                        continue;
-                    }
-                    if self.gaps_allow_merge_memo(scan, i, j, margin) {
-                        best = Some((i, j, d2));
-                    }
-                }
-            }
-            let Some((i, j, _)) = best else { break };
+        while let Some(p) = self.best_pair(scan, margin) {
+            let (i, j) = (self.merge_pairs.pairs()[p].i, self.merge_pairs.pairs()[p].j);
             let (a, b) = (self.cands[i], self.cands[j]);
             let mut pieces = [(0, 0); MAX_PIECES];
             let n = a.n_pieces + b.n_pieces;
             pieces[..a.n_pieces].copy_from_slice(a.ranges());
             pieces[a.n_pieces..n].copy_from_slice(b.ranges());
             pieces[..n].sort_unstable();
-            // from the two fits' sums; an exact refit follows once merging is done
-            let merged = match combine(&a.fit, &b.fit, &self.fit_cfg) {
-                Some(f) => Ok(f),
-                None => {
-                    let init = if a.fit.n >= b.fit.n {
-                        (a.fit.phi, a.fit.rho)
-                    } else {
-                        (b.fit.phi, b.fit.rho)
-                    };
-                    self.fit(
-                        &pieces[..n],
-                        Some(init),
-                        Some(a.fit.plain.add(&b.fit.plain)),
-                    )
-                }
-            };
-            match merged {
+            match self.merged_fit(&a.fit, &b.fit, &pieces[..n]) {
                 Ok(f) if self.is_line(&f) => {
                     self.cands[i] = Candidate {
                         fit: f,
@@ -527,40 +489,67 @@ impl Extractor {
                         beam_hi: a.beam_hi.max(b.beam_hi),
                     };
                     self.cands.remove(j);
-                    // indices shifted: forget earlier rejections
-                    self.rejected_pairs.clear();
-                    self.renumber_gap_memo(i, j);
+                    self.merge_pairs.merged(i, j, &self.cands);
                     merges += 1;
                 }
-                _ => self.rejected_pairs.push((i, j)),
+                _ => self.merge_pairs.reject(p),
             }
         }
         merges
     }
 
-    /// [`Self::gaps_allow_merge`] for candidates `i < j`, remembered: the verdict depends only on
-    /// the two candidates (their pieces, and `i`'s line), and a pair that fails the gap rule
-    /// would otherwise be classified again in every round of merging (eqn 37's best pair is
-    /// searched anew after each merge).
-    fn gaps_allow_merge_memo(&mut self, scan: &Scan, i: usize, j: usize, margin: f64) -> bool {
-        if let Some(&(_, ok)) = self.gap_memo.iter().find(|e| e.0 == (i, j)) {
-            return ok;
+    /// The line of two candidates' points `pieces`, from the two fits' sums where the Gram route
+    /// allows (an exact refit follows once merging is done), else fitted from the nearer line.
+    fn merged_fit(
+        &mut self,
+        a: &LineFit,
+        b: &LineFit,
+        pieces: &[(u32, u32)],
+    ) -> Result<LineFit, FitError> {
+        if let Some(f) = combine(a, b, &self.fit_cfg) {
+            return Ok(f);
         }
-        let ok = self.gaps_allow_merge(scan, &self.cands[i], &self.cands[j], margin);
-        self.gap_memo.push(((i, j), ok));
-        ok
+        let init = if a.n >= b.n {
+            (a.phi, a.rho)
+        } else {
+            (b.phi, b.rho)
+        };
+        self.fit(pieces, Some(init), Some(a.plain.add(&b.plain)))
     }
 
-    /// After `j` merged into `i` (`i < j`, `j` removed): drop the verdicts on pairs with either,
-    /// and renumber the candidates after `j`, which moved down by one.
-    fn renumber_gap_memo(&mut self, i: usize, j: usize) {
-        let involved = |k: usize| k == i || k == j;
-        self.gap_memo
-            .retain(|e| !involved(e.0 .0) && !involved(e.0 .1));
-        let shift = |k: usize| if k > j { k - 1 } else { k };
-        for e in &mut self.gap_memo {
-            e.0 = (shift(e.0 .0), shift(e.0 .1));
+    /// The gated pair (index into [`MergePairs::pairs`]) of smallest eqn 37 distance that has
+    /// not been rejected, can hold the pieces of both and passes the gap rule; the first such
+    /// pair on a tie.
+    fn best_pair(&mut self, scan: &Scan, margin: f64) -> Option<usize> {
+        let mut best: Option<(usize, f64)> = None;
+        for p in 0..self.merge_pairs.pairs().len() {
+            let pair = self.merge_pairs.pairs()[p];
+            if best.is_some_and(|b| b.1 <= pair.d2) || pair.rejected {
+                continue;
+            }
+            let (a, b) = (&self.cands[pair.i], &self.cands[pair.j]);
+            if a.n_pieces + b.n_pieces > MAX_PIECES {
+                continue;
+            }
+            if self.gaps_allow_merge_memo(scan, p, margin) {
+                best = Some((p, pair.d2));
+            }
         }
+        best.map(|b| b.0)
+    }
+
+    /// [`Self::gaps_allow_merge`] for gated pair `p`, remembered: the verdict depends only on
+    /// the two candidates (their pieces, and the first one's line), and a pair that fails the gap
+    /// rule would otherwise be classified again in every round of merging (eqn 37's best pair is
+    /// searched anew after each merge).
+    fn gaps_allow_merge_memo(&mut self, scan: &Scan, p: usize, margin: f64) -> bool {
+        let pair = self.merge_pairs.pairs()[p];
+        if let Some(ok) = pair.gap_ok {
+            return ok;
+        }
+        let ok = self.gaps_allow_merge(scan, &self.cands[pair.i], &self.cands[pair.j], margin);
+        self.merge_pairs.set_gap_ok(p, ok);
+        ok
     }
 
     /// Every gap between neighbouring pieces of `a` and `b` (in beam order) must be short, or
