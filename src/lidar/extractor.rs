@@ -3,7 +3,9 @@
 use super::fit::RangeSigma;
 use super::fit::{combine, fit_line, BeamNoise, FitConfig, FitError, LineFit, Sums};
 use super::gate::Chi2Gate;
-use super::merge::{along_gap, gap_allows_merge, gap_view, Candidate, MergePairs, MAX_PIECES};
+use super::merge::{
+    along_gap, gap_allows_merge, gap_view_between, Candidate, GapLine, MergePairs, MAX_PIECES,
+};
 use super::noise::{
     scan_range_sigma, PieceEvidence, RangeNoise, RangeNoiseReport, ScanNoiseScratch,
 };
@@ -357,7 +359,7 @@ impl Extractor {
         self.segment(scan.angle_increment);
         oc.rejected_fit += self.fit_pieces();
         // 4. merge (eqn 37) until no pair passes
-        oc.merges = self.merge_all(scan);
+        oc.merges = self.merge_all();
         self.refit_and_report(scan.t_ns, &mut oc, out);
         oc.lines = out.len() as u32;
         self.learn_noise();
@@ -467,11 +469,11 @@ impl Extractor {
     }
 
     /// Step 4: merge the closest eligible pair of candidates (eqn 37) until no pair passes.
-    fn merge_all(&mut self, scan: &Scan) -> u32 {
+    fn merge_all(&mut self) -> u32 {
         self.merge_pairs.reset(&self.cands, self.merge_gate);
         let mut merges = 0;
         let margin = (4.0 * self.cfg.sigma_range_m).max(0.1);
-        while let Some(p) = self.best_pair(scan, margin) {
+        while let Some(p) = self.best_pair(margin) {
             let (i, j) = (self.merge_pairs.pairs()[p].i, self.merge_pairs.pairs()[p].j);
             let (a, b) = (self.cands[i], self.cands[j]);
             let mut pieces = [(0, 0); MAX_PIECES];
@@ -520,7 +522,7 @@ impl Extractor {
     /// The gated pair (index into [`MergePairs::pairs`]) of smallest eqn 37 distance that has
     /// not been rejected, can hold the pieces of both and passes the gap rule; the first such
     /// pair on a tie.
-    fn best_pair(&mut self, scan: &Scan, margin: f64) -> Option<usize> {
+    fn best_pair(&mut self, margin: f64) -> Option<usize> {
         let mut best: Option<(usize, f64)> = None;
         for p in 0..self.merge_pairs.pairs().len() {
             let pair = self.merge_pairs.pairs()[p];
@@ -531,7 +533,7 @@ impl Extractor {
             if a.n_pieces + b.n_pieces > MAX_PIECES {
                 continue;
             }
-            if self.gaps_allow_merge_memo(scan, p, margin) {
+            if self.gaps_allow_merge_memo(p, margin) {
                 best = Some((p, pair.d2));
             }
         }
@@ -542,12 +544,12 @@ impl Extractor {
     /// the two candidates (their pieces, and the first one's line), and a pair that fails the gap
     /// rule would otherwise be classified again in every round of merging (eqn 37's best pair is
     /// searched anew after each merge).
-    fn gaps_allow_merge_memo(&mut self, scan: &Scan, p: usize, margin: f64) -> bool {
+    fn gaps_allow_merge_memo(&mut self, p: usize, margin: f64) -> bool {
         let pair = self.merge_pairs.pairs()[p];
         if let Some(ok) = pair.gap_ok {
             return ok;
         }
-        let ok = self.gaps_allow_merge(scan, &self.cands[pair.i], &self.cands[pair.j], margin);
+        let ok = self.gaps_allow_merge(&self.cands[pair.i], &self.cands[pair.j], margin);
         self.merge_pairs.set_gap_ok(p, ok);
         ok
     }
@@ -555,7 +557,7 @@ impl Extractor {
     /// Every gap between neighbouring pieces of `a` and `b` (in beam order) must be short, or
     /// explained by an occluder in front of the line; a gap next to a fragment (fewer than
     /// `min_points`) must in any case not see through the line.
-    fn gaps_allow_merge(&self, scan: &Scan, a: &Candidate, b: &Candidate, margin: f64) -> bool {
+    fn gaps_allow_merge(&self, a: &Candidate, b: &Candidate, margin: f64) -> bool {
         let mut all = [((0u32, 0u32), false); 2 * MAX_PIECES];
         let n = a.n_pieces + b.n_pieces;
         for (k, r) in a.ranges().iter().enumerate() {
@@ -565,7 +567,8 @@ impl Extractor {
             all[a.n_pieces + k] = (*r, true);
         }
         all[..n].sort_unstable_by_key(|e| e.0);
-        let (phi, rho) = (a.fit.phi, a.fit.rho);
+        let phi = a.fit.phi;
+        let line = GapLine::new(phi, a.fit.rho, margin);
         // a piece too small to be a line on its own: eqn 37 has little power on its P_χ, so its
         // gap must show the wall (nothing seen through it) however short
         let fragment = a.fit.n.min(b.fit.n) < self.cfg.min_points;
@@ -582,16 +585,7 @@ impl Extractor {
             if gap <= self.cfg.merge_max_gap_m && !fragment {
                 continue; // a short gap between lines merges whatever its beams saw (a doorway)
             }
-            let view = gap_view(
-                scan,
-                self.trig.cos(),
-                self.trig.sin(),
-                self.pts.beam[i],
-                self.pts.beam[j],
-                phi,
-                rho,
-                margin,
-            );
+            let view = gap_view_between(&self.pts, &self.trig, (i, j), &line);
             if !gap_allows_merge(gap, &view, self.cfg.merge_max_gap_m, fragment) {
                 return false;
             }

@@ -3,7 +3,7 @@
 //! short or explained by an occluder in front of the line.
 
 use super::fit::LineFit;
-use super::scan::Scan;
+use super::scan::{Points, Scan, TrigTable};
 use crate::conventions::wrap_angle;
 
 /// Up to this many index ranges make one line (pieces of a wall between occluders).
@@ -173,6 +173,143 @@ pub fn gap_view(
     g
 }
 
+/// The line `(φ, ρ)` whose gaps [`gap_view_between`] classifies, and the margin (m) of "on it".
+#[derive(Debug, Clone, Copy)]
+pub struct GapLine {
+    sp: f64,
+    cp: f64,
+    rho: f64,
+    margin: f64,
+}
+
+impl GapLine {
+    pub fn new(phi: f64, rho: f64, margin: f64) -> Self {
+        let (sp, cp) = phi.sin_cos();
+        Self {
+            sp,
+            cp,
+            rho,
+            margin,
+        }
+    }
+
+    /// `cos(θ − φ)` of a beam at `θ` ([`gap_view`]'s operations).
+    #[inline(always)]
+    fn cos_to(&self, cos_theta: f64, sin_theta: f64) -> f64 {
+        self.cp * cos_theta + self.sp * sin_theta
+    }
+
+    /// [`gap_view`]'s verdict on a return at range `r` on a beam `c = cos(θ − φ)`.
+    #[inline(always)]
+    fn classify_return(&self, g: &mut GapView, c: f64, r: f64) {
+        if c < 0.05 {
+            g.behind += 1;
+            return;
+        }
+        let r_line = self.rho / c;
+        if r < r_line - self.margin {
+            g.in_front += 1;
+        } else if r <= r_line + self.margin {
+            g.on_line += 1;
+        } else {
+            g.behind += 1;
+        }
+    }
+
+    /// The returns of points `s..e` into `g`, one at a time.
+    fn count_returns(&self, g: &mut GapView, pts: &Points, s: usize, e: usize) {
+        let (cos, sin, r) = (&pts.cos[s..e], &pts.sin[s..e], &pts.r[s..e]);
+        for ((&c, &s), &r) in cos.iter().zip(sin).zip(r) {
+            self.classify_return(g, self.cos_to(c, s), r);
+        }
+    }
+
+    /// [`Self::count_returns`], four points at a time where the CPU has AVX.
+    fn count_valid(&self, g: &mut GapView, pts: &Points, s: usize, e: usize) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx") {
+            // SAFETY: the CPU has AVX, just detected
+            return unsafe { self.count_returns_avx(g, pts, s, e) };
+        }
+        self.count_returns(g, pts, s, e)
+    }
+
+    /// [`Self::count_returns`] four points at a time on AVX: the same operations per lane (no
+    /// FMA), the three outcomes counted from the lanes' comparison masks.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx")]
+    fn count_returns_avx<'p>(&self, g: &mut GapView, pts: &'p Points, s: usize, e: usize) {
+        use super::quad::F4;
+        let whole = s + (e - s) / 4 * 4;
+        let (cp, sp, rho) = (F4::splat(self.cp), F4::splat(self.sp), F4::splat(self.rho));
+        let (margin, away) = (F4::splat(self.margin), F4::splat(0.05));
+        for q in (s..whole).step_by(4) {
+            let at = |v: &'p [f64]| F4::load(v[q..q + 4].try_into().expect("four lanes"));
+            let c = cp.mul(at(&pts.cos)).add(sp.mul(at(&pts.sin)));
+            let r_line = rho.div(c);
+            let r = at(&pts.r);
+            let seen = !c.lt_mask(away) & 0b1111;
+            let in_front = r.lt_mask(r_line.sub(margin)) & seen;
+            let on_line = r.le_mask(r_line.add(margin)) & seen & !in_front;
+            let (in_front, on_line) = (lanes_set(in_front), lanes_set(on_line));
+            g.in_front += in_front;
+            g.on_line += on_line;
+            g.behind += 4 - in_front - on_line;
+        }
+        self.count_returns(g, pts, whole, e);
+    }
+}
+
+/// How many of the four lanes a comparison mask has set (a table: `count_ones` is a dozen
+/// instructions on a CPU without POPCNT, and the AVX code does not assume it).
+#[inline(always)]
+fn lanes_set(mask: u32) -> u32 {
+    const SET: [u32; 16] = [0, 1, 1, 2, 1, 2, 2, 3, 1, 2, 2, 3, 2, 3, 3, 4];
+    SET[(mask & 0b1111) as usize]
+}
+
+/// [`gap_view`] of the beams strictly between the valid points `i < j` of `pts` (a scan's points
+/// by [`super::scan::to_points`], whose `trig` it took): the same counts. The valid returns there
+/// are points `i + 1..j` (the points are every valid return, in beam order, with their cos, sin
+/// and range as `gap_view` computes them), so they need no validity test, and they are
+/// contiguous columns: four at a time on AVX. The beams without a point are found by their
+/// indices alone.
+pub fn gap_view_between(
+    pts: &Points,
+    trig: &TrigTable,
+    (i, j): (usize, usize),
+    line: &GapLine,
+) -> GapView {
+    let mut g = GapView::default();
+    line.count_valid(&mut g, pts, i + 1, j);
+    g.beams = pts.beam[j] - pts.beam[i] - 1;
+    let (cos, sin) = (trig.cos(), trig.sin());
+    for_missing_beams(&pts.beam, i, j, &mut |k| {
+        if line.cos_to(cos[k], sin[k]) < 0.05 {
+            g.behind += 1;
+        } else {
+            g.no_return += 1;
+        }
+    });
+    g
+}
+
+/// Call `f` with every beam strictly between `beam[a]` and `beam[b]` (`a < b`) that is in no
+/// entry of `beam` (increasing): a span of entries misses no beam when its ends are as far apart
+/// as its length, so bisection finds the few missing beams without a test per entry.
+fn for_missing_beams(beam: &[u32], a: usize, b: usize, f: &mut impl FnMut(usize)) {
+    if beam[b] - beam[a] == (b - a) as u32 {
+        return;
+    }
+    if b - a == 1 {
+        (beam[a] as usize + 1..beam[b] as usize).for_each(f);
+        return;
+    }
+    let m = a + (b - a) / 2;
+    for_missing_beams(beam, a, m, f);
+    for_missing_beams(beam, m, b, f);
+}
+
 /// Along-line gap (m) between two lines' extents, measured on `a`'s direction.
 pub fn along_gap(a_ends: [[f64; 2]; 2], b_ends: [[f64; 2]; 2], phi: f64) -> f64 {
     let (sp, cp) = phi.sin_cos();
@@ -298,6 +435,108 @@ mod tests {
         assert!(
             inside > 1000 && outside > 1000,
             "{inside} inside, {outside} outside the gate"
+        );
+    }
+
+    /// A 270° scan of 1081 beams: a wall, occluders in front, returns behind it, and invalid
+    /// returns of every kind in runs; its points and their trig table.
+    fn gappy_scan(rng: &mut impl rand::Rng) -> (Scan, Points, TrigTable) {
+        let invalid = [f32::NAN, f32::INFINITY, 0.0, -1.0, 0.05, 40.0, 55.0];
+        let (mut bad_run, mut ranges) = (0, Vec::with_capacity(1081));
+        for k in 0..1081 {
+            if bad_run == 0 && rng.random_bool(0.03) {
+                bad_run = rng.random_range(1..12);
+            }
+            let theta = -2.356 + k as f64 * 0.25f64.to_radians();
+            let wall = 8.0 / (theta - 0.3).cos().max(0.2);
+            let r = match rng.random_range(0..10) {
+                0 => wall * rng.random_range(0.3..0.9),
+                1 => wall + rng.random_range(0.2..3.0),
+                _ => wall + rng.random_range(-0.15..0.15),
+            };
+            ranges.push(if bad_run > 0 {
+                bad_run -= 1;
+                invalid[rng.random_range(0..invalid.len())]
+            } else {
+                r.min(39.0) as f32
+            });
+        }
+        let scan = Scan {
+            t_ns: 0,
+            sensor: "test".into(),
+            angle_min: -2.356,
+            angle_increment: 0.25f64.to_radians(),
+            range_min: 0.1,
+            range_max: 40.0,
+            ranges,
+            intensities: None,
+            time_increment_ns: 0,
+            scan_time_ns: 0,
+        };
+        let (mut trig, mut pts) = (TrigTable::default(), Points::default());
+        let noise = crate::lidar::fit::BeamNoise::uniform(0.02, 2e-4);
+        crate::lidar::scan::to_points(&scan, &mut trig, &noise, &mut pts);
+        (scan, pts, trig)
+    }
+
+    /// The gap view from the points is the beam-by-beam one, count for count: gaps of every
+    /// length, with missing beams or none, lines seen face on and from behind; and the four-lane
+    /// count of the returns is the one-by-one count.
+    #[test]
+    fn gap_view_between_points_is_the_beam_by_beam_one() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(21);
+        let (mut with_missing, mut every_kind) = (0, GapView::default());
+        for _ in 0..20 {
+            let (scan, pts, trig) = gappy_scan(&mut rng);
+            for _ in 0..200 {
+                let i = rng.random_range(0..pts.len() - 1);
+                let j = (i + rng.random_range(1..300)).min(pts.len() - 1);
+                let (phi, rho) = (
+                    0.3 + rng.random_range(-0.2..0.2),
+                    rng.random_range(6.0..10.0),
+                );
+                let margin = rng.random_range(0.05..0.2);
+                let (lo, hi) = (pts.beam[i], pts.beam[j]);
+                let want = gap_view(&scan, trig.cos(), trig.sin(), lo, hi, phi, rho, margin);
+                let line = GapLine::new(phi, rho, margin);
+                assert_eq!(
+                    gap_view_between(&pts, &trig, (i, j), &line),
+                    want,
+                    "{i}..{j}"
+                );
+                let mut one_by_one = GapView::default();
+                line.count_returns(&mut one_by_one, &pts, i + 1, j);
+                let mut valid = GapView::default();
+                line.count_valid(&mut valid, &pts, i + 1, j);
+                assert_eq!(valid, one_by_one, "{i}..{j}");
+                with_missing += (want.beams as usize > j - i - 1) as u32;
+                for (e, w) in [
+                    (&mut every_kind.in_front, want.in_front),
+                    (&mut every_kind.on_line, want.on_line),
+                    (&mut every_kind.behind, want.behind),
+                    (&mut every_kind.no_return, want.no_return),
+                ] {
+                    *e += (w > 0) as u32;
+                }
+            }
+        }
+        assert!(
+            with_missing > 1000,
+            "{with_missing} gaps with missing beams"
+        );
+        let GapView {
+            in_front,
+            on_line,
+            behind,
+            no_return,
+            ..
+        } = every_kind;
+        assert!(
+            [in_front, on_line, behind, no_return]
+                .iter()
+                .all(|&n| n > 500),
+            "{every_kind:?}"
         );
     }
 

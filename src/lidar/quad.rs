@@ -58,6 +58,21 @@ impl F4 {
         Self(_mm256_div_pd(self.0, o.0))
     }
 
+    /// Bit `l` set where lane `l` of `self` is `< o` (ordered: a NaN lane compares false, as
+    /// with scalars).
+    #[inline]
+    #[target_feature(enable = "avx")]
+    pub fn lt_mask(self, o: Self) -> u32 {
+        _mm256_movemask_pd(_mm256_cmp_pd::<_CMP_LT_OQ>(self.0, o.0)) as u32
+    }
+
+    /// Bit `l` set where lane `l` of `self` is `<= o` (ordered, as [`Self::lt_mask`]).
+    #[inline]
+    #[target_feature(enable = "avx")]
+    pub fn le_mask(self, o: Self) -> u32 {
+        _mm256_movemask_pd(_mm256_cmp_pd::<_CMP_LE_OQ>(self.0, o.0)) as u32
+    }
+
     /// Whether `self > o` in some lane (ordered: a NaN lane compares false, as with scalars).
     #[inline]
     #[target_feature(enable = "avx")]
