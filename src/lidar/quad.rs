@@ -19,6 +19,14 @@ impl F4 {
         Self(unsafe { _mm256_loadu_pd(v.as_ptr()) })
     }
 
+    /// Four `f32` widened to `f64` (exact, as `as f64`).
+    #[inline]
+    #[target_feature(enable = "avx")]
+    pub fn load_f32(v: &[f32; 4]) -> Self {
+        // SAFETY: `v` is four readable f32; AVX (with the SSE it implies) is enabled here
+        Self(_mm256_cvtps_pd(unsafe { _mm_loadu_ps(v.as_ptr()) }))
+    }
+
     #[inline]
     #[target_feature(enable = "avx")]
     pub fn splat(v: f64) -> Self {

@@ -343,16 +343,11 @@ pub fn to_points(
     let n = scan.ranges.len();
     out.ensure(n);
     let (lo, hi) = (scan.range_min, scan.range_max);
-    // NaN fails every comparison and ±inf one of them (`hi` is finite), as in `classify`
-    let invalid = |r: &f32| {
-        let rf = *r as f64;
-        !(rf > 0.0 && rf >= lo && rf < hi)
-    };
     let mut bad = InvalidCounts::default();
     let (mut k, mut m) = (0, 0);
     while k < n {
         let run = &scan.ranges[k..];
-        let len = run.iter().position(invalid).unwrap_or(run.len());
+        let len = valid_run(run, lo, hi);
         out.store_run(m, k, &run[..len], trig);
         (k, m) = (k + len, m + len);
         if k < n {
@@ -365,9 +360,90 @@ pub fn to_points(
     bad
 }
 
+/// Whether a return is inside the limits `[lo, hi)` and positive: NaN fails every comparison
+/// and ±inf one of them (`hi` is finite), as in [`InvalidCounts::classify`].
+#[inline(always)]
+fn is_valid(r: f32, lo: f64, hi: f64) -> bool {
+    let rf = r as f64;
+    rf > 0.0 && rf >= lo && rf < hi
+}
+
+/// How many returns at the start of `ranges` are valid ([`is_valid`]), four at a time where the
+/// CPU has AVX: the validity test was a third of [`to_points`], one return at a time.
+fn valid_run(ranges: &[f32], lo: f64, hi: f64) -> usize {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx") {
+        // SAFETY: the CPU has AVX, just detected
+        return unsafe { valid_run_avx(ranges, lo, hi) };
+    }
+    valid_run_scalar(ranges, lo, hi)
+}
+
+/// [`valid_run`] one return at a time.
+fn valid_run_scalar(ranges: &[f32], lo: f64, hi: f64) -> usize {
+    let first_invalid = ranges.iter().position(|&r| !is_valid(r, lo, hi));
+    first_invalid.unwrap_or(ranges.len())
+}
+
+/// [`valid_run`] four returns per AVX register: the same comparisons on the same `f64` values
+/// (the widening is exact), the first invalid lane from the mask; the last few one at a time.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+fn valid_run_avx(ranges: &[f32], lo: f64, hi: f64) -> usize {
+    use super::quad::F4;
+    let (zero, lo4, hi4) = (F4::splat(0.0), F4::splat(lo), F4::splat(hi));
+    let quads = ranges.as_chunks::<4>().0;
+    for (q, v) in quads.iter().enumerate() {
+        let r = F4::load_f32(v);
+        let ok = zero.lt_mask(r) & lo4.le_mask(r) & r.lt_mask(hi4);
+        if ok != 0b1111 {
+            return 4 * q + (!ok).trailing_zeros() as usize;
+        }
+    }
+    let done = 4 * quads.len();
+    done + valid_run_scalar(&ranges[done..], lo, hi)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The four-lane run of valid returns ends where the one-by-one one does: every kind of
+    /// invalid return, at every offset modulo the lanes, and runs to the end.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn avx_valid_runs_are_the_scalar_ones() {
+        use rand::Rng;
+        let Some(mut rng) = crate::lidar::quad::rng_if_avx(13) else {
+            return;
+        };
+        let special = [
+            f32::NAN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            0.0,
+            -0.0,
+            -1.0,
+            0.0999,
+        ];
+        let more = [0.1, 39.999, 40.0, 41.0, f32::MIN_POSITIVE, f32::MAX];
+        let mut ends = [0usize; 2];
+        for _ in 0..2000 {
+            let ranges: Vec<f32> = (0..rng.random_range(0..40))
+                .map(|_| match rng.random_range(0..20) {
+                    0 => special[rng.random_range(0..special.len())],
+                    1 => more[rng.random_range(0..more.len())],
+                    _ => rng.random_range(0.1..40.0),
+                })
+                .collect();
+            let want = valid_run_scalar(&ranges, 0.1, 40.0);
+            // SAFETY: AVX detected above
+            let got = unsafe { valid_run_avx(&ranges, 0.1, 40.0) };
+            assert_eq!(got, want, "{ranges:?}");
+            ends[(want == ranges.len()) as usize] += 1;
+        }
+        assert!(ends.iter().all(|&n| n > 100), "{ends:?}");
+    }
 
     /// The one-test fast path of `to_points` keeps exactly the returns `classify` accepts and
     /// counts the others by the same reasons.
