@@ -652,19 +652,20 @@ pub fn fit_line(
     }
     // the weights were ρ_{k−1}² / P_rl: without the ρ² they are the information sums
     let info = s.scaled(1.0 / (rho_prev * rho_prev));
-    finish(&sol, &info, plain, n, iterations, cfg)
+    finish(&sol, (phi, rho), &info, plain, n, iterations, cfg)
 }
 
-/// Eqns 31–32 and the residual statistics, from a solution and its sums.
+/// Eqns 31–32 and the residual statistics, from a solution, its line `h(η)` (eqn 30, which the
+/// caller has already: an `atan2` and a norm not taken twice) and its sums.
 fn finish(
     sol: &Solve,
+    (phi, rho): (f64, f64),
     info: &Sums,
     plain: Sums,
     n: usize,
     iterations: u32,
     cfg: &FitConfig,
 ) -> Result<LineFit, FitError> {
-    let (phi, rho) = h(&sol.eta);
     if !(rho.is_finite() && rho >= cfg.min_rho) {
         return Err(FitError::NearOrigin);
     }
@@ -704,13 +705,14 @@ fn finish(
 pub fn combine(a: &LineFit, b: &LineFit, cfg: &FitConfig) -> Option<LineFit> {
     let info = a.info.add(&b.info);
     let sol = solve_gram(&info)?;
-    let rho = 1.0 / sol.eta.norm();
+    let (phi, rho) = h(&sol.eta);
     // P_η of eqn 33 with the weights ρ² / P_rl
     let sol = Solve {
         eta: sol.eta,
         p_eta: sol.p_eta / (rho * rho),
     };
-    finish(&sol, &info, a.plain.add(&b.plain), a.n + b.n, 0, cfg).ok()
+    let plain = a.plain.add(&b.plain);
+    finish(&sol, (phi, rho), &info, plain, a.n + b.n, 0, cfg).ok()
 }
 
 #[cfg(test)]
