@@ -19,6 +19,14 @@ impl F4 {
         Self(unsafe { _mm256_loadu_pd(v.as_ptr()) })
     }
 
+    /// Four `f32` widened to `f64` (exact, as `as f64`).
+    #[inline]
+    #[target_feature(enable = "avx")]
+    pub fn load_f32(v: &[f32; 4]) -> Self {
+        // SAFETY: `v` is four readable f32; AVX (with the SSE it implies) is enabled here
+        Self(_mm256_cvtps_pd(unsafe { _mm_loadu_ps(v.as_ptr()) }))
+    }
+
     #[inline]
     #[target_feature(enable = "avx")]
     pub fn splat(v: f64) -> Self {
@@ -56,6 +64,21 @@ impl F4 {
     #[target_feature(enable = "avx")]
     pub fn div(self, o: Self) -> Self {
         Self(_mm256_div_pd(self.0, o.0))
+    }
+
+    /// Bit `l` set where lane `l` of `self` is `< o` (ordered: a NaN lane compares false, as
+    /// with scalars).
+    #[inline]
+    #[target_feature(enable = "avx")]
+    pub fn lt_mask(self, o: Self) -> u32 {
+        _mm256_movemask_pd(_mm256_cmp_pd::<_CMP_LT_OQ>(self.0, o.0)) as u32
+    }
+
+    /// Bit `l` set where lane `l` of `self` is `<= o` (ordered, as [`Self::lt_mask`]).
+    #[inline]
+    #[target_feature(enable = "avx")]
+    pub fn le_mask(self, o: Self) -> u32 {
+        _mm256_movemask_pd(_mm256_cmp_pd::<_CMP_LE_OQ>(self.0, o.0)) as u32
     }
 
     /// Whether `self > o` in some lane (ordered: a NaN lane compares false, as with scalars).
