@@ -16,8 +16,8 @@ pub const BINS: usize = 7;
 
 /// Pieces and degrees of freedom per scan and bin needed to update the bin from its own pieces
 /// (else the scan's median over all pieces updates it): a few clutter arcs must not move it.
-pub(super) const MIN_PIECES_PER_BIN: usize = 3;
-pub(super) const MIN_DOF_PER_BIN: f64 = 150.0;
+const MIN_PIECES_PER_BIN: usize = 3;
+const MIN_DOF_PER_BIN: f64 = 150.0;
 /// Prior weight, in pieces, of the configured σ_R.
 const PRIOR_PIECES: f64 = 4.0;
 /// The gain never falls below this (the model forgets over about 1/GAIN_FLOOR pieces).
@@ -118,8 +118,7 @@ impl RangeNoise {
                     .count();
             let own = &mut scratch[start..end];
             start = end;
-            let dof: f64 = own.iter().map(|e| e.dof).sum();
-            let (ratio, k) = if own.len() >= MIN_PIECES_PER_BIN && dof >= MIN_DOF_PER_BIN {
+            let (ratio, k) = if enough_evidence(own) {
                 (median_ratio(own), own.len() as f64)
             } else {
                 (all, all_weight)
@@ -364,6 +363,11 @@ fn robust_variance(z: &mut [(f64, f64)], floor: f64) -> f64 {
 }
 
 /// The dof-weighted median of the ratios.
+/// Pieces enough for a bin's own median: a few clutter arcs must not move it.
+pub(super) fn enough_evidence(p: &[PieceEvidence]) -> bool {
+    p.len() >= MIN_PIECES_PER_BIN && p.iter().map(|e| e.dof).sum::<f64>() >= MIN_DOF_PER_BIN
+}
+
 pub(super) fn median_ratio(p: &mut [PieceEvidence]) -> f64 {
     p.sort_unstable_by(|a, b| a.ratio.total_cmp(&b.ratio));
     let half = 0.5 * p.iter().map(|e| e.dof).sum::<f64>();

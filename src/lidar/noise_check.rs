@@ -6,9 +6,7 @@
 //! overconfident; 2× too high makes it pessimistic and merges too eagerly: either is reported
 //! (`/metrics`, a warning, `replay`'s summary) instead of degrading in silence.
 
-use super::noise::{
-    bin_of, median_ratio, PieceEvidence, BINS, MIN_DOF_PER_BIN, MIN_PIECES_PER_BIN,
-};
+use super::noise::{bin_of, enough_evidence, median_ratio, PieceEvidence, BINS};
 use serde::Serialize;
 
 /// One scan in this many is sampled (the check is a diagnostic: its cost stays ≪ 1%).
@@ -114,7 +112,7 @@ impl NoiseCheck {
         if !(self.scans - 1).is_multiple_of(CHECK_EVERY) || evidence.is_empty() {
             return;
         }
-        if enough(evidence) {
+        if enough_evidence(evidence) {
             self.ln_sum_all += median_ratio(evidence).ln();
             self.samples_all += 1;
         }
@@ -128,7 +126,7 @@ impl NoiseCheck {
                 .count();
             let own = &mut evidence[start..start + n];
             start += n;
-            if enough(own) {
+            if enough_evidence(own) {
                 self.ln_sum[b] += median_ratio(own).ln();
                 self.samples[b] += 1;
             }
@@ -183,9 +181,4 @@ impl NoiseCheck {
             Some(f) => NoiseVerdict::Consistent { factor: f },
         }
     }
-}
-
-/// Pieces enough for a median (as the learned model asks of an octave).
-fn enough(p: &[PieceEvidence]) -> bool {
-    p.len() >= MIN_PIECES_PER_BIN && p.iter().map(|e| e.dof).sum::<f64>() >= MIN_DOF_PER_BIN
 }
