@@ -317,7 +317,79 @@ impl StageConfig {
     /// Read a config file (TOML); unknown keys are errors, missing ones take defaults.
     pub fn load(path: &Path) -> anyhow::Result<StageConfig> {
         let text = std::fs::read_to_string(path).with_context(|| path.display().to_string())?;
-        toml::from_str(&text).with_context(|| path.display().to_string())
+        let c: StageConfig = toml::from_str(&text).with_context(|| path.display().to_string())?;
+        c.validate().with_context(|| path.display().to_string())?;
+        Ok(c)
+    }
+
+    /// The numbers of every section within their domains; the error names the key.
+    pub fn validate(&self) -> Result<(), crate::fusion::ParamError> {
+        use crate::fusion::validate::Rules;
+        let f = &self.fusion;
+        let r = Rules { prefix: "fusion." };
+        let at_least_1 = |n: u64| n >= 1;
+        r.check(
+            "snapshot_ms",
+            f.snapshot_ms as f64,
+            at_least_1(f.snapshot_ms),
+            "ms, ≥ 1",
+        )?;
+        let w = f.window_ms;
+        r.check(
+            "window_ms",
+            w as f64,
+            w <= 60_000,
+            "ms, at most 60 000 (a minute of data held)",
+        )?;
+        r.positive("map_radius_m", f.map_radius_m)?;
+        let refresh = f.map_refresh_m;
+        let fits = refresh > 0.0 && refresh <= f.map_radius_m;
+        r.check(
+            "map_refresh_m",
+            refresh,
+            fits,
+            "m, > 0 and ≤ map_radius_m (else the car leaves its map)",
+        )?;
+        if let Some(e) = f.evidence_every_s {
+            r.non_negative("evidence_every_s", e)?;
+        }
+        let p = &self.propagator;
+        let r = Rules {
+            prefix: "propagator.",
+        };
+        r.check(
+            "stale_after_ms",
+            p.stale_after_ms as f64,
+            at_least_1(p.stale_after_ms),
+            "ms, ≥ 1",
+        )?;
+        let m = &self.map_server;
+        let r = Rules {
+            prefix: "map_server.",
+        };
+        for (key, n) in [
+            ("max_ops", m.max_ops as u64),
+            ("max_bytes", m.max_bytes as u64),
+            ("max_planes_per_tile", m.max_planes_per_tile),
+        ] {
+            r.check(
+                key,
+                n as f64,
+                at_least_1(n),
+                "≥ 1 (0 would refuse every update)",
+            )?;
+        }
+        let v = &self.vehicle_sim;
+        let r = Rules {
+            prefix: "vehicle_sim.",
+        };
+        r.positive("speed", v.speed)?;
+        r.check("shards", v.shards as f64, v.shards >= 1, "≥ 1")?;
+        let r = Rules {
+            prefix: "extractor.",
+        };
+        let x = &self.extractor;
+        r.check("shards", x.shards as f64, x.shards >= 1, "≥ 1")
     }
 
     /// Who may read the HTTP endpoints (`metrics_token_file`).
@@ -370,6 +442,27 @@ mod tests {
             }
         }
         out
+    }
+
+    #[test]
+    fn numbers_outside_their_domains_name_the_key() {
+        let refused = |toml_text: &str| {
+            let c: StageConfig = toml::from_str(toml_text).unwrap();
+            c.validate().expect_err(toml_text).to_string()
+        };
+        let cases = [
+            ("[fusion]\nsnapshot_ms = 0", "fusion.snapshot_ms = 0"),
+            ("[fusion]\nmap_refresh_m = 5000.0", "fusion.map_refresh_m = 5000"),
+            ("[fusion]\nmap_radius_m = -1.0", "fusion.map_radius_m = -1"),
+            ("[map_server]\nmax_bytes = 0", "map_server.max_bytes = 0"),
+            ("[vehicle_sim]\nspeed = 0.0", "vehicle_sim.speed = 0"),
+            ("[extractor]\nshards = 0", "extractor.shards = 0"),
+        ];
+        for (text, want) in cases {
+            let e = refused(text);
+            assert!(e.starts_with(want), "{text}: {e}");
+        }
+        StageConfig::default().validate().unwrap();
     }
 
     #[test]
