@@ -452,7 +452,10 @@ mod tests {
         };
         let cases = [
             ("[fusion]\nsnapshot_ms = 0", "fusion.snapshot_ms = 0"),
-            ("[fusion]\nmap_refresh_m = 5000.0", "fusion.map_refresh_m = 5000"),
+            (
+                "[fusion]\nmap_refresh_m = 5000.0",
+                "fusion.map_refresh_m = 5000",
+            ),
             ("[fusion]\nmap_radius_m = -1.0", "fusion.map_radius_m = -1"),
             ("[map_server]\nmax_bytes = 0", "map_server.max_bytes = 0"),
             ("[vehicle_sim]\nspeed = 0.0", "vehicle_sim.speed = 0"),
