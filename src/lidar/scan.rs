@@ -408,6 +408,20 @@ fn valid_run_avx(ranges: &[f32], lo: f64, hi: f64) -> usize {
 mod tests {
     use super::*;
 
+    /// Readings that are not ranges (with `range_min` 0.1 m): NaN, ±inf, zero, negative, just
+    /// short.
+    const NOT_RANGES: [f32; 7] = [
+        f32::NAN,
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+        0.0,
+        -0.0,
+        -1.0,
+        0.0999,
+    ];
+    /// Around the edges of `[0.1, 40]` m and of f32.
+    const EDGE_RANGES: [f32; 6] = [0.1, 39.999, 40.0, 41.0, f32::MIN_POSITIVE, f32::MAX];
+
     /// The four-lane run of valid returns ends where the one-by-one one does: every kind of
     /// invalid return, at every offset modulo the lanes, and runs to the end.
     #[cfg(target_arch = "x86_64")]
@@ -417,16 +431,7 @@ mod tests {
         let Some(mut rng) = crate::lidar::quad::rng_if_avx(13) else {
             return;
         };
-        let special = [
-            f32::NAN,
-            f32::INFINITY,
-            f32::NEG_INFINITY,
-            0.0,
-            -0.0,
-            -1.0,
-            0.0999,
-        ];
-        let more = [0.1, 39.999, 40.0, 41.0, f32::MIN_POSITIVE, f32::MAX];
+        let (special, more) = (NOT_RANGES, EDGE_RANGES);
         let mut ends = [0usize; 2];
         for _ in 0..2000 {
             let ranges: Vec<f32> = (0..rng.random_range(0..40))
@@ -449,21 +454,7 @@ mod tests {
     /// counts the others by the same reasons.
     #[test]
     fn to_points_agrees_with_classify() {
-        let special = [
-            f32::NAN,
-            f32::INFINITY,
-            f32::NEG_INFINITY,
-            0.0,
-            -0.0,
-            -1.0,
-            0.0999,
-            0.1,
-            39.999,
-            40.0,
-            41.0,
-            f32::MIN_POSITIVE,
-            f32::MAX,
-        ];
+        let special: Vec<f32> = NOT_RANGES.iter().chain(&EDGE_RANGES).copied().collect();
         let ranges: Vec<f32> = (0..1081)
             .map(|k| special.get(k % 29).copied().unwrap_or(0.05 * k as f32))
             .collect();
